@@ -1,0 +1,339 @@
+//! Particle filter over the obstacle state `[px, py, vx, vy]` (m, m/s).
+
+use nalgebra::Matrix4;
+use rand::RngExt;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use swarm_common::messages::Measurement;
+use swarm_common::sensor::{SensorKind, SensorModel};
+use swarm_common::{Mat2, Vec2};
+
+/// Obstacle state hypothesis `[px, py, vx, vy]`.
+pub type State = [f64; 4];
+
+/// Filter parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterSettings {
+    /// Number of particles M.
+    pub particles: usize,
+    /// White acceleration noise std assumed for the obstacle, m/s^2.
+    pub accel_noise: f64,
+    /// Std of the prior velocity around zero, m/s.
+    pub init_velocity_std: f64,
+    /// Resample when ESS < this fraction of M.
+    pub resample_threshold: f64,
+    /// Regularisation after resampling: every particle is jittered by this
+    /// fraction of the pre-resampling covariance's square root (0 = none).
+    /// Keeps duplicates from collapsing the set (sample impoverishment).
+    pub roughening: f64,
+}
+
+/// Weighted mean and covariance of the particle set.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    /// Weighted mean `[px, py, vx, vy]`.
+    pub mean: State,
+    /// Weighted covariance (4x4, m^2 / m^2/s / m^2/s^2 blocks).
+    pub cov: Matrix4<f64>,
+}
+
+impl Estimate {
+    /// Mean position, m.
+    pub fn position(&self) -> Vec2 {
+        Vec2::new(self.mean[0], self.mean[1])
+    }
+    /// Mean velocity, m/s.
+    pub fn velocity(&self) -> Vec2 {
+        Vec2::new(self.mean[2], self.mean[3])
+    }
+    /// 2x2 blocks (position-position, position-velocity, velocity-velocity).
+    pub fn blocks(&self) -> (Mat2, Mat2, Mat2) {
+        let c = &self.cov;
+        (
+            c.fixed_view::<2, 2>(0, 0).into_owned(),
+            c.fixed_view::<2, 2>(0, 2).into_owned(),
+            c.fixed_view::<2, 2>(2, 2).into_owned(),
+        )
+    }
+}
+
+/// A bootstrap particle filter with systematic resampling.
+#[derive(Debug, Clone)]
+pub struct ParticleFilter {
+    settings: FilterSettings,
+    particles: Vec<State>,
+    weights: Vec<f64>,
+    rng: ChaCha8Rng,
+    initialized: bool,
+}
+
+impl ParticleFilter {
+    /// An empty filter; it initialises itself from its first measurement.
+    pub fn new(settings: FilterSettings, rng: ChaCha8Rng) -> Self {
+        let m = settings.particles;
+        ParticleFilter { settings, particles: vec![[0.0; 4]; m], weights: vec![1.0 / m as f64; m], rng, initialized: false }
+    }
+
+    /// Whether a prior has been drawn yet.
+    pub fn is_initialized(&self) -> bool {
+        self.initialized
+    }
+
+    /// The particles.
+    pub fn particles(&self) -> &[State] {
+        &self.particles
+    }
+
+    /// The normalised weights.
+    pub fn weights(&self) -> &[f64] {
+        &self.weights
+    }
+
+    /// Draws the prior from one measurement: positions spread like the
+    /// sensor noise (inflated 1.5x, so the prior is wider than one reading),
+    /// velocities around zero with `init_velocity_std`.
+    pub fn initialize(&mut self, z: &Measurement, model: &SensorModel) {
+        let sensor = z.sensor();
+        let inflate = 1.5;
+        for p in self.particles.iter_mut() {
+            let a: f64 = self.rng.sample(StandardNormal);
+            let b: f64 = self.rng.sample(StandardNormal);
+            let pos = match model.kind {
+                SensorKind::Position => {
+                    let zp = Vec2::new(z.value[0], z.value[1]);
+                    let e = swarm_common::sensor::line_of_sight(sensor, zp);
+                    let perp = Vec2::new(-e.y, e.x);
+                    zp + e * (inflate * model.sigma_d * a) + perp * (inflate * model.sigma_b * b)
+                }
+                SensorKind::Range => {
+                    let r = (z.value[0] + inflate * model.sigma_d * a).max(0.0);
+                    let theta = std::f64::consts::PI * (2.0 * self.rng.random::<f64>() - 1.0);
+                    let _ = b;
+                    sensor + Vec2::new(theta.cos(), theta.sin()) * r
+                }
+            };
+            let vx: f64 = self.rng.sample(StandardNormal);
+            let vy: f64 = self.rng.sample(StandardNormal);
+            let s = self.settings.init_velocity_std;
+            *p = [pos.x, pos.y, vx * s, vy * s];
+        }
+        self.weights.fill(1.0 / self.particles.len() as f64);
+        self.initialized = true;
+    }
+
+    /// Advances every particle by `dt` seconds under constant velocity plus
+    /// white acceleration noise (Eq. 1).
+    pub fn predict(&mut self, dt: f64) {
+        let q = self.settings.accel_noise;
+        for p in self.particles.iter_mut() {
+            let ax: f64 = self.rng.sample::<f64, _>(StandardNormal) * q;
+            let ay: f64 = self.rng.sample::<f64, _>(StandardNormal) * q;
+            p[0] += p[2] * dt + 0.5 * ax * dt * dt;
+            p[1] += p[3] * dt + 0.5 * ay * dt * dt;
+            p[2] += ax * dt;
+            p[3] += ay * dt;
+        }
+    }
+
+    /// Multiplies the weights by the likelihood of `z` and renormalises.
+    pub fn update(&mut self, z: &Measurement, model: &SensorModel) {
+        let sensor = z.sensor();
+        let mut logw: Vec<f64> = self
+            .particles
+            .iter()
+            .zip(&self.weights)
+            .map(|(p, &w)| w.ln() + model.log_likelihood(sensor, Vec2::new(p[0], p[1]), z.value))
+            .collect();
+        let max = logw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        if !max.is_finite() {
+            // Every particle lost (cannot happen with Gaussian likelihoods): keep the prior.
+            return;
+        }
+        let mut sum = 0.0;
+        for l in logw.iter_mut() {
+            *l = (*l - max).exp();
+            sum += *l;
+        }
+        for (w, l) in self.weights.iter_mut().zip(&logw) {
+            *w = l / sum;
+        }
+    }
+
+    /// Effective sample size `1 / sum w^2`.
+    pub fn ess(&self) -> f64 {
+        1.0 / self.weights.iter().map(|w| w * w).sum::<f64>()
+    }
+
+    /// Systematic resampling when ESS < threshold * M. Returns whether it resampled.
+    pub fn resample_if_needed(&mut self) -> bool {
+        let m = self.particles.len();
+        if self.ess() >= self.settings.resample_threshold * m as f64 {
+            return false;
+        }
+        let spread = if self.settings.roughening > 0.0 { self.estimate().cov.cholesky().map(|c| c.l()) } else { None };
+        let idx = systematic_indices(&self.weights, m, self.rng.random::<f64>());
+        self.particles = idx.iter().map(|&i| self.particles[i]).collect();
+        self.weights.fill(1.0 / m as f64);
+        if let Some(l) = spread {
+            let h = self.settings.roughening;
+            for p in self.particles.iter_mut() {
+                let n = nalgebra::Vector4::from_fn(|_, _| self.rng.sample::<f64, _>(StandardNormal));
+                let j = l * n * h;
+                for i in 0..4 {
+                    p[i] += j[i];
+                }
+            }
+        }
+        true
+    }
+
+    /// Weighted mean and covariance.
+    pub fn estimate(&self) -> Estimate {
+        let mut mean = [0.0; 4];
+        for (p, &w) in self.particles.iter().zip(&self.weights) {
+            for i in 0..4 {
+                mean[i] += w * p[i];
+            }
+        }
+        let mut cov = Matrix4::zeros();
+        for (p, &w) in self.particles.iter().zip(&self.weights) {
+            let d = nalgebra::Vector4::new(p[0] - mean[0], p[1] - mean[1], p[2] - mean[2], p[3] - mean[3]);
+            cov += d * d.transpose() * w;
+        }
+        Estimate { mean, cov }
+    }
+
+    /// `n` equally weighted particles drawn by the low-variance sampler with a
+    /// fixed offset, so subsampling consumes no randomness.
+    pub fn subsample(&self, n: usize) -> Vec<State> {
+        systematic_indices(&self.weights, n, 0.5).into_iter().map(|i| self.particles[i]).collect()
+    }
+}
+
+/// Low-variance (systematic) sampler: `n` indices drawn with one offset
+/// `offset01` in [0, 1), so index i is picked about `n * w_i` times.
+pub fn systematic_indices(weights: &[f64], n: usize, offset01: f64) -> Vec<usize> {
+    let total: f64 = weights.iter().sum();
+    let step = total / n as f64;
+    let mut out = Vec::with_capacity(n);
+    let mut target = offset01 * step;
+    let mut acc = weights[0];
+    let mut i = 0;
+    for _ in 0..n {
+        while target > acc && i + 1 < weights.len() {
+            i += 1;
+            acc += weights[i];
+        }
+        out.push(i);
+        target += step;
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use swarm_common::rng::{Purpose, stream};
+
+    fn settings(m: usize) -> FilterSettings {
+        FilterSettings { particles: m, accel_noise: 1.0, init_velocity_std: 10.0, resample_threshold: 0.5, roughening: 0.2 }
+    }
+
+    fn model() -> SensorModel {
+        SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 }
+    }
+
+    fn meas(step: u64, sensor: [f64; 2], value: [f64; 2]) -> Measurement {
+        Measurement { step, sender: 0, kind: 0, sensor_position: sensor, value }
+    }
+
+    #[test]
+    fn prior_follows_the_first_measurement() {
+        let mut f = ParticleFilter::new(settings(5000), stream(1, Purpose::Filter, 0));
+        f.initialize(&meas(0, [150.0, 0.0], [75.0, 0.0]), &model());
+        let e = f.estimate();
+        assert!((e.position() - Vec2::new(75.0, 0.0)).norm() < 1.0);
+        // Line of sight is nearly the x axis: wide in y, narrow in x.
+        assert!(e.cov[(1, 1)] > 20.0 * e.cov[(0, 0)]);
+    }
+
+    #[test]
+    fn filter_converges_on_a_static_target_seen_from_two_sides() {
+        let mut f = ParticleFilter::new(settings(2000), stream(2, Purpose::Filter, 0));
+        let truth = Vec2::new(10.0, 5.0);
+        let mut noise = stream(2, Purpose::SensorNoise, 0);
+        let m = model();
+        for step in 0..40 {
+            for sensor in [Vec2::new(-50.0, 5.0), Vec2::new(10.0, 60.0)] {
+                let z = m.sample(sensor, truth, noise.sample(StandardNormal), noise.sample(StandardNormal));
+                let z = meas(step, [sensor.x, sensor.y], z);
+                if f.is_initialized() { f.update(&z, &m) } else { f.initialize(&z, &m) }
+            }
+            f.resample_if_needed();
+            f.predict(0.1);
+        }
+        let e = f.estimate();
+        assert!((e.position() - truth).norm() < 1.5, "{:?}", e.position());
+    }
+
+    #[test]
+    fn resampling_follows_the_ess_rule() {
+        let mut f = ParticleFilter::new(settings(100), stream(3, Purpose::Filter, 0));
+        f.initialize(&meas(0, [0.0, 0.0], [20.0, 0.0]), &model());
+        assert!(!f.resample_if_needed(), "uniform weights must not resample");
+        // A sharp measurement collapses the weights: ESS drops, resampling happens.
+        let sharp = SensorModel { sigma_d: 0.1, sigma_b: 0.1, ..model() };
+        f.update(&meas(0, [0.0, 0.0], [20.0, 0.0]), &sharp);
+        assert!(f.ess() < 50.0);
+        let mut g = f.clone();
+        g.settings.roughening = 0.0;
+        assert!(g.resample_if_needed());
+        assert_eq!(g.particles().len(), 100);
+        assert!((g.ess() - 100.0).abs() < 1e-9);
+        assert!(f.resample_if_needed());
+        assert_eq!(f.particles().len(), 100);
+        assert!((f.ess() - 100.0).abs() < 1e-9);
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        #[test]
+        fn weights_sum_to_one_and_covariance_is_symmetric_psd(
+            seed in 0u64..1000, zx in -50.0f64..50.0, zy in -50.0f64..50.0, m in 20usize..400
+        ) {
+            let mut f = ParticleFilter::new(settings(m), stream(seed, Purpose::Filter, 0));
+            f.initialize(&meas(0, [0.0, 0.0], [zx, zy]), &model());
+            f.predict(0.1);
+            f.update(&meas(1, [30.0, 30.0], [zx + 1.0, zy - 2.0]), &model());
+            let sum: f64 = f.weights().iter().sum();
+            prop_assert!((sum - 1.0).abs() < 1e-9);
+            let e = f.estimate();
+            prop_assert!((e.cov - e.cov.transpose()).norm() < 1e-9 * (1.0 + e.cov.norm()));
+            let eig = e.cov.symmetric_eigen();
+            prop_assert!(eig.eigenvalues.iter().all(|&l| l > -1e-9 * (1.0 + e.cov.norm())));
+            // Covariance equals the weighted sample covariance computed independently.
+            let (w, p) = (f.weights(), f.particles());
+            let mx: f64 = w.iter().zip(p).map(|(w, p)| w * p[0]).sum();
+            let vx: f64 = w.iter().zip(p).map(|(w, p)| w * (p[0] - mx).powi(2)).sum();
+            prop_assert!((vx - e.cov[(0, 0)]).abs() < 1e-8 * (1.0 + vx));
+            f.resample_if_needed();
+            prop_assert_eq!(f.particles().len(), m);
+        }
+
+        #[test]
+        fn systematic_sampler_keeps_count_and_proportions(
+            w in proptest::collection::vec(0.0f64..1.0, 1..50), n in 1usize..500, off in 0.0f64..1.0
+        ) {
+            prop_assume!(w.iter().sum::<f64>() > 1e-6);
+            let idx = systematic_indices(&w, n, off);
+            prop_assert_eq!(idx.len(), n);
+            let total: f64 = w.iter().sum();
+            for (i, wi) in w.iter().enumerate() {
+                let count = idx.iter().filter(|&&j| j == i).count() as f64;
+                prop_assert!((count - n as f64 * wi / total).abs() <= 1.0 + 1e-9);
+            }
+        }
+    }
+}

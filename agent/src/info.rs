@@ -1,0 +1,215 @@
+//! Information-seeking planning for observation robots (Eq. 4-5).
+//!
+//! Mutual information between the obstacle state and a future measurement is
+//! estimated from particles with the zeroth-order approximation of Charrow,
+//! Kumar and Michael: with `z_a` the noise-free measurement the robot would get
+//! if the obstacle were at particle `a`,
+//!
+//! `I ~ -sum_a w_a log sum_b w_b exp(l_ab)`, `l_ab = log N(z_a; z_b, eta) - log N(z_b; z_b, eta)`.
+//!
+//! This is `H(z) - H(z | x)` with both entropies in the same zeroth-order
+//! approximation, so it is 0 when every particle predicts the same
+//! measurement and at most the entropy of the weights. Cost is O(M^2) per
+//! evaluation, so the planner uses a low-variance subsample of the filter's
+//! particles (20 by default, as the original implementation did).
+
+use crate::filter::State;
+use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageCost};
+use swarm_common::sensor::SensorModel;
+use swarm_common::{Mat2, Vec2};
+
+/// Mutual-information estimate (nats) of one measurement taken at `sensor`,
+/// and its gradient with respect to `sensor` (nats/m). `positions` are the
+/// hypotheses with equal weights.
+pub fn mutual_information(model: &SensorModel, sensor: Vec2, positions: &[Vec2]) -> (f64, Vec2) {
+    let m = positions.len();
+    let w = 1.0 / m as f64;
+    let mut mi = 0.0;
+    let mut grad = Vec2::zeros();
+    let mut ls = vec![(0.0, Vec2::zeros()); m];
+    for &xa in positions {
+        let mut max = f64::NEG_INFINITY;
+        for (l, &xb) in ls.iter_mut().zip(positions) {
+            *l = model.pair_log_density(sensor, xa, xb);
+            max = max.max(l.0);
+        }
+        // log-sum-exp over b, and the softmax-weighted gradient.
+        let mut sum = 0.0;
+        let mut g = Vec2::zeros();
+        for (l, gl) in &ls {
+            let e = (l - max).exp();
+            sum += e;
+            g += gl * e;
+        }
+        mi -= w * ((w * sum).ln() + max);
+        grad -= g * (w / sum);
+    }
+    (mi, grad)
+}
+
+/// Stage cost `-I_k(p_k)`: particles propagated k steps at constant velocity.
+struct InformationCost<'a> {
+    model: &'a SensorModel,
+    /// `positions[k-1]`: hypotheses at horizon step k.
+    positions: Vec<Vec<Vec2>>,
+}
+
+impl StageCost for InformationCost<'_> {
+    fn value(&self, k: usize, p: Vec2) -> f64 {
+        -mutual_information(self.model, p, &self.positions[k - 1]).0
+    }
+    fn gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
+        let (_, g) = mutual_information(self.model, p, &self.positions[k - 1]);
+        // The MI Hessian is indefinite; a proximal term scaled to the gradient
+        // makes one Newton step move a planned position about MI_STEP_LENGTH.
+        let curvature = (g.norm() / MI_STEP_LENGTH).max(1e-9);
+        (-g, Mat2::identity() * curvature)
+    }
+}
+
+/// An observation robot's planner: maximises the summed MI of its future
+/// measurements subject to the same constraints as the main robot.
+#[derive(Debug, Clone)]
+pub struct InformationPlanner {
+    solver: BarrierSolver,
+    model: SensorModel,
+    mi_particles: usize,
+    warm: Option<Vec<Vec2>>,
+}
+
+/// Length (m) one proximal Newton step moves a planned position, before the
+/// barrier and the line search shorten it.
+const MI_STEP_LENGTH: f64 = 10.0;
+
+impl InformationPlanner {
+    /// A planner using `mi_particles` hypotheses and at most `max_iterations` Newton steps.
+    pub fn new(model: SensorModel, mi_particles: usize, max_iterations: usize) -> Self {
+        let settings = BarrierSettings { max_newton_iterations: max_iterations, gap_tolerance: 1e-4, mu: 10.0 };
+        InformationPlanner { solver: BarrierSolver::new(settings), model, mi_particles, warm: None }
+    }
+
+    /// Particles used for MI (a subsample chosen by the caller).
+    pub fn mi_particles(&self) -> usize {
+        self.mi_particles
+    }
+
+    /// Plans from `hypotheses` (equally weighted obstacle states). Starts from
+    /// the best of the shifted previous plan and a fan of constant-heading
+    /// manoeuvres, then climbs the MI with the barrier method.
+    pub fn plan(&mut self, prob: &MpcProblem, hypotheses: &[State]) -> MpcSolution {
+        let n = prob.horizon();
+        let positions: Vec<Vec<Vec2>> = (1..=n)
+            .map(|k| {
+                let tau = k as f64 * prob.dt;
+                hypotheses.iter().map(|s| Vec2::new(s[0] + s[2] * tau, s[1] + s[3] * tau)).collect()
+            })
+            .collect();
+        let cost = InformationCost { model: &self.model, positions };
+        let mut candidates: Vec<Vec<Vec2>> = Vec::new();
+        if let Some(w) = &self.warm {
+            candidates.push(w.clone());
+        }
+        for h in 0..8 {
+            let th = h as f64 * std::f64::consts::FRAC_PI_4;
+            candidates.push(steer(prob, Vec2::new(th.cos(), th.sin()) * (0.9 * prob.v_max)));
+        }
+        candidates.push(steer(prob, Vec2::zeros()));
+        let best = candidates
+            .iter()
+            .filter(|u| prob.max_violation(u) == 0.0)
+            .map(|u| {
+                let (ps, _) = prob.rollout(u);
+                let f: f64 = ps.iter().enumerate().map(|(i, &p)| cost.value(i + 1, p)).sum();
+                (f, u)
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, u)| u.clone());
+        let sol = self.solver.solve(prob, &cost, best.as_deref().or(self.warm.as_deref()));
+        self.warm = Some(crate::mpc::shift(&sol.controls));
+        sol
+    }
+}
+
+/// Controls that steer the velocity towards `target` within the limits.
+fn steer(prob: &MpcProblem, target: Vec2) -> Vec<Vec2> {
+    let mut v = prob.velocity;
+    (0..prob.horizon())
+        .map(|_| {
+            let u = swarm_common::motion::saturate((target - v) / prob.dt, 0.9 * prob.a_max).0;
+            v += u * prob.dt;
+            u
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use swarm_common::sensor::SensorKind;
+
+    fn cloud_elongated_along_y() -> Vec<Vec2> {
+        // Uncertain across the x axis (as seen by a sensor far out on +x).
+        (0..20).map(|i| Vec2::new(0.3 * ((i % 3) as f64 - 1.0), (i as f64 - 9.5) * 1.5)).collect()
+    }
+
+    #[test]
+    fn mi_is_higher_across_the_line_of_sight_than_along_it() {
+        let model = SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 };
+        let cloud = cloud_elongated_along_y();
+        // Looking along y (the long axis) resolves it; looking along x does not.
+        let (across, _) = mutual_information(&model, Vec2::new(0.0, 60.0), &cloud);
+        let (along, _) = mutual_information(&model, Vec2::new(60.0, 0.0), &cloud);
+        assert!(across > along + 0.5, "across {across} along {along}");
+        assert!(along >= 0.0 && across <= (20.0f64).ln() + 1e-9);
+    }
+
+    #[test]
+    fn range_mi_prefers_looking_along_the_spread() {
+        let model = SensorModel { kind: SensorKind::Range, sigma_d: 1.0, sigma_b: 10.0 };
+        let cloud = cloud_elongated_along_y();
+        let (end_on, _) = mutual_information(&model, Vec2::new(0.0, 60.0), &cloud);
+        let (side_on, _) = mutual_information(&model, Vec2::new(60.0, 0.0), &cloud);
+        assert!(end_on > side_on, "{end_on} vs {side_on}");
+    }
+
+    #[test]
+    fn mi_gradient_matches_finite_differences() {
+        for kind in [SensorKind::Position, SensorKind::Range] {
+            let model = SensorModel { kind, sigma_d: 1.0, sigma_b: 10.0 };
+            let cloud = cloud_elongated_along_y();
+            let s = Vec2::new(30.0, 25.0);
+            let (_, g) = mutual_information(&model, s, &cloud);
+            let h = 1e-5;
+            for i in 0..2 {
+                let mut e = Vec2::zeros();
+                e[i] = h;
+                let fd = (mutual_information(&model, s + e, &cloud).0 - mutual_information(&model, s - e, &cloud).0) / (2.0 * h);
+                assert!((fd - g[i]).abs() < 1e-6 + 1e-4 * fd.abs(), "{kind:?}: {fd} vs {}", g[i]);
+            }
+        }
+    }
+
+    #[test]
+    fn planner_moves_towards_more_information_and_stays_feasible() {
+        use crate::mpc::ObstaclePrediction;
+        let model = SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 };
+        let hyp: Vec<State> = cloud_elongated_along_y().iter().map(|p| [p.x, p.y, 0.0, 0.0]).collect();
+        // Observer starts on the x axis (bad view) at 40 m.
+        let prob = MpcProblem {
+            dt: 0.1,
+            safe_distance: 10.0,
+            alpha: 1.0,
+            v_max: 40.0,
+            a_max: 40.0,
+            position: Vec2::new(40.0, 0.0),
+            velocity: Vec2::zeros(),
+            obstacle: (0..20).map(|_| ObstaclePrediction { mean: Vec2::zeros(), cov: Mat2::identity() * 4.0 }).collect(),
+        };
+        let mut planner = InformationPlanner::new(model, 20, 30);
+        let sol = planner.plan(&prob, &hyp);
+        assert_eq!(sol.max_violation, 0.0);
+        let first = mutual_information(&model, prob.position, &cloud_elongated_along_y()).0;
+        let last = mutual_information(&model, *sol.positions.last().unwrap(), &cloud_elongated_along_y()).0;
+        assert!(last > first + 0.3, "MI {first} -> {last}");
+    }
+}

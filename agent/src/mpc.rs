@@ -1,0 +1,794 @@
+//! Model predictive control with the paper's constraint set (Eq. 2-3), solved
+//! by an interior-point barrier method (Boyd & Vandenberghe, section 11.3).
+//!
+//! Decision variables are the accelerations `u_0..u_{N-1}`; positions and
+//! velocities follow from the exact double-integrator discretisation, so every
+//! position `p_k` is affine in `u`. Constraints for k = 1..N:
+//!
+//! * collision: `D^2 - |p_k - o_k|^2 + alpha * 2 sqrt((p_k - o_k)^T C_k (p_k - o_k)) <= 0`
+//! * speed: `|v_k| <= v_max`, acceleration: `|u_{k-1}| <= a_max`.
+//!
+//! Internally each constraint is normalised (`/D^2`, squared norms over the
+//! squared limit) so Phase I's single slack compares like with like. The
+//! Newton system uses a Gauss-Newton Hessian of the barrier (the concave
+//! `-|d|^2` curvature is dropped), which keeps it positive definite; a dense
+//! Cholesky of the 2N x 2N system is cheap at N = 20. Iteration caps only:
+//! no wall clock decides anything.
+
+use nalgebra::{DMatrix, DVector};
+use serde::Serialize;
+use swarm_common::{Mat2, Vec2};
+
+/// Predicted obstacle position distribution at one horizon step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObstaclePrediction {
+    /// Mean position, m.
+    pub mean: Vec2,
+    /// Position covariance, m^2.
+    pub cov: Mat2,
+}
+
+/// One MPC instance: the robot's state, its limits and the obstacle forecast.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcProblem {
+    /// Time step, s.
+    pub dt: f64,
+    /// Safety distance D, m.
+    pub safe_distance: f64,
+    /// Robustness factor alpha.
+    pub alpha: f64,
+    /// Speed limit, m/s.
+    pub v_max: f64,
+    /// Acceleration limit, m/s^2.
+    pub a_max: f64,
+    /// Current position, m.
+    pub position: Vec2,
+    /// Current velocity, m/s.
+    pub velocity: Vec2,
+    /// Obstacle forecast for k = 1..N; its length is the horizon N.
+    pub obstacle: Vec<ObstaclePrediction>,
+}
+
+impl MpcProblem {
+    /// Horizon N, steps.
+    pub fn horizon(&self) -> usize {
+        self.obstacle.len()
+    }
+
+    /// Positions and velocities for k = 1..N under controls `u` (index k-1).
+    pub fn rollout(&self, u: &[Vec2]) -> (Vec<Vec2>, Vec<Vec2>) {
+        let (mut p, mut v) = (self.position, self.velocity);
+        let mut ps = Vec::with_capacity(u.len());
+        let mut vs = Vec::with_capacity(u.len());
+        for &uj in u {
+            (p, v) = swarm_common::motion::double_integrator(p, v, uj, self.dt);
+            ps.push(p);
+            vs.push(v);
+        }
+        (ps, vs)
+    }
+
+    /// The collision constraint of the problem statement at step k (1-based)
+    /// and position `p`, m^2 (feasible when <= 0).
+    pub fn collision(&self, k: usize, p: Vec2) -> f64 {
+        let o = &self.obstacle[k - 1];
+        let d = p - o.mean;
+        let s = d.dot(&(o.cov * d)).max(0.0).sqrt();
+        self.safe_distance.powi(2) - d.norm_squared() + 2.0 * self.alpha * s
+    }
+
+    /// Largest violation of any constraint in problem units (m^2 for the
+    /// collision constraint, m/s for speed, m/s^2 for acceleration); 0 when feasible.
+    pub fn max_violation(&self, u: &[Vec2]) -> f64 {
+        let (ps, vs) = self.rollout(u);
+        let mut worst: f64 = 0.0;
+        for k in 1..=u.len() {
+            worst = worst.max(self.collision(k, ps[k - 1]));
+            worst = worst.max(vs[k - 1].norm() - self.v_max);
+            worst = worst.max(u[k - 1].norm() - self.a_max);
+        }
+        worst
+    }
+}
+
+/// A stage cost `sum_k phi_k(p_k)` of planned positions.
+pub trait StageCost {
+    /// `phi_k(p)` at horizon step k (1-based).
+    fn value(&self, k: usize, p: Vec2) -> f64;
+    /// Gradient of `phi_k` and a positive semidefinite Hessian approximation.
+    fn gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2);
+}
+
+/// The main robot's cost (Eq. 2): squared distance to the goal, m^2.
+#[derive(Debug, Clone, Copy)]
+pub struct GoalCost {
+    /// Goal position, m.
+    pub goal: Vec2,
+}
+
+impl StageCost for GoalCost {
+    fn value(&self, _k: usize, p: Vec2) -> f64 {
+        (p - self.goal).norm_squared()
+    }
+    fn gradient(&self, _k: usize, p: Vec2) -> (Vec2, Mat2) {
+        ((p - self.goal) * 2.0, Mat2::identity() * 2.0)
+    }
+}
+
+/// How a solve ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SolveStatus {
+    /// Converged: duality-gap bound below tolerance, strictly feasible.
+    Optimal,
+    /// Feasible, but the Newton iteration cap was reached.
+    IterationLimit,
+    /// No strictly feasible point was found. The returned controls minimise
+    /// the cost with the collision constraints relaxed to the least violation
+    /// Phase I reached (soft-constraint fallback).
+    Infeasible,
+}
+
+impl SolveStatus {
+    /// Message code ([`swarm_common::messages::status`]).
+    pub fn code(self) -> u32 {
+        use swarm_common::messages::status;
+        match self {
+            SolveStatus::Optimal => status::OPTIMAL,
+            SolveStatus::IterationLimit => status::ITERATION_LIMIT,
+            SolveStatus::Infeasible => status::INFEASIBLE,
+        }
+    }
+}
+
+/// Solver caps and tolerances.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BarrierSettings {
+    /// Cap on Newton iterations, Phase I and II together.
+    pub max_newton_iterations: usize,
+    /// Stop when the duality-gap bound m / t is below this fraction of
+    /// `max(1, |objective|)` (relative, so it suits m^2 costs and nats alike).
+    pub gap_tolerance: f64,
+    /// Factor t grows by per outer round.
+    pub mu: f64,
+}
+
+impl Default for BarrierSettings {
+    fn default() -> Self {
+        BarrierSettings { max_newton_iterations: 200, gap_tolerance: 1e-6, mu: 10.0 }
+    }
+}
+
+/// A solution with its certificate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcSolution {
+    /// How the solve ended.
+    pub status: SolveStatus,
+    /// Accelerations u_0..u_{N-1}, m/s^2.
+    pub controls: Vec<Vec2>,
+    /// Positions p_1..p_N, m.
+    pub positions: Vec<Vec2>,
+    /// Objective value at the solution.
+    pub cost: f64,
+    /// Largest constraint violation in problem units (0 when feasible).
+    pub max_violation: f64,
+    /// Newton iterations used.
+    pub iterations: usize,
+    /// Barrier parameter t at the end.
+    pub t: f64,
+    /// Dual estimates `1 / (t * -f_i)` of the normalised constraints, ordered
+    /// collision k = 1..N, speed k = 1..N, acceleration j = 0..N-1.
+    pub multipliers: Vec<f64>,
+}
+
+/// Which problem the Newton iterations centre.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Phase {
+    /// Minimise slack `s` with collision constraints `g_k <= s`.
+    One,
+    /// Minimise the stage cost with collision constraints `g_k <= relax`.
+    Two { relax: f64 },
+}
+
+/// Normalised constraint values at a point: collision, speed, acceleration.
+struct Constraints {
+    col: Vec<f64>,
+    spd: Vec<f64>,
+    acc: Vec<f64>,
+}
+
+impl Constraints {
+    fn all_strict(&self) -> bool {
+        self.col.iter().chain(&self.spd).chain(&self.acc).all(|&f| f < 0.0)
+    }
+    fn log_barrier(&self) -> f64 {
+        -self.col.iter().chain(&self.spd).chain(&self.acc).map(|&f| (-f).ln()).sum::<f64>()
+    }
+    fn count(&self) -> usize {
+        self.col.len() + self.spd.len() + self.acc.len()
+    }
+}
+
+/// The interior-point barrier solver shared by the main robot's robust MPC and
+/// the observers' information-seeking MPC.
+#[derive(Debug, Clone)]
+pub struct BarrierSolver {
+    /// Caps and tolerances.
+    pub settings: BarrierSettings,
+}
+
+/// Upper bound on a Newton step's length fraction, to stay strictly inside.
+const STEP_FRACTION: f64 = 0.99;
+/// Newton decrement at which a centering step stops.
+const NEWTON_EPS: f64 = 1e-6;
+
+impl BarrierSolver {
+    /// A solver with the given settings.
+    pub fn new(settings: BarrierSettings) -> Self {
+        BarrierSolver { settings }
+    }
+
+    /// Effective speed limit: a start above the limit is tolerated, not made infeasible.
+    fn speed_limit(prob: &MpcProblem) -> f64 {
+        prob.v_max.max(prob.velocity.norm() * (1.0 + 1e-9) + 1e-9)
+    }
+
+    fn constraints(&self, prob: &MpcProblem, u: &[Vec2], ps: &[Vec2], vs: &[Vec2], shift: f64) -> Constraints {
+        let d2 = prob.safe_distance.powi(2);
+        let vl2 = Self::speed_limit(prob).powi(2);
+        let al2 = prob.a_max.powi(2);
+        Constraints {
+            col: (1..=ps.len()).map(|k| prob.collision(k, ps[k - 1]) / d2 - shift).collect(),
+            spd: vs.iter().map(|v| (v.norm_squared() - vl2) / vl2).collect(),
+            acc: u.iter().map(|a| (a.norm_squared() - al2) / al2).collect(),
+        }
+    }
+
+    /// A start that strictly satisfies the speed and acceleration limits: the
+    /// warm start clipped inside the acceleration limit if it keeps the speed
+    /// limit, otherwise a braking sequence.
+    fn initial_controls(prob: &MpcProblem, warm: Option<&[Vec2]>) -> Vec<Vec2> {
+        let n = prob.horizon();
+        let amax = prob.a_max * 0.95;
+        let mut u: Vec<Vec2> = match warm {
+            Some(w) if w.len() == n && w.iter().all(|x| x.x.is_finite() && x.y.is_finite()) => {
+                w.iter().map(|&x| swarm_common::motion::saturate(x, amax).0).collect()
+            }
+            _ => vec![Vec2::zeros(); n],
+        };
+        let vl = Self::speed_limit(prob);
+        let (_, vs) = prob.rollout(&u);
+        if vs.iter().any(|v| v.norm() >= vl * 0.999) {
+            let mut v = prob.velocity;
+            for uj in u.iter_mut() {
+                let s = v.norm();
+                *uj = if s > 0.0 { -v * ((0.9 * prob.a_max * prob.dt / s).min(0.5) / prob.dt) } else { Vec2::zeros() };
+                v += *uj * prob.dt;
+            }
+        }
+        u
+    }
+
+    /// Barrier merit `t * objective - sum log(-f)`, or `None` outside the domain.
+    fn merit(&self, prob: &MpcProblem, cost: &dyn StageCost, phase: Phase, u: &[Vec2], s: f64, t: f64) -> Option<f64> {
+        let (ps, vs) = prob.rollout(u);
+        let shift = match phase {
+            Phase::One => s,
+            Phase::Two { relax } => relax,
+        };
+        let c = self.constraints(prob, u, &ps, &vs, shift);
+        if !c.all_strict() {
+            return None;
+        }
+        let obj = match phase {
+            Phase::One => s,
+            Phase::Two { .. } => objective(cost, &ps),
+        };
+        Some(t * obj + c.log_barrier())
+    }
+
+    /// Solves one instance; `warm` is the previous solution shifted by one step.
+    pub fn solve(&self, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
+        let n = prob.horizon();
+        let mut u = Self::initial_controls(prob, warm);
+        let mut iterations = 0;
+        let (ps, vs) = prob.rollout(&u);
+        let start = self.constraints(prob, &u, &ps, &vs, 0.0);
+        let mut relax = 0.0;
+        let mut feasible = start.all_strict();
+        if !feasible {
+            // Phase I: minimise the largest normalised collision violation.
+            let worst = start.col.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let mut s = worst + 0.1;
+            let m = n as f64 * 3.0;
+            let mut t = 1.0;
+            'rounds: loop {
+                let done = self.center(prob, cost, Phase::One, &mut u, &mut s, t, &mut iterations, true);
+                let (ps, _) = prob.rollout(&u);
+                let worst = (1..=n).map(|k| prob.collision(k, ps[k - 1])).fold(f64::NEG_INFINITY, f64::max)
+                    / prob.safe_distance.powi(2);
+                if worst < 0.0 {
+                    feasible = true;
+                    break 'rounds;
+                }
+                if !done || m / t < 1e-6 || iterations >= self.settings.max_newton_iterations {
+                    // Least violation found: relax the collision constraints just past it.
+                    relax = worst + 1e-6 + 1e-3 * worst.abs();
+                    break 'rounds;
+                }
+                t *= self.settings.mu;
+            }
+        }
+
+        // Phase II: the barrier method proper.
+        let phase = Phase::Two { relax };
+        let (ps, vs) = prob.rollout(&u);
+        let c = self.constraints(prob, &u, &ps, &vs, relax);
+        let m = c.count() as f64;
+        let mut t = self.initial_t(prob, cost, &u, relax, m);
+        let mut s = 0.0;
+        let mut converged = false;
+        while iterations < self.settings.max_newton_iterations {
+            let centred = self.center(prob, cost, phase, &mut u, &mut s, t, &mut iterations, false);
+            let scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
+            if centred && m / t < self.settings.gap_tolerance * scale {
+                converged = true;
+                break;
+            }
+            if centred {
+                t *= self.settings.mu;
+            }
+        }
+        let status = if !feasible {
+            SolveStatus::Infeasible
+        } else if converged {
+            SolveStatus::Optimal
+        } else {
+            SolveStatus::IterationLimit
+        };
+        let (ps, vs) = prob.rollout(&u);
+        let c = self.constraints(prob, &u, &ps, &vs, relax);
+        let multipliers = c.col.iter().chain(&c.spd).chain(&c.acc).map(|&f| 1.0 / (t * -f)).collect();
+        MpcSolution {
+            status,
+            cost: objective(cost, &ps),
+            max_violation: prob.max_violation(&u),
+            controls: u,
+            positions: ps,
+            iterations,
+            t,
+            multipliers,
+        }
+    }
+
+    /// Boyd's heuristic: the t that best balances the objective's and the
+    /// barrier's gradients at the start, clamped to a sane range.
+    fn initial_t(&self, prob: &MpcProblem, cost: &dyn StageCost, u: &[Vec2], relax: f64, m: f64) -> f64 {
+        let phase = Phase::Two { relax };
+        let (g_obj, g_bar) = self.gradient_split(prob, cost, phase, u, 0.0);
+        let gg = g_obj.dot(&g_obj);
+        let t = if gg > 0.0 { -g_obj.dot(&g_bar) / gg } else { 1.0 };
+        let scale = objective(cost, &prob.rollout(u).0).abs().max(1.0);
+        let upper = m / (self.settings.gap_tolerance * scale);
+        if t.is_finite() && t > 0.0 { t.clamp(upper * 1e-12, upper) } else { upper * 1e-6 }
+    }
+
+    /// Gradients (with respect to u) of the objective and of the barrier, separately.
+    fn gradient_split(&self, prob: &MpcProblem, cost: &dyn StageCost, phase: Phase, u: &[Vec2], s: f64) -> (DVector<f64>, DVector<f64>) {
+        let obj = self.newton_system(prob, cost, phase, u, s, 1.0, true).0;
+        let bar = self.newton_system(prob, cost, phase, u, s, 0.0, true).0;
+        (obj - &bar, bar)
+    }
+
+    /// Newton iterations on `t * objective + barrier` until the Newton
+    /// decrement is small. Returns whether it centred (false when the cap hit
+    /// or no progress is possible). In Phase I, returns early once every
+    /// collision constraint is strictly satisfied when `stop_when_feasible`.
+    #[allow(clippy::too_many_arguments)]
+    fn center(
+        &self,
+        prob: &MpcProblem,
+        cost: &dyn StageCost,
+        phase: Phase,
+        u: &mut [Vec2],
+        s: &mut f64,
+        t: f64,
+        iterations: &mut usize,
+        stop_when_feasible: bool,
+    ) -> bool {
+        let n = u.len();
+        loop {
+            if *iterations >= self.settings.max_newton_iterations {
+                return false;
+            }
+            if stop_when_feasible && *s < 0.0 {
+                return true;
+            }
+            let (grad, hess) = self.newton_system(prob, cost, phase, u, *s, t, false);
+            let step = match solve_spd(hess, &grad) {
+                Some(x) => x,
+                None => return false,
+            };
+            *iterations += 1;
+            let decrement = -grad.dot(&step);
+            if decrement / 2.0 <= NEWTON_EPS {
+                return true;
+            }
+            let du: Vec<Vec2> = (0..n).map(|j| Vec2::new(step[2 * j], step[2 * j + 1])).collect();
+            let ds = if phase == Phase::One { step[2 * n] } else { 0.0 };
+            let f0 = match self.merit(prob, cost, phase, u, *s, t) {
+                Some(f) => f,
+                None => return false,
+            };
+            let mut alpha = self.max_step(prob, phase, u, *s, &du, ds);
+            let mut accepted = false;
+            for _ in 0..60 {
+                let trial: Vec<Vec2> = u.iter().zip(&du).map(|(a, b)| a + b * alpha).collect();
+                let ts = *s + ds * alpha;
+                if let Some(f) = self.merit(prob, cost, phase, &trial, ts, t)
+                    && f <= f0 - 0.25 * alpha * decrement
+                {
+                    u.copy_from_slice(&trial);
+                    *s = ts;
+                    // A decrease lost in rounding: as centred as floating point allows.
+                    accepted = f0 - f > 1e-13 * f0.abs();
+                    break;
+                }
+                alpha *= 0.5;
+            }
+            if !accepted {
+                // No decrease possible at machine precision: as centred as it gets.
+                return true;
+            }
+        }
+    }
+
+    /// Longest step (<= 1) keeping every linearised constraint strictly feasible.
+    fn max_step(&self, prob: &MpcProblem, phase: Phase, u: &[Vec2], s: f64, du: &[Vec2], ds: f64) -> f64 {
+        let (ps, vs) = prob.rollout(u);
+        let shift = match phase {
+            Phase::One => s,
+            Phase::Two { relax } => relax,
+        };
+        let c = self.constraints(prob, u, &ps, &vs, shift);
+        // Direction of positions and velocities (linear part of the dynamics).
+        let zero = MpcProblem { position: Vec2::zeros(), velocity: Vec2::zeros(), ..prob.clone() };
+        let (dps, dvs) = zero.rollout(du);
+        let d2 = prob.safe_distance.powi(2);
+        let vl2 = Self::speed_limit(prob).powi(2);
+        let al2 = prob.a_max.powi(2);
+        let mut alpha: f64 = 1.0;
+        let mut limit = |f: f64, df: f64| {
+            if df > 0.0 {
+                alpha = alpha.min(STEP_FRACTION * -f / df);
+            }
+        };
+        for k in 1..=u.len() {
+            let (g, _) = collision_grad(prob, k, ps[k - 1]);
+            let ds_term = if phase == Phase::One { ds } else { 0.0 };
+            limit(c.col[k - 1], g.dot(&dps[k - 1]) / d2 - ds_term);
+            limit(c.spd[k - 1], 2.0 * vs[k - 1].dot(&dvs[k - 1]) / vl2);
+            limit(c.acc[k - 1], 2.0 * u[k - 1].dot(&du[k - 1]) / al2);
+        }
+        alpha.max(1e-12)
+    }
+
+    /// Gradient and Gauss-Newton Hessian of `t * objective + barrier` with
+    /// respect to `(u, [s])`, assembled through the affine map u -> (p, v).
+    /// With `gradient_only` the Hessian is left empty.
+    #[allow(clippy::too_many_arguments)]
+    fn newton_system(
+        &self,
+        prob: &MpcProblem,
+        cost: &dyn StageCost,
+        phase: Phase,
+        u: &[Vec2],
+        s: f64,
+        t: f64,
+        gradient_only: bool,
+    ) -> (DVector<f64>, DMatrix<f64>) {
+        let n = u.len();
+        let dt = prob.dt;
+        let (ps, vs) = prob.rollout(u);
+        let shift = match phase {
+            Phase::One => s,
+            Phase::Two { relax } => relax,
+        };
+        let c = self.constraints(prob, u, &ps, &vs, shift);
+        let d2 = prob.safe_distance.powi(2);
+        let vl2 = Self::speed_limit(prob).powi(2);
+        let al2 = prob.a_max.powi(2);
+        let one = phase == Phase::One;
+
+        // Per-step gradients/Hessians in position (gp, wp), velocity (gv, wv),
+        // control (gu, wu) space, and the position/slack cross term.
+        let mut gp = vec![Vec2::zeros(); n + 1];
+        let mut wp = vec![Mat2::zeros(); n + 1];
+        let mut gv = vec![Vec2::zeros(); n + 1];
+        let mut wv = vec![Mat2::zeros(); n + 1];
+        let mut xp = vec![Vec2::zeros(); n + 1];
+        let (mut gs, mut hss) = (if one { t } else { 0.0 }, 0.0);
+        for k in 1..=n {
+            let p = ps[k - 1];
+            if !one {
+                let (g, h) = cost.gradient(k, p);
+                gp[k] += g * t;
+                wp[k] += h * t;
+            }
+            let (g, hs) = collision_grad(prob, k, p);
+            let (g, hs) = (g / d2, hs / d2);
+            let fneg = -c.col[k - 1];
+            gp[k] += g / fneg;
+            wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
+            if one {
+                gs -= 1.0 / fneg;
+                hss += 1.0 / (fneg * fneg);
+                xp[k] -= g / (fneg * fneg);
+            }
+            let v = vs[k - 1];
+            let fneg = -c.spd[k - 1];
+            let g = v * (2.0 / vl2);
+            gv[k] += g / fneg;
+            wv[k] += g * g.transpose() / (fneg * fneg) + Mat2::identity() * (2.0 / vl2 / fneg);
+        }
+        let nvar = 2 * n + usize::from(one);
+        let mut grad = DVector::zeros(nvar);
+        // Suffix sums over k > j of gp, k*gp, gv, xp, k*xp.
+        let (mut t0, mut t1, mut tv) = (Vec2::zeros(), Vec2::zeros(), Vec2::zeros());
+        for j in (0..n).rev() {
+            let k = j + 1;
+            t0 += gp[k];
+            t1 += gp[k] * k as f64;
+            tv += gv[k];
+            let a = j as f64 + 0.5;
+            let fneg = -c.acc[j];
+            let ga = u[j] * (2.0 / al2);
+            let g = (t1 - t0 * a) * (dt * dt) + tv * dt + ga / fneg;
+            grad[2 * j] = g.x;
+            grad[2 * j + 1] = g.y;
+        }
+        if one {
+            grad[2 * n] = gs;
+        }
+        if gradient_only {
+            return (grad, DMatrix::zeros(0, 0));
+        }
+        // Hessian blocks (i, j) = sum_{k > max(i,j)} dt^4 (k-a)(k-b) wp[k] + dt^2 wv[k] (+ control terms on the diagonal).
+        let mut s0 = vec![Mat2::zeros(); n + 1];
+        let mut s1 = vec![Mat2::zeros(); n + 1];
+        let mut s2 = vec![Mat2::zeros(); n + 1];
+        let mut sv = vec![Mat2::zeros(); n + 1];
+        for m in (0..n).rev() {
+            let k = m + 1;
+            let kf = k as f64;
+            s0[m] = s0[m + 1] + wp[k];
+            s1[m] = s1[m + 1] + wp[k] * kf;
+            s2[m] = s2[m + 1] + wp[k] * (kf * kf);
+            sv[m] = sv[m + 1] + wv[k];
+        }
+        let mut hess = DMatrix::zeros(nvar, nvar);
+        let dt2 = dt * dt;
+        let dt4 = dt2 * dt2;
+        for i in 0..n {
+            for j in 0..=i {
+                let m = i; // max(i, j)
+                let (a, b) = (i as f64 + 0.5, j as f64 + 0.5);
+                let mut blk = (s2[m] - s1[m] * (a + b) + s0[m] * (a * b)) * dt4 + sv[m] * dt2;
+                if i == j {
+                    let fneg = -c.acc[j];
+                    let ga = u[j] * (2.0 / al2);
+                    blk += ga * ga.transpose() / (fneg * fneg) + Mat2::identity() * (2.0 / al2 / fneg);
+                }
+                for r in 0..2 {
+                    for q in 0..2 {
+                        hess[(2 * i + r, 2 * j + q)] = blk[(r, q)];
+                        hess[(2 * j + q, 2 * i + r)] = blk[(r, q)];
+                    }
+                }
+            }
+        }
+        if one {
+            let (mut x0, mut x1) = (Vec2::zeros(), Vec2::zeros());
+            for j in (0..n).rev() {
+                let k = j + 1;
+                x0 += xp[k];
+                x1 += xp[k] * k as f64;
+                let x = (x1 - x0 * (j as f64 + 0.5)) * dt2;
+                hess[(2 * j, 2 * n)] = x.x;
+                hess[(2 * j + 1, 2 * n)] = x.y;
+                hess[(2 * n, 2 * j)] = x.x;
+                hess[(2 * n, 2 * j + 1)] = x.y;
+            }
+            hess[(2 * n, 2 * n)] = hss;
+        }
+        (grad, hess)
+    }
+}
+
+/// Objective `sum_k phi_k(p_k)`.
+fn objective(cost: &dyn StageCost, ps: &[Vec2]) -> f64 {
+    ps.iter().enumerate().map(|(i, &p)| cost.value(i + 1, p)).sum()
+}
+
+/// Gradient of the collision constraint (problem units) with respect to the
+/// robot position, and the PSD part of its Hessian (the uncertainty term).
+fn collision_grad(prob: &MpcProblem, k: usize, p: Vec2) -> (Vec2, Mat2) {
+    let o = &prob.obstacle[k - 1];
+    let d = p - o.mean;
+    let cd = o.cov * d;
+    let q = d.dot(&cd);
+    let mut g = -d * 2.0;
+    let mut h = Mat2::zeros();
+    if prob.alpha > 0.0 && q > 1e-18 {
+        let sq = q.sqrt();
+        g += cd * (2.0 * prob.alpha / sq);
+        h = (o.cov / sq - cd * cd.transpose() / (sq * q)) * (2.0 * prob.alpha);
+    }
+    (g, h)
+}
+
+/// Solves `H x = -g` for a symmetric positive (semi)definite H, adding a small
+/// ridge if the factorisation fails.
+fn solve_spd(hess: DMatrix<f64>, grad: &DVector<f64>) -> Option<DVector<f64>> {
+    let scale = hess.diagonal().iter().fold(0.0_f64, |a, &b| a.max(b.abs())).max(1e-300);
+    let mut ridge = 0.0;
+    for _ in 0..8 {
+        let mut h = hess.clone();
+        if ridge > 0.0 {
+            for i in 0..h.nrows() {
+                h[(i, i)] += ridge;
+            }
+        }
+        if let Some(ch) = h.cholesky() {
+            let x = ch.solve(&(-grad));
+            if x.iter().all(|v| v.is_finite()) {
+                return Some(x);
+            }
+        }
+        ridge = if ridge == 0.0 { scale * 1e-12 } else { ridge * 100.0 };
+    }
+    None
+}
+
+/// The main robot's robust MPC (Eq. 2-3) with its warm start.
+#[derive(Debug, Clone)]
+pub struct RobustMpc {
+    solver: BarrierSolver,
+    warm: Option<Vec<Vec2>>,
+}
+
+impl RobustMpc {
+    /// A controller with the given solver settings.
+    pub fn new(settings: BarrierSettings) -> Self {
+        RobustMpc { solver: BarrierSolver::new(settings), warm: None }
+    }
+
+    /// Solves for the current state and forecast, warm-started from the last
+    /// solution shifted by one step; remembers the result for next time.
+    pub fn plan(&mut self, prob: &MpcProblem, goal: Vec2) -> MpcSolution {
+        let sol = self.solver.solve(prob, &GoalCost { goal }, self.warm.as_deref());
+        self.warm = Some(shift(&sol.controls));
+        sol
+    }
+}
+
+/// The previous plan advanced by one step, the last control repeated.
+pub fn shift(u: &[Vec2]) -> Vec<Vec2> {
+    let mut w: Vec<Vec2> = u.iter().skip(1).cloned().collect();
+    if let Some(&last) = u.last() {
+        w.push(last);
+    }
+    w
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The paper's geometry with a given obstacle forecast.
+    fn problem(alpha: f64, obstacle_at: Vec2, obstacle_v: Vec2, cov: f64) -> MpcProblem {
+        let n = 20;
+        let dt = 0.1;
+        MpcProblem {
+            dt,
+            safe_distance: 10.0,
+            alpha,
+            v_max: 40.0,
+            a_max: 40.0,
+            position: Vec2::new(150.0, 0.0),
+            velocity: Vec2::new(-30.0, 0.0),
+            obstacle: (1..=n)
+                .map(|k| ObstaclePrediction {
+                    mean: obstacle_at + obstacle_v * (k as f64 * dt),
+                    cov: Mat2::identity() * (cov + 0.5 * k as f64),
+                })
+                .collect(),
+        }
+    }
+
+    fn kkt_residual(prob: &MpcProblem, sol: &MpcSolution, goal: Vec2) -> f64 {
+        // Stationarity of the Lagrangian in u: grad f0 + sum lambda_i grad f_i
+        // (normalised constraints), relative to |grad f0|.
+        let solver = BarrierSolver::new(BarrierSettings::default());
+        let cost = GoalCost { goal };
+        let phase = Phase::Two { relax: 0.0 };
+        let (g_obj, g_bar) = solver.gradient_split(prob, &cost, phase, &sol.controls, 0.0);
+        // g_bar = sum grad f_i / (-f_i) = t * sum lambda_i grad f_i.
+        let r = &g_obj + &g_bar / sol.t;
+        r.norm() / g_obj.norm().max(1.0)
+    }
+
+    #[test]
+    fn unconstrained_solution_heads_straight_for_the_goal() {
+        // Obstacle far away: the constraint is inactive.
+        let prob = problem(1.0, Vec2::new(0.0, 500.0), Vec2::zeros(), 4.0);
+        let sol = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
+        assert_eq!(sol.status, SolveStatus::Optimal);
+        assert_eq!(sol.max_violation, 0.0);
+        // Full acceleration towards the goal, then speed-limited.
+        assert!(sol.controls[0].x < -35.0 && sol.controls[0].y.abs() < 1e-3, "{:?}", sol.controls[0]);
+        assert!(kkt_residual(&prob, &sol, Vec2::zeros()) < 1e-3);
+    }
+
+    #[test]
+    fn optimal_solution_is_feasible_and_stationary_with_active_collision_constraint() {
+        let prob = problem(1.0, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
+        let sol = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
+        assert_eq!(sol.status, SolveStatus::Optimal, "{sol:?}");
+        assert_eq!(sol.max_violation, 0.0);
+        // The constraint must actually bind somewhere.
+        let tightest = (1..=20).map(|k| prob.collision(k, sol.positions[k - 1])).fold(f64::NEG_INFINITY, f64::max);
+        assert!(tightest > -1.0, "collision constraint not active: {tightest}");
+        // Complementary slackness: every lambda_i * f_i = -1/t, and the gap m/t is small.
+        assert!(sol.multipliers.iter().all(|&l| l > 0.0));
+        assert!(60.0 / sol.t <= 1e-6 * sol.cost);
+        assert!(kkt_residual(&prob, &sol, Vec2::zeros()) < 1e-3, "{}", kkt_residual(&prob, &sol, Vec2::zeros()));
+    }
+
+    #[test]
+    fn larger_alpha_keeps_more_distance() {
+        let mut prev = 0.0;
+        for alpha in [0.0, 1.0, 2.0] {
+            let prob = problem(alpha, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
+            let sol = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
+            assert_eq!(sol.status, SolveStatus::Optimal);
+            let dmin = (0..20).map(|k| (sol.positions[k] - prob.obstacle[k].mean).norm()).fold(f64::INFINITY, f64::min);
+            assert!(dmin >= 10.0 - 1e-6 && dmin > prev, "alpha {alpha}: {dmin}");
+            prev = dmin;
+        }
+    }
+
+    #[test]
+    fn infeasible_instance_reports_status_and_least_violation() {
+        // Obstacle sitting on the robot: no control can get 10 m away in one step.
+        let mut prob = problem(1.0, Vec2::new(150.0, 1.0), Vec2::zeros(), 1.0);
+        prob.velocity = Vec2::zeros();
+        let sol = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
+        assert_eq!(sol.status, SolveStatus::Infeasible);
+        assert!(sol.max_violation > 0.0);
+        // The least violation: fleeing at full acceleration beats standing still.
+        let still = prob.max_violation(&vec![Vec2::zeros(); 20]);
+        assert!(sol.max_violation < still, "{} vs {still}", sol.max_violation);
+        // The hard limits still hold.
+        assert!(sol.controls.iter().all(|u| u.norm() <= 40.0 + 1e-9));
+    }
+
+    #[test]
+    fn infeasible_warm_start_is_repaired_by_phase_one() {
+        let prob = problem(1.0, Vec2::new(110.0, 0.0), Vec2::zeros(), 4.0);
+        // Warm start that drives straight through the obstacle.
+        let warm = vec![Vec2::new(-10.0, 0.0); 20];
+        let sol = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, Some(&warm));
+        assert_ne!(sol.status, SolveStatus::Infeasible);
+        assert_eq!(sol.max_violation, 0.0);
+    }
+
+    #[test]
+    fn iteration_cap_is_honoured() {
+        let prob = problem(1.0, Vec2::new(0.0, 500.0), Vec2::zeros(), 4.0);
+        let settings = BarrierSettings { max_newton_iterations: 3, ..Default::default() };
+        let sol = BarrierSolver::new(settings).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
+        assert!(sol.iterations <= 3);
+        assert_eq!(sol.status, SolveStatus::IterationLimit);
+    }
+}

@@ -1,0 +1,355 @@
+//! Scenario configuration (TOML).
+//!
+//! Every field has a default; unknown fields are rejected; [`Scenario::validate`]
+//! checks ranges and names the offending field by its dotted path.
+
+use crate::messages::{MAX_HORIZON, MAX_ROBOTS};
+use crate::sensor::{SensorKind, SensorModel};
+use serde::{Deserialize, Serialize};
+
+/// Invalid scenario input.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The TOML could not be parsed into a scenario.
+    #[error("{0}")]
+    Parse(String),
+    /// One or more fields are out of range; one message per problem.
+    #[error("invalid scenario:\n  {}", .0.join("\n  "))]
+    Invalid(Vec<String>),
+}
+
+/// One simulated episode: robots, obstacle, sensing, estimation and planning.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Scenario {
+    /// Name used in output paths and summaries.
+    pub name: String,
+    /// Seed of every random stream of the run.
+    pub seed: u64,
+    /// Time step, s.
+    pub dt: f64,
+    /// Episode length limit, steps.
+    pub max_steps: u64,
+    /// The episode ends when the main robot is this close to its goal, m.
+    pub goal_tolerance: f64,
+    /// The main robot (robot id 0).
+    pub main: MainRobot,
+    /// Observation robots (robot ids 1, 2, ...).
+    pub observers: Vec<Observer>,
+    /// The moving obstacle (ground truth).
+    pub obstacle: Obstacle,
+    /// The sensor every robot carries.
+    pub sensor: Sensor,
+    /// Every robot's particle filter.
+    pub filter: Filter,
+    /// Constraints and solver settings shared by every robot's MPC.
+    pub mpc: Mpc,
+    /// The observation robots' information-seeking planner.
+    pub planner: Planner,
+}
+
+/// The main robot: drives from `start` to `goal` with robust MPC.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MainRobot {
+    /// Initial position, m.
+    pub start: [f64; 2],
+    /// Initial velocity, m/s.
+    pub velocity: [f64; 2],
+    /// Goal position, m.
+    pub goal: [f64; 2],
+}
+
+/// An observation robot: moves to maximise mutual information.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Observer {
+    /// Initial position, m.
+    pub start: [f64; 2],
+    /// Initial velocity, m/s.
+    pub velocity: [f64; 2],
+}
+
+/// The obstacle: constant velocity plus Gaussian acceleration noise (Eq. 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Obstacle {
+    /// Initial position, m.
+    pub position: [f64; 2],
+    /// Initial velocity, m/s.
+    pub velocity: [f64; 2],
+    /// Standard deviation of the white acceleration noise, m/s^2.
+    pub accel_noise: f64,
+}
+
+/// Sensor noise (Table 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Sensor {
+    /// `position` (noisy obstacle position) or `range` (distance only).
+    pub model: SensorKind,
+    /// Noise std along the line of sight (and of the range), m.
+    pub sigma_d: f64,
+    /// Noise std across the line of sight, m (position model only).
+    pub sigma_b: f64,
+}
+
+/// Particle filter settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Filter {
+    /// Number of particles M.
+    pub particles: usize,
+    /// Acceleration noise std the filter assumes for the obstacle, m/s^2.
+    pub accel_noise: f64,
+    /// Std of the prior velocity around zero, m/s.
+    pub init_velocity_std: f64,
+    /// Resample when the effective sample size drops below this fraction of M.
+    pub resample_threshold: f64,
+    /// Jitter added after resampling, as a fraction of the particle spread.
+    pub roughening: f64,
+}
+
+/// MPC constraints (Eq. 2-3) and barrier-method settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Mpc {
+    /// Prediction horizon N, steps.
+    pub horizon: usize,
+    /// Safety distance D to the obstacle, m.
+    pub safe_distance: f64,
+    /// Robustness factor alpha (Table 1).
+    pub alpha: f64,
+    /// Speed limit, m/s.
+    pub v_max: f64,
+    /// Acceleration limit, m/s^2.
+    pub a_max: f64,
+    /// Cap on Newton iterations per solve (all barrier rounds together).
+    pub max_newton_iterations: usize,
+    /// Stop when the barrier's duality-gap bound m/t is below this fraction of the cost.
+    pub gap_tolerance: f64,
+}
+
+/// Information-seeking planner settings (Eq. 4-5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Planner {
+    /// Particles (low-variance subsample of the filter's) used in the MI estimate.
+    pub mi_particles: usize,
+    /// Cap on gradient iterations per plan.
+    pub max_iterations: usize,
+}
+
+impl Default for Scenario {
+    fn default() -> Self {
+        Scenario {
+            name: "scenario".into(),
+            seed: 0,
+            dt: 0.1,
+            max_steps: 300,
+            goal_tolerance: 1.0,
+            main: MainRobot::default(),
+            observers: Vec::new(),
+            obstacle: Obstacle::default(),
+            sensor: Sensor::default(),
+            filter: Filter::default(),
+            mpc: Mpc::default(),
+            planner: Planner::default(),
+        }
+    }
+}
+
+impl Default for MainRobot {
+    fn default() -> Self {
+        MainRobot { start: [150.0, 0.0], velocity: [0.0, 0.0], goal: [0.0, 0.0] }
+    }
+}
+
+impl Default for Observer {
+    fn default() -> Self {
+        Observer { start: [100.0, 40.0], velocity: [0.0, 0.0] }
+    }
+}
+
+impl Default for Obstacle {
+    fn default() -> Self {
+        Obstacle { position: [75.0, -20.0], velocity: [0.0, 8.0], accel_noise: 0.5 }
+    }
+}
+
+impl Default for Sensor {
+    fn default() -> Self {
+        Sensor { model: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 }
+    }
+}
+
+impl Default for Filter {
+    fn default() -> Self {
+        Filter { particles: 2000, accel_noise: 1.0, init_velocity_std: 10.0, resample_threshold: 0.5, roughening: 0.2 }
+    }
+}
+
+impl Default for Mpc {
+    fn default() -> Self {
+        Mpc {
+            horizon: 20,
+            safe_distance: 10.0,
+            alpha: 1.0,
+            v_max: 40.0,
+            a_max: 40.0,
+            max_newton_iterations: 200,
+            gap_tolerance: 1e-6,
+        }
+    }
+}
+
+impl Default for Planner {
+    fn default() -> Self {
+        Planner { mi_particles: 20, max_iterations: 30 }
+    }
+}
+
+/// Collects range problems, each naming its field path.
+struct Check(Vec<String>);
+
+impl Check {
+    fn finite(&mut self, path: &str, v: f64) -> bool {
+        if v.is_finite() {
+            true
+        } else {
+            self.0.push(format!("{path} = {v}: expected a finite number"));
+            false
+        }
+    }
+    fn positive(&mut self, path: &str, v: f64) {
+        if self.finite(path, v) && v <= 0.0 {
+            self.0.push(format!("{path} = {v}: expected a number > 0"));
+        }
+    }
+    fn non_negative(&mut self, path: &str, v: f64) {
+        if self.finite(path, v) && v < 0.0 {
+            self.0.push(format!("{path} = {v}: expected a number >= 0"));
+        }
+    }
+    fn point(&mut self, path: &str, v: [f64; 2]) {
+        for (i, x) in v.iter().enumerate() {
+            self.finite(&format!("{path}[{i}]"), *x);
+        }
+    }
+    fn int_range(&mut self, path: &str, v: usize, lo: usize, hi: usize) {
+        if v < lo || v > hi {
+            self.0.push(format!("{path} = {v}: expected an integer in {lo}..={hi}"));
+        }
+    }
+}
+
+impl Scenario {
+    /// Parses a scenario from TOML text (without validating ranges).
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))
+    }
+
+    /// Number of robots (main plus observers).
+    pub fn robot_count(&self) -> usize {
+        1 + self.observers.len()
+    }
+
+    /// The sensor model every robot uses.
+    pub fn sensor_model(&self) -> SensorModel {
+        SensorModel { kind: self.sensor.model, sigma_d: self.sensor.sigma_d, sigma_b: self.sensor.sigma_b }
+    }
+
+    /// Checks every range; returns all problems at once.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let mut c = Check(Vec::new());
+        if self.name.is_empty() || !self.name.chars().all(|ch| ch.is_ascii_alphanumeric() || "-_.".contains(ch)) {
+            c.0.push(format!("name = {:?}: expected a non-empty name of letters, digits, '-', '_' or '.'", self.name));
+        }
+        c.positive("dt", self.dt);
+        if self.max_steps == 0 || self.max_steps > 1_000_000 {
+            c.0.push(format!("max_steps = {}: expected an integer in 1..=1000000", self.max_steps));
+        }
+        c.positive("goal_tolerance", self.goal_tolerance);
+        c.point("main.start", self.main.start);
+        c.point("main.velocity", self.main.velocity);
+        c.point("main.goal", self.main.goal);
+        if self.robot_count() > MAX_ROBOTS {
+            c.0.push(format!(
+                "observers: {} observers make {} robots; the message capacity allows at most {MAX_ROBOTS} robots",
+                self.observers.len(),
+                self.robot_count()
+            ));
+        }
+        for (i, o) in self.observers.iter().enumerate() {
+            c.point(&format!("observers[{i}].start"), o.start);
+            c.point(&format!("observers[{i}].velocity"), o.velocity);
+        }
+        c.point("obstacle.position", self.obstacle.position);
+        c.point("obstacle.velocity", self.obstacle.velocity);
+        c.non_negative("obstacle.accel_noise", self.obstacle.accel_noise);
+        c.positive("sensor.sigma_d", self.sensor.sigma_d);
+        c.positive("sensor.sigma_b", self.sensor.sigma_b);
+        c.int_range("filter.particles", self.filter.particles, 10, 1_000_000);
+        c.non_negative("filter.accel_noise", self.filter.accel_noise);
+        c.positive("filter.init_velocity_std", self.filter.init_velocity_std);
+        if c.finite("filter.resample_threshold", self.filter.resample_threshold)
+            && !(0.0..=1.0).contains(&self.filter.resample_threshold)
+        {
+            c.0.push(format!("filter.resample_threshold = {}: expected a number in 0..=1", self.filter.resample_threshold));
+        }
+        if c.finite("filter.roughening", self.filter.roughening) && !(0.0..=1.0).contains(&self.filter.roughening) {
+            c.0.push(format!("filter.roughening = {}: expected a number in 0..=1", self.filter.roughening));
+        }
+        c.int_range("mpc.horizon", self.mpc.horizon, 1, MAX_HORIZON);
+        c.positive("mpc.safe_distance", self.mpc.safe_distance);
+        c.non_negative("mpc.alpha", self.mpc.alpha);
+        c.positive("mpc.v_max", self.mpc.v_max);
+        c.positive("mpc.a_max", self.mpc.a_max);
+        c.int_range("mpc.max_newton_iterations", self.mpc.max_newton_iterations, 1, 100_000);
+        c.positive("mpc.gap_tolerance", self.mpc.gap_tolerance);
+        c.int_range("planner.mi_particles", self.planner.mi_particles, 2, 2000);
+        if self.planner.mi_particles > self.filter.particles {
+            c.0.push(format!(
+                "planner.mi_particles = {}: expected at most filter.particles = {}",
+                self.planner.mi_particles, self.filter.particles
+            ));
+        }
+        c.int_range("planner.max_iterations", self.planner.max_iterations, 1, 10_000);
+        if c.0.is_empty() { Ok(()) } else { Err(ConfigError::Invalid(c.0)) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate() {
+        Scenario::default().validate().unwrap();
+    }
+
+    #[test]
+    fn unknown_field_is_named() {
+        let e = Scenario::from_toml("[mpc]\nhorizn = 3\n").unwrap_err().to_string();
+        assert!(e.contains("horizn"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_is_named() {
+        let e = Scenario::from_toml("dt = \"fast\"\n").unwrap_err().to_string();
+        assert!(e.contains("dt"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_values_name_their_path() {
+        let mut s = Scenario::default();
+        s.mpc.horizon = 0;
+        s.dt = f64::NAN;
+        s.observers = vec![Observer::default(); MAX_ROBOTS];
+        s.observers[2].start[1] = f64::INFINITY;
+        let e = s.validate().unwrap_err().to_string();
+        for needle in ["mpc.horizon = 0", "dt = NaN", "observers[2].start[1]", "at most"] {
+            assert!(e.contains(needle), "missing {needle:?} in {e}");
+        }
+    }
+}

@@ -1,0 +1,14 @@
+//! Shared vocabulary of the swarm simulator: the messages robots and the world
+//! exchange, the scenario configuration, and the math both sides must agree on
+//! (obstacle motion model, sensor model, seeded random streams).
+
+pub mod config;
+pub mod messages;
+pub mod motion;
+pub mod rng;
+pub mod sensor;
+
+/// A 2-D vector (m, m/s or m/s^2 depending on use).
+pub type Vec2 = nalgebra::Vector2<f64>;
+/// A 2x2 matrix (covariances in m^2).
+pub type Mat2 = nalgebra::Matrix2<f64>;

@@ -1,0 +1,112 @@
+//! Message values exchanged between the world and the robots.
+//!
+//! Fixed-size `#[repr(C)]` `Copy` types, so the same values travel through
+//! shared memory between processes and through plain queues in one process.
+//! Every message carries the step it belongs to and its sender.
+
+use crate::Vec2;
+
+/// Most robots (main plus observers) a scenario may have.
+pub const MAX_ROBOTS: usize = 16;
+/// Longest MPC horizon a plan message can carry, steps.
+pub const MAX_HORIZON: usize = 64;
+
+/// Robot id of the main robot; observers are 1, 2, ...
+pub const MAIN_ROBOT: u32 = 0;
+
+/// One sensor reading of the obstacle, as broadcast between robots.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[repr(C)]
+pub struct Measurement {
+    /// Step at which the measurement was taken.
+    pub step: u64,
+    /// Robot that took it.
+    pub sender: u32,
+    /// Sensor model code ([`crate::sensor::SensorKind::code`]).
+    pub kind: u32,
+    /// Where the sensor was when measuring, m.
+    pub sensor_position: [f64; 2],
+    /// Measured value: obstacle position `[x, y]` (m), or `[range, 0]` (m).
+    pub value: [f64; 2],
+}
+
+impl Measurement {
+    /// Sensor position as a vector, m.
+    pub fn sensor(&self) -> Vec2 {
+        Vec2::new(self.sensor_position[0], self.sensor_position[1])
+    }
+}
+
+/// What the world tells one robot at the start of a step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[repr(C)]
+pub struct StepInput {
+    /// Current step.
+    pub step: u64,
+    /// Recipient robot.
+    pub robot: u32,
+    /// Nonzero when the episode is over and the robot should stop.
+    pub finished: u32,
+    /// The robot's true position, m.
+    pub position: [f64; 2],
+    /// The robot's true velocity, m/s.
+    pub velocity: [f64; 2],
+    /// The robot's own measurement of this step.
+    pub measurement: Measurement,
+}
+
+/// Solver outcome codes carried in [`Control::status`].
+pub mod status {
+    /// Converged to the requested tolerance.
+    pub const OPTIMAL: u32 = 0;
+    /// Feasible, but the iteration cap was reached first.
+    pub const ITERATION_LIMIT: u32 = 1;
+    /// No feasible point found: soft-constraint fallback (least violation).
+    pub const INFEASIBLE: u32 = 2;
+    /// No plan was computed (e.g. no estimate yet).
+    pub const NONE: u32 = 3;
+}
+
+/// A robot's decision for one step, with the estimate it was based on.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[repr(C)]
+pub struct Control {
+    /// Step the control applies to.
+    pub step: u64,
+    /// Robot that sends it.
+    pub robot: u32,
+    /// Solver status ([`status`]).
+    pub status: u32,
+    /// Commanded acceleration, m/s^2.
+    pub accel: [f64; 2],
+    /// Obstacle estimate `[px, py, vx, vy]` (m, m/s) after this step's update.
+    pub estimate_mean: [f64; 4],
+    /// Obstacle position covariance `[cxx, cxy, cyy]`, m^2.
+    pub estimate_cov: [f64; 3],
+    /// Newton/gradient iterations the planner used.
+    pub iterations: u32,
+    /// Measurements fused this step (own and peers').
+    pub fused: u32,
+    /// Planner wall time, microseconds (reporting only, never used in decisions).
+    pub solve_us: f64,
+}
+
+/// A robot's planned positions over the horizon, for logging and for peers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C)]
+pub struct Plan {
+    /// Step the plan was made at.
+    pub step: u64,
+    /// Robot that made it.
+    pub robot: u32,
+    /// Number of valid entries in `positions`.
+    pub len: u32,
+    /// Planned positions for steps `step+1 ..= step+len`, m.
+    pub positions: [[f64; 2]; MAX_HORIZON],
+}
+
+impl Default for Plan {
+    fn default() -> Self {
+        Plan { step: 0, robot: 0, len: 0, positions: [[0.0; 2]; MAX_HORIZON] }
+    }
+}

@@ -1,0 +1,201 @@
+//! Sensor models (paper Eq. 1 and Table 2).
+//!
+//! The world samples measurements from them; the agents evaluate their
+//! likelihood in the particle filter and predict them in the information planner.
+
+use crate::Vec2;
+use serde::{Deserialize, Serialize};
+
+/// Which quantity a sensor measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum SensorKind {
+    /// The obstacle's position, with noise `sigma_d` along the line of sight
+    /// and `sigma_b` across it (Table 2: an ellipse approximating a range sensor).
+    #[default]
+    Position,
+    /// Only the distance to the obstacle, `|Pr - Po| + eta` (Eq. 1).
+    Range,
+}
+
+impl SensorKind {
+    /// Code carried in messages.
+    pub fn code(self) -> u32 {
+        match self {
+            SensorKind::Position => 0,
+            SensorKind::Range => 1,
+        }
+    }
+    /// Inverse of [`SensorKind::code`].
+    pub fn from_code(code: u32) -> Option<Self> {
+        match code {
+            0 => Some(SensorKind::Position),
+            1 => Some(SensorKind::Range),
+            _ => None,
+        }
+    }
+}
+
+/// A sensor model with its noise parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SensorModel {
+    /// What is measured.
+    pub kind: SensorKind,
+    /// Noise standard deviation along the line of sight (and of the range), m.
+    pub sigma_d: f64,
+    /// Noise standard deviation across the line of sight, m.
+    pub sigma_b: f64,
+}
+
+/// Below this distance (m) the line of sight is taken as the x axis.
+const MIN_RANGE: f64 = 1e-9;
+
+/// Unit vector from `sensor` towards `target` (x axis when they coincide).
+pub fn line_of_sight(sensor: Vec2, target: Vec2) -> Vec2 {
+    let d = target - sensor;
+    let n = d.norm();
+    if n < MIN_RANGE { Vec2::new(1.0, 0.0) } else { d / n }
+}
+
+impl SensorModel {
+    /// Noise-free measurement of an obstacle at `target` from `sensor`.
+    /// Position sensors return `[x, y]`; range sensors return `[range, 0]`.
+    pub fn predict(&self, sensor: Vec2, target: Vec2) -> [f64; 2] {
+        match self.kind {
+            SensorKind::Position => [target.x, target.y],
+            SensorKind::Range => [(target - sensor).norm(), 0.0],
+        }
+    }
+
+    /// Draws a noisy measurement given two standard normal samples.
+    pub fn sample(&self, sensor: Vec2, target: Vec2, n_along: f64, n_across: f64) -> [f64; 2] {
+        match self.kind {
+            SensorKind::Position => {
+                let e = line_of_sight(sensor, target);
+                let perp = Vec2::new(-e.y, e.x);
+                let z = target + e * (self.sigma_d * n_along) + perp * (self.sigma_b * n_across);
+                [z.x, z.y]
+            }
+            SensorKind::Range => [(target - sensor).norm() + self.sigma_d * n_along, 0.0],
+        }
+    }
+
+    /// Log-likelihood of measurement `z` if the obstacle were at `target`, up
+    /// to an additive constant that does not depend on `target` or `sensor`.
+    pub fn log_likelihood(&self, sensor: Vec2, target: Vec2, z: [f64; 2]) -> f64 {
+        match self.kind {
+            SensorKind::Position => {
+                let r = Vec2::new(z[0], z[1]) - target;
+                let e = line_of_sight(sensor, target);
+                let along = e.dot(&r);
+                let across2 = r.norm_squared() - along * along;
+                -0.5 * (along * along / (self.sigma_d * self.sigma_d)
+                    + across2 / (self.sigma_b * self.sigma_b))
+            }
+            SensorKind::Range => {
+                let r = z[0] - (target - sensor).norm();
+                -0.5 * r * r / (self.sigma_d * self.sigma_d)
+            }
+        }
+    }
+
+    /// Log-density of the noise-free measurement of hypothesis `x_a` under
+    /// hypothesis `x_b`'s noise model, `log P(z(x_a); z(x_b), eta)`, and its
+    /// total gradient with respect to the sensor position. Both are up to a
+    /// constant independent of `sensor`. Used by the mutual-information estimator.
+    pub fn pair_log_density(&self, sensor: Vec2, x_a: Vec2, x_b: Vec2) -> (f64, Vec2) {
+        match self.kind {
+            SensorKind::Position => {
+                // z(x) = x does not move with the sensor; the noise ellipse turns with
+                // the line of sight to x_b.
+                let r = x_a - x_b;
+                let d = x_b - sensor;
+                let dist = d.norm().max(MIN_RANGE);
+                let e = d / dist;
+                let along = e.dot(&r);
+                let c = 1.0 / (self.sigma_d * self.sigma_d) - 1.0 / (self.sigma_b * self.sigma_b);
+                let l = -0.5 * (r.norm_squared() / (self.sigma_b * self.sigma_b) + c * along * along);
+                // d(along)/d(sensor) = -(r - along e) / dist
+                let grad = (r - e * along) * (c * along / dist);
+                (l, grad)
+            }
+            SensorKind::Range => {
+                let da = sensor - x_a;
+                let db = sensor - x_b;
+                let (ra, rb) = (da.norm().max(MIN_RANGE), db.norm().max(MIN_RANGE));
+                let r = ra - rb;
+                let s2 = self.sigma_d * self.sigma_d;
+                let l = -0.5 * r * r / s2;
+                (l, (da / ra - db / rb) * (-r / s2))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pos() -> SensorModel {
+        SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 }
+    }
+
+    #[test]
+    fn position_likelihood_is_sharper_along_line_of_sight() {
+        let s = pos();
+        let sensor = Vec2::new(0.0, 0.0);
+        let target = Vec2::new(50.0, 0.0);
+        // 3 m error along the line of sight vs 3 m across it.
+        let along = s.log_likelihood(sensor, target, [53.0, 0.0]);
+        let across = s.log_likelihood(sensor, target, [50.0, 3.0]);
+        assert!((along - (-4.5)).abs() < 1e-12);
+        assert!((across - (-0.045)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn range_likelihood_depends_only_on_distance() {
+        let s = SensorModel { kind: SensorKind::Range, ..pos() };
+        let a = s.log_likelihood(Vec2::zeros(), Vec2::new(10.0, 0.0), [10.5, 0.0]);
+        let b = s.log_likelihood(Vec2::zeros(), Vec2::new(0.0, 10.0), [10.5, 0.0]);
+        assert!((a - b).abs() < 1e-12 && (a + 0.125).abs() < 1e-12);
+    }
+
+    #[test]
+    fn samples_have_the_stated_spread_along_and_across() {
+        use rand::RngExt;
+        use rand_distr::StandardNormal;
+        let s = pos();
+        let mut rng = crate::rng::stream(1, crate::rng::Purpose::SensorNoise, 0);
+        let sensor = Vec2::new(0.0, 0.0);
+        let target = Vec2::new(0.0, 40.0);
+        let n = 20000;
+        let (mut sx, mut sy) = (0.0, 0.0);
+        for _ in 0..n {
+            let z = s.sample(sensor, target, rng.sample(StandardNormal), rng.sample(StandardNormal));
+            sx += (z[0] - target.x).powi(2);
+            sy += (z[1] - target.y).powi(2);
+        }
+        // Line of sight is the y axis: 1 m along y, 10 m across (x).
+        let (stdx, stdy) = ((sx / n as f64).sqrt(), (sy / n as f64).sqrt());
+        assert!((stdx - 10.0).abs() < 0.3, "{stdx}");
+        assert!((stdy - 1.0).abs() < 0.03, "{stdy}");
+    }
+
+    #[test]
+    fn pair_density_gradient_matches_finite_differences() {
+        for kind in [SensorKind::Position, SensorKind::Range] {
+            let s = SensorModel { kind, ..pos() };
+            let (x_a, x_b) = (Vec2::new(5.0, 1.0), Vec2::new(3.0, 4.0));
+            let sensor = Vec2::new(-20.0, 7.0);
+            let (_, g) = s.pair_log_density(sensor, x_a, x_b);
+            let h = 1e-6;
+            for i in 0..2 {
+                let mut e = Vec2::zeros();
+                e[i] = h;
+                let fd = (s.pair_log_density(sensor + e, x_a, x_b).0 - s.pair_log_density(sensor - e, x_a, x_b).0)
+                    / (2.0 * h);
+                assert!((fd - g[i]).abs() < 1e-5 * (1.0 + fd.abs()), "{kind:?} {i}: {fd} vs {}", g[i]);
+            }
+        }
+    }
+}
