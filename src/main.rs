@@ -1,1 +1,153 @@
-fn main() {}
+//! `swarm`: run, inspect and debug cooperative robot swarm scenarios.
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "swarm", version, about = "Information-seeking robot swarm simulator (robust MPC + particle filters)")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run one episode; print a one-line summary; write DIR/summary.json and DIR/trajectory.csv.
+    Run {
+        /// Scenario TOML file (default: the built-in case 4).
+        scenario: Option<PathBuf>,
+        /// Seed of every random stream (overrides the scenario's `seed`).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Output directory (default: runs/<scenario>-seed<N>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Run the world and all robots in this process.
+        #[arg(long)]
+        in_process: bool,
+    },
+    /// Solve one main-robot MPC instance given as JSON; print the solution as JSON.
+    Mpc {
+        /// Problem file: {"dt", "horizon", "safe_distance", "alpha", "v_max", "a_max",
+        /// "goal", "position", "velocity", "obstacle": [{"mean", "cov"}...], "warm_start"?}.
+        #[arg(long)]
+        problem: PathBuf,
+    },
+    /// Run scenarios over a range of seeds (single-process runs, JOBS at a
+    /// time); write every run under DIR and a table to DIR/summary.md.
+    Sweep {
+        /// Scenario TOML files.
+        #[arg(required = true)]
+        scenarios: Vec<PathBuf>,
+        /// Seeds as A..B (inclusive A, exclusive B).
+        #[arg(long, default_value = "0..20")]
+        seeds: String,
+        /// Runs at a time (default: the machine's cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Output directory.
+        #[arg(long, default_value = "runs/sweep")]
+        out: PathBuf,
+    },
+    /// Check scenario files; exit 0 when all are valid, 2 with one line per problem otherwise.
+    Validate {
+        /// Scenario TOML files.
+        #[arg(required = true)]
+        scenarios: Vec<PathBuf>,
+    },
+}
+
+/// Invalid input (exit code 2), as opposed to a runtime failure (exit code 1).
+#[derive(Debug)]
+struct InvalidInput(String);
+
+impl std::fmt::Display for InvalidInput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+impl std::error::Error for InvalidInput {}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            if e.downcast_ref::<InvalidInput>().is_some() { ExitCode::from(2) } else { ExitCode::from(1) }
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Run { scenario, seed, out, in_process: _ } => {
+            let mut s = swarm::load_scenario(scenario.as_deref()).map_err(|e| InvalidInput(e.to_string()))?;
+            if let Some(seed) = seed {
+                s.seed = seed;
+            }
+            let dir = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)));
+            let outcome = swarm::sim::run_in_process(&s)?;
+            swarm::write_outputs(&dir, &outcome)?;
+            let m = &outcome.summary;
+            println!(
+                "{} seed {}: {} in {} steps, path {:.1} m, min distance {:.2} m{}, estimate RMSE {:.2} m, MPC median {:.0} us -> {}",
+                m.scenario,
+                m.seed,
+                if m.reached_goal { "reached goal" } else { "did not reach goal" },
+                m.steps,
+                m.path_length_m,
+                m.min_distance_m,
+                if m.margin_violated { " (MARGIN VIOLATED)" } else { "" },
+                m.estimation_rmse_m,
+                m.mpc_solve_us.median,
+                dir.display()
+            );
+            Ok(())
+        }
+        Command::Mpc { problem } => {
+            let text = std::fs::read_to_string(&problem)
+                .map_err(|e| InvalidInput(format!("cannot read {}: {e}", problem.display())))?;
+            let p: swarm::mpc_cli::ProblemJson =
+                serde_json::from_str(&text).map_err(|e| InvalidInput(format!("{}: {e}", problem.display())))?;
+            p.validate().map_err(|errs| InvalidInput(format!("{}:\n  {}", problem.display(), errs.join("\n  "))))?;
+            println!("{}", serde_json::to_string(&p.solve()).context("encoding the solution")?);
+            Ok(())
+        }
+        Command::Sweep { scenarios, seeds, jobs, out } => {
+            let (a, b) = seeds
+                .split_once("..")
+                .and_then(|(a, b)| Some((a.parse::<u64>().ok()?, b.parse::<u64>().ok()?)))
+                .filter(|(a, b)| a < b)
+                .ok_or_else(|| InvalidInput(format!("--seeds {seeds:?}: expected A..B with integers A < B")))?;
+            let mut loaded = Vec::new();
+            for p in &scenarios {
+                loaded.push(swarm::load_scenario(Some(p)).map_err(|e| InvalidInput(e.to_string()))?);
+            }
+            let seeds: Vec<u64> = (a..b).collect();
+            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let summaries = swarm::sweep::run_all(&loaded, &seeds, jobs, &out)?;
+            let md = swarm::sweep::summary_table(&summaries);
+            std::fs::write(out.join("summary.md"), &md)
+                .with_context(|| format!("writing {}/summary.md", out.display()))?;
+            print!("{md}");
+            Ok(())
+        }
+        Command::Validate { scenarios } => {
+            let mut problems = Vec::new();
+            for path in &scenarios {
+                if let Err(e) = swarm::load_scenario(Some(path)) {
+                    problems.push(e.to_string());
+                }
+            }
+            if problems.is_empty() {
+                println!("{} scenario(s) valid", scenarios.len());
+                Ok(())
+            } else {
+                Err(InvalidInput(problems.join("\n")).into())
+            }
+        }
+    }
+}

@@ -71,7 +71,13 @@ impl ParticleFilter {
     /// An empty filter; it initialises itself from its first measurement.
     pub fn new(settings: FilterSettings, rng: ChaCha8Rng) -> Self {
         let m = settings.particles;
-        ParticleFilter { settings, particles: vec![[0.0; 4]; m], weights: vec![1.0 / m as f64; m], rng, initialized: false }
+        ParticleFilter {
+            settings,
+            particles: vec![[0.0; 4]; m],
+            weights: vec![1.0 / m as f64; m],
+            rng,
+            initialized: false,
+        }
     }
 
     /// Whether a prior has been drawn yet.
@@ -237,7 +243,13 @@ mod tests {
     use swarm_common::rng::{Purpose, stream};
 
     fn settings(m: usize) -> FilterSettings {
-        FilterSettings { particles: m, accel_noise: 1.0, init_velocity_std: 10.0, resample_threshold: 0.5, roughening: 0.2 }
+        FilterSettings {
+            particles: m,
+            accel_noise: 1.0,
+            init_velocity_std: 10.0,
+            resample_threshold: 0.5,
+            roughening: 0.2,
+        }
     }
 
     fn model() -> SensorModel {

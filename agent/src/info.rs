@@ -183,7 +183,8 @@ mod tests {
             for i in 0..2 {
                 let mut e = Vec2::zeros();
                 e[i] = h;
-                let fd = (mutual_information(&model, s + e, &cloud).0 - mutual_information(&model, s - e, &cloud).0) / (2.0 * h);
+                let fd = (mutual_information(&model, s + e, &cloud).0 - mutual_information(&model, s - e, &cloud).0)
+                    / (2.0 * h);
                 assert!((fd - g[i]).abs() < 1e-6 + 1e-4 * fd.abs(), "{kind:?}: {fd} vs {}", g[i]);
             }
         }
@@ -203,7 +204,9 @@ mod tests {
             a_max: 40.0,
             position: Vec2::new(40.0, 0.0),
             velocity: Vec2::zeros(),
-            obstacle: (0..20).map(|_| ObstaclePrediction { mean: Vec2::zeros(), cov: Mat2::identity() * 4.0 }).collect(),
+            obstacle: (0..20)
+                .map(|_| ObstaclePrediction { mean: Vec2::zeros(), cov: Mat2::identity() * 4.0 })
+                .collect(),
         };
         let mut planner = InformationPlanner::new(model, 20, 30);
         let sol = planner.plan(&prob, &hyp);

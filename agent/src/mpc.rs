@@ -374,7 +374,14 @@ impl BarrierSolver {
     }
 
     /// Gradients (with respect to u) of the objective and of the barrier, separately.
-    fn gradient_split(&self, prob: &MpcProblem, cost: &dyn StageCost, phase: Phase, u: &[Vec2], s: f64) -> (DVector<f64>, DVector<f64>) {
+    fn gradient_split(
+        &self,
+        prob: &MpcProblem,
+        cost: &dyn StageCost,
+        phase: Phase,
+        u: &[Vec2],
+        s: f64,
+    ) -> (DVector<f64>, DVector<f64>) {
         let obj = self.newton_system(prob, cost, phase, u, s, 1.0, true).0;
         let bar = self.newton_system(prob, cost, phase, u, s, 0.0, true).0;
         (obj - &bar, bar)
@@ -750,7 +757,8 @@ mod tests {
         let mut prev = 0.0;
         for alpha in [0.0, 1.0, 2.0] {
             let prob = problem(alpha, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
-            let sol = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
+            let sol =
+                BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
             assert_eq!(sol.status, SolveStatus::Optimal);
             let dmin = (0..20).map(|k| (sol.positions[k] - prob.obstacle[k].mean).norm()).fold(f64::INFINITY, f64::min);
             assert!(dmin >= 10.0 - 1e-6 && dmin > prev, "alpha {alpha}: {dmin}");
@@ -778,7 +786,8 @@ mod tests {
         let prob = problem(1.0, Vec2::new(110.0, 0.0), Vec2::zeros(), 4.0);
         // Warm start that drives straight through the obstacle.
         let warm = vec![Vec2::new(-10.0, 0.0); 20];
-        let sol = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, Some(&warm));
+        let sol =
+            BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, Some(&warm));
         assert_ne!(sol.status, SolveStatus::Infeasible);
         assert_eq!(sol.max_violation, 0.0);
     }

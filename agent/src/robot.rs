@@ -4,12 +4,12 @@ use crate::filter::{Estimate, FilterSettings, ParticleFilter};
 use crate::info::InformationPlanner;
 use crate::mpc::{BarrierSettings, MpcProblem, MpcSolution, ObstaclePrediction, RobustMpc};
 use std::time::Instant;
+use swarm_common::Vec2;
 use swarm_common::config::Scenario;
 use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Plan, StepInput, status};
 use swarm_common::motion::propagate_position_cov;
 use swarm_common::rng::{Purpose, stream};
 use swarm_common::sensor::SensorModel;
-use swarm_common::Vec2;
 
 /// What the robot plans with.
 #[derive(Debug, Clone)]

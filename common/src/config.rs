@@ -295,7 +295,10 @@ impl Scenario {
         if c.finite("filter.resample_threshold", self.filter.resample_threshold)
             && !(0.0..=1.0).contains(&self.filter.resample_threshold)
         {
-            c.0.push(format!("filter.resample_threshold = {}: expected a number in 0..=1", self.filter.resample_threshold));
+            c.0.push(format!(
+                "filter.resample_threshold = {}: expected a number in 0..=1",
+                self.filter.resample_threshold
+            ));
         }
         if c.finite("filter.roughening", self.filter.roughening) && !(0.0..=1.0).contains(&self.filter.roughening) {
             c.0.push(format!("filter.roughening = {}: expected a number in 0..=1", self.filter.roughening));

@@ -89,8 +89,7 @@ impl SensorModel {
                 let e = line_of_sight(sensor, target);
                 let along = e.dot(&r);
                 let across2 = r.norm_squared() - along * along;
-                -0.5 * (along * along / (self.sigma_d * self.sigma_d)
-                    + across2 / (self.sigma_b * self.sigma_b))
+                -0.5 * (along * along / (self.sigma_d * self.sigma_d) + across2 / (self.sigma_b * self.sigma_b))
             }
             SensorKind::Range => {
                 let r = z[0] - (target - sensor).norm();

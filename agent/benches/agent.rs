@@ -1,0 +1,97 @@
+//! Benchmarks of the robot's hot paths: filter step, MPC solve, observer plan.
+#![allow(missing_docs)]
+
+use divan::Bencher;
+use swarm_agent::filter::{FilterSettings, ParticleFilter};
+use swarm_agent::info::InformationPlanner;
+use swarm_agent::mpc::{BarrierSettings, BarrierSolver, GoalCost, MpcProblem, ObstaclePrediction, shift};
+use swarm_common::messages::Measurement;
+use swarm_common::rng::{Purpose, stream};
+use swarm_common::sensor::{SensorKind, SensorModel};
+use swarm_common::{Mat2, Vec2};
+
+fn main() {
+    divan::main();
+}
+
+const MODEL: SensorModel = SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 };
+
+fn measurement(step: u64, sensor: [f64; 2]) -> Measurement {
+    Measurement { step, sender: 0, kind: 0, sensor_position: sensor, value: [75.0, -12.0] }
+}
+
+#[divan::bench(args = [2000, 10000])]
+fn filter_predict_update(b: Bencher, m: usize) {
+    let settings = FilterSettings {
+        particles: m,
+        accel_noise: 1.0,
+        init_velocity_std: 10.0,
+        resample_threshold: 0.5,
+        roughening: 0.2,
+    };
+    let mut f = ParticleFilter::new(settings, stream(0, Purpose::Filter, 0));
+    f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
+    b.bench_local(|| {
+        f.predict(0.1);
+        // Case 4: own measurement plus two observers'.
+        for s in [[120.0, 0.0], [110.0, 50.0], [110.0, -60.0]] {
+            f.update(&measurement(1, s), &MODEL);
+        }
+        f.resample_if_needed();
+        divan::black_box(f.estimate())
+    });
+}
+
+/// The case-4 geometry one second in: main robot closing on the crossing obstacle.
+fn case4_problem() -> MpcProblem {
+    MpcProblem {
+        dt: 0.1,
+        safe_distance: 10.0,
+        alpha: 1.0,
+        v_max: 40.0,
+        a_max: 40.0,
+        position: Vec2::new(118.0, 0.5),
+        velocity: Vec2::new(-39.0, 1.0),
+        obstacle: (1..=20)
+            .map(|k| ObstaclePrediction {
+                mean: Vec2::new(75.0, -12.0 + 0.8 * k as f64),
+                cov: Mat2::new(0.3, 0.05, 0.05, 1.0) + Mat2::identity() * (0.01 * (k * k) as f64),
+            })
+            .collect(),
+    }
+}
+
+#[divan::bench]
+fn mpc_solve_cold(b: Bencher) {
+    let prob = case4_problem();
+    let solver = BarrierSolver::new(BarrierSettings::default());
+    b.bench_local(|| divan::black_box(solver.solve(&prob, &GoalCost { goal: Vec2::zeros() }, None)));
+}
+
+#[divan::bench]
+fn mpc_solve_warm(b: Bencher) {
+    let prob = case4_problem();
+    let solver = BarrierSolver::new(BarrierSettings::default());
+    let cost = GoalCost { goal: Vec2::zeros() };
+    // Warm start: the previous step's solution, shifted, re-solved from the state it predicted.
+    let prev = MpcProblem { position: Vec2::new(121.9, 0.4), ..prob.clone() };
+    let warm = shift(&solver.solve(&prev, &cost, None).controls);
+    b.bench_local(|| divan::black_box(solver.solve(&prob, &cost, Some(&warm))));
+}
+
+#[divan::bench]
+fn observer_plan(b: Bencher) {
+    let settings = FilterSettings {
+        particles: 2000,
+        accel_noise: 1.0,
+        init_velocity_std: 10.0,
+        resample_threshold: 0.5,
+        roughening: 0.2,
+    };
+    let mut f = ParticleFilter::new(settings, stream(0, Purpose::Filter, 1));
+    f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
+    let hyp = f.subsample(20);
+    let prob = MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), ..case4_problem() };
+    let mut planner = InformationPlanner::new(MODEL, 20, 30);
+    b.bench_local(|| divan::black_box(planner.plan(&prob, &hyp)));
+}

@@ -1,0 +1,157 @@
+//! `swarm mpc`: solve one main-robot MPC instance from JSON, for offline
+//! debugging, tuning and comparison with other NLP solvers.
+
+use serde::{Deserialize, Serialize};
+use swarm_agent::mpc::{BarrierSettings, BarrierSolver, GoalCost, MpcProblem, ObstaclePrediction, SolveStatus};
+use swarm_common::{Mat2, Vec2};
+
+/// The obstacle forecast at one horizon step.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObstacleJson {
+    /// Mean position, m.
+    pub mean: [f64; 2],
+    /// Position covariance, m^2 (symmetric positive semidefinite).
+    pub cov: [[f64; 2]; 2],
+}
+
+/// Input of `swarm mpc --problem FILE.json`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProblemJson {
+    /// Time step, s.
+    pub dt: f64,
+    /// Horizon N, steps.
+    pub horizon: usize,
+    /// Safety distance D, m.
+    pub safe_distance: f64,
+    /// Robustness factor alpha.
+    pub alpha: f64,
+    /// Speed limit, m/s.
+    pub v_max: f64,
+    /// Acceleration limit, m/s^2.
+    pub a_max: f64,
+    /// Goal, m.
+    pub goal: [f64; 2],
+    /// Current position, m.
+    pub position: [f64; 2],
+    /// Current velocity, m/s.
+    pub velocity: [f64; 2],
+    /// Forecast for k = 1..N.
+    pub obstacle: Vec<ObstacleJson>,
+    /// Initial guess u_0..u_{N-1}, m/s^2.
+    #[serde(default)]
+    pub warm_start: Option<Vec<[f64; 2]>>,
+    /// Newton iteration cap (default 200).
+    #[serde(default)]
+    pub max_newton_iterations: Option<usize>,
+    /// Relative duality-gap tolerance (default 1e-6).
+    #[serde(default)]
+    pub gap_tolerance: Option<f64>,
+}
+
+/// Output of `swarm mpc`.
+#[derive(Debug, Clone, Serialize)]
+pub struct SolutionJson {
+    /// optimal, iteration_limit or infeasible.
+    pub status: SolveStatus,
+    /// u_0..u_{N-1}, m/s^2.
+    pub controls: Vec<[f64; 2]>,
+    /// p_1..p_N, m.
+    pub positions: Vec<[f64; 2]>,
+    /// sum_k |p_k - goal|^2, m^2.
+    pub cost: f64,
+    /// Largest constraint violation in problem units (0 when feasible).
+    pub max_violation: f64,
+    /// Newton iterations.
+    pub iterations: usize,
+    /// Solve wall time, us.
+    pub solve_us: f64,
+}
+
+impl ProblemJson {
+    /// Checks sizes and ranges; each message names the field.
+    pub fn validate(&self) -> Result<(), Vec<String>> {
+        let mut errs = Vec::new();
+        for (name, v) in
+            [("dt", self.dt), ("safe_distance", self.safe_distance), ("v_max", self.v_max), ("a_max", self.a_max)]
+        {
+            if !(v.is_finite() && v > 0.0) {
+                errs.push(format!("{name} = {v}: expected a finite number > 0"));
+            }
+        }
+        if !(self.alpha.is_finite() && self.alpha >= 0.0) {
+            errs.push(format!("alpha = {}: expected a finite number >= 0", self.alpha));
+        }
+        if self.horizon == 0 || self.horizon > 1000 {
+            errs.push(format!("horizon = {}: expected an integer in 1..=1000", self.horizon));
+        }
+        if self.obstacle.len() != self.horizon {
+            errs.push(format!(
+                "obstacle: {} entries, expected one per step k = 1..horizon ({})",
+                self.obstacle.len(),
+                self.horizon
+            ));
+        }
+        for (name, v) in [("goal", self.goal), ("position", self.position), ("velocity", self.velocity)] {
+            if !v.iter().all(|x| x.is_finite()) {
+                errs.push(format!("{name} = {v:?}: expected finite numbers"));
+            }
+        }
+        for (k, o) in self.obstacle.iter().enumerate() {
+            let c = o.cov;
+            let finite = o.mean.iter().chain(c.iter().flatten()).all(|x| x.is_finite());
+            let psd = c[0][0] >= 0.0 && c[1][1] >= 0.0 && c[0][0] * c[1][1] - c[0][1] * c[1][0] >= -1e-12;
+            if !finite || (c[0][1] - c[1][0]).abs() > 1e-9 * (1.0 + c[0][1].abs()) || !psd {
+                errs.push(format!("obstacle[{k}]: expected a finite mean and a symmetric positive semidefinite cov"));
+            }
+        }
+        if let Some(w) = &self.warm_start
+            && w.len() != self.horizon
+        {
+            errs.push(format!("warm_start: {} entries, expected horizon = {}", w.len(), self.horizon));
+        }
+        if errs.is_empty() { Ok(()) } else { Err(errs) }
+    }
+
+    /// Solves the instance.
+    pub fn solve(&self) -> SolutionJson {
+        let v = |a: [f64; 2]| Vec2::new(a[0], a[1]);
+        let prob = MpcProblem {
+            dt: self.dt,
+            safe_distance: self.safe_distance,
+            alpha: self.alpha,
+            v_max: self.v_max,
+            a_max: self.a_max,
+            position: v(self.position),
+            velocity: v(self.velocity),
+            obstacle: self
+                .obstacle
+                .iter()
+                .map(|o| ObstaclePrediction {
+                    mean: v(o.mean),
+                    cov: Mat2::new(o.cov[0][0], o.cov[0][1], o.cov[1][0], o.cov[1][1]),
+                })
+                .collect(),
+        };
+        let defaults = BarrierSettings::default();
+        let solver = BarrierSolver::new(BarrierSettings {
+            max_newton_iterations: self.max_newton_iterations.unwrap_or(defaults.max_newton_iterations),
+            gap_tolerance: self.gap_tolerance.unwrap_or(defaults.gap_tolerance),
+            ..defaults
+        });
+        let warm: Option<Vec<Vec2>> = self.warm_start.as_ref().map(|w| w.iter().map(|&a| v(a)).collect());
+        let started = std::time::Instant::now();
+        let sol = solver.solve(&prob, &GoalCost { goal: v(self.goal) }, warm.as_deref());
+        let solve_us = started.elapsed().as_secs_f64() * 1e6;
+        SolutionJson {
+            status: sol.status,
+            controls: sol.controls.iter().map(|u| [u.x, u.y]).collect(),
+            positions: sol.positions.iter().map(|p| [p.x, p.y]).collect(),
+            cost: sol.cost,
+            max_violation: sol.max_violation,
+            iterations: sol.iterations,
+            solve_us,
+        }
+    }
+}

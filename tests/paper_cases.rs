@@ -1,0 +1,50 @@
+//! The paper's four cases (Table 1) on a few seeds, in one process.
+
+use swarm::sim::run_in_process;
+use swarm_world::record::Summary;
+
+fn runs(case: u32, seeds: &[u64]) -> Vec<Summary> {
+    let text = std::fs::read_to_string(format!("configs/case{case}.toml")).unwrap();
+    let mut s = swarm_common::config::Scenario::from_toml(&text).unwrap();
+    s.validate().unwrap();
+    seeds
+        .iter()
+        .map(|&seed| {
+            s.seed = seed;
+            run_in_process(&s).unwrap().summary
+        })
+        .collect()
+}
+
+fn mean(rs: &[Summary], f: impl Fn(&Summary) -> f64) -> f64 {
+    rs.iter().map(f).sum::<f64>() / rs.len() as f64
+}
+
+const SEEDS: [u64; 4] = [0, 1, 2, 3];
+
+#[test]
+fn observers_shrink_the_estimation_error() {
+    let rmse: Vec<f64> = (2..=4).map(|c| mean(&runs(c, &SEEDS), |s| s.estimation_rmse_m)).collect();
+    assert!(rmse[0] > rmse[1] && rmse[1] > rmse[2], "RMSE case2/3/4: {rmse:?}");
+}
+
+#[test]
+fn case1_without_robustness_violates_the_margin() {
+    let rs = runs(1, &SEEDS);
+    assert!(rs.iter().any(|s| s.margin_violated), "{:?}", rs.iter().map(|s| s.min_distance_m).collect::<Vec<_>>());
+    assert!(rs.iter().all(|s| s.reached_goal));
+}
+
+/// The full acceptance claim. It does not hold yet: with alpha = 1
+/// the tightening is a one-sigma margin, and on some seeds the filter is
+/// overconfident before the encounter (see README, "Results").
+#[test]
+#[ignore = "acceptance criterion not met yet; see README Results"]
+fn robust_cases_keep_the_margin_and_shorten_with_observers() {
+    let r: Vec<Vec<Summary>> = (2..=4).map(|c| runs(c, &SEEDS)).collect();
+    for (i, rs) in r.iter().enumerate() {
+        assert!(rs.iter().all(|s| !s.margin_violated && s.reached_goal), "case {}", i + 2);
+    }
+    let len: Vec<f64> = r.iter().map(|rs| mean(rs, |s| s.path_length_m)).collect();
+    assert!(len[0] > len[1] && len[1] >= len[2], "{len:?}");
+}

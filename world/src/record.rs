@@ -1,0 +1,260 @@
+//! The episode record: `trajectory.csv` rows and the statistics of `summary.json`.
+
+use crate::World;
+use serde::{Deserialize, Serialize};
+use std::fmt::Write as _;
+use swarm_common::Vec2;
+use swarm_common::config::Scenario;
+use swarm_common::messages::{Control, MAIN_ROBOT, status};
+
+/// Header of `trajectory.csv`. One row per step per entity: the obstacle's
+/// truth, then each robot's truth, control and obstacle estimate.
+pub const TRAJECTORY_HEADER: &str =
+    "step,time_s,entity,px,py,vx,vy,ux,uy,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy,status,fused\n";
+
+/// Median, 95th percentile and maximum of a timing, microseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct Timing {
+    /// Median, us.
+    pub median: f64,
+    /// 95th percentile, us.
+    pub p95: f64,
+    /// Maximum, us.
+    pub max: f64,
+}
+
+impl Timing {
+    /// Statistics of `samples` (all zero when empty).
+    pub fn of(samples: &[f64]) -> Self {
+        if samples.is_empty() {
+            return Timing::default();
+        }
+        let mut s = samples.to_vec();
+        s.sort_by(f64::total_cmp);
+        let q = |p: f64| s[((p * (s.len() - 1) as f64).round() as usize).min(s.len() - 1)];
+        Timing { median: q(0.5), p95: q(0.95), max: s[s.len() - 1] }
+    }
+}
+
+/// How often the main robot's solver ended each way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct StatusCounts {
+    /// Converged.
+    pub optimal: u64,
+    /// Feasible at the iteration cap.
+    pub iteration_limit: u64,
+    /// Soft-constraint fallback.
+    pub infeasible: u64,
+}
+
+/// The contents of `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// Scenario name.
+    pub scenario: String,
+    /// Seed.
+    pub seed: u64,
+    /// Control steps simulated.
+    pub steps: u64,
+    /// Time step, s.
+    pub dt: f64,
+    /// Robots (main plus observers).
+    pub robots: usize,
+    /// Whether the main robot came within `goal_tolerance` of its goal.
+    pub reached_goal: bool,
+    /// Time until then, s (null if not reached).
+    pub time_to_goal_s: Option<f64>,
+    /// Length of the main robot's path, m.
+    pub path_length_m: f64,
+    /// Smallest true main-robot-to-obstacle distance, m.
+    pub min_distance_m: f64,
+    /// Whether `min_distance_m` < the safety distance D.
+    pub margin_violated: bool,
+    /// RMS error of the main robot's obstacle position estimate over the episode, m.
+    pub estimation_rmse_m: f64,
+    /// Main robot's MPC solve times, us (timing: may differ between runs).
+    pub mpc_solve_us: Timing,
+    /// Observers' plan times, us (timing: may differ between runs).
+    pub observer_plan_us: Timing,
+    /// How the main robot's solves ended.
+    pub mpc_status: StatusCounts,
+    /// Accelerations or speeds the world had to clip.
+    pub saturations: u64,
+    /// False when the run was cut short by a failure.
+    pub complete: bool,
+    /// Wall time of the whole run, s (timing: may differ between runs).
+    pub wall_s: f64,
+}
+
+/// Accumulates the trajectory and the summary statistics step by step.
+#[derive(Debug, Clone)]
+pub struct Recorder {
+    csv: String,
+    scenario: String,
+    seed: u64,
+    dt: f64,
+    goal: Vec2,
+    goal_tolerance: f64,
+    safe_distance: f64,
+    robots: usize,
+    steps: u64,
+    path_length: f64,
+    min_distance: f64,
+    sq_err: f64,
+    n_err: u64,
+    mpc_us: Vec<f64>,
+    observer_us: Vec<f64>,
+    status: StatusCounts,
+    reached: Option<u64>,
+    last_main: Option<Vec2>,
+}
+
+fn push_row(csv: &mut String, step: u64, dt: f64, entity: &str, p: Vec2, v: Vec2, c: Option<&Control>) {
+    let _ = write!(csv, "{step},{},{entity},{},{},{},{}", step as f64 * dt, p.x, p.y, v.x, v.y);
+    match c {
+        Some(c) => {
+            let m = c.estimate_mean;
+            let k = c.estimate_cov;
+            let _ = writeln!(
+                csv,
+                ",{},{},{},{},{},{},{},{},{},{},{}",
+                c.accel[0], c.accel[1], m[0], m[1], m[2], m[3], k[0], k[1], k[2], c.status, c.fused
+            );
+        }
+        None => csv.push_str(",,,,,,,,,,,\n"),
+    }
+}
+
+impl Recorder {
+    /// An empty record for `scenario`.
+    pub fn new(s: &Scenario) -> Self {
+        Recorder {
+            csv: TRAJECTORY_HEADER.to_string(),
+            scenario: s.name.clone(),
+            seed: s.seed,
+            dt: s.dt,
+            goal: Vec2::new(s.main.goal[0], s.main.goal[1]),
+            goal_tolerance: s.goal_tolerance,
+            safe_distance: s.mpc.safe_distance,
+            robots: s.robot_count(),
+            steps: 0,
+            path_length: 0.0,
+            min_distance: f64::INFINITY,
+            sq_err: 0.0,
+            n_err: 0,
+            mpc_us: Vec::new(),
+            observer_us: Vec::new(),
+            status: StatusCounts::default(),
+            reached: None,
+            last_main: None,
+        }
+    }
+
+    /// Observes the world's state at its current step; with `controls`, the
+    /// robots' decisions for that step. Returns true once the episode is over
+    /// (goal reached).
+    pub fn observe(&mut self, world: &World, controls: Option<&[Control]>) -> bool {
+        let step = world.step();
+        let obs = world.obstacle();
+        push_row(&mut self.csv, step, self.dt, "obstacle", obs.position, obs.velocity, None);
+        for (i, r) in world.robots().iter().enumerate() {
+            let c = controls.and_then(|cs| cs.get(i));
+            push_row(&mut self.csv, step, self.dt, &format!("robot{i}"), r.position, r.velocity, c);
+        }
+        let main = world.robots()[MAIN_ROBOT as usize].position;
+        if let Some(prev) = self.last_main {
+            self.path_length += (main - prev).norm();
+        }
+        self.last_main = Some(main);
+        self.min_distance = self.min_distance.min(world.main_distance());
+        if let Some(cs) = controls {
+            self.steps += 1;
+            for c in cs {
+                if c.robot == MAIN_ROBOT {
+                    let e = Vec2::new(c.estimate_mean[0], c.estimate_mean[1]);
+                    self.sq_err += (e - obs.position).norm_squared();
+                    self.n_err += 1;
+                    self.mpc_us.push(c.solve_us);
+                    match c.status {
+                        status::OPTIMAL => self.status.optimal += 1,
+                        status::ITERATION_LIMIT => self.status.iteration_limit += 1,
+                        status::INFEASIBLE => self.status.infeasible += 1,
+                        _ => {}
+                    }
+                } else {
+                    self.observer_us.push(c.solve_us);
+                }
+            }
+        }
+        if self.reached.is_none() && (main - self.goal).norm() <= self.goal_tolerance {
+            self.reached = Some(step);
+        }
+        self.reached.is_some()
+    }
+
+    /// The trajectory CSV so far.
+    pub fn trajectory_csv(&self) -> &str {
+        &self.csv
+    }
+
+    /// The summary so far; `wall_s` is filled in by the caller.
+    pub fn summary(&self, world: &World, complete: bool) -> Summary {
+        let rmse = if self.n_err > 0 { (self.sq_err / self.n_err as f64).sqrt() } else { f64::NAN };
+        Summary {
+            scenario: self.scenario.clone(),
+            seed: self.seed,
+            steps: self.steps,
+            dt: self.dt,
+            robots: self.robots,
+            reached_goal: self.reached.is_some(),
+            time_to_goal_s: self.reached.map(|s| s as f64 * self.dt),
+            path_length_m: self.path_length,
+            min_distance_m: self.min_distance,
+            margin_violated: self.min_distance < self.safe_distance,
+            estimation_rmse_m: rmse,
+            mpc_solve_us: Timing::of(&self.mpc_us),
+            observer_plan_us: Timing::of(&self.observer_us),
+            mpc_status: self.status,
+            saturations: world.saturations,
+            complete,
+            wall_s: 0.0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timing_statistics() {
+        let t = Timing::of(&[5.0, 1.0, 3.0, 2.0, 4.0]);
+        assert_eq!((t.median, t.max), (3.0, 5.0));
+        assert_eq!(Timing::of(&[]), Timing::default());
+    }
+
+    #[test]
+    fn recorder_tracks_distance_path_and_goal() {
+        let mut s = Scenario::default();
+        s.main.start = [0.5, 0.0];
+        s.obstacle.accel_noise = 0.0;
+        let mut w = World::new(&s);
+        let mut r = Recorder::new(&s);
+        assert!(r.observe(&w, None), "starts within 1 m of the goal");
+        w.step_inputs();
+        let c = [Control {
+            step: 0,
+            robot: 0,
+            accel: [0.0, 0.0],
+            estimate_mean: [75.0, -19.0, 0.0, 8.0],
+            ..Default::default()
+        }];
+        r.observe(&w, Some(&c));
+        let sum = r.summary(&w, true);
+        assert_eq!(sum.steps, 1);
+        assert!((sum.estimation_rmse_m - 1.0).abs() < 1e-12);
+        assert!((sum.min_distance_m - (74.5f64.powi(2) + 400.0).sqrt()).abs() < 1e-9);
+        assert_eq!(sum.time_to_goal_s, Some(0.0));
+        assert_eq!(r.trajectory_csv().lines().count(), 1 + 4);
+    }
+}
