@@ -51,12 +51,73 @@ enum Command {
         #[arg(long, default_value = "runs/sweep")]
         out: PathBuf,
     },
+    /// (internal) The world process of a multi-process run.
+    #[command(hide = true)]
+    World {
+        #[command(flatten)]
+        proc: ProcArgs,
+        /// Where to write summary.json and trajectory.csv.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// (internal) One robot's process of a multi-process run.
+    #[command(hide = true)]
+    Agent {
+        #[command(flatten)]
+        proc: ProcArgs,
+        /// Robot id (0 = main robot).
+        #[arg(long)]
+        id: u32,
+    },
     /// Check scenario files; exit 0 when all are valid, 2 with one line per problem otherwise.
     Validate {
         /// Scenario TOML files.
         #[arg(required = true)]
         scenarios: Vec<PathBuf>,
     },
+}
+
+/// What every process of a multi-process run is told.
+#[derive(clap::Args)]
+struct ProcArgs {
+    /// The resolved scenario.
+    #[arg(long)]
+    scenario: PathBuf,
+    /// iceoryx2 prefix of the run.
+    #[arg(long)]
+    prefix: String,
+    /// iceoryx2 root directory of the run.
+    #[arg(long)]
+    root: String,
+    /// Directory for this process's log file.
+    #[arg(long)]
+    logs: PathBuf,
+}
+
+impl ProcArgs {
+    fn setup(
+        &self,
+        name: &str,
+    ) -> anyhow::Result<(swarm_common::config::Scenario, swarm_common::ipc::RunId, swarm_common::ipc::LockstepBarrier)>
+    {
+        let file = std::fs::File::create(self.logs.join(format!("{name}.log")))
+            .with_context(|| format!("creating {}/{name}.log", self.logs.display()))?;
+        tracing_subscriber::fmt()
+            .with_env_filter(
+                tracing_subscriber::EnvFilter::try_from_default_env()
+                    .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+            )
+            .with_ansi(false)
+            .with_writer(std::sync::Mutex::new(file))
+            .init();
+        let s = swarm::load_scenario(Some(&self.scenario)).map_err(|e| InvalidInput(e.to_string()))?;
+        let run = swarm_common::ipc::RunId { prefix: self.prefix.clone(), root: self.root.clone() };
+        let barrier = swarm_common::ipc::LockstepBarrier {
+            timeout: std::time::Duration::from_millis(s.runtime.barrier_timeout_ms),
+            abort: Some(swarm::launch::stop_flag()?),
+        };
+        Ok((s, run, barrier))
+    }
 }
 
 /// Invalid input (exit code 2), as opposed to a runtime failure (exit code 1).
@@ -83,14 +144,19 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { scenario, seed, out, in_process: _ } => {
+        Command::Run { scenario, seed, out, in_process } => {
             let mut s = swarm::load_scenario(scenario.as_deref()).map_err(|e| InvalidInput(e.to_string()))?;
             if let Some(seed) = seed {
                 s.seed = seed;
             }
             let dir = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)));
-            let outcome = swarm::sim::run_in_process(&s)?;
-            swarm::write_outputs(&dir, &outcome)?;
+            let outcome = if in_process {
+                let o = swarm::sim::run_in_process(&s)?;
+                swarm::write_outputs(&dir, &o)?;
+                o
+            } else {
+                swarm::launch::run_multi_process(&s, &dir)?
+            };
             let m = &outcome.summary;
             println!(
                 "{} seed {}: {} in {} steps, path {:.1} m, min distance {:.2} m{}, estimate RMSE {:.2} m, MPC median {:.0} us -> {}",
@@ -134,6 +200,37 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .with_context(|| format!("writing {}/summary.md", out.display()))?;
             print!("{md}");
             Ok(())
+        }
+        Command::World { proc, out } => {
+            let (s, run, barrier) = proc.setup("world")?;
+            let started = std::time::Instant::now();
+            let r = swarm_world::process::run(&s, &run, barrier)?;
+            let mut summary = r.summary;
+            summary.wall_s = started.elapsed().as_secs_f64();
+            swarm::write_outputs(&out, &swarm::sim::Outcome { summary, trajectory: r.trajectory })?;
+            match r.error {
+                Some(e) => {
+                    tracing::error!("{e}");
+                    Err(e.into())
+                }
+                None => Ok(()),
+            }
+        }
+        Command::Agent { proc, id } => {
+            let (s, run, barrier) = proc.setup(&format!("agent-{id}"))?;
+            if id as usize >= s.robot_count() {
+                return Err(InvalidInput(format!("--id {id}: the scenario has {} robots", s.robot_count())).into());
+            }
+            match swarm_agent::process::run(&s, id, &run, barrier) {
+                Ok(steps) => {
+                    tracing::info!(robot = id, steps, "done");
+                    Ok(())
+                }
+                Err(e) => {
+                    tracing::error!(robot = id, "{e}");
+                    Err(e.into())
+                }
+            }
         }
         Command::Validate { scenarios } => {
             let mut problems = Vec::new();

@@ -4,7 +4,6 @@
 
 use std::time::Instant;
 use swarm_agent::Robot;
-use swarm_common::Vec2;
 use swarm_common::config::Scenario;
 use swarm_common::messages::{Control, Measurement};
 use swarm_world::World;
@@ -19,19 +18,13 @@ pub struct Outcome {
     pub trajectory: String,
 }
 
-/// Whether the episode is over at the world's current step.
-pub fn episode_over(s: &Scenario, world: &World) -> bool {
-    let goal = Vec2::new(s.main.goal[0], s.main.goal[1]);
-    (world.robots()[0].position - goal).norm() <= s.goal_tolerance || world.step() >= s.max_steps
-}
-
 /// Runs one episode of a validated scenario in this process.
 pub fn run_in_process(s: &Scenario) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     let mut world = World::new(s);
     let mut recorder = Recorder::new(s);
     let mut robots: Vec<Robot> = (0..s.robot_count() as u32).map(|id| Robot::new(s, id)).collect();
-    while !episode_over(s, &world) {
+    while !world.episode_over(s) {
         let inputs = world.step_inputs();
         // Phase 1: every robot senses and broadcasts.
         let broadcast: Vec<Measurement> = robots.iter_mut().zip(&inputs).map(|(r, i)| r.sense(i)).collect();

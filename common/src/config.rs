@@ -46,6 +46,22 @@ pub struct Scenario {
     pub mpc: Mpc,
     /// The observation robots' information-seeking planner.
     pub planner: Planner,
+    /// Multi-process runtime settings.
+    pub runtime: Runtime,
+}
+
+/// Multi-process runtime settings (ignored by `--in-process` runs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Runtime {
+    /// How long a barrier waits for the slowest process before failing the run, ms.
+    pub barrier_timeout_ms: u64,
+}
+
+impl Default for Runtime {
+    fn default() -> Self {
+        Runtime { barrier_timeout_ms: 5000 }
+    }
 }
 
 /// The main robot: drives from `start` to `goal` with robust MPC.
@@ -155,6 +171,7 @@ impl Default for Scenario {
             filter: Filter::default(),
             mpc: Mpc::default(),
             planner: Planner::default(),
+            runtime: Runtime::default(),
         }
     }
 }
@@ -315,6 +332,12 @@ impl Scenario {
             c.0.push(format!(
                 "planner.mi_particles = {}: expected at most filter.particles = {}",
                 self.planner.mi_particles, self.filter.particles
+            ));
+        }
+        if self.runtime.barrier_timeout_ms == 0 || self.runtime.barrier_timeout_ms > 3_600_000 {
+            c.0.push(format!(
+                "runtime.barrier_timeout_ms = {}: expected an integer in 1..=3600000",
+                self.runtime.barrier_timeout_ms
             ));
         }
         c.int_range("planner.max_iterations", self.planner.max_iterations, 1, 10_000);

@@ -3,6 +3,7 @@
 //! (obstacle motion model, sensor model, seeded random streams).
 
 pub mod config;
+pub mod ipc;
 pub mod messages;
 pub mod motion;
 pub mod rng;

@@ -5,6 +5,7 @@
 //! Every message carries the step it belongs to and its sender.
 
 use crate::Vec2;
+use iceoryx2::prelude::ZeroCopySend;
 
 /// Most robots (main plus observers) a scenario may have.
 pub const MAX_ROBOTS: usize = 16;
@@ -15,7 +16,7 @@ pub const MAX_HORIZON: usize = 64;
 pub const MAIN_ROBOT: u32 = 0;
 
 /// One sensor reading of the obstacle, as broadcast between robots.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 pub struct Measurement {
     /// Step at which the measurement was taken.
@@ -38,7 +39,7 @@ impl Measurement {
 }
 
 /// What the world tells one robot at the start of a step.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 pub struct StepInput {
     /// Current step.
@@ -68,7 +69,7 @@ pub mod status {
 }
 
 /// A robot's decision for one step, with the estimate it was based on.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
 pub struct Control {
     /// Step the control applies to.
@@ -92,7 +93,7 @@ pub struct Control {
 }
 
 /// A robot's planned positions over the horizon, for logging and for peers.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
 pub struct Plan {
     /// Step the plan was made at.
@@ -110,3 +111,6 @@ impl Default for Plan {
         Plan { step: 0, robot: 0, len: 0, positions: [[0.0; 2]; MAX_HORIZON] }
     }
 }
+
+/// Step value of the start-up handshake a robot sends on the control service.
+pub const HELLO_STEP: u64 = u64::MAX;

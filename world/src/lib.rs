@@ -4,6 +4,7 @@
 //! [`World`] consumes and produces only message values, so it runs unchanged
 //! in the single-process simulator and in its own OS process.
 
+pub mod process;
 pub mod record;
 
 use rand::RngExt;
@@ -146,6 +147,13 @@ impl World {
         self.obstacle = RobotTruth { position: p, velocity: v };
         self.step += 1;
         Ok(())
+    }
+
+    /// Whether the episode is over: the main robot is within `goal_tolerance`
+    /// of its goal, or the step limit is reached.
+    pub fn episode_over(&self, s: &Scenario) -> bool {
+        let goal = Vec2::new(s.main.goal[0], s.main.goal[1]);
+        (self.robots[MAIN_ROBOT as usize].position - goal).norm() <= s.goal_tolerance || self.step >= s.max_steps
     }
 
     /// Distance from the main robot to the obstacle, m.

@@ -1,0 +1,458 @@
+//! iceoryx2 transport between the world process and the robot processes, and
+//! the lockstep barrier that holds them on the same step.
+//!
+//! Services of one run (all under the run's own prefix and root, so runs and
+//! tests never see each other):
+//!
+//! | service | pattern | publishers -> subscribers |
+//! |---|---|---|
+//! | `swarm/input/<id>` | pub-sub [`StepInput`] | world -> robot `id` |
+//! | `swarm/measurement` | pub-sub [`Measurement`] | every robot -> every robot |
+//! | `swarm/control` | pub-sub [`Control`] | every robot -> world |
+//! | `swarm/plan` | pub-sub [`Plan`] | every robot -> (loggers, peers) |
+//! | `swarm/wake/robots`, `swarm/wake/world` | event | "something was published for you" |
+//!
+//! [`LockstepBarrier`] is the synchronisation point: a participant waits until
+//! every expected sender's message for the current step has arrived. It never
+//! spins: it blocks on the wake-up event with a timeout and re-polls the
+//! subscriber after every wake-up (a notification sent before the listener
+//! existed is lost, so the subscriber is the source of truth). A sender that
+//! does not arrive within the timeout makes the barrier fail, naming it.
+
+use crate::messages::{Control, MAX_ROBOTS, Measurement, Plan, StepInput};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+/// Transport failures.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    /// An iceoryx2 call failed.
+    #[error("iceoryx2 {what}: {detail}")]
+    Iceoryx {
+        /// What was attempted.
+        what: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// The process was asked to stop (SIGINT/SIGTERM).
+    #[error("interrupted at step {0}")]
+    Interrupted(u64),
+    /// A participant did not arrive at the barrier in time.
+    #[error("barrier timed out after {timeout_ms} ms at step {step} ({phase}): no message from {}", missing_names(.missing))]
+    Timeout {
+        /// Step the barrier was held at.
+        step: u64,
+        /// Which synchronisation point.
+        phase: &'static str,
+        /// Participants that did not arrive (robot ids).
+        missing: Vec<u32>,
+        /// The timeout, ms.
+        timeout_ms: u64,
+    },
+}
+
+fn missing_names(ids: &[u32]) -> String {
+    ids.iter().map(|i| format!("agent-{i}")).collect::<Vec<_>>().join(", ")
+}
+
+fn ice<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> IpcError {
+    let what = what.into();
+    move |e| IpcError::Iceoryx { what, detail: format!("{e:?}") }
+}
+
+/// Names one run's iceoryx2 resources: shared memory `/dev/shm/<prefix>*`
+/// and the root directory.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunId {
+    /// iceoryx2 global prefix.
+    pub prefix: String,
+    /// iceoryx2 root directory (ends with '/').
+    pub root: String,
+}
+
+impl RunId {
+    /// A run id unique on this machine: launcher pid, a per-process counter and the time.
+    pub fn unique() -> Self {
+        use std::sync::atomic::{AtomicU64, Ordering};
+        static COUNTER: AtomicU64 = AtomicU64::new(0);
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
+        let tag = format!("swarm{}x{n}x{nanos:x}", std::process::id());
+        RunId { prefix: format!("{tag}_"), root: format!("{}/{tag}/", std::env::temp_dir().display()) }
+    }
+
+    /// The iceoryx2 config of this run.
+    pub fn config(&self) -> Result<Config, IpcError> {
+        let mut config = Config::default();
+        config.global.prefix = FileName::new(self.prefix.as_bytes()).map_err(ice("prefix"))?;
+        config.global.set_root_path(&Path::new(self.root.as_bytes()).map_err(ice("root path"))?);
+        Ok(config)
+    }
+
+    /// Removes every resource of this run. Call only when no process of the run is alive.
+    pub fn remove_all(&self) {
+        if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+            for e in rd.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&self.prefix) {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+        let _ = std::fs::remove_dir_all(&self.root);
+    }
+
+    /// Files of this run still present (shared memory and root).
+    pub fn leftovers(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+            for e in rd.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&self.prefix) {
+                    out.push(e.path().display().to_string());
+                }
+            }
+        }
+        if std::path::Path::new(&self.root).exists() {
+            out.push(self.root.clone());
+        }
+        out
+    }
+}
+
+type Svc = ipc::Service;
+
+/// Opens (or creates) a pub-sub service with the run's fixed capacities.
+fn pubsub<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
+    node: &Node<Svc>,
+    name: &str,
+    publishers: usize,
+    subscribers: usize,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>, IpcError> {
+    let sname = ServiceName::new(name).map_err(ice(format!("service name {name}")))?;
+    // Creation can race between processes; retry a few times.
+    let mut last = None;
+    for _ in 0..50 {
+        match node
+            .service_builder(&sname)
+            .publish_subscribe::<T>()
+            .max_publishers(publishers)
+            .max_subscribers(subscribers)
+            .max_nodes(MAX_ROBOTS + 2)
+            .subscriber_max_buffer_size(4 * MAX_ROBOTS)
+            .history_size(0)
+            .open_or_create()
+        {
+            Ok(f) => return Ok(f),
+            Err(e) => last = Some(format!("{e:?}")),
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Err(IpcError::Iceoryx { what: format!("open service {name}"), detail: last.unwrap_or_default() })
+}
+
+fn event(node: &Node<Svc>, name: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, IpcError> {
+    let sname = ServiceName::new(name).map_err(ice(format!("service name {name}")))?;
+    let mut last = None;
+    for _ in 0..50 {
+        match node
+            .service_builder(&sname)
+            .event()
+            .max_notifiers(MAX_ROBOTS + 1)
+            .max_listeners(MAX_ROBOTS + 1)
+            .max_nodes(MAX_ROBOTS + 2)
+            .open_or_create()
+        {
+            Ok(f) => return Ok(f),
+            Err(e) => last = Some(format!("{e:?}")),
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Err(IpcError::Iceoryx { what: format!("open event {name}"), detail: last.unwrap_or_default() })
+}
+
+/// Longest single wait on an event; the barrier re-polls at least this often.
+const POLL_CAP: Duration = Duration::from_millis(50);
+
+/// Waits until every expected sender's message for a step has arrived.
+#[derive(Debug, Clone)]
+pub struct LockstepBarrier {
+    /// How long to wait for the slowest participant.
+    pub timeout: Duration,
+    /// Set by a signal handler: stop waiting and fail with [`IpcError::Interrupted`].
+    pub abort: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+}
+
+impl LockstepBarrier {
+    fn aborted(&self) -> bool {
+        self.abort.as_ref().is_some_and(|a| a.load(std::sync::atomic::Ordering::Relaxed))
+    }
+}
+
+impl LockstepBarrier {
+    /// Collects one message per expected sender for `step`, sorted by sender.
+    /// Messages of older steps are discarded; `key` gives (step, sender).
+    pub fn gather<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        subscriber: &Subscriber<Svc, T, ()>,
+        listener: &Listener<Svc>,
+        expected: &[u32],
+        step: u64,
+        phase: &'static str,
+        key: impl Fn(&T) -> (u64, u32),
+        pending: &mut Vec<T>,
+    ) -> Result<Vec<T>, IpcError> {
+        let deadline = Instant::now() + self.timeout;
+        let mut got: BTreeMap<u32, T> = BTreeMap::new();
+        // Messages that arrived early for this step while waiting on an earlier one.
+        pending.retain(|m| {
+            let (s, id) = key(m);
+            if s == step && expected.contains(&id) {
+                got.insert(id, *m);
+                false
+            } else {
+                s > step
+            }
+        });
+        loop {
+            while let Some(sample) = subscriber.receive().map_err(ice("receive"))? {
+                let m = *sample.payload();
+                let (s, id) = key(&m);
+                if s == step && expected.contains(&id) {
+                    got.insert(id, m);
+                } else if s > step && s != crate::messages::HELLO_STEP {
+                    pending.push(m);
+                }
+            }
+            if got.len() == expected.len() {
+                return Ok(got.into_values().collect());
+            }
+            if self.aborted() {
+                return Err(IpcError::Interrupted(step));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                let missing = expected.iter().filter(|i| !got.contains_key(i)).copied().collect();
+                return Err(IpcError::Timeout { step, phase, missing, timeout_ms: self.timeout.as_millis() as u64 });
+            }
+            listener.timed_wait(|_| {}, (deadline - now).min(POLL_CAP)).map_err(ice("wait"))?;
+        }
+    }
+}
+
+/// The world process's ports.
+pub struct WorldPorts {
+    _node: Node<Svc>,
+    inputs: Vec<Publisher<Svc, StepInput, ()>>,
+    controls: Subscriber<Svc, Control, ()>,
+    wake_robots: Notifier<Svc>,
+    listener: Listener<Svc>,
+    barrier: LockstepBarrier,
+    robots: Vec<u32>,
+    pending: Vec<Control>,
+}
+
+/// One robot process's ports.
+pub struct RobotPorts {
+    _node: Node<Svc>,
+    id: u32,
+    input: Subscriber<Svc, StepInput, ()>,
+    meas_pub: Publisher<Svc, Measurement, ()>,
+    meas_sub: Subscriber<Svc, Measurement, ()>,
+    control: Publisher<Svc, Control, ()>,
+    plan: Publisher<Svc, Plan, ()>,
+    wake_robots: Notifier<Svc>,
+    wake_world: Notifier<Svc>,
+    listener: Listener<Svc>,
+    barrier: LockstepBarrier,
+    peers: Vec<u32>,
+    pending: Vec<Measurement>,
+}
+
+fn node(config: &Config, name: &str) -> Result<Node<Svc>, IpcError> {
+    NodeBuilder::new()
+        .name(&NodeName::new(name).map_err(ice("node name"))?)
+        .config(config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(ice("create node"))
+}
+
+impl WorldPorts {
+    /// Opens the world's side for `robots` robots.
+    pub fn open(run: &RunId, robots: usize, barrier: LockstepBarrier) -> Result<Self, IpcError> {
+        let config = run.config()?;
+        let node = node(&config, "world")?;
+        let n = robots;
+        let mut inputs = Vec::new();
+        for i in 0..n {
+            let f = pubsub::<StepInput>(&node, &format!("swarm/input/{i}"), 1, 1)?;
+            inputs.push(f.publisher_builder().create().map_err(ice("input publisher"))?);
+        }
+        let controls = pubsub::<Control>(&node, "swarm/control", MAX_ROBOTS, 1)?
+            .subscriber_builder()
+            .create()
+            .map_err(ice("control subscriber"))?;
+        let wake_robots = event(&node, "swarm/wake/robots")?.notifier_builder().create().map_err(ice("notifier"))?;
+        let listener = event(&node, "swarm/wake/world")?.listener_builder().create().map_err(ice("listener"))?;
+        Ok(WorldPorts {
+            _node: node,
+            inputs,
+            controls,
+            wake_robots,
+            listener,
+            barrier,
+            robots: (0..n as u32).collect(),
+            pending: Vec::new(),
+        })
+    }
+
+    /// Start-up barrier: waits for every robot's hello, so no step-0 message is lost.
+    pub fn wait_for_robots(&mut self) -> Result<(), IpcError> {
+        let hello = crate::messages::HELLO_STEP;
+        let mut pending = Vec::new();
+        let barrier = self.barrier.clone();
+        barrier.gather(
+            &self.controls,
+            &self.listener,
+            &self.robots,
+            hello,
+            "start-up",
+            |c| (c.step, c.robot),
+            &mut pending,
+        )?;
+        Ok(())
+    }
+
+    /// Sends each robot its input and wakes the robots.
+    pub fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), IpcError> {
+        for (p, i) in self.inputs.iter().zip(inputs) {
+            p.send_copy(*i).map_err(ice("send input"))?;
+        }
+        self.wake_robots.notify().map_err(ice("notify robots"))?;
+        Ok(())
+    }
+
+    /// Barrier: every robot's control for `step`, ordered by robot id.
+    pub fn gather_controls(&mut self, step: u64) -> Result<Vec<Control>, IpcError> {
+        let barrier = self.barrier.clone();
+        barrier.gather(
+            &self.controls,
+            &self.listener,
+            &self.robots,
+            step,
+            "controls",
+            |c| (c.step, c.robot),
+            &mut self.pending,
+        )
+    }
+}
+
+impl RobotPorts {
+    /// Opens robot `id`'s side in a run of `robots` robots.
+    pub fn open(run: &RunId, id: u32, robots: usize, barrier: LockstepBarrier) -> Result<Self, IpcError> {
+        let config = run.config()?;
+        let node = node(&config, &format!("agent-{id}"))?;
+        let input = pubsub::<StepInput>(&node, &format!("swarm/input/{id}"), 1, 1)?
+            .subscriber_builder()
+            .create()
+            .map_err(ice("input subscriber"))?;
+        let meas = pubsub::<Measurement>(&node, "swarm/measurement", MAX_ROBOTS, MAX_ROBOTS)?;
+        let meas_sub = meas.subscriber_builder().create().map_err(ice("measurement subscriber"))?;
+        let meas_pub = meas.publisher_builder().create().map_err(ice("measurement publisher"))?;
+        let control = pubsub::<Control>(&node, "swarm/control", MAX_ROBOTS, 1)?
+            .publisher_builder()
+            .create()
+            .map_err(ice("control publisher"))?;
+        let plan = pubsub::<Plan>(&node, "swarm/plan", MAX_ROBOTS, MAX_ROBOTS)?
+            .publisher_builder()
+            .create()
+            .map_err(ice("plan publisher"))?;
+        let robots_ev = event(&node, "swarm/wake/robots")?;
+        let listener = robots_ev.listener_builder().create().map_err(ice("listener"))?;
+        let wake_robots = robots_ev.notifier_builder().create().map_err(ice("notifier"))?;
+        let wake_world = event(&node, "swarm/wake/world")?.notifier_builder().create().map_err(ice("notifier"))?;
+        Ok(RobotPorts {
+            _node: node,
+            id,
+            input,
+            meas_pub,
+            meas_sub,
+            control,
+            plan,
+            wake_robots,
+            wake_world,
+            listener,
+            barrier,
+            peers: (0..robots as u32).filter(|&i| i != id).collect(),
+            pending: Vec::new(),
+        })
+    }
+
+    /// Waits for this step's input, saying hello to the world until the first one arrives.
+    pub fn next_input(&mut self, first: bool) -> Result<StepInput, IpcError> {
+        let deadline = Instant::now() + self.barrier.timeout;
+        let hello = Control { step: crate::messages::HELLO_STEP, robot: self.id, ..Control::default() };
+        let mut last_hello: Option<Instant> = None;
+        loop {
+            if first && last_hello.is_none_or(|t| t.elapsed() >= Duration::from_millis(100)) {
+                self.control.send_copy(hello).map_err(ice("send hello"))?;
+                self.wake_world.notify().map_err(ice("notify world"))?;
+                last_hello = Some(Instant::now());
+            }
+            if let Some(s) = self.input.receive().map_err(ice("receive input"))? {
+                return Ok(*s.payload());
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(IpcError::Timeout {
+                    step: 0,
+                    phase: "input",
+                    missing: vec![],
+                    timeout_ms: self.barrier.timeout.as_millis() as u64,
+                });
+            }
+            self.listener.timed_wait(|_| {}, (deadline - now).min(POLL_CAP)).map_err(ice("wait"))?;
+        }
+    }
+
+    /// This robot's id.
+    pub fn id(&self) -> u32 {
+        self.id
+    }
+
+    /// Broadcasts this robot's measurement to every robot.
+    pub fn broadcast(&mut self, m: Measurement) -> Result<(), IpcError> {
+        self.meas_pub.send_copy(m).map_err(ice("send measurement"))?;
+        self.wake_robots.notify().map_err(ice("notify robots"))?;
+        Ok(())
+    }
+
+    /// Barrier: every peer's measurement of `step`, ordered by sender.
+    pub fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, IpcError> {
+        let barrier = self.barrier.clone();
+        let own = self.id;
+        let mut got = barrier.gather(
+            &self.meas_sub,
+            &self.listener,
+            &self.peers,
+            step,
+            "measurements",
+            |m| (m.step, m.sender),
+            &mut self.pending,
+        )?;
+        got.retain(|m| m.sender != own);
+        Ok(got)
+    }
+
+    /// Sends the control to the world and the plan to whoever listens.
+    pub fn send_control(&mut self, c: Control, p: Plan) -> Result<(), IpcError> {
+        self.plan.send_copy(p).map_err(ice("send plan"))?;
+        self.control.send_copy(c).map_err(ice("send control"))?;
+        self.wake_world.notify().map_err(ice("notify world"))?;
+        Ok(())
+    }
+}

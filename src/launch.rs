@@ -1,0 +1,190 @@
+//! The multi-process launcher: one world process and one process per robot,
+//! supervised until the episode ends or something fails.
+
+use crate::sim::Outcome;
+use anyhow::{Context, anyhow};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+use swarm_common::config::Scenario;
+use swarm_common::ipc::RunId;
+use swarm_world::record::Summary;
+
+/// A child process of the run; killed and reaped when dropped.
+struct Proc {
+    name: String,
+    child: Child,
+    status: Option<ExitStatus>,
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if self.status.is_none() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+fn describe(status: &ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exited with code {c}"),
+        (None, Some(s)) => format!("was killed by signal {s}"),
+        _ => "ended".into(),
+    }
+}
+
+fn terminate(p: &Proc) {
+    let pid = nix::unistd::Pid::from_raw(p.child.id() as i32);
+    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+}
+
+/// Registers SIGINT and SIGTERM to set a flag instead of killing the process.
+pub fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, flag.clone()).context("installing a signal handler")?;
+    }
+    Ok(flag)
+}
+
+/// How often the launcher looks at its children (it sleeps in between).
+const SUPERVISE_PERIOD: Duration = Duration::from_millis(10);
+
+/// Runs `s` as separate processes, writing outputs and logs under `dir`.
+/// On failure the outputs written so far are kept (marked incomplete) and
+/// the error names the process that failed.
+pub fn run_multi_process(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
+    let started = Instant::now();
+    let stop = stop_flag()?;
+    std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("creating {}", dir.display()))?;
+    let scenario_path = dir.join("scenario.toml");
+    std::fs::write(&scenario_path, toml::to_string(s).context("encoding the scenario")?)
+        .with_context(|| format!("writing {}", scenario_path.display()))?;
+    let run = RunId::unique();
+    let exe = std::env::current_exe().context("locating the swarm executable")?;
+    let result = supervise(s, dir, &run, &exe, &scenario_path, &stop);
+    run.remove_all();
+    let error = result.err();
+    let summary_path = dir.join("summary.json");
+    let summary: Option<Summary> = std::fs::read(&summary_path).ok().and_then(|b| serde_json::from_slice(&b).ok());
+    let trajectory = std::fs::read_to_string(dir.join("trajectory.csv")).unwrap_or_default();
+    match (summary, error) {
+        (Some(mut summary), None) => {
+            summary.wall_s = started.elapsed().as_secs_f64();
+            std::fs::write(&summary_path, serde_json::to_string_pretty(&summary)? + "\n")?;
+            Ok(Outcome { summary, trajectory })
+        }
+        (Some(summary), Some(e)) => Err(e.context(format!(
+            "run incomplete after {} steps; partial outputs in {}",
+            summary.steps,
+            dir.display()
+        ))),
+        (None, Some(e)) => Err(e),
+        (None, None) => Err(anyhow!("the world process ended without writing {}", summary_path.display())),
+    }
+}
+
+fn spawn(exe: &PathBuf, name: &str, args: &[String], dir: &Path) -> anyhow::Result<Proc> {
+    let stderr = std::fs::File::create(dir.join("logs").join(format!("{name}.stderr")))?;
+    let child = Command::new(exe)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(stderr)
+        .spawn()
+        .with_context(|| format!("spawning {name}"))?;
+    Ok(Proc { name: name.to_string(), child, status: None })
+}
+
+fn supervise(
+    s: &Scenario,
+    dir: &Path,
+    run: &RunId,
+    exe: &PathBuf,
+    scenario: &Path,
+    stop: &AtomicBool,
+) -> anyhow::Result<()> {
+    let common = |role: &str| -> Vec<String> {
+        vec![
+            role.to_string(),
+            "--scenario".into(),
+            scenario.display().to_string(),
+            "--prefix".into(),
+            run.prefix.clone(),
+            "--root".into(),
+            run.root.clone(),
+            "--logs".into(),
+            dir.join("logs").display().to_string(),
+        ]
+    };
+    let mut procs = Vec::new();
+    let mut world_args = common("world");
+    world_args.extend(["--out".into(), dir.display().to_string()]);
+    procs.push(spawn(exe, "world", &world_args, dir)?);
+    for id in 0..s.robot_count() {
+        let mut args = common("agent");
+        args.extend(["--id".into(), id.to_string()]);
+        procs.push(spawn(exe, &format!("agent-{id}"), &args, dir)?);
+    }
+    let timeout = Duration::from_millis(s.runtime.barrier_timeout_ms);
+    let mut failure: Option<String> = None;
+    let mut world_done_at: Option<Instant> = None;
+    loop {
+        if failure.is_none() && stop.load(Ordering::Relaxed) {
+            failure = Some("interrupted by a signal".into());
+        }
+        for p in procs.iter_mut().filter(|p| p.status.is_none()) {
+            if let Some(st) = p.child.try_wait()? {
+                p.status = Some(st);
+                if !st.success() && failure.is_none() {
+                    let why = std::fs::read_to_string(dir.join("logs").join(format!("{}.stderr", p.name)))
+                        .unwrap_or_default();
+                    let why = why.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("").to_string();
+                    failure = Some(format!(
+                        "{} (pid {}) {}{}",
+                        p.name,
+                        p.child.id(),
+                        describe(&st),
+                        if why.is_empty() { String::new() } else { format!(": {why}") }
+                    ));
+                }
+            }
+        }
+        if procs.iter().all(|p| p.status.is_some()) {
+            break;
+        }
+        if procs[0].status.is_some() && world_done_at.is_none() {
+            world_done_at = Some(Instant::now());
+        }
+        // Robots that outlive the world by a barrier timeout are hung.
+        if failure.is_none() && world_done_at.is_some_and(|t| t.elapsed() > timeout) {
+            let hung: Vec<&str> = procs.iter().filter(|p| p.status.is_none()).map(|p| p.name.as_str()).collect();
+            failure = Some(format!("{} did not exit after the episode ended", hung.join(", ")));
+        }
+        if failure.is_some() {
+            // Let the world write what it has, then stop everyone.
+            if procs[0].status.is_none() {
+                terminate(&procs[0]);
+                let deadline = Instant::now() + Duration::from_secs(2);
+                while procs[0].status.is_none() && Instant::now() < deadline {
+                    procs[0].status = procs[0].child.try_wait()?;
+                    std::thread::sleep(SUPERVISE_PERIOD);
+                }
+            }
+            for p in procs.iter_mut().filter(|p| p.status.is_none()) {
+                let _ = p.child.kill();
+                p.status = Some(p.child.wait()?);
+            }
+            break;
+        }
+        std::thread::sleep(SUPERVISE_PERIOD);
+    }
+    match failure {
+        Some(f) => Err(anyhow!(f)),
+        None => Ok(()),
+    }
+}
