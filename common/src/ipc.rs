@@ -195,6 +195,7 @@ impl LockstepBarrier {
 impl LockstepBarrier {
     /// Collects one message per expected sender for `step`, sorted by sender.
     /// Messages of older steps are discarded; `key` gives (step, sender).
+    #[allow(clippy::too_many_arguments)]
     pub fn gather<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
         &self,
         subscriber: &Subscriber<Svc, T, ()>,
