@@ -1,0 +1,210 @@
+//! The multi-process runtime: real processes over real iceoryx2 shared memory.
+//! Every run has its own iceoryx2 prefix (from the launcher's pid), so these
+//! tests run in parallel; every child is killed and reaped on drop.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A launcher process, killed and reaped if the test ends early.
+struct Launcher(Child);
+
+impl Drop for Launcher {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl Launcher {
+    fn start(args: &[&str], out: &Path) -> Self {
+        let child = Command::new(env!("CARGO_BIN_EXE_swarm"))
+            .args(args)
+            .arg("--out")
+            .arg(out)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        Launcher(child)
+    }
+
+    /// Waits with a hard timeout; returns (exit code, stderr).
+    fn finish(mut self, limit: Duration) -> (Option<i32>, String) {
+        let t = Instant::now();
+        loop {
+            if let Some(st) = self.0.try_wait().unwrap() {
+                let mut err = String::new();
+                use std::io::Read;
+                self.0.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+                return (st.code(), err);
+            }
+            assert!(t.elapsed() < limit, "launcher did not finish within {limit:?}");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    fn pid(&self) -> u32 {
+        self.0.id()
+    }
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("swarm-rt-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Direct children of `pid`, with their command lines.
+fn children(pid: u32) -> Vec<(u32, String)> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(p) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{p}/stat")) else { continue };
+        // Field 4 (after the parenthesised name) is the parent pid.
+        let after = &stat[stat.rfind(')').unwrap() + 2..];
+        let ppid: u32 = after.split(' ').nth(1).unwrap().parse().unwrap();
+        if ppid == pid {
+            let cmd = std::fs::read_to_string(format!("/proc/{p}/cmdline")).unwrap_or_default().replace('\0', " ");
+            out.push((p, cmd));
+        }
+    }
+    out
+}
+
+/// Shared-memory files and roots of runs launched by `pid`.
+fn leftovers(pid: u32) -> Vec<String> {
+    let tag = format!("swarm{pid}x");
+    let mut out: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| n.starts_with(&tag))
+        .collect();
+    for e in std::fs::read_dir(std::env::temp_dir()).unwrap().flatten() {
+        let n = e.file_name().to_string_lossy().to_string();
+        if n.starts_with(&tag) {
+            out.push(n);
+        }
+    }
+    out
+}
+
+fn strip_timing(mut v: serde_json::Value) -> serde_json::Value {
+    for k in ["mpc_solve_us", "observer_plan_us", "wall_s"] {
+        v.as_object_mut().unwrap().remove(k);
+    }
+    v
+}
+
+fn assert_identical(scenario: &str, seed: &str, name: &str) {
+    let d = tmp(name);
+    let (mp, ip) = (d.join("mp"), d.join("ip"));
+    let l = Launcher::start(&["run", scenario, "--seed", seed], &mp);
+    let pid = l.pid();
+    let (code, err) = l.finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{err}");
+    assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
+    let (code, err) = Launcher::start(&["run", scenario, "--seed", seed, "--in-process"], &ip).finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{err}");
+    let a = std::fs::read(mp.join("trajectory.csv")).unwrap();
+    let b = std::fs::read(ip.join("trajectory.csv")).unwrap();
+    assert!(a == b, "{scenario} seed {seed}: multi-process trajectory differs from in-process");
+    let sa: serde_json::Value = serde_json::from_slice(&std::fs::read(mp.join("summary.json")).unwrap()).unwrap();
+    let sb: serde_json::Value = serde_json::from_slice(&std::fs::read(ip.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(strip_timing(sa), strip_timing(sb));
+    for log in ["world.log", "agent-0.log"] {
+        assert!(mp.join("logs").join(log).exists(), "{log} missing");
+    }
+}
+
+#[test]
+fn case4_multi_process_equals_in_process() {
+    assert_identical("configs/case4.toml", "3", "case4");
+}
+
+#[test]
+fn seven_robot_swarm_multi_process_equals_in_process() {
+    let d = tmp("seven-cfg");
+    let mut text = std::fs::read_to_string("configs/case4.toml").unwrap();
+    text = text.replace("name = \"case4\"", "name = \"seven\"");
+    for (x, y) in [(60.0, 60.0), (60.0, -60.0), (30.0, 40.0), (140.0, 40.0)] {
+        text.push_str(&format!("\n[[observers]]\nstart = [{x}, {y}]\n"));
+    }
+    // Fewer particles keep seven processes quick on two cores.
+    text = text.replace("particles = 2000 ", "particles = 500 ");
+    let f = d.join("seven.toml");
+    std::fs::write(&f, text).unwrap();
+    assert_identical(f.to_str().unwrap(), "1", "seven");
+}
+
+#[test]
+fn one_process_per_robot_while_running_and_none_after() {
+    let d = tmp("procs");
+    // Enough particles to keep the run going while we look.
+    let text = std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ");
+    let f = d.join("slow.toml");
+    std::fs::write(&f, text).unwrap();
+    let l = Launcher::start(&["run", f.to_str().unwrap()], &d.join("out"));
+    let pid = l.pid();
+    let t = Instant::now();
+    let mut seen = Vec::new();
+    while t.elapsed() < Duration::from_secs(30) {
+        seen = children(pid);
+        if seen.len() == 4 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let worlds = seen.iter().filter(|(_, c)| c.contains(" world ")).count();
+    let agents = seen.iter().filter(|(_, c)| c.contains(" agent ")).count();
+    assert_eq!((worlds, agents), (1, 3), "{seen:?}");
+    let (code, err) = l.finish(Duration::from_secs(300));
+    assert_eq!(code, Some(0), "{err}");
+    for (p, _) in &seen {
+        assert!(!Path::new(&format!("/proc/{p}")).exists(), "child {p} still exists");
+    }
+    assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
+}
+
+#[test]
+fn killed_agent_fails_the_run_cleanly() {
+    let d = tmp("kill");
+    let text = std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ")
+        + "\n[runtime]\nbarrier_timeout_ms = 3000\n";
+    let f = d.join("kill.toml");
+    std::fs::write(&f, text).unwrap();
+    let out = d.join("out");
+    let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
+    let pid = l.pid();
+    // Wait until the run is stepping (the world has logged its robots connected and a few steps passed).
+    let t = Instant::now();
+    let victim = loop {
+        assert!(t.elapsed() < Duration::from_secs(30), "agents never started");
+        let log = std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default();
+        if log.contains("all robots connected") {
+            std::thread::sleep(Duration::from_millis(300));
+            let c = children(pid);
+            if let Some((p, _)) = c.iter().find(|(_, cmd)| cmd.contains(" agent ") && cmd.ends_with("--id 1 ")) {
+                break *p;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let all = children(pid);
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(victim as i32), nix::sys::signal::Signal::SIGKILL).unwrap();
+    let killed_at = Instant::now();
+    let (code, err) = l.finish(Duration::from_secs(60));
+    assert_eq!(code, Some(1), "{err}");
+    assert!(killed_at.elapsed() < Duration::from_millis(3000 + 3000), "took {:?}", killed_at.elapsed());
+    assert!(err.contains("agent-1"), "error does not name the agent: {err}");
+    assert!(err.contains("step"), "error does not name the step: {err}");
+    for (p, _) in &all {
+        assert!(!Path::new(&format!("/proc/{p}")).exists(), "orphan {p}");
+    }
+    assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
+    // What it had is kept, marked incomplete.
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["complete"], false);
+}
