@@ -51,6 +51,15 @@ enum Command {
         #[arg(long, default_value = "runs/sweep")]
         out: PathBuf,
     },
+    /// Time SCENARIO multi-process against --in-process in one invocation
+    /// (alternating, REPEATS each); print median wall times and their ratio.
+    Timing {
+        /// Scenario TOML file (default: the built-in case 4).
+        scenario: Option<PathBuf>,
+        /// Runs per mode.
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+    },
     /// (internal) The world process of a multi-process run.
     #[command(hide = true)]
     World {
@@ -199,6 +208,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             std::fs::write(out.join("summary.md"), &md)
                 .with_context(|| format!("writing {}/summary.md", out.display()))?;
             print!("{md}");
+            Ok(())
+        }
+        Command::Timing { scenario, repeats } => {
+            let s = swarm::load_scenario(scenario.as_deref()).map_err(|e| InvalidInput(e.to_string()))?;
+            let dir = std::env::temp_dir().join(format!("swarm-timing-{}", std::process::id()));
+            let (mut multi, mut single) = (Vec::new(), Vec::new());
+            for i in 0..repeats.max(1) {
+                let t = std::time::Instant::now();
+                swarm::launch::run_multi_process(&s, &dir.join(format!("mp{i}")))?;
+                multi.push(t.elapsed().as_secs_f64());
+                let t = std::time::Instant::now();
+                let o = swarm::sim::run_in_process(&s)?;
+                swarm::write_outputs(&dir.join(format!("ip{i}")), &o)?;
+                single.push(t.elapsed().as_secs_f64());
+            }
+            let _ = std::fs::remove_dir_all(&dir);
+            let (m, p) =
+                (swarm_world::record::Timing::of(&multi).median, swarm_world::record::Timing::of(&single).median);
+            println!(
+                "{} seed {}: multi-process median {m:.3} s, in-process median {p:.3} s, ratio {:.2} ({} runs each)",
+                s.name,
+                s.seed,
+                m / p,
+                multi.len()
+            );
             Ok(())
         }
         Command::World { proc, out } => {

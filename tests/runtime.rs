@@ -106,7 +106,8 @@ fn assert_identical(scenario: &str, seed: &str, name: &str) {
     let (code, err) = l.finish(Duration::from_secs(120));
     assert_eq!(code, Some(0), "{err}");
     assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
-    let (code, err) = Launcher::start(&["run", scenario, "--seed", seed, "--in-process"], &ip).finish(Duration::from_secs(120));
+    let (code, err) =
+        Launcher::start(&["run", scenario, "--seed", seed, "--in-process"], &ip).finish(Duration::from_secs(120));
     assert_eq!(code, Some(0), "{err}");
     let a = std::fs::read(mp.join("trajectory.csv")).unwrap();
     let b = std::fs::read(ip.join("trajectory.csv")).unwrap();
@@ -143,7 +144,8 @@ fn seven_robot_swarm_multi_process_equals_in_process() {
 fn one_process_per_robot_while_running_and_none_after() {
     let d = tmp("procs");
     // Enough particles to keep the run going while we look.
-    let text = std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ");
+    let text =
+        std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ");
     let f = d.join("slow.toml");
     std::fs::write(&f, text).unwrap();
     let l = Launcher::start(&["run", f.to_str().unwrap()], &d.join("out"));
@@ -171,8 +173,9 @@ fn one_process_per_robot_while_running_and_none_after() {
 #[test]
 fn killed_agent_fails_the_run_cleanly() {
     let d = tmp("kill");
-    let text = std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ")
-        + "\n[runtime]\nbarrier_timeout_ms = 3000\n";
+    let text =
+        std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ")
+            + "\n[runtime]\nbarrier_timeout_ms = 3000\n";
     let f = d.join("kill.toml");
     std::fs::write(&f, text).unwrap();
     let out = d.join("out");

@@ -457,3 +457,84 @@ impl RobotPorts {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn barrier(ms: u64) -> LockstepBarrier {
+        LockstepBarrier { timeout: Duration::from_millis(ms), abort: None }
+    }
+
+    /// Robots 0..n answer every input with a control, except robot `silent` at step `from` on.
+    fn spawn_robots(run: &RunId, n: usize, silent: Option<(u32, u64)>) -> Vec<std::thread::JoinHandle<()>> {
+        (0..n as u32)
+            .map(|id| {
+                let run = run.clone();
+                std::thread::spawn(move || {
+                    let mut p = RobotPorts::open(&run, id, n, barrier(1500)).unwrap();
+                    let mut first = true;
+                    while let Ok(input) = p.next_input(first) {
+                        first = false;
+                        if input.finished != 0 || silent.is_some_and(|(s, from)| s == id && input.step >= from) {
+                            return;
+                        }
+                        p.broadcast(Measurement { step: input.step, sender: id, ..Default::default() }).unwrap();
+                        let peers = p.gather_measurements(input.step).unwrap();
+                        assert_eq!(peers.len(), n - 1);
+                        assert!(peers.windows(2).all(|w| w[0].sender < w[1].sender), "peers sorted by sender");
+                        p.send_control(Control { step: input.step, robot: id, ..Default::default() }, Plan::default())
+                            .unwrap();
+                    }
+                })
+            })
+            .collect()
+    }
+
+    fn inputs(n: usize, step: u64, finished: u32) -> Vec<StepInput> {
+        (0..n as u32).map(|robot| StepInput { step, robot, finished, ..Default::default() }).collect()
+    }
+
+    #[test]
+    fn barrier_holds_everyone_on_the_same_step_in_robot_order() {
+        let run = RunId::unique();
+        let n = 3;
+        let mut w = WorldPorts::open(&run, n, barrier(5000)).unwrap();
+        let robots = spawn_robots(&run, n, None);
+        w.wait_for_robots().unwrap();
+        for step in 0..20 {
+            w.send_inputs(&inputs(n, step, 0)).unwrap();
+            let c = w.gather_controls(step).unwrap();
+            assert_eq!(c.iter().map(|c| (c.step, c.robot)).collect::<Vec<_>>(), vec![(step, 0), (step, 1), (step, 2)]);
+        }
+        w.send_inputs(&inputs(n, 20, 1)).unwrap();
+        robots.into_iter().for_each(|r| r.join().unwrap());
+        drop(w);
+        run.remove_all();
+        assert!(run.leftovers().is_empty(), "{:?}", run.leftovers());
+    }
+
+    #[test]
+    fn a_missing_participant_fails_the_barrier_naming_it_and_the_step() {
+        let run = RunId::unique();
+        let n = 2;
+        let mut w = WorldPorts::open(&run, n, barrier(300)).unwrap();
+        let robots = spawn_robots(&run, n, Some((1, 2)));
+        w.wait_for_robots().unwrap();
+        for step in 0..2 {
+            w.send_inputs(&inputs(n, step, 0)).unwrap();
+            w.gather_controls(step).unwrap();
+        }
+        w.send_inputs(&inputs(n, 2, 0)).unwrap();
+        let started = Instant::now();
+        let e = w.gather_controls(2).unwrap_err().to_string();
+        assert!(started.elapsed() >= Duration::from_millis(300));
+        // Robot 0 waits for robot 1's measurement and times out too; the world sees neither control.
+        assert!(e.contains("step 2") && e.contains("agent-1"), "{e}");
+        drop(w);
+        robots.into_iter().for_each(|r| {
+            let _ = r.join();
+        });
+        run.remove_all();
+    }
+}

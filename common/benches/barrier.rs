@@ -1,0 +1,66 @@
+//! Lockstep barrier round trip over real iceoryx2 shared memory: the world
+//! publishes inputs, every participant broadcasts a measurement, gathers its
+//! peers', and returns a control the world gathers. One iteration = one step.
+#![allow(missing_docs)]
+
+use divan::Bencher;
+use std::time::Duration;
+use swarm_common::ipc::{LockstepBarrier, RobotPorts, RunId, WorldPorts};
+use swarm_common::messages::{Control, Plan, StepInput};
+
+fn main() {
+    divan::main();
+}
+
+fn barrier() -> LockstepBarrier {
+    LockstepBarrier { timeout: Duration::from_secs(10), abort: None }
+}
+
+#[divan::bench(args = [1, 3, 8], sample_count = 200)]
+fn barrier_round_trip(b: Bencher, participants: usize) {
+    let run = RunId::unique();
+    let mut world = WorldPorts::open(&run, participants, barrier()).unwrap();
+    let threads: Vec<_> = (0..participants as u32)
+        .map(|id| {
+            let run = run.clone();
+            std::thread::spawn(move || {
+                let mut ports = RobotPorts::open(&run, id, participants, barrier()).unwrap();
+                let mut first = true;
+                loop {
+                    let input = ports.next_input(first).unwrap();
+                    first = false;
+                    if input.finished != 0 {
+                        return;
+                    }
+                    ports.broadcast(input.measurement).unwrap();
+                    ports.gather_measurements(input.step).unwrap();
+                    let c = Control { step: input.step, robot: id, ..Control::default() };
+                    ports.send_control(c, Plan::default()).unwrap();
+                }
+            })
+        })
+        .collect();
+    world.wait_for_robots().unwrap();
+    let mut step = 0u64;
+    let inputs = |step: u64, finished: u32| -> Vec<StepInput> {
+        (0..participants as u32)
+            .map(|robot| {
+                let mut i = StepInput { step, robot, finished, ..StepInput::default() };
+                i.measurement.step = step;
+                i.measurement.sender = robot;
+                i
+            })
+            .collect()
+    };
+    b.bench_local(|| {
+        world.send_inputs(&inputs(step, 0)).unwrap();
+        world.gather_controls(step).unwrap();
+        step += 1;
+    });
+    world.send_inputs(&inputs(step, 1)).unwrap();
+    for t in threads {
+        t.join().unwrap();
+    }
+    drop(world);
+    run.remove_all();
+}
