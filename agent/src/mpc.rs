@@ -219,8 +219,15 @@ pub struct BarrierSolver {
 
 /// Upper bound on a Newton step's length fraction, to stay strictly inside.
 const STEP_FRACTION: f64 = 0.99;
-/// Newton decrement at which a centering step stops.
+/// The barrier starts at t >= t_final / T0_RANGE: rounds below that only
+/// trace the central path far from the solution, which the warm start
+/// already is not.
+const T0_RANGE: f64 = 1e12;
+/// Newton decrement at which the last centering stops.
 const NEWTON_EPS: f64 = 1e-6;
+/// Newton decrement at which an intermediate centering stops: intermediate
+/// points only need to be near the central path (Boyd & Vandenberghe 11.3.3).
+const NEWTON_EPS_INTERMEDIATE: f64 = 1e-2;
 
 impl BarrierSolver {
     /// A solver with the given settings.
@@ -249,7 +256,8 @@ impl BarrierSolver {
     /// limit, otherwise a braking sequence.
     fn initial_controls(prob: &MpcProblem, warm: Option<&[Vec2]>) -> Vec<Vec2> {
         let n = prob.horizon();
-        let amax = prob.a_max * 0.95;
+        // The previous solution is strictly inside the limit already; only clip what is not.
+        let amax = prob.a_max * (1.0 - 1e-6);
         let mut u: Vec<Vec2> = match warm {
             Some(w) if w.len() == n && w.iter().all(|x| x.x.is_finite() && x.y.is_finite()) => {
                 w.iter().map(|&x| swarm_common::motion::saturate(x, amax).0).collect()
@@ -303,7 +311,7 @@ impl BarrierSolver {
             let m = n as f64 * 3.0;
             let mut t = 1.0;
             'rounds: loop {
-                let done = self.center(prob, cost, Phase::One, &mut u, &mut s, t, &mut iterations, true);
+                let done = self.center(prob, cost, Phase::One, &mut u, &mut s, t, NEWTON_EPS, &mut iterations, true);
                 let (ps, _) = prob.rollout(&u);
                 let worst = (1..=n).map(|k| prob.collision(k, ps[k - 1])).fold(f64::NEG_INFINITY, f64::max)
                     / prob.safe_distance.powi(2);
@@ -329,7 +337,9 @@ impl BarrierSolver {
         let mut s = 0.0;
         let mut converged = false;
         while iterations < self.settings.max_newton_iterations {
-            let centred = self.center(prob, cost, phase, &mut u, &mut s, t, &mut iterations, false);
+            let last_round = m / t < self.settings.gap_tolerance * objective(cost, &prob.rollout(&u).0).abs().max(1.0);
+            let eps = if last_round { NEWTON_EPS } else { NEWTON_EPS_INTERMEDIATE };
+            let centred = self.center(prob, cost, phase, &mut u, &mut s, t, eps, &mut iterations, false);
             let scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
             if centred && m / t < self.settings.gap_tolerance * scale {
                 converged = true;
@@ -370,7 +380,8 @@ impl BarrierSolver {
         let t = if gg > 0.0 { -g_obj.dot(&g_bar) / gg } else { 1.0 };
         let scale = objective(cost, &prob.rollout(u).0).abs().max(1.0);
         let upper = m / (self.settings.gap_tolerance * scale);
-        if t.is_finite() && t > 0.0 { t.clamp(upper * 1e-12, upper) } else { upper * 1e-6 }
+        let lower = upper / T0_RANGE;
+        if t.is_finite() && t > 0.0 { t.clamp(lower, upper) } else { lower }
     }
 
     /// Gradients (with respect to u) of the objective and of the barrier, separately.
@@ -400,6 +411,7 @@ impl BarrierSolver {
         u: &mut [Vec2],
         s: &mut f64,
         t: f64,
+        eps: f64,
         iterations: &mut usize,
         stop_when_feasible: bool,
     ) -> bool {
@@ -418,7 +430,7 @@ impl BarrierSolver {
             };
             *iterations += 1;
             let decrement = -grad.dot(&step);
-            if decrement / 2.0 <= NEWTON_EPS {
+            if decrement / 2.0 <= eps {
                 return true;
             }
             let du: Vec<Vec2> = (0..n).map(|j| Vec2::new(step[2 * j], step[2 * j + 1])).collect();

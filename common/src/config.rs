@@ -202,7 +202,7 @@ impl Default for Sensor {
 
 impl Default for Filter {
     fn default() -> Self {
-        Filter { particles: 2000, accel_noise: 1.0, init_velocity_std: 10.0, resample_threshold: 0.5, roughening: 0.2 }
+        Filter { particles: 2000, accel_noise: 3.0, init_velocity_std: 10.0, resample_threshold: 0.5, roughening: 0.2 }
     }
 }
 
