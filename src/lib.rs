@@ -3,6 +3,7 @@
 
 pub mod launch;
 pub mod mpc_cli;
+pub mod plot;
 pub mod sim;
 pub mod sweep;
 
@@ -15,6 +16,12 @@ pub const DEFAULT_SCENARIO: &str = include_str!("../configs/case4.toml");
 
 /// Loads and validates a scenario file, or the embedded default when `path` is None.
 pub fn load_scenario(path: Option<&Path>) -> Result<Scenario, ScenarioError> {
+    load_scenario_with(path, &[])
+}
+
+/// Like [`load_scenario`], with `KEY=VALUE` overrides applied by dotted path
+/// (e.g. `comm.drop_probability=0.3`, `observers.0.start=[90,40]`) before validation.
+pub fn load_scenario_with(path: Option<&Path>, sets: &[String]) -> Result<Scenario, ScenarioError> {
     let (text, origin) = match path {
         Some(p) => (
             std::fs::read_to_string(p).map_err(|e| ScenarioError::Read(p.display().to_string(), e))?,
@@ -22,9 +29,62 @@ pub fn load_scenario(path: Option<&Path>) -> Result<Scenario, ScenarioError> {
         ),
         None => (DEFAULT_SCENARIO.to_string(), "built-in default (case4)".to_string()),
     };
-    let s = Scenario::from_toml(&text).map_err(|e| ScenarioError::Config(origin.clone(), e))?;
+    let mut table: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| ScenarioError::Config(origin.clone(), ConfigError::Parse(e.to_string())))?;
+    for set in sets {
+        apply_set(&mut table, set).map_err(|e| ScenarioError::Set(set.clone(), e))?;
+    }
+    let s: Scenario = toml::Value::Table(table)
+        .try_into()
+        .map_err(|e: toml::de::Error| ScenarioError::Config(origin.clone(), ConfigError::Parse(e.to_string())))?;
     s.validate().map_err(|e| ScenarioError::Config(origin, e))?;
     Ok(s)
+}
+
+/// Sets `KEY=VALUE` in a TOML table; VALUE is a TOML value, or a bare string.
+/// Numeric path segments index lists (`observers.0.start`).
+pub fn apply_set(table: &mut toml::Table, set: &str) -> Result<(), String> {
+    let (key, raw) = set.split_once('=').ok_or("expected KEY=VALUE")?;
+    let value: toml::Value = match format!("v = {raw}").parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").ok_or("no value")?,
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(format!("bad key {key:?}: expected a dotted path like comm.drop_probability"));
+    }
+    let mut root = toml::Value::Table(std::mem::take(table));
+    let result = set_path(&mut root, &parts, value, key);
+    if let toml::Value::Table(t) = root {
+        *table = t;
+    }
+    result
+}
+
+fn set_path(node: &mut toml::Value, parts: &[&str], value: toml::Value, key: &str) -> Result<(), String> {
+    let Some((head, rest)) = parts.split_first() else { return Ok(()) };
+    let child = match node {
+        toml::Value::Table(t) => {
+            if rest.is_empty() {
+                t.insert(head.to_string(), value);
+                return Ok(());
+            }
+            t.entry(head.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()))
+        }
+        toml::Value::Array(a) => {
+            let len = a.len();
+            let idx: usize = head.parse().map_err(|_| format!("{key}: {head:?} is not an index into a list"))?;
+            let elem = a.get_mut(idx).ok_or(format!("{key}: index {idx} but the list has {len} entries"))?;
+            if rest.is_empty() {
+                *elem = value;
+                return Ok(());
+            }
+            elem
+        }
+        other => return Err(format!("{key}: {head:?} is inside a {}, not a table", other.type_str())),
+    };
+    set_path(child, rest, value, key)
 }
 
 /// A scenario that cannot be used (exit code 2).
@@ -36,15 +96,39 @@ pub enum ScenarioError {
     /// The file is not a valid scenario.
     #[error("{0}: {1}")]
     Config(String, ConfigError),
+    /// A `--set KEY=VALUE` override could not be applied.
+    #[error("--set {0}: {1}")]
+    Set(String, String),
 }
 
-/// Writes `summary.json` and `trajectory.csv` into `dir`.
-pub fn write_outputs(dir: &Path, outcome: &sim::Outcome) -> anyhow::Result<()> {
+/// Writes the resolved `scenario.toml`, `summary.json` and `trajectory.csv` into `dir`.
+pub fn write_outputs(dir: &Path, scenario: &Scenario, outcome: &sim::Outcome) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating output directory {}", dir.display()))?;
+    std::fs::write(dir.join("scenario.toml"), toml::to_string(scenario)?)
+        .with_context(|| format!("writing {}/scenario.toml", dir.display()))?;
     let json = serde_json::to_string_pretty(&outcome.summary)? + "\n";
     std::fs::write(dir.join("summary.json"), json)
         .with_context(|| format!("writing {}/summary.json", dir.display()))?;
     std::fs::write(dir.join("trajectory.csv"), &outcome.trajectory)
         .with_context(|| format!("writing {}/trajectory.csv", dir.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn set_overrides_nested_fields_and_list_entries() {
+        let sets = ["comm.drop_probability=0.3", "comm.delay_steps=3", "seed=9", "observers.1.start=[1.0, 2.0]"];
+        let s = load_scenario_with(None, &sets.map(String::from)).unwrap();
+        assert_eq!((s.comm.drop_probability, s.comm.delay_steps, s.seed), (0.3, 3, 9));
+        assert_eq!(s.observers[1].start, [1.0, 2.0]);
+        let e = load_scenario_with(None, &["comm.drop_probabilty=0.3".to_string()]).unwrap_err().to_string();
+        assert!(e.contains("drop_probabilty"), "{e}");
+        let e = load_scenario_with(None, &["comm.drop_probability=1.5".to_string()]).unwrap_err().to_string();
+        assert!(e.contains("comm.drop_probability = 1.5"), "{e}");
+        let e = load_scenario_with(None, &["observers.7.start=[0,0]".to_string()]).unwrap_err().to_string();
+        assert!(e.contains("index 7"), "{e}");
+    }
 }

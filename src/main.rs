@@ -27,6 +27,10 @@ enum Command {
         /// Run the world and all robots in this process.
         #[arg(long)]
         in_process: bool,
+        /// Override a scenario field by its dotted path, e.g. `--set comm.drop_probability=0.3`
+        /// (repeatable; validated like the file).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
     },
     /// Solve one main-robot MPC instance given as JSON; print the solution as JSON.
     Mpc {
@@ -44,6 +48,12 @@ enum Command {
         /// Seeds as A..B (inclusive A, exclusive B).
         #[arg(long, default_value = "0..20")]
         seeds: String,
+        /// A grid axis KEY=V1,V2,... over a scenario field (repeatable: the cartesian product is run).
+        #[arg(long, value_name = "KEY=V1,V2,...")]
+        grid: Vec<String>,
+        /// Run each episode with the multi-process runtime instead of in one process.
+        #[arg(long)]
+        multi_process: bool,
         /// Runs at a time (default: the machine's cores).
         #[arg(long)]
         jobs: Option<usize>,
@@ -59,6 +69,15 @@ enum Command {
         /// Runs per mode.
         #[arg(long, default_value_t = 5)]
         repeats: usize,
+    },
+    /// Draw SVG figures (trajectories, distance, estimate error) of one or more run directories.
+    Plot {
+        /// Run directories (each with trajectory.csv and summary.json); several are overlaid.
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// Where to write the SVGs (default: the first run directory).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// (internal) The world process of a multi-process run.
     #[command(hide = true)]
@@ -153,19 +172,21 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { scenario, seed, out, in_process } => {
-            let mut s = swarm::load_scenario(scenario.as_deref()).map_err(|e| InvalidInput(e.to_string()))?;
+        Command::Run { scenario, seed, out, in_process, sets } => {
+            let mut s =
+                swarm::load_scenario_with(scenario.as_deref(), &sets).map_err(|e| InvalidInput(e.to_string()))?;
             if let Some(seed) = seed {
                 s.seed = seed;
             }
             let dir = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)));
             let outcome = if in_process {
                 let o = swarm::sim::run_in_process(&s)?;
-                swarm::write_outputs(&dir, &o)?;
+                swarm::write_outputs(&dir, &s, &o)?;
                 o
             } else {
                 swarm::launch::run_multi_process(&s, &dir)?
             };
+            swarm::plot::write_figures(std::slice::from_ref(&dir), &dir).context("drawing the run's figures")?;
             let m = &outcome.summary;
             println!(
                 "{} seed {}: {} in {} steps, path {:.1} m, min distance {:.2} m{}, estimate RMSE {:.2} m, MPC median {:.0} us -> {}",
@@ -191,23 +212,39 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string(&p.solve()).context("encoding the solution")?);
             Ok(())
         }
-        Command::Sweep { scenarios, seeds, jobs, out } => {
+        Command::Sweep { scenarios, seeds, grid, multi_process, jobs, out } => {
             let (a, b) = seeds
                 .split_once("..")
                 .and_then(|(a, b)| Some((a.parse::<u64>().ok()?, b.parse::<u64>().ok()?)))
                 .filter(|(a, b)| a < b)
                 .ok_or_else(|| InvalidInput(format!("--seeds {seeds:?}: expected A..B with integers A < B")))?;
-            let mut loaded = Vec::new();
-            for p in &scenarios {
-                loaded.push(swarm::load_scenario(Some(p)).map_err(|e| InvalidInput(e.to_string()))?);
-            }
             let seeds: Vec<u64> = (a..b).collect();
+            let tasks = swarm::sweep::tasks(&scenarios, &grid, &seeds).map_err(|e| InvalidInput(e.to_string()))?;
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let summaries = swarm::sweep::run_all(&loaded, &seeds, jobs, &out)?;
-            let md = swarm::sweep::summary_table(&summaries);
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let results = swarm::sweep::run_all(&tasks, jobs, &out, multi_process);
+            let mut rows = Vec::new();
+            let mut failed = 0;
+            for (t, r) in tasks.iter().zip(results) {
+                match r {
+                    Ok(s) => rows.push((t.label.clone(), s)),
+                    Err(_) => failed += 1,
+                }
+            }
+            let md = swarm::sweep::summary_table(&rows);
             std::fs::write(out.join("summary.md"), &md)
                 .with_context(|| format!("writing {}/summary.md", out.display()))?;
             print!("{md}");
+            if failed > 0 {
+                return Err(anyhow::anyhow!("{failed} of {} runs failed (see above)", tasks.len()));
+            }
+            Ok(())
+        }
+        Command::Plot { runs, out } => {
+            let out = out.unwrap_or_else(|| runs[0].clone());
+            for f in swarm::plot::write_figures(&runs, &out)? {
+                println!("{}", f.display());
+            }
             Ok(())
         }
         Command::Timing { scenario, repeats } => {
@@ -220,7 +257,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 multi.push(t.elapsed().as_secs_f64());
                 let t = std::time::Instant::now();
                 let o = swarm::sim::run_in_process(&s)?;
-                swarm::write_outputs(&dir.join(format!("ip{i}")), &o)?;
+                swarm::write_outputs(&dir.join(format!("ip{i}")), &s, &o)?;
                 single.push(t.elapsed().as_secs_f64());
             }
             let _ = std::fs::remove_dir_all(&dir);
@@ -241,7 +278,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let r = swarm_world::process::run(&s, &run, barrier)?;
             let mut summary = r.summary;
             summary.wall_s = started.elapsed().as_secs_f64();
-            swarm::write_outputs(&out, &swarm::sim::Outcome { summary, trajectory: r.trajectory })?;
+            swarm::write_outputs(&out, &s, &swarm::sim::Outcome { summary, trajectory: r.trajectory })?;
             match r.error {
                 Some(e) => {
                     tracing::error!("{e}");

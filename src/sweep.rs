@@ -23,13 +23,65 @@ pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
     (mean, 1.96 * (var / n).sqrt())
 }
 
-/// Runs every scenario for every seed, `jobs` at a time, writing each run's
-/// outputs under `out/<scenario>-seed<N>/`. Results come back in input order.
-pub fn run_all(scenarios: &[Scenario], seeds: &[u64], jobs: usize, out: &Path) -> anyhow::Result<Vec<Summary>> {
-    let tasks: Vec<Scenario> =
-        scenarios.iter().flat_map(|s| seeds.iter().map(move |&seed| Scenario { seed, ..s.clone() })).collect();
+/// One run of a sweep: the grid point's label and the resolved scenario.
+#[derive(Debug, Clone)]
+pub struct Task {
+    /// Scenario name plus grid assignment, e.g. `case4 comm.drop_probability=0.2`.
+    pub label: String,
+    /// Directory name of the run under the sweep's output directory.
+    pub dir: String,
+    /// The resolved scenario (seed included).
+    pub scenario: Scenario,
+}
+
+/// The cartesian product of `grid` (`KEY=V1,V2,...` each) over the scenario files and seeds.
+pub fn tasks(files: &[std::path::PathBuf], grid: &[String], seeds: &[u64]) -> Result<Vec<Task>, crate::ScenarioError> {
+    let mut points: Vec<Vec<String>> = vec![vec![]];
+    for g in grid {
+        let (key, values) =
+            g.split_once('=').ok_or_else(|| crate::ScenarioError::Set(g.clone(), "expected KEY=V1,V2,...".into()))?;
+        points = points
+            .into_iter()
+            .flat_map(|p| {
+                values.split(',').map(move |v| {
+                    let mut q = p.clone();
+                    q.push(format!("{key}={v}"));
+                    q
+                })
+            })
+            .collect();
+    }
+    let mut out = Vec::new();
+    for f in files {
+        for p in &points {
+            let base = crate::load_scenario_with(Some(f), p)?;
+            let label = std::iter::once(base.name.clone()).chain(p.iter().cloned()).collect::<Vec<_>>().join(" ");
+            let stem: String =
+                label.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.=".contains(c) { c } else { '_' }).collect();
+            for &seed in seeds {
+                out.push(Task {
+                    label: label.clone(),
+                    dir: format!("{stem}-seed{seed}"),
+                    scenario: Scenario { seed, ..base.clone() },
+                });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Runs every task, `jobs` at a time, writing each run's outputs under
+/// `out/<task.dir>/`. A run whose directory already holds the outputs of the
+/// same resolved scenario is not run again (resumable sweeps). One failed run
+/// is recorded and does not stop the others. Results come back in task order.
+pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> Vec<anyhow::Result<Summary>> {
     let next = Mutex::new(0usize);
     let results: Mutex<Vec<Option<anyhow::Result<Summary>>>> = Mutex::new((0..tasks.len()).map(|_| None).collect());
+    let bar = indicatif::ProgressBar::new(tasks.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs, {elapsed} elapsed, ETA {eta} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     std::thread::scope(|scope| {
         for _ in 0..jobs.max(1) {
             scope.spawn(|| {
@@ -40,39 +92,55 @@ pub fn run_all(scenarios: &[Scenario], seeds: &[u64], jobs: usize, out: &Path) -
                         *n += 1;
                         i
                     };
-                    let Some(s) = tasks.get(i) else { break };
-                    let r = run_in_process(s).and_then(|o: Outcome| {
-                        crate::write_outputs(&out.join(format!("{}-seed{}", s.name, s.seed)), &o)?;
-                        Ok(o.summary)
+                    let Some(t) = tasks.get(i) else { break };
+                    let dir = out.join(&t.dir);
+                    let r = finished(&dir, &t.scenario).map(Ok).unwrap_or_else(|| {
+                        if multi_process {
+                            crate::launch::run_multi_process(&t.scenario, &dir).map(|o| o.summary)
+                        } else {
+                            run_in_process(&t.scenario).and_then(|o: Outcome| {
+                                crate::write_outputs(&dir, &t.scenario, &o)?;
+                                Ok(o.summary)
+                            })
+                        }
                     });
-                    eprintln!("[{}/{}] {} seed {}", i + 1, tasks.len(), s.name, s.seed);
+                    let r = r.with_context(|| format!("{} seed {}", t.label, t.scenario.seed));
+                    if let Err(e) = &r {
+                        bar.println(format!("failed: {e:#}"));
+                    }
+                    bar.inc(1);
                     results.lock().expect("sweep results poisoned")[i] = Some(r);
                 }
             });
         }
     });
-    results
-        .into_inner()
-        .expect("sweep results poisoned")
-        .into_iter()
-        .zip(&tasks)
-        .map(|(r, s)| r.expect("every task ran").with_context(|| format!("{} seed {}", s.name, s.seed)))
-        .collect()
+    bar.finish();
+    results.into_inner().expect("sweep results poisoned").into_iter().map(|r| r.expect("every task ran")).collect()
 }
 
-/// The per-scenario table in Markdown.
-pub fn summary_table(summaries: &[Summary]) -> String {
+/// The summary of a finished run of exactly this scenario, if `dir` holds one.
+fn finished(dir: &Path, s: &Scenario) -> Option<Summary> {
+    let recorded = std::fs::read_to_string(dir.join("scenario.toml")).ok()?;
+    if recorded != toml::to_string(s).ok()? || !dir.join("trajectory.csv").exists() {
+        return None;
+    }
+    let summary: Summary = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).ok()?).ok()?;
+    summary.complete.then_some(summary)
+}
+
+/// The per-grid-point table in Markdown: `rows` pairs each task label with its run's summary.
+pub fn summary_table(rows: &[(String, Summary)]) -> String {
     let mut names: Vec<&str> = Vec::new();
-    for s in summaries {
-        if !names.contains(&s.scenario.as_str()) {
-            names.push(&s.scenario);
+    for (label, _) in rows {
+        if !names.contains(&label.as_str()) {
+            names.push(label);
         }
     }
     let mut md = String::from(
         "| scenario | n | margin violated | reached goal | path length (m) | time to goal (s) | min distance (m) | estimation RMSE (m) | MPC median (us) |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for name in names {
-        let rs: Vec<&Summary> = summaries.iter().filter(|s| s.scenario == name).collect();
+        let rs: Vec<&Summary> = rows.iter().filter(|(l, _)| l == name).map(|(_, s)| s).collect();
         let f = |g: &dyn Fn(&Summary) -> Option<f64>| {
             let xs: Vec<f64> = rs.iter().filter_map(|s| g(s)).collect();
             let (m, ci) = mean_ci(&xs);

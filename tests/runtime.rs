@@ -99,15 +99,21 @@ fn strip_timing(mut v: serde_json::Value) -> serde_json::Value {
 }
 
 fn assert_identical(scenario: &str, seed: &str, name: &str) {
+    assert_identical_with(scenario, seed, name, &[]);
+}
+
+fn assert_identical_with(scenario: &str, seed: &str, name: &str, extra: &[&str]) {
     let d = tmp(name);
     let (mp, ip) = (d.join("mp"), d.join("ip"));
-    let l = Launcher::start(&["run", scenario, "--seed", seed], &mp);
+    let mut args = vec!["run", scenario, "--seed", seed];
+    args.extend_from_slice(extra);
+    let l = Launcher::start(&args, &mp);
     let pid = l.pid();
     let (code, err) = l.finish(Duration::from_secs(120));
     assert_eq!(code, Some(0), "{err}");
     assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
-    let (code, err) =
-        Launcher::start(&["run", scenario, "--seed", seed, "--in-process"], &ip).finish(Duration::from_secs(120));
+    args.push("--in-process");
+    let (code, err) = Launcher::start(&args, &ip).finish(Duration::from_secs(120));
     assert_eq!(code, Some(0), "{err}");
     let a = std::fs::read(mp.join("trajectory.csv")).unwrap();
     let b = std::fs::read(ip.join("trajectory.csv")).unwrap();
@@ -123,6 +129,21 @@ fn assert_identical(scenario: &str, seed: &str, name: &str) {
 #[test]
 fn case4_multi_process_equals_in_process() {
     assert_identical("configs/case4.toml", "3", "case4");
+}
+
+#[test]
+fn faulty_links_multi_process_equals_in_process() {
+    let faults = [
+        "--set",
+        "comm.drop_probability=0.3",
+        "--set",
+        "comm.delay_steps=1",
+        "--set",
+        "comm.jitter=geometric",
+        "--set",
+        "comm.jitter_steps=1.5",
+    ];
+    assert_identical_with("configs/case4.toml", "2", "faults", &faults);
 }
 
 #[test]

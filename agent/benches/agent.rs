@@ -28,6 +28,7 @@ fn filter_predict_update(b: Bencher, m: usize) {
         init_velocity_std: 10.0,
         resample_threshold: 0.5,
         roughening: 0.2,
+        history_steps: 4,
     };
     let mut f = ParticleFilter::new(settings, stream(0, Purpose::Filter, 0));
     f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
@@ -87,6 +88,7 @@ fn observer_plan(b: Bencher) {
         init_velocity_std: 10.0,
         resample_threshold: 0.5,
         roughening: 0.2,
+        history_steps: 4,
     };
     let mut f = ParticleFilter::new(settings, stream(0, Purpose::Filter, 1));
     f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);

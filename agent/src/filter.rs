@@ -26,6 +26,9 @@ pub struct FilterSettings {
     /// fraction of the pre-resampling covariance's square root (0 = none).
     /// Keeps duplicates from collapsing the set (sample impoverishment).
     pub roughening: f64,
+    /// Steps of position history kept per particle, so a measurement up to
+    /// this many steps old is weighted by the particle's state when it was taken.
+    pub history_steps: usize,
 }
 
 /// Weighted mean and covariance of the particle set.
@@ -65,19 +68,45 @@ pub struct ParticleFilter {
     weights: Vec<f64>,
     rng: ChaCha8Rng,
     initialized: bool,
+    /// Positions of each particle's ancestry at the last `len` steps:
+    /// `history[i * len + (head - lag) mod len]`, carried through resampling.
+    history: Vec<[f64; 2]>,
+    head: usize,
 }
 
 impl ParticleFilter {
     /// An empty filter; it initialises itself from its first measurement.
     pub fn new(settings: FilterSettings, rng: ChaCha8Rng) -> Self {
         let m = settings.particles;
+        let len = settings.history_steps + 1;
         ParticleFilter {
             settings,
             particles: vec![[0.0; 4]; m],
             weights: vec![1.0 / m as f64; m],
             rng,
             initialized: false,
+            history: vec![[0.0; 2]; m * len],
+            head: 0,
         }
+    }
+
+    fn history_len(&self) -> usize {
+        self.settings.history_steps + 1
+    }
+
+    /// Records every particle's current position as the newest history entry.
+    fn record_history(&mut self) {
+        let len = self.history_len();
+        for (i, p) in self.particles.iter().enumerate() {
+            self.history[i * len + self.head] = [p[0], p[1]];
+        }
+    }
+
+    /// Position of particle `i` `lag` steps ago (lag <= history_steps).
+    fn position_at(&self, i: usize, lag: usize) -> Vec2 {
+        let len = self.history_len();
+        let h = self.history[i * len + (self.head + len - lag) % len];
+        Vec2::new(h[0], h[1])
     }
 
     /// Whether a prior has been drawn yet.
@@ -125,6 +154,11 @@ impl ParticleFilter {
         }
         self.weights.fill(1.0 / self.particles.len() as f64);
         self.initialized = true;
+        // Before the first measurement there is no past: every lag sees the prior.
+        for _ in 0..self.history_len() {
+            self.head = (self.head + 1) % self.history_len();
+            self.record_history();
+        }
     }
 
     /// Advances every particle by `dt` seconds under constant velocity plus
@@ -139,16 +173,23 @@ impl ParticleFilter {
             p[2] += ax * dt;
             p[3] += ay * dt;
         }
+        self.head = (self.head + 1) % self.history_len();
+        self.record_history();
     }
 
     /// Multiplies the weights by the likelihood of `z` and renormalises.
     pub fn update(&mut self, z: &Measurement, model: &SensorModel) {
+        self.update_lagged(z, model, 0);
+    }
+
+    /// Like [`ParticleFilter::update`] for a measurement taken `lag` steps
+    /// ago: each particle is weighted by where its ancestry was then.
+    /// `lag` must not exceed `history_steps`.
+    pub fn update_lagged(&mut self, z: &Measurement, model: &SensorModel, lag: usize) {
+        assert!(lag <= self.settings.history_steps, "lag {lag} beyond the kept history");
         let sensor = z.sensor();
-        let mut logw: Vec<f64> = self
-            .particles
-            .iter()
-            .zip(&self.weights)
-            .map(|(p, &w)| w.ln() + model.log_likelihood(sensor, Vec2::new(p[0], p[1]), z.value))
+        let mut logw: Vec<f64> = (0..self.particles.len())
+            .map(|i| self.weights[i].ln() + model.log_likelihood(sensor, self.position_at(i, lag), z.value))
             .collect();
         let max = logw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         if !max.is_finite() {
@@ -179,6 +220,12 @@ impl ParticleFilter {
         let spread = if self.settings.roughening > 0.0 { self.estimate().cov.cholesky().map(|c| c.l()) } else { None };
         let idx = systematic_indices(&self.weights, m, self.rng.random::<f64>());
         self.particles = idx.iter().map(|&i| self.particles[i]).collect();
+        let len = self.history_len();
+        let mut history = Vec::with_capacity(self.history.len());
+        for &i in &idx {
+            history.extend_from_slice(&self.history[i * len..(i + 1) * len]);
+        }
+        self.history = history;
         self.weights.fill(1.0 / m as f64);
         if let Some(l) = spread {
             let h = self.settings.roughening;
@@ -189,6 +236,7 @@ impl ParticleFilter {
                     p[i] += j[i];
                 }
             }
+            self.record_history();
         }
         true
     }
@@ -249,6 +297,7 @@ mod tests {
             init_velocity_std: 10.0,
             resample_threshold: 0.5,
             roughening: 0.2,
+            history_steps: 4,
         }
     }
 
@@ -306,6 +355,39 @@ mod tests {
         assert!(f.resample_if_needed());
         assert_eq!(f.particles().len(), 100);
         assert!((f.ess() - 100.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn lagged_update_weights_by_the_past_state() {
+        let mut f = ParticleFilter::new(settings(3000), stream(4, Purpose::Filter, 0));
+        // A static target seen from two sides, then moved away by predict steps.
+        f.initialize(&meas(0, [-50.0, 0.0], [0.0, 0.0]), &model());
+        f.update(&meas(0, [0.0, 50.0], [0.0, 0.0]), &model());
+        let before = f.estimate();
+        f.predict(0.1);
+        f.predict(0.1);
+        // A measurement of step 0 (lag 2) agreeing with the step-0 estimate barely moves
+        // the step-0 belief; fused as current it would be judged against moved particles.
+        let mut lagged = f.clone();
+        lagged.update_lagged(&meas(0, [-50.0, 0.0], [before.mean[0], before.mean[1]]), &model(), 2);
+        let w_lagged: Vec<f64> = lagged.weights().to_vec();
+        // The lagged likelihood must equal the one computed from the step-0 positions directly.
+        let mut direct = f.clone();
+        let z = meas(0, [-50.0, 0.0], [before.mean[0], before.mean[1]]);
+        let lw: Vec<f64> = (0..direct.particles.len())
+            .map(|i| direct.weights[i].ln() + model().log_likelihood(z.sensor(), direct.position_at(i, 2), z.value))
+            .collect();
+        let max = lw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let sum: f64 = lw.iter().map(|l| (l - max).exp()).sum();
+        for (i, w) in w_lagged.iter().enumerate() {
+            assert!((w - (lw[i] - max).exp() / sum).abs() < 1e-12);
+        }
+        // History survives resampling: ancestry is copied with the particle.
+        direct.weights.iter_mut().enumerate().for_each(|(i, w)| *w = if i == 7 { 1.0 } else { 0.0 });
+        let past = direct.position_at(7, 2);
+        direct.settings.roughening = 0.0;
+        assert!(direct.resample_if_needed());
+        assert!((0..direct.particles.len()).all(|i| direct.position_at(i, 2) == past));
     }
 
     proptest! {

@@ -5,7 +5,8 @@ use crate::info::InformationPlanner;
 use crate::mpc::{BarrierSettings, MpcProblem, MpcSolution, ObstaclePrediction, RobustMpc};
 use std::time::Instant;
 use swarm_common::Vec2;
-use swarm_common::config::Scenario;
+use swarm_common::comm::Inbox;
+use swarm_common::config::{LateFusion, Scenario};
 use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Plan, StepInput, status};
 use swarm_common::motion::propagate_position_cov;
 use swarm_common::rng::{Purpose, stream};
@@ -31,6 +32,8 @@ pub struct Robot {
     planner: Planner,
     mpc: swarm_common::config::Mpc,
     input: Option<StepInput>,
+    inbox: Inbox,
+    late_fusion: LateFusion,
 }
 
 impl Robot {
@@ -43,6 +46,7 @@ impl Robot {
             init_velocity_std: f.init_velocity_std,
             resample_threshold: f.resample_threshold,
             roughening: f.roughening,
+            history_steps: scenario.comm.max_lag_steps as usize,
         };
         let filter = ParticleFilter::new(settings, stream(scenario.seed, Purpose::Filter, id as u64));
         let planner = if id == MAIN_ROBOT {
@@ -69,6 +73,8 @@ impl Robot {
             planner,
             mpc: scenario.mpc.clone(),
             input: None,
+            inbox: Inbox::new(&scenario.comm, scenario.seed, id, scenario.robot_count()),
+            late_fusion: scenario.comm.late_fusion,
         }
     }
 
@@ -84,13 +90,14 @@ impl Robot {
         input.measurement
     }
 
-    /// Phase 2 of a step: fuses the own measurement and the peers' (in sender
-    /// order, whatever order they arrived in), then plans. Returns the control
-    /// for the world and the plan for the peers.
+    /// Phase 2 of a step: passes the peers' broadcasts of this step through
+    /// the simulated links, fuses the own measurement and every peer
+    /// measurement due now (ordered by step taken and sender, whatever order
+    /// they arrived in), then plans. Returns the control for the world and
+    /// the plan for the peers.
     pub fn act(&mut self, received: &[Measurement]) -> (Control, Plan) {
         let input = self.input.take().expect("act() called before sense()");
-        let mut peers: Vec<Measurement> = received.iter().filter(|m| m.sender != self.id).copied().collect();
-        peers.sort_by_key(|m| (m.step, m.sender));
+        let peers = self.inbox.receive(input.step, input.position, received);
         let own = input.measurement;
         if self.filter.is_initialized() {
             self.filter.predict(self.dt);
@@ -99,7 +106,11 @@ impl Robot {
             self.filter.initialize(&own, &self.sensor);
         }
         for m in &peers {
-            self.filter.update(m, &self.sensor);
+            let lag = match self.late_fusion {
+                LateFusion::AtMeasurementTime => (input.step - m.step) as usize,
+                LateFusion::AsCurrent => 0,
+            };
+            self.filter.update_lagged(m, &self.sensor, lag);
         }
         let estimate = self.filter.estimate();
         let prob = self.problem(&input, &estimate);
@@ -124,6 +135,7 @@ impl Robot {
             iterations: sol.iterations as u32,
             fused: 1 + peers.len() as u32,
             solve_us,
+            links: self.inbox.counters(),
         };
         let mut plan = Plan { step: input.step, robot: self.id, len: sol.positions.len() as u32, ..Plan::default() };
         for (dst, p) in plan.positions.iter_mut().zip(&sol.positions) {

@@ -2,6 +2,7 @@
 //! exchange, the scenario configuration, and the math both sides must agree on
 //! (obstacle motion model, sensor model, seeded random streams).
 
+pub mod comm;
 pub mod config;
 pub mod ipc;
 pub mod messages;

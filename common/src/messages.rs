@@ -68,6 +68,26 @@ pub mod status {
     pub const NONE: u32 = 3;
 }
 
+/// Cumulative delivery counters of one incoming link, kept by the receiver.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct LinkCounters {
+    /// Messages the sender broadcast to this receiver.
+    pub sent: u32,
+    /// Messages fused (on time or late within the lag window).
+    pub delivered: u32,
+    /// Messages lost on the link.
+    pub dropped: u32,
+    /// Delivered messages that arrived after the step they were taken at.
+    pub delayed: u32,
+    /// Messages that arrived beyond the lag window and were discarded.
+    pub too_late: u32,
+    /// Padding (keeps the layout explicit).
+    pub reserved: u32,
+    /// Sum of the delivered messages' delays, steps.
+    pub delay_sum: u64,
+}
+
 /// A robot's decision for one step, with the estimate it was based on.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
@@ -90,6 +110,8 @@ pub struct Control {
     pub fused: u32,
     /// Planner wall time, microseconds (reporting only, never used in decisions).
     pub solve_us: f64,
+    /// This robot's incoming-link counters, indexed by sender.
+    pub links: [LinkCounters; MAX_ROBOTS],
 }
 
 /// A robot's planned positions over the horizon, for logging and for peers.

@@ -47,6 +47,76 @@ pub struct StatusCounts {
     pub infeasible: u64,
 }
 
+/// Delivery statistics of one link, or of all links together.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct LinkStats {
+    /// Sender robot id (absent in the total).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub from: Option<u32>,
+    /// Receiver robot id (absent in the total).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub to: Option<u32>,
+    /// Messages broadcast over the link.
+    pub sent: u64,
+    /// Messages fused by the receiver.
+    pub delivered: u64,
+    /// Messages lost.
+    pub dropped: u64,
+    /// Delivered after the step they were taken at.
+    pub delayed: u64,
+    /// Arrived beyond the lag window and discarded.
+    pub too_late: u64,
+    /// Mean delay of the delivered messages, steps.
+    pub mean_delay_steps: f64,
+}
+
+/// Communication statistics of the run (measurement broadcast).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct CommSummary {
+    /// All links together.
+    pub total: LinkStats,
+    /// Every directed link, ordered by (from, to).
+    pub links: Vec<LinkStats>,
+}
+
+impl CommSummary {
+    fn from_controls(controls: &[Control]) -> Self {
+        let mut links = Vec::new();
+        let mut total = LinkStats::default();
+        let mut delay_sum = 0u64;
+        let mut pairs: Vec<(u32, u32, swarm_common::messages::LinkCounters)> = Vec::new();
+        for c in controls {
+            for (from, k) in c.links.iter().enumerate().take(controls.len()) {
+                if from as u32 != c.robot {
+                    pairs.push((from as u32, c.robot, *k));
+                }
+            }
+        }
+        pairs.sort_by_key(|(f, t, _)| (*f, *t));
+        for (from, to, k) in pairs {
+            let s = LinkStats {
+                from: Some(from),
+                to: Some(to),
+                sent: k.sent.into(),
+                delivered: k.delivered.into(),
+                dropped: k.dropped.into(),
+                delayed: k.delayed.into(),
+                too_late: k.too_late.into(),
+                mean_delay_steps: if k.delivered > 0 { k.delay_sum as f64 / k.delivered as f64 } else { 0.0 },
+            };
+            total.sent += s.sent;
+            total.delivered += s.delivered;
+            total.dropped += s.dropped;
+            total.delayed += s.delayed;
+            total.too_late += s.too_late;
+            delay_sum += k.delay_sum;
+            links.push(s);
+        }
+        total.mean_delay_steps = if total.delivered > 0 { delay_sum as f64 / total.delivered as f64 } else { 0.0 };
+        CommSummary { total, links }
+    }
+}
+
 /// The contents of `summary.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
@@ -80,6 +150,8 @@ pub struct Summary {
     pub mpc_status: StatusCounts,
     /// Accelerations or speeds the world had to clip.
     pub saturations: u64,
+    /// Measurement broadcast statistics.
+    pub comm: CommSummary,
     /// False when the run was cut short by a failure.
     pub complete: bool,
     /// Wall time of the whole run, s (timing: may differ between runs).
@@ -107,6 +179,7 @@ pub struct Recorder {
     status: StatusCounts,
     reached: Option<u64>,
     last_main: Option<Vec2>,
+    last_controls: Vec<Control>,
 }
 
 fn push_row(csv: &mut String, step: u64, dt: f64, entity: &str, p: Vec2, v: Vec2, c: Option<&Control>) {
@@ -147,6 +220,7 @@ impl Recorder {
             status: StatusCounts::default(),
             reached: None,
             last_main: None,
+            last_controls: Vec::new(),
         }
     }
 
@@ -169,6 +243,7 @@ impl Recorder {
         self.min_distance = self.min_distance.min(world.main_distance());
         if let Some(cs) = controls {
             self.steps += 1;
+            self.last_controls = cs.to_vec();
             for c in cs {
                 if c.robot == MAIN_ROBOT {
                     let e = Vec2::new(c.estimate_mean[0], c.estimate_mean[1]);
@@ -216,6 +291,7 @@ impl Recorder {
             observer_plan_us: Timing::of(&self.observer_us),
             mpc_status: self.status,
             saturations: world.saturations,
+            comm: CommSummary::from_controls(&self.last_controls),
             complete,
             wall_s: 0.0,
         }

@@ -1,0 +1,854 @@
+//! SVG figures drawn from run directories.
+//!
+//! [`write_figures`] reads each run directory's `trajectory.csv`, `summary.json` and, when present,
+//! `scenario.toml`, and writes three figures:
+//!
+//! - `trajectories.svg` (cf. the paper's Fig. 5): the paths of the main robot, the observers and the
+//!   obstacle, the safety circle of radius D around the obstacle at the main robot's closest
+//!   approach, and, for the first run, the main robot's obstacle estimate with its 2-sigma ellipse
+//!   every [`ESTIMATE_EVERY`] steps;
+//! - `distance.svg`: the true main-robot-to-obstacle distance over time, with a line at D;
+//! - `estimate_error.svg`: the distance between the main robot's estimate of the obstacle position
+//!   and the true position over time, with the estimate's own 1-sigma for the first run.
+//!
+//! The particle clouds of the paper's Fig. 6 are not drawn: runs do not log particles.
+//!
+//! Text is measured with DejaVu Sans, embedded from `assets/`; the SVG files name the generic
+//! `sans-serif` family, so a viewer renders the text with its own sans-serif font.
+
+use anyhow::{Context, Result, bail, ensure};
+use plotters::coord::Shift;
+use plotters::element::DashedPathElement;
+use plotters::prelude::*;
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// Safe distance D (m) used when a run has no `scenario.toml` or it sets no `mpc.safe_distance`.
+pub const DEFAULT_SAFE_DISTANCE: f64 = 10.0;
+
+/// Steps between two estimates (with their ellipses) drawn in `trajectories.svg`.
+pub const ESTIMATE_EVERY: u64 = 10;
+
+/// DejaVu Sans (see `assets/DejaVuSans-LICENSE.txt`); plotters needs a font to lay out text.
+const FONT_BYTES: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+/// The family the font is registered under, and the one the SVG files name.
+const FONT: &str = "sans-serif";
+const TITLE_SIZE: f64 = 26.0;
+const AXIS_DESC_SIZE: f64 = 18.0;
+const LABEL_SIZE: f64 = 15.0;
+
+const MARGIN: u32 = 12;
+const X_LABEL_AREA: u32 = 45;
+const Y_LABEL_AREA: u32 = 60;
+const TRAJECTORY_SIZE: (u32, u32) = (900, 800);
+const LINE_CHART_SIZE: (u32, u32) = (900, 500);
+
+/// Run colours (matplotlib's tab10 without its orange, which marks estimates).
+const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+    RGBColor(127, 127, 127),
+];
+const ESTIMATE_COLOR: RGBColor = RGBColor(255, 127, 14);
+const LEGEND_COLOR: RGBColor = RGBColor(60, 60, 60);
+
+/// Reads the given run directories and writes `trajectories.svg`, `distance.svg` and
+/// `estimate_error.svg` into `out_dir` (created if needed), returning the paths written.
+///
+/// Each run directory must hold `trajectory.csv` and `summary.json`; `scenario.toml` is optional
+/// and only read for `mpc.safe_distance` (default [`DEFAULT_SAFE_DISTANCE`]). Runs are overlaid
+/// and labelled "<scenario> seed <seed>" from `summary.json`; estimates and their uncertainty are
+/// drawn for the first run only.
+pub fn write_figures(run_dirs: &[PathBuf], out_dir: &Path) -> Result<Vec<PathBuf>> {
+    ensure!(!run_dirs.is_empty(), "no run directories to plot");
+    register_font()?;
+    let runs = run_dirs.iter().map(|dir| Run::load(dir)).collect::<Result<Vec<_>>>()?;
+    std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let figures = [
+        ("trajectories.svg", trajectories_figure(&runs)),
+        ("distance.svg", distance_figure(&runs)),
+        ("estimate_error.svg", estimate_error_figure(&runs)),
+    ];
+    let mut written = Vec::with_capacity(figures.len());
+    for (name, figure) in figures {
+        let path = out_dir.join(name);
+        figure.draw(&path).with_context(|| format!("drawing {}", path.display()))?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
+/// Registers the embedded font with plotters once per process.
+fn register_font() -> Result<()> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES).is_ok());
+    ensure!(ok, "the embedded font assets/DejaVuSans.ttf cannot be loaded");
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Run data
+// ---------------------------------------------------------------------------------------------
+
+/// A robot's estimate of the obstacle: position mean and position covariance (xx, xy, yy).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Estimate {
+    pos: (f64, f64),
+    cov: [f64; 3],
+}
+
+/// One entity at one step.
+#[derive(Clone, Debug, PartialEq)]
+struct Sample {
+    step: u64,
+    time: f64,
+    pos: (f64, f64),
+    estimate: Option<Estimate>,
+}
+
+/// The logged tracks of one run.
+#[derive(Debug)]
+struct Run {
+    label: String,
+    safe_distance: f64,
+    obstacle: Vec<Sample>,
+    main: Vec<Sample>,
+    observers: Vec<Vec<Sample>>,
+}
+
+impl Run {
+    fn load(dir: &Path) -> Result<Run> {
+        let csv_path = dir.join("trajectory.csv");
+        let text = std::fs::read_to_string(&csv_path).with_context(|| format!("reading {}", csv_path.display()))?;
+        let Tracks { obstacle, mut robots } =
+            parse_trajectory(&text).with_context(|| format!("parsing {}", csv_path.display()))?;
+        ensure!(!obstacle.is_empty(), "{} has no obstacle rows", csv_path.display());
+        let main = robots.remove(&0).with_context(|| format!("{} has no robot0 rows", csv_path.display()))?;
+        Ok(Run {
+            label: run_label(dir)?,
+            safe_distance: safe_distance(dir)?,
+            obstacle,
+            main,
+            observers: robots.into_values().collect(),
+        })
+    }
+
+    /// The true obstacle position by step.
+    fn obstacle_by_step(&self) -> HashMap<u64, (f64, f64)> {
+        self.obstacle.iter().map(|s| (s.step, s.pos)).collect()
+    }
+
+    /// (time, distance) from the main robot to the obstacle at each step where both are logged.
+    fn distances(&self) -> Vec<(f64, f64)> {
+        let obstacle = self.obstacle_by_step();
+        self.main.iter().filter_map(|s| obstacle.get(&s.step).map(|&o| (s.time, dist(s.pos, o)))).collect()
+    }
+
+    /// Main robot and obstacle positions at the step of closest approach.
+    fn closest_approach(&self) -> Option<((f64, f64), (f64, f64))> {
+        let obstacle = self.obstacle_by_step();
+        self.main
+            .iter()
+            .filter_map(|s| obstacle.get(&s.step).map(|&o| (s.pos, o)))
+            .filter(|&(r, o)| dist(r, o).is_finite())
+            .min_by(|a, b| dist(a.0, a.1).total_cmp(&dist(b.0, b.1)))
+    }
+
+    /// (time, |estimate - truth|, 1-sigma) at each step where the main robot has an estimate.
+    fn estimate_errors(&self) -> Vec<(f64, f64, f64)> {
+        let obstacle = self.obstacle_by_step();
+        self.main
+            .iter()
+            .filter_map(|s| {
+                let e = s.estimate?;
+                let truth = obstacle.get(&s.step)?;
+                Some((s.time, dist(e.pos, *truth), cov_axes(e.cov).0.sqrt()))
+            })
+            .collect()
+    }
+}
+
+/// "<scenario> seed <seed>" from the run's `summary.json`.
+fn run_label(dir: &Path) -> Result<String> {
+    let path = dir.join("summary.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let summary: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let scenario = summary["scenario"]
+        .as_str()
+        .with_context(|| format!("{}: `scenario` is missing or not a string", path.display()))?;
+    let seed = match &summary["seed"] {
+        serde_json::Value::Number(n) => n.to_string(),
+        serde_json::Value::String(s) => s.clone(),
+        _ => bail!("{}: `seed` is missing or not a number", path.display()),
+    };
+    Ok(format!("{scenario} seed {seed}"))
+}
+
+/// `mpc.safe_distance` from the run's `scenario.toml`, or [`DEFAULT_SAFE_DISTANCE`].
+fn safe_distance(dir: &Path) -> Result<f64> {
+    let path = dir.join("scenario.toml");
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(DEFAULT_SAFE_DISTANCE),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let doc: toml::Value = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let Some(value) = doc.get("mpc").and_then(|mpc| mpc.get("safe_distance")) else {
+        return Ok(DEFAULT_SAFE_DISTANCE);
+    };
+    let d = value
+        .as_float()
+        .or_else(|| value.as_integer().map(|i| i as f64))
+        .with_context(|| format!("{}: mpc.safe_distance is not a number", path.display()))?;
+    ensure!(d.is_finite() && d >= 0.0, "{}: mpc.safe_distance = {d} is not a distance", path.display());
+    Ok(d)
+}
+
+/// The tracks of `trajectory.csv`: the obstacle, and each robot by index (0 is the main robot).
+#[derive(Debug, Default)]
+struct Tracks {
+    obstacle: Vec<Sample>,
+    robots: BTreeMap<u32, Vec<Sample>>,
+}
+
+/// Column indices of the fields that the figures use.
+struct Columns {
+    count: usize,
+    step: usize,
+    time: usize,
+    entity: usize,
+    px: usize,
+    py: usize,
+    est: [usize; 5],
+}
+
+impl Columns {
+    fn from_header(header: &str) -> Result<Columns> {
+        let names: Vec<&str> = header.split(',').map(str::trim).collect();
+        let col = |name: &str| names.iter().position(|n| *n == name).with_context(|| format!("no `{name}` column"));
+        Ok(Columns {
+            count: names.len(),
+            step: col("step")?,
+            time: col("time_s")?,
+            entity: col("entity")?,
+            px: col("px")?,
+            py: col("py")?,
+            est: [col("est_px")?, col("est_py")?, col("est_cxx")?, col("est_cxy")?, col("est_cyy")?],
+        })
+    }
+}
+
+fn parse_trajectory(text: &str) -> Result<Tracks> {
+    let mut lines = text.lines().enumerate().filter(|(_, line)| !line.trim().is_empty());
+    let (_, header) = lines.next().context("the file is empty")?;
+    let cols = Columns::from_header(header)?;
+    let mut tracks = Tracks::default();
+    for (i, line) in lines {
+        let (entity, sample) = parse_row(line, &cols).with_context(|| format!("line {}", i + 1))?;
+        if entity == "obstacle" {
+            tracks.obstacle.push(sample);
+        } else if let Some(index) = entity.strip_prefix("robot").and_then(|n| n.parse::<u32>().ok()) {
+            tracks.robots.entry(index).or_default().push(sample);
+        } else {
+            bail!("line {}: unknown entity {entity:?}", i + 1);
+        }
+    }
+    tracks.obstacle.sort_by_key(|s| s.step);
+    for samples in tracks.robots.values_mut() {
+        samples.sort_by_key(|s| s.step);
+    }
+    Ok(tracks)
+}
+
+fn parse_row<'a>(line: &'a str, cols: &Columns) -> Result<(&'a str, Sample)> {
+    let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+    ensure!(fields.len() == cols.count, "{} fields where the header has {}", fields.len(), cols.count);
+    let num = |i: usize| -> Result<Option<f64>> {
+        let field = fields[i];
+        if field.is_empty() {
+            return Ok(None);
+        }
+        field.parse().map(Some).with_context(|| format!("field {} ({field:?}) is not a number", i + 1))
+    };
+    let req = |i: usize| num(i)?.with_context(|| format!("field {} is empty", i + 1));
+    let estimate = match num(cols.est[0])? {
+        None => None,
+        Some(px) => {
+            let [_, py, cxx, cxy, cyy] = cols.est;
+            Some(Estimate { pos: (px, req(py)?), cov: [req(cxx)?, req(cxy)?, req(cyy)?] })
+        }
+    };
+    let step = fields[cols.step];
+    let sample = Sample {
+        step: step.parse().with_context(|| format!("step {step:?} is not a step number"))?,
+        time: req(cols.time)?,
+        pos: (req(cols.px)?, req(cols.py)?),
+        estimate,
+    };
+    Ok((fields[cols.entity], sample))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Geometry
+// ---------------------------------------------------------------------------------------------
+
+fn dist(a: (f64, f64), b: (f64, f64)) -> f64 {
+    (a.0 - b.0).hypot(a.1 - b.1)
+}
+
+/// Eigen-decomposition of the symmetric 2x2 matrix [[xx, xy], [xy, yy]]: (largest eigenvalue,
+/// smallest eigenvalue, angle of the largest one's eigenvector from the x axis). Negative
+/// eigenvalues (from rounding) are clamped to zero.
+fn cov_axes([xx, xy, yy]: [f64; 3]) -> (f64, f64, f64) {
+    let mean = 0.5 * (xx + yy);
+    let radius = (0.5 * (xx - yy)).hypot(xy);
+    let angle = 0.5 * (2.0 * xy).atan2(xx - yy);
+    ((mean + radius).max(0.0), (mean - radius).max(0.0), angle)
+}
+
+/// Closed polyline of the ellipse {p : (p - c)^T cov^-1 (p - c) = k^2}.
+fn ellipse(center: (f64, f64), cov: [f64; 3], k: f64) -> Vec<(f64, f64)> {
+    const N: usize = 64;
+    let (l1, l2, angle) = cov_axes(cov);
+    let (a, b) = (k * l1.sqrt(), k * l2.sqrt());
+    let (sin, cos) = angle.sin_cos();
+    (0..=N)
+        .map(|i| {
+            let t = std::f64::consts::TAU * i as f64 / N as f64;
+            let (u, v) = (a * t.cos(), b * t.sin());
+            (center.0 + cos * u - sin * v, center.1 + sin * u + cos * v)
+        })
+        .collect()
+}
+
+fn circle(center: (f64, f64), r: f64) -> Vec<(f64, f64)> {
+    ellipse(center, [r * r, 0.0, r * r], 1.0)
+}
+
+/// An axis-aligned box in data coordinates.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Bounds {
+    x: (f64, f64),
+    y: (f64, f64),
+}
+
+impl Bounds {
+    /// The smallest box holding every finite point, or None if there is none.
+    fn of(points: impl IntoIterator<Item = (f64, f64)>) -> Option<Bounds> {
+        points.into_iter().filter(|p| p.0.is_finite() && p.1.is_finite()).fold(None, |b, (x, y)| {
+            let Some(b) = b else { return Some(Bounds { x: (x, x), y: (y, y) }) };
+            Some(Bounds { x: (b.x.0.min(x), b.x.1.max(x)), y: (b.y.0.min(y), b.y.1.max(y)) })
+        })
+    }
+
+    /// Grows each side by `frac` of the span, and a zero span to one of 2.
+    fn padded(self, frac: f64) -> Bounds {
+        let pad = |(lo, hi): (f64, f64)| {
+            if hi - lo > 1e-9 {
+                let d = frac * (hi - lo);
+                (lo - d, hi + d)
+            } else {
+                (lo - 1.0, hi + 1.0)
+            }
+        };
+        Bounds { x: pad(self.x), y: pad(self.y) }
+    }
+
+    /// Grows the box about its centre so that one metre spans as many pixels along x as along y
+    /// in a plotting area of `px` pixels.
+    fn with_equal_aspect(self, px: (u32, u32)) -> Bounds {
+        let (w, h) = (f64::from(px.0.max(1)), f64::from(px.1.max(1)));
+        let per_px = ((self.x.1 - self.x.0) / w).max((self.y.1 - self.y.0) / h);
+        let around = |(lo, hi): (f64, f64), n: f64| {
+            let c = 0.5 * (lo + hi);
+            (c - 0.5 * per_px * n, c + 0.5 * per_px * n)
+        };
+        Bounds { x: around(self.x, w), y: around(self.y, h) }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Figures
+// ---------------------------------------------------------------------------------------------
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Dash {
+    Solid,
+    Dashed,
+    Dotted,
+}
+
+/// A polyline, with a legend entry when labelled; a labelled series without points is a legend
+/// entry only.
+struct Series {
+    label: Option<String>,
+    color: RGBAColor,
+    width: u32,
+    dash: Dash,
+    points: Vec<(f64, f64)>,
+}
+
+impl Series {
+    fn new(color: impl Color, width: u32, dash: Dash, points: Vec<(f64, f64)>) -> Series {
+        let points = points.into_iter().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+        Series { label: None, color: color.to_rgba(), width, dash, points }
+    }
+
+    fn label(mut self, label: impl Into<String>) -> Series {
+        self.label = Some(label.into());
+        self
+    }
+}
+
+/// A filled dot of `radius` pixels.
+struct Marker {
+    pos: (f64, f64),
+    color: RGBAColor,
+    radius: i32,
+}
+
+/// A chart of polylines and dots in data coordinates, with a title, axis descriptions and legend.
+struct Figure {
+    title: &'static str,
+    x_desc: &'static str,
+    y_desc: &'static str,
+    size: (u32, u32),
+    /// Same scale on both axes (for maps); otherwise the y axis starts at zero or below.
+    equal_aspect: bool,
+    series: Vec<Series>,
+    markers: Vec<Marker>,
+}
+
+impl Figure {
+    fn bounds(&self, plot_px: (u32, u32)) -> Bounds {
+        let points =
+            self.series.iter().flat_map(|s| s.points.iter().copied()).chain(self.markers.iter().map(|m| m.pos));
+        let bounds = Bounds::of(points).unwrap_or(Bounds { x: (0.0, 1.0), y: (0.0, 1.0) });
+        if self.equal_aspect {
+            return bounds.padded(0.05).with_equal_aspect(plot_px);
+        }
+        // The x axis (time) spans the data exactly; the y axis starts at zero, or below if the
+        // data do, with 5 % head room.
+        let padded = bounds.padded(0.05);
+        let x = if bounds.x.1 - bounds.x.0 > 1e-9 { bounds.x } else { padded.x };
+        let lo = bounds.y.0.min(0.0);
+        let hi = if bounds.y.1 - lo > 1e-9 { bounds.y.1 } else { lo + 1.0 };
+        let pad = 0.05 * (hi - lo);
+        Bounds { x, y: (if lo < 0.0 { lo - pad } else { 0.0 }, hi + pad) }
+    }
+
+    fn draw(&self, path: &Path) -> Result<()> {
+        let root = SVGBackend::new(path, self.size).into_drawing_area();
+        root.fill(&WHITE)?;
+        let area = root.titled(self.title, (FONT, TITLE_SIZE))?;
+        // Building a chart draws nothing; the first one only measures the plotting area.
+        let plot_px = chart_builder(&area).build_cartesian_2d(0.0..1.0, 0.0..1.0)?.plotting_area().dim_in_pixel();
+        let b = self.bounds(plot_px);
+        let mut chart = chart_builder(&area).build_cartesian_2d(b.x.0..b.x.1, b.y.0..b.y.1)?;
+        chart
+            .configure_mesh()
+            .x_desc(self.x_desc)
+            .y_desc(self.y_desc)
+            .axis_desc_style((FONT, AXIS_DESC_SIZE))
+            .label_style((FONT, LABEL_SIZE))
+            .x_label_formatter(&tick_label)
+            .y_label_formatter(&tick_label)
+            .light_line_style(RGBColor(238, 238, 238))
+            .bold_line_style(RGBColor(215, 215, 215))
+            .draw()?;
+        for s in &self.series {
+            let style = s.color.stroke_width(s.width);
+            let anno = match s.dash.pattern() {
+                None => chart.draw_series(LineSeries::new(s.points.iter().copied(), style))?,
+                Some((on, off)) => {
+                    chart.draw_series(DashedLineSeries::new(s.points.iter().copied(), on, off, style))?
+                }
+            };
+            if let Some(label) = &s.label {
+                let dash = s.dash;
+                anno.label(label.as_str()).legend(move |(x, y)| {
+                    let ends = vec![(x, y), (x + 24, y)];
+                    match dash.pattern() {
+                        None => PathElement::new(ends, style).into_dyn(),
+                        Some((on, off)) => DashedPathElement::new(ends, on, off, style).into_dyn(),
+                    }
+                });
+            }
+        }
+        chart.draw_series(self.markers.iter().map(|m| Circle::new(m.pos, m.radius, m.color.filled())))?;
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .label_font((FONT, LABEL_SIZE))
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(160, 160, 160))
+            .draw()?;
+        root.present()?;
+        Ok(())
+    }
+}
+
+impl Dash {
+    /// (dash, gap) lengths in pixels, or None for a solid line.
+    fn pattern(self) -> Option<(u32, u32)> {
+        match self {
+            Dash::Solid => None,
+            Dash::Dashed => Some((8, 5)),
+            Dash::Dotted => Some((2, 4)),
+        }
+    }
+}
+
+/// A tick value with at most three decimals and no trailing zeros: "20", "2.5", "-0.125".
+fn tick_label(v: &f64) -> String {
+    if v.abs() < 5e-4 {
+        return "0".into();
+    }
+    let s = format!("{v:.3}");
+    s.trim_end_matches('0').trim_end_matches('.').to_string()
+}
+
+fn chart_builder<'a, 'b, DB: DrawingBackend>(area: &'a DrawingArea<DB, Shift>) -> ChartBuilder<'a, 'b, DB> {
+    let mut builder = ChartBuilder::on(area);
+    builder.margin(MARGIN).x_label_area_size(X_LABEL_AREA).y_label_area_size(Y_LABEL_AREA);
+    builder
+}
+
+fn run_color(i: usize) -> RGBColor {
+    PALETTE[i % PALETTE.len()]
+}
+
+fn darker(c: RGBColor) -> RGBColor {
+    let f = |v: u8| (f64::from(v) * 0.55) as u8;
+    RGBColor(f(c.0), f(c.1), f(c.2))
+}
+
+fn positions(samples: &[Sample]) -> Vec<(f64, f64)> {
+    samples.iter().map(|s| s.pos).collect()
+}
+
+fn trajectories_figure(runs: &[Run]) -> Figure {
+    let mut series = Vec::new();
+    let mut markers = Vec::new();
+    for (i, run) in runs.iter().enumerate() {
+        let color = run_color(i);
+        for observer in &run.observers {
+            series.push(Series::new(color.mix(0.7), 1, Dash::Dashed, positions(observer)));
+        }
+        series.push(Series::new(darker(color), 2, Dash::Dotted, positions(&run.obstacle)));
+        series.push(Series::new(color, 2, Dash::Solid, positions(&run.main)).label(run.label.as_str()));
+        if let Some((robot, obstacle)) = run.closest_approach() {
+            series.push(Series::new(color.mix(0.8), 1, Dash::Solid, circle(obstacle, run.safe_distance)));
+            markers.push(Marker { pos: robot, color: color.to_rgba(), radius: 4 });
+            markers.push(Marker { pos: obstacle, color: darker(color).to_rgba(), radius: 4 });
+        }
+    }
+    let first = &runs[0];
+    for s in first.main.iter().filter(|s| s.step % ESTIMATE_EVERY == 0) {
+        if let Some(e) = s.estimate {
+            series.push(Series::new(ESTIMATE_COLOR, 1, Dash::Solid, ellipse(e.pos, e.cov, 2.0)));
+            markers.push(Marker { pos: e.pos, color: ESTIMATE_COLOR.to_rgba(), radius: 2 });
+        }
+    }
+    // Legend entries for the line styles, after the runs' own entries.
+    let legend = |color: RGBColor, width, dash, label: String| Series::new(color, width, dash, Vec::new()).label(label);
+    if runs.iter().any(|r| !r.observers.is_empty()) {
+        series.push(legend(LEGEND_COLOR, 1, Dash::Dashed, "observers".into()));
+    }
+    series.push(legend(LEGEND_COLOR, 2, Dash::Dotted, "obstacle (true)".into()));
+    series.push(legend(LEGEND_COLOR, 1, Dash::Solid, "safety circle D at closest approach".into()));
+    series.push(legend(ESTIMATE_COLOR, 1, Dash::Solid, format!("estimate, 2σ ellipse ({})", first.label)));
+    Figure {
+        title: "Trajectories",
+        x_desc: "x (m)",
+        y_desc: "y (m)",
+        size: TRAJECTORY_SIZE,
+        equal_aspect: true,
+        series,
+        markers,
+    }
+}
+
+fn distance_figure(runs: &[Run]) -> Figure {
+    let mut series: Vec<Series> = runs
+        .iter()
+        .enumerate()
+        .map(|(i, run)| Series::new(run_color(i), 2, Dash::Solid, run.distances()).label(run.label.as_str()))
+        .collect();
+    let t_max = runs.iter().flat_map(|r| r.main.iter().map(|s| s.time)).filter(|t| t.is_finite()).fold(0.0, f64::max);
+    let mut ds: Vec<f64> = runs.iter().map(|r| r.safe_distance).collect();
+    ds.sort_by(f64::total_cmp);
+    ds.dedup();
+    for d in ds {
+        let line = vec![(0.0, d), (t_max, d)];
+        series.push(Series::new(BLACK, 1, Dash::Dashed, line).label(format!("safe distance D = {d} m")));
+    }
+    Figure {
+        title: "Distance to obstacle",
+        x_desc: "time (s)",
+        y_desc: "distance (m)",
+        size: LINE_CHART_SIZE,
+        equal_aspect: false,
+        series,
+        markers: Vec::new(),
+    }
+}
+
+fn estimate_error_figure(runs: &[Run]) -> Figure {
+    let mut series = Vec::new();
+    for (i, run) in runs.iter().enumerate() {
+        let errors = run.estimate_errors();
+        let error_points = errors.iter().map(|&(t, e, _)| (t, e)).collect();
+        series.push(Series::new(run_color(i), 2, Dash::Solid, error_points).label(run.label.as_str()));
+        if i == 0 {
+            let sigma = errors.iter().map(|&(t, _, s)| (t, s)).collect();
+            series.push(
+                Series::new(run_color(i), 1, Dash::Dashed, sigma).label(format!("1σ of estimate ({})", run.label)),
+            );
+        }
+    }
+    Figure {
+        title: "Estimate error",
+        x_desc: "time (s)",
+        y_desc: "position error (m)",
+        size: LINE_CHART_SIZE,
+        equal_aspect: false,
+        series,
+        markers: Vec::new(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::fmt::Write as _;
+
+    const HEADER: &str =
+        "step,time_s,entity,px,py,vx,vy,ux,uy,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy,status,fused";
+
+    /// A fresh, empty directory under the system temp dir, removed on drop.
+    struct TempDir(PathBuf);
+
+    impl TempDir {
+        fn new(name: &str) -> TempDir {
+            let dir = std::env::temp_dir().join(format!("swarm-plot-{name}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            std::fs::create_dir_all(&dir).unwrap();
+            TempDir(dir)
+        }
+    }
+
+    impl Drop for TempDir {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+
+    /// A synthetic run: the obstacle moves up along x = 75, the main robot flies from (150, 0) to
+    /// (0, 0), two observers fly out; estimates lag the obstacle by half a metre and tighten.
+    fn synthetic_csv(steps: u64) -> String {
+        let mut csv = format!("{HEADER}\n");
+        for k in 0..=steps {
+            let t = 0.1 * k as f64;
+            let last = k == steps;
+            let obstacle = (75.0, -20.0 + 8.0 * t);
+            writeln!(csv, "{k},{t},obstacle,{},{},0,8,,,,,,,,,,,", obstacle.0, obstacle.1).unwrap();
+            let f = k as f64 / steps as f64;
+            let robots = [
+                (150.0 * (1.0 - f), 15.0 * (std::f64::consts::PI * f).sin()),
+                (110.0, 50.0 - 30.0 * f),
+                (110.0, -60.0 + 30.0 * f),
+            ];
+            for (r, (x, y)) in robots.into_iter().enumerate() {
+                if last {
+                    writeln!(csv, "{k},{t},robot{r},{x},{y},0,0,,,,,,,,,,,").unwrap();
+                } else {
+                    let var = 4.0 / (1.0 + t);
+                    let (ex, ey) = (obstacle.0 + 0.5, obstacle.1 - 0.5);
+                    writeln!(csv, "{k},{t},robot{r},{x},{y},0,0,-1,1,{ex},{ey},0,8,{var},0.1,{},0,3", 0.5 * var)
+                        .unwrap();
+                }
+            }
+        }
+        csv
+    }
+
+    fn write_run(dir: &Path, seed: u64, safe_distance: Option<f64>) {
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(dir.join("trajectory.csv"), synthetic_csv(45)).unwrap();
+        let summary = format!(r#"{{"scenario": "synth", "seed": {seed}, "min_distance_m": 11.0, "steps": 45}}"#);
+        std::fs::write(dir.join("summary.json"), summary).unwrap();
+        if let Some(d) = safe_distance {
+            std::fs::write(dir.join("scenario.toml"), format!("name = \"synth\"\n\n[mpc]\nsafe_distance = {d}\n"))
+                .unwrap();
+        }
+    }
+
+    /// The text of every <text> element, and the count of elements by tag name.
+    fn parse_svg(path: &Path) -> (Vec<String>, HashMap<String, usize>) {
+        let text = std::fs::read_to_string(path).unwrap();
+        let doc = roxmltree::Document::parse(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert_eq!(doc.root_element().tag_name().name(), "svg", "{}", path.display());
+        let mut texts = Vec::new();
+        let mut counts = HashMap::new();
+        for node in doc.descendants().filter(|n| n.is_element()) {
+            *counts.entry(node.tag_name().name().to_string()).or_default() += 1;
+            if node.tag_name().name() == "text" {
+                texts.push(
+                    node.descendants()
+                        .filter(|n| n.is_text())
+                        .filter_map(|n| n.text())
+                        .collect::<String>()
+                        .trim()
+                        .to_string(),
+                );
+            }
+        }
+        (texts, counts)
+    }
+
+    fn assert_texts(path: &Path, texts: &[String], expected: &[&str]) {
+        for want in expected {
+            assert!(texts.iter().any(|t| t == want), "{}: no <text> {want:?} among {texts:?}", path.display());
+        }
+    }
+
+    fn lines(counts: &HashMap<String, usize>) -> usize {
+        counts.get("polyline").copied().unwrap_or(0) + counts.get("path").copied().unwrap_or(0)
+    }
+
+    #[test]
+    fn writes_three_figures_with_text_and_series() {
+        let tmp = TempDir::new("figures");
+        let (a, b) = (tmp.0.join("run-a"), tmp.0.join("run-b"));
+        write_run(&a, 7, Some(12.5));
+        write_run(&b, 8, None);
+        let out = tmp.0.join("figures");
+        let written = write_figures(&[a, b], &out).unwrap();
+        let names: Vec<_> = written.iter().map(|p| p.file_name().unwrap().to_str().unwrap()).collect();
+        assert_eq!(names, ["trajectories.svg", "distance.svg", "estimate_error.svg"]);
+
+        let (texts, counts) = parse_svg(&written[0]);
+        assert_texts(&written[0], &texts, &["Trajectories", "x (m)", "y (m)", "synth seed 7", "synth seed 8"]);
+        assert_texts(&written[0], &texts, &["observers", "obstacle (true)", "estimate, 2σ ellipse (synth seed 7)"]);
+        // Per run: 2 observers, obstacle, main robot, safety circle; 5 estimates (steps 0..=40)
+        // for the first run; each labelled series adds a legend line too.
+        assert!(lines(&counts) >= 2 * 5 + 5, "{counts:?}");
+        assert!(counts.get("circle").copied().unwrap_or(0) >= 2 * 2 + 5, "{counts:?}");
+
+        let (texts, counts) = parse_svg(&written[1]);
+        assert_texts(&written[1], &texts, &["time (s)", "distance (m)", "synth seed 7", "synth seed 8"]);
+        assert_texts(&written[1], &texts, &["safe distance D = 10 m", "safe distance D = 12.5 m"]);
+        assert!(lines(&counts) >= 4, "{counts:?}");
+
+        let (texts, counts) = parse_svg(&written[2]);
+        assert_texts(&written[2], &texts, &["time (s)", "position error (m)", "synth seed 7", "synth seed 8"]);
+        assert_texts(&written[2], &texts, &["1σ of estimate (synth seed 7)"]);
+        assert!(lines(&counts) >= 3, "{counts:?}");
+    }
+
+    #[test]
+    fn reads_tracks_and_derived_series() {
+        let tmp = TempDir::new("tracks");
+        write_run(&tmp.0, 3, Some(9.0));
+        let run = Run::load(&tmp.0).unwrap();
+        assert_eq!(run.label, "synth seed 3");
+        assert_eq!(run.safe_distance, 9.0);
+        assert_eq!((run.obstacle.len(), run.main.len(), run.observers.len()), (46, 46, 2));
+        assert!(run.main[45].estimate.is_none());
+        let e = run.main[0].estimate.unwrap();
+        assert_eq!(e, Estimate { pos: (75.5, -20.5), cov: [4.0, 0.1, 2.0] });
+
+        let errors = run.estimate_errors();
+        assert_eq!(errors.len(), 45);
+        assert!(errors.iter().all(|&(_, err, _)| (err - 0.5f64.hypot(0.5)).abs() < 1e-9));
+        let (_, l2, _) = cov_axes([4.0, 0.1, 2.0]);
+        assert!((errors[0].2 - (6.0 - l2).sqrt()).abs() < 1e-12);
+
+        let d = run.distances();
+        let (r, o) = run.closest_approach().unwrap();
+        let min = d.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
+        assert_eq!(dist(r, o), min);
+    }
+
+    #[test]
+    fn scenario_toml_is_optional() {
+        let tmp = TempDir::new("toml");
+        assert_eq!(safe_distance(&tmp.0).unwrap(), DEFAULT_SAFE_DISTANCE);
+        std::fs::write(tmp.0.join("scenario.toml"), "[mpc]\nhorizon = 20\n").unwrap();
+        assert_eq!(safe_distance(&tmp.0).unwrap(), DEFAULT_SAFE_DISTANCE);
+        std::fs::write(tmp.0.join("scenario.toml"), "[mpc]\nsafe_distance = 8\n").unwrap();
+        assert_eq!(safe_distance(&tmp.0).unwrap(), 8.0);
+        std::fs::write(tmp.0.join("scenario.toml"), "[mpc]\nsafe_distance = \"far\"\n").unwrap();
+        assert!(safe_distance(&tmp.0).is_err());
+    }
+
+    #[test]
+    fn malformed_trajectories_are_errors() {
+        let err = |text: &str| format!("{:#}", parse_trajectory(text).unwrap_err());
+        assert!(err("").contains("empty"));
+        assert!(err("step,time_s,entity,px\n").contains("`py`"));
+        let row = "0,0,robot0,1,2,0,0,,,,,,,,,,,";
+        assert!(err(&format!("{HEADER}\n{row}\n0,0,drone,1,2,0,0,,,,,,,,,,,\n")).contains("unknown entity \"drone\""));
+        assert!(err(&format!("{HEADER}\n0,0,robot0,1,x,0,0,,,,,,,,,,,\n")).contains("not a number"));
+        assert!(err(&format!("{HEADER}\n0,0,robot0,1,2\n")).contains("fields"));
+        assert!(err(&format!("{HEADER}\n0,0,robot0,1,2,0,0,,,5,,,,,,,,\n")).contains("empty"));
+        let tracks = parse_trajectory(&format!("{HEADER}\n{row}\n")).unwrap();
+        assert_eq!(tracks.robots[&0][0].pos, (1.0, 2.0));
+    }
+
+    #[test]
+    fn ellipse_axes_follow_the_covariance() {
+        // Variance 9 along x and 1 along y: the 2-sigma ellipse spans ±6 in x and ±2 in y.
+        let pts = ellipse((1.0, -1.0), [9.0, 0.0, 1.0], 2.0);
+        let b = Bounds::of(pts).unwrap();
+        assert!((b.x.0 + 5.0).abs() < 1e-9 && (b.x.1 - 7.0).abs() < 1e-9, "{b:?}");
+        assert!((b.y.0 + 3.0).abs() < 1e-2 && (b.y.1 - 1.0).abs() < 1e-2, "{b:?}");
+        // Correlated: the major axis lies along the diagonal.
+        let (l1, l2, angle) = cov_axes([2.0, 1.0, 2.0]);
+        assert!((l1 - 3.0).abs() < 1e-12 && (l2 - 1.0).abs() < 1e-12);
+        assert!((angle - std::f64::consts::FRAC_PI_4).abs() < 1e-12);
+    }
+
+    #[test]
+    fn equal_aspect_keeps_the_box_and_matches_scales() {
+        let b = Bounds { x: (0.0, 100.0), y: (-10.0, 10.0) }.with_equal_aspect((400, 300));
+        let (sx, sy) = ((b.x.1 - b.x.0) / 400.0, (b.y.1 - b.y.0) / 300.0);
+        assert!((sx - sy).abs() < 1e-12);
+        assert_eq!(b.x, (0.0, 100.0));
+        assert!(b.y.0 <= -10.0 && b.y.1 >= 10.0);
+    }
+
+    #[test]
+    fn tick_labels_drop_trailing_zeros() {
+        let labels: Vec<_> = [0.0, -0.0, 1e-12, 20.0, 2.5, -0.125, 0.1 + 0.2, 1234.0].iter().map(tick_label).collect();
+        assert_eq!(labels, ["0", "0", "0", "20", "2.5", "-0.125", "0.3", "1234"]);
+    }
+
+    #[test]
+    fn line_chart_y_axis_starts_at_zero() {
+        let series = vec![Series::new(BLACK, 1, Dash::Solid, vec![(0.0, 5.0), (2.0, 15.0)])];
+        let fig = Figure {
+            title: "t",
+            x_desc: "x",
+            y_desc: "y",
+            size: LINE_CHART_SIZE,
+            equal_aspect: false,
+            series,
+            markers: Vec::new(),
+        };
+        assert_eq!(fig.bounds((100, 100)), Bounds { x: (0.0, 2.0), y: (0.0, 15.75) });
+    }
+
+    #[test]
+    fn no_runs_is_an_error() {
+        assert!(write_figures(&[], Path::new("/nonexistent")).is_err());
+    }
+}
