@@ -61,6 +61,7 @@ pub fn run_multi_process(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     let stop = stop_flag()?;
     std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::write(dir.join("provenance.json"), serde_json::to_string_pretty(&crate::provenance())? + "\n")?;
     let scenario_path = dir.join("scenario.toml");
     std::fs::write(&scenario_path, toml::to_string(s).context("encoding the scenario")?)
         .with_context(|| format!("writing {}", scenario_path.display()))?;

@@ -4,6 +4,7 @@
 pub mod launch;
 pub mod mpc_cli;
 pub mod plot;
+pub mod replay;
 pub mod sim;
 pub mod sweep;
 
@@ -101,17 +102,30 @@ pub enum ScenarioError {
     Set(String, String),
 }
 
-/// Writes the resolved `scenario.toml`, `summary.json` and `trajectory.csv` into `dir`.
+/// Program version and source revision, recorded in every run directory.
+pub fn provenance() -> serde_json::Value {
+    serde_json::json!({
+        "program": "swarm",
+        "version": env!("CARGO_PKG_VERSION"),
+        "revision": env!("SWARM_REVISION"),
+    })
+}
+
+/// Writes the resolved `scenario.toml`, `summary.json`, `trajectory.csv` and
+/// `provenance.json` into `dir`.
 pub fn write_outputs(dir: &Path, scenario: &Scenario, outcome: &sim::Outcome) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating output directory {}", dir.display()))?;
-    std::fs::write(dir.join("scenario.toml"), toml::to_string(scenario)?)
-        .with_context(|| format!("writing {}/scenario.toml", dir.display()))?;
-    let json = serde_json::to_string_pretty(&outcome.summary)? + "\n";
-    std::fs::write(dir.join("summary.json"), json)
-        .with_context(|| format!("writing {}/summary.json", dir.display()))?;
-    std::fs::write(dir.join("trajectory.csv"), &outcome.trajectory)
-        .with_context(|| format!("writing {}/trajectory.csv", dir.display()))?;
-    Ok(())
+    let write = |name: &str, text: &str| -> anyhow::Result<()> {
+        // Write-then-rename, so a killed run never leaves a truncated file behind.
+        let tmp = dir.join(format!(".{name}.tmp"));
+        std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, dir.join(name)).with_context(|| format!("writing {}/{name}", dir.display()))
+    };
+    write("provenance.json", &(serde_json::to_string_pretty(&provenance())? + "\n"))?;
+    write("scenario.toml", &toml::to_string(scenario)?)?;
+    write("trajectory.csv", &outcome.trajectory)?;
+    // Last: a summary.json present means the run's other files are complete.
+    write("summary.json", &(serde_json::to_string_pretty(&outcome.summary)? + "\n"))
 }
 
 #[cfg(test)]

@@ -79,6 +79,12 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Rerun a run directory from its recorded scenario.toml and check the outputs are identical;
+    /// exit 1 naming the first step and field that differ.
+    Replay {
+        /// A run directory written by `swarm run` or `swarm sweep`.
+        run: PathBuf,
+    },
     /// (internal) The world process of a multi-process run.
     #[command(hide = true)]
     World {
@@ -223,23 +229,32 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let results = swarm::sweep::run_all(&tasks, jobs, &out, multi_process);
-            let mut rows = Vec::new();
-            let mut failed = 0;
-            for (t, r) in tasks.iter().zip(results) {
-                match r {
-                    Ok(s) => rows.push((t.label.clone(), s)),
-                    Err(_) => failed += 1,
-                }
-            }
+            let rows: Vec<(String, swarm_world::record::Summary)> = tasks
+                .iter()
+                .zip(&results)
+                .filter_map(|(t, r)| r.as_ref().ok().map(|s| (t.label.clone(), s.clone())))
+                .collect();
+            let failed = results.len() - rows.len();
             let md = swarm::sweep::summary_table(&rows);
-            std::fs::write(out.join("summary.md"), &md)
-                .with_context(|| format!("writing {}/summary.md", out.display()))?;
+            let write = |name: &str, text: &str| {
+                std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
+            };
+            write("summary.md", &md)?;
+            write("summary.csv", &swarm::sweep::summary_csv(&rows))?;
+            write("runs.csv", &swarm::sweep::runs_csv(&tasks, &results))?;
             print!("{md}");
             if failed > 0 {
                 return Err(anyhow::anyhow!("{failed} of {} runs failed (see above)", tasks.len()));
             }
             Ok(())
         }
+        Command::Replay { run } => match swarm::replay::replay(&run)? {
+            None => {
+                println!("{}: replay identical", run.display());
+                Ok(())
+            }
+            Some(d) => Err(anyhow::anyhow!("{}: replay differs: {d}", run.display())),
+        },
         Command::Plot { runs, out } => {
             let out = out.unwrap_or_else(|| runs[0].clone());
             for f in swarm::plot::write_figures(&runs, &out)? {

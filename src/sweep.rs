@@ -128,40 +128,130 @@ fn finished(dir: &Path, s: &Scenario) -> Option<Summary> {
     summary.complete.then_some(summary)
 }
 
-/// The per-grid-point table in Markdown: `rows` pairs each task label with its run's summary.
-pub fn summary_table(rows: &[(String, Summary)]) -> String {
-    let mut names: Vec<&str> = Vec::new();
+/// Statistics of one grid point over its seeds.
+#[derive(Debug, Clone)]
+pub struct GroupStats {
+    /// Scenario name plus grid assignment.
+    pub label: String,
+    /// Runs that finished.
+    pub n: usize,
+    /// Runs whose true minimum distance fell below D.
+    pub violated: usize,
+    /// Runs that reached the goal.
+    pub reached: usize,
+    /// (mean, 95% CI half-width) of each [`METRICS`] entry.
+    pub metrics: Vec<(f64, f64)>,
+}
+
+/// Metrics averaged per grid point: (column name, value of one run).
+pub const METRICS: [(&str, fn(&Summary) -> Option<f64>); 5] = [
+    ("path_length_m", |s| Some(s.path_length_m)),
+    ("time_to_goal_s", |s| s.time_to_goal_s),
+    ("min_distance_m", |s| Some(s.min_distance_m)),
+    ("estimation_rmse_m", |s| Some(s.estimation_rmse_m)),
+    ("mpc_solve_us_median", |s| Some(s.mpc_solve_us.median)),
+];
+
+/// Groups `rows` (task label, summary) by label, in first-seen order.
+pub fn group_stats(rows: &[(String, Summary)]) -> Vec<GroupStats> {
+    let mut labels: Vec<&str> = Vec::new();
     for (label, _) in rows {
-        if !names.contains(&label.as_str()) {
-            names.push(label);
+        if !labels.contains(&label.as_str()) {
+            labels.push(label);
         }
     }
+    labels
+        .into_iter()
+        .map(|label| {
+            let rs: Vec<&Summary> = rows.iter().filter(|(l, _)| l == label).map(|(_, s)| s).collect();
+            GroupStats {
+                label: label.to_string(),
+                n: rs.len(),
+                violated: rs.iter().filter(|s| s.margin_violated).count(),
+                reached: rs.iter().filter(|s| s.reached_goal).count(),
+                metrics: METRICS
+                    .iter()
+                    .map(|(_, f)| mean_ci(&rs.iter().filter_map(|s| f(s)).collect::<Vec<_>>()))
+                    .collect(),
+            }
+        })
+        .collect()
+}
+
+/// The per-grid-point table in Markdown (mean ± 95% CI).
+pub fn summary_table(rows: &[(String, Summary)]) -> String {
     let mut md = String::from(
         "| scenario | n | margin violated | reached goal | path length (m) | time to goal (s) | min distance (m) | estimation RMSE (m) | MPC median (us) |\n|---|---|---|---|---|---|---|---|---|\n",
     );
-    for name in names {
-        let rs: Vec<&Summary> = rows.iter().filter(|(l, _)| l == name).map(|(_, s)| s).collect();
-        let f = |g: &dyn Fn(&Summary) -> Option<f64>| {
-            let xs: Vec<f64> = rs.iter().filter_map(|s| g(s)).collect();
-            let (m, ci) = mean_ci(&xs);
-            format!("{m:.2} ± {ci:.2}")
-        };
-        let _ = writeln!(
-            md,
-            "| {name} | {} | {}/{} | {}/{} | {} | {} | {} | {} | {} |",
-            rs.len(),
-            rs.iter().filter(|s| s.margin_violated).count(),
-            rs.len(),
-            rs.iter().filter(|s| s.reached_goal).count(),
-            rs.len(),
-            f(&|s| Some(s.path_length_m)),
-            f(&|s| s.time_to_goal_s),
-            f(&|s| Some(s.min_distance_m)),
-            f(&|s| Some(s.estimation_rmse_m)),
-            f(&|s| Some(s.mpc_solve_us.median)),
-        );
+    for g in group_stats(rows) {
+        let _ = write!(md, "| {} | {} | {}/{} | {}/{} |", g.label, g.n, g.violated, g.n, g.reached, g.n);
+        for (m, ci) in &g.metrics {
+            let _ = write!(md, " {m:.2} ± {ci:.2} |");
+        }
+        md.push('\n');
     }
     md
+}
+
+/// The same statistics as CSV: rates as fractions, then mean and CI columns.
+pub fn summary_csv(rows: &[(String, Summary)]) -> String {
+    let mut csv = String::from("scenario,n,margin_violation_rate,goal_rate");
+    for (name, _) in METRICS {
+        let _ = write!(csv, ",{name}_mean,{name}_ci95");
+    }
+    csv.push('\n');
+    for g in group_stats(rows) {
+        let n = g.n.max(1) as f64;
+        let _ = write!(csv, "{},{},{},{}", csv_field(&g.label), g.n, g.violated as f64 / n, g.reached as f64 / n);
+        for (m, ci) in &g.metrics {
+            let _ = write!(csv, ",{m},{ci}");
+        }
+        csv.push('\n');
+    }
+    csv
+}
+
+/// One row per run: its label, directory, outcome, and every summary field
+/// (nested fields joined with '_'; per-link lists left to each summary.json).
+pub fn runs_csv(tasks: &[Task], results: &[anyhow::Result<Summary>]) -> String {
+    let flat: Vec<Option<Vec<(String, String)>>> = results
+        .iter()
+        .map(|r| r.as_ref().ok().and_then(|s| serde_json::to_value(s).ok()).map(|v| flatten("", &v)))
+        .collect();
+    let columns: Vec<String> =
+        flat.iter().flatten().next().map(|f| f.iter().map(|(k, _)| k.clone()).collect()).unwrap_or_default();
+    let mut csv = format!("label,dir,outcome,{}\n", columns.join(","));
+    for ((t, r), f) in tasks.iter().zip(results).zip(&flat) {
+        let outcome = match r {
+            Ok(_) => "ok".to_string(),
+            Err(e) => csv_field(&format!("failed: {e:#}")),
+        };
+        let _ = write!(csv, "{},{},{outcome}", csv_field(&t.label), csv_field(&t.dir));
+        let values: Vec<(String, String)> = f.clone().unwrap_or_default();
+        for c in &columns {
+            let v = values.iter().find(|(k, _)| k == c).map_or(String::new(), |(_, v)| csv_field(v));
+            let _ = write!(csv, ",{v}");
+        }
+        csv.push('\n');
+    }
+    csv
+}
+
+fn flatten(prefix: &str, v: &serde_json::Value) -> Vec<(String, String)> {
+    match v {
+        serde_json::Value::Object(m) => m
+            .iter()
+            .flat_map(|(k, v)| flatten(&if prefix.is_empty() { k.clone() } else { format!("{prefix}_{k}") }, v))
+            .collect(),
+        serde_json::Value::Array(_) => Vec::new(),
+        serde_json::Value::Null => vec![(prefix.to_string(), String::new())],
+        serde_json::Value::String(s) => vec![(prefix.to_string(), s.clone())],
+        other => vec![(prefix.to_string(), other.to_string())],
+    }
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() }
 }
 
 #[cfg(test)]

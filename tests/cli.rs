@@ -128,3 +128,103 @@ fn mpc_command_solves_a_problem_file() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("obstacle"));
 }
+
+#[test]
+fn replay_passes_on_a_fresh_run_and_names_the_field_of_an_edited_one() {
+    let d = tmp("replay");
+    let run = d.join("run");
+    assert!(
+        swarm()
+            .args(["run", "configs/case3.toml", "--seed", "2", "--in-process", "--out"])
+            .arg(&run)
+            .status()
+            .unwrap()
+            .success()
+    );
+    for f in ["scenario.toml", "provenance.json", "trajectories.svg", "distance.svg", "estimate_error.svg"] {
+        assert!(run.join(f).exists(), "{f} missing from the run directory");
+    }
+    let o = swarm().arg("replay").arg(&run).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Edit one estimate value of robot1 at step 4.
+    let csv = std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
+    let edited: Vec<String> = csv
+        .lines()
+        .map(|l| {
+            let mut f: Vec<&str> = l.split(',').collect();
+            if f[0] == "4" && f[2] == "robot1" {
+                f[10] = "0.125";
+            }
+            f.join(",")
+        })
+        .collect();
+    std::fs::write(run.join("trajectory.csv"), edited.join("\n") + "\n").unwrap();
+    let o = swarm().arg("replay").arg(&run).output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("step 4") && err.contains("robot1") && err.contains("est_py"), "{err}");
+}
+
+#[test]
+fn validate_names_every_error_class() {
+    let d = tmp("validate-classes");
+    let cases = [
+        ("unknown field", "[mpc]\nhorizn = 3\n", "horizn"),
+        ("wrong type", "dt = \"fast\"\n", "dt"),
+        ("out of range", "[comm]\ndrop_probability = 1.5\n", "comm.drop_probability = 1.5"),
+        ("non-finite", "[obstacle]\nposition = [nan, 0.0]\n", "obstacle.position[0] = NaN"),
+        ("capacity", &"[[observers]]\nstart = [0.0, 0.0]\n".repeat(16), "at most 16 robots"),
+        ("inconsistent sizes", "[planner]\nmi_particles = 50\n[filter]\nparticles = 20\n", "planner.mi_particles = 50"),
+        ("bad link", "[[comm.links]]\nfrom = 0\nto = 5\n", "comm.links[0].from/to"),
+    ];
+    for (class, text, needle) in cases {
+        let f = d.join("s.toml");
+        std::fs::write(&f, text).unwrap();
+        let o = swarm().arg("validate").arg(&f).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{class}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(needle), "{class}: {needle:?} not in {err}");
+    }
+}
+
+#[test]
+fn sweep_writes_tables_and_resumes_without_rerunning() {
+    let d = tmp("sweep");
+    let out = d.join("sw");
+    let args = |o: &std::path::Path| {
+        let mut c = swarm();
+        c.args(["sweep", "configs/case2.toml", "--seeds", "0..3", "--grid", "mpc.alpha=0,1", "--jobs", "2", "--out"])
+            .arg(o);
+        c
+    };
+    let o = args(&out).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let runs = std::fs::read_to_string(out.join("runs.csv")).unwrap();
+    assert_eq!(runs.lines().count(), 1 + 6);
+    assert!(runs.lines().next().unwrap().contains("path_length_m"));
+    let summary = std::fs::read_to_string(out.join("summary.csv")).unwrap();
+    assert_eq!(summary.lines().count(), 1 + 2);
+    let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(md.contains("case2 mpc.alpha=0") && md.contains("case2 mpc.alpha=1"), "{md}");
+    // Simulate an interrupted sweep: one run lost, one left half-written (no summary.json).
+    let dirs: Vec<_> =
+        std::fs::read_dir(&out).unwrap().flatten().filter(|e| e.path().is_dir()).map(|e| e.path()).collect();
+    std::fs::remove_dir_all(&dirs[0]).unwrap();
+    std::fs::remove_file(dirs[1].join("summary.json")).unwrap();
+    let untouched = dirs[2].join("trajectory.csv");
+    let before = std::fs::metadata(&untouched).unwrap().modified().unwrap();
+    let o = args(&out).output().unwrap();
+    assert!(o.status.success());
+    assert_eq!(std::fs::metadata(&untouched).unwrap().modified().unwrap(), before, "a finished run was run again");
+    assert!(dirs[0].join("summary.json").exists() && dirs[1].join("summary.json").exists());
+    // The MPC timing column (the last) may differ between runs; everything else must match.
+    let without_timing = |md: &str| -> Vec<String> {
+        md.lines().map(|l| l.trim_end_matches('|').rsplit_once('|').map_or(l, |(a, _)| a).to_string()).collect()
+    };
+    let resumed = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert_eq!(without_timing(&resumed), without_timing(&md), "resumed sweep gives different tables");
+    // An uninterrupted sweep into a fresh directory gives the same table.
+    let fresh = d.join("fresh");
+    assert!(args(&fresh).output().unwrap().status.success());
+    assert_eq!(without_timing(&std::fs::read_to_string(fresh.join("summary.md")).unwrap()), without_timing(&md));
+}
