@@ -143,8 +143,11 @@ pub struct GroupStats {
     pub metrics: Vec<(f64, f64)>,
 }
 
+/// Reads one metric from a run's summary (None when it does not apply, e.g. goal not reached).
+pub type Metric = fn(&Summary) -> Option<f64>;
+
 /// Metrics averaged per grid point: (column name, value of one run).
-pub const METRICS: [(&str, fn(&Summary) -> Option<f64>); 5] = [
+pub const METRICS: [(&str, Metric); 5] = [
     ("path_length_m", |s| Some(s.path_length_m)),
     ("time_to_goal_s", |s| s.time_to_goal_s),
     ("min_distance_m", |s| Some(s.min_distance_m)),
