@@ -290,14 +290,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::World { proc, out } => {
             let (s, run, barrier) = proc.setup("world")?;
             let started = std::time::Instant::now();
-            let r = swarm_world::process::run(&s, &run, barrier)?;
+            let mut ports = swarm_common::ipc::WorldPorts::open(&run, s.robot_count(), barrier)?;
+            let r = swarm_world::process::run(&s, &mut ports);
             let mut summary = r.summary;
             summary.wall_s = started.elapsed().as_secs_f64();
             swarm::write_outputs(&out, &s, &swarm::sim::Outcome { summary, trajectory: r.trajectory })?;
             match r.error {
                 Some(e) => {
                     tracing::error!("{e}");
-                    Err(e.into())
+                    Err(anyhow::anyhow!("{e}"))
                 }
                 None => Ok(()),
             }
@@ -307,7 +308,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if id as usize >= s.robot_count() {
                 return Err(InvalidInput(format!("--id {id}: the scenario has {} robots", s.robot_count())).into());
             }
-            match swarm_agent::process::run(&s, id, &run, barrier) {
+            let mut ports = swarm_common::ipc::RobotPorts::open(&run, id, s.robot_count(), barrier)?;
+            match swarm_agent::process::run(&s, id, &mut ports) {
                 Ok(steps) => {
                     tracing::info!(robot = id, steps, "done");
                     Ok(())

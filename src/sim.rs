@@ -5,9 +5,9 @@
 use std::time::Instant;
 use swarm_agent::Robot;
 use swarm_common::config::Scenario;
-use swarm_common::messages::{Control, Measurement};
-use swarm_world::World;
-use swarm_world::record::{Recorder, Summary};
+use swarm_common::transport::{MemoryBus, RobotLink, WorldLink};
+use swarm_world::process::Episode;
+use swarm_world::record::Summary;
 
 /// What a run produces.
 #[derive(Debug, Clone)]
@@ -18,23 +18,37 @@ pub struct Outcome {
     pub trajectory: String,
 }
 
-/// Runs one episode of a validated scenario in this process.
+/// Runs one episode of a validated scenario in this process: the same world
+/// and robot step logic as the multi-process runtime, exchanging the same
+/// messages over an in-memory bus, driven in a fixed order.
 pub fn run_in_process(s: &Scenario) -> anyhow::Result<Outcome> {
     let started = Instant::now();
-    let mut world = World::new(s);
-    let mut recorder = Recorder::new(s);
-    let mut robots: Vec<Robot> = (0..s.robot_count() as u32).map(|id| Robot::new(s, id)).collect();
-    while !world.episode_over(s) {
-        let inputs = world.step_inputs();
+    let n = s.robot_count();
+    let bus = MemoryBus::new(n);
+    let mut world_link = bus.world();
+    let mut links: Vec<_> = (0..n as u32).map(|id| bus.robot(id)).collect();
+    let mut robots: Vec<Robot> = (0..n as u32).map(|id| Robot::new(s, id)).collect();
+    let mut episode = Episode::new(s);
+    world_link.wait_for_robots()?;
+    while let Some(inputs) = episode.next_inputs() {
+        let step = episode.step();
+        world_link.send_inputs(&inputs)?;
         // Phase 1: every robot senses and broadcasts.
-        let broadcast: Vec<Measurement> = robots.iter_mut().zip(&inputs).map(|(r, i)| r.sense(i)).collect();
+        for (robot, link) in robots.iter_mut().zip(links.iter_mut()) {
+            let input = link.next_input(step == 0)?;
+            link.broadcast(robot.sense(&input))?;
+        }
         // Phase 2: every robot fuses what it received and plans.
-        let controls: Vec<Control> = robots.iter_mut().map(|r| r.act(&broadcast).0).collect();
-        recorder.observe(&world, Some(&controls));
-        world.apply(&controls)?;
+        for (robot, link) in robots.iter_mut().zip(links.iter_mut()) {
+            let peers = link.gather_measurements(step)?;
+            let (control, plan) = robot.act(&peers);
+            link.send_control(control, plan)?;
+        }
+        let controls = world_link.gather_controls(step)?;
+        episode.apply(&controls)?;
     }
-    recorder.observe(&world, None);
-    let mut summary = recorder.summary(&world, true);
+    let run = episode.finish(None);
+    let mut summary = run.summary;
     summary.wall_s = started.elapsed().as_secs_f64();
-    Ok(Outcome { summary, trajectory: recorder.trajectory_csv().to_string() })
+    Ok(Outcome { summary, trajectory: run.trajectory })
 }

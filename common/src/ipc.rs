@@ -458,6 +458,35 @@ impl RobotPorts {
     }
 }
 
+impl crate::transport::WorldLink for WorldPorts {
+    type Error = IpcError;
+    fn wait_for_robots(&mut self) -> Result<(), IpcError> {
+        WorldPorts::wait_for_robots(self)
+    }
+    fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), IpcError> {
+        WorldPorts::send_inputs(self, inputs)
+    }
+    fn gather_controls(&mut self, step: u64) -> Result<Vec<Control>, IpcError> {
+        WorldPorts::gather_controls(self, step)
+    }
+}
+
+impl crate::transport::RobotLink for RobotPorts {
+    type Error = IpcError;
+    fn next_input(&mut self, first: bool) -> Result<StepInput, IpcError> {
+        RobotPorts::next_input(self, first)
+    }
+    fn broadcast(&mut self, m: Measurement) -> Result<(), IpcError> {
+        RobotPorts::broadcast(self, m)
+    }
+    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, IpcError> {
+        RobotPorts::gather_measurements(self, step)
+    }
+    fn send_control(&mut self, c: Control, p: Plan) -> Result<(), IpcError> {
+        RobotPorts::send_control(self, c, p)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

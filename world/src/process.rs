@@ -1,11 +1,11 @@
-//! The world process: ground truth for one run, driving every robot process
-//! in lockstep over iceoryx2.
+//! The world's side of an episode, over any transport: ground truth for one
+//! run, driving every robot in lockstep.
 
 use crate::World;
 use crate::record::{Recorder, Summary};
 use swarm_common::config::Scenario;
-use swarm_common::ipc::{IpcError, LockstepBarrier, RunId, WorldPorts};
-use swarm_common::messages::StepInput;
+use swarm_common::messages::{Control, StepInput};
+use swarm_common::transport::WorldLink;
 
 /// Result of the world's episode: the record (complete or cut short) and the
 /// error that cut it short, if any.
@@ -15,44 +15,83 @@ pub struct WorldRun {
     /// trajectory.csv contents.
     pub trajectory: String,
     /// What stopped the run early.
-    pub error: Option<IpcError>,
+    pub error: Option<BoxError>,
 }
 
-/// Runs the episode of `scenario` with one robot process per robot.
-pub fn run(scenario: &Scenario, run_id: &RunId, barrier: LockstepBarrier) -> Result<WorldRun, IpcError> {
-    let mut ports = WorldPorts::open(run_id, scenario.robot_count(), barrier)?;
-    let mut world = World::new(scenario);
-    let mut recorder = Recorder::new(scenario);
+/// Any transport or world error, boxed so `WorldRun` does not depend on the transport type.
+pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+/// The world's step logic: truth, recording and the end condition.
+pub struct Episode<'a> {
+    scenario: &'a Scenario,
+    world: World,
+    recorder: Recorder,
+}
+
+impl<'a> Episode<'a> {
+    /// The initial world of `scenario`.
+    pub fn new(scenario: &'a Scenario) -> Self {
+        Episode { scenario, world: World::new(scenario), recorder: Recorder::new(scenario) }
+    }
+
+    /// The current step.
+    pub fn step(&self) -> u64 {
+        self.world.step()
+    }
+
+    /// Every robot's input for the current step, or `None` once the episode is over.
+    pub fn next_inputs(&mut self) -> Option<Vec<StepInput>> {
+        (!self.world.episode_over(self.scenario)).then(|| self.world.step_inputs())
+    }
+
+    /// Records the step with the robots' controls and advances the world.
+    pub fn apply(&mut self, controls: &[Control]) -> Result<(), crate::WorldError> {
+        self.recorder.observe(&self.world, Some(controls));
+        self.world.apply(controls)
+    }
+
+    /// The record: on success the final state is added and the run is complete.
+    pub fn finish(mut self, error: Option<BoxError>) -> WorldRun {
+        let complete = error.is_none();
+        if complete {
+            self.recorder.observe(&self.world, None);
+        }
+        WorldRun {
+            summary: self.recorder.summary(&self.world, complete),
+            trajectory: self.recorder.trajectory_csv().to_string(),
+            error,
+        }
+    }
+
+    /// Inputs that tell every robot the episode is over.
+    pub fn finished_inputs(&self) -> Vec<StepInput> {
+        (0..self.scenario.robot_count() as u32)
+            .map(|robot| StepInput { step: self.world.step(), robot, finished: 1, ..Default::default() })
+            .collect()
+    }
+}
+
+/// Runs the episode of `scenario` with the robots at the other end of `link`,
+/// each on its own (robot processes).
+pub fn run<L: WorldLink>(scenario: &Scenario, link: &mut L) -> WorldRun {
+    let mut episode = Episode::new(scenario);
     tracing::info!(robots = scenario.robot_count(), "waiting for robots");
-    let error = drive(scenario, &mut ports, &mut world, &mut recorder).err();
-    let complete = error.is_none();
-    if complete {
-        recorder.observe(&world, None);
-    }
+    let error = drive(&mut episode, link).err();
     // Tell every robot the episode is over (best effort on failure).
-    let done: Vec<StepInput> = (0..scenario.robot_count() as u32)
-        .map(|robot| StepInput { step: world.step(), robot, finished: 1, ..Default::default() })
-        .collect();
-    let _ = ports.send_inputs(&done);
-    Ok(WorldRun {
-        summary: recorder.summary(&world, complete),
-        trajectory: recorder.trajectory_csv().to_string(),
-        error,
-    })
+    let _ = link.send_inputs(&episode.finished_inputs());
+    episode.finish(error)
 }
 
-fn drive(s: &Scenario, ports: &mut WorldPorts, world: &mut World, recorder: &mut Recorder) -> Result<(), IpcError> {
-    ports.wait_for_robots()?;
+fn drive<L: WorldLink>(episode: &mut Episode, link: &mut L) -> Result<(), BoxError> {
+    link.wait_for_robots()?;
     tracing::info!("all robots connected");
-    while !world.episode_over(s) {
-        let step = world.step();
-        let inputs = world.step_inputs();
-        ports.send_inputs(&inputs)?;
-        let controls = ports.gather_controls(step)?;
+    while let Some(inputs) = episode.next_inputs() {
+        let step = episode.step();
+        link.send_inputs(&inputs)?;
+        let controls = link.gather_controls(step)?;
         tracing::debug!(step, "controls gathered");
-        recorder.observe(world, Some(&controls));
-        world.apply(&controls).map_err(|e| IpcError::Iceoryx { what: "apply".into(), detail: e.to_string() })?;
+        episode.apply(&controls)?;
     }
-    tracing::info!(step = world.step(), "episode over");
+    tracing::info!(step = episode.step(), "episode over");
     Ok(())
 }
