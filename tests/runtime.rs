@@ -232,3 +232,34 @@ fn killed_agent_fails_the_run_cleanly() {
     let s: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(s["complete"], false);
 }
+
+#[test]
+fn sigint_and_sigterm_stop_the_run_cleanly_keeping_partial_outputs() {
+    for (name, sig) in [("sigint", nix::sys::signal::Signal::SIGINT), ("sigterm", nix::sys::signal::Signal::SIGTERM)] {
+        let d = tmp(name);
+        let text = std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ");
+        let f = d.join("slow.toml");
+        std::fs::write(&f, text).unwrap();
+        let out = d.join("out");
+        let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
+        let pid = l.pid();
+        let t = Instant::now();
+        while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains("all robots connected") {
+            assert!(t.elapsed() < Duration::from_secs(30), "run never started");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        let all = children(pid);
+        nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), sig).unwrap();
+        let (code, err) = l.finish(Duration::from_secs(20));
+        assert_eq!(code, Some(1), "{name}: {err}");
+        assert!(err.contains("interrupted"), "{name}: {err}");
+        for (p, _) in &all {
+            assert!(!Path::new(&format!("/proc/{p}")).exists(), "{name}: orphan {p}");
+        }
+        assert!(leftovers(pid).is_empty(), "{name}: {:?}", leftovers(pid));
+        let s: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+        assert_eq!(s["complete"], false, "{name}");
+        assert!(s["steps"].as_u64().unwrap() > 0, "{name}");
+    }
+}
