@@ -237,14 +237,16 @@ fn killed_agent_fails_the_run_cleanly() {
 fn sigint_and_sigterm_stop_the_run_cleanly_keeping_partial_outputs() {
     for (name, sig) in [("sigint", nix::sys::signal::Signal::SIGINT), ("sigterm", nix::sys::signal::Signal::SIGTERM)] {
         let d = tmp(name);
-        let text = std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ");
+        let text =
+            std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ");
         let f = d.join("slow.toml");
         std::fs::write(&f, text).unwrap();
         let out = d.join("out");
         let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
         let pid = l.pid();
         let t = Instant::now();
-        while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains("all robots connected") {
+        while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains("all robots connected")
+        {
             assert!(t.elapsed() < Duration::from_secs(30), "run never started");
             std::thread::sleep(Duration::from_millis(20));
         }

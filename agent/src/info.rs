@@ -15,7 +15,7 @@
 
 use crate::filter::State;
 use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageCost};
-use swarm_common::sensor::SensorModel;
+use swarm_common::sensor::{SensorModel, Sight};
 use swarm_common::{Mat2, Vec2};
 
 /// Mutual-information estimate (nats) of one measurement taken at `sensor`,
@@ -24,22 +24,26 @@ use swarm_common::{Mat2, Vec2};
 pub fn mutual_information(model: &SensorModel, sensor: Vec2, positions: &[Vec2]) -> (f64, Vec2) {
     let m = positions.len();
     let w = 1.0 / m as f64;
+    let sights: Vec<Sight> = positions.iter().map(|&x| Sight::new(sensor, x)).collect();
     let mut mi = 0.0;
     let mut grad = Vec2::zeros();
     let mut ls = vec![(0.0, Vec2::zeros()); m];
-    for &xa in positions {
+    for (&xa, sa) in positions.iter().zip(&sights) {
         let mut max = f64::NEG_INFINITY;
-        for (l, &xb) in ls.iter_mut().zip(positions) {
-            *l = model.pair_log_density(sensor, xa, xb);
+        for ((l, &xb), sb) in ls.iter_mut().zip(positions).zip(&sights) {
+            *l = model.pair_log_density_with(xa, sa, xb, sb);
             max = max.max(l.0);
         }
         // log-sum-exp over b, and the softmax-weighted gradient.
         let mut sum = 0.0;
         let mut g = Vec2::zeros();
         for (l, gl) in &ls {
-            let e = (l - max).exp();
-            sum += e;
-            g += gl * e;
+            // Terms below e^-40 of the largest cannot change the sum in f64.
+            if l - max > -40.0 {
+                let e = (l - max).exp();
+                sum += e;
+                g += gl * e;
+            }
         }
         mi -= w * ((w * sum).ln() + max);
         grad -= g * (w / sum);

@@ -336,11 +336,12 @@ impl BarrierSolver {
         let mut t = self.initial_t(prob, cost, &u, relax, m);
         let mut s = 0.0;
         let mut converged = false;
+        let mut scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
         while iterations < self.settings.max_newton_iterations {
-            let last_round = m / t < self.settings.gap_tolerance * objective(cost, &prob.rollout(&u).0).abs().max(1.0);
+            let last_round = m / t < self.settings.gap_tolerance * scale;
             let eps = if last_round { NEWTON_EPS } else { NEWTON_EPS_INTERMEDIATE };
             let centred = self.center(prob, cost, phase, &mut u, &mut s, t, eps, &mut iterations, false);
-            let scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
+            scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
             if centred && m / t < self.settings.gap_tolerance * scale {
                 converged = true;
                 break;
@@ -416,6 +417,7 @@ impl BarrierSolver {
         stop_when_feasible: bool,
     ) -> bool {
         let n = u.len();
+        let mut current: Option<f64> = None;
         loop {
             if *iterations >= self.settings.max_newton_iterations {
                 return false;
@@ -435,7 +437,8 @@ impl BarrierSolver {
             }
             let du: Vec<Vec2> = (0..n).map(|j| Vec2::new(step[2 * j], step[2 * j + 1])).collect();
             let ds = if phase == Phase::One { step[2 * n] } else { 0.0 };
-            let f0 = match self.merit(prob, cost, phase, u, *s, t) {
+            // The merit at the current point is known from the last accepted step.
+            let f0 = match current.or_else(|| self.merit(prob, cost, phase, u, *s, t)) {
                 Some(f) => f,
                 None => return false,
             };
@@ -449,6 +452,7 @@ impl BarrierSolver {
                 {
                     u.copy_from_slice(&trial);
                     *s = ts;
+                    current = Some(f);
                     // A decrease lost in rounding: as centred as floating point allows.
                     accepted = f0 - f > 1e-13 * f0.abs();
                     break;

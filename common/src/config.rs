@@ -411,7 +411,7 @@ impl Default for Mpc {
 
 impl Default for Planner {
     fn default() -> Self {
-        Planner { mi_particles: 20, max_iterations: 30 }
+        Planner { mi_particles: 20, max_iterations: 15 }
     }
 }
 

@@ -103,31 +103,51 @@ impl SensorModel {
     /// total gradient with respect to the sensor position. Both are up to a
     /// constant independent of `sensor`. Used by the mutual-information estimator.
     pub fn pair_log_density(&self, sensor: Vec2, x_a: Vec2, x_b: Vec2) -> (f64, Vec2) {
+        self.pair_log_density_with(x_a, &Sight::new(sensor, x_a), x_b, &Sight::new(sensor, x_b))
+    }
+
+    /// [`SensorModel::pair_log_density`] with the per-hypothesis geometry
+    /// computed once (O(M) square roots instead of O(M^2) in the MI estimate).
+    pub fn pair_log_density_with(&self, x_a: Vec2, a: &Sight, x_b: Vec2, b: &Sight) -> (f64, Vec2) {
         match self.kind {
             SensorKind::Position => {
                 // z(x) = x does not move with the sensor; the noise ellipse turns with
                 // the line of sight to x_b.
                 let r = x_a - x_b;
-                let d = x_b - sensor;
-                let dist = d.norm().max(MIN_RANGE);
-                let e = d / dist;
-                let along = e.dot(&r);
+                let along = b.los.dot(&r);
                 let c = 1.0 / (self.sigma_d * self.sigma_d) - 1.0 / (self.sigma_b * self.sigma_b);
                 let l = -0.5 * (r.norm_squared() / (self.sigma_b * self.sigma_b) + c * along * along);
                 // d(along)/d(sensor) = -(r - along e) / dist
-                let grad = (r - e * along) * (c * along / dist);
+                let grad = (r - b.los * along) * (c * along * b.inv_range);
                 (l, grad)
             }
             SensorKind::Range => {
-                let da = sensor - x_a;
-                let db = sensor - x_b;
-                let (ra, rb) = (da.norm().max(MIN_RANGE), db.norm().max(MIN_RANGE));
-                let r = ra - rb;
+                let r = a.range - b.range;
                 let s2 = self.sigma_d * self.sigma_d;
-                let l = -0.5 * r * r / s2;
-                (l, (da / ra - db / rb) * (-r / s2))
+                // d(range)/d(sensor) = -los.
+                (-0.5 * r * r / (s2), (b.los - a.los) * (-r / s2))
             }
         }
+    }
+}
+
+/// Line of sight from a sensor to one hypothesis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sight {
+    /// Unit vector from the sensor to the hypothesis.
+    pub los: Vec2,
+    /// Distance, m.
+    pub range: f64,
+    /// 1 / distance, 1/m.
+    pub inv_range: f64,
+}
+
+impl Sight {
+    /// The line of sight from `sensor` to `target`.
+    pub fn new(sensor: Vec2, target: Vec2) -> Self {
+        let d = target - sensor;
+        let range = d.norm().max(MIN_RANGE);
+        Sight { los: d / range, range, inv_range: 1.0 / range }
     }
 }
 
