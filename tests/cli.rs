@@ -228,3 +228,50 @@ fn sweep_writes_tables_and_resumes_without_rerunning() {
     assert!(args(&fresh).output().unwrap().status.success());
     assert_eq!(without_timing(&std::fs::read_to_string(fresh.join("summary.md")).unwrap()), without_timing(&md));
 }
+
+#[test]
+fn interrupted_sweep_resumes_with_the_same_tables() {
+    let d = tmp("sweep-sigint");
+    let sweep = |out: &std::path::Path| {
+        let mut c = swarm();
+        c.args(["sweep", "configs/case3.toml", "--seeds", "0..6", "--jobs", "1", "--out"]).arg(out);
+        c.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null());
+        c
+    };
+    let out = d.join("sw");
+    let mut child = sweep(&out).spawn().unwrap();
+    // Interrupt once two runs are finished.
+    let t = std::time::Instant::now();
+    loop {
+        let done = std::fs::read_dir(&out)
+            .map(|r| r.flatten().filter(|e| e.path().join("summary.json").exists()).count())
+            .unwrap_or(0);
+        if done >= 2 {
+            break;
+        }
+        assert!(t.elapsed() < std::time::Duration::from_secs(60), "sweep made no progress");
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGINT).unwrap();
+    assert!(!child.wait().unwrap().success());
+    let finished: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().join("summary.json").exists())
+        .map(|e| (e.path(), std::fs::metadata(e.path().join("summary.json")).unwrap().modified().unwrap()))
+        .collect();
+    assert!(finished.len() < 6, "the interrupt came too late to test anything");
+    assert!(sweep(&out).status().unwrap().success());
+    for (p, m) in &finished {
+        assert_eq!(std::fs::metadata(p.join("summary.json")).unwrap().modified().unwrap(), *m, "{p:?} was run again");
+    }
+    let fresh = d.join("fresh");
+    assert!(sweep(&fresh).status().unwrap().success());
+    let without_timing = |md: String| -> Vec<String> {
+        md.lines().map(|l| l.trim_end_matches('|').rsplit_once('|').map_or(l, |(a, _)| a).to_string()).collect()
+    };
+    assert_eq!(
+        without_timing(std::fs::read_to_string(out.join("summary.md")).unwrap()),
+        without_timing(std::fs::read_to_string(fresh.join("summary.md")).unwrap())
+    );
+}

@@ -265,3 +265,34 @@ fn sigint_and_sigterm_stop_the_run_cleanly_keeping_partial_outputs() {
         assert!(s["steps"].as_u64().unwrap() > 0, "{name}");
     }
 }
+
+#[test]
+fn hung_agent_fails_the_run_within_the_barrier_timeout() {
+    let d = tmp("hang");
+    let text = std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ")
+        + "\n[runtime]\nbarrier_timeout_ms = 2000\n";
+    let f = d.join("hang.toml");
+    std::fs::write(&f, text).unwrap();
+    let out = d.join("out");
+    let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
+    let pid = l.pid();
+    let t = Instant::now();
+    while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains("all robots connected") {
+        assert!(t.elapsed() < Duration::from_secs(30), "run never started");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    let all = children(pid);
+    let (victim, _) = all.iter().find(|(_, c)| c.contains(" agent ") && c.ends_with("--id 2 ")).unwrap().clone();
+    // SIGSTOP: the process is alive but never answers.
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(victim as i32), nix::sys::signal::Signal::SIGSTOP).unwrap();
+    let stopped_at = Instant::now();
+    let (code, err) = l.finish(Duration::from_secs(30));
+    assert_eq!(code, Some(1), "{err}");
+    assert!(stopped_at.elapsed() < Duration::from_millis(2000 + 4000), "took {:?}", stopped_at.elapsed());
+    assert!(err.contains("agent-2") && err.contains("step"), "{err}");
+    for (p, _) in &all {
+        assert!(!Path::new(&format!("/proc/{p}")).exists(), "orphan {p}");
+    }
+    assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
+}
