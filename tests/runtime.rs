@@ -269,8 +269,9 @@ fn sigint_and_sigterm_stop_the_run_cleanly_keeping_partial_outputs() {
 #[test]
 fn hung_agent_fails_the_run_within_the_barrier_timeout() {
     let d = tmp("hang");
-    let text = std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ")
-        + "\n[runtime]\nbarrier_timeout_ms = 2000\n";
+    let text =
+        std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ")
+            + "\n[runtime]\nbarrier_timeout_ms = 2000\n";
     let f = d.join("hang.toml");
     std::fs::write(&f, text).unwrap();
     let out = d.join("out");

@@ -215,6 +215,9 @@ impl Constraints {
 pub struct BarrierSolver {
     /// Caps and tolerances.
     pub settings: BarrierSettings,
+    /// Collision constraints enforced for k <= this (0 = all). Set only
+    /// inside a solve, when the full problem has no feasible point.
+    active: usize,
 }
 
 /// Upper bound on a Newton step's length fraction, to stay strictly inside.
@@ -223,6 +226,8 @@ const STEP_FRACTION: f64 = 0.99;
 /// trace the central path far from the solution, which the warm start
 /// already is not.
 const T0_RANGE: f64 = 1e12;
+/// One Phase I attempt may use 1/PHASE_ONE_SHARE of the iteration cap.
+const PHASE_ONE_SHARE: usize = 2;
 /// Newton decrement at which the last centering stops.
 const NEWTON_EPS: f64 = 1e-6;
 /// Newton decrement at which an intermediate centering stops: intermediate
@@ -232,7 +237,12 @@ const NEWTON_EPS_INTERMEDIATE: f64 = 1e-2;
 impl BarrierSolver {
     /// A solver with the given settings.
     pub fn new(settings: BarrierSettings) -> Self {
-        BarrierSolver { settings }
+        BarrierSolver { settings, active: 0 }
+    }
+
+    /// Whether the collision constraint of step k is enforced.
+    fn enforced(&self, k: usize) -> bool {
+        self.active == 0 || k <= self.active
     }
 
     /// Effective speed limit: a start above the limit is tolerated, not made infeasible.
@@ -245,7 +255,10 @@ impl BarrierSolver {
         let vl2 = Self::speed_limit(prob).powi(2);
         let al2 = prob.a_max.powi(2);
         Constraints {
-            col: (1..=ps.len()).map(|k| prob.collision(k, ps[k - 1]) / d2 - shift).collect(),
+            // An unenforced constraint is a constant -1: no barrier term, no gradient.
+            col: (1..=ps.len())
+                .map(|k| if self.enforced(k) { prob.collision(k, ps[k - 1]) / d2 - shift } else { -1.0 })
+                .collect(),
             spd: vs.iter().map(|v| (v.norm_squared() - vl2) / vl2).collect(),
             acc: u.iter().map(|a| (a.norm_squared() - al2) / al2).collect(),
         }
@@ -296,39 +309,96 @@ impl BarrierSolver {
     }
 
     /// Solves one instance; `warm` is the previous solution shifted by one step.
+    ///
+    /// When no point satisfies every collision constraint, the far end of
+    /// the horizon is given up first: the collision constraints are enforced
+    /// for k <= N/2, N/4, ..., 1 until a feasible point exists (near-term
+    /// safety matters most, and the far forecast is the most uncertain one).
+    /// If even k = 1 cannot be met, the robot is already inside the margin:
+    /// every collision constraint is relaxed to the least violation Phase I
+    /// found over the whole horizon (flee). Either way the status is `Infeasible`.
     pub fn solve(&self, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
         let n = prob.horizon();
         let mut u = Self::initial_controls(prob, warm);
         let mut iterations = 0;
         let (ps, vs) = prob.rollout(&u);
-        let start = self.constraints(prob, &u, &ps, &vs, 0.0);
+        let mut feasible = self.constraints(prob, &u, &ps, &vs, 0.0).all_strict();
+        let mut solver = self.clone();
         let mut relax = 0.0;
-        let mut feasible = start.all_strict();
         if !feasible {
-            // Phase I: minimise the largest normalised collision violation.
-            let worst = start.col.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-            let mut s = worst + 0.1;
-            let m = n as f64 * 3.0;
-            let mut t = 1.0;
-            'rounds: loop {
-                let done = self.center(prob, cost, Phase::One, &mut u, &mut s, t, NEWTON_EPS, &mut iterations, true);
-                let (ps, _) = prob.rollout(&u);
-                let worst = (1..=n).map(|k| prob.collision(k, ps[k - 1])).fold(f64::NEG_INFINITY, f64::max)
-                    / prob.safe_distance.powi(2);
-                if worst < 0.0 {
-                    feasible = true;
-                    break 'rounds;
+            let mut active = n;
+            // The whole horizon's least violation, kept in case nothing shorter is feasible either.
+            let mut full: Option<(Vec<Vec2>, f64)> = None;
+            loop {
+                solver.active = if active == n { 0 } else { active };
+                match solver.phase_one(prob, cost, &mut u, &mut iterations) {
+                    Ok(()) => break,
+                    Err(worst) => {
+                        let (u_full, worst_full) = full.get_or_insert_with(|| (u.clone(), worst)).clone();
+                        if active == 1 || iterations >= self.settings.max_newton_iterations {
+                            // Already inside the margin: flee, i.e. keep the whole horizon's least
+                            // violation and relax every collision constraint just past it.
+                            u = u_full;
+                            solver.active = 0;
+                            relax = worst_full + 1e-6 + 1e-3 * worst_full.abs();
+                            break;
+                        }
+                        active /= 2;
+                    }
                 }
-                if !done || m / t < 1e-6 || iterations >= self.settings.max_newton_iterations {
-                    // Least violation found: relax the collision constraints just past it.
-                    relax = worst + 1e-6 + 1e-3 * worst.abs();
-                    break 'rounds;
-                }
-                t *= self.settings.mu;
             }
+            feasible = solver.active == 0 && relax == 0.0;
         }
+        solver.phase_two(prob, cost, u, iterations, relax, feasible)
+    }
 
-        // Phase II: the barrier method proper.
+    /// Phase I: minimises the largest normalised violation of the enforced
+    /// collision constraints until one point satisfies them all. `Err` carries
+    /// the least violation reached.
+    fn phase_one(
+        &self,
+        prob: &MpcProblem,
+        cost: &dyn StageCost,
+        u: &mut [Vec2],
+        iterations: &mut usize,
+    ) -> Result<(), f64> {
+        let n = prob.horizon();
+        let worst_at = |u: &[Vec2]| {
+            let (ps, vs) = prob.rollout(u);
+            self.constraints(prob, u, &ps, &vs, 0.0).col.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+        };
+        let mut s = worst_at(u) + 0.1;
+        let m = n as f64 * 3.0;
+        let mut t = 1.0;
+        // Each attempt gets a share of the budget, so a shorter collision
+        // horizon can still be tried when this one proves infeasible.
+        let budget = *iterations + self.settings.max_newton_iterations.div_ceil(PHASE_ONE_SHARE);
+        let mut capped = self.clone();
+        capped.settings.max_newton_iterations = budget.min(self.settings.max_newton_iterations);
+        loop {
+            let done = capped.center(prob, cost, Phase::One, u, &mut s, t, NEWTON_EPS, iterations, true);
+            let worst = worst_at(u);
+            if worst < 0.0 {
+                return Ok(());
+            }
+            // The least violation is known to 0.1 % of D^2: enough to call it infeasible.
+            if !done || m / t < 1e-3 || *iterations >= capped.settings.max_newton_iterations {
+                return Err(worst);
+            }
+            t *= self.settings.mu;
+        }
+    }
+
+    /// Phase II, the barrier method proper, from a strictly feasible `u`.
+    fn phase_two(
+        &self,
+        prob: &MpcProblem,
+        cost: &dyn StageCost,
+        mut u: Vec<Vec2>,
+        mut iterations: usize,
+        relax: f64,
+        feasible: bool,
+    ) -> MpcSolution {
         let phase = Phase::Two { relax };
         let (ps, vs) = prob.rollout(&u);
         let c = self.constraints(prob, &u, &ps, &vs, relax);
@@ -487,9 +557,11 @@ impl BarrierSolver {
             }
         };
         for k in 1..=u.len() {
-            let (g, _) = collision_grad(prob, k, ps[k - 1]);
-            let ds_term = if phase == Phase::One { ds } else { 0.0 };
-            limit(c.col[k - 1], g.dot(&dps[k - 1]) / d2 - ds_term);
+            if self.enforced(k) {
+                let (g, _) = collision_grad(prob, k, ps[k - 1]);
+                let ds_term = if phase == Phase::One { ds } else { 0.0 };
+                limit(c.col[k - 1], g.dot(&dps[k - 1]) / d2 - ds_term);
+            }
             limit(c.spd[k - 1], 2.0 * vs[k - 1].dot(&dvs[k - 1]) / vl2);
             limit(c.acc[k - 1], 2.0 * u[k - 1].dot(&du[k - 1]) / al2);
         }
@@ -538,15 +610,17 @@ impl BarrierSolver {
                 gp[k] += g * t;
                 wp[k] += h * t;
             }
-            let (g, hs) = collision_grad(prob, k, p);
-            let (g, hs) = (g / d2, hs / d2);
-            let fneg = -c.col[k - 1];
-            gp[k] += g / fneg;
-            wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
-            if one {
-                gs -= 1.0 / fneg;
-                hss += 1.0 / (fneg * fneg);
-                xp[k] -= g / (fneg * fneg);
+            if self.enforced(k) {
+                let (g, hs) = collision_grad(prob, k, p);
+                let (g, hs) = (g / d2, hs / d2);
+                let fneg = -c.col[k - 1];
+                gp[k] += g / fneg;
+                wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
+                if one {
+                    gs -= 1.0 / fneg;
+                    hss += 1.0 / (fneg * fneg);
+                    xp[k] -= g / (fneg * fneg);
+                }
             }
             let v = vs[k - 1];
             let fneg = -c.spd[k - 1];
@@ -795,6 +869,24 @@ mod tests {
         assert!(sol.max_violation < still, "{} vs {still}", sol.max_violation);
         // The hard limits still hold.
         assert!(sol.controls.iter().all(|u| u.norm() <= 40.0 + 1e-9));
+    }
+
+    #[test]
+    fn unreachable_far_constraints_are_given_up_before_near_ones() {
+        // Near forecast: a static obstacle 15 m away, easy to keep clear of. Far forecast
+        // (k > 10): so uncertain that no reachable position satisfies it.
+        let mut prob = problem(1.0, Vec2::new(135.0, 0.0), Vec2::zeros(), 1.0);
+        prob.velocity = Vec2::zeros();
+        for (i, o) in prob.obstacle.iter_mut().enumerate() {
+            o.cov = Mat2::identity() * if i + 1 > 10 { 1e4 } else { 1.0 };
+        }
+        let sol = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
+        assert_eq!(sol.status, SolveStatus::Infeasible);
+        assert!(sol.max_violation > 0.0);
+        for k in 1..=10 {
+            let g = prob.collision(k, sol.positions[k - 1]);
+            assert!(g <= 0.0, "near-term constraint k = {k} violated: {g} ({} iterations)", sol.iterations);
+        }
     }
 
     #[test]
