@@ -91,6 +91,15 @@ fn leftovers(pid: u32) -> Vec<String> {
     out
 }
 
+/// Waits until the world process has logged that every robot connected.
+fn wait_until_stepping(out: &Path) {
+    let t = Instant::now();
+    while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains("all robots connected") {
+        assert!(t.elapsed() < Duration::from_secs(30), "run never started");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 fn strip_timing(mut v: serde_json::Value) -> serde_json::Value {
     for k in ["mpc_solve_us", "observer_plan_us", "wall_s"] {
         v.as_object_mut().unwrap().remove(k);
@@ -244,12 +253,7 @@ fn sigint_and_sigterm_stop_the_run_cleanly_keeping_partial_outputs() {
         let out = d.join("out");
         let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
         let pid = l.pid();
-        let t = Instant::now();
-        while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains("all robots connected")
-        {
-            assert!(t.elapsed() < Duration::from_secs(30), "run never started");
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        wait_until_stepping(&out);
         std::thread::sleep(Duration::from_millis(200));
         let all = children(pid);
         nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), sig).unwrap();
@@ -277,11 +281,7 @@ fn hung_agent_fails_the_run_within_the_barrier_timeout() {
     let out = d.join("out");
     let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
     let pid = l.pid();
-    let t = Instant::now();
-    while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains("all robots connected") {
-        assert!(t.elapsed() < Duration::from_secs(30), "run never started");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_until_stepping(&out);
     std::thread::sleep(Duration::from_millis(200));
     let all = children(pid);
     let (victim, _) = all.iter().find(|(_, c)| c.contains(" agent ") && c.ends_with("--id 2 ")).unwrap().clone();

@@ -190,6 +190,16 @@ enum Phase {
     Two { relax: f64 },
 }
 
+impl Phase {
+    /// How far the collision constraints are shifted: the slack `s` in Phase I, `relax` in Phase II.
+    fn shift(self, s: f64) -> f64 {
+        match self {
+            Phase::One => s,
+            Phase::Two { relax } => relax,
+        }
+    }
+}
+
 /// Normalised constraint values at a point: collision, speed, acceleration.
 struct Constraints {
     col: Vec<f64>,
@@ -293,10 +303,7 @@ impl BarrierSolver {
     /// Barrier merit `t * objective - sum log(-f)`, or `None` outside the domain.
     fn merit(&self, prob: &MpcProblem, cost: &dyn StageCost, phase: Phase, u: &[Vec2], s: f64, t: f64) -> Option<f64> {
         let (ps, vs) = prob.rollout(u);
-        let shift = match phase {
-            Phase::One => s,
-            Phase::Two { relax } => relax,
-        };
+        let shift = phase.shift(s);
         let c = self.constraints(prob, u, &ps, &vs, shift);
         if !c.all_strict() {
             return None;
@@ -539,10 +546,7 @@ impl BarrierSolver {
     /// Longest step (<= 1) keeping every linearised constraint strictly feasible.
     fn max_step(&self, prob: &MpcProblem, phase: Phase, u: &[Vec2], s: f64, du: &[Vec2], ds: f64) -> f64 {
         let (ps, vs) = prob.rollout(u);
-        let shift = match phase {
-            Phase::One => s,
-            Phase::Two { relax } => relax,
-        };
+        let shift = phase.shift(s);
         let c = self.constraints(prob, u, &ps, &vs, shift);
         // Direction of positions and velocities (linear part of the dynamics).
         let zero = MpcProblem { position: Vec2::zeros(), velocity: Vec2::zeros(), ..prob.clone() };
@@ -585,10 +589,7 @@ impl BarrierSolver {
         let n = u.len();
         let dt = prob.dt;
         let (ps, vs) = prob.rollout(u);
-        let shift = match phase {
-            Phase::One => s,
-            Phase::Two { relax } => relax,
-        };
+        let shift = phase.shift(s);
         let c = self.constraints(prob, u, &ps, &vs, shift);
         let d2 = prob.safe_distance.powi(2);
         let vl2 = Self::speed_limit(prob).powi(2);

@@ -150,6 +150,10 @@ pub struct LinkOverride {
 }
 
 /// Communication imperfections: defaults for every link plus per-link overrides.
+///
+/// The link fields repeat [`LinkParams`] instead of flattening it because
+/// serde cannot combine `flatten` with `deny_unknown_fields`, and unknown
+/// fields must stay errors.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Comm {
