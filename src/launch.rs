@@ -77,7 +77,8 @@ pub fn run_multi_process(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
         (Some(mut summary), None) => {
             summary.wall_s = started.elapsed().as_secs_f64();
             std::fs::write(&summary_path, serde_json::to_string_pretty(&summary)? + "\n")?;
-            Ok(Outcome { summary, trajectory })
+            let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();
+            Ok(Outcome { summary, trajectory, particles })
         }
         (Some(summary), Some(e)) => Err(e.context(format!(
             "run incomplete after {} steps; partial outputs in {}",

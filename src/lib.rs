@@ -124,6 +124,9 @@ pub fn write_outputs(dir: &Path, scenario: &Scenario, outcome: &sim::Outcome) ->
     write("provenance.json", &(serde_json::to_string_pretty(&provenance())? + "\n"))?;
     write("scenario.toml", &toml::to_string(scenario)?)?;
     write("trajectory.csv", &outcome.trajectory)?;
+    if let Some(p) = &outcome.particles {
+        write("particles.csv", p)?;
+    }
     // Last: a summary.json present means the run's other files are complete.
     write("summary.json", &(serde_json::to_string_pretty(&outcome.summary)? + "\n"))
 }

@@ -294,7 +294,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let r = swarm_world::process::run(&s, &mut ports);
             let mut summary = r.summary;
             summary.wall_s = started.elapsed().as_secs_f64();
-            swarm::write_outputs(&out, &s, &swarm::sim::Outcome { summary, trajectory: r.trajectory })?;
+            let outcome = swarm::sim::Outcome { summary, trajectory: r.trajectory, particles: None };
+            swarm::write_outputs(&out, &s, &outcome)?;
             match r.error {
                 Some(e) => {
                     tracing::error!("{e}");
@@ -310,8 +311,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             let mut ports = swarm_common::ipc::RobotPorts::open(&run, id, s.robot_count(), barrier)?;
             match swarm_agent::process::run(&s, id, &mut ports) {
-                Ok(steps) => {
+                Ok((steps, robot)) => {
                     tracing::info!(robot = id, steps, "done");
+                    // The main robot writes its particle snapshots next to the run's other outputs.
+                    if let (Some(csv), Some(dir)) = (robot.particles_csv(), proc.logs.parent()) {
+                        std::fs::write(dir.join("particles.csv"), csv).context("writing particles.csv")?;
+                    }
                     Ok(())
                 }
                 Err(e) => {

@@ -75,10 +75,20 @@ pub fn write_figures(run_dirs: &[PathBuf], out_dir: &Path) -> Result<Vec<PathBuf
         ("distance.svg", distance_figure(&runs)),
         ("estimate_error.svg", estimate_error_figure(&runs)),
     ];
-    let mut written = Vec::with_capacity(figures.len());
+    let mut written = Vec::with_capacity(figures.len() + 1);
     for (name, figure) in figures {
         let path = out_dir.join(name);
         figure.draw(&path).with_context(|| format!("drawing {}", path.display()))?;
+        written.push(path);
+    }
+    // Particles like Fig. 6, when the first run logged snapshots (`output.particle_steps`).
+    let particles_csv = run_dirs[0].join("particles.csv");
+    if particles_csv.exists() {
+        let text =
+            std::fs::read_to_string(&particles_csv).with_context(|| format!("reading {}", particles_csv.display()))?;
+        let snapshots = parse_particles(&text).with_context(|| format!("parsing {}", particles_csv.display()))?;
+        let path = out_dir.join("particles.svg");
+        particles_figure(&runs[0], &snapshots).draw(&path).with_context(|| format!("drawing {}", path.display()))?;
         written.push(path);
     }
     Ok(written)
@@ -567,6 +577,53 @@ fn trajectories_figure(runs: &[Run]) -> Figure {
     series.push(legend(ESTIMATE_COLOR, 1, Dash::Solid, format!("estimate, 2σ ellipse ({})", first.label)));
     Figure {
         title: "Trajectories",
+        x_desc: "x (m)",
+        y_desc: "y (m)",
+        size: TRAJECTORY_SIZE,
+        equal_aspect: true,
+        series,
+        markers,
+    }
+}
+
+/// `particles.csv` rows (step, px, py) grouped by step, in file order.
+fn parse_particles(text: &str) -> Result<Vec<(u64, Vec<(f64, f64)>)>> {
+    let mut out: Vec<(u64, Vec<(f64, f64)>)> = Vec::new();
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        ensure!(f.len() == 3, "line {}: expected step,px,py", i + 1);
+        let step: u64 = f[0].parse().with_context(|| format!("line {}: bad step", i + 1))?;
+        let p = (f[1].parse::<f64>()?, f[2].parse::<f64>()?);
+        match out.last_mut() {
+            Some((s, ps)) if *s == step => ps.push(p),
+            _ => out.push((step, vec![p])),
+        }
+    }
+    Ok(out)
+}
+
+/// The main robot's particles at the logged steps, with the true obstacle and the main robot.
+fn particles_figure(run: &Run, snapshots: &[(u64, Vec<(f64, f64)>)]) -> Figure {
+    let obstacle = run.obstacle_by_step();
+    let mut series = Vec::new();
+    let mut markers = Vec::new();
+    for (i, (step, ps)) in snapshots.iter().enumerate() {
+        let color = run_color(i);
+        markers.extend(ps.iter().map(|&pos| Marker { pos, color: color.mix(0.5), radius: 1 }));
+        if let Some(&o) = obstacle.get(step) {
+            markers.push(Marker { pos: o, color: BLACK.to_rgba(), radius: 4 });
+        }
+        if let Some(r) = run.main.iter().find(|s| s.step == *step) {
+            markers.push(Marker { pos: r.pos, color: darker(color).to_rgba(), radius: 4 });
+        }
+        let time = run.main.iter().find(|s| s.step == *step).map_or(f64::NAN, |s| s.time);
+        series.push(
+            Series::new(color, 3, Dash::Solid, Vec::new()).label(format!("particles, step {step} (t = {time:.1} s)")),
+        );
+    }
+    series.push(Series::new(BLACK, 3, Dash::Solid, Vec::new()).label("obstacle (true)"));
+    Figure {
+        title: "Particles of the main robot's filter",
         x_desc: "x (m)",
         y_desc: "y (m)",
         size: TRAJECTORY_SIZE,

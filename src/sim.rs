@@ -16,6 +16,8 @@ pub struct Outcome {
     pub summary: Summary,
     /// `trajectory.csv` contents.
     pub trajectory: String,
+    /// `particles.csv` contents, when the scenario asks for particle snapshots.
+    pub particles: Option<String>,
 }
 
 /// Runs one episode of a validated scenario in this process: the same world
@@ -50,5 +52,5 @@ pub fn run_in_process(s: &Scenario) -> anyhow::Result<Outcome> {
     let run = episode.finish(None);
     let mut summary = run.summary;
     summary.wall_s = started.elapsed().as_secs_f64();
-    Ok(Outcome { summary, trajectory: run.trajectory })
+    Ok(Outcome { summary, trajectory: run.trajectory, particles: robots[0].particles_csv() })
 }

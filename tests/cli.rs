@@ -72,6 +72,30 @@ fn same_scenario_and_seed_give_identical_outputs() {
 }
 
 #[test]
+fn particle_snapshots_are_written_and_drawn_identically_in_both_modes() {
+    let d = tmp("particles");
+    let mut csvs = Vec::new();
+    for mode in [None, Some("--in-process")] {
+        let out = d.join(if mode.is_some() { "ip" } else { "mp" });
+        let mut c = swarm();
+        c.args(["run", "configs/case2.toml", "--seed", "1", "--set", "output.particle_steps=[0,7]", "--out"]).arg(&out);
+        c.args(mode);
+        assert!(c.status().unwrap().success());
+        let csv = std::fs::read_to_string(out.join("particles.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 1 + 2 * 300);
+        let svg = std::fs::read_to_string(out.join("particles.svg")).unwrap();
+        let doc = roxmltree::Document::parse(&svg).unwrap();
+        let texts: Vec<&str> = doc.descendants().filter(|n| n.has_tag_name("text")).filter_map(|n| n.text()).collect();
+        assert!(
+            texts.iter().any(|t| t.contains("Particles")) && texts.iter().any(|t| t.contains("step 7")),
+            "{texts:?}"
+        );
+        csvs.push(csv);
+    }
+    assert_eq!(csvs[0], csvs[1], "particles differ between multi-process and in-process runs");
+}
+
+#[test]
 fn invalid_scenario_exits_2_naming_the_field() {
     let d = tmp("invalid");
     let f = d.join("bad.toml");

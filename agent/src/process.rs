@@ -5,8 +5,9 @@ use crate::Robot;
 use swarm_common::config::Scenario;
 use swarm_common::transport::RobotLink;
 
-/// Runs robot `id` until the world says the episode is over. Returns the steps taken.
-pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: &mut L) -> Result<u64, L::Error> {
+/// Runs robot `id` until the world says the episode is over. Returns the
+/// steps taken and the robot (for its particle snapshots).
+pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: &mut L) -> Result<(u64, Robot), L::Error> {
     let mut robot = Robot::new(scenario, id);
     let mut first = true;
     let mut steps = 0;
@@ -15,7 +16,7 @@ pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: &mut L) -> Result<u
         first = false;
         if input.finished != 0 {
             tracing::info!(robot = id, step = input.step, "episode over");
-            return Ok(steps);
+            return Ok((steps, robot));
         }
         step(&mut robot, link, &input)?;
         steps += 1;

@@ -34,7 +34,12 @@ pub struct Robot {
     input: Option<StepInput>,
     inbox: Inbox,
     late_fusion: LateFusion,
+    particle_steps: Vec<u64>,
+    snapshots: Vec<(u64, Vec<[f64; 2]>)>,
 }
+
+/// Particles kept per snapshot for `particles.csv`.
+const SNAPSHOT_PARTICLES: usize = 300;
 
 impl Robot {
     /// Robot `id` of `scenario` (0 = main, 1.. = observers).
@@ -75,7 +80,23 @@ impl Robot {
             input: None,
             inbox: Inbox::new(&scenario.comm, scenario.seed, id, scenario.robot_count()),
             late_fusion: scenario.comm.late_fusion,
+            particle_steps: if id == MAIN_ROBOT { scenario.output.particle_steps.clone() } else { Vec::new() },
+            snapshots: Vec::new(),
         }
+    }
+
+    /// `particles.csv` (step, px, py) of the particle snapshots taken so far, if any.
+    pub fn particles_csv(&self) -> Option<String> {
+        if self.snapshots.is_empty() {
+            return None;
+        }
+        let mut csv = String::from("step,px,py\n");
+        for (step, ps) in &self.snapshots {
+            for p in ps {
+                csv.push_str(&format!("{step},{},{}\n", p[0], p[1]));
+            }
+        }
+        Some(csv)
     }
 
     /// This robot's id.
@@ -113,6 +134,10 @@ impl Robot {
             self.filter.update_lagged(m, &self.sensor, lag);
         }
         let estimate = self.filter.estimate();
+        if self.particle_steps.contains(&input.step) {
+            let ps = self.filter.subsample(SNAPSHOT_PARTICLES.min(self.filter.particles().len()));
+            self.snapshots.push((input.step, ps.iter().map(|p| [p[0], p[1]]).collect()));
+        }
         let prob = self.problem(&input, &estimate);
         let started = Instant::now();
         let sol: MpcSolution = match &mut self.planner {

@@ -50,6 +50,17 @@ pub struct Scenario {
     pub runtime: Runtime,
     /// Communication imperfections on the measurement broadcast.
     pub comm: Comm,
+    /// Extra outputs.
+    pub output: Output,
+}
+
+/// Extra outputs of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Output {
+    /// Steps at which the main robot's particles are written to `particles.csv`
+    /// (a 300-particle low-variance subsample; drawn as `particles.svg`, like the paper's Fig. 6).
+    pub particle_steps: Vec<u64>,
 }
 
 /// Random extra delay of a link.
@@ -365,6 +376,7 @@ impl Default for Scenario {
             planner: Planner::default(),
             runtime: Runtime::default(),
             comm: Comm::default(),
+            output: Output::default(),
         }
     }
 }
