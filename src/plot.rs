@@ -586,9 +586,12 @@ fn trajectories_figure(runs: &[Run]) -> Figure {
     }
 }
 
+/// One logged step's particle positions.
+type Snapshot = (u64, Vec<(f64, f64)>);
+
 /// `particles.csv` rows (step, px, py) grouped by step, in file order.
-fn parse_particles(text: &str) -> Result<Vec<(u64, Vec<(f64, f64)>)>> {
-    let mut out: Vec<(u64, Vec<(f64, f64)>)> = Vec::new();
+fn parse_particles(text: &str) -> Result<Vec<Snapshot>> {
+    let mut out: Vec<Snapshot> = Vec::new();
     for (i, line) in text.lines().enumerate().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
         ensure!(f.len() == 3, "line {}: expected step,px,py", i + 1);
@@ -603,7 +606,7 @@ fn parse_particles(text: &str) -> Result<Vec<(u64, Vec<(f64, f64)>)>> {
 }
 
 /// The main robot's particles at the logged steps, with the true obstacle and the main robot.
-fn particles_figure(run: &Run, snapshots: &[(u64, Vec<(f64, f64)>)]) -> Figure {
+fn particles_figure(run: &Run, snapshots: &[Snapshot]) -> Figure {
     let obstacle = run.obstacle_by_step();
     let mut series = Vec::new();
     let mut markers = Vec::new();
