@@ -6,7 +6,12 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "swarm", version, about = "Information-seeking robot swarm simulator (robust MPC + particle filters)")]
+#[command(
+    name = "swarm",
+    version,
+    about = "Information-seeking robot swarm simulator (robust MPC + particle filters)",
+    after_help = "Units everywhere: m, m/s, m/s^2, s; time steps are dt = 0.1 s unless the scenario says otherwise.\nExit codes: 0 success, 2 invalid input (the message names the field), 1 runtime failure.\nScenario reference (every field, unit and default): README.md, section \"Scenario reference\"."
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -15,6 +20,9 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run one episode; print a one-line summary; write DIR/summary.json and DIR/trajectory.csv.
+    #[command(
+        after_help = "By default one world process and one process per robot run in lockstep over iceoryx2;\n--in-process runs the same step logic in this process (byte-identical trajectory.csv).\nDIR also gets scenario.toml (resolved), provenance.json, SVG figures and, for multi-process runs, logs/.\nThe summary line gives path length (m), true minimum distance to the obstacle (m), the main robot's\nestimation RMSE (m) and its median MPC solve time (us). A collision is a result: exit code 0."
+    )]
     Run {
         /// Scenario TOML file (default: the built-in case 4).
         scenario: Option<PathBuf>,
@@ -41,6 +49,9 @@ enum Command {
     },
     /// Run scenarios over a range of seeds (single-process runs, JOBS at a
     /// time); write every run under DIR and a table to DIR/summary.md.
+    #[command(
+        after_help = "Writes DIR/<scenario>[-<grid point>]-seed<N>/ per run, DIR/runs.csv (one row per run, every summary field),\nDIR/summary.csv and DIR/summary.md (per scenario and grid point: n, margin-violation rate, goal rate, and\nmean with 95% confidence interval of path length (m), time to goal (s), min distance (m), estimation RMSE (m),\nMPC solve time (us)). Resumable: runs whose directory already holds complete outputs of the same resolved\nscenario are not run again, so an interrupted sweep (Ctrl-C) finishes the rest when started again.\nExample: swarm sweep configs/case4.toml --seeds 0..10 --grid comm.drop_probability=0,0.5 --grid comm.delay_steps=0,5"
+    )]
     Sweep {
         /// Scenario TOML files.
         #[arg(required = true)]
