@@ -38,6 +38,9 @@ pub fn run_in_process(s: &Scenario) -> anyhow::Result<Outcome> {
         // Phase 1: every robot senses and broadcasts.
         for (robot, link) in robots.iter_mut().zip(links.iter_mut()) {
             let input = link.next_input(step == 0)?;
+            if robot.wants_peer_plans() && step > 0 {
+                robot.set_peer_plans(link.peer_plans(step - 1)?);
+            }
             link.broadcast(robot.sense(&input))?;
         }
         // Phase 2: every robot fuses what it received and plans.

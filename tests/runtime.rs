@@ -151,6 +151,9 @@ fn faulty_links_multi_process_equals_in_process() {
         "comm.jitter=geometric",
         "--set",
         "comm.jitter_steps=1.5",
+        // Joint planning reads the peers' plans over the transport too.
+        "--set",
+        "planner.coordination=joint",
     ];
     assert_identical_with("configs/case4.toml", "2", "faults", &faults);
 }

@@ -95,5 +95,5 @@ fn observer_plan(b: Bencher) {
     let hyp = f.subsample(20);
     let prob = MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), ..case4_problem() };
     let mut planner = InformationPlanner::new(MODEL, 20, 15);
-    b.bench_local(|| divan::black_box(planner.plan(&prob, &hyp)));
+    b.bench_local(|| divan::black_box(planner.plan(&prob, &hyp, &[])));
 }

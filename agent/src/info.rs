@@ -22,16 +22,48 @@ use swarm_common::{Mat2, Vec2};
 /// and its gradient with respect to `sensor` (nats/m). `positions` are the
 /// hypotheses with equal weights.
 pub fn mutual_information(model: &SensorModel, sensor: Vec2, positions: &[Vec2]) -> (f64, Vec2) {
+    mutual_information_with(model, sensor, positions, None)
+}
+
+/// The other robots' log-densities `sum_r l_ab(sensor_r)` for every pair
+/// (row-major M x M): their measurements are independent of this robot's, so
+/// the joint log-density is the sum.
+pub fn peer_log_densities(model: &SensorModel, peers: &[Vec2], positions: &[Vec2]) -> Vec<f64> {
+    let m = positions.len();
+    let mut out = vec![0.0; m * m];
+    for &q in peers {
+        let sights: Vec<Sight> = positions.iter().map(|&x| Sight::new(q, x)).collect();
+        for (a, (&xa, sa)) in positions.iter().zip(&sights).enumerate() {
+            for (b, (&xb, sb)) in positions.iter().zip(&sights).enumerate() {
+                out[a * m + b] += model.pair_log_density_with(xa, sa, xb, sb).0;
+            }
+        }
+    }
+    out
+}
+
+/// MI of this robot's measurement taken together with the peers'
+/// (`peers`: [`peer_log_densities`]), minus nothing: the joint information of
+/// all of them, whose gradient is this robot's contribution. `None` = alone.
+pub fn mutual_information_with(
+    model: &SensorModel,
+    sensor: Vec2,
+    positions: &[Vec2],
+    peers: Option<&[f64]>,
+) -> (f64, Vec2) {
     let m = positions.len();
     let w = 1.0 / m as f64;
     let sights: Vec<Sight> = positions.iter().map(|&x| Sight::new(sensor, x)).collect();
     let mut mi = 0.0;
     let mut grad = Vec2::zeros();
     let mut ls = vec![(0.0, Vec2::zeros()); m];
-    for (&xa, sa) in positions.iter().zip(&sights) {
+    for (a, (&xa, sa)) in positions.iter().zip(&sights).enumerate() {
         let mut max = f64::NEG_INFINITY;
-        for ((l, &xb), sb) in ls.iter_mut().zip(positions).zip(&sights) {
+        for (b, ((l, &xb), sb)) in ls.iter_mut().zip(positions).zip(&sights).enumerate() {
             *l = model.pair_log_density_with(xa, sa, xb, sb);
+            if let Some(p) = peers {
+                l.0 += p[a * m + b];
+            }
             max = max.max(l.0);
         }
         // log-sum-exp over b, and the softmax-weighted gradient.
@@ -56,14 +88,22 @@ struct InformationCost<'a> {
     model: &'a SensorModel,
     /// `positions[k-1]`: hypotheses at horizon step k.
     positions: Vec<Vec<Vec2>>,
+    /// `peers[k-1]`: the other robots' log-densities at step k (joint planning), if any.
+    peers: Vec<Option<Vec<f64>>>,
+}
+
+impl InformationCost<'_> {
+    fn mi(&self, k: usize, p: Vec2) -> (f64, Vec2) {
+        mutual_information_with(self.model, p, &self.positions[k - 1], self.peers[k - 1].as_deref())
+    }
 }
 
 impl StageCost for InformationCost<'_> {
     fn value(&self, k: usize, p: Vec2) -> f64 {
-        -mutual_information(self.model, p, &self.positions[k - 1]).0
+        -self.mi(k, p).0
     }
     fn gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
-        let (_, g) = mutual_information(self.model, p, &self.positions[k - 1]);
+        let (_, g) = self.mi(k, p);
         // The MI Hessian is indefinite; a proximal term scaled to the gradient
         // makes one Newton step move a planned position about MI_STEP_LENGTH.
         let curvature = (g.norm() / MI_STEP_LENGTH).max(1e-9);
@@ -99,8 +139,9 @@ impl InformationPlanner {
 
     /// Plans from `hypotheses` (equally weighted obstacle states). Starts from
     /// the best of the shifted previous plan and a fan of constant-heading
-    /// manoeuvres, then climbs the MI with the barrier method.
-    pub fn plan(&mut self, prob: &MpcProblem, hypotheses: &[State]) -> MpcSolution {
+    /// manoeuvres, then climbs the MI with the barrier method. `peers[r][k-1]`
+    /// is where robot r will measure at horizon step k (empty: plan alone).
+    pub fn plan(&mut self, prob: &MpcProblem, hypotheses: &[State], peers: &[Vec<Vec2>]) -> MpcSolution {
         let n = prob.horizon();
         let positions: Vec<Vec<Vec2>> = (1..=n)
             .map(|k| {
@@ -108,7 +149,13 @@ impl InformationPlanner {
                 hypotheses.iter().map(|s| Vec2::new(s[0] + s[2] * tau, s[1] + s[3] * tau)).collect()
             })
             .collect();
-        let cost = InformationCost { model: &self.model, positions };
+        let peer_terms = (1..=n)
+            .map(|k| {
+                let at: Vec<Vec2> = peers.iter().filter_map(|r| r.get(k - 1).or(r.last()).copied()).collect();
+                (!at.is_empty()).then(|| peer_log_densities(&self.model, &at, &positions[k - 1]))
+            })
+            .collect();
+        let cost = InformationCost { model: &self.model, positions, peers: peer_terms };
         let mut candidates: Vec<Vec<Vec2>> = Vec::new();
         if let Some(w) = &self.warm {
             candidates.push(w.clone());
@@ -177,6 +224,37 @@ mod tests {
     }
 
     #[test]
+    fn joint_mi_rewards_a_view_the_peers_do_not_have() {
+        let model = SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 };
+        // A 5 x 4 grid 3 m apart: uncertain in both directions.
+        let cloud: Vec<Vec2> =
+            (0..20).map(|i| Vec2::new(((i % 5) as f64 - 2.0) * 3.0, ((i / 5) as f64 - 1.5) * 3.0)).collect();
+        // A peer already looks along y.
+        let peer = peer_log_densities(&model, &[Vec2::new(0.0, 60.0)], &cloud);
+        let same = mutual_information_with(&model, Vec2::new(0.0, 60.0), &cloud, Some(&peer)).0;
+        let other = mutual_information_with(&model, Vec2::new(60.0, 0.0), &cloud, Some(&peer)).0;
+        assert!(other > same + 0.3, "joint MI: duplicate view {same}, complementary view {other}");
+        // Alone, the two views are worth the same (the cloud is symmetric enough).
+        let (a, b) = (
+            mutual_information(&model, Vec2::new(0.0, 60.0), &cloud).0,
+            mutual_information(&model, Vec2::new(60.0, 0.0), &cloud).0,
+        );
+        assert!((a - b).abs() < 0.5 * (other - same), "{a} vs {b}");
+        // The gradient with peers still matches finite differences.
+        let s = Vec2::new(30.0, 25.0);
+        let (_, g) = mutual_information_with(&model, s, &cloud, Some(&peer));
+        let h = 1e-5;
+        for i in 0..2 {
+            let mut e = Vec2::zeros();
+            e[i] = h;
+            let fd = (mutual_information_with(&model, s + e, &cloud, Some(&peer)).0
+                - mutual_information_with(&model, s - e, &cloud, Some(&peer)).0)
+                / (2.0 * h);
+            assert!((fd - g[i]).abs() < 1e-6 + 1e-4 * fd.abs(), "{fd} vs {}", g[i]);
+        }
+    }
+
+    #[test]
     fn mi_gradient_matches_finite_differences() {
         for kind in [SensorKind::Position, SensorKind::Range] {
             let model = SensorModel { kind, sigma_d: 1.0, sigma_b: 10.0 };
@@ -213,7 +291,7 @@ mod tests {
                 .collect(),
         };
         let mut planner = InformationPlanner::new(model, 20, 30);
-        let sol = planner.plan(&prob, &hyp);
+        let sol = planner.plan(&prob, &hyp, &[]);
         assert_eq!(sol.max_violation, 0.0);
         let first = mutual_information(&model, prob.position, &cloud_elongated_along_y()).0;
         let last = mutual_information(&model, *sol.positions.last().unwrap(), &cloud_elongated_along_y()).0;

@@ -29,6 +29,9 @@ pub fn step<L: RobotLink>(
     link: &mut L,
     input: &swarm_common::messages::StepInput,
 ) -> Result<(), L::Error> {
+    if robot.wants_peer_plans() && input.step > 0 {
+        robot.set_peer_plans(link.peer_plans(input.step - 1)?);
+    }
     let m = robot.sense(input);
     link.broadcast(m)?;
     let peers = link.gather_measurements(input.step)?;

@@ -6,7 +6,7 @@ use crate::mpc::{BarrierSettings, MpcProblem, MpcSolution, ObstaclePrediction, R
 use std::time::Instant;
 use swarm_common::Vec2;
 use swarm_common::comm::Inbox;
-use swarm_common::config::{LateFusion, Scenario};
+use swarm_common::config::{Coordination, LateFusion, Scenario};
 use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Plan, StepInput, status};
 use swarm_common::motion::propagate_position_cov;
 use swarm_common::rng::{Purpose, stream};
@@ -36,6 +36,9 @@ pub struct Robot {
     late_fusion: LateFusion,
     particle_steps: Vec<u64>,
     snapshots: Vec<(u64, Vec<[f64; 2]>)>,
+    coordination: Coordination,
+    /// The peers' plans of the previous step (joint information planning).
+    peer_plans: Vec<Plan>,
 }
 
 /// Particles kept per snapshot for `particles.csv`.
@@ -82,6 +85,8 @@ impl Robot {
             late_fusion: scenario.comm.late_fusion,
             particle_steps: if id == MAIN_ROBOT { scenario.output.particle_steps.clone() } else { Vec::new() },
             snapshots: Vec::new(),
+            coordination: scenario.planner.coordination,
+            peer_plans: Vec::new(),
         }
     }
 
@@ -102,6 +107,17 @@ impl Robot {
     /// This robot's id.
     pub fn id(&self) -> u32 {
         self.id
+    }
+
+    /// Whether this robot plans with its peers' plans (call
+    /// [`Robot::set_peer_plans`] each step before [`Robot::sense`] if so).
+    pub fn wants_peer_plans(&self) -> bool {
+        self.coordination == Coordination::Joint && self.id != MAIN_ROBOT
+    }
+
+    /// The peers' plans of the previous step, for joint information planning.
+    pub fn set_peer_plans(&mut self, plans: Vec<Plan>) {
+        self.peer_plans = plans;
     }
 
     /// Phase 1 of a step: takes the world's input and returns the
@@ -144,7 +160,14 @@ impl Robot {
             Planner::Main { mpc, goal } => mpc.plan(&prob, *goal),
             Planner::Observer(p) => {
                 let hyp = self.filter.subsample(p.mi_particles());
-                p.plan(&prob, &hyp)
+                // A plan made at step t-1 covers steps t..; horizon step k of this plan is its entry k.
+                let peers: Vec<Vec<Vec2>> = self
+                    .peer_plans
+                    .iter()
+                    .filter(|q| q.len > 1)
+                    .map(|q| q.positions[1..q.len as usize].iter().map(|x| Vec2::new(x[0], x[1])).collect())
+                    .collect();
+                p.plan(&prob, &hyp, &peers)
             }
         };
         let solve_us = started.elapsed().as_secs_f64() * 1e6;

@@ -349,10 +349,25 @@ pub struct Mpc {
     pub gap_tolerance: f64,
 }
 
+/// Whether observers account for the other robots' measurements.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Coordination {
+    /// Each observer maximises the MI of its own measurements (the paper).
+    #[default]
+    Independent,
+    /// Each observer maximises the MI of its measurements jointly with the
+    /// measurements every other robot will take along its last published
+    /// plan, so observers do not duplicate each other's views.
+    Joint,
+}
+
 /// Information-seeking planner settings (Eq. 4-5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Planner {
+    /// `independent` (the paper) or `joint` (account for the peers' plans).
+    pub coordination: Coordination,
     /// Particles (low-variance subsample of the filter's) used in the MI estimate.
     pub mi_particles: usize,
     /// Cap on gradient iterations per plan.
@@ -427,7 +442,7 @@ impl Default for Mpc {
 
 impl Default for Planner {
     fn default() -> Self {
-        Planner { mi_particles: 20, max_iterations: 15 }
+        Planner { coordination: Coordination::Independent, mi_particles: 20, max_iterations: 15 }
     }
 }
 

@@ -265,6 +265,7 @@ pub struct RobotPorts {
     meas_sub: Subscriber<Svc, Measurement, ()>,
     control: Publisher<Svc, Control, ()>,
     plan: Publisher<Svc, Plan, ()>,
+    plans: Subscriber<Svc, Plan, ()>,
     wake_robots: Notifier<Svc>,
     wake_world: Notifier<Svc>,
     listener: Listener<Svc>,
@@ -368,10 +369,9 @@ impl RobotPorts {
             .publisher_builder()
             .create()
             .map_err(ice("control publisher"))?;
-        let plan = pubsub::<Plan>(&node, "swarm/plan", MAX_ROBOTS, MAX_ROBOTS)?
-            .publisher_builder()
-            .create()
-            .map_err(ice("plan publisher"))?;
+        let plan_service = pubsub::<Plan>(&node, "swarm/plan", MAX_ROBOTS, MAX_ROBOTS)?;
+        let plans = plan_service.subscriber_builder().create().map_err(ice("plan subscriber"))?;
+        let plan = plan_service.publisher_builder().create().map_err(ice("plan publisher"))?;
         let robots_ev = event(&node, "swarm/wake/robots")?;
         let listener = robots_ev.listener_builder().create().map_err(ice("listener"))?;
         let wake_robots = robots_ev.notifier_builder().create().map_err(ice("notifier"))?;
@@ -384,6 +384,7 @@ impl RobotPorts {
             meas_sub,
             control,
             plan,
+            plans,
             wake_robots,
             wake_world,
             listener,
@@ -449,6 +450,19 @@ impl RobotPorts {
         Ok(got)
     }
 
+    /// Every peer's plan of `step` received so far (plans of a step are all
+    /// published before the world releases the next step), ordered by robot.
+    pub fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, IpcError> {
+        let mut got: BTreeMap<u32, Plan> = BTreeMap::new();
+        while let Some(sample) = self.plans.receive().map_err(ice("receive plan"))? {
+            let p = *sample.payload();
+            if p.step == step && p.robot != self.id {
+                got.insert(p.robot, p);
+            }
+        }
+        Ok(got.into_values().collect())
+    }
+
     /// Sends the control to the world and the plan to whoever listens.
     pub fn send_control(&mut self, c: Control, p: Plan) -> Result<(), IpcError> {
         self.plan.send_copy(p).map_err(ice("send plan"))?;
@@ -484,6 +498,9 @@ impl crate::transport::RobotLink for RobotPorts {
     }
     fn send_control(&mut self, c: Control, p: Plan) -> Result<(), IpcError> {
         RobotPorts::send_control(self, c, p)
+    }
+    fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, IpcError> {
+        RobotPorts::peer_plans(self, step)
     }
 }
 

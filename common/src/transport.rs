@@ -32,6 +32,9 @@ pub trait RobotLink {
     fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, Self::Error>;
     /// Sends the control to the world and the plan to the peers.
     fn send_control(&mut self, c: Control, p: Plan) -> Result<(), Self::Error>;
+    /// Every peer's plan made at `step`, ordered by robot. Called before this
+    /// robot broadcasts at step + 1, when no peer can have planned step + 1 yet.
+    fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, Self::Error>;
 }
 
 /// A message the in-memory bus expected but did not hold: the caller broke
@@ -139,5 +142,11 @@ impl RobotLink for MemoryRobot {
         q.plans.retain(|x| x.robot != p.robot);
         q.plans.push(p);
         Ok(())
+    }
+    fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, OutOfOrder> {
+        let q = self.0.q.borrow();
+        let mut got: Vec<Plan> = q.plans.iter().filter(|p| p.step == step && p.robot != self.1).copied().collect();
+        got.sort_by_key(|p| p.robot);
+        Ok(got)
     }
 }
