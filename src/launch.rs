@@ -42,13 +42,24 @@ fn terminate(p: &Proc) {
     let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
 }
 
-/// Registers SIGINT and SIGTERM to set a flag instead of killing the process.
+/// The process-wide flag SIGINT and SIGTERM set instead of killing the
+/// process; registered once, on first use. Every later run of this process
+/// sees it, so an interrupted sweep or timing loop stops instead of going on.
 pub fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    if let Some(f) = FLAG.get() {
+        return Ok(f.clone());
+    }
     let flag = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, flag.clone()).context("installing a signal handler")?;
     }
-    Ok(flag)
+    Ok(FLAG.get_or_init(|| flag).clone())
+}
+
+/// Whether this process was asked to stop (SIGINT/SIGTERM) since it registered the flag.
+pub fn stop_requested() -> bool {
+    stop_flag().is_ok_and(|f| f.load(Ordering::Relaxed))
 }
 
 /// How often the launcher looks at its children (it sleeps in between).
@@ -60,11 +71,14 @@ const SUPERVISE_PERIOD: Duration = Duration::from_millis(10);
 pub fn run_multi_process(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     let stop = stop_flag()?;
+    if stop.load(Ordering::Relaxed) {
+        return Err(anyhow!("interrupted by a signal before the run started"));
+    }
+    crate::clear_outputs(dir)?;
     std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("creating {}", dir.display()))?;
-    std::fs::write(dir.join("provenance.json"), serde_json::to_string_pretty(&crate::provenance())? + "\n")?;
+    crate::write_atomic(&dir.join("provenance.json"), &(serde_json::to_string_pretty(&crate::provenance())? + "\n"))?;
     let scenario_path = dir.join("scenario.toml");
-    std::fs::write(&scenario_path, toml::to_string(s).context("encoding the scenario")?)
-        .with_context(|| format!("writing {}", scenario_path.display()))?;
+    crate::write_atomic(&scenario_path, &toml::to_string(s).context("encoding the scenario")?)?;
     let run = RunId::unique();
     let exe = std::env::current_exe().context("locating the swarm executable")?;
     let result = supervise(s, dir, &run, &exe, &scenario_path, &stop);
@@ -76,7 +90,7 @@ pub fn run_multi_process(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
     match (summary, error) {
         (Some(mut summary), None) => {
             summary.wall_s = started.elapsed().as_secs_f64();
-            std::fs::write(&summary_path, serde_json::to_string_pretty(&summary)? + "\n")?;
+            crate::write_atomic(&summary_path, &(serde_json::to_string_pretty(&summary)? + "\n"))?;
             let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();
             Ok(Outcome { summary, trajectory, particles })
         }

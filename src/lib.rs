@@ -115,20 +115,46 @@ pub fn provenance() -> serde_json::Value {
 /// `provenance.json` into `dir`.
 pub fn write_outputs(dir: &Path, scenario: &Scenario, outcome: &sim::Outcome) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating output directory {}", dir.display()))?;
-    let write = |name: &str, text: &str| -> anyhow::Result<()> {
-        // Write-then-rename, so a killed run never leaves a truncated file behind.
-        let tmp = dir.join(format!(".{name}.tmp"));
-        std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, dir.join(name)).with_context(|| format!("writing {}/{name}", dir.display()))
-    };
-    write("provenance.json", &(serde_json::to_string_pretty(&provenance())? + "\n"))?;
-    write("scenario.toml", &toml::to_string(scenario)?)?;
-    write("trajectory.csv", &outcome.trajectory)?;
+    write_atomic(&dir.join("provenance.json"), &(serde_json::to_string_pretty(&provenance())? + "\n"))?;
+    write_atomic(&dir.join("scenario.toml"), &toml::to_string(scenario)?)?;
+    write_atomic(&dir.join("trajectory.csv"), &outcome.trajectory)?;
     if let Some(p) = &outcome.particles {
-        write("particles.csv", p)?;
+        write_atomic(&dir.join("particles.csv"), p)?;
     }
     // Last: a summary.json present means the run's other files are complete.
-    write("summary.json", &(serde_json::to_string_pretty(&outcome.summary)? + "\n"))
+    write_atomic(&dir.join("summary.json"), &(serde_json::to_string_pretty(&outcome.summary)? + "\n"))
+}
+
+/// Writes `text` to `path` through a temporary file and a rename, so a killed
+/// process never leaves a truncated file behind.
+pub fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
+    let name = path.file_name().map_or("out".into(), |n| n.to_string_lossy().to_string());
+    let tmp = path.with_file_name(format!(".{name}.tmp"));
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Removes the outputs of an earlier run from `dir`, so a new run never
+/// mixes with stale files (e.g. an old particles.csv).
+pub fn clear_outputs(dir: &Path) -> anyhow::Result<()> {
+    for name in [
+        "summary.json",
+        "trajectory.csv",
+        "particles.csv",
+        "scenario.toml",
+        "provenance.json",
+        "trajectories.svg",
+        "distance.svg",
+        "estimate_error.svg",
+        "particles.svg",
+    ] {
+        match std::fs::remove_file(dir.join(name)) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e).with_context(|| format!("removing the old {}/{name}", dir.display())),
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

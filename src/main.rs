@@ -189,14 +189,13 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { scenario, seed, out, in_process, sets } => {
-            let mut s =
-                swarm::load_scenario_with(scenario.as_deref(), &sets).map_err(|e| InvalidInput(e.to_string()))?;
-            if let Some(seed) = seed {
-                s.seed = seed;
-            }
+        Command::Run { scenario, seed, out, in_process, mut sets } => {
+            // --seed is an override like any other, validated with the rest.
+            sets.extend(seed.map(|seed| format!("seed={seed}")));
+            let s = swarm::load_scenario_with(scenario.as_deref(), &sets).map_err(|e| InvalidInput(e.to_string()))?;
             let dir = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)));
             let outcome = if in_process {
+                swarm::clear_outputs(&dir)?;
                 let o = swarm::sim::run_in_process(&s)?;
                 swarm::write_outputs(&dir, &s, &o)?;
                 o
@@ -233,8 +232,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let (a, b) = seeds
                 .split_once("..")
                 .and_then(|(a, b)| Some((a.parse::<u64>().ok()?, b.parse::<u64>().ok()?)))
-                .filter(|(a, b)| a < b)
-                .ok_or_else(|| InvalidInput(format!("--seeds {seeds:?}: expected A..B with integers A < B")))?;
+                .filter(|(a, b)| a < b && *b <= i64::MAX as u64)
+                .ok_or_else(|| {
+                    InvalidInput(format!("--seeds {seeds:?}: expected A..B with integers 0 <= A < B <= {}", i64::MAX))
+                })?;
             let seeds: Vec<u64> = (a..b).collect();
             let tasks = swarm::sweep::tasks(&scenarios, &grid, &seeds).map_err(|e| InvalidInput(e.to_string()))?;
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
@@ -326,7 +327,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     tracing::info!(robot = id, steps, "done");
                     // The main robot writes its particle snapshots next to the run's other outputs.
                     if let (Some(csv), Some(dir)) = (robot.particles_csv(), proc.logs.parent()) {
-                        std::fs::write(dir.join("particles.csv"), csv).context("writing particles.csv")?;
+                        swarm::write_atomic(&dir.join("particles.csv"), &csv)?;
                     }
                     Ok(())
                 }

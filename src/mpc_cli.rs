@@ -83,6 +83,16 @@ impl ProblemJson {
         if !(self.alpha.is_finite() && self.alpha >= 0.0) {
             errs.push(format!("alpha = {}: expected a finite number >= 0", self.alpha));
         }
+        if let Some(g) = self.gap_tolerance
+            && !(g.is_finite() && g > 0.0)
+        {
+            errs.push(format!("gap_tolerance = {g}: expected a finite number > 0"));
+        }
+        if let Some(n) = self.max_newton_iterations
+            && !(1..=100_000).contains(&n)
+        {
+            errs.push(format!("max_newton_iterations = {n}: expected an integer in 1..=100000"));
+        }
         if self.horizon == 0 || self.horizon > 1000 {
             errs.push(format!("horizon = {}: expected an integer in 1..=1000", self.horizon));
         }

@@ -93,11 +93,16 @@ pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> 
                         i
                     };
                     let Some(t) = tasks.get(i) else { break };
+                    if multi_process && crate::launch::stop_requested() {
+                        // Interrupted: leave the remaining runs for the next invocation.
+                        break;
+                    }
                     let dir = out.join(&t.dir);
                     let r = finished(&dir, &t.scenario).map(Ok).unwrap_or_else(|| {
                         if multi_process {
                             crate::launch::run_multi_process(&t.scenario, &dir).map(|o| o.summary)
                         } else {
+                            crate::clear_outputs(&dir)?;
                             run_in_process(&t.scenario).and_then(|o: Outcome| {
                                 crate::write_outputs(&dir, &t.scenario, &o)?;
                                 Ok(o.summary)
@@ -115,7 +120,12 @@ pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> 
         }
     });
     bar.finish();
-    results.into_inner().expect("sweep results poisoned").into_iter().map(|r| r.expect("every task ran")).collect()
+    results
+        .into_inner()
+        .expect("sweep results poisoned")
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err(anyhow::anyhow!("not run: the sweep was interrupted"))))
+        .collect()
 }
 
 /// The summary of a finished run of exactly this scenario, if `dir` holds one.

@@ -299,3 +299,56 @@ fn interrupted_sweep_resumes_with_the_same_tables() {
         without_timing(std::fs::read_to_string(fresh.join("summary.md")).unwrap())
     );
 }
+
+#[test]
+fn hostile_inputs_are_rejected_or_solved_without_hanging() {
+    let d = tmp("hostile");
+    let obstacle: Vec<serde_json::Value> =
+        (0..20).map(|_| serde_json::json!({"mean": [110.0, 0.0], "cov": [[1e200, 0.0], [0.0, 1e200]]})).collect();
+    let base = serde_json::json!({
+        "dt": 0.1, "horizon": 20, "safe_distance": 10.0, "alpha": 1.0, "v_max": 40.0, "a_max": 40.0,
+        "goal": [0.0, 0.0], "position": [150.0, 0.0], "velocity": [-30.0, 0.0], "obstacle": obstacle
+    });
+    let f = d.join("p.json");
+    // Absurd covariance: must come back (any status), not spin.
+    std::fs::write(&f, base.to_string()).unwrap();
+    let mut child = swarm().args(["mpc", "--problem"]).arg(&f).stdout(std::process::Stdio::null()).spawn().unwrap();
+    let t = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t.elapsed() > std::time::Duration::from_secs(20) {
+            let _ = child.kill();
+            panic!("swarm mpc hung on a huge covariance");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    for (key, value, needle) in [
+        ("gap_tolerance", serde_json::json!(0.0), "gap_tolerance"),
+        ("max_newton_iterations", serde_json::json!(0), "max_newton"),
+    ] {
+        let mut p = base.clone();
+        p[key] = value;
+        std::fs::write(&f, p.to_string()).unwrap();
+        let o = swarm().args(["mpc", "--problem"]).arg(&f).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{key}");
+        assert!(String::from_utf8_lossy(&o.stderr).contains(needle));
+    }
+    let o = swarm().args(["run", "--in-process", "--seed", "18446744073709551615"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = swarm().args(["run", "--in-process", "--set", "comm.jitter_steps=1e30"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("comm.jitter_steps"));
+}
+
+#[test]
+fn a_new_run_never_keeps_stale_outputs() {
+    let d = tmp("stale").join("run");
+    let run = |extra: &[&str]| {
+        let mut c = swarm();
+        c.args(["run", "configs/case2.toml", "--in-process", "--out"]).arg(&d).args(extra);
+        assert!(c.status().unwrap().success());
+    };
+    run(&["--set", "output.particle_steps=[0]"]);
+    assert!(d.join("particles.csv").exists() && d.join("particles.svg").exists());
+    run(&[]);
+    assert!(!d.join("particles.csv").exists() && !d.join("particles.svg").exists());
+}

@@ -47,13 +47,7 @@ fn faults_never_shift_sensor_noise_or_filter_randomness() {
     assert_eq!(oa[..n], ob[..n]);
     assert_ne!(a.trajectory, b.trajectory, "faults had no effect");
     let c = &b.summary.comm.total;
-    assert!(c.dropped > 0 && c.delayed > 0 && c.sent == c.delivered + c.dropped + c.too_late + queued(&b), "{c:?}");
-}
-
-/// Messages still in flight when the episode ended.
-fn queued(o: &swarm::sim::Outcome) -> u64 {
-    let c = &o.summary.comm.total;
-    c.sent - c.delivered - c.dropped - c.too_late
+    assert!(c.dropped > 0 && c.delayed > 0 && c.sent == c.delivered + c.dropped + c.too_late + c.in_flight, "{c:?}");
 }
 
 #[test]

@@ -236,8 +236,9 @@ const STEP_FRACTION: f64 = 0.99;
 /// trace the central path far from the solution, which the warm start
 /// already is not.
 const T0_RANGE: f64 = 1e12;
-/// One Phase I attempt may use 1/PHASE_ONE_SHARE of the iteration cap.
-const PHASE_ONE_SHARE: usize = 2;
+/// One Phase I attempt may use 1/PHASE_ONE_SHARE of the iteration cap, so the
+/// halvings N, N/2, ..., 1 fit in Phase I's own budget (one cap).
+const PHASE_ONE_SHARE: usize = 5;
 /// Newton decrement at which the last centering stops.
 const NEWTON_EPS: f64 = 1e-6;
 /// Newton decrement at which an intermediate centering stops: intermediate
@@ -289,9 +290,11 @@ impl BarrierSolver {
         };
         let vl = Self::speed_limit(prob);
         let (_, vs) = prob.rollout(&u);
-        if vs.iter().any(|v| v.norm() >= vl * 0.999) {
-            let mut v = prob.velocity;
-            for uj in u.iter_mut() {
+        // From the first step that reaches the speed limit on (typically only the repeated
+        // last control of a shifted plan), brake instead: speeds then fall strictly.
+        if let Some(first) = vs.iter().position(|v| v.norm() >= vl * (1.0 - 1e-9)) {
+            let mut v = if first == 0 { prob.velocity } else { vs[first - 1] };
+            for uj in u.iter_mut().skip(first) {
                 let s = v.norm();
                 *uj = if s > 0.0 { -v * ((0.9 * prob.a_max * prob.dt / s).min(0.5) / prob.dt) } else { Vec2::zeros() };
                 v += *uj * prob.dt;
@@ -343,6 +346,7 @@ impl BarrierSolver {
                     Err(worst) => {
                         let (u_full, worst_full) = full.get_or_insert_with(|| (u.clone(), worst)).clone();
                         if active == 1 || iterations >= self.settings.max_newton_iterations {
+                            // (Phase I has used its budget: one cap, shared by the attempts.)
                             // Already inside the margin: flee, i.e. keep the whole horizon's least
                             // violation and relax every collision constraint just past it.
                             u = u_full;
@@ -381,7 +385,7 @@ impl BarrierSolver {
         // horizon can still be tried when this one proves infeasible.
         let budget = *iterations + self.settings.max_newton_iterations.div_ceil(PHASE_ONE_SHARE);
         let mut capped = self.clone();
-        capped.settings.max_newton_iterations = budget.min(self.settings.max_newton_iterations);
+        capped.settings.max_newton_iterations = budget;
         loop {
             let done = capped.center(prob, cost, Phase::One, u, &mut s, t, NEWTON_EPS, iterations, true);
             let worst = worst_at(u);
@@ -398,6 +402,21 @@ impl BarrierSolver {
 
     /// Phase II, the barrier method proper, from a strictly feasible `u`.
     fn phase_two(
+        &self,
+        prob: &MpcProblem,
+        cost: &dyn StageCost,
+        u: Vec<Vec2>,
+        iterations: usize,
+        relax: f64,
+        feasible: bool,
+    ) -> MpcSolution {
+        // Phase II has a cap of its own, whatever Phase I used.
+        let mut this = self.clone();
+        this.settings.max_newton_iterations = iterations + self.settings.max_newton_iterations;
+        this.phase_two_capped(prob, cost, u, iterations, relax, feasible)
+    }
+
+    fn phase_two_capped(
         &self,
         prob: &MpcProblem,
         cost: &dyn StageCost,
@@ -423,9 +442,11 @@ impl BarrierSolver {
                 converged = true;
                 break;
             }
-            if centred {
-                t *= self.settings.mu;
+            if !centred || !(t * self.settings.mu).is_finite() {
+                // No Newton step possible (or t would overflow): stop with what we have.
+                break;
             }
+            t *= self.settings.mu;
         }
         let status = if !feasible {
             SolveStatus::Infeasible
@@ -458,6 +479,7 @@ impl BarrierSolver {
         let t = if gg > 0.0 { -g_obj.dot(&g_bar) / gg } else { 1.0 };
         let scale = objective(cost, &prob.rollout(u).0).abs().max(1.0);
         let upper = m / (self.settings.gap_tolerance * scale);
+        let upper = if upper.is_finite() && upper > 0.0 { upper } else { 1.0 };
         let lower = upper / T0_RANGE;
         if t.is_finite() && t > 0.0 { t.clamp(lower, upper) } else { lower }
     }

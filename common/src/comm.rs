@@ -56,7 +56,7 @@ impl LinkModel {
                 if q >= 1.0 { 0 } else { ((1.0 - u_delay).ln() / (1.0 - q).ln()).floor() as u64 }
             }
         };
-        Some(p.delay_steps + extra)
+        Some(p.delay_steps.saturating_add(extra))
     }
 }
 
@@ -100,7 +100,7 @@ impl Inbox {
             self.counters[from].sent += 1;
             match self.links[from].transmit(d) {
                 None => self.counters[from].dropped += 1,
-                Some(delay) => self.queue.push((m.step + delay, *m)),
+                Some(delay) => self.queue.push((m.step.saturating_add(delay), *m)),
             }
         }
         let mut due = Vec::new();

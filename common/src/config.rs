@@ -343,7 +343,7 @@ pub struct Mpc {
     pub v_max: f64,
     /// Acceleration limit, m/s^2.
     pub a_max: f64,
-    /// Cap on Newton iterations per solve (all barrier rounds together).
+    /// Cap on Newton iterations per solve phase (Phase I attempts share one cap, Phase II has one).
     pub max_newton_iterations: usize,
     /// Stop when the barrier's duality-gap bound m/t is below this fraction of the cost.
     pub gap_tolerance: f64,
@@ -446,6 +446,9 @@ impl Default for Planner {
     }
 }
 
+/// Most particle-history entries one robot may keep (16 bytes each: 320 MB).
+const MAX_HISTORY_ENTRIES: u64 = 20_000_000;
+
 /// Collects range problems, each naming its field path.
 struct Check(Vec<String>);
 
@@ -493,6 +496,9 @@ impl Scenario {
             probability(c, &format!("{at}burst_exit"), p.burst_exit);
             probability(c, &format!("{at}burst_loss"), p.burst_loss);
             c.non_negative(&format!("{at}jitter_steps"), p.jitter_steps);
+            if p.jitter_steps > 10_000.0 {
+                c.0.push(format!("{at}jitter_steps = {}: expected at most 10000", p.jitter_steps));
+            }
             c.non_negative(&format!("{at}range_m"), p.range_m);
             c.non_negative(&format!("{at}loss_per_100m"), p.loss_per_100m);
             if p.delay_steps > 10_000 {
@@ -502,6 +508,14 @@ impl Scenario {
         params(c, "comm.", &self.comm.link_params(u32::MAX, u32::MAX));
         if self.comm.max_lag_steps > 1000 {
             c.0.push(format!("comm.max_lag_steps = {}: expected at most 1000", self.comm.max_lag_steps));
+        }
+        // Each robot keeps (max_lag_steps + 1) positions per particle (16 bytes each).
+        let history = self.filter.particles as u64 * (self.comm.max_lag_steps + 1);
+        if history > MAX_HISTORY_ENTRIES {
+            c.0.push(format!(
+                "comm.max_lag_steps = {} with filter.particles = {}: {history} history entries per robot, expected at most {MAX_HISTORY_ENTRIES} (lower either)",
+                self.comm.max_lag_steps, self.filter.particles
+            ));
         }
         let n = self.robot_count() as u32;
         for (i, o) in self.comm.links.iter().enumerate() {
@@ -534,7 +548,18 @@ impl Scenario {
         if self.name.is_empty() || !self.name.chars().all(|ch| ch.is_ascii_alphanumeric() || "-_.".contains(ch)) {
             c.0.push(format!("name = {:?}: expected a non-empty name of letters, digits, '-', '_' or '.'", self.name));
         }
+        if self.seed > i64::MAX as u64 {
+            c.0.push(format!("seed = {}: expected at most {} (TOML integers are 64-bit signed)", self.seed, i64::MAX));
+        }
         c.positive("dt", self.dt);
+        for (i, &s) in self.output.particle_steps.iter().enumerate() {
+            if s >= self.max_steps {
+                c.0.push(format!(
+                    "output.particle_steps[{i}] = {s}: expected a step below max_steps = {}",
+                    self.max_steps
+                ));
+            }
+        }
         if self.max_steps == 0 || self.max_steps > 1_000_000 {
             c.0.push(format!("max_steps = {}: expected an integer in 1..=1000000", self.max_steps));
         }
@@ -578,7 +603,9 @@ impl Scenario {
         c.positive("mpc.v_max", self.mpc.v_max);
         c.positive("mpc.a_max", self.mpc.a_max);
         c.int_range("mpc.max_newton_iterations", self.mpc.max_newton_iterations, 1, 100_000);
-        c.positive("mpc.gap_tolerance", self.mpc.gap_tolerance);
+        if c.finite("mpc.gap_tolerance", self.mpc.gap_tolerance) && !(1e-12..=1.0).contains(&self.mpc.gap_tolerance) {
+            c.0.push(format!("mpc.gap_tolerance = {}: expected a number in 1e-12..=1", self.mpc.gap_tolerance));
+        }
         c.int_range("planner.mi_particles", self.planner.mi_particles, 2, 2000);
         if self.planner.mi_particles > self.filter.particles {
             c.0.push(format!(

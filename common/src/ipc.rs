@@ -39,6 +39,16 @@ pub enum IpcError {
         /// iceoryx2's error.
         detail: String,
     },
+    /// A robot heard nothing from the world in time.
+    #[error("agent-{robot}: no input from the world for step {step} within {timeout_ms} ms")]
+    NoInput {
+        /// The waiting robot.
+        robot: u32,
+        /// The step it waited for.
+        step: u64,
+        /// The timeout, ms.
+        timeout_ms: u64,
+    },
     /// The process was asked to stop (SIGINT/SIGTERM).
     #[error("interrupted at step {0}")]
     Interrupted(u64),
@@ -272,6 +282,8 @@ pub struct RobotPorts {
     barrier: LockstepBarrier,
     peers: Vec<u32>,
     pending: Vec<Measurement>,
+    /// The step whose input this robot waits for next.
+    next_step: u64,
 }
 
 fn node(config: &Config, name: &str) -> Result<Node<Svc>, IpcError> {
@@ -391,6 +403,7 @@ impl RobotPorts {
             barrier,
             peers: (0..robots as u32).filter(|&i| i != id).collect(),
             pending: Vec::new(),
+            next_step: 0,
         })
     }
 
@@ -406,14 +419,18 @@ impl RobotPorts {
                 last_hello = Some(Instant::now());
             }
             if let Some(s) = self.input.receive().map_err(ice("receive input"))? {
-                return Ok(*s.payload());
+                let input = *s.payload();
+                self.next_step = input.step + 1;
+                return Ok(input);
+            }
+            if self.barrier.aborted() {
+                return Err(IpcError::Interrupted(self.next_step));
             }
             let now = Instant::now();
             if now >= deadline {
-                return Err(IpcError::Timeout {
-                    step: 0,
-                    phase: "input",
-                    missing: vec![],
+                return Err(IpcError::NoInput {
+                    robot: self.id,
+                    step: self.next_step,
                     timeout_ms: self.barrier.timeout.as_millis() as u64,
                 });
             }

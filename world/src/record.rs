@@ -66,6 +66,8 @@ pub struct LinkStats {
     pub delayed: u64,
     /// Arrived beyond the lag window and discarded.
     pub too_late: u64,
+    /// Still delayed on the link when the episode ended.
+    pub in_flight: u64,
     /// Mean delay of the delivered messages, steps.
     pub mean_delay_steps: f64,
 }
@@ -102,6 +104,7 @@ impl CommSummary {
                 dropped: k.dropped.into(),
                 delayed: k.delayed.into(),
                 too_late: k.too_late.into(),
+                in_flight: u64::from(k.sent) - u64::from(k.delivered) - u64::from(k.dropped) - u64::from(k.too_late),
                 mean_delay_steps: if k.delivered > 0 { k.delay_sum as f64 / k.delivered as f64 } else { 0.0 },
             };
             total.sent += s.sent;
@@ -109,6 +112,7 @@ impl CommSummary {
             total.dropped += s.dropped;
             total.delayed += s.delayed;
             total.too_late += s.too_late;
+            total.in_flight += s.in_flight;
             delay_sum += k.delay_sum;
             links.push(s);
         }
