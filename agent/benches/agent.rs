@@ -43,7 +43,17 @@ fn filter_predict_update(b: Bencher, m: usize) {
     });
 }
 
-/// The case-4 geometry one second in: main robot closing on the crossing obstacle.
+/// The case-4 geometry one second in: main robot closing on the crossing obstacle,
+/// `ahead` steps later along the forecast.
+fn forecast(ahead: usize) -> Vec<ObstaclePrediction> {
+    (1..=20)
+        .map(|k| ObstaclePrediction {
+            mean: Vec2::new(75.0, -12.0 + 0.8 * (k + ahead) as f64),
+            cov: Mat2::new(0.3, 0.05, 0.05, 1.0) + Mat2::identity() * (0.01 * (k * k) as f64),
+        })
+        .collect()
+}
+
 fn case4_problem() -> MpcProblem {
     MpcProblem {
         dt: 0.1,
@@ -51,33 +61,34 @@ fn case4_problem() -> MpcProblem {
         alpha: 1.0,
         v_max: 40.0,
         a_max: 40.0,
-        position: Vec2::new(118.0, 0.5),
+        position: Vec2::new(121.9, 0.4),
         velocity: Vec2::new(-39.0, 1.0),
-        obstacle: (1..=20)
-            .map(|k| ObstaclePrediction {
-                mean: Vec2::new(75.0, -12.0 + 0.8 * k as f64),
-                cov: Mat2::new(0.3, 0.05, 0.05, 1.0) + Mat2::identity() * (0.01 * (k * k) as f64),
-            })
-            .collect(),
+        obstacle: forecast(0),
     }
+}
+
+/// One closed-loop step: the previous solve, the state its first control leads to,
+/// the forecast one step on, and the previous plan shifted as the warm start.
+fn closed_loop_step() -> (MpcProblem, Vec<Vec2>) {
+    let prev = case4_problem();
+    let solver = BarrierSolver::new(BarrierSettings::default());
+    let sol = solver.solve(&prev, &GoalCost { goal: Vec2::zeros() }, None);
+    let (p, v) = swarm_common::motion::double_integrator(prev.position, prev.velocity, sol.controls[0], prev.dt);
+    (MpcProblem { position: p, velocity: v, obstacle: forecast(1), ..prev }, shift(&sol.controls))
 }
 
 #[divan::bench]
 fn mpc_solve_cold(b: Bencher) {
-    let prob = case4_problem();
+    let (prob, _) = closed_loop_step();
     let solver = BarrierSolver::new(BarrierSettings::default());
     b.bench_local(|| divan::black_box(solver.solve(&prob, &GoalCost { goal: Vec2::zeros() }, None)));
 }
 
 #[divan::bench]
 fn mpc_solve_warm(b: Bencher) {
-    let prob = case4_problem();
+    let (prob, warm) = closed_loop_step();
     let solver = BarrierSolver::new(BarrierSettings::default());
-    let cost = GoalCost { goal: Vec2::zeros() };
-    // Warm start: the previous step's solution, shifted, re-solved from the state it predicted.
-    let prev = MpcProblem { position: Vec2::new(121.9, 0.4), ..prob.clone() };
-    let warm = shift(&solver.solve(&prev, &cost, None).controls);
-    b.bench_local(|| divan::black_box(solver.solve(&prob, &cost, Some(&warm))));
+    b.bench_local(|| divan::black_box(solver.solve(&prob, &GoalCost { goal: Vec2::zeros() }, Some(&warm))));
 }
 
 #[divan::bench]

@@ -290,11 +290,13 @@ impl BarrierSolver {
         };
         let vl = Self::speed_limit(prob);
         let (_, vs) = prob.rollout(&u);
-        // From the first step that reaches the speed limit on (typically only the repeated
-        // last control of a shifted plan), brake instead: speeds then fall strictly.
-        if let Some(first) = vs.iter().position(|v| v.norm() >= vl * (1.0 - 1e-9)) {
-            let mut v = if first == 0 { prob.velocity } else { vs[first - 1] };
-            for uj in u.iter_mut().skip(first) {
+        // A shifted optimal plan lies on the constraint boundary, where the barrier method
+        // crawls (closed-loop benchmark: 200 iterations without converging from the shifted
+        // plan, 95 from a braking start). So the plan is kept only while it stays clear of the
+        // speed limit; cruising at v_max, the start is a braking sequence instead.
+        if vs.iter().any(|v| v.norm() >= vl * 0.999) {
+            let mut v = prob.velocity;
+            for uj in u.iter_mut() {
                 let s = v.norm();
                 *uj = if s > 0.0 { -v * ((0.9 * prob.a_max * prob.dt / s).min(0.5) / prob.dt) } else { Vec2::zeros() };
                 v += *uj * prob.dt;
