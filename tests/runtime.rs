@@ -91,6 +91,16 @@ fn leftovers(pid: u32) -> Vec<String> {
     out
 }
 
+/// Case 4 with enough particles to keep a run going while a test acts on it,
+/// plus `extra` TOML, written to `dir/name.toml`.
+fn slow_case4(dir: &Path, name: &str, extra: &str) -> PathBuf {
+    let text =
+        std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ");
+    let f = dir.join(format!("{name}.toml"));
+    std::fs::write(&f, text + extra).unwrap();
+    f
+}
+
 /// Waits until the world process has logged that every robot connected.
 fn wait_until_stepping(out: &Path) {
     let t = Instant::now();
@@ -177,10 +187,7 @@ fn seven_robot_swarm_multi_process_equals_in_process() {
 fn one_process_per_robot_while_running_and_none_after() {
     let d = tmp("procs");
     // Enough particles to keep the run going while we look.
-    let text =
-        std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ");
-    let f = d.join("slow.toml");
-    std::fs::write(&f, text).unwrap();
+    let f = slow_case4(&d, "slow", "");
     let l = Launcher::start(&["run", f.to_str().unwrap()], &d.join("out"));
     let pid = l.pid();
     let t = Instant::now();
@@ -206,11 +213,7 @@ fn one_process_per_robot_while_running_and_none_after() {
 #[test]
 fn killed_agent_fails_the_run_cleanly() {
     let d = tmp("kill");
-    let text =
-        std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ")
-            + "\n[runtime]\nbarrier_timeout_ms = 3000\n";
-    let f = d.join("kill.toml");
-    std::fs::write(&f, text).unwrap();
+    let f = slow_case4(&d, "kill", "\n[runtime]\nbarrier_timeout_ms = 3000\n");
     let out = d.join("out");
     let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
     let pid = l.pid();
@@ -249,10 +252,7 @@ fn killed_agent_fails_the_run_cleanly() {
 fn sigint_and_sigterm_stop_the_run_cleanly_keeping_partial_outputs() {
     for (name, sig) in [("sigint", nix::sys::signal::Signal::SIGINT), ("sigterm", nix::sys::signal::Signal::SIGTERM)] {
         let d = tmp(name);
-        let text =
-            std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ");
-        let f = d.join("slow.toml");
-        std::fs::write(&f, text).unwrap();
+        let f = slow_case4(&d, "slow", "");
         let out = d.join("out");
         let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
         let pid = l.pid();
@@ -276,11 +276,7 @@ fn sigint_and_sigterm_stop_the_run_cleanly_keeping_partial_outputs() {
 #[test]
 fn hung_agent_fails_the_run_within_the_barrier_timeout() {
     let d = tmp("hang");
-    let text =
-        std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 20000 ")
-            + "\n[runtime]\nbarrier_timeout_ms = 2000\n";
-    let f = d.join("hang.toml");
-    std::fs::write(&f, text).unwrap();
+    let f = slow_case4(&d, "hang", "\n[runtime]\nbarrier_timeout_ms = 2000\n");
     let out = d.join("out");
     let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
     let pid = l.pid();
