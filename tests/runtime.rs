@@ -73,6 +73,12 @@ fn children(pid: u32) -> Vec<(u32, String)> {
     out
 }
 
+/// The pid of the agent process with robot `id` launched by `launcher`.
+fn agent_pid(launcher: u32, id: u32) -> u32 {
+    let tail = format!("--id {id} ");
+    children(launcher).into_iter().find(|(_, c)| c.contains(" agent ") && c.ends_with(&tail)).expect("agent process").0
+}
+
 /// Shared-memory files and roots of runs launched by `pid`.
 fn leftovers(pid: u32) -> Vec<String> {
     let tag = format!("swarm{pid}x");
@@ -217,20 +223,9 @@ fn killed_agent_fails_the_run_cleanly() {
     let out = d.join("out");
     let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
     let pid = l.pid();
-    // Wait until the run is stepping (the world has logged its robots connected and a few steps passed).
-    let t = Instant::now();
-    let victim = loop {
-        assert!(t.elapsed() < Duration::from_secs(30), "agents never started");
-        let log = std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default();
-        if log.contains("all robots connected") {
-            std::thread::sleep(Duration::from_millis(300));
-            let c = children(pid);
-            if let Some((p, _)) = c.iter().find(|(_, cmd)| cmd.contains(" agent ") && cmd.ends_with("--id 1 ")) {
-                break *p;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    wait_until_stepping(&out);
+    std::thread::sleep(Duration::from_millis(300));
+    let victim = agent_pid(pid, 1);
     let all = children(pid);
     nix::sys::signal::kill(nix::unistd::Pid::from_raw(victim as i32), nix::sys::signal::Signal::SIGKILL).unwrap();
     let killed_at = Instant::now();
@@ -283,7 +278,7 @@ fn hung_agent_fails_the_run_within_the_barrier_timeout() {
     wait_until_stepping(&out);
     std::thread::sleep(Duration::from_millis(200));
     let all = children(pid);
-    let (victim, _) = all.iter().find(|(_, c)| c.contains(" agent ") && c.ends_with("--id 2 ")).unwrap().clone();
+    let victim = agent_pid(pid, 2);
     // SIGSTOP: the process is alive but never answers.
     nix::sys::signal::kill(nix::unistd::Pid::from_raw(victim as i32), nix::sys::signal::Signal::SIGSTOP).unwrap();
     let stopped_at = Instant::now();

@@ -20,17 +20,14 @@ fn measurement(step: u64, sensor: [f64; 2]) -> Measurement {
     Measurement { step, sender: 0, kind: 0, sensor_position: sensor, value: [75.0, -12.0] }
 }
 
+/// The scenario defaults' filter with `m` particles.
+fn filter_settings(m: usize) -> FilterSettings {
+    FilterSettings { particles: m, ..FilterSettings::from_scenario(&swarm_common::config::Scenario::default()) }
+}
+
 #[divan::bench(args = [2000, 10000])]
 fn filter_predict_update(b: Bencher, m: usize) {
-    let settings = FilterSettings {
-        particles: m,
-        accel_noise: 1.0,
-        init_velocity_std: 10.0,
-        resample_threshold: 0.5,
-        roughening: 0.2,
-        history_steps: 4,
-    };
-    let mut f = ParticleFilter::new(settings, stream(0, Purpose::Filter, 0));
+    let mut f = ParticleFilter::new(filter_settings(m), stream(0, Purpose::Filter, 0));
     f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
     b.bench_local(|| {
         f.predict(0.1);
@@ -93,15 +90,7 @@ fn mpc_solve_warm(b: Bencher) {
 
 #[divan::bench]
 fn observer_plan(b: Bencher) {
-    let settings = FilterSettings {
-        particles: 2000,
-        accel_noise: 1.0,
-        init_velocity_std: 10.0,
-        resample_threshold: 0.5,
-        roughening: 0.2,
-        history_steps: 4,
-    };
-    let mut f = ParticleFilter::new(settings, stream(0, Purpose::Filter, 1));
+    let mut f = ParticleFilter::new(filter_settings(2000), stream(0, Purpose::Filter, 1));
     f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
     let hyp = f.subsample(20);
     let prob = MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), ..case4_problem() };

@@ -31,6 +31,22 @@ pub struct FilterSettings {
     pub history_steps: usize,
 }
 
+impl FilterSettings {
+    /// The settings a scenario gives every robot's filter (history long
+    /// enough for the scenario's late-measurement window).
+    pub fn from_scenario(s: &swarm_common::config::Scenario) -> Self {
+        let f = &s.filter;
+        FilterSettings {
+            particles: f.particles,
+            accel_noise: f.accel_noise,
+            init_velocity_std: f.init_velocity_std,
+            resample_threshold: f.resample_threshold,
+            roughening: f.roughening,
+            history_steps: s.comm.max_lag_steps as usize,
+        }
+    }
+}
+
 /// Weighted mean and covariance of the particle set.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Estimate {

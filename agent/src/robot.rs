@@ -48,15 +48,10 @@ impl Robot {
     /// Robot `id` of `scenario` (0 = main, 1.. = observers).
     pub fn new(scenario: &Scenario, id: u32) -> Self {
         let f = &scenario.filter;
-        let settings = FilterSettings {
-            particles: f.particles,
-            accel_noise: f.accel_noise,
-            init_velocity_std: f.init_velocity_std,
-            resample_threshold: f.resample_threshold,
-            roughening: f.roughening,
-            history_steps: scenario.comm.max_lag_steps as usize,
-        };
-        let filter = ParticleFilter::new(settings, stream(scenario.seed, Purpose::Filter, id as u64));
+        let filter = ParticleFilter::new(
+            FilterSettings::from_scenario(scenario),
+            stream(scenario.seed, Purpose::Filter, id as u64),
+        );
         let planner = if id == MAIN_ROBOT {
             let settings = BarrierSettings {
                 max_newton_iterations: scenario.mpc.max_newton_iterations,
