@@ -50,7 +50,7 @@ enum Command {
     /// Run scenarios over a range of seeds (single-process runs, JOBS at a
     /// time); write every run under DIR and a table to DIR/summary.md.
     #[command(
-        after_help = "Writes DIR/<scenario>[-<grid point>]-seed<N>/ per run, DIR/runs.csv (one row per run, every summary field),\nDIR/summary.csv and DIR/summary.md (per scenario and grid point: n, margin-violation rate, goal rate, and\nmean with 95% confidence interval of path length (m), time to goal (s), min distance (m), estimation RMSE (m),\nMPC solve time (us)). Resumable: runs whose directory already holds complete outputs of the same resolved\nscenario are not run again, so an interrupted sweep (Ctrl-C) finishes the rest when started again.\nExample: swarm sweep configs/case4.toml --seeds 0..10 --grid comm.drop_probability=0,0.5 --grid comm.delay_steps=0,5"
+        after_help = "Writes DIR/<scenario>[-<grid point>]-seed<N>/ per run, DIR/runs.csv (one row per run, every summary field),\nDIR/summary.csv and DIR/summary.md (per scenario and grid point: n, margin-violation rate, goal rate, and\nmean with 95% confidence interval of path length (m), time to goal (s), min distance (m), estimation RMSE (m),\nestimation NEES (2 = consistent filter), MPC solve time (us)). Resumable: runs whose directory already holds complete outputs of the same resolved\nscenario are not run again, so an interrupted sweep (Ctrl-C) finishes the rest when started again.\nExample: swarm sweep configs/case4.toml --seeds 0..10 --grid comm.drop_probability=0,0.5 --grid comm.delay_steps=0,5"
     )]
     Sweep {
         /// Scenario TOML files.

@@ -157,11 +157,12 @@ pub struct GroupStats {
 pub type Metric = fn(&Summary) -> Option<f64>;
 
 /// Metrics averaged per grid point: (column name, value of one run).
-pub const METRICS: [(&str, Metric); 5] = [
+pub const METRICS: [(&str, Metric); 6] = [
     ("path_length_m", |s| Some(s.path_length_m)),
     ("time_to_goal_s", |s| s.time_to_goal_s),
     ("min_distance_m", |s| Some(s.min_distance_m)),
     ("estimation_rmse_m", |s| Some(s.estimation_rmse_m)),
+    ("estimation_nees", |s| Some(s.estimation_nees)),
     ("mpc_solve_us_median", |s| Some(s.mpc_solve_us.median)),
 ];
 
@@ -194,7 +195,7 @@ pub fn group_stats(rows: &[(String, Summary)]) -> Vec<GroupStats> {
 /// The per-grid-point table in Markdown (mean ± 95% CI).
 pub fn summary_table(rows: &[(String, Summary)]) -> String {
     let mut md = String::from(
-        "| scenario | n | margin violated | reached goal | path length (m) | time to goal (s) | min distance (m) | estimation RMSE (m) | MPC median (us) |\n|---|---|---|---|---|---|---|---|---|\n",
+        "| scenario | n | margin violated | reached goal | path length (m) | time to goal (s) | min distance (m) | estimation RMSE (m) | NEES | MPC median (us) |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for g in group_stats(rows) {
         let _ = write!(md, "| {} | {} | {}/{} | {}/{} |", g.label, g.n, g.violated, g.n, g.reached, g.n);

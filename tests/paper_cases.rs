@@ -28,6 +28,18 @@ fn observers_shrink_the_estimation_error() {
     assert!(rmse[0] > rmse[1] && rmse[1] > rmse[2], "RMSE case2/3/4: {rmse:?}");
 }
 
+/// The margin `alpha * sigma` is only as honest as sigma: the main robot's
+/// filter must be consistent (mean NEES of a 2-D position about 2; an
+/// overconfident filter, e.g. one that lost the obstacle after an unlucky
+/// first reading, scores in the hundreds).
+#[test]
+fn the_main_robots_filter_is_consistent() {
+    for c in 2..=4 {
+        let nees = mean(&runs(c, &SEEDS), |s| s.estimation_nees);
+        assert!((1.0..4.0).contains(&nees), "case {c}: mean NEES {nees}");
+    }
+}
+
 #[test]
 fn case1_without_robustness_violates_the_margin() {
     let rs = runs(1, &SEEDS);

@@ -13,6 +13,8 @@ fn main() {
         init_velocity_std: 10.0,
         resample_threshold: 0.5,
         roughening: 0.2,
+        reseed_gate: 5.0,
+        reseed_fraction: 0.25,
         history_steps: 0,
     };
     // The main robot's filter after a few of its own measurements: elongated across its line of sight.

@@ -26,6 +26,10 @@ pub struct FilterSettings {
     /// fraction of the pre-resampling covariance's square root (0 = none).
     /// Keeps duplicates from collapsing the set (sample impoverishment).
     pub roughening: f64,
+    /// Divergence gate, sigma (0 = off): see [`ParticleFilter::update_lagged`].
+    pub reseed_gate: f64,
+    /// Fraction of the particles re-drawn when the gate trips.
+    pub reseed_fraction: f64,
     /// Steps of position history kept per particle, so a measurement up to
     /// this many steps old is weighted by the particle's state when it was taken.
     pub history_steps: usize,
@@ -42,6 +46,8 @@ impl FilterSettings {
             init_velocity_std: f.init_velocity_std,
             resample_threshold: f.resample_threshold,
             roughening: f.roughening,
+            reseed_gate: f.reseed_gate,
+            reseed_fraction: f.reseed_fraction,
             history_steps: s.comm.max_lag_steps as usize,
         }
     }
@@ -88,6 +94,7 @@ pub struct ParticleFilter {
     /// `history[i * len + (head - lag) mod len]`, carried through resampling.
     history: Vec<[f64; 2]>,
     head: usize,
+    reseeds: usize,
 }
 
 impl ParticleFilter {
@@ -103,6 +110,7 @@ impl ParticleFilter {
             initialized: false,
             history: vec![[0.0; 2]; m * len],
             head: 0,
+            reseeds: 0,
         }
     }
 
@@ -144,29 +152,8 @@ impl ParticleFilter {
     /// sensor noise (inflated 1.5x, so the prior is wider than one reading),
     /// velocities around zero with `init_velocity_std`.
     pub fn initialize(&mut self, z: &Measurement, model: &SensorModel) {
-        let sensor = z.sensor();
-        let inflate = 1.5;
-        for p in self.particles.iter_mut() {
-            let a: f64 = self.rng.sample(StandardNormal);
-            let b: f64 = self.rng.sample(StandardNormal);
-            let pos = match model.kind {
-                SensorKind::Position => {
-                    let zp = Vec2::new(z.value[0], z.value[1]);
-                    let e = swarm_common::sensor::line_of_sight(sensor, zp);
-                    let perp = Vec2::new(-e.y, e.x);
-                    zp + e * (inflate * model.sigma_d * a) + perp * (inflate * model.sigma_b * b)
-                }
-                SensorKind::Range => {
-                    let r = (z.value[0] + inflate * model.sigma_d * a).max(0.0);
-                    let theta = std::f64::consts::PI * (2.0 * self.rng.random::<f64>() - 1.0);
-                    let _ = b;
-                    sensor + Vec2::new(theta.cos(), theta.sin()) * r
-                }
-            };
-            let vx: f64 = self.rng.sample(StandardNormal);
-            let vy: f64 = self.rng.sample(StandardNormal);
-            let s = self.settings.init_velocity_std;
-            *p = [pos.x, pos.y, vx * s, vy * s];
+        for i in 0..self.particles.len() {
+            self.particles[i] = self.draw_around(z, model);
         }
         self.weights.fill(1.0 / self.particles.len() as f64);
         self.initialized = true;
@@ -175,6 +162,32 @@ impl ParticleFilter {
             self.head = (self.head + 1) % self.history_len();
             self.record_history();
         }
+    }
+
+    /// One state drawn from the prior a single measurement gives (see [`ParticleFilter::initialize`]).
+    fn draw_around(&mut self, z: &Measurement, model: &SensorModel) -> State {
+        let sensor = z.sensor();
+        let inflate = 1.5;
+        let a: f64 = self.rng.sample(StandardNormal);
+        let b: f64 = self.rng.sample(StandardNormal);
+        let pos = match model.kind {
+            SensorKind::Position => {
+                let zp = Vec2::new(z.value[0], z.value[1]);
+                let e = swarm_common::sensor::line_of_sight(sensor, zp);
+                let perp = Vec2::new(-e.y, e.x);
+                zp + e * (inflate * model.sigma_d * a) + perp * (inflate * model.sigma_b * b)
+            }
+            SensorKind::Range => {
+                let r = (z.value[0] + inflate * model.sigma_d * a).max(0.0);
+                let theta = std::f64::consts::PI * (2.0 * self.rng.random::<f64>() - 1.0);
+                let _ = b;
+                sensor + Vec2::new(theta.cos(), theta.sin()) * r
+            }
+        };
+        let vx: f64 = self.rng.sample(StandardNormal);
+        let vy: f64 = self.rng.sample(StandardNormal);
+        let s = self.settings.init_velocity_std;
+        [pos.x, pos.y, vx * s, vy * s]
     }
 
     /// Advances every particle by `dt` seconds under constant velocity plus
@@ -201,12 +214,28 @@ impl ParticleFilter {
     /// Like [`ParticleFilter::update`] for a measurement taken `lag` steps
     /// ago: each particle is weighted by where its ancestry was then.
     /// `lag` must not exceed `history_steps`.
+    ///
+    /// Divergence gate: when even the closest particle is more than
+    /// `reseed_gate` sigma from a current measurement (lag 0), the set has
+    /// lost the obstacle (typically locked onto a wrong velocity after a
+    /// prior drawn from an unlucky first reading), and reweighting alone
+    /// would only shrink it further around the wrong state. A fraction of the
+    /// particles, evenly spaced in the set, is then re-drawn around the
+    /// measurement as at initialisation before weighting (sensor resetting,
+    /// Lenser and Veloso 2000). A consistent filter never trips it, and then
+    /// draws no random numbers for it.
     pub fn update_lagged(&mut self, z: &Measurement, model: &SensorModel, lag: usize) {
         assert!(lag <= self.settings.history_steps, "lag {lag} beyond the kept history");
         let sensor = z.sensor();
-        let mut logw: Vec<f64> = (0..self.particles.len())
-            .map(|i| self.weights[i].ln() + model.log_likelihood(sensor, self.position_at(i, lag), z.value))
-            .collect();
+        let ll = |f: &Self, i: usize| model.log_likelihood(sensor, f.position_at(i, lag), z.value);
+        let gate = self.settings.reseed_gate;
+        if gate > 0.0 && lag == 0 {
+            let best = (0..self.particles.len()).map(|i| ll(self, i)).fold(f64::NEG_INFINITY, f64::max);
+            if best < -0.5 * gate * gate {
+                self.reseed(z, model);
+            }
+        }
+        let mut logw: Vec<f64> = (0..self.particles.len()).map(|i| self.weights[i].ln() + ll(self, i)).collect();
         let max = logw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         if !max.is_finite() {
             // Every particle lost (cannot happen with Gaussian likelihoods): keep the prior.
@@ -220,6 +249,28 @@ impl ParticleFilter {
         for (w, l) in self.weights.iter_mut().zip(&logw) {
             *w = l / sum;
         }
+    }
+
+    /// Re-draws every k-th particle around `z` (k from `reseed_fraction`),
+    /// with the mean weight and no past (its history is its new position).
+    fn reseed(&mut self, z: &Measurement, model: &SensorModel) {
+        let m = self.particles.len();
+        let stride = ((1.0 / self.settings.reseed_fraction).round() as usize).max(1);
+        let len = self.history_len();
+        for i in (0..m).step_by(stride) {
+            let p = self.draw_around(z, model);
+            self.particles[i] = p;
+            self.weights[i] = 1.0 / m as f64;
+            self.history[i * len..(i + 1) * len].fill([p[0], p[1]]);
+        }
+        let sum: f64 = self.weights.iter().sum();
+        self.weights.iter_mut().for_each(|w| *w /= sum);
+        self.reseeds += 1;
+    }
+
+    /// How many times the divergence gate has tripped.
+    pub fn reseeds(&self) -> usize {
+        self.reseeds
     }
 
     /// Effective sample size `1 / sum w^2`.
@@ -313,6 +364,8 @@ mod tests {
             init_velocity_std: 10.0,
             resample_threshold: 0.5,
             roughening: 0.2,
+            reseed_gate: 5.0,
+            reseed_fraction: 0.25,
             history_steps: 4,
         }
     }
@@ -352,6 +405,58 @@ mod tests {
         }
         let e = f.estimate();
         assert!((e.position() - truth).norm() < 1.5, "{:?}", e.position());
+    }
+
+    /// A filter whose prior came from a reading 30 m off, then tracks a target
+    /// moving at 8 m/s seen from two sides; returns the final position error
+    /// and how often the divergence gate tripped.
+    fn track_after_a_bad_first_reading(reseed_gate: f64) -> (f64, usize) {
+        let s = FilterSettings { reseed_gate, ..settings(2000) };
+        let mut f = ParticleFilter::new(s, stream(5, Purpose::Filter, 0));
+        let mut noise = stream(5, Purpose::SensorNoise, 0);
+        let m = model();
+        let (start, v) = (Vec2::new(75.0, -20.0), Vec2::new(0.0, 8.0));
+        f.initialize(&meas(0, [150.0, 0.0], [75.0, 10.0]), &m);
+        let mut truth = start;
+        for step in 1..40 {
+            f.predict(0.1);
+            truth = start + v * (0.1 * step as f64);
+            for sensor in [Vec2::new(150.0, 0.0), Vec2::new(110.0, 50.0)] {
+                let z = m.sample(sensor, truth, noise.sample(StandardNormal), noise.sample(StandardNormal));
+                f.update(&meas(step, [sensor.x, sensor.y], z), &m);
+            }
+            f.resample_if_needed();
+        }
+        ((f.estimate().position() - truth).norm(), f.reseeds())
+    }
+
+    #[test]
+    fn divergence_gate_recovers_a_filter_that_lost_the_target() {
+        let (lost, _) = track_after_a_bad_first_reading(0.0);
+        let (recovered, reseeds) = track_after_a_bad_first_reading(5.0);
+        assert!(lost > 5.0, "without the gate the set should stay lost (error {lost} m)");
+        assert!(reseeds > 0 && recovered < 2.0, "with the gate: error {recovered} m after {reseeds} reseeds");
+    }
+
+    #[test]
+    fn divergence_gate_stays_quiet_while_the_filter_is_consistent() {
+        let mut f = ParticleFilter::new(settings(2000), stream(6, Purpose::Filter, 0));
+        let mut noise = stream(6, Purpose::SensorNoise, 0);
+        let m = model();
+        let (start, v) = (Vec2::new(75.0, -20.0), Vec2::new(0.0, 8.0));
+        for step in 0..40 {
+            if step > 0 {
+                f.predict(0.1);
+            }
+            let truth = start + v * (0.1 * step as f64);
+            for sensor in [Vec2::new(150.0, 0.0), Vec2::new(110.0, 50.0)] {
+                let z = m.sample(sensor, truth, noise.sample(StandardNormal), noise.sample(StandardNormal));
+                let z = meas(step, [sensor.x, sensor.y], z);
+                if f.is_initialized() { f.update(&z, &m) } else { f.initialize(&z, &m) }
+            }
+            f.resample_if_needed();
+        }
+        assert_eq!(f.reseeds(), 0);
     }
 
     #[test]

@@ -225,9 +225,6 @@ impl Constraints {
 pub struct BarrierSolver {
     /// Caps and tolerances.
     pub settings: BarrierSettings,
-    /// Collision constraints enforced for k <= this (0 = all). Set only
-    /// inside a solve, when the full problem has no feasible point.
-    active: usize,
 }
 
 /// Upper bound on a Newton step's length fraction, to stay strictly inside.
@@ -236,9 +233,13 @@ const STEP_FRACTION: f64 = 0.99;
 /// trace the central path far from the solution, which the warm start
 /// already is not.
 const T0_RANGE: f64 = 1e12;
-/// One Phase I attempt may use 1/PHASE_ONE_SHARE of the iteration cap, so the
-/// halvings N, N/2, ..., 1 fit in Phase I's own budget (one cap).
+/// One Phase I attempt (from the warm start or a swerve) may use
+/// 1/PHASE_ONE_SHARE of the iteration cap.
 const PHASE_ONE_SHARE: usize = 5;
+/// Blend factors towards braking tried, in order, to pull a warm start off the speed limit.
+const BLEND_STEPS: [f64; 5] = [0.1, 0.2, 0.4, 0.7, 1.0];
+/// Speeds a blended warm start must stay below, as a fraction of the limit.
+const WARM_SPEED_FRACTION: f64 = 0.995;
 /// Newton decrement at which the last centering stops.
 const NEWTON_EPS: f64 = 1e-6;
 /// Newton decrement at which an intermediate centering stops: intermediate
@@ -248,12 +249,7 @@ const NEWTON_EPS_INTERMEDIATE: f64 = 1e-2;
 impl BarrierSolver {
     /// A solver with the given settings.
     pub fn new(settings: BarrierSettings) -> Self {
-        BarrierSolver { settings, active: 0 }
-    }
-
-    /// Whether the collision constraint of step k is enforced.
-    fn enforced(&self, k: usize) -> bool {
-        self.active == 0 || k <= self.active
+        BarrierSolver { settings }
     }
 
     /// Effective speed limit: a start above the limit is tolerated, not made infeasible.
@@ -266,10 +262,7 @@ impl BarrierSolver {
         let vl2 = Self::speed_limit(prob).powi(2);
         let al2 = prob.a_max.powi(2);
         Constraints {
-            // An unenforced constraint is a constant -1: no barrier term, no gradient.
-            col: (1..=ps.len())
-                .map(|k| if self.enforced(k) { prob.collision(k, ps[k - 1]) / d2 - shift } else { -1.0 })
-                .collect(),
+            col: (1..=ps.len()).map(|k| prob.collision(k, ps[k - 1]) / d2 - shift).collect(),
             spd: vs.iter().map(|v| (v.norm_squared() - vl2) / vl2).collect(),
             acc: u.iter().map(|a| (a.norm_squared() - al2) / al2).collect(),
         }
@@ -292,14 +285,31 @@ impl BarrierSolver {
         let (_, vs) = prob.rollout(&u);
         // A shifted optimal plan lies on the constraint boundary, where the barrier method
         // crawls (closed-loop benchmark: 200 iterations without converging from the shifted
-        // plan, 95 from a braking start). So the plan is kept only while it stays clear of the
-        // speed limit; cruising at v_max, the start is a braking sequence instead.
+        // plan). Dropping the plan for a braking start loses which side of the obstacle the
+        // robot had chosen, and the plan then flips sides from step to step. So the plan is
+        // blended with a braking sequence just enough to clear the speed limit: velocities
+        // are affine in u, so the blend's speeds are below the blend of the two speeds.
         if vs.iter().any(|v| v.norm() >= vl * 0.999) {
             let mut v = prob.velocity;
-            for uj in u.iter_mut() {
-                let s = v.norm();
-                *uj = if s > 0.0 { -v * ((0.9 * prob.a_max * prob.dt / s).min(0.5) / prob.dt) } else { Vec2::zeros() };
-                v += *uj * prob.dt;
+            let brake: Vec<Vec2> = (0..n)
+                .map(|_| {
+                    let s = v.norm();
+                    let b = if s > 0.0 {
+                        -v * ((0.9 * prob.a_max * prob.dt / s).min(0.5) / prob.dt)
+                    } else {
+                        Vec2::zeros()
+                    };
+                    v += b * prob.dt;
+                    b
+                })
+                .collect();
+            for theta in BLEND_STEPS {
+                let blend: Vec<Vec2> = u.iter().zip(&brake).map(|(w, b)| w * (1.0 - theta) + b * theta).collect();
+                let (_, vs) = prob.rollout(&blend);
+                if theta == 1.0 || vs.iter().all(|v| v.norm() < vl * WARM_SPEED_FRACTION) {
+                    u = blend;
+                    break;
+                }
             }
         }
         u
@@ -320,52 +330,114 @@ impl BarrierSolver {
         Some(t * obj + c.log_barrier())
     }
 
-    /// Solves one instance; `warm` is the previous solution shifted by one step.
-    ///
-    /// When no point satisfies every collision constraint, the far end of
-    /// the horizon is given up first: the collision constraints are enforced
-    /// for k <= N/2, N/4, ..., 1 until a feasible point exists (near-term
-    /// safety matters most, and the far forecast is the most uncertain one).
-    /// If even k = 1 cannot be met, the robot is already inside the margin:
-    /// every collision constraint is relaxed to the least violation Phase I
-    /// found over the whole horizon (flee). Either way the status is `Infeasible`.
-    pub fn solve(&self, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
-        let n = prob.horizon();
-        let mut u = Self::initial_controls(prob, warm);
-        let mut iterations = 0;
-        let (ps, vs) = prob.rollout(&u);
-        let mut feasible = self.constraints(prob, &u, &ps, &vs, 0.0).all_strict();
-        let mut solver = self.clone();
-        let mut relax = 0.0;
-        if !feasible {
-            let mut active = n;
-            // The whole horizon's least violation, kept in case nothing shorter is feasible either.
-            let mut full: Option<(Vec<Vec2>, f64)> = None;
-            loop {
-                solver.active = if active == n { 0 } else { active };
-                match solver.phase_one(prob, cost, &mut u, &mut iterations) {
-                    Ok(()) => break,
-                    Err(worst) => {
-                        let (u_full, worst_full) = full.get_or_insert_with(|| (u.clone(), worst)).clone();
-                        if active == 1 || iterations >= self.settings.max_newton_iterations {
-                            // (Phase I has used its budget: one cap, shared by the attempts.)
-                            // Already inside the margin: flee, i.e. keep the whole horizon's least
-                            // violation and relax every collision constraint just past it.
-                            u = u_full;
-                            solver.active = 0;
-                            relax = worst_full + 1e-6 + 1e-3 * worst_full.abs();
-                            break;
-                        }
-                        active /= 2;
+    /// A start that accelerates along the unit vector `dir` at 0.9 a_max,
+    /// blended towards braking wherever that would break the speed limit, so
+    /// it strictly satisfies the speed and acceleration limits.
+    fn steering_controls(prob: &MpcProblem, dir: Vec2) -> Vec<Vec2> {
+        let vl = Self::speed_limit(prob) * 0.995;
+        let a = 0.9 * prob.a_max;
+        let mut v = prob.velocity;
+        (0..prob.horizon())
+            .map(|_| {
+                let s = v.norm();
+                let brake = if s > 0.0 { -v * (a / s) } else { Vec2::zeros() };
+                let mut uj = dir * a;
+                for theta in [0.25, 0.5, 0.75, 1.0] {
+                    if (v + uj * prob.dt).norm() < vl {
+                        break;
                     }
+                    uj = dir * (a * (1.0 - theta)) + brake * theta;
                 }
-            }
-            feasible = solver.active == 0 && relax == 0.0;
-        }
-        solver.phase_two(prob, cost, u, iterations, relax, feasible)
+                v += uj * prob.dt;
+                uj
+            })
+            .collect()
     }
 
-    /// Phase I: minimises the largest normalised violation of the enforced
+    /// Alternative starts for when Phase I from the warm start fails: full
+    /// lateral swerves to either side of the current motion. The keep-out
+    /// constraint is not convex, so Phase I from the warm start can stall in
+    /// a local minimum on the wrong side of the obstacle (e.g. after the
+    /// estimate jumped across the planned path) while passing on the other
+    /// side is feasible.
+    fn swerve_starts(prob: &MpcProblem) -> [Vec<Vec2>; 2] {
+        let heading = if prob.velocity.norm() > 1e-9 {
+            prob.velocity.normalize()
+        } else {
+            let away = prob.position - prob.obstacle[0].mean;
+            if away.norm() > 1e-9 { away.normalize() } else { Vec2::x() }
+        };
+        let left = Vec2::new(-heading.y, heading.x);
+        [Self::steering_controls(prob, left), Self::steering_controls(prob, -left)]
+    }
+
+    /// A strictly feasible point from `u` (Phase I over the whole horizon when
+    /// `u` is not one), or the least violation Phase I reached.
+    fn feasible_point(
+        &self,
+        prob: &MpcProblem,
+        cost: &dyn StageCost,
+        mut u: Vec<Vec2>,
+        iterations: &mut usize,
+    ) -> Result<Vec<Vec2>, (Vec<Vec2>, f64)> {
+        let (ps, vs) = prob.rollout(&u);
+        if self.constraints(prob, &u, &ps, &vs, 0.0).all_strict() {
+            return Ok(u);
+        }
+        match self.phase_one(prob, cost, &mut u, iterations) {
+            Ok(()) => Ok(u),
+            Err(worst) => Err((u, worst)),
+        }
+    }
+
+    /// Solves one instance; `warm` is the previous solution shifted by one step.
+    ///
+    /// When Phase I from the warm start finds no feasible point, it is tried
+    /// again from full swerves to either side; every start that reaches
+    /// feasibility is optimised and the cheapest result is returned. When no
+    /// start reaches feasibility, the status is `Infeasible` and the controls
+    /// minimise the cost with every collision constraint relaxed to the least
+    /// violation Phase I reached over the whole horizon.
+    pub fn solve(&self, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
+        let mut iterations = 0;
+        let first = match self.feasible_point(prob, cost, Self::initial_controls(prob, warm), &mut iterations) {
+            Ok(u) => return self.phase_two(prob, cost, u, iterations, 0.0, true),
+            Err(least) => least,
+        };
+        let mut feasible = Vec::new();
+        let mut least = first;
+        for start in Self::swerve_starts(prob) {
+            match self.feasible_point(prob, cost, start, &mut iterations) {
+                Ok(u) => feasible.push(u),
+                // Ties keep the earlier start: the warm start first.
+                Err(other) if other.1 < least.1 => least = other,
+                Err(_) => {}
+            }
+        }
+        if !feasible.is_empty() {
+            let mut best: Option<MpcSolution> = None;
+            for u in feasible {
+                let sol = self.phase_two(prob, cost, u, iterations, 0.0, true);
+                iterations = sol.iterations;
+                if best.as_ref().is_none_or(|b| sol.cost < b.cost) {
+                    best = Some(sol);
+                }
+            }
+            let mut best = best.expect("at least one feasible start");
+            best.iterations = iterations;
+            return best;
+        }
+        // No start reaches feasibility: soft-constraint fallback from the least violation found,
+        // every collision constraint relaxed just past it, over the whole horizon. (Enforcing only
+        // the near end instead, as an earlier version did, let a plan that is feasible for
+        // k <= N/4 drive through the obstacle at k = N/4 + 1: 23 of 200 case-1 seeds missed by
+        // under 7 m with it, 22 with this; the worst miss went from 0.9 m to 2.2 m.)
+        let (u, worst) = least;
+        let relax = worst + 1e-6 + 1e-3 * worst.abs();
+        self.phase_two(prob, cost, u, iterations, relax, false)
+    }
+
+    /// Phase I: minimises the largest normalised violation of the
     /// collision constraints until one point satisfies them all. `Err` carries
     /// the least violation reached.
     fn phase_one(
@@ -585,11 +657,9 @@ impl BarrierSolver {
             }
         };
         for k in 1..=u.len() {
-            if self.enforced(k) {
-                let (g, _) = collision_grad(prob, k, ps[k - 1]);
-                let ds_term = if phase == Phase::One { ds } else { 0.0 };
-                limit(c.col[k - 1], g.dot(&dps[k - 1]) / d2 - ds_term);
-            }
+            let (g, _) = collision_grad(prob, k, ps[k - 1]);
+            let ds_term = if phase == Phase::One { ds } else { 0.0 };
+            limit(c.col[k - 1], g.dot(&dps[k - 1]) / d2 - ds_term);
             limit(c.spd[k - 1], 2.0 * vs[k - 1].dot(&dvs[k - 1]) / vl2);
             limit(c.acc[k - 1], 2.0 * u[k - 1].dot(&du[k - 1]) / al2);
         }
@@ -635,17 +705,15 @@ impl BarrierSolver {
                 gp[k] += g * t;
                 wp[k] += h * t;
             }
-            if self.enforced(k) {
-                let (g, hs) = collision_grad(prob, k, p);
-                let (g, hs) = (g / d2, hs / d2);
-                let fneg = -c.col[k - 1];
-                gp[k] += g / fneg;
-                wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
-                if one {
-                    gs -= 1.0 / fneg;
-                    hss += 1.0 / (fneg * fneg);
-                    xp[k] -= g / (fneg * fneg);
-                }
+            let (g, hs) = collision_grad(prob, k, p);
+            let (g, hs) = (g / d2, hs / d2);
+            let fneg = -c.col[k - 1];
+            gp[k] += g / fneg;
+            wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
+            if one {
+                gs -= 1.0 / fneg;
+                hss += 1.0 / (fneg * fneg);
+                xp[k] -= g / (fneg * fneg);
             }
             let v = vs[k - 1];
             let fneg = -c.spd[k - 1];
@@ -897,20 +965,24 @@ mod tests {
     }
 
     #[test]
-    fn unreachable_far_constraints_are_given_up_before_near_ones() {
-        // Near forecast: a static obstacle 15 m away, easy to keep clear of. Far forecast
-        // (k > 10): so uncertain that no reachable position satisfies it.
-        let mut prob = problem(1.0, Vec2::new(135.0, 0.0), Vec2::zeros(), 1.0);
-        prob.velocity = Vec2::zeros();
-        for (i, o) in prob.obstacle.iter_mut().enumerate() {
-            o.cov = Mat2::identity() * if i + 1 > 10 { 1e4 } else { 1.0 };
-        }
-        let sol = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
-        assert_eq!(sol.status, SolveStatus::Infeasible);
-        assert!(sol.max_violation > 0.0);
-        for k in 1..=10 {
-            let g = prob.collision(k, sol.positions[k - 1]);
-            assert!(g <= 0.0, "near-term constraint k = {k} violated: {g} ({} iterations)", sol.iterations);
+    fn a_warm_start_on_the_blocked_side_is_rescued_by_a_swerve_to_the_other() {
+        // Cruising at the speed limit towards an obstacle 35 m ahead and 6 m below the path,
+        // drifting up at 4 m/s, with a warm start that swerves down (the side the robot had
+        // chosen before the estimate moved). Phase I from that start stalls on the blocked side,
+        // since moving the plan up first brings it closer to the obstacle; passing above is feasible.
+        let mut prob = problem(1.0, Vec2::new(65.0, -6.0), Vec2::new(0.0, 4.0), 0.5);
+        prob.position = Vec2::new(100.0, 0.0);
+        prob.velocity = Vec2::new(-40.0, 0.0);
+        let goal = GoalCost { goal: Vec2::zeros() };
+        let warm: Vec<Vec2> = (0..20).map(|j| if j < 6 { Vec2::new(5.0, -35.0) } else { Vec2::zeros() }).collect();
+        let solver = BarrierSolver::new(BarrierSettings::default());
+        let start = BarrierSolver::initial_controls(&prob, Some(&warm));
+        assert!(solver.feasible_point(&prob, &goal, start, &mut 0).is_err(), "the warm start alone should fail");
+        let sol = solver.solve(&prob, &goal, Some(&warm));
+        assert_eq!(sol.status, SolveStatus::Optimal, "{sol:?}");
+        assert_eq!(sol.max_violation, 0.0);
+        for (p, o) in sol.positions.iter().zip(&prob.obstacle) {
+            assert!((p.x - o.mean.x).abs() > 10.0 || p.y > o.mean.y, "should pass above: {p:?} vs {:?}", o.mean);
         }
     }
 

@@ -327,6 +327,13 @@ pub struct Filter {
     pub resample_threshold: f64,
     /// Jitter added after resampling, as a fraction of the particle spread.
     pub roughening: f64,
+    /// Divergence gate, sigma: a measurement farther than this (Mahalanobis
+    /// distance under the sensor noise) from every particle means the filter
+    /// has lost the obstacle, and part of the set is re-drawn around the
+    /// measurement. 0 disables it.
+    pub reseed_gate: f64,
+    /// Fraction of the particles re-drawn when the divergence gate trips.
+    pub reseed_fraction: f64,
 }
 
 /// MPC constraints (Eq. 2-3) and barrier-method settings.
@@ -422,7 +429,15 @@ impl Default for Sensor {
 
 impl Default for Filter {
     fn default() -> Self {
-        Filter { particles: 2000, accel_noise: 3.0, init_velocity_std: 10.0, resample_threshold: 0.5, roughening: 0.2 }
+        Filter {
+            particles: 2000,
+            accel_noise: 3.0,
+            init_velocity_std: 10.0,
+            resample_threshold: 0.5,
+            roughening: 0.2,
+            reseed_gate: 5.0,
+            reseed_fraction: 0.25,
+        }
     }
 }
 
@@ -596,6 +611,12 @@ impl Scenario {
         }
         if c.finite("filter.roughening", self.filter.roughening) && !(0.0..=1.0).contains(&self.filter.roughening) {
             c.0.push(format!("filter.roughening = {}: expected a number in 0..=1", self.filter.roughening));
+        }
+        c.non_negative("filter.reseed_gate", self.filter.reseed_gate);
+        if c.finite("filter.reseed_fraction", self.filter.reseed_fraction)
+            && !(self.filter.reseed_fraction > 0.0 && self.filter.reseed_fraction <= 1.0)
+        {
+            c.0.push(format!("filter.reseed_fraction = {}: expected a number in (0, 1]", self.filter.reseed_fraction));
         }
         c.int_range("mpc.horizon", self.mpc.horizon, 1, MAX_HORIZON);
         c.positive("mpc.safe_distance", self.mpc.safe_distance);

@@ -146,6 +146,11 @@ pub struct Summary {
     pub margin_violated: bool,
     /// RMS error of the main robot's obstacle position estimate over the episode, m.
     pub estimation_rmse_m: f64,
+    /// Mean normalised estimation error squared of the main robot's position
+    /// estimate, `e^T C^-1 e` over the episode: 2 for a consistent filter,
+    /// larger when it is overconfident (its margin `alpha * sigma` is then too
+    /// thin). Steps with a singular covariance are left out.
+    pub estimation_nees: f64,
     /// Main robot's MPC solve times, us (timing: may differ between runs).
     pub mpc_solve_us: Timing,
     /// Observers' plan times, us (timing: may differ between runs).
@@ -178,6 +183,8 @@ pub struct Recorder {
     min_distance: f64,
     sq_err: f64,
     n_err: u64,
+    nees_sum: f64,
+    n_nees: u64,
     mpc_us: Vec<f64>,
     observer_us: Vec<f64>,
     status: StatusCounts,
@@ -219,6 +226,8 @@ impl Recorder {
             min_distance: f64::INFINITY,
             sq_err: 0.0,
             n_err: 0,
+            nees_sum: 0.0,
+            n_nees: 0,
             mpc_us: Vec::new(),
             observer_us: Vec::new(),
             status: StatusCounts::default(),
@@ -251,8 +260,15 @@ impl Recorder {
             for c in cs {
                 if c.robot == MAIN_ROBOT {
                     let e = Vec2::new(c.estimate_mean[0], c.estimate_mean[1]);
-                    self.sq_err += (e - obs.position).norm_squared();
+                    let d = e - obs.position;
+                    self.sq_err += d.norm_squared();
                     self.n_err += 1;
+                    let [a, b, cc] = c.estimate_cov;
+                    let det = a * cc - b * b;
+                    if det > 0.0 {
+                        self.nees_sum += (cc * d.x * d.x - 2.0 * b * d.x * d.y + a * d.y * d.y) / det;
+                        self.n_nees += 1;
+                    }
                     self.mpc_us.push(c.solve_us);
                     match c.status {
                         status::OPTIMAL => self.status.optimal += 1,
@@ -291,6 +307,7 @@ impl Recorder {
             min_distance_m: self.min_distance,
             margin_violated: self.min_distance < self.safe_distance,
             estimation_rmse_m: rmse,
+            estimation_nees: if self.n_nees > 0 { self.nees_sum / self.n_nees as f64 } else { f64::NAN },
             mpc_solve_us: Timing::of(&self.mpc_us),
             observer_plan_us: Timing::of(&self.observer_us),
             mpc_status: self.status,
