@@ -227,15 +227,16 @@ impl ParticleFilter {
     pub fn update_lagged(&mut self, z: &Measurement, model: &SensorModel, lag: usize) {
         assert!(lag <= self.settings.history_steps, "lag {lag} beyond the kept history");
         let sensor = z.sensor();
-        let ll = |f: &Self, i: usize| model.log_likelihood(sensor, f.position_at(i, lag), z.value);
+        let ll = |f: &Self| -> Vec<f64> {
+            (0..f.particles.len()).map(|i| model.log_likelihood(sensor, f.position_at(i, lag), z.value)).collect()
+        };
+        let mut lls = ll(self);
         let gate = self.settings.reseed_gate;
-        if gate > 0.0 && lag == 0 {
-            let best = (0..self.particles.len()).map(|i| ll(self, i)).fold(f64::NEG_INFINITY, f64::max);
-            if best < -0.5 * gate * gate {
-                self.reseed(z, model);
-            }
+        if gate > 0.0 && lag == 0 && lls.iter().cloned().fold(f64::NEG_INFINITY, f64::max) < -0.5 * gate * gate {
+            self.reseed(z, model);
+            lls = ll(self);
         }
-        let mut logw: Vec<f64> = (0..self.particles.len()).map(|i| self.weights[i].ln() + ll(self, i)).collect();
+        let mut logw: Vec<f64> = self.weights.iter().zip(&lls).map(|(w, l)| w.ln() + l).collect();
         let max = logw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         if !max.is_finite() {
             // Every particle lost (cannot happen with Gaussian likelihoods): keep the prior.
