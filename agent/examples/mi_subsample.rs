@@ -7,15 +7,10 @@ use swarm_common::rng::*;
 use swarm_common::sensor::*;
 fn main() {
     let model = SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 };
+    // The scenario defaults' filter; no history needed (no late measurements here).
     let settings = FilterSettings {
-        particles: 2000,
-        accel_noise: 3.0,
-        init_velocity_std: 10.0,
-        resample_threshold: 0.5,
-        roughening: 0.2,
-        reseed_gate: 5.0,
-        reseed_fraction: 0.25,
         history_steps: 0,
+        ..FilterSettings::from_scenario(&swarm_common::config::Scenario::default())
     };
     // The main robot's filter after a few of its own measurements: elongated across its line of sight.
     let mut f = ParticleFilter::new(settings, stream(1, Purpose::Filter, 0));
