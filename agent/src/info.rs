@@ -51,6 +51,22 @@ pub fn mutual_information_with(
     positions: &[Vec2],
     peers: Option<&[f64]>,
 ) -> (f64, Vec2) {
+    mi_estimate::<true>(model, sensor, positions, peers)
+}
+
+/// [`mutual_information_with`] without the gradient: the line search and the
+/// candidate ranking only need values, and skipping the per-pair gradient
+/// saves about a third of an evaluation.
+pub fn mutual_information_value(model: &SensorModel, sensor: Vec2, positions: &[Vec2], peers: Option<&[f64]>) -> f64 {
+    mi_estimate::<false>(model, sensor, positions, peers).0
+}
+
+fn mi_estimate<const GRAD: bool>(
+    model: &SensorModel,
+    sensor: Vec2,
+    positions: &[Vec2],
+    peers: Option<&[f64]>,
+) -> (f64, Vec2) {
     let m = positions.len();
     let w = 1.0 / m as f64;
     let sights: Vec<Sight> = positions.iter().map(|&x| Sight::new(sensor, x)).collect();
@@ -60,7 +76,11 @@ pub fn mutual_information_with(
     for (a, (&xa, sa)) in positions.iter().zip(&sights).enumerate() {
         let mut max = f64::NEG_INFINITY;
         for (b, ((l, &xb), sb)) in ls.iter_mut().zip(positions).zip(&sights).enumerate() {
-            *l = model.pair_log_density_with(xa, sa, xb, sb);
+            *l = if GRAD {
+                model.pair_log_density_with(xa, sa, xb, sb)
+            } else {
+                (model.pair_log_density_value(xa, sa, xb, sb), Vec2::zeros())
+            };
             if let Some(p) = peers {
                 l.0 += p[a * m + b];
             }
@@ -74,11 +94,15 @@ pub fn mutual_information_with(
             if l - max > -40.0 {
                 let e = (l - max).exp();
                 sum += e;
-                g += gl * e;
+                if GRAD {
+                    g += gl * e;
+                }
             }
         }
         mi -= w * ((w * sum).ln() + max);
-        grad -= g * (w / sum);
+        if GRAD {
+            grad -= g * (w / sum);
+        }
     }
     (mi, grad)
 }
@@ -100,7 +124,7 @@ impl InformationCost<'_> {
 
 impl StageCost for InformationCost<'_> {
     fn value(&self, k: usize, p: Vec2) -> f64 {
-        -self.mi(k, p).0
+        -mutual_information_value(self.model, p, &self.positions[k - 1], self.peers[k - 1].as_deref())
     }
     fn gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
         let (_, g) = self.mi(k, p);
@@ -212,6 +236,21 @@ mod tests {
         let (along, _) = mutual_information(&model, Vec2::new(60.0, 0.0), &cloud);
         assert!(across > along + 0.5, "across {across} along {along}");
         assert!(along >= 0.0 && across <= (20.0f64).ln() + 1e-9);
+    }
+
+    #[test]
+    fn value_only_mi_is_the_same_number_as_the_mi_with_its_gradient() {
+        let cloud = cloud_elongated_along_y();
+        for kind in [SensorKind::Position, SensorKind::Range] {
+            let model = SensorModel { kind, sigma_d: 1.0, sigma_b: 10.0 };
+            let peer = peer_log_densities(&model, &[Vec2::new(30.0, 30.0)], &cloud);
+            for sensor in [Vec2::new(0.0, 60.0), Vec2::new(41.0, -7.0)] {
+                for peers in [None, Some(peer.as_slice())] {
+                    let with = mutual_information_with(&model, sensor, &cloud, peers).0;
+                    assert_eq!(mutual_information_value(&model, sensor, &cloud, peers), with, "{kind:?} at {sensor}");
+                }
+            }
+        }
     }
 
     #[test]

@@ -15,7 +15,7 @@
 //! Cholesky of the 2N x 2N system is cheap at N = 20. Iteration caps only:
 //! no wall clock decides anything.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DVector;
 use serde::Serialize;
 use swarm_common::{Mat2, Vec2};
 
@@ -242,9 +242,13 @@ const BLEND_STEPS: [f64; 5] = [0.1, 0.2, 0.4, 0.7, 1.0];
 const WARM_SPEED_FRACTION: f64 = 0.995;
 /// Newton decrement at which the last centering stops.
 const NEWTON_EPS: f64 = 1e-6;
-/// Newton decrement at which an intermediate centering stops: intermediate
-/// points only need to be near the central path (Boyd & Vandenberghe 11.3.3).
-const NEWTON_EPS_INTERMEDIATE: f64 = 1e-2;
+/// Newton decrement (lambda^2 / 2) at which an intermediate centering stops:
+/// intermediate points only need to be near the central path (Boyd &
+/// Vandenberghe 11.3.3); the duality-gap certificate comes from the last,
+/// tight centering. 1 instead of 0.01 cut the case-4 closed-loop median from
+/// 51 to 38 Newton iterations, with every solve still optimal; 10 starts to
+/// hit the iteration cap.
+const NEWTON_EPS_INTERMEDIATE: f64 = 1.0;
 
 impl BarrierSolver {
     /// A solver with the given settings.
@@ -679,7 +683,7 @@ impl BarrierSolver {
         s: f64,
         t: f64,
         gradient_only: bool,
-    ) -> (DVector<f64>, DMatrix<f64>) {
+    ) -> (DVector<f64>, NewtonMatrix) {
         let n = u.len();
         let dt = prob.dt;
         let (ps, vs) = prob.rollout(u);
@@ -741,7 +745,7 @@ impl BarrierSolver {
             grad[2 * n] = gs;
         }
         if gradient_only {
-            return (grad, DMatrix::zeros(0, 0));
+            return (grad, NewtonMatrix::zeros(0, false));
         }
         // Hessian blocks (i, j) = sum_{k > max(i,j)} dt^4 (k-a)(k-b) wp[k] + dt^2 wv[k] (+ control terms on the diagonal).
         let mut s0 = vec![Mat2::zeros(); n + 1];
@@ -756,25 +760,20 @@ impl BarrierSolver {
             s2[m] = s2[m + 1] + wp[k] * (kf * kf);
             sv[m] = sv[m + 1] + wv[k];
         }
-        let mut hess = DMatrix::zeros(nvar, nvar);
+        let mut hess = NewtonMatrix::zeros(n, one);
         let dt2 = dt * dt;
         let dt4 = dt2 * dt2;
-        for i in 0..n {
+        for (i, ui) in u.iter().enumerate() {
             for j in 0..=i {
                 let m = i; // max(i, j)
                 let (a, b) = (i as f64 + 0.5, j as f64 + 0.5);
                 let mut blk = (s2[m] - s1[m] * (a + b) + s0[m] * (a * b)) * dt4 + sv[m] * dt2;
                 if i == j {
-                    let fneg = -c.acc[j];
-                    let ga = u[j] * (2.0 / al2);
+                    let fneg = -c.acc[i];
+                    let ga = ui * (2.0 / al2);
                     blk += ga * ga.transpose() / (fneg * fneg) + Mat2::identity() * (2.0 / al2 / fneg);
                 }
-                for r in 0..2 {
-                    for q in 0..2 {
-                        hess[(2 * i + r, 2 * j + q)] = blk[(r, q)];
-                        hess[(2 * j + q, 2 * i + r)] = blk[(r, q)];
-                    }
-                }
+                *hess.block_mut(i, j) = blk;
             }
         }
         if one {
@@ -783,13 +782,9 @@ impl BarrierSolver {
                 let k = j + 1;
                 x0 += xp[k];
                 x1 += xp[k] * k as f64;
-                let x = (x1 - x0 * (j as f64 + 0.5)) * dt2;
-                hess[(2 * j, 2 * n)] = x.x;
-                hess[(2 * j + 1, 2 * n)] = x.y;
-                hess[(2 * n, 2 * j)] = x.x;
-                hess[(2 * n, 2 * j + 1)] = x.y;
+                hess.border[j] = (x1 - x0 * (j as f64 + 0.5)) * dt2;
             }
-            hess[(2 * n, 2 * n)] = hss;
+            hess.corner = hss;
         }
         (grad, hess)
     }
@@ -817,23 +812,154 @@ fn collision_grad(prob: &MpcProblem, k: usize, p: Vec2) -> (Vec2, Mat2) {
     (g, h)
 }
 
-/// Solves `H x = -g` for a symmetric positive (semi)definite H, adding a small
-/// ridge if the factorisation fails.
-fn solve_spd(hess: DMatrix<f64>, grad: &DVector<f64>) -> Option<DVector<f64>> {
-    let scale = hess.diagonal().iter().fold(0.0_f64, |a, &b| a.max(b.abs())).max(1e-300);
-    let mut ridge = 0.0;
-    for _ in 0..8 {
-        let mut h = hess.clone();
-        if ridge > 0.0 {
-            for i in 0..h.nrows() {
-                h[(i, i)] += ridge;
+/// The Newton system's matrix, kept in its structure: a symmetric N x N grid
+/// of 2x2 blocks for the controls (lower triangle stored, row by row),
+/// bordered in Phase I by one row for the slack. A blocked Cholesky on it does
+/// no per-element indexing; the general dense one it replaced took half of
+/// every MPC solve.
+#[derive(Debug, Clone)]
+struct NewtonMatrix {
+    n: usize,
+    /// Block (i, j), j <= i, at `i (i + 1) / 2 + j`.
+    blocks: Vec<Mat2>,
+    /// d^2 / (du_j ds), Phase I only (empty otherwise).
+    border: Vec<Vec2>,
+    /// d^2 / ds^2, Phase I only.
+    corner: f64,
+}
+
+impl NewtonMatrix {
+    fn zeros(n: usize, slack: bool) -> Self {
+        NewtonMatrix {
+            n,
+            blocks: vec![Mat2::zeros(); n * (n + 1) / 2],
+            border: vec![Vec2::zeros(); if slack { n } else { 0 }],
+            corner: 0.0,
+        }
+    }
+
+    fn block(&self, i: usize, j: usize) -> &Mat2 {
+        &self.blocks[i * (i + 1) / 2 + j]
+    }
+
+    fn block_mut(&mut self, i: usize, j: usize) -> &mut Mat2 {
+        &mut self.blocks[i * (i + 1) / 2 + j]
+    }
+
+    /// Largest diagonal entry, to scale the ridge.
+    fn max_diagonal(&self) -> f64 {
+        (0..self.n)
+            .map(|i| self.block(i, i))
+            .fold(self.corner.abs(), |a, b| a.max(b[(0, 0)].abs()).max(b[(1, 1)].abs()))
+    }
+}
+
+/// The lower block-Cholesky factor of the control part, `H + ridge I = L L^T`,
+/// with the inverses of its 2x2 diagonal blocks.
+struct BlockCholesky {
+    n: usize,
+    l: Vec<Mat2>,
+    inv_diag: Vec<Mat2>,
+}
+
+impl BlockCholesky {
+    fn new(h: &NewtonMatrix, ridge: f64) -> Option<Self> {
+        let n = h.n;
+        let mut l = vec![Mat2::zeros(); h.blocks.len()];
+        let mut inv_diag = vec![Mat2::zeros(); n];
+        for i in 0..n {
+            let ri = i * (i + 1) / 2;
+            for j in 0..=i {
+                let rj = j * (j + 1) / 2;
+                let mut s = *h.block(i, j);
+                for (a, b) in l[ri..ri + j].iter().zip(&l[rj..rj + j]) {
+                    s -= a * b.transpose();
+                }
+                if i == j {
+                    s += Mat2::identity() * ridge;
+                    // 2x2 Cholesky of s.
+                    let a = s[(0, 0)];
+                    // Written to catch NaN too.
+                    if a.is_nan() || a <= 0.0 {
+                        return None;
+                    }
+                    let l00 = a.sqrt();
+                    let l10 = s[(1, 0)] / l00;
+                    let d = s[(1, 1)] - l10 * l10;
+                    if d.is_nan() || d <= 0.0 {
+                        return None;
+                    }
+                    let l11 = d.sqrt();
+                    l[ri + i] = Mat2::new(l00, 0.0, l10, l11);
+                    inv_diag[i] = Mat2::new(1.0 / l00, 0.0, -l10 / (l00 * l11), 1.0 / l11);
+                } else {
+                    // L_ij L_jj^T = s.
+                    l[ri + j] = s * inv_diag[j].transpose();
+                }
             }
         }
-        if let Some(ch) = h.cholesky() {
-            let x = ch.solve(&(-grad));
-            if x.iter().all(|v| v.is_finite()) {
-                return Some(x);
+        Some(BlockCholesky { n, l, inv_diag })
+    }
+
+    /// x with (H + ridge I) x = b.
+    fn solve(&self, b: &[Vec2]) -> Vec<Vec2> {
+        let n = self.n;
+        let mut y = vec![Vec2::zeros(); n];
+        for i in 0..n {
+            let ri = i * (i + 1) / 2;
+            let mut r = b[i];
+            for (a, yk) in self.l[ri..ri + i].iter().zip(&y[..i]) {
+                r -= a * yk;
             }
+            y[i] = self.inv_diag[i] * r;
+        }
+        for i in (0..n).rev() {
+            let (head, tail) = y.split_at_mut(i + 1);
+            let mut r = head[i];
+            for (k, yk) in (i + 1..n).zip(tail.iter()) {
+                r -= self.l[k * (k + 1) / 2 + i].transpose() * yk;
+            }
+            head[i] = self.inv_diag[i].transpose() * r;
+        }
+        y
+    }
+}
+
+/// Solves `H x = -g` for the symmetric positive (semi)definite Newton matrix
+/// (the slack's row by block elimination in Phase I), adding a small ridge
+/// if the factorisation fails.
+fn solve_spd(hess: NewtonMatrix, grad: &DVector<f64>) -> Option<DVector<f64>> {
+    let n = hess.n;
+    let slack = !hess.border.is_empty();
+    let gu: Vec<Vec2> = (0..n).map(|j| -Vec2::new(grad[2 * j], grad[2 * j + 1])).collect();
+    let scale = hess.max_diagonal().max(1e-300);
+    let mut ridge = 0.0;
+    for _ in 0..8 {
+        let step = BlockCholesky::new(&hess, ridge).and_then(|ch| {
+            let mut du = ch.solve(&gu);
+            let mut out = Vec::with_capacity(grad.len());
+            if slack {
+                // [H b; b^T c] [du; ds] = [-g_u; -g_s]: eliminate du.
+                let xb = ch.solve(&hess.border);
+                let bxa: f64 = hess.border.iter().zip(&du).map(|(b, x)| b.dot(x)).sum();
+                let bxb: f64 = hess.border.iter().zip(&xb).map(|(b, x)| b.dot(x)).sum();
+                let schur = hess.corner + ridge - bxb;
+                if schur.is_nan() || schur <= 0.0 {
+                    return None;
+                }
+                let ds = (-grad[2 * n] - bxa) / schur;
+                for (x, b) in du.iter_mut().zip(&xb) {
+                    *x -= b * ds;
+                }
+                out.extend(du.iter().flat_map(|x| [x.x, x.y]));
+                out.push(ds);
+            } else {
+                out.extend(du.iter().flat_map(|x| [x.x, x.y]));
+            }
+            Some(DVector::from_vec(out)).filter(|x| x.iter().all(|v| v.is_finite()))
+        });
+        if step.is_some() {
+            return step;
         }
         ridge = if ridge == 0.0 { scale * 1e-12 } else { ridge * 100.0 };
     }
@@ -894,6 +1020,48 @@ mod tests {
                 })
                 .collect(),
         }
+    }
+
+    /// A bordered block matrix with `n` 2x2 blocks, positive definite, and its dense copy.
+    fn bordered_test_matrix(n: usize) -> (NewtonMatrix, nalgebra::DMatrix<f64>) {
+        let dim = 2 * n + 1;
+        let b = nalgebra::DMatrix::from_fn(dim, dim, |i, j| (((i * 37 + j * 11) % 13) as f64 - 6.0) / 4.0);
+        let dense = &b * b.transpose() + nalgebra::DMatrix::identity(dim, dim);
+        let mut m = NewtonMatrix::zeros(n, true);
+        for i in 0..n {
+            for j in 0..=i {
+                *m.block_mut(i, j) = dense.fixed_view::<2, 2>(2 * i, 2 * j).into_owned();
+            }
+            m.border[i] = Vec2::new(dense[(2 * i, 2 * n)], dense[(2 * i + 1, 2 * n)]);
+        }
+        m.corner = dense[(2 * n, 2 * n)];
+        (m, dense)
+    }
+
+    #[test]
+    fn block_cholesky_matches_a_dense_solve_with_and_without_the_slack_border() {
+        let n = 6;
+        let (m, dense) = bordered_test_matrix(n);
+        let g = DVector::from_fn(2 * n + 1, |i, _| (i as f64 * 0.7).sin());
+        let x = solve_spd(m.clone(), &g).expect("positive definite");
+        let want = dense.clone().cholesky().expect("positive definite").solve(&(-&g));
+        assert!((&x - &want).amax() < 1e-9, "bordered: {x} vs {want}");
+        // Without the border: the leading 2n x 2n system.
+        let inner = NewtonMatrix { border: Vec::new(), corner: 0.0, ..m };
+        let gi = g.rows(0, 2 * n).into_owned();
+        let x = solve_spd(inner, &gi).expect("positive definite");
+        let want = dense.view((0, 0), (2 * n, 2 * n)).into_owned().cholesky().expect("pd").solve(&(-&gi));
+        assert!((&x - &want).amax() < 1e-9, "plain: {x} vs {want}");
+    }
+
+    #[test]
+    fn a_ridge_rescues_a_singular_newton_matrix() {
+        // Rank one: [1 1; 1 1]. The plain factorisation fails; the ridge gives a finite step.
+        let mut m = NewtonMatrix::zeros(1, false);
+        *m.block_mut(0, 0) = Mat2::new(1.0, 1.0, 1.0, 1.0);
+        assert!(BlockCholesky::new(&m, 0.0).is_none());
+        let x = solve_spd(m, &DVector::from_vec(vec![1.0, 1.0])).expect("ridge");
+        assert!(x.iter().all(|v| v.is_finite()));
     }
 
     fn kkt_residual(prob: &MpcProblem, sol: &MpcSolution, goal: Vec2) -> f64 {

@@ -109,25 +109,39 @@ impl SensorModel {
     /// [`SensorModel::pair_log_density`] with the per-hypothesis geometry
     /// computed once (O(M) square roots instead of O(M^2) in the MI estimate).
     pub fn pair_log_density_with(&self, x_a: Vec2, a: &Sight, x_b: Vec2, b: &Sight) -> (f64, Vec2) {
-        match self.kind {
+        let l = self.pair_log_density_value(x_a, a, x_b, b);
+        let grad = match self.kind {
             SensorKind::Position => {
                 // z(x) = x does not move with the sensor; the noise ellipse turns with
-                // the line of sight to x_b.
+                // the line of sight to x_b. d(along)/d(sensor) = -(r - along e) / dist.
                 let r = x_a - x_b;
                 let along = b.los.dot(&r);
-                let c = 1.0 / (self.sigma_d * self.sigma_d) - 1.0 / (self.sigma_b * self.sigma_b);
-                let l = -0.5 * (r.norm_squared() / (self.sigma_b * self.sigma_b) + c * along * along);
-                // d(along)/d(sensor) = -(r - along e) / dist
-                let grad = (r - b.los * along) * (c * along * b.inv_range);
-                (l, grad)
+                (r - b.los * along) * (self.along_excess() * along * b.inv_range)
+            }
+            // d(range)/d(sensor) = -los.
+            SensorKind::Range => (b.los - a.los) * (-(a.range - b.range) / (self.sigma_d * self.sigma_d)),
+        };
+        (l, grad)
+    }
+
+    /// The log-density of [`SensorModel::pair_log_density_with`] alone, without its gradient.
+    pub fn pair_log_density_value(&self, x_a: Vec2, a: &Sight, x_b: Vec2, b: &Sight) -> f64 {
+        match self.kind {
+            SensorKind::Position => {
+                let r = x_a - x_b;
+                let along = b.los.dot(&r);
+                -0.5 * (r.norm_squared() / (self.sigma_b * self.sigma_b) + self.along_excess() * along * along)
             }
             SensorKind::Range => {
                 let r = a.range - b.range;
-                let s2 = self.sigma_d * self.sigma_d;
-                // d(range)/d(sensor) = -los.
-                (-0.5 * r * r / (s2), (b.los - a.los) * (-r / s2))
+                -0.5 * r * r / (self.sigma_d * self.sigma_d)
             }
         }
+    }
+
+    /// Precision along the line of sight beyond the across one, 1/m^2.
+    fn along_excess(&self) -> f64 {
+        1.0 / (self.sigma_d * self.sigma_d) - 1.0 / (self.sigma_b * self.sigma_b)
     }
 }
 
