@@ -22,10 +22,13 @@ pub struct FilterSettings {
     pub init_velocity_std: f64,
     /// Resample when ESS < this fraction of M.
     pub resample_threshold: f64,
-    /// Regularisation after resampling: every particle is jittered by this
-    /// fraction of the pre-resampling covariance's square root (0 = none).
-    /// Keeps duplicates from collapsing the set (sample impoverishment).
-    pub roughening: f64,
+    /// Regularisation after resampling (regularised particle filter): every
+    /// particle is jittered by a Gaussian kernel with the pre-resampling
+    /// covariance, its bandwidth this multiple of Silverman's rule
+    /// [`silverman_bandwidth`] (0 = none), with Liu and West's shrinkage so the
+    /// covariance is kept. Keeps duplicates from collapsing the set (sample
+    /// impoverishment).
+    pub kernel_bandwidth: f64,
     /// Divergence gate, sigma (0 = off): see [`ParticleFilter::update_lagged`].
     pub reseed_gate: f64,
     /// Fraction of the particles re-drawn when the gate trips.
@@ -45,12 +48,21 @@ impl FilterSettings {
             accel_noise: f.accel_noise,
             init_velocity_std: f.init_velocity_std,
             resample_threshold: f.resample_threshold,
-            roughening: f.roughening,
+            kernel_bandwidth: f.kernel_bandwidth,
             reseed_gate: f.reseed_gate,
             reseed_fraction: f.reseed_fraction,
             history_steps: s.comm.max_lag_steps as usize,
         }
     }
+}
+
+/// Silverman's rule for the Gaussian kernel of a regularised particle filter
+/// (Musso, Oudjane and Le Gland 2001): the bandwidth, relative to the sample's
+/// covariance square root, that minimises the mean integrated squared error
+/// of a Gaussian density estimated from `m` samples in `d` dimensions,
+/// `(4 / (m (d + 2)))^(1 / (d + 4))`. 0.37 for M = 2000 in 4-D, 0.30 for 10000.
+pub fn silverman_bandwidth(m: usize, d: usize) -> f64 {
+    (4.0 / (m as f64 * (d as f64 + 2.0))).powf(1.0 / (d as f64 + 4.0))
 }
 
 /// Weighted mean and covariance of the particle set.
@@ -285,7 +297,12 @@ impl ParticleFilter {
         if self.ess() >= self.settings.resample_threshold * m as f64 {
             return false;
         }
-        let spread = if self.settings.roughening > 0.0 { self.estimate().cov.cholesky().map(|c| c.l()) } else { None };
+        let spread = if self.settings.kernel_bandwidth > 0.0 {
+            let e = self.estimate();
+            e.cov.cholesky().map(|c| (c.l(), e.mean))
+        } else {
+            None
+        };
         let idx = systematic_indices(&self.weights, m, self.rng.random::<f64>());
         self.particles = idx.iter().map(|&i| self.particles[i]).collect();
         let len = self.history_len();
@@ -295,13 +312,19 @@ impl ParticleFilter {
         }
         self.history = history;
         self.weights.fill(1.0 / m as f64);
-        if let Some(l) = spread {
-            let h = self.settings.roughening;
+        if let Some((l, mean)) = spread {
+            // Liu and West's shrinkage: each particle is pulled towards the mean by
+            // a = sqrt(1 - h^2) before the jitter, so the set keeps the weighted
+            // sample's mean and covariance instead of growing by (1 + h^2) on every
+            // resampling. (Without it, over 200 seeds, the lone main robot of case 2
+            // missed the margin by more than 3 m in 36 runs instead of 20.)
+            let h = (self.settings.kernel_bandwidth * silverman_bandwidth(m, 4)).min(1.0);
+            let a = (1.0 - h * h).sqrt();
             for p in self.particles.iter_mut() {
                 let n = nalgebra::Vector4::from_fn(|_, _| self.rng.sample::<f64, _>(StandardNormal));
                 let j = l * n * h;
                 for i in 0..4 {
-                    p[i] += j[i];
+                    p[i] = mean[i] + a * (p[i] - mean[i]) + j[i];
                 }
             }
             self.record_history();
@@ -364,7 +387,7 @@ mod tests {
             accel_noise: 1.0,
             init_velocity_std: 10.0,
             resample_threshold: 0.5,
-            roughening: 0.2,
+            kernel_bandwidth: 1.0,
             reseed_gate: 5.0,
             reseed_fraction: 0.25,
             history_steps: 4,
@@ -377,6 +400,35 @@ mod tests {
 
     fn meas(step: u64, sensor: [f64; 2], value: [f64; 2]) -> Measurement {
         Measurement { step, sender: 0, kind: 0, sensor_position: sensor, value }
+    }
+
+    #[test]
+    fn regularised_resampling_keeps_the_mean_and_covariance() {
+        // Weighted set from a prior and one reading; resample (threshold 1: always) with the kernel.
+        let s = FilterSettings { resample_threshold: 1.0, ..settings(20000) };
+        let mut f = ParticleFilter::new(s, stream(9, Purpose::Filter, 0));
+        f.initialize(&meas(0, [150.0, 0.0], [75.0, -20.0]), &model());
+        f.predict(0.1);
+        f.update(&meas(1, [110.0, 50.0], [75.5, -19.0]), &model());
+        let before = f.estimate();
+        assert!(f.resample_if_needed());
+        let after = f.estimate();
+        for i in 0..4 {
+            let sd = before.cov[(i, i)].sqrt();
+            assert!((after.mean[i] - before.mean[i]).abs() < 0.05 * sd, "mean {i}: {after:?} vs {before:?}");
+            // Without the shrinkage the variances would grow by h^2 = 11 % (h = 0.33 at M = 20000).
+            let ratio = after.cov[(i, i)] / before.cov[(i, i)];
+            assert!((ratio - 1.0).abs() < 0.05, "variance {i} changed by a factor {ratio}");
+        }
+    }
+
+    #[test]
+    fn silverman_bandwidth_follows_the_rule_of_thumb() {
+        // (4 / (2000 * 6))^(1/8) and (4 / (10000 * 6))^(1/8).
+        assert!((silverman_bandwidth(2000, 4) - 0.3676).abs() < 1e-4);
+        assert!((silverman_bandwidth(10000, 4) - 0.3006).abs() < 1e-4);
+        // In 1-D with a single sample it is (4/3)^(1/5) = 1.06, the textbook constant.
+        assert!((silverman_bandwidth(1, 1) - 1.0592).abs() < 1e-4);
     }
 
     #[test]
@@ -411,8 +463,8 @@ mod tests {
     /// A filter whose prior came from a reading 30 m off, then tracks a target
     /// moving at 8 m/s seen from two sides; returns the final position error
     /// and how often the divergence gate tripped.
-    fn track_after_a_bad_first_reading(reseed_gate: f64) -> (f64, usize) {
-        let s = FilterSettings { reseed_gate, ..settings(2000) };
+    fn track_after_a_bad_first_reading(reseed_gate: f64, kernel_bandwidth: f64) -> (f64, usize) {
+        let s = FilterSettings { reseed_gate, kernel_bandwidth, ..settings(2000) };
         let mut f = ParticleFilter::new(s, stream(5, Purpose::Filter, 0));
         let mut noise = stream(5, Purpose::SensorNoise, 0);
         let m = model();
@@ -433,10 +485,23 @@ mod tests {
 
     #[test]
     fn divergence_gate_recovers_a_filter_that_lost_the_target() {
-        let (lost, _) = track_after_a_bad_first_reading(0.0);
-        let (recovered, reseeds) = track_after_a_bad_first_reading(5.0);
+        // With a kernel too narrow to bring the set back by itself (a fifth of the
+        // spread), so that the gate has to.
+        let narrow = 0.2 / silverman_bandwidth(2000, 4);
+        let (lost, _) = track_after_a_bad_first_reading(0.0, narrow);
+        let (recovered, reseeds) = track_after_a_bad_first_reading(5.0, narrow);
         assert!(lost > 5.0, "without the gate the set should stay lost (error {lost} m)");
         assert!(reseeds > 0 && recovered < 2.0, "with the gate: error {recovered} m after {reseeds} reseeds");
+    }
+
+    #[test]
+    fn silverman_regularisation_alone_recovers_from_a_bad_first_reading() {
+        // The kernel keeps enough spread for the likelihood to pull the set back;
+        // a fifth of the spread (the earlier default, 0.54 of Silverman's rule) did not.
+        let (narrow, _) = track_after_a_bad_first_reading(0.0, 0.2 / silverman_bandwidth(2000, 4));
+        let (recovered, _) = track_after_a_bad_first_reading(0.0, 1.0);
+        assert!(narrow > 5.0, "a narrow kernel should stay lost (error {narrow} m)");
+        assert!(recovered < 2.0, "Silverman's kernel: error {recovered} m");
     }
 
     #[test]
@@ -470,7 +535,7 @@ mod tests {
         f.update(&meas(0, [0.0, 0.0], [20.0, 0.0]), &sharp);
         assert!(f.ess() < 50.0);
         let mut g = f.clone();
-        g.settings.roughening = 0.0;
+        g.settings.kernel_bandwidth = 0.0;
         assert!(g.resample_if_needed());
         assert_eq!(g.particles().len(), 100);
         assert!((g.ess() - 100.0).abs() < 1e-9);
@@ -507,7 +572,7 @@ mod tests {
         // History survives resampling: ancestry is copied with the particle.
         direct.weights.iter_mut().enumerate().for_each(|(i, w)| *w = if i == 7 { 1.0 } else { 0.0 });
         let past = direct.position_at(7, 2);
-        direct.settings.roughening = 0.0;
+        direct.settings.kernel_bandwidth = 0.0;
         assert!(direct.resample_if_needed());
         assert!((0..direct.particles.len()).all(|i| direct.position_at(i, 2) == past));
     }

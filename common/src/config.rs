@@ -325,8 +325,9 @@ pub struct Filter {
     pub init_velocity_std: f64,
     /// Resample when the effective sample size drops below this fraction of M.
     pub resample_threshold: f64,
-    /// Jitter added after resampling, as a fraction of the particle spread.
-    pub roughening: f64,
+    /// Bandwidth of the regularisation kernel applied after resampling, as a
+    /// multiple of Silverman's rule for the particle count (0 = off).
+    pub kernel_bandwidth: f64,
     /// Divergence gate, sigma: a measurement farther than this (Mahalanobis
     /// distance under the sensor noise) from every particle means the filter
     /// has lost the obstacle, and part of the set is re-drawn around the
@@ -434,7 +435,7 @@ impl Default for Filter {
             accel_noise: 3.0,
             init_velocity_std: 10.0,
             resample_threshold: 0.5,
-            roughening: 0.2,
+            kernel_bandwidth: 1.0,
             reseed_gate: 5.0,
             reseed_fraction: 0.25,
         }
@@ -609,8 +610,13 @@ impl Scenario {
                 self.filter.resample_threshold
             ));
         }
-        if c.finite("filter.roughening", self.filter.roughening) && !(0.0..=1.0).contains(&self.filter.roughening) {
-            c.0.push(format!("filter.roughening = {}: expected a number in 0..=1", self.filter.roughening));
+        if c.finite("filter.kernel_bandwidth", self.filter.kernel_bandwidth)
+            && !(0.0..=3.0).contains(&self.filter.kernel_bandwidth)
+        {
+            c.0.push(format!(
+                "filter.kernel_bandwidth = {}: expected a number in 0..=3 (a multiple of Silverman's rule)",
+                self.filter.kernel_bandwidth
+            ));
         }
         c.non_negative("filter.reseed_gate", self.filter.reseed_gate);
         if c.finite("filter.reseed_fraction", self.filter.reseed_fraction)
