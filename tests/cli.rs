@@ -153,35 +153,40 @@ fn mpc_command_solves_a_problem_file() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("obstacle"));
 }
 
-/// `tests/data/late-estimate-jump.json` is the case-2 (seed 15, step 18) instance in which the
-/// estimate jumped 4 m across the planned path 24 m before the obstacle: no control keeps
-/// the robust margin any more. The fallback must still keep the robot clear of the obstacle's
-/// mean over the whole horizon (an earlier fallback enforced only the near steps and planned a
-/// pass 1.1 m from it at k = 6).
+/// Two real instances where no control keeps the margin, from closed-loop runs. The fallback
+/// plan must still keep clear of the obstacle's mean over the whole horizon:
+/// * `late-estimate-jump.json` (case 2): the estimate jumped across the path late. An earlier
+///   fallback enforced only the near steps and planned a pass 1.1 m from the mean at k = 6.
+/// * `far-horizon-infeasible.json` (case 2 at alpha = 3): the near steps can be kept, the far
+///   ones cannot (the forecast's covariance grows to 7.8 m). Relaxing every step to the worst
+///   one, measured in `g` (whose violation falls again inside r = alpha sigma), planned a pass
+///   0.5 m from the mean.
 #[test]
 fn mpc_fallback_keeps_clear_of_the_obstacle_when_the_margin_cannot_be_kept() {
-    let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/late-estimate-jump.json");
-    let problem: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
-    let o = swarm().args(["mpc", "--problem"]).arg(&f).output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(sol["status"], "infeasible");
-    assert!(sol["max_violation"].as_f64().unwrap() > 0.0);
-    let xy = |v: &serde_json::Value| (v[0].as_f64().unwrap(), v[1].as_f64().unwrap());
-    let closest = sol["positions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .zip(problem["obstacle"].as_array().unwrap())
-        .map(|(p, o)| {
-            let ((px, py), (ox, oy)) = (xy(p), xy(&o["mean"]));
-            (px - ox).hypot(py - oy)
-        })
-        .fold(f64::INFINITY, f64::min);
-    assert!(closest > 9.0, "fallback plan passes {closest:.1} m from the obstacle's mean");
-    for u in sol["controls"].as_array().unwrap() {
-        let (ux, uy) = xy(u);
-        assert!(ux.hypot(uy) <= 40.0 + 1e-9, "acceleration limit broken: {u}");
+    for name in ["late-estimate-jump.json", "far-horizon-infeasible.json"] {
+        let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name);
+        let problem: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
+        let o = swarm().args(["mpc", "--problem"]).arg(&f).output().unwrap();
+        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+        let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(sol["status"], "infeasible", "{name}");
+        assert!(sol["max_violation"].as_f64().unwrap() > 0.0, "{name}");
+        let xy = |v: &serde_json::Value| (v[0].as_f64().unwrap(), v[1].as_f64().unwrap());
+        let closest = sol["positions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(problem["obstacle"].as_array().unwrap())
+            .map(|(p, o)| {
+                let ((px, py), (ox, oy)) = (xy(p), xy(&o["mean"]));
+                (px - ox).hypot(py - oy)
+            })
+            .fold(f64::INFINITY, f64::min);
+        assert!(closest > 9.0, "{name}: fallback plan passes {closest:.1} m from the obstacle's mean");
+        for u in sol["controls"].as_array().unwrap() {
+            let (ux, uy) = xy(u);
+            assert!(ux.hypot(uy) <= 40.0 + 1e-9, "{name}: acceleration limit broken: {u}");
+        }
     }
 }
 

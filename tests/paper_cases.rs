@@ -49,8 +49,9 @@ fn case1_without_robustness_violates_the_margin() {
 
 /// The full acceptance claim. It does not hold: with alpha = 1 the
 /// tightening is a one-sigma margin along the line to the obstacle, and a
-/// consistent filter (see above) is on the wrong side of it in 7-9 % of the
-/// encounters of cases 3 and 4 and 30 % of case 2's (200 seeds; README, "Results").
+/// consistent filter (see above) is on the wrong side of it in about 5 % of the
+/// encounters of cases 3 and 4 (by under 1.4 m) and 30 % of case 2's (200 seeds;
+/// README, "Results").
 #[test]
 #[ignore = "acceptance criterion not met: a one-sigma margin is missed by a consistent filter; see README Results"]
 fn robust_cases_keep_the_margin_and_shorten_with_observers() {

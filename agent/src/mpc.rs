@@ -77,6 +77,22 @@ impl MpcProblem {
         self.safe_distance.powi(2) - d.norm_squared() + 2.0 * self.alpha * s
     }
 
+    /// The collision constraint at step k in distance form, m: the distance
+    /// the robust constraint requires along the line to the obstacle minus the
+    /// actual one, `psi = r* - r` with `r* = alpha s + sqrt(alpha^2 s^2 + D^2)`,
+    /// `s = sqrt(d^T C d) / |d|`. `psi <= 0` exactly where [`Self::collision`]
+    /// `<= 0`, but `psi` grows monotonically as the robot closes in, while
+    /// `g = D^2 - r^2 + 2 alpha r s` peaks at `r = alpha s` and falls closer in:
+    /// minimising or relaxing `g` can pull a plan into the obstacle.
+    pub fn shortfall(&self, k: usize, p: Vec2) -> f64 {
+        let o = &self.obstacle[k - 1];
+        let d = away(p, o.mean);
+        let r = d.norm();
+        let sigma = d.dot(&(o.cov * d)).max(0.0).sqrt() / r;
+        let a = self.alpha;
+        a * sigma + (a * a * sigma * sigma + self.safe_distance.powi(2)).sqrt() - r
+    }
+
     /// Largest violation of any constraint in problem units (m^2 for the
     /// collision constraint, m/s for speed, m/s^2 for acceleration); 0 when feasible.
     pub fn max_violation(&self, u: &[Vec2]) -> f64 {
@@ -183,19 +199,34 @@ pub struct MpcSolution {
 
 /// Which problem the Newton iterations centre.
 #[derive(Debug, Clone, Copy, PartialEq)]
-enum Phase {
-    /// Minimise slack `s` with collision constraints `g_k <= s`.
+enum Phase<'a> {
+    /// Minimise slack `s` with collision shortfalls `psi_k / D <= s`.
     One,
-    /// Minimise the stage cost with collision constraints `g_k <= relax`.
-    Two { relax: f64 },
+    /// Minimise the stage cost. With `relax` empty, subject to the problem's
+    /// collision constraints `g_k <= 0`; otherwise (the soft fallback) to the
+    /// shortfalls `psi_k / D <= relax[k - 1]`.
+    Two { relax: &'a [f64] },
 }
 
-impl Phase {
-    /// How far the collision constraints are shifted: the slack `s` in Phase I, `relax` in Phase II.
-    fn shift(self, s: f64) -> f64 {
+/// Phase II of a feasible solve: the problem's own constraints, unrelaxed.
+const EXACT: Phase<'static> = Phase::Two { relax: &[] };
+
+impl Phase<'_> {
+    /// Whether the collision constraints are measured as shortfalls (m), which
+    /// grow monotonically as the robot closes in; see [`MpcProblem::shortfall`].
+    fn by_shortfall(self) -> bool {
+        match self {
+            Phase::One => true,
+            Phase::Two { relax } => !relax.is_empty(),
+        }
+    }
+
+    /// How far collision constraint k (1-based) is shifted: the slack `s` in
+    /// Phase I, `relax[k - 1]` in the fallback, 0 otherwise.
+    fn shift(self, s: f64, k: usize) -> f64 {
         match self {
             Phase::One => s,
-            Phase::Two { relax } => relax,
+            Phase::Two { relax } => relax.get(k - 1).copied().unwrap_or(0.0),
         }
     }
 }
@@ -261,15 +292,28 @@ impl BarrierSolver {
         prob.v_max.max(prob.velocity.norm() * (1.0 + 1e-9) + 1e-9)
     }
 
-    fn constraints(&self, prob: &MpcProblem, u: &[Vec2], ps: &[Vec2], vs: &[Vec2], shift: f64) -> Constraints {
-        let d2 = prob.safe_distance.powi(2);
+    fn constraints(
+        &self,
+        prob: &MpcProblem,
+        phase: Phase,
+        s: f64,
+        u: &[Vec2],
+        ps: &[Vec2],
+        vs: &[Vec2],
+    ) -> Constraints {
         let vl2 = Self::speed_limit(prob).powi(2);
         let al2 = prob.a_max.powi(2);
         Constraints {
-            col: (1..=ps.len()).map(|k| prob.collision(k, ps[k - 1]) / d2 - shift).collect(),
+            col: (1..=ps.len()).map(|k| collision_value(prob, phase, k, ps[k - 1]) - phase.shift(s, k)).collect(),
             spd: vs.iter().map(|v| (v.norm_squared() - vl2) / vl2).collect(),
             acc: u.iter().map(|a| (a.norm_squared() - al2) / al2).collect(),
         }
+    }
+
+    /// Whether `u` strictly satisfies every constraint.
+    fn strictly_feasible(&self, prob: &MpcProblem, u: &[Vec2]) -> bool {
+        let (ps, vs) = prob.rollout(u);
+        self.constraints(prob, EXACT, 0.0, u, &ps, &vs).all_strict()
     }
 
     /// A start that strictly satisfies the speed and acceleration limits: the
@@ -322,8 +366,7 @@ impl BarrierSolver {
     /// Barrier merit `t * objective - sum log(-f)`, or `None` outside the domain.
     fn merit(&self, prob: &MpcProblem, cost: &dyn StageCost, phase: Phase, u: &[Vec2], s: f64, t: f64) -> Option<f64> {
         let (ps, vs) = prob.rollout(u);
-        let shift = phase.shift(s);
-        let c = self.constraints(prob, u, &ps, &vs, shift);
+        let c = self.constraints(prob, phase, s, u, &ps, &vs);
         if !c.all_strict() {
             return None;
         }
@@ -385,7 +428,7 @@ impl BarrierSolver {
         iterations: &mut usize,
     ) -> Result<Vec<Vec2>, (Vec<Vec2>, f64)> {
         let (ps, vs) = prob.rollout(&u);
-        if self.constraints(prob, &u, &ps, &vs, 0.0).all_strict() {
+        if self.constraints(prob, EXACT, 0.0, &u, &ps, &vs).all_strict() {
             return Ok(u);
         }
         match self.phase_one(prob, cost, &mut u, iterations) {
@@ -396,20 +439,30 @@ impl BarrierSolver {
 
     /// Solves one instance; `warm` is the previous solution shifted by one step.
     ///
-    /// When Phase I from the warm start finds no feasible point, it is tried
-    /// again from full swerves to either side; every start that reaches
-    /// feasibility is optimised and the cheapest result is returned. When no
+    /// When the warm start is infeasible, Phase I runs from it and from full
+    /// swerves to either side; every start that reaches feasibility is
+    /// optimised and the cheapest result is returned. When no
     /// start reaches feasibility, the status is `Infeasible` and the controls
-    /// minimise the cost with every collision constraint relaxed to the least
-    /// violation Phase I reached over the whole horizon.
+    /// minimise the cost with no collision shortfall larger than at the least
+    /// violating point Phase I reached, step by step.
     pub fn solve(&self, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
         let mut iterations = 0;
-        let first = match self.feasible_point(prob, cost, Self::initial_controls(prob, warm), &mut iterations) {
-            Ok(u) => return self.phase_two(prob, cost, u, iterations, 0.0, true),
-            Err(least) => least,
-        };
+        let start = Self::initial_controls(prob, warm);
+        let needed_phase_one = !self.strictly_feasible(prob, &start);
+        if !needed_phase_one {
+            return self.phase_two(prob, cost, start, iterations, EXACT, true);
+        }
+        // The start is infeasible, so the side to pass the obstacle on is open again: Phase I
+        // from it and from full swerves to either side, and the cheapest optimum wins. (Taking
+        // the first feasible point instead kept plans on the warm start's side even when that
+        // meant braking hard: over 200 case-2 seeds, paths 153.6 against 152.3 m, margin missed
+        // in 43 against 38 seeds; the median solve is unchanged, the p95 goes from 0.6 to 1.5 ms.)
         let mut feasible = Vec::new();
-        let mut least = first;
+        let mut least = (Vec::new(), f64::INFINITY);
+        match self.feasible_point(prob, cost, start, &mut iterations) {
+            Ok(u) => feasible.push(u),
+            Err(l) => least = l,
+        }
         for start in Self::swerve_starts(prob) {
             match self.feasible_point(prob, cost, start, &mut iterations) {
                 Ok(u) => feasible.push(u),
@@ -421,7 +474,7 @@ impl BarrierSolver {
         if !feasible.is_empty() {
             let mut best: Option<MpcSolution> = None;
             for u in feasible {
-                let sol = self.phase_two(prob, cost, u, iterations, 0.0, true);
+                let sol = self.phase_two(prob, cost, u, iterations, EXACT, true);
                 iterations = sol.iterations;
                 if best.as_ref().is_none_or(|b| sol.cost < b.cost) {
                     best = Some(sol);
@@ -431,14 +484,24 @@ impl BarrierSolver {
             best.iterations = iterations;
             return best;
         }
-        // No start reaches feasibility: soft-constraint fallback from the least violation found,
-        // every collision constraint relaxed just past it, over the whole horizon. (Enforcing only
-        // the near end instead, as an earlier version did, let a plan that is feasible for
-        // k <= N/4 drive through the obstacle at k = N/4 + 1: 23 of 200 case-1 seeds missed by
-        // under 7 m with it, 22 with this; the worst miss went from 0.9 m to 2.2 m.)
-        let (u, worst) = least;
-        let relax = worst + 1e-6 + 1e-3 * worst.abs();
-        self.phase_two(prob, cost, u, iterations, relax, false)
+        // No start reaches feasibility: soft-constraint fallback from the least violating point
+        // found. Each step's shortfall may not exceed that point's own (just past it, so the point
+        // is strictly inside): steps it keeps stay kept. Two earlier versions failed here.
+        // Enforcing only the near end of the horizon let a plan feasible for k <= N/4 drive
+        // through the obstacle at k = N/4 + 1. Relaxing every step to the worst one let the far
+        // steps' violation (the forecast's covariance grows with k) license any violation at
+        // the near ones; measured in g, whose violation peaks at r = alpha sigma and falls closer
+        // in, that even admitted plans through the obstacle's centre (case 2 at alpha = 3 missed
+        // the margin in 179 of 200 seeds, by 6.8 m on average).
+        let (u, _) = least;
+        let (ps, _) = prob.rollout(&u);
+        let relax: Vec<f64> = (1..=ps.len())
+            .map(|k| {
+                let v = collision_value(prob, Phase::One, k, ps[k - 1]);
+                if v < 0.0 { 0.0 } else { v + 1e-6 + 1e-3 * v }
+            })
+            .collect();
+        self.phase_two(prob, cost, u, iterations, Phase::Two { relax: &relax }, false)
     }
 
     /// Phase I: minimises the largest normalised violation of the
@@ -454,7 +517,7 @@ impl BarrierSolver {
         let n = prob.horizon();
         let worst_at = |u: &[Vec2]| {
             let (ps, vs) = prob.rollout(u);
-            self.constraints(prob, u, &ps, &vs, 0.0).col.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+            self.constraints(prob, Phase::One, 0.0, u, &ps, &vs).col.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
         };
         let mut s = worst_at(u) + 0.1;
         let m = n as f64 * 3.0;
@@ -485,13 +548,13 @@ impl BarrierSolver {
         cost: &dyn StageCost,
         u: Vec<Vec2>,
         iterations: usize,
-        relax: f64,
+        phase: Phase,
         feasible: bool,
     ) -> MpcSolution {
         // Phase II has a cap of its own, whatever Phase I used.
         let mut this = self.clone();
         this.settings.max_newton_iterations = iterations + self.settings.max_newton_iterations;
-        this.phase_two_capped(prob, cost, u, iterations, relax, feasible)
+        this.phase_two_capped(prob, cost, u, iterations, phase, feasible)
     }
 
     fn phase_two_capped(
@@ -500,14 +563,13 @@ impl BarrierSolver {
         cost: &dyn StageCost,
         mut u: Vec<Vec2>,
         mut iterations: usize,
-        relax: f64,
+        phase: Phase,
         feasible: bool,
     ) -> MpcSolution {
-        let phase = Phase::Two { relax };
         let (ps, vs) = prob.rollout(&u);
-        let c = self.constraints(prob, &u, &ps, &vs, relax);
+        let c = self.constraints(prob, phase, 0.0, &u, &ps, &vs);
         let m = c.count() as f64;
-        let mut t = self.initial_t(prob, cost, &u, relax, m);
+        let mut t = self.initial_t(prob, cost, &u, phase, m);
         let mut s = 0.0;
         let mut converged = false;
         let mut scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
@@ -534,7 +596,7 @@ impl BarrierSolver {
             SolveStatus::IterationLimit
         };
         let (ps, vs) = prob.rollout(&u);
-        let c = self.constraints(prob, &u, &ps, &vs, relax);
+        let c = self.constraints(prob, phase, 0.0, &u, &ps, &vs);
         let multipliers = c.col.iter().chain(&c.spd).chain(&c.acc).map(|&f| 1.0 / (t * -f)).collect();
         MpcSolution {
             status,
@@ -550,8 +612,7 @@ impl BarrierSolver {
 
     /// Boyd's heuristic: the t that best balances the objective's and the
     /// barrier's gradients at the start, clamped to a sane range.
-    fn initial_t(&self, prob: &MpcProblem, cost: &dyn StageCost, u: &[Vec2], relax: f64, m: f64) -> f64 {
-        let phase = Phase::Two { relax };
+    fn initial_t(&self, prob: &MpcProblem, cost: &dyn StageCost, u: &[Vec2], phase: Phase, m: f64) -> f64 {
         let (g_obj, g_bar) = self.gradient_split(prob, cost, phase, u, 0.0);
         let gg = g_obj.dot(&g_obj);
         let t = if gg > 0.0 { -g_obj.dot(&g_bar) / gg } else { 1.0 };
@@ -646,12 +707,10 @@ impl BarrierSolver {
     /// Longest step (<= 1) keeping every linearised constraint strictly feasible.
     fn max_step(&self, prob: &MpcProblem, phase: Phase, u: &[Vec2], s: f64, du: &[Vec2], ds: f64) -> f64 {
         let (ps, vs) = prob.rollout(u);
-        let shift = phase.shift(s);
-        let c = self.constraints(prob, u, &ps, &vs, shift);
+        let c = self.constraints(prob, phase, s, u, &ps, &vs);
         // Direction of positions and velocities (linear part of the dynamics).
         let zero = MpcProblem { position: Vec2::zeros(), velocity: Vec2::zeros(), ..prob.clone() };
         let (dps, dvs) = zero.rollout(du);
-        let d2 = prob.safe_distance.powi(2);
         let vl2 = Self::speed_limit(prob).powi(2);
         let al2 = prob.a_max.powi(2);
         let mut alpha: f64 = 1.0;
@@ -661,9 +720,9 @@ impl BarrierSolver {
             }
         };
         for k in 1..=u.len() {
-            let (g, _) = collision_grad(prob, k, ps[k - 1]);
+            let (g, _) = collision_gradient(prob, phase, k, ps[k - 1]);
             let ds_term = if phase == Phase::One { ds } else { 0.0 };
-            limit(c.col[k - 1], g.dot(&dps[k - 1]) / d2 - ds_term);
+            limit(c.col[k - 1], g.dot(&dps[k - 1]) - ds_term);
             limit(c.spd[k - 1], 2.0 * vs[k - 1].dot(&dvs[k - 1]) / vl2);
             limit(c.acc[k - 1], 2.0 * u[k - 1].dot(&du[k - 1]) / al2);
         }
@@ -687,9 +746,7 @@ impl BarrierSolver {
         let n = u.len();
         let dt = prob.dt;
         let (ps, vs) = prob.rollout(u);
-        let shift = phase.shift(s);
-        let c = self.constraints(prob, u, &ps, &vs, shift);
-        let d2 = prob.safe_distance.powi(2);
+        let c = self.constraints(prob, phase, s, u, &ps, &vs);
         let vl2 = Self::speed_limit(prob).powi(2);
         let al2 = prob.a_max.powi(2);
         let one = phase == Phase::One;
@@ -709,8 +766,7 @@ impl BarrierSolver {
                 gp[k] += g * t;
                 wp[k] += h * t;
             }
-            let (g, hs) = collision_grad(prob, k, p);
-            let (g, hs) = (g / d2, hs / d2);
+            let (g, hs) = collision_gradient(prob, phase, k, p);
             let fneg = -c.col[k - 1];
             gp[k] += g / fneg;
             wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
@@ -793,6 +849,52 @@ impl BarrierSolver {
 /// Objective `sum_k phi_k(p_k)`.
 fn objective(cost: &dyn StageCost, ps: &[Vec2]) -> f64 {
     ps.iter().enumerate().map(|(i, &p)| cost.value(i + 1, p)).sum()
+}
+
+/// Collision constraint k at `p` as the phase measures it, dimensionless:
+/// the problem's `g_k / D^2`, or the shortfall `psi_k / D` (Phase I and the
+/// fallback).
+fn collision_value(prob: &MpcProblem, phase: Phase, k: usize, p: Vec2) -> f64 {
+    if phase.by_shortfall() {
+        prob.shortfall(k, p) / prob.safe_distance
+    } else {
+        prob.collision(k, p) / prob.safe_distance.powi(2)
+    }
+}
+
+/// Gradient of [`collision_value`] with respect to the robot position, and the
+/// PSD part of its Hessian used in the Gauss-Newton barrier Hessian.
+fn collision_gradient(prob: &MpcProblem, phase: Phase, k: usize, p: Vec2) -> (Vec2, Mat2) {
+    if phase.by_shortfall() {
+        // Gauss-Newton: the barrier's outer-product term carries the curvature.
+        (shortfall_grad(prob, k, p) / prob.safe_distance, Mat2::zeros())
+    } else {
+        let (g, h) = collision_grad(prob, k, p);
+        let d2 = prob.safe_distance.powi(2);
+        (g / d2, h / d2)
+    }
+}
+
+/// Gradient of [`MpcProblem::shortfall`] with respect to the robot position.
+fn shortfall_grad(prob: &MpcProblem, k: usize, p: Vec2) -> Vec2 {
+    let o = &prob.obstacle[k - 1];
+    let d = away(p, o.mean);
+    let r = d.norm();
+    let cd = o.cov * d;
+    let q = d.dot(&cd).max(0.0);
+    let sigma = q.sqrt() / r;
+    // d sigma / d p, where sigma = sqrt(d^T C d) / |d|.
+    let dsigma = if q > 1e-18 { cd / (q.sqrt() * r) - d * (sigma / (r * r)) } else { Vec2::zeros() };
+    let a = prob.alpha;
+    let root = (a * a * sigma * sigma + prob.safe_distance.powi(2)).sqrt();
+    let dreq = a + a * a * sigma / root;
+    dsigma * dreq - d / r
+}
+
+/// `p - o`, nudged off zero so a direction exists.
+fn away(p: Vec2, o: Vec2) -> Vec2 {
+    let d = p - o;
+    if d.norm() > 1e-9 { d } else { Vec2::new(1e-9, 0.0) }
 }
 
 /// Gradient of the collision constraint (problem units) with respect to the
@@ -1069,11 +1171,36 @@ mod tests {
         // (normalised constraints), relative to |grad f0|.
         let solver = BarrierSolver::new(BarrierSettings::default());
         let cost = GoalCost { goal };
-        let phase = Phase::Two { relax: 0.0 };
+        let phase = EXACT;
         let (g_obj, g_bar) = solver.gradient_split(prob, &cost, phase, &sol.controls, 0.0);
         // g_bar = sum grad f_i / (-f_i) = t * sum lambda_i grad f_i.
         let r = &g_obj + &g_bar / sol.t;
         r.norm() / g_obj.norm().max(1.0)
+    }
+
+    #[test]
+    fn shortfall_has_the_constraints_sign_grows_as_the_robot_closes_in_and_has_the_right_gradient() {
+        let mut prob = problem(3.0, Vec2::new(0.0, 0.0), Vec2::zeros(), 0.0);
+        prob.obstacle[0].cov = Mat2::new(2.0, 0.7, 0.7, 9.0);
+        let dir = Vec2::new(0.6, 0.8);
+        let mut last = f64::NEG_INFINITY;
+        for i in (1..400).rev() {
+            let p = dir * (i as f64 * 0.1);
+            let (psi, g) = (prob.shortfall(1, p), prob.collision(1, p));
+            assert_eq!(psi <= 0.0, g <= 0.0, "sign at r = {}: psi {psi}, g {g}", i as f64 * 0.1);
+            // Monotone: closer is always worse (g is not: it peaks at r = alpha sigma).
+            assert!(psi > last, "psi not increasing as r falls to {}", i as f64 * 0.1);
+            last = psi;
+        }
+        for p in [Vec2::new(3.0, -4.0), Vec2::new(-12.0, 7.0), Vec2::new(0.5, 0.2)] {
+            let g = shortfall_grad(&prob, 1, p);
+            let h = 1e-6;
+            let fd = Vec2::new(
+                (prob.shortfall(1, p + Vec2::x() * h) - prob.shortfall(1, p - Vec2::x() * h)) / (2.0 * h),
+                (prob.shortfall(1, p + Vec2::y() * h) - prob.shortfall(1, p - Vec2::y() * h)) / (2.0 * h),
+            );
+            assert!((g - fd).norm() < 1e-5, "at {p}: {g} vs {fd}");
+        }
     }
 
     #[test]
@@ -1145,12 +1272,23 @@ mod tests {
         let warm: Vec<Vec2> = (0..20).map(|j| if j < 6 { Vec2::new(5.0, -35.0) } else { Vec2::zeros() }).collect();
         let solver = BarrierSolver::new(BarrierSettings::default());
         let start = BarrierSolver::initial_controls(&prob, Some(&warm));
-        assert!(solver.feasible_point(&prob, &goal, start, &mut 0).is_err(), "the warm start alone should fail");
+        assert!(!solver.strictly_feasible(&prob, &start), "the warm start should be infeasible");
+        // Phase I from it alone either stalls or reaches the blocked side by braking hard.
+        let alone = solver.feasible_point(&prob, &goal, start, &mut 0);
         let sol = solver.solve(&prob, &goal, Some(&warm));
         assert_eq!(sol.status, SolveStatus::Optimal, "{sol:?}");
         assert_eq!(sol.max_violation, 0.0);
         for (p, o) in sol.positions.iter().zip(&prob.obstacle) {
             assert!((p.x - o.mean.x).abs() > 10.0 || p.y > o.mean.y, "should pass above: {p:?} vs {:?}", o.mean);
+        }
+        if let Ok(u) = alone {
+            let below = solver.phase_two(&prob, &goal, u, 0, EXACT, true);
+            assert!(
+                sol.cost < below.cost,
+                "passing above ({}) should be cheaper than below ({})",
+                sol.cost,
+                below.cost
+            );
         }
     }
 
