@@ -88,6 +88,33 @@ fn mpc_solve_warm(b: Bencher) {
     b.bench_local(|| divan::black_box(solver.solve(&prob, &GoalCost { goal: Vec2::zeros() }, Some(&warm))));
 }
 
+/// Ten consecutive closed-loop steps of the case-4 geometry (the plan applied,
+/// the forecast advanced, the shifted plan offered), timed together: the mix of
+/// feasible and infeasible warm starts the controller meets in a run. The
+/// reported time is for all ten solves.
+#[divan::bench]
+fn mpc_ten_closed_loop_steps(b: Bencher) {
+    let solver = BarrierSolver::new(BarrierSettings::default());
+    let goal = GoalCost { goal: Vec2::zeros() };
+    let mut prob = case4_problem();
+    let mut warm: Option<Vec<Vec2>> = None;
+    let mut steps = Vec::new();
+    for ahead in 0..10 {
+        prob.obstacle = forecast(ahead);
+        let sol = solver.solve(&prob, &goal, warm.as_deref());
+        steps.push((prob.clone(), warm.clone()));
+        let (p, v) = swarm_common::motion::double_integrator(prob.position, prob.velocity, sol.controls[0], prob.dt);
+        prob.position = p;
+        prob.velocity = v;
+        warm = Some(shift(&sol.controls));
+    }
+    b.bench_local(|| {
+        for (prob, warm) in &steps {
+            divan::black_box(solver.solve(prob, &goal, warm.as_deref()));
+        }
+    });
+}
+
 #[divan::bench]
 fn observer_plan(b: Bencher) {
     let mut f = ParticleFilter::new(filter_settings(2000), stream(0, Purpose::Filter, 1));

@@ -452,14 +452,22 @@ impl BarrierSolver {
         if !needed_phase_one {
             return self.phase_two(prob, cost, start, iterations, EXACT, true);
         }
-        // The start is infeasible, so the side to pass the obstacle on is open again: Phase I
-        // from it and from full swerves to either side, and the cheapest optimum wins. (Taking
-        // the first feasible point instead kept plans on the warm start's side even when that
-        // meant braking hard: over 200 case-2 seeds, paths 153.6 against 152.3 m, margin missed
-        // in 43 against 38 seeds; the median solve is unchanged, the p95 goes from 0.6 to 1.5 ms.)
+        // When the previous plan itself collides with the new forecast (the estimate moved), the
+        // side to pass the obstacle on is open again: Phase I from the start and from full swerves
+        // to either side, and the cheapest optimum wins. (Taking the first feasible point kept
+        // plans on the old side even when that meant braking hard: over 200 case-2 seeds, paths
+        // 153.6 against 152.6 m, margin missed in 43 against 41 seeds.) When only the blend off
+        // the speed limit made the start infeasible, the side stands and the swerves are tried
+        // only if Phase I fails. (Reopening then too gave 152.3 m and 38 misses, but tripled the
+        // solve time of such steps, which are most steps near the speed limit.)
+        let reopen = warm.is_none_or(|w| {
+            let (ps, _) = prob.rollout(w);
+            w.len() != prob.horizon() || (1..=ps.len()).any(|k| prob.collision(k, ps[k - 1]) >= 0.0)
+        });
         let mut feasible = Vec::new();
         let mut least = (Vec::new(), f64::INFINITY);
         match self.feasible_point(prob, cost, start, &mut iterations) {
+            Ok(u) if !reopen => return self.phase_two(prob, cost, u, iterations, EXACT, true),
             Ok(u) => feasible.push(u),
             Err(l) => least = l,
         }
