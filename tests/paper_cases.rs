@@ -49,8 +49,8 @@ fn case1_without_robustness_violates_the_margin() {
 
 /// The full acceptance claim. It does not hold: with alpha = 1 the
 /// tightening is a one-sigma margin along the line to the obstacle, and a
-/// consistent filter (see above) is on the wrong side of it in about 5 % of the
-/// encounters of cases 3 and 4 (by under 1.4 m) and 30 % of case 2's (200 seeds;
+/// consistent filter (see above) is on the wrong side of it in 5-7 % of the
+/// encounters of cases 3 and 4 (by under 1.4 m) and 20 % of case 2's (200 seeds;
 /// README, "Results").
 #[test]
 #[ignore = "acceptance criterion not met: a one-sigma margin is missed by a consistent filter; see README Results"]
