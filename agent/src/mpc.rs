@@ -427,8 +427,7 @@ impl BarrierSolver {
         mut u: Vec<Vec2>,
         iterations: &mut usize,
     ) -> Result<Vec<Vec2>, (Vec<Vec2>, f64)> {
-        let (ps, vs) = prob.rollout(&u);
-        if self.constraints(prob, EXACT, 0.0, &u, &ps, &vs).all_strict() {
+        if self.strictly_feasible(prob, &u) {
             return Ok(u);
         }
         match self.phase_one(prob, cost, &mut u, iterations) {
