@@ -33,6 +33,9 @@ pub struct FilterSettings {
     pub reseed_gate: f64,
     /// Fraction of the particles re-drawn when the gate trips.
     pub reseed_fraction: f64,
+    /// A reading that would leave fewer than this fraction of M effective
+    /// particles is applied in stages (progressive correction; 0 = off).
+    pub tempering_threshold: f64,
     /// Steps of position history kept per particle, so a measurement up to
     /// this many steps old is weighted by the particle's state when it was taken.
     pub history_steps: usize,
@@ -51,9 +54,25 @@ impl FilterSettings {
             kernel_bandwidth: f.kernel_bandwidth,
             reseed_gate: f.reseed_gate,
             reseed_fraction: f.reseed_fraction,
+            tempering_threshold: f.tempering_threshold,
             history_steps: s.comm.max_lag_steps as usize,
         }
     }
+}
+
+/// Most stages one reading's progressive correction is split into.
+const MAX_TEMPERING_STAGES: usize = 8;
+
+/// Effective sample size of `weights * exp(lambda * lls)`, normalised.
+fn ess_after(weights: &[f64], lls: &[f64], lambda: f64) -> f64 {
+    let max = weights.iter().zip(lls).map(|(w, l)| w.ln() + lambda * l).fold(f64::NEG_INFINITY, f64::max);
+    let (mut s1, mut s2) = (0.0, 0.0);
+    for (w, l) in weights.iter().zip(lls) {
+        let v = (w.ln() + lambda * l - max).exp();
+        s1 += v;
+        s2 += v * v;
+    }
+    s1 * s1 / s2
 }
 
 /// Silverman's rule for the Gaussian kernel of a regularised particle filter
@@ -248,7 +267,38 @@ impl ParticleFilter {
             self.reseed(z, model);
             lls = ll(self);
         }
-        let mut logw: Vec<f64> = self.weights.iter().zip(&lls).map(|(w, l)| w.ln() + l).collect();
+        // Progressive correction (Musso, Oudjane and Le Gland): a reading that would leave fewer
+        // than `tempering_threshold * M` effective particles is applied in stages, each a power
+        // lambda of the likelihood that keeps that many, with resampling and the kernel move in
+        // between. Applied at once, such a reading left ESS = 3 of 2000 after the lone robot's
+        // second reading and collapsed the cross-range spread it cannot observe (to 0.3 m at
+        // 8-12 m of error, case 2 seed 86).
+        let floor = self.settings.tempering_threshold * self.particles.len() as f64;
+        let mut remaining = 1.0;
+        for _ in 0..MAX_TEMPERING_STAGES {
+            if floor <= 0.0 || ess_after(&self.weights, &lls, remaining) >= floor {
+                break;
+            }
+            // ESS falls as lambda grows: bisect for the stage that keeps `floor`.
+            let (mut lo, mut hi) = (0.0, remaining);
+            for _ in 0..30 {
+                let mid = 0.5 * (lo + hi);
+                if ess_after(&self.weights, &lls, mid) >= floor { lo = mid } else { hi = mid }
+            }
+            if lo <= 0.0 {
+                break;
+            }
+            self.reweight(&lls, lo);
+            remaining -= lo;
+            self.resample();
+            lls = ll(self);
+        }
+        self.reweight(&lls, remaining);
+    }
+
+    /// Multiplies the weights by `exp(lambda * ll)` and normalises.
+    fn reweight(&mut self, lls: &[f64], lambda: f64) {
+        let mut logw: Vec<f64> = self.weights.iter().zip(lls).map(|(w, l)| w.ln() + lambda * l).collect();
         let max = logw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         if !max.is_finite() {
             // Every particle lost (cannot happen with Gaussian likelihoods): keep the prior.
@@ -297,6 +347,13 @@ impl ParticleFilter {
         if self.ess() >= self.settings.resample_threshold * m as f64 {
             return false;
         }
+        self.resample();
+        true
+    }
+
+    /// Systematic resampling followed by the regularisation kernel.
+    fn resample(&mut self) {
+        let m = self.particles.len();
         let spread = if self.settings.kernel_bandwidth > 0.0 {
             let e = self.estimate();
             e.cov.cholesky().map(|c| (c.l(), e.mean))
@@ -329,7 +386,6 @@ impl ParticleFilter {
             }
             self.record_history();
         }
-        true
     }
 
     /// Weighted mean and covariance.
@@ -390,6 +446,7 @@ mod tests {
             kernel_bandwidth: 1.0,
             reseed_gate: 5.0,
             reseed_fraction: 0.25,
+            tempering_threshold: 0.1,
             history_steps: 4,
         }
     }
@@ -420,6 +477,37 @@ mod tests {
             let ratio = after.cov[(i, i)] / before.cov[(i, i)];
             assert!((ratio - 1.0).abs() < 0.05, "variance {i} changed by a factor {ratio}");
         }
+    }
+
+    /// A set tightened to about 0.5 m along the line of sight by repeated readings
+    /// but still spread across it (the readings say nothing about y), and then a
+    /// reading 5 m off along it: the effective sample size after that update and
+    /// the cross-range spread left after resampling (a fraction of before),
+    /// with progressive correction at `threshold` (0 = off).
+    fn cross_range_spread_after_an_outlying_reading(threshold: f64) -> (f64, f64) {
+        let s = FilterSettings { tempering_threshold: threshold, reseed_gate: 0.0, ..settings(2000) };
+        let mut f = ParticleFilter::new(s, stream(4, Purpose::Filter, 0));
+        f.initialize(&meas(0, [150.0, 0.0], [75.0, 0.0]), &model());
+        for _ in 0..4 {
+            f.update(&meas(0, [150.0, 0.0], [75.0, 0.0]), &model());
+            f.resample_if_needed();
+        }
+        f.resample();
+        let before = f.estimate();
+        assert!(before.cov[(0, 0)].sqrt() < 0.8 && before.cov[(1, 1)].sqrt() > 3.0, "set {before:?}");
+        f.update(&meas(0, [150.0, 0.0], [70.0, 0.0]), &model());
+        let ess = f.ess();
+        f.resample_if_needed();
+        (ess, f.estimate().cov[(1, 1)].sqrt() / before.cov[(1, 1)].sqrt())
+    }
+
+    #[test]
+    fn progressive_correction_keeps_the_effective_sample_size_of_an_outlying_reading() {
+        let (ess_once, _) = cross_range_spread_after_an_outlying_reading(0.0);
+        let (ess_staged, staged) = cross_range_spread_after_an_outlying_reading(0.1);
+        assert!(ess_once < 200.0, "precondition: at once the reading leaves few effective particles ({ess_once})");
+        assert!(ess_staged >= 200.0, "in stages the set keeps at least 10 % ({ess_staged})");
+        assert!(staged > 0.7, "and the cross-range spread the reading does not observe ({staged})");
     }
 
     #[test]
@@ -464,7 +552,8 @@ mod tests {
     /// moving at 8 m/s seen from two sides; returns the final position error
     /// and how often the divergence gate tripped.
     fn track_after_a_bad_first_reading(reseed_gate: f64, kernel_bandwidth: f64) -> (f64, usize) {
-        let s = FilterSettings { reseed_gate, kernel_bandwidth, ..settings(2000) };
+        // Without progressive correction, to isolate the gate and the kernel.
+        let s = FilterSettings { reseed_gate, kernel_bandwidth, tempering_threshold: 0.0, ..settings(2000) };
         let mut f = ParticleFilter::new(s, stream(5, Purpose::Filter, 0));
         let mut noise = stream(5, Purpose::SensorNoise, 0);
         let m = model();
@@ -546,7 +635,9 @@ mod tests {
 
     #[test]
     fn lagged_update_weights_by_the_past_state() {
-        let mut f = ParticleFilter::new(settings(3000), stream(4, Purpose::Filter, 0));
+        // One-stage updates, so the weights can be checked against the likelihoods.
+        let s = FilterSettings { tempering_threshold: 0.0, ..settings(3000) };
+        let mut f = ParticleFilter::new(s, stream(4, Purpose::Filter, 0));
         // A static target seen from two sides, then moved away by predict steps.
         f.initialize(&meas(0, [-50.0, 0.0], [0.0, 0.0]), &model());
         f.update(&meas(0, [0.0, 50.0], [0.0, 0.0]), &model());

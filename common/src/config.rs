@@ -335,6 +335,10 @@ pub struct Filter {
     pub reseed_gate: f64,
     /// Fraction of the particles re-drawn when the divergence gate trips.
     pub reseed_fraction: f64,
+    /// A reading that would leave fewer than this fraction of M effective
+    /// particles is applied in stages, with resampling between (progressive
+    /// correction); 0 disables it.
+    pub tempering_threshold: f64,
 }
 
 /// MPC constraints (Eq. 2-3) and barrier-method settings.
@@ -438,6 +442,7 @@ impl Default for Filter {
             kernel_bandwidth: 1.0,
             reseed_gate: 5.0,
             reseed_fraction: 0.25,
+            tempering_threshold: 0.1,
         }
     }
 }
@@ -623,6 +628,14 @@ impl Scenario {
             && !(self.filter.reseed_fraction > 0.0 && self.filter.reseed_fraction <= 1.0)
         {
             c.0.push(format!("filter.reseed_fraction = {}: expected a number in (0, 1]", self.filter.reseed_fraction));
+        }
+        if c.finite("filter.tempering_threshold", self.filter.tempering_threshold)
+            && !(0.0..1.0).contains(&self.filter.tempering_threshold)
+        {
+            c.0.push(format!(
+                "filter.tempering_threshold = {}: expected a number in 0..1 (a fraction of the particles)",
+                self.filter.tempering_threshold
+            ));
         }
         c.int_range("mpc.horizon", self.mpc.horizon, 1, MAX_HORIZON);
         c.positive("mpc.safe_distance", self.mpc.safe_distance);
