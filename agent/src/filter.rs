@@ -437,17 +437,13 @@ mod tests {
     use proptest::prelude::*;
     use swarm_common::rng::{Purpose, stream};
 
+    /// The scenario defaults with `m` particles, a milder process noise and 4 steps of history.
     fn settings(m: usize) -> FilterSettings {
         FilterSettings {
             particles: m,
             accel_noise: 1.0,
-            init_velocity_std: 10.0,
-            resample_threshold: 0.5,
-            kernel_bandwidth: 1.0,
-            reseed_gate: 5.0,
-            reseed_fraction: 0.25,
-            tempering_threshold: 0.1,
             history_steps: 4,
+            ..FilterSettings::from_scenario(&swarm_common::config::Scenario::default())
         }
     }
 
