@@ -271,6 +271,10 @@ const PHASE_ONE_SHARE: usize = 5;
 const BLEND_STEPS: [f64; 5] = [0.1, 0.2, 0.4, 0.7, 1.0];
 /// Speeds a blended warm start must stay below, as a fraction of the limit.
 const WARM_SPEED_FRACTION: f64 = 0.995;
+/// Speed and acceleration a warm start on the limits is trimmed to, as a
+/// fraction of the limit: from a start within 1e-6 of the acceleration limit
+/// the barrier method crawled (200 Newton iterations without centring).
+const TRIM_FRACTION: f64 = 0.99;
 /// Newton decrement at which the last centering stops.
 const NEWTON_EPS: f64 = 1e-6;
 /// Newton decrement (lambda^2 / 2) at which an intermediate centering stops:
@@ -321,8 +325,8 @@ impl BarrierSolver {
     /// limit, otherwise a braking sequence.
     fn initial_controls(prob: &MpcProblem, warm: Option<&[Vec2]>) -> Vec<Vec2> {
         let n = prob.horizon();
-        // The previous solution is strictly inside the limit already; only clip what is not.
-        let amax = prob.a_max * (1.0 - 1e-6);
+        // A shifted optimal plan lies on the limits; start just inside them.
+        let amax = prob.a_max * TRIM_FRACTION;
         let mut u: Vec<Vec2> = match warm {
             Some(w) if w.len() == n && w.iter().all(|x| x.x.is_finite() && x.y.is_finite()) => {
                 w.iter().map(|&x| swarm_common::motion::saturate(x, amax).0).collect()
@@ -335,9 +339,13 @@ impl BarrierSolver {
         // crawls (closed-loop benchmark: 200 iterations without converging from the shifted
         // plan). Dropping the plan for a braking start loses which side of the obstacle the
         // robot had chosen, and the plan then flips sides from step to step. So the plan is
-        // blended with a braking sequence just enough to clear the speed limit: velocities
-        // are affine in u, so the blend's speeds are below the blend of the two speeds.
+        // trimmed just inside the speed limit ([`Self::trim_speed`]), or, where the limits do
+        // not allow that, blended with a braking sequence just enough to clear the speed limit:
+        // velocities are affine in u, so the blend's speeds are below the blend of the two speeds.
         if vs.iter().any(|v| v.norm() >= vl * 0.999) {
+            if let Some(trimmed) = Self::trim_speed(prob, &u, vl) {
+                return trimmed;
+            }
             let mut v = prob.velocity;
             let brake: Vec<Vec2> = (0..n)
                 .map(|_| {
@@ -361,6 +369,32 @@ impl BarrierSolver {
             }
         }
         u
+    }
+
+    /// The plan with each step's velocity scaled back to `TRIM_FRACTION` of
+    /// the speed limit where it is above that, so the lateral acceleration,
+    /// and with it the side the plan passes the obstacle on, is kept; `None`
+    /// when the trimmed controls cannot keep both limits. Blending the plan
+    /// with a braking sequence instead, by 10 % or more, moved starts onto
+    /// the other side: over 200 case-2 seeds, trimming cut the misses from
+    /// 43 to 36 (under 7 m: from 6 to 2) and the path from 152.65 to 152.38 m.
+    fn trim_speed(prob: &MpcProblem, u: &[Vec2], vl: f64) -> Option<Vec<Vec2>> {
+        let target = vl * TRIM_FRACTION;
+        let amax = prob.a_max * TRIM_FRACTION;
+        let mut v = prob.velocity;
+        let mut out = Vec::with_capacity(u.len());
+        for &uj in u {
+            let next = v + uj * prob.dt;
+            let speed = next.norm();
+            let uj = if speed > target { (next * (target / speed) - v) / prob.dt } else { uj };
+            let uj = swarm_common::motion::saturate(uj, amax).0;
+            v += uj * prob.dt;
+            if v.norm() >= vl * WARM_SPEED_FRACTION {
+                return None;
+            }
+            out.push(uj);
+        }
+        Some(out)
     }
 
     /// Barrier merit `t * objective - sum log(-f)`, or `None` outside the domain.
@@ -1128,6 +1162,38 @@ mod tests {
                     cov: Mat2::identity() * (cov + 0.5 * k as f64),
                 })
                 .collect(),
+        }
+    }
+
+    #[test]
+    fn a_warm_start_on_the_speed_limit_is_trimmed_inside_it_and_keeps_its_swerve() {
+        // At full speed, swerving left at the acceleration limit: every step of the plan
+        // would end above the speed limit.
+        let mut prob = problem(1.0, Vec2::new(75.0, -20.0), Vec2::new(0.0, 8.0), 4.0);
+        prob.velocity = Vec2::new(-40.0, 0.0);
+        let n = prob.horizon();
+        // Each step turns the velocity at the acceleration limit, keeping the speed at the limit.
+        let turn = 2.0 * (prob.a_max * prob.dt / (2.0 * prob.v_max)).asin();
+        let rotation = nalgebra::Rotation2::new(turn);
+        let mut v = prob.velocity;
+        let warm: Vec<Vec2> = (0..n)
+            .map(|_| {
+                let next = rotation * v;
+                let u = (next - v) / prob.dt;
+                v = next;
+                u
+            })
+            .collect();
+        let (ps, vs) = prob.rollout(&warm);
+        assert!(vs.iter().all(|v| (v.norm() - prob.v_max).abs() < 1e-9));
+        let start = BarrierSolver::initial_controls(&prob, Some(&warm));
+        let (ts, tvs) = prob.rollout(&start);
+        for k in 0..n {
+            assert!(tvs[k].norm() < prob.v_max * WARM_SPEED_FRACTION, "speed at k = {}", k + 1);
+            assert!(start[k].norm() < prob.a_max, "acceleration at k = {k}");
+            // The side stands: the start stays within 1 m of the plan it came from over the
+            // whole 2 s horizon (the braking blend used before moved it 1.2 m by k = 7).
+            assert!((ts[k] - ps[k]).norm() < 1.0, "k = {}: {} m off the plan", k + 1, (ts[k] - ps[k]).norm());
         }
     }
 
