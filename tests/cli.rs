@@ -153,17 +153,13 @@ fn mpc_command_solves_a_problem_file() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("obstacle"));
 }
 
-/// Two real instances where no control keeps the margin, from closed-loop runs. The fallback
+/// A real instance where no control keeps the margin, from a closed-loop run. The fallback
 /// plan must still keep clear of the obstacle's mean over the whole horizon:
-/// * `late-estimate-jump.json` (case 2): the estimate jumped across the path late. An earlier
-///   fallback enforced only the near steps and planned a pass 1.1 m from the mean at k = 6.
-/// * `far-horizon-infeasible.json` (case 2 at alpha = 3): the near steps can be kept, the far
-///   ones cannot (the forecast's covariance grows to 7.8 m). Relaxing every step to the worst
-///   one, measured in `g` (whose violation falls again inside r = alpha sigma), planned a pass
-///   0.5 m from the mean.
+/// `late-estimate-jump.json` (case 2): the estimate jumped across the path late. An earlier
+/// fallback enforced only the near steps and planned a pass 1.1 m from the mean at k = 6.
 #[test]
 fn mpc_fallback_keeps_clear_of_the_obstacle_when_the_margin_cannot_be_kept() {
-    for name in ["late-estimate-jump.json", "far-horizon-infeasible.json"] {
+    for name in ["late-estimate-jump.json"] {
         let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name);
         let problem: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
         let o = swarm().args(["mpc", "--problem"]).arg(&f).output().unwrap();
@@ -187,6 +183,34 @@ fn mpc_fallback_keeps_clear_of_the_obstacle_when_the_margin_cannot_be_kept() {
             let (ux, uy) = xy(u);
             assert!(ux.hypot(uy) <= 40.0 + 1e-9, "{name}: acceleration limit broken: {u}");
         }
+    }
+}
+
+/// `far-horizon-spread.json` (case 2 at alpha = 3, from a closed-loop run): the forecast's
+/// spread grows to 7.8 m over the horizon, so the far steps need the robot far out. Phase I
+/// with one slack for every step stalled there and called it infeasible; the fallback that
+/// followed had once planned a pass 0.5 m from the mean. A plan that keeps every step exists
+/// (the near steps first, then a wide arc), and the solver must find it.
+#[test]
+fn mpc_finds_the_plan_that_keeps_a_fast_growing_forecast_spread() {
+    let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/far-horizon-spread.json");
+    let problem: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
+    let o = swarm().args(["mpc", "--problem"]).arg(&f).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(sol["status"], "optimal");
+    assert_eq!(sol["max_violation"].as_f64().unwrap(), 0.0);
+    // Checked here too, from the problem's own definition of the constraint.
+    let num = |v: &serde_json::Value| v.as_f64().unwrap();
+    let (d, alpha) = (num(&problem["safe_distance"]), num(&problem["alpha"]));
+    for (k, (p, o)) in
+        sol["positions"].as_array().unwrap().iter().zip(problem["obstacle"].as_array().unwrap()).enumerate()
+    {
+        let (dx, dy) = (num(&p[0]) - num(&o["mean"][0]), num(&p[1]) - num(&o["mean"][1]));
+        let c = &o["cov"];
+        let q = dx * (num(&c[0][0]) * dx + num(&c[0][1]) * dy) + dy * (num(&c[1][0]) * dx + num(&c[1][1]) * dy);
+        let g = d * d - (dx * dx + dy * dy) + alpha * 2.0 * q.max(0.0).sqrt();
+        assert!(g <= 1e-9, "k = {}: constraint value {g}", k + 1);
     }
 }
 
