@@ -18,10 +18,16 @@ impl Drop for Launcher {
 
 impl Launcher {
     fn start(args: &[&str], out: &Path) -> Self {
+        Self::start_logging(args, out, "info")
+    }
+
+    /// Like [`Launcher::start`], with `RUST_LOG` (inherited by every process) set to `filter`.
+    fn start_logging(args: &[&str], out: &Path, filter: &str) -> Self {
         let child = Command::new(env!("CARGO_BIN_EXE_swarm"))
             .args(args)
             .arg("--out")
             .arg(out)
+            .env("RUST_LOG", filter)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
@@ -112,6 +118,15 @@ fn wait_until_stepping(out: &Path) {
     let t = Instant::now();
     while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains("all robots connected") {
         assert!(t.elapsed() < Duration::from_secs(30), "run never started");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Waits until the world process has logged a finished step (needs `swarm_world=debug`).
+fn wait_until_stepped(out: &Path) {
+    let t = Instant::now();
+    while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains("controls gathered") {
+        assert!(t.elapsed() < Duration::from_secs(30), "no step finished");
         std::thread::sleep(Duration::from_millis(20));
     }
 }
@@ -249,10 +264,10 @@ fn sigint_and_sigterm_stop_the_run_cleanly_keeping_partial_outputs() {
         let d = tmp(name);
         let f = slow_case4(&d, "slow", "");
         let out = d.join("out");
-        let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
+        let l = Launcher::start_logging(&["run", f.to_str().unwrap()], &out, "info,swarm_world=debug");
         let pid = l.pid();
-        wait_until_stepping(&out);
-        std::thread::sleep(Duration::from_millis(200));
+        // A fixed wait after the start was not always a step on 2 loaded cores (steps = 0).
+        wait_until_stepped(&out);
         let all = children(pid);
         nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), sig).unwrap();
         let (code, err) = l.finish(Duration::from_secs(20));
