@@ -4,8 +4,16 @@ use swarm::sim::run_in_process;
 use swarm_world::record::Summary;
 
 fn runs(case: u32, seeds: &[u64]) -> Vec<Summary> {
+    runs_at(case, seeds, None)
+}
+
+/// The case's runs, with its robustness factor replaced by `alpha` if given.
+fn runs_at(case: u32, seeds: &[u64], alpha: Option<f64>) -> Vec<Summary> {
     let text = std::fs::read_to_string(format!("configs/case{case}.toml")).unwrap();
     let mut s = swarm_common::config::Scenario::from_toml(&text).unwrap();
+    if let Some(a) = alpha {
+        s.mpc.alpha = a;
+    }
     s.validate().unwrap();
     seeds
         .iter()
@@ -49,13 +57,24 @@ fn case1_without_robustness_violates_the_margin() {
 
 /// The full acceptance claim. It does not hold: with alpha = 1 the
 /// tightening is a one-sigma margin along the line to the obstacle, and a
-/// consistent filter (see above) is on the wrong side of it in 5-7 % of the
-/// encounters of cases 3 and 4 (by under 1.4 m) and 20 % of case 2's (200 seeds;
+/// consistent filter (see above) is on the wrong side of it in about 6 % of the
+/// encounters of cases 3 and 4 (by under 0.9 m) and 17 % of case 2's (200 seeds;
 /// README, "Results").
 #[test]
 #[ignore = "acceptance criterion not met: a one-sigma margin is missed by a consistent filter; see README Results"]
 fn robust_cases_keep_the_margin_and_shorten_with_observers() {
-    let r: Vec<Vec<Summary>> = (2..=4).map(|c| runs(c, &SEEDS)).collect();
+    assert_robust_cases_keep_the_margin_and_shorten_with_observers(None);
+}
+
+/// The same claim with a two-sigma margin, where it holds (200 seeds: misses
+/// 3, 0 and 1 in cases 2, 3 and 4; none in seeds 0..19).
+#[test]
+fn at_two_sigma_the_robust_cases_keep_the_margin_and_shorten_with_observers() {
+    assert_robust_cases_keep_the_margin_and_shorten_with_observers(Some(2.0));
+}
+
+fn assert_robust_cases_keep_the_margin_and_shorten_with_observers(alpha: Option<f64>) {
+    let r: Vec<Vec<Summary>> = (2..=4).map(|c| runs_at(c, &SEEDS, alpha)).collect();
     for (i, rs) in r.iter().enumerate() {
         assert!(rs.iter().all(|s| !s.margin_violated && s.reached_goal), "case {}", i + 2);
     }
