@@ -113,22 +113,23 @@ fn slow_case4(dir: &Path, name: &str, extra: &str) -> PathBuf {
     f
 }
 
-/// Waits until the world process has logged that every robot connected.
-fn wait_until_stepping(out: &Path) {
+/// Waits until the world process's log contains `line`.
+fn wait_for_world_log(out: &Path, line: &str) {
     let t = Instant::now();
-    while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains("all robots connected") {
-        assert!(t.elapsed() < Duration::from_secs(30), "run never started");
+    while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains(line) {
+        assert!(t.elapsed() < Duration::from_secs(30), "world never logged {line:?}");
         std::thread::sleep(Duration::from_millis(20));
     }
 }
 
+/// Waits until the world process has logged that every robot connected.
+fn wait_until_stepping(out: &Path) {
+    wait_for_world_log(out, "all robots connected");
+}
+
 /// Waits until the world process has logged a finished step (needs `swarm_world=debug`).
 fn wait_until_stepped(out: &Path) {
-    let t = Instant::now();
-    while !std::fs::read_to_string(out.join("logs/world.log")).unwrap_or_default().contains("controls gathered") {
-        assert!(t.elapsed() < Duration::from_secs(30), "no step finished");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for_world_log(out, "controls gathered");
 }
 
 fn strip_timing(mut v: serde_json::Value) -> serde_json::Value {
