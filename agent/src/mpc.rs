@@ -948,7 +948,7 @@ fn shortfall_grad(prob: &MpcProblem, k: usize, p: Vec2) -> Vec2 {
 /// alpha = 2 then missed the margin in 49 (14 below 7 m) and alpha = 3 in 88
 /// (39). Exponents 1 / 2 / 3 / 5 gave 25 / 17 / 4 / 3 misses at alpha = 2 and
 /// 46 / 35 / 2 / 1 at alpha = 3, with shorter paths and fewer infeasible solves
-/// as the exponent grows; at alpha = 1 all gave the same within one miss.
+/// as the exponent grows; at alpha = 1 all gave 34-37 misses (equal weights: 36).
 fn slack_weight(k: usize, n: usize) -> f64 {
     (k as f64 / n as f64).powi(5)
 }
