@@ -483,9 +483,8 @@ impl BarrierSolver {
     /// violating point Phase I reached, step by step.
     pub fn solve(&self, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
         let mut iterations = 0;
-        let start = Self::initial_controls(prob, warm);
-        let needed_phase_one = !self.strictly_feasible(prob, &start);
-        if !needed_phase_one {
+        let mut start = Self::initial_controls(prob, warm);
+        if self.strictly_feasible(prob, &start) {
             return self.phase_two(prob, cost, start, iterations, EXACT, true);
         }
         // When the previous plan itself collides with the new forecast (the estimate moved), the
@@ -502,10 +501,11 @@ impl BarrierSolver {
         });
         let mut feasible = Vec::new();
         let mut least = (Vec::new(), f64::INFINITY);
-        match self.feasible_point(prob, cost, start, &mut iterations) {
-            Ok(u) if !reopen => return self.phase_two(prob, cost, u, iterations, EXACT, true),
-            Ok(u) => feasible.push(u),
-            Err(l) => least = l,
+        // The start is known infeasible: straight to Phase I.
+        match self.phase_one(prob, cost, &mut start, &mut iterations) {
+            Ok(()) if !reopen => return self.phase_two(prob, cost, start, iterations, EXACT, true),
+            Ok(()) => feasible.push(start),
+            Err(worst) => least = (start, worst),
         }
         for start in Self::swerve_starts(prob) {
             match self.feasible_point(prob, cost, start, &mut iterations) {
