@@ -1,12 +1,12 @@
-//! The single-process simulator: the world and every robot in one process,
-//! stepped in a fixed order, exchanging the same message values the
-//! multi-process runtime carries.
+//! The single-process simulator: the world and every robot on threads of
+//! this process, running the same `world::process::run` and
+//! `agent::process::run` as the processes of a multi-process run, over a
+//! blocking in-memory bus instead of iceoryx2.
 
+use anyhow::{Context, anyhow};
 use std::time::Instant;
-use swarm_agent::Robot;
 use swarm_common::config::Scenario;
-use swarm_common::transport::{MemoryBus, RobotLink, WorldLink};
-use swarm_world::process::Episode;
+use swarm_common::transport::MemoryBus;
 use swarm_world::record::Summary;
 
 /// What a run produces.
@@ -20,40 +20,40 @@ pub struct Outcome {
     pub particles: Option<String>,
 }
 
-/// Runs one episode of a validated scenario in this process: the same world
-/// and robot step logic as the multi-process runtime, exchanging the same
-/// messages over an in-memory bus, driven in a fixed order.
+/// Runs one episode of a validated scenario in this process: one thread per
+/// robot and the world on this one. The outputs are byte-identical to a
+/// multi-process run's: every robot's inputs arrive ordered by sender,
+/// whatever the threads' timing.
 pub fn run_in_process(s: &Scenario) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     let n = s.robot_count();
     let bus = MemoryBus::new(n);
-    let mut world_link = bus.world();
-    let mut links: Vec<_> = (0..n as u32).map(|id| bus.robot(id)).collect();
-    let mut robots: Vec<Robot> = (0..n as u32).map(|id| Robot::new(s, id)).collect();
-    let mut episode = Episode::new(s);
-    world_link.wait_for_robots()?;
-    while let Some(inputs) = episode.next_inputs() {
-        let step = episode.step();
-        world_link.send_inputs(&inputs)?;
-        // Phase 1: every robot senses and broadcasts.
-        for (robot, link) in robots.iter_mut().zip(links.iter_mut()) {
-            let input = link.next_input(step == 0)?;
-            if robot.wants_peer_plans() && step > 0 {
-                robot.set_peer_plans(link.peer_plans(step - 1)?);
+    std::thread::scope(|scope| {
+        let mut robots = Vec::with_capacity(n);
+        for id in 0..n as u32 {
+            let link = bus.robot(id);
+            let thread = std::thread::Builder::new()
+                .name(format!("agent-{id}"))
+                .spawn_scoped(scope, move || swarm_agent::process::run(s, id, link))
+                .with_context(|| format!("starting the thread of agent-{id}"))?;
+            robots.push(thread);
+        }
+        let run = swarm_world::process::run(s, &mut bus.world());
+        // A robot's own failure says more than the world's view of it.
+        let mut particles = None;
+        for (id, thread) in robots.into_iter().enumerate() {
+            match thread.join() {
+                Ok(Ok((_, robot))) if id == 0 => particles = robot.particles_csv(),
+                Ok(Ok(_)) => {}
+                Ok(Err(e)) => return Err(anyhow!(e).context(format!("agent-{id} failed"))),
+                Err(_) => return Err(anyhow!("agent-{id} panicked")),
             }
-            link.broadcast(robot.sense(&input))?;
         }
-        // Phase 2: every robot fuses what it received and plans.
-        for (robot, link) in robots.iter_mut().zip(links.iter_mut()) {
-            let peers = link.gather_measurements(step)?;
-            let (control, plan) = robot.act(&peers);
-            link.send_control(control, plan)?;
+        if let Some(e) = run.error {
+            return Err(anyhow!(e).context(format!("the world stopped at step {}", run.summary.steps)));
         }
-        let controls = world_link.gather_controls(step)?;
-        episode.apply(&controls)?;
-    }
-    let run = episode.finish(None);
-    let mut summary = run.summary;
-    summary.wall_s = started.elapsed().as_secs_f64();
-    Ok(Outcome { summary, trajectory: run.trajectory, particles: robots[0].particles_csv() })
+        let mut summary = run.summary;
+        summary.wall_s = started.elapsed().as_secs_f64();
+        Ok(Outcome { summary, trajectory: run.trajectory, particles })
+    })
 }

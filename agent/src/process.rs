@@ -1,34 +1,36 @@
 //! A robot's side of an episode over any transport: one robot's filter and
-//! planner, in lockstep with the world and its peers.
+//! planner, in lockstep with the world and its peers. The scenario's link
+//! faults are applied here, above the transport ([`FaultyLink`]), so they
+//! mean the same on every transport.
 
 use crate::Robot;
+use swarm_common::comm::FaultyLink;
 use swarm_common::config::Scenario;
+use swarm_common::messages::{RobotInput, StepInput};
 use swarm_common::transport::RobotLink;
 
 /// Runs robot `id` until the world says the episode is over. Returns the
 /// steps taken and the robot (for its particle snapshots).
-pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: &mut L) -> Result<(u64, Robot), L::Error> {
+pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: L) -> Result<(u64, Robot), L::Error> {
+    let mut link = FaultyLink::new(link, &scenario.comm, scenario.seed, id, scenario.robot_count());
     let mut robot = Robot::new(scenario, id);
-    let mut first = true;
     let mut steps = 0;
     loop {
-        let input = link.next_input(first)?;
-        first = false;
-        if input.finished != 0 {
-            tracing::info!(robot = id, step = input.step, "episode over");
-            return Ok((steps, robot));
+        match link.next_input()? {
+            RobotInput::Step(input) => {
+                step(&mut robot, &mut link, &input)?;
+                steps += 1;
+            }
+            RobotInput::EndOfEpisode { step } => {
+                tracing::info!(robot = id, step, "episode over");
+                return Ok((steps, robot));
+            }
         }
-        step(&mut robot, link, &input)?;
-        steps += 1;
     }
 }
 
 /// One step of one robot: sense and broadcast, gather the peers', fuse and plan, reply.
-pub fn step<L: RobotLink>(
-    robot: &mut Robot,
-    link: &mut L,
-    input: &swarm_common::messages::StepInput,
-) -> Result<(), L::Error> {
+pub fn step<L: RobotLink>(robot: &mut Robot, link: &mut L, input: &StepInput) -> Result<(), L::Error> {
     if robot.wants_peer_plans() && input.step > 0 {
         robot.set_peer_plans(link.peer_plans(input.step - 1)?);
     }

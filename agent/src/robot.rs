@@ -5,12 +5,11 @@ use crate::info::InformationPlanner;
 use crate::mpc::{BarrierSettings, MpcProblem, MpcSolution, ObstaclePrediction, RobustMpc};
 use std::time::Instant;
 use swarm_common::Vec2;
-use swarm_common::comm::Inbox;
 use swarm_common::config::{Coordination, LateFusion, Scenario};
-use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Plan, StepInput, status};
+use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Plan, StepInput};
 use swarm_common::motion::propagate_position_cov;
 use swarm_common::rng::{Purpose, stream};
-use swarm_common::sensor::SensorModel;
+use swarm_common::sensor::{SensorKind, SensorModel};
 
 /// What the robot plans with.
 #[derive(Debug, Clone)]
@@ -32,8 +31,12 @@ pub struct Robot {
     planner: Planner,
     mpc: swarm_common::config::Mpc,
     input: Option<StepInput>,
-    inbox: Inbox,
     late_fusion: LateFusion,
+    /// Oldest measurement the filter can still fuse at its time, steps.
+    max_lag: u64,
+    /// (step, sender) of the peer measurements fused within the lag window:
+    /// a network may deliver one twice, the filter must see it once.
+    fused_recently: Vec<(u64, u32)>,
     particle_steps: Vec<u64>,
     snapshots: Vec<(u64, Vec<[f64; 2]>)>,
     coordination: Coordination,
@@ -76,8 +79,9 @@ impl Robot {
             planner,
             mpc: scenario.mpc.clone(),
             input: None,
-            inbox: Inbox::new(&scenario.comm, scenario.seed, id, scenario.robot_count()),
             late_fusion: scenario.comm.late_fusion,
+            max_lag: scenario.comm.max_lag_steps,
+            fused_recently: Vec::new(),
             particle_steps: if id == MAIN_ROBOT { scenario.output.particle_steps.clone() } else { Vec::new() },
             snapshots: Vec::new(),
             coordination: scenario.planner.coordination,
@@ -122,27 +126,45 @@ impl Robot {
         input.measurement
     }
 
-    /// Phase 2 of a step: passes the peers' broadcasts of this step through
-    /// the simulated links, fuses the own measurement and every peer
-    /// measurement due now (ordered by step taken and sender, whatever order
+    /// Phase 2 of a step: fuses the own measurement and the peers' that the
+    /// network delivered now (ordered by step taken and sender, whatever order
     /// they arrived in), then plans. Returns the control for the world and
-    /// the plan for the peers.
+    /// the plan for the peers. A peer measurement is fused once even if it
+    /// arrives twice; one from the future, from beyond the lag window, from
+    /// this robot or of an unknown sensor kind is ignored (anything from
+    /// another process is untrusted).
     pub fn act(&mut self, received: &[Measurement]) -> (Control, Plan) {
         let input = self.input.take().expect("act() called before sense()");
-        let peers = self.inbox.receive(input.step, input.position, received);
         let own = input.measurement;
-        if self.filter.is_initialized() {
-            self.filter.predict(self.dt);
-            self.filter.update(&own, &self.sensor);
-        } else {
-            self.filter.initialize(&own, &self.sensor);
+        let mut fused = 0;
+        if let Some(model) = self.model_of(&own) {
+            if self.filter.is_initialized() {
+                self.filter.predict(self.dt);
+                self.filter.update(&own, &model);
+            } else {
+                self.filter.initialize(&own, &model);
+            }
+            fused += 1;
         }
-        for m in &peers {
+        let oldest = input.step.saturating_sub(self.max_lag);
+        self.fused_recently.retain(|&(step, _)| step >= oldest);
+        for m in received {
+            let fresh = m.step <= input.step && m.step >= oldest && m.sender != self.id;
+            let key = (m.step, m.sender);
+            let Some(model) = self.model_of(m).filter(|_| fresh && !self.fused_recently.contains(&key)) else {
+                tracing::debug!(robot = self.id, step = m.step, sender = m.sender, "measurement ignored");
+                continue;
+            };
+            if !self.filter.is_initialized() {
+                continue;
+            }
+            self.fused_recently.push(key);
             let lag = match self.late_fusion {
                 LateFusion::AtMeasurementTime => (input.step - m.step) as usize,
                 LateFusion::AsCurrent => 0,
             };
-            self.filter.update_lagged(m, &self.sensor, lag);
+            self.filter.update_lagged(m, &model, lag);
+            fused += 1;
         }
         let estimate = self.filter.estimate();
         if self.particle_steps.contains(&input.step) {
@@ -159,8 +181,8 @@ impl Robot {
                 let peers: Vec<Vec<Vec2>> = self
                     .peer_plans
                     .iter()
-                    .filter(|q| q.len > 1)
-                    .map(|q| q.positions[1..q.len as usize].iter().map(|x| Vec2::new(x[0], x[1])).collect())
+                    .filter_map(|q| q.positions.get(1..q.len as usize).filter(|ps| !ps.is_empty()))
+                    .map(|ps| ps.iter().map(|x| Vec2::new(x[0], x[1])).collect())
                     .collect();
                 p.plan(&prob, &hyp, &peers)
             }
@@ -171,20 +193,26 @@ impl Robot {
         let control = Control {
             step: input.step,
             robot: self.id,
-            status: if sol.controls.is_empty() { status::NONE } else { sol.status.code() },
+            status: sol.status.code(),
             accel: sol.controls.first().map_or([0.0; 2], |u| [u.x, u.y]),
             estimate_mean: estimate.mean,
             estimate_cov: [c[(0, 0)], c[(0, 1)], c[(1, 1)]],
             iterations: sol.iterations as u32,
-            fused: 1 + peers.len() as u32,
+            fused,
             solve_us,
-            links: self.inbox.counters(),
+            links: Default::default(),
         };
         let mut plan = Plan { step: input.step, robot: self.id, len: sol.positions.len() as u32, ..Plan::default() };
         for (dst, p) in plan.positions.iter_mut().zip(&sol.positions) {
             *dst = [p.x, p.y];
         }
         (control, plan)
+    }
+
+    /// The sensor model that took `m` (its kind, this scenario's noise), or
+    /// `None` for a kind this robot does not know.
+    fn model_of(&self, m: &Measurement) -> Option<SensorModel> {
+        SensorKind::from_code(m.kind).map(|kind| SensorModel { kind, ..self.sensor })
     }
 
     /// The MPC instance for this step: own state and the obstacle forecast

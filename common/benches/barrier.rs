@@ -6,7 +6,7 @@
 use divan::Bencher;
 use std::time::Duration;
 use swarm_common::ipc::{LockstepBarrier, RobotPorts, RunId, WorldPorts};
-use swarm_common::messages::{Control, Plan, StepInput};
+use swarm_common::messages::{Control, Plan, RobotInput, StepInput};
 
 fn main() {
     divan::main();
@@ -25,13 +25,7 @@ fn barrier_round_trip(b: Bencher, participants: usize) {
             let run = run.clone();
             std::thread::spawn(move || {
                 let mut ports = RobotPorts::open(&run, id, participants, barrier()).unwrap();
-                let mut first = true;
-                loop {
-                    let input = ports.next_input(first).unwrap();
-                    first = false;
-                    if input.finished != 0 {
-                        return;
-                    }
+                while let RobotInput::Step(input) = ports.next_input().unwrap() {
                     ports.broadcast(input.measurement).unwrap();
                     ports.gather_measurements(input.step).unwrap();
                     let c = Control { step: input.step, robot: id, ..Control::default() };
@@ -42,10 +36,10 @@ fn barrier_round_trip(b: Bencher, participants: usize) {
         .collect();
     world.wait_for_robots().unwrap();
     let mut step = 0u64;
-    let inputs = |step: u64, finished: u32| -> Vec<StepInput> {
+    let inputs = |step: u64| -> Vec<StepInput> {
         (0..participants as u32)
             .map(|robot| {
-                let mut i = StepInput { step, robot, finished, ..StepInput::default() };
+                let mut i = StepInput { step, robot, ..StepInput::default() };
                 i.measurement.step = step;
                 i.measurement.sender = robot;
                 i
@@ -53,11 +47,11 @@ fn barrier_round_trip(b: Bencher, participants: usize) {
             .collect()
     };
     b.bench_local(|| {
-        world.send_inputs(&inputs(step, 0)).unwrap();
+        world.send_inputs(&inputs(step)).unwrap();
         world.gather_controls(step).unwrap();
         step += 1;
     });
-    world.send_inputs(&inputs(step, 1)).unwrap();
+    world.end_episode(step).unwrap();
     for t in threads {
         t.join().unwrap();
     }

@@ -1,16 +1,248 @@
-//! Simulated communication imperfections on the measurement broadcast.
+//! Simulated communication imperfections on the measurement broadcast: the
+//! link parameters of a scenario, the fault model of one link, and
+//! [`FaultyLink`], the layer that applies them above any transport.
 //!
 //! Every directed link (sender -> receiver) has a [`LinkModel`] drawing from
 //! its own seeded stream, so faults never shift sensor-noise or filter
 //! randomness, and the same seed gives the same fault pattern. Delays are in
-//! simulation steps, never wall time. The model is applied by the receiver
-//! ([`Inbox`]), so it behaves identically in one process or many.
+//! simulation steps, never wall time. The model is applied at the receiver,
+//! over whatever transport carries the messages, so it behaves identically in
+//! one process or many.
+//!
+//! A link parameter is declared once, in [`link_parameters!`]'s list below:
+//! the list generates the `[comm]` field, the per-link override field, the
+//! merge and the range check.
 
-use crate::config::{Comm, JitterKind, LinkParams};
-use crate::messages::{LinkCounters, MAX_ROBOTS, Measurement};
+use crate::messages::{Control, MAX_ROBOTS, Measurement, Plan, RobotInput};
 use crate::rng::{Purpose, stream};
+use crate::transport::RobotLink;
+use iceoryx2::prelude::ZeroCopySend;
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Random extra delay of a link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum JitterKind {
+    /// No extra delay.
+    #[default]
+    None,
+    /// Uniform on 0..=jitter_steps extra steps.
+    Uniform,
+    /// Geometric with mean jitter_steps extra steps (can reorder messages).
+    Geometric,
+}
+
+impl std::fmt::Display for JitterKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            JitterKind::None => "none",
+            JitterKind::Uniform => "uniform",
+            JitterKind::Geometric => "geometric",
+        })
+    }
+}
+
+/// How a robot fuses a measurement that arrives after the step it was taken at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum LateFusion {
+    /// Weight particles by their state at the step the measurement was taken.
+    #[default]
+    AtMeasurementTime,
+    /// Treat it as a measurement of the current step (the naive baseline).
+    AsCurrent,
+}
+
+/// Range checks of link parameters: `Err` says what was expected.
+mod check {
+    pub fn probability(v: &f64) -> Result<(), &'static str> {
+        if !v.is_finite() {
+            Err("expected a finite number")
+        } else if !(0.0..=1.0).contains(v) {
+            Err("expected a probability in 0..=1")
+        } else {
+            Ok(())
+        }
+    }
+    pub fn non_negative(v: &f64) -> Result<(), &'static str> {
+        if !v.is_finite() {
+            Err("expected a finite number")
+        } else if *v < 0.0 {
+            Err("expected a number >= 0")
+        } else {
+            Ok(())
+        }
+    }
+    pub fn steps(v: &f64) -> Result<(), &'static str> {
+        non_negative(v)?;
+        if *v > 10_000.0 { Err("expected at most 10000") } else { Ok(()) }
+    }
+    pub fn whole_steps(v: &u64) -> Result<(), &'static str> {
+        if *v > 10_000 { Err("expected at most 10000") } else { Ok(()) }
+    }
+    pub fn any<T>(_: &T) -> Result<(), &'static str> {
+        Ok(())
+    }
+}
+
+/// Declares every link parameter once: `doc, name: type = default, check`.
+/// Generates [`LinkParams`], [`LinkOverride`], [`Comm`] with its defaults,
+/// the merge of an override and the range checks.
+macro_rules! link_parameters {
+    ($( $(#[doc = $doc:expr])* $name:ident : $ty:ty = $default:expr, $check:path; )*) => {
+        /// Fault parameters of one directed link.
+        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+        #[serde(deny_unknown_fields, default)]
+        pub struct LinkParams {
+            $( $(#[doc = $doc])* pub $name: $ty, )*
+        }
+
+        impl Default for LinkParams {
+            fn default() -> Self {
+                LinkParams { $( $name: $default, )* }
+            }
+        }
+
+        /// A per-link override: only the fields given replace the `[comm]` defaults.
+        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+        #[serde(deny_unknown_fields, default)]
+        pub struct LinkOverride {
+            /// Sender robot id.
+            pub from: u32,
+            /// Receiver robot id.
+            pub to: u32,
+            $( $(#[doc = $doc])* pub $name: Option<$ty>, )*
+        }
+
+        impl LinkOverride {
+            /// Replaces the fields this override gives.
+            fn apply(&self, p: &mut LinkParams) {
+                $( if let Some(v) = &self.$name { p.$name = v.clone(); } )*
+            }
+            /// Range problems of the fields given, each named `{at}{field}`.
+            fn check(&self, at: &str, problems: &mut Vec<String>) {
+                $( if let Some(v) = &self.$name {
+                    if let Err(why) = $check(v) {
+                        problems.push(format!("{at}{} = {v}: {why}", stringify!($name)));
+                    }
+                } )*
+            }
+        }
+
+        /// Communication imperfections: defaults for every link plus per-link overrides.
+        ///
+        /// The link fields repeat [`LinkParams`] instead of flattening it because
+        /// serde cannot combine `flatten` with `deny_unknown_fields`, and unknown
+        /// fields must stay errors; the macro keeps the copies in one place.
+        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+        #[serde(deny_unknown_fields, default)]
+        pub struct Comm {
+            $( $(#[doc = $doc])* pub $name: $ty, )*
+            /// Measurements older than this many steps when they arrive are discarded.
+            pub max_lag_steps: u64,
+            /// How late measurements are fused.
+            pub late_fusion: LateFusion,
+            /// Per-link overrides.
+            pub links: Vec<LinkOverride>,
+        }
+
+        impl Default for Comm {
+            fn default() -> Self {
+                let d = LinkParams::default();
+                Comm {
+                    $( $name: d.$name, )*
+                    max_lag_steps: 10,
+                    late_fusion: LateFusion::AtMeasurementTime,
+                    links: Vec::new(),
+                }
+            }
+        }
+
+        impl Comm {
+            /// The parameters every link has unless overridden.
+            pub fn defaults(&self) -> LinkParams {
+                LinkParams { $( $name: self.$name.clone(), )* }
+            }
+            fn check_defaults(&self, problems: &mut Vec<String>) {
+                $( if let Err(why) = $check(&self.$name) {
+                    problems.push(format!("comm.{} = {}: {why}", stringify!($name), self.$name));
+                } )*
+            }
+        }
+    };
+}
+
+link_parameters! {
+    /// Probability a message is lost (Bernoulli; the good state's loss when `burst`).
+    drop_probability: f64 = 0.0, check::probability;
+    /// Fixed delay, steps.
+    delay_steps: u64 = 0, check::whole_steps;
+    /// Random extra delay.
+    jitter: JitterKind = JitterKind::None, check::any;
+    /// Jitter size, steps: the maximum (uniform) or the mean (geometric).
+    jitter_steps: f64 = 0.0, check::steps;
+    /// Gilbert-Elliott bursts: a two-state channel, switched once per message.
+    burst: bool = false, check::any;
+    /// Probability of moving from the good to the bad state.
+    burst_enter: f64 = 0.05, check::probability;
+    /// Probability of moving from the bad back to the good state.
+    burst_exit: f64 = 0.3, check::probability;
+    /// Loss probability in the bad state.
+    burst_loss: f64 = 1.0, check::probability;
+    /// Messages between robots farther apart than this are lost, m (0 = no limit).
+    range_m: f64 = 0.0, check::non_negative;
+    /// Loss probability added per 100 m of sender-receiver distance.
+    loss_per_100m: f64 = 0.0, check::non_negative;
+}
+
+impl Comm {
+    /// Parameters of link `from -> to`: the defaults with any override applied.
+    pub fn link_params(&self, from: u32, to: u32) -> LinkParams {
+        let mut p = self.defaults();
+        for o in self.links.iter().filter(|o| o.from == from && o.to == to) {
+            o.apply(&mut p);
+        }
+        p
+    }
+
+    /// Range problems of `[comm]` in a scenario of `robots` robots, each naming its field path.
+    pub fn check(&self, robots: usize, problems: &mut Vec<String>) {
+        self.check_defaults(problems);
+        if self.max_lag_steps > 1000 {
+            problems.push(format!("comm.max_lag_steps = {}: expected at most 1000", self.max_lag_steps));
+        }
+        let n = robots as u32;
+        for (i, o) in self.links.iter().enumerate() {
+            let at = format!("comm.links[{i}].");
+            if o.from >= n || o.to >= n || o.from == o.to {
+                problems.push(format!("{at}from/to = {}/{}: expected two different robot ids below {n}", o.from, o.to));
+            }
+            o.check(&at, problems);
+        }
+    }
+}
+
+/// Cumulative delivery counters of one incoming link, kept by the receiver.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct LinkCounters {
+    /// Messages the sender broadcast to this receiver.
+    pub sent: u32,
+    /// Messages fused (on time or late within the lag window).
+    pub delivered: u32,
+    /// Messages lost on the link.
+    pub dropped: u32,
+    /// Delivered messages that arrived after the step they were taken at.
+    pub delayed: u32,
+    /// Messages that arrived beyond the lag window and were discarded.
+    pub too_late: u32,
+    /// Padding (keeps the layout explicit).
+    pub reserved: u32,
+    /// Sum of the delivered messages' delays, steps.
+    pub delay_sum: u64,
+}
 
 /// Fault model of one directed link.
 #[derive(Debug, Clone)]
@@ -60,34 +292,48 @@ impl LinkModel {
     }
 }
 
-/// A robot's receiving end: applies each incoming link's model and holds
-/// delayed messages until their delivery step.
-#[derive(Debug, Clone)]
-pub struct Inbox {
+/// Fault injection as a layer over any robot transport: the peers' broadcasts
+/// the transport delivers pass through each incoming link's [`LinkModel`],
+/// delayed messages are held until their delivery step, and the per-link
+/// counters ride on the robot's control message. The robot above it sees
+/// only what a real, imperfect network would hand it.
+#[derive(Debug)]
+pub struct FaultyLink<L> {
+    inner: L,
     me: u32,
     links: Vec<LinkModel>,
+    /// Messages in flight: (delivery step, message).
     queue: Vec<(u64, Measurement)>,
     max_lag: u64,
     counters: [LinkCounters; MAX_ROBOTS],
+    /// Where this robot is this step (the receiver's end of every link), m.
+    position: [f64; 2],
 }
 
-impl Inbox {
-    /// The inbox of robot `me` in a run of `robots` robots.
-    pub fn new(comm: &Comm, seed: u64, me: u32, robots: usize) -> Self {
+impl<L: RobotLink> FaultyLink<L> {
+    /// The fault layer of robot `me` in a run of `robots` robots, over `inner`.
+    pub fn new(inner: L, comm: &Comm, seed: u64, me: u32, robots: usize) -> Self {
         let links = (0..robots as u32).map(|from| LinkModel::new(comm.link_params(from, me), seed, from, me)).collect();
-        Inbox {
+        FaultyLink {
+            inner,
             me,
             links,
             queue: Vec::new(),
             max_lag: comm.max_lag_steps,
             counters: [LinkCounters::default(); MAX_ROBOTS],
+            position: [0.0; 2],
         }
+    }
+
+    /// Cumulative counters of every incoming link, indexed by sender.
+    pub fn counters(&self) -> [LinkCounters; MAX_ROBOTS] {
+        self.counters
     }
 
     /// Offers this step's broadcasts (the receiver is at `position`) and returns
     /// every message due now, ordered by (step taken, sender). Messages older
     /// than the lag window are discarded and counted as too late.
-    pub fn receive(&mut self, step: u64, position: [f64; 2], broadcasts: &[Measurement]) -> Vec<Measurement> {
+    fn receive(&mut self, step: u64, position: [f64; 2], broadcasts: &[Measurement]) -> Vec<Measurement> {
         let mut sorted: Vec<&Measurement> = broadcasts.iter().filter(|m| m.sender != self.me).collect();
         sorted.sort_by_key(|m| m.sender);
         for m in sorted {
@@ -127,10 +373,32 @@ impl Inbox {
         due.sort_by_key(|m| (m.step, m.sender));
         due
     }
+}
 
-    /// Cumulative counters of every incoming link, indexed by sender.
-    pub fn counters(&self) -> [LinkCounters; MAX_ROBOTS] {
-        self.counters
+impl<L: RobotLink> RobotLink for FaultyLink<L> {
+    type Error = L::Error;
+    fn next_input(&mut self) -> Result<RobotInput, L::Error> {
+        let input = self.inner.next_input()?;
+        if let RobotInput::Step(s) = &input {
+            self.position = s.position;
+        }
+        Ok(input)
+    }
+    fn broadcast(&mut self, m: Measurement) -> Result<(), L::Error> {
+        self.inner.broadcast(m)
+    }
+    /// The peers' messages due at `step` after the link faults: late ones of
+    /// earlier steps included, lost ones and this step's delayed ones not.
+    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, L::Error> {
+        let got = self.inner.gather_measurements(step)?;
+        Ok(self.receive(step, self.position, &got))
+    }
+    fn send_control(&mut self, mut c: Control, p: Plan) -> Result<(), L::Error> {
+        c.links = self.counters;
+        self.inner.send_control(c, p)
+    }
+    fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, L::Error> {
+        self.inner.peer_plans(step)
     }
 }
 
@@ -234,11 +502,12 @@ mod tests {
     }
 
     #[test]
-    fn inbox_delays_reorders_and_discards_too_late() {
+    fn faulty_link_delays_reorders_and_discards_too_late() {
         let mut comm = Comm { max_lag_steps: 2, ..Comm::default() };
-        comm.links.push(crate::config::LinkOverride { from: 1, to: 0, delay_steps: Some(3), ..Default::default() });
-        comm.links.push(crate::config::LinkOverride { from: 2, to: 0, delay_steps: Some(1), ..Default::default() });
-        let mut inbox = Inbox::new(&comm, 0, 0, 3);
+        comm.links.push(LinkOverride { from: 1, to: 0, delay_steps: Some(3), ..Default::default() });
+        comm.links.push(LinkOverride { from: 2, to: 0, delay_steps: Some(1), ..Default::default() });
+        let bus = crate::transport::MemoryBus::new(3);
+        let mut inbox = FaultyLink::new(bus.robot(0), &comm, 0, 0, 3);
         let m = |step, sender| Measurement { step, sender, ..Default::default() };
         let mut got = Vec::new();
         for step in 0..6 {

@@ -3,6 +3,7 @@
 //! Every field has a default; unknown fields are rejected; [`Scenario::validate`]
 //! checks ranges and names the offending field by its dotted path.
 
+pub use crate::comm::{Comm, JitterKind, LateFusion, LinkOverride, LinkParams};
 use crate::messages::{MAX_HORIZON, MAX_ROBOTS};
 use crate::sensor::{SensorKind, SensorModel};
 use serde::{Deserialize, Serialize};
@@ -61,196 +62,6 @@ pub struct Output {
     /// Steps at which the main robot's particles are written to `particles.csv`
     /// (a 300-particle low-variance subsample; drawn as `particles.svg`, like the paper's Fig. 6).
     pub particle_steps: Vec<u64>,
-}
-
-/// Random extra delay of a link.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum JitterKind {
-    /// No extra delay.
-    #[default]
-    None,
-    /// Uniform on 0..=jitter_steps extra steps.
-    Uniform,
-    /// Geometric with mean jitter_steps extra steps (can reorder messages).
-    Geometric,
-}
-
-/// How a robot fuses a measurement that arrives after the step it was taken at.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum LateFusion {
-    /// Weight particles by their state at the step the measurement was taken.
-    #[default]
-    AtMeasurementTime,
-    /// Treat it as a measurement of the current step (the naive baseline).
-    AsCurrent,
-}
-
-/// Fault parameters of one directed link.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LinkParams {
-    /// Probability a message is lost (Bernoulli; the good state's loss when `burst`).
-    pub drop_probability: f64,
-    /// Fixed delay, steps.
-    pub delay_steps: u64,
-    /// Random extra delay.
-    pub jitter: JitterKind,
-    /// Jitter size, steps: the maximum (uniform) or the mean (geometric).
-    pub jitter_steps: f64,
-    /// Gilbert-Elliott bursts: a two-state channel, switched once per message.
-    pub burst: bool,
-    /// Probability of moving from the good to the bad state.
-    pub burst_enter: f64,
-    /// Probability of moving from the bad back to the good state.
-    pub burst_exit: f64,
-    /// Loss probability in the bad state.
-    pub burst_loss: f64,
-    /// Messages between robots farther apart than this are lost, m (0 = no limit).
-    pub range_m: f64,
-    /// Loss probability added per 100 m of sender-receiver distance.
-    pub loss_per_100m: f64,
-}
-
-impl Default for LinkParams {
-    fn default() -> Self {
-        LinkParams {
-            drop_probability: 0.0,
-            delay_steps: 0,
-            jitter: JitterKind::None,
-            jitter_steps: 0.0,
-            burst: false,
-            burst_enter: 0.05,
-            burst_exit: 0.3,
-            burst_loss: 1.0,
-            range_m: 0.0,
-            loss_per_100m: 0.0,
-        }
-    }
-}
-
-/// A per-link override: only the fields given replace the `[comm]` defaults.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields, default)]
-pub struct LinkOverride {
-    /// Sender robot id.
-    pub from: u32,
-    /// Receiver robot id.
-    pub to: u32,
-    /// See [`LinkParams::drop_probability`].
-    pub drop_probability: Option<f64>,
-    /// See [`LinkParams::delay_steps`].
-    pub delay_steps: Option<u64>,
-    /// See [`LinkParams::jitter`].
-    pub jitter: Option<JitterKind>,
-    /// See [`LinkParams::jitter_steps`].
-    pub jitter_steps: Option<f64>,
-    /// See [`LinkParams::burst`].
-    pub burst: Option<bool>,
-    /// See [`LinkParams::burst_enter`].
-    pub burst_enter: Option<f64>,
-    /// See [`LinkParams::burst_exit`].
-    pub burst_exit: Option<f64>,
-    /// See [`LinkParams::burst_loss`].
-    pub burst_loss: Option<f64>,
-    /// See [`LinkParams::range_m`].
-    pub range_m: Option<f64>,
-    /// See [`LinkParams::loss_per_100m`].
-    pub loss_per_100m: Option<f64>,
-}
-
-/// Communication imperfections: defaults for every link plus per-link overrides.
-///
-/// The link fields repeat [`LinkParams`] instead of flattening it because
-/// serde cannot combine `flatten` with `deny_unknown_fields`, and unknown
-/// fields must stay errors.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct Comm {
-    /// See [`LinkParams::drop_probability`].
-    pub drop_probability: f64,
-    /// See [`LinkParams::delay_steps`].
-    pub delay_steps: u64,
-    /// See [`LinkParams::jitter`].
-    pub jitter: JitterKind,
-    /// See [`LinkParams::jitter_steps`].
-    pub jitter_steps: f64,
-    /// See [`LinkParams::burst`].
-    pub burst: bool,
-    /// See [`LinkParams::burst_enter`].
-    pub burst_enter: f64,
-    /// See [`LinkParams::burst_exit`].
-    pub burst_exit: f64,
-    /// See [`LinkParams::burst_loss`].
-    pub burst_loss: f64,
-    /// See [`LinkParams::range_m`].
-    pub range_m: f64,
-    /// See [`LinkParams::loss_per_100m`].
-    pub loss_per_100m: f64,
-    /// Measurements older than this many steps when they arrive are discarded.
-    pub max_lag_steps: u64,
-    /// How late measurements are fused.
-    pub late_fusion: LateFusion,
-    /// Per-link overrides.
-    pub links: Vec<LinkOverride>,
-}
-
-impl Default for Comm {
-    fn default() -> Self {
-        let d = LinkParams::default();
-        Comm {
-            drop_probability: d.drop_probability,
-            delay_steps: d.delay_steps,
-            jitter: d.jitter,
-            jitter_steps: d.jitter_steps,
-            burst: d.burst,
-            burst_enter: d.burst_enter,
-            burst_exit: d.burst_exit,
-            burst_loss: d.burst_loss,
-            range_m: d.range_m,
-            loss_per_100m: d.loss_per_100m,
-            max_lag_steps: 10,
-            late_fusion: LateFusion::AtMeasurementTime,
-            links: Vec::new(),
-        }
-    }
-}
-
-impl Comm {
-    /// Parameters of link `from -> to`: the defaults with any override applied.
-    pub fn link_params(&self, from: u32, to: u32) -> LinkParams {
-        let mut p = LinkParams {
-            drop_probability: self.drop_probability,
-            delay_steps: self.delay_steps,
-            jitter: self.jitter,
-            jitter_steps: self.jitter_steps,
-            burst: self.burst,
-            burst_enter: self.burst_enter,
-            burst_exit: self.burst_exit,
-            burst_loss: self.burst_loss,
-            range_m: self.range_m,
-            loss_per_100m: self.loss_per_100m,
-        };
-        for o in self.links.iter().filter(|o| o.from == from && o.to == to) {
-            macro_rules! take {
-                ($($f:ident),*) => { $( if let Some(v) = o.$f { p.$f = v; } )* };
-            }
-            take!(
-                drop_probability,
-                delay_steps,
-                jitter,
-                jitter_steps,
-                burst,
-                burst_enter,
-                burst_exit,
-                burst_loss,
-                range_m,
-                loss_per_100m
-            );
-        }
-        p
-    }
 }
 
 /// Multi-process runtime settings (ignored by `--in-process` runs).
@@ -506,30 +317,7 @@ impl Check {
 
 impl Scenario {
     fn validate_comm(&self, c: &mut Check) {
-        let probability = |c: &mut Check, path: &str, v: f64| {
-            if c.finite(path, v) && !(0.0..=1.0).contains(&v) {
-                c.0.push(format!("{path} = {v}: expected a probability in 0..=1"));
-            }
-        };
-        let params = |c: &mut Check, at: &str, p: &LinkParams| {
-            probability(c, &format!("{at}drop_probability"), p.drop_probability);
-            probability(c, &format!("{at}burst_enter"), p.burst_enter);
-            probability(c, &format!("{at}burst_exit"), p.burst_exit);
-            probability(c, &format!("{at}burst_loss"), p.burst_loss);
-            c.non_negative(&format!("{at}jitter_steps"), p.jitter_steps);
-            if p.jitter_steps > 10_000.0 {
-                c.0.push(format!("{at}jitter_steps = {}: expected at most 10000", p.jitter_steps));
-            }
-            c.non_negative(&format!("{at}range_m"), p.range_m);
-            c.non_negative(&format!("{at}loss_per_100m"), p.loss_per_100m);
-            if p.delay_steps > 10_000 {
-                c.0.push(format!("{at}delay_steps = {}: expected at most 10000", p.delay_steps));
-            }
-        };
-        params(c, "comm.", &self.comm.link_params(u32::MAX, u32::MAX));
-        if self.comm.max_lag_steps > 1000 {
-            c.0.push(format!("comm.max_lag_steps = {}: expected at most 1000", self.comm.max_lag_steps));
-        }
+        self.comm.check(self.robot_count(), &mut c.0);
         // Each robot keeps (max_lag_steps + 1) positions per particle (16 bytes each).
         let history = self.filter.particles as u64 * (self.comm.max_lag_steps + 1);
         if history > MAX_HISTORY_ENTRIES {
@@ -537,14 +325,6 @@ impl Scenario {
                 "comm.max_lag_steps = {} with filter.particles = {}: {history} history entries per robot, expected at most {MAX_HISTORY_ENTRIES} (lower either)",
                 self.comm.max_lag_steps, self.filter.particles
             ));
-        }
-        let n = self.robot_count() as u32;
-        for (i, o) in self.comm.links.iter().enumerate() {
-            let at = format!("comm.links[{i}].");
-            if o.from >= n || o.to >= n || o.from == o.to {
-                c.0.push(format!("{at}from/to = {}/{}: expected two different robot ids below {n}", o.from, o.to));
-            }
-            params(c, &at, &self.comm.link_params(o.from, o.to));
         }
     }
 

@@ -6,7 +6,7 @@
 //!
 //! | service | pattern | publishers -> subscribers |
 //! |---|---|---|
-//! | `swarm/input/<id>` | pub-sub [`StepInput`] | world -> robot `id` |
+//! | `swarm/input/<id>` | pub-sub [`RobotInput`] | world -> robot `id` |
 //! | `swarm/measurement` | pub-sub [`Measurement`] | every robot -> every robot |
 //! | `swarm/control` | pub-sub [`Control`] | every robot -> world |
 //! | `swarm/plan` | pub-sub [`Plan`] | every robot -> (loggers, peers) |
@@ -19,7 +19,7 @@
 //! existed is lost, so the subscriber is the source of truth). A sender that
 //! does not arrive within the timeout makes the barrier fail, naming it.
 
-use crate::messages::{Control, MAX_ROBOTS, Measurement, Plan, StepInput};
+use crate::messages::{Control, MAX_ROBOTS, Measurement, Plan, RobotInput, StepInput};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -257,7 +257,7 @@ impl LockstepBarrier {
 /// The world process's ports.
 pub struct WorldPorts {
     _node: Node<Svc>,
-    inputs: Vec<Publisher<Svc, StepInput, ()>>,
+    inputs: Vec<Publisher<Svc, RobotInput, ()>>,
     controls: Subscriber<Svc, Control, ()>,
     wake_robots: Notifier<Svc>,
     listener: Listener<Svc>,
@@ -270,7 +270,7 @@ pub struct WorldPorts {
 pub struct RobotPorts {
     _node: Node<Svc>,
     id: u32,
-    input: Subscriber<Svc, StepInput, ()>,
+    input: Subscriber<Svc, RobotInput, ()>,
     meas_pub: Publisher<Svc, Measurement, ()>,
     meas_sub: Subscriber<Svc, Measurement, ()>,
     control: Publisher<Svc, Control, ()>,
@@ -284,6 +284,8 @@ pub struct RobotPorts {
     pending: Vec<Measurement>,
     /// The step whose input this robot waits for next.
     next_step: u64,
+    /// Whether an input has arrived (until then the robot says hello).
+    greeted: bool,
 }
 
 fn node(config: &Config, name: &str) -> Result<Node<Svc>, IpcError> {
@@ -303,7 +305,7 @@ impl WorldPorts {
         let n = robots;
         let mut inputs = Vec::new();
         for i in 0..n {
-            let f = pubsub::<StepInput>(&node, &format!("swarm/input/{i}"), 1, 1)?;
+            let f = pubsub::<RobotInput>(&node, &format!("swarm/input/{i}"), 1, 1)?;
             inputs.push(f.publisher_builder().create().map_err(ice("input publisher"))?);
         }
         let controls = pubsub::<Control>(&node, "swarm/control", MAX_ROBOTS, 1)?
@@ -344,7 +346,16 @@ impl WorldPorts {
     /// Sends each robot its input and wakes the robots.
     pub fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), IpcError> {
         for (p, i) in self.inputs.iter().zip(inputs) {
-            p.send_copy(*i).map_err(ice("send input"))?;
+            p.send_copy(RobotInput::Step(*i)).map_err(ice("send input"))?;
+        }
+        self.wake_robots.notify().map_err(ice("notify robots"))?;
+        Ok(())
+    }
+
+    /// Tells every robot the episode ended at `step`.
+    pub fn end_episode(&mut self, step: u64) -> Result<(), IpcError> {
+        for p in &self.inputs {
+            p.send_copy(RobotInput::EndOfEpisode { step }).map_err(ice("send end of episode"))?;
         }
         self.wake_robots.notify().map_err(ice("notify robots"))?;
         Ok(())
@@ -370,7 +381,7 @@ impl RobotPorts {
     pub fn open(run: &RunId, id: u32, robots: usize, barrier: LockstepBarrier) -> Result<Self, IpcError> {
         let config = run.config()?;
         let node = node(&config, &format!("agent-{id}"))?;
-        let input = pubsub::<StepInput>(&node, &format!("swarm/input/{id}"), 1, 1)?
+        let input = pubsub::<RobotInput>(&node, &format!("swarm/input/{id}"), 1, 1)?
             .subscriber_builder()
             .create()
             .map_err(ice("input subscriber"))?;
@@ -404,23 +415,28 @@ impl RobotPorts {
             peers: (0..robots as u32).filter(|&i| i != id).collect(),
             pending: Vec::new(),
             next_step: 0,
+            greeted: false,
         })
     }
 
-    /// Waits for this step's input, saying hello to the world until the first one arrives.
-    pub fn next_input(&mut self, first: bool) -> Result<StepInput, IpcError> {
+    /// Waits for the world's next message, saying hello to the world until
+    /// the first one arrives (so the world knows this robot can receive).
+    pub fn next_input(&mut self) -> Result<RobotInput, IpcError> {
         let deadline = Instant::now() + self.barrier.timeout;
         let hello = Control { step: crate::messages::HELLO_STEP, robot: self.id, ..Control::default() };
         let mut last_hello: Option<Instant> = None;
         loop {
-            if first && last_hello.is_none_or(|t| t.elapsed() >= Duration::from_millis(100)) {
+            if !self.greeted && last_hello.is_none_or(|t| t.elapsed() >= Duration::from_millis(100)) {
                 self.control.send_copy(hello).map_err(ice("send hello"))?;
                 self.wake_world.notify().map_err(ice("notify world"))?;
                 last_hello = Some(Instant::now());
             }
             if let Some(s) = self.input.receive().map_err(ice("receive input"))? {
                 let input = *s.payload();
-                self.next_step = input.step + 1;
+                self.greeted = true;
+                if let RobotInput::Step(i) = &input {
+                    self.next_step = i.step + 1;
+                }
                 return Ok(input);
             }
             if self.barrier.aborted() {
@@ -497,6 +513,9 @@ impl crate::transport::WorldLink for WorldPorts {
     fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), IpcError> {
         WorldPorts::send_inputs(self, inputs)
     }
+    fn end_episode(&mut self, step: u64) -> Result<(), IpcError> {
+        WorldPorts::end_episode(self, step)
+    }
     fn gather_controls(&mut self, step: u64) -> Result<Vec<Control>, IpcError> {
         WorldPorts::gather_controls(self, step)
     }
@@ -504,8 +523,8 @@ impl crate::transport::WorldLink for WorldPorts {
 
 impl crate::transport::RobotLink for RobotPorts {
     type Error = IpcError;
-    fn next_input(&mut self, first: bool) -> Result<StepInput, IpcError> {
-        RobotPorts::next_input(self, first)
+    fn next_input(&mut self) -> Result<RobotInput, IpcError> {
+        RobotPorts::next_input(self)
     }
     fn broadcast(&mut self, m: Measurement) -> Result<(), IpcError> {
         RobotPorts::broadcast(self, m)
@@ -536,10 +555,8 @@ mod tests {
                 let run = run.clone();
                 std::thread::spawn(move || {
                     let mut p = RobotPorts::open(&run, id, n, barrier(1500)).unwrap();
-                    let mut first = true;
-                    while let Ok(input) = p.next_input(first) {
-                        first = false;
-                        if input.finished != 0 || silent.is_some_and(|(s, from)| s == id && input.step >= from) {
+                    while let Ok(RobotInput::Step(input)) = p.next_input() {
+                        if silent.is_some_and(|(s, from)| s == id && input.step >= from) {
                             return;
                         }
                         p.broadcast(Measurement { step: input.step, sender: id, ..Default::default() }).unwrap();
@@ -554,8 +571,8 @@ mod tests {
             .collect()
     }
 
-    fn inputs(n: usize, step: u64, finished: u32) -> Vec<StepInput> {
-        (0..n as u32).map(|robot| StepInput { step, robot, finished, ..Default::default() }).collect()
+    fn inputs(n: usize, step: u64) -> Vec<StepInput> {
+        (0..n as u32).map(|robot| StepInput { step, robot, ..Default::default() }).collect()
     }
 
     #[test]
@@ -566,11 +583,11 @@ mod tests {
         let robots = spawn_robots(&run, n, None);
         w.wait_for_robots().unwrap();
         for step in 0..20 {
-            w.send_inputs(&inputs(n, step, 0)).unwrap();
+            w.send_inputs(&inputs(n, step)).unwrap();
             let c = w.gather_controls(step).unwrap();
             assert_eq!(c.iter().map(|c| (c.step, c.robot)).collect::<Vec<_>>(), vec![(step, 0), (step, 1), (step, 2)]);
         }
-        w.send_inputs(&inputs(n, 20, 1)).unwrap();
+        w.end_episode(20).unwrap();
         robots.into_iter().for_each(|r| r.join().unwrap());
         drop(w);
         run.remove_all();
@@ -585,10 +602,10 @@ mod tests {
         let robots = spawn_robots(&run, n, Some((1, 2)));
         w.wait_for_robots().unwrap();
         for step in 0..2 {
-            w.send_inputs(&inputs(n, step, 0)).unwrap();
+            w.send_inputs(&inputs(n, step)).unwrap();
             w.gather_controls(step).unwrap();
         }
-        w.send_inputs(&inputs(n, 2, 0)).unwrap();
+        w.send_inputs(&inputs(n, 2)).unwrap();
         let started = Instant::now();
         let e = w.gather_controls(2).unwrap_err().to_string();
         assert!(started.elapsed() >= Duration::from_millis(300));

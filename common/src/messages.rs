@@ -46,14 +46,27 @@ pub struct StepInput {
     pub step: u64,
     /// Recipient robot.
     pub robot: u32,
-    /// Nonzero when the episode is over and the robot should stop.
-    pub finished: u32,
+    /// Padding (keeps the layout explicit).
+    pub reserved: u32,
     /// The robot's true position, m.
     pub position: [f64; 2],
     /// The robot's true velocity, m/s.
     pub velocity: [f64; 2],
     /// The robot's own measurement of this step.
     pub measurement: Measurement,
+}
+
+/// What the world sends a robot: the input of a step, or the end of the episode.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub enum RobotInput {
+    /// Sense, fuse and plan this step.
+    Step(StepInput),
+    /// The episode is over at `step`: stop.
+    EndOfEpisode {
+        /// The step the episode ended at.
+        step: u64,
+    },
 }
 
 /// Solver outcome codes carried in [`Control::status`].
@@ -64,29 +77,9 @@ pub mod status {
     pub const ITERATION_LIMIT: u32 = 1;
     /// No feasible point found: soft-constraint fallback (least violation).
     pub const INFEASIBLE: u32 = 2;
-    /// No plan was computed (e.g. no estimate yet).
-    pub const NONE: u32 = 3;
 }
 
-/// Cumulative delivery counters of one incoming link, kept by the receiver.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[repr(C)]
-pub struct LinkCounters {
-    /// Messages the sender broadcast to this receiver.
-    pub sent: u32,
-    /// Messages fused (on time or late within the lag window).
-    pub delivered: u32,
-    /// Messages lost on the link.
-    pub dropped: u32,
-    /// Delivered messages that arrived after the step they were taken at.
-    pub delayed: u32,
-    /// Messages that arrived beyond the lag window and were discarded.
-    pub too_late: u32,
-    /// Padding (keeps the layout explicit).
-    pub reserved: u32,
-    /// Sum of the delivered messages' delays, steps.
-    pub delay_sum: u64,
-}
+pub use crate::comm::LinkCounters;
 
 /// A robot's decision for one step, with the estimate it was based on.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]

@@ -1,12 +1,12 @@
 //! The narrow interface between the step logic and whatever carries the
 //! messages: iceoryx2 shared memory between processes ([`crate::ipc`]), or
-//! plain queues inside one process ([`MemoryBus`]). A further backend (e.g.
-//! Zenoh between hosts) implements these two traits and nothing else changes.
+//! blocking queues between threads of one process ([`MemoryBus`]). A further
+//! backend (e.g. Zenoh between hosts) implements these two traits and nothing
+//! else changes. Simulated link faults are a layer above any transport
+//! ([`crate::comm::FaultyLink`]).
 
-use crate::messages::{Control, Measurement, Plan, StepInput};
-use std::cell::RefCell;
-use std::collections::VecDeque;
-use std::rc::Rc;
+use crate::messages::{Control, Measurement, Plan, RobotInput, StepInput};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 /// The world's side of a transport.
 pub trait WorldLink {
@@ -16,6 +16,8 @@ pub trait WorldLink {
     fn wait_for_robots(&mut self) -> Result<(), Self::Error>;
     /// Sends each robot its input of this step (index = robot id).
     fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), Self::Error>;
+    /// Tells every robot the episode ended at `step`.
+    fn end_episode(&mut self, step: u64) -> Result<(), Self::Error>;
     /// Barrier: every robot's control for `step`, ordered by robot id.
     fn gather_controls(&mut self, step: u64) -> Result<Vec<Control>, Self::Error>;
 }
@@ -24,8 +26,8 @@ pub trait WorldLink {
 pub trait RobotLink {
     /// Transport failure.
     type Error: std::error::Error + Send + Sync + 'static;
-    /// This step's input (`first`: the robot has not received one yet).
-    fn next_input(&mut self, first: bool) -> Result<StepInput, Self::Error>;
+    /// Waits for the world's next message: this step's input or the end of the episode.
+    fn next_input(&mut self) -> Result<RobotInput, Self::Error>;
     /// Broadcasts this robot's measurement to every robot.
     fn broadcast(&mut self, m: Measurement) -> Result<(), Self::Error>;
     /// Barrier: every peer's broadcast of `step`, ordered by sender.
@@ -37,28 +39,68 @@ pub trait RobotLink {
     fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, Self::Error>;
 }
 
-/// A message the in-memory bus expected but did not hold: the caller broke
-/// the fixed step order.
+impl<L: RobotLink + ?Sized> RobotLink for &mut L {
+    type Error = L::Error;
+    fn next_input(&mut self) -> Result<RobotInput, L::Error> {
+        (**self).next_input()
+    }
+    fn broadcast(&mut self, m: Measurement) -> Result<(), L::Error> {
+        (**self).broadcast(m)
+    }
+    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, L::Error> {
+        (**self).gather_measurements(step)
+    }
+    fn send_control(&mut self, c: Control, p: Plan) -> Result<(), L::Error> {
+        (**self).send_control(c, p)
+    }
+    fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, L::Error> {
+        (**self).peer_plans(step)
+    }
+}
+
+/// A participant of the in-memory bus left before sending what another waits for.
 #[derive(Debug, thiserror::Error)]
-#[error("in-memory bus: {0}")]
-pub struct OutOfOrder(String);
+pub enum BusError {
+    /// The participant's end was dropped (its thread ended or failed).
+    #[error("in-memory bus: {who} left before sending {what}")]
+    Departed {
+        /// `world` or `agent-<id>`.
+        who: String,
+        /// What was waited for.
+        what: String,
+    },
+    /// A message for a robot id the bus does not have.
+    #[error("in-memory bus: no robot {0}")]
+    NoRobot(u32),
+}
 
 #[derive(Debug, Default)]
 struct Queues {
-    inputs: Vec<VecDeque<StepInput>>,
-    measurements: Vec<VecDeque<Measurement>>,
-    controls: VecDeque<Control>,
+    inputs: Vec<Vec<RobotInput>>,
+    measurements: Vec<Vec<Measurement>>,
+    controls: Vec<Control>,
+    /// The plans of the last two steps (a peer reads step t's while step t + 1's arrive).
     plans: Vec<Plan>,
+    /// Ends dropped so far: robots by id, the world last.
+    departed: Vec<bool>,
 }
 
-/// Single-process transport: queues shared by the world and the robots,
-/// which must be driven in the fixed step order (inputs, every broadcast,
-/// every control, gather). Never blocks.
-#[derive(Debug, Clone)]
-pub struct MemoryBus {
-    q: Rc<RefCell<Queues>>,
+#[derive(Debug)]
+struct Shared {
+    q: Mutex<Queues>,
+    changed: Condvar,
     robots: usize,
 }
+
+/// Single-process transport: the world and every robot on threads of their
+/// own, exchanging the same message values as the iceoryx2 transport through
+/// queues guarded by one mutex. Every wait blocks on a condition variable
+/// (no spinning) and fails as soon as the participant it waits for has
+/// dropped its end, so a failed thread never leaves the others hanging.
+/// Results do not depend on thread timing: every gather returns its messages
+/// ordered by sender.
+#[derive(Debug, Clone)]
+pub struct MemoryBus(Arc<Shared>);
 
 /// The world's end of a [`MemoryBus`].
 #[derive(Debug)]
@@ -68,15 +110,20 @@ pub struct MemoryWorld(MemoryBus);
 #[derive(Debug)]
 pub struct MemoryRobot(MemoryBus, u32);
 
+fn name(idx: usize, robots: usize) -> String {
+    if idx == robots { "world".into() } else { format!("agent-{idx}") }
+}
+
 impl MemoryBus {
     /// A bus for `robots` robots.
     pub fn new(robots: usize) -> Self {
         let q = Queues {
-            inputs: vec![VecDeque::new(); robots],
-            measurements: vec![VecDeque::new(); robots],
+            inputs: vec![Vec::new(); robots],
+            measurements: vec![Vec::new(); robots],
+            departed: vec![false; robots + 1],
             ..Queues::default()
         };
-        MemoryBus { q: Rc::new(RefCell::new(q)), robots }
+        MemoryBus(Arc::new(Shared { q: Mutex::new(q), changed: Condvar::new(), robots }))
     }
     /// The world's end.
     pub fn world(&self) -> MemoryWorld {
@@ -86,67 +133,191 @@ impl MemoryBus {
     pub fn robot(&self, id: u32) -> MemoryRobot {
         MemoryRobot(self.clone(), id)
     }
+
+    fn lock(&self) -> MutexGuard<'_, Queues> {
+        // A thread that panicked while holding the lock left the queues as they
+        // were between two pushes; the others still see its departure.
+        self.0.q.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn notify(&self) {
+        self.0.changed.notify_all();
+    }
+
+    /// Blocks until `ready` returns `Some`, or fails when one of the
+    /// participants `waited_for` returns (by index) has departed.
+    fn wait<T>(&self, what: &str, mut ready: impl FnMut(&mut Queues) -> Result<T, Vec<usize>>) -> Result<T, BusError> {
+        let mut q = self.lock();
+        loop {
+            match ready(&mut q) {
+                Ok(v) => return Ok(v),
+                Err(missing) => {
+                    if let Some(&gone) = missing.iter().find(|&&i| q.departed[i]) {
+                        return Err(BusError::Departed { who: name(gone, self.0.robots), what: what.into() });
+                    }
+                }
+            }
+            q = self.0.changed.wait(q).unwrap_or_else(|e| e.into_inner());
+        }
+    }
+
+    fn depart(&self, idx: usize) {
+        self.lock().departed[idx] = true;
+        self.notify();
+    }
+}
+
+impl Drop for MemoryWorld {
+    fn drop(&mut self) {
+        self.0.depart(self.0.0.robots);
+    }
+}
+
+impl Drop for MemoryRobot {
+    fn drop(&mut self) {
+        self.0.depart(self.1 as usize);
+    }
 }
 
 impl WorldLink for MemoryWorld {
-    type Error = OutOfOrder;
-    fn wait_for_robots(&mut self) -> Result<(), OutOfOrder> {
+    type Error = BusError;
+    fn wait_for_robots(&mut self) -> Result<(), BusError> {
         Ok(())
     }
-    fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), OutOfOrder> {
-        let mut q = self.0.q.borrow_mut();
-        for i in inputs {
-            q.inputs.get_mut(i.robot as usize).ok_or(OutOfOrder(format!("no robot {}", i.robot)))?.push_back(*i);
+    fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), BusError> {
+        {
+            let mut q = self.0.lock();
+            for i in inputs {
+                q.inputs.get_mut(i.robot as usize).ok_or(BusError::NoRobot(i.robot))?.push(RobotInput::Step(*i));
+            }
         }
+        self.0.notify();
         Ok(())
     }
-    fn gather_controls(&mut self, step: u64) -> Result<Vec<Control>, OutOfOrder> {
-        let mut q = self.0.q.borrow_mut();
-        let mut got: Vec<Control> = q.controls.drain(..).filter(|c| c.step == step).collect();
-        got.sort_by_key(|c| c.robot);
-        if got.len() != self.0.robots {
-            return Err(OutOfOrder(format!("{} of {} controls for step {step}", got.len(), self.0.robots)));
-        }
-        Ok(got)
+    fn end_episode(&mut self, step: u64) -> Result<(), BusError> {
+        self.0.lock().inputs.iter_mut().for_each(|q| q.push(RobotInput::EndOfEpisode { step }));
+        self.0.notify();
+        Ok(())
+    }
+    fn gather_controls(&mut self, step: u64) -> Result<Vec<Control>, BusError> {
+        let n = self.0.0.robots;
+        self.0.wait(&format!("its control for step {step}"), |q| {
+            q.controls.retain(|c| c.step >= step);
+            let missing: Vec<usize> =
+                (0..n).filter(|&r| !q.controls.iter().any(|c| c.step == step && c.robot as usize == r)).collect();
+            if !missing.is_empty() {
+                return Err(missing);
+            }
+            let (mut got, rest): (Vec<Control>, Vec<Control>) = q.controls.drain(..).partition(|c| c.step == step);
+            q.controls = rest;
+            got.sort_by_key(|c| c.robot);
+            Ok(got)
+        })
     }
 }
 
 impl RobotLink for MemoryRobot {
-    type Error = OutOfOrder;
-    fn next_input(&mut self, _first: bool) -> Result<StepInput, OutOfOrder> {
-        let id = self.1;
-        self.0.q.borrow_mut().inputs[id as usize].pop_front().ok_or(OutOfOrder(format!("no input for robot {id}")))
+    type Error = BusError;
+    fn next_input(&mut self) -> Result<RobotInput, BusError> {
+        let (id, world) = (self.1 as usize, self.0.0.robots);
+        self.0.wait("an input", |q| if q.inputs[id].is_empty() { Err(vec![world]) } else { Ok(q.inputs[id].remove(0)) })
     }
-    fn broadcast(&mut self, m: Measurement) -> Result<(), OutOfOrder> {
-        let mut q = self.0.q.borrow_mut();
-        for (to, queue) in q.measurements.iter_mut().enumerate() {
-            if to as u32 != self.1 {
-                queue.push_back(m);
+    fn broadcast(&mut self, m: Measurement) -> Result<(), BusError> {
+        {
+            let mut q = self.0.lock();
+            for (to, queue) in q.measurements.iter_mut().enumerate() {
+                if to as u32 != self.1 {
+                    queue.push(m);
+                }
             }
         }
+        self.0.notify();
         Ok(())
     }
-    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, OutOfOrder> {
-        let mut q = self.0.q.borrow_mut();
-        let mut got: Vec<Measurement> = q.measurements[self.1 as usize].drain(..).filter(|m| m.step == step).collect();
-        got.sort_by_key(|m| m.sender);
-        if got.len() + 1 != self.0.robots {
-            return Err(OutOfOrder(format!("robot {} got {} peer measurements for step {step}", self.1, got.len())));
+    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, BusError> {
+        let (me, n) = (self.1 as usize, self.0.0.robots);
+        self.0.wait(&format!("its measurement of step {step}"), |q| {
+            let mine = &mut q.measurements[me];
+            mine.retain(|m| m.step >= step);
+            let missing: Vec<usize> =
+                (0..n).filter(|&r| r != me && !mine.iter().any(|m| m.step == step && m.sender as usize == r)).collect();
+            if !missing.is_empty() {
+                return Err(missing);
+            }
+            let (mut got, rest): (Vec<Measurement>, Vec<Measurement>) = mine.drain(..).partition(|m| m.step == step);
+            *mine = rest;
+            got.sort_by_key(|m| m.sender);
+            Ok(got)
+        })
+    }
+    fn send_control(&mut self, c: Control, p: Plan) -> Result<(), BusError> {
+        {
+            let mut q = self.0.lock();
+            q.controls.push(c);
+            q.plans.retain(|x| x.robot != p.robot || x.step + 1 >= p.step);
+            q.plans.push(p);
         }
-        Ok(got)
-    }
-    fn send_control(&mut self, c: Control, p: Plan) -> Result<(), OutOfOrder> {
-        let mut q = self.0.q.borrow_mut();
-        q.controls.push_back(c);
-        // Plans are published for peers and loggers; one process needs only the latest.
-        q.plans.retain(|x| x.robot != p.robot);
-        q.plans.push(p);
+        self.0.notify();
         Ok(())
     }
-    fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, OutOfOrder> {
-        let q = self.0.q.borrow();
+    fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, BusError> {
+        let q = self.0.lock();
         let mut got: Vec<Plan> = q.plans.iter().filter(|p| p.step == step && p.robot != self.1).copied().collect();
         got.sort_by_key(|p| p.robot);
         Ok(got)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn robots_on_threads_see_each_step_in_sender_order() {
+        let n = 4;
+        let bus = MemoryBus::new(n);
+        std::thread::scope(|scope| {
+            for id in 0..n as u32 {
+                let mut link = bus.robot(id);
+                scope.spawn(move || {
+                    while let RobotInput::Step(input) = link.next_input().unwrap() {
+                        link.broadcast(Measurement { step: input.step, sender: id, ..Default::default() }).unwrap();
+                        let got = link.gather_measurements(input.step).unwrap();
+                        let senders: Vec<u32> = got.iter().map(|m| m.sender).collect();
+                        assert_eq!(senders, (0..n as u32).filter(|&r| r != id).collect::<Vec<_>>());
+                        let c = Control { step: input.step, robot: id, ..Default::default() };
+                        link.send_control(c, Plan { step: input.step, robot: id, ..Plan::default() }).unwrap();
+                    }
+                });
+            }
+            let mut world = bus.world();
+            for step in 0..30 {
+                let inputs: Vec<StepInput> =
+                    (0..n as u32).map(|robot| StepInput { step, robot, ..Default::default() }).collect();
+                world.send_inputs(&inputs).unwrap();
+                let c = world.gather_controls(step).unwrap();
+                assert_eq!(c.iter().map(|c| c.robot).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
+            }
+            world.end_episode(30).unwrap();
+        });
+    }
+
+    #[test]
+    fn a_departed_robot_fails_the_waits_naming_it() {
+        let bus = MemoryBus::new(2);
+        let mut world = bus.world();
+        let mut r0 = bus.robot(0);
+        drop(bus.robot(1));
+        world.send_inputs(&[StepInput::default(), StepInput { robot: 1, ..Default::default() }]).unwrap();
+        assert!(matches!(r0.next_input().unwrap(), RobotInput::Step(_)));
+        r0.broadcast(Measurement::default()).unwrap();
+        let e = r0.gather_measurements(0).unwrap_err().to_string();
+        assert!(e.contains("agent-1") && e.contains("step 0"), "{e}");
+        r0.send_control(Control::default(), Plan::default()).unwrap();
+        let e = world.gather_controls(0).unwrap_err().to_string();
+        assert!(e.contains("agent-1"), "{e}");
+        drop(world);
+        let e = r0.next_input().unwrap_err().to_string();
+        assert!(e.contains("world"), "{e}");
     }
 }

@@ -108,7 +108,7 @@ impl World {
                 StepInput {
                     step,
                     robot: i as u32,
-                    finished: 0,
+                    reserved: 0,
                     position: [r.position.x, r.position.y],
                     velocity: [r.velocity.x, r.velocity.y],
                     measurement: Measurement {

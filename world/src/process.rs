@@ -62,23 +62,16 @@ impl<'a> Episode<'a> {
             error,
         }
     }
-
-    /// Inputs that tell every robot the episode is over.
-    pub fn finished_inputs(&self) -> Vec<StepInput> {
-        (0..self.scenario.robot_count() as u32)
-            .map(|robot| StepInput { step: self.world.step(), robot, finished: 1, ..Default::default() })
-            .collect()
-    }
 }
 
-/// Runs the episode of `scenario` with the robots at the other end of `link`,
-/// each on its own (robot processes).
+/// Runs the episode of `scenario` with the robots at the other end of `link`
+/// (robot processes, or robot threads of this process).
 pub fn run<L: WorldLink>(scenario: &Scenario, link: &mut L) -> WorldRun {
     let mut episode = Episode::new(scenario);
     tracing::info!(robots = scenario.robot_count(), "waiting for robots");
     let error = drive(&mut episode, link).err();
     // Tell every robot the episode is over (best effort on failure).
-    let _ = link.send_inputs(&episode.finished_inputs());
+    let _ = link.end_episode(episode.step());
     episode.finish(error)
 }
 
