@@ -1,7 +1,7 @@
 //! SVG figures drawn from run directories.
 //!
 //! [`write_figures`] reads each run directory's `trajectory.csv`, `summary.json` and, when present,
-//! `scenario.toml`, and writes three figures:
+//! `scenario.toml`, and writes its figures:
 //!
 //! - `trajectories.svg` (cf. the paper's Fig. 5): the paths of the main robot, the observers and the
 //!   obstacle, the safety circle of radius D around the obstacle at the main robot's closest
@@ -9,9 +9,9 @@
 //!   every [`ESTIMATE_EVERY`] steps;
 //! - `distance.svg`: the true main-robot-to-obstacle distance over time, with a line at D;
 //! - `estimate_error.svg`: the distance between the main robot's estimate of the obstacle position
-//!   and the true position over time, with the estimate's own 1-sigma for the first run.
-//!
-//! The particle clouds of the paper's Fig. 6 are not drawn: runs do not log particles.
+//!   and the true position over time, with the estimate's own 1-sigma for the first run;
+//! - `particles.svg` (cf. the paper's Fig. 6), when the first run logged particles
+//!   (`output.particle_steps`): the main robot's particle clouds at those steps.
 //!
 //! Text is measured with DejaVu Sans, embedded from `assets/`; the SVG files name the generic
 //! `sans-serif` family, so a viewer renders the text with its own sans-serif font.

@@ -43,7 +43,7 @@ pub fn tasks(files: &[std::path::PathBuf], grid: &[String], seeds: &[u64]) -> Re
         points = points
             .into_iter()
             .flat_map(|p| {
-                values.split(',').map(move |v| {
+                grid_values(values).into_iter().map(move |v| {
                     let mut q = p.clone();
                     q.push(format!("{key}={v}"));
                     q
@@ -68,6 +68,29 @@ pub fn tasks(files: &[std::path::PathBuf], grid: &[String], seeds: &[u64]) -> Re
         }
     }
     Ok(out)
+}
+
+/// The values of a `--grid` axis: split at the commas outside brackets,
+/// braces and quotes, so array and table values (`main.goal=[0,0],[10,0]`)
+/// stay whole, as `--set` takes them.
+fn grid_values(values: &str) -> Vec<&str> {
+    let (mut out, mut depth, mut quote, mut start) = (Vec::new(), 0i32, None, 0);
+    for (i, c) in values.char_indices() {
+        match (quote, c) {
+            (Some(q), _) if c == q => quote = None,
+            (Some(_), _) => {}
+            (None, '"' | '\'') => quote = Some(c),
+            (None, '[' | '{') => depth += 1,
+            (None, ']' | '}') => depth -= 1,
+            (None, ',') if depth == 0 => {
+                out.push(&values[start..i]);
+                start = i + 1;
+            }
+            _ => {}
+        }
+    }
+    out.push(&values[start..]);
+    out
 }
 
 /// Runs every task, `jobs` at a time, writing each run's outputs under
@@ -271,6 +294,22 @@ fn csv_field(s: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn grid_values_keep_arrays_and_strings_whole() {
+        assert_eq!(grid_values("0,0.5,1"), vec!["0", "0.5", "1"]);
+        assert_eq!(grid_values("[0,0],[10,0]"), vec!["[0,0]", "[10,0]"]);
+        assert_eq!(grid_values("\"a,b\",c"), vec!["\"a,b\"", "c"]);
+        assert_eq!(grid_values("{ x = [1, 2] },[3]"), vec!["{ x = [1, 2] }", "[3]"]);
+    }
+
+    #[test]
+    fn a_grid_over_array_values_resolves_each_point() {
+        let cfg = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/case4.toml"));
+        let t = tasks(&[cfg], &["main.goal=[0,0],[10,0]".to_string()], &[0]).unwrap();
+        let goals: Vec<[f64; 2]> = t.iter().map(|t| t.scenario.main.goal).collect();
+        assert_eq!(goals, vec![[0.0, 0.0], [10.0, 0.0]]);
+    }
 
     #[test]
     fn confidence_interval_of_constant_is_zero() {

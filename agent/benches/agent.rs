@@ -22,12 +22,12 @@ fn measurement(step: u64, sensor: [f64; 2]) -> Measurement {
 
 /// The scenario defaults' filter with `m` particles.
 fn filter_settings(m: usize) -> FilterSettings {
-    FilterSettings { particles: m, ..FilterSettings::from_scenario(&swarm_common::config::Scenario::default()) }
+    FilterSettings { particles: m, ..FilterSettings::default() }
 }
 
 #[divan::bench(args = [2000, 10000])]
 fn filter_predict_update(b: Bencher, m: usize) {
-    let mut f = ParticleFilter::new(filter_settings(m), stream(0, Purpose::Filter, 0));
+    let mut f = ParticleFilter::new(filter_settings(m), 10, stream(0, Purpose::Filter, 0));
     f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
     b.bench_local(|| {
         f.predict(0.1);
@@ -117,7 +117,7 @@ fn mpc_ten_closed_loop_steps(b: Bencher) {
 
 #[divan::bench]
 fn observer_plan(b: Bencher) {
-    let mut f = ParticleFilter::new(filter_settings(2000), stream(0, Purpose::Filter, 1));
+    let mut f = ParticleFilter::new(filter_settings(2000), 10, stream(0, Purpose::Filter, 1));
     f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
     let hyp = f.subsample(20);
     let prob = MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), ..case4_problem() };

@@ -8,12 +8,9 @@ use swarm_common::sensor::*;
 fn main() {
     let model = SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 };
     // The scenario defaults' filter; no history needed (no late measurements here).
-    let settings = FilterSettings {
-        history_steps: 0,
-        ..FilterSettings::from_scenario(&swarm_common::config::Scenario::default())
-    };
+    let settings = FilterSettings::default();
     // The main robot's filter after a few of its own measurements: elongated across its line of sight.
-    let mut f = ParticleFilter::new(settings, stream(1, Purpose::Filter, 0));
+    let mut f = ParticleFilter::new(settings, 0, stream(1, Purpose::Filter, 0));
     let z = |s: u64, v: [f64; 2]| Measurement { step: s, sender: 0, kind: 0, sensor_position: [150.0, 0.0], value: v };
     f.initialize(&z(0, [75.0, -20.0]), &model);
     for (s, v) in [(1, [75.3, -17.0]), (2, [74.8, -24.0]), (3, [75.1, -15.0])] {

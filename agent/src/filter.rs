@@ -5,60 +5,18 @@ use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use swarm_common::messages::Measurement;
-use swarm_common::sensor::{SensorKind, SensorModel};
+use swarm_common::sensor::SensorModel;
 use swarm_common::{Mat2, Vec2};
 
 /// Obstacle state hypothesis `[px, py, vx, vy]`.
 pub type State = [f64; 4];
 
-/// Filter parameters.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FilterSettings {
-    /// Number of particles M.
-    pub particles: usize,
-    /// White acceleration noise std assumed for the obstacle, m/s^2.
-    pub accel_noise: f64,
-    /// Std of the prior velocity around zero, m/s.
-    pub init_velocity_std: f64,
-    /// Resample when ESS < this fraction of M.
-    pub resample_threshold: f64,
-    /// Regularisation after resampling (regularised particle filter): every
-    /// particle is jittered by a Gaussian kernel with the pre-resampling
-    /// covariance, its bandwidth this multiple of Silverman's rule
-    /// [`silverman_bandwidth`] (0 = none), with Liu and West's shrinkage so the
-    /// covariance is kept. Keeps duplicates from collapsing the set (sample
-    /// impoverishment).
-    pub kernel_bandwidth: f64,
-    /// Divergence gate, sigma (0 = off): see [`ParticleFilter::update_lagged`].
-    pub reseed_gate: f64,
-    /// Fraction of the particles re-drawn when the gate trips.
-    pub reseed_fraction: f64,
-    /// A reading that would leave fewer than this fraction of M effective
-    /// particles is applied in stages (progressive correction; 0 = off).
-    pub tempering_threshold: f64,
-    /// Steps of position history kept per particle, so a measurement up to
-    /// this many steps old is weighted by the particle's state when it was taken.
-    pub history_steps: usize,
-}
+/// Filter parameters: the scenario's `[filter]` section itself, so a new
+/// parameter is declared (with its default and docs) in one place.
+pub use swarm_common::config::Filter as FilterSettings;
 
-impl FilterSettings {
-    /// The settings a scenario gives every robot's filter (history long
-    /// enough for the scenario's late-measurement window).
-    pub fn from_scenario(s: &swarm_common::config::Scenario) -> Self {
-        let f = &s.filter;
-        FilterSettings {
-            particles: f.particles,
-            accel_noise: f.accel_noise,
-            init_velocity_std: f.init_velocity_std,
-            resample_threshold: f.resample_threshold,
-            kernel_bandwidth: f.kernel_bandwidth,
-            reseed_gate: f.reseed_gate,
-            reseed_fraction: f.reseed_fraction,
-            tempering_threshold: f.tempering_threshold,
-            history_steps: s.comm.max_lag_steps as usize,
-        }
-    }
-}
+/// How much wider than one reading's noise the prior it gives is drawn.
+const PRIOR_INFLATION: f64 = 1.5;
 
 /// Most stages one reading's progressive correction is split into.
 const MAX_TEMPERING_STAGES: usize = 8;
@@ -117,6 +75,9 @@ impl Estimate {
 #[derive(Debug, Clone)]
 pub struct ParticleFilter {
     settings: FilterSettings,
+    /// Steps of position history kept per particle, so a measurement up to
+    /// this many steps old is weighted by the particle's state when it was taken.
+    history_steps: usize,
     particles: Vec<State>,
     weights: Vec<f64>,
     rng: ChaCha8Rng,
@@ -129,12 +90,14 @@ pub struct ParticleFilter {
 }
 
 impl ParticleFilter {
-    /// An empty filter; it initialises itself from its first measurement.
-    pub fn new(settings: FilterSettings, rng: ChaCha8Rng) -> Self {
+    /// An empty filter keeping `history_steps` steps of each particle's past
+    /// positions; it initialises itself from its first measurement.
+    pub fn new(settings: FilterSettings, history_steps: usize, rng: ChaCha8Rng) -> Self {
         let m = settings.particles;
-        let len = settings.history_steps + 1;
+        let len = history_steps + 1;
         ParticleFilter {
             settings,
+            history_steps,
             particles: vec![[0.0; 4]; m],
             weights: vec![1.0 / m as f64; m],
             rng,
@@ -146,7 +109,7 @@ impl ParticleFilter {
     }
 
     fn history_len(&self) -> usize {
-        self.settings.history_steps + 1
+        self.history_steps + 1
     }
 
     /// Records every particle's current position as the newest history entry.
@@ -197,24 +160,7 @@ impl ParticleFilter {
 
     /// One state drawn from the prior a single measurement gives (see [`ParticleFilter::initialize`]).
     fn draw_around(&mut self, z: &Measurement, model: &SensorModel) -> State {
-        let sensor = z.sensor();
-        let inflate = 1.5;
-        let a: f64 = self.rng.sample(StandardNormal);
-        let b: f64 = self.rng.sample(StandardNormal);
-        let pos = match model.kind {
-            SensorKind::Position => {
-                let zp = Vec2::new(z.value[0], z.value[1]);
-                let e = swarm_common::sensor::line_of_sight(sensor, zp);
-                let perp = Vec2::new(-e.y, e.x);
-                zp + e * (inflate * model.sigma_d * a) + perp * (inflate * model.sigma_b * b)
-            }
-            SensorKind::Range => {
-                let r = (z.value[0] + inflate * model.sigma_d * a).max(0.0);
-                let theta = std::f64::consts::PI * (2.0 * self.rng.random::<f64>() - 1.0);
-                let _ = b;
-                sensor + Vec2::new(theta.cos(), theta.sin()) * r
-            }
-        };
+        let pos = model.draw_prior(z.sensor(), z.value, PRIOR_INFLATION, &mut self.rng);
         let vx: f64 = self.rng.sample(StandardNormal);
         let vy: f64 = self.rng.sample(StandardNormal);
         let s = self.settings.init_velocity_std;
@@ -256,7 +202,7 @@ impl ParticleFilter {
     /// Lenser and Veloso 2000). A consistent filter never trips it, and then
     /// draws no random numbers for it.
     pub fn update_lagged(&mut self, z: &Measurement, model: &SensorModel, lag: usize) {
-        assert!(lag <= self.settings.history_steps, "lag {lag} beyond the kept history");
+        assert!(lag <= self.history_steps, "lag {lag} beyond the kept history");
         let sensor = z.sensor();
         let ll = |f: &Self| -> Vec<f64> {
             (0..f.particles.len()).map(|i| model.log_likelihood(sensor, f.position_at(i, lag), z.value)).collect()
@@ -437,18 +383,16 @@ mod tests {
     use proptest::prelude::*;
     use swarm_common::rng::{Purpose, stream};
 
-    /// The scenario defaults with `m` particles, a milder process noise and 4 steps of history.
+    /// The scenario defaults with `m` particles and a milder process noise.
     fn settings(m: usize) -> FilterSettings {
-        FilterSettings {
-            particles: m,
-            accel_noise: 1.0,
-            history_steps: 4,
-            ..FilterSettings::from_scenario(&swarm_common::config::Scenario::default())
-        }
+        FilterSettings { particles: m, accel_noise: 1.0, ..FilterSettings::default() }
     }
 
+    /// Steps of history the test filters keep.
+    const HISTORY: usize = 4;
+
     fn model() -> SensorModel {
-        SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 }
+        SensorModel { kind: swarm_common::sensor::SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 }
     }
 
     fn meas(step: u64, sensor: [f64; 2], value: [f64; 2]) -> Measurement {
@@ -459,7 +403,7 @@ mod tests {
     fn regularised_resampling_keeps_the_mean_and_covariance() {
         // Weighted set from a prior and one reading; resample (threshold 1: always) with the kernel.
         let s = FilterSettings { resample_threshold: 1.0, ..settings(20000) };
-        let mut f = ParticleFilter::new(s, stream(9, Purpose::Filter, 0));
+        let mut f = ParticleFilter::new(s, HISTORY, stream(9, Purpose::Filter, 0));
         f.initialize(&meas(0, [150.0, 0.0], [75.0, -20.0]), &model());
         f.predict(0.1);
         f.update(&meas(1, [110.0, 50.0], [75.5, -19.0]), &model());
@@ -482,7 +426,7 @@ mod tests {
     /// with progressive correction at `threshold` (0 = off).
     fn cross_range_spread_after_an_outlying_reading(threshold: f64) -> (f64, f64) {
         let s = FilterSettings { tempering_threshold: threshold, reseed_gate: 0.0, ..settings(2000) };
-        let mut f = ParticleFilter::new(s, stream(4, Purpose::Filter, 0));
+        let mut f = ParticleFilter::new(s, HISTORY, stream(4, Purpose::Filter, 0));
         f.initialize(&meas(0, [150.0, 0.0], [75.0, 0.0]), &model());
         for _ in 0..4 {
             f.update(&meas(0, [150.0, 0.0], [75.0, 0.0]), &model());
@@ -517,7 +461,7 @@ mod tests {
 
     #[test]
     fn prior_follows_the_first_measurement() {
-        let mut f = ParticleFilter::new(settings(5000), stream(1, Purpose::Filter, 0));
+        let mut f = ParticleFilter::new(settings(5000), HISTORY, stream(1, Purpose::Filter, 0));
         f.initialize(&meas(0, [150.0, 0.0], [75.0, 0.0]), &model());
         let e = f.estimate();
         assert!((e.position() - Vec2::new(75.0, 0.0)).norm() < 1.0);
@@ -527,7 +471,7 @@ mod tests {
 
     #[test]
     fn filter_converges_on_a_static_target_seen_from_two_sides() {
-        let mut f = ParticleFilter::new(settings(2000), stream(2, Purpose::Filter, 0));
+        let mut f = ParticleFilter::new(settings(2000), HISTORY, stream(2, Purpose::Filter, 0));
         let truth = Vec2::new(10.0, 5.0);
         let mut noise = stream(2, Purpose::SensorNoise, 0);
         let m = model();
@@ -550,7 +494,7 @@ mod tests {
     fn track_after_a_bad_first_reading(reseed_gate: f64, kernel_bandwidth: f64) -> (f64, usize) {
         // Without progressive correction, to isolate the gate and the kernel.
         let s = FilterSettings { reseed_gate, kernel_bandwidth, tempering_threshold: 0.0, ..settings(2000) };
-        let mut f = ParticleFilter::new(s, stream(5, Purpose::Filter, 0));
+        let mut f = ParticleFilter::new(s, HISTORY, stream(5, Purpose::Filter, 0));
         let mut noise = stream(5, Purpose::SensorNoise, 0);
         let m = model();
         let (start, v) = (Vec2::new(75.0, -20.0), Vec2::new(0.0, 8.0));
@@ -591,7 +535,7 @@ mod tests {
 
     #[test]
     fn divergence_gate_stays_quiet_while_the_filter_is_consistent() {
-        let mut f = ParticleFilter::new(settings(2000), stream(6, Purpose::Filter, 0));
+        let mut f = ParticleFilter::new(settings(2000), HISTORY, stream(6, Purpose::Filter, 0));
         let mut noise = stream(6, Purpose::SensorNoise, 0);
         let m = model();
         let (start, v) = (Vec2::new(75.0, -20.0), Vec2::new(0.0, 8.0));
@@ -612,7 +556,7 @@ mod tests {
 
     #[test]
     fn resampling_follows_the_ess_rule() {
-        let mut f = ParticleFilter::new(settings(100), stream(3, Purpose::Filter, 0));
+        let mut f = ParticleFilter::new(settings(100), HISTORY, stream(3, Purpose::Filter, 0));
         f.initialize(&meas(0, [0.0, 0.0], [20.0, 0.0]), &model());
         assert!(!f.resample_if_needed(), "uniform weights must not resample");
         // A sharp measurement collapses the weights: ESS drops, resampling happens.
@@ -633,7 +577,7 @@ mod tests {
     fn lagged_update_weights_by_the_past_state() {
         // One-stage updates, so the weights can be checked against the likelihoods.
         let s = FilterSettings { tempering_threshold: 0.0, ..settings(3000) };
-        let mut f = ParticleFilter::new(s, stream(4, Purpose::Filter, 0));
+        let mut f = ParticleFilter::new(s, HISTORY, stream(4, Purpose::Filter, 0));
         // A static target seen from two sides, then moved away by predict steps.
         f.initialize(&meas(0, [-50.0, 0.0], [0.0, 0.0]), &model());
         f.update(&meas(0, [0.0, 50.0], [0.0, 0.0]), &model());
@@ -671,7 +615,7 @@ mod tests {
         fn weights_sum_to_one_and_covariance_is_symmetric_psd(
             seed in 0u64..1000, zx in -50.0f64..50.0, zy in -50.0f64..50.0, m in 20usize..400
         ) {
-            let mut f = ParticleFilter::new(settings(m), stream(seed, Purpose::Filter, 0));
+            let mut f = ParticleFilter::new(settings(m), HISTORY, stream(seed, Purpose::Filter, 0));
             f.initialize(&meas(0, [0.0, 0.0], [zx, zy]), &model());
             f.predict(0.1);
             f.update(&meas(1, [30.0, 30.0], [zx + 1.0, zy - 2.0]), &model());

@@ -15,6 +15,7 @@
 
 use crate::filter::State;
 use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageCost};
+use swarm_common::motion::ObstacleModel;
 use swarm_common::sensor::{SensorModel, Sight};
 use swarm_common::{Mat2, Vec2};
 
@@ -107,7 +108,7 @@ fn mi_estimate<const GRAD: bool>(
     (mi, grad)
 }
 
-/// Stage cost `-I_k(p_k)`: particles propagated k steps at constant velocity.
+/// Stage cost `-I_k(p_k)`: particles forecast k steps by the obstacle model.
 struct InformationCost<'a> {
     model: &'a SensorModel,
     /// `positions[k-1]`: hypotheses at horizon step k.
@@ -168,10 +169,7 @@ impl InformationPlanner {
     pub fn plan(&mut self, prob: &MpcProblem, hypotheses: &[State], peers: &[Vec<Vec2>]) -> MpcSolution {
         let n = prob.horizon();
         let positions: Vec<Vec<Vec2>> = (1..=n)
-            .map(|k| {
-                let tau = k as f64 * prob.dt;
-                hypotheses.iter().map(|s| Vec2::new(s[0] + s[2] * tau, s[1] + s[3] * tau)).collect()
-            })
+            .map(|k| hypotheses.iter().map(|s| ObstacleModel::forecast_position(s, k, prob.dt)).collect())
             .collect();
         let peer_terms = (1..=n)
             .map(|k| {

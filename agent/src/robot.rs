@@ -1,13 +1,13 @@
 //! The per-step logic of one robot (paper Fig. 2): sense, broadcast, fuse, plan.
 
-use crate::filter::{Estimate, FilterSettings, ParticleFilter};
+use crate::filter::{Estimate, ParticleFilter};
 use crate::info::InformationPlanner;
 use crate::mpc::{BarrierSettings, MpcProblem, MpcSolution, ObstaclePrediction, RobustMpc};
 use std::time::Instant;
 use swarm_common::Vec2;
 use swarm_common::config::{Coordination, LateFusion, Scenario};
 use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Plan, StepInput};
-use swarm_common::motion::propagate_position_cov;
+use swarm_common::motion::ObstacleModel;
 use swarm_common::rng::{Purpose, stream};
 use swarm_common::sensor::{SensorKind, SensorModel};
 
@@ -27,7 +27,8 @@ pub struct Robot {
     dt: f64,
     sensor: SensorModel,
     filter: ParticleFilter,
-    filter_accel_noise: f64,
+    /// The obstacle's motion as this robot's filter assumes it.
+    obstacle_model: ObstacleModel,
     planner: Planner,
     mpc: swarm_common::config::Mpc,
     input: Option<StepInput>,
@@ -51,8 +52,10 @@ impl Robot {
     /// Robot `id` of `scenario` (0 = main, 1.. = observers).
     pub fn new(scenario: &Scenario, id: u32) -> Self {
         let f = &scenario.filter;
+        // History long enough for the scenario's late-measurement window.
         let filter = ParticleFilter::new(
-            FilterSettings::from_scenario(scenario),
+            scenario.filter.clone(),
+            scenario.comm.max_lag_steps as usize,
             stream(scenario.seed, Purpose::Filter, id as u64),
         );
         let planner = if id == MAIN_ROBOT {
@@ -75,7 +78,7 @@ impl Robot {
             dt: scenario.dt,
             sensor: scenario.sensor_model(),
             filter,
-            filter_accel_noise: f.accel_noise,
+            obstacle_model: ObstacleModel { accel_std: f.accel_noise },
             planner,
             mpc: scenario.mpc.clone(),
             input: None,
@@ -221,8 +224,8 @@ impl Robot {
         let (pp, pv, vv) = e.blocks();
         let obstacle = (1..=self.mpc.horizon)
             .map(|k| ObstaclePrediction {
-                mean: e.position() + e.velocity() * (k as f64 * self.dt),
-                cov: propagate_position_cov(pp, pv, vv, k, self.dt, self.filter_accel_noise),
+                mean: ObstacleModel::forecast_position(&e.mean, k, self.dt),
+                cov: self.obstacle_model.forecast_cov(pp, pv, vv, k, self.dt),
             })
             .collect();
         MpcProblem {
@@ -235,5 +238,64 @@ impl Robot {
             velocity: Vec2::new(input.velocity[0], input.velocity[1]),
             obstacle,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use swarm_common::config::Observer;
+    use swarm_common::messages::MAX_HORIZON;
+
+    /// Case 4's geometry with a small filter: robot `id` after its step-0 input.
+    fn robot(id: u32, coordination: Coordination) -> (Robot, StepInput) {
+        let mut s = Scenario::default();
+        s.filter.particles = 200;
+        s.planner.coordination = coordination;
+        s.observers = vec![Observer { start: [110.0, 50.0], ..Observer::default() }; 2];
+        let mut r = Robot::new(&s, id);
+        let pos = if id == 0 { s.main.start } else { s.observers[id as usize - 1].start };
+        let input = StepInput {
+            step: 0,
+            robot: id,
+            position: pos,
+            measurement: Measurement { step: 0, sender: id, kind: 0, sensor_position: pos, value: [75.0, -20.0] },
+            ..Default::default()
+        };
+        r.sense(&input);
+        (r, input)
+    }
+
+    fn peer(step: u64, sender: u32) -> Measurement {
+        Measurement { step, sender, kind: 0, sensor_position: [110.0, -60.0], value: [75.5, -19.0] }
+    }
+
+    #[test]
+    fn a_peer_plan_with_an_out_of_range_length_is_ignored_not_a_panic() {
+        let (mut r, _) = robot(1, Coordination::Joint);
+        let bad = Plan { step: 0, robot: 2, len: MAX_HORIZON as u32 + 100, ..Plan::default() };
+        r.set_peer_plans(vec![bad, Plan { len: u32::MAX, ..bad }]);
+        let (c, _) = r.act(&[peer(0, 2)]);
+        assert_eq!(c.fused, 2);
+    }
+
+    #[test]
+    fn a_measurement_delivered_twice_is_fused_once() {
+        let (mut once, _) = robot(0, Coordination::Independent);
+        let (mut twice, _) = robot(0, Coordination::Independent);
+        let (a, _) = once.act(&[peer(0, 1)]);
+        let (b, _) = twice.act(&[peer(0, 1), peer(0, 1)]);
+        assert_eq!((a.fused, b.fused), (2, 2));
+        assert_eq!(a.estimate_mean, b.estimate_mean, "the copy must not move the estimate");
+    }
+
+    #[test]
+    fn untrusted_measurements_are_ignored() {
+        let (mut r, _) = robot(0, Coordination::Independent);
+        let future = peer(5, 1);
+        let own_id = peer(0, 0);
+        let unknown_kind = Measurement { kind: 99, ..peer(0, 2) };
+        let (c, _) = r.act(&[future, own_id, unknown_kind]);
+        assert_eq!(c.fused, 1, "only the own reading is fused");
     }
 }

@@ -125,7 +125,7 @@ pub struct Sensor {
 }
 
 /// Particle filter settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Filter {
     /// Number of particles M.

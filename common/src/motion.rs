@@ -1,6 +1,6 @@
 //! Motion models shared by the world (ground truth) and the agents (prediction).
 
-use crate::Vec2;
+use crate::{Mat2, Vec2};
 
 /// Exact discretisation of a 2-D double integrator over `dt` seconds with
 /// constant acceleration `u` (m/s^2). Returns the new (position, velocity).
@@ -14,31 +14,40 @@ pub fn saturate(x: Vec2, max: f64) -> (Vec2, bool) {
     if n > max { (x * (max / n), true) } else { (x, false) }
 }
 
-/// Propagates a constant-velocity obstacle's 2x2 position covariance `k`
-/// steps ahead, given the 4x4 state covariance `[pp pv; vp vv]` (blocks of 2x2)
-/// and white acceleration noise of standard deviation `accel_std` (m/s^2).
-///
-/// This is the covariance of `p + k dt v + sum of noise` under the same model
-/// the particle filter predicts with.
-pub fn propagate_position_cov(
-    pp: crate::Mat2,
-    pv: crate::Mat2,
-    vv: crate::Mat2,
-    k: usize,
-    dt: f64,
-    accel_std: f64,
-) -> crate::Mat2 {
-    let tau = k as f64 * dt;
-    let mean_part = pp + (pv + pv.transpose()) * tau + vv * (tau * tau);
-    // Sum over j < k of the position noise each step contributes, carried forward:
-    // each step adds a (0.5 dt^2 for position, dt for velocity) kick; the
-    // velocity kick at step j moves the position by dt * (k - 1 - j) more.
-    let mut q = 0.0;
-    for j in 0..k {
-        let lever = 0.5 * dt * dt + dt * dt * (k - 1 - j) as f64;
-        q += lever * lever;
+/// The obstacle's motion model (Eq. 1): constant velocity driven by white
+/// acceleration noise. The world moves the true obstacle with it (at the
+/// true noise level); every robot's filter predicts, and its planners
+/// forecast, with it (at the noise level the filter assumes).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObstacleModel {
+    /// Standard deviation of the white acceleration noise, m/s^2.
+    pub accel_std: f64,
+}
+
+impl ObstacleModel {
+    /// Forecast mean position of an obstacle in state `[px, py, vx, vy]`
+    /// (m, m/s) `k` steps of `dt` s ahead, m.
+    pub fn forecast_position(s: &[f64; 4], k: usize, dt: f64) -> Vec2 {
+        let tau = k as f64 * dt;
+        Vec2::new(s[0] + s[2] * tau, s[1] + s[3] * tau)
     }
-    mean_part + crate::Mat2::identity() * (q * accel_std * accel_std)
+
+    /// Forecast 2x2 position covariance (m^2) `k` steps of `dt` s ahead,
+    /// given the 4x4 state covariance `[pp pv; vp vv]` in 2x2 blocks.
+    ///
+    /// This is the covariance of `p + k dt v + sum of noise` under this model:
+    /// each step adds a (0.5 dt^2 for position, dt for velocity) kick, and the
+    /// velocity kick at step j moves the position by dt * (k - 1 - j) more.
+    pub fn forecast_cov(&self, pp: Mat2, pv: Mat2, vv: Mat2, k: usize, dt: f64) -> Mat2 {
+        let tau = k as f64 * dt;
+        let mean_part = pp + (pv + pv.transpose()) * tau + vv * (tau * tau);
+        let mut q = 0.0;
+        for j in 0..k {
+            let lever = 0.5 * dt * dt + dt * dt * (k - 1 - j) as f64;
+            q += lever * lever;
+        }
+        mean_part + Mat2::identity() * (q * self.accel_std * self.accel_std)
+    }
 }
 
 #[cfg(test)]
@@ -73,8 +82,8 @@ mod tests {
 
     #[test]
     fn propagated_covariance_grows_with_velocity_uncertainty() {
-        let z = crate::Mat2::zeros();
-        let c = propagate_position_cov(z, z, crate::Mat2::identity(), 10, 0.1, 0.0);
+        let z = Mat2::zeros();
+        let c = ObstacleModel { accel_std: 0.0 }.forecast_cov(z, z, Mat2::identity(), 10, 0.1);
         assert!((c[(0, 0)] - 1.0).abs() < 1e-12);
     }
 }

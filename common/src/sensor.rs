@@ -4,6 +4,9 @@
 //! likelihood in the particle filter and predict them in the information planner.
 
 use crate::Vec2;
+use rand::RngExt;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 /// Which quantity a sensor measures.
@@ -139,6 +142,28 @@ impl SensorModel {
         }
     }
 
+    /// One obstacle position (m) drawn from the prior that a single reading
+    /// `z` taken at `sensor` gives: spread like this sensor's noise, `inflate`
+    /// times wider; for a range reading, anywhere on the ring at that range.
+    /// Draws two standard normals (and one uniform angle for range).
+    pub fn draw_prior(&self, sensor: Vec2, z: [f64; 2], inflate: f64, rng: &mut ChaCha8Rng) -> Vec2 {
+        let a: f64 = rng.sample(StandardNormal);
+        let b: f64 = rng.sample(StandardNormal);
+        match self.kind {
+            SensorKind::Position => {
+                let zp = Vec2::new(z[0], z[1]);
+                let e = line_of_sight(sensor, zp);
+                let perp = Vec2::new(-e.y, e.x);
+                zp + e * (inflate * self.sigma_d * a) + perp * (inflate * self.sigma_b * b)
+            }
+            SensorKind::Range => {
+                let r = (z[0] + inflate * self.sigma_d * a).max(0.0);
+                let theta = std::f64::consts::PI * (2.0 * rng.random::<f64>() - 1.0);
+                sensor + Vec2::new(theta.cos(), theta.sin()) * r
+            }
+        }
+    }
+
     /// Precision along the line of sight beyond the across one, 1/m^2.
     fn along_excess(&self) -> f64 {
         1.0 / (self.sigma_d * self.sigma_d) - 1.0 / (self.sigma_b * self.sigma_b)
@@ -195,8 +220,6 @@ mod tests {
 
     #[test]
     fn samples_have_the_stated_spread_along_and_across() {
-        use rand::RngExt;
-        use rand_distr::StandardNormal;
         let s = pos();
         let mut rng = crate::rng::stream(1, crate::rng::Purpose::SensorNoise, 0);
         let sensor = Vec2::new(0.0, 0.0);

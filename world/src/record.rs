@@ -238,9 +238,8 @@ impl Recorder {
     }
 
     /// Observes the world's state at its current step; with `controls`, the
-    /// robots' decisions for that step. Returns true once the episode is over
-    /// (goal reached).
-    pub fn observe(&mut self, world: &World, controls: Option<&[Control]>) -> bool {
+    /// robots' decisions for that step.
+    pub fn observe(&mut self, world: &World, controls: Option<&[Control]>) {
         let step = world.step();
         let obs = world.obstacle();
         push_row(&mut self.csv, step, self.dt, "obstacle", obs.position, obs.velocity, None);
@@ -284,7 +283,6 @@ impl Recorder {
         if self.reached.is_none() && (main - self.goal).norm() <= self.goal_tolerance {
             self.reached = Some(step);
         }
-        self.reached.is_some()
     }
 
     /// The trajectory CSV so far.
@@ -337,7 +335,7 @@ mod tests {
         s.obstacle.accel_noise = 0.0;
         let mut w = World::new(&s);
         let mut r = Recorder::new(&s);
-        assert!(r.observe(&w, None), "starts within 1 m of the goal");
+        r.observe(&w, None);
         w.step_inputs();
         let c = [Control {
             step: 0,
