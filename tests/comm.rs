@@ -61,3 +61,15 @@ fn same_seed_same_fault_pattern() {
     let per_link: u64 = a.summary.comm.links.iter().map(|l| l.dropped).sum();
     assert_eq!(per_link, a.summary.comm.total.dropped);
 }
+
+#[test]
+fn duplicated_messages_are_fused_once_so_the_run_is_unchanged() {
+    // Duplicates draw from their own streams and the receiver drops the
+    // second copy: the trajectory must be the one without duplicates.
+    let base = ["comm.drop_probability=0.2", "comm.jitter=\"uniform\"", "comm.jitter_steps=2.0"];
+    let a = run_in_process(&scenario(4, &base, 1)).unwrap();
+    let dup = [base.as_slice(), &["comm.duplicate_probability=0.7"]].concat();
+    let b = run_in_process(&scenario(4, &dup, 1)).unwrap();
+    assert!(a.trajectory == b.trajectory, "duplicates changed the run");
+    assert!(b.summary.comm.total.delivered == a.summary.comm.total.delivered);
+}

@@ -195,6 +195,10 @@ link_parameters! {
     range_m: f64 = 0.0, check::non_negative;
     /// Loss probability added per 100 m of sender-receiver distance.
     loss_per_100m: f64 = 0.0, check::non_negative;
+    /// Probability a delivered message arrives a second time, one step after
+    /// the first copy (a retransmission whose acknowledgement was lost). The
+    /// receiver must fuse it once.
+    duplicate_probability: f64 = 0.0, check::probability;
 }
 
 impl Comm {
@@ -238,8 +242,8 @@ pub struct LinkCounters {
     pub delayed: u32,
     /// Messages that arrived beyond the lag window and were discarded.
     pub too_late: u32,
-    /// Padding (keeps the layout explicit).
-    pub reserved: u32,
+    /// Second copies of delivered messages that arrived (not counted as delivered).
+    pub duplicated: u32,
     /// Sum of the delivered messages' delays, steps.
     pub delay_sum: u64,
 }
@@ -249,6 +253,9 @@ pub struct LinkCounters {
 pub struct LinkModel {
     params: LinkParams,
     rng: ChaCha8Rng,
+    /// Duplicates draw from a stream of their own, so enabling them never
+    /// shifts the loss and delay draws.
+    duplicate_rng: ChaCha8Rng,
     /// Gilbert-Elliott channel state: true while in the bad (bursty) state.
     bad: bool,
 }
@@ -258,10 +265,25 @@ fn link_index(from: u32, to: u32) -> u64 {
     from as u64 * MAX_ROBOTS as u64 + to as u64
 }
 
+/// Added to a link's stream id for its duplicate draws.
+const DUPLICATE_STREAMS: u64 = 1 << 40;
+
 impl LinkModel {
     /// The model of link `from -> to` of a run with `seed`.
     pub fn new(params: LinkParams, seed: u64, from: u32, to: u32) -> Self {
-        LinkModel { params, rng: stream(seed, Purpose::LinkFaults, link_index(from, to)), bad: false }
+        let id = link_index(from, to);
+        LinkModel {
+            params,
+            rng: stream(seed, Purpose::LinkFaults, id),
+            duplicate_rng: stream(seed, Purpose::LinkFaults, DUPLICATE_STREAMS + id),
+            bad: false,
+        }
+    }
+
+    /// Whether a delivered message arrives a second time. One draw per
+    /// delivered message, from the duplicate stream.
+    pub fn duplicates(&mut self) -> bool {
+        self.duplicate_rng.random::<f64>() < self.params.duplicate_probability
     }
 
     /// Decides the fate of one message sent over `distance_m` metres:
@@ -302,8 +324,8 @@ pub struct FaultyLink<L> {
     inner: L,
     me: u32,
     links: Vec<LinkModel>,
-    /// Messages in flight: (delivery step, message).
-    queue: Vec<(u64, Measurement)>,
+    /// Messages in flight: (delivery step, whether a second copy, message).
+    queue: Vec<(u64, bool, Measurement)>,
     max_lag: u64,
     counters: [LinkCounters; MAX_ROBOTS],
     /// Where this robot is this step (the receiver's end of every link), m.
@@ -346,19 +368,31 @@ impl<L: RobotLink> FaultyLink<L> {
             self.counters[from].sent += 1;
             match self.links[from].transmit(d) {
                 None => self.counters[from].dropped += 1,
-                Some(delay) => self.queue.push((m.step.saturating_add(delay), *m)),
+                Some(delay) => {
+                    let at = m.step.saturating_add(delay);
+                    self.queue.push((at, false, *m));
+                    if self.links[from].duplicates() {
+                        self.queue.push((at.saturating_add(1), true, *m));
+                    }
+                }
             }
         }
         let mut due = Vec::new();
         let max_lag = self.max_lag;
         let counters = &mut self.counters;
-        self.queue.retain(|(at, m)| {
+        self.queue.retain(|(at, copy, m)| {
             if *at > step {
                 return true;
             }
             let c = &mut counters[m.sender as usize];
             let lag = step - m.step;
-            if lag > max_lag {
+            if *copy {
+                // A late copy is lost silently: its original was counted already.
+                if lag <= max_lag {
+                    c.duplicated += 1;
+                    due.push(*m);
+                }
+            } else if lag > max_lag {
                 c.too_late += 1;
             } else {
                 c.delivered += 1;
@@ -499,6 +533,29 @@ mod tests {
         let mut other = LinkModel::new(p, 42, 2, 0);
         let b: Vec<_> = (0..500).map(|_| other.transmit(0.0)).collect();
         assert_ne!(a, b);
+    }
+
+    #[test]
+    fn duplicated_messages_arrive_again_one_step_later_and_are_counted_apart() {
+        let comm = Comm { duplicate_probability: 1.0, ..Comm::default() };
+        let bus = crate::transport::MemoryBus::new(2);
+        let mut link = FaultyLink::new(bus.robot(0), &comm, 0, 0, 2);
+        let m = |step| Measurement { step, sender: 1, ..Default::default() };
+        let got: Vec<Vec<u64>> =
+            (0..3).map(|step| link.receive(step, [0.0; 2], &[m(step)]).iter().map(|x| x.step).collect()).collect();
+        assert_eq!(got, vec![vec![0], vec![0, 1], vec![1, 2]]);
+        let c = link.counters()[1];
+        assert_eq!((c.sent, c.delivered, c.duplicated, c.delayed), (3, 3, 2, 0));
+        // Half the messages duplicated, drawn apart from the loss draws.
+        let half = Comm { duplicate_probability: 0.5, drop_probability: 0.3, ..Comm::default() };
+        let mut a = LinkModel::new(half.link_params(1, 0), 7, 1, 0);
+        let mut b = LinkModel::new(Comm { drop_probability: 0.3, ..Comm::default() }.link_params(1, 0), 7, 1, 0);
+        let (mut dups, n) = (0, 20000);
+        for _ in 0..n {
+            assert_eq!(a.transmit(0.0), b.transmit(0.0), "duplicates shifted the loss draws");
+            dups += usize::from(a.duplicates());
+        }
+        assert!((dups as f64 / n as f64 - 0.5).abs() < tol(0.5, n), "{dups}");
     }
 
     #[test]
