@@ -87,6 +87,8 @@ pub struct ParticleFilter {
     history: Vec<[f64; 2]>,
     head: usize,
     reseeds: usize,
+    /// The step length of the last prediction, s (0 before the first: no past).
+    last_dt: f64,
 }
 
 impl ParticleFilter {
@@ -105,6 +107,7 @@ impl ParticleFilter {
             history: vec![[0.0; 2]; m * len],
             head: 0,
             reseeds: 0,
+            last_dt: 0.0,
         }
     }
 
@@ -181,6 +184,7 @@ impl ParticleFilter {
         }
         self.head = (self.head + 1) % self.history_len();
         self.record_history();
+        self.last_dt = dt;
     }
 
     /// Multiplies the weights by the likelihood of `z` and renormalises.
@@ -260,17 +264,30 @@ impl ParticleFilter {
         }
     }
 
-    /// Re-draws every k-th particle around `z` (k from `reseed_fraction`),
-    /// with the mean weight and no past (its history is its new position).
+    /// Indices of the particles the gate re-draws: `reseed_fraction * M`
+    /// of them (rounded, at least one), evenly spread over the set.
+    fn reseed_indices(&self) -> Vec<usize> {
+        let m = self.particles.len();
+        let k = ((self.settings.reseed_fraction * m as f64).round() as usize).clamp(1, m);
+        (0..k).map(|j| j * m / k).collect()
+    }
+
+    /// Re-draws [`ParticleFilter::reseed_indices`] around `z` with the mean
+    /// weight. A re-drawn particle has no observed past, so its history is
+    /// where its own velocity puts it at each earlier step: a late reading
+    /// then weighs it where it would have been, not where it is now.
     fn reseed(&mut self, z: &Measurement, model: &SensorModel) {
         let m = self.particles.len();
-        let stride = ((1.0 / self.settings.reseed_fraction).round() as usize).max(1);
         let len = self.history_len();
-        for i in (0..m).step_by(stride) {
+        let dt = self.last_dt;
+        for i in self.reseed_indices() {
             let p = self.draw_around(z, model);
             self.particles[i] = p;
             self.weights[i] = 1.0 / m as f64;
-            self.history[i * len..(i + 1) * len].fill([p[0], p[1]]);
+            for lag in 0..len {
+                let back = lag as f64 * dt;
+                self.history[i * len + (self.head + len - lag) % len] = [p[0] - p[2] * back, p[1] - p[3] * back];
+            }
         }
         let sum: f64 = self.weights.iter().sum();
         self.weights.iter_mut().for_each(|w| *w /= sum);
@@ -531,6 +548,44 @@ mod tests {
         let (recovered, _) = track_after_a_bad_first_reading(0.0, 1.0);
         assert!(narrow > 5.0, "a narrow kernel should stay lost (error {narrow} m)");
         assert!(recovered < 2.0, "Silverman's kernel: error {recovered} m");
+    }
+
+    #[test]
+    fn the_gate_re_draws_the_fraction_it_is_given() {
+        let f = |fraction: f64| {
+            let s = FilterSettings { reseed_fraction: fraction, ..settings(2000) };
+            ParticleFilter::new(s, HISTORY, stream(0, Purpose::Filter, 0)).reseed_indices()
+        };
+        for (fraction, count) in [(0.25, 500), (0.3, 600), (0.4, 800), (0.7, 1400), (1.0, 2000), (1e-6, 1)] {
+            let idx = f(fraction);
+            assert_eq!(idx.len(), count, "fraction {fraction}");
+            assert!(idx.windows(2).all(|w| w[0] < w[1]) && *idx.last().unwrap() < 2000, "distinct, in range");
+        }
+        // Evenly spread: no gap more than one particle wider than M / k.
+        let idx = f(0.3);
+        assert!(idx.windows(2).all(|w| (3..=4).contains(&(w[1] - w[0]))), "{:?}", &idx[..8]);
+    }
+
+    #[test]
+    fn a_re_drawn_particle_has_the_past_its_velocity_implies() {
+        // One-stage updates: staged ones resample, which would move the re-drawn particles.
+        let s = FilterSettings { reseed_gate: 5.0, reseed_fraction: 0.5, tempering_threshold: 0.0, ..settings(500) };
+        let mut f = ParticleFilter::new(s, HISTORY, stream(8, Purpose::Filter, 0));
+        f.initialize(&meas(0, [150.0, 0.0], [75.0, 0.0]), &model());
+        for _ in 0..HISTORY {
+            f.predict(0.1);
+        }
+        // A reading 55 m off along the line of sight trips the gate.
+        f.update(&meas(4, [150.0, 0.0], [20.0, 0.0]), &model());
+        assert_eq!(f.reseeds(), 1);
+        for i in f.reseed_indices() {
+            let p = f.particles()[i];
+            for lag in 0..=HISTORY {
+                let back = lag as f64 * 0.1;
+                let want = Vec2::new(p[0] - p[2] * back, p[1] - p[3] * back);
+                assert!((f.position_at(i, lag) - want).norm() < 1e-9, "particle {i} lag {lag}");
+            }
+        }
     }
 
     #[test]
