@@ -86,13 +86,12 @@ pub fn run_multi_process(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
     let error = result.err();
     let summary_path = dir.join("summary.json");
     let summary: Option<Summary> = std::fs::read(&summary_path).ok().and_then(|b| serde_json::from_slice(&b).ok());
-    let trajectory = std::fs::read_to_string(dir.join("trajectory.csv")).unwrap_or_default();
     match (summary, error) {
         (Some(mut summary), None) => {
             summary.wall_s = started.elapsed().as_secs_f64();
             crate::write_atomic(&summary_path, &(serde_json::to_string_pretty(&summary)? + "\n"))?;
             let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();
-            Ok(Outcome { summary, trajectory, particles })
+            Ok(Outcome { summary, particles })
         }
         (Some(summary), Some(e)) => Err(e.context(format!(
             "run incomplete after {} steps; partial outputs in {}",

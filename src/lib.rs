@@ -111,13 +111,52 @@ pub fn provenance() -> serde_json::Value {
     })
 }
 
-/// Writes the resolved `scenario.toml`, `summary.json`, `trajectory.csv` and
-/// `provenance.json` into `dir`.
-pub fn write_outputs(dir: &Path, scenario: &Scenario, outcome: &sim::Outcome) -> anyhow::Result<()> {
+/// A file written through a buffer into `.<name>.tmp` beside its final path
+/// and renamed into place by [`PendingFile::commit`], so a killed process
+/// never leaves a truncated file that looks finished, and a long trajectory
+/// is never held in memory.
+#[derive(Debug)]
+pub struct PendingFile {
+    tmp: std::path::PathBuf,
+    path: std::path::PathBuf,
+    writer: std::io::BufWriter<std::fs::File>,
+}
+
+impl PendingFile {
+    /// Starts writing `path` (its directory must exist).
+    pub fn create(path: &Path) -> anyhow::Result<Self> {
+        let name = path.file_name().map_or("out".into(), |n| n.to_string_lossy().to_string());
+        let tmp = path.with_file_name(format!(".{name}.tmp"));
+        let file = std::fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
+        Ok(PendingFile { tmp, path: path.to_path_buf(), writer: std::io::BufWriter::new(file) })
+    }
+
+    /// Where to write the contents.
+    pub fn writer(&mut self) -> &mut std::io::BufWriter<std::fs::File> {
+        &mut self.writer
+    }
+
+    /// Flushes and renames the file into place.
+    pub fn commit(mut self) -> anyhow::Result<()> {
+        use std::io::Write;
+        self.writer.flush().with_context(|| format!("writing {}", self.tmp.display()))?;
+        std::fs::rename(&self.tmp, &self.path).with_context(|| format!("writing {}", self.path.display()))
+    }
+}
+
+/// Writes the resolved `scenario.toml`, `provenance.json`, `particles.csv`
+/// when there are particles, puts the streamed `trajectory.csv` in place,
+/// and writes `summary.json` last into `dir`.
+pub fn write_outputs(
+    dir: &Path,
+    scenario: &Scenario,
+    outcome: &sim::Outcome,
+    trajectory: PendingFile,
+) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating output directory {}", dir.display()))?;
     write_atomic(&dir.join("provenance.json"), &(serde_json::to_string_pretty(&provenance())? + "\n"))?;
     write_atomic(&dir.join("scenario.toml"), &toml::to_string(scenario)?)?;
-    write_atomic(&dir.join("trajectory.csv"), &outcome.trajectory)?;
+    trajectory.commit()?;
     if let Some(p) = &outcome.particles {
         write_atomic(&dir.join("particles.csv"), p)?;
     }

@@ -195,10 +195,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let s = swarm::load_scenario_with(scenario.as_deref(), &sets).map_err(|e| InvalidInput(e.to_string()))?;
             let dir = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)));
             let outcome = if in_process {
-                swarm::clear_outputs(&dir)?;
-                let o = swarm::sim::run_in_process(&s)?;
-                swarm::write_outputs(&dir, &s, &o)?;
-                o
+                swarm::sim::run_to_dir(&s, &dir)?
             } else {
                 swarm::launch::run_multi_process(&s, &dir)?
             };
@@ -283,8 +280,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 swarm::launch::run_multi_process(&s, &dir.join(format!("mp{i}")))?;
                 multi.push(t.elapsed().as_secs_f64());
                 let t = std::time::Instant::now();
-                let o = swarm::sim::run_in_process(&s)?;
-                swarm::write_outputs(&dir.join(format!("ip{i}")), &s, &o)?;
+                swarm::sim::run_to_dir(&s, &dir.join(format!("ip{i}")))?;
                 single.push(t.elapsed().as_secs_f64());
             }
             let _ = std::fs::remove_dir_all(&dir);
@@ -303,11 +299,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let (s, run, barrier) = proc.setup("world")?;
             let started = std::time::Instant::now();
             let mut ports = swarm_common::ipc::WorldPorts::open(&run, s.robot_count(), barrier)?;
-            let r = swarm_world::process::run(&s, &mut ports);
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let mut trajectory = swarm::PendingFile::create(&out.join("trajectory.csv"))?;
+            let r = swarm_world::process::run(&s, &mut ports, trajectory.writer());
             let mut summary = r.summary;
             summary.wall_s = started.elapsed().as_secs_f64();
-            let outcome = swarm::sim::Outcome { summary, trajectory: r.trajectory, particles: None };
-            swarm::write_outputs(&out, &s, &outcome)?;
+            let outcome = swarm::sim::Outcome { summary, particles: None };
+            swarm::write_outputs(&out, &s, &outcome, trajectory)?;
             match r.error {
                 Some(e) => {
                     tracing::error!("{e}");

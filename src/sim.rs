@@ -4,14 +4,25 @@
 //! blocking in-memory bus instead of iceoryx2.
 
 use anyhow::{Context, anyhow};
+use std::io::Write;
+use std::path::Path;
 use std::time::Instant;
 use swarm_common::config::Scenario;
 use swarm_common::transport::MemoryBus;
 use swarm_world::record::Summary;
 
-/// What a run produces.
+/// What a run produces besides its trajectory (which is streamed).
 #[derive(Debug, Clone)]
 pub struct Outcome {
+    /// `summary.json` contents.
+    pub summary: Summary,
+    /// `particles.csv` contents, when the scenario asks for particle snapshots.
+    pub particles: Option<String>,
+}
+
+/// A run whose trajectory was kept in memory (tests, replay).
+#[derive(Debug, Clone)]
+pub struct Recorded {
     /// `summary.json` contents.
     pub summary: Summary,
     /// `trajectory.csv` contents.
@@ -20,11 +31,31 @@ pub struct Outcome {
     pub particles: Option<String>,
 }
 
+/// [`run_streaming`] with the trajectory kept in memory.
+pub fn run_in_process(s: &Scenario) -> anyhow::Result<Recorded> {
+    let mut csv = Vec::new();
+    let o = run_streaming(s, &mut csv)?;
+    let trajectory = String::from_utf8(csv).context("trajectory.csv is not UTF-8")?;
+    Ok(Recorded { summary: o.summary, trajectory, particles: o.particles })
+}
+
+/// [`run_streaming`] into `dir`: every output written, the trajectory
+/// streamed to disk and renamed into place, `summary.json` last.
+pub fn run_to_dir(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
+    crate::clear_outputs(dir)?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating output directory {}", dir.display()))?;
+    let mut trajectory = crate::PendingFile::create(&dir.join("trajectory.csv"))?;
+    let o = run_streaming(s, trajectory.writer())?;
+    crate::write_outputs(dir, s, &o, trajectory)?;
+    Ok(o)
+}
+
 /// Runs one episode of a validated scenario in this process: one thread per
-/// robot and the world on this one. The outputs are byte-identical to a
+/// robot and the world on this one, writing `trajectory.csv` to
+/// `trajectory` as it goes. The outputs are byte-identical to a
 /// multi-process run's: every robot's inputs arrive ordered by sender,
 /// whatever the threads' timing.
-pub fn run_in_process(s: &Scenario) -> anyhow::Result<Outcome> {
+pub fn run_streaming(s: &Scenario, trajectory: &mut dyn Write) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     let n = s.robot_count();
     let bus = MemoryBus::new(n);
@@ -38,7 +69,7 @@ pub fn run_in_process(s: &Scenario) -> anyhow::Result<Outcome> {
                 .with_context(|| format!("starting the thread of agent-{id}"))?;
             robots.push(thread);
         }
-        let run = swarm_world::process::run(s, &mut bus.world());
+        let run = swarm_world::process::run(s, &mut bus.world(), trajectory);
         // A robot's own failure says more than the world's view of it.
         let mut particles = None;
         for (id, thread) in robots.into_iter().enumerate() {
@@ -54,6 +85,59 @@ pub fn run_in_process(s: &Scenario) -> anyhow::Result<Outcome> {
         }
         let mut summary = run.summary;
         summary.wall_s = started.elapsed().as_secs_f64();
-        Ok(Outcome { summary, trajectory: run.trajectory, particles })
+        Ok(Outcome { summary, particles })
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A writer that fails after `left` bytes, like a full disk.
+    struct FullDisk {
+        left: usize,
+    }
+
+    impl Write for FullDisk {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            if buf.len() > self.left {
+                return Err(std::io::Error::other("no space left on device"));
+            }
+            self.left -= buf.len();
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    fn short_case4() -> Scenario {
+        let mut s = crate::load_scenario(None).unwrap();
+        (s.max_steps, s.filter.particles) = (8, 300);
+        s
+    }
+
+    #[test]
+    fn the_streamed_trajectory_is_the_recorded_one_and_lands_atomically() {
+        let s = short_case4();
+        let dir = std::env::temp_dir().join(format!("swarm-sim-stream-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        run_to_dir(&s, &dir).unwrap();
+        let streamed = std::fs::read_to_string(dir.join("trajectory.csv")).unwrap();
+        let leftovers: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+            .collect();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(streamed, run_in_process(&s).unwrap().trajectory);
+        assert_eq!(streamed.lines().count(), 1 + 9 * 4, "header, 8 steps and the final state, obstacle and 3 robots");
+        assert!(leftovers.is_empty(), "{leftovers:?}");
+    }
+
+    #[test]
+    fn a_failing_trajectory_writer_fails_the_run_and_stops_the_robots() {
+        let e = run_streaming(&short_case4(), &mut FullDisk { left: 2000 }).unwrap_err();
+        assert!(format!("{e:#}").contains("no space left"), "{e:#}");
+    }
 }

@@ -1,7 +1,7 @@
 //! `swarm sweep`: scenarios x seeds, several runs at a time, with a table of
 //! margin-violation rate, goal rate and means with 95% confidence intervals.
 
-use crate::sim::{Outcome, run_in_process};
+use crate::sim::{Outcome, run_to_dir};
 use anyhow::Context;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -125,11 +125,7 @@ pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> 
                         if multi_process {
                             crate::launch::run_multi_process(&t.scenario, &dir).map(|o| o.summary)
                         } else {
-                            crate::clear_outputs(&dir)?;
-                            run_in_process(&t.scenario).and_then(|o: Outcome| {
-                                crate::write_outputs(&dir, &t.scenario, &o)?;
-                                Ok(o.summary)
-                            })
+                            run_to_dir(&t.scenario, &dir).map(|o: Outcome| o.summary)
                         }
                     });
                     let r = r.with_context(|| format!("{} seed {}", t.label, t.scenario.seed));

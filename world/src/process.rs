@@ -2,18 +2,17 @@
 //! run, driving every robot in lockstep.
 
 use crate::World;
-use crate::record::{Recorder, Summary};
+use crate::record::{Recorder, Summary, TRAJECTORY_HEADER};
+use std::io::Write;
 use swarm_common::config::Scenario;
 use swarm_common::messages::{Control, StepInput};
 use swarm_common::transport::WorldLink;
 
-/// Result of the world's episode: the record (complete or cut short) and the
-/// error that cut it short, if any.
+/// Result of the world's episode: the summary (complete or cut short) and
+/// the error that cut it short, if any. The trajectory went to the episode's writer.
 pub struct WorldRun {
     /// Summary (`complete` false on failure; `wall_s` left to the caller).
     pub summary: Summary,
-    /// trajectory.csv contents.
-    pub trajectory: String,
     /// What stopped the run early.
     pub error: Option<BoxError>,
 }
@@ -26,12 +25,14 @@ pub struct Episode<'a> {
     scenario: &'a Scenario,
     world: World,
     recorder: Recorder,
+    trajectory: &'a mut dyn Write,
 }
 
 impl<'a> Episode<'a> {
-    /// The initial world of `scenario`.
-    pub fn new(scenario: &'a Scenario) -> Self {
-        Episode { scenario, world: World::new(scenario), recorder: Recorder::new(scenario) }
+    /// The initial world of `scenario`, writing `trajectory.csv` to `trajectory`.
+    pub fn new(scenario: &'a Scenario, trajectory: &'a mut dyn Write) -> std::io::Result<Self> {
+        trajectory.write_all(TRAJECTORY_HEADER.as_bytes())?;
+        Ok(Episode { scenario, world: World::new(scenario), recorder: Recorder::new(scenario), trajectory })
     }
 
     /// The current step.
@@ -45,29 +46,34 @@ impl<'a> Episode<'a> {
     }
 
     /// Records the step with the robots' controls and advances the world.
-    pub fn apply(&mut self, controls: &[Control]) -> Result<(), crate::WorldError> {
-        self.recorder.observe(&self.world, Some(controls));
-        self.world.apply(controls)
+    pub fn apply(&mut self, controls: &[Control]) -> Result<(), BoxError> {
+        self.recorder.observe(&self.world, Some(controls), self.trajectory)?;
+        Ok(self.world.apply(controls)?)
     }
 
     /// The record: on success the final state is added and the run is complete.
-    pub fn finish(mut self, error: Option<BoxError>) -> WorldRun {
+    pub fn finish(mut self, mut error: Option<BoxError>) -> WorldRun {
+        if error.is_none() {
+            let last = self.recorder.observe(&self.world, None, self.trajectory);
+            error = last.and_then(|()| self.trajectory.flush()).err().map(Into::into);
+        }
         let complete = error.is_none();
-        if complete {
-            self.recorder.observe(&self.world, None);
-        }
-        WorldRun {
-            summary: self.recorder.summary(&self.world, complete),
-            trajectory: self.recorder.trajectory_csv().to_string(),
-            error,
-        }
+        WorldRun { summary: self.recorder.summary(&self.world, complete), error }
     }
 }
 
 /// Runs the episode of `scenario` with the robots at the other end of `link`
-/// (robot processes, or robot threads of this process).
-pub fn run<L: WorldLink>(scenario: &Scenario, link: &mut L) -> WorldRun {
-    let mut episode = Episode::new(scenario);
+/// (robot processes, or robot threads of this process), writing
+/// `trajectory.csv` to `trajectory` as it goes.
+pub fn run<L: WorldLink>(scenario: &Scenario, link: &mut L, trajectory: &mut dyn Write) -> WorldRun {
+    let mut episode = match Episode::new(scenario, trajectory) {
+        Ok(e) => e,
+        Err(e) => {
+            let _ = link.end_episode(0);
+            let summary = Recorder::new(scenario).summary(&World::new(scenario), false);
+            return WorldRun { summary, error: Some(e.into()) };
+        }
+    };
     tracing::info!(robots = scenario.robot_count(), "waiting for robots");
     let error = drive(&mut episode, link).err();
     // Tell every robot the episode is over (best effort on failure).

@@ -2,7 +2,7 @@
 
 use crate::World;
 use serde::{Deserialize, Serialize};
-use std::fmt::Write as _;
+use std::io::Write;
 use swarm_common::Vec2;
 use swarm_common::config::Scenario;
 use swarm_common::messages::{Control, MAIN_ROBOT, status};
@@ -167,10 +167,9 @@ pub struct Summary {
     pub wall_s: f64,
 }
 
-/// Accumulates the trajectory and the summary statistics step by step.
+/// Writes the trajectory and accumulates the summary statistics step by step.
 #[derive(Debug, Clone)]
 pub struct Recorder {
-    csv: String,
     scenario: String,
     seed: u64,
     dt: f64,
@@ -193,19 +192,27 @@ pub struct Recorder {
     last_controls: Vec<Control>,
 }
 
-fn push_row(csv: &mut String, step: u64, dt: f64, entity: &str, p: Vec2, v: Vec2, c: Option<&Control>) {
-    let _ = write!(csv, "{step},{},{entity},{},{},{},{}", step as f64 * dt, p.x, p.y, v.x, v.y);
+fn push_row(
+    csv: &mut dyn Write,
+    step: u64,
+    dt: f64,
+    entity: &str,
+    p: Vec2,
+    v: Vec2,
+    c: Option<&Control>,
+) -> std::io::Result<()> {
+    write!(csv, "{step},{},{entity},{},{},{},{}", step as f64 * dt, p.x, p.y, v.x, v.y)?;
     match c {
         Some(c) => {
             let m = c.estimate_mean;
             let k = c.estimate_cov;
-            let _ = writeln!(
+            writeln!(
                 csv,
                 ",{},{},{},{},{},{},{},{},{},{},{}",
                 c.accel[0], c.accel[1], m[0], m[1], m[2], m[3], k[0], k[1], k[2], c.status, c.fused
-            );
+            )
         }
-        None => csv.push_str(",,,,,,,,,,,\n"),
+        None => csv.write_all(b",,,,,,,,,,,\n"),
     }
 }
 
@@ -213,7 +220,6 @@ impl Recorder {
     /// An empty record for `scenario`.
     pub fn new(s: &Scenario) -> Self {
         Recorder {
-            csv: TRAJECTORY_HEADER.to_string(),
             scenario: s.name.clone(),
             seed: s.seed,
             dt: s.dt,
@@ -238,14 +244,15 @@ impl Recorder {
     }
 
     /// Observes the world's state at its current step; with `controls`, the
-    /// robots' decisions for that step.
-    pub fn observe(&mut self, world: &World, controls: Option<&[Control]>) {
+    /// robots' decisions for that step. Writes the step's rows to `csv`
+    /// (after [`TRAJECTORY_HEADER`]), so a long run never holds its trajectory in memory.
+    pub fn observe(&mut self, world: &World, controls: Option<&[Control]>, csv: &mut dyn Write) -> std::io::Result<()> {
         let step = world.step();
         let obs = world.obstacle();
-        push_row(&mut self.csv, step, self.dt, "obstacle", obs.position, obs.velocity, None);
+        push_row(csv, step, self.dt, "obstacle", obs.position, obs.velocity, None)?;
         for (i, r) in world.robots().iter().enumerate() {
             let c = controls.and_then(|cs| cs.get(i));
-            push_row(&mut self.csv, step, self.dt, &format!("robot{i}"), r.position, r.velocity, c);
+            push_row(csv, step, self.dt, &format!("robot{i}"), r.position, r.velocity, c)?;
         }
         let main = world.robots()[MAIN_ROBOT as usize].position;
         if let Some(prev) = self.last_main {
@@ -283,11 +290,7 @@ impl Recorder {
         if self.reached.is_none() && (main - self.goal).norm() <= self.goal_tolerance {
             self.reached = Some(step);
         }
-    }
-
-    /// The trajectory CSV so far.
-    pub fn trajectory_csv(&self) -> &str {
-        &self.csv
+        Ok(())
     }
 
     /// The summary so far; `wall_s` is filled in by the caller.
@@ -335,7 +338,8 @@ mod tests {
         s.obstacle.accel_noise = 0.0;
         let mut w = World::new(&s);
         let mut r = Recorder::new(&s);
-        r.observe(&w, None);
+        let mut csv = TRAJECTORY_HEADER.as_bytes().to_vec();
+        r.observe(&w, None, &mut csv).unwrap();
         w.step_inputs();
         let c = [Control {
             step: 0,
@@ -344,12 +348,12 @@ mod tests {
             estimate_mean: [75.0, -19.0, 0.0, 8.0],
             ..Default::default()
         }];
-        r.observe(&w, Some(&c));
+        r.observe(&w, Some(&c), &mut csv).unwrap();
         let sum = r.summary(&w, true);
         assert_eq!(sum.steps, 1);
         assert!((sum.estimation_rmse_m - 1.0).abs() < 1e-12);
         assert!((sum.min_distance_m - (74.5f64.powi(2) + 400.0).sqrt()).abs() < 1e-9);
         assert_eq!(sum.time_to_goal_s, Some(0.0));
-        assert_eq!(r.trajectory_csv().lines().count(), 1 + 4);
+        assert_eq!(String::from_utf8(csv).unwrap().lines().count(), 1 + 4);
     }
 }
