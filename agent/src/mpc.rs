@@ -200,24 +200,24 @@ pub struct MpcSolution {
 /// Which problem the Newton iterations centre.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Phase<'a> {
-    /// Minimise slack `s` with collision shortfalls `psi_k / D <= s`.
-    One,
-    /// Minimise the stage cost. With `relax` empty, subject to the problem's
-    /// collision constraints `g_k <= 0`; otherwise (the soft fallback) to the
-    /// shortfalls `psi_k / D <= relax[k - 1]`.
-    Two { relax: &'a [f64] },
+    /// Phase I: minimise the slack `s` subject to the collision shortfalls
+    /// `psi_k / D <= w_k s`.
+    Feasibility,
+    /// Phase II of a feasible solve: minimise the stage cost subject to the
+    /// problem's own collision constraints `g_k <= 0`.
+    Exact,
+    /// The soft fallback: minimise the stage cost subject to the shortfalls
+    /// `psi_k / D <= relax[k - 1]`.
+    Relaxed(&'a [f64]),
 }
-
-/// Phase II of a feasible solve: the problem's own constraints, unrelaxed.
-const EXACT: Phase<'static> = Phase::Two { relax: &[] };
 
 impl Phase<'_> {
     /// Whether the collision constraints are measured as shortfalls (m), which
     /// grow monotonically as the robot closes in; see [`MpcProblem::shortfall`].
     fn by_shortfall(self) -> bool {
         match self {
-            Phase::One => true,
-            Phase::Two { relax } => !relax.is_empty(),
+            Phase::Feasibility | Phase::Relaxed(_) => true,
+            Phase::Exact => false,
         }
     }
 
@@ -226,8 +226,9 @@ impl Phase<'_> {
     /// otherwise.
     fn shift(self, s: f64, k: usize, n: usize) -> f64 {
         match self {
-            Phase::One => s * slack_weight(k, n),
-            Phase::Two { relax } => relax.get(k - 1).copied().unwrap_or(0.0),
+            Phase::Feasibility => s * slack_weight(k, n),
+            Phase::Exact => 0.0,
+            Phase::Relaxed(relax) => relax[k - 1],
         }
     }
 }
@@ -320,7 +321,7 @@ impl BarrierSolver {
     /// Whether `u` strictly satisfies every constraint.
     fn strictly_feasible(&self, prob: &MpcProblem, u: &[Vec2]) -> bool {
         let (ps, vs) = prob.rollout(u);
-        self.constraints(prob, EXACT, 0.0, u, &ps, &vs).all_strict()
+        self.constraints(prob, Phase::Exact, 0.0, u, &ps, &vs).all_strict()
     }
 
     /// A start that strictly satisfies the speed and acceleration limits: the
@@ -408,8 +409,8 @@ impl BarrierSolver {
             return None;
         }
         let obj = match phase {
-            Phase::One => s,
-            Phase::Two { .. } => objective(cost, &ps),
+            Phase::Feasibility => s,
+            Phase::Exact | Phase::Relaxed(_) => objective(cost, &ps),
         };
         Some(t * obj + c.log_barrier())
     }
@@ -485,7 +486,7 @@ impl BarrierSolver {
         let mut iterations = 0;
         let mut start = Self::initial_controls(prob, warm);
         if self.strictly_feasible(prob, &start) {
-            return self.phase_two(prob, cost, start, iterations, EXACT, true);
+            return self.phase_two(prob, cost, start, iterations, Phase::Exact, true);
         }
         // When the previous plan itself collides with the new forecast (the estimate moved), the
         // side to pass the obstacle on is open again: Phase I from the start and from full swerves
@@ -503,7 +504,7 @@ impl BarrierSolver {
         let mut least = (Vec::new(), f64::INFINITY);
         // The start is known infeasible: straight to Phase I.
         match self.phase_one(prob, cost, &mut start, &mut iterations) {
-            Ok(()) if !reopen => return self.phase_two(prob, cost, start, iterations, EXACT, true),
+            Ok(()) if !reopen => return self.phase_two(prob, cost, start, iterations, Phase::Exact, true),
             Ok(()) => feasible.push(start),
             Err(worst) => least = (start, worst),
         }
@@ -518,7 +519,7 @@ impl BarrierSolver {
         if !feasible.is_empty() {
             let mut best: Option<MpcSolution> = None;
             for u in feasible {
-                let sol = self.phase_two(prob, cost, u, iterations, EXACT, true);
+                let sol = self.phase_two(prob, cost, u, iterations, Phase::Exact, true);
                 iterations = sol.iterations;
                 if best.as_ref().is_none_or(|b| sol.cost < b.cost) {
                     best = Some(sol);
@@ -541,11 +542,11 @@ impl BarrierSolver {
         let (ps, _) = prob.rollout(&u);
         let relax: Vec<f64> = (1..=ps.len())
             .map(|k| {
-                let v = collision_value(prob, Phase::One, k, ps[k - 1]);
+                let v = collision_value(prob, Phase::Feasibility, k, ps[k - 1]);
                 if v < 0.0 { 0.0 } else { v + 1e-6 + 1e-3 * v }
             })
             .collect();
-        self.phase_two(prob, cost, u, iterations, Phase::Two { relax: &relax }, false)
+        self.phase_two(prob, cost, u, iterations, Phase::Relaxed(&relax), false)
     }
 
     /// Phase I: minimises the largest normalised violation of the
@@ -562,7 +563,7 @@ impl BarrierSolver {
         // The least s with every shortfall psi_k / D <= w_k s.
         let worst_at = |u: &[Vec2]| {
             let (ps, vs) = prob.rollout(u);
-            let col = self.constraints(prob, Phase::One, 0.0, u, &ps, &vs).col;
+            let col = self.constraints(prob, Phase::Feasibility, 0.0, u, &ps, &vs).col;
             col.iter().enumerate().map(|(j, &f)| f / slack_weight(j + 1, n)).fold(f64::NEG_INFINITY, f64::max)
         };
         let mut s = worst_at(u) + 0.1;
@@ -570,17 +571,15 @@ impl BarrierSolver {
         let mut t = 1.0;
         // Each attempt gets a share of the budget, so a shorter collision
         // horizon can still be tried when this one proves infeasible.
-        let budget = *iterations + self.settings.max_newton_iterations.div_ceil(PHASE_ONE_SHARE);
-        let mut capped = self.clone();
-        capped.settings.max_newton_iterations = budget;
+        let cap = *iterations + self.settings.max_newton_iterations.div_ceil(PHASE_ONE_SHARE);
         loop {
-            let done = capped.center(prob, cost, Phase::One, u, &mut s, t, NEWTON_EPS, iterations, true);
+            let done = self.center(prob, cost, Phase::Feasibility, u, &mut s, t, NEWTON_EPS, iterations, cap, true);
             let worst = worst_at(u);
             if worst < 0.0 {
                 return Ok(());
             }
             // The least violation is known to 0.1 % of D^2: enough to call it infeasible.
-            if !done || m / t < 1e-3 || *iterations >= capped.settings.max_newton_iterations {
+            if !done || m / t < 1e-3 || *iterations >= cap {
                 return Err(worst);
             }
             t *= self.settings.mu;
@@ -588,22 +587,8 @@ impl BarrierSolver {
     }
 
     /// Phase II, the barrier method proper, from a strictly feasible `u`.
+    /// `iterations` counts the Newton iterations already used.
     fn phase_two(
-        &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
-        u: Vec<Vec2>,
-        iterations: usize,
-        phase: Phase,
-        feasible: bool,
-    ) -> MpcSolution {
-        // Phase II has a cap of its own, whatever Phase I used.
-        let mut this = self.clone();
-        this.settings.max_newton_iterations = iterations + self.settings.max_newton_iterations;
-        this.phase_two_capped(prob, cost, u, iterations, phase, feasible)
-    }
-
-    fn phase_two_capped(
         &self,
         prob: &MpcProblem,
         cost: &dyn StageCost,
@@ -612,6 +597,8 @@ impl BarrierSolver {
         phase: Phase,
         feasible: bool,
     ) -> MpcSolution {
+        // Phase II has a cap of its own, whatever Phase I used.
+        let cap = iterations + self.settings.max_newton_iterations;
         let (ps, vs) = prob.rollout(&u);
         let c = self.constraints(prob, phase, 0.0, &u, &ps, &vs);
         let m = c.count() as f64;
@@ -619,10 +606,10 @@ impl BarrierSolver {
         let mut s = 0.0;
         let mut converged = false;
         let mut scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
-        while iterations < self.settings.max_newton_iterations {
+        while iterations < cap {
             let last_round = m / t < self.settings.gap_tolerance * scale;
             let eps = if last_round { NEWTON_EPS } else { NEWTON_EPS_INTERMEDIATE };
-            let centred = self.center(prob, cost, phase, &mut u, &mut s, t, eps, &mut iterations, false);
+            let centred = self.center(prob, cost, phase, &mut u, &mut s, t, eps, &mut iterations, cap, false);
             scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
             if centred && m / t < self.settings.gap_tolerance * scale {
                 converged = true;
@@ -684,9 +671,10 @@ impl BarrierSolver {
     }
 
     /// Newton iterations on `t * objective + barrier` until the Newton
-    /// decrement is small. Returns whether it centred (false when the cap hit
-    /// or no progress is possible). In Phase I, returns early once every
-    /// collision constraint is strictly satisfied when `stop_when_feasible`.
+    /// decrement is small, counting them in `iterations` and stopping when it
+    /// reaches `cap`. Returns whether it centred (false when the cap hit or no
+    /// progress is possible). In Phase I, returns early once every collision
+    /// constraint is strictly satisfied when `stop_when_feasible`.
     #[allow(clippy::too_many_arguments)]
     fn center(
         &self,
@@ -698,12 +686,13 @@ impl BarrierSolver {
         t: f64,
         eps: f64,
         iterations: &mut usize,
+        cap: usize,
         stop_when_feasible: bool,
     ) -> bool {
         let n = u.len();
         let mut current: Option<f64> = None;
         loop {
-            if *iterations >= self.settings.max_newton_iterations {
+            if *iterations >= cap {
                 return false;
             }
             if stop_when_feasible && *s < 0.0 {
@@ -720,7 +709,7 @@ impl BarrierSolver {
                 return true;
             }
             let du: Vec<Vec2> = (0..n).map(|j| Vec2::new(step[2 * j], step[2 * j + 1])).collect();
-            let ds = if phase == Phase::One { step[2 * n] } else { 0.0 };
+            let ds = if matches!(phase, Phase::Feasibility) { step[2 * n] } else { 0.0 };
             // The merit at the current point is known from the last accepted step.
             let f0 = match current.or_else(|| self.merit(prob, cost, phase, u, *s, t)) {
                 Some(f) => f,
@@ -767,7 +756,7 @@ impl BarrierSolver {
         };
         for k in 1..=u.len() {
             let (g, _) = collision_gradient(prob, phase, k, ps[k - 1]);
-            let ds_term = if phase == Phase::One { ds * slack_weight(k, u.len()) } else { 0.0 };
+            let ds_term = if matches!(phase, Phase::Feasibility) { ds * slack_weight(k, u.len()) } else { 0.0 };
             limit(c.col[k - 1], g.dot(&dps[k - 1]) - ds_term);
             limit(c.spd[k - 1], 2.0 * vs[k - 1].dot(&dvs[k - 1]) / vl2);
             limit(c.acc[k - 1], 2.0 * u[k - 1].dot(&du[k - 1]) / al2);
@@ -795,7 +784,7 @@ impl BarrierSolver {
         let c = self.constraints(prob, phase, s, u, &ps, &vs);
         let vl2 = Self::speed_limit(prob).powi(2);
         let al2 = prob.a_max.powi(2);
-        let one = phase == Phase::One;
+        let one = matches!(phase, Phase::Feasibility);
 
         // Per-step gradients/Hessians in position (gp, wp), velocity (gv, wv),
         // control (gu, wu) space, and the position/slack cross term.
@@ -1286,7 +1275,7 @@ mod tests {
         // (normalised constraints), relative to |grad f0|.
         let solver = BarrierSolver::new(BarrierSettings::default());
         let cost = GoalCost { goal };
-        let phase = EXACT;
+        let phase = Phase::Exact;
         let (g_obj, g_bar) = solver.gradient_split(prob, &cost, phase, &sol.controls, 0.0);
         // g_bar = sum grad f_i / (-f_i) = t * sum lambda_i grad f_i.
         let r = &g_obj + &g_bar / sol.t;
@@ -1397,7 +1386,7 @@ mod tests {
             assert!((p.x - o.mean.x).abs() > 10.0 || p.y > o.mean.y, "should pass above: {p:?} vs {:?}", o.mean);
         }
         if let Ok(u) = alone {
-            let below = solver.phase_two(&prob, &goal, u, 0, EXACT, true);
+            let below = solver.phase_two(&prob, &goal, u, 0, Phase::Exact, true);
             assert!(
                 sol.cost < below.cost,
                 "passing above ({}) should be cheaper than below ({})",
