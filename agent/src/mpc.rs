@@ -68,38 +68,23 @@ impl MpcProblem {
         (ps, vs)
     }
 
-    /// The collision constraint of the problem statement at step k (1-based)
-    /// and position `p`, m^2 (feasible when <= 0).
-    pub fn collision(&self, k: usize, p: Vec2) -> f64 {
-        let o = &self.obstacle[k - 1];
-        let d = p - o.mean;
-        let s = d.dot(&(o.cov * d)).max(0.0).sqrt();
-        self.safe_distance.powi(2) - d.norm_squared() + 2.0 * self.alpha * s
+    /// The per-step constraints on the planned positions: for now the
+    /// collision constraint with the one obstacle.
+    pub fn stage_constraints(&self) -> Vec<Box<dyn StageConstraint + '_>> {
+        vec![Box::new(ObstacleCollision::of(self))]
     }
 
-    /// The collision constraint at step k in distance form, m: the distance
-    /// the robust constraint requires along the line to the obstacle minus the
-    /// actual one, `psi = r* - r` with `r* = alpha s + sqrt(alpha^2 s^2 + D^2)`,
-    /// `s = sqrt(d^T C d) / |d|`. `psi <= 0` exactly where [`Self::collision`]
-    /// `<= 0`, but `psi` grows monotonically as the robot closes in, while
-    /// `g = D^2 - r^2 + 2 alpha r s` peaks at `r = alpha s` and falls closer in:
-    /// minimising or relaxing `g` can pull a plan into the obstacle.
-    pub fn shortfall(&self, k: usize, p: Vec2) -> f64 {
-        let o = &self.obstacle[k - 1];
-        let d = away(p, o.mean);
-        let r = d.norm();
-        let sigma = d.dot(&(o.cov * d)).max(0.0).sqrt() / r;
-        let a = self.alpha;
-        a * sigma + (a * a * sigma * sigma + self.safe_distance.powi(2)).sqrt() - r
-    }
-
-    /// Largest violation of any constraint in problem units (m^2 for the
-    /// collision constraint, m/s for speed, m/s^2 for acceleration); 0 when feasible.
+    /// Largest violation of any constraint in problem units (each stage
+    /// constraint in its own, m^2 for the collision constraint; m/s for speed,
+    /// m/s^2 for acceleration); 0 when feasible.
     pub fn max_violation(&self, u: &[Vec2]) -> f64 {
         let (ps, vs) = self.rollout(u);
+        let constraints = self.stage_constraints();
         let mut worst: f64 = 0.0;
         for k in 1..=u.len() {
-            worst = worst.max(self.collision(k, ps[k - 1]));
+            for c in &constraints {
+                worst = worst.max(c.value(k, ps[k - 1]));
+            }
             worst = worst.max(vs[k - 1].norm() - self.v_max);
             worst = worst.max(u[k - 1].norm() - self.a_max);
         }
@@ -128,6 +113,125 @@ impl StageCost for GoalCost {
     }
     fn gradient(&self, _k: usize, p: Vec2) -> (Vec2, Mat2) {
         ((p - self.goal) * 2.0, Mat2::identity() * 2.0)
+    }
+}
+
+/// A constraint `g_k(p_k) <= 0` on each planned position, k = 1..N.
+///
+/// The barrier sees it in dimensionless forms, so Phase I's single slack
+/// compares different constraints like with like: in Phase II as
+/// [`Self::normalised`], in Phase I and the soft fallback as
+/// [`Self::shortfall`], which must grow monotonically with the violation (a
+/// form that peaks and falls off inside the forbidden region would let Phase I
+/// and the fallback pull a plan into it).
+pub trait StageConstraint {
+    /// `g_k(p)` at horizon step k (1-based) in the constraint's own units;
+    /// feasible when <= 0. [`MpcProblem::max_violation`] reports it.
+    fn value(&self, k: usize, p: Vec2) -> f64;
+    /// `g_k(p)` made dimensionless, with the sign of [`Self::value`].
+    fn normalised(&self, k: usize, p: Vec2) -> f64;
+    /// Gradient of [`Self::normalised`] with respect to `p`, 1/m, and a
+    /// positive semidefinite part of its Hessian, 1/m^2, for the
+    /// Gauss-Newton barrier Hessian.
+    fn normalised_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2);
+    /// The violation as a dimensionless shortfall: `<= 0` exactly where
+    /// [`Self::value`] is, growing monotonically the deeper `p` lies in the
+    /// forbidden region.
+    fn shortfall(&self, k: usize, p: Vec2) -> f64;
+    /// Gradient of [`Self::shortfall`] with respect to `p`, 1/m (Gauss-Newton:
+    /// the barrier's outer-product term carries the curvature).
+    fn shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2;
+}
+
+/// The robust collision constraint with one obstacle (Eq. 3):
+/// `g_k = D^2 - |d|^2 + 2 alpha sqrt(d^T C_k d) <= 0`, m^2, with
+/// `d = p_k - o_k`; normalised by `D^2`.
+///
+/// Its shortfall is the distance the robust constraint requires along the
+/// line to the obstacle minus the actual one, `psi = r* - r`, m, with
+/// `r* = alpha s + sqrt(alpha^2 s^2 + D^2)`, `s = sqrt(d^T C d) / |d|`,
+/// normalised by `D`. `g` itself peaks at `r = alpha s` and falls closer in,
+/// so minimising or relaxing `g` can pull a plan into the obstacle.
+#[derive(Debug, Clone, Copy)]
+pub struct ObstacleCollision<'a> {
+    /// Obstacle forecast for k = 1..N.
+    pub obstacle: &'a [ObstaclePrediction],
+    /// Safety distance D, m.
+    pub safe_distance: f64,
+    /// Robustness factor alpha, dimensionless.
+    pub alpha: f64,
+}
+
+impl<'a> ObstacleCollision<'a> {
+    /// The collision constraint of `prob` with its obstacle.
+    pub fn of(prob: &'a MpcProblem) -> Self {
+        ObstacleCollision { obstacle: &prob.obstacle, safe_distance: prob.safe_distance, alpha: prob.alpha }
+    }
+
+    /// Gradient of `g_k` (m^2) with respect to the robot position, m, and the
+    /// PSD part of its Hessian (the uncertainty term), dimensionless.
+    fn value_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
+        let o = &self.obstacle[k - 1];
+        let d = p - o.mean;
+        let cd = o.cov * d;
+        let q = d.dot(&cd);
+        let mut g = -d * 2.0;
+        let mut h = Mat2::zeros();
+        if self.alpha > 0.0 && q > 1e-18 {
+            let sq = q.sqrt();
+            g += cd * (2.0 * self.alpha / sq);
+            h = (o.cov / sq - cd * cd.transpose() / (sq * q)) * (2.0 * self.alpha);
+        }
+        (g, h)
+    }
+
+    /// The shortfall `psi_k`, m.
+    fn distance_shortfall(&self, k: usize, p: Vec2) -> f64 {
+        let o = &self.obstacle[k - 1];
+        let d = away(p, o.mean);
+        let r = d.norm();
+        let sigma = d.dot(&(o.cov * d)).max(0.0).sqrt() / r;
+        let a = self.alpha;
+        a * sigma + (a * a * sigma * sigma + self.safe_distance.powi(2)).sqrt() - r
+    }
+
+    /// Gradient of `psi_k` with respect to the robot position, dimensionless.
+    fn distance_shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2 {
+        let o = &self.obstacle[k - 1];
+        let d = away(p, o.mean);
+        let r = d.norm();
+        let cd = o.cov * d;
+        let q = d.dot(&cd).max(0.0);
+        let sigma = q.sqrt() / r;
+        // d sigma / d p, where sigma = sqrt(d^T C d) / |d|.
+        let dsigma = if q > 1e-18 { cd / (q.sqrt() * r) - d * (sigma / (r * r)) } else { Vec2::zeros() };
+        let a = self.alpha;
+        let root = (a * a * sigma * sigma + self.safe_distance.powi(2)).sqrt();
+        let dreq = a + a * a * sigma / root;
+        dsigma * dreq - d / r
+    }
+}
+
+impl StageConstraint for ObstacleCollision<'_> {
+    fn value(&self, k: usize, p: Vec2) -> f64 {
+        let o = &self.obstacle[k - 1];
+        let d = p - o.mean;
+        let s = d.dot(&(o.cov * d)).max(0.0).sqrt();
+        self.safe_distance.powi(2) - d.norm_squared() + 2.0 * self.alpha * s
+    }
+    fn normalised(&self, k: usize, p: Vec2) -> f64 {
+        self.value(k, p) / self.safe_distance.powi(2)
+    }
+    fn normalised_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
+        let (g, h) = self.value_gradient(k, p);
+        let d2 = self.safe_distance.powi(2);
+        (g / d2, h / d2)
+    }
+    fn shortfall(&self, k: usize, p: Vec2) -> f64 {
+        self.distance_shortfall(k, p) / self.safe_distance
+    }
+    fn shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2 {
+        self.distance_shortfall_gradient(k, p) / self.safe_distance
     }
 }
 
@@ -200,55 +304,85 @@ pub struct MpcSolution {
 /// Which problem the Newton iterations centre.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Phase<'a> {
-    /// Phase I: minimise the slack `s` subject to the collision shortfalls
-    /// `psi_k / D <= w_k s`.
+    /// Phase I: minimise the slack `s` subject to the stage constraints'
+    /// shortfalls `<= w_k s`.
     Feasibility,
     /// Phase II of a feasible solve: minimise the stage cost subject to the
-    /// problem's own collision constraints `g_k <= 0`.
+    /// problem's own stage constraints `g_k <= 0`.
     Exact,
     /// The soft fallback: minimise the stage cost subject to the shortfalls
-    /// `psi_k / D <= relax[k - 1]`.
+    /// `<= relax[i]`, indexed like [`Constraints::stage`].
     Relaxed(&'a [f64]),
 }
 
 impl Phase<'_> {
-    /// Whether the collision constraints are measured as shortfalls (m), which
-    /// grow monotonically as the robot closes in; see [`MpcProblem::shortfall`].
-    fn by_shortfall(self) -> bool {
+    /// Stage constraint `c` at step k and `p` as the phase measures it,
+    /// dimensionless: as a shortfall, which grows monotonically with the
+    /// violation, in Phase I and the fallback.
+    fn value(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> f64 {
         match self {
-            Phase::Feasibility | Phase::Relaxed(_) => true,
-            Phase::Exact => false,
+            Phase::Feasibility | Phase::Relaxed(_) => c.shortfall(k, p),
+            Phase::Exact => c.normalised(k, p),
         }
     }
 
-    /// How far collision constraint k (1-based) of `n` is shifted: the
-    /// weighted slack `w_k s` in Phase I, `relax[k - 1]` in the fallback, 0
-    /// otherwise.
-    fn shift(self, s: f64, k: usize, n: usize) -> f64 {
+    /// Gradient of [`Self::value`] with respect to the robot position, 1/m,
+    /// and the PSD part of its Hessian used in the Gauss-Newton barrier
+    /// Hessian, 1/m^2.
+    fn gradient(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> (Vec2, Mat2) {
         match self {
-            Phase::Feasibility => s * slack_weight(k, n),
+            Phase::Feasibility | Phase::Relaxed(_) => (c.shortfall_gradient(k, p), Mat2::zeros()),
+            Phase::Exact => c.normalised_gradient(k, p),
+        }
+    }
+
+    /// How far stage-constraint value `i` (indexed like [`Constraints::stage`],
+    /// horizon `n`) is shifted: the weighted slack `w_k s` in Phase I,
+    /// `relax[i]` in the fallback, 0 otherwise.
+    fn shift(self, s: f64, i: usize, n: usize) -> f64 {
+        match self {
+            Phase::Feasibility => s * slack_weight(i % n + 1, n),
             Phase::Exact => 0.0,
-            Phase::Relaxed(relax) => relax[k - 1],
+            Phase::Relaxed(relax) => relax[i],
         }
     }
 }
 
-/// Normalised constraint values at a point: collision, speed, acceleration.
+/// Normalised constraint values at a point.
 struct Constraints {
-    col: Vec<f64>,
+    /// The stage constraints as the phase measures them, minus the phase's
+    /// shift: constraint by constraint (in the order of
+    /// [`MpcProblem::stage_constraints`]), each for k = 1..N.
+    stage: Vec<f64>,
+    /// Speed, k = 1..N.
     spd: Vec<f64>,
+    /// Acceleration, j = 0..N-1.
     acc: Vec<f64>,
 }
 
 impl Constraints {
     fn all_strict(&self) -> bool {
-        self.col.iter().chain(&self.spd).chain(&self.acc).all(|&f| f < 0.0)
+        self.stage.iter().chain(&self.spd).chain(&self.acc).all(|&f| f < 0.0)
     }
     fn log_barrier(&self) -> f64 {
-        -self.col.iter().chain(&self.spd).chain(&self.acc).map(|&f| (-f).ln()).sum::<f64>()
+        -self.stage.iter().chain(&self.spd).chain(&self.acc).map(|&f| (-f).ln()).sum::<f64>()
     }
     fn count(&self) -> usize {
-        self.col.len() + self.spd.len() + self.acc.len()
+        self.stage.len() + self.spd.len() + self.acc.len()
+    }
+}
+
+/// One solve's data: the problem, the stage cost to minimise and the
+/// problem's stage constraints.
+struct Instance<'a> {
+    prob: &'a MpcProblem,
+    cost: &'a dyn StageCost,
+    constraints: Vec<Box<dyn StageConstraint + 'a>>,
+}
+
+impl<'a> Instance<'a> {
+    fn new(prob: &'a MpcProblem, cost: &'a dyn StageCost) -> Self {
+        Instance { prob, cost, constraints: prob.stage_constraints() }
     }
 }
 
@@ -298,30 +432,28 @@ impl BarrierSolver {
         prob.v_max.max(prob.velocity.norm() * (1.0 + 1e-9) + 1e-9)
     }
 
-    fn constraints(
-        &self,
-        prob: &MpcProblem,
-        phase: Phase,
-        s: f64,
-        u: &[Vec2],
-        ps: &[Vec2],
-        vs: &[Vec2],
-    ) -> Constraints {
-        let vl2 = Self::speed_limit(prob).powi(2);
-        let al2 = prob.a_max.powi(2);
+    fn constraints(&self, inst: &Instance, phase: Phase, s: f64, u: &[Vec2], ps: &[Vec2], vs: &[Vec2]) -> Constraints {
+        let vl2 = Self::speed_limit(inst.prob).powi(2);
+        let al2 = inst.prob.a_max.powi(2);
+        let n = ps.len();
+        let mut stage = Vec::with_capacity(inst.constraints.len() * n);
+        for c in &inst.constraints {
+            for k in 1..=n {
+                let i = stage.len();
+                stage.push(phase.value(c.as_ref(), k, ps[k - 1]) - phase.shift(s, i, n));
+            }
+        }
         Constraints {
-            col: (1..=ps.len())
-                .map(|k| collision_value(prob, phase, k, ps[k - 1]) - phase.shift(s, k, ps.len()))
-                .collect(),
+            stage,
             spd: vs.iter().map(|v| (v.norm_squared() - vl2) / vl2).collect(),
             acc: u.iter().map(|a| (a.norm_squared() - al2) / al2).collect(),
         }
     }
 
     /// Whether `u` strictly satisfies every constraint.
-    fn strictly_feasible(&self, prob: &MpcProblem, u: &[Vec2]) -> bool {
-        let (ps, vs) = prob.rollout(u);
-        self.constraints(prob, Phase::Exact, 0.0, u, &ps, &vs).all_strict()
+    fn strictly_feasible(&self, inst: &Instance, u: &[Vec2]) -> bool {
+        let (ps, vs) = inst.prob.rollout(u);
+        self.constraints(inst, Phase::Exact, 0.0, u, &ps, &vs).all_strict()
     }
 
     /// A start that strictly satisfies the speed and acceleration limits: the
@@ -402,15 +534,15 @@ impl BarrierSolver {
     }
 
     /// Barrier merit `t * objective - sum log(-f)`, or `None` outside the domain.
-    fn merit(&self, prob: &MpcProblem, cost: &dyn StageCost, phase: Phase, u: &[Vec2], s: f64, t: f64) -> Option<f64> {
-        let (ps, vs) = prob.rollout(u);
-        let c = self.constraints(prob, phase, s, u, &ps, &vs);
+    fn merit(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64, t: f64) -> Option<f64> {
+        let (ps, vs) = inst.prob.rollout(u);
+        let c = self.constraints(inst, phase, s, u, &ps, &vs);
         if !c.all_strict() {
             return None;
         }
         let obj = match phase {
             Phase::Feasibility => s,
-            Phase::Exact | Phase::Relaxed(_) => objective(cost, &ps),
+            Phase::Exact | Phase::Relaxed(_) => objective(inst.cost, &ps),
         };
         Some(t * obj + c.log_barrier())
     }
@@ -460,15 +592,14 @@ impl BarrierSolver {
     /// `u` is not one), or the least violation Phase I reached.
     fn feasible_point(
         &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
+        inst: &Instance,
         mut u: Vec<Vec2>,
         iterations: &mut usize,
     ) -> Result<Vec<Vec2>, (Vec<Vec2>, f64)> {
-        if self.strictly_feasible(prob, &u) {
+        if self.strictly_feasible(inst, &u) {
             return Ok(u);
         }
-        match self.phase_one(prob, cost, &mut u, iterations) {
+        match self.phase_one(inst, &mut u, iterations) {
             Ok(()) => Ok(u),
             Err(worst) => Err((u, worst)),
         }
@@ -483,10 +614,11 @@ impl BarrierSolver {
     /// minimise the cost with no collision shortfall larger than at the least
     /// violating point Phase I reached, step by step.
     pub fn solve(&self, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
+        let inst = Instance::new(prob, cost);
         let mut iterations = 0;
         let mut start = Self::initial_controls(prob, warm);
-        if self.strictly_feasible(prob, &start) {
-            return self.phase_two(prob, cost, start, iterations, Phase::Exact, true);
+        if self.strictly_feasible(&inst, &start) {
+            return self.phase_two(&inst, start, iterations, Phase::Exact, true);
         }
         // When the previous plan itself collides with the new forecast (the estimate moved), the
         // side to pass the obstacle on is open again: Phase I from the start and from full swerves
@@ -498,18 +630,19 @@ impl BarrierSolver {
         // solve time of such steps, which are most steps near the speed limit.)
         let reopen = warm.is_none_or(|w| {
             let (ps, _) = prob.rollout(w);
-            w.len() != prob.horizon() || (1..=ps.len()).any(|k| prob.collision(k, ps[k - 1]) >= 0.0)
+            w.len() != prob.horizon()
+                || inst.constraints.iter().any(|c| (1..=ps.len()).any(|k| c.value(k, ps[k - 1]) >= 0.0))
         });
         let mut feasible = Vec::new();
         let mut least = (Vec::new(), f64::INFINITY);
         // The start is known infeasible: straight to Phase I.
-        match self.phase_one(prob, cost, &mut start, &mut iterations) {
-            Ok(()) if !reopen => return self.phase_two(prob, cost, start, iterations, Phase::Exact, true),
+        match self.phase_one(&inst, &mut start, &mut iterations) {
+            Ok(()) if !reopen => return self.phase_two(&inst, start, iterations, Phase::Exact, true),
             Ok(()) => feasible.push(start),
             Err(worst) => least = (start, worst),
         }
         for start in Self::swerve_starts(prob) {
-            match self.feasible_point(prob, cost, start, &mut iterations) {
+            match self.feasible_point(&inst, start, &mut iterations) {
                 Ok(u) => feasible.push(u),
                 // Ties keep the earlier start: the warm start first.
                 Err(other) if other.1 < least.1 => least = other,
@@ -519,7 +652,7 @@ impl BarrierSolver {
         if !feasible.is_empty() {
             let mut best: Option<MpcSolution> = None;
             for u in feasible {
-                let sol = self.phase_two(prob, cost, u, iterations, Phase::Exact, true);
+                let sol = self.phase_two(&inst, u, iterations, Phase::Exact, true);
                 iterations = sol.iterations;
                 if best.as_ref().is_none_or(|b| sol.cost < b.cost) {
                     best = Some(sol);
@@ -540,40 +673,37 @@ impl BarrierSolver {
         // the margin in 179 of 200 seeds, by 6.8 m on average).
         let (u, _) = least;
         let (ps, _) = prob.rollout(&u);
-        let relax: Vec<f64> = (1..=ps.len())
-            .map(|k| {
-                let v = collision_value(prob, Phase::Feasibility, k, ps[k - 1]);
-                if v < 0.0 { 0.0 } else { v + 1e-6 + 1e-3 * v }
-            })
-            .collect();
-        self.phase_two(prob, cost, u, iterations, Phase::Relaxed(&relax), false)
+        let n = ps.len();
+        let mut relax = Vec::with_capacity(inst.constraints.len() * n);
+        for c in &inst.constraints {
+            for k in 1..=n {
+                let v = c.shortfall(k, ps[k - 1]);
+                relax.push(if v < 0.0 { 0.0 } else { v + 1e-6 + 1e-3 * v });
+            }
+        }
+        self.phase_two(&inst, u, iterations, Phase::Relaxed(&relax), false)
     }
 
     /// Phase I: minimises the largest normalised violation of the
     /// collision constraints until one point satisfies them all. `Err` carries
     /// the least violation reached.
-    fn phase_one(
-        &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
-        u: &mut [Vec2],
-        iterations: &mut usize,
-    ) -> Result<(), f64> {
-        let n = prob.horizon();
+    fn phase_one(&self, inst: &Instance, u: &mut [Vec2], iterations: &mut usize) -> Result<(), f64> {
+        let n = inst.prob.horizon();
         // The least s with every shortfall psi_k / D <= w_k s.
         let worst_at = |u: &[Vec2]| {
-            let (ps, vs) = prob.rollout(u);
-            let col = self.constraints(prob, Phase::Feasibility, 0.0, u, &ps, &vs).col;
-            col.iter().enumerate().map(|(j, &f)| f / slack_weight(j + 1, n)).fold(f64::NEG_INFINITY, f64::max)
+            let (ps, vs) = inst.prob.rollout(u);
+            let stage = self.constraints(inst, Phase::Feasibility, 0.0, u, &ps, &vs).stage;
+            stage.iter().enumerate().map(|(i, &f)| f / slack_weight(i % n + 1, n)).fold(f64::NEG_INFINITY, f64::max)
         };
         let mut s = worst_at(u) + 0.1;
-        let m = n as f64 * 3.0;
+        // Constraint count: the stage constraints, speed and acceleration at each step.
+        let m = ((inst.constraints.len() + 2) * n) as f64;
         let mut t = 1.0;
         // Each attempt gets a share of the budget, so a shorter collision
         // horizon can still be tried when this one proves infeasible.
         let cap = *iterations + self.settings.max_newton_iterations.div_ceil(PHASE_ONE_SHARE);
         loop {
-            let done = self.center(prob, cost, Phase::Feasibility, u, &mut s, t, NEWTON_EPS, iterations, cap, true);
+            let done = self.center(inst, Phase::Feasibility, u, &mut s, t, NEWTON_EPS, iterations, cap, true);
             let worst = worst_at(u);
             if worst < 0.0 {
                 return Ok(());
@@ -590,26 +720,26 @@ impl BarrierSolver {
     /// `iterations` counts the Newton iterations already used.
     fn phase_two(
         &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
+        inst: &Instance,
         mut u: Vec<Vec2>,
         mut iterations: usize,
         phase: Phase,
         feasible: bool,
     ) -> MpcSolution {
+        let (prob, cost) = (inst.prob, inst.cost);
         // Phase II has a cap of its own, whatever Phase I used.
         let cap = iterations + self.settings.max_newton_iterations;
         let (ps, vs) = prob.rollout(&u);
-        let c = self.constraints(prob, phase, 0.0, &u, &ps, &vs);
+        let c = self.constraints(inst, phase, 0.0, &u, &ps, &vs);
         let m = c.count() as f64;
-        let mut t = self.initial_t(prob, cost, &u, phase, m);
+        let mut t = self.initial_t(inst, &u, phase, m);
         let mut s = 0.0;
         let mut converged = false;
         let mut scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
         while iterations < cap {
             let last_round = m / t < self.settings.gap_tolerance * scale;
             let eps = if last_round { NEWTON_EPS } else { NEWTON_EPS_INTERMEDIATE };
-            let centred = self.center(prob, cost, phase, &mut u, &mut s, t, eps, &mut iterations, cap, false);
+            let centred = self.center(inst, phase, &mut u, &mut s, t, eps, &mut iterations, cap, false);
             scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
             if centred && m / t < self.settings.gap_tolerance * scale {
                 converged = true;
@@ -629,8 +759,8 @@ impl BarrierSolver {
             SolveStatus::IterationLimit
         };
         let (ps, vs) = prob.rollout(&u);
-        let c = self.constraints(prob, phase, 0.0, &u, &ps, &vs);
-        let multipliers = c.col.iter().chain(&c.spd).chain(&c.acc).map(|&f| 1.0 / (t * -f)).collect();
+        let c = self.constraints(inst, phase, 0.0, &u, &ps, &vs);
+        let multipliers = c.stage.iter().chain(&c.spd).chain(&c.acc).map(|&f| 1.0 / (t * -f)).collect();
         MpcSolution {
             status,
             cost: objective(cost, &ps),
@@ -645,11 +775,11 @@ impl BarrierSolver {
 
     /// Boyd's heuristic: the t that best balances the objective's and the
     /// barrier's gradients at the start, clamped to a sane range.
-    fn initial_t(&self, prob: &MpcProblem, cost: &dyn StageCost, u: &[Vec2], phase: Phase, m: f64) -> f64 {
-        let (g_obj, g_bar) = self.gradient_split(prob, cost, phase, u, 0.0);
+    fn initial_t(&self, inst: &Instance, u: &[Vec2], phase: Phase, m: f64) -> f64 {
+        let (g_obj, g_bar) = self.gradient_split(inst, phase, u, 0.0);
         let gg = g_obj.dot(&g_obj);
         let t = if gg > 0.0 { -g_obj.dot(&g_bar) / gg } else { 1.0 };
-        let scale = objective(cost, &prob.rollout(u).0).abs().max(1.0);
+        let scale = objective(inst.cost, &inst.prob.rollout(u).0).abs().max(1.0);
         let upper = m / (self.settings.gap_tolerance * scale);
         let upper = if upper.is_finite() && upper > 0.0 { upper } else { 1.0 };
         let lower = upper / T0_RANGE;
@@ -657,16 +787,9 @@ impl BarrierSolver {
     }
 
     /// Gradients (with respect to u) of the objective and of the barrier, separately.
-    fn gradient_split(
-        &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
-        phase: Phase,
-        u: &[Vec2],
-        s: f64,
-    ) -> (DVector<f64>, DVector<f64>) {
-        let obj = self.newton_system(prob, cost, phase, u, s, 1.0, true).0;
-        let bar = self.newton_system(prob, cost, phase, u, s, 0.0, true).0;
+    fn gradient_split(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64) -> (DVector<f64>, DVector<f64>) {
+        let obj = self.newton_system(inst, phase, u, s, 1.0, true).0;
+        let bar = self.newton_system(inst, phase, u, s, 0.0, true).0;
         (obj - &bar, bar)
     }
 
@@ -678,8 +801,7 @@ impl BarrierSolver {
     #[allow(clippy::too_many_arguments)]
     fn center(
         &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
+        inst: &Instance,
         phase: Phase,
         u: &mut [Vec2],
         s: &mut f64,
@@ -698,7 +820,7 @@ impl BarrierSolver {
             if stop_when_feasible && *s < 0.0 {
                 return true;
             }
-            let (grad, hess) = self.newton_system(prob, cost, phase, u, *s, t, false);
+            let (grad, hess) = self.newton_system(inst, phase, u, *s, t, false);
             let step = match solve_spd(hess, &grad) {
                 Some(x) => x,
                 None => return false,
@@ -711,16 +833,16 @@ impl BarrierSolver {
             let du: Vec<Vec2> = (0..n).map(|j| Vec2::new(step[2 * j], step[2 * j + 1])).collect();
             let ds = if matches!(phase, Phase::Feasibility) { step[2 * n] } else { 0.0 };
             // The merit at the current point is known from the last accepted step.
-            let f0 = match current.or_else(|| self.merit(prob, cost, phase, u, *s, t)) {
+            let f0 = match current.or_else(|| self.merit(inst, phase, u, *s, t)) {
                 Some(f) => f,
                 None => return false,
             };
-            let mut alpha = self.max_step(prob, phase, u, *s, &du, ds);
+            let mut alpha = self.max_step(inst, phase, u, *s, &du, ds);
             let mut accepted = false;
             for _ in 0..60 {
                 let trial: Vec<Vec2> = u.iter().zip(&du).map(|(a, b)| a + b * alpha).collect();
                 let ts = *s + ds * alpha;
-                if let Some(f) = self.merit(prob, cost, phase, &trial, ts, t)
+                if let Some(f) = self.merit(inst, phase, &trial, ts, t)
                     && f <= f0 - 0.25 * alpha * decrement
                 {
                     u.copy_from_slice(&trial);
@@ -740,9 +862,10 @@ impl BarrierSolver {
     }
 
     /// Longest step (<= 1) keeping every linearised constraint strictly feasible.
-    fn max_step(&self, prob: &MpcProblem, phase: Phase, u: &[Vec2], s: f64, du: &[Vec2], ds: f64) -> f64 {
+    fn max_step(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64, du: &[Vec2], ds: f64) -> f64 {
+        let prob = inst.prob;
         let (ps, vs) = prob.rollout(u);
-        let c = self.constraints(prob, phase, s, u, &ps, &vs);
+        let c = self.constraints(inst, phase, s, u, &ps, &vs);
         // Direction of positions and velocities (linear part of the dynamics).
         let zero = MpcProblem { position: Vec2::zeros(), velocity: Vec2::zeros(), ..prob.clone() };
         let (dps, dvs) = zero.rollout(du);
@@ -754,10 +877,13 @@ impl BarrierSolver {
                 alpha = alpha.min(STEP_FRACTION * -f / df);
             }
         };
-        for k in 1..=u.len() {
-            let (g, _) = collision_gradient(prob, phase, k, ps[k - 1]);
-            let ds_term = if matches!(phase, Phase::Feasibility) { ds * slack_weight(k, u.len()) } else { 0.0 };
-            limit(c.col[k - 1], g.dot(&dps[k - 1]) - ds_term);
+        let n = u.len();
+        for k in 1..=n {
+            for (j, con) in inst.constraints.iter().enumerate() {
+                let (g, _) = phase.gradient(con.as_ref(), k, ps[k - 1]);
+                let ds_term = if matches!(phase, Phase::Feasibility) { ds * slack_weight(k, n) } else { 0.0 };
+                limit(c.stage[j * n + k - 1], g.dot(&dps[k - 1]) - ds_term);
+            }
             limit(c.spd[k - 1], 2.0 * vs[k - 1].dot(&dvs[k - 1]) / vl2);
             limit(c.acc[k - 1], 2.0 * u[k - 1].dot(&du[k - 1]) / al2);
         }
@@ -767,21 +893,20 @@ impl BarrierSolver {
     /// Gradient and Gauss-Newton Hessian of `t * objective + barrier` with
     /// respect to `(u, [s])`, assembled through the affine map u -> (p, v).
     /// With `gradient_only` the Hessian is left empty.
-    #[allow(clippy::too_many_arguments)]
     fn newton_system(
         &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
+        inst: &Instance,
         phase: Phase,
         u: &[Vec2],
         s: f64,
         t: f64,
         gradient_only: bool,
     ) -> (DVector<f64>, NewtonMatrix) {
+        let (prob, cost) = (inst.prob, inst.cost);
         let n = u.len();
         let dt = prob.dt;
         let (ps, vs) = prob.rollout(u);
-        let c = self.constraints(prob, phase, s, u, &ps, &vs);
+        let c = self.constraints(inst, phase, s, u, &ps, &vs);
         let vl2 = Self::speed_limit(prob).powi(2);
         let al2 = prob.a_max.powi(2);
         let one = matches!(phase, Phase::Feasibility);
@@ -801,15 +926,17 @@ impl BarrierSolver {
                 gp[k] += g * t;
                 wp[k] += h * t;
             }
-            let (g, hs) = collision_gradient(prob, phase, k, p);
-            let fneg = -c.col[k - 1];
-            gp[k] += g / fneg;
-            wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
-            if one {
-                let w = slack_weight(k, n);
-                gs -= w / fneg;
-                hss += w * w / (fneg * fneg);
-                xp[k] -= g * (w / (fneg * fneg));
+            for (j, con) in inst.constraints.iter().enumerate() {
+                let (g, hs) = phase.gradient(con.as_ref(), k, p);
+                let fneg = -c.stage[j * n + k - 1];
+                gp[k] += g / fneg;
+                wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
+                if one {
+                    let w = slack_weight(k, n);
+                    gs -= w / fneg;
+                    hss += w * w / (fneg * fneg);
+                    xp[k] -= g * (w / (fneg * fneg));
+                }
             }
             let v = vs[k - 1];
             let fneg = -c.spd[k - 1];
@@ -887,46 +1014,6 @@ fn objective(cost: &dyn StageCost, ps: &[Vec2]) -> f64 {
     ps.iter().enumerate().map(|(i, &p)| cost.value(i + 1, p)).sum()
 }
 
-/// Collision constraint k at `p` as the phase measures it, dimensionless:
-/// the problem's `g_k / D^2`, or the shortfall `psi_k / D` (Phase I and the
-/// fallback).
-fn collision_value(prob: &MpcProblem, phase: Phase, k: usize, p: Vec2) -> f64 {
-    if phase.by_shortfall() {
-        prob.shortfall(k, p) / prob.safe_distance
-    } else {
-        prob.collision(k, p) / prob.safe_distance.powi(2)
-    }
-}
-
-/// Gradient of [`collision_value`] with respect to the robot position, and the
-/// PSD part of its Hessian used in the Gauss-Newton barrier Hessian.
-fn collision_gradient(prob: &MpcProblem, phase: Phase, k: usize, p: Vec2) -> (Vec2, Mat2) {
-    if phase.by_shortfall() {
-        // Gauss-Newton: the barrier's outer-product term carries the curvature.
-        (shortfall_grad(prob, k, p) / prob.safe_distance, Mat2::zeros())
-    } else {
-        let (g, h) = collision_grad(prob, k, p);
-        let d2 = prob.safe_distance.powi(2);
-        (g / d2, h / d2)
-    }
-}
-
-/// Gradient of [`MpcProblem::shortfall`] with respect to the robot position.
-fn shortfall_grad(prob: &MpcProblem, k: usize, p: Vec2) -> Vec2 {
-    let o = &prob.obstacle[k - 1];
-    let d = away(p, o.mean);
-    let r = d.norm();
-    let cd = o.cov * d;
-    let q = d.dot(&cd).max(0.0);
-    let sigma = q.sqrt() / r;
-    // d sigma / d p, where sigma = sqrt(d^T C d) / |d|.
-    let dsigma = if q > 1e-18 { cd / (q.sqrt() * r) - d * (sigma / (r * r)) } else { Vec2::zeros() };
-    let a = prob.alpha;
-    let root = (a * a * sigma * sigma + prob.safe_distance.powi(2)).sqrt();
-    let dreq = a + a * a * sigma / root;
-    dsigma * dreq - d / r
-}
-
 /// Weight `w_k = (k / n)^5` of Phase I's slack at collision step k (1-based)
 /// of `n`. Phase I minimises the largest `psi_k / (D w_k)`, so when no plan
 /// keeps the whole horizon clear, the near steps, which the robot is about to
@@ -946,23 +1033,6 @@ fn slack_weight(k: usize, n: usize) -> f64 {
 fn away(p: Vec2, o: Vec2) -> Vec2 {
     let d = p - o;
     if d.norm() > 1e-9 { d } else { Vec2::new(1e-9, 0.0) }
-}
-
-/// Gradient of the collision constraint (problem units) with respect to the
-/// robot position, and the PSD part of its Hessian (the uncertainty term).
-fn collision_grad(prob: &MpcProblem, k: usize, p: Vec2) -> (Vec2, Mat2) {
-    let o = &prob.obstacle[k - 1];
-    let d = p - o.mean;
-    let cd = o.cov * d;
-    let q = d.dot(&cd);
-    let mut g = -d * 2.0;
-    let mut h = Mat2::zeros();
-    if prob.alpha > 0.0 && q > 1e-18 {
-        let sq = q.sqrt();
-        g += cd * (2.0 * prob.alpha / sq);
-        h = (o.cov / sq - cd * cd.transpose() / (sq * q)) * (2.0 * prob.alpha);
-    }
-    (g, h)
 }
 
 /// The Newton system's matrix, kept in its structure: a symmetric N x N grid
@@ -1187,7 +1257,8 @@ mod tests {
         }
         let sol = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
         assert_eq!(sol.status, SolveStatus::Infeasible);
-        let kept = (1..=prob.horizon()).take_while(|&k| prob.shortfall(k, sol.positions[k - 1]) <= 0.0).count();
+        let collision = ObstacleCollision::of(&prob);
+        let kept = (1..=prob.horizon()).take_while(|&k| collision.shortfall(k, sol.positions[k - 1]) <= 0.0).count();
         assert!(kept >= 5, "only the first {kept} steps keep the margin");
         // And whatever the far steps miss, the plan never comes within D of the forecast mean.
         for (k, p) in sol.positions.iter().enumerate() {
@@ -1275,8 +1346,7 @@ mod tests {
         // (normalised constraints), relative to |grad f0|.
         let solver = BarrierSolver::new(BarrierSettings::default());
         let cost = GoalCost { goal };
-        let phase = Phase::Exact;
-        let (g_obj, g_bar) = solver.gradient_split(prob, &cost, phase, &sol.controls, 0.0);
+        let (g_obj, g_bar) = solver.gradient_split(&Instance::new(prob, &cost), Phase::Exact, &sol.controls, 0.0);
         // g_bar = sum grad f_i / (-f_i) = t * sum lambda_i grad f_i.
         let r = &g_obj + &g_bar / sol.t;
         r.norm() / g_obj.norm().max(1.0)
@@ -1286,24 +1356,33 @@ mod tests {
     fn shortfall_has_the_constraints_sign_grows_as_the_robot_closes_in_and_has_the_right_gradient() {
         let mut prob = problem(3.0, Vec2::new(0.0, 0.0), Vec2::zeros(), 0.0);
         prob.obstacle[0].cov = Mat2::new(2.0, 0.7, 0.7, 9.0);
+        let collision = ObstacleCollision::of(&prob);
         let dir = Vec2::new(0.6, 0.8);
         let mut last = f64::NEG_INFINITY;
         for i in (1..400).rev() {
             let p = dir * (i as f64 * 0.1);
-            let (psi, g) = (prob.shortfall(1, p), prob.collision(1, p));
+            let (psi, g) = (collision.shortfall(1, p), collision.value(1, p));
             assert_eq!(psi <= 0.0, g <= 0.0, "sign at r = {}: psi {psi}, g {g}", i as f64 * 0.1);
             // Monotone: closer is always worse (g is not: it peaks at r = alpha sigma).
             assert!(psi > last, "psi not increasing as r falls to {}", i as f64 * 0.1);
             last = psi;
         }
         for p in [Vec2::new(3.0, -4.0), Vec2::new(-12.0, 7.0), Vec2::new(0.5, 0.2)] {
-            let g = shortfall_grad(&prob, 1, p);
             let h = 1e-6;
+            let psi = |p| collision.shortfall(1, p);
+            let g = collision.shortfall_gradient(1, p);
             let fd = Vec2::new(
-                (prob.shortfall(1, p + Vec2::x() * h) - prob.shortfall(1, p - Vec2::x() * h)) / (2.0 * h),
-                (prob.shortfall(1, p + Vec2::y() * h) - prob.shortfall(1, p - Vec2::y() * h)) / (2.0 * h),
+                (psi(p + Vec2::x() * h) - psi(p - Vec2::x() * h)) / (2.0 * h),
+                (psi(p + Vec2::y() * h) - psi(p - Vec2::y() * h)) / (2.0 * h),
             );
-            assert!((g - fd).norm() < 1e-5, "at {p}: {g} vs {fd}");
+            assert!((g - fd).norm() < 1e-6, "at {p}: {g} vs {fd}");
+            // And the Phase II form's gradient, up to its neglected (concave) curvature.
+            let (g, _) = collision.normalised_gradient(1, p);
+            let fd = Vec2::new(
+                (collision.normalised(1, p + Vec2::x() * h) - collision.normalised(1, p - Vec2::x() * h)) / (2.0 * h),
+                (collision.normalised(1, p + Vec2::y() * h) - collision.normalised(1, p - Vec2::y() * h)) / (2.0 * h),
+            );
+            assert!((g - fd).norm() < 1e-6, "at {p}: {g} vs {fd}");
         }
     }
 
@@ -1326,7 +1405,8 @@ mod tests {
         assert_eq!(sol.status, SolveStatus::Optimal, "{sol:?}");
         assert_eq!(sol.max_violation, 0.0);
         // The constraint must actually bind somewhere.
-        let tightest = (1..=20).map(|k| prob.collision(k, sol.positions[k - 1])).fold(f64::NEG_INFINITY, f64::max);
+        let collision = ObstacleCollision::of(&prob);
+        let tightest = (1..=20).map(|k| collision.value(k, sol.positions[k - 1])).fold(f64::NEG_INFINITY, f64::max);
         assert!(tightest > -1.0, "collision constraint not active: {tightest}");
         // Complementary slackness: every lambda_i * f_i = -1/t, and the gap m/t is small.
         assert!(sol.multipliers.iter().all(|&l| l > 0.0));
@@ -1375,10 +1455,11 @@ mod tests {
         let goal = GoalCost { goal: Vec2::zeros() };
         let warm: Vec<Vec2> = (0..20).map(|j| if j < 6 { Vec2::new(5.0, -35.0) } else { Vec2::zeros() }).collect();
         let solver = BarrierSolver::new(BarrierSettings::default());
+        let inst = Instance::new(&prob, &goal);
         let start = BarrierSolver::initial_controls(&prob, Some(&warm));
-        assert!(!solver.strictly_feasible(&prob, &start), "the warm start should be infeasible");
+        assert!(!solver.strictly_feasible(&inst, &start), "the warm start should be infeasible");
         // Phase I from it alone either stalls or reaches the blocked side by braking hard.
-        let alone = solver.feasible_point(&prob, &goal, start, &mut 0);
+        let alone = solver.feasible_point(&inst, start, &mut 0);
         let sol = solver.solve(&prob, &goal, Some(&warm));
         assert_eq!(sol.status, SolveStatus::Optimal, "{sol:?}");
         assert_eq!(sol.max_violation, 0.0);
@@ -1386,7 +1467,7 @@ mod tests {
             assert!((p.x - o.mean.x).abs() > 10.0 || p.y > o.mean.y, "should pass above: {p:?} vs {:?}", o.mean);
         }
         if let Ok(u) = alone {
-            let below = solver.phase_two(&prob, &goal, u, 0, Phase::Exact, true);
+            let below = solver.phase_two(&inst, u, 0, Phase::Exact, true);
             assert!(
                 sol.cost < below.cost,
                 "passing above ({}) should be cheaper than below ({})",
