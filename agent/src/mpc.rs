@@ -11,9 +11,12 @@
 //! Internally each constraint is normalised (`/D^2`, squared norms over the
 //! squared limit) so Phase I's single slack compares like with like. The
 //! Newton system uses a Gauss-Newton Hessian of the barrier (the concave
-//! `-|d|^2` curvature is dropped), which keeps it positive definite; a dense
-//! Cholesky of the 2N x 2N system is cheap at N = 20. Iteration caps only:
+//! `-|d|^2` curvature is dropped), which keeps it positive definite, and is
+//! factored by a blocked Cholesky of its 2x2 blocks. Iteration caps only:
 //! no wall clock decides anything.
+//!
+//! The measurements behind the tuned constants and heuristics, and the
+//! earlier attempts they replaced, are in `docs/mpc-notes.md`.
 
 use nalgebra::DVector;
 use serde::Serialize;
@@ -35,7 +38,7 @@ pub struct MpcProblem {
     pub dt: f64,
     /// Safety distance D, m.
     pub safe_distance: f64,
-    /// Robustness factor alpha.
+    /// Robustness factor alpha, dimensionless.
     pub alpha: f64,
     /// Speed limit, m/s.
     pub v_max: f64,
@@ -94,9 +97,11 @@ impl MpcProblem {
 
 /// A stage cost `sum_k phi_k(p_k)` of planned positions.
 pub trait StageCost {
-    /// `phi_k(p)` at horizon step k (1-based).
+    /// `phi_k(p)` at horizon step k (1-based), in the cost's own units
+    /// (m^2 for [`GoalCost`], nats for the observers' information cost).
     fn value(&self, k: usize, p: Vec2) -> f64;
-    /// Gradient of `phi_k` and a positive semidefinite Hessian approximation.
+    /// Gradient of `phi_k` (cost units per m) and a positive semidefinite
+    /// Hessian approximation (cost units per m^2).
     fn gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2);
 }
 
@@ -264,12 +269,14 @@ impl SolveStatus {
 /// Solver caps and tolerances.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BarrierSettings {
-    /// Cap on Newton iterations, Phase I and II together.
+    /// Cap on Newton iterations, counts: each Phase I attempt may use a fifth
+    /// of it (rounded up), each Phase II run from a feasible start the whole
+    /// of it, whatever came before.
     pub max_newton_iterations: usize,
     /// Stop when the duality-gap bound m / t is below this fraction of
     /// `max(1, |objective|)` (relative, so it suits m^2 costs and nats alike).
     pub gap_tolerance: f64,
-    /// Factor t grows by per outer round.
+    /// Factor t grows by per outer round, dimensionless.
     pub mu: f64,
 }
 
@@ -288,16 +295,19 @@ pub struct MpcSolution {
     pub controls: Vec<Vec2>,
     /// Positions p_1..p_N, m.
     pub positions: Vec<Vec2>,
-    /// Objective value at the solution.
+    /// Objective value at the solution, in the stage cost's units.
     pub cost: f64,
-    /// Largest constraint violation in problem units (0 when feasible).
+    /// Largest constraint violation in problem units (0 when feasible); see
+    /// [`MpcProblem::max_violation`].
     pub max_violation: f64,
-    /// Newton iterations used.
+    /// Newton iterations used, Phase I and II together.
     pub iterations: usize,
-    /// Barrier parameter t at the end.
+    /// Barrier parameter t at the end, 1 / cost units.
     pub t: f64,
-    /// Dual estimates `1 / (t * -f_i)` of the normalised constraints, ordered
-    /// collision k = 1..N, speed k = 1..N, acceleration j = 0..N-1.
+    /// Dual estimates `1 / (t * -f_i)` of the normalised (dimensionless)
+    /// constraints, in cost units, ordered: the stage constraints (each
+    /// k = 1..N, in the order of [`MpcProblem::stage_constraints`]), speed
+    /// k = 1..N, acceleration j = 0..N-1.
     pub multipliers: Vec<f64>,
 }
 
@@ -408,17 +418,14 @@ const BLEND_STEPS: [f64; 5] = [0.1, 0.2, 0.4, 0.7, 1.0];
 /// Speeds a blended warm start must stay below, as a fraction of the limit.
 const WARM_SPEED_FRACTION: f64 = 0.995;
 /// Speed and acceleration a warm start on the limits is trimmed to, as a
-/// fraction of the limit: from a start within 1e-6 of the acceleration limit
-/// the barrier method crawled (200 Newton iterations without centring).
+/// fraction of the limit: on the limits the barrier method crawls.
 const TRIM_FRACTION: f64 = 0.99;
-/// Newton decrement at which the last centering stops.
+/// Newton decrement (lambda^2 / 2, dimensionless) at which the last centering stops.
 const NEWTON_EPS: f64 = 1e-6;
 /// Newton decrement (lambda^2 / 2) at which an intermediate centering stops:
 /// intermediate points only need to be near the central path (Boyd &
 /// Vandenberghe 11.3.3); the duality-gap certificate comes from the last,
-/// tight centering. 1 instead of 0.01 cut the case-4 closed-loop median from
-/// 51 to 38 Newton iterations, with every solve still optimal; 10 starts to
-/// hit the iteration cap.
+/// tight centering.
 const NEWTON_EPS_INTERMEDIATE: f64 = 1.0;
 
 impl BarrierSolver {
@@ -427,7 +434,7 @@ impl BarrierSolver {
         BarrierSolver { settings }
     }
 
-    /// Effective speed limit: a start above the limit is tolerated, not made infeasible.
+    /// Effective speed limit, m/s: a start above the limit is tolerated, not made infeasible.
     fn speed_limit(prob: &MpcProblem) -> f64 {
         prob.v_max.max(prob.velocity.norm() * (1.0 + 1e-9) + 1e-9)
     }
@@ -471,13 +478,10 @@ impl BarrierSolver {
         };
         let vl = Self::speed_limit(prob);
         let (_, vs) = prob.rollout(&u);
-        // A shifted optimal plan lies on the constraint boundary, where the barrier method
-        // crawls (closed-loop benchmark: 200 iterations without converging from the shifted
-        // plan). Dropping the plan for a braking start loses which side of the obstacle the
-        // robot had chosen, and the plan then flips sides from step to step. So the plan is
-        // trimmed just inside the speed limit ([`Self::trim_speed`]), or, where the limits do
-        // not allow that, blended with a braking sequence just enough to clear the speed limit:
-        // velocities are affine in u, so the blend's speeds are below the blend of the two speeds.
+        // On the speed limit the barrier method crawls, but a braking start would lose the side
+        // of the obstacle the plan had chosen: trim the plan just inside the limit, or, where the
+        // limits do not allow that, blend it with braking just enough to clear the limit
+        // (velocities are affine in u, so the blend's speeds are below the blend of the two speeds).
         if vs.iter().any(|v| v.norm() >= vl * 0.999) {
             if let Some(trimmed) = Self::trim_speed(prob, &u, vl) {
                 return trimmed;
@@ -510,10 +514,8 @@ impl BarrierSolver {
     /// The plan with each step's velocity scaled back to `TRIM_FRACTION` of
     /// the speed limit where it is above that, so the lateral acceleration,
     /// and with it the side the plan passes the obstacle on, is kept; `None`
-    /// when the trimmed controls cannot keep both limits. Blending the plan
-    /// with a braking sequence instead, by 10 % or more, moved starts onto
-    /// the other side: over 200 case-2 seeds, trimming cut the misses from
-    /// 43 to 36 (under 7 m: from 6 to 2) and the path from 152.65 to 152.38 m.
+    /// when the trimmed controls cannot keep both limits. (Blending with
+    /// braking instead moved starts onto the other side.)
     fn trim_speed(prob: &MpcProblem, u: &[Vec2], vl: f64) -> Option<Vec<Vec2>> {
         let target = vl * TRIM_FRACTION;
         let amax = prob.a_max * TRIM_FRACTION;
@@ -622,12 +624,10 @@ impl BarrierSolver {
         }
         // When the previous plan itself collides with the new forecast (the estimate moved), the
         // side to pass the obstacle on is open again: Phase I from the start and from full swerves
-        // to either side, and the cheapest optimum wins. (Taking the first feasible point kept
-        // plans on the old side even when that meant braking hard: over 200 case-2 seeds, paths
-        // 153.6 against 152.6 m, margin missed in 43 against 41 seeds.) When only the blend off
-        // the speed limit made the start infeasible, the side stands and the swerves are tried
-        // only if Phase I fails. (Reopening then too gave 152.3 m and 38 misses, but tripled the
-        // solve time of such steps, which are most steps near the speed limit.)
+        // to either side, and the cheapest optimum wins (the first feasible point kept plans on the
+        // old side even when that meant braking hard). When only the blend off the speed limit
+        // made the start infeasible, the side stands and the swerves are tried only if Phase I
+        // fails (reopening then too costs much solve time for little gain).
         let reopen = warm.is_none_or(|w| {
             let (ps, _) = prob.rollout(w);
             w.len() != prob.horizon()
@@ -664,13 +664,8 @@ impl BarrierSolver {
         }
         // No start reaches feasibility: soft-constraint fallback from the least violating point
         // found. Each step's shortfall may not exceed that point's own (just past it, so the point
-        // is strictly inside): steps it keeps stay kept. Two earlier versions failed here.
-        // Enforcing only the near end of the horizon let a plan feasible for k <= N/4 drive
-        // through the obstacle at k = N/4 + 1. Relaxing every step to the worst one let the far
-        // steps' violation (the forecast's covariance grows with k) license any violation at
-        // the near ones; measured in g, whose violation peaks at r = alpha sigma and falls closer
-        // in, that even admitted plans through the obstacle's centre (case 2 at alpha = 3 missed
-        // the margin in 179 of 200 seeds, by 6.8 m on average).
+        // is strictly inside): steps it keeps stay kept, and a far step's violation (the forecast
+        // spread grows with k) licenses none at the near ones.
         let (u, _) = least;
         let (ps, _) = prob.rollout(&u);
         let n = ps.len();
@@ -699,8 +694,8 @@ impl BarrierSolver {
         // Constraint count: the stage constraints, speed and acceleration at each step.
         let m = ((inst.constraints.len() + 2) * n) as f64;
         let mut t = 1.0;
-        // Each attempt gets a share of the budget, so a shorter collision
-        // horizon can still be tried when this one proves infeasible.
+        // Each attempt gets a share of the budget, so the swerve starts can
+        // still be tried when this one proves infeasible.
         let cap = *iterations + self.settings.max_newton_iterations.div_ceil(PHASE_ONE_SHARE);
         loop {
             let done = self.center(inst, Phase::Feasibility, u, &mut s, t, NEWTON_EPS, iterations, cap, true);
@@ -1009,22 +1004,16 @@ impl BarrierSolver {
     }
 }
 
-/// Objective `sum_k phi_k(p_k)`.
+/// Objective `sum_k phi_k(p_k)`, in the stage cost's units.
 fn objective(cost: &dyn StageCost, ps: &[Vec2]) -> f64 {
     ps.iter().enumerate().map(|(i, &p)| cost.value(i + 1, p)).sum()
 }
 
-/// Weight `w_k = (k / n)^5` of Phase I's slack at collision step k (1-based)
-/// of `n`. Phase I minimises the largest `psi_k / (D w_k)`, so when no plan
-/// keeps the whole horizon clear, the near steps, which the robot is about to
-/// commit to and which the forecast knows best, keep the margin first; a far
-/// step's violation is re-planned many times before it happens. With equal
-/// weights, the far steps, whose forecast spread is largest, set the slack
-/// and licensed the near steps to violate by as much: over 200 case-2 seeds,
-/// alpha = 2 then missed the margin in 49 (14 below 7 m) and alpha = 3 in 88
-/// (39). Exponents 1 / 2 / 3 / 5 gave 25 / 17 / 4 / 3 misses at alpha = 2 and
-/// 46 / 35 / 2 / 1 at alpha = 3, with shorter paths and fewer infeasible solves
-/// as the exponent grows; at alpha = 1 all gave 34-37 misses (equal weights: 36).
+/// Weight `w_k = (k / n)^5` (dimensionless) of Phase I's slack at step k
+/// (1-based) of `n`. Phase I minimises the largest shortfall over `w_k`, so
+/// when no plan keeps the whole horizon clear, the near steps, which the robot
+/// is about to commit to and which the forecast knows best, keep the margin
+/// first; a far step's violation is re-planned many times before it happens.
 fn slack_weight(k: usize, n: usize) -> f64 {
     (k as f64 / n as f64).powi(5)
 }
@@ -1038,8 +1027,7 @@ fn away(p: Vec2, o: Vec2) -> Vec2 {
 /// The Newton system's matrix, kept in its structure: a symmetric N x N grid
 /// of 2x2 blocks for the controls (lower triangle stored, row by row),
 /// bordered in Phase I by one row for the slack. A blocked Cholesky on it does
-/// no per-element indexing; the general dense one it replaced took half of
-/// every MPC solve.
+/// no per-element indexing, which made the dense one it replaced slow.
 #[derive(Debug, Clone)]
 struct NewtonMatrix {
     n: usize,
@@ -1294,7 +1282,7 @@ mod tests {
             assert!(tvs[k].norm() < prob.v_max * WARM_SPEED_FRACTION, "speed at k = {}", k + 1);
             assert!(start[k].norm() < prob.a_max, "acceleration at k = {k}");
             // The side stands: the start stays within 1 m of the plan it came from over the
-            // whole 2 s horizon (the braking blend used before moved it 1.2 m by k = 7).
+            // whole 2 s horizon.
             assert!((ts[k] - ps[k]).norm() < 1.0, "k = {}: {} m off the plan", k + 1, (ts[k] - ps[k]).norm());
         }
     }
