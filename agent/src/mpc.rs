@@ -11,9 +11,12 @@
 //! Internally each constraint is normalised (`/D^2`, squared norms over the
 //! squared limit) so Phase I's single slack compares like with like. The
 //! Newton system uses a Gauss-Newton Hessian of the barrier (the concave
-//! `-|d|^2` curvature is dropped), which keeps it positive definite; a dense
-//! Cholesky of the 2N x 2N system is cheap at N = 20. Iteration caps only:
+//! `-|d|^2` curvature is dropped), which keeps it positive definite, and is
+//! factored by a blocked Cholesky of its 2x2 blocks. Iteration caps only:
 //! no wall clock decides anything.
+//!
+//! The measurements behind the tuned constants and heuristics, and the
+//! earlier attempts they replaced, are in `docs/mpc-notes.md`.
 
 use nalgebra::DVector;
 use serde::Serialize;
@@ -35,7 +38,7 @@ pub struct MpcProblem {
     pub dt: f64,
     /// Safety distance D, m.
     pub safe_distance: f64,
-    /// Robustness factor alpha.
+    /// Robustness factor alpha, dimensionless.
     pub alpha: f64,
     /// Speed limit, m/s.
     pub v_max: f64,
@@ -68,38 +71,23 @@ impl MpcProblem {
         (ps, vs)
     }
 
-    /// The collision constraint of the problem statement at step k (1-based)
-    /// and position `p`, m^2 (feasible when <= 0).
-    pub fn collision(&self, k: usize, p: Vec2) -> f64 {
-        let o = &self.obstacle[k - 1];
-        let d = p - o.mean;
-        let s = d.dot(&(o.cov * d)).max(0.0).sqrt();
-        self.safe_distance.powi(2) - d.norm_squared() + 2.0 * self.alpha * s
+    /// The per-step constraints on the planned positions: for now the
+    /// collision constraint with the one obstacle.
+    pub fn stage_constraints(&self) -> Vec<Box<dyn StageConstraint + '_>> {
+        vec![Box::new(ObstacleCollision::of(self))]
     }
 
-    /// The collision constraint at step k in distance form, m: the distance
-    /// the robust constraint requires along the line to the obstacle minus the
-    /// actual one, `psi = r* - r` with `r* = alpha s + sqrt(alpha^2 s^2 + D^2)`,
-    /// `s = sqrt(d^T C d) / |d|`. `psi <= 0` exactly where [`Self::collision`]
-    /// `<= 0`, but `psi` grows monotonically as the robot closes in, while
-    /// `g = D^2 - r^2 + 2 alpha r s` peaks at `r = alpha s` and falls closer in:
-    /// minimising or relaxing `g` can pull a plan into the obstacle.
-    pub fn shortfall(&self, k: usize, p: Vec2) -> f64 {
-        let o = &self.obstacle[k - 1];
-        let d = away(p, o.mean);
-        let r = d.norm();
-        let sigma = d.dot(&(o.cov * d)).max(0.0).sqrt() / r;
-        let a = self.alpha;
-        a * sigma + (a * a * sigma * sigma + self.safe_distance.powi(2)).sqrt() - r
-    }
-
-    /// Largest violation of any constraint in problem units (m^2 for the
-    /// collision constraint, m/s for speed, m/s^2 for acceleration); 0 when feasible.
+    /// Largest violation of any constraint in problem units (each stage
+    /// constraint in its own, m^2 for the collision constraint; m/s for speed,
+    /// m/s^2 for acceleration); 0 when feasible.
     pub fn max_violation(&self, u: &[Vec2]) -> f64 {
         let (ps, vs) = self.rollout(u);
+        let constraints = self.stage_constraints();
         let mut worst: f64 = 0.0;
         for k in 1..=u.len() {
-            worst = worst.max(self.collision(k, ps[k - 1]));
+            for c in &constraints {
+                worst = worst.max(c.value(k, ps[k - 1]));
+            }
             worst = worst.max(vs[k - 1].norm() - self.v_max);
             worst = worst.max(u[k - 1].norm() - self.a_max);
         }
@@ -109,9 +97,11 @@ impl MpcProblem {
 
 /// A stage cost `sum_k phi_k(p_k)` of planned positions.
 pub trait StageCost {
-    /// `phi_k(p)` at horizon step k (1-based).
+    /// `phi_k(p)` at horizon step k (1-based), in the cost's own units
+    /// (m^2 for [`GoalCost`], nats for the observers' information cost).
     fn value(&self, k: usize, p: Vec2) -> f64;
-    /// Gradient of `phi_k` and a positive semidefinite Hessian approximation.
+    /// Gradient of `phi_k` (cost units per m) and a positive semidefinite
+    /// Hessian approximation (cost units per m^2).
     fn gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2);
 }
 
@@ -128,6 +118,125 @@ impl StageCost for GoalCost {
     }
     fn gradient(&self, _k: usize, p: Vec2) -> (Vec2, Mat2) {
         ((p - self.goal) * 2.0, Mat2::identity() * 2.0)
+    }
+}
+
+/// A constraint `g_k(p_k) <= 0` on each planned position, k = 1..N.
+///
+/// The barrier sees it in dimensionless forms, so Phase I's single slack
+/// compares different constraints like with like: in Phase II as
+/// [`Self::normalised`], in Phase I and the soft fallback as
+/// [`Self::shortfall`], which must grow monotonically with the violation (a
+/// form that peaks and falls off inside the forbidden region would let Phase I
+/// and the fallback pull a plan into it).
+pub trait StageConstraint {
+    /// `g_k(p)` at horizon step k (1-based) in the constraint's own units;
+    /// feasible when <= 0. [`MpcProblem::max_violation`] reports it.
+    fn value(&self, k: usize, p: Vec2) -> f64;
+    /// `g_k(p)` made dimensionless, with the sign of [`Self::value`].
+    fn normalised(&self, k: usize, p: Vec2) -> f64;
+    /// Gradient of [`Self::normalised`] with respect to `p`, 1/m, and a
+    /// positive semidefinite part of its Hessian, 1/m^2, for the
+    /// Gauss-Newton barrier Hessian.
+    fn normalised_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2);
+    /// The violation as a dimensionless shortfall: `<= 0` exactly where
+    /// [`Self::value`] is, growing monotonically the deeper `p` lies in the
+    /// forbidden region.
+    fn shortfall(&self, k: usize, p: Vec2) -> f64;
+    /// Gradient of [`Self::shortfall`] with respect to `p`, 1/m (Gauss-Newton:
+    /// the barrier's outer-product term carries the curvature).
+    fn shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2;
+}
+
+/// The robust collision constraint with one obstacle (Eq. 3):
+/// `g_k = D^2 - |d|^2 + 2 alpha sqrt(d^T C_k d) <= 0`, m^2, with
+/// `d = p_k - o_k`; normalised by `D^2`.
+///
+/// Its shortfall is the distance the robust constraint requires along the
+/// line to the obstacle minus the actual one, `psi = r* - r`, m, with
+/// `r* = alpha s + sqrt(alpha^2 s^2 + D^2)`, `s = sqrt(d^T C d) / |d|`,
+/// normalised by `D`. `g` itself peaks at `r = alpha s` and falls closer in,
+/// so minimising or relaxing `g` can pull a plan into the obstacle.
+#[derive(Debug, Clone, Copy)]
+pub struct ObstacleCollision<'a> {
+    /// Obstacle forecast for k = 1..N.
+    pub obstacle: &'a [ObstaclePrediction],
+    /// Safety distance D, m.
+    pub safe_distance: f64,
+    /// Robustness factor alpha, dimensionless.
+    pub alpha: f64,
+}
+
+impl<'a> ObstacleCollision<'a> {
+    /// The collision constraint of `prob` with its obstacle.
+    pub fn of(prob: &'a MpcProblem) -> Self {
+        ObstacleCollision { obstacle: &prob.obstacle, safe_distance: prob.safe_distance, alpha: prob.alpha }
+    }
+
+    /// Gradient of `g_k` (m^2) with respect to the robot position, m, and the
+    /// PSD part of its Hessian (the uncertainty term), dimensionless.
+    fn value_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
+        let o = &self.obstacle[k - 1];
+        let d = p - o.mean;
+        let cd = o.cov * d;
+        let q = d.dot(&cd);
+        let mut g = -d * 2.0;
+        let mut h = Mat2::zeros();
+        if self.alpha > 0.0 && q > 1e-18 {
+            let sq = q.sqrt();
+            g += cd * (2.0 * self.alpha / sq);
+            h = (o.cov / sq - cd * cd.transpose() / (sq * q)) * (2.0 * self.alpha);
+        }
+        (g, h)
+    }
+
+    /// The shortfall `psi_k`, m.
+    fn distance_shortfall(&self, k: usize, p: Vec2) -> f64 {
+        let o = &self.obstacle[k - 1];
+        let d = away(p, o.mean);
+        let r = d.norm();
+        let sigma = d.dot(&(o.cov * d)).max(0.0).sqrt() / r;
+        let a = self.alpha;
+        a * sigma + (a * a * sigma * sigma + self.safe_distance.powi(2)).sqrt() - r
+    }
+
+    /// Gradient of `psi_k` with respect to the robot position, dimensionless.
+    fn distance_shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2 {
+        let o = &self.obstacle[k - 1];
+        let d = away(p, o.mean);
+        let r = d.norm();
+        let cd = o.cov * d;
+        let q = d.dot(&cd).max(0.0);
+        let sigma = q.sqrt() / r;
+        // d sigma / d p, where sigma = sqrt(d^T C d) / |d|.
+        let dsigma = if q > 1e-18 { cd / (q.sqrt() * r) - d * (sigma / (r * r)) } else { Vec2::zeros() };
+        let a = self.alpha;
+        let root = (a * a * sigma * sigma + self.safe_distance.powi(2)).sqrt();
+        let dreq = a + a * a * sigma / root;
+        dsigma * dreq - d / r
+    }
+}
+
+impl StageConstraint for ObstacleCollision<'_> {
+    fn value(&self, k: usize, p: Vec2) -> f64 {
+        let o = &self.obstacle[k - 1];
+        let d = p - o.mean;
+        let s = d.dot(&(o.cov * d)).max(0.0).sqrt();
+        self.safe_distance.powi(2) - d.norm_squared() + 2.0 * self.alpha * s
+    }
+    fn normalised(&self, k: usize, p: Vec2) -> f64 {
+        self.value(k, p) / self.safe_distance.powi(2)
+    }
+    fn normalised_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
+        let (g, h) = self.value_gradient(k, p);
+        let d2 = self.safe_distance.powi(2);
+        (g / d2, h / d2)
+    }
+    fn shortfall(&self, k: usize, p: Vec2) -> f64 {
+        self.distance_shortfall(k, p) / self.safe_distance
+    }
+    fn shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2 {
+        self.distance_shortfall_gradient(k, p) / self.safe_distance
     }
 }
 
@@ -160,12 +269,14 @@ impl SolveStatus {
 /// Solver caps and tolerances.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BarrierSettings {
-    /// Cap on Newton iterations, Phase I and II together.
+    /// Cap on Newton iterations, counts: each Phase I attempt may use a fifth
+    /// of it (rounded up), each Phase II run from a feasible start the whole
+    /// of it, whatever came before.
     pub max_newton_iterations: usize,
     /// Stop when the duality-gap bound m / t is below this fraction of
     /// `max(1, |objective|)` (relative, so it suits m^2 costs and nats alike).
     pub gap_tolerance: f64,
-    /// Factor t grows by per outer round.
+    /// Factor t grows by per outer round, dimensionless.
     pub mu: f64,
 }
 
@@ -184,70 +295,104 @@ pub struct MpcSolution {
     pub controls: Vec<Vec2>,
     /// Positions p_1..p_N, m.
     pub positions: Vec<Vec2>,
-    /// Objective value at the solution.
+    /// Objective value at the solution, in the stage cost's units.
     pub cost: f64,
-    /// Largest constraint violation in problem units (0 when feasible).
+    /// Largest constraint violation in problem units (0 when feasible); see
+    /// [`MpcProblem::max_violation`].
     pub max_violation: f64,
-    /// Newton iterations used.
+    /// Newton iterations used, Phase I and II together.
     pub iterations: usize,
-    /// Barrier parameter t at the end.
+    /// Barrier parameter t at the end, 1 / cost units.
     pub t: f64,
-    /// Dual estimates `1 / (t * -f_i)` of the normalised constraints, ordered
-    /// collision k = 1..N, speed k = 1..N, acceleration j = 0..N-1.
+    /// Dual estimates `1 / (t * -f_i)` of the normalised (dimensionless)
+    /// constraints, in cost units, ordered: the stage constraints (each
+    /// k = 1..N, in the order of [`MpcProblem::stage_constraints`]), speed
+    /// k = 1..N, acceleration j = 0..N-1.
     pub multipliers: Vec<f64>,
 }
 
 /// Which problem the Newton iterations centre.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Phase<'a> {
-    /// Minimise slack `s` with collision shortfalls `psi_k / D <= s`.
-    One,
-    /// Minimise the stage cost. With `relax` empty, subject to the problem's
-    /// collision constraints `g_k <= 0`; otherwise (the soft fallback) to the
-    /// shortfalls `psi_k / D <= relax[k - 1]`.
-    Two { relax: &'a [f64] },
+    /// Phase I: minimise the slack `s` subject to the stage constraints'
+    /// shortfalls `<= w_k s`.
+    Feasibility,
+    /// Phase II of a feasible solve: minimise the stage cost subject to the
+    /// problem's own stage constraints `g_k <= 0`.
+    Exact,
+    /// The soft fallback: minimise the stage cost subject to the shortfalls
+    /// `<= relax[i]`, indexed like [`Constraints::stage`].
+    Relaxed(&'a [f64]),
 }
-
-/// Phase II of a feasible solve: the problem's own constraints, unrelaxed.
-const EXACT: Phase<'static> = Phase::Two { relax: &[] };
 
 impl Phase<'_> {
-    /// Whether the collision constraints are measured as shortfalls (m), which
-    /// grow monotonically as the robot closes in; see [`MpcProblem::shortfall`].
-    fn by_shortfall(self) -> bool {
+    /// Stage constraint `c` at step k and `p` as the phase measures it,
+    /// dimensionless: as a shortfall, which grows monotonically with the
+    /// violation, in Phase I and the fallback.
+    fn value(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> f64 {
         match self {
-            Phase::One => true,
-            Phase::Two { relax } => !relax.is_empty(),
+            Phase::Feasibility | Phase::Relaxed(_) => c.shortfall(k, p),
+            Phase::Exact => c.normalised(k, p),
         }
     }
 
-    /// How far collision constraint k (1-based) of `n` is shifted: the
-    /// weighted slack `w_k s` in Phase I, `relax[k - 1]` in the fallback, 0
-    /// otherwise.
-    fn shift(self, s: f64, k: usize, n: usize) -> f64 {
+    /// Gradient of [`Self::value`] with respect to the robot position, 1/m,
+    /// and the PSD part of its Hessian used in the Gauss-Newton barrier
+    /// Hessian, 1/m^2.
+    fn gradient(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> (Vec2, Mat2) {
         match self {
-            Phase::One => s * slack_weight(k, n),
-            Phase::Two { relax } => relax.get(k - 1).copied().unwrap_or(0.0),
+            Phase::Feasibility | Phase::Relaxed(_) => (c.shortfall_gradient(k, p), Mat2::zeros()),
+            Phase::Exact => c.normalised_gradient(k, p),
+        }
+    }
+
+    /// How far stage-constraint value `i` (indexed like [`Constraints::stage`],
+    /// horizon `n`) is shifted: the weighted slack `w_k s` in Phase I,
+    /// `relax[i]` in the fallback, 0 otherwise.
+    fn shift(self, s: f64, i: usize, n: usize) -> f64 {
+        match self {
+            Phase::Feasibility => s * slack_weight(i % n + 1, n),
+            Phase::Exact => 0.0,
+            Phase::Relaxed(relax) => relax[i],
         }
     }
 }
 
-/// Normalised constraint values at a point: collision, speed, acceleration.
+/// Normalised constraint values at a point.
 struct Constraints {
-    col: Vec<f64>,
+    /// The stage constraints as the phase measures them, minus the phase's
+    /// shift: constraint by constraint (in the order of
+    /// [`MpcProblem::stage_constraints`]), each for k = 1..N.
+    stage: Vec<f64>,
+    /// Speed, k = 1..N.
     spd: Vec<f64>,
+    /// Acceleration, j = 0..N-1.
     acc: Vec<f64>,
 }
 
 impl Constraints {
     fn all_strict(&self) -> bool {
-        self.col.iter().chain(&self.spd).chain(&self.acc).all(|&f| f < 0.0)
+        self.stage.iter().chain(&self.spd).chain(&self.acc).all(|&f| f < 0.0)
     }
     fn log_barrier(&self) -> f64 {
-        -self.col.iter().chain(&self.spd).chain(&self.acc).map(|&f| (-f).ln()).sum::<f64>()
+        -self.stage.iter().chain(&self.spd).chain(&self.acc).map(|&f| (-f).ln()).sum::<f64>()
     }
     fn count(&self) -> usize {
-        self.col.len() + self.spd.len() + self.acc.len()
+        self.stage.len() + self.spd.len() + self.acc.len()
+    }
+}
+
+/// One solve's data: the problem, the stage cost to minimise and the
+/// problem's stage constraints.
+struct Instance<'a> {
+    prob: &'a MpcProblem,
+    cost: &'a dyn StageCost,
+    constraints: Vec<Box<dyn StageConstraint + 'a>>,
+}
+
+impl<'a> Instance<'a> {
+    fn new(prob: &'a MpcProblem, cost: &'a dyn StageCost) -> Self {
+        Instance { prob, cost, constraints: prob.stage_constraints() }
     }
 }
 
@@ -273,17 +418,14 @@ const BLEND_STEPS: [f64; 5] = [0.1, 0.2, 0.4, 0.7, 1.0];
 /// Speeds a blended warm start must stay below, as a fraction of the limit.
 const WARM_SPEED_FRACTION: f64 = 0.995;
 /// Speed and acceleration a warm start on the limits is trimmed to, as a
-/// fraction of the limit: from a start within 1e-6 of the acceleration limit
-/// the barrier method crawled (200 Newton iterations without centring).
+/// fraction of the limit: on the limits the barrier method crawls.
 const TRIM_FRACTION: f64 = 0.99;
-/// Newton decrement at which the last centering stops.
+/// Newton decrement (lambda^2 / 2, dimensionless) at which the last centering stops.
 const NEWTON_EPS: f64 = 1e-6;
 /// Newton decrement (lambda^2 / 2) at which an intermediate centering stops:
 /// intermediate points only need to be near the central path (Boyd &
 /// Vandenberghe 11.3.3); the duality-gap certificate comes from the last,
-/// tight centering. 1 instead of 0.01 cut the case-4 closed-loop median from
-/// 51 to 38 Newton iterations, with every solve still optimal; 10 starts to
-/// hit the iteration cap.
+/// tight centering.
 const NEWTON_EPS_INTERMEDIATE: f64 = 1.0;
 
 impl BarrierSolver {
@@ -292,35 +434,33 @@ impl BarrierSolver {
         BarrierSolver { settings }
     }
 
-    /// Effective speed limit: a start above the limit is tolerated, not made infeasible.
+    /// Effective speed limit, m/s: a start above the limit is tolerated, not made infeasible.
     fn speed_limit(prob: &MpcProblem) -> f64 {
         prob.v_max.max(prob.velocity.norm() * (1.0 + 1e-9) + 1e-9)
     }
 
-    fn constraints(
-        &self,
-        prob: &MpcProblem,
-        phase: Phase,
-        s: f64,
-        u: &[Vec2],
-        ps: &[Vec2],
-        vs: &[Vec2],
-    ) -> Constraints {
-        let vl2 = Self::speed_limit(prob).powi(2);
-        let al2 = prob.a_max.powi(2);
+    fn constraints(&self, inst: &Instance, phase: Phase, s: f64, u: &[Vec2], ps: &[Vec2], vs: &[Vec2]) -> Constraints {
+        let vl2 = Self::speed_limit(inst.prob).powi(2);
+        let al2 = inst.prob.a_max.powi(2);
+        let n = ps.len();
+        let mut stage = Vec::with_capacity(inst.constraints.len() * n);
+        for c in &inst.constraints {
+            for k in 1..=n {
+                let i = stage.len();
+                stage.push(phase.value(c.as_ref(), k, ps[k - 1]) - phase.shift(s, i, n));
+            }
+        }
         Constraints {
-            col: (1..=ps.len())
-                .map(|k| collision_value(prob, phase, k, ps[k - 1]) - phase.shift(s, k, ps.len()))
-                .collect(),
+            stage,
             spd: vs.iter().map(|v| (v.norm_squared() - vl2) / vl2).collect(),
             acc: u.iter().map(|a| (a.norm_squared() - al2) / al2).collect(),
         }
     }
 
     /// Whether `u` strictly satisfies every constraint.
-    fn strictly_feasible(&self, prob: &MpcProblem, u: &[Vec2]) -> bool {
-        let (ps, vs) = prob.rollout(u);
-        self.constraints(prob, EXACT, 0.0, u, &ps, &vs).all_strict()
+    fn strictly_feasible(&self, inst: &Instance, u: &[Vec2]) -> bool {
+        let (ps, vs) = inst.prob.rollout(u);
+        self.constraints(inst, Phase::Exact, 0.0, u, &ps, &vs).all_strict()
     }
 
     /// A start that strictly satisfies the speed and acceleration limits: the
@@ -338,13 +478,10 @@ impl BarrierSolver {
         };
         let vl = Self::speed_limit(prob);
         let (_, vs) = prob.rollout(&u);
-        // A shifted optimal plan lies on the constraint boundary, where the barrier method
-        // crawls (closed-loop benchmark: 200 iterations without converging from the shifted
-        // plan). Dropping the plan for a braking start loses which side of the obstacle the
-        // robot had chosen, and the plan then flips sides from step to step. So the plan is
-        // trimmed just inside the speed limit ([`Self::trim_speed`]), or, where the limits do
-        // not allow that, blended with a braking sequence just enough to clear the speed limit:
-        // velocities are affine in u, so the blend's speeds are below the blend of the two speeds.
+        // On the speed limit the barrier method crawls, but a braking start would lose the side
+        // of the obstacle the plan had chosen: trim the plan just inside the limit, or, where the
+        // limits do not allow that, blend it with braking just enough to clear the limit
+        // (velocities are affine in u, so the blend's speeds are below the blend of the two speeds).
         if vs.iter().any(|v| v.norm() >= vl * 0.999) {
             if let Some(trimmed) = Self::trim_speed(prob, &u, vl) {
                 return trimmed;
@@ -377,10 +514,8 @@ impl BarrierSolver {
     /// The plan with each step's velocity scaled back to `TRIM_FRACTION` of
     /// the speed limit where it is above that, so the lateral acceleration,
     /// and with it the side the plan passes the obstacle on, is kept; `None`
-    /// when the trimmed controls cannot keep both limits. Blending the plan
-    /// with a braking sequence instead, by 10 % or more, moved starts onto
-    /// the other side: over 200 case-2 seeds, trimming cut the misses from
-    /// 43 to 36 (under 7 m: from 6 to 2) and the path from 152.65 to 152.38 m.
+    /// when the trimmed controls cannot keep both limits. (Blending with
+    /// braking instead moved starts onto the other side.)
     fn trim_speed(prob: &MpcProblem, u: &[Vec2], vl: f64) -> Option<Vec<Vec2>> {
         let target = vl * TRIM_FRACTION;
         let amax = prob.a_max * TRIM_FRACTION;
@@ -401,15 +536,15 @@ impl BarrierSolver {
     }
 
     /// Barrier merit `t * objective - sum log(-f)`, or `None` outside the domain.
-    fn merit(&self, prob: &MpcProblem, cost: &dyn StageCost, phase: Phase, u: &[Vec2], s: f64, t: f64) -> Option<f64> {
-        let (ps, vs) = prob.rollout(u);
-        let c = self.constraints(prob, phase, s, u, &ps, &vs);
+    fn merit(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64, t: f64) -> Option<f64> {
+        let (ps, vs) = inst.prob.rollout(u);
+        let c = self.constraints(inst, phase, s, u, &ps, &vs);
         if !c.all_strict() {
             return None;
         }
         let obj = match phase {
-            Phase::One => s,
-            Phase::Two { .. } => objective(cost, &ps),
+            Phase::Feasibility => s,
+            Phase::Exact | Phase::Relaxed(_) => objective(inst.cost, &ps),
         };
         Some(t * obj + c.log_barrier())
     }
@@ -459,15 +594,14 @@ impl BarrierSolver {
     /// `u` is not one), or the least violation Phase I reached.
     fn feasible_point(
         &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
+        inst: &Instance,
         mut u: Vec<Vec2>,
         iterations: &mut usize,
     ) -> Result<Vec<Vec2>, (Vec<Vec2>, f64)> {
-        if self.strictly_feasible(prob, &u) {
+        if self.strictly_feasible(inst, &u) {
             return Ok(u);
         }
-        match self.phase_one(prob, cost, &mut u, iterations) {
+        match self.phase_one(inst, &mut u, iterations) {
             Ok(()) => Ok(u),
             Err(worst) => Err((u, worst)),
         }
@@ -482,33 +616,33 @@ impl BarrierSolver {
     /// minimise the cost with no collision shortfall larger than at the least
     /// violating point Phase I reached, step by step.
     pub fn solve(&self, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
+        let inst = Instance::new(prob, cost);
         let mut iterations = 0;
         let mut start = Self::initial_controls(prob, warm);
-        if self.strictly_feasible(prob, &start) {
-            return self.phase_two(prob, cost, start, iterations, EXACT, true);
+        if self.strictly_feasible(&inst, &start) {
+            return self.phase_two(&inst, start, iterations, Phase::Exact, true);
         }
         // When the previous plan itself collides with the new forecast (the estimate moved), the
         // side to pass the obstacle on is open again: Phase I from the start and from full swerves
-        // to either side, and the cheapest optimum wins. (Taking the first feasible point kept
-        // plans on the old side even when that meant braking hard: over 200 case-2 seeds, paths
-        // 153.6 against 152.6 m, margin missed in 43 against 41 seeds.) When only the blend off
-        // the speed limit made the start infeasible, the side stands and the swerves are tried
-        // only if Phase I fails. (Reopening then too gave 152.3 m and 38 misses, but tripled the
-        // solve time of such steps, which are most steps near the speed limit.)
+        // to either side, and the cheapest optimum wins (the first feasible point kept plans on the
+        // old side even when that meant braking hard). When only the blend off the speed limit
+        // made the start infeasible, the side stands and the swerves are tried only if Phase I
+        // fails (reopening then too costs much solve time for little gain).
         let reopen = warm.is_none_or(|w| {
             let (ps, _) = prob.rollout(w);
-            w.len() != prob.horizon() || (1..=ps.len()).any(|k| prob.collision(k, ps[k - 1]) >= 0.0)
+            w.len() != prob.horizon()
+                || inst.constraints.iter().any(|c| (1..=ps.len()).any(|k| c.value(k, ps[k - 1]) >= 0.0))
         });
         let mut feasible = Vec::new();
         let mut least = (Vec::new(), f64::INFINITY);
         // The start is known infeasible: straight to Phase I.
-        match self.phase_one(prob, cost, &mut start, &mut iterations) {
-            Ok(()) if !reopen => return self.phase_two(prob, cost, start, iterations, EXACT, true),
+        match self.phase_one(&inst, &mut start, &mut iterations) {
+            Ok(()) if !reopen => return self.phase_two(&inst, start, iterations, Phase::Exact, true),
             Ok(()) => feasible.push(start),
             Err(worst) => least = (start, worst),
         }
         for start in Self::swerve_starts(prob) {
-            match self.feasible_point(prob, cost, start, &mut iterations) {
+            match self.feasible_point(&inst, start, &mut iterations) {
                 Ok(u) => feasible.push(u),
                 // Ties keep the earlier start: the warm start first.
                 Err(other) if other.1 < least.1 => least = other,
@@ -518,7 +652,7 @@ impl BarrierSolver {
         if !feasible.is_empty() {
             let mut best: Option<MpcSolution> = None;
             for u in feasible {
-                let sol = self.phase_two(prob, cost, u, iterations, EXACT, true);
+                let sol = self.phase_two(&inst, u, iterations, Phase::Exact, true);
                 iterations = sol.iterations;
                 if best.as_ref().is_none_or(|b| sol.cost < b.cost) {
                     best = Some(sol);
@@ -530,57 +664,47 @@ impl BarrierSolver {
         }
         // No start reaches feasibility: soft-constraint fallback from the least violating point
         // found. Each step's shortfall may not exceed that point's own (just past it, so the point
-        // is strictly inside): steps it keeps stay kept. Two earlier versions failed here.
-        // Enforcing only the near end of the horizon let a plan feasible for k <= N/4 drive
-        // through the obstacle at k = N/4 + 1. Relaxing every step to the worst one let the far
-        // steps' violation (the forecast's covariance grows with k) license any violation at
-        // the near ones; measured in g, whose violation peaks at r = alpha sigma and falls closer
-        // in, that even admitted plans through the obstacle's centre (case 2 at alpha = 3 missed
-        // the margin in 179 of 200 seeds, by 6.8 m on average).
+        // is strictly inside): steps it keeps stay kept, and a far step's violation (the forecast
+        // spread grows with k) licenses none at the near ones.
         let (u, _) = least;
         let (ps, _) = prob.rollout(&u);
-        let relax: Vec<f64> = (1..=ps.len())
-            .map(|k| {
-                let v = collision_value(prob, Phase::One, k, ps[k - 1]);
-                if v < 0.0 { 0.0 } else { v + 1e-6 + 1e-3 * v }
-            })
-            .collect();
-        self.phase_two(prob, cost, u, iterations, Phase::Two { relax: &relax }, false)
+        let n = ps.len();
+        let mut relax = Vec::with_capacity(inst.constraints.len() * n);
+        for c in &inst.constraints {
+            for k in 1..=n {
+                let v = c.shortfall(k, ps[k - 1]);
+                relax.push(if v < 0.0 { 0.0 } else { v + 1e-6 + 1e-3 * v });
+            }
+        }
+        self.phase_two(&inst, u, iterations, Phase::Relaxed(&relax), false)
     }
 
     /// Phase I: minimises the largest normalised violation of the
     /// collision constraints until one point satisfies them all. `Err` carries
     /// the least violation reached.
-    fn phase_one(
-        &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
-        u: &mut [Vec2],
-        iterations: &mut usize,
-    ) -> Result<(), f64> {
-        let n = prob.horizon();
+    fn phase_one(&self, inst: &Instance, u: &mut [Vec2], iterations: &mut usize) -> Result<(), f64> {
+        let n = inst.prob.horizon();
         // The least s with every shortfall psi_k / D <= w_k s.
         let worst_at = |u: &[Vec2]| {
-            let (ps, vs) = prob.rollout(u);
-            let col = self.constraints(prob, Phase::One, 0.0, u, &ps, &vs).col;
-            col.iter().enumerate().map(|(j, &f)| f / slack_weight(j + 1, n)).fold(f64::NEG_INFINITY, f64::max)
+            let (ps, vs) = inst.prob.rollout(u);
+            let stage = self.constraints(inst, Phase::Feasibility, 0.0, u, &ps, &vs).stage;
+            stage.iter().enumerate().map(|(i, &f)| f / slack_weight(i % n + 1, n)).fold(f64::NEG_INFINITY, f64::max)
         };
         let mut s = worst_at(u) + 0.1;
-        let m = n as f64 * 3.0;
+        // Constraint count: the stage constraints, speed and acceleration at each step.
+        let m = ((inst.constraints.len() + 2) * n) as f64;
         let mut t = 1.0;
-        // Each attempt gets a share of the budget, so a shorter collision
-        // horizon can still be tried when this one proves infeasible.
-        let budget = *iterations + self.settings.max_newton_iterations.div_ceil(PHASE_ONE_SHARE);
-        let mut capped = self.clone();
-        capped.settings.max_newton_iterations = budget;
+        // Each attempt gets a share of the budget, so the swerve starts can
+        // still be tried when this one proves infeasible.
+        let cap = *iterations + self.settings.max_newton_iterations.div_ceil(PHASE_ONE_SHARE);
         loop {
-            let done = capped.center(prob, cost, Phase::One, u, &mut s, t, NEWTON_EPS, iterations, true);
+            let done = self.center(inst, Phase::Feasibility, u, &mut s, t, NEWTON_EPS, iterations, cap, true);
             let worst = worst_at(u);
             if worst < 0.0 {
                 return Ok(());
             }
             // The least violation is known to 0.1 % of D^2: enough to call it infeasible.
-            if !done || m / t < 1e-3 || *iterations >= capped.settings.max_newton_iterations {
+            if !done || m / t < 1e-3 || *iterations >= cap {
                 return Err(worst);
             }
             t *= self.settings.mu;
@@ -588,41 +712,29 @@ impl BarrierSolver {
     }
 
     /// Phase II, the barrier method proper, from a strictly feasible `u`.
+    /// `iterations` counts the Newton iterations already used.
     fn phase_two(
         &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
-        u: Vec<Vec2>,
-        iterations: usize,
-        phase: Phase,
-        feasible: bool,
-    ) -> MpcSolution {
-        // Phase II has a cap of its own, whatever Phase I used.
-        let mut this = self.clone();
-        this.settings.max_newton_iterations = iterations + self.settings.max_newton_iterations;
-        this.phase_two_capped(prob, cost, u, iterations, phase, feasible)
-    }
-
-    fn phase_two_capped(
-        &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
+        inst: &Instance,
         mut u: Vec<Vec2>,
         mut iterations: usize,
         phase: Phase,
         feasible: bool,
     ) -> MpcSolution {
+        let (prob, cost) = (inst.prob, inst.cost);
+        // Phase II has a cap of its own, whatever Phase I used.
+        let cap = iterations + self.settings.max_newton_iterations;
         let (ps, vs) = prob.rollout(&u);
-        let c = self.constraints(prob, phase, 0.0, &u, &ps, &vs);
+        let c = self.constraints(inst, phase, 0.0, &u, &ps, &vs);
         let m = c.count() as f64;
-        let mut t = self.initial_t(prob, cost, &u, phase, m);
+        let mut t = self.initial_t(inst, &u, phase, m);
         let mut s = 0.0;
         let mut converged = false;
         let mut scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
-        while iterations < self.settings.max_newton_iterations {
+        while iterations < cap {
             let last_round = m / t < self.settings.gap_tolerance * scale;
             let eps = if last_round { NEWTON_EPS } else { NEWTON_EPS_INTERMEDIATE };
-            let centred = self.center(prob, cost, phase, &mut u, &mut s, t, eps, &mut iterations, false);
+            let centred = self.center(inst, phase, &mut u, &mut s, t, eps, &mut iterations, cap, false);
             scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
             if centred && m / t < self.settings.gap_tolerance * scale {
                 converged = true;
@@ -642,8 +754,8 @@ impl BarrierSolver {
             SolveStatus::IterationLimit
         };
         let (ps, vs) = prob.rollout(&u);
-        let c = self.constraints(prob, phase, 0.0, &u, &ps, &vs);
-        let multipliers = c.col.iter().chain(&c.spd).chain(&c.acc).map(|&f| 1.0 / (t * -f)).collect();
+        let c = self.constraints(inst, phase, 0.0, &u, &ps, &vs);
+        let multipliers = c.stage.iter().chain(&c.spd).chain(&c.acc).map(|&f| 1.0 / (t * -f)).collect();
         MpcSolution {
             status,
             cost: objective(cost, &ps),
@@ -658,11 +770,11 @@ impl BarrierSolver {
 
     /// Boyd's heuristic: the t that best balances the objective's and the
     /// barrier's gradients at the start, clamped to a sane range.
-    fn initial_t(&self, prob: &MpcProblem, cost: &dyn StageCost, u: &[Vec2], phase: Phase, m: f64) -> f64 {
-        let (g_obj, g_bar) = self.gradient_split(prob, cost, phase, u, 0.0);
+    fn initial_t(&self, inst: &Instance, u: &[Vec2], phase: Phase, m: f64) -> f64 {
+        let (g_obj, g_bar) = self.gradient_split(inst, phase, u, 0.0);
         let gg = g_obj.dot(&g_obj);
         let t = if gg > 0.0 { -g_obj.dot(&g_bar) / gg } else { 1.0 };
-        let scale = objective(cost, &prob.rollout(u).0).abs().max(1.0);
+        let scale = objective(inst.cost, &inst.prob.rollout(u).0).abs().max(1.0);
         let upper = m / (self.settings.gap_tolerance * scale);
         let upper = if upper.is_finite() && upper > 0.0 { upper } else { 1.0 };
         let lower = upper / T0_RANGE;
@@ -670,46 +782,40 @@ impl BarrierSolver {
     }
 
     /// Gradients (with respect to u) of the objective and of the barrier, separately.
-    fn gradient_split(
-        &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
-        phase: Phase,
-        u: &[Vec2],
-        s: f64,
-    ) -> (DVector<f64>, DVector<f64>) {
-        let obj = self.newton_system(prob, cost, phase, u, s, 1.0, true).0;
-        let bar = self.newton_system(prob, cost, phase, u, s, 0.0, true).0;
+    fn gradient_split(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64) -> (DVector<f64>, DVector<f64>) {
+        let obj = self.newton_system(inst, phase, u, s, 1.0, true).0;
+        let bar = self.newton_system(inst, phase, u, s, 0.0, true).0;
         (obj - &bar, bar)
     }
 
     /// Newton iterations on `t * objective + barrier` until the Newton
-    /// decrement is small. Returns whether it centred (false when the cap hit
-    /// or no progress is possible). In Phase I, returns early once every
-    /// collision constraint is strictly satisfied when `stop_when_feasible`.
+    /// decrement is small, counting them in `iterations` and stopping when it
+    /// reaches `cap`. Returns whether it centred (false when the cap hit or no
+    /// progress is possible). In Phase I, returns early once every collision
+    /// constraint is strictly satisfied when `stop_when_feasible`.
     #[allow(clippy::too_many_arguments)]
     fn center(
         &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
+        inst: &Instance,
         phase: Phase,
         u: &mut [Vec2],
         s: &mut f64,
         t: f64,
         eps: f64,
         iterations: &mut usize,
+        cap: usize,
         stop_when_feasible: bool,
     ) -> bool {
         let n = u.len();
         let mut current: Option<f64> = None;
         loop {
-            if *iterations >= self.settings.max_newton_iterations {
+            if *iterations >= cap {
                 return false;
             }
             if stop_when_feasible && *s < 0.0 {
                 return true;
             }
-            let (grad, hess) = self.newton_system(prob, cost, phase, u, *s, t, false);
+            let (grad, hess) = self.newton_system(inst, phase, u, *s, t, false);
             let step = match solve_spd(hess, &grad) {
                 Some(x) => x,
                 None => return false,
@@ -720,18 +826,18 @@ impl BarrierSolver {
                 return true;
             }
             let du: Vec<Vec2> = (0..n).map(|j| Vec2::new(step[2 * j], step[2 * j + 1])).collect();
-            let ds = if phase == Phase::One { step[2 * n] } else { 0.0 };
+            let ds = if matches!(phase, Phase::Feasibility) { step[2 * n] } else { 0.0 };
             // The merit at the current point is known from the last accepted step.
-            let f0 = match current.or_else(|| self.merit(prob, cost, phase, u, *s, t)) {
+            let f0 = match current.or_else(|| self.merit(inst, phase, u, *s, t)) {
                 Some(f) => f,
                 None => return false,
             };
-            let mut alpha = self.max_step(prob, phase, u, *s, &du, ds);
+            let mut alpha = self.max_step(inst, phase, u, *s, &du, ds);
             let mut accepted = false;
             for _ in 0..60 {
                 let trial: Vec<Vec2> = u.iter().zip(&du).map(|(a, b)| a + b * alpha).collect();
                 let ts = *s + ds * alpha;
-                if let Some(f) = self.merit(prob, cost, phase, &trial, ts, t)
+                if let Some(f) = self.merit(inst, phase, &trial, ts, t)
                     && f <= f0 - 0.25 * alpha * decrement
                 {
                     u.copy_from_slice(&trial);
@@ -751,9 +857,10 @@ impl BarrierSolver {
     }
 
     /// Longest step (<= 1) keeping every linearised constraint strictly feasible.
-    fn max_step(&self, prob: &MpcProblem, phase: Phase, u: &[Vec2], s: f64, du: &[Vec2], ds: f64) -> f64 {
+    fn max_step(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64, du: &[Vec2], ds: f64) -> f64 {
+        let prob = inst.prob;
         let (ps, vs) = prob.rollout(u);
-        let c = self.constraints(prob, phase, s, u, &ps, &vs);
+        let c = self.constraints(inst, phase, s, u, &ps, &vs);
         // Direction of positions and velocities (linear part of the dynamics).
         let zero = MpcProblem { position: Vec2::zeros(), velocity: Vec2::zeros(), ..prob.clone() };
         let (dps, dvs) = zero.rollout(du);
@@ -765,10 +872,13 @@ impl BarrierSolver {
                 alpha = alpha.min(STEP_FRACTION * -f / df);
             }
         };
-        for k in 1..=u.len() {
-            let (g, _) = collision_gradient(prob, phase, k, ps[k - 1]);
-            let ds_term = if phase == Phase::One { ds * slack_weight(k, u.len()) } else { 0.0 };
-            limit(c.col[k - 1], g.dot(&dps[k - 1]) - ds_term);
+        let n = u.len();
+        for k in 1..=n {
+            for (j, con) in inst.constraints.iter().enumerate() {
+                let (g, _) = phase.gradient(con.as_ref(), k, ps[k - 1]);
+                let ds_term = if matches!(phase, Phase::Feasibility) { ds * slack_weight(k, n) } else { 0.0 };
+                limit(c.stage[j * n + k - 1], g.dot(&dps[k - 1]) - ds_term);
+            }
             limit(c.spd[k - 1], 2.0 * vs[k - 1].dot(&dvs[k - 1]) / vl2);
             limit(c.acc[k - 1], 2.0 * u[k - 1].dot(&du[k - 1]) / al2);
         }
@@ -778,24 +888,23 @@ impl BarrierSolver {
     /// Gradient and Gauss-Newton Hessian of `t * objective + barrier` with
     /// respect to `(u, [s])`, assembled through the affine map u -> (p, v).
     /// With `gradient_only` the Hessian is left empty.
-    #[allow(clippy::too_many_arguments)]
     fn newton_system(
         &self,
-        prob: &MpcProblem,
-        cost: &dyn StageCost,
+        inst: &Instance,
         phase: Phase,
         u: &[Vec2],
         s: f64,
         t: f64,
         gradient_only: bool,
     ) -> (DVector<f64>, NewtonMatrix) {
+        let (prob, cost) = (inst.prob, inst.cost);
         let n = u.len();
         let dt = prob.dt;
         let (ps, vs) = prob.rollout(u);
-        let c = self.constraints(prob, phase, s, u, &ps, &vs);
+        let c = self.constraints(inst, phase, s, u, &ps, &vs);
         let vl2 = Self::speed_limit(prob).powi(2);
         let al2 = prob.a_max.powi(2);
-        let one = phase == Phase::One;
+        let one = matches!(phase, Phase::Feasibility);
 
         // Per-step gradients/Hessians in position (gp, wp), velocity (gv, wv),
         // control (gu, wu) space, and the position/slack cross term.
@@ -812,15 +921,17 @@ impl BarrierSolver {
                 gp[k] += g * t;
                 wp[k] += h * t;
             }
-            let (g, hs) = collision_gradient(prob, phase, k, p);
-            let fneg = -c.col[k - 1];
-            gp[k] += g / fneg;
-            wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
-            if one {
-                let w = slack_weight(k, n);
-                gs -= w / fneg;
-                hss += w * w / (fneg * fneg);
-                xp[k] -= g * (w / (fneg * fneg));
+            for (j, con) in inst.constraints.iter().enumerate() {
+                let (g, hs) = phase.gradient(con.as_ref(), k, p);
+                let fneg = -c.stage[j * n + k - 1];
+                gp[k] += g / fneg;
+                wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
+                if one {
+                    let w = slack_weight(k, n);
+                    gs -= w / fneg;
+                    hss += w * w / (fneg * fneg);
+                    xp[k] -= g * (w / (fneg * fneg));
+                }
             }
             let v = vs[k - 1];
             let fneg = -c.spd[k - 1];
@@ -893,62 +1004,16 @@ impl BarrierSolver {
     }
 }
 
-/// Objective `sum_k phi_k(p_k)`.
+/// Objective `sum_k phi_k(p_k)`, in the stage cost's units.
 fn objective(cost: &dyn StageCost, ps: &[Vec2]) -> f64 {
     ps.iter().enumerate().map(|(i, &p)| cost.value(i + 1, p)).sum()
 }
 
-/// Collision constraint k at `p` as the phase measures it, dimensionless:
-/// the problem's `g_k / D^2`, or the shortfall `psi_k / D` (Phase I and the
-/// fallback).
-fn collision_value(prob: &MpcProblem, phase: Phase, k: usize, p: Vec2) -> f64 {
-    if phase.by_shortfall() {
-        prob.shortfall(k, p) / prob.safe_distance
-    } else {
-        prob.collision(k, p) / prob.safe_distance.powi(2)
-    }
-}
-
-/// Gradient of [`collision_value`] with respect to the robot position, and the
-/// PSD part of its Hessian used in the Gauss-Newton barrier Hessian.
-fn collision_gradient(prob: &MpcProblem, phase: Phase, k: usize, p: Vec2) -> (Vec2, Mat2) {
-    if phase.by_shortfall() {
-        // Gauss-Newton: the barrier's outer-product term carries the curvature.
-        (shortfall_grad(prob, k, p) / prob.safe_distance, Mat2::zeros())
-    } else {
-        let (g, h) = collision_grad(prob, k, p);
-        let d2 = prob.safe_distance.powi(2);
-        (g / d2, h / d2)
-    }
-}
-
-/// Gradient of [`MpcProblem::shortfall`] with respect to the robot position.
-fn shortfall_grad(prob: &MpcProblem, k: usize, p: Vec2) -> Vec2 {
-    let o = &prob.obstacle[k - 1];
-    let d = away(p, o.mean);
-    let r = d.norm();
-    let cd = o.cov * d;
-    let q = d.dot(&cd).max(0.0);
-    let sigma = q.sqrt() / r;
-    // d sigma / d p, where sigma = sqrt(d^T C d) / |d|.
-    let dsigma = if q > 1e-18 { cd / (q.sqrt() * r) - d * (sigma / (r * r)) } else { Vec2::zeros() };
-    let a = prob.alpha;
-    let root = (a * a * sigma * sigma + prob.safe_distance.powi(2)).sqrt();
-    let dreq = a + a * a * sigma / root;
-    dsigma * dreq - d / r
-}
-
-/// Weight `w_k = (k / n)^5` of Phase I's slack at collision step k (1-based)
-/// of `n`. Phase I minimises the largest `psi_k / (D w_k)`, so when no plan
-/// keeps the whole horizon clear, the near steps, which the robot is about to
-/// commit to and which the forecast knows best, keep the margin first; a far
-/// step's violation is re-planned many times before it happens. With equal
-/// weights, the far steps, whose forecast spread is largest, set the slack
-/// and licensed the near steps to violate by as much: over 200 case-2 seeds,
-/// alpha = 2 then missed the margin in 49 (14 below 7 m) and alpha = 3 in 88
-/// (39). Exponents 1 / 2 / 3 / 5 gave 25 / 17 / 4 / 3 misses at alpha = 2 and
-/// 46 / 35 / 2 / 1 at alpha = 3, with shorter paths and fewer infeasible solves
-/// as the exponent grows; at alpha = 1 all gave 34-37 misses (equal weights: 36).
+/// Weight `w_k = (k / n)^5` (dimensionless) of Phase I's slack at step k
+/// (1-based) of `n`. Phase I minimises the largest shortfall over `w_k`, so
+/// when no plan keeps the whole horizon clear, the near steps, which the robot
+/// is about to commit to and which the forecast knows best, keep the margin
+/// first; a far step's violation is re-planned many times before it happens.
 fn slack_weight(k: usize, n: usize) -> f64 {
     (k as f64 / n as f64).powi(5)
 }
@@ -959,28 +1024,10 @@ fn away(p: Vec2, o: Vec2) -> Vec2 {
     if d.norm() > 1e-9 { d } else { Vec2::new(1e-9, 0.0) }
 }
 
-/// Gradient of the collision constraint (problem units) with respect to the
-/// robot position, and the PSD part of its Hessian (the uncertainty term).
-fn collision_grad(prob: &MpcProblem, k: usize, p: Vec2) -> (Vec2, Mat2) {
-    let o = &prob.obstacle[k - 1];
-    let d = p - o.mean;
-    let cd = o.cov * d;
-    let q = d.dot(&cd);
-    let mut g = -d * 2.0;
-    let mut h = Mat2::zeros();
-    if prob.alpha > 0.0 && q > 1e-18 {
-        let sq = q.sqrt();
-        g += cd * (2.0 * prob.alpha / sq);
-        h = (o.cov / sq - cd * cd.transpose() / (sq * q)) * (2.0 * prob.alpha);
-    }
-    (g, h)
-}
-
 /// The Newton system's matrix, kept in its structure: a symmetric N x N grid
 /// of 2x2 blocks for the controls (lower triangle stored, row by row),
 /// bordered in Phase I by one row for the slack. A blocked Cholesky on it does
-/// no per-element indexing; the general dense one it replaced took half of
-/// every MPC solve.
+/// no per-element indexing, which made the dense one it replaced slow.
 #[derive(Debug, Clone)]
 struct NewtonMatrix {
     n: usize,
@@ -1198,7 +1245,8 @@ mod tests {
         }
         let sol = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
         assert_eq!(sol.status, SolveStatus::Infeasible);
-        let kept = (1..=prob.horizon()).take_while(|&k| prob.shortfall(k, sol.positions[k - 1]) <= 0.0).count();
+        let collision = ObstacleCollision::of(&prob);
+        let kept = (1..=prob.horizon()).take_while(|&k| collision.shortfall(k, sol.positions[k - 1]) <= 0.0).count();
         assert!(kept >= 5, "only the first {kept} steps keep the margin");
         // And whatever the far steps miss, the plan never comes within D of the forecast mean.
         for (k, p) in sol.positions.iter().enumerate() {
@@ -1234,7 +1282,7 @@ mod tests {
             assert!(tvs[k].norm() < prob.v_max * WARM_SPEED_FRACTION, "speed at k = {}", k + 1);
             assert!(start[k].norm() < prob.a_max, "acceleration at k = {k}");
             // The side stands: the start stays within 1 m of the plan it came from over the
-            // whole 2 s horizon (the braking blend used before moved it 1.2 m by k = 7).
+            // whole 2 s horizon.
             assert!((ts[k] - ps[k]).norm() < 1.0, "k = {}: {} m off the plan", k + 1, (ts[k] - ps[k]).norm());
         }
     }
@@ -1286,8 +1334,7 @@ mod tests {
         // (normalised constraints), relative to |grad f0|.
         let solver = BarrierSolver::new(BarrierSettings::default());
         let cost = GoalCost { goal };
-        let phase = EXACT;
-        let (g_obj, g_bar) = solver.gradient_split(prob, &cost, phase, &sol.controls, 0.0);
+        let (g_obj, g_bar) = solver.gradient_split(&Instance::new(prob, &cost), Phase::Exact, &sol.controls, 0.0);
         // g_bar = sum grad f_i / (-f_i) = t * sum lambda_i grad f_i.
         let r = &g_obj + &g_bar / sol.t;
         r.norm() / g_obj.norm().max(1.0)
@@ -1297,24 +1344,33 @@ mod tests {
     fn shortfall_has_the_constraints_sign_grows_as_the_robot_closes_in_and_has_the_right_gradient() {
         let mut prob = problem(3.0, Vec2::new(0.0, 0.0), Vec2::zeros(), 0.0);
         prob.obstacle[0].cov = Mat2::new(2.0, 0.7, 0.7, 9.0);
+        let collision = ObstacleCollision::of(&prob);
         let dir = Vec2::new(0.6, 0.8);
         let mut last = f64::NEG_INFINITY;
         for i in (1..400).rev() {
             let p = dir * (i as f64 * 0.1);
-            let (psi, g) = (prob.shortfall(1, p), prob.collision(1, p));
+            let (psi, g) = (collision.shortfall(1, p), collision.value(1, p));
             assert_eq!(psi <= 0.0, g <= 0.0, "sign at r = {}: psi {psi}, g {g}", i as f64 * 0.1);
             // Monotone: closer is always worse (g is not: it peaks at r = alpha sigma).
             assert!(psi > last, "psi not increasing as r falls to {}", i as f64 * 0.1);
             last = psi;
         }
         for p in [Vec2::new(3.0, -4.0), Vec2::new(-12.0, 7.0), Vec2::new(0.5, 0.2)] {
-            let g = shortfall_grad(&prob, 1, p);
             let h = 1e-6;
+            let psi = |p| collision.shortfall(1, p);
+            let g = collision.shortfall_gradient(1, p);
             let fd = Vec2::new(
-                (prob.shortfall(1, p + Vec2::x() * h) - prob.shortfall(1, p - Vec2::x() * h)) / (2.0 * h),
-                (prob.shortfall(1, p + Vec2::y() * h) - prob.shortfall(1, p - Vec2::y() * h)) / (2.0 * h),
+                (psi(p + Vec2::x() * h) - psi(p - Vec2::x() * h)) / (2.0 * h),
+                (psi(p + Vec2::y() * h) - psi(p - Vec2::y() * h)) / (2.0 * h),
             );
-            assert!((g - fd).norm() < 1e-5, "at {p}: {g} vs {fd}");
+            assert!((g - fd).norm() < 1e-6, "at {p}: {g} vs {fd}");
+            // And the Phase II form's gradient, up to its neglected (concave) curvature.
+            let (g, _) = collision.normalised_gradient(1, p);
+            let fd = Vec2::new(
+                (collision.normalised(1, p + Vec2::x() * h) - collision.normalised(1, p - Vec2::x() * h)) / (2.0 * h),
+                (collision.normalised(1, p + Vec2::y() * h) - collision.normalised(1, p - Vec2::y() * h)) / (2.0 * h),
+            );
+            assert!((g - fd).norm() < 1e-6, "at {p}: {g} vs {fd}");
         }
     }
 
@@ -1337,7 +1393,8 @@ mod tests {
         assert_eq!(sol.status, SolveStatus::Optimal, "{sol:?}");
         assert_eq!(sol.max_violation, 0.0);
         // The constraint must actually bind somewhere.
-        let tightest = (1..=20).map(|k| prob.collision(k, sol.positions[k - 1])).fold(f64::NEG_INFINITY, f64::max);
+        let collision = ObstacleCollision::of(&prob);
+        let tightest = (1..=20).map(|k| collision.value(k, sol.positions[k - 1])).fold(f64::NEG_INFINITY, f64::max);
         assert!(tightest > -1.0, "collision constraint not active: {tightest}");
         // Complementary slackness: every lambda_i * f_i = -1/t, and the gap m/t is small.
         assert!(sol.multipliers.iter().all(|&l| l > 0.0));
@@ -1386,10 +1443,11 @@ mod tests {
         let goal = GoalCost { goal: Vec2::zeros() };
         let warm: Vec<Vec2> = (0..20).map(|j| if j < 6 { Vec2::new(5.0, -35.0) } else { Vec2::zeros() }).collect();
         let solver = BarrierSolver::new(BarrierSettings::default());
+        let inst = Instance::new(&prob, &goal);
         let start = BarrierSolver::initial_controls(&prob, Some(&warm));
-        assert!(!solver.strictly_feasible(&prob, &start), "the warm start should be infeasible");
+        assert!(!solver.strictly_feasible(&inst, &start), "the warm start should be infeasible");
         // Phase I from it alone either stalls or reaches the blocked side by braking hard.
-        let alone = solver.feasible_point(&prob, &goal, start, &mut 0);
+        let alone = solver.feasible_point(&inst, start, &mut 0);
         let sol = solver.solve(&prob, &goal, Some(&warm));
         assert_eq!(sol.status, SolveStatus::Optimal, "{sol:?}");
         assert_eq!(sol.max_violation, 0.0);
@@ -1397,7 +1455,7 @@ mod tests {
             assert!((p.x - o.mean.x).abs() > 10.0 || p.y > o.mean.y, "should pass above: {p:?} vs {:?}", o.mean);
         }
         if let Ok(u) = alone {
-            let below = solver.phase_two(&prob, &goal, u, 0, EXACT, true);
+            let below = solver.phase_two(&inst, u, 0, Phase::Exact, true);
             assert!(
                 sol.cost < below.cost,
                 "passing above ({}) should be cheaper than below ({})",
