@@ -5,6 +5,7 @@ use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use swarm_common::messages::Measurement;
+use swarm_common::motion::ObstacleModel;
 use swarm_common::sensor::SensorModel;
 use swarm_common::{Mat2, Vec2};
 
@@ -173,14 +174,10 @@ impl ParticleFilter {
     /// Advances every particle by `dt` seconds under constant velocity plus
     /// white acceleration noise (Eq. 1).
     pub fn predict(&mut self, dt: f64) {
-        let q = self.settings.accel_noise;
+        let model = ObstacleModel { accel_std: self.settings.accel_noise };
         for p in self.particles.iter_mut() {
-            let ax: f64 = self.rng.sample::<f64, _>(StandardNormal) * q;
-            let ay: f64 = self.rng.sample::<f64, _>(StandardNormal) * q;
-            p[0] += p[2] * dt + 0.5 * ax * dt * dt;
-            p[1] += p[3] * dt + 0.5 * ay * dt * dt;
-            p[2] += ax * dt;
-            p[3] += ay * dt;
+            let noise = [self.rng.sample(StandardNormal), self.rng.sample(StandardNormal)];
+            *p = model.propagate(p, noise, dt);
         }
         self.head = (self.head + 1) % self.history_len();
         self.record_history();

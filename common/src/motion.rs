@@ -25,6 +25,15 @@ pub struct ObstacleModel {
 }
 
 impl ObstacleModel {
+    /// One step of `dt` s from state `[px, py, vx, vy]` (m, m/s) under the
+    /// acceleration `accel_std * noise`, `noise` two standard normal draws:
+    /// the exact double-integrator step.
+    pub fn propagate(&self, s: &[f64; 4], noise: [f64; 2], dt: f64) -> [f64; 4] {
+        let u = Vec2::new(noise[0] * self.accel_std, noise[1] * self.accel_std);
+        let (p, v) = double_integrator(Vec2::new(s[0], s[1]), Vec2::new(s[2], s[3]), u, dt);
+        [p.x, p.y, v.x, v.y]
+    }
+
     /// Forecast mean position of an obstacle in state `[px, py, vx, vy]`
     /// (m, m/s) `k` steps of `dt` s ahead, m.
     pub fn forecast_position(s: &[f64; 4], k: usize, dt: f64) -> Vec2 {

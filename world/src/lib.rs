@@ -13,7 +13,7 @@ use rand_distr::StandardNormal;
 use swarm_common::Vec2;
 use swarm_common::config::Scenario;
 use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, StepInput};
-use swarm_common::motion::{double_integrator, saturate};
+use swarm_common::motion::{ObstacleModel, double_integrator, saturate};
 use swarm_common::rng::{Purpose, stream};
 use swarm_common::sensor::SensorModel;
 
@@ -50,7 +50,8 @@ pub struct World {
     step: u64,
     robots: Vec<RobotTruth>,
     obstacle: RobotTruth,
-    obstacle_noise: f64,
+    /// The obstacle's true motion.
+    obstacle_model: ObstacleModel,
     sensor: SensorModel,
     sensor_rngs: Vec<ChaCha8Rng>,
     obstacle_rng: ChaCha8Rng,
@@ -72,7 +73,7 @@ impl World {
             sensor_rngs: (0..robots.len()).map(|i| stream(s.seed, Purpose::SensorNoise, i as u64)).collect(),
             robots,
             obstacle: RobotTruth { position: v(s.obstacle.position), velocity: v(s.obstacle.velocity) },
-            obstacle_noise: s.obstacle.accel_noise,
+            obstacle_model: ObstacleModel { accel_std: s.obstacle.accel_noise },
             sensor: s.sensor_model(),
             obstacle_rng: stream(s.seed, Purpose::ObstacleMotion, 0),
             saturations: 0,
@@ -141,10 +142,10 @@ impl World {
             self.saturations += u64::from(clipped_u) + u64::from(clipped_v);
             *r = RobotTruth { position: p, velocity: v };
         }
-        let ax: f64 = self.obstacle_rng.sample::<f64, _>(StandardNormal) * self.obstacle_noise;
-        let ay: f64 = self.obstacle_rng.sample::<f64, _>(StandardNormal) * self.obstacle_noise;
-        let (p, v) = double_integrator(self.obstacle.position, self.obstacle.velocity, Vec2::new(ax, ay), self.dt);
-        self.obstacle = RobotTruth { position: p, velocity: v };
+        let noise = [self.obstacle_rng.sample(StandardNormal), self.obstacle_rng.sample(StandardNormal)];
+        let (p, v) = (self.obstacle.position, self.obstacle.velocity);
+        let o = self.obstacle_model.propagate(&[p.x, p.y, v.x, v.y], noise, self.dt);
+        self.obstacle = RobotTruth { position: Vec2::new(o[0], o[1]), velocity: Vec2::new(o[2], o[3]) };
         self.step += 1;
         Ok(())
     }
