@@ -54,7 +54,7 @@ impl Robot {
         let f = &scenario.filter;
         // History long enough for the scenario's late-measurement window.
         let filter = ParticleFilter::new(
-            scenario.filter.clone(),
+            scenario.filter,
             scenario.comm.max_lag_steps as usize,
             stream(scenario.seed, Purpose::Filter, id as u64),
         );
