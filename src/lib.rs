@@ -144,6 +144,13 @@ impl PendingFile {
     }
 }
 
+impl Drop for PendingFile {
+    /// A file never committed (the run failed) leaves nothing behind.
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.tmp);
+    }
+}
+
 /// Writes the resolved `scenario.toml`, `provenance.json`, `particles.csv`
 /// when there are particles, puts the streamed `trajectory.csv` in place,
 /// and writes `summary.json` last into `dir`.

@@ -60,6 +60,9 @@ pub fn run_streaming(s: &Scenario, trajectory: &mut dyn Write) -> anyhow::Result
     let n = s.robot_count();
     let bus = MemoryBus::new(n);
     std::thread::scope(|scope| {
+        // The world's end exists before any robot starts, so a failed start
+        // drops it and the robots already waiting for it fail instead of hanging.
+        let mut world = bus.world();
         let mut robots = Vec::with_capacity(n);
         for id in 0..n as u32 {
             let link = bus.robot(id);
@@ -69,7 +72,8 @@ pub fn run_streaming(s: &Scenario, trajectory: &mut dyn Write) -> anyhow::Result
                 .with_context(|| format!("starting the thread of agent-{id}"))?;
             robots.push(thread);
         }
-        let run = swarm_world::process::run(s, &mut bus.world(), trajectory);
+        let run = swarm_world::process::run(s, &mut world, trajectory);
+        drop(world);
         // A robot's own failure says more than the world's view of it.
         let mut particles = None;
         for (id, thread) in robots.into_iter().enumerate() {
@@ -133,6 +137,19 @@ mod tests {
         assert_eq!(streamed, run_in_process(&s).unwrap().trajectory);
         assert_eq!(streamed.lines().count(), 1 + 9 * 4, "header, 8 steps and the final state, obstacle and 3 robots");
         assert!(leftovers.is_empty(), "{leftovers:?}");
+    }
+
+    #[test]
+    fn a_failed_run_leaves_no_temporary_trajectory() {
+        let dir = std::env::temp_dir().join(format!("swarm-sim-failed-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        {
+            let mut t = crate::PendingFile::create(&dir.join("trajectory.csv")).unwrap();
+            t.writer().write_all(b"partial").unwrap();
+        }
+        let left: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().map(|e| e.file_name()).collect();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(left.is_empty(), "{left:?}");
     }
 
     #[test]

@@ -210,7 +210,8 @@ impl ParticleFilter {
         };
         let mut lls = ll(self);
         let gate = self.settings.reseed_gate;
-        if gate > 0.0 && lag == 0 && lls.iter().cloned().fold(f64::NEG_INFINITY, f64::max) < -0.5 * gate * gate {
+        let best = lls.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        if gate > 0.0 && lag == 0 && best.is_finite() && best < -0.5 * gate * gate {
             self.reseed(z, model);
             lls = ll(self);
         }

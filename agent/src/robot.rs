@@ -152,7 +152,8 @@ impl Robot {
         let oldest = input.step.saturating_sub(self.max_lag);
         self.fused_recently.retain(|&(step, _)| step >= oldest);
         for m in received {
-            let fresh = m.step <= input.step && m.step >= oldest && m.sender != self.id;
+            let finite = m.value.iter().chain(&m.sensor_position).all(|x| x.is_finite());
+            let fresh = finite && m.step <= input.step && m.step >= oldest && m.sender != self.id;
             let key = (m.step, m.sender);
             let Some(model) = self.model_of(m).filter(|_| fresh && !self.fused_recently.contains(&key)) else {
                 tracing::debug!(robot = self.id, step = m.step, sender = m.sender, "measurement ignored");
@@ -295,7 +296,9 @@ mod tests {
         let future = peer(5, 1);
         let own_id = peer(0, 0);
         let unknown_kind = Measurement { kind: 99, ..peer(0, 2) };
-        let (c, _) = r.act(&[future, own_id, unknown_kind]);
+        let not_a_number = Measurement { value: [f64::NAN, 0.0], ..peer(0, 1) };
+        let (c, _) = r.act(&[future, own_id, unknown_kind, not_a_number]);
+        assert!(c.estimate_mean.iter().all(|x| x.is_finite()));
         assert_eq!(c.fused, 1, "only the own reading is fused");
     }
 }

@@ -104,7 +104,9 @@ impl CommSummary {
                 dropped: k.dropped.into(),
                 delayed: k.delayed.into(),
                 too_late: k.too_late.into(),
-                in_flight: u64::from(k.sent) - u64::from(k.delivered) - u64::from(k.dropped) - u64::from(k.too_late),
+                // Saturating: the counters come from other processes.
+                in_flight: u64::from(k.sent)
+                    .saturating_sub(u64::from(k.delivered) + u64::from(k.dropped) + u64::from(k.too_late)),
                 mean_delay_steps: if k.delivered > 0 { k.delay_sum as f64 / k.delivered as f64 } else { 0.0 },
             };
             total.sent += s.sent;
