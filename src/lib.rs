@@ -108,6 +108,8 @@ pub fn provenance() -> serde_json::Value {
         "program": "swarm",
         "version": env!("CARGO_PKG_VERSION"),
         "revision": env!("SWARM_REVISION"),
+        // Whether the build's tracked files differed from `revision` (null: git was not available).
+        "dirty": match env!("SWARM_TREE_DIRTY") { "true" => serde_json::json!(true), "false" => serde_json::json!(false), _ => serde_json::Value::Null },
     })
 }
 
@@ -148,6 +150,51 @@ impl Drop for PendingFile {
     /// A file never committed (the run failed) leaves nothing behind.
     fn drop(&mut self) {
         let _ = std::fs::remove_file(&self.tmp);
+    }
+}
+
+/// A fresh directory under the system temp dir, removed with everything in it
+/// when dropped (also when a test or a timing loop fails half-way).
+#[derive(Debug)]
+pub struct TempDir(std::path::PathBuf);
+
+impl TempDir {
+    /// Creates (empties) `<temp>/<prefix>-<pid>-<name>`.
+    pub fn new(prefix: &str, name: &str) -> std::io::Result<TempDir> {
+        let dir = std::env::temp_dir().join(format!("{prefix}-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir)?;
+        Ok(TempDir(dir))
+    }
+
+    /// The directory.
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for TempDir {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for TempDir {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.0.as_os_str()
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
     }
 }
 
@@ -206,6 +253,27 @@ pub fn clear_outputs(dir: &Path) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_temp_dir_is_removed_on_drop_also_when_its_user_panics() {
+        let kept = std::panic::catch_unwind(|| {
+            let d = TempDir::new("swarm-lib", "guard").unwrap();
+            std::fs::write(d.join("file"), "x").unwrap();
+            let path = d.to_path_buf();
+            assert!(path.exists());
+            std::panic::panic_any(path);
+        })
+        .unwrap_err();
+        let path = kept.downcast_ref::<std::path::PathBuf>().unwrap();
+        assert!(!path.exists(), "{} left behind", path.display());
+    }
+
+    #[test]
+    fn provenance_says_whether_the_tree_was_dirty() {
+        let p = provenance();
+        assert!(p["dirty"].is_boolean() || p["dirty"].is_null(), "{p}");
+        assert!(!p["revision"].as_str().unwrap().is_empty());
+    }
 
     #[test]
     fn set_overrides_nested_fields_and_list_entries() {

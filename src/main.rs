@@ -4,6 +4,8 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
+use tracing_subscriber::layer::SubscriberExt;
+use tracing_subscriber::util::SubscriberInitExt;
 
 #[derive(Parser)]
 #[command(
@@ -148,12 +150,12 @@ impl ProcArgs {
         let file = std::fs::File::create(self.logs.join(format!("{name}.log")))
             .with_context(|| format!("creating {}/{name}.log", self.logs.display()))?;
         tracing_subscriber::fmt()
-            .with_env_filter(
-                tracing_subscriber::EnvFilter::try_from_default_env()
-                    .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-            )
             .with_ansi(false)
             .with_writer(std::sync::Mutex::new(file))
+            // The fmt builder's own filter (INFO by default) would cap what RUST_LOG asks for.
+            .with_max_level(tracing::Level::TRACE)
+            .finish()
+            .with(log_filter())
             .init();
         let s = swarm::load_scenario(Some(&self.scenario)).map_err(|e| InvalidInput(e.to_string()))?;
         let run = swarm_common::ipc::RunId { prefix: self.prefix.clone(), root: self.root.clone() };
@@ -163,6 +165,15 @@ impl ProcArgs {
         };
         Ok((s, run, barrier))
     }
+}
+
+/// The log filter: `RUST_LOG` as comma-separated `target=level` directives
+/// (e.g. `info` or `swarm_agent=debug,info`), `info` when unset or unreadable.
+fn log_filter() -> tracing_subscriber::filter::Targets {
+    std::env::var("RUST_LOG")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| tracing_subscriber::filter::Targets::new().with_default(tracing::Level::INFO))
 }
 
 /// Invalid input (exit code 2), as opposed to a runtime failure (exit code 1).
@@ -273,7 +284,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Timing { scenario, repeats } => {
             let s = swarm::load_scenario(scenario.as_deref()).map_err(|e| InvalidInput(e.to_string()))?;
-            let dir = std::env::temp_dir().join(format!("swarm-timing-{}", std::process::id()));
+            let dir = swarm::TempDir::new("swarm-timing", "runs").context("creating a scratch directory")?;
             let (mut multi, mut single) = (Vec::new(), Vec::new());
             for i in 0..repeats.max(1) {
                 let t = std::time::Instant::now();
@@ -283,7 +294,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 swarm::sim::run_to_dir(&s, &dir.join(format!("ip{i}")))?;
                 single.push(t.elapsed().as_secs_f64());
             }
-            let _ = std::fs::remove_dir_all(&dir);
+            drop(dir);
             let (m, p) =
                 (swarm_world::record::Timing::of(&multi).median, swarm_world::record::Timing::of(&single).median);
             println!(

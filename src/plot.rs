@@ -693,24 +693,6 @@ mod tests {
     const HEADER: &str =
         "step,time_s,entity,px,py,vx,vy,ux,uy,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy,status,fused";
 
-    /// A fresh, empty directory under the system temp dir, removed on drop.
-    struct TempDir(PathBuf);
-
-    impl TempDir {
-        fn new(name: &str) -> TempDir {
-            let dir = std::env::temp_dir().join(format!("swarm-plot-{name}-{}", std::process::id()));
-            let _ = std::fs::remove_dir_all(&dir);
-            std::fs::create_dir_all(&dir).unwrap();
-            TempDir(dir)
-        }
-    }
-
-    impl Drop for TempDir {
-        fn drop(&mut self) {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
-
     /// A synthetic run: the obstacle moves up along x = 75, the main robot flies from (150, 0) to
     /// (0, 0), two observers fly out; estimates lag the obstacle by half a metre and tighten.
     fn synthetic_csv(steps: u64) -> String {
@@ -786,11 +768,11 @@ mod tests {
 
     #[test]
     fn writes_three_figures_with_text_and_series() {
-        let tmp = TempDir::new("figures");
-        let (a, b) = (tmp.0.join("run-a"), tmp.0.join("run-b"));
+        let tmp = crate::TempDir::new("swarm-plot", "figures").unwrap();
+        let (a, b) = (tmp.join("run-a"), tmp.join("run-b"));
         write_run(&a, 7, Some(12.5));
         write_run(&b, 8, None);
-        let out = tmp.0.join("figures");
+        let out = tmp.join("figures");
         let written = write_figures(&[a, b], &out).unwrap();
         let names: Vec<_> = written.iter().map(|p| p.file_name().unwrap().to_str().unwrap()).collect();
         assert_eq!(names, ["trajectories.svg", "distance.svg", "estimate_error.svg"]);
@@ -816,9 +798,9 @@ mod tests {
 
     #[test]
     fn reads_tracks_and_derived_series() {
-        let tmp = TempDir::new("tracks");
-        write_run(&tmp.0, 3, Some(9.0));
-        let run = Run::load(&tmp.0).unwrap();
+        let tmp = crate::TempDir::new("swarm-plot", "tracks").unwrap();
+        write_run(tmp.path(), 3, Some(9.0));
+        let run = Run::load(tmp.path()).unwrap();
         assert_eq!(run.label, "synth seed 3");
         assert_eq!(run.safe_distance, 9.0);
         assert_eq!((run.obstacle.len(), run.main.len(), run.observers.len()), (46, 46, 2));
@@ -840,14 +822,14 @@ mod tests {
 
     #[test]
     fn scenario_toml_is_optional() {
-        let tmp = TempDir::new("toml");
-        assert_eq!(safe_distance(&tmp.0).unwrap(), DEFAULT_SAFE_DISTANCE);
-        std::fs::write(tmp.0.join("scenario.toml"), "[mpc]\nhorizon = 20\n").unwrap();
-        assert_eq!(safe_distance(&tmp.0).unwrap(), DEFAULT_SAFE_DISTANCE);
-        std::fs::write(tmp.0.join("scenario.toml"), "[mpc]\nsafe_distance = 8\n").unwrap();
-        assert_eq!(safe_distance(&tmp.0).unwrap(), 8.0);
-        std::fs::write(tmp.0.join("scenario.toml"), "[mpc]\nsafe_distance = \"far\"\n").unwrap();
-        assert!(safe_distance(&tmp.0).is_err());
+        let tmp = crate::TempDir::new("swarm-plot", "toml").unwrap();
+        assert_eq!(safe_distance(tmp.path()).unwrap(), DEFAULT_SAFE_DISTANCE);
+        std::fs::write(tmp.join("scenario.toml"), "[mpc]\nhorizon = 20\n").unwrap();
+        assert_eq!(safe_distance(tmp.path()).unwrap(), DEFAULT_SAFE_DISTANCE);
+        std::fs::write(tmp.join("scenario.toml"), "[mpc]\nsafe_distance = 8\n").unwrap();
+        assert_eq!(safe_distance(tmp.path()).unwrap(), 8.0);
+        std::fs::write(tmp.join("scenario.toml"), "[mpc]\nsafe_distance = \"far\"\n").unwrap();
+        assert!(safe_distance(tmp.path()).is_err());
     }
 
     #[test]

@@ -124,8 +124,7 @@ mod tests {
     #[test]
     fn the_streamed_trajectory_is_the_recorded_one_and_lands_atomically() {
         let s = short_case4();
-        let dir = std::env::temp_dir().join(format!("swarm-sim-stream-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = crate::TempDir::new("swarm-sim", "stream").unwrap();
         run_to_dir(&s, &dir).unwrap();
         let streamed = std::fs::read_to_string(dir.join("trajectory.csv")).unwrap();
         let leftovers: Vec<_> = std::fs::read_dir(&dir)
@@ -133,7 +132,6 @@ mod tests {
             .flatten()
             .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
             .collect();
-        std::fs::remove_dir_all(&dir).unwrap();
         assert_eq!(streamed, run_in_process(&s).unwrap().trajectory);
         assert_eq!(streamed.lines().count(), 1 + 9 * 4, "header, 8 steps and the final state, obstacle and 3 robots");
         assert!(leftovers.is_empty(), "{leftovers:?}");
@@ -141,14 +139,12 @@ mod tests {
 
     #[test]
     fn a_failed_run_leaves_no_temporary_trajectory() {
-        let dir = std::env::temp_dir().join(format!("swarm-sim-failed-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::TempDir::new("swarm-sim", "failed").unwrap();
         {
             let mut t = crate::PendingFile::create(&dir.join("trajectory.csv")).unwrap();
             t.writer().write_all(b"partial").unwrap();
         }
         let left: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().map(|e| e.file_name()).collect();
-        std::fs::remove_dir_all(&dir).unwrap();
         assert!(left.is_empty(), "{left:?}");
     }
 

@@ -1,17 +1,14 @@
 //! The command-line contract: outputs, exit codes, determinism, `swarm mpc`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 fn swarm() -> Command {
     Command::new(env!("CARGO_BIN_EXE_swarm"))
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("swarm-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmp(name: &str) -> swarm::TempDir {
+    swarm::TempDir::new("swarm-test", name).unwrap()
 }
 
 fn strip_timing(mut v: serde_json::Value) -> serde_json::Value {
@@ -402,7 +399,8 @@ fn hostile_inputs_are_rejected_or_solved_without_hanging() {
 
 #[test]
 fn a_new_run_never_keeps_stale_outputs() {
-    let d = tmp("stale").join("run");
+    let t = tmp("stale");
+    let d = t.join("run");
     let run = |extra: &[&str]| {
         let mut c = swarm();
         c.args(["run", "configs/case2.toml", "--in-process", "--out"]).arg(&d).args(extra);

@@ -55,11 +55,8 @@ impl Launcher {
     }
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("swarm-rt-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmp(name: &str) -> swarm::TempDir {
+    swarm::TempDir::new("swarm-rt", name).unwrap()
 }
 
 /// Direct children of `pid`, with their command lines.
