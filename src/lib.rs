@@ -23,6 +23,12 @@ pub fn load_scenario(path: Option<&Path>) -> Result<Scenario, ScenarioError> {
 /// Like [`load_scenario`], with `KEY=VALUE` overrides applied by dotted path
 /// (e.g. `comm.drop_probability=0.3`, `observers.0.start=[90,40]`) before validation.
 pub fn load_scenario_with(path: Option<&Path>, sets: &[String]) -> Result<Scenario, ScenarioError> {
+    load_scenario_overridden(path, sets, "--set")
+}
+
+/// Like [`load_scenario_with`]; an override that cannot be applied is named
+/// with `flag` (the command-line option that gave it, e.g. `--grid`).
+pub fn load_scenario_overridden(path: Option<&Path>, sets: &[String], flag: &str) -> Result<Scenario, ScenarioError> {
     let (text, origin) = match path {
         Some(p) => (
             std::fs::read_to_string(p).map_err(|e| ScenarioError::Read(p.display().to_string(), e))?,
@@ -30,15 +36,28 @@ pub fn load_scenario_with(path: Option<&Path>, sets: &[String]) -> Result<Scenar
         ),
         None => (DEFAULT_SCENARIO.to_string(), "built-in default (case4)".to_string()),
     };
-    let mut table: toml::Table = text
-        .parse()
-        .map_err(|e: toml::de::Error| ScenarioError::Config(origin.clone(), ConfigError::Parse(e.to_string())))?;
-    for set in sets {
-        apply_set(&mut table, set).map_err(|e| ScenarioError::Set(set.clone(), e))?;
+    let file_error = |e: String| ScenarioError::Config(origin.clone(), ConfigError::Parse(e));
+    let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| file_error(e.to_string()))?;
+    if let Some(toml::Value::Array(obstacles)) = table.get("obstacle") {
+        return Err(file_error(format!(
+            "obstacle: {} [[obstacle]] tables given, but one obstacle is supported: write a single [obstacle] table",
+            obstacles.len()
+        )));
     }
-    let s: Scenario = toml::Value::Table(table)
-        .try_into()
-        .map_err(|e: toml::de::Error| ScenarioError::Config(origin.clone(), ConfigError::Parse(e.to_string())))?;
+    // The file alone first, from its text: type and unknown-field errors then carry line and column.
+    toml::from_str::<Scenario>(&text).map_err(|e| file_error(e.to_string()))?;
+    // Then each override in turn, so a value that does not fit is blamed on the override that gave it.
+    for set in sets {
+        let named = |e: String| ScenarioError::Set(format!("{flag} {set}"), e);
+        apply_set(&mut table, set).map_err(named)?;
+        toml::Value::Table(table.clone()).try_into::<Scenario>().map_err(|e| named(e.to_string()))?;
+    }
+    let s: Scenario = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| file_error(e.to_string()))?;
+    let origin = if sets.is_empty() {
+        origin
+    } else {
+        format!("{origin} with {}", sets.iter().map(|s| format!("{flag} {s}")).collect::<Vec<_>>().join(" "))
+    };
     s.validate().map_err(|e| ScenarioError::Config(origin, e))?;
     Ok(s)
 }
@@ -97,8 +116,8 @@ pub enum ScenarioError {
     /// The file is not a valid scenario.
     #[error("{0}: {1}")]
     Config(String, ConfigError),
-    /// A `--set KEY=VALUE` override could not be applied.
-    #[error("--set {0}: {1}")]
+    /// A `--set` or `--grid` override (flag and `KEY=VALUE`) could not be applied.
+    #[error("{0}: {1}")]
     Set(String, String),
 }
 

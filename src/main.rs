@@ -28,10 +28,11 @@ enum Command {
     Run {
         /// Scenario TOML file (default: the built-in case 4).
         scenario: Option<PathBuf>,
-        /// Seed of every random stream (overrides the scenario's `seed`).
-        #[arg(long)]
+        /// Seed of every random stream (overrides the scenario's `seed`): any integer in 0..=2^64-1.
+        #[arg(long, allow_hyphen_values = true, value_parser = parse_seed)]
         seed: Option<u64>,
-        /// Output directory (default: runs/<scenario>-seed<N>).
+        /// Output directory (default: runs/<scenario>-seed<N>, or runs/<scenario>-<fingerprint>-seed<N>
+        /// when --set changes the scenario, so an overridden run never overwrites the baseline).
         #[arg(long)]
         out: Option<PathBuf>,
         /// Run the world and all robots in this process.
@@ -58,8 +59,8 @@ enum Command {
         /// Scenario TOML files.
         #[arg(required = true)]
         scenarios: Vec<PathBuf>,
-        /// Seeds as A..B (inclusive A, exclusive B).
-        #[arg(long, default_value = "0..20")]
+        /// Seeds as A..B (A included, B excluded) or A..=B (both included); any u64.
+        #[arg(long, default_value = "0..20", allow_hyphen_values = true)]
         seeds: String,
         /// A grid axis KEY=V1,V2,... over a scenario field (repeatable: the cartesian product is run).
         #[arg(long, value_name = "KEY=V1,V2,...")]
@@ -67,8 +68,8 @@ enum Command {
         /// Run each episode with the multi-process runtime instead of in one process.
         #[arg(long)]
         multi_process: bool,
-        /// Runs at a time (default: the machine's cores).
-        #[arg(long)]
+        /// Runs at a time, at least 1 (default: the machine's cores).
+        #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
         jobs: Option<usize>,
         /// Output directory.
         #[arg(long, default_value = "runs/sweep")]
@@ -79,8 +80,8 @@ enum Command {
     Timing {
         /// Scenario TOML file (default: the built-in case 4).
         scenario: Option<PathBuf>,
-        /// Runs per mode.
-        #[arg(long, default_value_t = 5)]
+        /// Runs per mode, at least 1.
+        #[arg(long, default_value_t = 5, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
         repeats: usize,
     },
     /// Draw SVG figures (trajectories, distance, estimate error) of one or more run directories.
@@ -167,6 +168,37 @@ impl ProcArgs {
     }
 }
 
+/// `--seed`: any u64, with a message that says so (clap's own would suggest `-- -1` for a negative one).
+fn parse_seed(v: &str) -> Result<u64, String> {
+    v.trim().parse::<u64>().map_err(|_| format!("{v:?}: seeds are non-negative integers in 0..={}", u64::MAX))
+}
+
+/// `--seeds A..B` (B excluded) or `A..=B` (B included), non-empty.
+fn parse_seed_range(v: &str) -> Result<std::ops::RangeInclusive<u64>, String> {
+    let bad =
+        |why: &str| format!("--seeds {v:?}: {why}; expected A..B (B excluded) or A..=B with seeds in 0..={}", u64::MAX);
+    let (a, b, inclusive) = match (v.split_once("..="), v.split_once("..")) {
+        (Some((a, b)), _) => (a, b, true),
+        (None, Some((a, b))) => (a, b, false),
+        _ => return Err(bad("no '..'")),
+    };
+    let a = parse_seed(a).map_err(|e| bad(&e))?;
+    let b = parse_seed(b).map_err(|e| bad(&e))?;
+    let last = if inclusive { Some(b) } else { b.checked_sub(1) };
+    match last {
+        Some(last) if a <= last => Ok(a..=last),
+        _ => Err(bad(if a > b { "the range is reversed" } else { "the range is empty" })),
+    }
+}
+
+/// `path` as an output directory: absent (it will be created) or a directory.
+fn output_dir(flag: &str, path: &std::path::Path) -> Result<(), InvalidInput> {
+    if path.exists() && !path.is_dir() {
+        return Err(InvalidInput(format!("{flag} {}: exists and is not a directory", path.display())));
+    }
+    Ok(())
+}
+
 /// The log filter: `RUST_LOG` as comma-separated `target=level` directives
 /// (e.g. `info` or `swarm_agent=debug,info`), `info` when unset or unreadable.
 fn log_filter() -> tracing_subscriber::filter::Targets {
@@ -200,11 +232,25 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { scenario, seed, out, in_process, mut sets } => {
-            // --seed is an override like any other, validated with the rest.
-            sets.extend(seed.map(|seed| format!("seed={seed}")));
-            let s = swarm::load_scenario_with(scenario.as_deref(), &sets).map_err(|e| InvalidInput(e.to_string()))?;
-            let dir = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)));
+        Command::Run { scenario, seed, out, in_process, sets } => {
+            let load = |sets: &[String]| {
+                let mut s =
+                    swarm::load_scenario_with(scenario.as_deref(), sets).map_err(|e| InvalidInput(e.to_string()))?;
+                if let Some(seed) = seed {
+                    s.seed = seed;
+                }
+                Ok::<_, InvalidInput>(s)
+            };
+            let s = load(&sets)?;
+            let dir = match out {
+                Some(dir) => dir,
+                // A run that --set changed gets its own directory: it must not overwrite the baseline.
+                None if !sets.is_empty() && load(&[])? != s => {
+                    PathBuf::from(format!("runs/{}-{}-seed{}", s.name, s.fingerprint(), s.seed))
+                }
+                None => PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)),
+            };
+            output_dir("--out", &dir)?;
             let outcome = if in_process {
                 swarm::sim::run_to_dir(&s, &dir)?
             } else {
@@ -220,7 +266,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 m.steps,
                 m.path_length_m,
                 m.min_distance_m,
-                if m.margin_violated { " (MARGIN VIOLATED)" } else { "" },
+                if m.margin_violated {
+                    format!(" (MARGIN VIOLATED: {} < D = {} m)", m.min_distance_m, s.mpc.safe_distance)
+                } else {
+                    String::new()
+                },
                 m.estimation_rmse_m,
                 m.mpc_solve_us.median,
                 dir.display()
@@ -237,24 +287,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Sweep { scenarios, seeds, grid, multi_process, jobs, out } => {
-            let (a, b) = seeds
-                .split_once("..")
-                .and_then(|(a, b)| Some((a.parse::<u64>().ok()?, b.parse::<u64>().ok()?)))
-                .filter(|(a, b)| a < b && *b <= i64::MAX as u64)
-                .ok_or_else(|| {
-                    InvalidInput(format!("--seeds {seeds:?}: expected A..B with integers 0 <= A < B <= {}", i64::MAX))
-                })?;
-            let seeds: Vec<u64> = (a..b).collect();
-            let tasks = swarm::sweep::tasks(&scenarios, &grid, &seeds).map_err(|e| InvalidInput(e.to_string()))?;
+            let range = parse_seed_range(&seeds).map_err(InvalidInput)?;
+            if range.end() - range.start() >= 10_000_000 {
+                return Err(InvalidInput(format!("--seeds {seeds:?}: at most 10000000 seeds per sweep")).into());
+            }
+            let seeds: Vec<u64> = range.collect();
+            output_dir("--out", &out)?;
+            let (tasks, notes) =
+                swarm::sweep::tasks(&scenarios, &grid, &seeds).map_err(|e| InvalidInput(e.to_string()))?;
+            for n in &notes {
+                eprintln!("note: {n}");
+            }
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let results = swarm::sweep::run_all(&tasks, jobs, &out, multi_process);
-            let rows: Vec<(String, swarm_world::record::Summary)> = tasks
-                .iter()
-                .zip(&results)
-                .filter_map(|(t, r)| r.as_ref().ok().map(|s| (t.label.clone(), s.clone())))
-                .collect();
-            let failed = results.len() - rows.len();
+            let rows: Vec<(String, Option<swarm_world::record::Summary>)> =
+                tasks.iter().zip(&results).map(|(t, r)| (t.label.clone(), r.as_ref().ok().cloned())).collect();
+            let failed = rows.iter().filter(|(_, s)| s.is_none()).count();
             let md = swarm::sweep::summary_table(&rows);
             let write = |name: &str, text: &str| {
                 std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
@@ -264,19 +313,34 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             write("runs.csv", &swarm::sweep::runs_csv(&tasks, &results))?;
             print!("{md}");
             if failed > 0 {
-                return Err(anyhow::anyhow!("{failed} of {} runs failed (see above)", tasks.len()));
+                return Err(anyhow::anyhow!(
+                    "{failed} of {} runs failed (each is listed above, and in {}/runs.csv)",
+                    tasks.len(),
+                    out.display()
+                ));
             }
             Ok(())
         }
-        Command::Replay { run } => match swarm::replay::replay(&run)? {
-            None => {
-                println!("{}: replay identical", run.display());
-                Ok(())
-            }
-            Some(d) => Err(anyhow::anyhow!("{}: replay differs: {d}", run.display())),
+        Command::Replay { run } => match swarm::replay::not_replayable(&run) {
+            Some(why) => Err(InvalidInput(why).into()),
+            None => match swarm::replay::replay(&run)? {
+                None => {
+                    println!("{}: replay identical", run.display());
+                    Ok(())
+                }
+                Some(d) => Err(anyhow::anyhow!("{}: replay differs: {d}", run.display())),
+            },
         },
         Command::Plot { runs, out } => {
+            for r in &runs {
+                if !r.join("trajectory.csv").is_file() {
+                    return Err(
+                        InvalidInput(format!("{}: not a run directory (no trajectory.csv)", r.display())).into()
+                    );
+                }
+            }
             let out = out.unwrap_or_else(|| runs[0].clone());
+            output_dir("--out", &out)?;
             for f in swarm::plot::write_figures(&runs, &out)? {
                 println!("{}", f.display());
             }
@@ -286,7 +350,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let s = swarm::load_scenario(scenario.as_deref()).map_err(|e| InvalidInput(e.to_string()))?;
             let dir = swarm::TempDir::new("swarm-timing", "runs").context("creating a scratch directory")?;
             let (mut multi, mut single) = (Vec::new(), Vec::new());
-            for i in 0..repeats.max(1) {
+            for i in 0..repeats {
                 let t = std::time::Instant::now();
                 swarm::launch::run_multi_process(&s, &dir.join(format!("mp{i}")))?;
                 multi.push(t.elapsed().as_secs_f64());

@@ -60,9 +60,38 @@ pub fn first_difference(recorded: &str, replayed: &str) -> Option<Difference> {
     }
 }
 
+/// Why `dir` cannot be replayed, if it cannot: it is not a run directory, or
+/// its run was cut short (a replay would re-simulate everything only to
+/// differ where the recording stops).
+pub fn not_replayable(dir: &Path) -> Option<String> {
+    if !dir.is_dir() {
+        return Some(format!("{}: no such run directory", dir.display()));
+    }
+    for f in ["scenario.toml", "trajectory.csv", "summary.json"] {
+        if !dir.join(f).is_file() {
+            return Some(format!("{}: not a complete run directory ({f} is missing)", dir.display()));
+        }
+    }
+    let summary: serde_json::Value = match std::fs::read(dir.join("summary.json")).map(|b| serde_json::from_slice(&b)) {
+        Ok(Ok(v)) => v,
+        _ => return Some(format!("{}/summary.json: not a summary written by swarm", dir.display())),
+    };
+    if summary["complete"] == false {
+        return Some(format!(
+            "{}: the run was cut short after {} steps (summary.json has complete: false); only complete runs can be replayed",
+            dir.display(),
+            summary["steps"]
+        ));
+    }
+    None
+}
+
 /// Reruns `dir`'s `scenario.toml` in one process; returns the first
 /// difference from the recorded trajectory or summary, if any.
 pub fn replay(dir: &Path) -> anyhow::Result<Option<String>> {
+    if let Some(why) = not_replayable(dir) {
+        anyhow::bail!(why);
+    }
     let scenario = crate::load_scenario(Some(&dir.join("scenario.toml"))).map_err(|e| anyhow::anyhow!("{e}"))?;
     let recorded = std::fs::read_to_string(dir.join("trajectory.csv"))
         .with_context(|| format!("reading {}/trajectory.csv", dir.display()))?;

@@ -34,12 +34,22 @@ pub struct Task {
     pub scenario: Scenario,
 }
 
-/// The cartesian product of `grid` (`KEY=V1,V2,...` each) over the scenario files and seeds.
-pub fn tasks(files: &[std::path::PathBuf], grid: &[String], seeds: &[u64]) -> Result<Vec<Task>, crate::ScenarioError> {
+/// The cartesian product of `grid` (`KEY=V1,V2,...` each) over the scenario
+/// files and seeds, plus notes for the user. A file that resolves to a
+/// scenario already in the sweep (the same file twice) is run once, with a
+/// note. Distinct scenarios that share a name are told apart by their
+/// [`Scenario::fingerprint`] in labels and directories (`case4-1a2b3c4d`), so
+/// their rows and runs never mix.
+pub fn tasks(
+    files: &[std::path::PathBuf],
+    grid: &[String],
+    seeds: &[u64],
+) -> Result<(Vec<Task>, Vec<String>), crate::ScenarioError> {
     let mut points: Vec<Vec<String>> = vec![vec![]];
     for g in grid {
-        let (key, values) =
-            g.split_once('=').ok_or_else(|| crate::ScenarioError::Set(g.clone(), "expected KEY=V1,V2,...".into()))?;
+        let (key, values) = g
+            .split_once('=')
+            .ok_or_else(|| crate::ScenarioError::Set(format!("--grid {g}"), "expected KEY=V1,V2,...".into()))?;
         points = points
             .into_iter()
             .flat_map(|p| {
@@ -51,23 +61,48 @@ pub fn tasks(files: &[std::path::PathBuf], grid: &[String], seeds: &[u64]) -> Re
             })
             .collect();
     }
-    let mut out = Vec::new();
+    // (file, grid point, resolved scenario), each distinct resolved scenario once.
+    let mut bases: Vec<(&std::path::PathBuf, &Vec<String>, Scenario)> = Vec::new();
+    let mut notes = Vec::new();
     for f in files {
         for p in &points {
-            let base = crate::load_scenario_with(Some(f), p)?;
-            let label = std::iter::once(base.name.clone()).chain(p.iter().cloned()).collect::<Vec<_>>().join(" ");
-            let stem: String =
-                label.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.=".contains(c) { c } else { '_' }).collect();
-            for &seed in seeds {
-                out.push(Task {
-                    label: label.clone(),
-                    dir: format!("{stem}-seed{seed}"),
-                    scenario: Scenario { seed, ..base.clone() },
-                });
+            let base = crate::load_scenario_overridden(Some(f), p, "--grid")?;
+            match bases.iter().find(|(_, _, b)| *b == base) {
+                Some((g, _, _)) => notes.push(format!(
+                    "{}{}: the same scenario as {}; run once",
+                    f.display(),
+                    p.iter().map(|s| format!(" {s}")).collect::<String>(),
+                    g.display()
+                )),
+                None => bases.push((f, p, base)),
             }
         }
     }
-    Ok(out)
+    let label_of = |name: &str, p: &[String]| {
+        std::iter::once(name.to_string()).chain(p.iter().cloned()).collect::<Vec<_>>().join(" ")
+    };
+    let mut out = Vec::new();
+    for (f, p, base) in &bases {
+        let plain = label_of(&base.name, p);
+        let shared = bases.iter().filter(|(_, q, b)| label_of(&b.name, q) == plain).count() > 1;
+        let label = if shared { label_of(&format!("{}-{}", base.name, base.fingerprint()), p) } else { plain };
+        if shared {
+            notes.push(format!(
+                "{}: its scenario name is shared by a different scenario; labelled {label:?}",
+                f.display()
+            ));
+        }
+        let stem: String =
+            label.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.=".contains(c) { c } else { '_' }).collect();
+        for &seed in seeds {
+            out.push(Task {
+                label: label.clone(),
+                dir: format!("{stem}-seed{seed}"),
+                scenario: Scenario { seed, ..base.clone() },
+            });
+        }
+    }
+    Ok((out, notes))
 }
 
 /// The values of a `--grid` axis: split at the commas outside brackets,
@@ -130,7 +165,12 @@ pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> 
                     });
                     let r = r.with_context(|| format!("{} seed {}", t.label, t.scenario.seed));
                     if let Err(e) = &r {
-                        bar.println(format!("failed: {e:#}"));
+                        // A hidden bar (stderr not a terminal) drops println: say it plainly.
+                        if bar.is_hidden() {
+                            eprintln!("failed: {e:#}");
+                        } else {
+                            bar.println(format!("failed: {e:#}"));
+                        }
                     }
                     bar.inc(1);
                     results.lock().expect("sweep results poisoned")[i] = Some(r);
@@ -164,6 +204,8 @@ pub struct GroupStats {
     pub label: String,
     /// Runs that finished.
     pub n: usize,
+    /// Runs that failed (no summary).
+    pub failed: usize,
     /// Runs whose true minimum distance fell below D.
     pub violated: usize,
     /// Runs that reached the goal.
@@ -185,8 +227,8 @@ pub const METRICS: [(&str, Metric); 6] = [
     ("mpc_solve_us_median", |s| Some(s.mpc_solve_us.median)),
 ];
 
-/// Groups `rows` (task label, summary) by label, in first-seen order.
-pub fn group_stats(rows: &[(String, Summary)]) -> Vec<GroupStats> {
+/// Groups `rows` (task label, summary or None for a failed run) by label, in first-seen order.
+pub fn group_stats(rows: &[(String, Option<Summary>)]) -> Vec<GroupStats> {
     let mut labels: Vec<&str> = Vec::new();
     for (label, _) in rows {
         if !labels.contains(&label.as_str()) {
@@ -196,10 +238,12 @@ pub fn group_stats(rows: &[(String, Summary)]) -> Vec<GroupStats> {
     labels
         .into_iter()
         .map(|label| {
-            let rs: Vec<&Summary> = rows.iter().filter(|(l, _)| l == label).map(|(_, s)| s).collect();
+            let of_label = || rows.iter().filter(move |(l, _)| l == label);
+            let rs: Vec<&Summary> = of_label().filter_map(|(_, s)| s.as_ref()).collect();
             GroupStats {
                 label: label.to_string(),
                 n: rs.len(),
+                failed: of_label().filter(|(_, s)| s.is_none()).count(),
                 violated: rs.iter().filter(|s| s.margin_violated).count(),
                 reached: rs.iter().filter(|s| s.reached_goal).count(),
                 metrics: METRICS
@@ -211,15 +255,24 @@ pub fn group_stats(rows: &[(String, Summary)]) -> Vec<GroupStats> {
         .collect()
 }
 
-/// The per-grid-point table in Markdown (mean ± 95% CI).
-pub fn summary_table(rows: &[(String, Summary)]) -> String {
+/// One table cell: mean ± 95% CI, or what is missing.
+fn cell(mean: f64, ci: f64) -> String {
+    match (mean.is_nan(), ci.is_nan()) {
+        (true, _) => "no data".to_string(),
+        (false, true) => format!("{mean:.2} (n = 1, no interval)"),
+        (false, false) => format!("{mean:.2} ± {ci:.2}"),
+    }
+}
+
+/// The per-grid-point table in Markdown (mean ± 95% CI; failed runs counted, not averaged).
+pub fn summary_table(rows: &[(String, Option<Summary>)]) -> String {
     let mut md = String::from(
-        "| scenario | n | margin violated | reached goal | path length (m) | time to goal (s) | min distance (m) | estimation RMSE (m) | NEES | MPC median (us) |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "| scenario | n | failed | margin violated | reached goal | path length (m) | time to goal (s) | min distance (m) | estimation RMSE (m) | NEES | MPC median (us) |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for g in group_stats(rows) {
-        let _ = write!(md, "| {} | {} | {}/{} | {}/{} |", g.label, g.n, g.violated, g.n, g.reached, g.n);
+        let _ = write!(md, "| {} | {} | {} | {}/{} | {}/{} |", g.label, g.n, g.failed, g.violated, g.n, g.reached, g.n);
         for (m, ci) in &g.metrics {
-            let _ = write!(md, " {m:.2} ± {ci:.2} |");
+            let _ = write!(md, " {} |", cell(*m, *ci));
         }
         md.push('\n');
     }
@@ -227,15 +280,23 @@ pub fn summary_table(rows: &[(String, Summary)]) -> String {
 }
 
 /// The same statistics as CSV: rates as fractions, then mean and CI columns.
-pub fn summary_csv(rows: &[(String, Summary)]) -> String {
-    let mut csv = String::from("scenario,n,margin_violation_rate,goal_rate");
+pub fn summary_csv(rows: &[(String, Option<Summary>)]) -> String {
+    let mut csv = String::from("scenario,n,failed,margin_violation_rate,goal_rate");
     for (name, _) in METRICS {
         let _ = write!(csv, ",{name}_mean,{name}_ci95");
     }
     csv.push('\n');
     for g in group_stats(rows) {
         let n = g.n.max(1) as f64;
-        let _ = write!(csv, "{},{},{},{}", csv_field(&g.label), g.n, g.violated as f64 / n, g.reached as f64 / n);
+        let _ = write!(
+            csv,
+            "{},{},{},{},{}",
+            csv_field(&g.label),
+            g.n,
+            g.failed,
+            g.violated as f64 / n,
+            g.reached as f64 / n
+        );
         for (m, ci) in &g.metrics {
             let _ = write!(csv, ",{m},{ci}");
         }
@@ -302,7 +363,7 @@ mod tests {
     #[test]
     fn a_grid_over_array_values_resolves_each_point() {
         let cfg = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/case4.toml"));
-        let t = tasks(&[cfg], &["main.goal=[0,0],[10,0]".to_string()], &[0]).unwrap();
+        let (t, _) = tasks(&[cfg], &["main.goal=[0,0],[10,0]".to_string()], &[0]).unwrap();
         let goals: Vec<[f64; 2]> = t.iter().map(|t| t.scenario.main.goal).collect();
         assert_eq!(goals, vec![[0.0, 0.0], [10.0, 0.0]]);
     }

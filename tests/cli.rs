@@ -390,8 +390,6 @@ fn hostile_inputs_are_rejected_or_solved_without_hanging() {
         assert_eq!(o.status.code(), Some(2), "{key}");
         assert!(String::from_utf8_lossy(&o.stderr).contains(needle));
     }
-    let o = swarm().args(["run", "--in-process", "--seed", "18446744073709551615"]).output().unwrap();
-    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
     let o = swarm().args(["run", "--in-process", "--set", "comm.jitter_steps=1e30"]).output().unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("comm.jitter_steps"));
@@ -410,4 +408,184 @@ fn a_new_run_never_keeps_stale_outputs() {
     assert!(d.join("particles.csv").exists() && d.join("particles.svg").exists());
     run(&[]);
     assert!(!d.join("particles.csv").exists() && !d.join("particles.svg").exists());
+}
+
+/// A short case 4 (few particles and steps) for tests that only need a run to exist.
+fn short_case4(dir: &Path, name: &str, extra: &str) -> std::path::PathBuf {
+    let text = std::fs::read_to_string("configs/case4.toml")
+        .unwrap()
+        .replace("particles = 2000 ", "particles = 300 ")
+        .replace("max_steps = 300", "max_steps = 12");
+    assert!(text.contains("max_steps = 12"), "configs/case4.toml changed: update short_case4");
+    let f = dir.join(format!("{name}.toml"));
+    std::fs::write(&f, text.replace("alpha = 1.0", extra)).unwrap();
+    f
+}
+
+fn stderr_of(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stderr).to_string()
+}
+
+#[test]
+fn every_u64_seed_works_on_the_command_line_in_sweeps_and_in_files() {
+    let d = tmp("seeds");
+    let f = short_case4(&d, "c", "alpha = 1.0");
+    let out = d.join("max");
+    let o = swarm().args(["run", "--in-process", "--seed", "18446744073709551615", "--out"]).arg(&out).arg(&f).output();
+    let o = o.unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let resolved = std::fs::read_to_string(out.join("scenario.toml")).unwrap();
+    assert!(resolved.contains("seed = \"18446744073709551615\""), "{resolved}");
+    // The recorded scenario (seed as a string) loads again: replay works.
+    let o = swarm().arg("replay").arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let o = swarm()
+        .args(["sweep", "--seeds", "18446744073709551614..=18446744073709551615", "--jobs", "1", "--out"])
+        .arg(d.join("sw"))
+        .arg(&f)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    assert!(d.join("sw/case4-seed18446744073709551615/summary.json").exists());
+    for (args, needle) in [
+        (vec!["run", "--seed", "-1"], "non-negative"),
+        (vec!["sweep", "configs/case4.toml", "--seeds", "5..2"], "reversed"),
+        (vec!["sweep", "configs/case4.toml", "--seeds", "3..3"], "empty"),
+        (vec!["sweep", "configs/case4.toml", "--jobs", "0"], "--jobs"),
+        (vec!["timing", "--repeats", "0"], "--repeats"),
+    ] {
+        let o = swarm().args(&args).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr_of(&o));
+        assert!(stderr_of(&o).contains(needle), "{args:?}: {}", stderr_of(&o));
+        assert!(!stderr_of(&o).contains("-- -1"), "{args:?}: {}", stderr_of(&o));
+    }
+}
+
+#[test]
+fn errors_name_the_override_the_line_and_what_is_supported() {
+    let d = tmp("messages");
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (vec!["run".into(), "--set".into(), "mpc.alpha=abc".into()], "--set mpc.alpha=abc"),
+        (
+            vec!["sweep".into(), "configs/case4.toml".into(), "--grid".into(), "mpc.alpha=1,abc".into()],
+            "--grid mpc.alpha=abc",
+        ),
+    ];
+    for (args, needle) in cases {
+        let o = swarm().args(&args).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{args:?}");
+        let e = stderr_of(&o);
+        assert!(e.contains(needle) && !e.contains("case4.toml: invalid type"), "{args:?}: {e}");
+    }
+    let bad = d.join("bad.toml");
+    std::fs::write(&bad, "name = \"x\"\n\n[mpc]\nalpha = \"abc\"\nhorizn = 3\n").unwrap();
+    let e = stderr_of(&swarm().arg("validate").arg(&bad).output().unwrap());
+    assert!(e.contains("line 4"), "{e}");
+    std::fs::write(&bad, "[mpc]\nhorizn = 3\n").unwrap();
+    let e = stderr_of(&swarm().arg("validate").arg(&bad).output().unwrap());
+    assert!(e.contains("line 2") && e.contains("horizn"), "{e}");
+    let two = std::fs::read_to_string("configs/case4.toml").unwrap().replace("[obstacle]", "[[obstacle]]");
+    std::fs::write(&bad, format!("{two}\n[[obstacle]]\nstart = [1.0, 1.0]\n")).unwrap();
+    let o = swarm().arg("validate").arg(&bad).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr_of(&o).contains("one obstacle is supported"), "{}", stderr_of(&o));
+}
+
+#[test]
+fn missing_inputs_and_file_outputs_exit_2_with_what_is_wrong() {
+    let d = tmp("exit2");
+    let file = d.join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    let nope = d.join("nope");
+    let cases: Vec<(Vec<&std::ffi::OsStr>, &str)> = vec![
+        (vec!["replay".as_ref(), nope.as_os_str()], "no such run directory"),
+        (vec!["plot".as_ref(), nope.as_os_str()], "not a run directory"),
+        (vec!["run".as_ref(), "--out".as_ref(), file.as_os_str()], "not a directory"),
+        (vec!["sweep".as_ref(), "configs/case4.toml".as_ref(), "--out".as_ref(), file.as_os_str()], "not a directory"),
+    ];
+    for (args, needle) in cases {
+        let o = swarm().args(&args).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr_of(&o));
+        assert!(stderr_of(&o).contains(needle), "{args:?}: {}", stderr_of(&o));
+    }
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), "x");
+}
+
+#[test]
+fn replay_of_a_cut_short_run_says_so_without_simulating() {
+    let d = tmp("replay-cut");
+    let run = d.join("run");
+    let f = short_case4(&d, "c", "alpha = 1.0");
+    assert!(swarm().args(["run", "--in-process", "--out"]).arg(&run).arg(&f).status().unwrap().success());
+    let p = run.join("summary.json");
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&p).unwrap()).unwrap();
+    v["complete"] = false.into();
+    std::fs::write(&p, v.to_string()).unwrap();
+    // A scenario that would take minutes: the check must come before any simulation.
+    let slow =
+        std::fs::read_to_string(run.join("scenario.toml")).unwrap().replace("particles = 300", "particles = 1000000");
+    std::fs::write(run.join("scenario.toml"), slow).unwrap();
+    let t = std::time::Instant::now();
+    let o = swarm().arg("replay").arg(&run).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr_of(&o));
+    assert!(stderr_of(&o).contains("cut short"), "{}", stderr_of(&o));
+    assert!(t.elapsed() < std::time::Duration::from_secs(10), "replay simulated first: {:?}", t.elapsed());
+}
+
+#[test]
+fn an_overridden_run_gets_its_own_default_directory() {
+    let d = tmp("default-dir");
+    let run = |sets: &[&str]| {
+        let mut c = swarm();
+        c.current_dir(d.path()).args(["run", "--in-process", "--set", "max_steps=5", "--set", "filter.particles=300"]);
+        for s in sets {
+            c.args(["--set", s]);
+        }
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", stderr_of(&o));
+        let line = String::from_utf8_lossy(&o.stdout).to_string();
+        line.trim().rsplit_once("-> ").unwrap().1.to_string()
+    };
+    let base = run(&[]);
+    let alpha = run(&["mpc.alpha=3"]);
+    assert_ne!(base, alpha);
+    assert!(alpha.starts_with("runs/case4-") && alpha.ends_with("-seed0"), "{alpha}");
+    let recorded = |dir: &str| std::fs::read_to_string(d.join(dir).join("scenario.toml")).unwrap();
+    assert!(recorded(&alpha).contains("alpha = 3.0"));
+    assert!(recorded(&base).contains("alpha = 1.0"), "the alpha = 3 run overwrote the other");
+    // The same overrides find the same directory again.
+    assert_eq!(run(&["mpc.alpha=3"]), alpha);
+}
+
+#[test]
+fn sweeps_keep_distinct_same_named_scenarios_apart_and_count_a_file_once() {
+    let d = tmp("sweep-names");
+    let a = short_case4(&d, "a", "alpha = 1.0");
+    let b = short_case4(&d, "b", "alpha = 3.0");
+    let out = d.join("sw");
+    let o = swarm().args(["sweep", "--seeds", "0..2", "--jobs", "2", "--out"]).arg(&out).args([&a, &b, &a]).output();
+    let o = o.unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    assert!(stderr_of(&o).contains("run once"), "{}", stderr_of(&o));
+    let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    let rows: Vec<&str> = md.lines().skip(2).collect();
+    assert_eq!(rows.len(), 2, "{md}");
+    for r in &rows {
+        assert!(r.starts_with("| case4-") && r.contains("| 2 | 0 |"), "n = 2 and 0 failed per scenario: {md}");
+    }
+    let alphas: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().join("scenario.toml").exists())
+        .map(|e| {
+            let t = std::fs::read_to_string(e.path().join("scenario.toml")).unwrap();
+            t.lines().find(|l| l.starts_with("alpha")).unwrap().to_string()
+        })
+        .collect();
+    assert_eq!(alphas.len(), 4);
+    assert_eq!(alphas.iter().filter(|l| l.contains("3.0")).count(), 2, "{alphas:?}");
+    let one = swarm().args(["sweep", "--seeds", "0..1", "--out"]).arg(d.join("one")).arg(&a).output().unwrap();
+    assert!(one.status.success());
+    let md = String::from_utf8_lossy(&one.stdout).to_string();
+    assert!(md.contains("n = 1, no interval") && !md.contains("NaN"), "{md}");
 }

@@ -8,6 +8,41 @@ use crate::messages::{MAX_HORIZON, MAX_ROBOTS};
 use crate::sensor::{SensorKind, SensorModel};
 use serde::{Deserialize, Serialize};
 
+/// A u64 seed in TOML: an integer up to 2^63 - 1, or a string of digits for
+/// any u64 (TOML integers are 64-bit signed). Written back the same way.
+mod seed_serde {
+    use serde::{Deserializer, Serializer, de};
+
+    pub fn serialize<S: Serializer>(seed: &u64, s: S) -> Result<S::Ok, S::Error> {
+        match i64::try_from(*seed) {
+            Ok(v) => s.serialize_i64(v),
+            Err(_) => s.serialize_str(&seed.to_string()),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<u64, D::Error> {
+        struct Seed;
+        impl de::Visitor<'_> for Seed {
+            type Value = u64;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a non-negative integer seed (0 ..= 18446744073709551615; above 2^63 - 1 as a string)")
+            }
+            fn visit_i64<E: de::Error>(self, v: i64) -> Result<u64, E> {
+                u64::try_from(v).map_err(|_| E::custom(format!("seed = {v}: seeds are non-negative integers")))
+            }
+            fn visit_u64<E: de::Error>(self, v: u64) -> Result<u64, E> {
+                Ok(v)
+            }
+            fn visit_str<E: de::Error>(self, v: &str) -> Result<u64, E> {
+                v.trim().parse().map_err(|_| {
+                    E::custom(format!("seed = {v:?}: expected a non-negative integer up to 18446744073709551615"))
+                })
+            }
+        }
+        d.deserialize_any(Seed)
+    }
+}
+
 /// Invalid scenario input.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -25,7 +60,9 @@ pub enum ConfigError {
 pub struct Scenario {
     /// Name used in output paths and summaries.
     pub name: String,
-    /// Seed of every random stream of the run.
+    /// Seed of every random stream of the run: any u64. TOML integers stop at
+    /// 2^63 - 1, so larger seeds are written as a string (`seed = "18446744073709551615"`).
+    #[serde(with = "seed_serde")]
     pub seed: u64,
     /// Time step, s.
     pub dt: f64,
@@ -333,6 +370,18 @@ impl Scenario {
         toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))
     }
 
+    /// A short, stable hash (8 hex digits, FNV-1a over the resolved TOML) of
+    /// everything but the seed: two scenarios with the same name and different
+    /// settings get different fingerprints, used to keep their outputs apart.
+    pub fn fingerprint(&self) -> String {
+        let text = toml::to_string(&Scenario { seed: 0, ..self.clone() }).unwrap_or_default();
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in text.bytes() {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+        format!("{:08x}", (h >> 32) ^ (h & 0xffff_ffff))
+    }
+
     /// Number of robots (main plus observers).
     pub fn robot_count(&self) -> usize {
         1 + self.observers.len()
@@ -348,9 +397,6 @@ impl Scenario {
         let mut c = Check(Vec::new());
         if self.name.is_empty() || !self.name.chars().all(|ch| ch.is_ascii_alphanumeric() || "-_.".contains(ch)) {
             c.0.push(format!("name = {:?}: expected a non-empty name of letters, digits, '-', '_' or '.'", self.name));
-        }
-        if self.seed > i64::MAX as u64 {
-            c.0.push(format!("seed = {}: expected at most {} (TOML integers are 64-bit signed)", self.seed, i64::MAX));
         }
         c.positive("dt", self.dt);
         for (i, &s) in self.output.particle_steps.iter().enumerate() {
@@ -448,6 +494,20 @@ impl Scenario {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_u64_seed_round_trips_through_toml() {
+        for seed in [0, 7, i64::MAX as u64, i64::MAX as u64 + 1, u64::MAX] {
+            let s = Scenario { seed, ..Scenario::default() };
+            let text = toml::to_string(&s).unwrap();
+            assert_eq!(Scenario::from_toml(&text).unwrap().seed, seed, "{text}");
+        }
+        assert_eq!(Scenario::from_toml("seed = \"18446744073709551615\"\n").unwrap().seed, u64::MAX);
+        let e = Scenario::from_toml("seed = -1\n").unwrap_err().to_string();
+        assert!(e.contains("non-negative"), "{e}");
+        let e = Scenario::from_toml("seed = \"x\"\n").unwrap_err().to_string();
+        assert!(e.contains("non-negative"), "{e}");
+    }
 
     #[test]
     fn defaults_validate() {
