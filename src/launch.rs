@@ -8,13 +8,16 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
-use swarm_common::config::Scenario;
+use swarm_common::config::{ObserverFailure, Scenario};
 use swarm_common::ipc::RunId;
+use swarm_common::messages::MAIN_ROBOT;
 use swarm_world::record::Summary;
 
 /// A child process of the run; killed and reaped when dropped.
 struct Proc {
     name: String,
+    /// Robot id (None: the world).
+    robot: Option<u32>,
     child: Child,
     status: Option<ExitStatus>,
 }
@@ -103,7 +106,7 @@ pub fn run_multi_process(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
     }
 }
 
-fn spawn(exe: &PathBuf, name: &str, args: &[String], dir: &Path) -> anyhow::Result<Proc> {
+fn spawn(exe: &PathBuf, name: &str, robot: Option<u32>, args: &[String], dir: &Path) -> anyhow::Result<Proc> {
     let stderr = std::fs::File::create(dir.join("logs").join(format!("{name}.stderr")))?;
     let child = Command::new(exe)
         .args(args)
@@ -112,7 +115,7 @@ fn spawn(exe: &PathBuf, name: &str, args: &[String], dir: &Path) -> anyhow::Resu
         .stderr(stderr)
         .spawn()
         .with_context(|| format!("spawning {name}"))?;
-    Ok(Proc { name: name.to_string(), child, status: None })
+    Ok(Proc { name: name.to_string(), robot, child, status: None })
 }
 
 fn supervise(
@@ -139,15 +142,22 @@ fn supervise(
     let mut procs = Vec::new();
     let mut world_args = common("world");
     world_args.extend(["--out".into(), dir.display().to_string()]);
-    procs.push(spawn(exe, "world", &world_args, dir)?);
+    procs.push(spawn(exe, "world", None, &world_args, dir)?);
     for id in 0..s.robot_count() {
         let mut args = common("agent");
         args.extend(["--id".into(), id.to_string()]);
-        procs.push(spawn(exe, &format!("agent-{id}"), &args, dir)?);
+        procs.push(spawn(exe, &format!("agent-{id}"), Some(id as u32), &args, dir)?);
     }
-    let timeout = Duration::from_millis(s.runtime.barrier_timeout_ms);
+    let timeout = s.barrier_timeout();
+    // With "continue", an observer's end is the world's to judge: it drops the
+    // observer at the step it stalled, and the summary says so.
+    let tolerate = |p: &Proc| {
+        s.runtime.on_observer_failure == ObserverFailure::Continue && p.robot.is_some_and(|r| r != MAIN_ROBOT)
+    };
     let mut failure: Option<String> = None;
+    let mut observer_failures: Vec<(u32, String)> = Vec::new();
     let mut world_done_at: Option<Instant> = None;
+    let mut lost: Vec<u32> = Vec::new();
     loop {
         if failure.is_none() && stop.load(Ordering::Relaxed) {
             failure = Some("interrupted by a signal".into());
@@ -159,13 +169,17 @@ fn supervise(
                     let why = std::fs::read_to_string(dir.join("logs").join(format!("{}.stderr", p.name)))
                         .unwrap_or_default();
                     let why = why.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("").to_string();
-                    failure = Some(format!(
+                    let what = format!(
                         "{} (pid {}) {}{}",
                         p.name,
                         p.child.id(),
                         describe(&st),
                         if why.is_empty() { String::new() } else { format!(": {why}") }
-                    ));
+                    );
+                    match p.robot {
+                        Some(r) if tolerate(p) => observer_failures.push((r, what)),
+                        _ => failure = Some(what),
+                    }
                 }
             }
         }
@@ -174,6 +188,15 @@ fn supervise(
         }
         if procs[0].status.is_some() && world_done_at.is_none() {
             world_done_at = Some(Instant::now());
+            // Robots the world dropped may still be alive (stopped, hung): they are done with.
+            if procs[0].status.is_some_and(|st| st.success()) {
+                lost = lost_robots(dir);
+                for p in procs.iter_mut().filter(|p| p.status.is_none() && p.robot.is_some_and(|r| lost.contains(&r))) {
+                    let _ = p.child.kill();
+                    p.status = Some(p.child.wait()?);
+                }
+                continue;
+            }
         }
         // Robots that outlive the world by a barrier timeout are hung.
         if failure.is_none() && world_done_at.is_some_and(|t| t.elapsed() > timeout) {
@@ -198,8 +221,24 @@ fn supervise(
         }
         std::thread::sleep(SUPERVISE_PERIOD);
     }
+    if failure.is_none() {
+        if procs[0].status.is_some_and(|st| st.success()) {
+            lost = lost_robots(dir);
+        }
+        // An observer that failed but was never dropped failed after the world stopped needing it.
+        failure = observer_failures.into_iter().find(|(r, _)| !lost.contains(r)).map(|(_, what)| what);
+    }
     match failure {
         Some(f) => Err(anyhow!(f)),
         None => Ok(()),
     }
+}
+
+/// The robots the world's summary lists as lost.
+fn lost_robots(dir: &Path) -> Vec<u32> {
+    std::fs::read(dir.join("summary.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Summary>(&b).ok())
+        .map(|s| s.lost_robots.iter().map(|l| l.robot).collect())
+        .unwrap_or_default()
 }

@@ -160,10 +160,10 @@ impl ProcArgs {
             .init();
         let s = swarm::load_scenario(Some(&self.scenario)).map_err(|e| InvalidInput(e.to_string()))?;
         let run = swarm_common::ipc::RunId { prefix: self.prefix.clone(), root: self.root.clone() };
-        let barrier = swarm_common::ipc::LockstepBarrier {
-            timeout: std::time::Duration::from_millis(s.runtime.barrier_timeout_ms),
-            abort: Some(swarm::launch::stop_flag()?),
-        };
+        // The world judges who stalled; a robot waits twice as long, so the
+        // world's verdict (a dropped peer, or the end of the run) reaches it first.
+        let timeout = if name == "world" { s.barrier_timeout() } else { 2 * s.barrier_timeout() };
+        let barrier = swarm_common::ipc::LockstepBarrier { timeout, abort: Some(swarm::launch::stop_flag()?) };
         Ok((s, run, barrier))
     }
 }

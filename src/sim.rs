@@ -7,8 +7,9 @@ use anyhow::{Context, anyhow};
 use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
+use swarm_agent::process::AgentError;
 use swarm_common::config::Scenario;
-use swarm_common::transport::MemoryBus;
+use swarm_common::transport::{BusError, MemoryBus};
 use swarm_world::record::Summary;
 
 /// What a run produces besides its trajectory (which is streamed).
@@ -74,18 +75,32 @@ pub fn run_streaming(s: &Scenario, trajectory: &mut dyn Write) -> anyhow::Result
         }
         let run = swarm_world::process::run(s, &mut world, trajectory);
         drop(world);
-        // A robot's own failure says more than the world's view of it.
+        let lost: Vec<u32> = run.summary.lost_robots.iter().map(|l| l.robot).collect();
+        // A robot's own failure says more than the world's view of it, and
+        // more than a robot that only saw another leave.
         let mut particles = None;
+        let mut failures = Vec::new();
         for (id, thread) in robots.into_iter().enumerate() {
             match thread.join() {
                 Ok(Ok((_, robot))) if id == 0 => particles = robot.particles_csv(),
                 Ok(Ok(_)) => {}
-                Ok(Err(e)) => return Err(anyhow!(e).context(format!("agent-{id} failed"))),
-                Err(_) => return Err(anyhow!("agent-{id} panicked")),
+                // Dropped by the world ("continue"): recorded in the summary, not a failure.
+                Ok(Err(_)) if lost.contains(&(id as u32)) => {}
+                Ok(Err(e)) => {
+                    let consequence = matches!(e, AgentError::Link(BusError::Departed { .. }));
+                    failures.push((consequence, anyhow!(e).context(format!("agent-{id} failed"))));
+                }
+                Err(_) => failures.push((false, anyhow!("agent-{id} panicked"))),
             }
+        }
+        if let Some(i) = failures.iter().position(|(consequence, _)| !consequence) {
+            return Err(failures.swap_remove(i).1);
         }
         if let Some(e) = run.error {
             return Err(anyhow!(e).context(format!("the world stopped at step {}", run.summary.steps)));
+        }
+        if let Some((_, e)) = failures.into_iter().next() {
+            return Err(e);
         }
         let mut summary = run.summary;
         summary.wall_s = started.elapsed().as_secs_f64();

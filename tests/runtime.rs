@@ -304,3 +304,80 @@ fn hung_agent_fails_the_run_within_the_barrier_timeout() {
     }
     assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
 }
+
+/// Case 4 with few particles, observer `robot` failing at step `step`, and the given policy.
+fn failing_case4(dir: &Path, name: &str, robot: u32, step: u64, policy: &str) -> PathBuf {
+    let text = std::fs::read_to_string("configs/case4.toml").unwrap().replace("particles = 2000 ", "particles = 500 ");
+    let extra = format!(
+        "\n[runtime]\nbarrier_timeout_ms = 1000\non_observer_failure = \"{policy}\"\ninject_failures = [{{ robot = {robot}, step = {step} }}]\n"
+    );
+    let f = dir.join(format!("{name}.toml"));
+    std::fs::write(&f, text + &extra).unwrap();
+    f
+}
+
+fn summary(dir: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn a_lost_observer_is_dropped_at_its_step_in_both_modes_with_continue() {
+    let d = tmp("lost");
+    let f = failing_case4(&d, "lost", 2, 10, "continue");
+    let (mp, ip) = (d.join("mp"), d.join("ip"));
+    let l = Launcher::start(&["run", f.to_str().unwrap()], &mp);
+    let pid = l.pid();
+    let (code, err) = l.finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{err}");
+    assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
+    let (code, err) =
+        Launcher::start(&["run", f.to_str().unwrap(), "--in-process"], &ip).finish(Duration::from_secs(120));
+    assert_eq!(code, Some(0), "{err}");
+    let a = std::fs::read_to_string(mp.join("trajectory.csv")).unwrap();
+    let b = std::fs::read_to_string(ip.join("trajectory.csv")).unwrap();
+    assert!(a == b, "multi-process trajectory differs from in-process");
+    for dir in [&mp, &ip] {
+        let s = summary(dir);
+        assert_eq!(s["complete"], true);
+        let lost = s["lost_robots"].as_array().unwrap();
+        assert_eq!(lost.len(), 1, "{lost:?}");
+        assert_eq!((lost[0]["robot"].as_u64(), lost[0]["step"].as_u64()), (Some(2), Some(10)), "{lost:?}");
+        assert!(!lost[0]["reason"].as_str().unwrap().is_empty());
+    }
+    // From step 10 on, robot 2 stands still and sends nothing; the others go on.
+    let rows: Vec<Vec<&str>> =
+        a.lines().skip(1).map(|l| l.split(',').collect::<Vec<&str>>()).filter(|r| r[2] == "robot2").collect();
+    let at = |step: usize| &rows[step];
+    assert!(!at(9)[7].is_empty() && at(10)[7].is_empty() && at(20)[7].is_empty(), "robot 2 still controlled");
+    assert_eq!((at(10)[3], at(10)[4]), (at(30)[3], at(30)[4]), "robot 2 moved after it was lost");
+    let main_rows = a.lines().filter(|l| l.split(',').nth(2) == Some("robot0")).count();
+    assert!(main_rows > 30, "the main robot stopped with robot 2");
+}
+
+#[test]
+fn a_lost_observer_aborts_the_run_by_default_and_the_main_robot_always_does() {
+    let d = tmp("abort");
+    for (name, robot, policy) in [("observer", 2, "abort"), ("main", 0, "continue")] {
+        let f = failing_case4(&d, name, robot, 10, policy);
+        for mode in ["multi-process", "in-process"] {
+            let out = d.join(format!("{name}-{mode}"));
+            let mut args = vec!["run", f.to_str().unwrap()];
+            if mode == "in-process" {
+                args.push("--in-process");
+            }
+            let l = Launcher::start(&args, &out);
+            let pid = l.pid();
+            let (code, err) = l.finish(Duration::from_secs(60));
+            assert_eq!(code, Some(1), "{name} {mode}: {err}");
+            assert!(
+                err.contains(&format!("agent-{robot}")) && err.contains("injected failure"),
+                "{name} {mode}: {err}"
+            );
+            assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
+            if mode == "multi-process" {
+                let s = summary(&out);
+                assert_eq!((s["complete"].as_bool(), s["steps"].as_u64()), (Some(false), Some(10)), "{name}: {s}");
+            }
+        }
+    }
+}

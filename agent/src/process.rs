@@ -9,15 +9,34 @@ use swarm_common::config::Scenario;
 use swarm_common::messages::{RobotInput, StepInput};
 use swarm_common::transport::RobotLink;
 
+/// Why a robot stopped before the end of the episode.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError<E: std::error::Error + 'static> {
+    /// Its transport failed.
+    #[error(transparent)]
+    Link(#[from] E),
+    /// The scenario made it fail (`runtime.inject_failures`).
+    #[error("agent-{robot}: injected failure at step {step} (runtime.inject_failures)")]
+    Injected {
+        /// The robot.
+        robot: u32,
+        /// The step it failed at.
+        step: u64,
+    },
+}
+
 /// Runs robot `id` until the world says the episode is over. Returns the
 /// steps taken and the robot (for its particle snapshots).
-pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: L) -> Result<(u64, Robot), L::Error> {
+pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: L) -> Result<(u64, Robot), AgentError<L::Error>> {
     let mut link = FaultyLink::new(link, &scenario.comm, scenario.seed, id, scenario.robot_count());
     let mut robot = Robot::new(scenario, id);
     let mut steps = 0;
     loop {
         match link.next_input()? {
             RobotInput::Step(input) => {
+                if scenario.runtime.inject_failures.iter().any(|f| f.robot == id && f.step == input.step) {
+                    return Err(AgentError::Injected { robot: id, step: input.step });
+                }
                 step(&mut robot, &mut link, &input)?;
                 steps += 1;
             }
@@ -25,6 +44,8 @@ pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: L) -> Result<(u64, 
                 tracing::info!(robot = id, step, "episode over");
                 return Ok((steps, robot));
             }
+            // Transports keep track of lost peers themselves.
+            RobotInput::PeerLost { .. } => {}
         }
     }
 }

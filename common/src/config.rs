@@ -101,18 +101,44 @@ pub struct Output {
     pub particle_steps: Vec<u64>,
 }
 
-/// Multi-process runtime settings (ignored by `--in-process` runs).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Runtime settings: the lockstep barrier and what a robot's failure does.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct Runtime {
-    /// How long a barrier waits for the slowest process before failing the run, ms.
-    pub barrier_timeout_ms: u64,
+    /// How long a multi-process barrier waits for the slowest process, ms.
+    /// Unset: [`Scenario::barrier_timeout`] scales it with the work per step.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub barrier_timeout_ms: Option<u64>,
+    /// What the loss of an observer (its process or thread ended, or it did
+    /// not answer within the barrier timeout) does. The main robot's loss
+    /// always ends the run.
+    pub on_observer_failure: ObserverFailure,
+    /// Robots made to fail on purpose (fault-injection tests): robot `robot`
+    /// ends with an error on receiving the input of step `step`, before it
+    /// broadcasts anything of that step.
+    pub inject_failures: Vec<InjectedFailure>,
 }
 
-impl Default for Runtime {
-    fn default() -> Self {
-        Runtime { barrier_timeout_ms: 5000 }
-    }
+/// What the loss of an observer does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ObserverFailure {
+    /// The run fails (exit code 1), keeping what was recorded (marked incomplete).
+    #[default]
+    Abort,
+    /// The observer is dropped from the barrier at the step it was lost; the
+    /// rest of the swarm goes on. The summary lists the lost robots.
+    Continue,
+}
+
+/// A robot made to fail at a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InjectedFailure {
+    /// Robot id (0 = main robot).
+    pub robot: u32,
+    /// Step at whose input it fails.
+    pub step: u64,
 }
 
 /// The main robot: drives from `start` to `goal` with robust MPC.
@@ -382,6 +408,16 @@ impl Scenario {
         format!("{:08x}", (h >> 32) ^ (h & 0xffff_ffff))
     }
 
+    /// How long a barrier waits for the slowest participant:
+    /// `runtime.barrier_timeout_ms` when set, else 5 s plus 10 us per particle
+    /// per robot (a step's filter and planner work grows with both, and on two
+    /// cores every robot process may wait for a core; 10 us is about ten times
+    /// what a particle costs a robot per step on this project's 2-core machine).
+    pub fn barrier_timeout(&self) -> std::time::Duration {
+        let auto = 5000 + (self.filter.particles as u64).saturating_mul(self.robot_count() as u64) / 100;
+        std::time::Duration::from_millis(self.runtime.barrier_timeout_ms.unwrap_or(auto.min(3_600_000)))
+    }
+
     /// Number of robots (main plus observers).
     pub fn robot_count(&self) -> usize {
         1 + self.observers.len()
@@ -479,11 +515,17 @@ impl Scenario {
                 self.planner.mi_particles, self.filter.particles
             ));
         }
-        if self.runtime.barrier_timeout_ms == 0 || self.runtime.barrier_timeout_ms > 3_600_000 {
-            c.0.push(format!(
-                "runtime.barrier_timeout_ms = {}: expected an integer in 1..=3600000",
-                self.runtime.barrier_timeout_ms
-            ));
+        if let Some(ms) = self.runtime.barrier_timeout_ms.filter(|&ms| ms == 0 || ms > 3_600_000) {
+            c.0.push(format!("runtime.barrier_timeout_ms = {ms}: expected an integer in 1..=3600000"));
+        }
+        for (i, f) in self.runtime.inject_failures.iter().enumerate() {
+            if f.robot as usize >= self.robot_count() {
+                c.0.push(format!(
+                    "runtime.inject_failures[{i}].robot = {}: the scenario has robots 0..={}",
+                    f.robot,
+                    self.robot_count() - 1
+                ));
+            }
         }
         self.validate_comm(&mut c);
         c.int_range("planner.max_iterations", self.planner.max_iterations, 1, 10_000);

@@ -49,11 +49,14 @@ pub enum IpcError {
         /// The timeout, ms.
         timeout_ms: u64,
     },
+    /// The world's control barrier stalled (abort policy, or the main robot).
+    #[error(transparent)]
+    Stalled(#[from] crate::transport::Stall),
     /// The process was asked to stop (SIGINT/SIGTERM).
     #[error("interrupted at step {0}")]
     Interrupted(u64),
     /// A participant did not arrive at the barrier in time.
-    #[error("barrier timed out after {timeout_ms} ms at step {step} ({phase}): no message from {}", missing_names(.missing))]
+    #[error("barrier timed out after {timeout_ms} ms at step {step} ({phase}): no message from {} (the timeout is runtime.barrier_timeout_ms: raise it if steps are this slow)", missing_names(.missing))]
     Timeout {
         /// Step the barrier was held at.
         step: u64,
@@ -205,6 +208,8 @@ impl LockstepBarrier {
 impl LockstepBarrier {
     /// Collects one message per expected sender for `step`, sorted by sender.
     /// Messages of older steps are discarded; `key` gives (step, sender).
+    /// `lost` is asked after every wake-up for senders dropped meanwhile (no
+    /// longer expected). On a timeout, what did arrive goes back to `pending`.
     #[allow(clippy::too_many_arguments)]
     pub fn gather<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
         &self,
@@ -215,7 +220,9 @@ impl LockstepBarrier {
         phase: &'static str,
         key: impl Fn(&T) -> (u64, u32),
         pending: &mut Vec<T>,
+        lost: &mut dyn FnMut() -> Result<Vec<u32>, IpcError>,
     ) -> Result<Vec<T>, IpcError> {
+        let mut expected = expected.to_vec();
         let deadline = Instant::now() + self.timeout;
         let mut got: BTreeMap<u32, T> = BTreeMap::new();
         // Messages that arrived early for this step while waiting on an earlier one.
@@ -238,7 +245,9 @@ impl LockstepBarrier {
                     pending.push(m);
                 }
             }
-            if got.len() == expected.len() {
+            let dropped = lost()?;
+            expected.retain(|i| !dropped.contains(i));
+            if expected.iter().all(|i| got.contains_key(i)) {
                 return Ok(got.into_values().collect());
             }
             if self.aborted() {
@@ -247,6 +256,7 @@ impl LockstepBarrier {
             let now = Instant::now();
             if now >= deadline {
                 let missing = expected.iter().filter(|i| !got.contains_key(i)).copied().collect();
+                pending.extend(got.into_values());
                 return Err(IpcError::Timeout { step, phase, missing, timeout_ms: self.timeout.as_millis() as u64 });
             }
             listener.timed_wait(|_| {}, (deadline - now).min(POLL_CAP)).map_err(ice("wait"))?;
@@ -259,6 +269,10 @@ pub struct WorldPorts {
     _node: Node<Svc>,
     inputs: Vec<Publisher<Svc, RobotInput, ()>>,
     controls: Subscriber<Svc, Control, ()>,
+    /// The robots' broadcasts, read only to tell who went silent in a stall.
+    measurements: Subscriber<Svc, Measurement, ()>,
+    /// The last step each robot broadcast (by id).
+    broadcast: Vec<Option<u64>>,
     wake_robots: Notifier<Svc>,
     listener: Listener<Svc>,
     barrier: LockstepBarrier,
@@ -286,6 +300,8 @@ pub struct RobotPorts {
     next_step: u64,
     /// Whether an input has arrived (until then the robot says hello).
     greeted: bool,
+    /// World messages read while gathering measurements, for `next_input`.
+    early: std::collections::VecDeque<RobotInput>,
 }
 
 fn node(config: &Config, name: &str) -> Result<Node<Svc>, IpcError> {
@@ -312,12 +328,18 @@ impl WorldPorts {
             .subscriber_builder()
             .create()
             .map_err(ice("control subscriber"))?;
+        let measurements = pubsub::<Measurement>(&node, "swarm/measurement", MAX_ROBOTS, MAX_ROBOTS + 1)?
+            .subscriber_builder()
+            .create()
+            .map_err(ice("measurement subscriber"))?;
         let wake_robots = event(&node, "swarm/wake/robots")?.notifier_builder().create().map_err(ice("notifier"))?;
         let listener = event(&node, "swarm/wake/world")?.listener_builder().create().map_err(ice("listener"))?;
         Ok(WorldPorts {
             _node: node,
             inputs,
             controls,
+            measurements,
+            broadcast: vec![None; n],
             wake_robots,
             listener,
             barrier,
@@ -339,13 +361,18 @@ impl WorldPorts {
             "start-up",
             |c| (c.step, c.robot),
             &mut pending,
+            &mut || Ok(Vec::new()),
         )?;
         Ok(())
     }
 
     /// Sends each robot its input and wakes the robots.
     pub fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), IpcError> {
-        for (p, i) in self.inputs.iter().zip(inputs) {
+        for i in inputs {
+            let p = self.inputs.get(i.robot as usize).ok_or_else(|| IpcError::Iceoryx {
+                what: "send input".into(),
+                detail: format!("no robot {}", i.robot),
+            })?;
             p.send_copy(RobotInput::Step(*i)).map_err(ice("send input"))?;
         }
         self.wake_robots.notify().map_err(ice("notify robots"))?;
@@ -361,10 +388,12 @@ impl WorldPorts {
         Ok(())
     }
 
-    /// Barrier: every robot's control for `step`, ordered by robot id.
-    pub fn gather_controls(&mut self, step: u64) -> Result<Vec<Control>, IpcError> {
+    /// Barrier: every live robot's control for `step`, ordered by robot id,
+    /// or the stall (a timeout) that stopped it.
+    pub fn gather_controls(&mut self, step: u64) -> Result<crate::transport::Gathered, IpcError> {
+        use crate::transport::{Gathered, Stall};
         let barrier = self.barrier.clone();
-        barrier.gather(
+        let r = barrier.gather(
             &self.controls,
             &self.listener,
             &self.robots,
@@ -372,7 +401,44 @@ impl WorldPorts {
             "controls",
             |c| (c.step, c.robot),
             &mut self.pending,
-        )
+            &mut || Ok(Vec::new()),
+        );
+        match r {
+            Ok(c) => Ok(Gathered::All(c)),
+            Err(IpcError::Timeout { missing, timeout_ms, .. }) => {
+                while let Some(sample) = self.measurements.receive().map_err(ice("receive measurement"))? {
+                    let m = *sample.payload();
+                    if let Some(b) = self.broadcast.get_mut(m.sender as usize) {
+                        *b = Some(b.map_or(m.step, |s| s.max(m.step)));
+                    }
+                }
+                let silent = missing.iter().copied().filter(|&r| self.broadcast[r as usize] != Some(step)).collect();
+                Ok(Gathered::Stalled(Stall {
+                    step,
+                    missing,
+                    silent,
+                    gone: Vec::new(),
+                    why: format!(
+                        "barrier timed out after {timeout_ms} ms (runtime.barrier_timeout_ms: raise it if steps are this slow)"
+                    ),
+                }))
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Drops `robots` at `step` and tells every other robot.
+    pub fn drop_robots(&mut self, step: u64, robots: &[u32]) -> Result<(), IpcError> {
+        self.robots.retain(|r| !robots.contains(r));
+        for &to in &self.robots {
+            for &robot in robots {
+                self.inputs[to as usize]
+                    .send_copy(RobotInput::PeerLost { step, robot })
+                    .map_err(ice("send peer lost"))?;
+            }
+        }
+        self.wake_robots.notify().map_err(ice("notify robots"))?;
+        Ok(())
     }
 }
 
@@ -385,7 +451,8 @@ impl RobotPorts {
             .subscriber_builder()
             .create()
             .map_err(ice("input subscriber"))?;
-        let meas = pubsub::<Measurement>(&node, "swarm/measurement", MAX_ROBOTS, MAX_ROBOTS)?;
+        // One subscriber more than robots: the world watches who broadcast.
+        let meas = pubsub::<Measurement>(&node, "swarm/measurement", MAX_ROBOTS, MAX_ROBOTS + 1)?;
         let meas_sub = meas.subscriber_builder().create().map_err(ice("measurement subscriber"))?;
         let meas_pub = meas.publisher_builder().create().map_err(ice("measurement publisher"))?;
         let control = pubsub::<Control>(&node, "swarm/control", MAX_ROBOTS, 1)?
@@ -416,6 +483,7 @@ impl RobotPorts {
             pending: Vec::new(),
             next_step: 0,
             greeted: false,
+            early: std::collections::VecDeque::new(),
         })
     }
 
@@ -431,9 +499,16 @@ impl RobotPorts {
                 self.wake_world.notify().map_err(ice("notify world"))?;
                 last_hello = Some(Instant::now());
             }
-            if let Some(s) = self.input.receive().map_err(ice("receive input"))? {
-                let input = *s.payload();
+            let next = match self.early.pop_front() {
+                Some(i) => Some(i),
+                None => self.input.receive().map_err(ice("receive input"))?.map(|s| *s.payload()),
+            };
+            if let Some(input) = next {
                 self.greeted = true;
+                if let RobotInput::PeerLost { robot, .. } = input {
+                    self.peers.retain(|&p| p != robot);
+                    continue;
+                }
                 if let RobotInput::Step(i) = &input {
                     self.next_step = i.step + 1;
                 }
@@ -466,18 +541,33 @@ impl RobotPorts {
         Ok(())
     }
 
-    /// Barrier: every peer's measurement of `step`, ordered by sender.
+    /// Barrier: every live peer's measurement of `step`, ordered by sender.
+    /// A peer the world drops meanwhile is no longer waited for.
     pub fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, IpcError> {
         let barrier = self.barrier.clone();
         let own = self.id;
+        let expected = self.peers.clone();
+        let (input, early, peers) = (&self.input, &mut self.early, &mut self.peers);
+        let mut lost = || {
+            let mut dropped = Vec::new();
+            while let Some(s) = input.receive().map_err(ice("receive input"))? {
+                match *s.payload() {
+                    RobotInput::PeerLost { robot, .. } => dropped.push(robot),
+                    other => early.push_back(other),
+                }
+            }
+            peers.retain(|p| !dropped.contains(p));
+            Ok(dropped)
+        };
         let mut got = barrier.gather(
             &self.meas_sub,
             &self.listener,
-            &self.peers,
+            &expected,
             step,
             "measurements",
             |m| (m.step, m.sender),
             &mut self.pending,
+            &mut lost,
         )?;
         got.retain(|m| m.sender != own);
         Ok(got)
@@ -516,8 +606,11 @@ impl crate::transport::WorldLink for WorldPorts {
     fn end_episode(&mut self, step: u64) -> Result<(), IpcError> {
         WorldPorts::end_episode(self, step)
     }
-    fn gather_controls(&mut self, step: u64) -> Result<Vec<Control>, IpcError> {
+    fn gather_controls(&mut self, step: u64) -> Result<crate::transport::Gathered, IpcError> {
         WorldPorts::gather_controls(self, step)
+    }
+    fn drop_robots(&mut self, step: u64, robots: &[u32]) -> Result<(), IpcError> {
+        WorldPorts::drop_robots(self, step, robots)
     }
 }
 
@@ -561,7 +654,9 @@ mod tests {
                         }
                         p.broadcast(Measurement { step: input.step, sender: id, ..Default::default() }).unwrap();
                         let peers = p.gather_measurements(input.step).unwrap();
-                        assert_eq!(peers.len(), n - 1);
+                        if silent.is_none() {
+                            assert_eq!(peers.len(), n - 1);
+                        }
                         assert!(peers.windows(2).all(|w| w[0].sender < w[1].sender), "peers sorted by sender");
                         p.send_control(Control { step: input.step, robot: id, ..Default::default() }, Plan::default())
                             .unwrap();
@@ -584,7 +679,7 @@ mod tests {
         w.wait_for_robots().unwrap();
         for step in 0..20 {
             w.send_inputs(&inputs(n, step)).unwrap();
-            let c = w.gather_controls(step).unwrap();
+            let c = w.gather_controls(step).unwrap().all().unwrap();
             assert_eq!(c.iter().map(|c| (c.step, c.robot)).collect::<Vec<_>>(), vec![(step, 0), (step, 1), (step, 2)]);
         }
         w.end_episode(20).unwrap();
@@ -603,18 +698,46 @@ mod tests {
         w.wait_for_robots().unwrap();
         for step in 0..2 {
             w.send_inputs(&inputs(n, step)).unwrap();
-            w.gather_controls(step).unwrap();
+            w.gather_controls(step).unwrap().all().unwrap();
         }
         w.send_inputs(&inputs(n, 2)).unwrap();
         let started = Instant::now();
-        let e = w.gather_controls(2).unwrap_err().to_string();
+        let e = w.gather_controls(2).unwrap().all().unwrap_err().to_string();
         assert!(started.elapsed() >= Duration::from_millis(300));
         // Robot 0 waits for robot 1's measurement and times out too; the world sees neither control.
-        assert!(e.contains("step 2") && e.contains("agent-1"), "{e}");
+        assert!(e.contains("step 2") && e.contains("agent-1") && e.contains("runtime.barrier_timeout_ms"), "{e}");
         drop(w);
         robots.into_iter().for_each(|r| {
             let _ = r.join();
         });
+        run.remove_all();
+    }
+
+    #[test]
+    fn a_silent_robot_is_named_in_the_stall_and_once_dropped_no_longer_waited_for() {
+        let run = RunId::unique();
+        let n = 3;
+        let mut w = WorldPorts::open(&run, n, barrier(400)).unwrap();
+        let robots = spawn_robots(&run, n, Some((2, 3)));
+        w.wait_for_robots().unwrap();
+        for step in 0..3 {
+            w.send_inputs(&inputs(n, step)).unwrap();
+            w.gather_controls(step).unwrap().all().unwrap();
+        }
+        w.send_inputs(&inputs(n, 3)).unwrap();
+        let crate::transport::Gathered::Stalled(stall) = w.gather_controls(3).unwrap() else { panic!("no stall") };
+        // Robots 0 and 1 wait for robot 2's measurement; robot 2 never broadcast.
+        assert_eq!((stall.missing.clone(), stall.silent.clone(), stall.lost()), (vec![0, 1, 2], vec![2], vec![2]));
+        w.drop_robots(3, &[2]).unwrap();
+        let c = w.gather_controls(3).unwrap().all().unwrap();
+        assert_eq!(c.iter().map(|c| c.robot).collect::<Vec<_>>(), vec![0, 1]);
+        for step in 4..8 {
+            w.send_inputs(&inputs(2, step)).unwrap();
+            assert_eq!(w.gather_controls(step).unwrap().all().unwrap().len(), 2);
+        }
+        w.end_episode(8).unwrap();
+        robots.into_iter().for_each(|r| r.join().unwrap());
+        drop(w);
         run.remove_all();
     }
 }

@@ -67,6 +67,14 @@ pub enum RobotInput {
         /// The step the episode ended at.
         step: u64,
     },
+    /// Robot `robot` was dropped from the swarm at `step`: expect nothing more
+    /// from it, from this step's measurement on. Consumed by the transport.
+    PeerLost {
+        /// The step it was lost at.
+        step: u64,
+        /// The lost robot.
+        robot: u32,
+    },
 }
 
 /// Solver outcome codes carried in [`Control::status`].

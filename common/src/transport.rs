@@ -18,8 +18,63 @@ pub trait WorldLink {
     fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), Self::Error>;
     /// Tells every robot the episode ended at `step`.
     fn end_episode(&mut self, step: u64) -> Result<(), Self::Error>;
-    /// Barrier: every robot's control for `step`, ordered by robot id.
-    fn gather_controls(&mut self, step: u64) -> Result<Vec<Control>, Self::Error>;
+    /// Barrier: every live robot's control for `step`, ordered by robot id,
+    /// or the [`Stall`] that stopped it (controls already received are kept
+    /// for the next call).
+    fn gather_controls(&mut self, step: u64) -> Result<Gathered, Self::Error>;
+    /// Drops `robots` from the swarm at `step`: their controls and
+    /// measurements are no longer waited for, and every other robot is told
+    /// ([`RobotInput::PeerLost`]) so its own waits stop expecting them.
+    fn drop_robots(&mut self, step: u64, robots: &[u32]) -> Result<(), Self::Error>;
+}
+
+/// What a control barrier found.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Gathered {
+    /// Every live robot's control, ordered by robot id.
+    All(Vec<Control>),
+    /// Some robots did not answer.
+    Stalled(Stall),
+}
+
+impl Gathered {
+    /// The controls, or the stall as an error.
+    pub fn all(self) -> Result<Vec<Control>, Stall> {
+        match self {
+            Gathered::All(c) => Ok(c),
+            Gathered::Stalled(s) => Err(s),
+        }
+    }
+}
+
+/// Robots that did not send their control of a step.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{why} at step {step} (controls): no message from {}", names(.missing))]
+pub struct Stall {
+    /// The step.
+    pub step: u64,
+    /// Robots whose control is missing, ascending.
+    pub missing: Vec<u32>,
+    /// Those of them that did not broadcast their measurement of the step either.
+    pub silent: Vec<u32>,
+    /// Those of them known to have ended (their thread or process is gone).
+    pub gone: Vec<u32>,
+    /// What ended the wait, e.g. `barrier timed out after 5000 ms`.
+    pub why: String,
+}
+
+impl Stall {
+    /// The robots to blame: those known to have ended; else the missing ones
+    /// that did not broadcast this step (the others are waiting for their
+    /// measurement); else, when every missing robot broadcast, all of them
+    /// (each stopped after broadcasting).
+    pub fn lost(&self) -> Vec<u32> {
+        [&self.gone, &self.silent, &self.missing].into_iter().find(|l| !l.is_empty()).cloned().unwrap_or_default()
+    }
+}
+
+fn names(ids: &[u32]) -> String {
+    ids.iter().map(|i| format!("agent-{i}")).collect::<Vec<_>>().join(", ")
 }
 
 /// One robot's side of a transport.
@@ -83,6 +138,10 @@ struct Queues {
     plans: Vec<Plan>,
     /// Ends dropped so far: robots by id, the world last.
     departed: Vec<bool>,
+    /// Robots dropped from the swarm (by id).
+    lost: Vec<bool>,
+    /// The last step each robot broadcast (by id).
+    broadcast: Vec<Option<u64>>,
 }
 
 #[derive(Debug)]
@@ -121,6 +180,8 @@ impl MemoryBus {
             inputs: vec![Vec::new(); robots],
             measurements: vec![Vec::new(); robots],
             departed: vec![false; robots + 1],
+            lost: vec![false; robots],
+            broadcast: vec![None; robots],
             ..Queues::default()
         };
         MemoryBus(Arc::new(Shared { q: Mutex::new(q), changed: Condvar::new(), robots }))
@@ -199,20 +260,47 @@ impl WorldLink for MemoryWorld {
         self.0.notify();
         Ok(())
     }
-    fn gather_controls(&mut self, step: u64) -> Result<Vec<Control>, BusError> {
+    fn gather_controls(&mut self, step: u64) -> Result<Gathered, BusError> {
         let n = self.0.0.robots;
-        self.0.wait(&format!("its control for step {step}"), |q| {
+        let mut q = self.0.lock();
+        loop {
             q.controls.retain(|c| c.step >= step);
-            let missing: Vec<usize> =
-                (0..n).filter(|&r| !q.controls.iter().any(|c| c.step == step && c.robot as usize == r)).collect();
-            if !missing.is_empty() {
-                return Err(missing);
+            let missing: Vec<u32> = (0..n)
+                .filter(|&r| !q.lost[r] && !q.controls.iter().any(|c| c.step == step && c.robot as usize == r))
+                .map(|r| r as u32)
+                .collect();
+            if missing.is_empty() {
+                let lost = q.lost.clone();
+                let (mut got, rest): (Vec<Control>, Vec<Control>) =
+                    q.controls.drain(..).partition(|c| c.step == step && !lost[c.robot as usize]);
+                q.controls = rest;
+                got.sort_by_key(|c| c.robot);
+                return Ok(Gathered::All(got));
             }
-            let (mut got, rest): (Vec<Control>, Vec<Control>) = q.controls.drain(..).partition(|c| c.step == step);
-            q.controls = rest;
-            got.sort_by_key(|c| c.robot);
-            Ok(got)
-        })
+            // A departed robot will never answer: no need to wait for a timeout.
+            let gone: Vec<u32> = missing.iter().copied().filter(|&r| q.departed[r as usize]).collect();
+            if !gone.is_empty() {
+                let silent = missing.iter().copied().filter(|&r| q.broadcast[r as usize] != Some(step)).collect();
+                let why = format!("{} ended (its thread returned)", names(&gone));
+                return Ok(Gathered::Stalled(Stall { step, missing, silent, gone, why }));
+            }
+            q = self.0.0.changed.wait(q).unwrap_or_else(|e| e.into_inner());
+        }
+    }
+    fn drop_robots(&mut self, step: u64, robots: &[u32]) -> Result<(), BusError> {
+        {
+            let mut q = self.0.lock();
+            for &r in robots {
+                *q.lost.get_mut(r as usize).ok_or(BusError::NoRobot(r))? = true;
+            }
+            for (to, inputs) in q.inputs.iter_mut().enumerate() {
+                inputs.extend(
+                    robots.iter().filter(|&&r| r as usize != to).map(|&robot| RobotInput::PeerLost { step, robot }),
+                );
+            }
+        }
+        self.0.notify();
+        Ok(())
     }
 }
 
@@ -220,11 +308,18 @@ impl RobotLink for MemoryRobot {
     type Error = BusError;
     fn next_input(&mut self) -> Result<RobotInput, BusError> {
         let (id, world) = (self.1 as usize, self.0.0.robots);
-        self.0.wait("an input", |q| if q.inputs[id].is_empty() { Err(vec![world]) } else { Ok(q.inputs[id].remove(0)) })
+        self.0.wait("an input", |q| {
+            // The bus itself keeps track of lost peers: a PeerLost needs no action here.
+            while q.inputs[id].first().is_some_and(|i| matches!(i, RobotInput::PeerLost { .. })) {
+                q.inputs[id].remove(0);
+            }
+            if q.inputs[id].is_empty() { Err(vec![world]) } else { Ok(q.inputs[id].remove(0)) }
+        })
     }
     fn broadcast(&mut self, m: Measurement) -> Result<(), BusError> {
         {
             let mut q = self.0.lock();
+            q.broadcast[self.1 as usize] = Some(m.step);
             for (to, queue) in q.measurements.iter_mut().enumerate() {
                 if to as u32 != self.1 {
                     queue.push(m);
@@ -239,10 +334,12 @@ impl RobotLink for MemoryRobot {
         self.0.wait(&format!("its measurement of step {step}"), |q| {
             let mine = &mut q.measurements[me];
             mine.retain(|m| m.step >= step);
-            let missing: Vec<usize> =
-                (0..n).filter(|&r| r != me && !mine.iter().any(|m| m.step == step && m.sender as usize == r)).collect();
-            if !missing.is_empty() {
-                return Err(missing);
+            let lost = &q.lost;
+            let missing =
+                (0..n).any(|r| r != me && !lost[r] && !mine.iter().any(|m| m.step == step && m.sender as usize == r));
+            if missing {
+                // A peer that left is the world's to drop (or to end the run over): wait for its word.
+                return Err(vec![n]);
             }
             let (mut got, rest): (Vec<Measurement>, Vec<Measurement>) = mine.drain(..).partition(|m| m.step == step);
             *mine = rest;
@@ -295,7 +392,7 @@ mod tests {
                 let inputs: Vec<StepInput> =
                     (0..n as u32).map(|robot| StepInput { step, robot, ..Default::default() }).collect();
                 world.send_inputs(&inputs).unwrap();
-                let c = world.gather_controls(step).unwrap();
+                let c = world.gather_controls(step).unwrap().all().unwrap();
                 assert_eq!(c.iter().map(|c| c.robot).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
             }
             world.end_episode(30).unwrap();
@@ -303,7 +400,7 @@ mod tests {
     }
 
     #[test]
-    fn a_departed_robot_fails_the_waits_naming_it() {
+    fn a_departed_robot_stalls_the_world_naming_it_and_a_departed_world_fails_the_robots() {
         let bus = MemoryBus::new(2);
         let mut world = bus.world();
         let mut r0 = bus.robot(0);
@@ -311,13 +408,57 @@ mod tests {
         world.send_inputs(&[StepInput::default(), StepInput { robot: 1, ..Default::default() }]).unwrap();
         assert!(matches!(r0.next_input().unwrap(), RobotInput::Step(_)));
         r0.broadcast(Measurement::default()).unwrap();
-        let e = r0.gather_measurements(0).unwrap_err().to_string();
-        assert!(e.contains("agent-1") && e.contains("step 0"), "{e}");
         r0.send_control(Control::default(), Plan::default()).unwrap();
-        let e = world.gather_controls(0).unwrap_err().to_string();
-        assert!(e.contains("agent-1"), "{e}");
+        let Gathered::Stalled(stall) = world.gather_controls(0).unwrap() else { panic!("no stall") };
+        assert_eq!((stall.missing.clone(), stall.lost()), (vec![1], vec![1]));
+        assert!(stall.to_string().contains("agent-1") && stall.to_string().contains("step 0"), "{stall}");
         drop(world);
         let e = r0.next_input().unwrap_err().to_string();
         assert!(e.contains("world"), "{e}");
+    }
+
+    #[test]
+    fn a_dropped_robot_is_no_longer_waited_for() {
+        let bus = MemoryBus::new(3);
+        std::thread::scope(|scope| {
+            for id in 0..2u32 {
+                let mut link = bus.robot(id);
+                scope.spawn(move || {
+                    while let RobotInput::Step(input) = link.next_input().unwrap() {
+                        link.broadcast(Measurement { step: input.step, sender: id, ..Default::default() }).unwrap();
+                        let got = link.gather_measurements(input.step).unwrap();
+                        let senders: Vec<u32> = got.iter().map(|m| m.sender).collect();
+                        let expected = if input.step == 0 { 2 } else { 1 };
+                        assert_eq!(senders.len(), expected, "step {}: {senders:?}", input.step);
+                        let c = Control { step: input.step, robot: id, ..Default::default() };
+                        link.send_control(c, Plan::default()).unwrap();
+                    }
+                });
+            }
+            let mut world = bus.world();
+            let mut r2 = bus.robot(2);
+            let inputs = |step: u64, n: u32| {
+                (0..n).map(|robot| StepInput { step, robot, ..Default::default() }).collect::<Vec<_>>()
+            };
+            world.send_inputs(&inputs(0, 3)).unwrap();
+            assert!(matches!(r2.next_input().unwrap(), RobotInput::Step(_)));
+            r2.broadcast(Measurement { step: 0, sender: 2, ..Default::default() }).unwrap();
+            r2.send_control(Control { step: 0, robot: 2, ..Default::default() }, Plan::default()).unwrap();
+            assert_eq!(world.gather_controls(0).unwrap().all().unwrap().len(), 3);
+            // Robot 2 fails at step 1 before broadcasting: robots 0 and 1 wait for it until it is dropped.
+            world.send_inputs(&inputs(1, 3)).unwrap();
+            assert!(matches!(r2.next_input().unwrap(), RobotInput::Step(_)));
+            drop(r2);
+            let Gathered::Stalled(stall) = world.gather_controls(1).unwrap() else { panic!("no stall") };
+            assert_eq!(stall.lost(), vec![2]);
+            world.drop_robots(1, &[2]).unwrap();
+            let c = world.gather_controls(1).unwrap().all().unwrap();
+            assert_eq!(c.iter().map(|c| c.robot).collect::<Vec<_>>(), vec![0, 1]);
+            for step in 2..5 {
+                world.send_inputs(&inputs(step, 2)).unwrap();
+                assert_eq!(world.gather_controls(step).unwrap().all().unwrap().len(), 2);
+            }
+            world.end_episode(5).unwrap();
+        });
     }
 }

@@ -57,6 +57,8 @@ pub struct World {
     obstacle_rng: ChaCha8Rng,
     /// Times a commanded acceleration or a resulting speed was clipped.
     pub saturations: u64,
+    /// Robots dropped from the swarm (by id): they stop where they are.
+    lost: Vec<bool>,
 }
 
 impl World {
@@ -77,6 +79,7 @@ impl World {
             sensor: s.sensor_model(),
             obstacle_rng: stream(s.seed, Purpose::ObstacleMotion, 0),
             saturations: 0,
+            lost: vec![false; 1 + s.observers.len()],
         }
     }
 
@@ -95,7 +98,23 @@ impl World {
         self.obstacle
     }
 
-    /// Each robot's own state and own noisy measurement for the current step.
+    /// Drops `robot` from the swarm: from now on it stands still where it is,
+    /// gets no input and sends no control.
+    pub fn lose(&mut self, robot: u32) {
+        if let Some(l) = self.lost.get_mut(robot as usize) {
+            *l = true;
+            self.robots[robot as usize].velocity = Vec2::zeros();
+        }
+    }
+
+    /// Whether `robot` was dropped.
+    pub fn is_lost(&self, robot: u32) -> bool {
+        self.lost.get(robot as usize).copied().unwrap_or(false)
+    }
+
+    /// Each live robot's own state and own noisy measurement for the current
+    /// step. A lost robot's noise is still drawn (and discarded), so losing
+    /// one robot never shifts another's stream.
     pub fn step_inputs(&mut self) -> Vec<StepInput> {
         let step = self.step;
         let target = self.obstacle.position;
@@ -121,20 +140,25 @@ impl World {
                     },
                 }
             })
+            .filter(|i| !self.lost[i.robot as usize])
             .collect()
     }
 
-    /// Applies one control per robot (ordered by robot id), saturating them
-    /// to the limits, moves the obstacle, and advances to the next step.
+    /// Applies one control per live robot (ordered by robot id), saturating
+    /// them to the limits, moves the obstacle, and advances to the next step.
     pub fn apply(&mut self, controls: &[Control]) -> Result<(), WorldError> {
+        let mut given = controls.iter();
         for (i, r) in self.robots.iter_mut().enumerate() {
-            let c = controls.get(i).filter(|c| c.robot == i as u32 && c.step == self.step).ok_or_else(|| {
-                WorldError::BadControl {
+            if self.lost[i] {
+                continue;
+            }
+            let next = given.next();
+            let c =
+                next.filter(|c| c.robot == i as u32 && c.step == self.step).ok_or_else(|| WorldError::BadControl {
                     robot: i as u32,
                     step: self.step,
-                    got: controls.get(i).map_or("nothing".into(), |c| format!("robot {} step {}", c.robot, c.step)),
-                }
-            })?;
+                    got: next.map_or("nothing".into(), |c| format!("robot {} step {}", c.robot, c.step)),
+                })?;
             let (u, clipped_u) = saturate(Vec2::new(c.accel[0], c.accel[1]), self.a_max);
             let u = if u.x.is_finite() && u.y.is_finite() { u } else { Vec2::zeros() };
             let (p, v) = double_integrator(r.position, r.velocity, u, self.dt);

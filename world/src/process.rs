@@ -4,9 +4,9 @@
 use crate::World;
 use crate::record::{Recorder, Summary, TRAJECTORY_HEADER};
 use std::io::Write;
-use swarm_common::config::Scenario;
-use swarm_common::messages::{Control, StepInput};
-use swarm_common::transport::WorldLink;
+use swarm_common::config::{ObserverFailure, Scenario};
+use swarm_common::messages::{Control, MAIN_ROBOT, StepInput};
+use swarm_common::transport::{Gathered, WorldLink};
 
 /// Result of the world's episode: the summary (complete or cut short) and
 /// the error that cut it short, if any. The trajectory went to the episode's writer.
@@ -43,6 +43,13 @@ impl<'a> Episode<'a> {
     /// Every robot's input for the current step, or `None` once the episode is over.
     pub fn next_inputs(&mut self) -> Option<Vec<StepInput>> {
         (!self.world.episode_over(self.scenario)).then(|| self.world.step_inputs())
+    }
+
+    /// Drops `robot` from the swarm at the current step.
+    pub fn lose(&mut self, robot: u32, reason: &str) {
+        tracing::warn!(robot, step = self.world.step(), reason, "robot lost; the swarm goes on without it");
+        self.world.lose(robot);
+        self.recorder.lose(robot, self.world.step(), reason);
     }
 
     /// Records the step with the robots' controls and advances the world.
@@ -87,7 +94,22 @@ fn drive<L: WorldLink>(episode: &mut Episode, link: &mut L) -> Result<(), BoxErr
     while let Some(inputs) = episode.next_inputs() {
         let step = episode.step();
         link.send_inputs(&inputs)?;
-        let controls = link.gather_controls(step)?;
+        let controls = loop {
+            match link.gather_controls(step)? {
+                Gathered::All(c) => break c,
+                Gathered::Stalled(stall) => {
+                    let lost = stall.lost();
+                    let policy = episode.scenario.runtime.on_observer_failure;
+                    if policy == ObserverFailure::Abort || lost.contains(&MAIN_ROBOT) {
+                        return Err(stall.into());
+                    }
+                    link.drop_robots(step, &lost)?;
+                    for r in lost {
+                        episode.lose(r, &stall.why);
+                    }
+                }
+            }
+        };
         tracing::debug!(step, "controls gathered");
         episode.apply(&controls)?;
     }

@@ -82,13 +82,13 @@ pub struct CommSummary {
 }
 
 impl CommSummary {
-    fn from_controls(controls: &[Control]) -> Self {
+    fn from_controls(controls: &[Control], robots: usize) -> Self {
         let mut links = Vec::new();
         let mut total = LinkStats::default();
         let mut delay_sum = 0u64;
         let mut pairs: Vec<(u32, u32, swarm_common::messages::LinkCounters)> = Vec::new();
         for c in controls {
-            for (from, k) in c.links.iter().enumerate().take(controls.len()) {
+            for (from, k) in c.links.iter().enumerate().take(robots) {
                 if from as u32 != c.robot {
                     pairs.push((from as u32, c.robot, *k));
                 }
@@ -163,10 +163,25 @@ pub struct Summary {
     pub saturations: u64,
     /// Measurement broadcast statistics.
     pub comm: CommSummary,
+    /// Robots dropped from the swarm during the run
+    /// (`runtime.on_observer_failure = "continue"`), in the order they were lost.
+    #[serde(default)]
+    pub lost_robots: Vec<LostRobot>,
     /// False when the run was cut short by a failure.
     pub complete: bool,
     /// Wall time of the whole run, s (timing: may differ between runs).
     pub wall_s: f64,
+}
+
+/// A robot dropped from the swarm.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LostRobot {
+    /// Robot id.
+    pub robot: u32,
+    /// The step it was dropped at (it sent no control for this step).
+    pub step: u64,
+    /// Why, as the barrier saw it.
+    pub reason: String,
 }
 
 /// Writes the trajectory and accumulates the summary statistics step by step.
@@ -191,7 +206,9 @@ pub struct Recorder {
     status: StatusCounts,
     reached: Option<u64>,
     last_main: Option<Vec2>,
-    last_controls: Vec<Control>,
+    /// Each robot's last control (by id): its link counters go into the summary.
+    last_controls: Vec<Option<Control>>,
+    lost: Vec<LostRobot>,
 }
 
 fn push_row(
@@ -241,7 +258,8 @@ impl Recorder {
             status: StatusCounts::default(),
             reached: None,
             last_main: None,
-            last_controls: Vec::new(),
+            last_controls: vec![None; s.robot_count()],
+            lost: Vec::new(),
         }
     }
 
@@ -253,7 +271,7 @@ impl Recorder {
         let obs = world.obstacle();
         push_row(csv, step, self.dt, "obstacle", obs.position, obs.velocity, None)?;
         for (i, r) in world.robots().iter().enumerate() {
-            let c = controls.and_then(|cs| cs.get(i));
+            let c = controls.and_then(|cs| cs.iter().find(|c| c.robot as usize == i));
             push_row(csv, step, self.dt, &format!("robot{i}"), r.position, r.velocity, c)?;
         }
         let main = world.robots()[MAIN_ROBOT as usize].position;
@@ -264,8 +282,10 @@ impl Recorder {
         self.min_distance = self.min_distance.min(world.main_distance());
         if let Some(cs) = controls {
             self.steps += 1;
-            self.last_controls = cs.to_vec();
             for c in cs {
+                if let Some(last) = self.last_controls.get_mut(c.robot as usize) {
+                    *last = Some(*c);
+                }
                 if c.robot == MAIN_ROBOT {
                     let e = Vec2::new(c.estimate_mean[0], c.estimate_mean[1]);
                     let d = e - obs.position;
@@ -295,6 +315,11 @@ impl Recorder {
         Ok(())
     }
 
+    /// Records that `robot` was dropped at `step`.
+    pub fn lose(&mut self, robot: u32, step: u64, reason: &str) {
+        self.lost.push(LostRobot { robot, step, reason: reason.to_string() });
+    }
+
     /// The summary so far; `wall_s` is filled in by the caller.
     pub fn summary(&self, world: &World, complete: bool) -> Summary {
         let rmse = if self.n_err > 0 { (self.sq_err / self.n_err as f64).sqrt() } else { f64::NAN };
@@ -315,7 +340,11 @@ impl Recorder {
             observer_plan_us: Timing::of(&self.observer_us),
             mpc_status: self.status,
             saturations: world.saturations,
-            comm: CommSummary::from_controls(&self.last_controls),
+            comm: CommSummary::from_controls(
+                &self.last_controls.iter().flatten().copied().collect::<Vec<_>>(),
+                self.robots,
+            ),
+            lost_robots: self.lost.clone(),
             complete,
             wall_s: 0.0,
         }
