@@ -72,6 +72,16 @@ const SUPERVISE_PERIOD: Duration = Duration::from_millis(10);
 /// On failure the outputs written so far are kept (marked incomplete) and
 /// the error names the process that failed.
 pub fn run_multi_process(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
+    run_multi_process_reporting(s, dir, None)
+}
+
+/// [`run_multi_process`], showing the world's step on `progress` (the world
+/// process then writes its step count to `logs/progress` after every step).
+pub fn run_multi_process_reporting(
+    s: &Scenario,
+    dir: &Path,
+    progress: Option<&indicatif::ProgressBar>,
+) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     let stop = stop_flag()?;
     if stop.load(Ordering::Relaxed) {
@@ -84,7 +94,7 @@ pub fn run_multi_process(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
     crate::write_atomic(&scenario_path, &toml::to_string(s).context("encoding the scenario")?)?;
     let run = RunId::unique();
     let exe = std::env::current_exe().context("locating the swarm executable")?;
-    let result = supervise(s, dir, &run, &exe, &scenario_path, &stop);
+    let result = supervise(s, dir, &run, &exe, &scenario_path, &stop, progress);
     run.remove_all();
     let error = result.err();
     let summary_path = dir.join("summary.json");
@@ -125,6 +135,7 @@ fn supervise(
     exe: &PathBuf,
     scenario: &Path,
     stop: &AtomicBool,
+    progress: Option<&indicatif::ProgressBar>,
 ) -> anyhow::Result<()> {
     let common = |role: &str| -> Vec<String> {
         vec![
@@ -142,6 +153,9 @@ fn supervise(
     let mut procs = Vec::new();
     let mut world_args = common("world");
     world_args.extend(["--out".into(), dir.display().to_string()]);
+    if progress.is_some() {
+        world_args.push("--progress".into());
+    }
     procs.push(spawn(exe, "world", None, &world_args, dir)?);
     for id in 0..s.robot_count() {
         let mut args = common("agent");
@@ -161,6 +175,12 @@ fn supervise(
     loop {
         if failure.is_none() && stop.load(Ordering::Relaxed) {
             failure = Some("interrupted by a signal".into());
+        }
+        if let Some(bar) = progress {
+            let step = std::fs::read_to_string(dir.join("logs").join("progress")).ok();
+            if let Some(step) = step.and_then(|t| t.trim().parse().ok()) {
+                bar.set_position(step);
+            }
         }
         for p in procs.iter_mut().filter(|p| p.status.is_none()) {
             if let Some(st) = p.child.try_wait()? {

@@ -107,6 +107,9 @@ enum Command {
         /// Where to write summary.json and trajectory.csv.
         #[arg(long)]
         out: PathBuf,
+        /// Write the number of steps done to LOGS/progress after every step.
+        #[arg(long)]
+        progress: bool,
     },
     /// (internal) One robot's process of a multi-process run.
     #[command(hide = true)]
@@ -251,11 +254,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 None => PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)),
             };
             output_dir("--out", &dir)?;
+            // A step counter on a terminal (hidden otherwise); cleared before the summary line.
+            let bar = indicatif::ProgressBar::new(s.max_steps);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("step {pos}/{len} (at most), {elapsed} elapsed")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            let shown = (!bar.is_hidden()).then_some(&bar);
             let outcome = if in_process {
-                swarm::sim::run_to_dir(&s, &dir)?
+                swarm::sim::run_to_dir_reporting(&s, &dir, &mut |step| bar.set_position(step))
             } else {
-                swarm::launch::run_multi_process(&s, &dir)?
+                swarm::launch::run_multi_process_reporting(&s, &dir, shown)
             };
+            bar.finish_and_clear();
+            let outcome = outcome?;
             swarm::plot::write_figures(std::slice::from_ref(&dir), &dir).context("drawing the run's figures")?;
             let m = &outcome.summary;
             println!(
@@ -370,13 +382,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        Command::World { proc, out } => {
+        Command::World { proc, out, progress } => {
             let (s, run, barrier) = proc.setup("world")?;
             let started = std::time::Instant::now();
             let mut ports = swarm_common::ipc::WorldPorts::open(&run, s.robot_count(), barrier)?;
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let mut trajectory = swarm::PendingFile::create(&out.join("trajectory.csv"))?;
-            let r = swarm_world::process::run(&s, &mut ports, trajectory.writer());
+            let progress_file = proc.logs.join("progress");
+            let mut on_step = |step: u64| {
+                if progress {
+                    // Best effort: a display only.
+                    let _ = std::fs::write(&progress_file, step.to_string());
+                }
+            };
+            let r = swarm_world::process::run_reporting(&s, &mut ports, trajectory.writer(), &mut on_step);
             let mut summary = r.summary;
             summary.wall_s = started.elapsed().as_secs_f64();
             let outcome = swarm::sim::Outcome { summary, particles: None };

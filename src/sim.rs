@@ -43,10 +43,15 @@ pub fn run_in_process(s: &Scenario) -> anyhow::Result<Recorded> {
 /// [`run_streaming`] into `dir`: every output written, the trajectory
 /// streamed to disk and renamed into place, `summary.json` last.
 pub fn run_to_dir(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
+    run_to_dir_reporting(s, dir, &mut |_| {})
+}
+
+/// [`run_to_dir`], calling `on_step` with the steps done after each step.
+pub fn run_to_dir_reporting(s: &Scenario, dir: &Path, on_step: &mut dyn FnMut(u64)) -> anyhow::Result<Outcome> {
     crate::clear_outputs(dir)?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating output directory {}", dir.display()))?;
     let mut trajectory = crate::PendingFile::create(&dir.join("trajectory.csv"))?;
-    let o = run_streaming(s, trajectory.writer())?;
+    let o = run_streaming_reporting(s, trajectory.writer(), on_step)?;
     crate::write_outputs(dir, s, &o, trajectory)?;
     Ok(o)
 }
@@ -57,6 +62,15 @@ pub fn run_to_dir(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
 /// multi-process run's: every robot's inputs arrive ordered by sender,
 /// whatever the threads' timing.
 pub fn run_streaming(s: &Scenario, trajectory: &mut dyn Write) -> anyhow::Result<Outcome> {
+    run_streaming_reporting(s, trajectory, &mut |_| {})
+}
+
+/// [`run_streaming`], calling `on_step` with the steps done after each step.
+pub fn run_streaming_reporting(
+    s: &Scenario,
+    trajectory: &mut dyn Write,
+    on_step: &mut dyn FnMut(u64),
+) -> anyhow::Result<Outcome> {
     let started = Instant::now();
     let n = s.robot_count();
     let bus = MemoryBus::new(n);
@@ -73,7 +87,7 @@ pub fn run_streaming(s: &Scenario, trajectory: &mut dyn Write) -> anyhow::Result
                 .with_context(|| format!("starting the thread of agent-{id}"))?;
             robots.push(thread);
         }
-        let run = swarm_world::process::run(s, &mut world, trajectory);
+        let run = swarm_world::process::run_reporting(s, &mut world, trajectory, on_step);
         drop(world);
         let lost: Vec<u32> = run.summary.lost_robots.iter().map(|l| l.robot).collect();
         // A robot's own failure says more than the world's view of it, and

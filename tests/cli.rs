@@ -589,3 +589,23 @@ fn sweeps_keep_distinct_same_named_scenarios_apart_and_count_a_file_once() {
     let md = String::from_utf8_lossy(&one.stdout).to_string();
     assert!(md.contains("n = 1, no interval") && !md.contains("NaN"), "{md}");
 }
+
+#[test]
+fn run_shows_a_step_counter_on_a_terminal_and_nothing_otherwise() {
+    let d = tmp("progress");
+    let exe = env!("CARGO_BIN_EXE_swarm");
+    for mode in ["", " --in-process"] {
+        let out = d.join(format!("run{}", mode.len()));
+        let cmd = format!("{exe} run --set max_steps=8 --set filter.particles=300{mode} --out {}", out.display());
+        // `script` gives the command a terminal (util-linux, part of every Debian image).
+        let o =
+            Command::new("script").args(["-q", "-e", "-c", &cmd, "/dev/null"]).output().expect("script(1) is needed");
+        let text = String::from_utf8_lossy(&o.stdout).to_string();
+        assert!(o.status.success(), "{mode}: {text}");
+        assert!(text.contains("/8 (at most)"), "no step counter{mode}: {text:?}");
+        let mut plain = swarm();
+        plain.args(["run", "--set", "max_steps=8", "--set", "filter.particles=300", "--out"]).arg(&out);
+        let plain = plain.output().unwrap();
+        assert!(!String::from_utf8_lossy(&plain.stderr).contains("at most"), "a counter without a terminal{mode}");
+    }
+}

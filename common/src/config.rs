@@ -552,6 +552,20 @@ mod tests {
     }
 
     #[test]
+    fn the_default_barrier_timeout_grows_with_the_work_per_step() {
+        let mut s = Scenario::default();
+        let small = s.barrier_timeout();
+        assert!(small >= std::time::Duration::from_secs(5));
+        s.filter.particles = 1_000_000;
+        s.observers = vec![Default::default(); 2];
+        // A step of 3 robots x 1e6 particles took ~1.5 s in-process on 2 cores; the
+        // fixed 5 s timeout failed the multi-process run at step 0.
+        assert!(s.barrier_timeout() >= std::time::Duration::from_secs(30), "{:?}", s.barrier_timeout());
+        s.runtime.barrier_timeout_ms = Some(1234);
+        assert_eq!(s.barrier_timeout(), std::time::Duration::from_millis(1234));
+    }
+
+    #[test]
     fn defaults_validate() {
         Scenario::default().validate().unwrap();
     }

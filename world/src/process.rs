@@ -73,6 +73,17 @@ impl<'a> Episode<'a> {
 /// (robot processes, or robot threads of this process), writing
 /// `trajectory.csv` to `trajectory` as it goes.
 pub fn run<L: WorldLink>(scenario: &Scenario, link: &mut L, trajectory: &mut dyn Write) -> WorldRun {
+    run_reporting(scenario, link, trajectory, &mut |_| {})
+}
+
+/// [`run`], calling `on_step` with the number of steps done after each step
+/// (a progress display; it must not fail or take long).
+pub fn run_reporting<L: WorldLink>(
+    scenario: &Scenario,
+    link: &mut L,
+    trajectory: &mut dyn Write,
+    on_step: &mut dyn FnMut(u64),
+) -> WorldRun {
     let mut episode = match Episode::new(scenario, trajectory) {
         Ok(e) => e,
         Err(e) => {
@@ -82,13 +93,13 @@ pub fn run<L: WorldLink>(scenario: &Scenario, link: &mut L, trajectory: &mut dyn
         }
     };
     tracing::info!(robots = scenario.robot_count(), "waiting for robots");
-    let error = drive(&mut episode, link).err();
+    let error = drive(&mut episode, link, on_step).err();
     // Tell every robot the episode is over (best effort on failure).
     let _ = link.end_episode(episode.step());
     episode.finish(error)
 }
 
-fn drive<L: WorldLink>(episode: &mut Episode, link: &mut L) -> Result<(), BoxError> {
+fn drive<L: WorldLink>(episode: &mut Episode, link: &mut L, on_step: &mut dyn FnMut(u64)) -> Result<(), BoxError> {
     link.wait_for_robots()?;
     tracing::info!("all robots connected");
     while let Some(inputs) = episode.next_inputs() {
@@ -112,6 +123,7 @@ fn drive<L: WorldLink>(episode: &mut Episode, link: &mut L) -> Result<(), BoxErr
         };
         tracing::debug!(step, "controls gathered");
         episode.apply(&controls)?;
+        on_step(episode.step());
     }
     tracing::info!(step = episode.step(), "episode over");
     Ok(())
