@@ -74,6 +74,14 @@ pub fn run_multi_process(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
     if stop.load(Ordering::Relaxed) {
         return Err(anyhow!("interrupted by a signal before the run started"));
     }
+    // Best effort: what runs whose launcher was killed (SIGKILL) left behind.
+    let stale = swarm_common::ipc::remove_stale_runs();
+    if !stale.is_empty() {
+        let mut runs: Vec<&str> = stale.iter().filter_map(|p| p.rsplit('/').next()?.split('_').next()).collect();
+        runs.sort_unstable();
+        runs.dedup();
+        eprintln!("note: removed {} leftover file(s) of runs no longer alive: {}", stale.len(), runs.join(", "));
+    }
     crate::clear_outputs(dir)?;
     std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("creating {}", dir.display()))?;
     crate::write_atomic(&dir.join("provenance.json"), &(serde_json::to_string_pretty(&crate::provenance())? + "\n"))?;
@@ -103,6 +111,8 @@ pub fn run_multi_process(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
     }
 }
 
+/// Spawns a child of the run. It dies with the thread that spawns it (PR_SET_PDEATHSIG,
+/// see `ProcArgs::setup`): call only from a thread that supervises it until it is reaped.
 fn spawn(exe: &PathBuf, name: &str, args: &[String], dir: &Path) -> anyhow::Result<Proc> {
     let stderr = std::fs::File::create(dir.join("logs").join(format!("{name}.stderr")))?;
     let child = Command::new(exe)
@@ -134,6 +144,8 @@ fn supervise(
             run.root.clone(),
             "--logs".into(),
             dir.join("logs").display().to_string(),
+            "--launcher-pid".into(),
+            std::process::id().to_string(),
         ]
     };
     let mut procs = Vec::new();

@@ -117,6 +117,12 @@ enum Command {
         #[arg(long)]
         id: u32,
     },
+    /// Remove what multi-process runs whose launcher died left behind; print what was removed.
+    ///
+    /// Shared memory /dev/shm/swarm<pid>x* and iceoryx2 directories <tmp>/swarm<pid>x*/ of runs whose
+    /// launcher is no longer alive; runs still alive are left alone. Every multi-process run does
+    /// this too before it starts.
+    Clean,
     /// Check scenario files; exit 0 when all are valid, 2 with one line per problem otherwise.
     Validate {
         /// Scenario TOML files.
@@ -140,6 +146,9 @@ struct ProcArgs {
     /// Directory for this process's log file.
     #[arg(long)]
     logs: PathBuf,
+    /// Pid of the launcher: this process stops when it dies.
+    #[arg(long)]
+    launcher_pid: u32,
 }
 
 impl ProcArgs {
@@ -148,6 +157,17 @@ impl ProcArgs {
         name: &str,
     ) -> anyhow::Result<(swarm_common::config::Scenario, swarm_common::ipc::RunId, swarm_common::ipc::LockstepBarrier)>
     {
+        // Die with the launcher: its death sends SIGTERM, which sets the stop flag the
+        // barrier waits check (the world then writes what it has, `complete: false`).
+        // The signal comes when the launcher *thread* that spawned this process ends;
+        // that thread supervises its children until they are reaped (`run_multi_process`,
+        // also on a sweep's worker threads), so only the launcher's death sends it.
+        let stop = swarm::launch::stop_flag()?;
+        nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM).context("setting the parent-death signal")?;
+        // The launcher may have died before the call above.
+        if std::os::unix::process::parent_id() != self.launcher_pid {
+            anyhow::bail!("the launcher (pid {}) is gone", self.launcher_pid);
+        }
         let file = std::fs::File::create(self.logs.join(format!("{name}.log")))
             .with_context(|| format!("creating {}/{name}.log", self.logs.display()))?;
         tracing_subscriber::fmt()
@@ -162,7 +182,7 @@ impl ProcArgs {
         let run = swarm_common::ipc::RunId { prefix: self.prefix.clone(), root: self.root.clone() };
         let barrier = swarm_common::ipc::LockstepBarrier {
             timeout: std::time::Duration::from_millis(s.runtime.barrier_timeout_ms),
-            abort: Some(swarm::launch::stop_flag()?),
+            abort: Some(stop),
         };
         Ok((s, run, barrier))
     }
@@ -409,6 +429,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     Err(e.into())
                 }
             }
+        }
+        Command::Clean => {
+            let removed = swarm_common::ipc::remove_stale_runs();
+            if removed.is_empty() {
+                println!("nothing to clean");
+            }
+            for p in &removed {
+                println!("removed {p}");
+            }
+            Ok(())
         }
         Command::Validate { scenarios } => {
             let mut problems = Vec::new();

@@ -304,3 +304,43 @@ fn hung_agent_fails_the_run_within_the_barrier_timeout() {
     }
     assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
 }
+
+/// Whether process `p` has ended (gone, or a zombie not reaped yet).
+fn ended(p: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{p}/stat")).map_or(true, |s| s[s.rfind(')').unwrap() + 2..].starts_with('Z'))
+}
+
+#[test]
+fn children_of_a_killed_launcher_stop_and_swarm_clean_removes_its_leftovers() {
+    use nix::sys::signal::{Signal, kill};
+    use nix::unistd::Pid;
+    let d = tmp("launcher-kill");
+    let f = slow_case4(&d, "slow", "");
+    let out = d.join("out");
+    // A slow main robot: all 300 steps, seconds longer than the children are given below.
+    let l = Launcher::start(&["run", f.to_str().unwrap(), "--set", "mpc.v_max=4"], &out);
+    let pid = l.pid();
+    wait_until_stepping(&out);
+    let all = children(pid);
+    assert_eq!(all.len(), 4, "{all:?}");
+    // Not reaped until `l` is dropped: the zombie launcher must count as dead.
+    kill(Pid::from_raw(pid as i32), Signal::SIGKILL).unwrap();
+    let killed_at = Instant::now();
+    while !all.iter().all(|(p, _)| ended(*p)) && killed_at.elapsed() < Duration::from_secs(2) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let took = killed_at.elapsed();
+    let running: Vec<u32> = all.iter().map(|(p, _)| *p).filter(|p| !ended(*p)).collect();
+    for p in &running {
+        let _ = kill(Pid::from_raw(*p as i32), Signal::SIGKILL);
+    }
+    assert!(running.is_empty(), "{running:?} still running {took:?} after the launcher's SIGKILL");
+    eprintln!("the children ended {took:?} after the launcher's SIGKILL");
+    // The world was stopped, not left to finish the episode.
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["complete"], false);
+    let o = Command::new(env!("CARGO_BIN_EXE_swarm")).arg("clean").output().unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
+    drop(l);
+}

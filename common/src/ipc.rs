@@ -133,6 +133,119 @@ impl RunId {
     }
 }
 
+/// Removes what runs whose launcher is no longer alive left behind (a launcher
+/// killed with SIGKILL cannot remove its run's resources): shared memory
+/// `/dev/shm/swarm<pid>x<n>x<nonce>_*` and root directories
+/// `<tmp>/swarm<pid>x<n>x<nonce>/` of [`RunId::unique`]. Returns the paths removed.
+/// An entry is kept while its launcher pid is alive and started before the
+/// entry was last written; a pid reused by a process started since does not
+/// keep it. (No name check: test and bench binaries launch runs too.)
+pub fn remove_stale_runs() -> Vec<String> {
+    let mut removed = Vec::new();
+    for (dir, shm) in [(std::path::PathBuf::from("/dev/shm"), true), (std::env::temp_dir(), false)] {
+        let Ok(rd) = std::fs::read_dir(&dir) else { continue };
+        for e in rd.flatten() {
+            let Some(pid) = e.file_name().to_str().and_then(|n| run_launcher(n, shm)) else { continue };
+            // Not followed: a symlink is neither a run's file nor its directory.
+            let Ok(meta) = e.metadata() else { continue };
+            let Ok(written) = meta.modified() else { continue };
+            let kind = if shm { meta.is_file() } else { meta.is_dir() };
+            if !kind || launcher_alive(pid, written) {
+                continue;
+            }
+            let path = e.path();
+            let gone = if shm { std::fs::remove_file(&path) } else { std::fs::remove_dir_all(&path) };
+            if gone.is_ok() {
+                removed.push(path.display().to_string());
+            }
+        }
+    }
+    removed
+}
+
+/// The launcher pid in the name of a run's shared-memory file (`shm`) or root
+/// directory: `swarm<pid>x<n>x<hex nonce>` followed by `_...` or nothing.
+fn run_launcher(name: &str, shm: bool) -> Option<u32> {
+    let (pid, rest) = name.strip_prefix("swarm")?.split_once('x')?;
+    let (n, rest) = rest.split_once('x')?;
+    let nonce = if shm { rest.split_once('_')?.0 } else { rest };
+    let digits = |s: &str, radix| !s.is_empty() && s.chars().all(|c| c.is_digit(radix));
+    if !(digits(pid, 10) && digits(n, 10) && digits(nonce, 16)) {
+        return None;
+    }
+    pid.parse().ok().filter(|&p| p > 0)
+}
+
+/// Whether `pid` may still be the launcher that wrote an entry last at
+/// `written`: a live (not zombie) process that started no later than that
+/// (with a second of slack for clock granularity). When in doubt, alive.
+fn launcher_alive(pid: u32, written: std::time::SystemTime) -> bool {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { return false };
+    // After the parenthesised command name: field 3 (state) .. field 22 (start, clock ticks after boot).
+    let fields: Vec<&str> = stat.rsplit_once(')').map_or(vec![], |(_, f)| f.split_whitespace().collect());
+    if fields.first() == Some(&"Z") {
+        return false;
+    }
+    let started = || -> Option<std::time::SystemTime> {
+        let ticks: u64 = fields.get(19)?.parse().ok()?;
+        let hz = nix::unistd::sysconf(nix::unistd::SysconfVar::CLK_TCK).ok()??;
+        let proc_stat = std::fs::read_to_string("/proc/stat").ok()?;
+        let boot: u64 = proc_stat.lines().find_map(|l| l.strip_prefix("btime "))?.trim().parse().ok()?;
+        let since_boot = Duration::from_secs_f64(ticks as f64 / u64::try_from(hz).ok().filter(|&h| h > 0)? as f64);
+        Some(std::time::UNIX_EPOCH + Duration::from_secs(boot) + since_boot)
+    };
+    started().is_none_or(|s| s <= written + Duration::from_secs(1))
+}
+
+#[cfg(test)]
+mod stale_tests {
+    use super::*;
+
+    /// A fake run of launcher `pid`: one shared-memory file and one root directory, written at `written`.
+    fn fake_run(pid: u32, n: u32, written: Option<std::time::SystemTime>) -> [std::path::PathBuf; 2] {
+        let tag = format!("swarm{pid}x{n}xfa4e{n}");
+        let shm = std::path::PathBuf::from(format!("/dev/shm/{tag}_node.global_mgmt"));
+        let root = std::env::temp_dir().join(&tag);
+        std::fs::write(&shm, b"x").unwrap();
+        std::fs::create_dir_all(root.join("nodes")).unwrap();
+        if let Some(t) = written {
+            for p in [&shm, &root] {
+                std::fs::File::open(p).unwrap().set_modified(t).unwrap();
+            }
+        }
+        [shm, root]
+    }
+
+    #[test]
+    fn stale_runs_of_dead_or_reused_launcher_pids_are_removed_live_ones_kept() {
+        assert_eq!(run_launcher("swarm12x0x1f_abc.data", true), Some(12));
+        assert_eq!(run_launcher("swarm12x0x1f", false), Some(12));
+        for (name, shm) in
+            [("swarm-base", false), ("swarm12x0x1f", true), ("swarmx0x1f", false), ("swarm12x0x1f_a", false)]
+        {
+            assert_eq!(run_launcher(name, shm), None, "{name}");
+        }
+        let mut t = std::process::Command::new("true").spawn().unwrap();
+        let dead = t.id();
+        t.wait().unwrap();
+        let me = std::process::id();
+        let dead_run = fake_run(dead, 1, None);
+        let live_run = fake_run(me, 2, None);
+        // Written long before this process started: its pid was reused since.
+        let reused_run = fake_run(me, 3, Some(std::time::UNIX_EPOCH + Duration::from_secs(86_400)));
+        let removed = remove_stale_runs();
+        for p in dead_run.iter().chain(&reused_run) {
+            assert!(!p.exists(), "{} kept", p.display());
+            assert!(removed.contains(&p.display().to_string()), "{} not reported in {removed:?}", p.display());
+        }
+        for p in &live_run {
+            assert!(p.exists(), "{} of a live launcher removed", p.display());
+        }
+        let _ = std::fs::remove_file(&live_run[0]);
+        let _ = std::fs::remove_dir_all(&live_run[1]);
+    }
+}
+
 type Svc = ipc::Service;
 
 /// Opens (or creates) a pub-sub service with the run's fixed capacities.
