@@ -421,3 +421,114 @@ fn children_of_a_killed_launcher_stop_and_swarm_clean_removes_its_leftovers() {
     assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
     drop(l);
 }
+
+/// One fault trial's draw: which agent dies how, at which step, under which policy.
+#[derive(Debug, Clone, Copy)]
+struct Trial {
+    policy: &'static str,
+    victim: u32,
+    signal: nix::sys::signal::Signal,
+    step: u64,
+}
+
+impl Trial {
+    /// Trial `i` of the series seeded by `seed` (splitmix64: reproducible, no dependency).
+    fn draw(seed: u64, i: u64) -> Trial {
+        use nix::sys::signal::Signal;
+        let mut z = seed.wrapping_add(i.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let mut next = || {
+            z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut x = z;
+            x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            x ^ (x >> 31)
+        };
+        Trial {
+            policy: ["abort", "continue"][(next() % 2) as usize],
+            victim: (next() % 3) as u32,
+            signal: [Signal::SIGKILL, Signal::SIGSTOP, Signal::SIGTERM][(next() % 3) as usize],
+            step: 1 + next() % 15,
+        }
+    }
+
+    /// The exit code the policy implies: an observer's loss is survivable only with "continue".
+    fn expected_code(&self) -> i32 {
+        if self.policy == "continue" && self.victim != 0 { 0 } else { 1 }
+    }
+}
+
+/// Runs one trial; returns the launcher's exit code, or what went wrong.
+fn fault_trial(d: &Path, i: u64, t: Trial) -> Result<i32, String> {
+    let f = slow_case4(
+        d,
+        &format!("trial{i}"),
+        &format!("\n[runtime]\nbarrier_timeout_ms = 1000\non_observer_failure = \"{}\"\n", t.policy),
+    );
+    let out = d.join(format!("trial{i}"));
+    let l = Launcher::start_logging(&["run", f.to_str().unwrap()], &out, "info,swarm_world=debug");
+    let pid = l.pid();
+    wait_for_world_log(&out, &format!("controls gathered step={}\n", t.step));
+    let all = children(pid);
+    let victim = agent_pid(pid, t.victim);
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(victim as i32), t.signal).map_err(|e| e.to_string())?;
+    let (code, err) = l.finish(Duration::from_secs(60));
+    let code = code.ok_or("the launcher was killed by a signal")?;
+    if code != t.expected_code() {
+        return Err(format!("exit code {code}, expected {}: {err}", t.expected_code()));
+    }
+    if let Some((p, cmd)) = all.iter().find(|(p, _)| Path::new(&format!("/proc/{p}")).exists()) {
+        return Err(format!("process {p} ({cmd}) left behind"));
+    }
+    if !leftovers(pid).is_empty() {
+        return Err(format!("left in /dev/shm or /tmp: {:?}", leftovers(pid)));
+    }
+    let s: serde_json::Value = std::fs::read(out.join("summary.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .ok_or("no readable summary.json")?;
+    match s["complete"].as_bool() {
+        Some(true) if !out.join("trajectory.csv").exists() => Err("complete without trajectory.csv".into()),
+        Some(true) if code != 0 => Err("a failed run marked complete".into()),
+        Some(false) if code == 0 => Err("a successful run marked incomplete".into()),
+        Some(_) => Ok(code),
+        None => Err(format!("summary.json without `complete`: {s}")),
+    }
+}
+
+/// Kills a random agent (SIGKILL, SIGSTOP or SIGTERM) at a random step, under
+/// a random policy, `SWARM_FAULT_TRIALS` times (default 20; seed
+/// `SWARM_FAULT_SEED`, default 0), and prints the outcome table.
+#[test]
+fn fault_trials_end_with_the_policy_exit_code_and_leave_nothing_behind() {
+    let trials: u64 = std::env::var("SWARM_FAULT_TRIALS").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
+    let seed: u64 = std::env::var("SWARM_FAULT_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or(0);
+    let d = tmp("fault-trials");
+    // (policy, victim kind, signal) -> (trials, passed, exit codes seen)
+    type Row = (u32, u32, Vec<i32>);
+    let mut table: std::collections::BTreeMap<(String, &str, String), Row> = Default::default();
+    let mut failures = Vec::new();
+    for i in 0..trials {
+        let t = Trial::draw(seed, i);
+        let r = fault_trial(&d, i, t);
+        let kind = if t.victim == 0 { "main" } else { "observer" };
+        let row = table.entry((t.policy.to_string(), kind, format!("{:?}", t.signal))).or_default();
+        row.0 += 1;
+        match r {
+            Ok(code) => {
+                row.1 += 1;
+                if !row.2.contains(&code) {
+                    row.2.push(code);
+                }
+            }
+            Err(e) => failures.push(format!("trial {i} {t:?}: {e}")),
+        }
+        let _ = std::fs::remove_dir_all(d.join(format!("trial{i}")));
+    }
+    let mut md =
+        String::from("| policy | victim | signal | trials | passed | exit codes |\n|---|---|---|---|---|---|\n");
+    for ((policy, kind, signal), (n, ok, codes)) in &table {
+        md += &format!("| {policy} | {kind} | {signal} | {n} | {ok} | {codes:?} |\n");
+    }
+    eprintln!("fault trials (seed {seed}):\n{md}");
+    assert!(failures.is_empty(), "{} of {trials} trials failed:\n{}", failures.len(), failures.join("\n"));
+}
