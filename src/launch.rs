@@ -49,12 +49,29 @@ fn terminate(p: &Proc) {
 /// process; registered once, on first use. Every later run of this process
 /// sees it, so an interrupted sweep or timing loop stops instead of going on.
 pub fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    stop_flag_init(false)
+}
+
+/// [`stop_flag`] for a process a user waits on (a sweep): a second SIGINT
+/// or SIGTERM, while the first is being honoured, ends it at once (exit 130).
+/// Not for the children of a run: a terminal's Ctrl-C reaches them too, and
+/// the launcher's own SIGTERM to the world must not cut its outputs short.
+pub fn stop_flag_forceable() -> anyhow::Result<Arc<AtomicBool>> {
+    stop_flag_init(true)
+}
+
+fn stop_flag_init(forceable: bool) -> anyhow::Result<Arc<AtomicBool>> {
     static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
     if let Some(f) = FLAG.get() {
         return Ok(f.clone());
     }
     let flag = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        if forceable {
+            // Runs before the flag is set, so only a second signal finds it set.
+            signal_hook::flag::register_conditional_shutdown(sig, 130, flag.clone())
+                .context("installing a signal handler")?;
+        }
         signal_hook::flag::register(sig, flag.clone()).context("installing a signal handler")?;
     }
     Ok(FLAG.get_or_init(|| flag).clone())

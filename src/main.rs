@@ -53,7 +53,7 @@ enum Command {
     /// Run scenarios over a range of seeds (single-process runs, JOBS at a
     /// time); write every run under DIR and a table to DIR/summary.md.
     #[command(
-        after_help = "Writes DIR/<scenario>[-<grid point>]-seed<N>/ per run, DIR/runs.csv (one row per run, every summary field),\nDIR/summary.csv and DIR/summary.md (per scenario and grid point: n, margin-violation rate, goal rate, and\nmean with 95% confidence interval of path length (m), time to goal (s), min distance (m), estimation RMSE (m),\nestimation NEES (2 = consistent filter), MPC solve time (us)). Resumable: runs whose directory already holds complete outputs of the same resolved\nscenario are not run again, so an interrupted sweep (Ctrl-C) finishes the rest when started again.\nExample: swarm sweep configs/case4.toml --seeds 0..10 --grid comm.drop_probability=0,0.5 --grid comm.delay_steps=0,5"
+        after_help = "Writes DIR/<scenario>[-<grid point>]-seed<N>/ per run, DIR/runs.csv (one row per run, every summary field),\nDIR/summary.csv and DIR/summary.md (per scenario and grid point: n, margin-violation rate, goal rate, and\nmean with 95% confidence interval of path length (m), time to goal (s), min distance (m), estimation RMSE (m),\nestimation NEES (2 = consistent filter), MPC solve time (us)). Resumable: runs whose directory already holds complete outputs of the same resolved\nscenario are not run again, so an interrupted sweep (Ctrl-C: the runs in progress finish, a second Ctrl-C stops at once) finishes the rest when started again.\nExample: swarm sweep configs/case4.toml --seeds 0..10 --grid comm.drop_probability=0,0.5 --grid comm.delay_steps=0,5"
     )]
     Sweep {
         /// Scenario TOML files.
@@ -319,6 +319,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Sweep { scenarios, seeds, grid, multi_process, jobs, out } => {
+            // Ctrl-C lets the runs in progress finish and leaves the rest for the next invocation.
+            swarm::launch::stop_flag_forceable()?;
             let range = parse_seed_range(&seeds).map_err(InvalidInput)?;
             if range.end() - range.start() >= 10_000_000 {
                 return Err(InvalidInput(format!("--seeds {seeds:?}: at most 10000000 seeds per sweep")).into());
@@ -344,6 +346,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             write("summary.csv", &swarm::sweep::summary_csv(&rows))?;
             write("runs.csv", &swarm::sweep::runs_csv(&tasks, &results))?;
             print!("{md}");
+            if swarm::launch::stop_requested() {
+                return Err(anyhow::anyhow!(
+                    "interrupted by a signal: {} of {} runs done; the same command runs the rest",
+                    tasks.len() - failed,
+                    tasks.len()
+                ));
+            }
             if failed > 0 {
                 return Err(anyhow::anyhow!(
                     "{failed} of {} runs failed (each is listed above, and in {}/runs.csv)",

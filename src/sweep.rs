@@ -151,8 +151,8 @@ pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> 
                         i
                     };
                     let Some(t) = tasks.get(i) else { break };
-                    if multi_process && crate::launch::stop_requested() {
-                        // Interrupted: leave the remaining runs for the next invocation.
+                    if crate::launch::stop_requested() {
+                        // Interrupted: the runs in progress finish; the rest wait for the next invocation.
                         break;
                     }
                     let dir = out.join(&t.dir);
