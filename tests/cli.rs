@@ -609,3 +609,27 @@ fn run_shows_a_step_counter_on_a_terminal_and_nothing_otherwise() {
         assert!(!String::from_utf8_lossy(&plain.stderr).contains("at most"), "a counter without a terminal{mode}");
     }
 }
+
+#[test]
+fn a_failed_sweep_run_is_printed_without_a_terminal_and_counted_in_the_table() {
+    let d = tmp("sweep-failed");
+    let f = short_case4(&d, "c", "alpha = 1.0");
+    let out = d.join("sw");
+    // Both seeds of the second grid point fail on purpose (robot 1 at step 3); stderr is a pipe.
+    let o = swarm()
+        .args(["sweep", "--seeds", "0..2", "--jobs", "2", "--grid"])
+        .arg("runtime.inject_failures=[],[{robot = 1, step = 3}]")
+        .arg("--out")
+        .arg(&out)
+        .arg(&f)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", stderr_of(&o));
+    let e = stderr_of(&o);
+    assert_eq!(e.lines().filter(|l| l.starts_with("failed: ")).count(), 2, "{e}");
+    assert!(e.contains("injected failure at step 3"), "{e}");
+    let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    let rows: Vec<&str> = md.lines().skip(2).collect();
+    assert_eq!(rows.len(), 2, "{md}");
+    assert!(rows[0].contains("| 2 | 0 |") && rows[1].contains("| 0 | 2 |"), "n and failed per row: {md}");
+}
