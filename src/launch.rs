@@ -114,6 +114,10 @@ pub fn run_multi_process_reporting(
     }
     crate::clear_outputs(dir)?;
     std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("creating {}", dir.display()))?;
+    // An earlier run's link reports must not stand in for a robot that reports nothing now.
+    for id in 0..swarm_common::messages::MAX_ROBOTS {
+        let _ = std::fs::remove_file(dir.join("logs").join(format!("links-agent-{id}.json")));
+    }
     crate::write_atomic(&dir.join("provenance.json"), &(serde_json::to_string_pretty(&crate::provenance())? + "\n"))?;
     let scenario_path = dir.join("scenario.toml");
     crate::write_atomic(&scenario_path, &toml::to_string(s).context("encoding the scenario")?)?;
@@ -126,6 +130,7 @@ pub fn run_multi_process_reporting(
     let summary: Option<Summary> = std::fs::read(&summary_path).ok().and_then(|b| serde_json::from_slice(&b).ok());
     match (summary, error) {
         (Some(mut summary), None) => {
+            summary.comm = swarm_world::record::CommSummary::from_reports(&link_reports(dir, s.robot_count()));
             summary.wall_s = started.elapsed().as_secs_f64();
             crate::write_atomic(&summary_path, &(serde_json::to_string_pretty(&summary)? + "\n"))?;
             let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();
@@ -281,6 +286,52 @@ fn supervise(
         Some(f) => Err(anyhow!(f)),
         None => Ok(()),
     }
+}
+
+/// One robot's incoming-link counters as its process reports them at the end
+/// of the episode (`logs/links-agent-<id>.json`), indexed by sender.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+pub struct LinkReport(Vec<[u64; 7]>);
+
+impl LinkReport {
+    /// The report of `counters`.
+    pub fn of(counters: &[swarm_common::messages::LinkCounters]) -> Self {
+        LinkReport(
+            counters
+                .iter()
+                .map(|c| {
+                    let n = |v: u32| u64::from(v);
+                    [n(c.sent), n(c.delivered), n(c.dropped), n(c.delayed), n(c.too_late), n(c.duplicated), c.delay_sum]
+                })
+                .collect(),
+        )
+    }
+
+    fn counters(&self) -> Vec<swarm_common::messages::LinkCounters> {
+        let t = |v: u64| u32::try_from(v).unwrap_or(u32::MAX);
+        self.0
+            .iter()
+            .map(|c| swarm_common::messages::LinkCounters {
+                sent: t(c[0]),
+                delivered: t(c[1]),
+                dropped: t(c[2]),
+                delayed: t(c[3]),
+                too_late: t(c[4]),
+                duplicated: t(c[5]),
+                delay_sum: c[6],
+            })
+            .collect()
+    }
+}
+
+/// The link reports the robots of the run in `dir` left (robots that did not finish left none).
+fn link_reports(dir: &Path, robots: usize) -> Vec<(u32, Vec<swarm_common::messages::LinkCounters>)> {
+    (0..robots as u32)
+        .filter_map(|id| {
+            let text = std::fs::read(dir.join("logs").join(format!("links-agent-{id}.json"))).ok()?;
+            Some((id, serde_json::from_slice::<LinkReport>(&text).ok()?.counters()))
+        })
+        .collect()
 }
 
 /// The robots the world's summary lists as lost.

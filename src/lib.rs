@@ -58,6 +58,10 @@ pub fn load_scenario_overridden(path: Option<&Path>, sets: &[String], flag: &str
     } else {
         format!("{origin} with {}", sets.iter().map(|s| format!("{flag} {s}")).collect::<Vec<_>>().join(" "))
     };
+    let mut s = s;
+    s.validate().map_err(|e| ScenarioError::Config(origin.clone(), e))?;
+    // Generated observers become listed ones; checked again with them in place.
+    s.expand_swarm();
     s.validate().map_err(|e| ScenarioError::Config(origin, e))?;
     Ok(s)
 }

@@ -444,12 +444,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             let mut ports = swarm_common::ipc::RobotPorts::open(&run, id, s.robot_count(), barrier)?;
             match swarm_agent::process::run(&s, id, &mut ports) {
-                Ok((steps, robot)) => {
-                    tracing::info!(robot = id, steps, "done");
+                Ok(done) => {
+                    tracing::info!(robot = id, steps = done.steps, "done");
                     // The main robot writes its particle snapshots next to the run's other outputs.
-                    if let (Some(csv), Some(dir)) = (robot.particles_csv(), proc.logs.parent()) {
+                    if let (Some(csv), Some(dir)) = (done.robot.particles_csv(), proc.logs.parent()) {
                         swarm::write_atomic(&dir.join("particles.csv"), &csv)?;
                     }
+                    // Its links' counters, once, for the launcher to put into summary.json.
+                    let report = serde_json::to_string(&swarm::launch::LinkReport::of(&done.links))?;
+                    swarm::write_atomic(&proc.logs.join(format!("links-agent-{id}.json")), &report)?;
                     Ok(())
                 }
                 Err(e) => {

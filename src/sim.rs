@@ -94,10 +94,15 @@ pub fn run_streaming_reporting(
         // more than a robot that only saw another leave.
         let mut particles = None;
         let mut failures = Vec::new();
+        let mut reports = Vec::new();
         for (id, thread) in robots.into_iter().enumerate() {
             match thread.join() {
-                Ok(Ok((_, robot))) if id == 0 => particles = robot.particles_csv(),
-                Ok(Ok(_)) => {}
+                Ok(Ok(done)) => {
+                    if id == 0 {
+                        particles = done.robot.particles_csv();
+                    }
+                    reports.push((id as u32, done.links));
+                }
                 // Dropped by the world ("continue"): recorded in the summary, not a failure.
                 Ok(Err(_)) if lost.contains(&(id as u32)) => {}
                 Ok(Err(e)) => {
@@ -117,6 +122,7 @@ pub fn run_streaming_reporting(
             return Err(e);
         }
         let mut summary = run.summary;
+        summary.comm = swarm_world::record::CommSummary::from_reports(&reports);
         summary.wall_s = started.elapsed().as_secs_f64();
         Ok(Outcome { summary, particles })
     })

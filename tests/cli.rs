@@ -255,7 +255,8 @@ fn validate_names_every_error_class() {
         ("wrong type", "dt = \"fast\"\n", "dt"),
         ("out of range", "[comm]\ndrop_probability = 1.5\n", "comm.drop_probability = 1.5"),
         ("non-finite", "[obstacle]\nposition = [nan, 0.0]\n", "obstacle.position[0] = NaN"),
-        ("capacity", &"[[observers]]\nstart = [0.0, 0.0]\n".repeat(16), "at most 16 robots"),
+        ("capacity", &"[[observers]]\nstart = [0.0, 0.0]\n".repeat(128), "at most 128 robots"),
+        ("capacity of a generated swarm", "[swarm]\nobservers = 200\n", "swarm.observers = 200"),
         ("inconsistent sizes", "[planner]\nmi_particles = 50\n[filter]\nparticles = 20\n", "planner.mi_particles = 50"),
         ("bad link", "[[comm.links]]\nfrom = 0\nto = 5\n", "comm.links[0].from/to"),
     ];

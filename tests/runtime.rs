@@ -532,3 +532,27 @@ fn fault_trials_end_with_the_policy_exit_code_and_leave_nothing_behind() {
     eprintln!("fault trials (seed {seed}):\n{md}");
     assert!(failures.is_empty(), "{} of {trials} trials failed:\n{}", failures.len(), failures.join("\n"));
 }
+
+#[test]
+fn a_128_robot_swarm_runs_in_both_modes_byte_identical_leaving_nothing_behind() {
+    let d = tmp("swarm128");
+    let (mp, ip) = (d.join("mp"), d.join("ip"));
+    // Few particles and steps: the point is the capacity (129 processes, every service at full size).
+    let args = ["run", "configs/swarm128.toml", "--set", "max_steps=4", "--set", "filter.particles=200"];
+    let l = Launcher::start(&args, &mp);
+    let pid = l.pid();
+    let (code, err) = l.finish(Duration::from_secs(180));
+    assert_eq!(code, Some(0), "{err}");
+    assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
+    assert!(children(pid).is_empty(), "{:?}", children(pid));
+    let mut in_process = args.to_vec();
+    in_process.push("--in-process");
+    let (code, err) = Launcher::start(&in_process, &ip).finish(Duration::from_secs(180));
+    assert_eq!(code, Some(0), "{err}");
+    let a = std::fs::read(mp.join("trajectory.csv")).unwrap();
+    assert!(a == std::fs::read(ip.join("trajectory.csv")).unwrap(), "multi-process trajectory differs");
+    assert_eq!(String::from_utf8_lossy(&a).lines().filter(|l| l.starts_with("0,")).count(), 1 + 128);
+    let (sa, sb) = (summary(&mp), summary(&ip));
+    assert_eq!(strip_timing(sa.clone()), strip_timing(sb));
+    assert_eq!(sa["comm"]["links"].as_array().unwrap().len(), 128 * 127, "every link reported once");
+}

@@ -6,7 +6,7 @@
 use crate::Robot;
 use swarm_common::comm::FaultyLink;
 use swarm_common::config::Scenario;
-use swarm_common::messages::{RobotInput, StepInput};
+use swarm_common::messages::{LinkCounters, RobotInput, StepInput};
 use swarm_common::transport::RobotLink;
 
 /// Why a robot stopped before the end of the episode.
@@ -25,9 +25,20 @@ pub enum AgentError<E: std::error::Error + 'static> {
     },
 }
 
-/// Runs robot `id` until the world says the episode is over. Returns the
-/// steps taken and the robot (for its particle snapshots).
-pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: L) -> Result<(u64, Robot), AgentError<L::Error>> {
+/// A robot at the end of its episode.
+#[derive(Debug)]
+pub struct Finished {
+    /// Steps taken.
+    pub steps: u64,
+    /// The robot (for its particle snapshots).
+    pub robot: Robot,
+    /// Its incoming links' counters, indexed by sender, reported once at the
+    /// end rather than on every control message (they would make it O(robots)).
+    pub links: Vec<LinkCounters>,
+}
+
+/// Runs robot `id` until the world says the episode is over.
+pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: L) -> Result<Finished, AgentError<L::Error>> {
     let mut link = FaultyLink::new(link, &scenario.comm, scenario.seed, id, scenario.robot_count());
     let mut robot = Robot::new(scenario, id);
     let mut steps = 0;
@@ -42,7 +53,7 @@ pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: L) -> Result<(u64, 
             }
             RobotInput::EndOfEpisode { step } => {
                 tracing::info!(robot = id, step, "episode over");
-                return Ok((steps, robot));
+                return Ok(Finished { steps, robot, links: link.counters().to_vec() });
             }
             // Transports keep track of lost peers themselves.
             RobotInput::PeerLost { .. } => {}

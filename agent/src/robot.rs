@@ -204,7 +204,6 @@ impl Robot {
             iterations: sol.iterations as u32,
             fused,
             solve_us,
-            links: Default::default(),
         };
         let mut plan = Plan { step: input.step, robot: self.id, len: sol.positions.len() as u32, ..Plan::default() };
         for (dst, p) in plan.positions.iter_mut().zip(&sol.positions) {

@@ -260,9 +260,13 @@ pub struct LinkModel {
     bad: bool,
 }
 
-/// Stream id of the link `from -> to`.
+/// Stream id of the link `from -> to`. Links among the first 16 robots (the
+/// old capacity) keep their ids, so their fault draws did not change when the
+/// capacity grew; every other link has an id above those.
 fn link_index(from: u32, to: u32) -> u64 {
-    from as u64 * MAX_ROBOTS as u64 + to as u64
+    const OLD: u64 = 16;
+    let (from, to) = (u64::from(from), u64::from(to));
+    if from < OLD && to < OLD { from * OLD + to } else { OLD * OLD + from * MAX_ROBOTS as u64 + to }
 }
 
 /// Added to a link's stream id for its duplicate draws.
@@ -317,8 +321,9 @@ impl LinkModel {
 /// Fault injection as a layer over any robot transport: the peers' broadcasts
 /// the transport delivers pass through each incoming link's [`LinkModel`],
 /// delayed messages are held until their delivery step, and the per-link
-/// counters ride on the robot's control message. The robot above it sees
-/// only what a real, imperfect network would hand it.
+/// counters are kept here, reported once at the end of the episode
+/// ([`FaultyLink::counters`]). The robot above it sees only what a real,
+/// imperfect network would hand it.
 #[derive(Debug)]
 pub struct FaultyLink<L> {
     inner: L,
@@ -327,7 +332,7 @@ pub struct FaultyLink<L> {
     /// Messages in flight: (delivery step, whether a second copy, message).
     queue: Vec<(u64, bool, Measurement)>,
     max_lag: u64,
-    counters: [LinkCounters; MAX_ROBOTS],
+    counters: Vec<LinkCounters>,
     /// Where this robot is this step (the receiver's end of every link), m.
     position: [f64; 2],
 }
@@ -342,14 +347,14 @@ impl<L: RobotLink> FaultyLink<L> {
             links,
             queue: Vec::new(),
             max_lag: comm.max_lag_steps,
-            counters: [LinkCounters::default(); MAX_ROBOTS],
+            counters: vec![LinkCounters::default(); robots],
             position: [0.0; 2],
         }
     }
 
     /// Cumulative counters of every incoming link, indexed by sender.
-    pub fn counters(&self) -> [LinkCounters; MAX_ROBOTS] {
-        self.counters
+    pub fn counters(&self) -> &[LinkCounters] {
+        &self.counters
     }
 
     /// Offers this step's broadcasts (the receiver is at `position`) and returns
@@ -427,8 +432,7 @@ impl<L: RobotLink> RobotLink for FaultyLink<L> {
         let got = self.inner.gather_measurements(step)?;
         Ok(self.receive(step, self.position, &got))
     }
-    fn send_control(&mut self, mut c: Control, p: Plan) -> Result<(), L::Error> {
-        c.links = self.counters;
+    fn send_control(&mut self, c: Control, p: Plan) -> Result<(), L::Error> {
         self.inner.send_control(c, p)
     }
     fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, L::Error> {

@@ -19,7 +19,7 @@
 //! existed is lost, so the subscriber is the source of truth). A sender that
 //! does not arrive within the timeout makes the barrier fail, naming it.
 
-use crate::messages::{Control, MAX_ROBOTS, Measurement, Plan, RobotInput, StepInput};
+use crate::messages::{Control, Measurement, Plan, RobotInput, StepInput};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -251,12 +251,46 @@ mod stale_tests {
 
 type Svc = ipc::Service;
 
-/// Opens (or creates) a pub-sub service with the run's fixed capacities.
+/// Capacities of one run's services, from its robot count: a 4-robot run
+/// does not pay for the largest swarm.
+#[derive(Debug, Clone, Copy)]
+struct Capacity {
+    robots: usize,
+}
+
+impl Capacity {
+    /// Every robot and the world.
+    fn nodes(self) -> usize {
+        self.robots + 1
+    }
+    /// (publishers, subscribers, buffer) of `swarm/input/<id>`: a step, the
+    /// peers lost at it and the end of the episode may queue up.
+    fn input(self) -> (usize, usize, usize) {
+        (1, 1, self.robots + 8)
+    }
+    /// `swarm/control`: the hellos before the first input, then one per step.
+    fn control(self) -> (usize, usize, usize) {
+        (self.robots, 1, 8)
+    }
+    /// `swarm/measurement`: every robot to every robot and the world, at most
+    /// one step ahead of the reader (the world keeps only the newest).
+    fn measurement(self) -> (usize, usize, usize) {
+        (self.robots, self.robots + 1, 4)
+    }
+    /// `swarm/plan`: read by the peers one step later.
+    fn plan(self) -> (usize, usize, usize) {
+        (self.robots, self.robots, 4)
+    }
+}
+
+/// Opens (or creates) a pub-sub service with the run's capacities.
+/// `buffer`: samples a subscriber holds per publisher (each connection carries
+/// about one message per step, so a few suffice at any swarm size).
 fn pubsub<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
     node: &Node<Svc>,
     name: &str,
-    publishers: usize,
-    subscribers: usize,
+    cap: Capacity,
+    (publishers, subscribers, buffer): (usize, usize, usize),
 ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>, IpcError> {
     let sname = ServiceName::new(name).map_err(ice(format!("service name {name}")))?;
     // Creation can race between processes; retry a few times.
@@ -267,8 +301,8 @@ fn pubsub<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
             .publish_subscribe::<T>()
             .max_publishers(publishers)
             .max_subscribers(subscribers)
-            .max_nodes(MAX_ROBOTS + 2)
-            .subscriber_max_buffer_size(4 * MAX_ROBOTS)
+            .max_nodes(cap.nodes())
+            .subscriber_max_buffer_size(buffer)
             .history_size(0)
             .open_or_create()
         {
@@ -280,16 +314,20 @@ fn pubsub<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
     Err(IpcError::Iceoryx { what: format!("open service {name}"), detail: last.unwrap_or_default() })
 }
 
-fn event(node: &Node<Svc>, name: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, IpcError> {
+fn event(
+    node: &Node<Svc>,
+    name: &str,
+    cap: Capacity,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, IpcError> {
     let sname = ServiceName::new(name).map_err(ice(format!("service name {name}")))?;
     let mut last = None;
     for _ in 0..50 {
         match node
             .service_builder(&sname)
             .event()
-            .max_notifiers(MAX_ROBOTS + 1)
-            .max_listeners(MAX_ROBOTS + 1)
-            .max_nodes(MAX_ROBOTS + 2)
+            .max_notifiers(cap.nodes())
+            .max_listeners(cap.nodes())
+            .max_nodes(cap.nodes())
             .open_or_create()
         {
             Ok(f) => return Ok(f),
@@ -431,22 +469,24 @@ impl WorldPorts {
     pub fn open(run: &RunId, robots: usize, barrier: LockstepBarrier) -> Result<Self, IpcError> {
         let config = run.config()?;
         let node = node(&config, "world")?;
+        let cap = Capacity { robots };
         let n = robots;
         let mut inputs = Vec::new();
         for i in 0..n {
-            let f = pubsub::<RobotInput>(&node, &format!("swarm/input/{i}"), 1, 1)?;
+            let f = pubsub::<RobotInput>(&node, &format!("swarm/input/{i}"), cap, cap.input())?;
             inputs.push(f.publisher_builder().create().map_err(ice("input publisher"))?);
         }
-        let controls = pubsub::<Control>(&node, "swarm/control", MAX_ROBOTS, 1)?
+        let controls = pubsub::<Control>(&node, "swarm/control", cap, cap.control())?
             .subscriber_builder()
             .create()
             .map_err(ice("control subscriber"))?;
-        let measurements = pubsub::<Measurement>(&node, "swarm/measurement", MAX_ROBOTS, MAX_ROBOTS + 1)?
+        let measurements = pubsub::<Measurement>(&node, "swarm/measurement", cap, cap.measurement())?
             .subscriber_builder()
             .create()
             .map_err(ice("measurement subscriber"))?;
-        let wake_robots = event(&node, "swarm/wake/robots")?.notifier_builder().create().map_err(ice("notifier"))?;
-        let listener = event(&node, "swarm/wake/world")?.listener_builder().create().map_err(ice("listener"))?;
+        let wake_robots =
+            event(&node, "swarm/wake/robots", cap)?.notifier_builder().create().map_err(ice("notifier"))?;
+        let listener = event(&node, "swarm/wake/world", cap)?.listener_builder().create().map_err(ice("listener"))?;
         Ok(WorldPorts {
             _node: node,
             inputs,
@@ -560,25 +600,26 @@ impl RobotPorts {
     pub fn open(run: &RunId, id: u32, robots: usize, barrier: LockstepBarrier) -> Result<Self, IpcError> {
         let config = run.config()?;
         let node = node(&config, &format!("agent-{id}"))?;
-        let input = pubsub::<RobotInput>(&node, &format!("swarm/input/{id}"), 1, 1)?
+        let cap = Capacity { robots };
+        let input = pubsub::<RobotInput>(&node, &format!("swarm/input/{id}"), cap, cap.input())?
             .subscriber_builder()
             .create()
             .map_err(ice("input subscriber"))?;
         // One subscriber more than robots: the world watches who broadcast.
-        let meas = pubsub::<Measurement>(&node, "swarm/measurement", MAX_ROBOTS, MAX_ROBOTS + 1)?;
+        let meas = pubsub::<Measurement>(&node, "swarm/measurement", cap, cap.measurement())?;
         let meas_sub = meas.subscriber_builder().create().map_err(ice("measurement subscriber"))?;
         let meas_pub = meas.publisher_builder().create().map_err(ice("measurement publisher"))?;
-        let control = pubsub::<Control>(&node, "swarm/control", MAX_ROBOTS, 1)?
+        let control = pubsub::<Control>(&node, "swarm/control", cap, cap.control())?
             .publisher_builder()
             .create()
             .map_err(ice("control publisher"))?;
-        let plan_service = pubsub::<Plan>(&node, "swarm/plan", MAX_ROBOTS, MAX_ROBOTS)?;
+        let plan_service = pubsub::<Plan>(&node, "swarm/plan", cap, cap.plan())?;
         let plans = plan_service.subscriber_builder().create().map_err(ice("plan subscriber"))?;
         let plan = plan_service.publisher_builder().create().map_err(ice("plan publisher"))?;
-        let robots_ev = event(&node, "swarm/wake/robots")?;
+        let robots_ev = event(&node, "swarm/wake/robots", cap)?;
         let listener = robots_ev.listener_builder().create().map_err(ice("listener"))?;
         let wake_robots = robots_ev.notifier_builder().create().map_err(ice("notifier"))?;
-        let wake_world = event(&node, "swarm/wake/world")?.notifier_builder().create().map_err(ice("notifier"))?;
+        let wake_world = event(&node, "swarm/wake/world", cap)?.notifier_builder().create().map_err(ice("notifier"))?;
         Ok(RobotPorts {
             _node: node,
             id,

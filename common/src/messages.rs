@@ -7,8 +7,9 @@
 use crate::Vec2;
 use iceoryx2::prelude::ZeroCopySend;
 
-/// Most robots (main plus observers) a scenario may have.
-pub const MAX_ROBOTS: usize = 16;
+/// Most robots (main plus observers) a scenario may have. No message is
+/// sized by it: the transport's capacities follow each run's robot count.
+pub const MAX_ROBOTS: usize = 128;
 /// Longest MPC horizon a plan message can carry, steps.
 pub const MAX_HORIZON: usize = 64;
 
@@ -111,8 +112,6 @@ pub struct Control {
     pub fused: u32,
     /// Planner wall time, microseconds (reporting only, never used in decisions).
     pub solve_us: f64,
-    /// This robot's incoming-link counters, indexed by sender.
-    pub links: [LinkCounters; MAX_ROBOTS],
 }
 
 /// A robot's planned positions over the horizon, for logging and for peers.

@@ -21,6 +21,8 @@ pub enum Purpose {
     LinkFaults = 4,
     /// One robot's planner (candidate sampling).
     Planner = 5,
+    /// The `random` layout of generated observers (`[swarm]`).
+    SwarmLayout = 6,
 }
 
 /// Returns the generator for `purpose` of entity `id` (robot id, or link index).

@@ -82,15 +82,17 @@ pub struct CommSummary {
 }
 
 impl CommSummary {
-    fn from_controls(controls: &[Control], robots: usize) -> Self {
+    /// The statistics of every receiver's report: (receiver, its incoming
+    /// links' counters indexed by sender).
+    pub fn from_reports(reports: &[(u32, Vec<swarm_common::messages::LinkCounters>)]) -> Self {
         let mut links = Vec::new();
         let mut total = LinkStats::default();
         let mut delay_sum = 0u64;
         let mut pairs: Vec<(u32, u32, swarm_common::messages::LinkCounters)> = Vec::new();
-        for c in controls {
-            for (from, k) in c.links.iter().enumerate().take(robots) {
-                if from as u32 != c.robot {
-                    pairs.push((from as u32, c.robot, *k));
+        for (to, counters) in reports {
+            for (from, k) in counters.iter().enumerate() {
+                if from as u32 != *to {
+                    pairs.push((from as u32, *to, *k));
                 }
             }
         }
@@ -161,7 +163,8 @@ pub struct Summary {
     pub mpc_status: StatusCounts,
     /// Accelerations or speeds the world had to clip.
     pub saturations: u64,
-    /// Measurement broadcast statistics.
+    /// Measurement broadcast statistics, from the robots' end-of-episode
+    /// reports (empty when the run was cut short before they reported).
     pub comm: CommSummary,
     /// Robots dropped from the swarm during the run
     /// (`runtime.on_observer_failure = "continue"`), in the order they were lost.
@@ -206,8 +209,6 @@ pub struct Recorder {
     status: StatusCounts,
     reached: Option<u64>,
     last_main: Option<Vec2>,
-    /// Each robot's last control (by id): its link counters go into the summary.
-    last_controls: Vec<Option<Control>>,
     lost: Vec<LostRobot>,
 }
 
@@ -258,7 +259,6 @@ impl Recorder {
             status: StatusCounts::default(),
             reached: None,
             last_main: None,
-            last_controls: vec![None; s.robot_count()],
             lost: Vec::new(),
         }
     }
@@ -283,9 +283,6 @@ impl Recorder {
         if let Some(cs) = controls {
             self.steps += 1;
             for c in cs {
-                if let Some(last) = self.last_controls.get_mut(c.robot as usize) {
-                    *last = Some(*c);
-                }
                 if c.robot == MAIN_ROBOT {
                     let e = Vec2::new(c.estimate_mean[0], c.estimate_mean[1]);
                     let d = e - obs.position;
@@ -340,10 +337,7 @@ impl Recorder {
             observer_plan_us: Timing::of(&self.observer_us),
             mpc_status: self.status,
             saturations: world.saturations,
-            comm: CommSummary::from_controls(
-                &self.last_controls.iter().flatten().copied().collect::<Vec<_>>(),
-                self.robots,
-            ),
+            comm: CommSummary::default(),
             lost_robots: self.lost.clone(),
             complete,
             wall_s: 0.0,
