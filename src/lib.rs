@@ -5,6 +5,7 @@ pub mod launch;
 pub mod mpc_cli;
 pub mod plot;
 pub mod replay;
+pub mod scale;
 pub mod sim;
 pub mod sweep;
 

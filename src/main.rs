@@ -84,6 +84,19 @@ enum Command {
         #[arg(long, default_value_t = 5, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
         repeats: usize,
     },
+    /// Measure how a step's cost grows with the swarm: case 4 with N - 1 observers on a ring,
+    /// N = each of --robots, in both modes; write DIR/scale.csv, DIR/scale.md and DIR/scale.svg.
+    Scale {
+        /// Swarm sizes (robots, main robot included), comma-separated, each 1..=128.
+        #[arg(long, default_value = "1,4,8,16,32,64,128", value_delimiter = ',')]
+        robots: Vec<usize>,
+        /// Override a scenario field of the base (case 4), e.g. `--set max_steps=20` (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// Output directory.
+        #[arg(long, default_value = "runs/scale")]
+        out: PathBuf,
+    },
     /// Draw SVG figures (trajectories, distance, estimate error) of one or more run directories.
     Plot {
         /// Run directories (each with trajectory.csv and summary.json); several are overlaid.
@@ -372,6 +385,37 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 Some(d) => Err(anyhow::anyhow!("{}: replay differs: {d}", run.display())),
             },
         },
+        Command::Scale { robots, sets, out } => {
+            if let Some(n) = robots.iter().find(|&&n| n == 0 || n > swarm_common::messages::MAX_ROBOTS) {
+                return Err(InvalidInput(format!(
+                    "--robots {n}: expected sizes in 1..={}",
+                    swarm_common::messages::MAX_ROBOTS
+                ))
+                .into());
+            }
+            output_dir("--out", &out)?;
+            let base = swarm::load_scenario_with(None, &sets).map_err(|e| InvalidInput(e.to_string()))?;
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let points = swarm::scale::run(&base, &robots, &out)?;
+            let md = swarm::scale::table(&points);
+            std::fs::write(out.join("scale.csv"), swarm::scale::csv(&points)).context("writing scale.csv")?;
+            std::fs::write(out.join("scale.md"), &md).context("writing scale.md")?;
+            let series: Vec<swarm::plot::ScaleSeries> = ["multi-process", "in-process"]
+                .into_iter()
+                .map(|mode| {
+                    let pts: Vec<(usize, f64)> = points
+                        .iter()
+                        .filter(|p| p.mode == mode)
+                        .map(|p| (p.robots, p.summary.step_us.median))
+                        .collect();
+                    let e = swarm::scale::growth_exponent(&pts);
+                    (mode, pts, e)
+                })
+                .collect();
+            swarm::plot::write_scale_figure(&series, &out.join("scale.svg")).context("drawing scale.svg")?;
+            print!("{md}");
+            Ok(())
+        }
         Command::Plot { runs, out } => {
             for r in &runs {
                 if !r.join("trajectory.csv").is_file() {

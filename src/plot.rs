@@ -685,6 +685,49 @@ fn estimate_error_figure(runs: &[Run]) -> Figure {
     }
 }
 
+/// One mode's line of the scale figure: its name, (robots, median step us) and fitted exponent.
+pub type ScaleSeries<'a> = (&'a str, Vec<(usize, f64)>, Option<f64>);
+
+/// The scale figure: median step wall time against robots, both on log scales
+/// (log2 of the robots, log10 of the time in ms), one line per mode, the fitted
+/// growth exponent in the legend.
+pub fn write_scale_figure(series: &[ScaleSeries<'_>], path: &Path) -> Result<()> {
+    register_font()?;
+    let lines = series
+        .iter()
+        .enumerate()
+        .map(|(i, (mode, pts, exponent))| {
+            let points = pts.iter().map(|(n, us)| ((*n as f64).log2(), (us / 1000.0).log10())).collect();
+            let label = match exponent {
+                Some(e) => format!("{mode}: ~ N^{e:.2}"),
+                None => (*mode).to_string(),
+            };
+            Series::new(run_color(i), 2, Dash::Solid, points).label(label)
+        })
+        .collect();
+    let markers = series
+        .iter()
+        .enumerate()
+        .flat_map(|(i, (_, pts, _))| {
+            pts.iter().map(move |(n, us)| Marker {
+                pos: ((*n as f64).log2(), (us / 1000.0).log10()),
+                color: run_color(i).to_rgba(),
+                radius: 3,
+            })
+        })
+        .collect();
+    Figure {
+        title: "Step wall time against swarm size",
+        x_desc: "log2 robots",
+        y_desc: "log10 median step wall time (ms)",
+        size: LINE_CHART_SIZE,
+        equal_aspect: false,
+        series: lines,
+        markers,
+    }
+    .draw(path)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

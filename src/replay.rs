@@ -105,9 +105,8 @@ pub fn replay(dir: &Path) -> anyhow::Result<Option<String>> {
     let mut b = serde_json::to_value(&outcome.summary)?;
     for v in [&mut a, &mut b] {
         if let Some(m) = v.as_object_mut() {
-            for k in ["mpc_solve_us", "observer_plan_us", "wall_s"] {
-                m.remove(k);
-            }
+            // Timing fields (`*_us`, `wall_s`) are the only ones that may differ.
+            m.retain(|k, _| !k.ends_with("_us") && k != "wall_s");
         }
     }
     if a != b {

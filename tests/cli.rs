@@ -11,10 +11,9 @@ fn tmp(name: &str) -> swarm::TempDir {
     swarm::TempDir::new("swarm-test", name).unwrap()
 }
 
+/// The summary without its timing fields (`*_us`, `wall_s`: the only ones that may differ).
 fn strip_timing(mut v: serde_json::Value) -> serde_json::Value {
-    for k in ["mpc_solve_us", "observer_plan_us", "wall_s"] {
-        v.as_object_mut().unwrap().remove(k);
-    }
+    v.as_object_mut().unwrap().retain(|k, _| !k.ends_with("_us") && k != "wall_s");
     v
 }
 

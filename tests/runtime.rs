@@ -129,10 +129,9 @@ fn wait_until_stepped(out: &Path) {
     wait_for_world_log(out, "controls gathered");
 }
 
+/// The summary without its timing fields (`*_us`, `wall_s`: the only ones that may differ).
 fn strip_timing(mut v: serde_json::Value) -> serde_json::Value {
-    for k in ["mpc_solve_us", "observer_plan_us", "wall_s"] {
-        v.as_object_mut().unwrap().remove(k);
-    }
+    v.as_object_mut().unwrap().retain(|k, _| !k.ends_with("_us") && k != "wall_s");
     v
 }
 

@@ -138,6 +138,7 @@ impl Robot {
     /// another process is untrusted).
     pub fn act(&mut self, received: &[Measurement]) -> (Control, Plan) {
         let input = self.input.take().expect("act() called before sense()");
+        let filter_started = Instant::now();
         let own = input.measurement;
         let mut fused = 0;
         if let Some(model) = self.model_of(&own) {
@@ -175,6 +176,7 @@ impl Robot {
             let ps = self.filter.subsample(SNAPSHOT_PARTICLES.min(self.filter.particles().len()));
             self.snapshots.push((input.step, ps.iter().map(|p| [p[0], p[1]]).collect()));
         }
+        let mut filter_us = filter_started.elapsed().as_secs_f64() * 1e6;
         let prob = self.problem(&input, &estimate);
         let started = Instant::now();
         let sol: MpcSolution = match &mut self.planner {
@@ -192,7 +194,9 @@ impl Robot {
             }
         };
         let solve_us = started.elapsed().as_secs_f64() * 1e6;
+        let resample_started = Instant::now();
         self.filter.resample_if_needed();
+        filter_us += resample_started.elapsed().as_secs_f64() * 1e6;
         let c = &estimate.cov;
         let control = Control {
             step: input.step,
@@ -204,6 +208,7 @@ impl Robot {
             iterations: sol.iterations as u32,
             fused,
             solve_us,
+            filter_us,
         };
         let mut plan = Plan { step: input.step, robot: self.id, len: sol.positions.len() as u32, ..Plan::default() };
         for (dst, p) in plan.positions.iter_mut().zip(&sol.positions) {

@@ -112,6 +112,8 @@ pub struct Control {
     pub fused: u32,
     /// Planner wall time, microseconds (reporting only, never used in decisions).
     pub solve_us: f64,
+    /// Filter wall time of the step (predict, fuse, resample), microseconds (reporting only).
+    pub filter_us: f64,
 }
 
 /// A robot's planned positions over the horizon, for logging and for peers.

@@ -102,8 +102,11 @@ pub fn run_reporting<L: WorldLink>(
 fn drive<L: WorldLink>(episode: &mut Episode, link: &mut L, on_step: &mut dyn FnMut(u64)) -> Result<(), BoxError> {
     link.wait_for_robots()?;
     tracing::info!("all robots connected");
+    let mut world_started = std::time::Instant::now();
     while let Some(inputs) = episode.next_inputs() {
         let step = episode.step();
+        let step_started = std::time::Instant::now();
+        let mut world_us = (step_started - world_started).as_secs_f64() * 1e6;
         link.send_inputs(&inputs)?;
         let controls = loop {
             match link.gather_controls(step)? {
@@ -122,7 +125,13 @@ fn drive<L: WorldLink>(episode: &mut Episode, link: &mut L, on_step: &mut dyn Fn
             }
         };
         tracing::debug!(step, "controls gathered");
+        let step_us = step_started.elapsed().as_secs_f64() * 1e6;
+        world_started = std::time::Instant::now();
         episode.apply(&controls)?;
+        world_us += world_started.elapsed().as_secs_f64() * 1e6;
+        // Timing only: recorded for the summary, never used in a decision.
+        episode.recorder.time_step(step_us, world_us, &controls);
+        world_started = std::time::Instant::now();
         on_step(episode.step());
     }
     tracing::info!(step = episode.step(), "episode over");

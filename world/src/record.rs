@@ -159,6 +159,19 @@ pub struct Summary {
     pub mpc_solve_us: Timing,
     /// Observers' plan times, us (timing: may differ between runs).
     pub observer_plan_us: Timing,
+    /// Every robot's filter time per step (predict, fuse, resample), us (timing).
+    #[serde(default)]
+    pub filter_us: Timing,
+    /// The world's own work per step (sensors, physics, recording), us (timing).
+    #[serde(default)]
+    pub world_us: Timing,
+    /// Wall time per step, from the world sending the inputs to the last control, us (timing).
+    #[serde(default)]
+    pub step_us: Timing,
+    /// Per step, `step_us` minus the slowest robot's filter and planner time:
+    /// barrier, transport and waiting for a core, us (timing).
+    #[serde(default)]
+    pub sync_us: Timing,
     /// How the main robot's solves ended.
     pub mpc_status: StatusCounts,
     /// Accelerations or speeds the world had to clip.
@@ -206,6 +219,10 @@ pub struct Recorder {
     n_nees: u64,
     mpc_us: Vec<f64>,
     observer_us: Vec<f64>,
+    filter_us: Vec<f64>,
+    world_us: Vec<f64>,
+    step_us: Vec<f64>,
+    sync_us: Vec<f64>,
     status: StatusCounts,
     reached: Option<u64>,
     last_main: Option<Vec2>,
@@ -256,6 +273,10 @@ impl Recorder {
             n_nees: 0,
             mpc_us: Vec::new(),
             observer_us: Vec::new(),
+            filter_us: Vec::new(),
+            world_us: Vec::new(),
+            step_us: Vec::new(),
+            sync_us: Vec::new(),
             status: StatusCounts::default(),
             reached: None,
             last_main: None,
@@ -283,6 +304,7 @@ impl Recorder {
         if let Some(cs) = controls {
             self.steps += 1;
             for c in cs {
+                self.filter_us.push(c.filter_us);
                 if c.robot == MAIN_ROBOT {
                     let e = Vec2::new(c.estimate_mean[0], c.estimate_mean[1]);
                     let d = e - obs.position;
@@ -312,6 +334,15 @@ impl Recorder {
         Ok(())
     }
 
+    /// Records one step's timing: its wall time and the world's own work, us.
+    /// `controls` are the step's: their slowest robot is the step's critical path.
+    pub fn time_step(&mut self, step_us: f64, world_us: f64, controls: &[Control]) {
+        let slowest = controls.iter().map(|c| c.filter_us + c.solve_us).fold(0.0, f64::max);
+        self.step_us.push(step_us);
+        self.world_us.push(world_us);
+        self.sync_us.push((step_us - slowest).max(0.0));
+    }
+
     /// Records that `robot` was dropped at `step`.
     pub fn lose(&mut self, robot: u32, step: u64, reason: &str) {
         self.lost.push(LostRobot { robot, step, reason: reason.to_string() });
@@ -335,6 +366,10 @@ impl Recorder {
             estimation_nees: if self.n_nees > 0 { self.nees_sum / self.n_nees as f64 } else { f64::NAN },
             mpc_solve_us: Timing::of(&self.mpc_us),
             observer_plan_us: Timing::of(&self.observer_us),
+            filter_us: Timing::of(&self.filter_us),
+            world_us: Timing::of(&self.world_us),
+            step_us: Timing::of(&self.step_us),
+            sync_us: Timing::of(&self.sync_us),
             mpc_status: self.status,
             saturations: world.saturations,
             comm: CommSummary::default(),
