@@ -3,7 +3,6 @@
 use crate::filter::{Estimate, ParticleFilter};
 use crate::info::InformationPlanner;
 use crate::mpc::{BarrierSettings, MpcProblem, MpcSolution, ObstaclePrediction, RobustMpc};
-use std::time::Instant;
 use swarm_common::Vec2;
 use swarm_common::config::{Coordination, LateFusion, Scenario};
 use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Plan, StepInput};
@@ -138,7 +137,7 @@ impl Robot {
     /// another process is untrusted).
     pub fn act(&mut self, received: &[Measurement]) -> (Control, Plan) {
         let input = self.input.take().expect("act() called before sense()");
-        let filter_started = Instant::now();
+        let filter_started = swarm_common::thread_cpu_time_us();
         let own = input.measurement;
         let mut fused = 0;
         if let Some(model) = self.model_of(&own) {
@@ -176,9 +175,9 @@ impl Robot {
             let ps = self.filter.subsample(SNAPSHOT_PARTICLES.min(self.filter.particles().len()));
             self.snapshots.push((input.step, ps.iter().map(|p| [p[0], p[1]]).collect()));
         }
-        let mut filter_us = filter_started.elapsed().as_secs_f64() * 1e6;
+        let mut filter_us = swarm_common::thread_cpu_time_us() - filter_started;
         let prob = self.problem(&input, &estimate);
-        let started = Instant::now();
+        let started = swarm_common::thread_cpu_time_us();
         let sol: MpcSolution = match &mut self.planner {
             Planner::Main { mpc, goal } => mpc.plan(&prob, *goal),
             Planner::Observer(p) => {
@@ -193,10 +192,10 @@ impl Robot {
                 p.plan(&prob, &hyp, &peers)
             }
         };
-        let solve_us = started.elapsed().as_secs_f64() * 1e6;
-        let resample_started = Instant::now();
+        let solve_us = swarm_common::thread_cpu_time_us() - started;
+        let resample_started = swarm_common::thread_cpu_time_us();
         self.filter.resample_if_needed();
-        filter_us += resample_started.elapsed().as_secs_f64() * 1e6;
+        filter_us += swarm_common::thread_cpu_time_us() - resample_started;
         let c = &estimate.cov;
         let control = Control {
             step: input.step,

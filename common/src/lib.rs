@@ -15,3 +15,11 @@ pub mod transport;
 pub type Vec2 = nalgebra::Vector2<f64>;
 /// A 2x2 matrix (covariances in m^2).
 pub type Mat2 = nalgebra::Matrix2<f64>;
+
+/// CPU time this thread has used so far, us: a robot's compute cost that,
+/// unlike wall time, does not grow when more processes than cores share the
+/// machine. Reporting only, never used in a decision; 0 if the clock is unavailable.
+pub fn thread_cpu_time_us() -> f64 {
+    nix::time::clock_gettime(nix::time::ClockId::CLOCK_THREAD_CPUTIME_ID)
+        .map_or(0.0, |t| t.tv_sec() as f64 * 1e6 + t.tv_nsec() as f64 / 1e3)
+}

@@ -110,9 +110,9 @@ pub struct Control {
     pub iterations: u32,
     /// Measurements fused this step (own and peers').
     pub fused: u32,
-    /// Planner wall time, microseconds (reporting only, never used in decisions).
+    /// Planner time, CPU microseconds of the robot's thread (reporting only, never used in decisions).
     pub solve_us: f64,
-    /// Filter wall time of the step (predict, fuse, resample), microseconds (reporting only).
+    /// Filter time of the step (predict, fuse, resample), CPU microseconds (reporting only).
     pub filter_us: f64,
 }
 
