@@ -130,7 +130,11 @@ pub fn run_multi_process_reporting(
     let summary: Option<Summary> = std::fs::read(&summary_path).ok().and_then(|b| serde_json::from_slice(&b).ok());
     match (summary, error) {
         (Some(mut summary), None) => {
-            summary.comm = swarm_world::record::CommSummary::from_reports(&link_reports(dir, s.robot_count()));
+            // A dropped robot may live on to the end and report: its links are not the swarm's.
+            let lost: Vec<u32> = summary.lost_robots.iter().map(|l| l.robot).collect();
+            let mut reports = link_reports(dir, s.robot_count());
+            reports.retain(|(id, _)| !lost.contains(id));
+            summary.comm = swarm_world::record::CommSummary::from_reports(&reports);
             summary.wall_s = started.elapsed().as_secs_f64();
             crate::write_atomic(&summary_path, &(serde_json::to_string_pretty(&summary)? + "\n"))?;
             let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();

@@ -281,7 +281,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let dir = match out {
                 Some(dir) => dir,
                 // A run that --set changed gets its own directory: it must not overwrite the baseline.
-                None if !sets.is_empty() && load(&[])? != s => {
+                None if !sets.is_empty() && load(&[])?.fingerprint() != s.fingerprint() => {
                     PathBuf::from(format!("runs/{}-{}-seed{}", s.name, s.fingerprint(), s.seed))
                 }
                 None => PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)),

@@ -107,6 +107,12 @@ pub fn replay(dir: &Path) -> anyhow::Result<Option<String>> {
         if let Some(m) = v.as_object_mut() {
             // Timing fields (`*_us`, `wall_s`) are the only ones that may differ.
             m.retain(|k, _| !k.ends_with("_us") && k != "wall_s");
+            // Why a robot was lost is worded by the transport that saw it; who and when must agree.
+            if let Some(serde_json::Value::Array(lost)) = m.get_mut("lost_robots") {
+                lost.iter_mut().filter_map(|l| l.as_object_mut()).for_each(|l| {
+                    l.remove("reason");
+                });
+            }
         }
     }
     if a != b {

@@ -109,6 +109,7 @@ pub fn run_streaming_reporting(
                     let consequence = matches!(e, AgentError::Link(BusError::Departed { .. }));
                     failures.push((consequence, anyhow!(e).context(format!("agent-{id} failed"))));
                 }
+                Err(_) if lost.contains(&(id as u32)) => {}
                 Err(_) => failures.push((false, anyhow!("agent-{id} panicked"))),
             }
         }

@@ -67,7 +67,9 @@ pub fn tasks(
     for f in files {
         for p in &points {
             let base = crate::load_scenario_overridden(Some(f), p, "--grid")?;
-            match bases.iter().find(|(_, _, b)| *b == base) {
+            // The seed is the sweep's to set: files that differ only in it are the same scenario.
+            let same = |b: &Scenario| Scenario { seed: 0, ..b.clone() } == Scenario { seed: 0, ..base.clone() };
+            match bases.iter().find(|(_, _, b)| same(b)) {
                 Some((g, _, _)) => notes.push(format!(
                     "{}{}: the same scenario as {}; run once",
                     f.display(),

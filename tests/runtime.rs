@@ -351,6 +351,9 @@ fn a_lost_observer_is_dropped_at_its_step_in_both_modes_with_continue() {
     assert_eq!((at(10)[3], at(10)[4]), (at(30)[3], at(30)[4]), "robot 2 moved after it was lost");
     let main_rows = a.lines().filter(|l| l.split(',').nth(2) == Some("robot0")).count();
     assert!(main_rows > 30, "the main robot stopped with robot 2");
+    // The multi-process run replays in one process, although each saw the loss its own way.
+    let o = Command::new(env!("CARGO_BIN_EXE_swarm")).arg("replay").arg(&mp).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 #[test]

@@ -114,8 +114,9 @@ pub struct Runtime {
     /// Unset: [`Scenario::barrier_timeout`] scales it with the work per step.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub barrier_timeout_ms: Option<u64>,
-    /// What the loss of an observer (its process or thread ended, or it did
-    /// not answer within the barrier timeout) does. The main robot's loss
+    /// What the loss of an observer (its process or thread ended, or, in a
+    /// multi-process run, it did not answer within the barrier timeout; an
+    /// in-process thread that hangs without ending is not detected) does. The main robot's loss
     /// always ends the run.
     pub on_observer_failure: ObserverFailure,
     /// Robots made to fail on purpose (fault-injection tests): robot `robot`
@@ -474,7 +475,7 @@ impl Check {
 
 impl Scenario {
     fn validate_comm(&self, c: &mut Check) {
-        self.comm.check(self.robot_count(), &mut c.0);
+        self.comm.check(self.robots_with_swarm(), &mut c.0);
         // Each robot keeps (max_lag_steps + 1) positions per particle (16 bytes each).
         let history = self.filter.particles as u64 * (self.comm.max_lag_steps + 1);
         if history > MAX_HISTORY_ENTRIES {
@@ -524,6 +525,11 @@ impl Scenario {
         if let Some(sw) = self.swarm.take() {
             self.observers.extend(sw.positions().into_iter().map(|start| Observer { start, velocity: [0.0, 0.0] }));
         }
+    }
+
+    /// Robots once the `[swarm]` section is expanded (what ids may name).
+    fn robots_with_swarm(&self) -> usize {
+        self.robot_count() + self.swarm.as_ref().map_or(0, |sw| sw.observers.min(MAX_ROBOTS))
     }
 
     /// Number of robots (main plus observers).
@@ -580,7 +586,7 @@ impl Scenario {
         }
         if self.robot_count() > MAX_ROBOTS {
             c.0.push(format!(
-                "observers: {} observers make {} robots; the message capacity allows at most {MAX_ROBOTS} robots",
+                "observers: {} observers make {} robots; a run holds at most {MAX_ROBOTS} robots",
                 self.observers.len(),
                 self.robot_count()
             ));
@@ -647,11 +653,11 @@ impl Scenario {
             c.0.push(format!("runtime.barrier_timeout_ms = {ms}: expected an integer in 1..=3600000"));
         }
         for (i, f) in self.runtime.inject_failures.iter().enumerate() {
-            if f.robot as usize >= self.robot_count() {
+            if f.robot as usize >= self.robots_with_swarm() {
                 c.0.push(format!(
                     "runtime.inject_failures[{i}].robot = {}: the scenario has robots 0..={}",
                     f.robot,
-                    self.robot_count() - 1
+                    self.robots_with_swarm() - 1
                 ));
             }
         }
@@ -720,6 +726,16 @@ mod tests {
         // The resolved scenario lists them and has no [swarm] left to expand twice.
         let text = toml::to_string(&both).unwrap();
         assert!(!text.contains("[swarm]") && Scenario::from_toml(&text).unwrap() == both, "{text}");
+    }
+
+    #[test]
+    fn ids_may_name_generated_observers() {
+        let t = "[swarm]\nobservers = 4\n\n[runtime]\ninject_failures = [{ robot = 4, step = 3 }]\n\n[[comm.links]]\nfrom = 4\nto = 0\n";
+        let s = Scenario::from_toml(t).unwrap();
+        assert_eq!(s.robot_count(), 5, "expanded");
+        s.validate().unwrap();
+        let e = Scenario::from_toml(&t.replace("robot = 4", "robot = 5")).unwrap().validate().unwrap_err();
+        assert!(e.to_string().contains("runtime.inject_failures[0].robot = 5"), "{e}");
     }
 
     #[test]

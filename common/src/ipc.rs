@@ -7,7 +7,7 @@
 //! | service | pattern | publishers -> subscribers |
 //! |---|---|---|
 //! | `swarm/input/<id>` | pub-sub [`RobotInput`] | world -> robot `id` |
-//! | `swarm/measurement` | pub-sub [`Measurement`] | every robot -> every robot |
+//! | `swarm/measurement` | pub-sub [`Measurement`] | every robot -> every robot (and the world, which only notes who broadcast) |
 //! | `swarm/control` | pub-sub [`Control`] | every robot -> world |
 //! | `swarm/plan` | pub-sub [`Plan`] | every robot -> (loggers, peers) |
 //! | `swarm/wake/robots`, `swarm/wake/world` | event | "something was published for you" |
@@ -49,9 +49,6 @@ pub enum IpcError {
         /// The timeout, ms.
         timeout_ms: u64,
     },
-    /// The world's control barrier stalled (abort policy, or the main robot).
-    #[error(transparent)]
-    Stalled(#[from] crate::transport::Stall),
     /// The process was asked to stop (SIGINT/SIGTERM).
     #[error("interrupted at step {0}")]
     Interrupted(u64),
@@ -397,6 +394,8 @@ impl LockstepBarrier {
                 }
             }
             let dropped = lost()?;
+            // A dropped sender's message of this step, if it came, is used (as in-process:
+            // it was broadcast before the sender was lost).
             expected.retain(|i| !dropped.contains(i));
             if expected.iter().all(|i| got.contains_key(i)) {
                 return Ok(got.into_values().collect());
@@ -572,7 +571,7 @@ impl WorldPorts {
                     silent,
                     gone: Vec::new(),
                     why: format!(
-                        "barrier timed out after {timeout_ms} ms (runtime.barrier_timeout_ms: raise it if steps are this slow)"
+                        "no control within the barrier timeout of {timeout_ms} ms (runtime.barrier_timeout_ms: raise it if steps are this slow)"
                     ),
                 }))
             }
@@ -733,7 +732,8 @@ impl RobotPorts {
         let mut got: BTreeMap<u32, Plan> = BTreeMap::new();
         while let Some(sample) = self.plans.receive().map_err(ice("receive plan"))? {
             let p = *sample.payload();
-            if p.step == step && p.robot != self.id {
+            // A dropped peer's plans are ignored, however late they arrive.
+            if p.step == step && p.robot != self.id && self.peers.contains(&p.robot) {
                 got.insert(p.robot, p);
             }
         }

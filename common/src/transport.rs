@@ -154,8 +154,10 @@ struct Shared {
 /// Single-process transport: the world and every robot on threads of their
 /// own, exchanging the same message values as the iceoryx2 transport through
 /// queues guarded by one mutex. Every wait blocks on a condition variable
-/// (no spinning) and fails as soon as the participant it waits for has
-/// dropped its end, so a failed thread never leaves the others hanging.
+/// (no spinning). The world's control barrier reports a robot that dropped
+/// its end as a stall at once; a robot waiting for a departed peer waits for
+/// the world's verdict (the peer dropped, or the world gone), so a failed
+/// thread never leaves the others hanging.
 /// Results do not depend on thread timing: every gather returns its messages
 /// ordered by sender.
 #[derive(Debug, Clone)]
@@ -281,7 +283,8 @@ impl WorldLink for MemoryWorld {
             let gone: Vec<u32> = missing.iter().copied().filter(|&r| q.departed[r as usize]).collect();
             if !gone.is_empty() {
                 let silent = missing.iter().copied().filter(|&r| q.broadcast[r as usize] != Some(step)).collect();
-                let why = format!("{} ended (its thread returned)", names(&gone));
+                // The same words for each robot, however many left together.
+                let why = "its thread ended".to_string();
                 return Ok(Gathered::Stalled(Stall { step, missing, silent, gone, why }));
             }
             q = self.0.0.changed.wait(q).unwrap_or_else(|e| e.into_inner());
@@ -359,7 +362,12 @@ impl RobotLink for MemoryRobot {
     }
     fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, BusError> {
         let q = self.0.lock();
-        let mut got: Vec<Plan> = q.plans.iter().filter(|p| p.step == step && p.robot != self.1).copied().collect();
+        let mut got: Vec<Plan> = q
+            .plans
+            .iter()
+            .filter(|p| p.step == step && p.robot != self.1 && !q.lost[p.robot as usize])
+            .copied()
+            .collect();
         got.sort_by_key(|p| p.robot);
         Ok(got)
     }

@@ -373,7 +373,12 @@ impl Recorder {
             mpc_status: self.status,
             saturations: world.saturations,
             comm: CommSummary::default(),
-            lost_robots: self.lost.clone(),
+            // By (step, robot): robots lost together may be noticed in either order.
+            lost_robots: {
+                let mut lost = self.lost.clone();
+                lost.sort_by_key(|l| (l.step, l.robot));
+                lost
+            },
             complete,
             wall_s: 0.0,
         }
