@@ -400,18 +400,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let md = swarm::scale::table(&points);
             std::fs::write(out.join("scale.csv"), swarm::scale::csv(&points)).context("writing scale.csv")?;
             std::fs::write(out.join("scale.md"), &md).context("writing scale.md")?;
-            let series: Vec<swarm::plot::ScaleSeries> = ["multi-process", "in-process"]
-                .into_iter()
-                .map(|mode| {
-                    let pts: Vec<(usize, f64)> = points
-                        .iter()
-                        .filter(|p| p.mode == mode)
-                        .map(|p| (p.robots, p.summary.step_us.median))
-                        .collect();
-                    let e = swarm::scale::growth_exponent(&pts);
-                    (mode, pts, e)
-                })
-                .collect();
+            let series = swarm::scale::series(&points);
             swarm::plot::write_scale_figure(&series, &out.join("scale.svg")).context("drawing scale.svg")?;
             print!("{md}");
             Ok(())

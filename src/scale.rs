@@ -26,13 +26,9 @@ pub fn scenario(base: &Scenario, robots: usize) -> Scenario {
     let mut s = base.clone();
     s.name = format!("scale{robots}");
     s.observers.clear();
-    s.swarm = (robots > 1).then(|| SwarmLayout {
-        observers: robots - 1,
-        layout: Layout::Ring,
-        center: [75.0, 0.0],
-        radius: 45.0,
-        ..SwarmLayout::default()
-    });
+    // The default layout: a ring of 45 m around case 4's crossing point.
+    s.swarm =
+        (robots > 1).then(|| SwarmLayout { observers: robots - 1, layout: Layout::Ring, ..SwarmLayout::default() });
     s.expand_swarm();
     s
 }
@@ -129,14 +125,25 @@ pub fn table(points: &[Point]) -> String {
             ms(s.sync_us.median),
         );
     }
-    for mode in ["multi-process", "in-process"] {
-        let series: Vec<(usize, f64)> =
-            points.iter().filter(|p| p.mode == mode).map(|p| (p.robots, p.summary.step_us.median)).collect();
-        if let Some(e) = growth_exponent(&series) {
+    for (mode, _, exponent) in series(points) {
+        if let Some(e) = exponent {
             let _ = writeln!(md, "\n{mode}: step time ~ N^{e:.2} (least squares over N > 1)");
         }
     }
     md
+}
+
+/// Each mode's (robots, median step us) and its fitted growth exponent, for the table and the figure.
+pub fn series(points: &[Point]) -> Vec<crate::plot::ScaleSeries<'static>> {
+    ["multi-process", "in-process"]
+        .into_iter()
+        .map(|mode| {
+            let pts: Vec<(usize, f64)> =
+                points.iter().filter(|p| p.mode == mode).map(|p| (p.robots, p.summary.step_us.median)).collect();
+            let e = growth_exponent(&pts);
+            (mode, pts, e)
+        })
+        .collect()
 }
 
 #[cfg(test)]

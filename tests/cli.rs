@@ -633,3 +633,24 @@ fn a_failed_sweep_run_is_printed_without_a_terminal_and_counted_in_the_table() {
     assert_eq!(rows.len(), 2, "{md}");
     assert!(rows[0].contains("| 2 | 0 |") && rows[1].contains("| 0 | 2 |"), "n and failed per row: {md}");
 }
+
+#[test]
+fn scale_measures_each_size_in_both_modes() {
+    let d = tmp("scale");
+    let out = d.join("scale");
+    let o = swarm()
+        .args(["scale", "--robots", "1,3", "--set", "max_steps=3", "--set", "filter.particles=200", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let csv = std::fs::read_to_string(out.join("scale.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(rows.len(), 4, "{csv}");
+    assert!(rows[2].starts_with("3,multi-process,3,") && rows[3].starts_with("3,in-process,3,"), "{csv}");
+    let svg = roxmltree::Document::parse(&std::fs::read_to_string(out.join("scale.svg")).unwrap()).map(|_| ());
+    assert!(svg.is_ok(), "scale.svg is not SVG");
+    let o = swarm().args(["scale", "--robots", "0,129", "--out"]).arg(d.join("bad")).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr_of(&o).contains("1..=128"), "{}", stderr_of(&o));
+}
