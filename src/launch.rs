@@ -292,48 +292,12 @@ fn supervise(
     }
 }
 
-/// One robot's incoming-link counters as its process reports them at the end
-/// of the episode (`logs/links-agent-<id>.json`), indexed by sender.
-#[derive(Debug, serde::Serialize, serde::Deserialize)]
-pub struct LinkReport(Vec<[u64; 7]>);
-
-impl LinkReport {
-    /// The report of `counters`.
-    pub fn of(counters: &[swarm_common::messages::LinkCounters]) -> Self {
-        LinkReport(
-            counters
-                .iter()
-                .map(|c| {
-                    let n = |v: u32| u64::from(v);
-                    [n(c.sent), n(c.delivered), n(c.dropped), n(c.delayed), n(c.too_late), n(c.duplicated), c.delay_sum]
-                })
-                .collect(),
-        )
-    }
-
-    fn counters(&self) -> Vec<swarm_common::messages::LinkCounters> {
-        let t = |v: u64| u32::try_from(v).unwrap_or(u32::MAX);
-        self.0
-            .iter()
-            .map(|c| swarm_common::messages::LinkCounters {
-                sent: t(c[0]),
-                delivered: t(c[1]),
-                dropped: t(c[2]),
-                delayed: t(c[3]),
-                too_late: t(c[4]),
-                duplicated: t(c[5]),
-                delay_sum: c[6],
-            })
-            .collect()
-    }
-}
-
 /// The link reports the robots of the run in `dir` left (robots that did not finish left none).
 fn link_reports(dir: &Path, robots: usize) -> Vec<(u32, Vec<swarm_common::messages::LinkCounters>)> {
     (0..robots as u32)
         .filter_map(|id| {
             let text = std::fs::read(dir.join("logs").join(format!("links-agent-{id}.json"))).ok()?;
-            Some((id, serde_json::from_slice::<LinkReport>(&text).ok()?.counters()))
+            Some((id, serde_json::from_slice(&text).ok()?))
         })
         .collect()
 }

@@ -484,7 +484,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         swarm::write_atomic(&dir.join("particles.csv"), &csv)?;
                     }
                     // Its links' counters, once, for the launcher to put into summary.json.
-                    let report = serde_json::to_string(&swarm::launch::LinkReport::of(&done.links))?;
+                    // Indexed by sender: the launcher merges every robot's into summary.json.
+                    let report = serde_json::to_string(&done.links)?;
                     swarm::write_atomic(&proc.logs.join(format!("links-agent-{id}.json")), &report)?;
                     Ok(())
                 }

@@ -229,7 +229,7 @@ impl Comm {
 }
 
 /// Cumulative delivery counters of one incoming link, kept by the receiver.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize)]
 #[repr(C)]
 pub struct LinkCounters {
     /// Messages the sender broadcast to this receiver.

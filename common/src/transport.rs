@@ -377,22 +377,29 @@ impl RobotLink for MemoryRobot {
 mod tests {
     use super::*;
 
+    /// A robot that answers every step: broadcasts, gathers (`check` sees the
+    /// step and the peers' senders), sends a control.
+    fn echo_robot(mut link: MemoryRobot, id: u32, check: impl Fn(u64, &[u32])) {
+        while let RobotInput::Step(input) = link.next_input().unwrap() {
+            link.broadcast(Measurement { step: input.step, sender: id, ..Default::default() }).unwrap();
+            let senders: Vec<u32> = link.gather_measurements(input.step).unwrap().iter().map(|m| m.sender).collect();
+            check(input.step, &senders);
+            let c = Control { step: input.step, robot: id, ..Default::default() };
+            link.send_control(c, Plan { step: input.step, robot: id, ..Plan::default() }).unwrap();
+        }
+    }
+
     #[test]
     fn robots_on_threads_see_each_step_in_sender_order() {
         let n = 4;
         let bus = MemoryBus::new(n);
         std::thread::scope(|scope| {
             for id in 0..n as u32 {
-                let mut link = bus.robot(id);
+                let link = bus.robot(id);
                 scope.spawn(move || {
-                    while let RobotInput::Step(input) = link.next_input().unwrap() {
-                        link.broadcast(Measurement { step: input.step, sender: id, ..Default::default() }).unwrap();
-                        let got = link.gather_measurements(input.step).unwrap();
-                        let senders: Vec<u32> = got.iter().map(|m| m.sender).collect();
+                    echo_robot(link, id, |_, senders| {
                         assert_eq!(senders, (0..n as u32).filter(|&r| r != id).collect::<Vec<_>>());
-                        let c = Control { step: input.step, robot: id, ..Default::default() };
-                        link.send_control(c, Plan { step: input.step, robot: id, ..Plan::default() }).unwrap();
-                    }
+                    })
                 });
             }
             let mut world = bus.world();
@@ -430,17 +437,12 @@ mod tests {
         let bus = MemoryBus::new(3);
         std::thread::scope(|scope| {
             for id in 0..2u32 {
-                let mut link = bus.robot(id);
+                let link = bus.robot(id);
                 scope.spawn(move || {
-                    while let RobotInput::Step(input) = link.next_input().unwrap() {
-                        link.broadcast(Measurement { step: input.step, sender: id, ..Default::default() }).unwrap();
-                        let got = link.gather_measurements(input.step).unwrap();
-                        let senders: Vec<u32> = got.iter().map(|m| m.sender).collect();
-                        let expected = if input.step == 0 { 2 } else { 1 };
-                        assert_eq!(senders.len(), expected, "step {}: {senders:?}", input.step);
-                        let c = Control { step: input.step, robot: id, ..Default::default() };
-                        link.send_control(c, Plan::default()).unwrap();
-                    }
+                    echo_robot(link, id, |step, senders| {
+                        let expected = if step == 0 { 2 } else { 1 };
+                        assert_eq!(senders.len(), expected, "step {step}: {senders:?}");
+                    })
                 });
             }
             let mut world = bus.world();
