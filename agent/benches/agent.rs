@@ -40,6 +40,52 @@ fn filter_predict_update(b: Bencher, m: usize) {
     });
 }
 
+/// Sensors spread round the obstacle at 45 m, as in `configs/swarm32.toml`.
+fn ring_sensors(n: usize) -> Vec<[f64; 2]> {
+    (0..n)
+        .map(|i| {
+            let th = i as f64 * std::f64::consts::TAU / n as f64;
+            [75.0 + 45.0 * th.cos(), -12.0 + 45.0 * th.sin()]
+        })
+        .collect()
+}
+
+/// Predict plus fusing 32 readings (a 32-robot swarm's step) and resampling,
+/// M = 2000, from the state five such steps leave (each sample starts from a
+/// copy of it, so every sample measures the same step).
+#[divan::bench]
+fn filter_predict_fuse_32(b: Bencher) {
+    let sensors = ring_sensors(32);
+    let step = |f: &mut ParticleFilter| {
+        f.predict(0.1);
+        for &s in &sensors {
+            f.update(&measurement(1, s), &MODEL);
+        }
+        f.resample_if_needed();
+    };
+    let mut f = ParticleFilter::new(filter_settings(2000), 10, stream(0, Purpose::Filter, 0));
+    f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
+    for _ in 0..5 {
+        step(&mut f);
+    }
+    b.with_inputs(|| f.clone()).bench_local_values(|mut f| {
+        step(&mut f);
+        divan::black_box(f.estimate())
+    });
+}
+
+/// One reading fused at M = 10000 into a freshly predicted prior (no resampling).
+#[divan::bench]
+fn filter_fuse_one_10000(b: Bencher) {
+    let mut f = ParticleFilter::new(filter_settings(10000), 10, stream(0, Purpose::Filter, 0));
+    f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
+    f.predict(0.1);
+    b.with_inputs(|| f.clone()).bench_local_values(|mut f| {
+        f.update(&measurement(1, [120.0, 0.0]), &MODEL);
+        divan::black_box(f.weights()[0])
+    });
+}
+
 /// The case-4 geometry one second in: main robot closing on the crossing obstacle,
 /// `ahead` steps later along the forecast.
 fn forecast(ahead: usize) -> Vec<ObstaclePrediction> {
