@@ -15,8 +15,9 @@
 
 use crate::filter::State;
 use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageCost};
+use std::cell::RefCell;
 use swarm_common::motion::ObstacleModel;
-use swarm_common::sensor::{SensorModel, Sight};
+use swarm_common::sensor::{SensorKind, SensorModel, Sight};
 use swarm_common::{Mat2, Vec2};
 
 /// Mutual-information estimate (nats) of one measurement taken at `sensor`,
@@ -52,45 +53,88 @@ pub fn mutual_information_with(
     positions: &[Vec2],
     peers: Option<&[f64]>,
 ) -> (f64, Vec2) {
-    mi_estimate::<true>(model, sensor, positions, peers)
+    let spreads = pair_spreads(model, positions);
+    mi_estimate::<true>(model, sensor, positions, &spreads, peers, &mut Scratch::default())
 }
 
 /// [`mutual_information_with`] without the gradient: the line search and the
 /// candidate ranking only need values, and skipping the per-pair gradient
 /// saves about a third of an evaluation.
 pub fn mutual_information_value(model: &SensorModel, sensor: Vec2, positions: &[Vec2], peers: Option<&[f64]>) -> f64 {
-    mi_estimate::<false>(model, sensor, positions, peers).0
+    let spreads = pair_spreads(model, positions);
+    mi_estimate::<false>(model, sensor, positions, &spreads, peers, &mut Scratch::default()).0
+}
+
+/// [`SensorModel::pair_spread`] of every pair (row-major M x M): it does not
+/// move with the sensor, so a plan computes it once per horizon step.
+fn pair_spreads(model: &SensorModel, positions: &[Vec2]) -> Vec<f64> {
+    positions.iter().flat_map(|&xa| positions.iter().map(move |&xb| model.pair_spread(xa, xb))).collect()
+}
+
+/// Buffers one MI evaluation needs, kept between evaluations of a plan so the
+/// inner loops allocate nothing.
+#[derive(Debug, Default)]
+struct Scratch {
+    sights: Vec<Sight>,
+    ls: Vec<(f64, Vec2)>,
 }
 
 fn mi_estimate<const GRAD: bool>(
     model: &SensorModel,
     sensor: Vec2,
     positions: &[Vec2],
+    spreads: &[f64],
     peers: Option<&[f64]>,
+    scratch: &mut Scratch,
 ) -> (f64, Vec2) {
+    // One copy of the loops per sensor kind, so the kind is not matched per pair.
+    match model.kind {
+        SensorKind::Position => {
+            mi_rows::<GRAD, { SensorKind::Position.code() }>(model, sensor, positions, spreads, peers, scratch)
+        }
+        SensorKind::Range => {
+            mi_rows::<GRAD, { SensorKind::Range.code() }>(model, sensor, positions, spreads, peers, scratch)
+        }
+    }
+}
+
+fn mi_rows<const GRAD: bool, const KIND: u32>(
+    model: &SensorModel,
+    sensor: Vec2,
+    positions: &[Vec2],
+    spreads: &[f64],
+    peers: Option<&[f64]>,
+    scratch: &mut Scratch,
+) -> (f64, Vec2) {
+    let model = SensorModel { kind: SensorKind::from_code(KIND).unwrap_or(model.kind), ..*model };
     let m = positions.len();
     let w = 1.0 / m as f64;
-    let sights: Vec<Sight> = positions.iter().map(|&x| Sight::new(sensor, x)).collect();
+    let Scratch { sights, ls } = scratch;
+    sights.clear();
+    sights.extend(positions.iter().map(|&x| Sight::new(sensor, x)));
+    ls.clear();
+    ls.resize(m, (0.0, Vec2::zeros()));
     let mut mi = 0.0;
     let mut grad = Vec2::zeros();
-    let mut ls = vec![(0.0, Vec2::zeros()); m];
-    for (a, (&xa, sa)) in positions.iter().zip(&sights).enumerate() {
+    for (a, (&xa, sa)) in positions.iter().zip(sights.iter()).enumerate() {
         let mut max = f64::NEG_INFINITY;
-        for (b, ((l, &xb), sb)) in ls.iter_mut().zip(positions).zip(&sights).enumerate() {
+        let peer_row = peers.map(|p| &p[a * m..(a + 1) * m]);
+        let spread_row = &spreads[a * m..(a + 1) * m];
+        for (b, (((l, &xb), sb), &d)) in ls.iter_mut().zip(positions).zip(sights.iter()).zip(spread_row).enumerate() {
             *l = if GRAD {
-                model.pair_log_density_with(xa, sa, xb, sb)
+                model.pair_log_density_and_gradient_given(d, xa, sa, xb, sb)
             } else {
-                (model.pair_log_density_value(xa, sa, xb, sb), Vec2::zeros())
+                (model.pair_log_density_given(d, xa, sa, xb, sb), Vec2::zeros())
             };
-            if let Some(p) = peers {
-                l.0 += p[a * m + b];
+            if let Some(p) = peer_row {
+                l.0 += p[b];
             }
             max = max.max(l.0);
         }
         // log-sum-exp over b, and the softmax-weighted gradient.
         let mut sum = 0.0;
         let mut g = Vec2::zeros();
-        for (l, gl) in &ls {
+        for (l, gl) in ls.iter() {
             // Terms below e^-40 of the largest cannot change the sum in f64.
             if l - max > -40.0 {
                 let e = (l - max).exp();
@@ -108,27 +152,65 @@ fn mi_estimate<const GRAD: bool>(
     (mi, grad)
 }
 
+/// The last MI evaluated at one horizon step: the barrier method asks for the
+/// value and the gradient at the same point several times (the merit after a
+/// step, the Newton system, Boyd's start), and each costs O(M^2).
+#[derive(Debug, Clone, Copy)]
+struct Memo {
+    at: [u64; 2],
+    value: f64,
+    gradient: Option<Vec2>,
+}
+
+impl Memo {
+    fn holds(&self, p: Vec2) -> bool {
+        self.at == [p.x.to_bits(), p.y.to_bits()]
+    }
+}
+
 /// Stage cost `-I_k(p_k)`: particles forecast k steps by the obstacle model.
 struct InformationCost<'a> {
     model: &'a SensorModel,
     /// `positions[k-1]`: hypotheses at horizon step k.
     positions: Vec<Vec<Vec2>>,
+    /// `spreads[k-1]`: [`pair_spreads`] at step k.
+    spreads: Vec<Vec<f64>>,
     /// `peers[k-1]`: the other robots' log-densities at step k (joint planning), if any.
     peers: Vec<Option<Vec<f64>>>,
+    scratch: RefCell<Scratch>,
+    /// `memo[k-1]`: the last evaluation at step k.
+    memo: RefCell<Vec<Option<Memo>>>,
 }
 
-impl InformationCost<'_> {
-    fn mi(&self, k: usize, p: Vec2) -> (f64, Vec2) {
-        mutual_information_with(self.model, p, &self.positions[k - 1], self.peers[k - 1].as_deref())
+impl<'a> InformationCost<'a> {
+    fn new(model: &'a SensorModel, positions: Vec<Vec<Vec2>>, peers: Vec<Option<Vec<f64>>>) -> Self {
+        let n = positions.len();
+        let spreads = positions.iter().map(|ps| pair_spreads(model, ps)).collect();
+        let memo = RefCell::new(vec![None; n]);
+        InformationCost { model, positions, spreads, peers, scratch: RefCell::default(), memo }
+    }
+
+    /// MI at step k and position p, with the gradient when `GRAD`.
+    fn mi<const GRAD: bool>(&self, k: usize, p: Vec2) -> (f64, Option<Vec2>) {
+        let mut memo = self.memo.borrow_mut();
+        if let Some(hit) = memo[k - 1].filter(|m| m.holds(p) && (!GRAD || m.gradient.is_some())) {
+            return (hit.value, hit.gradient);
+        }
+        let scratch = &mut self.scratch.borrow_mut();
+        let (ps, spreads, peers) = (&self.positions[k - 1], &self.spreads[k - 1], self.peers[k - 1].as_deref());
+        let (value, g) = mi_estimate::<GRAD>(self.model, p, ps, spreads, peers, scratch);
+        let gradient = GRAD.then_some(g);
+        memo[k - 1] = Some(Memo { at: [p.x.to_bits(), p.y.to_bits()], value, gradient });
+        (value, gradient)
     }
 }
 
 impl StageCost for InformationCost<'_> {
     fn value(&self, k: usize, p: Vec2) -> f64 {
-        -mutual_information_value(self.model, p, &self.positions[k - 1], self.peers[k - 1].as_deref())
+        -self.mi::<false>(k, p).0
     }
     fn gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
-        let (_, g) = self.mi(k, p);
+        let g = self.mi::<true>(k, p).1.unwrap_or_else(Vec2::zeros);
         // The MI Hessian is indefinite; a proximal term scaled to the gradient
         // makes one Newton step move a planned position about MI_STEP_LENGTH.
         let curvature = (g.norm() / MI_STEP_LENGTH).max(1e-9);
@@ -177,7 +259,7 @@ impl InformationPlanner {
                 (!at.is_empty()).then(|| peer_log_densities(&self.model, &at, &positions[k - 1]))
             })
             .collect();
-        let cost = InformationCost { model: &self.model, positions, peers: peer_terms };
+        let cost = InformationCost::new(&self.model, positions, peer_terms);
         let mut candidates: Vec<Vec<Vec2>> = Vec::new();
         if let Some(w) = &self.warm {
             candidates.push(w.clone());
@@ -218,7 +300,6 @@ fn steer(prob: &MpcProblem, target: Vec2) -> Vec<Vec2> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use swarm_common::sensor::SensorKind;
 
     fn cloud_elongated_along_y() -> Vec<Vec2> {
         // Uncertain across the x axis (as seen by a sensor far out on +x).
