@@ -233,7 +233,8 @@ fn killed_agent_fails_the_run_cleanly() {
     let d = tmp("kill");
     let f = slow_case4(&d, "kill", "\n[runtime]\nbarrier_timeout_ms = 3000\n");
     let out = d.join("out");
-    let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
+    // A slow main robot: all 300 steps, so the run is still going when the agent is killed.
+    let l = Launcher::start(&["run", f.to_str().unwrap(), "--set", "mpc.v_max=4"], &out);
     let pid = l.pid();
     wait_until_stepping(&out);
     std::thread::sleep(Duration::from_millis(300));
@@ -285,7 +286,8 @@ fn hung_agent_fails_the_run_within_the_barrier_timeout() {
     let d = tmp("hang");
     let f = slow_case4(&d, "hang", "\n[runtime]\nbarrier_timeout_ms = 2000\n");
     let out = d.join("out");
-    let l = Launcher::start(&["run", f.to_str().unwrap()], &out);
+    // A slow main robot: all 300 steps, so the run is still going when the agent stops.
+    let l = Launcher::start(&["run", f.to_str().unwrap(), "--set", "mpc.v_max=4"], &out);
     let pid = l.pid();
     wait_until_stepping(&out);
     std::thread::sleep(Duration::from_millis(200));

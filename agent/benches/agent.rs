@@ -2,7 +2,7 @@
 #![allow(missing_docs)]
 
 use divan::Bencher;
-use swarm_agent::filter::{FilterSettings, ParticleFilter};
+use swarm_agent::filter::{FilterSettings, ParticleFilter, Reading};
 use swarm_agent::info::InformationPlanner;
 use swarm_agent::mpc::{BarrierSettings, BarrierSolver, GoalCost, MpcProblem, ObstaclePrediction, shift};
 use swarm_common::messages::Measurement;
@@ -58,9 +58,9 @@ fn filter_predict_fuse_32(b: Bencher) {
     let sensors = ring_sensors(32);
     let step = |f: &mut ParticleFilter| {
         f.predict(0.1);
-        for &s in &sensors {
-            f.update(&measurement(1, s), &MODEL);
-        }
+        let readings: Vec<Reading> =
+            sensors.iter().map(|&s| Reading { z: measurement(1, s), model: MODEL, lag: 0 }).collect();
+        f.fuse(&readings);
         f.resample_if_needed();
     };
     let mut f = ParticleFilter::new(filter_settings(2000), 10, stream(0, Purpose::Filter, 0));

@@ -22,16 +22,52 @@ const PRIOR_INFLATION: f64 = 1.5;
 /// Most stages one reading's progressive correction is split into.
 const MAX_TEMPERING_STAGES: usize = 8;
 
-/// Effective sample size of `weights * exp(lambda * lls)`, normalised.
-fn ess_after(weights: &[f64], lls: &[f64], lambda: f64) -> f64 {
-    let max = weights.iter().zip(lls).map(|(w, l)| w.ln() + lambda * l).fold(f64::NEG_INFINITY, f64::max);
+/// Bisection steps for a tempering stage's exponent: lambda to 2^-16 of what
+/// remains, far finer than the effective-sample-size floor it aims at needs.
+const TEMPERING_BISECTIONS: usize = 16;
+
+/// The normalised weights `exp(lnw + lambda * lls)` written into `out`, and
+/// their effective sample size; `None` when every weight is zero.
+fn weigh(lnw: &[f64], lls: &[f64], lambda: f64, out: &mut Vec<f64>) -> Option<f64> {
+    out.clear();
+    out.extend(lnw.iter().zip(lls).map(|(w, l)| w + lambda * l));
+    let max = out.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    if !max.is_finite() {
+        return None;
+    }
     let (mut s1, mut s2) = (0.0, 0.0);
-    for (w, l) in weights.iter().zip(lls) {
-        let v = (w.ln() + lambda * l - max).exp();
+    for v in out.iter_mut() {
+        *v = (*v - max).exp();
+        s1 += *v;
+        s2 += *v * *v;
+    }
+    let inv = 1.0 / s1;
+    out.iter_mut().for_each(|v| *v *= inv);
+    Some(s1 * s1 / s2)
+}
+
+/// Effective sample size of `exp(lnw + lambda * lls)`.
+fn ess_at(lnw: &[f64], lls: &[f64], lambda: f64) -> f64 {
+    let max = lnw.iter().zip(lls).map(|(w, l)| w + lambda * l).fold(f64::NEG_INFINITY, f64::max);
+    let (mut s1, mut s2) = (0.0, 0.0);
+    for (w, l) in lnw.iter().zip(lls) {
+        let v = (w + lambda * l - max).exp();
         s1 += v;
         s2 += v * v;
     }
     s1 * s1 / s2
+}
+
+/// One reading to fuse: the measurement, its sensor model, and how many steps
+/// ago it was taken (at most the filter's history).
+#[derive(Debug, Clone, Copy)]
+pub struct Reading {
+    /// The measurement.
+    pub z: Measurement,
+    /// The model of the sensor that took it.
+    pub model: SensorModel,
+    /// Steps between when it was taken and now.
+    pub lag: usize,
 }
 
 /// Silverman's rule for the Gaussian kernel of a regularised particle filter
@@ -84,12 +120,19 @@ pub struct ParticleFilter {
     rng: ChaCha8Rng,
     initialized: bool,
     /// Positions of each particle's ancestry at the last `len` steps:
-    /// `history[i * len + (head - lag) mod len]`, carried through resampling.
+    /// `history[((head - lag) mod len) * M + i]`, carried through resampling:
+    /// one lag's positions are contiguous, as a late reading reads them.
     history: Vec<[f64; 2]>,
     head: usize,
     reseeds: usize,
     /// The step length of the last prediction, s (0 before the first: no past).
     last_dt: f64,
+    /// Whether every weight is 1/M (then their logarithm is one number).
+    uniform: bool,
+    /// Scratch kept between steps: summed log-likelihoods, log-weights, new weights.
+    lls: Vec<f64>,
+    lnw: Vec<f64>,
+    next: Vec<f64>,
 }
 
 impl ParticleFilter {
@@ -109,6 +152,10 @@ impl ParticleFilter {
             head: 0,
             reseeds: 0,
             last_dt: 0.0,
+            uniform: true,
+            lls: Vec::new(),
+            lnw: Vec::new(),
+            next: Vec::new(),
         }
     }
 
@@ -118,16 +165,17 @@ impl ParticleFilter {
 
     /// Records every particle's current position as the newest history entry.
     fn record_history(&mut self) {
-        let len = self.history_len();
-        for (i, p) in self.particles.iter().enumerate() {
-            self.history[i * len + self.head] = [p[0], p[1]];
+        let m = self.particles.len();
+        for (h, p) in self.history[self.head * m..(self.head + 1) * m].iter_mut().zip(&self.particles) {
+            *h = [p[0], p[1]];
         }
     }
 
     /// Position of particle `i` `lag` steps ago (lag <= history_steps).
+    #[cfg(test)]
     fn position_at(&self, i: usize, lag: usize) -> Vec2 {
         let len = self.history_len();
-        let h = self.history[i * len + (self.head + len - lag) % len];
+        let h = self.history[(self.head + len - lag) % len * self.particles.len() + i];
         Vec2::new(h[0], h[1])
     }
 
@@ -154,6 +202,7 @@ impl ParticleFilter {
             self.particles[i] = self.draw_around(z, model);
         }
         self.weights.fill(1.0 / self.particles.len() as f64);
+        self.uniform = true;
         self.initialized = true;
         // Before the first measurement there is no past: every lag sees the prior.
         for _ in 0..self.history_len() {
@@ -192,74 +241,127 @@ impl ParticleFilter {
     /// Like [`ParticleFilter::update`] for a measurement taken `lag` steps
     /// ago: each particle is weighted by where its ancestry was then.
     /// `lag` must not exceed `history_steps`.
+    pub fn update_lagged(&mut self, z: &Measurement, model: &SensorModel, lag: usize) {
+        self.fuse(&[Reading { z: *z, model: *model, lag }]);
+    }
+
+    /// Fuses every reading of a step in one pass over the particles: their
+    /// log-likelihoods are summed, the weights normalised once, and the set
+    /// resampled only if progressive correction needs it. A reading taken
+    /// `lag` steps ago weighs each particle by where its ancestry was then.
     ///
     /// Divergence gate: when even the closest particle is more than
-    /// `reseed_gate` sigma from a current measurement (lag 0), the set has
+    /// `reseed_gate` sigma from a current reading (lag 0), the set has
     /// lost the obstacle (typically locked onto a wrong velocity after a
     /// prior drawn from an unlucky first reading), and reweighting alone
     /// would only shrink it further around the wrong state. A fraction of the
-    /// particles, evenly spaced in the set, is then re-drawn around the
-    /// measurement as at initialisation before weighting (sensor resetting,
+    /// particles, evenly spaced in the set, is then re-drawn around the first
+    /// such reading as at initialisation before weighting (sensor resetting,
     /// Lenser and Veloso 2000). A consistent filter never trips it, and then
     /// draws no random numbers for it.
-    pub fn update_lagged(&mut self, z: &Measurement, model: &SensorModel, lag: usize) {
-        assert!(lag <= self.history_steps, "lag {lag} beyond the kept history");
-        let sensor = z.sensor();
-        let ll = |f: &Self| -> Vec<f64> {
-            (0..f.particles.len()).map(|i| model.log_likelihood(sensor, f.position_at(i, lag), z.value)).collect()
-        };
-        let mut lls = ll(self);
-        let gate = self.settings.reseed_gate;
-        let best = lls.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-        if gate > 0.0 && lag == 0 && best.is_finite() && best < -0.5 * gate * gate {
-            self.reseed(z, model);
-            lls = ll(self);
+    pub fn fuse(&mut self, readings: &[Reading]) {
+        if readings.is_empty() {
+            return;
         }
-        // Progressive correction (Musso, Oudjane and Le Gland): a reading that would leave fewer
-        // than `tempering_threshold * M` effective particles is applied in stages, each a power
-        // lambda of the likelihood that keeps that many, with resampling and the kernel move in
+        for r in readings {
+            assert!(r.lag <= self.history_steps, "lag {} beyond the kept history", r.lag);
+        }
+        if let Some(lost) = self.log_likelihoods(readings, true) {
+            self.reseed(&readings[lost].z, &readings[lost].model);
+            self.log_likelihoods(readings, false);
+        }
+        // Progressive correction (Musso, Oudjane and Le Gland): readings that would leave fewer
+        // than `tempering_threshold * M` effective particles are applied in stages, each a power
+        // lambda of their likelihood that keeps that many, with resampling and the kernel move in
         // between. Applied at once, such a reading left ESS = 3 of 2000 after the lone robot's
         // second reading and collapsed the cross-range spread it cannot observe (to 0.3 m at
         // 8-12 m of error, case 2 seed 86).
         let floor = self.settings.tempering_threshold * self.particles.len() as f64;
         let mut remaining = 1.0;
+        // Whether `self.next` holds the weights after the `remaining` power.
+        let mut ready = false;
         for _ in 0..MAX_TEMPERING_STAGES {
-            if floor <= 0.0 || ess_after(&self.weights, &lls, remaining) >= floor {
+            self.refresh_log_weights();
+            let Some(ess) = weigh(&self.lnw, &self.lls, remaining, &mut self.next) else {
+                // Every particle lost (cannot happen with Gaussian likelihoods): keep the prior.
+                return;
+            };
+            ready = true;
+            if floor <= 0.0 || ess >= floor {
                 break;
             }
             // ESS falls as lambda grows: bisect for the stage that keeps `floor`.
             let (mut lo, mut hi) = (0.0, remaining);
-            for _ in 0..30 {
+            for _ in 0..TEMPERING_BISECTIONS {
                 let mid = 0.5 * (lo + hi);
-                if ess_after(&self.weights, &lls, mid) >= floor { lo = mid } else { hi = mid }
+                if ess_at(&self.lnw, &self.lls, mid) >= floor { lo = mid } else { hi = mid }
             }
             if lo <= 0.0 {
                 break;
             }
-            self.reweight(&lls, lo);
+            self.reweight(lo);
+            ready = false;
             remaining -= lo;
             self.resample();
-            lls = ll(self);
+            self.log_likelihoods(readings, false);
         }
-        self.reweight(&lls, remaining);
+        if ready {
+            self.adopt_next();
+        } else {
+            self.reweight(remaining);
+        }
     }
 
-    /// Multiplies the weights by `exp(lambda * ll)` and normalises.
-    fn reweight(&mut self, lls: &[f64], lambda: f64) {
-        let mut logw: Vec<f64> = self.weights.iter().zip(lls).map(|(w, l)| w.ln() + lambda * l).collect();
-        let max = logw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-        if !max.is_finite() {
-            // Every particle lost (cannot happen with Gaussian likelihoods): keep the prior.
-            return;
+    /// Sums the readings' log-likelihoods of every particle into `self.lls`.
+    /// With `gate`, returns the first current reading that no particle is
+    /// within `reseed_gate` sigma of.
+    fn log_likelihoods(&mut self, readings: &[Reading], gate: bool) -> Option<usize> {
+        let m = self.particles.len();
+        let len = self.history_len();
+        let bound = -0.5 * self.settings.reseed_gate * self.settings.reseed_gate;
+        let gate = gate && self.settings.reseed_gate > 0.0;
+        self.lls.clear();
+        self.lls.resize(m, 0.0);
+        let mut lost = None;
+        for (j, r) in readings.iter().enumerate() {
+            let (sensor, value) = (r.z.sensor(), r.z.value);
+            let slot = (self.head + len - r.lag) % len;
+            let mut best = f64::NEG_INFINITY;
+            for (acc, h) in self.lls.iter_mut().zip(&self.history[slot * m..(slot + 1) * m]) {
+                let l = r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value);
+                *acc += l;
+                best = best.max(l);
+            }
+            if gate && lost.is_none() && r.lag == 0 && best.is_finite() && best < bound {
+                lost = Some(j);
+            }
         }
-        let mut sum = 0.0;
-        for l in logw.iter_mut() {
-            *l = (*l - max).exp();
-            sum += *l;
+        lost
+    }
+
+    /// `self.lnw`: the logarithms of the weights.
+    fn refresh_log_weights(&mut self) {
+        self.lnw.clear();
+        if self.uniform {
+            let l = (1.0 / self.weights.len() as f64).ln();
+            self.lnw.resize(self.weights.len(), l);
+        } else {
+            self.lnw.extend(self.weights.iter().map(|w| w.ln()));
         }
-        for (w, l) in self.weights.iter_mut().zip(&logw) {
-            *w = l / sum;
+    }
+
+    /// Multiplies the weights by `exp(lambda * lls)` and normalises.
+    fn reweight(&mut self, lambda: f64) {
+        self.refresh_log_weights();
+        if weigh(&self.lnw, &self.lls, lambda, &mut self.next).is_some() {
+            self.adopt_next();
         }
+    }
+
+    /// Makes the weights [`weigh`] left in `self.next` the filter's.
+    fn adopt_next(&mut self) {
+        std::mem::swap(&mut self.weights, &mut self.next);
+        self.uniform = false;
     }
 
     /// Indices of the particles the gate re-draws: `reseed_fraction * M`
@@ -284,11 +386,12 @@ impl ParticleFilter {
             self.weights[i] = 1.0 / m as f64;
             for lag in 0..len {
                 let back = lag as f64 * dt;
-                self.history[i * len + (self.head + len - lag) % len] = [p[0] - p[2] * back, p[1] - p[3] * back];
+                self.history[(self.head + len - lag) % len * m + i] = [p[0] - p[2] * back, p[1] - p[3] * back];
             }
         }
         let sum: f64 = self.weights.iter().sum();
         self.weights.iter_mut().for_each(|w| *w /= sum);
+        self.uniform = false;
         self.reseeds += 1;
     }
 
@@ -323,13 +426,13 @@ impl ParticleFilter {
         };
         let idx = systematic_indices(&self.weights, m, self.rng.random::<f64>());
         self.particles = idx.iter().map(|&i| self.particles[i]).collect();
-        let len = self.history_len();
         let mut history = Vec::with_capacity(self.history.len());
-        for &i in &idx {
-            history.extend_from_slice(&self.history[i * len..(i + 1) * len]);
+        for slot in self.history.chunks_exact(m) {
+            history.extend(idx.iter().map(|&i| slot[i]));
         }
         self.history = history;
         self.weights.fill(1.0 / m as f64);
+        self.uniform = true;
         if let Some((l, mean)) = spread {
             // Liu and West's shrinkage: each particle is pulled towards the mean by
             // a = sqrt(1 - h^2) before the jitter, so the set keeps the weighted
@@ -624,6 +727,34 @@ mod tests {
         assert!(f.resample_if_needed());
         assert_eq!(f.particles().len(), 100);
         assert!((f.ess() - 100.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn one_pass_fusion_equals_the_readings_applied_one_after_another() {
+        // Without tempering, the product of the likelihoods is what sequential Bayes gives,
+        // whatever the readings' lags and sensors.
+        let s = FilterSettings { tempering_threshold: 0.0, ..settings(3000) };
+        let mut f = ParticleFilter::new(s, HISTORY, stream(9, Purpose::Filter, 0));
+        f.initialize(&meas(0, [-50.0, 0.0], [0.0, 0.0]), &model());
+        f.update(&meas(0, [0.0, 50.0], [0.5, 0.0]), &model());
+        f.predict(0.1);
+        f.predict(0.1);
+        let range = SensorModel { kind: swarm_common::sensor::SensorKind::Range, ..model() };
+        let readings = [
+            Reading { z: meas(2, [-50.0, 0.0], [0.3, -0.2]), model: model(), lag: 0 },
+            Reading { z: meas(1, [40.0, 40.0], [0.1, 0.4]), model: model(), lag: 1 },
+            Reading { z: meas(0, [30.0, -30.0], [42.0, 0.0]), model: range, lag: 2 },
+        ];
+        let mut once = f.clone();
+        once.fuse(&readings);
+        let mut sequential = f.clone();
+        for r in &readings {
+            sequential.update_lagged(&r.z, &r.model, r.lag);
+        }
+        assert!(once.ess() < 0.9 * f.ess(), "the readings carry information");
+        let worst = once.weights().iter().zip(sequential.weights()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(worst < 1e-12, "one pass and sequential differ by {worst}");
+        assert!((once.weights().iter().sum::<f64>() - 1.0).abs() < 1e-12);
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! The per-step logic of one robot (paper Fig. 2): sense, broadcast, fuse, plan.
 
-use crate::filter::{Estimate, ParticleFilter};
+use crate::filter::{Estimate, ParticleFilter, Reading};
 use crate::info::InformationPlanner;
 use crate::mpc::{BarrierSettings, MpcProblem, MpcSolution, ObstaclePrediction, RobustMpc};
 use swarm_common::Vec2;
@@ -140,10 +140,12 @@ impl Robot {
         let filter_started = swarm_common::thread_cpu_time_us();
         let own = input.measurement;
         let mut fused = 0;
+        // Every reading of the step is fused in one pass: the own one, then the peers'.
+        let mut readings: Vec<Reading> = Vec::with_capacity(received.len() + 1);
         if let Some(model) = self.model_of(&own) {
             if self.filter.is_initialized() {
                 self.filter.predict(self.dt);
-                self.filter.update(&own, &model);
+                readings.push(Reading { z: own, model, lag: 0 });
             } else {
                 self.filter.initialize(&own, &model);
             }
@@ -167,9 +169,10 @@ impl Robot {
                 LateFusion::AtMeasurementTime => (input.step - m.step) as usize,
                 LateFusion::AsCurrent => 0,
             };
-            self.filter.update_lagged(m, &model, lag);
+            readings.push(Reading { z: *m, model, lag });
             fused += 1;
         }
+        self.filter.fuse(&readings);
         let estimate = self.filter.estimate();
         if self.particle_steps.contains(&input.step) {
             let ps = self.filter.subsample(SNAPSHOT_PARTICLES.min(self.filter.particles().len()));

@@ -85,14 +85,22 @@ impl SensorModel {
 
     /// Log-likelihood of measurement `z` if the obstacle were at `target`, up
     /// to an additive constant that does not depend on `target` or `sensor`.
+    #[inline]
     pub fn log_likelihood(&self, sensor: Vec2, target: Vec2, z: [f64; 2]) -> f64 {
         match self.kind {
             SensorKind::Position => {
+                // -0.5 (along^2 / sd^2 + across^2 / sb^2) with across^2 = |r|^2 - along^2 and
+                // along^2 = (d . r)^2 / |d|^2: no square root (the filter calls this M times a reading).
                 let r = Vec2::new(z[0], z[1]) - target;
-                let e = line_of_sight(sensor, target);
-                let along = e.dot(&r);
-                let across2 = r.norm_squared() - along * along;
-                -0.5 * (along * along / (self.sigma_d * self.sigma_d) + across2 / (self.sigma_b * self.sigma_b))
+                let d = target - sensor;
+                let d2 = d.norm_squared();
+                let along2 = if d2 < MIN_RANGE * MIN_RANGE {
+                    r.x * r.x
+                } else {
+                    let dr = d.dot(&r);
+                    dr * dr / d2
+                };
+                -0.5 * (r.norm_squared() / (self.sigma_b * self.sigma_b) + along2 * self.along_excess())
             }
             SensorKind::Range => {
                 let r = z[0] - (target - sensor).norm();
