@@ -72,13 +72,48 @@ fn pair_spreads(model: &SensorModel, positions: &[Vec2]) -> Vec<f64> {
 }
 
 /// Buffers one MI evaluation needs, kept between evaluations of a plan so the
-/// inner loops allocate nothing.
+/// inner loops allocate nothing. Structure of arrays, so the pair loops vectorise.
 #[derive(Debug, Default)]
 struct Scratch {
-    sights: Vec<Sight>,
-    ls: Vec<(f64, Vec2)>,
+    /// Hypothesis positions, m.
+    xs: Vec<f64>,
+    ys: Vec<f64>,
+    /// Line of sight from the sensor to each hypothesis: unit vector, range (m), 1 / range.
+    los_x: Vec<f64>,
+    los_y: Vec<f64>,
+    range: Vec<f64>,
+    inv_range: Vec<f64>,
+    /// One row's pair log-densities and their gradients.
+    l: Vec<f64>,
+    gx: Vec<f64>,
+    gy: Vec<f64>,
 }
 
+impl Scratch {
+    fn load(&mut self, sensor: Vec2, positions: &[Vec2]) {
+        let m = positions.len();
+        for v in [&mut self.xs, &mut self.ys, &mut self.los_x, &mut self.los_y, &mut self.range, &mut self.inv_range] {
+            v.clear();
+        }
+        for &x in positions {
+            let s = Sight::new(sensor, x);
+            self.xs.push(x.x);
+            self.ys.push(x.y);
+            self.los_x.push(s.los.x);
+            self.los_y.push(s.los.y);
+            self.range.push(s.range);
+            self.inv_range.push(s.inv_range);
+        }
+        for v in [&mut self.l, &mut self.gx, &mut self.gy] {
+            v.clear();
+            v.resize(m, 0.0);
+        }
+    }
+}
+
+/// The zeroth-order MI estimate and (with `GRAD`) its gradient. The pair
+/// terms are [`SensorModel::pair_log_density_with`]'s, written out over
+/// arrays (the same operations, so the same bits: a test checks it).
 fn mi_estimate<const GRAD: bool>(
     model: &SensorModel,
     sensor: Vec2,
@@ -87,60 +122,64 @@ fn mi_estimate<const GRAD: bool>(
     peers: Option<&[f64]>,
     scratch: &mut Scratch,
 ) -> (f64, Vec2) {
-    // One copy of the loops per sensor kind, so the kind is not matched per pair.
-    match model.kind {
-        SensorKind::Position => {
-            mi_rows::<GRAD, { SensorKind::Position.code() }>(model, sensor, positions, spreads, peers, scratch)
-        }
-        SensorKind::Range => {
-            mi_rows::<GRAD, { SensorKind::Range.code() }>(model, sensor, positions, spreads, peers, scratch)
-        }
-    }
-}
-
-fn mi_rows<const GRAD: bool, const KIND: u32>(
-    model: &SensorModel,
-    sensor: Vec2,
-    positions: &[Vec2],
-    spreads: &[f64],
-    peers: Option<&[f64]>,
-    scratch: &mut Scratch,
-) -> (f64, Vec2) {
-    let model = SensorModel { kind: SensorKind::from_code(KIND).unwrap_or(model.kind), ..*model };
     let m = positions.len();
     let w = 1.0 / m as f64;
-    let Scratch { sights, ls } = scratch;
-    sights.clear();
-    sights.extend(positions.iter().map(|&x| Sight::new(sensor, x)));
-    ls.clear();
-    ls.resize(m, (0.0, Vec2::zeros()));
+    scratch.load(sensor, positions);
+    let Scratch { xs, ys, los_x, los_y, range, inv_range, l, gx, gy } = scratch;
+    let along_excess = 1.0 / (model.sigma_d * model.sigma_d) - 1.0 / (model.sigma_b * model.sigma_b);
+    let range_var = model.sigma_d * model.sigma_d;
     let mut mi = 0.0;
     let mut grad = Vec2::zeros();
-    for (a, (&xa, sa)) in positions.iter().zip(sights.iter()).enumerate() {
-        let mut max = f64::NEG_INFINITY;
-        let peer_row = peers.map(|p| &p[a * m..(a + 1) * m]);
-        let spread_row = &spreads[a * m..(a + 1) * m];
-        for (b, (((l, &xb), sb), &d)) in ls.iter_mut().zip(positions).zip(sights.iter()).zip(spread_row).enumerate() {
-            *l = if GRAD {
-                model.pair_log_density_and_gradient_given(d, xa, sa, xb, sb)
-            } else {
-                (model.pair_log_density_given(d, xa, sa, xb, sb), Vec2::zeros())
-            };
-            if let Some(p) = peer_row {
-                l.0 += p[b];
+    for a in 0..m {
+        let row = a * m..(a + 1) * m;
+        match model.kind {
+            SensorKind::Position => {
+                let (xa, ya) = (xs[a], ys[a]);
+                let pairs = l.iter_mut().zip(gx.iter_mut()).zip(gy.iter_mut());
+                let geometry = xs.iter().zip(ys.iter()).zip(los_x.iter()).zip(los_y.iter()).zip(inv_range.iter());
+                for ((((lb, gxb), gyb), ((((&xb, &yb), &ex), &ey), &inv)), &d) in
+                    pairs.zip(geometry).zip(&spreads[row.clone()])
+                {
+                    let (rx, ry) = (xa - xb, ya - yb);
+                    let along = ex * rx + ey * ry;
+                    *lb = -0.5 * (d + along_excess * along * along);
+                    if GRAD {
+                        let f = along_excess * along * inv;
+                        *gxb = (rx - ex * along) * f;
+                        *gyb = (ry - ey * along) * f;
+                    }
+                }
             }
-            max = max.max(l.0);
+            SensorKind::Range => {
+                let (ra, exa, eya) = (range[a], los_x[a], los_y[a]);
+                let pairs = l.iter_mut().zip(gx.iter_mut()).zip(gy.iter_mut());
+                for (((lb, gxb), gyb), ((&rb, &ex), &ey)) in pairs.zip(range.iter().zip(los_x.iter()).zip(los_y.iter()))
+                {
+                    let r = ra - rb;
+                    *lb = -0.5 * r * r / range_var;
+                    if GRAD {
+                        let f = -(ra - rb) / range_var;
+                        *gxb = (ex - exa) * f;
+                        *gyb = (ey - eya) * f;
+                    }
+                }
+            }
         }
+        if let Some(p) = peers {
+            l.iter_mut().zip(&p[row]).for_each(|(lb, pb)| *lb += pb);
+        }
+        let max = l.iter().fold(f64::NEG_INFINITY, |m, &x| m.max(x));
         // log-sum-exp over b, and the softmax-weighted gradient.
         let mut sum = 0.0;
         let mut g = Vec2::zeros();
-        for (l, gl) in ls.iter() {
+        for ((&lb, &gxb), &gyb) in l.iter().zip(gx.iter()).zip(gy.iter()) {
             // Terms below e^-40 of the largest cannot change the sum in f64.
-            if l - max > -40.0 {
-                let e = (l - max).exp();
+            if lb - max > -40.0 {
+                let e = (lb - max).exp();
                 sum += e;
                 if GRAD {
-                    g += gl * e;
+                    g.x += gxb * e;
+                    g.y += gyb * e;
                 }
             }
         }
@@ -327,6 +366,52 @@ mod tests {
                 for peers in [None, Some(peer.as_slice())] {
                     let with = mutual_information_with(&model, sensor, &cloud, peers).0;
                     assert_eq!(mutual_information_value(&model, sensor, &cloud, peers), with, "{kind:?} at {sensor}");
+                }
+            }
+        }
+    }
+
+    /// The estimator written directly from [`SensorModel::pair_log_density_with`].
+    fn mi_reference(model: &SensorModel, sensor: Vec2, positions: &[Vec2], peers: Option<&[f64]>) -> (f64, Vec2) {
+        let m = positions.len();
+        let w = 1.0 / m as f64;
+        let sights: Vec<Sight> = positions.iter().map(|&x| Sight::new(sensor, x)).collect();
+        let (mut mi, mut grad) = (0.0, Vec2::zeros());
+        for a in 0..m {
+            let ls: Vec<(f64, Vec2)> = (0..m)
+                .map(|b| {
+                    let (l, g) = model.pair_log_density_with(positions[a], &sights[a], positions[b], &sights[b]);
+                    (l + peers.map_or(0.0, |p| p[a * m + b]), g)
+                })
+                .collect();
+            let max = ls.iter().fold(f64::NEG_INFINITY, |m, l| m.max(l.0));
+            let (mut sum, mut g) = (0.0, Vec2::zeros());
+            for (l, gl) in ls.into_iter().filter(|(l, _)| l - max > -40.0) {
+                let e = (l - max).exp();
+                sum += e;
+                g += gl * e;
+            }
+            mi -= w * ((w * sum).ln() + max);
+            grad -= g * (w / sum);
+        }
+        (mi, grad)
+    }
+
+    #[test]
+    fn the_array_kernel_gives_the_pair_terms_bit_for_bit() {
+        let cloud = cloud_elongated_along_y();
+        for kind in [SensorKind::Position, SensorKind::Range] {
+            let model = SensorModel { kind, sigma_d: 1.0, sigma_b: 10.0 };
+            let peer = peer_log_densities(&model, &[Vec2::new(30.0, 30.0), Vec2::new(-5.0, 40.0)], &cloud);
+            for sensor in [Vec2::new(0.0, 60.0), Vec2::new(41.0, -7.0), Vec2::new(0.3, 1.5)] {
+                for peers in [None, Some(peer.as_slice())] {
+                    let (mi, g) = mutual_information_with(&model, sensor, &cloud, peers);
+                    let (want, want_g) = mi_reference(&model, sensor, &cloud, peers);
+                    assert_eq!(
+                        (mi.to_bits(), g.x.to_bits(), g.y.to_bits()),
+                        (want.to_bits(), want_g.x.to_bits(), want_g.y.to_bits()),
+                        "{kind:?} at {sensor}"
+                    );
                 }
             }
         }
