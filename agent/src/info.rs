@@ -113,7 +113,8 @@ impl Scratch {
 
 /// The zeroth-order MI estimate and (with `GRAD`) its gradient. The pair
 /// terms are [`SensorModel::pair_log_density_with`]'s, written out over
-/// arrays (the same operations, so the same bits: a test checks it).
+/// arrays (the same operations, so the gradient has the same bits; a test
+/// checks it, and the value to 1e-14).
 fn mi_estimate<const GRAD: bool>(
     model: &SensorModel,
     sensor: Vec2,
@@ -128,7 +129,9 @@ fn mi_estimate<const GRAD: bool>(
     let Scratch { xs, ys, los_x, los_y, range, inv_range, l, gx, gy } = scratch;
     let along_excess = 1.0 / (model.sigma_d * model.sigma_d) - 1.0 / (model.sigma_b * model.sigma_b);
     let range_var = model.sigma_d * model.sigma_d;
-    let mut mi = 0.0;
+    // MI = -w sum_a (ln(w sum_a) + max_a): the logarithm of the sums' product (each sum is in
+    // [1, M], so a running product is safe until it passes 1e250), one ln per evaluation, not M.
+    let (mut ln_sums, mut product, mut maxima) = (0.0, 1.0, 0.0);
     let mut grad = Vec2::zeros();
     for a in 0..m {
         let row = a * m..(a + 1) * m;
@@ -183,11 +186,17 @@ fn mi_estimate<const GRAD: bool>(
                 }
             }
         }
-        mi -= w * ((w * sum).ln() + max);
+        product *= sum;
+        if product > 1e250 {
+            ln_sums += product.ln();
+            product = 1.0;
+        }
+        maxima += max;
         if GRAD {
             grad -= g * (w / sum);
         }
     }
+    let mi = -w * (ln_sums + product.ln() + maxima) - w.ln();
     (mi, grad)
 }
 
@@ -398,7 +407,7 @@ mod tests {
     }
 
     #[test]
-    fn the_array_kernel_gives_the_pair_terms_bit_for_bit() {
+    fn the_array_kernel_gives_the_pair_terms_gradient_bit_for_bit() {
         let cloud = cloud_elongated_along_y();
         for kind in [SensorKind::Position, SensorKind::Range] {
             let model = SensorModel { kind, sigma_d: 1.0, sigma_b: 10.0 };
@@ -407,9 +416,11 @@ mod tests {
                 for peers in [None, Some(peer.as_slice())] {
                     let (mi, g) = mutual_information_with(&model, sensor, &cloud, peers);
                     let (want, want_g) = mi_reference(&model, sensor, &cloud, peers);
+                    // The value sums the logarithms in another way (one ln of a product).
+                    assert!((mi - want).abs() < 1e-14 * want.abs().max(1.0), "{kind:?} at {sensor}: {mi} vs {want}");
                     assert_eq!(
-                        (mi.to_bits(), g.x.to_bits(), g.y.to_bits()),
-                        (want.to_bits(), want_g.x.to_bits(), want_g.y.to_bits()),
+                        (g.x.to_bits(), g.y.to_bits()),
+                        (want_g.x.to_bits(), want_g.y.to_bits()),
                         "{kind:?} at {sensor}"
                     );
                 }
