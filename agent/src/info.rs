@@ -276,6 +276,9 @@ pub struct InformationPlanner {
     warm: Option<Vec<Vec2>>,
 }
 
+/// Horizon steps between the MI evaluations that rank the starting plans.
+const RANK_STRIDE: usize = 4;
+
 /// Length (m) one proximal Newton step moves a planned position, before the
 /// barrier and the line search shorten it.
 const MI_STEP_LENGTH: f64 = 10.0;
@@ -317,12 +320,15 @@ impl InformationPlanner {
             candidates.push(steer(prob, Vec2::new(th.cos(), th.sin()) * (0.9 * prob.v_max)));
         }
         candidates.push(steer(prob, Vec2::zeros()));
+        // The starts are ranked by the MI at every RANK_STRIDE-th horizon step: a start only
+        // has to be good enough for the Newton iterations to take over, and ranking at every
+        // step was 45 % of a plan's MI evaluations.
         let best = candidates
             .iter()
             .filter(|u| prob.max_violation(u) == 0.0)
             .map(|u| {
                 let (ps, _) = prob.rollout(u);
-                let f: f64 = ps.iter().enumerate().map(|(i, &p)| cost.value(i + 1, p)).sum();
+                let f: f64 = (RANK_STRIDE..=ps.len()).step_by(RANK_STRIDE).map(|k| cost.value(k, ps[k - 1])).sum();
                 (f, u)
             })
             .min_by(|a, b| a.0.total_cmp(&b.0))
