@@ -16,7 +16,7 @@ fn barrier() -> LockstepBarrier {
     LockstepBarrier { timeout: Duration::from_secs(10), abort: None }
 }
 
-#[divan::bench(args = [1, 3, 8], sample_count = 200)]
+#[divan::bench(args = [1, 4, 8, 16, 32], sample_count = 100)]
 fn barrier_round_trip(b: Bencher, participants: usize) {
     let run = RunId::unique();
     let mut world = WorldPorts::open(&run, participants, barrier()).unwrap();

@@ -440,7 +440,6 @@ pub struct RobotPorts {
     control: Publisher<Svc, Control, ()>,
     plan: Publisher<Svc, Plan, ()>,
     plans: Subscriber<Svc, Plan, ()>,
-    wake_robots: Notifier<Svc>,
     wake_world: Notifier<Svc>,
     listener: Listener<Svc>,
     barrier: LockstepBarrier,
@@ -540,11 +539,48 @@ impl WorldPorts {
         Ok(())
     }
 
+    /// Records the newest step each robot has broadcast.
+    fn note_broadcasts(&mut self) -> Result<(), IpcError> {
+        while let Some(sample) = self.measurements.receive().map_err(ice("receive measurement"))? {
+            let m = *sample.payload();
+            if let Some(b) = self.broadcast.get_mut(m.sender as usize) {
+                *b = Some(b.map_or(m.step, |s| s.max(m.step)));
+            }
+        }
+        Ok(())
+    }
+
+    /// Waits until every live robot has broadcast its measurement of `step`,
+    /// then wakes the robots once to gather them. Returns false at `deadline`
+    /// (a robot is silent; the robots still poll, so this is only a wake-up).
+    fn relay_measurements(&mut self, step: u64, deadline: Instant) -> Result<bool, IpcError> {
+        loop {
+            self.note_broadcasts()?;
+            if self.robots.iter().all(|&r| self.broadcast[r as usize].is_some_and(|s| s >= step)) {
+                self.wake_robots.notify().map_err(ice("notify robots"))?;
+                return Ok(true);
+            }
+            if self.barrier.aborted() {
+                return Err(IpcError::Interrupted(step));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(false);
+            }
+            self.listener.timed_wait(|_| {}, (deadline - now).min(POLL_CAP)).map_err(ice("wait"))?;
+        }
+    }
+
     /// Barrier: every live robot's control for `step`, ordered by robot id,
-    /// or the stall (a timeout) that stopped it.
+    /// or the stall (a timeout) that stopped it. First relays the step's
+    /// measurements (wakes the robots once all are out); the barrier timeout
+    /// covers both.
     pub fn gather_controls(&mut self, step: u64) -> Result<crate::transport::Gathered, IpcError> {
         use crate::transport::{Gathered, Stall};
-        let barrier = self.barrier.clone();
+        let deadline = Instant::now() + self.barrier.timeout;
+        self.relay_measurements(step, deadline)?;
+        let remaining = deadline.saturating_duration_since(Instant::now());
+        let barrier = LockstepBarrier { timeout: remaining, ..self.barrier.clone() };
         let r = barrier.gather(
             &self.controls,
             &self.listener,
@@ -557,13 +593,9 @@ impl WorldPorts {
         );
         match r {
             Ok(c) => Ok(Gathered::All(c)),
-            Err(IpcError::Timeout { missing, timeout_ms, .. }) => {
-                while let Some(sample) = self.measurements.receive().map_err(ice("receive measurement"))? {
-                    let m = *sample.payload();
-                    if let Some(b) = self.broadcast.get_mut(m.sender as usize) {
-                        *b = Some(b.map_or(m.step, |s| s.max(m.step)));
-                    }
-                }
+            Err(IpcError::Timeout { missing, .. }) => {
+                self.note_broadcasts()?;
+                let timeout_ms = self.barrier.timeout.as_millis();
                 let silent = missing.iter().copied().filter(|&r| self.broadcast[r as usize] != Some(step)).collect();
                 Ok(Gathered::Stalled(Stall {
                     step,
@@ -617,7 +649,6 @@ impl RobotPorts {
         let plan = plan_service.publisher_builder().create().map_err(ice("plan publisher"))?;
         let robots_ev = event(&node, "swarm/wake/robots", cap)?;
         let listener = robots_ev.listener_builder().create().map_err(ice("listener"))?;
-        let wake_robots = robots_ev.notifier_builder().create().map_err(ice("notifier"))?;
         let wake_world = event(&node, "swarm/wake/world", cap)?.notifier_builder().create().map_err(ice("notifier"))?;
         Ok(RobotPorts {
             _node: node,
@@ -628,7 +659,6 @@ impl RobotPorts {
             control,
             plan,
             plans,
-            wake_robots,
             wake_world,
             listener,
             barrier,
@@ -687,10 +717,13 @@ impl RobotPorts {
         self.id
     }
 
-    /// Broadcasts this robot's measurement to every robot.
+    /// Broadcasts this robot's measurement to every robot. Only the world is
+    /// woken: it wakes the robots once every measurement of the step is out
+    /// ([`WorldPorts::gather_controls`]), so a step costs O(N) wake-ups, not
+    /// one per robot per broadcast.
     pub fn broadcast(&mut self, m: Measurement) -> Result<(), IpcError> {
         self.meas_pub.send_copy(m).map_err(ice("send measurement"))?;
-        self.wake_robots.notify().map_err(ice("notify robots"))?;
+        self.wake_world.notify().map_err(ice("notify world"))?;
         Ok(())
     }
 
