@@ -18,6 +18,20 @@ pub struct Point {
     pub mode: &'static str,
     /// The run's summary.
     pub summary: Summary,
+    /// CPU time of every process of the run (user + system) over its wall time:
+    /// how many of the machine's cores it kept busy.
+    pub cores: f64,
+}
+
+/// CPU seconds (user + system) used so far by this process (`children`: by
+/// its reaped children).
+fn cpu_seconds(children: bool) -> f64 {
+    use nix::sys::resource::{UsageWho, getrusage};
+    let who = if children { UsageWho::RUSAGE_CHILDREN } else { UsageWho::RUSAGE_SELF };
+    getrusage(who).map_or(0.0, |u| {
+        let t = |v: nix::sys::time::TimeVal| v.tv_sec() as f64 + v.tv_usec() as f64 * 1e-6;
+        t(u.user_time()) + t(u.system_time())
+    })
 }
 
 /// `base` with `robots - 1` observers on a ring around the crossing point
@@ -41,14 +55,14 @@ pub fn run(base: &Scenario, sizes: &[usize], out: &Path) -> anyhow::Result<Vec<P
         s.validate().map_err(|e| anyhow::anyhow!("{n} robots: {e}"))?;
         for mode in ["multi-process", "in-process"] {
             let dir = out.join(format!("{}-{mode}", s.name));
-            let outcome = if mode == "multi-process" {
-                crate::launch::run_multi_process(&s, &dir)
-            } else {
-                crate::sim::run_to_dir(&s, &dir)
-            }
-            .with_context(|| format!("{n} robots, {mode}"))?;
-            eprintln!("{n} robots, {mode}: {:.2} s", outcome.summary.wall_s);
-            points.push(Point { robots: n, mode, summary: outcome.summary });
+            let multi = mode == "multi-process";
+            let (cpu0, wall0) = (cpu_seconds(multi), std::time::Instant::now());
+            let outcome =
+                if multi { crate::launch::run_multi_process(&s, &dir) } else { crate::sim::run_to_dir(&s, &dir) }
+                    .with_context(|| format!("{n} robots, {mode}"))?;
+            let cores = (cpu_seconds(multi) - cpu0) / wall0.elapsed().as_secs_f64();
+            eprintln!("{n} robots, {mode}: {:.2} s, {cores:.2} cores busy", outcome.summary.wall_s);
+            points.push(Point { robots: n, mode, summary: outcome.summary, cores });
         }
     }
     Ok(points)
@@ -71,7 +85,7 @@ pub fn growth_exponent(points: &[(usize, f64)]) -> Option<f64> {
 
 /// Columns of `scale.csv` and the table: median per step, us.
 const COLUMNS: &str =
-    "robots,mode,steps,wall_s,real_time_factor,step_us,world_us,filter_us,mpc_us,observer_plan_us,sync_us";
+    "robots,mode,steps,wall_s,real_time_factor,cores,step_us,world_us,filter_us,mpc_us,observer_plan_us,sync_us";
 
 /// `scale.csv`: one row per run, medians per step.
 pub fn csv(points: &[Point]) -> String {
@@ -80,12 +94,13 @@ pub fn csv(points: &[Point]) -> String {
         let s = &p.summary;
         let _ = writeln!(
             out,
-            "{},{},{},{:.3},{:.3},{:.0},{:.0},{:.0},{:.0},{:.0},{:.0}",
+            "{},{},{},{:.3},{:.3},{:.2},{:.0},{:.0},{:.0},{:.0},{:.0},{:.0}",
             p.robots,
             p.mode,
             s.steps,
             s.wall_s,
             s.steps as f64 * s.dt / s.wall_s,
+            p.cores,
             s.step_us.median,
             s.world_us.median,
             s.filter_us.median,
@@ -100,7 +115,7 @@ pub fn csv(points: &[Point]) -> String {
 /// The Markdown table, with the growth exponent of each mode's step time.
 pub fn table(points: &[Point]) -> String {
     let mut md = String::from(
-        "| robots | mode | wall (s) | x real time | step (ms) | world (ms) | filter (ms) | MPC (ms) | observer plan (ms) | sync (ms) | multi / in-process wall |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| robots | mode | wall (s) | x real time | cores busy | step (ms) | world (ms) | filter (ms) | MPC (ms) | observer plan (ms) | sync (ms) | multi / in-process wall |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for p in points {
         let s = &p.summary;
@@ -112,11 +127,12 @@ pub fn table(points: &[Point]) -> String {
         let ms = |us: f64| us / 1000.0;
         let _ = writeln!(
             md,
-            "| {} | {} | {:.2} | {:.2} | {:.2} | {:.3} | {:.2} | {:.2} | {:.2} | {:.2} | {ratio} |",
+            "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.3} | {:.2} | {:.2} | {:.2} | {:.2} | {ratio} |",
             p.robots,
             p.mode,
             s.wall_s,
             s.steps as f64 * s.dt / s.wall_s,
+            p.cores,
             ms(s.step_us.median),
             ms(s.world_us.median),
             ms(s.filter_us.median),

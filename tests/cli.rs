@@ -648,6 +648,11 @@ fn scale_measures_each_size_in_both_modes() {
     let rows: Vec<&str> = csv.lines().skip(1).collect();
     assert_eq!(rows.len(), 4, "{csv}");
     assert!(rows[2].starts_with("3,multi-process,3,") && rows[3].starts_with("3,in-process,3,"), "{csv}");
+    // The processes' CPU time is counted in both modes (cores busy, column 6).
+    for row in &rows {
+        let cores: f64 = row.split(',').nth(5).unwrap().parse().unwrap();
+        assert!(cores > 0.0 && cores < 64.0, "{row}");
+    }
     let svg = roxmltree::Document::parse(&std::fs::read_to_string(out.join("scale.svg")).unwrap()).map(|_| ());
     assert!(svg.is_ok(), "scale.svg is not SVG");
     let o = swarm().args(["scale", "--robots", "0,129", "--out"]).arg(d.join("bad")).output().unwrap();
