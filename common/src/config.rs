@@ -303,9 +303,9 @@ pub struct Filter {
     pub reseed_gate: f64,
     /// Fraction of the particles re-drawn when the divergence gate trips.
     pub reseed_fraction: f64,
-    /// A reading that would leave fewer than this fraction of M effective
-    /// particles is applied in stages, with resampling between (progressive
-    /// correction); 0 disables it.
+    /// A step's readings (fused together) that would leave fewer than this
+    /// fraction of M effective particles are applied in stages, with
+    /// resampling between (progressive correction); 0 disables it.
     pub tempering_threshold: f64,
 }
 
