@@ -2,7 +2,8 @@
 //! debugging, tuning and comparison with other NLP solvers.
 
 use serde::{Deserialize, Serialize};
-use swarm_agent::mpc::{BarrierSettings, BarrierSolver, GoalCost, MpcProblem, ObstaclePrediction, SolveStatus};
+use swarm_agent::mpc::{BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, SolveStatus};
+use swarm_common::config::Tightening;
 use swarm_common::{Mat2, Vec2};
 
 /// The obstacle forecast at one horizon step.
@@ -25,8 +26,15 @@ pub struct ProblemJson {
     pub horizon: usize,
     /// Safety distance D, m.
     pub safe_distance: f64,
-    /// Robustness factor alpha.
+    /// Robustness factor alpha (with the sigma tightening).
     pub alpha: f64,
+    /// `sigma` (the default: alpha standard deviations) or `chance` (`risk`).
+    #[serde(default)]
+    pub tightening: Tightening,
+    /// With `tightening = "chance"`: the accepted collision probability over
+    /// the horizon (default 0.05).
+    #[serde(default)]
+    pub risk: Option<f64>,
     /// Speed limit, m/s.
     pub v_max: f64,
     /// Acceleration limit, m/s^2.
@@ -83,6 +91,11 @@ impl ProblemJson {
         if !(self.alpha.is_finite() && self.alpha >= 0.0) {
             errs.push(format!("alpha = {}: expected a finite number >= 0", self.alpha));
         }
+        if let Some(r) = self.risk
+            && !(r > 0.0 && r <= 0.5)
+        {
+            errs.push(format!("risk = {r}: expected a probability in (0, 0.5]"));
+        }
         if let Some(g) = self.gap_tolerance
             && !(g.is_finite() && g > 0.0)
         {
@@ -130,7 +143,10 @@ impl ProblemJson {
         let prob = MpcProblem {
             dt: self.dt,
             safe_distance: self.safe_distance,
-            alpha: self.alpha,
+            margin: match self.tightening {
+                Tightening::Sigma => Margin::Sigma { alpha: self.alpha },
+                Tightening::Chance => Margin::Chance { risk: self.risk.unwrap_or(0.05) },
+            },
             v_max: self.v_max,
             a_max: self.a_max,
             position: v(self.position),

@@ -4,7 +4,7 @@
 use divan::Bencher;
 use swarm_agent::filter::{FilterSettings, ParticleFilter, Reading};
 use swarm_agent::info::InformationPlanner;
-use swarm_agent::mpc::{BarrierSettings, BarrierSolver, GoalCost, MpcProblem, ObstaclePrediction, shift};
+use swarm_agent::mpc::{BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, shift};
 use swarm_common::messages::Measurement;
 use swarm_common::rng::{Purpose, stream};
 use swarm_common::sensor::{SensorKind, SensorModel};
@@ -101,7 +101,7 @@ fn case4_problem() -> MpcProblem {
     MpcProblem {
         dt: 0.1,
         safe_distance: 10.0,
-        alpha: 1.0,
+        margin: Margin::Sigma { alpha: 1.0 },
         v_max: 40.0,
         a_max: 40.0,
         position: Vec2::new(121.9, 0.4),

@@ -501,7 +501,7 @@ mod tests {
         let prob = MpcProblem {
             dt: 0.1,
             safe_distance: 10.0,
-            alpha: 1.0,
+            margin: crate::mpc::Margin::Sigma { alpha: 1.0 },
             v_max: 40.0,
             a_max: 40.0,
             position: Vec2::new(40.0, 0.0),

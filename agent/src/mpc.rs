@@ -31,6 +31,37 @@ pub struct ObstaclePrediction {
     pub cov: Mat2,
 }
 
+/// How the collision constraint is tightened by the obstacle forecast's
+/// uncertainty (the scenario's `mpc.tightening`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Margin {
+    /// The paper's (Eq. 3): `D^2 - |d|^2 + 2 alpha sqrt(d^T C_k d) <= 0`,
+    /// alpha standard deviations of the linearised constraint.
+    Sigma {
+        /// Robustness factor alpha, dimensionless.
+        alpha: f64,
+    },
+    /// A chance constraint: `D + z s_k - |d| <= 0`, with `s_k` the forecast's
+    /// standard deviation along the line from the obstacle to the plan and
+    /// `z = Phi^-1(1 - risk / N)`. Each step's collision probability is then
+    /// at most `risk / N` (a half-space bound), so the horizon's is at most
+    /// `risk` (Boole); `docs/chance-constraint.md` derives it.
+    Chance {
+        /// Accepted collision probability over the horizon, in (0, 0.5].
+        risk: f64,
+    },
+}
+
+impl Margin {
+    /// The margin a scenario's `[mpc]` section asks for.
+    pub fn of(mpc: &swarm_common::config::Mpc) -> Self {
+        match mpc.tightening {
+            swarm_common::config::Tightening::Sigma => Margin::Sigma { alpha: mpc.alpha },
+            swarm_common::config::Tightening::Chance => Margin::Chance { risk: mpc.risk },
+        }
+    }
+}
+
 /// One MPC instance: the robot's state, its limits and the obstacle forecast.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MpcProblem {
@@ -38,8 +69,8 @@ pub struct MpcProblem {
     pub dt: f64,
     /// Safety distance D, m.
     pub safe_distance: f64,
-    /// Robustness factor alpha, dimensionless.
-    pub alpha: f64,
+    /// How the collision constraint is tightened by the forecast's uncertainty.
+    pub margin: Margin,
     /// Speed limit, m/s.
     pub v_max: f64,
     /// Acceleration limit, m/s^2.
@@ -148,8 +179,8 @@ pub trait StageConstraint {
     fn shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2;
 }
 
-/// The robust collision constraint with one obstacle (Eq. 3):
-/// `g_k = D^2 - |d|^2 + 2 alpha sqrt(d^T C_k d) <= 0`, m^2, with
+/// The robust collision constraint with one obstacle. With the sigma margin
+/// (Eq. 3): `g_k = D^2 - |d|^2 + 2 alpha sqrt(d^T C_k d) <= 0`, m^2, with
 /// `d = p_k - o_k`; normalised by `D^2`.
 ///
 /// Its shortfall is the distance the robust constraint requires along the
@@ -157,20 +188,43 @@ pub trait StageConstraint {
 /// `r* = alpha s + sqrt(alpha^2 s^2 + D^2)`, `s = sqrt(d^T C d) / |d|`,
 /// normalised by `D`. `g` itself peaks at `r = alpha s` and falls closer in,
 /// so minimising or relaxing `g` can pull a plan into the obstacle.
+///
+/// With the chance margin the constraint is its own shortfall:
+/// `g_k = D + z s - r <= 0`, m, normalised by `D`.
 #[derive(Debug, Clone, Copy)]
 pub struct ObstacleCollision<'a> {
     /// Obstacle forecast for k = 1..N.
     pub obstacle: &'a [ObstaclePrediction],
     /// Safety distance D, m.
     pub safe_distance: f64,
-    /// Robustness factor alpha, dimensionless.
+    /// Sigma margin: alpha. Chance margin: 0 (unused).
     pub alpha: f64,
+    /// Chance margin: the quantile `z = Phi^-1(1 - risk / N)`; sigma margin: `None`.
+    pub chance_z: Option<f64>,
 }
 
 impl<'a> ObstacleCollision<'a> {
     /// The collision constraint of `prob` with its obstacle.
     pub fn of(prob: &'a MpcProblem) -> Self {
-        ObstacleCollision { obstacle: &prob.obstacle, safe_distance: prob.safe_distance, alpha: prob.alpha }
+        let (alpha, chance_z) = match prob.margin {
+            Margin::Sigma { alpha } => (alpha, None),
+            Margin::Chance { risk } => {
+                (0.0, Some(swarm_common::stats::normal_quantile(1.0 - risk / prob.horizon().max(1) as f64)))
+            }
+        };
+        ObstacleCollision { obstacle: &prob.obstacle, safe_distance: prob.safe_distance, alpha, chance_z }
+    }
+
+    /// The chance constraint `D + z s - r`, m, and its gradient, dimensionless.
+    fn chance(&self, z: f64, k: usize, p: Vec2) -> (f64, Vec2) {
+        let o = &self.obstacle[k - 1];
+        let d = away(p, o.mean);
+        let r = d.norm();
+        let cd = o.cov * d;
+        let q = d.dot(&cd).max(0.0);
+        let sigma = q.sqrt() / r;
+        let dsigma = if q > 1e-18 { cd / (q.sqrt() * r) - d * (sigma / (r * r)) } else { Vec2::zeros() };
+        (self.safe_distance + z * sigma - r, dsigma * z - d / r)
     }
 
     /// Gradient of `g_k` (m^2) with respect to the robot position, m, and the
@@ -219,23 +273,39 @@ impl<'a> ObstacleCollision<'a> {
 
 impl StageConstraint for ObstacleCollision<'_> {
     fn value(&self, k: usize, p: Vec2) -> f64 {
+        if let Some(z) = self.chance_z {
+            return self.chance(z, k, p).0;
+        }
         let o = &self.obstacle[k - 1];
         let d = p - o.mean;
         let s = d.dot(&(o.cov * d)).max(0.0).sqrt();
         self.safe_distance.powi(2) - d.norm_squared() + 2.0 * self.alpha * s
     }
     fn normalised(&self, k: usize, p: Vec2) -> f64 {
+        if self.chance_z.is_some() {
+            return self.value(k, p) / self.safe_distance;
+        }
         self.value(k, p) / self.safe_distance.powi(2)
     }
     fn normalised_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
+        if let Some(z) = self.chance_z {
+            // Gauss-Newton: the barrier's g g^T / f^2 term carries the curvature.
+            return (self.chance(z, k, p).1 / self.safe_distance, Mat2::zeros());
+        }
         let (g, h) = self.value_gradient(k, p);
         let d2 = self.safe_distance.powi(2);
         (g / d2, h / d2)
     }
     fn shortfall(&self, k: usize, p: Vec2) -> f64 {
+        if let Some(z) = self.chance_z {
+            return self.chance(z, k, p).0 / self.safe_distance;
+        }
         self.distance_shortfall(k, p) / self.safe_distance
     }
     fn shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2 {
+        if let Some(z) = self.chance_z {
+            return self.chance(z, k, p).1 / self.safe_distance;
+        }
         self.distance_shortfall_gradient(k, p) / self.safe_distance
     }
 }
@@ -1219,7 +1289,7 @@ mod tests {
         MpcProblem {
             dt,
             safe_distance: 10.0,
-            alpha,
+            margin: Margin::Sigma { alpha },
             v_max: 40.0,
             a_max: 40.0,
             position: Vec2::new(150.0, 0.0),

@@ -2,7 +2,7 @@
 
 use crate::filter::{Estimate, ParticleFilter, Reading};
 use crate::info::InformationPlanner;
-use crate::mpc::{BarrierSettings, MpcProblem, MpcSolution, ObstaclePrediction, RobustMpc};
+use crate::mpc::{BarrierSettings, Margin, MpcProblem, MpcSolution, ObstaclePrediction, RobustMpc};
 use swarm_common::Vec2;
 use swarm_common::config::{Coordination, LateFusion, Scenario};
 use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Plan, StepInput};
@@ -238,7 +238,7 @@ impl Robot {
         MpcProblem {
             dt: self.dt,
             safe_distance: self.mpc.safe_distance,
-            alpha: self.mpc.alpha,
+            margin: Margin::of(&self.mpc),
             v_max: self.mpc.v_max,
             a_max: self.mpc.a_max,
             position: Vec2::new(input.position[0], input.position[1]),

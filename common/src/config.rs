@@ -309,6 +309,21 @@ pub struct Filter {
     pub tempering_threshold: f64,
 }
 
+/// How the collision constraint is tightened by the uncertainty of the
+/// obstacle forecast.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Tightening {
+    /// The paper's: a margin of `mpc.alpha` standard deviations of the
+    /// linearised constraint, `D^2 - |d|^2 + 2 alpha sqrt(d^T C d) <= 0`.
+    #[default]
+    Sigma,
+    /// A chance constraint: the probability of coming within D of the
+    /// obstacle at some step of the horizon is at most `mpc.risk`
+    /// (`docs/chance-constraint.md`).
+    Chance,
+}
+
 /// MPC constraints (Eq. 2-3) and barrier-method settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -317,8 +332,14 @@ pub struct Mpc {
     pub horizon: usize,
     /// Safety distance D to the obstacle, m.
     pub safe_distance: f64,
-    /// Robustness factor alpha (Table 1).
+    /// How the collision constraint is tightened by the forecast's uncertainty.
+    pub tightening: Tightening,
+    /// Robustness factor alpha (Table 1), with `tightening = "sigma"`.
     pub alpha: f64,
+    /// With `tightening = "chance"`: the accepted probability that the
+    /// obstacle, distributed as the filter's forecast, comes within D of the
+    /// plan at some step of the horizon (allocated over its N steps).
+    pub risk: f64,
     /// Speed limit, m/s.
     pub v_max: f64,
     /// Acceleration limit, m/s^2.
@@ -421,7 +442,9 @@ impl Default for Mpc {
         Mpc {
             horizon: 20,
             safe_distance: 10.0,
+            tightening: Tightening::Sigma,
             alpha: 1.0,
+            risk: 0.05,
             v_max: 40.0,
             a_max: 40.0,
             max_newton_iterations: 200,
@@ -636,6 +659,9 @@ impl Scenario {
         c.int_range("mpc.horizon", self.mpc.horizon, 1, MAX_HORIZON);
         c.positive("mpc.safe_distance", self.mpc.safe_distance);
         c.non_negative("mpc.alpha", self.mpc.alpha);
+        if c.finite("mpc.risk", self.mpc.risk) && !(self.mpc.risk > 0.0 && self.mpc.risk <= 0.5) {
+            c.0.push(format!("mpc.risk = {}: expected a probability in (0, 0.5]", self.mpc.risk));
+        }
         c.positive("mpc.v_max", self.mpc.v_max);
         c.positive("mpc.a_max", self.mpc.a_max);
         c.int_range("mpc.max_newton_iterations", self.mpc.max_newton_iterations, 1, 100_000);

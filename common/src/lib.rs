@@ -9,6 +9,7 @@ pub mod messages;
 pub mod motion;
 pub mod rng;
 pub mod sensor;
+pub mod stats;
 pub mod transport;
 
 /// A 2-D vector (m, m/s or m/s^2 depending on use).
