@@ -1,6 +1,7 @@
 //! The swarm simulator's user-facing layer: scenario loading, the
 //! single-process runner, and run outputs.
 
+pub mod calibrate;
 pub mod launch;
 pub mod mpc_cli;
 pub mod plot;

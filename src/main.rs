@@ -75,6 +75,32 @@ enum Command {
         #[arg(long, default_value = "runs/sweep")]
         out: PathBuf,
     },
+    /// Measure whether `mpc.tightening = "chance"` delivers the collision risk it is asked for:
+    /// each scenario at each --risks with the chance constraint and at each --alphas with the
+    /// paper's sigma tightening, over the same seeds.
+    #[command(
+        after_help = "Writes DIR/calibration.md and .csv (per scenario and requested risk: the measured margin-violation\nrate with its 95% Wilson interval, the mean path, and the sigma tightening's alpha of equal measured rate\nwith its path), DIR/reliability.svg, and every run under DIR (resumable, as swarm sweep).\nExample: swarm calibrate configs/case2.toml configs/case3.toml configs/case4.toml --seeds 0..500"
+    )]
+    Calibrate {
+        /// Scenario TOML files.
+        #[arg(required = true)]
+        scenarios: Vec<PathBuf>,
+        /// Requested risks (mpc.risk), each in (0, 0.5].
+        #[arg(long, default_value = "0.2,0.1,0.05,0.01", value_delimiter = ',')]
+        risks: Vec<f64>,
+        /// alphas of the sigma tightening to compare with.
+        #[arg(long, default_value = "0,0.5,1,1.5,2,2.5,3,3.5,4", value_delimiter = ',')]
+        alphas: Vec<f64>,
+        /// Seeds as A..B or A..=B.
+        #[arg(long, default_value = "0..500", allow_hyphen_values = true)]
+        seeds: String,
+        /// Runs at a time, at least 1 (default: the machine's cores).
+        #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+        jobs: Option<usize>,
+        /// Output directory.
+        #[arg(long, default_value = "runs/calibration")]
+        out: PathBuf,
+    },
     /// Time SCENARIO multi-process against --in-process in one invocation
     /// (alternating, REPEATS each); print median wall times and their ratio.
     Timing {
@@ -372,6 +398,52 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     tasks.len(),
                     out.display()
                 ));
+            }
+            Ok(())
+        }
+        Command::Calibrate { scenarios, risks, alphas, seeds, jobs, out } => {
+            swarm::launch::stop_flag_forceable()?;
+            let range = parse_seed_range(&seeds).map_err(InvalidInput)?;
+            let seeds: Vec<u64> = range.collect();
+            output_dir("--out", &out)?;
+            let tasks = swarm::calibrate::tasks(&scenarios, &risks, &alphas, &seeds)
+                .map_err(|e| InvalidInput(e.to_string()))?;
+            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let results: Vec<Option<swarm_world::record::Summary>> =
+                swarm::sweep::run_all(&tasks, jobs, &out, false).into_iter().map(|r| r.ok()).collect();
+            let failed = results.iter().filter(|r| r.is_none()).count();
+            let points = swarm::calibrate::points(&tasks, &results);
+            let md = swarm::calibrate::table(&points);
+            let write = |name: &str, text: &str| {
+                std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
+            };
+            write("calibration.md", &md)?;
+            write("calibration.csv", &swarm::calibrate::csv(&points))?;
+            let mut names: Vec<&str> = points.iter().map(|p| p.scenario.as_str()).collect();
+            names.dedup();
+            let series: Vec<swarm::plot::ReliabilitySeries> = names
+                .iter()
+                .map(|&name| {
+                    let pts = points
+                        .iter()
+                        .filter(|p| p.scenario == name)
+                        .filter_map(|p| {
+                            let (rate, lo, hi) = p.rate();
+                            Some((p.risk?, rate, lo, hi))
+                        })
+                        .collect();
+                    (name, pts)
+                })
+                .collect();
+            swarm::plot::write_reliability_figure(&series, &out.join("reliability.svg"))
+                .context("drawing reliability.svg")?;
+            print!("{md}");
+            if swarm::launch::stop_requested() {
+                return Err(anyhow::anyhow!("interrupted by a signal: the same command runs the rest"));
+            }
+            if failed > 0 {
+                return Err(anyhow::anyhow!("{failed} of {} runs failed (see {}/*/)", tasks.len(), out.display()));
             }
             Ok(())
         }

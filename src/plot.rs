@@ -728,6 +728,40 @@ pub fn write_scale_figure(series: &[ScaleSeries<'_>], path: &Path) -> Result<()>
     .draw(path)
 }
 
+/// One scenario's reliability points: (requested risk, measured rate, its
+/// Wilson interval's low and high end).
+pub type ReliabilitySeries<'a> = (&'a str, Vec<(f64, f64, f64, f64)>);
+
+/// The reliability diagram: measured violation rate against requested risk,
+/// one line per scenario with its 95 % intervals as bars, and the diagonal
+/// (a calibrated controller's points lie on or below it).
+pub fn write_reliability_figure(series: &[ReliabilitySeries<'_>], path: &Path) -> Result<()> {
+    register_font()?;
+    let top = series.iter().flat_map(|(_, pts)| pts.iter().map(|p| p.0.max(p.3))).fold(0.05, f64::max) * 1.05;
+    let mut lines = vec![
+        Series::new(RGBColor(90, 90, 90), 1, Dash::Dashed, vec![(0.0, 0.0), (top, top)]).label("measured = requested"),
+    ];
+    let mut markers = Vec::new();
+    for (i, (name, pts)) in series.iter().enumerate() {
+        let color = run_color(i);
+        lines.push(Series::new(color, 2, Dash::Solid, pts.iter().map(|p| (p.0, p.1)).collect()).label(*name));
+        for &(req, rate, lo, hi) in pts {
+            lines.push(Series::new(color, 1, Dash::Solid, vec![(req, lo), (req, hi)]));
+            markers.push(Marker { pos: (req, rate), color: color.to_rgba(), radius: 3 });
+        }
+    }
+    Figure {
+        title: "Chance constraint: measured against requested collision risk",
+        x_desc: "requested risk per horizon (mpc.risk)",
+        y_desc: "measured margin-violation rate per episode",
+        size: LINE_CHART_SIZE,
+        equal_aspect: true,
+        series: lines,
+        markers,
+    }
+    .draw(path)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -635,6 +635,39 @@ fn a_failed_sweep_run_is_printed_without_a_terminal_and_counted_in_the_table() {
 }
 
 #[test]
+fn calibrate_measures_the_chance_constraint_against_the_sigma_tightening() {
+    let d = tmp("calibrate");
+    let out = d.join("cal");
+    let o = swarm()
+        .args(["calibrate", "configs/case4.toml", "--seeds", "0..2", "--risks", "0.2", "--alphas", "0,1", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let csv = std::fs::read_to_string(out.join("calibration.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 3, "{csv}");
+    assert_eq!((rows[0][0], rows[0][1], rows[0][2], rows[0][4]), ("case4", "chance", "0.2", "2"), "{csv}");
+    assert_eq!((rows[1][1], rows[1][3], rows[2][3]), ("sigma", "0", "1"), "{csv}");
+    // The chance runs really ran with the chance constraint.
+    let scenario =
+        std::fs::read_to_string(out.join("case4_mpc.tightening=chance_mpc.risk=0.2-seed0/scenario.toml")).unwrap();
+    assert!(scenario.contains("tightening = \"chance\"") && scenario.contains("risk = 0.2"), "{scenario}");
+    let svg = roxmltree::Document::parse(&std::fs::read_to_string(out.join("reliability.svg")).unwrap()).map(|_| ());
+    assert!(svg.is_ok(), "reliability.svg is not SVG");
+    let md = std::fs::read_to_string(out.join("calibration.md")).unwrap();
+    assert!(md.contains("| case4 | 0.2 | 2 |"), "{md}");
+    // A risk that is not a probability in (0, 0.5] is refused, naming the field.
+    let o = swarm()
+        .args(["calibrate", "configs/case4.toml", "--risks", "0.7", "--out"])
+        .arg(d.join("bad"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr_of(&o));
+    assert!(stderr_of(&o).contains("mpc.risk"), "{}", stderr_of(&o));
+}
+
+#[test]
 fn scale_measures_each_size_in_both_modes() {
     let d = tmp("scale");
     let out = d.join("scale");

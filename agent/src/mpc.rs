@@ -1487,6 +1487,43 @@ mod tests {
     }
 
     #[test]
+    fn a_chance_constrained_plan_keeps_the_collision_risk_it_was_given() {
+        use rand::RngExt;
+        use rand_distr::StandardNormal;
+        let mut rng = swarm_common::rng::stream(3, swarm_common::rng::Purpose::Filter, 0);
+        let mut prev_dmin = 0.0;
+        for risk in [0.2, 0.05, 0.01] {
+            let mut prob = problem(0.0, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
+            prob.margin = Margin::Chance { risk };
+            let sol =
+                BarrierSolver::new(BarrierSettings::default()).solve(&prob, &GoalCost { goal: Vec2::zeros() }, None);
+            assert_eq!(sol.status, SolveStatus::Optimal, "risk {risk}");
+            // Sample the forecast: the fraction of obstacle positions within D of the plan, per
+            // step, summed over the horizon, must stay below the requested risk.
+            let samples = 20_000;
+            let mut total = 0.0;
+            for (k, o) in prob.obstacle.iter().enumerate() {
+                let l = o.cov.cholesky().unwrap().l();
+                let hits = (0..samples)
+                    .filter(|_| {
+                        let n = Vec2::new(rng.sample(StandardNormal), rng.sample(StandardNormal));
+                        (sol.positions[k] - (o.mean + l * n)).norm() < prob.safe_distance
+                    })
+                    .count();
+                total += hits as f64 / samples as f64;
+            }
+            assert!(total <= risk, "risk {risk}: sampled collision probability over the horizon {total}");
+            let dmin = (0..20).map(|k| (sol.positions[k] - prob.obstacle[k].mean).norm()).fold(f64::INFINITY, f64::min);
+            assert!(dmin > prev_dmin, "a smaller risk keeps more distance: {dmin} after {prev_dmin}");
+            prev_dmin = dmin;
+            // The bound is not vacuous: at the largest risk some step comes close to its share.
+            if risk == 0.2 {
+                assert!(total > 0.002, "risk 0.2 plan is far more cautious than asked: {total}");
+            }
+        }
+    }
+
+    #[test]
     fn infeasible_instance_reports_status_and_least_violation() {
         // Obstacle sitting on the robot: no control can get 10 m away in one step.
         let mut prob = problem(1.0, Vec2::new(150.0, 1.0), Vec2::zeros(), 1.0);
