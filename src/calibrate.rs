@@ -174,7 +174,7 @@ mod tests {
         let refs: Vec<&Point> = sigma.iter().collect();
         let (a, l) = matching_alpha(&refs, 0.10).unwrap();
         assert!((a - (1.0 + 10.0 / 15.0)).abs() < 1e-12 && (l - (152.0 + 2.0)).abs() < 1e-9, "{a} {l}");
-        assert_eq!(matching_alpha(&refs, 0.30).map(|x| x.0), Some(0.5));
+        assert!((matching_alpha(&refs, 0.30).unwrap().0 - 0.5).abs() < 1e-12);
         assert_eq!(matching_alpha(&refs, 0.01), None, "below the sweep's lowest rate");
     }
 }

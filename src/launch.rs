@@ -138,7 +138,7 @@ pub fn run_multi_process_reporting(
             summary.wall_s = started.elapsed().as_secs_f64();
             crate::write_atomic(&summary_path, &(serde_json::to_string_pretty(&summary)? + "\n"))?;
             let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();
-            Ok(Outcome { summary, particles })
+            Ok(Outcome { summary, particles, mpc_instances: Vec::new() })
         }
         (Some(summary), Some(e)) => Err(e.context(format!(
             "run incomplete after {} steps; partial outputs in {}",

@@ -3,7 +3,6 @@
 
 pub mod calibrate;
 pub mod launch;
-pub mod mpc_cli;
 pub mod plot;
 pub mod replay;
 pub mod scale;
@@ -239,8 +238,22 @@ pub fn write_outputs(
     if let Some(p) = &outcome.particles {
         write_atomic(&dir.join("particles.csv"), p)?;
     }
+    write_mpc_instances(dir, &outcome.mpc_instances)?;
     // Last: a summary.json present means the run's other files are complete.
     write_atomic(&dir.join("summary.json"), &(serde_json::to_string_pretty(&outcome.summary)? + "\n"))
+}
+
+/// Writes each recorded MPC instance to `dir/mpc/step-N.json` (`output.mpc_steps`).
+pub fn write_mpc_instances(dir: &Path, instances: &[(u64, swarm_agent::problem::ProblemJson)]) -> anyhow::Result<()> {
+    if instances.is_empty() {
+        return Ok(());
+    }
+    let mpc = dir.join("mpc");
+    std::fs::create_dir_all(&mpc).with_context(|| format!("creating {}", mpc.display()))?;
+    for (step, p) in instances {
+        write_atomic(&mpc.join(format!("step-{step}.json")), &(serde_json::to_string_pretty(p)? + "\n"))?;
+    }
+    Ok(())
 }
 
 /// Writes `text` to `path` through a temporary file and a rename, so a killed
@@ -272,7 +285,11 @@ pub fn clear_outputs(dir: &Path) -> anyhow::Result<()> {
             Err(e) => return Err(e).with_context(|| format!("removing the old {}/{name}", dir.display())),
         }
     }
-    Ok(())
+    match std::fs::remove_dir_all(dir.join("mpc")) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(e).with_context(|| format!("removing the old {}/mpc", dir.display())),
+    }
 }
 
 #[cfg(test)]

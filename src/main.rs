@@ -351,7 +351,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Mpc { problem } => {
             let text = std::fs::read_to_string(&problem)
                 .map_err(|e| InvalidInput(format!("cannot read {}: {e}", problem.display())))?;
-            let p: swarm::mpc_cli::ProblemJson =
+            let p: swarm_agent::problem::ProblemJson =
                 serde_json::from_str(&text).map_err(|e| InvalidInput(format!("{}: {e}", problem.display())))?;
             p.validate().map_err(|errs| InvalidInput(format!("{}:\n  {}", problem.display(), errs.join("\n  "))))?;
             println!("{}", serde_json::to_string(&p.solve()).context("encoding the solution")?);
@@ -532,7 +532,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let r = swarm_world::process::run_reporting(&s, &mut ports, trajectory.writer(), &mut on_step);
             let mut summary = r.summary;
             summary.wall_s = started.elapsed().as_secs_f64();
-            let outcome = swarm::sim::Outcome { summary, particles: None };
+            let outcome = swarm::sim::Outcome { summary, particles: None, mpc_instances: Vec::new() };
             swarm::write_outputs(&out, &s, &outcome, trajectory)?;
             match r.error {
                 Some(e) => {
@@ -552,8 +552,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 Ok(done) => {
                     tracing::info!(robot = id, steps = done.steps, "done");
                     // The main robot writes its particle snapshots next to the run's other outputs.
-                    if let (Some(csv), Some(dir)) = (done.robot.particles_csv(), proc.logs.parent()) {
-                        swarm::write_atomic(&dir.join("particles.csv"), &csv)?;
+                    if let Some(dir) = proc.logs.parent() {
+                        if let Some(csv) = done.robot.particles_csv() {
+                            swarm::write_atomic(&dir.join("particles.csv"), &csv)?;
+                        }
+                        swarm::write_mpc_instances(dir, done.robot.mpc_instances())?;
                     }
                     // Its links' counters, once, for the launcher to put into summary.json.
                     // Indexed by sender: the launcher merges every robot's into summary.json.

@@ -19,6 +19,9 @@ pub struct Outcome {
     pub summary: Summary,
     /// `particles.csv` contents, when the scenario asks for particle snapshots.
     pub particles: Option<String>,
+    /// The main robot's MPC instances of `output.mpc_steps`, for `mpc/step-N.json`
+    /// (in a multi-process run the agent writes them itself).
+    pub mpc_instances: Vec<(u64, swarm_agent::problem::ProblemJson)>,
 }
 
 /// A run whose trajectory was kept in memory (tests, replay).
@@ -93,6 +96,7 @@ pub fn run_streaming_reporting(
         // A robot's own failure says more than the world's view of it, and
         // more than a robot that only saw another leave.
         let mut particles = None;
+        let mut mpc_instances = Vec::new();
         let mut failures = Vec::new();
         let mut reports = Vec::new();
         for (id, thread) in robots.into_iter().enumerate() {
@@ -100,6 +104,7 @@ pub fn run_streaming_reporting(
                 Ok(Ok(done)) => {
                     if id == 0 {
                         particles = done.robot.particles_csv();
+                        mpc_instances = done.robot.mpc_instances().to_vec();
                     }
                     reports.push((id as u32, done.links));
                 }
@@ -125,7 +130,7 @@ pub fn run_streaming_reporting(
         let mut summary = run.summary;
         summary.comm = swarm_world::record::CommSummary::from_reports(&reports);
         summary.wall_s = started.elapsed().as_secs_f64();
-        Ok(Outcome { summary, particles })
+        Ok(Outcome { summary, particles, mpc_instances })
     })
 }
 

@@ -692,3 +692,77 @@ fn scale_measures_each_size_in_both_modes() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr_of(&o).contains("1..=128"), "{}", stderr_of(&o));
 }
+
+/// The main robot's applied control (ux, uy) and MPC status at `step`, from `trajectory.csv`.
+fn applied_control(trajectory: &str, step: u64) -> ([f64; 2], u32) {
+    let row = trajectory
+        .lines()
+        .map(|l| l.split(',').collect::<Vec<_>>())
+        .find(|f| f[0] == step.to_string() && f[2] == "robot0")
+        .unwrap_or_else(|| panic!("no robot0 row at step {step}"));
+    ([row[7].parse().unwrap(), row[8].parse().unwrap()], row[16].parse().unwrap())
+}
+
+#[test]
+fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit() {
+    let d = tmp("mpc-steps");
+    for (case, multi) in [("case2", false), ("case2", true), ("case4", false), ("case4", true)] {
+        let out = d.join(format!("{case}-{multi}"));
+        let mut cmd = swarm();
+        cmd.args(["run", &format!("configs/{case}.toml"), "--set", "output.mpc_steps=[0,7,19,30]", "--out"]).arg(&out);
+        if !multi {
+            cmd.arg("--in-process");
+        }
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{case}: {}", stderr_of(&o));
+        let trajectory = std::fs::read_to_string(out.join("trajectory.csv")).unwrap();
+        for step in [0u64, 7, 19, 30] {
+            let file = out.join(format!("mpc/step-{step}.json"));
+            let instance: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+            assert_eq!(instance["warm_start"].is_array(), step > 0, "{case} step {step}: the warm start is part of it");
+            let o = swarm().args(["mpc", "--problem"]).arg(&file).output().unwrap();
+            assert!(o.status.success(), "{}", stderr_of(&o));
+            let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+            let u = [sol["controls"][0][0].as_f64().unwrap(), sol["controls"][0][1].as_f64().unwrap()];
+            let (applied, status) = applied_control(&trajectory, step);
+            assert_eq!(
+                (u[0].to_bits(), u[1].to_bits()),
+                (applied[0].to_bits(), applied[1].to_bits()),
+                "{case} (multi-process {multi}) step {step}: solved {u:?}, applied {applied:?}"
+            );
+            let code = match sol["status"].as_str().unwrap() {
+                "optimal" => 0,
+                "iteration_limit" => 1,
+                _ => 2,
+            };
+            assert_eq!(code, status, "{case} step {step}: status");
+        }
+    }
+    // "all" records every step; a step beyond the episode is refused.
+    let out = d.join("all");
+    let o = swarm()
+        .args([
+            "run",
+            "configs/case1.toml",
+            "--in-process",
+            "--set",
+            "output.mpc_steps=\"all\"",
+            "--set",
+            "max_steps=6",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    assert_eq!(std::fs::read_dir(out.join("mpc")).unwrap().count(), 6);
+    let o = swarm().args(["validate", "configs/case1.toml"]).output().unwrap();
+    assert!(o.status.success());
+    let o = swarm()
+        .args(["run", "configs/case1.toml", "--set", "output.mpc_steps=[400]", "--out"])
+        .arg(d.join("bad"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr_of(&o).contains("output.mpc_steps[0] = 400"), "{}", stderr_of(&o));
+}

@@ -7,6 +7,7 @@
 pub mod filter;
 pub mod info;
 pub mod mpc;
+pub mod problem;
 pub mod process;
 pub mod robot;
 

@@ -1260,6 +1260,16 @@ impl RobustMpc {
         RobustMpc { solver: BarrierSolver::new(settings), warm: None }
     }
 
+    /// The start the next [`RobustMpc::plan`] is offered (the previous plan, shifted).
+    pub fn warm_start(&self) -> Option<&[Vec2]> {
+        self.warm.as_deref()
+    }
+
+    /// The solver's caps and tolerances.
+    pub fn settings(&self) -> BarrierSettings {
+        self.solver.settings
+    }
+
     /// Solves for the current state and forecast, warm-started from the last
     /// solution shifted by one step; remembers the result for next time.
     pub fn plan(&mut self, prob: &MpcProblem, goal: Vec2) -> MpcSolution {

@@ -3,8 +3,9 @@
 use crate::filter::{Estimate, ParticleFilter, Reading};
 use crate::info::InformationPlanner;
 use crate::mpc::{BarrierSettings, Margin, MpcProblem, MpcSolution, ObstaclePrediction, RobustMpc};
+use crate::problem::ProblemJson;
 use swarm_common::Vec2;
-use swarm_common::config::{Coordination, LateFusion, Scenario};
+use swarm_common::config::{Coordination, LateFusion, Scenario, StepSelection};
 use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Plan, StepInput};
 use swarm_common::motion::ObstacleModel;
 use swarm_common::rng::{Purpose, stream};
@@ -39,6 +40,9 @@ pub struct Robot {
     fused_recently: Vec<(u64, u32)>,
     particle_steps: Vec<u64>,
     snapshots: Vec<(u64, Vec<[f64; 2]>)>,
+    /// Steps whose MPC instance is recorded (main robot only).
+    mpc_steps: StepSelection,
+    mpc_instances: Vec<(u64, ProblemJson)>,
     coordination: Coordination,
     /// The peers' plans of the previous step (joint information planning).
     peer_plans: Vec<Plan>,
@@ -86,9 +90,17 @@ impl Robot {
             fused_recently: Vec::new(),
             particle_steps: if id == MAIN_ROBOT { scenario.output.particle_steps.clone() } else { Vec::new() },
             snapshots: Vec::new(),
+            mpc_steps: if id == MAIN_ROBOT { scenario.output.mpc_steps.clone() } else { StepSelection::None },
+            mpc_instances: Vec::new(),
             coordination: scenario.planner.coordination,
             peer_plans: Vec::new(),
         }
+    }
+
+    /// The MPC instances recorded so far (`output.mpc_steps`): step and the
+    /// `swarm mpc` input that reproduces that step's control.
+    pub fn mpc_instances(&self) -> &[(u64, ProblemJson)] {
+        &self.mpc_instances
     }
 
     /// `particles.csv` (step, px, py) of the particle snapshots taken so far, if any.
@@ -182,7 +194,13 @@ impl Robot {
         let prob = self.problem(&input, &estimate);
         let started = swarm_common::thread_cpu_time_us();
         let sol: MpcSolution = match &mut self.planner {
-            Planner::Main { mpc, goal } => mpc.plan(&prob, *goal),
+            Planner::Main { mpc, goal } => {
+                if self.mpc_steps.contains(input.step) {
+                    let instance = ProblemJson::of(&prob, *goal, mpc.warm_start(), mpc.settings());
+                    self.mpc_instances.push((input.step, instance));
+                }
+                mpc.plan(&prob, *goal)
+            }
             Planner::Observer(p) => {
                 let hyp = self.filter.subsample(p.mi_particles());
                 // A plan made at step t-1 covers steps t..; horizon step k of this plan is its entry k.

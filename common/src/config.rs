@@ -104,6 +104,73 @@ pub struct Output {
     /// Steps at which the main robot's particles are written to `particles.csv`
     /// (a 300-particle low-variance subsample; drawn as `particles.svg`, like the paper's Fig. 6).
     pub particle_steps: Vec<u64>,
+    /// Steps whose main-robot MPC instance is written to `mpc/step-N.json`
+    /// (the exact `swarm mpc` input, warm start included): a list, or `"all"`.
+    #[serde(skip_serializing_if = "StepSelection::is_empty")]
+    pub mpc_steps: StepSelection,
+}
+
+/// Some steps of an episode, or all of them.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum StepSelection {
+    /// Every step.
+    All,
+    /// These steps (none by default).
+    Steps(Vec<u64>),
+    /// No step.
+    #[default]
+    None,
+}
+
+impl StepSelection {
+    /// Whether `step` is selected.
+    pub fn contains(&self, step: u64) -> bool {
+        match self {
+            StepSelection::All => true,
+            StepSelection::Steps(s) => s.contains(&step),
+            StepSelection::None => false,
+        }
+    }
+    /// Whether no step is selected.
+    pub fn is_empty(&self) -> bool {
+        matches!(self, StepSelection::None) || matches!(self, StepSelection::Steps(s) if s.is_empty())
+    }
+}
+
+impl Serialize for StepSelection {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+        match self {
+            StepSelection::All => ser.serialize_str("all"),
+            StepSelection::Steps(s) => s.serialize(ser),
+            StepSelection::None => Vec::<u64>::new().serialize(ser),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for StepSelection {
+    fn deserialize<D: serde::Deserializer<'de>>(de: D) -> Result<Self, D::Error> {
+        struct Visitor;
+        impl<'de> serde::de::Visitor<'de> for Visitor {
+            type Value = StepSelection;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a list of steps or \"all\"")
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<StepSelection, E> {
+                match v {
+                    "all" => Ok(StepSelection::All),
+                    other => Err(E::invalid_value(serde::de::Unexpected::Str(other), &self)),
+                }
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<StepSelection, A::Error> {
+                let mut steps = Vec::new();
+                while let Some(s) = seq.next_element::<u64>()? {
+                    steps.push(s);
+                }
+                Ok(StepSelection::Steps(steps))
+            }
+        }
+        de.deserialize_any(Visitor)
+    }
 }
 
 /// Runtime settings: the lockstep barrier and what a robot's failure does.
@@ -578,6 +645,16 @@ impl Scenario {
                     "output.particle_steps[{i}] = {s}: expected a step below max_steps = {}",
                     self.max_steps
                 ));
+            }
+        }
+        if let StepSelection::Steps(steps) = &self.output.mpc_steps {
+            for (i, &s) in steps.iter().enumerate() {
+                if s >= self.max_steps {
+                    c.0.push(format!(
+                        "output.mpc_steps[{i}] = {s}: expected a step below max_steps = {}",
+                        self.max_steps
+                    ));
+                }
             }
         }
         if self.max_steps == 0 || self.max_steps > 1_000_000 {

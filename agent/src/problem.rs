@@ -1,13 +1,15 @@
-//! `swarm mpc`: solve one main-robot MPC instance from JSON, for offline
-//! debugging, tuning and comparison with other NLP solvers.
+//! One main-robot MPC instance as JSON: the input of `swarm mpc`, for
+//! offline debugging, tuning and comparison with other NLP solvers, and what
+//! a run writes for the steps `output.mpc_steps` names (`DIR/mpc/step-N.json`),
+//! so a closed-loop step can be taken out and solved again, bit for bit.
 
+use crate::mpc::{BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, SolveStatus};
 use serde::{Deserialize, Serialize};
-use swarm_agent::mpc::{BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, SolveStatus};
 use swarm_common::config::Tightening;
 use swarm_common::{Mat2, Vec2};
 
 /// The obstacle forecast at one horizon step.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObstacleJson {
     /// Mean position, m.
@@ -17,7 +19,7 @@ pub struct ObstacleJson {
 }
 
 /// Input of `swarm mpc --problem FILE.json`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ProblemJson {
     /// Time step, s.
@@ -33,7 +35,7 @@ pub struct ProblemJson {
     pub tightening: Tightening,
     /// With `tightening = "chance"`: the accepted collision probability over
     /// the horizon (default 0.05).
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub risk: Option<f64>,
     /// Speed limit, m/s.
     pub v_max: f64,
@@ -48,7 +50,7 @@ pub struct ProblemJson {
     /// Forecast for k = 1..N.
     pub obstacle: Vec<ObstacleJson>,
     /// Initial guess u_0..u_{N-1}, m/s^2.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub warm_start: Option<Vec<[f64; 2]>>,
     /// Newton iteration cap (default 200).
     #[serde(default)]
@@ -135,6 +137,39 @@ impl ProblemJson {
             errs.push(format!("warm_start: {} entries, expected horizon = {}", w.len(), self.horizon));
         }
         if errs.is_empty() { Ok(()) } else { Err(errs) }
+    }
+
+    /// The instance a controller with `settings` solves when it plans from
+    /// `prob` towards `goal`, offered `warm` as its start.
+    pub fn of(prob: &MpcProblem, goal: Vec2, warm: Option<&[Vec2]>, settings: BarrierSettings) -> Self {
+        let (tightening, alpha, risk) = match prob.margin {
+            Margin::Sigma { alpha } => (Tightening::Sigma, alpha, None),
+            Margin::Chance { risk } => (Tightening::Chance, 0.0, Some(risk)),
+        };
+        ProblemJson {
+            dt: prob.dt,
+            horizon: prob.horizon(),
+            safe_distance: prob.safe_distance,
+            alpha,
+            tightening,
+            risk,
+            v_max: prob.v_max,
+            a_max: prob.a_max,
+            goal: [goal.x, goal.y],
+            position: [prob.position.x, prob.position.y],
+            velocity: [prob.velocity.x, prob.velocity.y],
+            obstacle: prob
+                .obstacle
+                .iter()
+                .map(|o| ObstacleJson {
+                    mean: [o.mean.x, o.mean.y],
+                    cov: [[o.cov.m11, o.cov.m12], [o.cov.m21, o.cov.m22]],
+                })
+                .collect(),
+            warm_start: warm.map(|w| w.iter().map(|u| [u.x, u.y]).collect()),
+            max_newton_iterations: Some(settings.max_newton_iterations),
+            gap_tolerance: Some(settings.gap_tolerance),
+        }
     }
 
     /// Solves the instance.
