@@ -420,8 +420,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             write("calibration.md", &md)?;
             write("calibration.csv", &swarm::calibrate::csv(&points))?;
-            let mut names: Vec<&str> = points.iter().map(|p| p.scenario.as_str()).collect();
-            names.dedup();
+            let mut names: Vec<&str> = Vec::new();
+            for p in &points {
+                if !names.contains(&p.scenario.as_str()) {
+                    names.push(&p.scenario);
+                }
+            }
             let series: Vec<swarm::plot::ReliabilitySeries> = names
                 .iter()
                 .map(|&name| {

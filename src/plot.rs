@@ -755,7 +755,7 @@ pub fn write_reliability_figure(series: &[ReliabilitySeries<'_>], path: &Path) -
         x_desc: "requested risk per horizon (mpc.risk)",
         y_desc: "measured margin-violation rate per episode",
         size: LINE_CHART_SIZE,
-        equal_aspect: true,
+        equal_aspect: false,
         series: lines,
         markers,
     }
