@@ -93,11 +93,11 @@ pub fn matching_alpha(sigma: &[&Point], rate: f64) -> Option<(f64, f64)> {
 }
 
 /// The calibration table (Markdown): per scenario and requested risk, the
-/// measured rate with its interval, whether it is within the request, the
+/// measured rate with its interval, whether the interval reaches the request, the
 /// path, and the sigma tightening's alpha of equal rate with its path.
 pub fn table(points: &[Point]) -> String {
     let mut md = String::from(
-        "| scenario | requested risk | n | violated | measured rate (95 % Wilson) | within request | path (m) | alpha of equal rate | its path (m) |\n|---|---|---|---|---|---|---|---|---|\n",
+        "| scenario | requested risk (per horizon) | n | violated | measured rate per episode (95 % Wilson) | interval reaches the request | path (m) | alpha of equal rate | its path (m) |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for p in points.iter().filter(|p| p.risk.is_some()) {
         let (rate, lo, hi) = p.rate();

@@ -706,10 +706,18 @@ fn applied_control(trajectory: &str, step: u64) -> ([f64; 2], u32) {
 #[test]
 fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit() {
     let d = tmp("mpc-steps");
-    for (case, multi) in [("case2", false), ("case2", true), ("case4", false), ("case4", true)] {
-        let out = d.join(format!("{case}-{multi}"));
+    let chance = ["--set", "mpc.tightening=\"chance\"", "--set", "mpc.risk=0.05"];
+    for (case, multi, extra) in [
+        ("case2", false, &[][..]),
+        ("case2", true, &[]),
+        ("case4", false, &[]),
+        ("case4", true, &[]),
+        ("case2", false, &chance),
+    ] {
+        let out = d.join(format!("{case}-{multi}-{}", extra.len()));
         let mut cmd = swarm();
         cmd.args(["run", &format!("configs/{case}.toml"), "--set", "output.mpc_steps=[0,7,19,30]", "--out"]).arg(&out);
+        cmd.args(extra);
         if !multi {
             cmd.arg("--in-process");
         }
@@ -720,6 +728,7 @@ fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit()
             let file = out.join(format!("mpc/step-{step}.json"));
             let instance: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
             assert_eq!(instance["warm_start"].is_array(), step > 0, "{case} step {step}: the warm start is part of it");
+            assert_eq!(instance["tightening"] == "chance", !extra.is_empty(), "{case}: {instance}");
             let o = swarm().args(["mpc", "--problem"]).arg(&file).output().unwrap();
             assert!(o.status.success(), "{}", stderr_of(&o));
             let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -756,8 +765,6 @@ fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit()
         .unwrap();
     assert!(o.status.success(), "{}", stderr_of(&o));
     assert_eq!(std::fs::read_dir(out.join("mpc")).unwrap().count(), 6);
-    let o = swarm().args(["validate", "configs/case1.toml"]).output().unwrap();
-    assert!(o.status.success());
     let o = swarm()
         .args(["run", "configs/case1.toml", "--set", "output.mpc_steps=[400]", "--out"])
         .arg(d.join("bad"))

@@ -19,7 +19,9 @@ pub use swarm_common::config::Filter as FilterSettings;
 /// How much wider than one reading's noise the prior it gives is drawn.
 const PRIOR_INFLATION: f64 = 1.5;
 
-/// Most stages one reading's progressive correction is split into.
+/// Most stages one step's progressive correction is split into (the readings
+/// of a step are applied together; what is left after the last stage is
+/// applied at once).
 const MAX_TEMPERING_STAGES: usize = 8;
 
 /// Bisection steps for a tempering stage's exponent: lambda to 2^-16 of what
@@ -283,7 +285,8 @@ impl ParticleFilter {
         for _ in 0..MAX_TEMPERING_STAGES {
             self.refresh_log_weights();
             let Some(ess) = weigh(&self.lnw, &self.lls, remaining, &mut self.next) else {
-                // Every particle lost (cannot happen with Gaussian likelihoods): keep the prior.
+                // Every particle lost (cannot happen with Gaussian likelihoods): keep the weights
+                // as they are (the prior, or what the stages so far made of it).
                 return;
             };
             ready = true;

@@ -53,22 +53,14 @@ pub fn mutual_information_with(
     positions: &[Vec2],
     peers: Option<&[f64]>,
 ) -> (f64, Vec2) {
-    let spreads = pair_spreads(model, positions);
-    mi_estimate::<true>(model, sensor, positions, &spreads, peers, &mut Scratch::default())
+    mi_estimate::<true>(model, sensor, positions, peers, &mut Scratch::default())
 }
 
 /// [`mutual_information_with`] without the gradient: the line search and the
 /// candidate ranking only need values, and skipping the per-pair gradient
 /// saves about a third of an evaluation.
 pub fn mutual_information_value(model: &SensorModel, sensor: Vec2, positions: &[Vec2], peers: Option<&[f64]>) -> f64 {
-    let spreads = pair_spreads(model, positions);
-    mi_estimate::<false>(model, sensor, positions, &spreads, peers, &mut Scratch::default()).0
-}
-
-/// [`SensorModel::pair_spread`] of every pair (row-major M x M): it does not
-/// move with the sensor, so a plan computes it once per horizon step.
-fn pair_spreads(model: &SensorModel, positions: &[Vec2]) -> Vec<f64> {
-    positions.iter().flat_map(|&xa| positions.iter().map(move |&xb| model.pair_spread(xa, xb))).collect()
+    mi_estimate::<false>(model, sensor, positions, peers, &mut Scratch::default()).0
 }
 
 /// Buffers one MI evaluation needs, kept between evaluations of a plan so the
@@ -119,7 +111,6 @@ fn mi_estimate<const GRAD: bool>(
     model: &SensorModel,
     sensor: Vec2,
     positions: &[Vec2],
-    spreads: &[f64],
     peers: Option<&[f64]>,
     scratch: &mut Scratch,
 ) -> (f64, Vec2) {
@@ -129,6 +120,7 @@ fn mi_estimate<const GRAD: bool>(
     let Scratch { xs, ys, los_x, los_y, range, inv_range, l, gx, gy } = scratch;
     let along_excess = 1.0 / (model.sigma_d * model.sigma_d) - 1.0 / (model.sigma_b * model.sigma_b);
     let range_var = model.sigma_d * model.sigma_d;
+    let across_var = model.sigma_b * model.sigma_b;
     // MI = -w sum_a (ln(w sum_a) + max_a): the logarithm of the sums' product (each sum is in
     // [1, M], so a running product is safe until it passes 1e250), one ln per evaluation, not M.
     let (mut ln_sums, mut product, mut maxima) = (0.0, 1.0, 0.0);
@@ -140,12 +132,11 @@ fn mi_estimate<const GRAD: bool>(
                 let (xa, ya) = (xs[a], ys[a]);
                 let pairs = l.iter_mut().zip(gx.iter_mut()).zip(gy.iter_mut());
                 let geometry = xs.iter().zip(ys.iter()).zip(los_x.iter()).zip(los_y.iter()).zip(inv_range.iter());
-                for ((((lb, gxb), gyb), ((((&xb, &yb), &ex), &ey), &inv)), &d) in
-                    pairs.zip(geometry).zip(&spreads[row.clone()])
-                {
+                for (((lb, gxb), gyb), ((((&xb, &yb), &ex), &ey), &inv)) in pairs.zip(geometry) {
                     let (rx, ry) = (xa - xb, ya - yb);
                     let along = ex * rx + ey * ry;
-                    *lb = -0.5 * (d + along_excess * along * along);
+                    let spread = (rx * rx + ry * ry) / across_var;
+                    *lb = -0.5 * (spread + along_excess * along * along);
                     if GRAD {
                         let f = along_excess * along * inv;
                         *gxb = (rx - ex * along) * f;
@@ -221,8 +212,6 @@ struct InformationCost<'a> {
     model: &'a SensorModel,
     /// `positions[k-1]`: hypotheses at horizon step k.
     positions: Vec<Vec<Vec2>>,
-    /// `spreads[k-1]`: [`pair_spreads`] at step k.
-    spreads: Vec<Vec<f64>>,
     /// `peers[k-1]`: the other robots' log-densities at step k (joint planning), if any.
     peers: Vec<Option<Vec<f64>>>,
     scratch: RefCell<Scratch>,
@@ -233,9 +222,8 @@ struct InformationCost<'a> {
 impl<'a> InformationCost<'a> {
     fn new(model: &'a SensorModel, positions: Vec<Vec<Vec2>>, peers: Vec<Option<Vec<f64>>>) -> Self {
         let n = positions.len();
-        let spreads = positions.iter().map(|ps| pair_spreads(model, ps)).collect();
         let memo = RefCell::new(vec![None; n]);
-        InformationCost { model, positions, spreads, peers, scratch: RefCell::default(), memo }
+        InformationCost { model, positions, peers, scratch: RefCell::default(), memo }
     }
 
     /// MI at step k and position p, with the gradient when `GRAD`.
@@ -245,8 +233,8 @@ impl<'a> InformationCost<'a> {
             return (hit.value, hit.gradient);
         }
         let scratch = &mut self.scratch.borrow_mut();
-        let (ps, spreads, peers) = (&self.positions[k - 1], &self.spreads[k - 1], self.peers[k - 1].as_deref());
-        let (value, g) = mi_estimate::<GRAD>(self.model, p, ps, spreads, peers, scratch);
+        let (ps, peers) = (&self.positions[k - 1], self.peers[k - 1].as_deref());
+        let (value, g) = mi_estimate::<GRAD>(self.model, p, ps, peers, scratch);
         let gradient = GRAD.then_some(g);
         memo[k - 1] = Some(Memo { at: [p.x.to_bits(), p.y.to_bits()], value, gradient });
         (value, gradient)
@@ -320,15 +308,18 @@ impl InformationPlanner {
             candidates.push(steer(prob, Vec2::new(th.cos(), th.sin()) * (0.9 * prob.v_max)));
         }
         candidates.push(steer(prob, Vec2::zeros()));
-        // The starts are ranked by the MI at every RANK_STRIDE-th horizon step: a start only
-        // has to be good enough for the Newton iterations to take over, and ranking at every
-        // step was 45 % of a plan's MI evaluations.
+        // The starts are ranked by the MI at every RANK_STRIDE-th horizon step and the last: a
+        // start only has to be good enough for the Newton iterations to take over, and ranking
+        // at every step was 45 % of a plan's MI evaluations.
         let best = candidates
             .iter()
             .filter(|u| prob.max_violation(u) == 0.0)
             .map(|u| {
                 let (ps, _) = prob.rollout(u);
-                let f: f64 = (RANK_STRIDE..=ps.len()).step_by(RANK_STRIDE).map(|k| cost.value(k, ps[k - 1])).sum();
+                let f: f64 = (1..=ps.len())
+                    .filter(|&k| k % RANK_STRIDE == 0 || k == ps.len())
+                    .map(|k| cost.value(k, ps[k - 1]))
+                    .sum();
                 (f, u)
             })
             .min_by(|a, b| a.0.total_cmp(&b.0))

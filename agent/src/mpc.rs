@@ -6,6 +6,8 @@
 //! position `p_k` is affine in `u`. Constraints for k = 1..N:
 //!
 //! * collision: `D^2 - |p_k - o_k|^2 + alpha * 2 sqrt((p_k - o_k)^T C_k (p_k - o_k)) <= 0`
+//!   (the paper's sigma tightening), or with the chance tightening
+//!   `D + z s_k - |p_k - o_k| <= 0` ([`Margin`]);
 //! * speed: `|v_k| <= v_max`, acceleration: `|u_{k-1}| <= a_max`.
 //!
 //! Internally each constraint is normalised (`/D^2`, squared norms over the

@@ -93,10 +93,13 @@ impl ProblemJson {
         if !(self.alpha.is_finite() && self.alpha >= 0.0) {
             errs.push(format!("alpha = {}: expected a finite number >= 0", self.alpha));
         }
-        if let Some(r) = self.risk
-            && !(r > 0.0 && r <= 0.5)
-        {
-            errs.push(format!("risk = {r}: expected a probability in (0, 0.5]"));
+        if let Some(r) = self.risk {
+            if !(r > 0.0 && r <= 0.5) {
+                errs.push(format!("risk = {r}: expected a probability in (0, 0.5]"));
+            }
+            if self.tightening != Tightening::Chance {
+                errs.push(format!("risk = {r}: only used with \"tightening\": \"chance\""));
+            }
         }
         if let Some(g) = self.gap_tolerance
             && !(g.is_finite() && g > 0.0)
@@ -180,7 +183,9 @@ impl ProblemJson {
             safe_distance: self.safe_distance,
             margin: match self.tightening {
                 Tightening::Sigma => Margin::Sigma { alpha: self.alpha },
-                Tightening::Chance => Margin::Chance { risk: self.risk.unwrap_or(0.05) },
+                Tightening::Chance => {
+                    Margin::Chance { risk: self.risk.unwrap_or(swarm_common::config::Mpc::default().risk) }
+                }
             },
             v_max: self.v_max,
             a_max: self.a_max,

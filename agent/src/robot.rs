@@ -65,7 +65,8 @@ impl Robot {
             let settings = BarrierSettings {
                 max_newton_iterations: scenario.mpc.max_newton_iterations,
                 gap_tolerance: scenario.mpc.gap_tolerance,
-                mu: 10.0,
+                // The barrier's growth factor is the solver's default, as in `swarm mpc` files.
+                ..BarrierSettings::default()
             };
             let g = scenario.main.goal;
             Planner::Main { mpc: RobustMpc::new(settings), goal: Vec2::new(g[0], g[1]) }
@@ -90,7 +91,7 @@ impl Robot {
             fused_recently: Vec::new(),
             particle_steps: if id == MAIN_ROBOT { scenario.output.particle_steps.clone() } else { Vec::new() },
             snapshots: Vec::new(),
-            mpc_steps: if id == MAIN_ROBOT { scenario.output.mpc_steps.clone() } else { StepSelection::None },
+            mpc_steps: if id == MAIN_ROBOT { scenario.output.mpc_steps.clone() } else { StepSelection::default() },
             mpc_instances: Vec::new(),
             coordination: scenario.planner.coordination,
             peer_plans: Vec::new(),

@@ -111,15 +111,18 @@ pub struct Output {
 }
 
 /// Some steps of an episode, or all of them.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum StepSelection {
     /// Every step.
     All,
     /// These steps (none by default).
     Steps(Vec<u64>),
-    /// No step.
-    #[default]
-    None,
+}
+
+impl Default for StepSelection {
+    fn default() -> Self {
+        StepSelection::Steps(Vec::new())
+    }
 }
 
 impl StepSelection {
@@ -128,12 +131,11 @@ impl StepSelection {
         match self {
             StepSelection::All => true,
             StepSelection::Steps(s) => s.contains(&step),
-            StepSelection::None => false,
         }
     }
     /// Whether no step is selected.
     pub fn is_empty(&self) -> bool {
-        matches!(self, StepSelection::None) || matches!(self, StepSelection::Steps(s) if s.is_empty())
+        matches!(self, StepSelection::Steps(s) if s.is_empty())
     }
 }
 
@@ -142,7 +144,6 @@ impl Serialize for StepSelection {
         match self {
             StepSelection::All => ser.serialize_str("all"),
             StepSelection::Steps(s) => s.serialize(ser),
-            StepSelection::None => Vec::<u64>::new().serialize(ser),
         }
     }
 }

@@ -419,7 +419,8 @@ pub struct WorldPorts {
     _node: Node<Svc>,
     inputs: Vec<Publisher<Svc, RobotInput, ()>>,
     controls: Subscriber<Svc, Control, ()>,
-    /// The robots' broadcasts, read only to tell who went silent in a stall.
+    /// The robots' broadcasts: read every step to wake the robots once all
+    /// are out, and in a stall to tell who went silent.
     measurements: Subscriber<Svc, Measurement, ()>,
     /// The last step each robot broadcast (by id).
     broadcast: Vec<Option<u64>>,

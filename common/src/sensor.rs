@@ -121,20 +121,7 @@ impl SensorModel {
     /// computed once (O(M) square roots instead of O(M^2) in the MI estimate).
     #[inline]
     pub fn pair_log_density_with(&self, x_a: Vec2, a: &Sight, x_b: Vec2, b: &Sight) -> (f64, Vec2) {
-        self.pair_log_density_and_gradient_given(self.pair_spread(x_a, x_b), x_a, a, x_b, b)
-    }
-
-    /// [`SensorModel::pair_log_density_with`] given the pair's [`SensorModel::pair_spread`].
-    #[inline]
-    pub fn pair_log_density_and_gradient_given(
-        &self,
-        spread: f64,
-        x_a: Vec2,
-        a: &Sight,
-        x_b: Vec2,
-        b: &Sight,
-    ) -> (f64, Vec2) {
-        let l = self.pair_log_density_given(spread, x_a, a, x_b, b);
+        let l = self.pair_log_density_value(x_a, a, x_b, b);
         let grad = match self.kind {
             SensorKind::Position => {
                 // z(x) = x does not move with the sensor; the noise ellipse turns with
@@ -152,29 +139,11 @@ impl SensorModel {
     /// The log-density of [`SensorModel::pair_log_density_with`] alone, without its gradient.
     #[inline]
     pub fn pair_log_density_value(&self, x_a: Vec2, a: &Sight, x_b: Vec2, b: &Sight) -> f64 {
-        self.pair_log_density_given(self.pair_spread(x_a, x_b), x_a, a, x_b, b)
-    }
-
-    /// The part of the pair log-density that does not depend on where the
-    /// sensor is (position sensors: the across-range precision times the
-    /// squared distance; range sensors: 0), so a planner moving the sensor
-    /// over fixed hypotheses computes it once per pair.
-    #[inline]
-    pub fn pair_spread(&self, x_a: Vec2, x_b: Vec2) -> f64 {
-        match self.kind {
-            SensorKind::Position => (x_a - x_b).norm_squared() / (self.sigma_b * self.sigma_b),
-            SensorKind::Range => 0.0,
-        }
-    }
-
-    /// [`SensorModel::pair_log_density_value`] given the pair's
-    /// [`SensorModel::pair_spread`] (the same number, bit for bit).
-    #[inline]
-    pub fn pair_log_density_given(&self, spread: f64, x_a: Vec2, a: &Sight, x_b: Vec2, b: &Sight) -> f64 {
         match self.kind {
             SensorKind::Position => {
-                let along = b.los.dot(&(x_a - x_b));
-                -0.5 * (spread + self.along_excess() * along * along)
+                let r = x_a - x_b;
+                let along = b.los.dot(&r);
+                -0.5 * (r.norm_squared() / (self.sigma_b * self.sigma_b) + self.along_excess() * along * along)
             }
             SensorKind::Range => {
                 let r = a.range - b.range;
