@@ -669,13 +669,13 @@ impl BarrierSolver {
         inst: &Instance,
         mut u: Vec<Vec2>,
         iterations: &mut usize,
-    ) -> Result<Vec<Vec2>, (Vec<Vec2>, f64)> {
+    ) -> Result<Vec<Vec2>, (Vec<Vec2>, f64, bool)> {
         if self.strictly_feasible(inst, &u) {
             return Ok(u);
         }
         match self.phase_one(inst, &mut u, iterations) {
             Ok(()) => Ok(u),
-            Err(worst) => Err((u, worst)),
+            Err((worst, shown)) => Err((u, worst, shown)),
         }
     }
 
@@ -692,7 +692,7 @@ impl BarrierSolver {
         let mut iterations = 0;
         let mut start = Self::initial_controls(prob, warm);
         if self.strictly_feasible(&inst, &start) {
-            return self.phase_two(&inst, start, iterations, Phase::Exact, true);
+            return self.phase_two(&inst, start, iterations, self.settings.max_newton_iterations, Phase::Exact, None);
         }
         // When the previous plan itself collides with the new forecast (the estimate moved), the
         // side to pass the obstacle on is open again: Phase I from the start and from full swerves
@@ -705,26 +705,39 @@ impl BarrierSolver {
             w.len() != prob.horizon()
                 || inst.constraints.iter().any(|c| (1..=ps.len()).any(|k| c.value(k, ps[k - 1]) >= 0.0))
         });
+        let budget = self.settings.max_newton_iterations;
         let mut feasible = Vec::new();
         let mut least = (Vec::new(), f64::INFINITY);
+        // Whether some failed Phase I converged to a positive least violation.
+        let mut shown_any = false;
         // The start is known infeasible: straight to Phase I.
         match self.phase_one(&inst, &mut start, &mut iterations) {
-            Ok(()) if !reopen => return self.phase_two(&inst, start, iterations, Phase::Exact, true),
+            Ok(()) if !reopen => return self.phase_two(&inst, start, iterations, budget, Phase::Exact, None),
             Ok(()) => feasible.push(start),
-            Err(worst) => least = (start, worst),
+            Err((worst, shown)) => {
+                least = (start, worst);
+                shown_any |= shown;
+            }
         }
         for start in Self::swerve_starts(prob) {
             match self.feasible_point(&inst, start, &mut iterations) {
                 Ok(u) => feasible.push(u),
-                // Ties keep the earlier start: the warm start first.
-                Err(other) if other.1 < least.1 => least = other,
-                Err(_) => {}
+                Err((u, worst, shown)) => {
+                    shown_any |= shown;
+                    // Ties keep the earlier start: the warm start first.
+                    if worst < least.1 {
+                        least = (u, worst);
+                    }
+                }
             }
         }
         if !feasible.is_empty() {
             let mut best: Option<MpcSolution> = None;
-            for u in feasible {
-                let sol = self.phase_two(&inst, u, iterations, Phase::Exact, true);
+            let starts = feasible.len();
+            for (i, u) in feasible.into_iter().enumerate() {
+                // One cap for the whole solve: each start's Phase II gets an equal share of what is left.
+                let cap = iterations + budget.saturating_sub(iterations) / (starts - i);
+                let sol = self.phase_two(&inst, u, iterations, cap, Phase::Exact, None);
                 iterations = sol.iterations;
                 if best.as_ref().is_none_or(|b| sol.cost < b.cost) {
                     best = Some(sol);
@@ -748,13 +761,17 @@ impl BarrierSolver {
                 relax.push(if v < 0.0 { 0.0 } else { v + 1e-6 + 1e-3 * v });
             }
         }
-        self.phase_two(&inst, u, iterations, Phase::Relaxed(&relax), false)
+        // Infeasible when a start's Phase I converged to a positive least violation; when the cap
+        // stopped every one first, the iteration limit is what is known.
+        let status = if shown_any { SolveStatus::Infeasible } else { SolveStatus::IterationLimit };
+        self.phase_two(&inst, u, iterations, budget, Phase::Relaxed(&relax), Some(status))
     }
 
     /// Phase I: minimises the largest normalised violation of the
     /// collision constraints until one point satisfies them all. `Err` carries
-    /// the least violation reached.
-    fn phase_one(&self, inst: &Instance, u: &mut [Vec2], iterations: &mut usize) -> Result<(), f64> {
+    /// the least violation reached, and whether it is known to be the least
+    /// (false: the iteration cap or a failed Newton step stopped it first).
+    fn phase_one(&self, inst: &Instance, u: &mut [Vec2], iterations: &mut usize) -> Result<(), (f64, bool)> {
         let n = inst.prob.horizon();
         // The least s with every shortfall psi_k / D <= w_k s.
         let worst_at = |u: &[Vec2]| {
@@ -767,35 +784,43 @@ impl BarrierSolver {
         let m = ((inst.constraints.len() + 2) * n) as f64;
         let mut t = 1.0;
         // Each attempt gets a share of the budget, so the swerve starts can
-        // still be tried when this one proves infeasible.
-        let cap = *iterations + self.settings.max_newton_iterations.div_ceil(PHASE_ONE_SHARE);
+        // still be tried when this one proves infeasible; none goes past the solve's cap.
+        let budget = self.settings.max_newton_iterations;
+        let cap = (*iterations + budget.div_ceil(PHASE_ONE_SHARE)).min(budget);
+        // Whether a centred round has shown this start's least violation to be positive: on the
+        // central path the least slack is at least s - m/t >= worst - m/t, so worst > m/t means
+        // infeasible (as far as a local method can tell), not merely unfinished when the cap
+        // stopped it.
+        let mut shown = false;
         loop {
             let done = self.center(inst, Phase::Feasibility, u, &mut s, t, NEWTON_EPS, iterations, cap, true);
             let worst = worst_at(u);
             if worst < 0.0 {
                 return Ok(());
             }
+            shown |= done && worst > m / t;
             // The least violation is known to 0.1 % of D^2: enough to call it infeasible.
             if !done || m / t < 1e-3 || *iterations >= cap {
-                return Err(worst);
+                return Err((worst, shown));
             }
             t *= self.settings.mu;
         }
     }
 
     /// Phase II, the barrier method proper, from a strictly feasible `u`.
-    /// `iterations` counts the Newton iterations already used.
+    /// `iterations` counts the Newton iterations already used; Phase II stops
+    /// when the count reaches `cap`. `fallback`: the status to report instead
+    /// of the converged one (the relaxed problem of an infeasible instance).
     fn phase_two(
         &self,
         inst: &Instance,
         mut u: Vec<Vec2>,
         mut iterations: usize,
+        cap: usize,
         phase: Phase,
-        feasible: bool,
+        fallback: Option<SolveStatus>,
     ) -> MpcSolution {
         let (prob, cost) = (inst.prob, inst.cost);
-        // Phase II has a cap of its own, whatever Phase I used.
-        let cap = iterations + self.settings.max_newton_iterations;
         let (ps, vs) = prob.rollout(&u);
         let c = self.constraints(inst, phase, 0.0, &u, &ps, &vs);
         let m = c.count() as f64;
@@ -818,8 +843,8 @@ impl BarrierSolver {
             }
             t *= self.settings.mu;
         }
-        let status = if !feasible {
-            SolveStatus::Infeasible
+        let status = if let Some(status) = fallback {
+            status
         } else if converged {
             SolveStatus::Optimal
         } else {
@@ -1536,6 +1561,42 @@ mod tests {
     }
 
     #[test]
+    fn the_iteration_cap_covers_the_whole_solve_from_an_infeasible_start() {
+        // A warm start that flies straight into the obstacle: Phase I from it and from both
+        // swerves, then Phase II from every feasible one, all inside one cap.
+        let prob = problem(1.0, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
+        let into = vec![Vec2::zeros(); 20];
+        assert!(prob.max_violation(&into) > 0.0, "the start collides");
+        let goal = GoalCost { goal: Vec2::zeros() };
+        for cap in [3, 12, 40, 200] {
+            let settings = BarrierSettings { max_newton_iterations: cap, ..BarrierSettings::default() };
+            let sol = BarrierSolver::new(settings).solve(&prob, &goal, Some(&into));
+            assert!(sol.iterations <= cap, "cap {cap}: {} Newton iterations", sol.iterations);
+            if cap == 200 {
+                assert_eq!(sol.status, SolveStatus::Optimal);
+            }
+            if cap == 3 {
+                assert_ne!(sol.status, SolveStatus::Optimal, "3 iterations cannot reach the optimum");
+            }
+        }
+    }
+
+    #[test]
+    fn a_phase_one_stopped_by_the_cap_reports_the_iteration_limit_not_infeasibility() {
+        // The obstacle on the robot: infeasible, which the default cap shows.
+        let mut prob = problem(1.0, Vec2::new(150.0, 1.0), Vec2::zeros(), 1.0);
+        prob.velocity = Vec2::zeros();
+        let goal = GoalCost { goal: Vec2::zeros() };
+        let shown = BarrierSolver::new(BarrierSettings::default()).solve(&prob, &goal, None);
+        assert_eq!(shown.status, SolveStatus::Infeasible);
+        // Two iterations cannot show it: the cap stopped Phase I, and that is what is reported.
+        let settings = BarrierSettings { max_newton_iterations: 2, ..BarrierSettings::default() };
+        let cut = BarrierSolver::new(settings).solve(&prob, &goal, None);
+        assert_eq!(cut.status, SolveStatus::IterationLimit);
+        assert!(cut.iterations <= 2 && cut.max_violation > 0.0, "{} iterations", cut.iterations);
+    }
+
+    #[test]
     fn infeasible_instance_reports_status_and_least_violation() {
         // Obstacle sitting on the robot: no control can get 10 m away in one step.
         let mut prob = problem(1.0, Vec2::new(150.0, 1.0), Vec2::zeros(), 1.0);
@@ -1574,7 +1635,7 @@ mod tests {
             assert!((p.x - o.mean.x).abs() > 10.0 || p.y > o.mean.y, "should pass above: {p:?} vs {:?}", o.mean);
         }
         if let Ok(u) = alone {
-            let below = solver.phase_two(&inst, u, 0, Phase::Exact, true);
+            let below = solver.phase_two(&inst, u, 0, 200, Phase::Exact, None);
             assert!(
                 sol.cost < below.cost,
                 "passing above ({}) should be cheaper than below ({})",

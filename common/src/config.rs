@@ -412,7 +412,9 @@ pub struct Mpc {
     pub v_max: f64,
     /// Acceleration limit, m/s^2.
     pub a_max: f64,
-    /// Cap on Newton iterations per solve phase (Phase I attempts share one cap, Phase II has one).
+    /// Cap on Newton iterations per solve: Phase I and Phase II together,
+    /// across every start (each Phase I attempt gets at most a fifth of it,
+    /// each feasible start's Phase II an equal share of what is left).
     pub max_newton_iterations: usize,
     /// Stop when the barrier's duality-gap bound m/t is below this fraction of the cost.
     pub gap_tolerance: f64,
