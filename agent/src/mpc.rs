@@ -217,8 +217,10 @@ impl<'a> ObstacleCollision<'a> {
         ObstacleCollision { obstacle: &prob.obstacle, safe_distance: prob.safe_distance, alpha, chance_z }
     }
 
-    /// The chance constraint `D + z s - r`, m, and its gradient, dimensionless.
-    fn chance(&self, z: f64, k: usize, p: Vec2) -> (f64, Vec2) {
+    /// The line from step k's forecast mean to `p`: `d`, `r = |d|` (m), the
+    /// forecast's standard deviation along it `s = sqrt(d^T C d) / r` (m) and
+    /// its gradient with respect to `p` (dimensionless).
+    fn spread_along(&self, k: usize, p: Vec2) -> (Vec2, f64, f64, Vec2) {
         let o = &self.obstacle[k - 1];
         let d = away(p, o.mean);
         let r = d.norm();
@@ -226,6 +228,12 @@ impl<'a> ObstacleCollision<'a> {
         let q = d.dot(&cd).max(0.0);
         let sigma = q.sqrt() / r;
         let dsigma = if q > 1e-18 { cd / (q.sqrt() * r) - d * (sigma / (r * r)) } else { Vec2::zeros() };
+        (d, r, sigma, dsigma)
+    }
+
+    /// The chance constraint `D + z s - r`, m, and its gradient, dimensionless.
+    fn chance(&self, z: f64, k: usize, p: Vec2) -> (f64, Vec2) {
+        let (d, r, sigma, dsigma) = self.spread_along(k, p);
         (self.safe_distance + z * sigma - r, dsigma * z - d / r)
     }
 
@@ -258,14 +266,7 @@ impl<'a> ObstacleCollision<'a> {
 
     /// Gradient of `psi_k` with respect to the robot position, dimensionless.
     fn distance_shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2 {
-        let o = &self.obstacle[k - 1];
-        let d = away(p, o.mean);
-        let r = d.norm();
-        let cd = o.cov * d;
-        let q = d.dot(&cd).max(0.0);
-        let sigma = q.sqrt() / r;
-        // d sigma / d p, where sigma = sqrt(d^T C d) / |d|.
-        let dsigma = if q > 1e-18 { cd / (q.sqrt() * r) - d * (sigma / (r * r)) } else { Vec2::zeros() };
+        let (d, r, sigma, dsigma) = self.spread_along(k, p);
         let a = self.alpha;
         let root = (a * a * sigma * sigma + self.safe_distance.powi(2)).sqrt();
         let dreq = a + a * a * sigma / root;
