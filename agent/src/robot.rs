@@ -25,7 +25,9 @@ enum Planner {
 pub struct Robot {
     id: u32,
     dt: f64,
-    sensor: SensorModel,
+    /// Every robot's sensor by robot id: a peer's reading is weighed with the
+    /// noise of the sensor that took it.
+    sensors: Vec<SensorModel>,
     filter: ParticleFilter,
     /// The obstacle's motion as this robot's filter assumes it.
     obstacle_model: ObstacleModel,
@@ -44,7 +46,7 @@ pub struct Robot {
     mpc_steps: StepSelection,
     mpc_instances: Vec<(u64, ProblemJson)>,
     coordination: Coordination,
-    /// The peers' plans of the previous step (joint information planning).
+    /// The newest plan delivered from each peer (joint information planning).
     peer_plans: Vec<Plan>,
 }
 
@@ -72,7 +74,7 @@ impl Robot {
             Planner::Main { mpc: RobustMpc::new(settings), goal: Vec2::new(g[0], g[1]) }
         } else {
             Planner::Observer(InformationPlanner::new(
-                scenario.sensor_model(),
+                scenario.sensor_of(id).unwrap_or_else(|| scenario.sensor_model()),
                 scenario.planner.mi_particles,
                 scenario.planner.max_iterations,
             ))
@@ -80,7 +82,7 @@ impl Robot {
         Robot {
             id,
             dt: scenario.dt,
-            sensor: scenario.sensor_model(),
+            sensors: scenario.sensors(),
             filter,
             obstacle_model: ObstacleModel { accel_std: f.accel_noise },
             planner,
@@ -129,7 +131,8 @@ impl Robot {
         self.coordination == Coordination::Joint && self.id != MAIN_ROBOT
     }
 
-    /// The peers' plans of the previous step, for joint information planning.
+    /// The newest plan the network delivered from each peer (usually the
+    /// previous step's), for joint information planning.
     pub fn set_peer_plans(&mut self, plans: Vec<Plan>) {
         self.peer_plans = plans;
     }
@@ -146,7 +149,7 @@ impl Robot {
     /// they arrived in), then plans. Returns the control for the world and
     /// the plan for the peers. A peer measurement is fused once even if it
     /// arrives twice; one from the future, from beyond the lag window, from
-    /// this robot or of an unknown sensor kind is ignored (anything from
+    /// this robot or of a sensor kind its sender does not carry is ignored (anything from
     /// another process is untrusted).
     pub fn act(&mut self, received: &[Measurement]) -> (Control, Plan) {
         let input = self.input.take().expect("act() called before sense()");
@@ -204,11 +207,18 @@ impl Robot {
             }
             Planner::Observer(p) => {
                 let hyp = self.filter.subsample(p.mi_particles());
-                // A plan made at step t-1 covers steps t..; horizon step k of this plan is its entry k.
+                // A plan made at step p covers steps p+1..; horizon step k of this step s is its
+                // entry s - p - 1 + k, so the plan is used from entry s - p on (1 when it is the
+                // previous step's; more when the link delivered it late or the newer ones were lost).
+                let now = input.step;
                 let peers: Vec<Vec<Vec2>> = self
                     .peer_plans
                     .iter()
-                    .filter_map(|q| q.positions.get(1..q.len as usize).filter(|ps| !ps.is_empty()))
+                    .filter(|q| q.step < now)
+                    .filter_map(|q| {
+                        let from = usize::try_from(now - q.step).ok()?;
+                        q.positions.get(from..q.len as usize).filter(|ps| !ps.is_empty())
+                    })
                     .map(|ps| ps.iter().map(|x| Vec2::new(x[0], x[1])).collect())
                     .collect();
                 p.plan(&prob, &hyp, &peers)
@@ -231,17 +241,25 @@ impl Robot {
             solve_us,
             filter_us,
         };
-        let mut plan = Plan { step: input.step, robot: self.id, len: sol.positions.len() as u32, ..Plan::default() };
+        let mut plan = Plan {
+            step: input.step,
+            robot: self.id,
+            len: sol.positions.len() as u32,
+            origin: input.position,
+            ..Plan::default()
+        };
         for (dst, p) in plan.positions.iter_mut().zip(&sol.positions) {
             *dst = [p.x, p.y];
         }
         (control, plan)
     }
 
-    /// The sensor model that took `m` (its kind, this scenario's noise), or
-    /// `None` for a kind this robot does not know.
+    /// The sensor model that took `m`: its sender's, as the scenario gives
+    /// it. `None` for a sender the scenario does not have or a kind other
+    /// than that sensor's.
     fn model_of(&self, m: &Measurement) -> Option<SensorModel> {
-        SensorKind::from_code(m.kind).map(|kind| SensorModel { kind, ..self.sensor })
+        let model = *self.sensors.get(m.sender as usize)?;
+        (SensorKind::from_code(m.kind) == Some(model.kind)).then_some(model)
     }
 
     /// The MPC instance for this step: own state and the obstacle forecast

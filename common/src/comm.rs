@@ -271,11 +271,23 @@ fn link_index(from: u32, to: u32) -> u64 {
 
 /// Added to a link's stream id for its duplicate draws.
 const DUPLICATE_STREAMS: u64 = 1 << 40;
+/// Added to a link's stream id for the draws of the plans it carries (joint
+/// planning), so sharing plans never shifts the measurements' faults.
+const PLAN_STREAMS: u64 = 2 << 40;
 
 impl LinkModel {
     /// The model of link `from -> to` of a run with `seed`.
     pub fn new(params: LinkParams, seed: u64, from: u32, to: u32) -> Self {
-        let id = link_index(from, to);
+        Self::with_stream(params, seed, link_index(from, to))
+    }
+
+    /// The model of link `from -> to` for the plans it carries: the same
+    /// parameters, streams of its own.
+    pub fn for_plans(params: LinkParams, seed: u64, from: u32, to: u32) -> Self {
+        Self::with_stream(params, seed, PLAN_STREAMS + link_index(from, to))
+    }
+
+    fn with_stream(params: LinkParams, seed: u64, id: u64) -> Self {
         LinkModel {
             params,
             rng: stream(seed, Purpose::LinkFaults, id),
@@ -322,7 +334,9 @@ impl LinkModel {
 /// the transport delivers pass through each incoming link's [`LinkModel`],
 /// delayed messages are held until their delivery step, and the per-link
 /// counters are kept here, reported once at the end of the episode
-/// ([`FaultyLink::counters`]). The robot above it sees only what a real,
+/// ([`FaultyLink::counters`]). The peers' plans (joint planning) pass through
+/// the same links, with draws of their own; a robot keeps the newest plan
+/// delivered from each peer. The robot above it sees only what a real,
 /// imperfect network would hand it.
 #[derive(Debug)]
 pub struct FaultyLink<L> {
@@ -335,12 +349,23 @@ pub struct FaultyLink<L> {
     counters: Vec<LinkCounters>,
     /// Where this robot is this step (the receiver's end of every link), m.
     position: [f64; 2],
+    /// Where this robot was the step before (the receiver's end when the
+    /// previous step's plans are read), m.
+    previous_position: [f64; 2],
+    /// The plan side of every incoming link, indexed by sender.
+    plan_links: Vec<LinkModel>,
+    /// Plans in flight: (step at which they are read, plan).
+    plan_queue: Vec<(u64, Plan)>,
+    /// The newest plan delivered from each sender.
+    latest_plans: Vec<Option<Plan>>,
 }
 
 impl<L: RobotLink> FaultyLink<L> {
     /// The fault layer of robot `me` in a run of `robots` robots, over `inner`.
     pub fn new(inner: L, comm: &Comm, seed: u64, me: u32, robots: usize) -> Self {
         let links = (0..robots as u32).map(|from| LinkModel::new(comm.link_params(from, me), seed, from, me)).collect();
+        let plan_links =
+            (0..robots as u32).map(|from| LinkModel::for_plans(comm.link_params(from, me), seed, from, me)).collect();
         FaultyLink {
             inner,
             me,
@@ -349,6 +374,10 @@ impl<L: RobotLink> FaultyLink<L> {
             max_lag: comm.max_lag_steps,
             counters: vec![LinkCounters::default(); robots],
             position: [0.0; 2],
+            previous_position: [0.0; 2],
+            plan_links,
+            plan_queue: Vec::new(),
+            latest_plans: vec![None; robots],
         }
     }
 
@@ -412,14 +441,52 @@ impl<L: RobotLink> FaultyLink<L> {
         due.sort_by_key(|m| (m.step, m.sender));
         due
     }
+
+    /// Offers the peers' plans made at `step` (read at step + 1; the receiver
+    /// was at `position` when they were sent) and returns the newest plan delivered so far from each
+    /// peer, ordered by robot. A plan delayed by d steps is read at step + 1 + d.
+    fn receive_plans(&mut self, step: u64, position: [f64; 2], plans: &[Plan]) -> Vec<Plan> {
+        let mut sorted: Vec<&Plan> = plans.iter().filter(|p| p.robot != self.me).collect();
+        sorted.sort_by_key(|p| p.robot);
+        for p in sorted {
+            let Some(link) = self.plan_links.get_mut(p.robot as usize) else { continue };
+            let d = ((p.origin[0] - position[0]).powi(2) + (p.origin[1] - position[1]).powi(2)).sqrt();
+            if let Some(delay) = link.transmit(d) {
+                self.plan_queue.push((p.step.saturating_add(delay), *p));
+            }
+        }
+        let latest = &mut self.latest_plans;
+        self.plan_queue.retain(|(at, p)| {
+            if *at > step {
+                return true;
+            }
+            let slot = &mut latest[p.robot as usize];
+            if slot.is_none_or(|q| q.step < p.step) {
+                *slot = Some(*p);
+            }
+            false
+        });
+        latest.iter().flatten().copied().collect()
+    }
 }
 
 impl<L: RobotLink> RobotLink for FaultyLink<L> {
     type Error = L::Error;
     fn next_input(&mut self) -> Result<RobotInput, L::Error> {
         let input = self.inner.next_input()?;
-        if let RobotInput::Step(s) = &input {
-            self.position = s.position;
+        match &input {
+            RobotInput::Step(s) => {
+                self.previous_position = self.position;
+                self.position = s.position;
+            }
+            // A peer that left plans no more: forget its last plan.
+            RobotInput::PeerLost { robot, .. } => {
+                if let Some(p) = self.latest_plans.get_mut(*robot as usize) {
+                    *p = None;
+                }
+                self.plan_queue.retain(|(_, p)| p.robot != *robot);
+            }
+            RobotInput::EndOfEpisode { .. } => {}
         }
         Ok(input)
     }
@@ -435,8 +502,11 @@ impl<L: RobotLink> RobotLink for FaultyLink<L> {
     fn send_control(&mut self, c: Control, p: Plan) -> Result<(), L::Error> {
         self.inner.send_control(c, p)
     }
+    /// The newest plan of each peer the links delivered by step + 1 (the
+    /// plans of `step` when nothing was lost or delayed).
     fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, L::Error> {
-        self.inner.peer_plans(step)
+        let got = self.inner.peer_plans(step)?;
+        Ok(self.receive_plans(step, self.previous_position, &got))
     }
 }
 
@@ -537,6 +607,40 @@ mod tests {
         let mut other = LinkModel::new(p, 42, 2, 0);
         let b: Vec<_> = (0..500).map(|_| other.transmit(0.0)).collect();
         assert_ne!(a, b);
+    }
+
+    #[test]
+    fn plans_are_delayed_and_lost_by_the_links_and_the_newest_is_kept() {
+        let mut comm = Comm::default();
+        comm.links.push(LinkOverride { from: 1, to: 0, delay_steps: Some(2), ..Default::default() });
+        comm.links.push(LinkOverride { from: 2, to: 0, drop_probability: Some(1.0), ..Default::default() });
+        let bus = crate::transport::MemoryBus::new(4);
+        let mut inbox = FaultyLink::new(bus.robot(0), &comm, 0, 0, 4);
+        let plan = |step, robot| Plan { step, robot, len: 3, ..Plan::default() };
+        let got: Vec<Vec<(u32, u64)>> = (0..5)
+            .map(|step| {
+                let sent = [plan(step, 1), plan(step, 2), plan(step, 3)];
+                inbox.receive_plans(step, [0.0; 2], &sent).iter().map(|p| (p.robot, p.step)).collect()
+            })
+            .collect();
+        // Robot 3's link is ideal: its plan of step t is read at t + 1. Robot 1's arrives two
+        // steps late, robot 2's never.
+        assert_eq!(got[0], vec![(3, 0)]);
+        assert_eq!(got[1], vec![(3, 1)]);
+        assert_eq!(got[2], vec![(1, 0), (3, 2)]);
+        assert_eq!(got[4], vec![(1, 2), (3, 4)]);
+        // Plans draw from streams of their own: the measurements' faults are unchanged.
+        let p = LinkParams { drop_probability: 0.5, ..params() };
+        let mut a = LinkModel::new(p.clone(), 7, 1, 0);
+        let mut b = LinkModel::new(p.clone(), 7, 1, 0);
+        let mut plans = LinkModel::for_plans(p, 7, 1, 0);
+        let (mut same, n) = (0, 2000);
+        for _ in 0..n {
+            let x = a.transmit(0.0);
+            same += usize::from(plans.transmit(0.0) == x);
+            assert_eq!(x, b.transmit(0.0));
+        }
+        assert!(same < n * 6 / 10, "plan draws repeat the measurement draws: {same} of {n}");
     }
 
     #[test]

@@ -225,6 +225,9 @@ pub struct MainRobot {
     pub velocity: [f64; 2],
     /// Goal position, m.
     pub goal: [f64; 2],
+    /// This robot's sensor where it differs from `[sensor]` (only the fields given).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sensor: Option<SensorOverride>,
 }
 
 /// An observation robot: moves to maximise mutual information.
@@ -235,6 +238,9 @@ pub struct Observer {
     pub start: [f64; 2],
     /// Initial velocity, m/s.
     pub velocity: [f64; 2],
+    /// This robot's sensor where it differs from `[sensor]` (only the fields given).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sensor: Option<SensorOverride>,
 }
 
 /// K observers placed by a named rule, so a large swarm needs no list.
@@ -257,6 +263,9 @@ pub struct SwarmLayout {
     pub half_size: [f64; 2],
     /// Seed of the `random` layout (its own: the run's seed does not move the robots).
     pub layout_seed: u64,
+    /// The generated observers' sensor where it differs from `[sensor]`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sensor: Option<SensorOverride>,
 }
 
 /// Placement rules of [`SwarmLayout`].
@@ -284,6 +293,7 @@ impl Default for SwarmLayout {
             end: [150.0, 40.0],
             half_size: [75.0, 50.0],
             layout_seed: 0,
+            sensor: None,
         }
     }
 }
@@ -347,6 +357,34 @@ pub struct Sensor {
     pub sigma_d: f64,
     /// Noise std across the line of sight, m (position model only).
     pub sigma_b: f64,
+}
+
+/// One robot's sensor where it differs from `[sensor]`: each field given
+/// replaces the scenario's, the others are the scenario's (a heterogeneous
+/// swarm, the paper's motivation).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorOverride {
+    /// `position` or `range`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model: Option<SensorKind>,
+    /// Noise std along the line of sight (and of the range), m.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sigma_d: Option<f64>,
+    /// Noise std across the line of sight, m.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sigma_b: Option<f64>,
+}
+
+impl SensorOverride {
+    /// `base` with the fields given here replaced.
+    pub fn apply(&self, base: SensorModel) -> SensorModel {
+        SensorModel {
+            kind: self.model.unwrap_or(base.kind),
+            sigma_d: self.sigma_d.unwrap_or(base.sigma_d),
+            sigma_b: self.sigma_b.unwrap_or(base.sigma_b),
+        }
+    }
 }
 
 /// Particle filter settings.
@@ -470,13 +508,13 @@ impl Default for Scenario {
 
 impl Default for MainRobot {
     fn default() -> Self {
-        MainRobot { start: [150.0, 0.0], velocity: [0.0, 0.0], goal: [0.0, 0.0] }
+        MainRobot { start: [150.0, 0.0], velocity: [0.0, 0.0], goal: [0.0, 0.0], sensor: None }
     }
 }
 
 impl Default for Observer {
     fn default() -> Self {
-        Observer { start: [100.0, 40.0], velocity: [0.0, 0.0] }
+        Observer { start: [100.0, 40.0], velocity: [0.0, 0.0], sensor: None }
     }
 }
 
@@ -616,7 +654,12 @@ impl Scenario {
     /// after a [`Scenario::validate`] that passed (it checks the section).
     pub fn expand_swarm(&mut self) {
         if let Some(sw) = self.swarm.take() {
-            self.observers.extend(sw.positions().into_iter().map(|start| Observer { start, velocity: [0.0, 0.0] }));
+            let sensor = sw.sensor.clone();
+            self.observers.extend(sw.positions().into_iter().map(|start| Observer {
+                start,
+                velocity: [0.0, 0.0],
+                sensor: sensor.clone(),
+            }));
         }
     }
 
@@ -630,9 +673,26 @@ impl Scenario {
         1 + self.observers.len()
     }
 
-    /// The sensor model every robot uses.
+    /// The `[sensor]` model: every robot's unless it overrides it.
     pub fn sensor_model(&self) -> SensorModel {
         SensorModel { kind: self.sensor.model, sigma_d: self.sensor.sigma_d, sigma_b: self.sensor.sigma_b }
+    }
+
+    /// The sensor robot `id` carries (0 = main, 1.. = observers): `[sensor]`
+    /// with the robot's own `sensor` override applied. `None` for an id the
+    /// scenario does not have.
+    pub fn sensor_of(&self, id: u32) -> Option<SensorModel> {
+        let base = self.sensor_model();
+        let over = match id {
+            0 => self.main.sensor.as_ref(),
+            k => self.observers.get(k as usize - 1)?.sensor.as_ref(),
+        };
+        Some(over.map_or(base, |o| o.apply(base)))
+    }
+
+    /// Every robot's sensor, indexed by robot id.
+    pub fn sensors(&self) -> Vec<SensorModel> {
+        (0..self.robot_count() as u32).filter_map(|id| self.sensor_of(id)).collect()
     }
 
     /// Checks every range; returns all problems at once.
@@ -703,6 +763,19 @@ impl Scenario {
         c.non_negative("obstacle.accel_noise", self.obstacle.accel_noise);
         c.positive("sensor.sigma_d", self.sensor.sigma_d);
         c.positive("sensor.sigma_b", self.sensor.sigma_b);
+        let overrides = std::iter::once(("main.sensor".to_string(), &self.main.sensor))
+            .chain(self.observers.iter().enumerate().map(|(i, o)| (format!("observers[{i}].sensor"), &o.sensor)))
+            .chain(self.swarm.iter().map(|sw| ("swarm.sensor".to_string(), &sw.sensor)));
+        for (at, o) in overrides {
+            if let Some(o) = o {
+                if let Some(v) = o.sigma_d {
+                    c.positive(&format!("{at}.sigma_d"), v);
+                }
+                if let Some(v) = o.sigma_b {
+                    c.positive(&format!("{at}.sigma_b"), v);
+                }
+            }
+        }
         c.int_range("filter.particles", self.filter.particles, 10, 1_000_000);
         c.non_negative("filter.accel_noise", self.filter.accel_noise);
         c.positive("filter.init_velocity_std", self.filter.init_velocity_std);
@@ -789,6 +862,34 @@ mod tests {
         assert!(e.contains("non-negative"), "{e}");
         let e = Scenario::from_toml("seed = \"x\"\n").unwrap_err().to_string();
         assert!(e.contains("non-negative"), "{e}");
+    }
+
+    #[test]
+    fn per_robot_sensors_override_the_scenario_sensor_field_by_field() {
+        let text = "[main]\nsensor = { model = \"range\" }\n[[observers]]\n[[observers]]\nsensor = { sigma_b = 3.0 }\n\
+                    [swarm]\nobservers = 2\nsensor = { sigma_d = 0.5 }\n";
+        let s = Scenario::from_toml(text).unwrap();
+        s.validate().unwrap();
+        let kinds: Vec<_> = s.sensors().iter().map(|m| (m.kind, m.sigma_d, m.sigma_b)).collect();
+        assert_eq!(
+            kinds,
+            vec![
+                (SensorKind::Range, 1.0, 10.0),
+                (SensorKind::Position, 1.0, 10.0),
+                (SensorKind::Position, 1.0, 3.0),
+                (SensorKind::Position, 0.5, 10.0),
+                (SensorKind::Position, 0.5, 10.0),
+            ]
+        );
+        assert_eq!(s.sensor_of(5), None);
+        // The resolved scenario keeps the overrides, and scenarios without them resolve as before.
+        assert_eq!(Scenario::from_toml(&toml::to_string(&s).unwrap()).unwrap(), s);
+        assert!(!toml::to_string(&Scenario::default()).unwrap().contains("sensor = "));
+        let bad = Scenario::from_toml("[[observers]]\nsensor = { sigma_d = -1.0 }\n").unwrap();
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("observers[0].sensor.sigma_d = -1"), "{e}");
+        let e = Scenario::from_toml("[main]\nsensor = { model = \"sonar\" }\n").unwrap_err().to_string();
+        assert!(e.contains("sonar"), "{e}");
     }
 
     #[test]

@@ -126,13 +126,16 @@ pub struct Plan {
     pub robot: u32,
     /// Number of valid entries in `positions`.
     pub len: u32,
+    /// Where the robot was when it planned, m (the sender's end of the link
+    /// for distance-limited links).
+    pub origin: [f64; 2],
     /// Planned positions for steps `step+1 ..= step+len`, m.
     pub positions: [[f64; 2]; MAX_HORIZON],
 }
 
 impl Default for Plan {
     fn default() -> Self {
-        Plan { step: 0, robot: 0, len: 0, positions: [[0.0; 2]; MAX_HORIZON] }
+        Plan { step: 0, robot: 0, len: 0, origin: [0.0; 2], positions: [[0.0; 2]; MAX_HORIZON] }
     }
 }
 

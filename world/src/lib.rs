@@ -52,7 +52,8 @@ pub struct World {
     obstacle: RobotTruth,
     /// The obstacle's true motion.
     obstacle_model: ObstacleModel,
-    sensor: SensorModel,
+    /// Each robot's sensor, by robot id.
+    sensors: Vec<SensorModel>,
     sensor_rngs: Vec<ChaCha8Rng>,
     obstacle_rng: ChaCha8Rng,
     /// Times a commanded acceleration or a resulting speed was clipped.
@@ -76,7 +77,7 @@ impl World {
             robots,
             obstacle: RobotTruth { position: v(s.obstacle.position), velocity: v(s.obstacle.velocity) },
             obstacle_model: ObstacleModel { accel_std: s.obstacle.accel_noise },
-            sensor: s.sensor_model(),
+            sensors: s.sensors(),
             obstacle_rng: stream(s.seed, Purpose::ObstacleMotion, 0),
             saturations: 0,
             lost: vec![false; 1 + s.observers.len()],
@@ -121,8 +122,9 @@ impl World {
         self.robots
             .iter()
             .zip(self.sensor_rngs.iter_mut())
+            .zip(&self.sensors)
             .enumerate()
-            .map(|(i, (r, rng))| {
+            .map(|(i, ((r, rng), sensor))| {
                 let a: f64 = rng.sample(StandardNormal);
                 let b: f64 = rng.sample(StandardNormal);
                 StepInput {
@@ -134,9 +136,9 @@ impl World {
                     measurement: Measurement {
                         step,
                         sender: i as u32,
-                        kind: self.sensor.kind.code(),
+                        kind: sensor.kind.code(),
                         sensor_position: [r.position.x, r.position.y],
-                        value: self.sensor.sample(r.position, target, a, b),
+                        value: sensor.sample(r.position, target, a, b),
                     },
                 }
             })
