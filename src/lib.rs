@@ -7,6 +7,7 @@ pub mod plot;
 pub mod replay;
 pub mod scale;
 pub mod sim;
+pub mod study;
 pub mod sweep;
 
 use anyhow::Context;

@@ -101,6 +101,11 @@ enum Command {
         #[arg(long, default_value = "runs/calibration")]
         out: PathBuf,
     },
+    /// Studies over a scenario family: `swarm study comm` (what imperfect links do to safety).
+    Study {
+        #[command(subcommand)]
+        study: StudyCommand,
+    },
     /// Time SCENARIO multi-process against --in-process in one invocation
     /// (alternating, REPEATS each); print median wall times and their ratio.
     Timing {
@@ -170,6 +175,42 @@ enum Command {
         /// Scenario TOML files.
         #[arg(required = true)]
         scenarios: Vec<PathBuf>,
+    },
+}
+
+/// The studies of `swarm study`.
+#[derive(Subcommand)]
+enum StudyCommand {
+    /// Run a scenario family (default: configs/comm/) over link loss x delay, bursty against
+    /// i.i.d. loss at equal mean, distance-limited links, the main robot alone, joint planning
+    /// and naive late fusion; write tables, heat maps and curves.
+    #[command(
+        after_help = "Writes DIR/study.md and DIR/study.csv (per scenario and point: margin-violation rate with its 95 % Wilson\ninterval, path (m), estimation RMSE (m), NEES (2 = consistent), fraction of steps with the truth outside the\n2-sigma ellipse (0.135 = consistent), each mean with its 95 % interval), DIR/heatmap-<scenario>.svg,\nDIR/curves-<scenario>.svg, and every run under DIR (resumable, as swarm sweep).\nBursts are Gilbert-Elliott: every message lost in the bad state, none in the good, the bad state's stationary\nshare equal to the i.i.d. point's loss rate.\nExample: swarm study comm --seeds 0..100"
+    )]
+    Comm {
+        /// Scenario TOML files (default: configs/comm/range-main.toml, hetero.toml, range-all.toml).
+        scenarios: Vec<PathBuf>,
+        /// Seeds as A..B or A..=B.
+        #[arg(long, default_value = "0..100", allow_hyphen_values = true)]
+        seeds: String,
+        /// Mean loss rates, each in 0..=1.
+        #[arg(long, default_value = "0,0.2,0.5,0.8,0.95", value_delimiter = ',')]
+        losses: Vec<f64>,
+        /// Link delays, steps.
+        #[arg(long, default_value = "0,2,5", value_delimiter = ',')]
+        delays: Vec<u64>,
+        /// Link ranges of the distance-limited series, m (empty: no such series).
+        #[arg(long, default_value = "30,50,70,100", value_delimiter = ',')]
+        ranges: Vec<f64>,
+        /// Mean burst length, messages (at least 1).
+        #[arg(long, default_value_t = 10.0)]
+        burst_length: f64,
+        /// Runs at a time, at least 1 (default: the machine's cores).
+        #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+        jobs: Option<usize>,
+        /// Output directory.
+        #[arg(long, default_value = "runs/study-comm")]
+        out: PathBuf,
     },
 }
 
@@ -442,6 +483,62 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .collect();
             swarm::plot::write_reliability_figure(&series, &out.join("reliability.svg"))
                 .context("drawing reliability.svg")?;
+            print!("{md}");
+            if swarm::launch::stop_requested() {
+                return Err(anyhow::anyhow!("interrupted by a signal: the same command runs the rest"));
+            }
+            if failed > 0 {
+                return Err(anyhow::anyhow!("{failed} of {} runs failed (see {}/*/)", tasks.len(), out.display()));
+            }
+            Ok(())
+        }
+        Command::Study {
+            study: StudyCommand::Comm { scenarios, seeds, losses, delays, ranges, burst_length, jobs, out },
+        } => {
+            swarm::launch::stop_flag_forceable()?;
+            let seeds: Vec<u64> = parse_seed_range(&seeds).map_err(InvalidInput)?.collect();
+            if !(burst_length.is_finite() && burst_length >= 1.0) {
+                return Err(
+                    InvalidInput(format!("--burst-length {burst_length}: expected a number >= 1 (messages)")).into()
+                );
+            }
+            if let Some(l) = losses.iter().find(|l| !(0.0..=1.0).contains(*l)) {
+                return Err(InvalidInput(format!("--losses {l}: expected loss rates in 0..=1")).into());
+            }
+            if let Some(r) = ranges.iter().find(|r| !(r.is_finite() && **r > 0.0)) {
+                return Err(InvalidInput(format!("--ranges {r}: expected ranges > 0, m")).into());
+            }
+            if !losses.contains(&0.0) || !delays.contains(&0) {
+                return Err(InvalidInput(
+                    "--losses and --delays must include 0: every point is compared with the clean link".into(),
+                )
+                .into());
+            }
+            output_dir("--out", &out)?;
+            let files: Vec<PathBuf> = if scenarios.is_empty() {
+                swarm::study::DEFAULT_FAMILY.iter().map(PathBuf::from).collect()
+            } else {
+                scenarios
+            };
+            let grid = swarm::study::Grid { losses, delays, ranges, burst_length };
+            let (tasks, notes) = swarm::study::tasks(&files, &grid, &seeds).map_err(|e| InvalidInput(e.to_string()))?;
+            for n in &notes {
+                eprintln!("note: {n}");
+            }
+            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let runs: Vec<swarm::sweep::Task> = tasks.iter().map(|t| t.task.clone()).collect();
+            let results: Vec<Option<swarm_world::record::Summary>> =
+                swarm::sweep::run_all(&runs, jobs, &out, false).into_iter().map(|r| r.ok()).collect();
+            let failed = results.iter().filter(|r| r.is_none()).count();
+            let points = swarm::study::points(&tasks, &results);
+            let md = swarm::study::report(&points);
+            let write = |name: &str, text: &str| {
+                std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
+            };
+            write("study.md", &md)?;
+            write("study.csv", &swarm::study::csv(&points))?;
+            swarm::study::write_figures(&points, &out).context("drawing the study's figures")?;
             print!("{md}");
             if swarm::launch::stop_requested() {
                 return Err(anyhow::anyhow!("interrupted by a signal: the same command runs the rest"));

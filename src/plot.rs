@@ -762,6 +762,173 @@ pub fn write_reliability_figure(series: &[ReliabilitySeries<'_>], path: &Path) -
     .draw(path)
 }
 
+/// One panel of a heat map: its title, the value of each cell (`values[delay][loss]`, NaN for
+/// none), and how a value is printed in its cell.
+pub struct HeatPanel<'a> {
+    /// Panel title (the metric and its unit).
+    pub title: &'a str,
+    /// Values by row (y axis) then column (x axis).
+    pub values: Vec<Vec<f64>>,
+    /// Decimals printed in the cells.
+    pub digits: usize,
+}
+
+/// A sequential colour (light yellow to dark blue) for `f` in 0..=1.
+fn sequential(f: f64) -> RGBColor {
+    const STOPS: [(f64, (f64, f64, f64)); 4] = [
+        (0.0, (255.0, 255.0, 204.0)),
+        (0.35, (161.0, 218.0, 180.0)),
+        (0.7, (65.0, 182.0, 196.0)),
+        (1.0, (37.0, 52.0, 148.0)),
+    ];
+    let f = if f.is_finite() { f.clamp(0.0, 1.0) } else { 0.0 };
+    let i = STOPS.iter().position(|s| s.0 >= f).unwrap_or(STOPS.len() - 1).max(1);
+    let ((a, ca), (b, cb)) = (STOPS[i - 1], STOPS[i]);
+    let t = if b > a { (f - a) / (b - a) } else { 0.0 };
+    let mix = |x: f64, y: f64| (x + t * (y - x)).round() as u8;
+    RGBColor(mix(ca.0, cb.0), mix(ca.1, cb.1), mix(ca.2, cb.2))
+}
+
+/// Heat maps side by side over the same grid: x categories (`x_labels`), y categories
+/// (`y_labels`), each cell coloured by its value within the panel's range and labelled with it.
+pub fn write_heatmaps(
+    title: &str,
+    (x_desc, x_labels): (&str, &[String]),
+    (y_desc, y_labels): (&str, &[String]),
+    panels: &[HeatPanel<'_>],
+    path: &Path,
+) -> Result<()> {
+    register_font()?;
+    ensure!(!x_labels.is_empty() && !y_labels.is_empty(), "a heat map needs at least one cell");
+    let width = 430 * panels.len().max(1) as u32;
+    let root = SVGBackend::new(path, (width, 430)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let area = root.titled(title, (FONT, 22.0))?;
+    let (nx, ny) = (x_labels.len(), y_labels.len());
+    for (panel, sub) in panels.iter().zip(area.split_evenly((1, panels.len().max(1)))) {
+        let finite: Vec<f64> = panel.values.iter().flatten().copied().filter(|v| v.is_finite()).collect();
+        let lo = finite.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = finite.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let mut chart = ChartBuilder::on(&sub)
+            .caption(panel.title, (FONT, 17.0))
+            .margin(MARGIN)
+            .x_label_area_size(X_LABEL_AREA)
+            .y_label_area_size(Y_LABEL_AREA)
+            // Integer ranges are inclusive in plotters: 0..n - 1 holds n segments.
+            .build_cartesian_2d((0..nx - 1).into_segmented(), (0..ny - 1).into_segmented())?;
+        let label = |labels: &[String], v: &SegmentValue<usize>| match v {
+            SegmentValue::CenterOf(i) => labels.get(*i).cloned().unwrap_or_default(),
+            _ => String::new(),
+        };
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc(x_desc)
+            .y_desc(y_desc)
+            .axis_desc_style((FONT, 15.0))
+            .label_style((FONT, 14.0))
+            .x_labels(nx)
+            .y_labels(ny)
+            .x_label_formatter(&|v| label(x_labels, v))
+            .y_label_formatter(&|v| label(y_labels, v))
+            .draw()?;
+        for (j, row) in panel.values.iter().enumerate().take(ny) {
+            for (i, &v) in row.iter().enumerate().take(nx) {
+                let f = if hi > lo { (v - lo) / (hi - lo) } else { 0.5 };
+                let color = if v.is_finite() { sequential(f) } else { RGBColor(230, 230, 230) };
+                let cell = [
+                    (SegmentValue::Exact(i), SegmentValue::Exact(j)),
+                    (SegmentValue::Exact(i + 1), SegmentValue::Exact(j + 1)),
+                ];
+                chart.draw_series(std::iter::once(Rectangle::new(cell, color.filled())))?;
+                let text = if v.is_finite() { format!("{v:.*}", panel.digits) } else { "-".into() };
+                // Dark text on light cells, white on dark ones.
+                let ink = if f > 0.6 && v.is_finite() { WHITE } else { BLACK };
+                let style =
+                    TextStyle::from((FONT, 15.0).into_font()).color(&ink).pos(plotters::style::text_anchor::Pos::new(
+                        plotters::style::text_anchor::HPos::Center,
+                        plotters::style::text_anchor::VPos::Center,
+                    ));
+                chart.draw_series(std::iter::once(Text::new(
+                    text,
+                    (SegmentValue::CenterOf(i), SegmentValue::CenterOf(j)),
+                    style,
+                )))?;
+            }
+        }
+    }
+    root.present()?;
+    Ok(())
+}
+
+/// A line with its 95 % band: name, colour index, dashed or not, and (x, value, band low, band
+/// high) points.
+pub type BandSeries<'a> = (&'a str, usize, bool, Vec<(f64, f64, f64, f64)>);
+
+/// Panels side by side, each a set of lines with shaded 95 % bands against the same x axis.
+pub fn write_band_curves(title: &str, x_desc: &str, panels: &[(&str, Vec<BandSeries<'_>>)], path: &Path) -> Result<()> {
+    register_font()?;
+    let width = 430 * panels.len().max(1) as u32;
+    let root = SVGBackend::new(path, (width, 430)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let area = root.titled(title, (FONT, 22.0))?;
+    for ((y_desc, series), sub) in panels.iter().zip(area.split_evenly((1, panels.len().max(1)))) {
+        let pts = series.iter().flat_map(|s| s.3.iter().flat_map(|&(x, m, lo, hi)| [(x, m), (x, lo), (x, hi)]));
+        let b = Bounds::of(pts).unwrap_or(Bounds { x: (0.0, 1.0), y: (0.0, 1.0) }).padded(0.05);
+        let y0 = if b.y.0 > 0.0 && b.y.0 < 0.3 * b.y.1 { 0.0 } else { b.y.0 };
+        let mut chart = chart_builder(&sub).build_cartesian_2d(b.x.0..b.x.1, y0..b.y.1)?;
+        chart
+            .configure_mesh()
+            .x_desc(x_desc)
+            .y_desc(*y_desc)
+            .axis_desc_style((FONT, 15.0))
+            .label_style((FONT, 14.0))
+            .x_label_formatter(&tick_label)
+            .y_label_formatter(&tick_label)
+            .light_line_style(RGBColor(238, 238, 238))
+            .bold_line_style(RGBColor(215, 215, 215))
+            .draw()?;
+        for (name, color, dashed, points) in series {
+            let c = run_color(*color);
+            let band: Vec<(f64, f64)> = points
+                .iter()
+                .map(|&(x, m, _, hi)| (x, if hi.is_finite() { hi } else { m }))
+                .chain(points.iter().rev().map(|&(x, m, lo, _)| (x, if lo.is_finite() { lo } else { m })))
+                .filter(|p| p.1.is_finite())
+                .collect();
+            if points.len() > 1 {
+                chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.18).filled())))?;
+            }
+            let line: Vec<(f64, f64)> = points.iter().map(|&(x, m, _, _)| (x, m)).filter(|p| p.1.is_finite()).collect();
+            let style = c.stroke_width(2);
+            let anno = if *dashed {
+                chart.draw_series(DashedLineSeries::new(line.clone(), 8, 5, style))?
+            } else {
+                chart.draw_series(LineSeries::new(line.clone(), style))?
+            };
+            let dash = *dashed;
+            anno.label(*name).legend(move |(x, y)| {
+                let ends = vec![(x, y), (x + 24, y)];
+                if dash {
+                    DashedPathElement::new(ends, 8, 5, style).into_dyn()
+                } else {
+                    PathElement::new(ends, style).into_dyn()
+                }
+            });
+            chart.draw_series(line.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .label_font((FONT, 13.0))
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(160, 160, 160))
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

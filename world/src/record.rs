@@ -155,6 +155,11 @@ pub struct Summary {
     /// larger when it is overconfident (its margin `alpha * sigma` is then too
     /// thin). Steps with a singular covariance are left out.
     pub estimation_nees: f64,
+    /// Fraction of the main robot's steps at which the true obstacle position
+    /// lies outside the estimate's 2-sigma ellipse (NEES > 4): e^-2 = 0.135
+    /// for a consistent Gaussian estimate, more when it is overconfident.
+    #[serde(default)]
+    pub estimation_outside_2sigma: f64,
     /// Main robot's MPC solve times, us (timing: may differ between runs).
     pub mpc_solve_us: Timing,
     /// Observers' plan times, us (timing: may differ between runs).
@@ -217,6 +222,8 @@ pub struct Recorder {
     n_err: u64,
     nees_sum: f64,
     n_nees: u64,
+    /// Steps with NEES above 4 (truth outside the 2-sigma ellipse).
+    n_outside_2sigma: u64,
     mpc_us: Vec<f64>,
     observer_us: Vec<f64>,
     filter_us: Vec<f64>,
@@ -271,6 +278,7 @@ impl Recorder {
             n_err: 0,
             nees_sum: 0.0,
             n_nees: 0,
+            n_outside_2sigma: 0,
             mpc_us: Vec::new(),
             observer_us: Vec::new(),
             filter_us: Vec::new(),
@@ -313,8 +321,10 @@ impl Recorder {
                     let [a, b, cc] = c.estimate_cov;
                     let det = a * cc - b * b;
                     if det > 0.0 {
-                        self.nees_sum += (cc * d.x * d.x - 2.0 * b * d.x * d.y + a * d.y * d.y) / det;
+                        let nees = (cc * d.x * d.x - 2.0 * b * d.x * d.y + a * d.y * d.y) / det;
+                        self.nees_sum += nees;
                         self.n_nees += 1;
+                        self.n_outside_2sigma += u64::from(nees > 4.0);
                     }
                     self.mpc_us.push(c.solve_us);
                     match c.status {
@@ -364,6 +374,11 @@ impl Recorder {
             margin_violated: self.min_distance < self.safe_distance,
             estimation_rmse_m: rmse,
             estimation_nees: if self.n_nees > 0 { self.nees_sum / self.n_nees as f64 } else { f64::NAN },
+            estimation_outside_2sigma: if self.n_nees > 0 {
+                self.n_outside_2sigma as f64 / self.n_nees as f64
+            } else {
+                f64::NAN
+            },
             mpc_solve_us: Timing::of(&self.mpc_us),
             observer_plan_us: Timing::of(&self.observer_us),
             filter_us: Timing::of(&self.filter_us),
