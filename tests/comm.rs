@@ -73,3 +73,72 @@ fn duplicated_messages_are_fused_once_so_the_run_is_unchanged() {
     assert!(a.trajectory == b.trajectory, "duplicates changed the run");
     assert!(b.summary.comm.total.delivered == a.summary.comm.total.delivered);
 }
+
+fn comm_scenario(name: &str, sets: &[&str], seed: u64) -> Scenario {
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    let path = format!("configs/comm/{name}.toml");
+    let mut s = swarm::load_scenario_with(Some(std::path::Path::new(&path)), &sets).unwrap();
+    s.seed = seed;
+    s
+}
+
+#[test]
+fn in_the_range_only_main_robot_scenario_loss_costs_estimate_and_path() {
+    // The main robot measures only its distance to the obstacle: its peers' position readings
+    // are what localise it, so losing them must show in the estimate and in the path.
+    let seeds: Vec<u64> = (0..8).collect();
+    let mean = |loss: f64| -> (f64, f64) {
+        let runs: Vec<_> = seeds
+            .iter()
+            .map(|&seed| {
+                let s = comm_scenario("range-main", &[&format!("comm.drop_probability={loss}")], seed);
+                run_in_process(&s).unwrap().summary
+            })
+            .collect();
+        let n = runs.len() as f64;
+        (
+            runs.iter().map(|s| s.estimation_rmse_m).sum::<f64>() / n,
+            runs.iter().map(|s| s.path_length_m).sum::<f64>() / n,
+        )
+    };
+    let (r0, p0) = mean(0.0);
+    let (r5, p5) = mean(0.5);
+    let (r8, p8) = mean(0.8);
+    assert!(r8 >= 2.0 * r0, "RMSE at loss 0.8 ({r8:.2} m) is not twice that at loss 0 ({r0:.2} m)");
+    assert!(p0 < p5 && p5 < p8, "path does not grow with loss: {p0:.2} / {p5:.2} / {p8:.2} m at loss 0 / 0.5 / 0.8");
+}
+
+#[test]
+fn plans_go_through_the_links_so_with_every_link_lost_joint_planning_is_independent_planning() {
+    // With every message lost the observers get no plans either: joint planning has nothing to
+    // account for and must plan exactly as independent planning does. Plans that bypassed the
+    // links would still reach the observers and change their paths.
+    let lost = "comm.drop_probability=1";
+    let joint = run_in_process(&scenario(4, &[lost, "planner.coordination=\"joint\""], 5)).unwrap();
+    let independent = run_in_process(&scenario(4, &[lost], 5)).unwrap();
+    assert_eq!(joint.trajectory, independent.trajectory);
+    // With links up, the plans arrive and joint planning differs.
+    let joint = run_in_process(&scenario(4, &["planner.coordination=\"joint\""], 5)).unwrap();
+    let independent = run_in_process(&scenario(4, &[], 5)).unwrap();
+    assert_ne!(joint.trajectory, independent.trajectory);
+}
+
+#[test]
+fn without_observers_the_range_only_main_robot_is_clearly_worse() {
+    let seeds = [0, 1, 2, 3];
+    let mean = |sets: &[&str]| -> (f64, f64) {
+        let runs: Vec<_> = seeds
+            .iter()
+            .map(|&seed| run_in_process(&comm_scenario("range-main", sets, seed)).unwrap().summary)
+            .collect();
+        let n = runs.len() as f64;
+        (
+            runs.iter().map(|s| s.estimation_rmse_m).sum::<f64>() / n,
+            runs.iter().map(|s| s.path_length_m).sum::<f64>() / n,
+        )
+    };
+    let (alone_rmse, alone_path) = mean(&["observers=[]"]);
+    let (swarm_rmse, swarm_path) = mean(&[]);
+    assert!(alone_rmse > 5.0 * swarm_rmse, "RMSE alone {alone_rmse:.2} m vs with observers {swarm_rmse:.2} m");
+    assert!(alone_path > swarm_path + 5.0, "path alone {alone_path:.1} m vs with observers {swarm_path:.1} m");
+}

@@ -334,6 +334,28 @@ mod tests {
     }
 
     #[test]
+    fn a_peer_reading_is_weighed_with_the_noise_of_the_sensor_that_took_it() {
+        let estimate = |peer_sigma_b: Option<f64>| {
+            let mut s = Scenario::default();
+            s.filter.particles = 200;
+            s.observers = vec![Observer { start: [110.0, -60.0], ..Observer::default() }; 2];
+            s.observers[0].sensor =
+                peer_sigma_b.map(|b| swarm_common::config::SensorOverride { sigma_b: Some(b), ..Default::default() });
+            let mut r = Robot::new(&s, 0);
+            let own = Measurement { step: 0, sender: 0, kind: 0, sensor_position: s.main.start, value: [75.0, -20.0] };
+            r.sense(&StepInput { step: 0, robot: 0, position: s.main.start, measurement: own, ..Default::default() });
+            r.act(&[peer(0, 1)]).0
+        };
+        let (same, precise) = (estimate(None), estimate(Some(1.0)));
+        assert_eq!((same.fused, precise.fused), (2, 2));
+        assert_ne!(same.estimate_mean, precise.estimate_mean, "the peer's own noise must be used");
+        // A range reading from a peer that carries a position sensor is not believed.
+        let (mut r, _) = robot(0, Coordination::Independent);
+        let (c, _) = r.act(&[Measurement { kind: SensorKind::Range.code(), value: [60.0, 0.0], ..peer(0, 1) }]);
+        assert_eq!(c.fused, 1);
+    }
+
+    #[test]
     fn untrusted_measurements_are_ignored() {
         let (mut r, _) = robot(0, Coordination::Independent);
         let future = peer(5, 1);
