@@ -112,9 +112,17 @@ fn invalid_scenario_exits_2_naming_the_field() {
 fn every_shipped_config_validates() {
     let mut cmd = swarm();
     cmd.arg("validate");
-    for e in std::fs::read_dir("configs").unwrap() {
-        cmd.arg(e.unwrap().path());
+    let mut files = Vec::new();
+    for dir in ["configs", "configs/comm"] {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                files.push(p);
+            }
+        }
     }
+    assert!(files.len() >= 9, "{files:?}");
+    cmd.args(&files);
     assert!(cmd.status().unwrap().success());
 }
 
@@ -665,6 +673,56 @@ fn calibrate_measures_the_chance_constraint_against_the_sigma_tightening() {
         .unwrap();
     assert_eq!(o.status.code(), Some(2), "{}", stderr_of(&o));
     assert!(stderr_of(&o).contains("mpc.risk"), "{}", stderr_of(&o));
+}
+
+#[test]
+fn study_comm_runs_every_series_and_writes_its_tables_and_figures() {
+    let d = tmp("study");
+    let out = d.join("study");
+    let args =
+        ["study", "comm", "configs/comm/range-main.toml", "--seeds", "0..2", "--losses", "0,0.8", "--delays", "0"];
+    let o = swarm().args(args).args(["--ranges", "60", "--out"]).arg(&out).output().unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let csv = std::fs::read_to_string(out.join("study.csv")).unwrap();
+    let series: Vec<(&str, &str, &str)> = csv
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[1], f[2], f[5])
+        })
+        .collect();
+    // alone; i.i.d. at 0 and 0.8; bursts at 0.8; range 60 m; joint at 0 and 0.8; two seeds each.
+    assert_eq!(
+        series,
+        vec![
+            ("alone", "0", "2"),
+            ("iid", "0", "2"),
+            ("iid", "0.8", "2"),
+            ("burst", "0.8", "2"),
+            ("range", "0", "2"),
+            ("joint", "0", "2"),
+            ("joint", "0.8", "2")
+        ],
+        "{csv}"
+    );
+    for f in ["heatmap-range-main.svg", "curves-range-main.svg"] {
+        let text = std::fs::read_to_string(out.join(f)).unwrap();
+        assert!(roxmltree::Document::parse(&text).is_ok(), "{f} is not SVG");
+    }
+    let md = std::fs::read_to_string(out.join("study.md")).unwrap();
+    assert!(md.contains("none: the main robot alone") && md.contains("| 0.8 | bursts"), "{md}");
+    // The burst runs really are Gilbert-Elliott runs of mean loss 0.8 (stationary bad share).
+    let burst = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.file_name().unwrap().to_string_lossy().contains("comm.burst=true"));
+    let scenario = std::fs::read_to_string(burst.expect("a burst run").join("scenario.toml")).unwrap();
+    assert!(scenario.contains("burst = true") && scenario.contains("burst_enter = 0.4"), "{scenario}");
+    // A loss rate that is not a probability is refused, naming the flag.
+    let o = swarm().args(["study", "comm", "--losses", "0,1.5", "--out"]).arg(d.join("bad")).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr_of(&o));
+    assert!(stderr_of(&o).contains("--losses 1.5"), "{}", stderr_of(&o));
 }
 
 #[test]

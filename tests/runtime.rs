@@ -187,6 +187,24 @@ fn faulty_links_multi_process_equals_in_process() {
 }
 
 #[test]
+fn heterogeneous_sensors_with_faulty_links_and_joint_plans_multi_process_equals_in_process() {
+    // Every robot its own sensor (one range-only), plans and measurements over lossy, late links.
+    let faults = [
+        "--set",
+        "comm.drop_probability=0.4",
+        "--set",
+        "comm.delay_steps=2",
+        "--set",
+        "planner.coordination=joint",
+        "--set",
+        "filter.particles=500",
+        "--set",
+        "max_steps=30",
+    ];
+    assert_identical_with("configs/comm/hetero.toml", "4", "hetero", &faults);
+}
+
+#[test]
 fn seven_robot_swarm_multi_process_equals_in_process() {
     let d = tmp("seven-cfg");
     let mut text = std::fs::read_to_string("configs/case4.toml").unwrap();
