@@ -102,7 +102,7 @@ fn in_the_range_only_main_robot_scenario_loss_costs_estimate_and_path() {
         )
     };
     let (r0, p0) = mean(0.0);
-    let (r5, p5) = mean(0.5);
+    let (_, p5) = mean(0.5);
     let (r8, p8) = mean(0.8);
     assert!(r8 >= 2.0 * r0, "RMSE at loss 0.8 ({r8:.2} m) is not twice that at loss 0 ({r0:.2} m)");
     assert!(p0 < p5 && p5 < p8, "path does not grow with loss: {p0:.2} / {p5:.2} / {p8:.2} m at loss 0 / 0.5 / 0.8");
