@@ -444,11 +444,27 @@ impl ParticleFilter {
             // missed the margin by more than 3 m in 36 runs instead of 20.)
             let h = (self.settings.kernel_bandwidth * silverman_bandwidth(m, 4)).min(1.0);
             let a = (1.0 - h * h).sqrt();
-            for p in self.particles.iter_mut() {
+            let len = self.history_len();
+            let dt = self.last_dt;
+            for (k, p) in self.particles.iter_mut().enumerate() {
                 let n = nalgebra::Vector4::from_fn(|_, _| self.rng.sample::<f64, _>(StandardNormal));
                 let j = l * n * h;
+                let before = *p;
                 for i in 0..4 {
                     p[i] = mean[i] + a * (p[i] - mean[i]) + j[i];
+                }
+                // The kernel moves the particle's whole past with it, as constant velocity
+                // relates them: lag steps back, by the position shift minus lag dt times the
+                // velocity shift. Moving only the present cut the tie between a particle and
+                // the past a late reading weighs it by: a reading 5 steps late, fused in
+                // tempering stages whose kernel moved the present by up to 20 m, left the
+                // range-only main robot's estimate 23 m off with a 4 m sigma.
+                let (dp, dv) = ([p[0] - before[0], p[1] - before[1]], [p[2] - before[2], p[3] - before[3]]);
+                for lag in 1..len {
+                    let back = lag as f64 * dt;
+                    let h = &mut self.history[(self.head + len - lag) % len * m + k];
+                    h[0] += dp[0] - back * dv[0];
+                    h[1] += dp[1] - back * dv[1];
                 }
             }
             self.record_history();
