@@ -160,18 +160,38 @@ impl SensorModel {
         let a: f64 = rng.sample(StandardNormal);
         let b: f64 = rng.sample(StandardNormal);
         match self.kind {
-            SensorKind::Position => {
-                let zp = Vec2::new(z[0], z[1]);
-                let e = line_of_sight(sensor, zp);
-                let perp = Vec2::new(-e.y, e.x);
-                zp + e * (inflate * self.sigma_d * a) + perp * (inflate * self.sigma_b * b)
-            }
+            SensorKind::Position => self.source_of(sensor, z, inflate * a, inflate * b),
             SensorKind::Range => {
                 let r = (z[0] + inflate * self.sigma_d * a).max(0.0);
                 let theta = std::f64::consts::PI * (2.0 * rng.random::<f64>() - 1.0);
                 sensor + Vec2::new(theta.cos(), theta.sin()) * r
             }
         }
+    }
+
+    /// The obstacle position from which a position sensor at `sensor` reads
+    /// `z` with the noises `n_along`, `n_across` (standard normals, as in
+    /// [`SensorModel::sample`]): the exact inverse of `sample`. The noise is
+    /// along and across the line of sight to the obstacle, not to the
+    /// reading, so the obstacle lies on the arc through the reading's range,
+    /// not on the tangent: a reading 1.5 sigma_b = 45 m across at 78 m range
+    /// lies 12 m farther out than the obstacle, and a tangent prior missed the
+    /// obstacle by 5 of its sigmas along the line of sight.
+    pub fn source_of(&self, sensor: Vec2, z: [f64; 2], n_along: f64, n_across: f64) -> Vec2 {
+        let zp = Vec2::new(z[0], z[1]);
+        let range = (zp - sensor).norm();
+        let e = line_of_sight(sensor, zp);
+        if range < MIN_RANGE {
+            let perp = Vec2::new(-e.y, e.x);
+            return zp - e * (self.sigma_d * n_along) - perp * (self.sigma_b * n_across);
+        }
+        // In the obstacle's frame the reading is at angle atan2(sigma_b n_across, rho + sigma_d
+        // n_along) off its line of sight, at range `range`: sin of that angle = sigma_b n_across / range.
+        let s = (self.sigma_b * n_across / range).clamp(-1.0, 1.0);
+        let c = (1.0 - s * s).sqrt();
+        // The obstacle's line of sight: the reading's, turned back by that angle.
+        let los = Vec2::new(e.x * c + e.y * s, e.y * c - e.x * s);
+        sensor + los * (range * c - self.sigma_d * n_along)
     }
 
     /// Precision along the line of sight beyond the across one, 1/m^2.
@@ -208,6 +228,36 @@ mod tests {
 
     fn pos() -> SensorModel {
         SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 }
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn source_of_inverts_sample(
+            x in -200.0..200.0f64, y in -200.0..200.0f64, a in -4.0..4.0f64, b in -4.0..4.0f64,
+            sigma_b in 1.0..30.0f64,
+        ) {
+            let s = SensorModel { sigma_b, ..pos() };
+            let (sensor, target) = (Vec2::new(150.0, 0.0), Vec2::new(x, y));
+            // Noise beyond the obstacle's own range has no inverse (the reading wraps past the sensor).
+            proptest::prop_assume!((target - sensor).norm() > 1.0 + (sigma_b * b).abs() + (s.sigma_d * a).abs());
+            let z = s.sample(sensor, target, a, b);
+            let back = s.source_of(sensor, z, a, b);
+            proptest::prop_assert!((back - target).norm() < 1e-8, "{back:?} vs {target:?}");
+        }
+    }
+
+    #[test]
+    fn the_prior_of_a_reading_far_across_holds_the_obstacle_at_its_range() {
+        // A 30 m-across sensor at 78 m reads 1.5 sigma across: the reading is 12 m farther out.
+        let s = SensorModel { sigma_d: 3.0, sigma_b: 30.0, ..pos() };
+        let (sensor, target) = (Vec2::new(150.0, 0.0), Vec2::new(75.0, -20.0));
+        let z = s.sample(sensor, target, 0.0, 1.5);
+        assert!(((Vec2::new(z[0], z[1]) - sensor).norm() - (target - sensor).norm()) > 10.0);
+        let mut rng = crate::rng::stream(1, crate::rng::Purpose::Filter, 0);
+        let prior: Vec<Vec2> = (0..4000).map(|_| s.draw_prior(sensor, z, 1.0, &mut rng)).collect();
+        // The obstacle is a typical prior point: many prior points lie within 3 m of it.
+        let near = prior.iter().filter(|p| (*p - target).norm() < 3.0).count();
+        assert!(near >= 20, "{near} of 4000 prior points within 3 m of the obstacle");
     }
 
     #[test]
