@@ -601,9 +601,13 @@ mod tests {
         let mut f = ParticleFilter::new(settings(5000), HISTORY, stream(1, Purpose::Filter, 0));
         f.initialize(&meas(0, [150.0, 0.0], [75.0, 0.0]), &model());
         let e = f.estimate();
-        assert!((e.position() - Vec2::new(75.0, 0.0)).norm() < 1.0);
-        // Line of sight is nearly the x axis: wide in y, narrow in x.
-        assert!(e.cov[(1, 1)] > 20.0 * e.cov[(0, 0)]);
+        // Centred on the reading, a little towards the sensor at x = 150: a reading across the
+        // line of sight comes from an obstacle on the arc through its range, nearer the sensor.
+        let p = e.position();
+        assert!(p.x > 75.0 && (p - Vec2::new(75.0, 0.0)).norm() < 3.5, "{p:?}");
+        // Line of sight is the x axis: wide in y (15 m, the inflated sigma_b), narrow in x: 1.5 m
+        // along plus the arc's sag towards the sensor, 3 b^2 m for b sigma across (variance 18).
+        assert!(e.cov[(1, 1)] > 8.0 * e.cov[(0, 0)] && e.cov[(0, 0)] < 25.0, "{:?}", e.cov);
     }
 
     #[test]
@@ -625,7 +629,10 @@ mod tests {
         assert!((e.position() - truth).norm() < 1.5, "{:?}", e.position());
     }
 
-    /// A filter whose prior came from a reading 30 m off, then tracks a target
+    /// The first reading's noise along the line of sight, sensor sigmas: with 3 sigma across, an
+    /// outlier 3 of the prior's (1.5x wider) sigmas from the obstacle, which the prior barely covers.
+    const ALONG: f64 = -4.5;
+    /// A filter whose prior came from an outlying reading (3 sigma across, 4.5 along), then tracks a target
     /// moving at 8 m/s seen from two sides; returns the final position error
     /// and how often the divergence gate tripped.
     fn track_after_a_bad_first_reading(reseed_gate: f64, kernel_bandwidth: f64) -> (f64, usize) {
@@ -635,7 +642,7 @@ mod tests {
         let mut noise = stream(5, Purpose::SensorNoise, 0);
         let m = model();
         let (start, v) = (Vec2::new(75.0, -20.0), Vec2::new(0.0, 8.0));
-        f.initialize(&meas(0, [150.0, 0.0], [75.0, 10.0]), &m);
+        f.initialize(&meas(0, [150.0, 0.0], m.sample(Vec2::new(150.0, 0.0), start, ALONG, -3.0)), &m);
         let mut truth = start;
         for step in 1..40 {
             f.predict(0.1);
