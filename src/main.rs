@@ -520,6 +520,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } else {
                 scenarios
             };
+            let (mut losses, mut delays, mut ranges) = (losses, delays, ranges);
+            losses.sort_by(f64::total_cmp);
+            losses.dedup();
+            delays.sort_unstable();
+            delays.dedup();
+            ranges.sort_by(f64::total_cmp);
+            ranges.dedup();
             let grid = swarm::study::Grid { losses, delays, ranges, burst_length };
             let (tasks, notes) = swarm::study::tasks(&files, &grid, &seeds).map_err(|e| InvalidInput(e.to_string()))?;
             for n in &notes {

@@ -814,11 +814,15 @@ pub fn write_heatmaps(
             .margin(MARGIN)
             .x_label_area_size(X_LABEL_AREA)
             .y_label_area_size(Y_LABEL_AREA)
-            // Integer ranges are inclusive in plotters: 0..n - 1 holds n segments.
-            .build_cartesian_2d((0..nx - 1).into_segmented(), (0..ny - 1).into_segmented())?;
-        let label = |labels: &[String], v: &SegmentValue<usize>| match v {
-            SegmentValue::CenterOf(i) => labels.get(*i).cloned().unwrap_or_default(),
-            _ => String::new(),
+            .build_cartesian_2d(0.0..nx as f64, 0.0..ny as f64)?;
+        // Cell i spans [i, i + 1]; its label sits at the centre i + 0.5.
+        let label = |labels: &[String], v: &f64| {
+            let i = (v - 0.5).round();
+            if (v - 0.5 - i).abs() < 1e-6 && i >= 0.0 {
+                labels.get(i as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
         };
         chart
             .configure_mesh()
@@ -827,8 +831,8 @@ pub fn write_heatmaps(
             .y_desc(y_desc)
             .axis_desc_style((FONT, 15.0))
             .label_style((FONT, 14.0))
-            .x_labels(nx)
-            .y_labels(ny)
+            .x_labels(2 * nx + 1)
+            .y_labels(2 * ny + 1)
             .x_label_formatter(&|v| label(x_labels, v))
             .y_label_formatter(&|v| label(y_labels, v))
             .draw()?;
@@ -836,24 +840,17 @@ pub fn write_heatmaps(
             for (i, &v) in row.iter().enumerate().take(nx) {
                 let f = if hi > lo { (v - lo) / (hi - lo) } else { 0.5 };
                 let color = if v.is_finite() { sequential(f) } else { RGBColor(230, 230, 230) };
-                let cell = [
-                    (SegmentValue::Exact(i), SegmentValue::Exact(j)),
-                    (SegmentValue::Exact(i + 1), SegmentValue::Exact(j + 1)),
-                ];
-                chart.draw_series(std::iter::once(Rectangle::new(cell, color.filled())))?;
+                let (x, y) = (i as f64, j as f64);
+                chart.draw_series(std::iter::once(Rectangle::new([(x, y), (x + 1.0, y + 1.0)], color.filled())))?;
                 let text = if v.is_finite() { format!("{v:.*}", panel.digits) } else { "-".into() };
                 // Dark text on light cells, white on dark ones.
                 let ink = if f > 0.6 && v.is_finite() { WHITE } else { BLACK };
-                let style =
-                    TextStyle::from((FONT, 15.0).into_font()).color(&ink).pos(plotters::style::text_anchor::Pos::new(
-                        plotters::style::text_anchor::HPos::Center,
-                        plotters::style::text_anchor::VPos::Center,
-                    ));
-                chart.draw_series(std::iter::once(Text::new(
-                    text,
-                    (SegmentValue::CenterOf(i), SegmentValue::CenterOf(j)),
-                    style,
-                )))?;
+                let centre = plotters::style::text_anchor::Pos::new(
+                    plotters::style::text_anchor::HPos::Center,
+                    plotters::style::text_anchor::VPos::Center,
+                );
+                let style = TextStyle::from((FONT, 15.0).into_font()).color(&ink).pos(centre);
+                chart.draw_series(std::iter::once(Text::new(text, (x + 0.5, y + 0.5), style)))?;
             }
         }
     }

@@ -87,29 +87,48 @@ pub fn tasks(
     let delays: Vec<String> = grid.delays.iter().map(|x| x.to_string()).collect();
     let mut out = Vec::new();
     let mut notes = Vec::new();
-    let add = |file: &std::path::PathBuf, axes: Vec<String>, series: Series, out: &mut Vec<StudyTask>| {
-        let (ts, _) = crate::sweep::tasks(std::slice::from_ref(file), &axes, seeds)?;
-        for t in ts {
-            let c = &t.scenario.comm;
-            let loss = if c.burst {
-                let bad = c.burst_enter / (c.burst_enter + c.burst_exit);
-                bad * c.burst_loss + (1.0 - bad) * c.drop_probability
-            } else {
-                c.drop_probability
-            };
-            let (delay, range_m) = (c.delay_steps, c.range_m);
-            out.push(StudyTask { task: t, series, loss, delay, range_m });
+    // `loss`: the mean loss of a burst point (its switching probabilities, worked out in floating
+    // point, would give back 0.20000000000000004 for 0.2); the i.i.d. drop probability otherwise.
+    let add =
+        |file: &std::path::PathBuf, axes: Vec<String>, series: Series, loss: Option<f64>, out: &mut Vec<StudyTask>| {
+            let (ts, _) = crate::sweep::tasks(std::slice::from_ref(file), &axes, seeds)?;
+            for mut t in ts {
+                if series == Series::Alone {
+                    // `observers = []` leaves a `[swarm]` section's observers (expanded on loading)
+                    // and links naming them: the main robot alone has neither.
+                    t.scenario.observers.clear();
+                    t.scenario.comm.links.clear();
+                }
+                let c = &t.scenario.comm;
+                let loss = loss.unwrap_or(c.drop_probability);
+                let (delay, range_m) = (c.delay_steps, c.range_m);
+                out.push(StudyTask { task: t, series, loss, delay, range_m });
+            }
+            Ok::<(), crate::ScenarioError>(())
+        };
+    let mut names: Vec<(String, &std::path::PathBuf)> = Vec::new();
+    for f in files {
+        let name = crate::load_scenario(Some(f))?.name;
+        if let Some((_, g)) = names.iter().find(|(n, _)| *n == name) {
+            return Err(crate::ScenarioError::Set(
+                format!("{}", f.display()),
+                format!(
+                    "its scenario name {name:?} is also {}'s: a study tells its scenarios apart by name",
+                    g.display()
+                ),
+            ));
         }
-        Ok::<(), crate::ScenarioError>(())
-    };
+        names.push((name, f));
+    }
     // A burst of mean length L leaves the bad state with probability 1 / L per message.
     let exit = 1.0 / grid.burst_length;
     for (i, f) in files.iter().enumerate() {
-        add(f, vec!["observers=[]".into()], Series::Alone, &mut out)?;
+        add(f, vec!["observers=[]".into()], Series::Alone, None, &mut out)?;
         add(
             f,
             vec![format!("comm.drop_probability={}", list(&losses)), format!("comm.delay_steps={}", list(&delays))],
             Series::Iid,
+            None,
             &mut out,
         )?;
         for &p in grid.losses.iter().filter(|&&p| p > 0.0) {
@@ -129,11 +148,11 @@ pub fn tasks(
                 format!("comm.burst_exit={exit}"),
                 format!("comm.burst_enter={enter}"),
             ];
-            add(f, axes, Series::Burst, &mut out)?;
+            add(f, axes, Series::Burst, Some(p), &mut out)?;
         }
         if !grid.ranges.is_empty() {
             let ranges: Vec<String> = grid.ranges.iter().map(|x| x.to_string()).collect();
-            add(f, vec![format!("comm.range_m={}", list(&ranges))], Series::Range, &mut out)?;
+            add(f, vec![format!("comm.range_m={}", list(&ranges))], Series::Range, None, &mut out)?;
         }
         if i == 0 {
             let few: Vec<String> = delays.iter().take(2).cloned().collect();
@@ -142,11 +161,11 @@ pub fn tasks(
                 format!("comm.drop_probability={}", list(&losses)),
                 format!("comm.delay_steps={}", list(&few)),
             ];
-            add(f, axes, Series::Joint, &mut out)?;
+            add(f, axes, Series::Joint, None, &mut out)?;
             let late: Vec<String> = grid.delays.iter().filter(|&&d| d > 0).map(|d| d.to_string()).collect();
             if !late.is_empty() {
                 let axes = vec!["comm.late_fusion=as_current".into(), format!("comm.delay_steps={}", list(&late))];
-                add(f, axes, Series::AsCurrent, &mut out)?;
+                add(f, axes, Series::AsCurrent, None, &mut out)?;
             }
         }
     }

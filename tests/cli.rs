@@ -717,8 +717,21 @@ fn study_comm_runs_every_series_and_writes_its_tables_and_figures() {
         .unwrap()
         .map(|e| e.unwrap().path())
         .find(|p| p.file_name().unwrap().to_string_lossy().contains("comm.burst=true"));
-    let scenario = std::fs::read_to_string(burst.expect("a burst run").join("scenario.toml")).unwrap();
-    assert!(scenario.contains("burst = true") && scenario.contains("burst_enter = 0.4"), "{scenario}");
+    let scenario = swarm::load_scenario(Some(&burst.expect("a burst run").join("scenario.toml"))).unwrap();
+    let c = &scenario.comm;
+    let bad_share = c.burst_enter / (c.burst_enter + c.burst_exit);
+    assert!(c.burst && c.burst_loss == 1.0 && c.drop_probability == 0.0, "{c:?}");
+    assert!((bad_share - 0.8).abs() < 1e-12 && (c.burst_exit - 0.1).abs() < 1e-12, "{c:?}");
+    // The heat map has its cells even with a single delay (one row).
+    let svg = std::fs::read_to_string(out.join("heatmap-range-main.svg")).unwrap();
+    let doc = roxmltree::Document::parse(&svg).unwrap();
+    let size = |n: &roxmltree::Node, a: &str| n.attribute(a).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    let cells = doc
+        .descendants()
+        .filter(|n| n.has_tag_name("rect") && size(n, "width") > 20.0 && size(n, "height") > 20.0)
+        .count();
+    // Three panels of 2 x 1 cells, plus the background.
+    assert!(cells > 3 * 2, "{cells} cells drawn");
     // A loss rate that is not a probability is refused, naming the flag.
     let o = swarm().args(["study", "comm", "--losses", "0,1.5", "--out"]).arg(d.join("bad")).output().unwrap();
     assert_eq!(o.status.code(), Some(2), "{}", stderr_of(&o));

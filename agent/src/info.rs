@@ -28,12 +28,12 @@ pub fn mutual_information(model: &SensorModel, sensor: Vec2, positions: &[Vec2])
 }
 
 /// The other robots' log-densities `sum_r l_ab(sensor_r)` for every pair
-/// (row-major M x M): their measurements are independent of this robot's, so
-/// the joint log-density is the sum.
-pub fn peer_log_densities(model: &SensorModel, peers: &[Vec2], positions: &[Vec2]) -> Vec<f64> {
+/// (row-major M x M), each under its own sensor model: their measurements are
+/// independent of this robot's, so the joint log-density is the sum.
+pub fn peer_log_densities(peers: &[(SensorModel, Vec2)], positions: &[Vec2]) -> Vec<f64> {
     let m = positions.len();
     let mut out = vec![0.0; m * m];
-    for &q in peers {
+    for &(model, q) in peers {
         let sights: Vec<Sight> = positions.iter().map(|&x| Sight::new(q, x)).collect();
         for (a, (&xa, sa)) in positions.iter().zip(&sights).enumerate() {
             for (b, (&xb, sb)) in positions.iter().zip(&sights).enumerate() {
@@ -285,17 +285,19 @@ impl InformationPlanner {
 
     /// Plans from `hypotheses` (equally weighted obstacle states). Starts from
     /// the best of the shifted previous plan and a fan of constant-heading
-    /// manoeuvres, then climbs the MI with the barrier method. `peers[r][k-1]`
-    /// is where robot r will measure at horizon step k (empty: plan alone).
-    pub fn plan(&mut self, prob: &MpcProblem, hypotheses: &[State], peers: &[Vec<Vec2>]) -> MpcSolution {
+    /// manoeuvres, then climbs the MI with the barrier method. `peers[r]` is
+    /// robot r's sensor and, at `[k-1]`, where it will measure at horizon step
+    /// k (empty: plan alone).
+    pub fn plan(&mut self, prob: &MpcProblem, hypotheses: &[State], peers: &[(SensorModel, Vec<Vec2>)]) -> MpcSolution {
         let n = prob.horizon();
         let positions: Vec<Vec<Vec2>> = (1..=n)
             .map(|k| hypotheses.iter().map(|s| ObstacleModel::forecast_position(s, k, prob.dt)).collect())
             .collect();
         let peer_terms = (1..=n)
             .map(|k| {
-                let at: Vec<Vec2> = peers.iter().filter_map(|r| r.get(k - 1).or(r.last()).copied()).collect();
-                (!at.is_empty()).then(|| peer_log_densities(&self.model, &at, &positions[k - 1]))
+                let at: Vec<(SensorModel, Vec2)> =
+                    peers.iter().filter_map(|(model, r)| r.get(k - 1).or(r.last()).map(|&q| (*model, q))).collect();
+                (!at.is_empty()).then(|| peer_log_densities(&at, &positions[k - 1]))
             })
             .collect();
         let cost = InformationCost::new(&self.model, positions, peer_terms);
@@ -367,7 +369,7 @@ mod tests {
         let cloud = cloud_elongated_along_y();
         for kind in [SensorKind::Position, SensorKind::Range] {
             let model = SensorModel { kind, sigma_d: 1.0, sigma_b: 10.0 };
-            let peer = peer_log_densities(&model, &[Vec2::new(30.0, 30.0)], &cloud);
+            let peer = peer_log_densities(&[(model, Vec2::new(30.0, 30.0))], &cloud);
             for sensor in [Vec2::new(0.0, 60.0), Vec2::new(41.0, -7.0)] {
                 for peers in [None, Some(peer.as_slice())] {
                     let with = mutual_information_with(&model, sensor, &cloud, peers).0;
@@ -408,7 +410,7 @@ mod tests {
         let cloud = cloud_elongated_along_y();
         for kind in [SensorKind::Position, SensorKind::Range] {
             let model = SensorModel { kind, sigma_d: 1.0, sigma_b: 10.0 };
-            let peer = peer_log_densities(&model, &[Vec2::new(30.0, 30.0), Vec2::new(-5.0, 40.0)], &cloud);
+            let peer = peer_log_densities(&[(model, Vec2::new(30.0, 30.0)), (model, Vec2::new(-5.0, 40.0))], &cloud);
             for sensor in [Vec2::new(0.0, 60.0), Vec2::new(41.0, -7.0), Vec2::new(0.3, 1.5)] {
                 for peers in [None, Some(peer.as_slice())] {
                     let (mi, g) = mutual_information_with(&model, sensor, &cloud, peers);
@@ -441,7 +443,7 @@ mod tests {
         let cloud: Vec<Vec2> =
             (0..20).map(|i| Vec2::new(((i % 5) as f64 - 2.0) * 3.0, ((i / 5) as f64 - 1.5) * 3.0)).collect();
         // A peer already looks along y.
-        let peer = peer_log_densities(&model, &[Vec2::new(0.0, 60.0)], &cloud);
+        let peer = peer_log_densities(&[(model, Vec2::new(0.0, 60.0))], &cloud);
         let same = mutual_information_with(&model, Vec2::new(0.0, 60.0), &cloud, Some(&peer)).0;
         let other = mutual_information_with(&model, Vec2::new(60.0, 0.0), &cloud, Some(&peer)).0;
         assert!(other > same + 0.3, "joint MI: duplicate view {same}, complementary view {other}");

@@ -211,15 +211,17 @@ impl Robot {
                 // entry s - p - 1 + k, so the plan is used from entry s - p on (1 when it is the
                 // previous step's; more when the link delivered it late or the newer ones were lost).
                 let now = input.step;
-                let peers: Vec<Vec<Vec2>> = self
+                // Each peer measures with its own sensor.
+                let peers: Vec<(SensorModel, Vec<Vec2>)> = self
                     .peer_plans
                     .iter()
                     .filter(|q| q.step < now)
                     .filter_map(|q| {
+                        let model = *self.sensors.get(q.robot as usize)?;
                         let from = usize::try_from(now - q.step).ok()?;
-                        q.positions.get(from..q.len as usize).filter(|ps| !ps.is_empty())
+                        let ps = q.positions.get(from..q.len as usize).filter(|ps| !ps.is_empty())?;
+                        Some((model, ps.iter().map(|x| Vec2::new(x[0], x[1])).collect()))
                     })
-                    .map(|ps| ps.iter().map(|x| Vec2::new(x[0], x[1])).collect())
                     .collect();
                 p.plan(&prob, &hyp, &peers)
             }

@@ -448,6 +448,16 @@ impl<L: RobotLink> FaultyLink<L> {
     fn receive_plans(&mut self, step: u64, position: [f64; 2], plans: &[Plan]) -> Vec<Plan> {
         let mut sorted: Vec<&Plan> = plans.iter().filter(|p| p.robot != self.me).collect();
         sorted.sort_by_key(|p| p.robot);
+        // Every live peer publishes a plan every step (the transports drop a lost peer's): a
+        // peer without one has left the swarm, and its last and in-flight plans go with it.
+        let live: Vec<bool> =
+            (0..self.latest_plans.len()).map(|r| sorted.iter().any(|p| p.robot as usize == r)).collect();
+        for (r, slot) in self.latest_plans.iter_mut().enumerate() {
+            if !live[r] {
+                *slot = None;
+            }
+        }
+        self.plan_queue.retain(|(_, p)| live.get(p.robot as usize).copied().unwrap_or(false));
         for p in sorted {
             let Some(link) = self.plan_links.get_mut(p.robot as usize) else { continue };
             let d = ((p.origin[0] - position[0]).powi(2) + (p.origin[1] - position[1]).powi(2)).sqrt();
@@ -474,19 +484,9 @@ impl<L: RobotLink> RobotLink for FaultyLink<L> {
     type Error = L::Error;
     fn next_input(&mut self) -> Result<RobotInput, L::Error> {
         let input = self.inner.next_input()?;
-        match &input {
-            RobotInput::Step(s) => {
-                self.previous_position = self.position;
-                self.position = s.position;
-            }
-            // A peer that left plans no more: forget its last plan.
-            RobotInput::PeerLost { robot, .. } => {
-                if let Some(p) = self.latest_plans.get_mut(*robot as usize) {
-                    *p = None;
-                }
-                self.plan_queue.retain(|(_, p)| p.robot != *robot);
-            }
-            RobotInput::EndOfEpisode { .. } => {}
+        if let RobotInput::Step(s) = &input {
+            self.previous_position = self.position;
+            self.position = s.position;
         }
         Ok(input)
     }
@@ -629,6 +629,10 @@ mod tests {
         assert_eq!(got[1], vec![(3, 1)]);
         assert_eq!(got[2], vec![(1, 0), (3, 2)]);
         assert_eq!(got[4], vec![(1, 2), (3, 4)]);
+        // Robot 1 leaves the swarm: its last plan and those still in flight are forgotten.
+        let after: Vec<u32> =
+            inbox.receive_plans(5, [0.0; 2], &[plan(5, 2), plan(5, 3)]).iter().map(|p| p.robot).collect();
+        assert_eq!(after, vec![3]);
         // Plans draw from streams of their own: the measurements' faults are unchanged.
         let p = LinkParams { drop_probability: 0.5, ..params() };
         let mut a = LinkModel::new(p.clone(), 7, 1, 0);

@@ -50,6 +50,10 @@ pub struct SensorModel {
     pub sigma_b: f64,
 }
 
+/// Most noise draws [`SensorModel::draw_prior`] makes for one prior point (a
+/// cap, so a reading at the sensor itself still gives a point).
+pub const PRIOR_DRAWS: usize = 32;
+
 /// Below this distance (m) the line of sight is taken as the x axis.
 const MIN_RANGE: f64 = 1e-9;
 
@@ -155,12 +159,31 @@ impl SensorModel {
     /// One obstacle position (m) drawn from the prior that a single reading
     /// `z` taken at `sensor` gives: spread like this sensor's noise, `inflate`
     /// times wider; for a range reading, anywhere on the ring at that range.
-    /// Draws two standard normals (and one uniform angle for range).
+    /// Draws two standard normals (and one uniform angle for range). A
+    /// position reading's noise draw that no obstacle could have produced
+    /// (across noise beyond the reading's range, or a source behind the
+    /// sensor) is drawn again, at most [`PRIOR_DRAWS`] times in all: the prior
+    /// is the noise distribution truncated to the possible sources.
     pub fn draw_prior(&self, sensor: Vec2, z: [f64; 2], inflate: f64, rng: &mut ChaCha8Rng) -> Vec2 {
         let a: f64 = rng.sample(StandardNormal);
         let b: f64 = rng.sample(StandardNormal);
         match self.kind {
-            SensorKind::Position => self.source_of(sensor, z, inflate * a, inflate * b),
+            SensorKind::Position => {
+                let range = (Vec2::new(z[0], z[1]) - sensor).norm();
+                let possible = |a: f64, b: f64| {
+                    let s = self.sigma_b * b / range;
+                    s.abs() < 1.0 && range * (1.0 - s * s).sqrt() > self.sigma_d * a
+                };
+                let (mut a, mut b) = (inflate * a, inflate * b);
+                for _ in 1..PRIOR_DRAWS {
+                    if range < MIN_RANGE || possible(a, b) {
+                        break;
+                    }
+                    a = inflate * rng.sample::<f64, _>(StandardNormal);
+                    b = inflate * rng.sample::<f64, _>(StandardNormal);
+                }
+                self.source_of(sensor, z, a, b)
+            }
             SensorKind::Range => {
                 let r = (z[0] + inflate * self.sigma_d * a).max(0.0);
                 let theta = std::f64::consts::PI * (2.0 * rng.random::<f64>() - 1.0);
@@ -176,7 +199,9 @@ impl SensorModel {
     /// reading, so the obstacle lies on the arc through the reading's range,
     /// not on the tangent: a reading 1.5 sigma_b = 45 m across at 78 m range
     /// lies 12 m farther out than the obstacle, and a tangent prior missed the
-    /// obstacle by 5 of its sigmas along the line of sight.
+    /// obstacle by 5 of its sigmas along the line of sight. Across noise
+    /// beyond the reading's range has no source; it is clamped to a right
+    /// angle (see [`SensorModel::draw_prior`], which avoids it).
     pub fn source_of(&self, sensor: Vec2, z: [f64; 2], n_along: f64, n_across: f64) -> Vec2 {
         let zp = Vec2::new(z[0], z[1]);
         let range = (zp - sensor).norm();
@@ -243,6 +268,30 @@ mod tests {
             let z = s.sample(sensor, target, a, b);
             let back = s.source_of(sensor, z, a, b);
             proptest::prop_assert!((back - target).norm() < 1e-8, "{back:?} vs {target:?}");
+        }
+    }
+
+    #[test]
+    fn a_prior_point_is_never_a_source_the_sensor_could_not_have_seen() {
+        // 45 m across at 78 m (sigma_b 30, inflated 1.5): one noise draw in twelve has no source
+        // and is drawn again.
+        let s = SensorModel { sigma_d: 3.0, sigma_b: 30.0, ..pos() };
+        let sensor = Vec2::new(150.0, 0.0);
+        let z = [75.0, -20.0];
+        let range = (Vec2::new(z[0], z[1]) - sensor).norm();
+        let mut rng = crate::rng::stream(2, crate::rng::Purpose::Filter, 0);
+        for _ in 0..5000 {
+            let p = s.draw_prior(sensor, z, 1.5, &mut rng);
+            // The reading's offset across this source's line of sight is the across noise that
+            // produced it; a clamped draw would sit at exactly the reading's range.
+            let e = line_of_sight(sensor, p);
+            let r = Vec2::new(z[0], z[1]) - p;
+            let (across, along) = ((e.x * r.y - e.y * r.x).abs(), e.dot(&r));
+            assert!(across < 0.999 * range, "{p:?}: across noise {across} m, the reading is {range} m away");
+            assert!(
+                (p - sensor).dot(&(Vec2::new(z[0], z[1]) - sensor)) > 0.0 && along.abs() < 6.0 * 1.5 * 3.0,
+                "{p:?}"
+            );
         }
     }
 

@@ -125,6 +125,11 @@ impl CommSummary {
     }
 }
 
+/// A field older summaries do not have: NaN, so means leave it out instead of counting 0.
+fn not_recorded() -> f64 {
+    f64::NAN
+}
+
 /// The contents of `summary.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
@@ -158,7 +163,7 @@ pub struct Summary {
     /// Fraction of the main robot's steps at which the true obstacle position
     /// lies outside the estimate's 2-sigma ellipse (NEES > 4): e^-2 = 0.135
     /// for a consistent Gaussian estimate, more when it is overconfident.
-    #[serde(default)]
+    #[serde(default = "not_recorded")]
     pub estimation_outside_2sigma: f64,
     /// Main robot's MPC solve times, us (timing: may differ between runs).
     pub mpc_solve_us: Timing,
