@@ -288,12 +288,16 @@ impl LinkModel {
     }
 
     fn with_stream(params: LinkParams, seed: u64, id: u64) -> Self {
-        LinkModel {
-            params,
-            rng: stream(seed, Purpose::LinkFaults, id),
-            duplicate_rng: stream(seed, Purpose::LinkFaults, DUPLICATE_STREAMS + id),
-            bad: false,
-        }
+        let mut rng = stream(seed, Purpose::LinkFaults, id);
+        // A bursty channel starts in its stationary state (bad with probability enter / (enter +
+        // exit)), not always good: started good, every link delivered the first, most valuable
+        // readings, and bursts looked kinder than i.i.d. loss of the same mean. One draw, only
+        // for bursty links.
+        let bad = params.burst && {
+            let share = params.burst_enter / (params.burst_enter + params.burst_exit);
+            rng.random::<f64>() < if share.is_finite() { share } else { 0.0 }
+        };
+        LinkModel { params, rng, duplicate_rng: stream(seed, Purpose::LinkFaults, DUPLICATE_STREAMS + id), bad }
     }
 
     /// Whether a delivered message arrives a second time. One draw per
@@ -568,6 +572,19 @@ mod tests {
         }
         let mean_run = runs.iter().sum::<usize>() as f64 / runs.len() as f64;
         assert!(mean_run > 2.0 / (1.0 - rate), "mean loss run {mean_run}");
+    }
+
+    #[test]
+    fn a_bursty_link_starts_in_its_stationary_state() {
+        // enter 0.4, exit 0.1: bad 80 % of the time, from the first message on.
+        let p = LinkParams { burst: true, burst_enter: 0.4, burst_exit: 0.1, burst_loss: 1.0, ..params() };
+        let n = 4000;
+        let lost_first =
+            (0..n as u64).filter(|&seed| LinkModel::new(p.clone(), seed, 1, 0).transmit(0.0).is_none()).count();
+        let rate = lost_first as f64 / n as f64;
+        // The first message is lost with the stationary probability 0.8 (after one switch from
+        // the stationary state, still 0.8), not 0.4 as a link started good would give.
+        assert!((rate - 0.8).abs() < tol(0.8, n), "first message lost in {rate} of links");
     }
 
     #[test]
