@@ -135,7 +135,21 @@ pub fn provenance() -> serde_json::Value {
         "revision": env!("SWARM_REVISION"),
         // Whether the build's tracked files differed from `revision` (null: git was not available).
         "dirty": match env!("SWARM_TREE_DIRTY") { "true" => serde_json::json!(true), "false" => serde_json::json!(false), _ => serde_json::Value::Null },
+        "build": build_id(),
     })
+}
+
+/// Identifies the executable that made a run (its size and modification time; null when unknown),
+/// so a resumed sweep never counts a run of another build as done: a rebuilt program, dirty tree
+/// or not, may give other numbers.
+pub fn build_id() -> Option<String> {
+    static ID: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
+    ID.get_or_init(|| {
+        let meta = std::fs::metadata(std::env::current_exe().ok()?).ok()?;
+        let modified = meta.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?;
+        Some(format!("{}-{}", meta.len(), modified.as_nanos()))
+    })
+    .clone()
 }
 
 /// A file written through a buffer into `.<name>.tmp` beside its final path

@@ -189,10 +189,16 @@ pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> 
         .collect()
 }
 
-/// The summary of a finished run of exactly this scenario, if `dir` holds one.
+/// The summary of a finished run of exactly this scenario by this build, if `dir` holds one.
 fn finished(dir: &Path, s: &Scenario) -> Option<Summary> {
     let recorded = std::fs::read_to_string(dir.join("scenario.toml")).ok()?;
     if recorded != toml::to_string(s).ok()? || !dir.join("trajectory.csv").exists() {
+        return None;
+    }
+    let provenance: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("provenance.json")).ok()?).ok()?;
+    let build = crate::build_id()?;
+    if provenance.get("build").and_then(|b| b.as_str()) != Some(build.as_str()) {
         return None;
     }
     let summary: Summary = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).ok()?).ok()?;

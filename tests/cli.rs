@@ -317,6 +317,15 @@ fn sweep_writes_tables_and_resumes_without_rerunning() {
     let fresh = d.join("fresh");
     assert!(args(&fresh).output().unwrap().status.success());
     assert_eq!(without_timing(&std::fs::read_to_string(fresh.join("summary.md")).unwrap()), without_timing(&md));
+    // A run made by another build is not taken as done: a rebuilt program may give other numbers.
+    let provenance = dirs[2].join("provenance.json");
+    let mut p: serde_json::Value = serde_json::from_slice(&std::fs::read(&provenance).unwrap()).unwrap();
+    assert!(p["build"].is_string(), "{p}");
+    p["build"] = serde_json::json!("another build");
+    std::fs::write(&provenance, p.to_string()).unwrap();
+    let before = std::fs::metadata(&untouched).unwrap().modified().unwrap();
+    assert!(args(&out).output().unwrap().status.success());
+    assert_ne!(std::fs::metadata(&untouched).unwrap().modified().unwrap(), before, "another build's run was reused");
 }
 
 #[test]
