@@ -516,7 +516,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             output_dir("--out", &out)?;
             let files: Vec<PathBuf> = if scenarios.is_empty() {
-                swarm::study::DEFAULT_FAMILY.iter().map(PathBuf::from).collect()
+                let family: Vec<PathBuf> = swarm::study::DEFAULT_FAMILY.iter().map(PathBuf::from).collect();
+                if let Some(missing) = family.iter().find(|f| !f.exists()) {
+                    return Err(InvalidInput(format!(
+                        "{}: not found; without scenario files the study runs the family in configs/comm/, relative to the working directory: run it from the repository root, or name the files",
+                        missing.display()
+                    ))
+                    .into());
+                }
+                family
             } else {
                 scenarios
             };
