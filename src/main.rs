@@ -214,6 +214,35 @@ enum StudyCommand {
     },
 }
 
+/// Runs a study's tasks in one process each, `jobs` at a time (default: the cores), under
+/// `out`; a failed run is `None` (its error already printed).
+fn run_study_tasks(
+    tasks: &[swarm::sweep::Task],
+    jobs: Option<usize>,
+    out: &std::path::Path,
+) -> anyhow::Result<Vec<Option<swarm_world::record::Summary>>> {
+    let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    Ok(swarm::sweep::run_all(tasks, jobs, out, false).into_iter().map(|r| r.ok()).collect())
+}
+
+/// Writes `text` to `out/name`.
+fn write_output(out: &std::path::Path, name: &str, text: &str) -> anyhow::Result<()> {
+    std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
+}
+
+/// A study's exit: an interruption or failed runs (whose tables were still written) are errors.
+fn study_outcome(results: &[Option<swarm_world::record::Summary>], out: &std::path::Path) -> anyhow::Result<()> {
+    if swarm::launch::stop_requested() {
+        return Err(anyhow::anyhow!("interrupted by a signal: the same command runs the rest"));
+    }
+    let failed = results.iter().filter(|r| r.is_none()).count();
+    if failed > 0 {
+        return Err(anyhow::anyhow!("{failed} of {} runs failed (see {}/*/)", results.len(), out.display()));
+    }
+    Ok(())
+}
+
 /// What every process of a multi-process run is told.
 #[derive(clap::Args)]
 struct ProcArgs {
@@ -449,18 +478,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             output_dir("--out", &out)?;
             let tasks = swarm::calibrate::tasks(&scenarios, &risks, &alphas, &seeds)
                 .map_err(|e| InvalidInput(e.to_string()))?;
-            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-            let results: Vec<Option<swarm_world::record::Summary>> =
-                swarm::sweep::run_all(&tasks, jobs, &out, false).into_iter().map(|r| r.ok()).collect();
-            let failed = results.iter().filter(|r| r.is_none()).count();
+            let results = run_study_tasks(&tasks, jobs, &out)?;
             let points = swarm::calibrate::points(&tasks, &results);
             let md = swarm::calibrate::table(&points);
-            let write = |name: &str, text: &str| {
-                std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
-            };
-            write("calibration.md", &md)?;
-            write("calibration.csv", &swarm::calibrate::csv(&points))?;
+            write_output(&out, "calibration.md", &md)?;
+            write_output(&out, "calibration.csv", &swarm::calibrate::csv(&points))?;
             let mut names: Vec<&str> = Vec::new();
             for p in &points {
                 if !names.contains(&p.scenario.as_str()) {
@@ -484,13 +506,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             swarm::plot::write_reliability_figure(&series, &out.join("reliability.svg"))
                 .context("drawing reliability.svg")?;
             print!("{md}");
-            if swarm::launch::stop_requested() {
-                return Err(anyhow::anyhow!("interrupted by a signal: the same command runs the rest"));
-            }
-            if failed > 0 {
-                return Err(anyhow::anyhow!("{failed} of {} runs failed (see {}/*/)", tasks.len(), out.display()));
-            }
-            Ok(())
+            study_outcome(&results, &out)
         }
         Command::Study {
             study: StudyCommand::Comm { scenarios, seeds, losses, delays, ranges, burst_length, jobs, out },
@@ -540,28 +556,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             for n in &notes {
                 eprintln!("note: {n}");
             }
-            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let runs: Vec<swarm::sweep::Task> = tasks.iter().map(|t| t.task.clone()).collect();
-            let results: Vec<Option<swarm_world::record::Summary>> =
-                swarm::sweep::run_all(&runs, jobs, &out, false).into_iter().map(|r| r.ok()).collect();
-            let failed = results.iter().filter(|r| r.is_none()).count();
+            let results = run_study_tasks(&runs, jobs, &out)?;
             let points = swarm::study::points(&tasks, &results);
             let md = swarm::study::report(&points);
-            let write = |name: &str, text: &str| {
-                std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
-            };
-            write("study.md", &md)?;
-            write("study.csv", &swarm::study::csv(&points))?;
+            write_output(&out, "study.md", &md)?;
+            write_output(&out, "study.csv", &swarm::study::csv(&points))?;
             swarm::study::write_figures(&points, &out).context("drawing the study's figures")?;
             print!("{md}");
-            if swarm::launch::stop_requested() {
-                return Err(anyhow::anyhow!("interrupted by a signal: the same command runs the rest"));
-            }
-            if failed > 0 {
-                return Err(anyhow::anyhow!("{failed} of {} runs failed (see {}/*/)", tasks.len(), out.display()));
-            }
-            Ok(())
+            study_outcome(&results, &out)
         }
         Command::Replay { run } => match swarm::replay::not_replayable(&run) {
             Some(why) => Err(InvalidInput(why).into()),
