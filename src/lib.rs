@@ -139,15 +139,27 @@ pub fn provenance() -> serde_json::Value {
     })
 }
 
-/// Identifies the executable that made a run (its size and modification time; null when unknown),
+/// Identifies the executable that made a run (a hash of its bytes; null when it cannot be read),
 /// so a resumed sweep never counts a run of another build as done: a rebuilt program, dirty tree
-/// or not, may give other numbers.
+/// or not, may give other numbers. Its bytes, not its modification time: cargo relinks an
+/// unchanged program after a commit or an edit of a test, and that must not void a sweep.
 pub fn build_id() -> Option<String> {
     static ID: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
     ID.get_or_init(|| {
-        let meta = std::fs::metadata(std::env::current_exe().ok()?).ok()?;
-        let modified = meta.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?;
-        Some(format!("{}-{}", meta.len(), modified.as_nanos()))
+        let exe = std::env::current_exe().ok()?;
+        let bytes =
+            std::fs::read(&exe).map_err(|e| eprintln!("note: {}: {e}; sweeps will not resume", exe.display())).ok()?;
+        // A multiply-rotate hash over 8-byte words: tens of MB in a few ms, once per process.
+        let mut h: u64 = bytes.len() as u64;
+        let mut words = bytes.chunks_exact(8);
+        for w in &mut words {
+            let x = u64::from_le_bytes(w.try_into().unwrap_or([0; 8]));
+            h = (h.rotate_left(23) ^ x).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        }
+        for &b in words.remainder() {
+            h = (h.rotate_left(23) ^ u64::from(b)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        }
+        Some(format!("{:016x}-{}", h, bytes.len()))
     })
     .clone()
 }

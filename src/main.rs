@@ -214,8 +214,8 @@ enum StudyCommand {
     },
 }
 
-/// Runs a study's tasks in one process each, `jobs` at a time (default: the cores), under
-/// `out`; a failed run is `None` (its error already printed).
+/// Runs a study's tasks in this process (each run's robots on threads), `jobs` at a time
+/// (default: the cores), under `out`; a failed run is `None` (its error already printed).
 fn run_study_tasks(
     tasks: &[swarm::sweep::Task],
     jobs: Option<usize>,
