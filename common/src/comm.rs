@@ -246,6 +246,18 @@ pub struct LinkCounters {
     pub duplicated: u32,
     /// Sum of the delivered messages' delays, steps.
     pub delay_sum: u64,
+    /// Plans the sender published that this receiver read (joint planning only).
+    #[serde(default)]
+    pub plans_sent: u32,
+    /// Of those, plans that arrived (possibly late, possibly superseded by a newer one).
+    #[serde(default)]
+    pub plans_delivered: u32,
+    /// Of those, plans lost on the link.
+    #[serde(default)]
+    pub plans_dropped: u32,
+    /// Padding (keeps the layout explicit).
+    #[serde(default, skip)]
+    pub reserved: u32,
 }
 
 /// Fault model of one directed link.
@@ -465,15 +477,20 @@ impl<L: RobotLink> FaultyLink<L> {
         for p in sorted {
             let Some(link) = self.plan_links.get_mut(p.robot as usize) else { continue };
             let d = ((p.origin[0] - position[0]).powi(2) + (p.origin[1] - position[1]).powi(2)).sqrt();
-            if let Some(delay) = link.transmit(d) {
-                self.plan_queue.push((p.step.saturating_add(delay), *p));
+            let c = &mut self.counters[p.robot as usize];
+            c.plans_sent += 1;
+            match link.transmit(d) {
+                Some(delay) => self.plan_queue.push((p.step.saturating_add(delay), *p)),
+                None => c.plans_dropped += 1,
             }
         }
         let latest = &mut self.latest_plans;
+        let counters = &mut self.counters;
         self.plan_queue.retain(|(at, p)| {
             if *at > step {
                 return true;
             }
+            counters[p.robot as usize].plans_delivered += 1;
             let slot = &mut latest[p.robot as usize];
             if slot.is_none_or(|q| q.step < p.step) {
                 *slot = Some(*p);
@@ -646,6 +663,12 @@ mod tests {
         assert_eq!(got[1], vec![(3, 1)]);
         assert_eq!(got[2], vec![(1, 0), (3, 2)]);
         assert_eq!(got[4], vec![(1, 2), (3, 4)]);
+        let c = inbox.counters();
+        // Robot 1: 5 sent, those of steps 0..=2 arrived; robot 2: all lost; robot 3: all arrived.
+        assert_eq!(
+            [1, 2, 3].map(|r| (c[r].plans_sent, c[r].plans_delivered, c[r].plans_dropped)),
+            [(5, 3, 0), (5, 0, 5), (5, 5, 0)]
+        );
         // Robot 1 leaves the swarm: its last plan and those still in flight are forgotten.
         let after: Vec<u32> =
             inbox.receive_plans(5, [0.0; 2], &[plan(5, 2), plan(5, 3)]).iter().map(|p| p.robot).collect();

@@ -70,6 +70,15 @@ pub struct LinkStats {
     pub in_flight: u64,
     /// Mean delay of the delivered messages, steps.
     pub mean_delay_steps: f64,
+    /// Plans read over the link (joint planning only; the fields above count measurements).
+    #[serde(default)]
+    pub plans_sent: u64,
+    /// Plans that arrived (possibly late).
+    #[serde(default)]
+    pub plans_delivered: u64,
+    /// Plans lost.
+    #[serde(default)]
+    pub plans_dropped: u64,
 }
 
 /// Communication statistics of the run (measurement broadcast).
@@ -110,6 +119,9 @@ impl CommSummary {
                 in_flight: u64::from(k.sent)
                     .saturating_sub(u64::from(k.delivered) + u64::from(k.dropped) + u64::from(k.too_late)),
                 mean_delay_steps: if k.delivered > 0 { k.delay_sum as f64 / k.delivered as f64 } else { 0.0 },
+                plans_sent: k.plans_sent.into(),
+                plans_delivered: k.plans_delivered.into(),
+                plans_dropped: k.plans_dropped.into(),
             };
             total.sent += s.sent;
             total.delivered += s.delivered;
@@ -117,6 +129,9 @@ impl CommSummary {
             total.delayed += s.delayed;
             total.too_late += s.too_late;
             total.in_flight += s.in_flight;
+            total.plans_sent += s.plans_sent;
+            total.plans_delivered += s.plans_delivered;
+            total.plans_dropped += s.plans_dropped;
             delay_sum += k.delay_sum;
             links.push(s);
         }
