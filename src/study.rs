@@ -317,6 +317,33 @@ fn metric_cells(p: &Point) -> String {
     format!("| {} | {} | {} | {} | {} |", rate_cell(p), pm(p.path, 1), pm(p.rmse, 2), pm(p.nees, 2), pm(p.outside, 3))
 }
 
+/// A table of a series against its i.i.d. baseline: for each point, `row` gives its leading
+/// cells (one per `keys` column), its baseline point, and the two rows' names in the `label`
+/// column; the baseline's row comes first. Nothing when the series is empty.
+fn comparison<'a>(
+    md: &mut String,
+    title: &str,
+    keys: &[&str],
+    label: &str,
+    series: &[&'a Point],
+    row: impl Fn(&Point) -> (Vec<String>, Option<&'a Point>, [&str; 2]),
+) {
+    if series.is_empty() {
+        return;
+    }
+    let header: String = keys.iter().map(|k| format!("| {k} ")).collect();
+    let _ = writeln!(md, "\n{title}\n");
+    let _ = writeln!(md, "{header}| {label} {HEADER}\n{}{RULE}", "|---".repeat(keys.len() + 1));
+    for p in series {
+        let (cells, baseline, [base_name, name]) = row(p);
+        let lead: String = cells.iter().map(|c| format!("| {c} ")).collect();
+        if let Some(b) = baseline {
+            let _ = writeln!(md, "{lead}| {base_name} {}", metric_cells(b));
+        }
+        let _ = writeln!(md, "{lead}| {name} {}", metric_cells(p));
+    }
+}
+
 /// The study's tables (Markdown), per scenario.
 pub fn report(points: &[Point]) -> String {
     let mut md = String::new();
@@ -347,17 +374,16 @@ pub fn report(points: &[Point]) -> String {
             };
             let _ = writeln!(md, "| {} | {} {} {within} |", p.loss, p.delay, metric_cells(p));
         }
+        let iid = |loss: f64, delay: u64| of(Series::Iid).find(move |p| p.loss == loss && p.delay == delay);
         let bursts: Vec<&Point> = of(Series::Burst).collect();
-        if !bursts.is_empty() {
-            let _ = writeln!(md, "\nBursts (Gilbert-Elliott) against i.i.d. loss of the same mean (delay 0):\n");
-            let _ = writeln!(md, "| mean loss | links {HEADER}\n|---|---{RULE}");
-            for b in bursts {
-                if let Some(i) = of(Series::Iid).find(|p| p.loss == b.loss && p.delay == 0) {
-                    let _ = writeln!(md, "| {} | i.i.d. {}", i.loss, metric_cells(i));
-                }
-                let _ = writeln!(md, "| {} | bursts {}", b.loss, metric_cells(b));
-            }
-        }
+        comparison(
+            &mut md,
+            "Bursts (Gilbert-Elliott) against i.i.d. loss of the same mean (delay 0):",
+            &["mean loss"],
+            "links",
+            &bursts,
+            |b| (vec![b.loss.to_string()], iid(b.loss, 0), ["i.i.d.", "bursts"]),
+        );
         let ranges: Vec<&Point> = of(Series::Range).collect();
         if !ranges.is_empty() {
             let _ = writeln!(md, "\nDistance-limited links (every message over the range lost):\n");
@@ -367,27 +393,23 @@ pub fn report(points: &[Point]) -> String {
             }
         }
         let joint: Vec<&Point> = of(Series::Joint).collect();
-        if !joint.is_empty() {
-            let _ = writeln!(md, "\nJoint against independent planning, plans and measurements over the same links:\n");
-            let _ = writeln!(md, "| loss | delay (steps) | planning {HEADER}\n|---|---|---{RULE}");
-            for j in joint {
-                if let Some(i) = of(Series::Iid).find(|p| p.loss == j.loss && p.delay == j.delay) {
-                    let _ = writeln!(md, "| {} | {} | independent {}", i.loss, i.delay, metric_cells(i));
-                }
-                let _ = writeln!(md, "| {} | {} | joint {}", j.loss, j.delay, metric_cells(j));
-            }
-        }
+        comparison(
+            &mut md,
+            "Joint against independent planning, plans and measurements over the same links:",
+            &["loss", "delay (steps)"],
+            "planning",
+            &joint,
+            |j| (vec![j.loss.to_string(), j.delay.to_string()], iid(j.loss, j.delay), ["independent", "joint"]),
+        );
         let naive: Vec<&Point> = of(Series::AsCurrent).collect();
-        if !naive.is_empty() {
-            let _ = writeln!(md, "\nLate fusion: at the measurement's own step against as if current (no loss):\n");
-            let _ = writeln!(md, "| delay (steps) | late fusion {HEADER}\n|---|---{RULE}");
-            for a in naive {
-                if let Some(i) = of(Series::Iid).find(|p| p.loss == 0.0 && p.delay == a.delay) {
-                    let _ = writeln!(md, "| {} | at measurement time {}", i.delay, metric_cells(i));
-                }
-                let _ = writeln!(md, "| {} | as current {}", a.delay, metric_cells(a));
-            }
-        }
+        comparison(
+            &mut md,
+            "Late fusion: at the measurement's own step against as if current (no loss):",
+            &["delay (steps)"],
+            "late fusion",
+            &naive,
+            |a| (vec![a.delay.to_string()], iid(0.0, a.delay), ["at measurement time", "as current"]),
+        );
         md.push('\n');
     }
     md
