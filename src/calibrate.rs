@@ -22,6 +22,10 @@ pub fn tasks(
     let sigma = ["mpc.tightening=sigma".to_string(), format!("mpc.alpha={}", list(alphas))];
     let mut out = crate::sweep::tasks(files, &chance, seeds)?.0;
     out.extend(crate::sweep::tasks(files, &sigma, seeds)?.0);
+    // Thousands of runs read by their summaries: no replay page for each.
+    for t in &mut out {
+        t.scenario.output.replay = false;
+    }
     Ok(out)
 }
 

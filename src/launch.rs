@@ -117,6 +117,7 @@ pub fn run_multi_process_reporting(
     // An earlier run's link reports must not stand in for a robot that reports nothing now.
     for id in 0..swarm_common::messages::MAX_ROBOTS {
         let _ = std::fs::remove_file(dir.join("logs").join(format!("links-agent-{id}.json")));
+        let _ = std::fs::remove_file(dir.join("logs").join(format!("plans-agent-{id}.csv")));
     }
     crate::write_atomic(&dir.join("provenance.json"), &(serde_json::to_string_pretty(&crate::provenance())? + "\n"))?;
     let scenario_path = dir.join("scenario.toml");
@@ -136,9 +137,21 @@ pub fn run_multi_process_reporting(
             reports.retain(|(id, _)| !lost.contains(id));
             summary.comm = swarm_world::record::CommSummary::from_reports(&reports);
             summary.wall_s = started.elapsed().as_secs_f64();
+            let plans = s.output.replay.then(|| {
+                let bodies: Vec<String> = (0..s.robot_count())
+                    .filter_map(|id| {
+                        std::fs::read_to_string(dir.join("logs").join(format!("plans-agent-{id}.csv"))).ok()
+                    })
+                    .collect();
+                swarm_world::record::merge_plan_rows(&bodies)
+            });
+            if let Some(p) = &plans {
+                crate::write_atomic(&dir.join("plans.csv"), p)?;
+            }
             crate::write_atomic(&summary_path, &(serde_json::to_string_pretty(&summary)? + "\n"))?;
             let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();
-            Ok(Outcome { summary, particles, mpc_instances: Vec::new() })
+            crate::write_replay_page(dir, s)?;
+            Ok(Outcome { summary, particles, mpc_instances: Vec::new(), plans })
         }
         (Some(summary), Some(e)) => Err(e.context(format!(
             "run incomplete after {} steps; partial outputs in {}",

@@ -3,6 +3,7 @@
 
 pub mod calibrate;
 pub mod launch;
+pub mod page;
 pub mod plot;
 pub mod replay;
 pub mod scale;
@@ -265,9 +266,20 @@ pub fn write_outputs(
     if let Some(p) = &outcome.particles {
         write_atomic(&dir.join("particles.csv"), p)?;
     }
+    if let Some(p) = &outcome.plans {
+        write_atomic(&dir.join("plans.csv"), p)?;
+    }
     write_mpc_instances(dir, &outcome.mpc_instances)?;
     // Last: a summary.json present means the run's other files are complete.
     write_atomic(&dir.join("summary.json"), &(serde_json::to_string_pretty(&outcome.summary)? + "\n"))
+}
+
+/// Writes `dir/replay.html` when the scenario asks for it (`output.replay`).
+pub fn write_replay_page(dir: &Path, scenario: &Scenario) -> anyhow::Result<()> {
+    if scenario.output.replay {
+        page::write_replay(dir, &dir.join("replay.html")).context("writing replay.html")?;
+    }
+    Ok(())
 }
 
 /// Writes each recorded MPC instance to `dir/mpc/step-N.json` (`output.mpc_steps`).
@@ -299,6 +311,9 @@ pub fn clear_outputs(dir: &Path) -> anyhow::Result<()> {
         "summary.json",
         "trajectory.csv",
         "particles.csv",
+        "plans.csv",
+        "replay.html",
+        "run.mcap",
         "scenario.toml",
         "provenance.json",
         "trajectories.svg",

@@ -128,7 +128,8 @@ enum Command {
         #[arg(long, default_value = "runs/scale")]
         out: PathBuf,
     },
-    /// Draw SVG figures (trajectories, distance, estimate error) of one or more run directories.
+    /// Draw SVG figures (trajectories, distance, estimate error) of one or more run directories,
+    /// and each run's replay page (replay.html).
     Plot {
         /// Run directories (each with trajectory.csv and summary.json); several are overlaid.
         #[arg(required = true)]
@@ -609,6 +610,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             for f in swarm::plot::write_figures(&runs, &out)? {
                 println!("{}", f.display());
             }
+            // Each run's replay page (one run: into --out), for runs that have their scenario.
+            for r in &runs {
+                let page = if runs.len() == 1 { out.join("replay.html") } else { r.join("replay.html") };
+                if r.join("scenario.toml").is_file() {
+                    swarm::page::write_replay(r, &page)?;
+                    println!("{}", page.display());
+                }
+            }
             Ok(())
         }
         Command::Timing { scenario, repeats } => {
@@ -651,7 +660,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let r = swarm_world::process::run_reporting(&s, &mut ports, trajectory.writer(), &mut on_step);
             let mut summary = r.summary;
             summary.wall_s = started.elapsed().as_secs_f64();
-            let outcome = swarm::sim::Outcome { summary, particles: None, mpc_instances: Vec::new() };
+            let outcome = swarm::sim::Outcome { summary, particles: None, mpc_instances: Vec::new(), plans: None };
             swarm::write_outputs(&out, &s, &outcome, trajectory)?;
             match r.error {
                 Some(e) => {
@@ -681,6 +690,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     // Indexed by sender: the launcher merges every robot's into summary.json.
                     let report = serde_json::to_string(&done.links)?;
                     swarm::write_atomic(&proc.logs.join(format!("links-agent-{id}.json")), &report)?;
+                    if s.output.replay {
+                        let plans = swarm_world::record::plan_rows(&done.plans);
+                        swarm::write_atomic(&proc.logs.join(format!("plans-agent-{id}.csv")), &plans)?;
+                    }
                     Ok(())
                 }
                 Err(e) => {

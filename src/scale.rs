@@ -39,6 +39,8 @@ fn cpu_seconds(children: bool) -> f64 {
 pub fn scenario(base: &Scenario, robots: usize) -> Scenario {
     let mut s = base.clone();
     s.name = format!("scale{robots}");
+    // Timing runs: nothing recorded beyond the summary's own.
+    s.output.replay = false;
     s.observers.clear();
     // The default layout: a ring of 45 m around case 4's crossing point.
     s.swarm =

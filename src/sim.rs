@@ -22,6 +22,8 @@ pub struct Outcome {
     /// The main robot's MPC instances of `output.mpc_steps`, for `mpc/step-N.json`
     /// (in a multi-process run the agent writes them itself).
     pub mpc_instances: Vec<(u64, swarm_agent::problem::ProblemJson)>,
+    /// `plans.csv` contents, when the scenario records plans (`output.replay`).
+    pub plans: Option<String>,
 }
 
 /// A run whose trajectory was kept in memory (tests, replay).
@@ -56,6 +58,7 @@ pub fn run_to_dir_reporting(s: &Scenario, dir: &Path, on_step: &mut dyn FnMut(u6
     let mut trajectory = crate::PendingFile::create(&dir.join("trajectory.csv"))?;
     let o = run_streaming_reporting(s, trajectory.writer(), on_step)?;
     crate::write_outputs(dir, s, &o, trajectory)?;
+    crate::write_replay_page(dir, s)?;
     Ok(o)
 }
 
@@ -99,9 +102,11 @@ pub fn run_streaming_reporting(
         let mut mpc_instances = Vec::new();
         let mut failures = Vec::new();
         let mut reports = Vec::new();
+        let mut plans = Vec::new();
         for (id, thread) in robots.into_iter().enumerate() {
             match thread.join() {
                 Ok(Ok(done)) => {
+                    plans.push(swarm_world::record::plan_rows(&done.plans));
                     if id == 0 {
                         particles = done.robot.particles_csv();
                         mpc_instances = done.robot.mpc_instances().to_vec();
@@ -130,7 +135,8 @@ pub fn run_streaming_reporting(
         let mut summary = run.summary;
         summary.comm = swarm_world::record::CommSummary::from_reports(&reports);
         summary.wall_s = started.elapsed().as_secs_f64();
-        Ok(Outcome { summary, particles, mpc_instances })
+        let plans = s.output.replay.then(|| swarm_world::record::merge_plan_rows(&plans));
+        Ok(Outcome { summary, particles, mpc_instances, plans })
     })
 }
 

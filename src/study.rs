@@ -93,6 +93,8 @@ pub fn tasks(
         |file: &std::path::PathBuf, axes: Vec<String>, series: Series, loss: Option<f64>, out: &mut Vec<StudyTask>| {
             let (ts, _) = crate::sweep::tasks(std::slice::from_ref(file), &axes, seeds)?;
             for mut t in ts {
+                // Thousands of runs read by their summaries: no replay page for each.
+                t.scenario.output.replay = false;
                 if series == Series::Alone {
                     // `observers = []` leaves a `[swarm]` section's observers (expanded on loading)
                     // and links naming them: the main robot alone has neither.

@@ -6,7 +6,7 @@
 use crate::Robot;
 use swarm_common::comm::FaultyLink;
 use swarm_common::config::Scenario;
-use swarm_common::messages::{LinkCounters, RobotInput, StepInput};
+use swarm_common::messages::{LinkCounters, Plan, RobotInput, StepInput};
 use swarm_common::transport::RobotLink;
 
 /// Why a robot stopped before the end of the episode.
@@ -35,6 +35,9 @@ pub struct Finished {
     /// Its incoming links' counters, indexed by sender, reported once at the
     /// end rather than on every control message (they would make it O(robots)).
     pub links: Vec<LinkCounters>,
+    /// Every plan it made, in step order, when the scenario records them
+    /// (`output.replay`): the replay page draws them.
+    pub plans: Vec<Plan>,
 }
 
 /// Runs robot `id` until the world says the episode is over.
@@ -42,18 +45,22 @@ pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: L) -> Result<Finish
     let mut link = FaultyLink::new(link, &scenario.comm, scenario.seed, id, scenario.robot_count());
     let mut robot = Robot::new(scenario, id);
     let mut steps = 0;
+    let mut plans = Vec::new();
     loop {
         match link.next_input()? {
             RobotInput::Step(input) => {
                 if scenario.runtime.inject_failures.iter().any(|f| f.robot == id && f.step == input.step) {
                     return Err(AgentError::Injected { robot: id, step: input.step });
                 }
-                step(&mut robot, &mut link, &input)?;
+                let plan = step(&mut robot, &mut link, &input)?;
+                if scenario.output.replay {
+                    plans.push(plan);
+                }
                 steps += 1;
             }
             RobotInput::EndOfEpisode { step } => {
                 tracing::info!(robot = id, step, "episode over");
-                return Ok(Finished { steps, robot, links: link.counters().to_vec() });
+                return Ok(Finished { steps, robot, links: link.counters().to_vec(), plans });
             }
             // Transports keep track of lost peers themselves.
             RobotInput::PeerLost { .. } => {}
@@ -61,8 +68,9 @@ pub fn run<L: RobotLink>(scenario: &Scenario, id: u32, link: L) -> Result<Finish
     }
 }
 
-/// One step of one robot: sense and broadcast, gather the peers', fuse and plan, reply.
-pub fn step<L: RobotLink>(robot: &mut Robot, link: &mut L, input: &StepInput) -> Result<(), L::Error> {
+/// One step of one robot: sense and broadcast, gather the peers', fuse and
+/// plan, reply. Returns the plan it sent.
+pub fn step<L: RobotLink>(robot: &mut Robot, link: &mut L, input: &StepInput) -> Result<Plan, L::Error> {
     if robot.wants_peer_plans() && input.step > 0 {
         robot.set_peer_plans(link.peer_plans(input.step - 1)?);
     }
@@ -71,5 +79,6 @@ pub fn step<L: RobotLink>(robot: &mut Robot, link: &mut L, input: &StepInput) ->
     let peers = link.gather_measurements(input.step)?;
     let (control, plan) = robot.act(&peers);
     tracing::debug!(robot = robot.id(), step = input.step, status = control.status, "planned");
-    link.send_control(control, plan)
+    link.send_control(control, plan)?;
+    Ok(plan)
 }

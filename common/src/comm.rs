@@ -374,9 +374,39 @@ pub struct FaultyLink<L> {
     plan_queue: Vec<(u64, Plan)>,
     /// The newest plan delivered from each sender.
     latest_plans: Vec<Option<Plan>>,
+    /// The fate of every incoming measurement, when asked for ([`FaultyLink::log_events`]).
+    events: Option<Vec<LinkEvent>>,
 }
 
-impl<L: RobotLink> FaultyLink<L> {
+/// What became of one measurement on one link (the replay page draws them).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LinkEvent {
+    /// The step at which it happened: when it was sent (lost) or arrived (the others).
+    pub step: u64,
+    /// Sender.
+    pub from: u32,
+    /// Receiver.
+    pub to: u32,
+    /// The step the measurement was taken at.
+    pub taken: u64,
+    /// What happened.
+    pub fate: Fate,
+}
+
+/// The fate of a measurement on a link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fate {
+    /// Fused at the step it was taken.
+    OnTime,
+    /// Fused later, within the lag window.
+    Delayed,
+    /// Lost on the link.
+    Dropped,
+    /// Arrived beyond the lag window and discarded.
+    TooLate,
+}
+
+impl<L> FaultyLink<L> {
     /// The fault layer of robot `me` in a run of `robots` robots, over `inner`.
     pub fn new(inner: L, comm: &Comm, seed: u64, me: u32, robots: usize) -> Self {
         let links = (0..robots as u32).map(|from| LinkModel::new(comm.link_params(from, me), seed, from, me)).collect();
@@ -394,7 +424,18 @@ impl<L: RobotLink> FaultyLink<L> {
             plan_links,
             plan_queue: Vec::new(),
             latest_plans: vec![None; robots],
+            events: None,
         }
+    }
+
+    /// Keeps a log of every incoming measurement's fate from now on ([`FaultyLink::events`]).
+    pub fn log_events(&mut self) {
+        self.events.get_or_insert_with(Vec::new);
+    }
+
+    /// The fates logged so far (empty unless [`FaultyLink::log_events`] was called).
+    pub fn events(&self) -> &[LinkEvent] {
+        self.events.as_deref().unwrap_or(&[])
     }
 
     /// Cumulative counters of every incoming link, indexed by sender.
@@ -417,7 +458,12 @@ impl<L: RobotLink> FaultyLink<L> {
                 ((m.sensor_position[0] - position[0]).powi(2) + (m.sensor_position[1] - position[1]).powi(2)).sqrt();
             self.counters[from].sent += 1;
             match self.links[from].transmit(d) {
-                None => self.counters[from].dropped += 1,
+                None => {
+                    self.counters[from].dropped += 1;
+                    if let Some(log) = &mut self.events {
+                        log.push(LinkEvent { step, from: m.sender, to: self.me, taken: m.step, fate: Fate::Dropped });
+                    }
+                }
                 Some(delay) => {
                     let at = m.step.saturating_add(delay);
                     self.queue.push((at, false, *m));
@@ -428,22 +474,25 @@ impl<L: RobotLink> FaultyLink<L> {
             }
         }
         let mut due = Vec::new();
-        let max_lag = self.max_lag;
+        let (max_lag, me) = (self.max_lag, self.me);
         let counters = &mut self.counters;
+        let events = &mut self.events;
         self.queue.retain(|(at, copy, m)| {
             if *at > step {
                 return true;
             }
             let c = &mut counters[m.sender as usize];
             let lag = step - m.step;
-            if *copy {
+            let fate = if *copy {
                 // A late copy is lost silently: its original was counted already.
                 if lag <= max_lag {
                     c.duplicated += 1;
                     due.push(*m);
                 }
+                None
             } else if lag > max_lag {
                 c.too_late += 1;
+                Some(Fate::TooLate)
             } else {
                 c.delivered += 1;
                 c.delay_sum += lag;
@@ -451,6 +500,10 @@ impl<L: RobotLink> FaultyLink<L> {
                     c.delayed += 1;
                 }
                 due.push(*m);
+                Some(if lag > 0 { Fate::Delayed } else { Fate::OnTime })
+            };
+            if let (Some(fate), Some(log)) = (fate, events.as_mut()) {
+                log.push(LinkEvent { step, from: m.sender, to: me, taken: m.step, fate });
             }
             false
         });
@@ -499,6 +552,39 @@ impl<L: RobotLink> FaultyLink<L> {
         });
         latest.iter().flatten().copied().collect()
     }
+}
+
+/// The fate of every measurement of a run on every link, replayed offline
+/// from what the run recorded: `positions[step][robot]` is where each robot
+/// was (`None` once it left the swarm). Every live robot broadcasts every step,
+/// and the link models are deterministic, so this is exactly what the robots'
+/// own links did. Ordered by receiver, then step.
+pub fn replay_link_events(comm: &Comm, seed: u64, positions: &[Vec<Option<[f64; 2]>>]) -> Vec<LinkEvent> {
+    let robots = positions.first().map_or(0, Vec::len);
+    let mut events = Vec::new();
+    for me in 0..robots as u32 {
+        let mut link = FaultyLink::new((), comm, seed, me, robots);
+        link.log_events();
+        for (step, at) in positions.iter().enumerate() {
+            let Some(here) = at.get(me as usize).copied().flatten() else { continue };
+            let broadcasts: Vec<Measurement> = at
+                .iter()
+                .enumerate()
+                .filter_map(|(r, p)| {
+                    let p = (*p)?;
+                    Some(Measurement {
+                        step: step as u64,
+                        sender: r as u32,
+                        sensor_position: p,
+                        ..Measurement::default()
+                    })
+                })
+                .collect();
+            link.receive(step as u64, here, &broadcasts);
+        }
+        events.extend_from_slice(link.events());
+    }
+    events
 }
 
 impl<L: RobotLink> RobotLink for FaultyLink<L> {

@@ -98,9 +98,12 @@ pub struct Scenario {
 }
 
 /// Extra outputs of a run.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Output {
+    /// Write `replay.html` (the interactive replay page) and the robots'
+    /// plans it draws (`plans.csv`). On by default; studies of many runs turn it off.
+    pub replay: bool,
     /// Steps at which the main robot's particles are written to `particles.csv`
     /// (a 300-particle low-variance subsample; drawn as `particles.svg`, like the paper's Fig. 6).
     pub particle_steps: Vec<u64>,
@@ -108,6 +111,12 @@ pub struct Output {
     /// (the exact `swarm mpc` input, warm start included): a list, or `"all"`.
     #[serde(skip_serializing_if = "StepSelection::is_empty")]
     pub mpc_steps: StepSelection,
+}
+
+impl Default for Output {
+    fn default() -> Self {
+        Output { replay: true, particle_steps: Vec::new(), mpc_steps: StepSelection::default() }
+    }
 }
 
 /// Some steps of an episode, or all of them.

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use std::io::Write;
 use swarm_common::Vec2;
 use swarm_common::config::Scenario;
-use swarm_common::messages::{Control, MAIN_ROBOT, status};
+use swarm_common::messages::{Control, MAIN_ROBOT, Plan, status};
 
 /// Header of `trajectory.csv`. One row per step per entity: the obstacle's
 /// truth, then each robot's truth, control and obstacle estimate.
@@ -418,6 +418,43 @@ impl Recorder {
             wall_s: 0.0,
         }
     }
+}
+
+/// Header of `plans.csv`: one row per horizon step of every plan a robot
+/// made. A plan made at step `step` puts the robot at (px, py) at step `step + k`, m.
+pub const PLANS_HEADER: &str = "step,robot,k,px,py\n";
+
+/// The `plans.csv` rows (no header) of one robot's plans.
+pub fn plan_rows(plans: &[Plan]) -> String {
+    let mut out = String::new();
+    for p in plans {
+        for (k, q) in p.positions.iter().take(p.len as usize).enumerate() {
+            out.push_str(&format!("{},{},{},{},{}\n", p.step, p.robot, k + 1, q[0], q[1]));
+        }
+    }
+    out
+}
+
+/// `plans.csv`: the header and every robot's rows ([`plan_rows`]), ordered
+/// by step, then robot, then horizon step. Rows that do not start with a
+/// step and a robot id are dropped.
+pub fn merge_plan_rows(bodies: &[String]) -> String {
+    let mut rows: Vec<((u64, u32), &str)> = bodies
+        .iter()
+        .flat_map(|b| b.lines())
+        .filter_map(|l| {
+            let mut f = l.split(',');
+            Some(((f.next()?.parse().ok()?, f.next()?.parse().ok()?), l))
+        })
+        .collect();
+    // Stable: a robot's horizon steps stay in order.
+    rows.sort_by_key(|(key, _)| *key);
+    let mut out = String::from(PLANS_HEADER);
+    for (_, l) in rows {
+        out.push_str(l);
+        out.push('\n');
+    }
+    out
 }
 
 #[cfg(test)]

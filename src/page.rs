@@ -1,0 +1,328 @@
+//! `replay.html`: one self-contained, interactive page per run.
+//!
+//! The page is a template (`assets/replay.html`: vanilla JavaScript on
+//! canvases, no library, no network) with the run's data inlined as JSON.
+//! The data come from the run directory alone (`trajectory.csv`,
+//! `scenario.toml`, `summary.json`, and `plans.csv` and `particles.csv` when
+//! present), so `swarm plot RUN_DIR` can write the page again. The messages
+//! of each step are replayed from the scenario's link models
+//! ([`swarm_common::comm::replay_link_events`]): the link faults are
+//! deterministic, so these are exactly the fates the robots' links decided.
+
+use anyhow::{Context, Result, ensure};
+use serde_json::{Value, json};
+use std::collections::BTreeMap;
+use std::path::Path;
+use swarm_common::comm::{Fate, replay_link_events};
+use swarm_common::config::Scenario;
+
+/// The page template; `/*DATA*/` is replaced by the run's JSON.
+const TEMPLATE: &str = include_str!("../assets/replay.html");
+
+/// One colour per robot, in robot order, repeating after the last. Chosen
+/// (greedily, farthest first in CIELAB) so that every colour keeps a WCAG
+/// contrast of at least 4.5:1 against the white scene and any two differ by
+/// a CIE76 distance of at least 27 (the unit tests check both).
+pub const PALETTE: [&str; 20] = [
+    "#1f5eaa", "#008800", "#dd00aa", "#886600", "#221199", "#aa5577", "#227755", "#bb11ee", "#662211", "#dd0066",
+    "#9955bb", "#0000ff", "#442255", "#0066ee", "#334400", "#007799", "#880066", "#bb5500", "#5544ff", "#996644",
+];
+
+/// Decimals kept for positions, velocities and estimates (0.1 mm): the page
+/// shows two, and the file stays small.
+const DECIMALS: i32 = 4;
+
+/// Writes the replay page of the run in `dir` to `out` (usually `dir/replay.html`).
+pub fn write_replay(dir: &Path, out: &Path) -> Result<()> {
+    let data = replay_data(dir).with_context(|| format!("reading the run in {}", dir.display()))?;
+    let html = render(&data)?;
+    crate::write_atomic(out, &html)
+}
+
+/// The page: the template with `data` inlined.
+pub fn render(data: &Value) -> Result<String> {
+    // `</` inside a <script> element would end it early.
+    let json = serde_json::to_string(data)?.replace("</", "<\\/");
+    ensure!(TEMPLATE.matches("/*DATA*/").count() == 1, "the replay template must hold one /*DATA*/ marker");
+    Ok(TEMPLATE.replace("/*DATA*/", &json))
+}
+
+fn round(v: f64) -> f64 {
+    let s = 10f64.powi(DECIMALS);
+    (v * s).round() / s
+}
+
+/// A CSV file as its header and rows of fields.
+struct Table {
+    names: Vec<String>,
+    rows: Vec<Vec<String>>,
+}
+
+impl Table {
+    fn read(path: &Path) -> Result<Table> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+        let names: Vec<String> = lines
+            .next()
+            .with_context(|| format!("{} is empty", path.display()))?
+            .split(',')
+            .map(|s| s.trim().to_string())
+            .collect();
+        let mut rows = Vec::new();
+        for (i, l) in lines.enumerate() {
+            let row: Vec<String> = l.split(',').map(|s| s.trim().to_string()).collect();
+            ensure!(
+                row.len() == names.len(),
+                "{} line {}: {} fields where the header has {}",
+                path.display(),
+                i + 2,
+                row.len(),
+                names.len()
+            );
+            rows.push(row);
+        }
+        Ok(Table { names, rows })
+    }
+
+    fn col(&self, name: &str) -> Result<usize> {
+        self.names.iter().position(|n| n == name).with_context(|| format!("no `{name}` column"))
+    }
+}
+
+fn num(field: &str, what: &str) -> Result<Option<f64>> {
+    if field.is_empty() {
+        return Ok(None);
+    }
+    field.parse::<f64>().map(Some).with_context(|| format!("{what} {field:?} is not a number"))
+}
+
+/// One entity's columns, indexed by step (`None` where it has no row or the field is empty).
+#[derive(Default)]
+struct Track {
+    fields: BTreeMap<&'static str, Vec<Option<f64>>>,
+}
+
+/// The columns of trajectory.csv the page draws, and their short names in the page's data.
+const FIELDS: [(&str, &str); 14] = [
+    ("px", "px"),
+    ("py", "py"),
+    ("vx", "vx"),
+    ("vy", "vy"),
+    ("ux", "ux"),
+    ("uy", "uy"),
+    ("est_px", "ex"),
+    ("est_py", "ey"),
+    ("est_vx", "evx"),
+    ("est_vy", "evy"),
+    ("est_cxx", "cxx"),
+    ("est_cxy", "cxy"),
+    ("est_cyy", "cyy"),
+    ("status", "status"),
+];
+
+/// The page's data for the run in `dir` (see the template for how it is drawn).
+pub fn replay_data(dir: &Path) -> Result<Value> {
+    let scenario_path = dir.join("scenario.toml");
+    let text =
+        std::fs::read_to_string(&scenario_path).with_context(|| format!("reading {}", scenario_path.display()))?;
+    let s: Scenario = toml::from_str(&text).with_context(|| format!("parsing {}", scenario_path.display()))?;
+    let summary_path = dir.join("summary.json");
+    let summary: Value = serde_json::from_slice(
+        &std::fs::read(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?,
+    )
+    .with_context(|| format!("parsing {}", summary_path.display()))?;
+
+    let traj_path = dir.join("trajectory.csv");
+    let t = Table::read(&traj_path)?;
+    let (c_step, c_entity, c_fused) = (t.col("step")?, t.col("entity")?, t.col("fused")?);
+    let cols: Vec<(usize, &str)> =
+        FIELDS.iter().map(|(csv, short)| Ok((t.col(csv)?, *short))).collect::<Result<_>>()?;
+    let mut steps = 0usize;
+    let mut obstacle = Track::default();
+    let robots_n = s.robot_count();
+    let mut robots: Vec<Track> = (0..robots_n).map(|_| Track::default()).collect();
+    for (i, row) in t.rows.iter().enumerate() {
+        let line = i + 2;
+        let step: usize =
+            row[c_step].parse().with_context(|| format!("{} line {line}: bad step", traj_path.display()))?;
+        steps = steps.max(step + 1);
+        let track = match row[c_entity].as_str() {
+            "obstacle" => &mut obstacle,
+            e => {
+                let id: usize = e
+                    .strip_prefix("robot")
+                    .and_then(|n| n.parse().ok())
+                    .filter(|&id| id < robots_n)
+                    .with_context(|| format!("{} line {line}: unknown entity {e:?}", traj_path.display()))?;
+                &mut robots[id]
+            }
+        };
+        for &(c, short) in cols.iter().chain([(c_fused, "fused")].iter()) {
+            let v = num(&row[c], &format!("{} line {line}: {}", traj_path.display(), t.names[c]))?;
+            let column = track.fields.entry(short).or_default();
+            if column.len() <= step {
+                column.resize(step + 1, None);
+            }
+            column[step] = v.map(|v| if matches!(short, "status" | "fused") { v } else { round(v) });
+        }
+    }
+    let track_json = |tr: &Track, keys: &[&str]| -> Value {
+        let mut m = serde_json::Map::new();
+        for k in keys {
+            let mut v = tr.fields.get(k).cloned().unwrap_or_default();
+            v.resize(steps, None);
+            m.insert((*k).to_string(), json!(v));
+        }
+        Value::Object(m)
+    };
+    let robot_keys: Vec<&str> = FIELDS.iter().map(|(_, s)| *s).chain(["fused"]).collect();
+
+    let lost: Vec<(u32, u64)> = summary["lost_robots"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|l| Some((l["robot"].as_u64()? as u32, l["step"].as_u64()?))).collect())
+        .unwrap_or_default();
+
+    // Where every robot was at each step, at full precision, for the messages' replay.
+    let exact = exact_positions(&t, steps, robots_n, &lost)?;
+    let mut comm: Vec<Vec<u64>> = vec![Vec::new(); steps];
+    for e in replay_link_events(&s.comm, s.seed, &exact) {
+        let fate = match e.fate {
+            Fate::OnTime => 0,
+            Fate::Delayed => 1,
+            Fate::Dropped => 2,
+            Fate::TooLate => 3,
+        };
+        if let Some(list) = comm.get_mut(e.step as usize) {
+            list.extend([e.from.into(), e.to.into(), e.taken, fate]);
+        }
+    }
+
+    let plans = read_plans(dir, steps, robots_n)?;
+    let particles = read_particles(dir)?;
+    let sensors: Vec<String> = s.sensors().iter().map(|m| format!("{:?}", m.kind).to_lowercase()).collect();
+    Ok(json!({
+        "name": s.name,
+        "seed": s.seed,
+        "dt": s.dt,
+        "D": s.mpc.safe_distance,
+        "goal": s.main.goal,
+        "steps": steps,
+        "robots": robots_n,
+        "sensors": sensors,
+        "palette": PALETTE,
+        "lost": lost,
+        "complete": summary["complete"],
+        "obstacle": track_json(&obstacle, &["px", "py", "vx", "vy"]),
+        "robot": robots.iter().map(|r| track_json(r, &robot_keys)).collect::<Vec<_>>(),
+        "plans": plans,
+        "particles": particles,
+        "comm": comm,
+        "comm_total": summary["comm"]["total"],
+    }))
+}
+
+/// Every live robot's exact position (full precision, as the links saw it)
+/// at every step it acted (and so broadcast).
+fn exact_positions(t: &Table, steps: usize, robots: usize, lost: &[(u32, u64)]) -> Result<Vec<Vec<Option<[f64; 2]>>>> {
+    let (c_step, c_entity, c_px, c_py) = (t.col("step")?, t.col("entity")?, t.col("px")?, t.col("py")?);
+    let c_status = t.col("status")?;
+    let mut at = vec![vec![None; robots]; steps];
+    for row in &t.rows {
+        let Some(id) = row[c_entity].strip_prefix("robot").and_then(|n| n.parse::<usize>().ok()) else { continue };
+        // A row without a control is the final state: nobody took a step, or broadcast, there.
+        if row[c_status].is_empty() {
+            continue;
+        }
+        let step: usize = row[c_step].parse()?;
+        if id >= robots || lost.iter().any(|&(l, s)| l as usize == id && step as u64 >= s) {
+            continue;
+        }
+        if let (Some(x), Some(y)) = (num(&row[c_px], "px")?, num(&row[c_py], "py")?) {
+            at[step][id] = Some([x, y]);
+        }
+    }
+    Ok(at)
+}
+
+/// `plans.csv` as plans[robot][step] = [x1, y1, x2, y2, ...] (empty where none).
+fn read_plans(dir: &Path, steps: usize, robots: usize) -> Result<Vec<Vec<Vec<f64>>>> {
+    let mut plans = vec![vec![Vec::new(); steps]; robots];
+    let path = dir.join("plans.csv");
+    if !path.exists() {
+        return Ok(plans);
+    }
+    let t = Table::read(&path)?;
+    let (cs, cr, cx, cy) = (t.col("step")?, t.col("robot")?, t.col("px")?, t.col("py")?);
+    for row in &t.rows {
+        let (step, robot): (usize, usize) = (row[cs].parse()?, row[cr].parse()?);
+        if let Some(slot) = plans.get_mut(robot).and_then(|p| p.get_mut(step)) {
+            slot.push(round(row[cx].parse()?));
+            slot.push(round(row[cy].parse()?));
+        }
+    }
+    Ok(plans)
+}
+
+/// `particles.csv` as {step: [x1, y1, ...]}.
+fn read_particles(dir: &Path) -> Result<BTreeMap<u64, Vec<f64>>> {
+    let mut out: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+    let path = dir.join("particles.csv");
+    if !path.exists() {
+        return Ok(out);
+    }
+    let t = Table::read(&path)?;
+    let (cs, cx, cy) = (t.col("step")?, t.col("px")?, t.col("py")?);
+    for row in &t.rows {
+        let v = out.entry(row[cs].parse()?).or_default();
+        v.push(round(row[cx].parse()?));
+        v.push(round(row[cy].parse()?));
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rgb(hex: &str) -> [f64; 3] {
+        let v = u32::from_str_radix(&hex[1..], 16).unwrap();
+        [(v >> 16) as f64, ((v >> 8) & 255) as f64, (v & 255) as f64]
+    }
+    fn linear(c: f64) -> f64 {
+        let c = c / 255.0;
+        if c <= 0.04045 { c / 12.92 } else { ((c + 0.055) / 1.055).powf(2.4) }
+    }
+    fn luminance(c: [f64; 3]) -> f64 {
+        0.2126 * linear(c[0]) + 0.7152 * linear(c[1]) + 0.0722 * linear(c[2])
+    }
+    fn lab(c: [f64; 3]) -> [f64; 3] {
+        let [r, g, b] = c.map(linear);
+        let x = (0.4124 * r + 0.3576 * g + 0.1805 * b) / 0.95047;
+        let y = 0.2126 * r + 0.7152 * g + 0.0722 * b;
+        let z = (0.0193 * r + 0.1192 * g + 0.9505 * b) / 1.08883;
+        let f = |t: f64| if t > 0.008856 { t.cbrt() } else { 7.787 * t + 16.0 / 116.0 };
+        [116.0 * f(y) - 16.0, 500.0 * (f(x) - f(y)), 200.0 * (f(y) - f(z))]
+    }
+
+    #[test]
+    fn palette_keeps_contrast_on_white_and_colours_apart() {
+        for c in PALETTE {
+            let ratio = 1.05 / (luminance(rgb(c)) + 0.05);
+            assert!(ratio >= 4.5, "{c}: contrast {ratio:.2} against white is below WCAG AA (4.5)");
+        }
+        for (i, a) in PALETTE.iter().enumerate() {
+            for b in &PALETTE[i + 1..] {
+                let (la, lb) = (lab(rgb(a)), lab(rgb(b)));
+                let d = ((la[0] - lb[0]).powi(2) + (la[1] - lb[1]).powi(2) + (la[2] - lb[2]).powi(2)).sqrt();
+                assert!(d >= 27.0, "{a} and {b} are only {d:.1} apart (CIE76)");
+            }
+        }
+    }
+
+    #[test]
+    fn data_cannot_end_the_script_early() {
+        let html = render(&json!({"name": "</script><b>x"})).unwrap();
+        assert!(!html.contains("</script><b>"));
+        assert!(html.contains("<\\/script><b>x"));
+    }
+}

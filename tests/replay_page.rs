@@ -1,0 +1,440 @@
+//! The replay page (`replay.html`): its data against the run's own records,
+//! and the page itself driven in a real browser (Chromium over the DevTools
+//! protocol).
+
+use serde_json::{Value, json};
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn swarm() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_swarm"))
+}
+
+/// A run of case 4 with lossy, late links and particle snapshots, into `dir`.
+fn faulty_run(dir: &Path, extra: &[&str]) {
+    let _ = std::fs::remove_dir_all(dir);
+    let mut cmd = swarm();
+    cmd.args(["run", "configs/case4.toml", "--in-process", "--seed", "3", "--out"]).arg(dir);
+    for set in [
+        "comm.drop_probability=0.3",
+        "comm.jitter=\"uniform\"",
+        "comm.jitter_steps=2.0",
+        "output.particle_steps=[10, 30]",
+    ]
+    .iter()
+    .chain(extra)
+    {
+        cmd.args(["--set", set]);
+    }
+    let out = cmd.output().unwrap();
+    assert!(out.status.success(), "swarm run failed: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+fn read_json(path: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+}
+
+/// The page's data, read back out of replay.html.
+fn page_data(dir: &Path) -> Value {
+    let html = std::fs::read_to_string(dir.join("replay.html")).unwrap();
+    let start = html.find(r#"<script id="data" type="application/json">"#).unwrap();
+    let body = &html[start..];
+    let body = &body[body.find('>').unwrap() + 1..body.find("</script>").unwrap()];
+    serde_json::from_str(&body.replace("<\\/", "</")).unwrap()
+}
+
+#[test]
+fn the_messages_drawn_are_the_ones_the_robots_links_counted() {
+    let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("replay-data");
+    // Loss, jitter beyond the lag window, bursts and a range limit: every fate occurs.
+    for (name, extra) in [
+        ("iid", vec![]),
+        ("bursty", vec!["comm.burst=true", "comm.max_lag_steps=1"]),
+        ("range", vec!["comm.range_m=60.0"]),
+    ] {
+        let dir = root.join(name);
+        faulty_run(&dir, &extra);
+        let data = page_data(&dir);
+        let total = &read_json(&dir.join("summary.json"))["comm"]["total"];
+        let mut fates = [0u64; 4];
+        for step in data["comm"].as_array().unwrap() {
+            for e in step.as_array().unwrap().chunks(4) {
+                fates[e[3].as_u64().unwrap() as usize] += 1;
+            }
+        }
+        let got =
+            json!({"delivered": fates[0] + fates[1], "delayed": fates[1], "dropped": fates[2], "too_late": fates[3]});
+        let want = json!({"delivered": total["delivered"], "delayed": total["delayed"], "dropped": total["dropped"], "too_late": total["too_late"]});
+        assert_eq!(got, want, "{name}: the page's messages against summary.json's link counters");
+        assert!(fates[2] > 0 && fates[0] > 0, "{name}: {fates:?}");
+        // Plans: every robot's, every step but the last (the final state has none).
+        let steps = data["steps"].as_u64().unwrap() as usize;
+        for (r, plans) in data["plans"].as_array().unwrap().iter().enumerate() {
+            let filled = plans.as_array().unwrap().iter().filter(|p| !p.as_array().unwrap().is_empty()).count();
+            assert_eq!(filled, steps - 1, "{name}: robot {r}'s plans");
+        }
+        assert_eq!(data["particles"].as_object().unwrap().len(), 2, "{name}: particle snapshots");
+    }
+}
+
+#[test]
+fn plot_writes_the_page_again_from_the_run_directory() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("replay-plot");
+    faulty_run(&dir, &[]);
+    let first = std::fs::read(dir.join("replay.html")).unwrap();
+    std::fs::remove_file(dir.join("replay.html")).unwrap();
+    let st = swarm().arg("plot").arg(&dir).status().unwrap();
+    assert!(st.success());
+    assert!(std::fs::read(dir.join("replay.html")).unwrap() == first, "swarm plot wrote a different page");
+    // No network: nothing is loaded from anywhere.
+    let html = String::from_utf8(first).unwrap();
+    for pattern in ["http://", "https://", "src=", "@import"] {
+        assert!(!html.contains(pattern), "the page refers to {pattern}");
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Chromium over the DevTools protocol
+// ---------------------------------------------------------------------------------------------
+
+/// The Chromium binary, if installed.
+fn chromium() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("SWARM_CHROMIUM") {
+        return Some(PathBuf::from(p));
+    }
+    let path = std::env::var_os("PATH")?;
+    ["chromium", "chromium-browser", "google-chrome"]
+        .iter()
+        .flat_map(|name| std::env::split_paths(&path).map(move |d| d.join(name)))
+        .find(|p| p.is_file())
+}
+
+/// A headless Chromium with one page, killed (with its whole process group) on drop.
+struct Browser {
+    child: Child,
+    ws: tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>,
+    next_id: u64,
+    events: Vec<Value>,
+}
+
+impl Browser {
+    fn launch(bin: &Path, profile: &Path) -> Browser {
+        use std::os::unix::process::CommandExt;
+        let _ = std::fs::remove_dir_all(profile);
+        let mut child = Command::new(bin)
+            .args([
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-quic",
+                "--no-first-run",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--hide-scrollbars",
+                "--window-size=1400,1000",
+                "--force-device-scale-factor=1",
+                "--remote-debugging-port=0",
+            ])
+            .arg(format!("--user-data-dir={}", profile.display()))
+            .arg("about:blank")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .process_group(0)
+            .spawn()
+            .expect("starting chromium");
+        // Chromium says where DevTools listen on stderr; the rest of stderr is drained by a thread.
+        let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let port: u16 = loop {
+            assert!(Instant::now() < deadline, "chromium did not open DevTools within 60 s");
+            let line = lines.next().expect("chromium exited before opening DevTools").unwrap();
+            if let Some(url) = line.strip_prefix("DevTools listening on ws://127.0.0.1:") {
+                break url.split('/').next().unwrap().parse().unwrap();
+            }
+        };
+        std::thread::spawn(move || for _ in lines {});
+        let list = http_get(port, "/json/list");
+        let pages: Vec<Value> = serde_json::from_str(&list).unwrap();
+        let url = pages.iter().find(|p| p["type"] == "page").expect("a page target")["webSocketDebuggerUrl"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        let (ws, _) = tungstenite::connect(url.as_str()).expect("connecting to the page's DevTools");
+        if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_ref() {
+            s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+        }
+        Browser { child, ws, next_id: 1, events: Vec::new() }
+    }
+
+    /// Sends one command and waits for its answer, keeping the events that arrive meanwhile.
+    fn call(&mut self, method: &str, params: Value) -> Value {
+        let id = self.next_id;
+        self.next_id += 1;
+        let msg = json!({"id": id, "method": method, "params": params}).to_string();
+        self.ws.send(tungstenite::Message::text(msg)).unwrap();
+        loop {
+            let m = self.ws.read().unwrap_or_else(|e| panic!("{method}: no answer from chromium: {e}"));
+            let Ok(text) = m.to_text() else { continue };
+            let v: Value = serde_json::from_str(text).unwrap();
+            if v["id"] == id {
+                assert!(v.get("error").is_none(), "{method}: {}", v["error"]);
+                return v["result"].clone();
+            }
+            if v.get("method").is_some() {
+                self.events.push(v);
+            }
+        }
+    }
+
+    /// Waits for an event named `method`.
+    fn wait_event(&mut self, method: &str) {
+        if let Some(i) = self.events.iter().position(|e| e["method"] == method) {
+            self.events.remove(i);
+            return;
+        }
+        loop {
+            let m = self.ws.read().unwrap_or_else(|e| panic!("waiting for {method}: {e}"));
+            let Ok(text) = m.to_text() else { continue };
+            let v: Value = serde_json::from_str(text).unwrap();
+            if v["method"] == method {
+                return;
+            }
+            if v.get("method").is_some() {
+                self.events.push(v);
+            }
+        }
+    }
+
+    /// Evaluates `expr` in the page and returns its value.
+    fn eval(&mut self, expr: &str) -> Value {
+        let r = self.call("Runtime.evaluate", json!({"expression": expr, "returnByValue": true}));
+        assert!(r.get("exceptionDetails").is_none(), "evaluating {expr}: {}", r["exceptionDetails"]);
+        r["result"]["value"].clone()
+    }
+
+    fn key(&mut self, key: &str, code: &str, key_code: u32) {
+        for kind in ["keyDown", "keyUp"] {
+            let text = if key == " " && kind == "keyDown" { " " } else { "" };
+            self.call(
+                "Input.dispatchKeyEvent",
+                json!({"type": kind, "key": key, "code": code, "windowsVirtualKeyCode": key_code, "text": text}),
+            );
+        }
+    }
+
+    fn click(&mut self, x: f64, y: f64) {
+        self.call("Input.dispatchMouseEvent", json!({"type": "mouseMoved", "x": x, "y": y}));
+        for kind in ["mousePressed", "mouseReleased"] {
+            self.call(
+                "Input.dispatchMouseEvent",
+                json!({"type": kind, "x": x, "y": y, "button": "left", "clickCount": 1}),
+            );
+        }
+    }
+
+    /// A PNG of the page (or of `clip`: x, y, width, height in CSS pixels).
+    fn screenshot(&mut self, clip: Option<[f64; 4]>) -> Vec<u8> {
+        use base64::Engine;
+        let mut params = json!({"format": "png"});
+        if let Some([x, y, width, height]) = clip {
+            params["clip"] = json!({"x": x, "y": y, "width": width, "height": height, "scale": 1});
+        }
+        let r = self.call("Page.captureScreenshot", params);
+        base64::engine::general_purpose::STANDARD.decode(r["data"].as_str().unwrap()).unwrap()
+    }
+
+    /// JavaScript errors the page raised so far (exceptions and console errors).
+    fn errors(&self) -> Vec<String> {
+        self.events
+            .iter()
+            .filter_map(|e| match e["method"].as_str()? {
+                "Runtime.exceptionThrown" => Some(e["params"]["exceptionDetails"].to_string()),
+                "Runtime.consoleAPICalled" if e["params"]["type"] == "error" => Some(e["params"]["args"].to_string()),
+                "Log.entryAdded" if e["params"]["entry"]["level"] == "error" => Some(e["params"]["entry"].to_string()),
+                _ => None,
+            })
+            .collect()
+    }
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        let _ = self.ws.send(tungstenite::Message::text(json!({"id": 0, "method": "Browser.close"}).to_string()));
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        // The whole group: the renderer and GPU helpers too.
+        let _ = nix::sys::signal::killpg(nix::unistd::Pid::from_raw(self.child.id() as i32), nix::sys::signal::SIGKILL);
+        let _ = self.child.wait();
+    }
+}
+
+fn http_get(port: u16, path: &str) -> String {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\n\r\n").unwrap();
+    // Read the head, then exactly Content-Length bytes (the server may keep the connection open).
+    let mut r = BufReader::new(s);
+    let mut length = 0;
+    loop {
+        let mut line = String::new();
+        r.read_line(&mut line).unwrap();
+        let line = line.trim_end();
+        if line.is_empty() {
+            break;
+        }
+        if let Some((k, v)) = line.split_once(':')
+            && k.eq_ignore_ascii_case("content-length")
+        {
+            length = v.trim().parse().unwrap();
+        }
+    }
+    let mut body = vec![0; length];
+    r.read_exact(&mut body).unwrap();
+    String::from_utf8(body).unwrap()
+}
+
+/// The scene canvas: its size, how many pixels are not background, how many
+/// colours, and a hash of its pixels (FNV-1a).
+const FRAME: &str = r#"(() => {
+  const c = document.getElementById("scene"), d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+  let inked = 0, h = 2166136261; const colours = new Set();
+  for (let i = 0; i < d.length; i += 4) {
+    if (d[i] !== 255 || d[i + 1] !== 255 || d[i + 2] !== 255) { inked++; colours.add((d[i] << 16) | (d[i + 1] << 8) | d[i + 2]); }
+    h = Math.imul(h ^ d[i] ^ (d[i + 1] << 8) ^ (d[i + 2] << 16), 16777619) >>> 0;
+  }
+  return { width: c.width, height: c.height, inked, colours: colours.size, hash: h };
+})()"#;
+
+fn rect_of(b: &mut Browser, selector: &str) -> [f64; 4] {
+    let r = b.eval(&format!(
+        "(() => {{ const r = document.querySelector({selector:?}).getBoundingClientRect(); return [r.x, r.y, r.width, r.height]; }})()"
+    ));
+    let v: Vec<f64> = r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    [v[0], v[1], v[2], v[3]]
+}
+
+/// The read-out's value of `field` as a number.
+fn shown(b: &mut Browser, field: &str) -> f64 {
+    let text = b.eval(&format!("document.querySelector('[data-field={field}]').textContent"));
+    let text = text.as_str().unwrap();
+    text.parse().unwrap_or_else(|_| panic!("read-out {field} = {text:?} is not a number"))
+}
+
+#[test]
+fn the_page_works_in_a_real_browser() {
+    let Some(bin) = chromium() else {
+        assert!(
+            std::env::var_os("SWARM_REQUIRE_BROWSER").is_none(),
+            "SWARM_REQUIRE_BROWSER is set but no chromium is installed"
+        );
+        eprintln!(
+            "SKIPPED the_page_works_in_a_real_browser: no chromium on PATH (apt-get install chromium; .ci/run installs it)"
+        );
+        return;
+    };
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("replay-browser");
+    let run = out.join("run");
+    faulty_run(&run, &[]);
+    let mut b = Browser::launch(&bin, &out.join("profile"));
+    for domain in ["Page.enable", "Runtime.enable", "Log.enable"] {
+        b.call(domain, json!({}));
+    }
+    let url = format!("file://{}", std::fs::canonicalize(run.join("replay.html")).unwrap().display());
+    b.call("Page.navigate", json!({"url": url}));
+    b.wait_event("Page.loadEventFired");
+
+    // Not blank: the scene is drawn, in many colours, over a real area.
+    let f0 = b.eval(FRAME);
+    let (w, h) = (f0["width"].as_f64().unwrap(), f0["height"].as_f64().unwrap());
+    assert!(w >= 400.0 && h >= 400.0, "scene is {w} x {h}");
+    assert!(f0["inked"].as_f64().unwrap() > 0.01 * w * h, "the scene is blank: {f0}");
+    assert!(f0["colours"].as_u64().unwrap() > 10, "the scene has few colours: {f0}");
+    let scene = rect_of(&mut b, "#scene");
+    std::fs::write(out.join("page-step0.png"), b.screenshot(None)).unwrap();
+    let shot0 = b.screenshot(Some(scene));
+
+    // The keyboard moves the slider, and the frame changes with it.
+    b.eval("document.getElementById('scene').focus()");
+    for _ in 0..10 {
+        b.key("ArrowRight", "ArrowRight", 39);
+    }
+    assert_eq!(b.eval("document.getElementById('slider').value"), json!("10"));
+    let f10 = b.eval(FRAME);
+    assert_ne!(f10["hash"], f0["hash"], "moving to step 10 did not change the frame");
+    let shot10 = b.screenshot(Some(scene));
+    assert!(shot10 != shot0, "the screenshots of steps 0 and 10 are identical");
+    std::fs::write(out.join("page-step10.png"), b.screenshot(None)).unwrap();
+
+    // The numbers shown at step 10 are trajectory.csv's.
+    let csv = std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let row = |entity: &str| -> Vec<f64> {
+        let line = csv.lines().find(|l| l.starts_with("10,") && l.split(',').nth(2) == Some(entity)).unwrap();
+        line.split(',').map(|f| f.parse().unwrap_or(f64::NAN)).collect()
+    };
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (main, obstacle) = (row("robot0"), row("obstacle"));
+    let expected = [
+        ("px", main[col("px")]),
+        ("py", main[col("py")]),
+        ("vx", main[col("vx")]),
+        ("vy", main[col("vy")]),
+        ("speed", main[col("vx")].hypot(main[col("vy")])),
+        ("ex", main[col("est_px")]),
+        ("ey", main[col("est_py")]),
+        ("error", (main[col("est_px")] - obstacle[col("px")]).hypot(main[col("est_py")] - obstacle[col("py")])),
+        ("distance", (main[col("px")] - obstacle[col("px")]).hypot(main[col("py")] - obstacle[col("py")])),
+    ];
+    assert_eq!(b.eval("document.querySelector('[data-field=step]').textContent"), json!("10"));
+    for (field, want) in expected {
+        let got = shown(&mut b, field);
+        // Two decimals shown, of data kept to four.
+        assert!((got - want).abs() <= 0.0051, "step 10, {field}: shown {got}, trajectory.csv {want}");
+    }
+
+    // A layer toggle, clicked with the mouse, changes the frame.
+    let [x, y, cw, ch] = rect_of(&mut b, "#layer-paths");
+    b.click(x + cw / 2.0, y + ch / 2.0);
+    assert_eq!(b.eval("document.getElementById('layer-paths').checked"), json!(false));
+    let hidden = b.eval(FRAME);
+    assert_ne!(hidden["hash"], f10["hash"], "hiding the paths did not change the frame");
+    assert!(hidden["inked"].as_f64() < f10["inked"].as_f64(), "hiding the paths drew more");
+    std::fs::write(out.join("page-paths-hidden.png"), b.screenshot(None)).unwrap();
+    b.click(x + cw / 2.0, y + ch / 2.0);
+    assert_eq!(b.eval(FRAME)["hash"], f10["hash"], "showing the paths again did not restore the frame");
+
+    // Hovering the main robot names it.
+    let at = b.eval(
+        "(() => { const s = robotState(0, 10), [x, y] = toScreen(s.px, s.py), r = document.getElementById('scene').getBoundingClientRect(); return [r.x + x * r.width / document.getElementById('scene').width, r.y + y * r.height / document.getElementById('scene').height]; })()",
+    );
+    let (hx, hy) = (at[0].as_f64().unwrap(), at[1].as_f64().unwrap());
+    b.call("Input.dispatchMouseEvent", json!({"type": "mouseMoved", "x": hx, "y": hy}));
+    let tip = b.eval("document.getElementById('tooltip').textContent");
+    assert!(tip.as_str().unwrap().starts_with("robot 0 (main), step 10"), "tooltip: {tip}");
+
+    // Space plays (the step advances) and pauses.
+    b.eval("document.getElementById('scene').focus()");
+    b.key(" ", "Space", 32);
+    assert_eq!(b.eval("document.getElementById('play').getAttribute('aria-label')"), json!("Pause"));
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while b.eval("document.getElementById('slider').value") == json!("10") {
+        assert!(Instant::now() < deadline, "playing did not advance the step within 10 s");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    b.key(" ", "Space", 32);
+    assert_eq!(b.eval("document.getElementById('play').getAttribute('aria-label')"), json!("Play"));
+
+    let errors = b.errors();
+    assert!(errors.is_empty(), "the page raised JavaScript errors: {errors:?}");
+    eprintln!("screenshots in {}", out.display());
+}
