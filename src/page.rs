@@ -19,15 +19,6 @@ use swarm_common::config::Scenario;
 /// The page template; `/*DATA*/` is replaced by the run's JSON.
 const TEMPLATE: &str = include_str!("../assets/replay.html");
 
-/// One colour per robot, in robot order, repeating after the last. Chosen
-/// (greedily, farthest first in CIELAB) so that every colour keeps a WCAG
-/// contrast of at least 4.5:1 against the white scene and any two differ by
-/// a CIE76 distance of at least 27 (the unit tests check both).
-pub const PALETTE: [&str; 20] = [
-    "#1f5eaa", "#008800", "#dd00aa", "#886600", "#221199", "#aa5577", "#227755", "#bb11ee", "#662211", "#dd0066",
-    "#9955bb", "#0000ff", "#442255", "#0066ee", "#334400", "#007799", "#880066", "#bb5500", "#5544ff", "#996644",
-];
-
 /// Decimals kept for positions, velocities and estimates (0.1 mm): the page
 /// shows two, and the file stays small.
 const DECIMALS: i32 = 4;
@@ -209,7 +200,7 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
         "steps": steps,
         "robots": robots_n,
         "sensors": sensors,
-        "palette": PALETTE,
+        "palette": crate::plot::ROBOT_COLORS,
         "lost": lost,
         "complete": summary["complete"],
         "obstacle": track_json(&obstacle, &["px", "py", "vx", "vy"]),
@@ -306,12 +297,13 @@ mod tests {
 
     #[test]
     fn palette_keeps_contrast_on_white_and_colours_apart() {
-        for c in PALETTE {
+        for c in crate::plot::ROBOT_COLORS {
             let ratio = 1.05 / (luminance(rgb(c)) + 0.05);
             assert!(ratio >= 4.5, "{c}: contrast {ratio:.2} against white is below WCAG AA (4.5)");
         }
-        for (i, a) in PALETTE.iter().enumerate() {
-            for b in &PALETTE[i + 1..] {
+        let palette = crate::plot::ROBOT_COLORS;
+        for (i, a) in palette.iter().enumerate() {
+            for b in &palette[i + 1..] {
                 let (la, lb) = (lab(rgb(a)), lab(rgb(b)));
                 let d = ((la[0] - lb[0]).powi(2) + (la[1] - lb[1]).powi(2) + (la[2] - lb[2]).powi(2)).sqrt();
                 assert!(d >= 27.0, "{a} and {b} are only {d:.1} apart (CIE76)");

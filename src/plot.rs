@@ -44,17 +44,16 @@ const Y_LABEL_AREA: u32 = 60;
 const TRAJECTORY_SIZE: (u32, u32) = (900, 800);
 const LINE_CHART_SIZE: (u32, u32) = (900, 500);
 
-/// Run colours (matplotlib's tab10 without its orange, which marks estimates).
-const PALETTE: [RGBColor; 8] = [
-    RGBColor(31, 119, 180),
-    RGBColor(44, 160, 44),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(227, 119, 194),
-    RGBColor(188, 189, 34),
-    RGBColor(23, 190, 207),
-    RGBColor(127, 127, 127),
+/// One colour per robot (one run) or per run (several overlaid), repeating after the last; the
+/// replay page uses the same. Chosen greedily, farthest first in CIELAB, so that every colour keeps
+/// a WCAG contrast of at least 4.5:1 against white and any two differ by a CIE76 distance of at
+/// least 27 (the unit tests check both).
+pub const ROBOT_COLORS: [&str; 20] = [
+    "#1f5eaa", "#008800", "#dd00aa", "#886600", "#221199", "#aa5577", "#227755", "#bb11ee", "#662211", "#dd0066",
+    "#9955bb", "#0000ff", "#442255", "#0066ee", "#334400", "#007799", "#880066", "#bb5500", "#5544ff", "#996644",
 ];
+const OBSTACLE_COLOR: RGBColor = RGBColor(34, 34, 34);
+const SAFETY_COLOR: RGBColor = RGBColor(200, 30, 30);
 const ESTIMATE_COLOR: RGBColor = RGBColor(255, 127, 14);
 const LEGEND_COLOR: RGBColor = RGBColor(60, 60, 60);
 
@@ -127,6 +126,8 @@ struct Sample {
 struct Run {
     label: String,
     safe_distance: f64,
+    /// The main robot's goal (`main.goal` of `scenario.toml`, when present), m.
+    goal: Option<(f64, f64)>,
     obstacle: Vec<Sample>,
     main: Vec<Sample>,
     observers: Vec<Vec<Sample>>,
@@ -143,6 +144,7 @@ impl Run {
         Ok(Run {
             label: run_label(dir)?,
             safe_distance: safe_distance(dir)?,
+            goal: goal(dir),
             obstacle,
             main,
             observers: robots.into_values().collect(),
@@ -219,6 +221,14 @@ fn safe_distance(dir: &Path) -> Result<f64> {
         .with_context(|| format!("{}: mpc.safe_distance is not a number", path.display()))?;
     ensure!(d.is_finite() && d >= 0.0, "{}: mpc.safe_distance = {d} is not a distance", path.display());
     Ok(d)
+}
+
+/// `main.goal` from the run's `scenario.toml`, if it has one.
+fn goal(dir: &Path) -> Option<(f64, f64)> {
+    let doc: toml::Value = toml::from_str(&std::fs::read_to_string(dir.join("scenario.toml")).ok()?).ok()?;
+    let g = doc.get("main")?.get("goal")?.as_array()?;
+    let num = |v: &toml::Value| v.as_float().or_else(|| v.as_integer().map(|i| i as f64));
+    Some((num(g.first()?)?, num(g.get(1)?)?))
 }
 
 /// The tracks of `trajectory.csv`: the obstacle, and each robot by index (0 is the main robot).
@@ -417,12 +427,43 @@ impl Series {
     }
 }
 
-/// A filled dot of `radius` pixels.
+/// A filled dot of `radius` pixels (or another [`Shape`]).
 struct Marker {
     pos: (f64, f64),
     color: RGBAColor,
     radius: i32,
+    shape: Shape,
 }
+
+/// How a marker is drawn.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Shape {
+    /// A filled dot.
+    Dot,
+    /// A hollow square: where a path starts.
+    Start,
+    /// A hollow five-pointed star: the main robot's goal.
+    Goal,
+}
+
+impl Marker {
+    fn dot(pos: (f64, f64), color: impl Color, radius: i32) -> Marker {
+        Marker { pos, color: color.to_rgba(), radius, shape: Shape::Dot }
+    }
+}
+
+/// A legend entry's sample: a line, points, or a marker.
+#[derive(Debug, Clone, Copy)]
+enum Glyph {
+    Line { color: RGBAColor, width: u32, dash: Dash },
+    Points(RGBAColor),
+    Marker(Shape, RGBAColor),
+}
+
+/// Width of the legend panel to the right of every chart, pixels: the legend never covers data.
+const LEGEND_WIDTH: u32 = 300;
+/// Height of one legend row, pixels.
+const LEGEND_ROW: i32 = 22;
 
 /// A chart of polylines and dots in data coordinates, with a title, axis descriptions and legend.
 struct Figure {
@@ -434,6 +475,8 @@ struct Figure {
     equal_aspect: bool,
     series: Vec<Series>,
     markers: Vec<Marker>,
+    /// Legend entries after the labelled series' own.
+    legend: Vec<(Glyph, String)>,
 }
 
 impl Figure {
@@ -455,9 +498,10 @@ impl Figure {
     }
 
     fn draw(&self, path: &Path) -> Result<()> {
-        let root = SVGBackend::new(path, self.size).into_drawing_area();
+        let root = SVGBackend::new(path, (self.size.0 + LEGEND_WIDTH, self.size.1)).into_drawing_area();
         root.fill(&WHITE)?;
-        let area = root.titled(self.title, (FONT, TITLE_SIZE))?;
+        let titled = root.titled(self.title, (FONT, TITLE_SIZE))?;
+        let (area, legend_area) = titled.split_horizontally(self.size.0);
         // Building a chart draws nothing; the first one only measures the plotting area.
         let plot_px = chart_builder(&area).build_cartesian_2d(0.0..1.0, 0.0..1.0)?.plotting_area().dim_in_pixel();
         let b = self.bounds(plot_px);
@@ -473,36 +517,78 @@ impl Figure {
             .light_line_style(RGBColor(238, 238, 238))
             .bold_line_style(RGBColor(215, 215, 215))
             .draw()?;
+        let mut legend = Vec::new();
         for s in &self.series {
             let style = s.color.stroke_width(s.width);
-            let anno = match s.dash.pattern() {
+            match s.dash.pattern() {
                 None => chart.draw_series(LineSeries::new(s.points.iter().copied(), style))?,
                 Some((on, off)) => {
                     chart.draw_series(DashedLineSeries::new(s.points.iter().copied(), on, off, style))?
                 }
             };
             if let Some(label) = &s.label {
-                let dash = s.dash;
-                anno.label(label.as_str()).legend(move |(x, y)| {
-                    let ends = vec![(x, y), (x + 24, y)];
-                    match dash.pattern() {
-                        None => PathElement::new(ends, style).into_dyn(),
-                        Some((on, off)) => DashedPathElement::new(ends, on, off, style).into_dyn(),
-                    }
-                });
+                legend.push((Glyph::Line { color: s.color, width: s.width, dash: s.dash }, label.clone()));
             }
         }
-        chart.draw_series(self.markers.iter().map(|m| Circle::new(m.pos, m.radius, m.color.filled())))?;
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font((FONT, LABEL_SIZE))
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(160, 160, 160))
-            .draw()?;
+        for m in &self.markers {
+            chart.plotting_area().draw(&(EmptyElement::at(m.pos) + marker_element(m.shape, m.radius, m.color)))?;
+        }
+        legend.extend(self.legend.iter().cloned());
+        draw_legend(&legend_area, &legend)?;
         root.present()?;
         Ok(())
     }
+}
+
+/// A marker as pixel offsets around its anchor.
+fn marker_element<DB: DrawingBackend>(shape: Shape, r: i32, color: RGBAColor) -> DynElement<'static, DB, (i32, i32)> {
+    match shape {
+        Shape::Dot => Circle::new((0, 0), r, color.filled()).into_dyn(),
+        Shape::Start => Rectangle::new([(-r, -r), (r, r)], color.stroke_width(2)).into_dyn(),
+        Shape::Goal => {
+            let pts: Vec<(i32, i32)> = (0..=10)
+                .map(|i| {
+                    let a = -std::f64::consts::FRAC_PI_2 + f64::from(i) * std::f64::consts::PI / 5.0;
+                    let len = if i % 2 == 1 { 0.45 } else { 1.0 } * f64::from(r);
+                    ((len * a.cos()).round() as i32, (len * a.sin()).round() as i32)
+                })
+                .collect();
+            PathElement::new(pts, color.stroke_width(2)).into_dyn()
+        }
+    }
+}
+
+/// The legend, one row per entry, in the panel right of the chart (the rows that fit).
+fn draw_legend<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, entries: &[(Glyph, String)]) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let rows = ((area.dim_in_pixel().1 as i32 - 2 * MARGIN as i32) / LEGEND_ROW).max(1) as usize;
+    for (i, (glyph, label)) in entries.iter().take(rows).enumerate() {
+        let y = MARGIN as i32 + LEGEND_ROW * i as i32 + LEGEND_ROW / 2;
+        let (x0, x1) = (8, 36);
+        match *glyph {
+            Glyph::Line { color, width, dash } => {
+                let style = color.stroke_width(width);
+                let ends = vec![(x0, y), (x1, y)];
+                match dash.pattern() {
+                    None => area.draw(&PathElement::new(ends, style))?,
+                    Some((on, off)) => area.draw(&DashedPathElement::new(ends, on, off, style))?,
+                }
+            }
+            Glyph::Points(color) => {
+                for dx in [10, 17, 24, 31] {
+                    area.draw(&Circle::new((dx, y + if dx % 2 == 0 { -2 } else { 2 }), 2, color.filled()))?;
+                }
+            }
+            Glyph::Marker(shape, color) => {
+                let r = if shape == Shape::Dot { 4 } else { 6 };
+                area.draw(&(EmptyElement::at(((x0 + x1) / 2, y)) + marker_element(shape, r, color)))?;
+            }
+        }
+        area.draw(&Text::new(label.clone(), (x1 + 8, y - 8), (FONT, LABEL_SIZE).into_font().color(&LEGEND_COLOR)))?;
+    }
+    Ok(())
 }
 
 impl Dash {
@@ -531,50 +617,100 @@ fn chart_builder<'a, 'b, DB: DrawingBackend>(area: &'a DrawingArea<DB, Shift>) -
     builder
 }
 
-fn run_color(i: usize) -> RGBColor {
-    PALETTE[i % PALETTE.len()]
-}
-
-fn darker(c: RGBColor) -> RGBColor {
-    let f = |v: u8| (f64::from(v) * 0.55) as u8;
-    RGBColor(f(c.0), f(c.1), f(c.2))
+/// [`ROBOT_COLORS`]`[i]`, repeating.
+fn robot_color(i: usize) -> RGBColor {
+    let hex = ROBOT_COLORS[i % ROBOT_COLORS.len()];
+    let v = u32::from_str_radix(&hex[1..], 16).unwrap_or(0);
+    RGBColor((v >> 16) as u8, (v >> 8) as u8, v as u8)
 }
 
 fn positions(samples: &[Sample]) -> Vec<(f64, f64)> {
     samples.iter().map(|s| s.pos).collect()
 }
 
+/// Dots at every whole second along `samples` (not at t = 0, where the start marker is).
+fn time_ticks(samples: &[Sample], color: impl Color + Copy) -> Vec<Marker> {
+    samples
+        .iter()
+        .filter(|s| s.time > 1e-9 && (s.time - s.time.round()).abs() < 1e-6)
+        .map(|s| Marker::dot(s.pos, color, 2))
+        .collect()
+}
+
+/// A hollow square at the first sample of `samples`.
+fn start_marker(samples: &[Sample], color: impl Color) -> Option<Marker> {
+    samples.first().map(|s| Marker { pos: s.pos, color: color.to_rgba(), radius: 5, shape: Shape::Start })
+}
+
+/// Observers listed one by one in the legend up to this many; more are summarised in one row.
+const LEGEND_OBSERVERS: usize = 24;
+
 fn trajectories_figure(runs: &[Run]) -> Figure {
     let mut series = Vec::new();
     let mut markers = Vec::new();
+    let mut legend = Vec::new();
+    // One run: a colour per robot. Several: a colour per run, its observers in the same colour.
+    let single = runs.len() == 1;
     for (i, run) in runs.iter().enumerate() {
-        let color = run_color(i);
-        for observer in &run.observers {
-            series.push(Series::new(color.mix(0.7), 1, Dash::Dashed, positions(observer)));
+        let color = robot_color(i);
+        for (k, observer) in run.observers.iter().enumerate() {
+            let c = if single { robot_color(k + 1) } else { color };
+            let s = Series::new(c.mix(0.8), 1, Dash::Dashed, positions(observer));
+            series.push(if single && run.observers.len() <= LEGEND_OBSERVERS {
+                s.label(format!("observer {}", k + 1))
+            } else {
+                s
+            });
+            markers.extend(time_ticks(observer, c));
+            markers.extend(start_marker(observer, c));
         }
-        series.push(Series::new(darker(color), 2, Dash::Dotted, positions(&run.obstacle)));
-        series.push(Series::new(color, 2, Dash::Solid, positions(&run.main)).label(run.label.as_str()));
+        series.push(Series::new(OBSTACLE_COLOR, 2, Dash::Dotted, positions(&run.obstacle)));
+        markers.extend(time_ticks(&run.obstacle, OBSTACLE_COLOR));
+        markers.extend(start_marker(&run.obstacle, OBSTACLE_COLOR));
+        let label = if single { format!("main robot ({})", run.label) } else { run.label.clone() };
+        // The main robots' entries first in the legend, in run order.
+        series.insert(i, Series::new(color, 2, Dash::Solid, positions(&run.main)).label(label));
+        markers.extend(time_ticks(&run.main, color));
+        markers.extend(start_marker(&run.main, color));
+        if let Some(goal) = run.goal {
+            markers.push(Marker { pos: goal, color: color.to_rgba(), radius: 9, shape: Shape::Goal });
+        }
         if let Some((robot, obstacle)) = run.closest_approach() {
-            series.push(Series::new(color.mix(0.8), 1, Dash::Solid, circle(obstacle, run.safe_distance)));
-            markers.push(Marker { pos: robot, color: color.to_rgba(), radius: 4 });
-            markers.push(Marker { pos: obstacle, color: darker(color).to_rgba(), radius: 4 });
+            series.push(Series::new(SAFETY_COLOR.mix(0.8), 1, Dash::Solid, circle(obstacle, run.safe_distance)));
+            markers.push(Marker::dot(robot, color, 4));
+            markers.push(Marker::dot(obstacle, OBSTACLE_COLOR, 4));
         }
     }
     let first = &runs[0];
     for s in first.main.iter().filter(|s| s.step % ESTIMATE_EVERY == 0) {
         if let Some(e) = s.estimate {
             series.push(Series::new(ESTIMATE_COLOR, 1, Dash::Solid, ellipse(e.pos, e.cov, 2.0)));
-            markers.push(Marker { pos: e.pos, color: ESTIMATE_COLOR.to_rgba(), radius: 2 });
+            markers.push(Marker::dot(e.pos, ESTIMATE_COLOR, 2));
         }
     }
-    // Legend entries for the line styles, after the runs' own entries.
-    let legend = |color: RGBColor, width, dash, label: String| Series::new(color, width, dash, Vec::new()).label(label);
-    if runs.iter().any(|r| !r.observers.is_empty()) {
-        series.push(legend(LEGEND_COLOR, 1, Dash::Dashed, "observers".into()));
+    // The line styles and markers, after the robots' and runs' own entries.
+    let observers = runs.iter().map(|r| r.observers.len()).max().unwrap_or(0);
+    if observers > 0 && !(single && observers <= LEGEND_OBSERVERS) {
+        let what = if single { format!("observers 1-{observers}, a colour each") } else { "observers".into() };
+        legend.push((Glyph::Line { color: LEGEND_COLOR.to_rgba(), width: 1, dash: Dash::Dashed }, what));
     }
-    series.push(legend(LEGEND_COLOR, 2, Dash::Dotted, "obstacle (true)".into()));
-    series.push(legend(LEGEND_COLOR, 1, Dash::Solid, "safety circle D at closest approach".into()));
-    series.push(legend(ESTIMATE_COLOR, 1, Dash::Solid, format!("estimate, 2σ ellipse ({})", first.label)));
+    legend.push((
+        Glyph::Line { color: OBSTACLE_COLOR.to_rgba(), width: 2, dash: Dash::Dotted },
+        "obstacle (true)".into(),
+    ));
+    legend.push((
+        Glyph::Line { color: SAFETY_COLOR.to_rgba(), width: 1, dash: Dash::Solid },
+        "safety circle D at closest approach".into(),
+    ));
+    legend.push((
+        Glyph::Line { color: ESTIMATE_COLOR.to_rgba(), width: 1, dash: Dash::Solid },
+        format!("main robot's estimate, 2σ ({})", first.label),
+    ));
+    legend.push((Glyph::Marker(Shape::Start, LEGEND_COLOR.to_rgba()), "start".into()));
+    if runs.iter().any(|r| r.goal.is_some()) {
+        legend.push((Glyph::Marker(Shape::Goal, LEGEND_COLOR.to_rgba()), "main robot's goal".into()));
+    }
+    legend.push((Glyph::Marker(Shape::Dot, LEGEND_COLOR.to_rgba()), "a dot every 1 s along each path".into()));
     Figure {
         title: "Trajectories",
         x_desc: "x (m)",
@@ -583,6 +719,7 @@ fn trajectories_figure(runs: &[Run]) -> Figure {
         equal_aspect: true,
         series,
         markers,
+        legend,
     }
 }
 
@@ -608,31 +745,31 @@ fn parse_particles(text: &str) -> Result<Vec<Snapshot>> {
 /// The main robot's particles at the logged steps, with the true obstacle and the main robot.
 fn particles_figure(run: &Run, snapshots: &[Snapshot]) -> Figure {
     let obstacle = run.obstacle_by_step();
-    let mut series = Vec::new();
     let mut markers = Vec::new();
+    let mut legend = Vec::new();
     for (i, (step, ps)) in snapshots.iter().enumerate() {
-        let color = run_color(i);
-        markers.extend(ps.iter().map(|&pos| Marker { pos, color: color.mix(0.5), radius: 1 }));
+        let color = robot_color(i + 1);
+        markers.extend(ps.iter().map(|&pos| Marker::dot(pos, color.mix(0.5), 1)));
         if let Some(&o) = obstacle.get(step) {
-            markers.push(Marker { pos: o, color: BLACK.to_rgba(), radius: 4 });
+            markers.push(Marker::dot(o, OBSTACLE_COLOR, 4));
         }
         if let Some(r) = run.main.iter().find(|s| s.step == *step) {
-            markers.push(Marker { pos: r.pos, color: darker(color).to_rgba(), radius: 4 });
+            markers.push(Marker::dot(r.pos, robot_color(0), 4));
         }
         let time = run.main.iter().find(|s| s.step == *step).map_or(f64::NAN, |s| s.time);
-        series.push(
-            Series::new(color, 3, Dash::Solid, Vec::new()).label(format!("particles, step {step} (t = {time:.1} s)")),
-        );
+        legend.push((Glyph::Points(color.to_rgba()), format!("particles, step {step} (t = {time:.1} s)")));
     }
-    series.push(Series::new(BLACK, 3, Dash::Solid, Vec::new()).label("obstacle (true)"));
+    legend.push((Glyph::Marker(Shape::Dot, OBSTACLE_COLOR.to_rgba()), "obstacle (true) at those steps".into()));
+    legend.push((Glyph::Marker(Shape::Dot, robot_color(0).to_rgba()), "main robot at those steps".into()));
     Figure {
         title: "Particles of the main robot's filter",
         x_desc: "x (m)",
         y_desc: "y (m)",
         size: TRAJECTORY_SIZE,
         equal_aspect: true,
-        series,
+        series: Vec::new(),
         markers,
+        legend,
     }
 }
 
@@ -640,7 +777,7 @@ fn distance_figure(runs: &[Run]) -> Figure {
     let mut series: Vec<Series> = runs
         .iter()
         .enumerate()
-        .map(|(i, run)| Series::new(run_color(i), 2, Dash::Solid, run.distances()).label(run.label.as_str()))
+        .map(|(i, run)| Series::new(robot_color(i), 2, Dash::Solid, run.distances()).label(run.label.as_str()))
         .collect();
     let t_max = runs.iter().flat_map(|r| r.main.iter().map(|s| s.time)).filter(|t| t.is_finite()).fold(0.0, f64::max);
     let mut ds: Vec<f64> = runs.iter().map(|r| r.safe_distance).collect();
@@ -658,6 +795,7 @@ fn distance_figure(runs: &[Run]) -> Figure {
         equal_aspect: false,
         series,
         markers: Vec::new(),
+        legend: Vec::new(),
     }
 }
 
@@ -666,22 +804,20 @@ fn estimate_error_figure(runs: &[Run]) -> Figure {
     for (i, run) in runs.iter().enumerate() {
         let errors = run.estimate_errors();
         let error_points = errors.iter().map(|&(t, e, _)| (t, e)).collect();
-        series.push(Series::new(run_color(i), 2, Dash::Solid, error_points).label(run.label.as_str()));
-        if i == 0 {
-            let sigma = errors.iter().map(|&(t, _, s)| (t, s)).collect();
-            series.push(
-                Series::new(run_color(i), 1, Dash::Dashed, sigma).label(format!("1σ of estimate ({})", run.label)),
-            );
-        }
+        series.push(Series::new(robot_color(i), 2, Dash::Solid, error_points).label(run.label.as_str()));
+        let sigma = errors.iter().map(|&(t, _, s)| (t, s)).collect();
+        series
+            .push(Series::new(robot_color(i), 1, Dash::Dashed, sigma).label(format!("1σ of estimate ({})", run.label)));
     }
     Figure {
-        title: "Estimate error",
+        title: "Main robot: obstacle estimate error, and its own 1σ (dashed)",
         x_desc: "time (s)",
         y_desc: "position error (m)",
         size: LINE_CHART_SIZE,
         equal_aspect: false,
         series,
         markers: Vec::new(),
+        legend: Vec::new(),
     }
 }
 
@@ -702,18 +838,14 @@ pub fn write_scale_figure(series: &[ScaleSeries<'_>], path: &Path) -> Result<()>
                 Some(e) => format!("{mode}: ~ N^{e:.2}"),
                 None => (*mode).to_string(),
             };
-            Series::new(run_color(i), 2, Dash::Solid, points).label(label)
+            Series::new(robot_color(i), 2, Dash::Solid, points).label(label)
         })
         .collect();
     let markers = series
         .iter()
         .enumerate()
         .flat_map(|(i, (_, pts, _))| {
-            pts.iter().map(move |(n, us)| Marker {
-                pos: ((*n as f64).log2(), (us / 1000.0).log10()),
-                color: run_color(i).to_rgba(),
-                radius: 3,
-            })
+            pts.iter().map(move |(n, us)| Marker::dot(((*n as f64).log2(), (us / 1000.0).log10()), robot_color(i), 3))
         })
         .collect();
     Figure {
@@ -724,6 +856,7 @@ pub fn write_scale_figure(series: &[ScaleSeries<'_>], path: &Path) -> Result<()>
         equal_aspect: false,
         series: lines,
         markers,
+        legend: Vec::new(),
     }
     .draw(path)
 }
@@ -743,11 +876,11 @@ pub fn write_reliability_figure(series: &[ReliabilitySeries<'_>], path: &Path) -
     ];
     let mut markers = Vec::new();
     for (i, (name, pts)) in series.iter().enumerate() {
-        let color = run_color(i);
+        let color = robot_color(i);
         lines.push(Series::new(color, 2, Dash::Solid, pts.iter().map(|p| (p.0, p.1)).collect()).label(*name));
         for &(req, rate, lo, hi) in pts {
             lines.push(Series::new(color, 1, Dash::Solid, vec![(req, lo), (req, hi)]));
-            markers.push(Marker { pos: (req, rate), color: color.to_rgba(), radius: 3 });
+            markers.push(Marker::dot((req, rate), color, 3));
         }
     }
     Figure {
@@ -758,6 +891,7 @@ pub fn write_reliability_figure(series: &[ReliabilitySeries<'_>], path: &Path) -
         equal_aspect: false,
         series: lines,
         markers,
+        legend: Vec::new(),
     }
     .draw(path)
 }
@@ -886,7 +1020,7 @@ pub fn write_band_curves(title: &str, x_desc: &str, panels: &[(&str, Vec<BandSer
             .bold_line_style(RGBColor(215, 215, 215))
             .draw()?;
         for (name, color, dashed, points) in series {
-            let c = run_color(*color);
+            let c = robot_color(*color);
             let band: Vec<(f64, f64)> = points
                 .iter()
                 .map(|&(x, m, _, hi)| (x, if hi.is_finite() { hi } else { m }))
@@ -969,8 +1103,11 @@ mod tests {
         let summary = format!(r#"{{"scenario": "synth", "seed": {seed}, "min_distance_m": 11.0, "steps": 45}}"#);
         std::fs::write(dir.join("summary.json"), summary).unwrap();
         if let Some(d) = safe_distance {
-            std::fs::write(dir.join("scenario.toml"), format!("name = \"synth\"\n\n[mpc]\nsafe_distance = {d}\n"))
-                .unwrap();
+            std::fs::write(
+                dir.join("scenario.toml"),
+                format!("name = \"synth\"\n\n[main]\ngoal = [0.0, 0.0]\n\n[mpc]\nsafe_distance = {d}\n"),
+            )
+            .unwrap();
         }
     }
 
@@ -1003,6 +1140,54 @@ mod tests {
         }
     }
 
+    /// The <rect>s that are not markers: the background fills (one per drawing area).
+    fn rects_without_markers(path: &Path) -> usize {
+        let text = std::fs::read_to_string(path).unwrap();
+        let doc = roxmltree::Document::parse(&text).unwrap();
+        doc.descendants().filter(|n| n.has_tag_name("rect") && n.attribute("fill").is_some_and(|f| f != "none")).count()
+    }
+
+    /// Each of `labels` is a <text> right of the chart (in the legend panel), never over the data.
+    fn assert_legend_outside(path: &Path, labels: &[&str]) {
+        let text = std::fs::read_to_string(path).unwrap();
+        let doc = roxmltree::Document::parse(&text).unwrap();
+        for label in labels {
+            let node = doc
+                .descendants()
+                .find(|n| n.has_tag_name("text") && n.text().map(str::trim) == Some(*label))
+                .unwrap_or_else(|| panic!("{}: no legend text {label:?}", path.display()));
+            let x: f64 = node.attribute("x").unwrap().parse().unwrap();
+            assert!(
+                x > f64::from(TRAJECTORY_SIZE.0),
+                "{}: legend text {label:?} at x = {x}, over the chart",
+                path.display()
+            );
+        }
+    }
+
+    #[test]
+    fn one_run_gives_every_observer_its_own_colour_and_legend_entry() {
+        let tmp = crate::TempDir::new("swarm-plot", "single").unwrap();
+        write_run(tmp.path(), 1, Some(10.0));
+        let out = tmp.join("figures");
+        let written = write_figures(&[tmp.path().to_path_buf()], &out).unwrap();
+        let (texts, _) = parse_svg(&written[0]);
+        assert_texts(&written[0], &texts, &["main robot (synth seed 1)", "observer 1", "observer 2"]);
+        assert_legend_outside(&written[0], &["observer 1", "observer 2", "main robot's goal"]);
+        let svg = std::fs::read_to_string(&written[0]).unwrap();
+        for c in &ROBOT_COLORS[..3] {
+            assert!(
+                svg.to_lowercase().contains(&c.to_lowercase()[1..]) || svg.contains(&hex_to_rgb(c)),
+                "no colour {c}"
+            );
+        }
+    }
+
+    fn hex_to_rgb(hex: &str) -> String {
+        let c = robot_color(ROBOT_COLORS.iter().position(|h| *h == hex).unwrap());
+        format!("rgb({},{},{})", c.0, c.1, c.2)
+    }
+
     fn lines(counts: &HashMap<String, usize>) -> usize {
         counts.get("polyline").copied().unwrap_or(0) + counts.get("path").copied().unwrap_or(0)
     }
@@ -1020,7 +1205,19 @@ mod tests {
 
         let (texts, counts) = parse_svg(&written[0]);
         assert_texts(&written[0], &texts, &["Trajectories", "x (m)", "y (m)", "synth seed 7", "synth seed 8"]);
-        assert_texts(&written[0], &texts, &["observers", "obstacle (true)", "estimate, 2σ ellipse (synth seed 7)"]);
+        assert_texts(
+            &written[0],
+            &texts,
+            &["observers", "obstacle (true)", "main robot's estimate, 2σ (synth seed 7)"],
+        );
+        assert_texts(&written[0], &texts, &["start", "main robot's goal", "a dot every 1 s along each path"]);
+        // Starts: per run the main robot, 2 observers and the obstacle, plus the legend's.
+        assert_eq!(
+            counts.get("rect").copied().unwrap_or(0) - rects_without_markers(&written[0]),
+            2 * 4 + 1,
+            "{counts:?}"
+        );
+        assert_legend_outside(&written[0], &["synth seed 7", "observers", "start"]);
         // Per run: 2 observers, obstacle, main robot, safety circle; 5 estimates (steps 0..=40)
         // for the first run; each labelled series adds a legend line too.
         assert!(lines(&counts) >= 2 * 5 + 5, "{counts:?}");
@@ -1033,7 +1230,8 @@ mod tests {
 
         let (texts, counts) = parse_svg(&written[2]);
         assert_texts(&written[2], &texts, &["time (s)", "position error (m)", "synth seed 7", "synth seed 8"]);
-        assert_texts(&written[2], &texts, &["1σ of estimate (synth seed 7)"]);
+        assert_texts(&written[2], &texts, &["1σ of estimate (synth seed 7)", "1σ of estimate (synth seed 8)"]);
+        assert_texts(&written[2], &texts, &["Main robot: obstacle estimate error, and its own 1σ (dashed)"]);
         assert!(lines(&counts) >= 3, "{counts:?}");
     }
 
@@ -1126,6 +1324,7 @@ mod tests {
             equal_aspect: false,
             series,
             markers: Vec::new(),
+            legend: Vec::new(),
         };
         assert_eq!(fig.bounds((100, 100)), Bounds { x: (0.0, 2.0), y: (0.0, 15.75) });
     }
