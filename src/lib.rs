@@ -5,7 +5,9 @@ pub mod calibrate;
 pub mod launch;
 pub mod page;
 pub mod plot;
+pub mod recording;
 pub mod replay;
+pub mod rundir;
 pub mod scale;
 pub mod sim;
 pub mod study;
@@ -274,10 +276,14 @@ pub fn write_outputs(
     write_atomic(&dir.join("summary.json"), &(serde_json::to_string_pretty(&outcome.summary)? + "\n"))
 }
 
-/// Writes `dir/replay.html` when the scenario asks for it (`output.replay`).
+/// Writes what is made from a finished run's files, when the scenario asks
+/// for it: `replay.html` (`output.replay`) and `run.mcap` (`output.mcap`).
 pub fn write_replay_page(dir: &Path, scenario: &Scenario) -> anyhow::Result<()> {
     if scenario.output.replay {
         page::write_replay(dir, &dir.join("replay.html")).context("writing replay.html")?;
+    }
+    if scenario.output.mcap {
+        recording::write_mcap(dir, &dir.join("run.mcap")).context("writing run.mcap")?;
     }
     Ok(())
 }

@@ -42,6 +42,10 @@ enum Command {
         /// (repeatable; validated like the file).
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
+        /// Also write DIR/run.mcap, the run as a robotics recording for Foxglove or Rerun
+        /// (`output.mcap = true`).
+        #[arg(long)]
+        mcap: bool,
     },
     /// Solve one main-robot MPC instance given as JSON; print the solution as JSON.
     Mpc {
@@ -365,7 +369,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { scenario, seed, out, in_process, sets } => {
+        Command::Run { scenario, seed, out, in_process, sets, mcap } => {
             let load = |sets: &[String]| {
                 let mut s =
                     swarm::load_scenario_with(scenario.as_deref(), sets).map_err(|e| InvalidInput(e.to_string()))?;
@@ -374,7 +378,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
                 Ok::<_, InvalidInput>(s)
             };
-            let s = load(&sets)?;
+            let mut s = load(&sets)?;
             let dir = match out {
                 Some(dir) => dir,
                 // A run that --set changed gets its own directory: it must not overwrite the baseline.
@@ -384,6 +388,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 None => PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)),
             };
             output_dir("--out", &dir)?;
+            // After naming the directory: a recording more is the same run.
+            s.output.mcap |= mcap;
             // A step counter on a terminal (hidden otherwise); cleared before the summary line.
             let bar = indicatif::ProgressBar::new(s.max_steps);
             bar.set_style(

@@ -9,6 +9,7 @@
 //! ([`swarm_common::comm::replay_link_events`]): the link faults are
 //! deterministic, so these are exactly the fates the robots' links decided.
 
+use crate::rundir::{Table, exact_positions, lost_robots, num, read_particles, read_plans};
 use anyhow::{Context, Result, ensure};
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
@@ -41,50 +42,6 @@ pub fn render(data: &Value) -> Result<String> {
 fn round(v: f64) -> f64 {
     let s = 10f64.powi(DECIMALS);
     (v * s).round() / s
-}
-
-/// A CSV file as its header and rows of fields.
-struct Table {
-    names: Vec<String>,
-    rows: Vec<Vec<String>>,
-}
-
-impl Table {
-    fn read(path: &Path) -> Result<Table> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-        let names: Vec<String> = lines
-            .next()
-            .with_context(|| format!("{} is empty", path.display()))?
-            .split(',')
-            .map(|s| s.trim().to_string())
-            .collect();
-        let mut rows = Vec::new();
-        for (i, l) in lines.enumerate() {
-            let row: Vec<String> = l.split(',').map(|s| s.trim().to_string()).collect();
-            ensure!(
-                row.len() == names.len(),
-                "{} line {}: {} fields where the header has {}",
-                path.display(),
-                i + 2,
-                row.len(),
-                names.len()
-            );
-            rows.push(row);
-        }
-        Ok(Table { names, rows })
-    }
-
-    fn col(&self, name: &str) -> Result<usize> {
-        self.names.iter().position(|n| n == name).with_context(|| format!("no `{name}` column"))
-    }
-}
-
-fn num(field: &str, what: &str) -> Result<Option<f64>> {
-    if field.is_empty() {
-        return Ok(None);
-    }
-    field.parse::<f64>().map(Some).with_context(|| format!("{what} {field:?} is not a number"))
 }
 
 /// One entity's columns, indexed by step (`None` where it has no row or the field is empty).
@@ -168,10 +125,7 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
     };
     let robot_keys: Vec<&str> = FIELDS.iter().map(|(_, s)| *s).chain(["fused"]).collect();
 
-    let lost: Vec<(u32, u64)> = summary["lost_robots"]
-        .as_array()
-        .map(|a| a.iter().filter_map(|l| Some((l["robot"].as_u64()? as u32, l["step"].as_u64()?))).collect())
-        .unwrap_or_default();
+    let lost = lost_robots(&summary);
 
     // Where every robot was at each step, at full precision, for the messages' replay.
     let exact = exact_positions(&t, steps, robots_n, &lost)?;
@@ -188,8 +142,17 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
         }
     }
 
-    let plans = read_plans(dir, steps, robots_n)?;
-    let particles = read_particles(dir)?;
+    // plans[robot][step] = [x1, y1, x2, y2, ...] (empty where none); particles {step: [x1, y1, ...]}.
+    let mut plans = vec![vec![Vec::new(); steps]; robots_n];
+    for ((step, robot), ps) in read_plans(dir)? {
+        if let Some(slot) = plans.get_mut(robot as usize).and_then(|p| p.get_mut(step as usize)) {
+            *slot = ps.iter().flat_map(|&(x, y)| [round(x), round(y)]).collect();
+        }
+    }
+    let particles: BTreeMap<u64, Vec<f64>> = read_particles(dir)?
+        .into_iter()
+        .map(|(step, ps)| (step, ps.iter().flat_map(|&(x, y)| [round(x), round(y)]).collect()))
+        .collect();
     let sensors: Vec<String> = s.sensors().iter().map(|m| format!("{:?}", m.kind).to_lowercase()).collect();
     Ok(json!({
         "name": s.name,
@@ -210,65 +173,6 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
         "comm": comm,
         "comm_total": summary["comm"]["total"],
     }))
-}
-
-/// Every live robot's exact position (full precision, as the links saw it)
-/// at every step it acted (and so broadcast).
-fn exact_positions(t: &Table, steps: usize, robots: usize, lost: &[(u32, u64)]) -> Result<Vec<Vec<Option<[f64; 2]>>>> {
-    let (c_step, c_entity, c_px, c_py) = (t.col("step")?, t.col("entity")?, t.col("px")?, t.col("py")?);
-    let c_status = t.col("status")?;
-    let mut at = vec![vec![None; robots]; steps];
-    for row in &t.rows {
-        let Some(id) = row[c_entity].strip_prefix("robot").and_then(|n| n.parse::<usize>().ok()) else { continue };
-        // A row without a control is the final state: nobody took a step, or broadcast, there.
-        if row[c_status].is_empty() {
-            continue;
-        }
-        let step: usize = row[c_step].parse()?;
-        if id >= robots || lost.iter().any(|&(l, s)| l as usize == id && step as u64 >= s) {
-            continue;
-        }
-        if let (Some(x), Some(y)) = (num(&row[c_px], "px")?, num(&row[c_py], "py")?) {
-            at[step][id] = Some([x, y]);
-        }
-    }
-    Ok(at)
-}
-
-/// `plans.csv` as plans[robot][step] = [x1, y1, x2, y2, ...] (empty where none).
-fn read_plans(dir: &Path, steps: usize, robots: usize) -> Result<Vec<Vec<Vec<f64>>>> {
-    let mut plans = vec![vec![Vec::new(); steps]; robots];
-    let path = dir.join("plans.csv");
-    if !path.exists() {
-        return Ok(plans);
-    }
-    let t = Table::read(&path)?;
-    let (cs, cr, cx, cy) = (t.col("step")?, t.col("robot")?, t.col("px")?, t.col("py")?);
-    for row in &t.rows {
-        let (step, robot): (usize, usize) = (row[cs].parse()?, row[cr].parse()?);
-        if let Some(slot) = plans.get_mut(robot).and_then(|p| p.get_mut(step)) {
-            slot.push(round(row[cx].parse()?));
-            slot.push(round(row[cy].parse()?));
-        }
-    }
-    Ok(plans)
-}
-
-/// `particles.csv` as {step: [x1, y1, ...]}.
-fn read_particles(dir: &Path) -> Result<BTreeMap<u64, Vec<f64>>> {
-    let mut out: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
-    let path = dir.join("particles.csv");
-    if !path.exists() {
-        return Ok(out);
-    }
-    let t = Table::read(&path)?;
-    let (cs, cx, cy) = (t.col("step")?, t.col("px")?, t.col("py")?);
-    for row in &t.rows {
-        let v = out.entry(row[cs].parse()?).or_default();
-        v.push(round(row[cx].parse()?));
-        v.push(round(row[cy].parse()?));
-    }
-    Ok(out)
 }
 
 #[cfg(test)]

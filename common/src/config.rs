@@ -104,6 +104,8 @@ pub struct Output {
     /// Write `replay.html` (the interactive replay page) and the robots'
     /// plans it draws (`plans.csv`). On by default; studies of many runs turn it off.
     pub replay: bool,
+    /// Write `run.mcap`, the run as a robotics recording (Foxglove's schemas; `swarm run --mcap`).
+    pub mcap: bool,
     /// Steps at which the main robot's particles are written to `particles.csv`
     /// (a 300-particle low-variance subsample; drawn as `particles.svg`, like the paper's Fig. 6).
     pub particle_steps: Vec<u64>,
@@ -115,7 +117,7 @@ pub struct Output {
 
 impl Default for Output {
     fn default() -> Self {
-        Output { replay: true, particle_steps: Vec::new(), mpc_steps: StepSelection::default() }
+        Output { replay: true, mcap: false, particle_steps: Vec::new(), mpc_steps: StepSelection::default() }
     }
 }
 

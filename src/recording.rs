@@ -1,0 +1,356 @@
+//! `run.mcap`: a run as a robotics recording, opt-in (`output.mcap = true`
+//! or `swarm run --mcap`).
+//!
+//! Written with the Foxglove SDK's MCAP writer and its well-known schemas
+//! (Protobuf), so Foxglove shows the scene without configuration. Like the
+//! replay page it is made from the run directory alone, after the run.
+//! Every message's log time is the simulated time of its step (t = step * dt,
+//! from 0), never the wall clock, so the file is the same for the same run.
+//!
+//! | topic | schema | per step |
+//! |---|---|---|
+//! | `/scene` | `foxglove.SceneUpdate` | obstacle with its safety circle D, robots, each robot's estimate (2-sigma ellipse), plans, the step's messages |
+//! | `/truth/obstacle`, `/truth/robot<K>` | `foxglove.PoseInFrame` | true position, heading along the velocity |
+//! | `/estimate/robot<K>` | `swarm.Estimate` (JSON) | the robot's obstacle estimate: mean (px, py, vx, vy) and position covariance |
+//! | `/plan/robot<K>` | `foxglove.PosesInFrame` | the robot's planned positions over its horizon |
+//! | `/particles` | `foxglove.SceneUpdate` | the main robot's particles, at the steps that logged them |
+//! | `/comm` | `swarm.LinkEvents` (JSON) | every message's fate: delivered on time, delayed, dropped, too late |
+//!
+//! Metadata records: `scenario` (the resolved `scenario.toml`, name, seed)
+//! and `summary` (`summary.json` without its timings).
+
+use crate::rundir::{Table, exact_positions, lost_robots, num, read_particles, read_plans};
+use anyhow::{Context, Result};
+use foxglove::messages::{
+    Color, LinePrimitive, Pose, PoseInFrame, PosesInFrame, Quaternion, SceneEntity, SceneUpdate, SpherePrimitive,
+    TextPrimitive, Timestamp, Vector3, line_primitive,
+};
+use serde_json::json;
+use std::collections::BTreeMap;
+use std::path::Path;
+use swarm_common::comm::{Fate, replay_link_events};
+use swarm_common::config::Scenario;
+
+/// The frame every pose is in.
+const FRAME: &str = "world";
+
+/// The fate's name in `/comm` (and its colour in `/scene`).
+fn fate_name(f: Fate) -> &'static str {
+    match f {
+        Fate::OnTime => "on_time",
+        Fate::Delayed => "delayed",
+        Fate::Dropped => "dropped",
+        Fate::TooLate => "too_late",
+    }
+}
+
+fn fate_color(f: Fate) -> Color {
+    match f {
+        Fate::OnTime => rgba(40, 120, 60, 0.6),
+        Fate::Delayed => rgba(184, 110, 0, 1.0),
+        Fate::Dropped => rgba(200, 30, 30, 1.0),
+        Fate::TooLate => rgba(123, 63, 160, 1.0),
+    }
+}
+
+fn rgba(r: u8, g: u8, b: u8, a: f64) -> Color {
+    Color { r: f64::from(r) / 255.0, g: f64::from(g) / 255.0, b: f64::from(b) / 255.0, a }
+}
+
+fn robot_rgba(i: usize, a: f64) -> Color {
+    let hex = crate::plot::ROBOT_COLORS[i % crate::plot::ROBOT_COLORS.len()];
+    let v = u32::from_str_radix(&hex[1..], 16).unwrap_or(0);
+    rgba((v >> 16) as u8, (v >> 8) as u8, v as u8, a)
+}
+
+fn pose(x: f64, y: f64, yaw: f64) -> Pose {
+    let (s, c) = (0.5 * yaw).sin_cos();
+    Pose { position: Some(Vector3 { x, y, z: 0.0 }), orientation: Some(Quaternion { x: 0.0, y: 0.0, z: s, w: c }) }
+}
+
+fn point(x: f64, y: f64) -> foxglove::messages::Point3 {
+    foxglove::messages::Point3 { x, y, z: 0.0 }
+}
+
+/// Simulated time of `step`, ns from 0.
+fn nanos(step: usize, dt: f64) -> u64 {
+    (step as f64 * dt * 1e9).round() as u64
+}
+
+fn timestamp(ns: u64) -> Timestamp {
+    Timestamp::new((ns / 1_000_000_000) as u32, (ns % 1_000_000_000) as u32)
+}
+
+/// One row of trajectory.csv, by column name.
+struct Row<'a> {
+    t: &'a Table,
+    row: &'a [String],
+}
+
+impl Row<'_> {
+    fn get(&self, name: &str) -> Option<f64> {
+        let c = self.t.col(name).ok()?;
+        num(&self.row[c], name).ok().flatten()
+    }
+}
+
+/// A 2-sigma ellipse of the position covariance, as a closed line.
+fn ellipse(mx: f64, my: f64, xx: f64, xy: f64, yy: f64) -> Vec<foxglove::messages::Point3> {
+    let m = 0.5 * (xx + yy);
+    let d = (0.25 * (xx - yy).powi(2) + xy * xy).sqrt();
+    let (l1, l2) = ((m + d).max(0.0), (m - d).max(0.0));
+    let ang = 0.5 * (2.0 * xy).atan2(xx - yy);
+    (0..=48)
+        .map(|i| {
+            let t = std::f64::consts::TAU * f64::from(i) / 48.0;
+            let (a, b) = (2.0 * l1.sqrt() * t.cos(), 2.0 * l2.sqrt() * t.sin());
+            point(mx + a * ang.cos() - b * ang.sin(), my + a * ang.sin() + b * ang.cos())
+        })
+        .collect()
+}
+
+fn line(kind: line_primitive::Type, points: Vec<foxglove::messages::Point3>, color: Color, px: f64) -> LinePrimitive {
+    LinePrimitive {
+        r#type: kind as i32,
+        pose: Some(pose(0.0, 0.0, 0.0)),
+        thickness: px,
+        scale_invariant: true,
+        points,
+        color: Some(color),
+        ..LinePrimitive::default()
+    }
+}
+
+fn sphere(x: f64, y: f64, size: f64, color: Color) -> SpherePrimitive {
+    SpherePrimitive {
+        pose: Some(pose(x, y, 0.0)),
+        size: Some(Vector3 { x: size, y: size, z: size }),
+        color: Some(color),
+    }
+}
+
+fn entity(ns: u64, id: impl Into<String>) -> SceneEntity {
+    SceneEntity { timestamp: Some(timestamp(ns)), frame_id: FRAME.into(), id: id.into(), ..SceneEntity::default() }
+}
+
+/// Writes the recording of the run in `dir` to `out`.
+pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
+    let scenario_text = std::fs::read_to_string(dir.join("scenario.toml")).context("reading scenario.toml")?;
+    let s: Scenario = toml::from_str(&scenario_text).context("parsing scenario.toml")?;
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).context("reading summary.json")?)
+            .context("parsing summary.json")?;
+    let t = Table::read(&dir.join("trajectory.csv"))?;
+    let (c_step, c_entity) = (t.col("step")?, t.col("entity")?);
+    let n = s.robot_count();
+    // rows[step][0] = obstacle, rows[step][1 + r] = robot r.
+    let mut rows: Vec<Vec<Option<&[String]>>> = Vec::new();
+    for row in &t.rows {
+        let step: usize = row[c_step].parse().context("trajectory.csv: bad step")?;
+        let slot = match row[c_entity].as_str() {
+            "obstacle" => 0,
+            e => match e.strip_prefix("robot").and_then(|k| k.parse::<usize>().ok()) {
+                Some(k) if k < n => 1 + k,
+                _ => anyhow::bail!("trajectory.csv: unknown entity {e:?}"),
+            },
+        };
+        if rows.len() <= step {
+            rows.resize(step + 1, vec![None; n + 1]);
+        }
+        rows[step][slot] = Some(row);
+    }
+    let steps = rows.len();
+    let lost = lost_robots(&summary);
+    let mut events: Vec<Vec<swarm_common::comm::LinkEvent>> = vec![Vec::new(); steps];
+    for e in replay_link_events(&s.comm, s.seed, &exact_positions(&t, steps, n, &lost)?) {
+        if let Some(v) = events.get_mut(e.step as usize) {
+            v.push(e);
+        }
+    }
+    for v in &mut events {
+        v.sort_by_key(|e| (e.to, e.from, e.taken));
+    }
+    let plans = read_plans(dir)?;
+    let particles = read_particles(dir)?;
+
+    let ctx = foxglove::Context::new();
+    let file = std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?;
+    let writer = foxglove::McapWriter::new()
+        .context(&ctx)
+        .create(std::io::BufWriter::new(file))
+        .with_context(|| format!("starting {}", out.display()))?;
+    let scene = ctx.channel_builder("/scene").build::<SceneUpdate>();
+    let particle_channel = ctx.channel_builder("/particles").build::<SceneUpdate>();
+    let obstacle_truth = ctx.channel_builder("/truth/obstacle").build::<PoseInFrame>();
+    let truths: Vec<_> =
+        (0..n).map(|r| ctx.channel_builder(format!("/truth/robot{r}")).build::<PoseInFrame>()).collect();
+    let plan_channels: Vec<_> =
+        (0..n).map(|r| ctx.channel_builder(format!("/plan/robot{r}")).build::<PosesInFrame>()).collect();
+    let json_channel = |topic: String, name: &str, schema: serde_json::Value| {
+        ctx.channel_builder(topic)
+            .message_encoding("json")
+            .schema(foxglove::Schema::new(name, "jsonschema", schema.to_string().into_bytes()))
+            .build_raw()
+    };
+    let estimates = (0..n)
+        .map(|r| json_channel(format!("/estimate/robot{r}"), "swarm.Estimate", estimate_schema()))
+        .collect::<Result<Vec<_>, _>>()?;
+    let comm = json_channel("/comm".into(), "swarm.LinkEvents", comm_schema())?;
+
+    let mut meta = BTreeMap::new();
+    meta.insert("name".to_string(), s.name.clone());
+    meta.insert("seed".to_string(), s.seed.to_string());
+    meta.insert("toml".to_string(), scenario_text.clone());
+    writer.write_metadata("scenario", meta)?;
+    // Without its timings (`*_us`, `wall_s`): the recording of a run is the same every time.
+    let mut outcome = summary.clone();
+    if let Some(m) = outcome.as_object_mut() {
+        m.retain(|k, _| !k.ends_with("_us") && k != "wall_s");
+    }
+    writer
+        .write_metadata("summary", BTreeMap::from([("json".to_string(), serde_json::to_string_pretty(&outcome)?)]))?;
+
+    for (k, at) in rows.iter().enumerate() {
+        let ns = nanos(k, s.dt);
+        let ts = Some(timestamp(ns));
+        let mut update = SceneUpdate::default();
+        let position = |slot: usize| {
+            let r = Row { t: &t, row: at[slot]? };
+            Some((r.get("px")?, r.get("py")?, r.get("vx").unwrap_or(0.0), r.get("vy").unwrap_or(0.0)))
+        };
+        if let Some((x, y, vx, vy)) = position(0) {
+            obstacle_truth.log_with_time(
+                &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, vy.atan2(vx))) },
+                ns,
+            );
+            let mut e = entity(ns, "obstacle");
+            e.spheres.push(sphere(x, y, 2.0, rgba(34, 34, 34, 1.0)));
+            let circle = (0..=64)
+                .map(|i| {
+                    let a = std::f64::consts::TAU * f64::from(i) / 64.0;
+                    point(x + s.mpc.safe_distance * a.cos(), y + s.mpc.safe_distance * a.sin())
+                })
+                .collect();
+            e.lines.push(line(line_primitive::Type::LineStrip, circle, rgba(200, 30, 30, 1.0), 2.0));
+            update.entities.push(e);
+        }
+        for r in 0..n {
+            let Some((x, y, vx, vy)) = position(1 + r) else { continue };
+            truths[r].log_with_time(
+                &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, vy.atan2(vx))) },
+                ns,
+            );
+            let mut e = entity(ns, format!("robot/{r}"));
+            e.spheres.push(sphere(x, y, if r == 0 { 3.0 } else { 2.0 }, robot_rgba(r, 1.0)));
+            e.texts.push(TextPrimitive {
+                pose: Some(pose(x + 2.0, y + 2.0, 0.0)),
+                billboard: true,
+                font_size: 14.0,
+                scale_invariant: true,
+                color: Some(robot_rgba(r, 1.0)),
+                text: if r == 0 { "0 main".into() } else { r.to_string() },
+            });
+            update.entities.push(e);
+            let row = Row { t: &t, row: at[1 + r].unwrap_or_default() };
+            if let (Some(ex), Some(ey), Some(xx), Some(xy), Some(yy)) =
+                (row.get("est_px"), row.get("est_py"), row.get("est_cxx"), row.get("est_cxy"), row.get("est_cyy"))
+            {
+                let msg = json!({
+                    "step": k, "time_s": k as f64 * s.dt, "robot": r,
+                    "mean": {"px": ex, "py": ey, "vx": row.get("est_vx"), "vy": row.get("est_vy")},
+                    "cov": {"xx": xx, "xy": xy, "yy": yy},
+                });
+                estimates[r].log_with_meta(msg.to_string().as_bytes(), foxglove::PartialMetadata::with_log_time(ns));
+                let mut e = entity(ns, format!("estimate/{r}"));
+                let color = robot_rgba(r, if r == 0 { 1.0 } else { 0.6 });
+                e.lines.push(line(
+                    line_primitive::Type::LineStrip,
+                    ellipse(ex, ey, xx, xy, yy),
+                    color,
+                    if r == 0 { 2.0 } else { 1.0 },
+                ));
+                update.entities.push(e);
+            }
+            if let Some(plan) = plans.get(&(k as u64, r as u32)) {
+                plan_channels[r].log_with_time(
+                    &PosesInFrame {
+                        timestamp: ts,
+                        frame_id: FRAME.into(),
+                        poses: plan.iter().map(|&(px, py)| pose(px, py, 0.0)).collect(),
+                    },
+                    ns,
+                );
+                let mut e = entity(ns, format!("plan/{r}"));
+                let points = std::iter::once(point(x, y)).chain(plan.iter().map(|&(px, py)| point(px, py))).collect();
+                e.lines.push(line(
+                    line_primitive::Type::LineStrip,
+                    points,
+                    robot_rgba(r, 0.8),
+                    if r == 0 { 2.0 } else { 1.0 },
+                ));
+                update.entities.push(e);
+            }
+        }
+        // The step's messages: one line per message, coloured by its fate.
+        let mut msgs = entity(ns, "messages");
+        let mut list = line(line_primitive::Type::LineList, Vec::new(), rgba(0, 0, 0, 1.0), 1.0);
+        let mut fates = Vec::new();
+        for e in &events[k] {
+            if let (Some(a), Some(b)) = (position(1 + e.from as usize), position(1 + e.to as usize)) {
+                list.points.extend([point(a.0, a.1), point(b.0, b.1)]);
+                list.colors.extend([fate_color(e.fate), fate_color(e.fate)]);
+            }
+            fates.push(json!({"from": e.from, "to": e.to, "taken": e.taken, "fate": fate_name(e.fate)}));
+        }
+        msgs.lines.push(list);
+        update.entities.push(msgs);
+        if k + 1 < steps {
+            comm.log_with_meta(
+                json!({"step": k, "events": fates}).to_string().as_bytes(),
+                foxglove::PartialMetadata::with_log_time(ns),
+            );
+        }
+        if k == 0 {
+            let mut e = entity(ns, "goal");
+            e.spheres.push(sphere(s.main.goal[0], s.main.goal[1], 2.0, robot_rgba(0, 0.5)));
+            update.entities.push(e);
+        }
+        scene.log_with_time(&update, ns);
+        if let Some(ps) = particles.get(&(k as u64)) {
+            let mut e = entity(ns, "particles");
+            e.spheres = ps.iter().map(|&(px, py)| sphere(px, py, 0.3, rgba(224, 120, 0, 0.6))).collect();
+            particle_channel.log_with_time(&SceneUpdate { entities: vec![e], ..SceneUpdate::default() }, ns);
+        }
+    }
+    writer.close().with_context(|| format!("finishing {}", out.display()))?;
+    Ok(())
+}
+
+fn estimate_schema() -> serde_json::Value {
+    let number = json!({"type": "number"});
+    json!({
+        "title": "swarm.Estimate",
+        "description": "A robot's estimate of the obstacle: mean and position covariance (m, m/s, m^2)",
+        "type": "object",
+        "properties": {
+            "step": {"type": "integer"}, "time_s": number, "robot": {"type": "integer"},
+            "mean": {"type": "object", "properties": {"px": number, "py": number, "vx": number, "vy": number}},
+            "cov": {"type": "object", "properties": {"xx": number, "xy": number, "yy": number}},
+        },
+    })
+}
+
+fn comm_schema() -> serde_json::Value {
+    json!({
+        "title": "swarm.LinkEvents",
+        "description": "The fate of every message on every link at one step",
+        "type": "object",
+        "properties": {
+            "step": {"type": "integer"},
+            "events": {"type": "array", "items": {"type": "object", "properties": {
+                "from": {"type": "integer"}, "to": {"type": "integer"}, "taken": {"type": "integer"},
+                "fate": {"type": "string", "enum": ["on_time", "delayed", "dropped", "too_late"]},
+            }}},
+        },
+    })
+}

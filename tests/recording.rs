@@ -1,0 +1,132 @@
+//! `run.mcap`, read back with the `mcap` crate: its channels, message counts
+//! and values against the run's own `trajectory.csv` and `summary.json`.
+
+use foxglove::Decode;
+use foxglove::messages::{PoseInFrame, PosesInFrame, SceneUpdate};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn record(dir: &Path, multi_process: bool) {
+    let _ = std::fs::remove_dir_all(dir);
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_swarm"));
+    cmd.args(["run", "configs/case4.toml", "--mcap", "--seed", "2", "--out"]).arg(dir);
+    if !multi_process {
+        cmd.arg("--in-process");
+    }
+    for set in ["comm.drop_probability=0.3", "comm.delay_steps=1", "output.particle_steps=[10, 30]"] {
+        cmd.args(["--set", set]);
+    }
+    let out = cmd.output().unwrap();
+    assert!(out.status.success(), "swarm run failed: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// trajectory.csv's value of `column` for `entity` at `step`.
+fn csv_value(dir: &Path, step: u64, entity: &str, column: &str) -> f64 {
+    let csv = std::fs::read_to_string(dir.join("trajectory.csv")).unwrap();
+    let col = csv.lines().next().unwrap().split(',').position(|c| c == column).unwrap();
+    let line = csv.lines().find(|l| l.starts_with(&format!("{step},")) && l.split(',').nth(2) == Some(entity)).unwrap();
+    line.split(',').nth(col).unwrap().parse().unwrap()
+}
+
+#[test]
+fn the_recording_holds_every_step_and_the_values_of_the_run() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("recording");
+    record(&dir, false);
+    let bytes = std::fs::read(dir.join("run.mcap")).unwrap();
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+    let steps = summary["steps"].as_u64().unwrap();
+    let dt = summary["dt"].as_f64().unwrap();
+
+    let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+    let mut schemas: BTreeMap<String, String> = BTreeMap::new();
+    let mut fates: BTreeMap<String, u64> = BTreeMap::new();
+    let mut checked = 0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let topic = m.channel.topic.clone();
+        *counts.entry(topic.clone()).or_default() += 1;
+        if let Some(s) = &m.channel.schema {
+            schemas.insert(topic.clone(), s.name.clone());
+        }
+        // The log time is the step's simulated time.
+        let step = (m.log_time as f64 / 1e9 / dt).round() as u64;
+        assert_eq!(m.log_time, (step as f64 * dt * 1e9).round() as u64, "{topic}: log time off the step grid");
+        match topic.as_str() {
+            "/truth/robot0" if step == 10 => {
+                let p = PoseInFrame::decode(&m.data[..]).unwrap().pose.unwrap().position.unwrap();
+                assert_eq!((p.x, p.y), (csv_value(&dir, 10, "robot0", "px"), csv_value(&dir, 10, "robot0", "py")));
+                checked += 1;
+            }
+            "/estimate/robot0" if step == 10 => {
+                let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+                assert_eq!(v["mean"]["px"].as_f64().unwrap(), csv_value(&dir, 10, "robot0", "est_px"));
+                assert_eq!(v["cov"]["xy"].as_f64().unwrap(), csv_value(&dir, 10, "robot0", "est_cxy"));
+                checked += 1;
+            }
+            "/plan/robot1" if step == 10 => {
+                let plan = PosesInFrame::decode(&m.data[..]).unwrap();
+                assert!(!plan.poses.is_empty());
+                checked += 1;
+            }
+            "/scene" => {
+                let update = SceneUpdate::decode(&m.data[..]).unwrap();
+                assert!(update.entities.iter().any(|e| e.id == "obstacle"), "step {step}: no obstacle in the scene");
+            }
+            "/comm" => {
+                let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+                for e in v["events"].as_array().unwrap() {
+                    *fates.entry(e["fate"].as_str().unwrap().to_string()).or_default() += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+    assert_eq!(checked, 3, "the step-10 messages were not all found");
+    let robots = summary["robots"].as_u64().unwrap();
+    let states = steps + 1; // the final state too
+    assert_eq!(counts["/truth/obstacle"], states);
+    assert_eq!(counts["/scene"], states);
+    for r in 0..robots {
+        assert_eq!(counts[&format!("/truth/robot{r}")], states, "robot {r}");
+        assert_eq!(counts[&format!("/estimate/robot{r}")], steps, "robot {r}");
+        assert_eq!(counts[&format!("/plan/robot{r}")], steps, "robot {r}");
+    }
+    assert_eq!(counts["/comm"], steps);
+    assert_eq!(counts["/particles"], 2);
+    assert_eq!(schemas["/scene"], "foxglove.SceneUpdate");
+    assert_eq!(schemas["/truth/robot0"], "foxglove.PoseInFrame");
+    assert_eq!(schemas["/plan/robot0"], "foxglove.PosesInFrame");
+    // The messages' fates are the links' own counts.
+    let total = &summary["comm"]["total"];
+    let n = |k: &str| fates.get(k).copied().unwrap_or(0);
+    assert_eq!(n("on_time") + n("delayed"), total["delivered"].as_u64().unwrap());
+    assert_eq!(n("delayed"), total["delayed"].as_u64().unwrap());
+    assert_eq!(n("dropped"), total["dropped"].as_u64().unwrap());
+    assert!(n("dropped") > 0 && n("delayed") > 0, "{fates:?}");
+
+    // The scenario is in the metadata, as the run resolved it.
+    let scenario = std::fs::read_to_string(dir.join("scenario.toml")).unwrap();
+    let mut found = false;
+    for r in mcap::read::LinearReader::new(&bytes).unwrap() {
+        if let mcap::records::Record::Metadata(m) = r.unwrap()
+            && m.name == "scenario"
+        {
+            assert_eq!(m.metadata["toml"], scenario);
+            assert_eq!(m.metadata["seed"], "2");
+            found = true;
+        }
+    }
+    assert!(found, "no scenario metadata");
+}
+
+#[test]
+fn the_recording_is_the_same_in_one_process_or_many() {
+    let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("recording-modes");
+    record(&root.join("in"), false);
+    record(&root.join("multi"), true);
+    let a = std::fs::read(root.join("in/run.mcap")).unwrap();
+    let b = std::fs::read(root.join("multi/run.mcap")).unwrap();
+    assert!(a.len() > 10_000);
+    assert!(a == b, "run.mcap differs between one process and many");
+}
