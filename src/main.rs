@@ -461,6 +461,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             write("summary.md", &md)?;
             write("summary.csv", &swarm::sweep::summary_csv(&rows))?;
             write("runs.csv", &swarm::sweep::runs_csv(&tasks, &results))?;
+            write("summary.html", &swarm::sweep::summary_html(&tasks, &results, &out)?)?;
             print!("{md}");
             if swarm::launch::stop_requested() {
                 return Err(anyhow::anyhow!(

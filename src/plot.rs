@@ -821,6 +821,109 @@ fn estimate_error_figure(runs: &[Run]) -> Figure {
     }
 }
 
+/// One line of an interval figure: its label and, per x value (as given on the command line),
+/// the mean and 95 % interval half-width of the y values there.
+pub type IntervalSeries = (String, Vec<(String, (f64, f64))>);
+
+/// A small SVG (as text, for inlining in a page): `title` against `x_desc`, each series' means
+/// joined by a line, with error bars of their 95 % intervals. The x values are placed by value when
+/// every one is a number, otherwise in first-seen order as categories.
+pub fn interval_svg(title: &str, x_desc: &str, series: &[IntervalSeries]) -> Result<String> {
+    register_font()?;
+    let mut xs: Vec<&str> = Vec::new();
+    for (_, pts) in series {
+        for (x, _) in pts {
+            if !xs.contains(&x.as_str()) {
+                xs.push(x);
+            }
+        }
+    }
+    let numeric: Option<Vec<f64>> = xs.iter().map(|x| x.parse::<f64>().ok().filter(|v| v.is_finite())).collect();
+    let place = |x: &str| -> f64 {
+        match &numeric {
+            Some(_) => x.parse().unwrap_or(f64::NAN),
+            None => xs.iter().position(|v| *v == x).map_or(f64::NAN, |i| i as f64),
+        }
+    };
+    let finite = |v: &f64| v.is_finite();
+    let all_x: Vec<f64> = xs.iter().map(|x| place(x)).filter(finite).collect();
+    let (x0, x1) = all_x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    let (x0, x1) = if x0.is_finite() && x1 > x0 { (x0, x1) } else { (x0.min(0.0) - 0.5, x1.max(0.0) + 0.5) };
+    let pad = 0.06 * (x1 - x0);
+    let ys = series.iter().flat_map(|(_, p)| p.iter().map(|(_, (m, ci))| m + if ci.is_finite() { *ci } else { 0.0 }));
+    let y1 = ys.filter(finite).fold(0.0f64, f64::max);
+    let ylo = series
+        .iter()
+        .flat_map(|(_, p)| p.iter().map(|(_, (m, ci))| m - if ci.is_finite() { *ci } else { 0.0 }))
+        .filter(finite)
+        .fold(0.0f64, f64::min);
+    let y1 = if y1 > ylo { y1 + 0.08 * (y1 - ylo) } else { ylo + 1.0 };
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (520, 360)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let titled = root.titled(title, (FONT, 18.0))?;
+        // The legend below the chart: a row per line (at most 6).
+        let legend_px = 2 * MARGIN + LEGEND_ROW as u32 * series.len().clamp(1, 6) as u32;
+        let (area, legend_area) = titled.split_vertically(titled.dim_in_pixel().1.saturating_sub(legend_px));
+        let mut chart = ChartBuilder::on(&area)
+            .margin(8)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d((x0 - pad)..(x1 + pad), ylo..y1)?;
+        let labels = xs.clone();
+        let categorical = numeric.is_none();
+        let x_label = move |v: &f64| {
+            if categorical {
+                let i = v.round();
+                if (v - i).abs() < 1e-9 && i >= 0.0 {
+                    labels.get(i as usize).map_or(String::new(), |s| s.to_string())
+                } else {
+                    String::new()
+                }
+            } else {
+                tick_label(v)
+            }
+        };
+        chart
+            .configure_mesh()
+            .x_desc(x_desc)
+            .axis_desc_style((FONT, 14.0))
+            .label_style((FONT, 12.0))
+            .x_label_formatter(&x_label)
+            .y_label_formatter(&tick_label)
+            .x_labels(if categorical { xs.len().max(2) * 4 + 1 } else { 8 })
+            .light_line_style(RGBColor(238, 238, 238))
+            .draw()?;
+        let mut legend = Vec::new();
+        for (i, (label, pts)) in series.iter().enumerate() {
+            let color = robot_color(i);
+            let mut p: Vec<(f64, f64, f64)> = pts
+                .iter()
+                .map(|(x, (m, ci))| (place(x), *m, *ci))
+                .filter(|(x, m, _)| x.is_finite() && m.is_finite())
+                .collect();
+            p.sort_by(|a, b| a.0.total_cmp(&b.0));
+            chart.draw_series(LineSeries::new(p.iter().map(|&(x, m, _)| (x, m)), color.stroke_width(2)))?;
+            // Error bars: the interval, with caps 2 % of the axis wide.
+            let cap = 0.01 * (x1 - x0 + 2.0 * pad);
+            for &(x, m, ci) in p.iter().filter(|(_, _, ci)| ci.is_finite()) {
+                let (lo, hi) = (m - ci, m + ci);
+                for seg in
+                    [vec![(x, lo), (x, hi)], vec![(x - cap, lo), (x + cap, lo)], vec![(x - cap, hi), (x + cap, hi)]]
+                {
+                    chart.plotting_area().draw(&PathElement::new(seg, color.stroke_width(1)))?;
+                }
+            }
+            chart.draw_series(p.iter().map(|&(x, m, _)| Circle::new((x, m), 3, color.filled())))?;
+            legend.push((Glyph::Line { color: color.to_rgba(), width: 2, dash: Dash::Solid }, label.clone()));
+        }
+        draw_legend(&legend_area, &legend)?;
+        root.present()?;
+    }
+    Ok(svg)
+}
+
 /// One mode's line of the scale figure: its name, (robots, median step us) and fitted exponent.
 pub type ScaleSeries<'a> = (&'a str, Vec<(usize, f64)>, Option<f64>);
 

@@ -32,6 +32,8 @@ pub struct Task {
     pub dir: String,
     /// The resolved scenario (seed included).
     pub scenario: Scenario,
+    /// Its grid point: the `KEY=VALUE` assignments of the `--grid` axes, in axis order.
+    pub point: Vec<String>,
 }
 
 /// The cartesian product of `grid` (`KEY=V1,V2,...` each) over the scenario
@@ -101,6 +103,7 @@ pub fn tasks(
                 label: label.clone(),
                 dir: format!("{stem}-seed{seed}"),
                 scenario: Scenario { seed, ..base.clone() },
+                point: p.to_vec(),
             });
         }
     }
@@ -337,6 +340,112 @@ pub fn runs_csv(tasks: &[Task], results: &[anyhow::Result<Summary>]) -> String {
         csv.push('\n');
     }
     csv
+}
+
+/// Escapes text for HTML.
+fn html_escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+}
+
+/// `summary.html`: the summary table, each row linking to its runs' replay
+/// pages (those that have one), and one figure per metric and grid axis:
+/// the metric's mean with its 95 % interval against the axis, one line per
+/// scenario and combination of the other axes. Self-contained: no script, no network.
+pub fn summary_html(tasks: &[Task], results: &[anyhow::Result<Summary>], out: &Path) -> anyhow::Result<String> {
+    let rows: Vec<(String, Option<Summary>)> =
+        tasks.iter().zip(results).map(|(t, r)| (t.label.clone(), r.as_ref().ok().cloned())).collect();
+    let groups = group_stats(&rows);
+    let mut html = String::from(
+        "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>swarm sweep</title>\n<style>\n\
+         body { font: 14px/1.4 system-ui, sans-serif; margin: 16px; color: #1a1a1a; }\n\
+         table { border-collapse: collapse; font-variant-numeric: tabular-nums; }\n\
+         td, th { border: 1px solid #ccc; padding: 3px 8px; text-align: left; vertical-align: top; }\n\
+         th { background: #f2f2f2; }\n td.runs a { margin-right: 6px; }\n\
+         .figures { display: flex; flex-wrap: wrap; gap: 12px; }\n a { color: #0b57d0; }\n\
+         </style>\n</head>\n<body>\n<h1>Sweep summary</h1>\n",
+    );
+    let _ = writeln!(
+        html,
+        "<p>{} runs in {} groups; mean &plusmn; 95 % confidence interval over the seeds. Each run links to its replay page.</p>",
+        tasks.len(),
+        groups.len()
+    );
+    html.push_str("<div style=\"overflow-x: auto\">\n<table>\n<tr><th>scenario</th><th>n</th><th>failed</th><th>margin violated</th><th>reached goal</th>");
+    for (name, _) in METRICS {
+        let _ = write!(html, "<th>{}</th>", html_escape(name));
+    }
+    html.push_str("<th>runs</th></tr>\n");
+    for g in &groups {
+        let _ = write!(
+            html,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}/{}</td><td>{}/{}</td>",
+            html_escape(&g.label),
+            g.n,
+            g.failed,
+            g.violated,
+            g.n,
+            g.reached,
+            g.n
+        );
+        for (m, ci) in &g.metrics {
+            let _ = write!(html, "<td>{}</td>", html_escape(&cell(*m, *ci)));
+        }
+        html.push_str("<td class=\"runs\">");
+        for t in tasks.iter().filter(|t| t.label == g.label) {
+            if out.join(&t.dir).join("replay.html").is_file() {
+                let _ = write!(html, "<a href=\"{}/replay.html\">seed {}</a>", html_escape(&t.dir), t.scenario.seed);
+            }
+        }
+        html.push_str("</td></tr>\n");
+    }
+    html.push_str("</table>\n</div>\n");
+    // One figure per metric and axis.
+    let axes: Vec<String> = {
+        let mut keys: Vec<String> = Vec::new();
+        for t in tasks {
+            for a in &t.point {
+                let key = a.split_once('=').map_or(a.as_str(), |(k, _)| k).to_string();
+                if !keys.contains(&key) {
+                    keys.push(key);
+                }
+            }
+        }
+        keys
+    };
+    for axis in &axes {
+        let _ = writeln!(html, "<h2>Against {}</h2>\n<div class=\"figures\">", html_escape(axis));
+        for (name, metric) in &METRICS {
+            // Lines: the scenario and the other axes' values; points: this axis' values.
+            let mut lines: Vec<(String, Vec<(String, Vec<f64>)>)> = Vec::new();
+            for (t, r) in tasks.iter().zip(results) {
+                let Ok(summary) = r else { continue };
+                let Some(v) = metric(summary) else { continue };
+                let value = t.point.iter().find_map(|a| a.strip_prefix(&format!("{axis}="))).unwrap_or("");
+                let others: Vec<&str> =
+                    t.point.iter().filter(|a| !a.starts_with(&format!("{axis}="))).map(String::as_str).collect();
+                let line = std::iter::once(t.scenario.name.as_str()).chain(others).collect::<Vec<_>>().join(" ");
+                let l = match lines.iter_mut().find(|(n, _)| *n == line) {
+                    Some(l) => l,
+                    None => {
+                        lines.push((line, Vec::new()));
+                        lines.last_mut().expect("just pushed")
+                    }
+                };
+                match l.1.iter_mut().find(|(x, _)| x == value) {
+                    Some((_, vs)) => vs.push(v),
+                    None => l.1.push((value.to_string(), vec![v])),
+                }
+            }
+            let series: Vec<crate::plot::IntervalSeries> = lines
+                .into_iter()
+                .map(|(label, pts)| (label, pts.into_iter().map(|(x, vs)| (x, mean_ci(&vs))).collect()))
+                .collect();
+            html.push_str(&crate::plot::interval_svg(name, axis, &series)?);
+        }
+        html.push_str("</div>\n");
+    }
+    html.push_str("</body>\n</html>\n");
+    Ok(html)
 }
 
 fn flatten(prefix: &str, v: &serde_json::Value) -> Vec<(String, String)> {

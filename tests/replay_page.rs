@@ -96,6 +96,39 @@ fn plot_writes_the_page_again_from_the_run_directory() {
     }
 }
 
+#[test]
+fn a_sweep_summary_page_links_every_run_and_plots_every_metric_against_every_axis() {
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sweep-summary");
+    let _ = std::fs::remove_dir_all(&out);
+    let st = swarm()
+        .args(["sweep", "configs/case4.toml", "--seeds", "0..2", "--jobs", "2", "--out"])
+        .arg(&out)
+        .args(["--grid", "comm.drop_probability=0,0.5", "--grid", "comm.delay_steps=0,1"])
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let html = std::fs::read_to_string(out.join("summary.html")).unwrap();
+    for label in ["comm.drop_probability=0 comm.delay_steps=0", "comm.drop_probability=0.5 comm.delay_steps=1"] {
+        assert!(html.contains(&format!("<td>case4 {label}</td>")), "no row for {label}");
+    }
+    // Every link leads to a replay page that exists: 4 grid points x 2 seeds.
+    let links: Vec<&str> = html.split("href=\"").skip(1).map(|s| &s[..s.find('"').unwrap()]).collect();
+    assert_eq!(links.len(), 8, "{links:?}");
+    for l in &links {
+        assert!(out.join(l).is_file(), "{l} does not exist");
+    }
+    // Six metrics against each of the two axes, each a figure with its error bars.
+    assert_eq!(html.matches("<svg").count(), 2 * 6);
+    assert!(
+        html.contains("<h2>Against comm.drop_probability</h2>") && html.contains("<h2>Against comm.delay_steps</h2>")
+    );
+    for pattern in ["http://", "https://", "<script"] {
+        let outside_svg: String = html.split("<svg").map(|s| s.split("</svg>").last().unwrap()).collect();
+        assert!(!outside_svg.contains(pattern), "summary.html refers to {pattern}");
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Chromium over the DevTools protocol
 // ---------------------------------------------------------------------------------------------
