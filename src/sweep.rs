@@ -342,6 +342,9 @@ pub fn runs_csv(tasks: &[Task], results: &[anyhow::Result<Summary>]) -> String {
     csv
 }
 
+/// One line's values along an axis: (axis value, the metric of each run there).
+type AxisSamples = Vec<(String, Vec<f64>)>;
+
 /// Escapes text for HTML.
 fn html_escape(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
@@ -416,7 +419,7 @@ pub fn summary_html(tasks: &[Task], results: &[anyhow::Result<Summary>], out: &P
         let _ = writeln!(html, "<h2>Against {}</h2>\n<div class=\"figures\">", html_escape(axis));
         for (name, metric) in &METRICS {
             // Lines: the scenario and the other axes' values; points: this axis' values.
-            let mut lines: Vec<(String, Vec<(String, Vec<f64>)>)> = Vec::new();
+            let mut lines: Vec<(String, AxisSamples)> = Vec::new();
             for (t, r) in tasks.iter().zip(results) {
                 let Ok(summary) = r else { continue };
                 let Some(v) = metric(summary) else { continue };
