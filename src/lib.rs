@@ -9,6 +9,7 @@ pub mod recording;
 pub mod replay;
 pub mod rundir;
 pub mod scale;
+pub mod shard;
 pub mod sim;
 pub mod study;
 pub mod sweep;

@@ -59,7 +59,11 @@ enum Command {
     #[command(
         after_help = "Writes DIR/<scenario>[-<grid point>]-seed<N>/ per run, DIR/runs.csv (one row per run, every summary field),\nDIR/summary.csv and DIR/summary.md (per scenario and grid point: n, margin-violation rate, goal rate, and\nmean with 95% confidence interval of path length (m), time to goal (s), min distance (m), estimation RMSE (m),\nestimation NEES (2 = consistent filter), MPC solve time (us)). Resumable: runs whose directory already holds complete outputs of the same resolved\nscenario are not run again, so an interrupted sweep (Ctrl-C: the runs in progress finish, a second Ctrl-C stops at once) finishes the rest when started again.\nExample: swarm sweep configs/case4.toml --seeds 0..10 --grid comm.drop_probability=0,0.5 --grid comm.delay_steps=0,5"
     )]
+    #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
     Sweep {
+        /// `merge`: combine the shards of a sweep run on a cluster.
+        #[command(subcommand)]
+        action: Option<SweepAction>,
         /// Scenario TOML files.
         #[arg(required = true)]
         scenarios: Vec<PathBuf>,
@@ -78,6 +82,12 @@ enum Command {
         /// Output directory.
         #[arg(long, default_value = "runs/sweep")]
         out: PathBuf,
+        /// Run only shard I of N: the runs whose index in the sweep's order (scenario, grid point,
+        /// seed) is I modulo N; DIR gets them and a shard.json. Default: from a Slurm job array
+        /// (SLURM_ARRAY_TASK_ID, SLURM_ARRAY_TASK_COUNT) or a Kubernetes Indexed Job
+        /// (JOB_COMPLETION_INDEX, SWARM_SHARD_COUNT), else the whole sweep.
+        #[arg(long, value_name = "I/N", value_parser = swarm::shard::Shard::parse)]
+        shard: Option<swarm::shard::Shard>,
     },
     /// Measure whether `mpc.tightening = "chance"` delivers the collision risk it is asked for:
     /// each scenario at each --risks with the chance constraint and at each --alphas with the
@@ -346,6 +356,22 @@ fn log_filter() -> tracing_subscriber::filter::Targets {
 }
 
 /// Invalid input (exit code 2), as opposed to a runtime failure (exit code 1).
+/// What `swarm sweep` can do besides running a sweep.
+#[derive(Subcommand, Debug)]
+enum SweepAction {
+    /// Check that shard directories (of `swarm sweep --shard I/N`) hold every run of one sweep,
+    /// by one program, exactly once, and write runs.csv, summary.csv and summary.md of the whole
+    /// sweep; otherwise exit 2 naming what is missing or duplicated.
+    Merge {
+        /// The shards' output directories.
+        #[arg(required = true)]
+        shards: Vec<PathBuf>,
+        /// Where to write the merged tables.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
 #[derive(Debug)]
 struct InvalidInput(String);
 
@@ -434,7 +460,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string(&p.solve()).context("encoding the solution")?);
             Ok(())
         }
-        Command::Sweep { scenarios, seeds, grid, multi_process, jobs, out } => {
+        Command::Sweep { action: Some(SweepAction::Merge { shards, out }), .. } => {
+            output_dir("--out", &out)?;
+            let merged = swarm::shard::merge(&shards).map_err(|e| match e.downcast::<swarm::shard::MergeError>() {
+                Ok(m) => anyhow::Error::new(InvalidInput(m.0)),
+                Err(e) => e,
+            })?;
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let runs: Vec<(String, String)> =
+                merged.iter().map(|(l, d, _)| (l.clone(), d.display().to_string())).collect();
+            let results: Vec<anyhow::Result<swarm_world::record::Summary>> =
+                merged.iter().map(|(_, _, s)| Ok(s.clone())).collect();
+            let rows: Vec<(String, Option<swarm_world::record::Summary>)> =
+                merged.into_iter().map(|(l, _, s)| (l, Some(s))).collect();
+            let md = swarm::sweep::summary_table(&rows);
+            let write = |name: &str, text: &str| {
+                std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
+            };
+            write("summary.md", &md)?;
+            write("summary.csv", &swarm::sweep::summary_csv(&rows))?;
+            write("runs.csv", &swarm::sweep::runs_csv_of(&runs, &results))?;
+            print!("{md}");
+            Ok(())
+        }
+        Command::Sweep { action: None, scenarios, seeds, grid, multi_process, jobs, out, shard } => {
             // Ctrl-C lets the runs in progress finish and leaves the rest for the next invocation.
             swarm::launch::stop_flag_forceable()?;
             let range = parse_seed_range(&seeds).map_err(InvalidInput)?;
@@ -448,8 +497,27 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             for n in &notes {
                 eprintln!("note: {n}");
             }
+            let shard = match shard {
+                Some(s) => Some(s),
+                None => {
+                    let s = swarm::shard::Shard::from_env(|k| std::env::var(k).ok()).map_err(InvalidInput)?;
+                    if let Some(s) = s {
+                        eprintln!("note: shard {}/{} of the sweep, from the scheduler's environment", s.index, s.count);
+                    }
+                    s
+                }
+            };
             let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let tasks = match shard {
+                None => tasks,
+                Some(shard) => {
+                    let (mine, file) = swarm::shard::select(&tasks, shard);
+                    // Before running: a shard killed mid-way still says what it is.
+                    swarm::shard::write_shard_file(&out, &file)?;
+                    mine
+                }
+            };
             let results = swarm::sweep::run_all(&tasks, jobs, &out, multi_process);
             let rows: Vec<(String, Option<swarm_world::record::Summary>)> =
                 tasks.iter().zip(&results).map(|(t, r)| (t.label.clone(), r.as_ref().ok().cloned())).collect();

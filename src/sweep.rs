@@ -319,6 +319,12 @@ pub fn summary_csv(rows: &[(String, Option<Summary>)]) -> String {
 /// One row per run: its label, directory, outcome, and every summary field
 /// (nested fields joined with '_'; per-link lists left to each summary.json).
 pub fn runs_csv(tasks: &[Task], results: &[anyhow::Result<Summary>]) -> String {
+    let runs: Vec<(String, String)> = tasks.iter().map(|t| (t.label.clone(), t.dir.clone())).collect();
+    runs_csv_of(&runs, results)
+}
+
+/// [`runs_csv`] of runs given as (label, directory).
+pub fn runs_csv_of(runs: &[(String, String)], results: &[anyhow::Result<Summary>]) -> String {
     let flat: Vec<Option<Vec<(String, String)>>> = results
         .iter()
         .map(|r| r.as_ref().ok().and_then(|s| serde_json::to_value(s).ok()).map(|v| flatten("", &v)))
@@ -326,12 +332,12 @@ pub fn runs_csv(tasks: &[Task], results: &[anyhow::Result<Summary>]) -> String {
     let columns: Vec<String> =
         flat.iter().flatten().next().map(|f| f.iter().map(|(k, _)| k.clone()).collect()).unwrap_or_default();
     let mut csv = format!("label,dir,outcome,{}\n", columns.join(","));
-    for ((t, r), f) in tasks.iter().zip(results).zip(&flat) {
+    for (((label, dir), r), f) in runs.iter().zip(results).zip(&flat) {
         let outcome = match r {
             Ok(_) => "ok".to_string(),
             Err(e) => csv_field(&format!("failed: {e:#}")),
         };
-        let _ = write!(csv, "{},{},{outcome}", csv_field(&t.label), csv_field(&t.dir));
+        let _ = write!(csv, "{},{},{outcome}", csv_field(label), csv_field(dir));
         let values: Vec<(String, String)> = f.clone().unwrap_or_default();
         for c in &columns {
             let v = values.iter().find(|(k, _)| k == c).map_or(String::new(), |(_, v)| csv_field(v));
