@@ -153,11 +153,17 @@ pub fn run_multi_process_reporting(
             crate::write_replay_page(dir, s)?;
             Ok(Outcome { summary, particles, mpc_instances: Vec::new(), plans })
         }
-        (Some(summary), Some(e)) => Err(e.context(format!(
-            "run incomplete after {} steps; partial outputs in {}",
-            summary.steps,
-            dir.display()
-        ))),
+        (Some(summary), Some(e)) => {
+            // Best effort: the page of what was recorded (marked incomplete) helps find why.
+            if let Err(page) = crate::write_replay_page(dir, s) {
+                eprintln!("note: no replay page for the incomplete run: {page:#}");
+            }
+            Err(e.context(format!(
+                "run incomplete after {} steps; partial outputs in {}",
+                summary.steps,
+                dir.display()
+            )))
+        }
         (None, Some(e)) => Err(e),
         (None, None) => Err(anyhow!("the world process ended without writing {}", summary_path.display())),
     }

@@ -564,7 +564,15 @@ where
     DB::ErrorType: 'static,
 {
     let rows = ((area.dim_in_pixel().1 as i32 - 2 * MARGIN as i32) / LEGEND_ROW).max(1) as usize;
-    for (i, (glyph, label)) in entries.iter().take(rows).enumerate() {
+    // What does not fit is said, not dropped silently.
+    let more = entries.len().saturating_sub(rows);
+    let shown = if more > 0 { rows - 1 } else { rows };
+    if more > 0 {
+        let y = MARGIN as i32 + LEGEND_ROW * shown as i32 + LEGEND_ROW / 2;
+        let text = format!("... and {} more", more + 1);
+        area.draw(&Text::new(text, (44, y - 8), (FONT, LABEL_SIZE).into_font().color(&LEGEND_COLOR)))?;
+    }
+    for (i, (glyph, label)) in entries.iter().take(shown).enumerate() {
         let y = MARGIN as i32 + LEGEND_ROW * i as i32 + LEGEND_ROW / 2;
         let (x0, x1) = (8, 36);
         match *glyph {

@@ -47,7 +47,7 @@ fn fate_name(f: Fate) -> &'static str {
 fn fate_color(f: Fate) -> Color {
     match f {
         Fate::OnTime => rgba(40, 120, 60, 0.6),
-        Fate::Delayed => rgba(184, 110, 0, 1.0),
+        Fate::Delayed => rgba(154, 92, 0, 1.0),
         Fate::Dropped => rgba(200, 30, 30, 1.0),
         Fate::TooLate => rgba(123, 63, 160, 1.0),
     }
@@ -129,8 +129,18 @@ fn sphere(x: f64, y: f64, size: f64, color: Color) -> SpherePrimitive {
     }
 }
 
-fn entity(ns: u64, id: impl Into<String>) -> SceneEntity {
-    SceneEntity { timestamp: Some(timestamp(ns)), frame_id: FRAME.into(), id: id.into(), ..SceneEntity::default() }
+/// An entity of one step: it lives `life_ns` (one step), so what is not drawn again at the
+/// next step (a lost robot, the particles of a logged step) disappears, and seeking shows
+/// exactly the current step.
+fn entity(ns: u64, life_ns: u64, id: impl Into<String>) -> SceneEntity {
+    let life = foxglove::messages::Duration::new((life_ns / 1_000_000_000) as i32, (life_ns % 1_000_000_000) as u32);
+    SceneEntity {
+        timestamp: Some(timestamp(ns)),
+        frame_id: FRAME.into(),
+        id: id.into(),
+        lifetime: Some(life),
+        ..SceneEntity::default()
+    }
 }
 
 /// Writes the recording of the run in `dir` to `out`.
@@ -210,6 +220,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
     writer
         .write_metadata("summary", BTreeMap::from([("json".to_string(), serde_json::to_string_pretty(&outcome)?)]))?;
 
+    let life = nanos(1, s.dt);
     for (k, at) in rows.iter().enumerate() {
         let ns = nanos(k, s.dt);
         let ts = Some(timestamp(ns));
@@ -223,7 +234,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
                 &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, vy.atan2(vx))) },
                 ns,
             );
-            let mut e = entity(ns, "obstacle");
+            let mut e = entity(ns, life, "obstacle");
             e.spheres.push(sphere(x, y, 2.0, rgba(34, 34, 34, 1.0)));
             let circle = (0..=64)
                 .map(|i| {
@@ -240,7 +251,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
                 &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, vy.atan2(vx))) },
                 ns,
             );
-            let mut e = entity(ns, format!("robot/{r}"));
+            let mut e = entity(ns, life, format!("robot/{r}"));
             e.spheres.push(sphere(x, y, if r == 0 { 3.0 } else { 2.0 }, robot_rgba(r, 1.0)));
             e.texts.push(TextPrimitive {
                 pose: Some(pose(x + 2.0, y + 2.0, 0.0)),
@@ -261,7 +272,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
                     "cov": {"xx": xx, "xy": xy, "yy": yy},
                 });
                 estimates[r].log_with_meta(msg.to_string().as_bytes(), foxglove::PartialMetadata::with_log_time(ns));
-                let mut e = entity(ns, format!("estimate/{r}"));
+                let mut e = entity(ns, life, format!("estimate/{r}"));
                 let color = robot_rgba(r, if r == 0 { 1.0 } else { 0.6 });
                 e.lines.push(line(
                     line_primitive::Type::LineStrip,
@@ -280,7 +291,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
                     },
                     ns,
                 );
-                let mut e = entity(ns, format!("plan/{r}"));
+                let mut e = entity(ns, life, format!("plan/{r}"));
                 let points = std::iter::once(point(x, y)).chain(plan.iter().map(|&(px, py)| point(px, py))).collect();
                 e.lines.push(line(
                     line_primitive::Type::LineStrip,
@@ -292,7 +303,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
             }
         }
         // The step's messages: one line per message, coloured by its fate.
-        let mut msgs = entity(ns, "messages");
+        let mut msgs = entity(ns, life, "messages");
         let mut list = line(line_primitive::Type::LineList, Vec::new(), rgba(0, 0, 0, 1.0), 1.0);
         let mut fates = Vec::new();
         for e in &events[k] {
@@ -310,14 +321,12 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
                 foxglove::PartialMetadata::with_log_time(ns),
             );
         }
-        if k == 0 {
-            let mut e = entity(ns, "goal");
-            e.spheres.push(sphere(s.main.goal[0], s.main.goal[1], 2.0, robot_rgba(0, 0.5)));
-            update.entities.push(e);
-        }
+        let mut e = entity(ns, life, "goal");
+        e.spheres.push(sphere(s.main.goal[0], s.main.goal[1], 2.0, robot_rgba(0, 0.5)));
+        update.entities.push(e);
         scene.log_with_time(&update, ns);
         if let Some(ps) = particles.get(&(k as u64)) {
-            let mut e = entity(ns, "particles");
+            let mut e = entity(ns, life, "particles");
             e.spheres = ps.iter().map(|&(px, py)| sphere(px, py, 0.3, rgba(224, 120, 0, 0.6))).collect();
             particle_channel.log_with_time(&SceneUpdate { entities: vec![e], ..SceneUpdate::default() }, ns);
         }

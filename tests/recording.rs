@@ -66,7 +66,19 @@ fn the_recording_holds_every_step_and_the_values_of_the_run() {
             }
             "/plan/robot1" if step == 10 => {
                 let plan = PosesInFrame::decode(&m.data[..]).unwrap();
-                assert!(!plan.poses.is_empty());
+                let csv = std::fs::read_to_string(dir.join("plans.csv")).unwrap();
+                let want: Vec<(f64, f64)> = csv
+                    .lines()
+                    .filter(|l| l.starts_with("10,1,"))
+                    .map(|l| {
+                        let f: Vec<&str> = l.split(',').collect();
+                        (f[3].parse().unwrap(), f[4].parse().unwrap())
+                    })
+                    .collect();
+                let got: Vec<(f64, f64)> =
+                    plan.poses.iter().map(|p| p.position.as_ref().map(|v| (v.x, v.y)).unwrap()).collect();
+                assert!(!want.is_empty());
+                assert_eq!(got, want, "robot 1's step-10 plan against plans.csv");
                 checked += 1;
             }
             "/scene" => {
@@ -75,7 +87,9 @@ fn the_recording_holds_every_step_and_the_values_of_the_run() {
             }
             "/comm" => {
                 let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+                assert_eq!(v["step"].as_u64(), Some(step), "/comm at the wrong time");
                 for e in v["events"].as_array().unwrap() {
+                    assert!(e["taken"].as_u64().unwrap() <= step);
                     *fates.entry(e["fate"].as_str().unwrap().to_string()).or_default() += 1;
                 }
             }
@@ -103,6 +117,7 @@ fn the_recording_holds_every_step_and_the_values_of_the_run() {
     assert_eq!(n("on_time") + n("delayed"), total["delivered"].as_u64().unwrap());
     assert_eq!(n("delayed"), total["delayed"].as_u64().unwrap());
     assert_eq!(n("dropped"), total["dropped"].as_u64().unwrap());
+    assert_eq!(n("too_late"), total["too_late"].as_u64().unwrap());
     assert!(n("dropped") > 0 && n("delayed") > 0, "{fates:?}");
 
     // The scenario is in the metadata, as the run resolved it.

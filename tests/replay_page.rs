@@ -58,18 +58,38 @@ fn the_messages_drawn_are_the_ones_the_robots_links_counted() {
         let dir = root.join(name);
         faulty_run(&dir, &extra);
         let data = page_data(&dir);
-        let total = &read_json(&dir.join("summary.json"))["comm"]["total"];
+        let comm = read_json(&dir.join("summary.json"))["comm"].clone();
+        // Per directed link: the page's fates against the receiver's own counters.
+        let mut per_link: std::collections::BTreeMap<(u64, u64), [u64; 4]> = Default::default();
         let mut fates = [0u64; 4];
-        for step in data["comm"].as_array().unwrap() {
-            for e in step.as_array().unwrap().chunks(4) {
-                fates[e[3].as_u64().unwrap() as usize] += 1;
+        for (step, events) in data["comm"].as_array().unwrap().iter().enumerate() {
+            for e in events.as_array().unwrap().chunks(4) {
+                let (from, to, taken, fate) =
+                    (e[0].as_u64().unwrap(), e[1].as_u64().unwrap(), e[2].as_u64().unwrap(), e[3].as_u64().unwrap());
+                // Drawn at the step it arrived or was lost: never before it was taken, on time only at it.
+                assert!(taken <= step as u64, "{name}: a message of step {taken} drawn at step {step}");
+                assert_eq!(
+                    fate == 0 || fate == 2,
+                    taken == step as u64,
+                    "{name}: fate {fate} of step {taken} at {step}"
+                );
+                per_link.entry((from, to)).or_default()[fate as usize] += 1;
+                fates[fate as usize] += 1;
             }
         }
-        let got =
-            json!({"delivered": fates[0] + fates[1], "delayed": fates[1], "dropped": fates[2], "too_late": fates[3]});
-        let want = json!({"delivered": total["delivered"], "delayed": total["delayed"], "dropped": total["dropped"], "too_late": total["too_late"]});
-        assert_eq!(got, want, "{name}: the page's messages against summary.json's link counters");
-        assert!(fates[2] > 0 && fates[0] > 0, "{name}: {fates:?}");
+        let links = comm["links"].as_array().unwrap();
+        assert_eq!(per_link.len(), links.len(), "{name}: links");
+        for l in links {
+            let key = (l["from"].as_u64().unwrap(), l["to"].as_u64().unwrap());
+            let f = per_link.get(&key).copied().unwrap_or_default();
+            let got = json!({"delivered": f[0] + f[1], "delayed": f[1], "dropped": f[2], "too_late": f[3]});
+            let want = json!({"delivered": l["delivered"], "delayed": l["delayed"], "dropped": l["dropped"], "too_late": l["too_late"]});
+            assert_eq!(got, want, "{name}: link {key:?}: the page's messages against the receiver's counters");
+        }
+        assert!(fates[0] > 0 && fates[1] > 0 && fates[2] > 0, "{name}: {fates:?}");
+        if name == "bursty" {
+            assert!(fates[3] > 0, "{name}: no message arrived too late: {fates:?}");
+        }
         // Plans: every robot's, every step but the last (the final state has none).
         let steps = data["steps"].as_u64().unwrap() as usize;
         for (r, plans) in data["plans"].as_array().unwrap().iter().enumerate() {
@@ -337,15 +357,18 @@ fn http_get(port: u16, path: &str) -> String {
 }
 
 /// The scene canvas: its size, how many pixels are not background, how many
-/// colours, and a hash of its pixels (FNV-1a).
+/// colours, how many are exactly the main robot's and the obstacle's colours
+/// (the grid alone has neither), and a hash of its pixels (FNV-1a).
 const FRAME: &str = r#"(() => {
   const c = document.getElementById("scene"), d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
-  let inked = 0, h = 2166136261; const colours = new Set();
+  let inked = 0, main = 0, obstacle = 0, h = 2166136261; const colours = new Set();
   for (let i = 0; i < d.length; i += 4) {
+    if (d[i] === 0x1f && d[i + 1] === 0x5e && d[i + 2] === 0xaa) main++;
+    if (d[i] === 0x22 && d[i + 1] === 0x22 && d[i + 2] === 0x22) obstacle++;
     if (d[i] !== 255 || d[i + 1] !== 255 || d[i + 2] !== 255) { inked++; colours.add((d[i] << 16) | (d[i + 1] << 8) | d[i + 2]); }
     h = Math.imul(h ^ d[i] ^ (d[i + 1] << 8) ^ (d[i + 2] << 16), 16777619) >>> 0;
   }
-  return { width: c.width, height: c.height, inked, colours: colours.size, hash: h };
+  return { width: c.width, height: c.height, inked, main, obstacle, colours: colours.size, hash: h };
 })()"#;
 
 fn rect_of(b: &mut Browser, selector: &str) -> [f64; 4] {
@@ -392,6 +415,11 @@ fn the_page_works_in_a_real_browser() {
     assert!(w >= 400.0 && h >= 400.0, "scene is {w} x {h}");
     assert!(f0["inked"].as_f64().unwrap() > 0.01 * w * h, "the scene is blank: {f0}");
     assert!(f0["colours"].as_u64().unwrap() > 10, "the scene has few colours: {f0}");
+    // The main robot (its path and dot) and the obstacle are drawn, not only the grid.
+    assert!(
+        f0["main"].as_u64().unwrap() > 100 && f0["obstacle"].as_u64().unwrap() > 50,
+        "no robot or obstacle drawn: {f0}"
+    );
     let scene = rect_of(&mut b, "#scene");
     std::fs::write(out.join("page-step0.png"), b.screenshot(None)).unwrap();
     let shot0 = b.screenshot(Some(scene));
@@ -446,6 +474,15 @@ fn the_page_works_in_a_real_browser() {
     b.click(x + cw / 2.0, y + ch / 2.0);
     assert_eq!(b.eval(FRAME)["hash"], f10["hash"], "showing the paths again did not restore the frame");
 
+    // The keyboard toggles a layer too: space on a focused check box (and does not play).
+    b.eval("document.getElementById('layer-estimates').focus()");
+    b.key(" ", "Space", 32);
+    assert_eq!(b.eval("document.getElementById('layer-estimates').checked"), json!(false));
+    assert_eq!(b.eval("document.getElementById('play').getAttribute('aria-label')"), json!("Play"));
+    assert_ne!(b.eval(FRAME)["hash"], f10["hash"], "hiding the estimates did not change the frame");
+    b.key(" ", "Space", 32);
+    assert_eq!(b.eval("document.getElementById('layer-estimates').checked"), json!(true));
+
     // Hovering the main robot names it.
     let at = b.eval(
         "(() => { const s = robotState(0, 10), [x, y] = toScreen(s.px, s.py), r = document.getElementById('scene').getBoundingClientRect(); return [r.x + x * r.width / document.getElementById('scene').width, r.y + y * r.height / document.getElementById('scene').height]; })()",
@@ -466,6 +503,16 @@ fn the_page_works_in_a_real_browser() {
     }
     b.key(" ", "Space", 32);
     assert_eq!(b.eval("document.getElementById('play').getAttribute('aria-label')"), json!("Play"));
+
+    // Clicking the slider's track at three quarters moves there, and the frame with it.
+    let before = b.eval(FRAME);
+    let [sx, sy, sw, sh] = rect_of(&mut b, "#slider");
+    b.click(sx + 0.75 * sw, sy + sh / 2.0);
+    let at: u64 = b.eval("document.getElementById('slider').value").as_str().unwrap().parse().unwrap();
+    assert!((25..=40).contains(&at), "a click at 3/4 of the slider went to step {at}");
+    let info = b.eval("document.getElementById('stepinfo').textContent");
+    assert_eq!(info.as_str().unwrap().split(' ').nth(1), Some(at.to_string().as_str()), "{info}");
+    assert_ne!(b.eval(FRAME)["hash"], before["hash"], "clicking the slider did not change the frame");
 
     let errors = b.errors();
     assert!(errors.is_empty(), "the page raised JavaScript errors: {errors:?}");

@@ -11,6 +11,7 @@ pub mod rng;
 pub mod sensor;
 pub mod stats;
 pub mod transport;
+pub mod wire;
 
 /// A 2-D vector (m, m/s or m/s^2 depending on use).
 pub type Vec2 = nalgebra::Vector2<f64>;
