@@ -3,6 +3,7 @@
 
 pub mod calibrate;
 pub mod launch;
+pub mod net;
 pub mod page;
 pub mod plot;
 pub mod recording;
@@ -67,6 +68,17 @@ pub fn load_scenario_overridden(path: Option<&Path>, sets: &[String], flag: &str
     let mut s = s;
     s.validate().map_err(|e| ScenarioError::Config(origin.clone(), e))?;
     // Generated observers become listed ones; checked again with them in place.
+    s.expand_swarm();
+    s.validate().map_err(|e| ScenarioError::Config(origin, e))?;
+    Ok(s)
+}
+
+/// A resolved scenario sent as TOML text (e.g. by the world to a robot that joins), validated.
+pub fn scenario_from_str(text: &str) -> Result<Scenario, ScenarioError> {
+    let origin = "the world's scenario".to_string();
+    let mut s: Scenario =
+        toml::from_str(text).map_err(|e| ScenarioError::Config(origin.clone(), ConfigError::Parse(e.to_string())))?;
+    s.validate().map_err(|e| ScenarioError::Config(origin.clone(), e))?;
     s.expand_swarm();
     s.validate().map_err(|e| ScenarioError::Config(origin, e))?;
     Ok(s)

@@ -46,6 +46,9 @@ enum Command {
         /// (`output.mcap = true`).
         #[arg(long)]
         mcap: bool,
+        /// Between the processes: iceoryx2 shared memory, or Zenoh over loopback TCP (as between hosts).
+        #[arg(long, value_enum, default_value_t = Transport::Iceoryx2, conflicts_with = "in_process")]
+        transport: Transport,
     },
     /// Solve one main-robot MPC instance given as JSON; print the solution as JSON.
     Mpc {
@@ -158,26 +161,58 @@ enum Command {
         /// A run directory written by `swarm run` or `swarm sweep`.
         run: PathBuf,
     },
-    /// (internal) The world process of a multi-process run.
-    #[command(hide = true)]
+    /// The world of a run: over Zenoh (`--transport zenoh`) it listens for robots on other hosts
+    /// and writes the run directory; with iceoryx2 it is the world process that `swarm run` starts.
+    #[command(
+        after_help = "Over Zenoh: swarm world SCENARIO --transport zenoh --listen tcp/ADDR:PORT [--key KEY] [--out DIR]\nprints the key and the command that starts each robot (swarm agent --id K --transport zenoh\n--connect tcp/ADDR:PORT --key KEY); robots get the resolved scenario when they join. Exit 1 naming the\nrobot and the step if one disappears; partial outputs are kept, marked incomplete."
+    )]
     World {
+        /// Scenario TOML file (Zenoh; default: the built-in case 4).
+        scenario_file: Option<PathBuf>,
+        /// How robots are reached.
+        #[arg(long, value_enum, default_value_t = Transport::Iceoryx2)]
+        transport: Transport,
+        /// Zenoh endpoint to listen on (loopback by default; e.g. tcp/0.0.0.0:7447 for other hosts).
+        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+        listen: String,
+        /// The run's key, which every robot must give (default: a new one, printed).
+        #[arg(long)]
+        key: Option<String>,
+        /// Seed (overrides the scenario's).
+        #[arg(long, allow_hyphen_values = true, value_parser = parse_seed)]
+        seed: Option<u64>,
+        /// Override a scenario field, as for `swarm run`.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
         #[command(flatten)]
         proc: ProcArgs,
-        /// Where to write summary.json and trajectory.csv.
+        /// Where to write the run (Zenoh default: runs/<scenario>-seed<N>).
         #[arg(long)]
-        out: PathBuf,
+        out: Option<PathBuf>,
         /// Write the number of steps done to LOGS/progress after every step.
-        #[arg(long)]
+        #[arg(long, hide = true)]
         progress: bool,
     },
-    /// (internal) One robot's process of a multi-process run.
-    #[command(hide = true)]
+    /// One robot of a run: over Zenoh (`--transport zenoh --connect tcp/ADDR:PORT --key KEY`) it
+    /// joins the world there; with iceoryx2 it is a robot process that `swarm run` starts.
     Agent {
-        #[command(flatten)]
-        proc: ProcArgs,
         /// Robot id (0 = main robot).
         #[arg(long)]
         id: u32,
+        /// How the world is reached.
+        #[arg(long, value_enum, default_value_t = Transport::Iceoryx2)]
+        transport: Transport,
+        /// The world's Zenoh endpoint, e.g. tcp/10.0.0.5:7447.
+        #[arg(long)]
+        connect: Option<String>,
+        /// The run's key (the world prints it).
+        #[arg(long)]
+        key: Option<String>,
+        /// (tests) Claim to run this program version when joining.
+        #[arg(long, hide = true)]
+        claim_version: Option<String>,
+        #[command(flatten)]
+        proc: ProcArgs,
     },
     /// Remove what multi-process runs whose launcher died left behind; print what was removed.
     ///
@@ -259,23 +294,33 @@ fn study_outcome(results: &[Option<swarm_world::record::Summary>], out: &std::pa
 }
 
 /// What every process of a multi-process run is told.
+/// The transports a run can use between its processes.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum Transport {
+    /// iceoryx2 shared memory: every process on this host.
+    Iceoryx2,
+    /// Zenoh over TCP: processes on any hosts.
+    Zenoh,
+}
+
+/// The iceoryx2 process arguments `swarm run` gives its world and robots (internal).
 #[derive(clap::Args)]
 struct ProcArgs {
     /// The resolved scenario.
-    #[arg(long)]
-    scenario: PathBuf,
+    #[arg(long, hide = true)]
+    scenario: Option<PathBuf>,
     /// iceoryx2 prefix of the run.
-    #[arg(long)]
-    prefix: String,
+    #[arg(long, hide = true)]
+    prefix: Option<String>,
     /// iceoryx2 root directory of the run.
-    #[arg(long)]
-    root: String,
+    #[arg(long, hide = true)]
+    root: Option<String>,
     /// Directory for this process's log file.
-    #[arg(long)]
-    logs: PathBuf,
+    #[arg(long, hide = true)]
+    logs: Option<PathBuf>,
     /// Pid of the launcher: this process stops when it dies.
-    #[arg(long)]
-    launcher_pid: u32,
+    #[arg(long, hide = true)]
+    launcher_pid: Option<u32>,
 }
 
 impl ProcArgs {
@@ -284,6 +329,25 @@ impl ProcArgs {
         name: &str,
     ) -> anyhow::Result<(swarm_common::config::Scenario, swarm_common::ipc::RunId, swarm_common::ipc::LockstepBarrier)>
     {
+        let need = |present: bool, flag: &str| {
+            if present {
+                Ok(())
+            } else {
+                Err(InvalidInput(format!("{flag} is required with --transport iceoryx2 (swarm run gives it)")))
+            }
+        };
+        need(self.scenario.is_some(), "--scenario")?;
+        need(self.prefix.is_some(), "--prefix")?;
+        need(self.root.is_some(), "--root")?;
+        need(self.logs.is_some(), "--logs")?;
+        need(self.launcher_pid.is_some(), "--launcher-pid")?;
+        let (scenario, prefix, root, logs, launcher_pid) = (
+            self.scenario.clone().unwrap_or_default(),
+            self.prefix.clone().unwrap_or_default(),
+            self.root.clone().unwrap_or_default(),
+            self.logs.clone().unwrap_or_default(),
+            self.launcher_pid.unwrap_or_default(),
+        );
         // Die with the launcher: its death sends SIGTERM, which sets the stop flag the
         // barrier waits check (the world then writes what it has, `complete: false`).
         // The signal comes when the launcher *thread* that spawned this process ends;
@@ -292,11 +356,11 @@ impl ProcArgs {
         let stop = swarm::launch::stop_flag()?;
         nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM).context("setting the parent-death signal")?;
         // The launcher may have died before the call above.
-        if std::os::unix::process::parent_id() != self.launcher_pid {
-            anyhow::bail!("the launcher (pid {}) is gone", self.launcher_pid);
+        if std::os::unix::process::parent_id() != launcher_pid {
+            anyhow::bail!("the launcher (pid {launcher_pid}) is gone");
         }
-        let file = std::fs::File::create(self.logs.join(format!("{name}.log")))
-            .with_context(|| format!("creating {}/{name}.log", self.logs.display()))?;
+        let file = std::fs::File::create(logs.join(format!("{name}.log")))
+            .with_context(|| format!("creating {}/{name}.log", logs.display()))?;
         tracing_subscriber::fmt()
             .with_ansi(false)
             .with_writer(std::sync::Mutex::new(file))
@@ -305,8 +369,8 @@ impl ProcArgs {
             .finish()
             .with(log_filter())
             .init();
-        let s = swarm::load_scenario(Some(&self.scenario)).map_err(|e| InvalidInput(e.to_string()))?;
-        let run = swarm_common::ipc::RunId { prefix: self.prefix.clone(), root: self.root.clone() };
+        let s = swarm::load_scenario(Some(&scenario)).map_err(|e| InvalidInput(e.to_string()))?;
+        let run = swarm_common::ipc::RunId { prefix, root };
         // The world judges who stalled; a robot waits twice as long, so the
         // world's verdict (a dropped peer, or the end of the run) reaches it first.
         let timeout = if name == "world" { s.barrier_timeout() } else { 2 * s.barrier_timeout() };
@@ -348,6 +412,21 @@ fn output_dir(flag: &str, path: &std::path::Path) -> Result<(), InvalidInput> {
 
 /// The log filter: `RUST_LOG` as comma-separated `target=level` directives
 /// (e.g. `info` or `swarm_agent=debug,info`), `info` when unset or unreadable.
+/// Tracing to stderr (warnings by default; `RUST_LOG` sets the level): the Zenoh world and robots
+/// are started by hand, so what they say goes to their terminal.
+fn init_stderr_log() {
+    let filter = std::env::var("RUST_LOG")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| tracing_subscriber::filter::Targets::new().with_default(tracing::Level::WARN));
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_max_level(tracing::Level::TRACE)
+        .finish()
+        .with(filter)
+        .init();
+}
+
 fn log_filter() -> tracing_subscriber::filter::Targets {
     std::env::var("RUST_LOG")
         .ok()
@@ -355,7 +434,6 @@ fn log_filter() -> tracing_subscriber::filter::Targets {
         .unwrap_or_else(|| tracing_subscriber::filter::Targets::new().with_default(tracing::Level::INFO))
 }
 
-/// Invalid input (exit code 2), as opposed to a runtime failure (exit code 1).
 /// What `swarm sweep` can do besides running a sweep.
 #[derive(Subcommand, Debug)]
 enum SweepAction {
@@ -372,6 +450,7 @@ enum SweepAction {
     },
 }
 
+/// Invalid input (exit code 2), as opposed to a runtime failure (exit code 1).
 #[derive(Debug)]
 struct InvalidInput(String);
 
@@ -395,7 +474,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { scenario, seed, out, in_process, sets, mcap } => {
+        Command::Run { scenario, seed, out, in_process, sets, mcap, transport } => {
             let load = |sets: &[String]| {
                 let mut s =
                     swarm::load_scenario_with(scenario.as_deref(), sets).map_err(|e| InvalidInput(e.to_string()))?;
@@ -425,6 +504,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let shown = (!bar.is_hidden()).then_some(&bar);
             let outcome = if in_process {
                 swarm::sim::run_to_dir_reporting(&s, &dir, &mut |step| bar.set_position(step))
+            } else if transport == Transport::Zenoh {
+                swarm::net::run_local(&s, &dir)
             } else {
                 swarm::launch::run_multi_process_reporting(&s, &dir, shown)
             };
@@ -719,13 +800,65 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        Command::World { proc, out, progress } => {
+        Command::World { transport: Transport::Zenoh, scenario_file, listen, key, seed, sets, out, .. } => {
+            init_stderr_log();
+            let mut s =
+                swarm::load_scenario_with(scenario_file.as_deref(), &sets).map_err(|e| InvalidInput(e.to_string()))?;
+            if let Some(seed) = seed {
+                s.seed = seed;
+            }
+            let key = key.unwrap_or_else(swarm::net::new_key);
+            if !swarm_common::zenoh_link::valid_key(&key) {
+                return Err(InvalidInput(format!("--key {key:?}: expected 1 to 64 letters, digits, '-' or '_'")).into());
+            }
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)));
+            output_dir("--out", &out)?;
+            let endpoint = swarm_common::zenoh_link::Endpoint { locator: listen, key };
+            let o = swarm::net::run_world(&s, &endpoint, &out, &mut |line| eprintln!("{line}"))?;
+            let m = &o.summary;
+            println!(
+                "{} seed {}: {} steps, path {:.1} m, min distance {:.2} m, estimate RMSE {:.2} m -> {}",
+                m.scenario,
+                m.seed,
+                m.steps,
+                m.path_length_m,
+                m.min_distance_m,
+                m.estimation_rmse_m,
+                out.display()
+            );
+            Ok(())
+        }
+        Command::Agent { transport: Transport::Zenoh, id, connect, key, claim_version, .. } => {
+            init_stderr_log();
+            let locator = connect.ok_or_else(|| {
+                InvalidInput("--connect tcp/ADDR:PORT is required with --transport zenoh (the world's --listen)".into())
+            })?;
+            let key = key.ok_or_else(|| {
+                InvalidInput("--key is required with --transport zenoh (the world prints the run's key)".into())
+            })?;
+            let mut program = swarm::net::program();
+            if let Some(v) = claim_version {
+                program.version = v;
+            }
+            let endpoint = swarm_common::zenoh_link::Endpoint { locator, key };
+            match swarm::net::run_agent(&endpoint, id, &program) {
+                Ok(steps) => {
+                    tracing::info!(robot = id, steps, "done");
+                    Ok(())
+                }
+                Err(swarm::net::AgentFailure::Refused(why)) => Err(InvalidInput(why).into()),
+                Err(swarm::net::AgentFailure::Failed(e)) => Err(e),
+            }
+        }
+        Command::World { proc, out, progress, .. } => {
+            let out = out.ok_or_else(|| InvalidInput("--out is required".into()))?;
             let (s, run, barrier) = proc.setup("world")?;
             let started = std::time::Instant::now();
             let mut ports = swarm_common::ipc::WorldPorts::open(&run, s.robot_count(), barrier)?;
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let mut trajectory = swarm::PendingFile::create(&out.join("trajectory.csv"))?;
-            let progress_file = proc.logs.join("progress");
+            let logs = proc.logs.clone().unwrap_or_default();
+            let progress_file = logs.join("progress");
             let mut on_step = |step: u64| {
                 if progress {
                     // Best effort: a display only.
@@ -745,7 +878,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 None => Ok(()),
             }
         }
-        Command::Agent { proc, id } => {
+        Command::Agent { proc, id, .. } => {
             let (s, run, barrier) = proc.setup(&format!("agent-{id}"))?;
             if id as usize >= s.robot_count() {
                 return Err(InvalidInput(format!("--id {id}: the scenario has {} robots", s.robot_count())).into());
@@ -755,7 +888,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 Ok(done) => {
                     tracing::info!(robot = id, steps = done.steps, "done");
                     // The main robot writes its particle snapshots next to the run's other outputs.
-                    if let Some(dir) = proc.logs.parent() {
+                    let logs = proc.logs.clone().unwrap_or_default();
+                    if let Some(dir) = logs.parent() {
                         if let Some(csv) = done.robot.particles_csv() {
                             swarm::write_atomic(&dir.join("particles.csv"), &csv)?;
                         }
@@ -764,10 +898,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     // Its links' counters, once, for the launcher to put into summary.json.
                     // Indexed by sender: the launcher merges every robot's into summary.json.
                     let report = serde_json::to_string(&done.links)?;
-                    swarm::write_atomic(&proc.logs.join(format!("links-agent-{id}.json")), &report)?;
+                    swarm::write_atomic(&logs.join(format!("links-agent-{id}.json")), &report)?;
                     if s.output.replay {
                         let plans = swarm_world::record::plan_rows(&done.plans);
-                        swarm::write_atomic(&proc.logs.join(format!("plans-agent-{id}.csv")), &plans)?;
+                        swarm::write_atomic(&logs.join(format!("plans-agent-{id}.csv")), &plans)?;
                     }
                     Ok(())
                 }

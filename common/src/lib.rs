@@ -12,6 +12,7 @@ pub mod sensor;
 pub mod stats;
 pub mod transport;
 pub mod wire;
+pub mod zenoh_link;
 
 /// A 2-D vector (m, m/s or m/s^2 depending on use).
 pub type Vec2 = nalgebra::Vector2<f64>;

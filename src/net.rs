@@ -1,0 +1,263 @@
+//! Runs over Zenoh ([`swarm_common::zenoh_link`]): the world on one host,
+//! robots on others, or everything on this machine over loopback
+//! (`swarm run --transport zenoh`).
+//!
+//! A robot knows only the world's endpoint and the run's key: it receives the
+//! resolved scenario when it joins, and sends its end-of-episode report (its
+//! links' counters, its plans, the main robot's particles and MPC instances)
+//! back to the world, which writes the run directory as `swarm run` does.
+
+use crate::sim::Outcome;
+use anyhow::{Context, anyhow};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use swarm_common::config::Scenario;
+use swarm_common::messages::LinkCounters;
+use swarm_common::zenoh_link::{Endpoint, JoinRequest, ZenohError, ZenohRobot, ZenohWorld};
+
+/// How long the world waits for every robot to join, and a robot for the world to answer.
+pub const JOIN_TIMEOUT: Duration = Duration::from_secs(60);
+/// How long the world waits for the robots' reports after the episode.
+pub const REPORT_TIMEOUT: Duration = Duration::from_secs(20);
+
+/// This program, as robots and the world compare it when a robot joins.
+pub fn program() -> JoinRequest {
+    JoinRequest { version: env!("CARGO_PKG_VERSION").to_string(), revision: env!("SWARM_REVISION").to_string() }
+}
+
+/// A fresh run key: 16 hex digits from the process id and the clock (a name, never a decision).
+pub fn new_key() -> String {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in t.to_le_bytes().iter().chain(std::process::id().to_le_bytes().iter()) {
+        h = (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+/// A robot's end-of-episode report to the world.
+#[derive(Debug, Serialize, Deserialize)]
+struct Report {
+    /// Its incoming links' counters, indexed by sender.
+    links: Vec<LinkCounters>,
+    /// Its plans as `plans.csv` rows (no header).
+    plans: String,
+    /// The main robot's `particles.csv`, if it logged particles.
+    particles: Option<String>,
+    /// The main robot's recorded MPC instances: (step, `swarm mpc` input).
+    mpc: Vec<(u64, serde_json::Value)>,
+}
+
+/// The world's side of a Zenoh run: listens on `endpoint`, runs the episode
+/// of `s` with the robots that join, and writes `dir` (partial outputs, marked
+/// incomplete, when the run fails). `announce` is told where robots should connect.
+pub fn run_world(
+    s: &Scenario,
+    endpoint: &Endpoint,
+    dir: &Path,
+    announce: &mut dyn FnMut(&str),
+) -> anyhow::Result<Outcome> {
+    let started = Instant::now();
+    crate::clear_outputs(dir)?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let scenario_text = toml::to_string(s).context("encoding the scenario")?;
+    let mut world =
+        ZenohWorld::open(endpoint, s.robot_count(), scenario_text, program(), s.barrier_timeout(), JOIN_TIMEOUT)
+            .context("opening the world's Zenoh router")?;
+    announce(&format!(
+        "world listening on {} (key {}); start robot K with: swarm agent --id K --transport zenoh --connect {} --key {}",
+        endpoint.locator, endpoint.key, endpoint.locator, endpoint.key
+    ));
+    let mut trajectory = crate::PendingFile::create(&dir.join("trajectory.csv"))?;
+    let run = swarm_world::process::run(s, &mut world, trajectory.writer());
+    let mut summary = run.summary;
+    let mut plans = Vec::new();
+    let mut particles = None;
+    let mut mpc = Vec::new();
+    if run.error.is_none() {
+        let lost: Vec<u32> = summary.lost_robots.iter().map(|l| l.robot).collect();
+        let mut reports = Vec::new();
+        let got = world.collect_reports(REPORT_TIMEOUT);
+        for id in (0..s.robot_count() as u32).filter(|id| !lost.contains(id)) {
+            let Some(bytes) = got.get(&id) else {
+                return Err(anyhow!(
+                    "agent-{id} sent no report within {} s after the episode",
+                    REPORT_TIMEOUT.as_secs()
+                ));
+            };
+            let r: Report = serde_json::from_slice(bytes).with_context(|| format!("agent-{id}'s report"))?;
+            reports.push((id, r.links));
+            plans.push(r.plans);
+            if id == 0 {
+                particles = r.particles;
+                mpc = r.mpc;
+            }
+        }
+        summary.comm = swarm_world::record::CommSummary::from_reports(&reports);
+    }
+    let refused = world.refused();
+    world.close();
+    summary.wall_s = started.elapsed().as_secs_f64();
+    let plans = (s.output.replay && run.error.is_none()).then(|| swarm_world::record::merge_plan_rows(&plans));
+    let outcome = Outcome { summary, particles, mpc_instances: Vec::new(), plans };
+    for (step, p) in &mpc {
+        let mpc_dir = dir.join("mpc");
+        std::fs::create_dir_all(&mpc_dir).with_context(|| format!("creating {}", mpc_dir.display()))?;
+        crate::write_atomic(&mpc_dir.join(format!("step-{step}.json")), &(serde_json::to_string_pretty(p)? + "\n"))?;
+    }
+    crate::write_outputs(dir, s, &outcome, trajectory)?;
+    if let Err(e) = crate::write_replay_page(dir, s) {
+        eprintln!("note: {e:#}");
+    }
+    for why in refused {
+        eprintln!("note: refused a robot during the run: {why}");
+    }
+    match run.error {
+        Some(e) => Err(anyhow!("{e}").context(format!(
+            "run incomplete after {} steps; partial outputs in {}",
+            outcome.summary.steps,
+            dir.display()
+        ))),
+        None => Ok(outcome),
+    }
+}
+
+/// Why a robot could not run: refused by the world (invalid input, exit 2) or failed.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentFailure {
+    /// The world refused it (wrong key, duplicate or out-of-range id, other program).
+    #[error("{0}")]
+    Refused(String),
+    /// Anything else.
+    #[error(transparent)]
+    Failed(#[from] anyhow::Error),
+}
+
+/// Robot `id` of the run at `endpoint`: joins, runs its episode, reports.
+/// `program` is what it says it runs (the world refuses another).
+pub fn run_agent(endpoint: &Endpoint, id: u32, program: &JoinRequest) -> Result<u64, AgentFailure> {
+    let joined = ZenohRobot::join(endpoint, id, program, JOIN_TIMEOUT, |text| {
+        let s = crate::scenario_from_str(text).map_err(|e| format!("the world's scenario does not load here: {e}"))?;
+        Ok((s.robot_count(), 2 * s.barrier_timeout()))
+    });
+    let (mut robot, text) = match joined {
+        Ok(r) => r,
+        Err(e @ ZenohError::Refused { .. }) => return Err(AgentFailure::Refused(e.to_string())),
+        Err(e) => return Err(anyhow!(e).into()),
+    };
+    let s = crate::scenario_from_str(&text).map_err(|e| anyhow!("the world's scenario: {e}"))?;
+    tracing::info!(robot = id, scenario = %s.name, seed = s.seed, "joined");
+    let done = swarm_agent::process::run(&s, id, &mut robot).map_err(|e| anyhow!("agent-{id}: {e}"))?;
+    let report = Report {
+        links: done.links.clone(),
+        plans: swarm_world::record::plan_rows(&done.plans),
+        particles: done.robot.particles_csv(),
+        mpc: done
+            .robot
+            .mpc_instances()
+            .iter()
+            .map(|(k, p)| Ok((*k, serde_json::to_value(p)?)))
+            .collect::<Result<_, serde_json::Error>>()
+            .map_err(|e| anyhow!(e))?,
+    };
+    robot.report(serde_json::to_vec(&report).map_err(|e| anyhow!(e))?, REPORT_TIMEOUT).map_err(|e| anyhow!(e))?;
+    robot.close();
+    Ok(done.steps)
+}
+
+/// A free TCP port on loopback (bound and released: another program could take it first).
+pub fn free_port() -> anyhow::Result<u16> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").context("finding a free port")?;
+    Ok(l.local_addr()?.port())
+}
+
+/// Children killed and reaped on drop.
+struct Children(Vec<(String, Child)>);
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        for (_, c) in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// `swarm run --transport zenoh`: the world and one process per robot on
+/// this machine, over Zenoh on loopback, writing `dir` (logs in `dir/logs/`).
+pub fn run_local(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
+    crate::clear_outputs(dir)?;
+    let logs = dir.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    let scenario_path = dir.join("scenario.toml");
+    crate::write_atomic(&scenario_path, &toml::to_string(s).context("encoding the scenario")?)?;
+    let exe = std::env::current_exe().context("locating the swarm executable")?;
+    let port = free_port()?;
+    let locator = format!("tcp/127.0.0.1:{port}");
+    let key = new_key();
+    let spawn = |name: &str, args: Vec<String>| -> anyhow::Result<(String, Child)> {
+        let stderr = std::fs::File::create(logs.join(format!("{name}.stderr")))?;
+        let child = Command::new(&exe)
+            .args(&args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(stderr)
+            .spawn()
+            .with_context(|| format!("starting {name}"))?;
+        Ok((name.to_string(), child))
+    };
+    let mut children = Children(Vec::new());
+    children.0.push(spawn(
+        "world",
+        vec![
+            "world".into(),
+            scenario_path.display().to_string(),
+            "--transport".into(),
+            "zenoh".into(),
+            "--listen".into(),
+            locator.clone(),
+            "--key".into(),
+            key.clone(),
+            "--out".into(),
+            dir.display().to_string(),
+        ],
+    )?);
+    for id in 0..s.robot_count() {
+        children.0.push(spawn(
+            &format!("agent-{id}"),
+            vec![
+                "agent".into(),
+                "--id".into(),
+                id.to_string(),
+                "--transport".into(),
+                "zenoh".into(),
+                "--connect".into(),
+                locator.clone(),
+                "--key".into(),
+                key.clone(),
+            ],
+        )?);
+    }
+    // The world decides the outcome; a robot that fails makes it fail too (liveliness).
+    let status = children.0[0].1.wait().context("waiting for the world")?;
+    if status.success() {
+        // Every robot ends once the world acknowledged its report.
+        for (name, c) in children.0.iter_mut().skip(1) {
+            c.wait().with_context(|| format!("waiting for {name}"))?;
+        }
+    }
+    // Otherwise the robots still waiting are stopped (and every child reaped) here.
+    drop(children);
+    let summary_path = dir.join("summary.json");
+    if !status.success() {
+        let why = std::fs::read_to_string(logs.join("world.stderr")).unwrap_or_default();
+        let why = why.lines().rev().find_map(|l| l.strip_prefix("error: ")).unwrap_or("the world failed").to_string();
+        return Err(anyhow!("{why} (logs in {})", logs.display()));
+    }
+    let summary = serde_json::from_slice(&std::fs::read(&summary_path).context("reading summary.json")?)?;
+    let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();
+    let plans = std::fs::read_to_string(dir.join("plans.csv")).ok();
+    Ok(Outcome { summary, particles, mpc_instances: Vec::new(), plans })
+}
