@@ -1,0 +1,205 @@
+//! Runs over Zenoh on loopback: the world and each robot a real process,
+//! connected over TCP as they would be between hosts.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn swarm() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_swarm"))
+}
+
+fn dir(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("zenoh").join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Processes killed and reaped on drop, whatever the test did.
+struct Procs(Vec<Child>);
+
+impl Drop for Procs {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Waits for `c` at most `limit`; kills it and fails past that.
+fn wait_output(c: Child, limit: Duration) -> Output {
+    let id = c.id();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(c.wait_with_output());
+    });
+    match rx.recv_timeout(limit) {
+        Ok(o) => o.unwrap(),
+        Err(_) => {
+            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(id as i32), nix::sys::signal::SIGKILL);
+            panic!("process {id} did not end within {limit:?}");
+        }
+    }
+}
+
+fn run(args: &[&str], out: &Path) -> Output {
+    let c = swarm().args(args).arg("--out").arg(out).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_output(c, Duration::from_secs(120))
+}
+
+fn same_trajectory(scenario: &str, sets: &[&str], name: &str) {
+    let d = dir(name);
+    let mut args = vec!["run", scenario];
+    for s in sets {
+        args.extend(["--set", s]);
+    }
+    let over_zenoh = run(&[args.as_slice(), &["--transport", "zenoh"]].concat(), &d.join("zenoh"));
+    assert!(over_zenoh.status.success(), "{name} over zenoh: {}", String::from_utf8_lossy(&over_zenoh.stderr));
+    let in_process = run(&[args.as_slice(), &["--in-process"]].concat(), &d.join("in"));
+    assert!(in_process.status.success());
+    for file in ["trajectory.csv", "plans.csv"] {
+        let a = std::fs::read(d.join("zenoh").join(file)).unwrap();
+        let b = std::fs::read(d.join("in").join(file)).unwrap();
+        assert!(a.len() > 1000 && a == b, "{name}: {file} over Zenoh differs from in-process");
+    }
+    let summary = |p: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(d.join(p).join("summary.json")).unwrap()).unwrap()
+    };
+    assert_eq!(summary("zenoh")["comm"], summary("in")["comm"], "{name}: link counters");
+}
+
+#[test]
+fn case4_over_zenoh_is_byte_identical_to_one_process() {
+    same_trajectory("configs/case4.toml", &[], "case4");
+}
+
+#[test]
+fn case4_with_link_faults_over_zenoh_is_byte_identical() {
+    same_trajectory(
+        "configs/case4.toml",
+        &["comm.drop_probability=0.3", "comm.jitter=\"uniform\"", "comm.jitter_steps=2.0"],
+        "case4-faults",
+    );
+}
+
+#[test]
+fn a_seven_robot_swarm_over_zenoh_is_byte_identical_with_and_without_faults() {
+    let swarm7 = ["swarm.observers=6", "filter.particles=500"];
+    same_trajectory("configs/swarm32.toml", &swarm7, "swarm7");
+    let faulty = [&swarm7[..], &["comm.drop_probability=0.2", "comm.delay_steps=1", "planner.coordination=\"joint\""]].concat();
+    same_trajectory("configs/swarm32.toml", &faulty, "swarm7-faults-joint");
+}
+
+/// The world of a hand-started run on `port` with `key`, long enough to kill a robot in.
+fn start_world(d: &Path, port: u16, key: &str, extra: &[&str]) -> Child {
+    let mut c = swarm();
+    c.args(["world", "configs/case4.toml", "--transport", "zenoh", "--listen", &format!("tcp/127.0.0.1:{port}")])
+        .args(["--key", key, "--out"])
+        .arg(d.join("run"));
+    for s in extra {
+        c.args(["--set", s]);
+    }
+    c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()
+}
+
+fn start_agent(port: u16, key: &str, id: u32, extra: &[&str]) -> Child {
+    swarm()
+        .args(["agent", "--id", &id.to_string(), "--transport", "zenoh", "--connect", &format!("tcp/127.0.0.1:{port}")])
+        .args(["--key", key])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn port() -> u16 {
+    swarm::net::free_port().unwrap()
+}
+
+#[test]
+fn a_killed_robot_is_noticed_through_liveliness_long_before_the_barrier_timeout() {
+    let d = dir("sigkill");
+    let p = port();
+    // A long episode and a 60 s barrier: only liveliness can make this quick.
+    let long = ["main.goal=[-5000.0, 0.0]", "max_steps=3000", "runtime.barrier_timeout_ms=60000"];
+    let world = start_world(&d, p, "kill", &long);
+    let mut agents = Procs((0..3).map(|id| start_agent(p, "kill", id, &[])).collect());
+    // Let the episode get going, then kill robot 2 outright.
+    std::thread::sleep(Duration::from_secs(3));
+    let killed = Instant::now();
+    agents.0[2].kill().unwrap();
+    let out = wait_output(world, Duration::from_secs(30));
+    let took = killed.elapsed();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("agent-2") && err.contains("step") && err.contains("liveliness"), "{err}");
+    assert!(took < Duration::from_secs(10), "noticed after {took:?}, the barrier timeout is 60 s");
+    // Partial outputs, marked incomplete.
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("run/summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["complete"], false);
+    assert!(summary["steps"].as_u64().unwrap() > 0);
+}
+
+#[test]
+fn wrong_keys_duplicate_ids_and_other_versions_are_refused_without_disturbing_the_run() {
+    let d = dir("refusals");
+    let p = port();
+    let world = start_world(&d, p, "right", &[]);
+    let mut procs = Procs(vec![start_agent(p, "right", 0, &[])]);
+    // Refusals, each with its reason on the robot's side (exit 2).
+    let refused = |key: &str, id: u32, extra: &[&str], want: &str| {
+        let out = wait_output(start_agent(p, key, id, extra), Duration::from_secs(60));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{want}: {err}");
+        assert!(err.contains(want), "expected {want:?} in: {err}");
+    };
+    refused("wrong", 1, &[], "wrong key");
+    refused("right", 7, &[], "out of range");
+    refused("right", 1, &["--claim-version", "9.9.9"], "runs swarm 9.9.9");
+    // Robot 0 is in: a second robot 0 is a duplicate (asked until the first has surely joined).
+    std::thread::sleep(Duration::from_secs(2));
+    refused("right", 0, &[], "already joined");
+    // The run goes on with the right robots.
+    procs.0.push(start_agent(p, "right", 1, &[]));
+    procs.0.push(start_agent(p, "right", 2, &[]));
+    let out = wait_output(world, Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    // The world says whom it refused.
+    for why in ["wrong key", "out of range", "runs swarm 9.9.9", "already joined"] {
+        assert!(err.contains(why), "the world did not report {why:?}: {err}");
+    }
+    // And the run is the same as ever.
+    let ours = std::fs::read(d.join("run/trajectory.csv")).unwrap();
+    let reference = swarm::sim::run_in_process(&swarm::load_scenario(Some(Path::new("configs/case4.toml"))).unwrap())
+        .unwrap()
+        .trajectory;
+    assert!(ours == reference.as_bytes(), "the refusals changed the run");
+}
+
+#[test]
+fn two_runs_at_once_on_different_ports_stay_isolated() {
+    let d = dir("isolation");
+    let start = |seed: &str, out: &Path| {
+        swarm()
+            .args(["run", "configs/case4.toml", "--transport", "zenoh", "--seed", seed, "--out"])
+            .arg(out)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (a, b) = (start("1", &d.join("a")), start("2", &d.join("b")));
+    for (c, seed, name) in [(a, 1, "a"), (b, 2, "b")] {
+        let out = wait_output(c, Duration::from_secs(120));
+        assert!(out.status.success(), "run {name}: {}", String::from_utf8_lossy(&out.stderr));
+        let mut s = swarm::load_scenario(Some(Path::new("configs/case4.toml"))).unwrap();
+        s.seed = seed;
+        let reference = swarm::sim::run_in_process(&s).unwrap().trajectory;
+        assert!(std::fs::read(d.join(name).join("trajectory.csv")).unwrap() == reference.as_bytes(), "run {name}");
+    }
+}
