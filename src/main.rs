@@ -144,6 +144,9 @@ enum Command {
         /// Output directory.
         #[arg(long, default_value = "runs/scale")]
         out: PathBuf,
+        /// Also run each size over Zenoh on loopback (its step and sync times against iceoryx2's).
+        #[arg(long)]
+        zenoh: bool,
     },
     /// Draw SVG figures (trajectories, distance, estimate error) of one or more run directories,
     /// and each run's replay page (replay.html).
@@ -733,7 +736,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 Some(d) => Err(anyhow::anyhow!("{}: replay differs: {d}", run.display())),
             },
         },
-        Command::Scale { robots, sets, out } => {
+        Command::Scale { robots, sets, out, zenoh } => {
             if let Some(n) = robots.iter().find(|&&n| n == 0 || n > swarm_common::messages::MAX_ROBOTS) {
                 return Err(InvalidInput(format!(
                     "--robots {n}: expected sizes in 1..={}",
@@ -744,7 +747,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             output_dir("--out", &out)?;
             let base = swarm::load_scenario_with(None, &sets).map_err(|e| InvalidInput(e.to_string()))?;
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-            let points = swarm::scale::run(&base, &robots, &out)?;
+            let modes = &swarm::scale::MODES[..if zenoh { 3 } else { 2 }];
+            let points = swarm::scale::run(&base, &robots, &out, modes)?;
             let md = swarm::scale::table(&points);
             std::fs::write(out.join("scale.csv"), swarm::scale::csv(&points)).context("writing scale.csv")?;
             std::fs::write(out.join("scale.md"), &md).context("writing scale.md")?;

@@ -49,19 +49,26 @@ pub fn scenario(base: &Scenario, robots: usize) -> Scenario {
     s
 }
 
-/// Runs every size in both modes under `out/<name>-<mode>/`, in order.
-pub fn run(base: &Scenario, sizes: &[usize], out: &Path) -> anyhow::Result<Vec<Point>> {
+/// The modes `swarm scale` runs: processes over iceoryx2, one process, and (with `--zenoh`)
+/// processes over Zenoh on loopback.
+pub const MODES: [&str; 3] = ["multi-process", "in-process", "zenoh"];
+
+/// Runs every size in each of `modes` ([`MODES`]) under `out/<name>-<mode>/`, in order.
+pub fn run(base: &Scenario, sizes: &[usize], out: &Path, modes: &[&'static str]) -> anyhow::Result<Vec<Point>> {
     let mut points = Vec::new();
     for &n in sizes {
         let s = scenario(base, n);
         s.validate().map_err(|e| anyhow::anyhow!("{n} robots: {e}"))?;
-        for mode in ["multi-process", "in-process"] {
+        for &mode in modes {
             let dir = out.join(format!("{}-{mode}", s.name));
-            let multi = mode == "multi-process";
+            let multi = mode != "in-process";
             let (cpu0, wall0) = (cpu_seconds(multi), std::time::Instant::now());
-            let outcome =
-                if multi { crate::launch::run_multi_process(&s, &dir) } else { crate::sim::run_to_dir(&s, &dir) }
-                    .with_context(|| format!("{n} robots, {mode}"))?;
+            let outcome = match mode {
+                "multi-process" => crate::launch::run_multi_process(&s, &dir),
+                "zenoh" => crate::net::run_local(&s, &dir),
+                _ => crate::sim::run_to_dir(&s, &dir),
+            }
+            .with_context(|| format!("{n} robots, {mode}"))?;
             let cores = (cpu_seconds(multi) - cpu0) / wall0.elapsed().as_secs_f64();
             eprintln!("{n} robots, {mode}: {:.2} s, {cores:.2} cores busy", outcome.summary.wall_s);
             points.push(Point { robots: n, mode, summary: outcome.summary, cores });
@@ -153,8 +160,9 @@ pub fn table(points: &[Point]) -> String {
 
 /// Each mode's (robots, median step us) and its fitted growth exponent, for the table and the figure.
 pub fn series(points: &[Point]) -> Vec<crate::plot::ScaleSeries<'static>> {
-    ["multi-process", "in-process"]
+    MODES
         .into_iter()
+        .filter(|mode| points.iter().any(|p| p.mode == *mode))
         .map(|mode| {
             let pts: Vec<(usize, f64)> =
                 points.iter().filter(|p| p.mode == mode).map(|p| (p.robots, p.summary.step_us.median)).collect();

@@ -88,7 +88,8 @@ fn case4_with_link_faults_over_zenoh_is_byte_identical() {
 fn a_seven_robot_swarm_over_zenoh_is_byte_identical_with_and_without_faults() {
     let swarm7 = ["swarm.observers=6", "filter.particles=500"];
     same_trajectory("configs/swarm32.toml", &swarm7, "swarm7");
-    let faulty = [&swarm7[..], &["comm.drop_probability=0.2", "comm.delay_steps=1", "planner.coordination=\"joint\""]].concat();
+    let faulty =
+        [&swarm7[..], &["comm.drop_probability=0.2", "comm.delay_steps=1", "planner.coordination=\"joint\""]].concat();
     same_trajectory("configs/swarm32.toml", &faulty, "swarm7-faults-joint");
 }
 

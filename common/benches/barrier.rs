@@ -1,6 +1,8 @@
-//! Lockstep barrier round trip over real iceoryx2 shared memory: the world
-//! publishes inputs, every participant broadcasts a measurement, gathers its
-//! peers', and returns a control the world gathers. One iteration = one step.
+//! Lockstep barrier round trip over real iceoryx2 shared memory, and over
+//! Zenoh on loopback TCP (each robot its own Zenoh session, as between
+//! hosts): the world publishes inputs, every participant broadcasts a
+//! measurement, gathers its peers', and returns a control the world gathers.
+//! One iteration = one step, without any compute.
 #![allow(missing_docs)]
 
 use divan::Bencher;
@@ -16,7 +18,7 @@ fn barrier() -> LockstepBarrier {
     LockstepBarrier { timeout: Duration::from_secs(10), abort: None }
 }
 
-#[divan::bench(args = [1, 4, 8, 16, 32], sample_count = 100)]
+#[divan::bench(args = [1, 3, 4, 8, 16, 32], sample_count = 100)]
 fn barrier_round_trip(b: Bencher, participants: usize) {
     let run = RunId::unique();
     let mut world = WorldPorts::open(&run, participants, barrier()).unwrap();
@@ -57,4 +59,56 @@ fn barrier_round_trip(b: Bencher, participants: usize) {
     }
     drop(world);
     run.remove_all();
+}
+
+#[divan::bench(args = [1, 3, 8, 32], sample_count = 100)]
+fn zenoh_round_trip(b: Bencher, participants: usize) {
+    use swarm_common::transport::{RobotLink, WorldLink};
+    use swarm_common::zenoh_link::{Endpoint, JoinRequest, ZenohRobot, ZenohWorld};
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let endpoint = Endpoint { locator: format!("tcp/127.0.0.1:{port}"), key: "bench".into() };
+    let program = JoinRequest { version: "bench".into(), revision: "bench".into() };
+    let timeout = Duration::from_secs(10);
+    let mut world =
+        ZenohWorld::open(&endpoint, participants, String::new(), program.clone(), timeout, Duration::from_secs(60))
+            .unwrap();
+    let threads: Vec<_> = (0..participants as u32)
+        .map(|id| {
+            let (endpoint, program) = (endpoint.clone(), program.clone());
+            std::thread::spawn(move || {
+                let (mut ports, _) =
+                    ZenohRobot::join(&endpoint, id, &program, Duration::from_secs(60), |_| Ok((participants, timeout)))
+                        .unwrap();
+                while let RobotInput::Step(input) = ports.next_input().unwrap() {
+                    ports.broadcast(input.measurement).unwrap();
+                    ports.gather_measurements(input.step).unwrap();
+                    let c = Control { step: input.step, robot: id, ..Control::default() };
+                    ports.send_control(c, Plan::default()).unwrap();
+                }
+                ports.close();
+            })
+        })
+        .collect();
+    world.wait_for_robots().unwrap();
+    let mut step = 0u64;
+    let inputs = |step: u64| -> Vec<StepInput> {
+        (0..participants as u32)
+            .map(|robot| {
+                let mut i = StepInput { step, robot, ..StepInput::default() };
+                i.measurement.step = step;
+                i.measurement.sender = robot;
+                i
+            })
+            .collect()
+    };
+    b.bench_local(|| {
+        world.send_inputs(&inputs(step)).unwrap();
+        world.gather_controls(step).unwrap().all().unwrap();
+        step += 1;
+    });
+    world.end_episode(step).unwrap();
+    for t in threads {
+        t.join().unwrap();
+    }
+    world.close();
 }

@@ -695,12 +695,8 @@ impl RobotLink for ZenohRobot {
             }
             self.pump("peer measurement", step)?;
         }
-        let mut got: Vec<Measurement> = self
-            .measurements
-            .iter()
-            .filter(|m| m.step == step && self.is_live_peer(m.sender, step))
-            .copied()
-            .collect();
+        let mut got: Vec<Measurement> =
+            self.measurements.iter().filter(|m| m.step == step && self.is_live_peer(m.sender, step)).copied().collect();
         got.sort_by_key(|m| m.sender);
         got.dedup_by_key(|m| m.sender);
         self.measurements.retain(|m| m.step > step);
