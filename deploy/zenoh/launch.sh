@@ -1,0 +1,29 @@
+#!/bin/bash
+# Start a swarm run across hosts over Zenoh: the world here, robots on others by ssh.
+#
+#   deploy/zenoh/launch.sh SCENARIO.toml HOST_FOR_ROBOT_0 HOST_FOR_ROBOT_1 ...
+#
+# One host per robot, in robot order (a host may appear several times). Every host needs the
+# same build of swarm at $SWARM (the world refuses a robot of another version) and passwordless
+# ssh from here. The world listens on $LISTEN (default: this host's first address, port 7447);
+# open that TCP port between the hosts. The run directory is written here, under runs/.
+set -euo pipefail
+SCENARIO=${1:?usage: launch.sh SCENARIO.toml HOST...}
+shift
+SWARM=${SWARM:-target/release/swarm}
+ADDR=${ADDR:-$(hostname -I | awk '{print $1}')}
+PORT=${PORT:-7447}
+LISTEN=${LISTEN:-tcp/$ADDR:$PORT}
+KEY=${KEY:-$(head -c 8 /dev/urandom | od -An -tx1 | tr -d ' \n')}
+
+"$SWARM" world "$SCENARIO" --transport zenoh --listen "$LISTEN" --key "$KEY" &
+world=$!
+trap 'kill $world 2>/dev/null || true' EXIT
+id=0
+for host in "$@"; do
+  # The robot learns everything else (the resolved scenario) from the world when it joins.
+  ssh -o BatchMode=yes "$host" "cd $(pwd) && exec $SWARM agent --id $id --transport zenoh --connect $LISTEN --key $KEY" \
+    > "robot-$id.log" 2>&1 &
+  id=$((id + 1))
+done
+wait $world
