@@ -76,18 +76,17 @@ pub fn run_world(
     let mut plans = Vec::new();
     let mut particles = None;
     let mut mpc = Vec::new();
+    let mut unreported = Vec::new();
     if run.error.is_none() {
         let lost: Vec<u32> = summary.lost_robots.iter().map(|l| l.robot).collect();
         let mut reports = Vec::new();
         let got = world.collect_reports(REPORT_TIMEOUT);
         for id in (0..s.robot_count() as u32).filter(|id| !lost.contains(id)) {
-            let Some(bytes) = got.get(&id) else {
-                return Err(anyhow!(
-                    "agent-{id} sent no report within {} s after the episode",
-                    REPORT_TIMEOUT.as_secs()
-                ));
+            // The episode is whole without a report; only its counters and plans are not.
+            let Some(r) = got.get(&id).and_then(|b| serde_json::from_slice::<Report>(b).ok()) else {
+                unreported.push(id);
+                continue;
             };
-            let r: Report = serde_json::from_slice(bytes).with_context(|| format!("agent-{id}'s report"))?;
             reports.push((id, r.links));
             plans.push(r.plans);
             if id == 0 {
@@ -120,6 +119,12 @@ pub fn run_world(
             outcome.summary.steps,
             dir.display()
         ))),
+        None if !unreported.is_empty() => Err(anyhow!(
+            "{} sent no report within {} s after the episode: the trajectory in {} is whole, but the link counters and plans lack theirs",
+            unreported.iter().map(|i| format!("agent-{i}")).collect::<Vec<_>>().join(", "),
+            REPORT_TIMEOUT.as_secs(),
+            dir.display()
+        )),
         None => Ok(outcome),
     }
 }

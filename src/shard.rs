@@ -87,6 +87,12 @@ pub struct RunEntry {
     pub label: String,
     /// Its directory, relative to the shard's.
     pub dir: String,
+    /// Its scenario's name, which its summary must carry.
+    #[serde(default)]
+    pub scenario: String,
+    /// Its seed, likewise.
+    #[serde(default)]
+    pub seed: u64,
 }
 
 /// `shard.json`: what a shard ran, of which sweep, with which program.
@@ -131,7 +137,16 @@ pub fn select(tasks: &[Task], shard: Shard) -> (Vec<Task>, ShardFile) {
         definition: definition(tasks),
         total_runs: tasks.len(),
         program: program(),
-        runs: mine.iter().map(|(i, t)| RunEntry { index: *i, label: t.label.clone(), dir: t.dir.clone() }).collect(),
+        runs: mine
+            .iter()
+            .map(|(i, t)| RunEntry {
+                index: *i,
+                label: t.label.clone(),
+                dir: t.dir.clone(),
+                scenario: t.scenario.name.clone(),
+                seed: t.scenario.seed,
+            })
+            .collect(),
     };
     (mine.into_iter().map(|(_, t)| t.clone()).collect(), file)
 }
@@ -221,7 +236,18 @@ pub fn merge(dirs: &[PathBuf]) -> Result<Merged> {
         match slot.as_slice() {
             [] => missing.push(format!("run {i} is in no shard")),
             [(dir, entry)] => match read_summary(dir) {
-                Some(s) => merged.push((entry.label.clone(), dir.clone(), s)),
+                // The summary must be this run's, not one copied or left from another.
+                Some(s) if s.scenario == entry.scenario && s.seed == entry.seed => {
+                    merged.push((entry.label.clone(), dir.clone(), s))
+                }
+                Some(s) => missing.push(format!(
+                    "run {i} ({}): its summary.json is of {} seed {}, not {} seed {}",
+                    dir.display(),
+                    s.scenario,
+                    s.seed,
+                    entry.scenario,
+                    entry.seed
+                )),
                 None => {
                     missing.push(format!("run {i} ({} in {}) has no complete summary.json", entry.dir, dir.display()))
                 }

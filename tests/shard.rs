@@ -151,3 +151,32 @@ fn a_bad_shard_is_refused() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("SWARM_SHARD_COUNT"));
 }
+
+#[test]
+fn merge_refuses_a_run_whose_summary_is_another_runs() {
+    let d = root("merge-swap");
+    let sweep = |shard: &str, out: &Path| {
+        let st = swarm()
+            .args(["sweep", "configs/case4.toml", "--seeds", "0..2", "--jobs", "1", "--shard", shard, "--out"])
+            .arg(out)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(st.success());
+    };
+    sweep("0/2", &d.join("s0"));
+    sweep("1/2", &d.join("s1"));
+    // Seed 1's summary copied over seed 0's.
+    std::fs::copy(d.join("s1/case4-seed1/summary.json"), d.join("s0/case4-seed0/summary.json")).unwrap();
+    let out = swarm()
+        .args(["sweep", "merge"])
+        .arg(d.join("s0"))
+        .arg(d.join("s1"))
+        .arg("--out")
+        .arg(d.join("m"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is of case4 seed 1, not case4 seed 0"));
+}

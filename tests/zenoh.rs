@@ -204,3 +204,44 @@ fn two_runs_at_once_on_different_ports_stay_isolated() {
         assert!(std::fs::read(d.join(name).join("trajectory.csv")).unwrap() == reference.as_bytes(), "run {name}");
     }
 }
+
+#[test]
+fn a_failing_robot_is_named_and_the_others_stop_at_once() {
+    let d = dir("inject");
+    // Robot 1 fails at step 10; a 60 s barrier, so only liveliness can make this quick.
+    let out = run(
+        &[
+            "run",
+            "configs/case4.toml",
+            "--transport",
+            "zenoh",
+            "--set",
+            "runtime.inject_failures=[{robot = 1, step = 10}]",
+            "--set",
+            "runtime.barrier_timeout_ms=60000",
+        ],
+        &d.join("abort"),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("agent-1: process or host went away") && err.contains("step 10"), "{err}");
+    assert!(!err.contains("agent-0: process") && !err.contains("agent-2: process"), "blamed the wrong robots: {err}");
+    // `continue` drops it, as in one process.
+    let sets = ["runtime.inject_failures=[{robot = 2, step = 10}]", "runtime.on_observer_failure=\"continue\""];
+    let mut args = vec!["run", "configs/case4.toml"];
+    for s in sets {
+        args.extend(["--set", s]);
+    }
+    let over_zenoh = run(&[args.as_slice(), &["--transport", "zenoh"]].concat(), &d.join("zenoh"));
+    assert!(over_zenoh.status.success(), "{}", String::from_utf8_lossy(&over_zenoh.stderr));
+    let in_process = run(&[args.as_slice(), &["--in-process"]].concat(), &d.join("in"));
+    assert!(in_process.status.success(), "{}", String::from_utf8_lossy(&in_process.stderr));
+    let traj = |p: &str| std::fs::read(d.join(p).join("trajectory.csv")).unwrap();
+    assert!(traj("zenoh") == traj("in"), "dropping a robot over Zenoh differs from one process");
+    let lost = |p: &str| -> serde_json::Value {
+        serde_json::from_slice::<serde_json::Value>(&std::fs::read(d.join(p).join("summary.json")).unwrap()).unwrap()
+            ["lost_robots"][0]["robot"]
+            .clone()
+    };
+    assert_eq!(lost("zenoh"), serde_json::json!(2));
+}

@@ -134,11 +134,14 @@ struct Joins {
     scenario: String,
     joined: Vec<bool>,
     refused: Vec<String>,
+    /// Set when every robot said hello: later joins are refused.
+    started: bool,
 }
 
 /// An event the world waits for.
 enum WorldEvent {
     Control(u32, Vec<u8>),
+    Broadcast(u32, Vec<u8>),
     Alive(u32, bool),
     Report(u32, Vec<u8>),
 }
@@ -150,13 +153,19 @@ pub struct ZenohWorld {
     inputs: Vec<zenoh::pubsub::Publisher<'static>>,
     events: Receiver<WorldEvent>,
     _control: zenoh::pubsub::Subscriber<()>,
+    _measurements: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::pubsub::Subscriber<()>,
+    _token: zenoh::liveliness::LivelinessToken,
     _join: zenoh::query::Queryable<()>,
     _report: zenoh::query::Queryable<()>,
     joins: Arc<Mutex<Joins>>,
     robots: Vec<u32>,
     alive: Vec<bool>,
+    /// Whether each robot's token was ever seen (a hello can arrive before its token does).
+    alive_seen: Vec<bool>,
     pending: Vec<Control>,
+    /// The last step each robot broadcast a measurement of (by id): who went silent in a stall.
+    broadcast: Vec<Option<u64>>,
     reports: BTreeMap<u32, Vec<u8>>,
     /// How long a step may take (the barrier timeout).
     timeout: Duration,
@@ -188,7 +197,29 @@ impl ZenohWorld {
             scenario,
             joined: vec![false; robots],
             refused: Vec::new(),
+            started: false,
         }));
+        // Subscribers first: a robot that joins and says hello at once is heard.
+        let t = tx.clone();
+        let control = session
+            .declare_subscriber(format!("{prefix}/control/*"))
+            .callback(move |s| {
+                if let Some(id) = id_of(s.key_expr().as_str()) {
+                    let _ = t.send(WorldEvent::Control(id, s.payload().to_bytes().to_vec()));
+                }
+            })
+            .wait()
+            .map_err(zerr("control subscriber"))?;
+        let t = tx.clone();
+        let measurements = session
+            .declare_subscriber(format!("{prefix}/meas/*"))
+            .callback(move |s| {
+                if let Some(id) = id_of(s.key_expr().as_str()) {
+                    let _ = t.send(WorldEvent::Broadcast(id, s.payload().to_bytes().to_vec()));
+                }
+            })
+            .wait()
+            .map_err(zerr("measurement subscriber"))?;
         let j = joins.clone();
         // Any key: a robot with a wrong one is told so, not left waiting.
         let join = session
@@ -211,16 +242,6 @@ impl ZenohWorld {
             })
             .wait()
             .map_err(zerr("join queryable"))?;
-        let t = tx.clone();
-        let control = session
-            .declare_subscriber(format!("{prefix}/control/*"))
-            .callback(move |s| {
-                if let Some(id) = id_of(s.key_expr().as_str()) {
-                    let _ = t.send(WorldEvent::Control(id, s.payload().to_bytes().to_vec()));
-                }
-            })
-            .wait()
-            .map_err(zerr("control subscriber"))?;
         let t = tx.clone();
         let alive = session
             .liveliness()
@@ -245,6 +266,9 @@ impl ZenohWorld {
             })
             .wait()
             .map_err(zerr("report queryable"))?;
+        // Robots watch this token: a world that ends or vanishes stops them at once.
+        let token =
+            session.liveliness().declare_token(format!("{prefix}/alive/world")).wait().map_err(zerr("world token"))?;
         let mut inputs = Vec::with_capacity(robots);
         for id in 0..robots {
             inputs.push(
@@ -261,13 +285,17 @@ impl ZenohWorld {
             inputs,
             events,
             _control: control,
+            _measurements: measurements,
             _alive: alive,
+            _token: token,
             _join: join,
             _report: report,
             joins,
             robots: (0..robots as u32).collect(),
             alive: vec![false; robots],
+            alive_seen: vec![false; robots],
             pending: Vec::new(),
+            broadcast: vec![None; robots],
             reports: BTreeMap::new(),
             timeout,
             join_timeout,
@@ -279,20 +307,22 @@ impl ZenohWorld {
         self.joins.lock().map(|j| j.refused.clone()).unwrap_or_default()
     }
 
-    fn handle(&mut self, e: WorldEvent) -> Result<(), ZenohError> {
+    fn handle(&mut self, e: WorldEvent) {
         match e {
-            WorldEvent::Control(id, bytes) => {
-                let c = Control::from_bytes(&bytes).ok_or_else(|| ZenohError::Malformed {
-                    what: "control",
-                    key: format!("{}/control/{id}", self.prefix),
-                })?;
-                if c.robot == id {
-                    self.pending.push(c);
+            WorldEvent::Control(id, bytes) => match Control::from_bytes(&bytes) {
+                // Only robots of this run, as they say they are.
+                Some(c) if c.robot == id && (id as usize) < self.alive.len() => self.pending.push(c),
+                _ => tracing::warn!("ignored a malformed control on {}/control/{id}", self.prefix),
+            },
+            WorldEvent::Broadcast(id, bytes) => {
+                if let (Some(m), Some(slot)) = (Measurement::from_bytes(&bytes), self.broadcast.get_mut(id as usize)) {
+                    *slot = Some(slot.map_or(m.step, |s| s.max(m.step)));
                 }
             }
             WorldEvent::Alive(id, up) => {
                 if let Some(a) = self.alive.get_mut(id as usize) {
                     *a = up;
+                    self.alive_seen[id as usize] |= up;
                 }
                 if !up && let Ok(mut j) = self.joins.lock() {
                     // Its id may join again only once it is gone (a duplicate is refused while it lives).
@@ -305,19 +335,17 @@ impl ZenohWorld {
                 self.reports.insert(id, bytes);
             }
         }
-        Ok(())
     }
 
     /// Waits for the end-of-episode report of every live robot (at most `timeout`)
     /// and returns them by robot id.
     pub fn collect_reports(&mut self, timeout: Duration) -> BTreeMap<u32, Vec<u8>> {
         let deadline = Instant::now() + timeout;
-        while self.robots.iter().any(|r| !self.reports.contains_key(r)) {
+        // Robots whose process is gone will not report: not waited for.
+        while self.robots.iter().any(|&r| !self.reports.contains_key(&r) && self.alive[r as usize]) {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.events.recv_timeout(left) {
-                Ok(e) => {
-                    let _ = self.handle(e);
-                }
+                Ok(e) => self.handle(e),
                 Err(_) => break,
             }
         }
@@ -337,7 +365,12 @@ fn judge(j: &mut Joins, key: &str, payload: Vec<u8>) -> Result<String, String> {
     if *run_key != j.key {
         return Err(format!("wrong key {run_key:?} for this run (ask the world's operator for --key)"));
     }
-    let Ok(id) = id.parse::<usize>() else { return Err(format!("robot id {id:?} is not a number")) };
+    let Some(id) = id.bytes().all(|b| b.is_ascii_digit()).then(|| id.parse::<usize>().ok()).flatten() else {
+        return Err(format!("robot id {id:?} is not a number"));
+    };
+    if j.started {
+        return Err(format!("robot {id}: the run has already started"));
+    }
     if id >= j.robots {
         return Err(format!(
             "robot id {id} is out of range: the scenario has {} robots (0..={})",
@@ -369,7 +402,7 @@ impl WorldLink for ZenohWorld {
         while hello.iter().any(|h| !h) {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.events.recv_timeout(left) {
-                Ok(e) => self.handle(e)?,
+                Ok(e) => self.handle(e),
                 Err(_) => {
                     let missing: Vec<String> =
                         hello.iter().enumerate().filter(|(_, h)| !**h).map(|(i, _)| format!("agent-{i}")).collect();
@@ -387,6 +420,13 @@ impl WorldLink for ZenohWorld {
                     self.pending.push(c);
                 }
             }
+            // A robot that said hello and then went away will never take a step.
+            if let Some(r) = (0..hello.len()).find(|&r| hello[r] && !self.alive[r] && self.alive_seen[r]) {
+                return Err(ZenohError::Gone(format!("agent-{r} joined and went away before the run started")));
+            }
+        }
+        if let Ok(mut j) = self.joins.lock() {
+            j.started = true;
         }
         Ok(())
     }
@@ -426,22 +466,25 @@ impl WorldLink for ZenohWorld {
             // A robot whose liveliness token is gone will never answer: say so now.
             let gone: Vec<u32> = missing.iter().copied().filter(|&r| !self.alive[r as usize]).collect();
             if !gone.is_empty() {
+                let names: Vec<String> = gone.iter().map(|r| format!("agent-{r}")).collect();
                 return Ok(Gathered::Stalled(Stall {
                     step,
                     missing,
                     silent: Vec::new(),
+                    why: format!("{}: process or host went away (Zenoh liveliness token gone)", names.join(", ")),
                     gone,
-                    why: "its process or host went away (its Zenoh liveliness token disappeared)".into(),
                 }));
             }
             let left = deadline.saturating_duration_since(Instant::now());
             match self.events.recv_timeout(left) {
-                Ok(e) => self.handle(e)?,
+                Ok(e) => self.handle(e),
                 Err(_) => {
+                    let silent =
+                        missing.iter().copied().filter(|&r| self.broadcast[r as usize] != Some(step)).collect();
                     return Ok(Gathered::Stalled(Stall {
                         step,
                         missing,
-                        silent: Vec::new(),
+                        silent,
                         gone: Vec::new(),
                         why: format!(
                             "no control within the barrier timeout of {} ms (runtime.barrier_timeout_ms: raise it if steps are this slow)",
@@ -472,6 +515,8 @@ enum RobotEvent {
     Input(Vec<u8>),
     Measurement(Vec<u8>),
     Plan(Vec<u8>),
+    /// The world's liveliness token went away: its process or host is gone.
+    WorldGone,
 }
 
 /// One robot's ports: a Zenoh client session connected to the world.
@@ -492,6 +537,10 @@ pub struct ZenohRobot {
     peers: Vec<u32>,
     lost: BTreeMap<u32, u64>,
     timeout: Duration,
+    join_timeout: Duration,
+    /// Whether the first input arrived.
+    started: bool,
+    _world: zenoh::pubsub::Subscriber<()>,
 }
 
 impl ZenohRobot {
@@ -568,6 +617,17 @@ impl ZenohRobot {
                 .map_err(zerr(format!("{topic} subscriber")))?;
             subscribers.push(sub);
         }
+        let t = tx.clone();
+        let world = session
+            .liveliness()
+            .declare_subscriber(format!("{prefix}/alive/world"))
+            .callback(move |s| {
+                if s.kind() == SampleKind::Delete {
+                    let _ = t.send(RobotEvent::WorldGone);
+                }
+            })
+            .wait()
+            .map_err(zerr("world liveliness subscriber"))?;
         let token = session
             .liveliness()
             .declare_token(format!("{prefix}/alive/{id}"))
@@ -596,6 +656,9 @@ impl ZenohRobot {
             peers: (0..robots as u32).filter(|&r| r != id).collect(),
             lost: BTreeMap::new(),
             timeout,
+            join_timeout,
+            started: false,
+            _world: world,
             session,
         };
         // Hello: subscriptions and token are in place; the world may start.
@@ -628,14 +691,15 @@ impl ZenohRobot {
     }
 
     /// Takes one event within the step timeout, sorting it into the queues.
-    fn pump(&mut self, what: &str, step: u64) -> Result<(), ZenohError> {
-        let e = match self.events.recv_timeout(self.timeout) {
+    /// Takes one event before `deadline`, sorting it into the queues. `what` names the wait.
+    fn pump(&mut self, what: &str, deadline: Instant) -> Result<(), ZenohError> {
+        let e = match self.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
             Ok(e) => e,
             Err(RecvTimeoutError::Timeout) => {
                 return Err(ZenohError::Timeout(format!(
-                    "agent-{}: no {what} for step {step} within the barrier timeout of {} ms",
+                    "agent-{}: no {what} within {} ms",
                     self.id,
-                    self.timeout.as_millis()
+                    self.wait_for().as_millis()
                 )));
             }
             Err(RecvTimeoutError::Disconnected) => return Err(ZenohError::Gone("the Zenoh session closed".into())),
@@ -661,8 +725,28 @@ impl ZenohRobot {
                 let p = Plan::from_bytes(&b).ok_or_else(|| ZenohError::Malformed { what: "plan", key: key("plan") })?;
                 self.plans.push(p);
             }
+            RobotEvent::WorldGone => {
+                return Err(ZenohError::Gone(format!("agent-{}: the world's process or host went away", self.id)));
+            }
         }
         Ok(())
+    }
+
+    /// How long a wait may last: the barrier timeout, or until the run starts the join timeout
+    /// too (the world waits that long for every robot to join).
+    fn wait_for(&self) -> Duration {
+        if self.started { self.timeout } else { self.timeout.max(self.join_timeout) }
+    }
+
+    /// The episode ended (the world gave up) while this robot waited for peers.
+    fn ended_early(&self, what: &str, step: u64) -> Result<(), ZenohError> {
+        match self.inputs.iter().find(|i| matches!(i, RobotInput::EndOfEpisode { .. })) {
+            Some(RobotInput::EndOfEpisode { step: at }) => Err(ZenohError::Gone(format!(
+                "agent-{}: the world ended the episode at step {at} while it waited for the {what} of step {step}",
+                self.id
+            ))),
+            _ => Ok(()),
+        }
     }
 
     fn is_live_peer(&self, sender: u32, step: u64) -> bool {
@@ -674,11 +758,13 @@ impl RobotLink for ZenohRobot {
     type Error = ZenohError;
 
     fn next_input(&mut self) -> Result<RobotInput, ZenohError> {
+        let deadline = Instant::now() + self.wait_for();
         loop {
             if let Some(i) = self.inputs.pop_front() {
+                self.started = true;
                 return Ok(i);
             }
-            self.pump("input", 0)?;
+            self.pump("input from the world", deadline)?;
         }
     }
 
@@ -687,14 +773,18 @@ impl RobotLink for ZenohRobot {
     }
 
     fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, ZenohError> {
+        let deadline = Instant::now() + self.wait_for();
         loop {
             let missing =
                 self.peers.iter().any(|&p| !self.measurements.iter().any(|m| m.sender == p && m.step == step));
             if !missing {
                 break;
             }
-            self.pump("peer measurement", step)?;
+            self.ended_early("peer measurements", step)?;
+            self.pump(&format!("peer measurement of step {step}"), deadline)?;
         }
+        // Plans older than the previous step's are never asked for (and never, without joint planning).
+        self.plans.retain(|p| p.step + 1 >= step);
         let mut got: Vec<Measurement> =
             self.measurements.iter().filter(|m| m.step == step && self.is_live_peer(m.sender, step)).copied().collect();
         got.sort_by_key(|m| m.sender);
@@ -711,12 +801,14 @@ impl RobotLink for ZenohRobot {
     fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, ZenohError> {
         // Every live peer publishes a plan every step: wait for all of them, so what a robot
         // plans with never depends on the network's timing.
+        let deadline = Instant::now() + self.wait_for();
         loop {
             let missing = self.peers.iter().any(|&p| !self.plans.iter().any(|q| q.robot == p && q.step == step));
             if !missing {
                 break;
             }
-            self.pump("peer plan", step)?;
+            self.ended_early("peer plans", step)?;
+            self.pump(&format!("peer plan of step {step}"), deadline)?;
         }
         let mut got: Vec<Plan> =
             self.plans.iter().filter(|p| p.step == step && self.is_live_peer(p.robot, step)).copied().collect();
@@ -749,6 +841,7 @@ mod tests {
             scenario: "toml".into(),
             joined: vec![false; 3],
             refused: Vec::new(),
+            started: false,
         };
         let req = |p: &JoinRequest| serde_json::to_vec(p).unwrap();
         assert!(judge(&mut j, "swarm/other/join/0", req(&program)).unwrap_err().contains("wrong key"));
@@ -757,5 +850,8 @@ mod tests {
         assert!(judge(&mut j, "swarm/k/join/1", req(&old)).unwrap_err().contains("runs swarm 0"));
         assert_eq!(judge(&mut j, "swarm/k/join/1", req(&program)), Ok("toml".into()));
         assert!(judge(&mut j, "swarm/k/join/1", req(&program)).unwrap_err().contains("already joined"));
+        assert!(judge(&mut j, "swarm/k/join/+2", req(&program)).unwrap_err().contains("not a number"));
+        j.started = true;
+        assert!(judge(&mut j, "swarm/k/join/2", req(&program)).unwrap_err().contains("already started"));
     }
 }

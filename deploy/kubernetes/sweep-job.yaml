@@ -16,7 +16,7 @@ spec:
       restartPolicy: Never
       containers:
         - name: swarm
-          image: registry.example.org/swarm:0.1.0   # an image with target/release/swarm and configs/
+          image: registry.example.org/swarm:0.1.0   # an image with swarm on its PATH and configs/ in /swarm
           workingDir: /swarm
           env:
             # Kubernetes sets JOB_COMPLETION_INDEX; the count is not in the environment.

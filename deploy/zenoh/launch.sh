@@ -18,11 +18,12 @@ KEY=${KEY:-$(head -c 8 /dev/urandom | od -An -tx1 | tr -d ' \n')}
 
 "$SWARM" world "$SCENARIO" --transport zenoh --listen "$LISTEN" --key "$KEY" &
 world=$!
-trap 'kill $world 2>/dev/null || true' EXIT
+# On exit, stop the world and the robots' ssh sessions (their remote processes end with them).
+trap 'kill $(jobs -p) 2>/dev/null || true' EXIT
 id=0
 for host in "$@"; do
   # The robot learns everything else (the resolved scenario) from the world when it joins.
-  ssh -o BatchMode=yes "$host" "cd $(pwd) && exec $SWARM agent --id $id --transport zenoh --connect $LISTEN --key $KEY" \
+  ssh -o BatchMode=yes "$host" "cd '$(pwd)' && exec $SWARM agent --id $id --transport zenoh --connect $LISTEN --key $KEY" \
     > "robot-$id.log" 2>&1 &
   id=$((id + 1))
 done
