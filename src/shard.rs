@@ -36,8 +36,8 @@ impl Shard {
     }
 
     /// The shard the cluster's scheduler gave this process, if any: a Slurm
-    /// job array (`SLURM_ARRAY_TASK_ID` counted from `SLURM_ARRAY_TASK_MIN`,
-    /// of `SLURM_ARRAY_TASK_COUNT`), or a Kubernetes Indexed Job
+    /// job array (`SLURM_ARRAY_TASK_ID` counted from `SLURM_ARRAY_TASK_MIN` in
+    /// steps of `SLURM_ARRAY_TASK_STEP`, of `SLURM_ARRAY_TASK_COUNT`), or a Kubernetes Indexed Job
     /// (`JOB_COMPLETION_INDEX`, of `SWARM_SHARD_COUNT`: the Job's
     /// `completions`, which Kubernetes does not put in the environment).
     pub fn from_env(var: impl Fn(&str) -> Option<String>) -> Result<Option<Shard>, String> {
@@ -50,9 +50,17 @@ impl Shard {
             let count = num("SLURM_ARRAY_TASK_COUNT")?
                 .ok_or("SLURM_ARRAY_TASK_ID is set but SLURM_ARRAY_TASK_COUNT is not: give --shard I/N")?;
             let min = num("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
-            let index = id
+            // `--array=0-30:2` numbers its tasks 0, 2, 4, ...: the step divides it out.
+            let step = num("SLURM_ARRAY_TASK_STEP")?.unwrap_or(1).max(1);
+            let offset = id
                 .checked_sub(min)
                 .ok_or(format!("SLURM_ARRAY_TASK_ID = {id} is below SLURM_ARRAY_TASK_MIN = {min}"))?;
+            if offset % step != 0 {
+                return Err(format!(
+                    "SLURM_ARRAY_TASK_ID = {id} is not on the array's grid (min {min}, step {step}): give --shard I/N"
+                ));
+            }
+            let index = offset / step;
             return Self::checked(index, count, "SLURM_ARRAY_TASK_ID - SLURM_ARRAY_TASK_MIN", "SLURM_ARRAY_TASK_COUNT")
                 .map(Some);
         }
@@ -311,6 +319,13 @@ mod tests {
         const SLURM: &[(&str, &str)] =
             &[("SLURM_ARRAY_TASK_ID", "5"), ("SLURM_ARRAY_TASK_COUNT", "4"), ("SLURM_ARRAY_TASK_MIN", "3")];
         assert_eq!(Shard::from_env(env(SLURM)), Ok(Some(Shard { index: 2, count: 4 })));
+        const STEPPED: &[(&str, &str)] = &[
+            ("SLURM_ARRAY_TASK_ID", "6"),
+            ("SLURM_ARRAY_TASK_COUNT", "4"),
+            ("SLURM_ARRAY_TASK_MIN", "0"),
+            ("SLURM_ARRAY_TASK_STEP", "2"),
+        ];
+        assert_eq!(Shard::from_env(env(STEPPED)), Ok(Some(Shard { index: 3, count: 4 })));
         const K8S: &[(&str, &str)] = &[("JOB_COMPLETION_INDEX", "0"), ("SWARM_SHARD_COUNT", "2")];
         assert_eq!(Shard::from_env(env(K8S)), Ok(Some(Shard { index: 0, count: 2 })));
         let e = Shard::from_env(env(&[("JOB_COMPLETION_INDEX", "0")])).unwrap_err();
