@@ -554,17 +554,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let runs: Vec<(String, String)> =
                 merged.iter().map(|(l, d, _)| (l.clone(), d.display().to_string())).collect();
             let results: Vec<anyhow::Result<swarm_world::record::Summary>> =
-                merged.iter().map(|(_, _, s)| Ok(s.clone())).collect();
-            let rows: Vec<(String, Option<swarm_world::record::Summary>)> =
-                merged.into_iter().map(|(l, _, s)| (l, Some(s))).collect();
-            let md = swarm::sweep::summary_table(&rows);
-            let write = |name: &str, text: &str| {
-                std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
-            };
-            write("summary.md", &md)?;
-            write("summary.csv", &swarm::sweep::summary_csv(&rows))?;
-            write("runs.csv", &swarm::sweep::runs_csv_of(&runs, &results))?;
-            print!("{md}");
+                merged.into_iter().map(|(_, _, s)| Ok(s)).collect();
+            print!("{}", swarm::sweep::write_tables(&out, &runs, &results)?);
             Ok(())
         }
         Command::Sweep { action: None, scenarios, seeds, grid, multi_process, jobs, out, shard } => {
@@ -603,17 +594,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             };
             let results = swarm::sweep::run_all(&tasks, jobs, &out, multi_process);
-            let rows: Vec<(String, Option<swarm_world::record::Summary>)> =
-                tasks.iter().zip(&results).map(|(t, r)| (t.label.clone(), r.as_ref().ok().cloned())).collect();
-            let failed = rows.iter().filter(|(_, s)| s.is_none()).count();
-            let md = swarm::sweep::summary_table(&rows);
-            let write = |name: &str, text: &str| {
-                std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
-            };
-            write("summary.md", &md)?;
-            write("summary.csv", &swarm::sweep::summary_csv(&rows))?;
-            write("runs.csv", &swarm::sweep::runs_csv(&tasks, &results))?;
-            write("summary.html", &swarm::sweep::summary_html(&tasks, &results, &out)?)?;
+            let failed = results.iter().filter(|r| r.is_err()).count();
+            let runs: Vec<(String, String)> = tasks.iter().map(|t| (t.label.clone(), t.dir.clone())).collect();
+            let md = swarm::sweep::write_tables(&out, &runs, &results)?;
+            let html = swarm::sweep::summary_html(&tasks, &results, &out)?;
+            std::fs::write(out.join("summary.html"), html)
+                .with_context(|| format!("writing {}/summary.html", out.display()))?;
             print!("{md}");
             if swarm::launch::stop_requested() {
                 return Err(anyhow::anyhow!(

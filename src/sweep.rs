@@ -316,15 +316,28 @@ pub fn summary_csv(rows: &[(String, Option<Summary>)]) -> String {
     csv
 }
 
-/// One row per run: its label, directory, outcome, and every summary field
-/// (nested fields joined with '_'; per-link lists left to each summary.json).
-pub fn runs_csv(tasks: &[Task], results: &[anyhow::Result<Summary>]) -> String {
-    let runs: Vec<(String, String)> = tasks.iter().map(|t| (t.label.clone(), t.dir.clone())).collect();
-    runs_csv_of(&runs, results)
+/// Writes a sweep's tables into `out`: `summary.md` (returned too), `summary.csv` and
+/// `runs.csv`, from its runs as (label, directory) and their results, in the sweep's order.
+pub fn write_tables(
+    out: &Path,
+    runs: &[(String, String)],
+    results: &[anyhow::Result<Summary>],
+) -> anyhow::Result<String> {
+    let rows: Vec<(String, Option<Summary>)> =
+        runs.iter().zip(results).map(|((label, _), r)| (label.clone(), r.as_ref().ok().cloned())).collect();
+    let md = summary_table(&rows);
+    let write = |name: &str, text: &str| {
+        std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
+    };
+    write("summary.md", &md)?;
+    write("summary.csv", &summary_csv(&rows))?;
+    write("runs.csv", &runs_csv(runs, results))?;
+    Ok(md)
 }
 
-/// [`runs_csv`] of runs given as (label, directory).
-pub fn runs_csv_of(runs: &[(String, String)], results: &[anyhow::Result<Summary>]) -> String {
+/// One row per run (given as label and directory): its label, directory, outcome, and every
+/// summary field (nested fields joined with '_'; per-link lists left to each summary.json).
+pub fn runs_csv(runs: &[(String, String)], results: &[anyhow::Result<Summary>]) -> String {
     let flat: Vec<Option<Vec<(String, String)>>> = results
         .iter()
         .map(|r| r.as_ref().ok().and_then(|s| serde_json::to_value(s).ok()).map(|v| flatten("", &v)))

@@ -14,6 +14,18 @@ fn main() {
     divan::main();
 }
 
+/// Every participant's input of `step`, carrying its own measurement.
+fn inputs(participants: usize, step: u64) -> Vec<StepInput> {
+    (0..participants as u32)
+        .map(|robot| {
+            let mut i = StepInput { step, robot, ..StepInput::default() };
+            i.measurement.step = step;
+            i.measurement.sender = robot;
+            i
+        })
+        .collect()
+}
+
 fn barrier() -> LockstepBarrier {
     LockstepBarrier { timeout: Duration::from_secs(10), abort: None }
 }
@@ -38,18 +50,8 @@ fn barrier_round_trip(b: Bencher, participants: usize) {
         .collect();
     world.wait_for_robots().unwrap();
     let mut step = 0u64;
-    let inputs = |step: u64| -> Vec<StepInput> {
-        (0..participants as u32)
-            .map(|robot| {
-                let mut i = StepInput { step, robot, ..StepInput::default() };
-                i.measurement.step = step;
-                i.measurement.sender = robot;
-                i
-            })
-            .collect()
-    };
     b.bench_local(|| {
-        world.send_inputs(&inputs(step)).unwrap();
+        world.send_inputs(&inputs(participants, step)).unwrap();
         world.gather_controls(step).unwrap();
         step += 1;
     });
@@ -91,18 +93,8 @@ fn zenoh_round_trip(b: Bencher, participants: usize) {
         .collect();
     world.wait_for_robots().unwrap();
     let mut step = 0u64;
-    let inputs = |step: u64| -> Vec<StepInput> {
-        (0..participants as u32)
-            .map(|robot| {
-                let mut i = StepInput { step, robot, ..StepInput::default() };
-                i.measurement.step = step;
-                i.measurement.sender = robot;
-                i
-            })
-            .collect()
-    };
     b.bench_local(|| {
-        world.send_inputs(&inputs(step)).unwrap();
+        world.send_inputs(&inputs(participants, step)).unwrap();
         world.gather_controls(step).unwrap().all().unwrap();
         step += 1;
     });
