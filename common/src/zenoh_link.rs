@@ -111,6 +111,25 @@ fn serde_list(e: Option<&str>) -> String {
     }
 }
 
+/// A subscriber on `key` (`.../<id>` keys) that hands each sample's robot id and bytes to `tx` as `event`.
+fn forward_by_id(
+    session: &Session,
+    key: String,
+    tx: &Sender<WorldEvent>,
+    event: fn(u32, Vec<u8>) -> WorldEvent,
+) -> Result<zenoh::pubsub::Subscriber<()>, ZenohError> {
+    let t = tx.clone();
+    session
+        .declare_subscriber(key.clone())
+        .callback(move |s| {
+            if let Some(id) = id_of(s.key_expr().as_str()) {
+                let _ = t.send(event(id, s.payload().to_bytes().to_vec()));
+            }
+        })
+        .wait()
+        .map_err(zerr(format!("subscriber {key}")))
+}
+
 /// The robot id at the end of a key expression `.../<id>`.
 fn id_of(key: &str) -> Option<u32> {
     key.rsplit('/').next()?.parse().ok()
@@ -200,26 +219,8 @@ impl ZenohWorld {
             started: false,
         }));
         // Subscribers first: a robot that joins and says hello at once is heard.
-        let t = tx.clone();
-        let control = session
-            .declare_subscriber(format!("{prefix}/control/*"))
-            .callback(move |s| {
-                if let Some(id) = id_of(s.key_expr().as_str()) {
-                    let _ = t.send(WorldEvent::Control(id, s.payload().to_bytes().to_vec()));
-                }
-            })
-            .wait()
-            .map_err(zerr("control subscriber"))?;
-        let t = tx.clone();
-        let measurements = session
-            .declare_subscriber(format!("{prefix}/meas/*"))
-            .callback(move |s| {
-                if let Some(id) = id_of(s.key_expr().as_str()) {
-                    let _ = t.send(WorldEvent::Broadcast(id, s.payload().to_bytes().to_vec()));
-                }
-            })
-            .wait()
-            .map_err(zerr("measurement subscriber"))?;
+        let control = forward_by_id(&session, format!("{prefix}/control/*"), &tx, WorldEvent::Control)?;
+        let measurements = forward_by_id(&session, format!("{prefix}/meas/*"), &tx, WorldEvent::Broadcast)?;
         let j = joins.clone();
         // Any key: a robot with a wrong one is told so, not left waiting.
         let join = session
