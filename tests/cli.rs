@@ -204,7 +204,12 @@ fn mpc_finds_the_plan_that_keeps_a_fast_growing_forecast_spread() {
     let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(sol["status"], "optimal");
     assert_eq!(sol["max_violation"].as_f64().unwrap(), 0.0);
-    // Checked here too, from the problem's own definition of the constraint.
+    assert_keeps_the_margin(&problem, &sol);
+}
+
+/// Checks a `swarm mpc` solution against the problem's own definition of the sigma-tightened
+/// collision constraint and the limits, independently of the solver's code.
+fn assert_keeps_the_margin(problem: &serde_json::Value, sol: &serde_json::Value) {
     let num = |v: &serde_json::Value| v.as_f64().unwrap();
     let (d, alpha) = (num(&problem["safe_distance"]), num(&problem["alpha"]));
     for (k, (p, o)) in
@@ -215,6 +220,33 @@ fn mpc_finds_the_plan_that_keeps_a_fast_growing_forecast_spread() {
         let q = dx * (num(&c[0][0]) * dx + num(&c[0][1]) * dy) + dy * (num(&c[1][0]) * dx + num(&c[1][1]) * dy);
         let g = d * d - (dx * dx + dy * dy) + alpha * 2.0 * q.max(0.0).sqrt();
         assert!(g <= 1e-9, "k = {}: constraint value {g}", k + 1);
+    }
+    for u in sol["controls"].as_array().unwrap() {
+        assert!(num(&u[0]).hypot(num(&u[1])) <= num(&problem["a_max"]) + 1e-9, "acceleration limit broken: {u}");
+    }
+}
+
+/// IPOPT's cost (3.14 through CasADi 3.8.2, cold start, tol 1e-8) on
+/// `front-cheaper-than-behind.json`: instance 952 of `python3 tools/ipopt_compare.py --seed 1`.
+const IPOPT_FRONT_COST: f64 = 120403.75183745325;
+
+/// `front-cheaper-than-behind.json`: a fast robot meets the obstacle crossing its path. Passing
+/// in front of it, at the acceleration and speed limits, costs 14 % less than braking behind it.
+/// Phase I from rest and from both lateral swerves ends behind; the solver must also start in the
+/// other passing class, keep the cheaper plan and say which side it took.
+#[test]
+fn mpc_passes_in_front_of_the_obstacle_when_that_is_cheaper_and_says_so() {
+    for name in ["front-cheaper-than-behind.json", "front-cheaper-warm-on-limits.json"] {
+        let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name);
+        let problem: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
+        let o = swarm().args(["mpc", "--problem"]).arg(&f).output().unwrap();
+        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+        let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(sol["status"], "optimal", "{name}");
+        assert_eq!(sol["passing"], "front", "{name}");
+        let cost = sol["cost"].as_f64().unwrap();
+        assert!(cost <= IPOPT_FRONT_COST * 1.001, "{name}: cost {cost} against IPOPT's {IPOPT_FRONT_COST}");
+        assert_keeps_the_margin(&problem, &sol);
     }
 }
 

@@ -97,7 +97,7 @@ def ipopt(p):
     wall = time.perf_counter() - t
     gv = [float(x) for x in r["g"].full().ravel()]
     feasible = max(gv) <= 1e-6 * max(1.0, p["safe_distance"] ** 2)
-    return float(r["f"]), feasible, wall
+    return float(r["f"]), feasible, wall, [float(x) for x in r["x"].full().ravel()]
 
 
 def ours(swarm, p):
@@ -109,7 +109,7 @@ def ours(swarm, p):
     finally:
         os.unlink(path)
     s = json.loads(out.stdout)
-    return s["cost"], s["status"], s["solve_us"] * 1e-6
+    return s["cost"], s["status"], s["solve_us"] * 1e-6, s
 
 
 def main():
@@ -118,14 +118,20 @@ def main():
     ap.add_argument("--instances", type=int, default=300)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--swarm", default=os.path.join(HERE, "..", "target", "release", "swarm"))
+    ap.add_argument("--dump", help="write each instance that is worse than IPOPT's, or called infeasible, "
+                    "with both solutions, to this directory")
     a = ap.parse_args()
     rng = random.Random(a.seed)
     rows = []
     for i in range(a.instances):
         p = instance(rng)
-        c_ours, status, t_ours = ours(a.swarm, p)
-        c_ip, feas_ip, t_ip = ipopt(p)
+        c_ours, status, t_ours, sol = ours(a.swarm, p)
+        c_ip, feas_ip, t_ip, x_ip = ipopt(p)
         rows.append((c_ours, status, t_ours, c_ip, feas_ip, t_ip))
+        if a.dump and feas_ip and (status == "infeasible" or c_ours > c_ip * 1.001):
+            os.makedirs(a.dump, exist_ok=True)
+            with open(os.path.join(a.dump, f"instance-{i}.json"), "w") as f:
+                json.dump({"problem": p, "ours": sol, "ipopt": {"cost": c_ip, "controls": x_ip}}, f, indent=1)
     both = [r for r in rows if r[4] and r[1] != "infeasible"]
     worse = [r for r in both if r[0] > r[3] * 1.001]
     false_infeasible = [r for r in rows if r[4] and r[1] == "infeasible"]
@@ -135,6 +141,8 @@ def main():
     feas = sum(1 for r in rows if r[4])
     print(f"| {len(rows)} | {feas} | {len(worse)} of {len(both)} ({100 * len(worse) / max(1, len(both)):.1f} %) "
           f"| {len(false_infeasible)} | {ratio:.1f}x |")
+    print(f"\nmedian solve time: ours {1e6 * statistics.median(r[2] for r in rows):.0f} us, "
+          f"IPOPT {1e3 * statistics.median(r[5] for r in rows):.2f} ms")
     if worse:
         gaps = sorted(100 * (r[0] / r[3] - 1) for r in worse)
         print(f"\nworse by {gaps[0]:.2f} % to {gaps[-1]:.2f} % (median {statistics.median(gaps):.2f} %)")

@@ -274,7 +274,12 @@ const MI_STEP_LENGTH: f64 = 10.0;
 impl InformationPlanner {
     /// A planner using `mi_particles` hypotheses and at most `max_iterations` Newton steps.
     pub fn new(model: SensorModel, mi_particles: usize, max_iterations: usize) -> Self {
-        let settings = BarrierSettings { max_newton_iterations: max_iterations, gap_tolerance: 1e-4, mu: 10.0 };
+        let settings = BarrierSettings {
+            max_newton_iterations: max_iterations,
+            gap_tolerance: 1e-4,
+            mu: 10.0,
+            passing_classes: false,
+        };
         InformationPlanner { solver: BarrierSolver::new(settings), model, mi_particles, warm: None }
     }
 

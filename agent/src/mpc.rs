@@ -313,6 +313,241 @@ impl StageConstraint for ObstacleCollision<'_> {
     }
 }
 
+/// Which side of the obstacle a plan passes on, at the step where its
+/// collision constraint is tightest. Plans in different classes cannot be
+/// reached from each other through feasible plans (the robot would have to
+/// pass through the obstacle), so the barrier method keeps a start's class and
+/// the solver starts once in each class when the obstacle conflicts with the plan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PassingSide {
+    /// The constraint is slack everywhere (tightest normalised value below
+    /// `-CONFLICT`): no side is chosen.
+    None,
+    /// A crossing obstacle: the robot is ahead of the obstacle along the
+    /// obstacle's motion.
+    Front,
+    /// A crossing obstacle: the robot is behind it.
+    Behind,
+    /// An obstacle that is (nearly) still or moves along the robot's path: the
+    /// robot is to the left of its motion relative to the obstacle.
+    Left,
+    /// As [`Self::Left`], to the right.
+    Right,
+}
+
+impl PassingSide {
+    /// The code carried in `Control::passing` and written to `trajectory.csv`.
+    pub fn code(self) -> u32 {
+        use swarm_common::messages::passing;
+        match self {
+            PassingSide::None => passing::NONE,
+            PassingSide::Front => passing::FRONT,
+            PassingSide::Behind => passing::BEHIND,
+            PassingSide::Left => passing::LEFT,
+            PassingSide::Right => passing::RIGHT,
+        }
+    }
+}
+
+/// A plan on the other side of the obstacle than the previous plan replaces
+/// it only when it is cheaper by this fraction. Switching sides whenever the
+/// other was cheaper at all made the robot waver between them as the estimate
+/// moved (case 2 seed 15 drove at the obstacle, the side changing at most
+/// steps, and passed 4 m from it); `docs/mpc-notes.md` has the margins tried.
+const SIDE_SWITCH_MARGIN: f64 = 0.1;
+
+/// A normalised collision constraint above `-CONFLICT` (dimensionless, a
+/// fraction of D^2 or D) counts as a conflict between plan and obstacle.
+const CONFLICT: f64 = 0.05;
+
+/// Where a plan meets the obstacle, in the obstacle's frame: the robot's
+/// offsets `r_k = p_k - o_k` from the forecast means (m), the step k (1-based)
+/// whose collision constraint is tightest, and the direction the robot would
+/// move relative to the obstacle without control (unit). `None` when the
+/// constraint is slack everywhere.
+struct Encounter {
+    offsets: Vec<Vec2>,
+    tightest: usize,
+    nominal: Vec2,
+    /// The obstacle's forecast velocity at the tightest step, m/s.
+    v_obstacle: Vec2,
+}
+
+impl Encounter {
+    fn of(prob: &MpcProblem, ps: &[Vec2]) -> Option<Self> {
+        Self::within(prob, ps, CONFLICT)
+    }
+
+    /// As [`Self::of`], for a plan whose tightest normalised constraint is
+    /// above `-slack`.
+    fn within(prob: &MpcProblem, ps: &[Vec2], slack: f64) -> Option<Self> {
+        let c = ObstacleCollision::of(prob);
+        let (k, worst) = (1..=ps.len())
+            .map(|k| (k, c.normalised(k, ps[k - 1])))
+            .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
+        if k == 0 || worst < -slack {
+            return None;
+        }
+        let o = &prob.obstacle;
+        let n = o.len();
+        let velocity = |k: usize| match n {
+            1 => Vec2::zeros(),
+            _ if k == 1 => (o[1].mean - o[0].mean) / prob.dt,
+            _ => (o[k - 1].mean - o[k - 2].mean) / prob.dt,
+        };
+        let mean_velocity =
+            if n > 1 { (o[n - 1].mean - o[0].mean) / ((n - 1) as f64 * prob.dt) } else { Vec2::zeros() };
+        let rel = prob.velocity - mean_velocity;
+        let nominal = if rel.norm() > 1e-9 { rel.normalize() } else { Vec2::x() };
+        Some(Encounter {
+            offsets: ps.iter().zip(o).map(|(p, o)| p - o.mean).collect(),
+            tightest: k,
+            nominal,
+            v_obstacle: velocity(k),
+        })
+    }
+
+    /// Unit normal to the left of the nominal relative motion.
+    fn left(&self) -> Vec2 {
+        Vec2::new(-self.nominal.y, self.nominal.x)
+    }
+
+    /// The class: whether the plan goes anticlockwise around the obstacle
+    /// (the angle the offsets sweep is positive; where it is zero, the side of
+    /// the nominal motion the tightest step lies on).
+    fn anticlockwise(&self) -> bool {
+        let swept: f64 = self.offsets.windows(2).map(|w| w[0].perp(&w[1]).atan2(w[0].dot(&w[1]))).sum();
+        if swept != 0.0 { swept > 0.0 } else { self.left().dot(&self.offsets[self.tightest - 1]) < 0.0 }
+    }
+
+    /// The class named for users: front/behind when the obstacle crosses the
+    /// robot's nominal path (its velocity has a component across it), else
+    /// the side of the obstacle the robot passes on.
+    fn side(&self) -> PassingSide {
+        let v = self.v_obstacle;
+        if v.norm() > 0.1 && v.dot(&self.left()).abs() > 0.1 * v.norm() {
+            if self.offsets[self.tightest - 1].dot(&v) > 0.0 { PassingSide::Front } else { PassingSide::Behind }
+        } else if self.anticlockwise() {
+            // Anticlockwise around it, the obstacle is on the robot's left: the robot passes on its right.
+            PassingSide::Right
+        } else {
+            PassingSide::Left
+        }
+    }
+}
+
+/// A corridor in one passing class: at each step k (1-based) the robot lies
+/// at least `radius[k - 1]` (m) from the obstacle's forecast mean along the
+/// unit `normal[k - 1]`. Each half-plane lies inside the region the collision
+/// constraint allows (the radius is the one the tightening needs along the
+/// forecast's widest spread), so the corridor is a convex inner approximation
+/// of one class: Phase I on it alone is convex. Used only to find a start;
+/// Phase II drops it, and its barrier keeps the class.
+struct Corridor<'a> {
+    obstacle: &'a [ObstaclePrediction],
+    normal: Vec<Vec2>,
+    radius: Vec<f64>,
+    scale: f64,
+}
+
+impl<'a> Corridor<'a> {
+    /// The corridor of `e`'s own class: along `e`'s offsets.
+    fn along(prob: &'a MpcProblem, e: &Encounter) -> Self {
+        Self::towards(prob, e.offsets.iter().copied(), e.left())
+    }
+
+    /// The corridor of the class other than `e`'s: `e`'s offsets mirrored
+    /// across the line of the nominal relative motion through the obstacle.
+    fn opposite(prob: &'a MpcProblem, e: &Encounter) -> Self {
+        let left = e.left();
+        Self::towards(prob, e.offsets.iter().map(|r| r - left * (2.0 * left.dot(r))), left)
+    }
+
+    /// Half-planes facing `offsets` (`fallback` where an offset is zero).
+    fn towards(prob: &'a MpcProblem, offsets: impl Iterator<Item = Vec2>, fallback: Vec2) -> Self {
+        let d = prob.safe_distance;
+        let z = ObstacleCollision::of(prob);
+        let (normal, radius) = offsets
+            .zip(&prob.obstacle)
+            .map(|(r, o)| {
+                let normal = if r.norm() > 1e-9 { r.normalize() } else { fallback };
+                let spread = o.cov.symmetric_eigenvalues().max().max(0.0).sqrt();
+                let radius = match z.chance_z {
+                    Some(z) => d + z * spread,
+                    None => z.alpha * spread + (z.alpha * z.alpha * spread * spread + d * d).sqrt(),
+                };
+                (normal, radius)
+            })
+            .unzip();
+        Corridor { obstacle: &prob.obstacle, normal, radius, scale: d }
+    }
+}
+
+impl StageConstraint for Corridor<'_> {
+    fn value(&self, k: usize, p: Vec2) -> f64 {
+        self.radius[k - 1] - self.normal[k - 1].dot(&(p - self.obstacle[k - 1].mean))
+    }
+    fn normalised(&self, k: usize, p: Vec2) -> f64 {
+        self.value(k, p) / self.scale
+    }
+    fn normalised_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
+        (self.shortfall_gradient(k, p), Mat2::zeros())
+    }
+    fn shortfall(&self, k: usize, p: Vec2) -> f64 {
+        self.normalised(k, p)
+    }
+    fn shortfall_gradient(&self, k: usize, _p: Vec2) -> Vec2 {
+        -self.normal[k - 1] / self.scale
+    }
+}
+
+/// Holds Phase I in one passing class by where the plan ends: at step `k`
+/// (1-based), `normal . (p_k - mean) >= offset` (m), scaled by `scale` (m).
+/// Other steps are unconstrained (a constant -1). Used with the collision
+/// constraint itself, when the corridor is too narrow.
+struct SideHint {
+    k: usize,
+    mean: Vec2,
+    normal: Vec2,
+    offset: f64,
+    scale: f64,
+}
+
+impl SideHint {
+    /// The hints for the class other than `e`'s: by the end of the horizon
+    /// the robot has drawn level with the obstacle along the nominal relative
+    /// motion, on the other side of it, D beyond the mean.
+    fn opposite(prob: &MpcProblem, e: &Encounter) -> [Self; 2] {
+        let k = e.offsets.len();
+        let mean = prob.obstacle[k - 1].mean;
+        let scale = prob.safe_distance;
+        let normal = if e.anticlockwise() { e.left() } else { -e.left() };
+        [
+            SideHint { k, mean, normal, offset: prob.safe_distance, scale },
+            SideHint { k, mean, normal: e.nominal, offset: 0.0, scale },
+        ]
+    }
+}
+
+impl StageConstraint for SideHint {
+    fn value(&self, k: usize, p: Vec2) -> f64 {
+        if k == self.k { self.offset - self.normal.dot(&(p - self.mean)) } else { -self.scale }
+    }
+    fn normalised(&self, k: usize, p: Vec2) -> f64 {
+        self.value(k, p) / self.scale
+    }
+    fn normalised_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
+        (self.shortfall_gradient(k, p), Mat2::zeros())
+    }
+    fn shortfall(&self, k: usize, p: Vec2) -> f64 {
+        self.normalised(k, p)
+    }
+    fn shortfall_gradient(&self, k: usize, _p: Vec2) -> Vec2 {
+        if k == self.k { -self.normal / self.scale } else { Vec2::zeros() }
+    }
+}
+
 /// How a solve ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -342,20 +577,24 @@ impl SolveStatus {
 /// Solver caps and tolerances.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BarrierSettings {
-    /// Cap on Newton iterations, counts: each Phase I attempt may use a fifth
-    /// of it (rounded up), each Phase II run from a feasible start the whole
-    /// of it, whatever came before.
+    /// Cap on Newton iterations for the whole solve, every start's Phase I and
+    /// Phase II together: each Phase I attempt may use a fifth of it (rounded
+    /// up), each feasible start's Phase II an equal share of what is left.
     pub max_newton_iterations: usize,
     /// Stop when the duality-gap bound m / t is below this fraction of
     /// `max(1, |objective|)` (relative, so it suits m^2 costs and nats alike).
     pub gap_tolerance: f64,
     /// Factor t grows by per outer round, dimensionless.
     pub mu: f64,
+    /// Whether a conflict with the obstacle is solved once in each passing
+    /// class ([`PassingSide`]), the cheaper kept: the main robot's MPC. The
+    /// observers' planner ranks its own starts and leaves it off.
+    pub passing_classes: bool,
 }
 
 impl Default for BarrierSettings {
     fn default() -> Self {
-        BarrierSettings { max_newton_iterations: 200, gap_tolerance: 1e-6, mu: 10.0 }
+        BarrierSettings { max_newton_iterations: 400, gap_tolerance: 1e-6, mu: 10.0, passing_classes: true }
     }
 }
 
@@ -375,6 +614,8 @@ pub struct MpcSolution {
     pub max_violation: f64,
     /// Newton iterations used, Phase I and II together.
     pub iterations: usize,
+    /// The side of the obstacle the plan passes on.
+    pub passing: PassingSide,
     /// Barrier parameter t at the end, 1 / cost units.
     pub t: f64,
     /// Dual estimates `1 / (t * -f_i)` of the normalised (dimensionless)
@@ -466,6 +707,20 @@ struct Instance<'a> {
 impl<'a> Instance<'a> {
     fn new(prob: &'a MpcProblem, cost: &'a dyn StageCost) -> Self {
         Instance { prob, cost, constraints: prob.stage_constraints() }
+    }
+
+    /// The instance with end-of-horizon side hints added to its stage constraints.
+    fn with_hints(prob: &'a MpcProblem, cost: &'a dyn StageCost, hints: [SideHint; 2]) -> Self {
+        let mut inst = Self::new(prob, cost);
+        for h in hints {
+            inst.constraints.push(Box::new(h));
+        }
+        inst
+    }
+
+    /// The instance whose only stage constraint is a corridor.
+    fn in_corridor(prob: &'a MpcProblem, cost: &'a dyn StageCost, corridor: Corridor<'a>) -> Self {
+        Instance { prob, cost, constraints: vec![Box::new(corridor)] }
     }
 }
 
@@ -682,69 +937,140 @@ impl BarrierSolver {
 
     /// Solves one instance; `warm` is the previous solution shifted by one step.
     ///
-    /// When the warm start is infeasible, Phase I runs from it and from full
-    /// swerves to either side; every start that reaches feasibility is
-    /// optimised and the cheapest result is returned. When no
-    /// start reaches feasibility, the status is `Infeasible` and the controls
-    /// minimise the cost with no collision shortfall larger than at the least
-    /// violating point Phase I reached, step by step.
+    /// The start is the warm start trimmed inside the limits. When that
+    /// collides, Phase I makes it feasible: first in the corridor of the warm
+    /// start's own passing class, then from it and (when the previous plan
+    /// itself collides, or Phase I failed) from full swerves to either side,
+    /// the first start of each class kept. With
+    /// [`BarrierSettings::passing_classes`], when the best optimum (or the least
+    /// violating point) meets the obstacle and no start ended in the other
+    /// passing class ([`PassingSide`]), Phase I also runs in that class's
+    /// corridor ([`Corridor`], then [`SideHint`]s), and the cheapest optimum
+    /// wins. One iteration cap covers the whole solve. When no start reaches
+    /// feasibility, the status is `Infeasible` (or `IterationLimit` when the
+    /// cap stopped Phase I before it showed that) and the controls minimise the
+    /// cost with no collision shortfall larger than at the least violating
+    /// point Phase I reached, step by step.
     pub fn solve(&self, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
         let inst = Instance::new(prob, cost);
+        let budget = self.settings.max_newton_iterations;
         let mut iterations = 0;
         let mut start = Self::initial_controls(prob, warm);
-        if self.strictly_feasible(&inst, &start) {
-            return self.phase_two(&inst, start, iterations, self.settings.max_newton_iterations, Phase::Exact, None);
-        }
-        // When the previous plan itself collides with the new forecast (the estimate moved), the
-        // side to pass the obstacle on is open again: Phase I from the start and from full swerves
-        // to either side, and the cheapest optimum wins (the first feasible point kept plans on the
-        // old side even when that meant braking hard). When only the blend off the speed limit
-        // made the start infeasible, the side stands and the swerves are tried only if Phase I
-        // fails (reopening then too costs much solve time for little gain).
+        let start_feasible = self.strictly_feasible(&inst, &start);
+        // A warm start that met the obstacle has chosen a side. Trimmed inside the limits it may
+        // collide; Phase I in its own class's corridor (convex) repairs it without moving it across.
+        // When there is no previous plan, or it collides with the new forecast (the estimate
+        // moved), the side to pass the obstacle on is open: Phase I from the start and from full
+        // swerves to either side, and with `passing_classes` a start in the other class. Otherwise
+        // the side stands: switching sides from step to step as the estimate wavers made paths
+        // longer. When only the trim off the limits made the start collide, the swerves are tried
+        // only if Phase I fails (they cost much solve time for little gain).
         let reopen = warm.is_none_or(|w| {
             let (ps, _) = prob.rollout(w);
             w.len() != prob.horizon()
                 || inst.constraints.iter().any(|c| (1..=ps.len()).any(|k| c.value(k, ps[k - 1]) >= 0.0))
         });
-        let budget = self.settings.max_newton_iterations;
+        let classes = self.settings.passing_classes;
+        let warm_side = warm.filter(|_| classes && !reopen).and_then(|w| Encounter::of(prob, &prob.rollout(w).0));
+        if !start_feasible && let Some(e) = &warm_side {
+            start = self.repaired_in_class(&inst, start, e, &mut iterations);
+        }
         let mut feasible = Vec::new();
         let mut least = (Vec::new(), f64::INFINITY);
         // Whether some failed Phase I converged to a positive least violation.
         let mut shown_any = false;
-        // The start is known infeasible: straight to Phase I.
-        match self.phase_one(&inst, &mut start, &mut iterations) {
-            Ok(()) if !reopen => return self.phase_two(&inst, start, iterations, budget, Phase::Exact, None),
-            Ok(()) => feasible.push(start),
-            Err((worst, shown)) => {
-                least = (start, worst);
-                shown_any |= shown;
+        if self.strictly_feasible(&inst, &start) {
+            feasible.push(start);
+        } else {
+            match self.phase_one(&inst, &mut start, &mut iterations) {
+                Ok(()) => feasible.push(start),
+                Err((worst, shown)) => {
+                    least = (start, worst);
+                    shown_any |= shown;
+                }
+            }
+            if reopen || feasible.is_empty() {
+                for start in Self::swerve_starts(prob) {
+                    match self.feasible_point(&inst, start, &mut iterations) {
+                        Ok(u) => feasible.push(u),
+                        Err((u, worst, shown)) => {
+                            shown_any |= shown;
+                            // Ties keep the earlier start: the warm start first.
+                            if worst < least.1 {
+                                least = (u, worst);
+                            }
+                        }
+                    }
+                }
             }
         }
-        for start in Self::swerve_starts(prob) {
-            match self.feasible_point(&inst, start, &mut iterations) {
-                Ok(u) => feasible.push(u),
-                Err((u, worst, shown)) => {
-                    shown_any |= shown;
-                    // Ties keep the earlier start: the warm start first.
+        // A start that met the obstacle may need the other passing class: keep a share for it.
+        let conflict = classes && reopen && !start_feasible;
+        // The side the previous plan passed on, if it met the obstacle: a plan on the other side
+        // must be cheaper by SIDE_SWITCH_MARGIN to replace it.
+        let kept_side = warm
+            .filter(|w| classes && w.len() == prob.horizon())
+            .and_then(|w| Encounter::of(prob, &prob.rollout(w).0))
+            .map(|e| e.anticlockwise());
+        let judged = |sol: &MpcSolution| {
+            let side = Encounter::within(prob, &sol.positions, f64::INFINITY).map(|e| e.anticlockwise());
+            match (kept_side, side) {
+                (Some(k), Some(s)) if k != s => sol.cost * (1.0 + SIDE_SWITCH_MARGIN),
+                _ => sol.cost,
+            }
+        };
+        let mut best: Option<MpcSolution> = None;
+        let mut solutions: Vec<(f64, Option<bool>)> = Vec::new();
+        let starts = feasible.len() + usize::from(conflict);
+        for (i, u) in feasible.into_iter().enumerate() {
+            // One cap for the whole solve: each start's Phase II gets an equal share of what is left.
+            let cap = iterations + budget.saturating_sub(iterations) / (starts - i);
+            let sol = self.phase_two(&inst, u, iterations, cap, Phase::Exact, None);
+            iterations = sol.iterations;
+            solutions.push((sol.cost, Encounter::of(prob, &sol.positions).map(|e| e.anticlockwise())));
+            if best.as_ref().is_none_or(|b| judged(&sol) < judged(b)) {
+                best = Some(sol);
+            }
+        }
+        // The other passing class, unless some start already ended there: a corridor mirrored from
+        // the best plan (or the least violating point), then the end-of-horizon hints.
+        let reference = match &best {
+            Some(b) => Encounter::of(prob, &b.positions),
+            None => Encounter::of(prob, &prob.rollout(&least.0).0),
+        };
+        if let Some(e) = reference
+            && classes
+            && reopen
+            && iterations < budget
+            && !solutions.iter().any(|s| s.1 == Some(!e.anticlockwise()))
+        {
+            let side = if e.anticlockwise() { e.left() } else { -e.left() };
+            let corridor = Instance::in_corridor(prob, cost, Corridor::opposite(prob, &e));
+            let mut found = self.feasible_point(&corridor, Self::steering_controls(prob, side), &mut iterations);
+            if found.is_err() && iterations < budget {
+                let hinted = Instance::with_hints(prob, cost, SideHint::opposite(prob, &e));
+                found = self.feasible_point(&hinted, Self::steering_controls(prob, side), &mut iterations);
+            }
+            match found {
+                // Phase II needs a strict start: the corridor's half-planes only approximate the margin.
+                Ok(u) if self.strictly_feasible(&inst, &u) => {
+                    let sol = self.phase_two(&inst, u, iterations, budget, Phase::Exact, None);
+                    iterations = sol.iterations;
+                    if best.as_ref().is_none_or(|b| judged(&sol) < judged(b)) {
+                        best = Some(sol);
+                    }
+                }
+                Ok(u) | Err((u, _, _)) => {
+                    // Phase I held to one side says nothing about the problem itself, but its
+                    // point may still violate it least.
+                    let worst = self.least_slack(&inst, &u);
                     if worst < least.1 {
                         least = (u, worst);
                     }
                 }
             }
         }
-        if !feasible.is_empty() {
-            let mut best: Option<MpcSolution> = None;
-            let starts = feasible.len();
-            for (i, u) in feasible.into_iter().enumerate() {
-                // One cap for the whole solve: each start's Phase II gets an equal share of what is left.
-                let cap = iterations + budget.saturating_sub(iterations) / (starts - i);
-                let sol = self.phase_two(&inst, u, iterations, cap, Phase::Exact, None);
-                iterations = sol.iterations;
-                if best.as_ref().is_none_or(|b| sol.cost < b.cost) {
-                    best = Some(sol);
-                }
-            }
-            let mut best = best.expect("at least one feasible start");
+        if let Some(mut best) = best {
             best.iterations = iterations;
             return best;
         }
@@ -762,10 +1088,39 @@ impl BarrierSolver {
                 relax.push(if v < 0.0 { 0.0 } else { v + 1e-6 + 1e-3 * v });
             }
         }
-        // Infeasible when a start's Phase I converged to a positive least violation; when the cap
-        // stopped every one first, the iteration limit is what is known.
+        // Infeasible when the start's Phase I converged to a positive least violation; when the
+        // cap stopped it first, the iteration limit is what is known.
         let status = if shown_any { SolveStatus::Infeasible } else { SolveStatus::IterationLimit };
         self.phase_two(&inst, u, iterations, budget, Phase::Relaxed(&relax), Some(status))
+    }
+
+    /// `start` (the warm start trimmed inside the limits, no longer strictly
+    /// feasible) made feasible by Phase I in the corridor along the warm
+    /// start's own passing class `side` (convex, so it cannot cross to the other
+    /// side); `start` itself when that fails.
+    fn repaired_in_class(
+        &self,
+        inst: &Instance,
+        start: Vec<Vec2>,
+        side: &Encounter,
+        iterations: &mut usize,
+    ) -> Vec<Vec2> {
+        let corridor = Instance::in_corridor(inst.prob, inst.cost, Corridor::along(inst.prob, side));
+        let mut u = start.clone();
+        if self.phase_one(&corridor, &mut u, iterations).is_ok() && self.strictly_feasible(inst, &u) {
+            u
+        } else {
+            start
+        }
+    }
+
+    /// The least Phase I slack at `u`: the largest stage shortfall over its
+    /// step's weight, dimensionless; negative when every stage constraint holds.
+    fn least_slack(&self, inst: &Instance, u: &[Vec2]) -> f64 {
+        let n = inst.prob.horizon();
+        let (ps, vs) = inst.prob.rollout(u);
+        let stage = self.constraints(inst, Phase::Feasibility, 0.0, u, &ps, &vs).stage;
+        stage.iter().enumerate().map(|(i, &f)| f / slack_weight(i % n + 1, n)).fold(f64::NEG_INFINITY, f64::max)
     }
 
     /// Phase I: minimises the largest normalised violation of the
@@ -775,11 +1130,7 @@ impl BarrierSolver {
     fn phase_one(&self, inst: &Instance, u: &mut [Vec2], iterations: &mut usize) -> Result<(), (f64, bool)> {
         let n = inst.prob.horizon();
         // The least s with every shortfall psi_k / D <= w_k s.
-        let worst_at = |u: &[Vec2]| {
-            let (ps, vs) = inst.prob.rollout(u);
-            let stage = self.constraints(inst, Phase::Feasibility, 0.0, u, &ps, &vs).stage;
-            stage.iter().enumerate().map(|(i, &f)| f / slack_weight(i % n + 1, n)).fold(f64::NEG_INFINITY, f64::max)
-        };
+        let worst_at = |u: &[Vec2]| self.least_slack(inst, u);
         let mut s = worst_at(u) + 0.1;
         // Constraint count: the stage constraints, speed and acceleration at each step.
         let m = ((inst.constraints.len() + 2) * n) as f64;
@@ -858,6 +1209,7 @@ impl BarrierSolver {
             status,
             cost: objective(cost, &ps),
             max_violation: prob.max_violation(&u),
+            passing: Encounter::of(prob, &ps).map_or(PassingSide::None, |e| e.side()),
             controls: u,
             positions: ps,
             iterations,
@@ -1613,6 +1965,51 @@ mod tests {
     }
 
     #[test]
+    fn passing_classes_name_the_side_of_a_crossing_or_a_still_obstacle() {
+        // The robot runs along y = y0 at 50 m/s; the crossing obstacle is at y = -8 when the
+        // robot reaches its path (x = 75, t = 1.5 s).
+        let crossing = problem(1.0, Vec2::new(75.0, -20.0), Vec2::new(0.0, 8.0), 4.0);
+        let still = problem(1.0, Vec2::new(75.0, 0.0), Vec2::zeros(), 4.0);
+        let side = |prob: &MpcProblem, y0: f64| {
+            let ps: Vec<Vec2> = (1..=20).map(|k| Vec2::new(150.0 - 5.0 * k as f64, y0)).collect();
+            Encounter::of(prob, &ps).map(|e| e.side())
+        };
+        assert_eq!(side(&crossing, 3.0), Some(PassingSide::Front));
+        assert_eq!(side(&crossing, -19.0), Some(PassingSide::Behind));
+        assert_eq!(side(&crossing, 60.0), None, "68 m clear is no conflict");
+        // Moving towards -x, +y is the robot's right.
+        assert_eq!(side(&still, 12.0), Some(PassingSide::Right));
+        assert_eq!(side(&still, -12.0), Some(PassingSide::Left));
+    }
+
+    #[test]
+    fn a_warm_start_on_the_limits_is_made_feasible_on_its_own_side() {
+        // IPOPT's plan for `front-cheaper-than-behind.json`: in front of the obstacle, at the
+        // acceleration and speed limits. Trimmed inside them it collides.
+        let file: crate::problem::ProblemJson =
+            serde_json::from_str(include_str!("../../tests/data/front-cheaper-warm-on-limits.json")).unwrap();
+        let prob = file.problem();
+        let warm: Vec<Vec2> = file.warm_start.iter().flatten().map(|u| Vec2::new(u[0], u[1])).collect();
+        let goal = GoalCost { goal: Vec2::new(file.goal[0], file.goal[1]) };
+        let solver = BarrierSolver::new(BarrierSettings::default());
+        let inst = Instance::new(&prob, &goal);
+        let side = Encounter::of(&prob, &prob.rollout(&warm).0).expect("the plan meets the obstacle");
+        assert_eq!(side.side(), PassingSide::Front);
+        let start = BarrierSolver::initial_controls(&prob, Some(&warm));
+        assert!(!solver.strictly_feasible(&inst, &start), "the trimmed start should collide");
+        let class_of = |u: &[Vec2]| Encounter::within(&prob, &prob.rollout(u).0, f64::INFINITY).unwrap().side();
+        // Phase I on the problem itself repairs it behind the obstacle.
+        let mut alone = start.clone();
+        assert!(solver.phase_one(&inst, &mut alone, &mut 0).is_ok());
+        assert_eq!(class_of(&alone), PassingSide::Behind);
+        let repaired = solver.repaired_in_class(&inst, start, &side, &mut 0);
+        assert!(solver.strictly_feasible(&inst, &repaired));
+        assert_eq!(class_of(&repaired), PassingSide::Front);
+        let sol = solver.phase_two(&inst, repaired, 0, 400, Phase::Exact, None);
+        assert_eq!((sol.status, sol.passing), (SolveStatus::Optimal, PassingSide::Front));
+    }
+
+    #[test]
     fn a_warm_start_on_the_blocked_side_is_rescued_by_a_swerve_to_the_other() {
         // Cruising at the speed limit towards an obstacle 35 m ahead and 6 m below the path,
         // drifting up at 4 m/s, with a warm start that swerves down (the side the robot had
@@ -1627,21 +2024,32 @@ mod tests {
         let inst = Instance::new(&prob, &goal);
         let start = BarrierSolver::initial_controls(&prob, Some(&warm));
         assert!(!solver.strictly_feasible(&inst, &start), "the warm start should be infeasible");
-        // Phase I from it alone either stalls or reaches the blocked side by braking hard.
-        let alone = solver.feasible_point(&inst, start, &mut 0);
         let sol = solver.solve(&prob, &goal, Some(&warm));
         assert_eq!(sol.status, SolveStatus::Optimal, "{sol:?}");
         assert_eq!(sol.max_violation, 0.0);
         for (p, o) in sol.positions.iter().zip(&prob.obstacle) {
             assert!((p.x - o.mean.x).abs() > 10.0 || p.y > o.mean.y, "should pass above: {p:?} vs {:?}", o.mean);
         }
-        if let Ok(u) = alone {
-            let below = solver.phase_two(&inst, u, 0, 200, Phase::Exact, None);
+        // Phase I from the start alone either stalls, reaches the blocked side by braking hard
+        // (then passing above must be cheaper), or finds the way above itself.
+        if let Ok(u) = solver.feasible_point(&inst, start, &mut 0) {
+            let alone = solver.phase_two(&inst, u, 0, 400, Phase::Exact, None);
+            let below = alone
+                .positions
+                .iter()
+                .zip(&prob.obstacle)
+                .any(|(p, o)| (p.x - o.mean.x).abs() <= 10.0 && p.y < o.mean.y);
             assert!(
-                sol.cost < below.cost,
-                "passing above ({}) should be cheaper than below ({})",
+                !below || sol.cost < alone.cost,
+                "above ({}) should be cheaper than below ({})",
                 sol.cost,
-                below.cost
+                alone.cost
+            );
+            assert!(
+                sol.cost <= alone.cost * (1.0 + 1e-9),
+                "the solve ({}) should be no dearer than one start ({})",
+                sol.cost,
+                alone.cost
             );
         }
     }

@@ -3,7 +3,9 @@
 //! a run writes for the steps `output.mpc_steps` names (`DIR/mpc/step-N.json`),
 //! so a closed-loop step can be taken out and solved again, bit for bit.
 
-use crate::mpc::{BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, SolveStatus};
+use crate::mpc::{
+    BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, PassingSide, SolveStatus,
+};
 use serde::{Deserialize, Serialize};
 use swarm_common::config::Tightening;
 use swarm_common::{Mat2, Vec2};
@@ -75,6 +77,8 @@ pub struct SolutionJson {
     pub max_violation: f64,
     /// Newton iterations.
     pub iterations: usize,
+    /// The side of the obstacle the plan passes on: front, behind, left, right or none.
+    pub passing: PassingSide,
     /// Solve wall time, us.
     pub solve_us: f64,
 }
@@ -175,10 +179,10 @@ impl ProblemJson {
         }
     }
 
-    /// Solves the instance.
-    pub fn solve(&self) -> SolutionJson {
+    /// The MPC instance the file describes (its warm start and caps aside).
+    pub fn problem(&self) -> MpcProblem {
         let v = |a: [f64; 2]| Vec2::new(a[0], a[1]);
-        let prob = MpcProblem {
+        MpcProblem {
             dt: self.dt,
             safe_distance: self.safe_distance,
             margin: match self.tightening {
@@ -199,7 +203,13 @@ impl ProblemJson {
                     cov: Mat2::new(o.cov[0][0], o.cov[0][1], o.cov[1][0], o.cov[1][1]),
                 })
                 .collect(),
-        };
+        }
+    }
+
+    /// Solves the instance.
+    pub fn solve(&self) -> SolutionJson {
+        let v = |a: [f64; 2]| Vec2::new(a[0], a[1]);
+        let prob = self.problem();
         let defaults = BarrierSettings::default();
         let solver = BarrierSolver::new(BarrierSettings {
             max_newton_iterations: self.max_newton_iterations.unwrap_or(defaults.max_newton_iterations),
@@ -217,6 +227,7 @@ impl ProblemJson {
             cost: sol.cost,
             max_violation: sol.max_violation,
             iterations: sol.iterations,
+            passing: sol.passing,
             solve_us,
         }
     }

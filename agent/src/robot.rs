@@ -240,6 +240,7 @@ impl Robot {
             estimate_cov: [c[(0, 0)], c[(0, 1)], c[(1, 1)]],
             iterations: sol.iterations as u32,
             fused,
+            passing: sol.passing.code(),
             solve_us,
             filter_us,
         };

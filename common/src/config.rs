@@ -463,7 +463,8 @@ pub struct Mpc {
     pub a_max: f64,
     /// Cap on Newton iterations per solve: Phase I and Phase II together,
     /// across every start (each Phase I attempt gets at most a fifth of it,
-    /// each feasible start's Phase II an equal share of what is left).
+    /// each feasible start's Phase II an equal share of what is left, one more
+    /// share kept for the other passing class when the plan meets the obstacle).
     pub max_newton_iterations: usize,
     /// Stop when the barrier's duality-gap bound m/t is below this fraction of the cost.
     pub gap_tolerance: f64,
@@ -566,7 +567,7 @@ impl Default for Mpc {
             risk: 0.05,
             v_max: 40.0,
             a_max: 40.0,
-            max_newton_iterations: 200,
+            max_newton_iterations: 400,
             gap_tolerance: 1e-6,
         }
     }

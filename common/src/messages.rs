@@ -88,6 +88,32 @@ pub mod status {
     pub const INFEASIBLE: u32 = 2;
 }
 
+/// The side of the obstacle the main robot's plan passes on, carried in
+/// [`Control::passing`] (the agent's `PassingSide`).
+pub mod passing {
+    /// No conflict: the collision constraint is slack (and every observer).
+    pub const NONE: u32 = 0;
+    /// Ahead of a crossing obstacle.
+    pub const FRONT: u32 = 1;
+    /// Behind a crossing obstacle.
+    pub const BEHIND: u32 = 2;
+    /// Left of the robot's motion relative to a still or along-path obstacle.
+    pub const LEFT: u32 = 3;
+    /// Right of it.
+    pub const RIGHT: u32 = 4;
+
+    /// The name written to `trajectory.csv` for a code.
+    pub fn name(code: u32) -> &'static str {
+        match code {
+            FRONT => "front",
+            BEHIND => "behind",
+            LEFT => "left",
+            RIGHT => "right",
+            _ => "none",
+        }
+    }
+}
+
 pub use crate::comm::LinkCounters;
 
 /// A robot's decision for one step, with the estimate it was based on.
@@ -110,6 +136,8 @@ pub struct Control {
     pub iterations: u32,
     /// Measurements fused this step (own and peers').
     pub fused: u32,
+    /// The side the plan passes the obstacle on ([`passing`]; main robot only).
+    pub passing: u32,
     /// Planner time, CPU microseconds of the robot's thread (reporting only, never used in decisions).
     pub solve_us: f64,
     /// Filter time of the step (predict, fuse, resample), CPU microseconds (reporting only).

@@ -138,6 +138,7 @@ impl Wire for Control {
         put_f64s(out, &self.estimate_cov);
         put_u32(out, self.iterations);
         put_u32(out, self.fused);
+        put_u32(out, self.passing);
         put_f64s(out, &[self.solve_us, self.filter_us]);
     }
     fn decode(buf: &mut &[u8]) -> Option<Self> {
@@ -150,6 +151,7 @@ impl Wire for Control {
             estimate_cov: f64s(buf)?,
             iterations: u32_(buf)?,
             fused: u32_(buf)?,
+            passing: u32_(buf)?,
             solve_us: f64_(buf)?,
             filter_us: f64_(buf)?,
         })
@@ -218,6 +220,7 @@ mod tests {
             estimate_cov: [0.5, -0.25, 0.125],
             iterations: 17,
             fused: 3,
+            passing: 4,
             solve_us: 123.456,
             filter_us: f64::EPSILON,
         });

@@ -10,7 +10,7 @@ use swarm_common::messages::{Control, MAIN_ROBOT, Plan, status};
 /// Header of `trajectory.csv`. One row per step per entity: the obstacle's
 /// truth, then each robot's truth, control and obstacle estimate.
 pub const TRAJECTORY_HEADER: &str =
-    "step,time_s,entity,px,py,vx,vy,ux,uy,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy,status,fused\n";
+    "step,time_s,entity,px,py,vx,vy,ux,uy,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy,status,fused,passing\n";
 
 /// Median, 95th percentile and maximum of a timing, microseconds.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
@@ -272,11 +272,22 @@ fn push_row(
             let k = c.estimate_cov;
             writeln!(
                 csv,
-                ",{},{},{},{},{},{},{},{},{},{},{}",
-                c.accel[0], c.accel[1], m[0], m[1], m[2], m[3], k[0], k[1], k[2], c.status, c.fused
+                ",{},{},{},{},{},{},{},{},{},{},{},{}",
+                c.accel[0],
+                c.accel[1],
+                m[0],
+                m[1],
+                m[2],
+                m[3],
+                k[0],
+                k[1],
+                k[2],
+                c.status,
+                c.fused,
+                swarm_common::messages::passing::name(c.passing)
             )
         }
-        None => csv.write_all(b",,,,,,,,,,,\n"),
+        None => csv.write_all(b",,,,,,,,,,,,\n"),
     }
 }
 
