@@ -579,7 +579,9 @@ impl SolveStatus {
 pub struct BarrierSettings {
     /// Cap on Newton iterations for the whole solve, every start's Phase I and
     /// Phase II together: each Phase I attempt may use a fifth of it (rounded
-    /// up), each feasible start's Phase II an equal share of what is left.
+    /// up), each feasible start's Phase II an equal share of what is left, one
+    /// more share kept for the other passing class when the side is open and
+    /// the start collided.
     pub max_newton_iterations: usize,
     /// Stop when the duality-gap bound m / t is below this fraction of
     /// `max(1, |objective|)` (relative, so it suits m^2 costs and nats alike).
@@ -587,8 +589,10 @@ pub struct BarrierSettings {
     /// Factor t grows by per outer round, dimensionless.
     pub mu: f64,
     /// Whether a conflict with the obstacle is solved once in each passing
-    /// class ([`PassingSide`]), the cheaper kept: the main robot's MPC. The
-    /// observers' planner ranks its own starts and leaves it off.
+    /// class ([`PassingSide`]), the cheaper kept (the previous plan's side
+    /// unless the other is `SIDE_SWITCH_MARGIN` cheaper), and a trimmed warm
+    /// start repaired on its own side: the main robot's MPC. The observers'
+    /// planner ranks its own starts and leaves it off.
     pub passing_classes: bool,
 }
 
@@ -938,10 +942,11 @@ impl BarrierSolver {
     /// Solves one instance; `warm` is the previous solution shifted by one step.
     ///
     /// The start is the warm start trimmed inside the limits. When that
-    /// collides, Phase I makes it feasible: first in the corridor of the warm
-    /// start's own passing class, then from it and (when the previous plan
-    /// itself collides, or Phase I failed) from full swerves to either side,
-    /// the first start of each class kept. With
+    /// collides, Phase I makes it feasible: with `passing_classes`, when the
+    /// previous plan met the obstacle but does not collide with the new
+    /// forecast, first in the corridor of its own passing class; then from it
+    /// and (when the previous plan itself collides, or Phase I failed) from
+    /// full swerves to either side. With
     /// [`BarrierSettings::passing_classes`], when the best optimum (or the least
     /// violating point) meets the obstacle and no start ended in the other
     /// passing class ([`PassingSide`]), Phase I also runs in that class's
@@ -1020,14 +1025,14 @@ impl BarrierSolver {
             }
         };
         let mut best: Option<MpcSolution> = None;
-        let mut solutions: Vec<(f64, Option<bool>)> = Vec::new();
+        let mut sides: Vec<Option<bool>> = Vec::new();
         let starts = feasible.len() + usize::from(conflict);
         for (i, u) in feasible.into_iter().enumerate() {
             // One cap for the whole solve: each start's Phase II gets an equal share of what is left.
             let cap = iterations + budget.saturating_sub(iterations) / (starts - i);
             let sol = self.phase_two(&inst, u, iterations, cap, Phase::Exact, None);
             iterations = sol.iterations;
-            solutions.push((sol.cost, Encounter::of(prob, &sol.positions).map(|e| e.anticlockwise())));
+            sides.push(Encounter::of(prob, &sol.positions).map(|e| e.anticlockwise()));
             if best.as_ref().is_none_or(|b| judged(&sol) < judged(b)) {
                 best = Some(sol);
             }
@@ -1042,7 +1047,7 @@ impl BarrierSolver {
             && classes
             && reopen
             && iterations < budget
-            && !solutions.iter().any(|s| s.1 == Some(!e.anticlockwise()))
+            && !sides.contains(&Some(!e.anticlockwise()))
         {
             let side = if e.anticlockwise() { e.left() } else { -e.left() };
             let corridor = Instance::in_corridor(prob, cost, Corridor::opposite(prob, &e));
@@ -1088,7 +1093,7 @@ impl BarrierSolver {
                 relax.push(if v < 0.0 { 0.0 } else { v + 1e-6 + 1e-3 * v });
             }
         }
-        // Infeasible when the start's Phase I converged to a positive least violation; when the
+        // Infeasible when some start's Phase I converged to a positive least violation; when the
         // cap stopped it first, the iteration limit is what is known.
         let status = if shown_any { SolveStatus::Infeasible } else { SolveStatus::IterationLimit };
         self.phase_two(&inst, u, iterations, budget, Phase::Relaxed(&relax), Some(status))

@@ -240,7 +240,8 @@ impl Robot {
             estimate_cov: [c[(0, 0)], c[(0, 1)], c[(1, 1)]],
             iterations: sol.iterations as u32,
             fused,
-            passing: sol.passing.code(),
+            // The observers keep their distance but seek no side: only the main robot's counts.
+            passing: if self.id == MAIN_ROBOT { sol.passing.code() } else { swarm_common::messages::passing::NONE },
             solve_us,
             filter_us,
         };
