@@ -157,6 +157,15 @@ fn mpc_command_solves_a_problem_file() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("obstacle"));
 }
 
+/// `tests/data/NAME` and what `swarm mpc --problem` makes of it.
+fn solve_data_file(name: &str) -> (serde_json::Value, serde_json::Value) {
+    let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name);
+    let problem = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
+    let o = swarm().args(["mpc", "--problem"]).arg(&f).output().unwrap();
+    assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+    (problem, serde_json::from_slice(&o.stdout).unwrap())
+}
+
 /// A real instance where no control keeps the margin, from a closed-loop run. The fallback
 /// plan must still keep clear of the obstacle's mean over the whole horizon:
 /// `late-estimate-jump.json` (case 2): the estimate jumped across the path late. An earlier
@@ -164,11 +173,7 @@ fn mpc_command_solves_a_problem_file() {
 #[test]
 fn mpc_fallback_keeps_clear_of_the_obstacle_when_the_margin_cannot_be_kept() {
     for name in ["late-estimate-jump.json"] {
-        let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name);
-        let problem: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
-        let o = swarm().args(["mpc", "--problem"]).arg(&f).output().unwrap();
-        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
-        let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let (problem, sol) = solve_data_file(name);
         assert_eq!(sol["status"], "infeasible", "{name}");
         assert!(sol["max_violation"].as_f64().unwrap() > 0.0, "{name}");
         let xy = |v: &serde_json::Value| (v[0].as_f64().unwrap(), v[1].as_f64().unwrap());
@@ -197,11 +202,7 @@ fn mpc_fallback_keeps_clear_of_the_obstacle_when_the_margin_cannot_be_kept() {
 /// (the near steps first, then a wide arc), and the solver must find it.
 #[test]
 fn mpc_finds_the_plan_that_keeps_a_fast_growing_forecast_spread() {
-    let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/far-horizon-spread.json");
-    let problem: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
-    let o = swarm().args(["mpc", "--problem"]).arg(&f).output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let (problem, sol) = solve_data_file("far-horizon-spread.json");
     assert_eq!(sol["status"], "optimal");
     assert_eq!(sol["max_violation"].as_f64().unwrap(), 0.0);
     assert_keeps_the_margin(&problem, &sol);
@@ -237,11 +238,7 @@ const IPOPT_FRONT_COST: f64 = 120403.75183745325;
 #[test]
 fn mpc_passes_in_front_of_the_obstacle_when_that_is_cheaper_and_says_so() {
     for name in ["front-cheaper-than-behind.json", "front-cheaper-warm-on-limits.json"] {
-        let f = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(name);
-        let problem: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
-        let o = swarm().args(["mpc", "--problem"]).arg(&f).output().unwrap();
-        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
-        let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let (problem, sol) = solve_data_file(name);
         assert_eq!(sol["status"], "optimal", "{name}");
         assert_eq!(sol["passing"], "front", "{name}");
         let cost = sol["cost"].as_f64().unwrap();

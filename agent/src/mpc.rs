@@ -437,38 +437,38 @@ impl Encounter {
     }
 }
 
-/// A corridor in one passing class: at each step k (1-based) the robot lies
-/// at least `radius[k - 1]` (m) from the obstacle's forecast mean along the
-/// unit `normal[k - 1]`. Each half-plane lies inside the region the collision
-/// constraint allows (the radius is the one the tightening needs along the
-/// forecast's widest spread), so the corridor is a convex inner approximation
-/// of one class: Phase I on it alone is convex. Used only to find a start;
-/// Phase II drops it, and its barrier keeps the class.
-struct Corridor<'a> {
-    obstacle: &'a [ObstaclePrediction],
-    normal: Vec<Vec2>,
-    radius: Vec<f64>,
+/// Half-planes on the planned positions, used only to find a start in one
+/// passing class (Phase II drops them, and its barrier keeps the class): at
+/// step k (1-based) with a plane `(mean, normal, offset)`, the robot lies at
+/// least `offset` (m) from `mean` along the unit `normal`; a step without one
+/// is unconstrained (a constant -1). Scaled by `scale` (m).
+struct HalfPlanes {
+    planes: Vec<Option<(Vec2, Vec2, f64)>>,
     scale: f64,
 }
 
-impl<'a> Corridor<'a> {
+impl HalfPlanes {
     /// The corridor of `e`'s own class: along `e`'s offsets.
-    fn along(prob: &'a MpcProblem, e: &Encounter) -> Self {
-        Self::towards(prob, e.offsets.iter().copied(), e.left())
+    fn corridor_along(prob: &MpcProblem, e: &Encounter) -> Self {
+        Self::corridor(prob, e.offsets.iter().copied(), e.left())
     }
 
     /// The corridor of the class other than `e`'s: `e`'s offsets mirrored
     /// across the line of the nominal relative motion through the obstacle.
-    fn opposite(prob: &'a MpcProblem, e: &Encounter) -> Self {
+    fn corridor_opposite(prob: &MpcProblem, e: &Encounter) -> Self {
         let left = e.left();
-        Self::towards(prob, e.offsets.iter().map(|r| r - left * (2.0 * left.dot(r))), left)
+        Self::corridor(prob, e.offsets.iter().map(|r| r - left * (2.0 * left.dot(r))), left)
     }
 
-    /// Half-planes facing `offsets` (`fallback` where an offset is zero).
-    fn towards(prob: &'a MpcProblem, offsets: impl Iterator<Item = Vec2>, fallback: Vec2) -> Self {
+    /// A corridor: at every step a half-plane facing the offset (`fallback`
+    /// where it is zero), at the distance the tightening needs along the
+    /// forecast's widest spread. Each lies inside the region the collision
+    /// constraint allows, so the corridor is a convex inner approximation of
+    /// one class: Phase I on it alone is convex.
+    fn corridor(prob: &MpcProblem, offsets: impl Iterator<Item = Vec2>, fallback: Vec2) -> Self {
         let d = prob.safe_distance;
         let z = ObstacleCollision::of(prob);
-        let (normal, radius) = offsets
+        let planes = offsets
             .zip(&prob.obstacle)
             .map(|(r, o)| {
                 let normal = if r.norm() > 1e-9 { r.normalize() } else { fallback };
@@ -477,16 +477,35 @@ impl<'a> Corridor<'a> {
                     Some(z) => d + z * spread,
                     None => z.alpha * spread + (z.alpha * z.alpha * spread * spread + d * d).sqrt(),
                 };
-                (normal, radius)
+                Some((o.mean, normal, radius))
             })
-            .unzip();
-        Corridor { obstacle: &prob.obstacle, normal, radius, scale: d }
+            .collect();
+        HalfPlanes { planes, scale: d }
+    }
+
+    /// The end-of-horizon hints for the class other than `e`'s, used with the
+    /// collision constraint itself when the corridor is too narrow: by the end
+    /// of the horizon the robot has drawn level with the obstacle along the
+    /// nominal relative motion, on the other side of it, D beyond the mean.
+    fn end_hints(prob: &MpcProblem, e: &Encounter) -> [Self; 2] {
+        let n = e.offsets.len();
+        let mean = prob.obstacle[n - 1].mean;
+        let side = if e.anticlockwise() { e.left() } else { -e.left() };
+        let at_end = |normal: Vec2, offset: f64| {
+            let mut planes = vec![None; n];
+            planes[n - 1] = Some((mean, normal, offset));
+            HalfPlanes { planes, scale: prob.safe_distance }
+        };
+        [at_end(side, prob.safe_distance), at_end(e.nominal, 0.0)]
     }
 }
 
-impl StageConstraint for Corridor<'_> {
+impl StageConstraint for HalfPlanes {
     fn value(&self, k: usize, p: Vec2) -> f64 {
-        self.radius[k - 1] - self.normal[k - 1].dot(&(p - self.obstacle[k - 1].mean))
+        match self.planes[k - 1] {
+            Some((mean, normal, offset)) => offset - normal.dot(&(p - mean)),
+            None => -self.scale,
+        }
     }
     fn normalised(&self, k: usize, p: Vec2) -> f64 {
         self.value(k, p) / self.scale
@@ -498,53 +517,7 @@ impl StageConstraint for Corridor<'_> {
         self.normalised(k, p)
     }
     fn shortfall_gradient(&self, k: usize, _p: Vec2) -> Vec2 {
-        -self.normal[k - 1] / self.scale
-    }
-}
-
-/// Holds Phase I in one passing class by where the plan ends: at step `k`
-/// (1-based), `normal . (p_k - mean) >= offset` (m), scaled by `scale` (m).
-/// Other steps are unconstrained (a constant -1). Used with the collision
-/// constraint itself, when the corridor is too narrow.
-struct SideHint {
-    k: usize,
-    mean: Vec2,
-    normal: Vec2,
-    offset: f64,
-    scale: f64,
-}
-
-impl SideHint {
-    /// The hints for the class other than `e`'s: by the end of the horizon
-    /// the robot has drawn level with the obstacle along the nominal relative
-    /// motion, on the other side of it, D beyond the mean.
-    fn opposite(prob: &MpcProblem, e: &Encounter) -> [Self; 2] {
-        let k = e.offsets.len();
-        let mean = prob.obstacle[k - 1].mean;
-        let scale = prob.safe_distance;
-        let normal = if e.anticlockwise() { e.left() } else { -e.left() };
-        [
-            SideHint { k, mean, normal, offset: prob.safe_distance, scale },
-            SideHint { k, mean, normal: e.nominal, offset: 0.0, scale },
-        ]
-    }
-}
-
-impl StageConstraint for SideHint {
-    fn value(&self, k: usize, p: Vec2) -> f64 {
-        if k == self.k { self.offset - self.normal.dot(&(p - self.mean)) } else { -self.scale }
-    }
-    fn normalised(&self, k: usize, p: Vec2) -> f64 {
-        self.value(k, p) / self.scale
-    }
-    fn normalised_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
-        (self.shortfall_gradient(k, p), Mat2::zeros())
-    }
-    fn shortfall(&self, k: usize, p: Vec2) -> f64 {
-        self.normalised(k, p)
-    }
-    fn shortfall_gradient(&self, k: usize, _p: Vec2) -> Vec2 {
-        if k == self.k { -self.normal / self.scale } else { Vec2::zeros() }
+        self.planes[k - 1].map_or(Vec2::zeros(), |(_, normal, _)| -normal / self.scale)
     }
 }
 
@@ -713,17 +686,15 @@ impl<'a> Instance<'a> {
         Instance { prob, cost, constraints: prob.stage_constraints() }
     }
 
-    /// The instance with end-of-horizon side hints added to its stage constraints.
-    fn with_hints(prob: &'a MpcProblem, cost: &'a dyn StageCost, hints: [SideHint; 2]) -> Self {
+    /// The instance with `extra` added to its stage constraints.
+    fn with(prob: &'a MpcProblem, cost: &'a dyn StageCost, extra: impl IntoIterator<Item = HalfPlanes>) -> Self {
         let mut inst = Self::new(prob, cost);
-        for h in hints {
-            inst.constraints.push(Box::new(h));
-        }
+        inst.constraints.extend(extra.into_iter().map(|h| Box::new(h) as Box<dyn StageConstraint>));
         inst
     }
 
     /// The instance whose only stage constraint is a corridor.
-    fn in_corridor(prob: &'a MpcProblem, cost: &'a dyn StageCost, corridor: Corridor<'a>) -> Self {
+    fn in_corridor(prob: &'a MpcProblem, cost: &'a dyn StageCost, corridor: HalfPlanes) -> Self {
         Instance { prob, cost, constraints: vec![Box::new(corridor)] }
     }
 }
@@ -950,7 +921,7 @@ impl BarrierSolver {
     /// [`BarrierSettings::passing_classes`], when the best optimum (or the least
     /// violating point) meets the obstacle and no start ended in the other
     /// passing class ([`PassingSide`]), Phase I also runs in that class's
-    /// corridor ([`Corridor`], then [`SideHint`]s), and the cheapest optimum
+    /// corridor, then its end-of-horizon hints ([`HalfPlanes`]), and the cheapest optimum
     /// wins. One iteration cap covers the whole solve. When no start reaches
     /// feasibility, the status is `Infeasible` (or `IterationLimit` when the
     /// cap stopped Phase I before it showed that) and the controls minimise the
@@ -1050,10 +1021,10 @@ impl BarrierSolver {
             && !sides.contains(&Some(!e.anticlockwise()))
         {
             let side = if e.anticlockwise() { e.left() } else { -e.left() };
-            let corridor = Instance::in_corridor(prob, cost, Corridor::opposite(prob, &e));
+            let corridor = Instance::in_corridor(prob, cost, HalfPlanes::corridor_opposite(prob, &e));
             let mut found = self.feasible_point(&corridor, Self::steering_controls(prob, side), &mut iterations);
             if found.is_err() && iterations < budget {
-                let hinted = Instance::with_hints(prob, cost, SideHint::opposite(prob, &e));
+                let hinted = Instance::with(prob, cost, HalfPlanes::end_hints(prob, &e));
                 found = self.feasible_point(&hinted, Self::steering_controls(prob, side), &mut iterations);
             }
             match found {
@@ -1110,7 +1081,7 @@ impl BarrierSolver {
         side: &Encounter,
         iterations: &mut usize,
     ) -> Vec<Vec2> {
-        let corridor = Instance::in_corridor(inst.prob, inst.cost, Corridor::along(inst.prob, side));
+        let corridor = Instance::in_corridor(inst.prob, inst.cost, HalfPlanes::corridor_along(inst.prob, side));
         let mut u = start.clone();
         if self.phase_one(&corridor, &mut u, iterations).is_ok() && self.strictly_feasible(inst, &u) {
             u
