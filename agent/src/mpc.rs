@@ -14,8 +14,8 @@
 //! squared limit) so Phase I's single slack compares like with like. The
 //! Newton system uses a Gauss-Newton Hessian of the barrier (the concave
 //! `-|d|^2` curvature is dropped), which keeps it positive definite, and is
-//! factored by a blocked Cholesky of its 2x2 blocks. Iteration caps only:
-//! no wall clock decides anything.
+//! solved stage by stage by a Riccati recursion on the double integrator, in
+//! O(N). Iteration caps only: no wall clock decides anything.
 //!
 //! The measurements behind the tuned constants and heuristics, and the
 //! earlier attempts they replaced, are in `docs/mpc-notes.md`.
@@ -93,15 +93,7 @@ impl MpcProblem {
 
     /// Positions and velocities for k = 1..N under controls `u` (index k-1).
     pub fn rollout(&self, u: &[Vec2]) -> (Vec<Vec2>, Vec<Vec2>) {
-        let (mut p, mut v) = (self.position, self.velocity);
-        let mut ps = Vec::with_capacity(u.len());
-        let mut vs = Vec::with_capacity(u.len());
-        for &uj in u {
-            (p, v) = swarm_common::motion::double_integrator(p, v, uj, self.dt);
-            ps.push(p);
-            vs.push(v);
-        }
-        (ps, vs)
+        rollout_from(self.position, self.velocity, u, self.dt)
     }
 
     /// The per-step constraints on the planned positions: for now the
@@ -665,12 +657,32 @@ impl Constraints {
     fn all_strict(&self) -> bool {
         self.stage.iter().chain(&self.spd).chain(&self.acc).all(|&f| f < 0.0)
     }
-    fn log_barrier(&self) -> f64 {
-        -self.stage.iter().chain(&self.spd).chain(&self.acc).map(|&f| (-f).ln()).sum::<f64>()
-    }
     fn count(&self) -> usize {
         self.stage.len() + self.spd.len() + self.acc.len()
     }
+}
+
+/// What a Newton step's system and its step bound both need at one point:
+/// the rollout, the constraint values and the stage constraints' gradients.
+struct Linearisation {
+    /// Positions p_1..p_N, m.
+    ps: Vec<Vec2>,
+    /// Velocities v_1..v_N, m/s.
+    vs: Vec<Vec2>,
+    /// Constraint values as the phase measures them.
+    c: Constraints,
+    /// [`Phase::gradient`] of each stage constraint, indexed like [`Constraints::stage`].
+    stage_grad: Vec<(Vec2, Mat2)>,
+}
+
+/// Buffers the line search reuses from trial to trial.
+#[derive(Default)]
+struct Scratch {
+    /// Positions and velocities of the point the merit was last evaluated at.
+    ps: Vec<Vec2>,
+    vs: Vec<Vec2>,
+    /// The trial controls.
+    trial: Vec<Vec2>,
 }
 
 /// One solve's data: the problem, the stage cost to minimise and the
@@ -742,22 +754,42 @@ impl BarrierSolver {
         prob.v_max.max(prob.velocity.norm() * (1.0 + 1e-9) + 1e-9)
     }
 
-    fn constraints(&self, inst: &Instance, phase: Phase, s: f64, u: &[Vec2], ps: &[Vec2], vs: &[Vec2]) -> Constraints {
+    /// The constraint values at `(u, s)` as `phase` measures them, in the
+    /// order of [`Constraints`]: the stage constraints, speed, acceleration.
+    fn values<'x>(
+        inst: &'x Instance,
+        phase: Phase<'x>,
+        s: f64,
+        u: &'x [Vec2],
+        ps: &'x [Vec2],
+        vs: &'x [Vec2],
+    ) -> (impl Iterator<Item = f64> + 'x, impl Iterator<Item = f64> + 'x, impl Iterator<Item = f64> + 'x) {
         let vl2 = Self::speed_limit(inst.prob).powi(2);
         let al2 = inst.prob.a_max.powi(2);
         let n = ps.len();
-        let mut stage = Vec::with_capacity(inst.constraints.len() * n);
-        for c in &inst.constraints {
-            for k in 1..=n {
-                let i = stage.len();
-                stage.push(phase.value(c.as_ref(), k, ps[k - 1]) - phase.shift(s, i, n));
-            }
-        }
-        Constraints {
-            stage,
-            spd: vs.iter().map(|v| (v.norm_squared() - vl2) / vl2).collect(),
-            acc: u.iter().map(|a| (a.norm_squared() - al2) / al2).collect(),
-        }
+        let stage = inst.constraints.iter().enumerate().flat_map(move |(j, c)| {
+            (1..=n).map(move |k| phase.value(c.as_ref(), k, ps[k - 1]) - phase.shift(s, j * n + k - 1, n))
+        });
+        let spd = vs.iter().map(move |v| (v.norm_squared() - vl2) / vl2);
+        let acc = u.iter().map(move |a| (a.norm_squared() - al2) / al2);
+        (stage, spd, acc)
+    }
+
+    fn constraints(&self, inst: &Instance, phase: Phase, s: f64, u: &[Vec2], ps: &[Vec2], vs: &[Vec2]) -> Constraints {
+        let (stage, spd, acc) = Self::values(inst, phase, s, u, ps, vs);
+        Constraints { stage: stage.collect(), spd: spd.collect(), acc: acc.collect() }
+    }
+
+    /// The rollout, constraints and stage gradients of `phase` at `(u, s)`.
+    fn linearise(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64) -> Linearisation {
+        let (ps, vs) = inst.prob.rollout(u);
+        let c = self.constraints(inst, phase, s, u, &ps, &vs);
+        let stage_grad = inst
+            .constraints
+            .iter()
+            .flat_map(|con| ps.iter().enumerate().map(|(i, &p)| phase.gradient(con.as_ref(), i + 1, p)))
+            .collect();
+        Linearisation { ps, vs, c, stage_grad }
     }
 
     /// Whether `u` strictly satisfies every constraint.
@@ -839,17 +871,25 @@ impl BarrierSolver {
     }
 
     /// Barrier merit `t * objective - sum log(-f)`, or `None` outside the domain.
-    fn merit(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64, t: f64) -> Option<f64> {
-        let (ps, vs) = inst.prob.rollout(u);
-        let c = self.constraints(inst, phase, s, u, &ps, &vs);
-        if !c.all_strict() {
-            return None;
+    /// `scratch` holds the rollout, so the line search allocates nothing.
+    fn merit(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64, t: f64, scratch: &mut Scratch) -> Option<f64> {
+        let prob = inst.prob;
+        let Scratch { ps, vs, .. } = scratch;
+        rollout_into(prob.position, prob.velocity, u, prob.dt, ps, vs);
+        let (stage, spd, acc) = Self::values(inst, phase, s, u, ps, vs);
+        let mut sum = 0.0;
+        for f in stage.chain(spd).chain(acc) {
+            // Written to catch NaN too.
+            if f.is_nan() || f >= 0.0 {
+                return None;
+            }
+            sum += (-f).ln();
         }
         let obj = match phase {
             Phase::Feasibility => s,
-            Phase::Exact | Phase::Relaxed(_) => objective(inst.cost, &ps),
+            Phase::Exact | Phase::Relaxed(_) => objective(inst.cost, ps),
         };
-        Some(t * obj + c.log_barrier())
+        Some(t * obj - sum)
     }
 
     /// A start that accelerates along the unit vector `dir` at 0.9 a_max,
@@ -1209,8 +1249,9 @@ impl BarrierSolver {
 
     /// Gradients (with respect to u) of the objective and of the barrier, separately.
     fn gradient_split(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64) -> (DVector<f64>, DVector<f64>) {
-        let obj = self.newton_system(inst, phase, u, s, 1.0, true).0;
-        let bar = self.newton_system(inst, phase, u, s, 0.0, true).0;
+        let lin = self.linearise(inst, phase, u, s);
+        let obj = self.newton_system(inst, phase, &lin, u, 1.0).grad;
+        let bar = self.newton_system(inst, phase, &lin, u, 0.0).grad;
         (obj - &bar, bar)
     }
 
@@ -1234,6 +1275,7 @@ impl BarrierSolver {
     ) -> bool {
         let n = u.len();
         let mut current: Option<f64> = None;
+        let mut scratch = Scratch::default();
         loop {
             if *iterations >= cap {
                 return false;
@@ -1241,8 +1283,10 @@ impl BarrierSolver {
             if stop_when_feasible && *s < 0.0 {
                 return true;
             }
-            let (grad, hess) = self.newton_system(inst, phase, u, *s, t, false);
-            let step = match solve_spd(hess, &grad) {
+            let lin = self.linearise(inst, phase, u, *s);
+            let sys = self.newton_system(inst, phase, &lin, u, t);
+            let grad = &sys.grad;
+            let step = match solve_newton(&sys) {
                 Some(x) => x,
                 None => return false,
             };
@@ -1254,16 +1298,18 @@ impl BarrierSolver {
             let du: Vec<Vec2> = (0..n).map(|j| Vec2::new(step[2 * j], step[2 * j + 1])).collect();
             let ds = if matches!(phase, Phase::Feasibility) { step[2 * n] } else { 0.0 };
             // The merit at the current point is known from the last accepted step.
-            let f0 = match current.or_else(|| self.merit(inst, phase, u, *s, t)) {
+            let f0 = match current.or_else(|| self.merit(inst, phase, u, *s, t, &mut scratch)) {
                 Some(f) => f,
                 None => return false,
             };
-            let mut alpha = self.max_step(inst, phase, u, *s, &du, ds);
+            let mut alpha = self.max_step(inst, phase, &lin, u, &du, ds);
             let mut accepted = false;
+            let mut trial = std::mem::take(&mut scratch.trial);
             for _ in 0..60 {
-                let trial: Vec<Vec2> = u.iter().zip(&du).map(|(a, b)| a + b * alpha).collect();
+                trial.clear();
+                trial.extend(u.iter().zip(&du).map(|(a, b)| a + b * alpha));
                 let ts = *s + ds * alpha;
-                if let Some(f) = self.merit(inst, phase, &trial, ts, t)
+                if let Some(f) = self.merit(inst, phase, &trial, ts, t, &mut scratch)
                     && f <= f0 - 0.25 * alpha * decrement
                 {
                     u.copy_from_slice(&trial);
@@ -1275,6 +1321,7 @@ impl BarrierSolver {
                 }
                 alpha *= 0.5;
             }
+            scratch.trial = trial;
             if !accepted {
                 // No decrease possible at machine precision: as centred as it gets.
                 return true;
@@ -1283,13 +1330,11 @@ impl BarrierSolver {
     }
 
     /// Longest step (<= 1) keeping every linearised constraint strictly feasible.
-    fn max_step(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64, du: &[Vec2], ds: f64) -> f64 {
+    fn max_step(&self, inst: &Instance, phase: Phase, lin: &Linearisation, u: &[Vec2], du: &[Vec2], ds: f64) -> f64 {
         let prob = inst.prob;
-        let (ps, vs) = prob.rollout(u);
-        let c = self.constraints(inst, phase, s, u, &ps, &vs);
+        let Linearisation { vs, c, stage_grad, .. } = lin;
         // Direction of positions and velocities (linear part of the dynamics).
-        let zero = MpcProblem { position: Vec2::zeros(), velocity: Vec2::zeros(), ..prob.clone() };
-        let (dps, dvs) = zero.rollout(du);
+        let (dps, dvs) = rollout_from(Vec2::zeros(), Vec2::zeros(), du, prob.dt);
         let vl2 = Self::speed_limit(prob).powi(2);
         let al2 = prob.a_max.powi(2);
         let mut alpha: f64 = 1.0;
@@ -1300,8 +1345,8 @@ impl BarrierSolver {
         };
         let n = u.len();
         for k in 1..=n {
-            for (j, con) in inst.constraints.iter().enumerate() {
-                let (g, _) = phase.gradient(con.as_ref(), k, ps[k - 1]);
+            for j in 0..inst.constraints.len() {
+                let (g, _) = stage_grad[j * n + k - 1];
                 let ds_term = if matches!(phase, Phase::Feasibility) { ds * slack_weight(k, n) } else { 0.0 };
                 limit(c.stage[j * n + k - 1], g.dot(&dps[k - 1]) - ds_term);
             }
@@ -1312,33 +1357,24 @@ impl BarrierSolver {
     }
 
     /// Gradient and Gauss-Newton Hessian of `t * objective + barrier` with
-    /// respect to `(u, [s])`, assembled through the affine map u -> (p, v).
-    /// With `gradient_only` the Hessian is left empty.
-    fn newton_system(
-        &self,
-        inst: &Instance,
-        phase: Phase,
-        u: &[Vec2],
-        s: f64,
-        t: f64,
-        gradient_only: bool,
-    ) -> (DVector<f64>, NewtonMatrix) {
+    /// respect to `(u, [s])`, kept stage by stage ([`NewtonSystem`]); the
+    /// gradient is also assembled in u through the affine map u -> (p, v).
+    fn newton_system(&self, inst: &Instance, phase: Phase, lin: &Linearisation, u: &[Vec2], t: f64) -> NewtonSystem {
         let (prob, cost) = (inst.prob, inst.cost);
         let n = u.len();
         let dt = prob.dt;
-        let (ps, vs) = prob.rollout(u);
-        let c = self.constraints(inst, phase, s, u, &ps, &vs);
+        let Linearisation { ps, vs, c, stage_grad } = lin;
         let vl2 = Self::speed_limit(prob).powi(2);
         let al2 = prob.a_max.powi(2);
         let one = matches!(phase, Phase::Feasibility);
 
-        // Per-step gradients/Hessians in position (gp, wp), velocity (gv, wv),
-        // control (gu, wu) space, and the position/slack cross term.
+        // Per-step gradients/Hessians in position (gp, wp) and velocity (gv, wv)
+        // space, and the position/slack cross term, at index k = 1..N.
         let mut gp = vec![Vec2::zeros(); n + 1];
         let mut wp = vec![Mat2::zeros(); n + 1];
         let mut gv = vec![Vec2::zeros(); n + 1];
         let mut wv = vec![Mat2::zeros(); n + 1];
-        let mut xp = vec![Vec2::zeros(); n + 1];
+        let mut xp = vec![Vec2::zeros(); if one { n + 1 } else { 0 }];
         let (mut gs, mut hss) = (if one { t } else { 0.0 }, 0.0);
         for k in 1..=n {
             let p = ps[k - 1];
@@ -1347,8 +1383,8 @@ impl BarrierSolver {
                 gp[k] += g * t;
                 wp[k] += h * t;
             }
-            for (j, con) in inst.constraints.iter().enumerate() {
-                let (g, hs) = phase.gradient(con.as_ref(), k, p);
+            for j in 0..inst.constraints.len() {
+                let (g, hs) = stage_grad[j * n + k - 1];
                 let fneg = -c.stage[j * n + k - 1];
                 gp[k] += g / fneg;
                 wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
@@ -1365,9 +1401,18 @@ impl BarrierSolver {
             gv[k] += g / fneg;
             wv[k] += g * g.transpose() / (fneg * fneg) + Mat2::identity() * (2.0 / vl2 / fneg);
         }
+        // The acceleration constraints act on the controls directly.
+        let mut gu = Vec::with_capacity(n);
+        let mut wu = Vec::with_capacity(n);
+        for (j, uj) in u.iter().enumerate() {
+            let fneg = -c.acc[j];
+            let ga = uj * (2.0 / al2);
+            gu.push(ga / fneg);
+            wu.push(ga * ga.transpose() / (fneg * fneg) + Mat2::identity() * (2.0 / al2 / fneg));
+        }
         let nvar = 2 * n + usize::from(one);
         let mut grad = DVector::zeros(nvar);
-        // Suffix sums over k > j of gp, k*gp, gv, xp, k*xp.
+        // Suffix sums over k > j of gp, k*gp, gv.
         let (mut t0, mut t1, mut tv) = (Vec2::zeros(), Vec2::zeros(), Vec2::zeros());
         for j in (0..n).rev() {
             let k = j + 1;
@@ -1375,58 +1420,44 @@ impl BarrierSolver {
             t1 += gp[k] * k as f64;
             tv += gv[k];
             let a = j as f64 + 0.5;
-            let fneg = -c.acc[j];
-            let ga = u[j] * (2.0 / al2);
-            let g = (t1 - t0 * a) * (dt * dt) + tv * dt + ga / fneg;
+            let g = (t1 - t0 * a) * (dt * dt) + tv * dt + gu[j];
             grad[2 * j] = g.x;
             grad[2 * j + 1] = g.y;
         }
-        if one {
+        // Phase I: the slack's row, d^2 / (du_j ds) = sum_{k > j} dt^2 (k - j - 0.5) xp[k].
+        let slack = one.then(|| {
             grad[2 * n] = gs;
-        }
-        if gradient_only {
-            return (grad, NewtonMatrix::zeros(0, false));
-        }
-        // Hessian blocks (i, j) = sum_{k > max(i,j)} dt^4 (k-a)(k-b) wp[k] + dt^2 wv[k] (+ control terms on the diagonal).
-        let mut s0 = vec![Mat2::zeros(); n + 1];
-        let mut s1 = vec![Mat2::zeros(); n + 1];
-        let mut s2 = vec![Mat2::zeros(); n + 1];
-        let mut sv = vec![Mat2::zeros(); n + 1];
-        for m in (0..n).rev() {
-            let k = m + 1;
-            let kf = k as f64;
-            s0[m] = s0[m + 1] + wp[k];
-            s1[m] = s1[m + 1] + wp[k] * kf;
-            s2[m] = s2[m + 1] + wp[k] * (kf * kf);
-            sv[m] = sv[m + 1] + wv[k];
-        }
-        let mut hess = NewtonMatrix::zeros(n, one);
-        let dt2 = dt * dt;
-        let dt4 = dt2 * dt2;
-        for (i, ui) in u.iter().enumerate() {
-            for j in 0..=i {
-                let m = i; // max(i, j)
-                let (a, b) = (i as f64 + 0.5, j as f64 + 0.5);
-                let mut blk = (s2[m] - s1[m] * (a + b) + s0[m] * (a * b)) * dt4 + sv[m] * dt2;
-                if i == j {
-                    let fneg = -c.acc[i];
-                    let ga = ui * (2.0 / al2);
-                    blk += ga * ga.transpose() / (fneg * fneg) + Mat2::identity() * (2.0 / al2 / fneg);
-                }
-                *hess.block_mut(i, j) = blk;
-            }
-        }
-        if one {
             let (mut x0, mut x1) = (Vec2::zeros(), Vec2::zeros());
+            let mut border = vec![Vec2::zeros(); n];
             for j in (0..n).rev() {
                 let k = j + 1;
                 x0 += xp[k];
                 x1 += xp[k] * k as f64;
-                hess.border[j] = (x1 - x0 * (j as f64 + 0.5)) * dt2;
+                border[j] = (x1 - x0 * (j as f64 + 0.5)) * (dt * dt);
             }
-            hess.corner = hss;
-        }
-        (grad, hess)
+            SlackRow { position: xp, border, corner: hss }
+        });
+        NewtonSystem { dt, wp, wv, gp, gv, wu, gu, slack, grad }
+    }
+}
+
+/// Positions and velocities for k = 1..N from position `p` (m) and velocity
+/// `v` (m/s) under controls `u` (m/s^2, index k-1), time step `dt` (s). From
+/// zero it is the linear part of the dynamics: a step direction's effect.
+fn rollout_from(p: Vec2, v: Vec2, u: &[Vec2], dt: f64) -> (Vec<Vec2>, Vec<Vec2>) {
+    let (mut ps, mut vs) = (Vec::with_capacity(u.len()), Vec::with_capacity(u.len()));
+    rollout_into(p, v, u, dt, &mut ps, &mut vs);
+    (ps, vs)
+}
+
+/// [`rollout_from`] into `ps` and `vs` (cleared first).
+fn rollout_into(mut p: Vec2, mut v: Vec2, u: &[Vec2], dt: f64, ps: &mut Vec<Vec2>, vs: &mut Vec<Vec2>) {
+    ps.clear();
+    vs.clear();
+    for &uj in u {
+        (p, v) = swarm_common::motion::double_integrator(p, v, uj, dt);
+        ps.push(p);
+        vs.push(v);
     }
 }
 
@@ -1450,141 +1481,178 @@ fn away(p: Vec2, o: Vec2) -> Vec2 {
     if d.norm() > 1e-9 { d } else { Vec2::new(1e-9, 0.0) }
 }
 
-/// The Newton system's matrix, kept in its structure: a symmetric N x N grid
-/// of 2x2 blocks for the controls (lower triangle stored, row by row),
-/// bordered in Phase I by one row for the slack. A blocked Cholesky on it does
-/// no per-element indexing, which made the dense one it replaced slow.
-#[derive(Debug, Clone)]
-struct NewtonMatrix {
-    n: usize,
-    /// Block (i, j), j <= i, at `i (i + 1) / 2 + j`.
-    blocks: Vec<Mat2>,
-    /// d^2 / (du_j ds), Phase I only (empty otherwise).
+/// The Newton system stage by stage. The Gauss-Newton Hessian of
+/// `t * objective + barrier` in the controls is `J^T W J + R`: `J` the
+/// (affine) map from the controls to the positions and velocities, `W` block
+/// diagonal per step, `R` block diagonal per control. So the Newton step is
+/// an unconstrained linear-quadratic control problem on the double
+/// integrator, solved by a Riccati recursion in O(N) 2x2-block operations
+/// ([`Riccati`]) where a Cholesky of the dense u-space matrix took O(N^3).
+struct NewtonSystem {
+    /// Time step, s.
+    dt: f64,
+    /// Position and velocity Hessian blocks per step k = 1..N (index k; 0 unused).
+    wp: Vec<Mat2>,
+    wv: Vec<Mat2>,
+    /// Position and velocity gradients per step k = 1..N (index k; 0 unused).
+    gp: Vec<Vec2>,
+    gv: Vec<Vec2>,
+    /// Hessian blocks and gradients of the acceleration constraints per control j = 0..N-1.
+    wu: Vec<Mat2>,
+    gu: Vec<Vec2>,
+    /// Phase I only: the slack's coupling.
+    slack: Option<SlackRow>,
+    /// Gradient with respect to `(u, [s])`: u_j at 2j, 2j+1, then the slack.
+    grad: DVector<f64>,
+}
+
+/// Phase I's slack row of the Newton matrix.
+struct SlackRow {
+    /// d^2 / (dp_k ds) per step k = 1..N (index k; 0 unused).
+    position: Vec<Vec2>,
+    /// The same mapped to the controls: d^2 / (du_j ds), j = 0..N-1.
     border: Vec<Vec2>,
-    /// d^2 / ds^2, Phase I only.
+    /// d^2 / ds^2.
     corner: f64,
 }
 
-impl NewtonMatrix {
-    fn zeros(n: usize, slack: bool) -> Self {
-        NewtonMatrix {
-            n,
-            blocks: vec![Mat2::zeros(); n * (n + 1) / 2],
-            border: vec![Vec2::zeros(); if slack { n } else { 0 }],
-            corner: 0.0,
-        }
+impl NewtonSystem {
+    fn horizon(&self) -> usize {
+        self.wu.len()
     }
 
-    fn block(&self, i: usize, j: usize) -> &Mat2 {
-        &self.blocks[i * (i + 1) / 2 + j]
-    }
-
-    fn block_mut(&mut self, i: usize, j: usize) -> &mut Mat2 {
-        &mut self.blocks[i * (i + 1) / 2 + j]
-    }
-
-    /// Largest diagonal entry, to scale the ridge.
+    /// Largest diagonal entry of the u-space matrix (and the slack's), to scale the ridge.
     fn max_diagonal(&self) -> f64 {
-        (0..self.n)
-            .map(|i| self.block(i, i))
-            .fold(self.corner.abs(), |a, b| a.max(b[(0, 0)].abs()).max(b[(1, 1)].abs()))
+        let n = self.horizon();
+        let dt2 = self.dt * self.dt;
+        let mut worst = self.slack.as_ref().map_or(0.0, |s| s.corner.abs());
+        for j in 0..n {
+            // Position k moves by dt^2 (k - j - 0.5) and velocity k by dt per unit u_j.
+            let mut d = self.wu[j];
+            for k in j + 1..=n {
+                let c = dt2 * (k as f64 - j as f64 - 0.5);
+                d += self.wp[k] * (c * c) + self.wv[k] * dt2;
+            }
+            worst = worst.max(d[(0, 0)].abs()).max(d[(1, 1)].abs());
+        }
+        worst
     }
 }
 
-/// The lower block-Cholesky factor of the control part, `H + ridge I = L L^T`,
-/// with the inverses of its 2x2 diagonal blocks.
-struct BlockCholesky {
-    n: usize,
-    l: Vec<Mat2>,
-    inv_diag: Vec<Mat2>,
+/// The Riccati factorisation of a [`NewtonSystem`] (with `ridge I` added to
+/// every control block, as to the u-space matrix). With the cost-to-go at
+/// step j+1 `x^T P x / 2 + p^T x` in the state `x = (p, v)` and
+/// `P = [P11 P12; P12^T P22]`, the control block is
+/// `Hu = R_j + B^T P B = Lc Lc^T`; the factor stores `Lc^-1` and
+/// `Y = Lc^-1 B^T P A` per control.
+struct Riccati {
+    dt: f64,
+    lc_inv: Vec<Mat2>,
+    /// `Y = [Y1 Y2]`: the position and velocity halves.
+    y: Vec<(Mat2, Mat2)>,
 }
 
-impl BlockCholesky {
-    fn new(h: &NewtonMatrix, ridge: f64) -> Option<Self> {
-        let n = h.n;
-        let mut l = vec![Mat2::zeros(); h.blocks.len()];
-        let mut inv_diag = vec![Mat2::zeros(); n];
-        for i in 0..n {
-            let ri = i * (i + 1) / 2;
-            for j in 0..=i {
-                let rj = j * (j + 1) / 2;
-                let mut s = *h.block(i, j);
-                for (a, b) in l[ri..ri + j].iter().zip(&l[rj..rj + j]) {
-                    s -= a * b.transpose();
-                }
-                if i == j {
-                    s += Mat2::identity() * ridge;
-                    // 2x2 Cholesky of s.
-                    let a = s[(0, 0)];
-                    // Written to catch NaN too.
-                    if a.is_nan() || a <= 0.0 {
-                        return None;
-                    }
-                    let l00 = a.sqrt();
-                    let l10 = s[(1, 0)] / l00;
-                    let d = s[(1, 1)] - l10 * l10;
-                    if d.is_nan() || d <= 0.0 {
-                        return None;
-                    }
-                    let l11 = d.sqrt();
-                    l[ri + i] = Mat2::new(l00, 0.0, l10, l11);
-                    inv_diag[i] = Mat2::new(1.0 / l00, 0.0, -l10 / (l00 * l11), 1.0 / l11);
-                } else {
-                    // L_ij L_jj^T = s.
-                    l[ri + j] = s * inv_diag[j].transpose();
-                }
+impl Riccati {
+    /// `None` when some control block is not positive definite (or not finite).
+    fn new(sys: &NewtonSystem, ridge: f64) -> Option<Self> {
+        let n = sys.horizon();
+        let dt = sys.dt;
+        // x_{j+1} = A x_j + B u_j with A = [I dt I; 0 I], B = [b1 I; b2 I].
+        let (b1, b2) = (0.5 * dt * dt, dt);
+        let (mut p11, mut p12, mut p22) = (sys.wp[n], Mat2::zeros(), sys.wv[n]);
+        let mut lc_inv = vec![Mat2::zeros(); n];
+        let mut y = vec![(Mat2::zeros(), Mat2::zeros()); n];
+        for j in (0..n).rev() {
+            // P B = [U; V].
+            let upper = p11 * b1 + p12 * b2;
+            let lower = p12.transpose() * b1 + p22 * b2;
+            let hu = sys.wu[j] + Mat2::identity() * ridge + upper * b1 + lower * b2;
+            let a = hu[(0, 0)];
+            // Written to catch NaN too.
+            if a.is_nan() || a <= 0.0 {
+                return None;
+            }
+            let l00 = a.sqrt();
+            let l10 = 0.5 * (hu[(1, 0)] + hu[(0, 1)]) / l00;
+            let d = hu[(1, 1)] - l10 * l10;
+            if d.is_nan() || d <= 0.0 {
+                return None;
+            }
+            let l11 = d.sqrt();
+            let inv = Mat2::new(1.0 / l00, 0.0, -l10 / (l00 * l11), 1.0 / l11);
+            // B^T P A = [U^T, dt U^T + V^T].
+            let y1 = inv * upper.transpose();
+            let y2 = inv * (upper.transpose() * dt + lower.transpose());
+            lc_inv[j] = inv;
+            y[j] = (y1, y2);
+            if j > 0 {
+                // P_j = Q_j + A^T P A - Y^T Y.
+                let m12 = p11 * dt + p12;
+                let m22 = p11 * (dt * dt) + (p12 + p12.transpose()) * dt + p22;
+                p22 = sys.wv[j] + m22 - y2.transpose() * y2;
+                p12 = m12 - y1.transpose() * y2;
+                p11 = sys.wp[j] + p11 - y1.transpose() * y1;
             }
         }
-        Some(BlockCholesky { n, l, inv_diag })
+        Some(Riccati { dt, lc_inv, y })
     }
 
-    /// x with (H + ridge I) x = b.
-    fn solve(&self, b: &[Vec2]) -> Vec<Vec2> {
-        let n = self.n;
-        let mut y = vec![Vec2::zeros(); n];
-        for i in 0..n {
-            let ri = i * (i + 1) / 2;
-            let mut r = b[i];
-            for (a, yk) in self.l[ri..ri + i].iter().zip(&y[..i]) {
-                r -= a * yk;
+    /// The controls minimising `du^T H du / 2 + g^T du` where `g` is the
+    /// u-gradient of the per-step linear terms: `qp` on position k, `qv` on
+    /// velocity k (index k = 1..N, 0 unused; `qv` may be empty for zero) and
+    /// `r` on control j (empty for zero); that is `du = -H^-1 g`.
+    fn solve(&self, qp: &[Vec2], qv: &[Vec2], r: &[Vec2]) -> Vec<Vec2> {
+        let n = self.lc_inv.len();
+        let dt = self.dt;
+        let (b1, b2) = (0.5 * dt * dt, dt);
+        let at = |v: &[Vec2], i: usize| v.get(i).copied().unwrap_or_else(Vec2::zeros);
+        // Backward: the linear part of the cost-to-go, p = (pp, pv).
+        let (mut pp, mut pv) = (qp[n], at(qv, n));
+        let mut yv = vec![Vec2::zeros(); n];
+        for j in (0..n).rev() {
+            let h = at(r, j) + pp * b1 + pv * b2;
+            let w = self.lc_inv[j] * h;
+            yv[j] = w;
+            if j > 0 {
+                let (y1, y2) = &self.y[j];
+                let next_pv = at(qv, j) + pp * dt + pv - y2.transpose() * w;
+                pp = qp[j] + pp - y1.transpose() * w;
+                pv = next_pv;
             }
-            y[i] = self.inv_diag[i] * r;
         }
-        for i in (0..n).rev() {
-            let (head, tail) = y.split_at_mut(i + 1);
-            let mut r = head[i];
-            for (k, yk) in (i + 1..n).zip(tail.iter()) {
-                r -= self.l[k * (k + 1) / 2 + i].transpose() * yk;
-            }
-            head[i] = self.inv_diag[i].transpose() * r;
+        // Forward from x_0 = 0: u_j = -Lc^-T (Y x_j + yv_j).
+        let (mut xp, mut xv) = (Vec2::zeros(), Vec2::zeros());
+        let mut du = Vec::with_capacity(n);
+        for ((inv, (y1, y2)), w) in self.lc_inv.iter().zip(&self.y).zip(&yv) {
+            let uj = -(inv.transpose() * (y1 * xp + y2 * xv + w));
+            xp += xv * dt + uj * b1;
+            xv += uj * b2;
+            du.push(uj);
         }
-        y
+        du
     }
 }
 
-/// Solves `H x = -g` for the symmetric positive (semi)definite Newton matrix
-/// (the slack's row by block elimination in Phase I), adding a small ridge
-/// if the factorisation fails.
-fn solve_spd(hess: NewtonMatrix, grad: &DVector<f64>) -> Option<DVector<f64>> {
-    let n = hess.n;
-    let slack = !hess.border.is_empty();
-    let gu: Vec<Vec2> = (0..n).map(|j| -Vec2::new(grad[2 * j], grad[2 * j + 1])).collect();
-    let scale = hess.max_diagonal().max(1e-300);
+/// Solves the Newton system `H x = -g` (the slack's row by block elimination
+/// in Phase I), adding a small ridge if the factorisation fails.
+fn solve_newton(sys: &NewtonSystem) -> Option<DVector<f64>> {
+    let n = sys.horizon();
+    let mut scale = None;
     let mut ridge = 0.0;
     for _ in 0..8 {
-        let step = BlockCholesky::new(&hess, ridge).and_then(|ch| {
-            let mut du = ch.solve(&gu);
-            let mut out = Vec::with_capacity(grad.len());
-            if slack {
-                // [H b; b^T c] [du; ds] = [-g_u; -g_s]: eliminate du.
-                let xb = ch.solve(&hess.border);
-                let bxa: f64 = hess.border.iter().zip(&du).map(|(b, x)| b.dot(x)).sum();
-                let bxb: f64 = hess.border.iter().zip(&xb).map(|(b, x)| b.dot(x)).sum();
-                let schur = hess.corner + ridge - bxb;
+        let step = Riccati::new(sys, ridge).and_then(|ric| {
+            let mut du = ric.solve(&sys.gp, &sys.gv, &sys.gu);
+            let mut out = Vec::with_capacity(sys.grad.len());
+            if let Some(slack) = &sys.slack {
+                // [H b; b^T c] [du; ds] = [-g_u; -g_s]: eliminate du. H xb = b.
+                let xb: Vec<Vec2> = ric.solve(&slack.position, &[], &[]).into_iter().map(|x| -x).collect();
+                let bxa: f64 = slack.border.iter().zip(&du).map(|(b, x)| b.dot(x)).sum();
+                let bxb: f64 = slack.border.iter().zip(&xb).map(|(b, x)| b.dot(x)).sum();
+                let schur = slack.corner + ridge - bxb;
                 if schur.is_nan() || schur <= 0.0 {
                     return None;
                 }
-                let ds = (-grad[2 * n] - bxa) / schur;
+                let ds = (-sys.grad[2 * n] - bxa) / schur;
                 for (x, b) in du.iter_mut().zip(&xb) {
                     *x -= b * ds;
                 }
@@ -1598,6 +1666,7 @@ fn solve_spd(hess: NewtonMatrix, grad: &DVector<f64>) -> Option<DVector<f64>> {
         if step.is_some() {
             return step;
         }
+        let scale = *scale.get_or_insert_with(|| sys.max_diagonal().max(1e-300));
         ridge = if ridge == 0.0 { scale * 1e-12 } else { ridge * 100.0 };
     }
     None
@@ -1723,45 +1792,101 @@ mod tests {
         }
     }
 
-    /// A bordered block matrix with `n` 2x2 blocks, positive definite, and its dense copy.
-    fn bordered_test_matrix(n: usize) -> (NewtonMatrix, nalgebra::DMatrix<f64>) {
-        let dim = 2 * n + 1;
-        let b = nalgebra::DMatrix::from_fn(dim, dim, |i, j| (((i * 37 + j * 11) % 13) as f64 - 6.0) / 4.0);
-        let dense = &b * b.transpose() + nalgebra::DMatrix::identity(dim, dim);
-        let mut m = NewtonMatrix::zeros(n, true);
-        for i in 0..n {
-            for j in 0..=i {
-                *m.block_mut(i, j) = dense.fixed_view::<2, 2>(2 * i, 2 * j).into_owned();
-            }
-            m.border[i] = Vec2::new(dense[(2 * i, 2 * n)], dense[(2 * i + 1, 2 * n)]);
+    /// A Newton system of horizon `n` with positive semidefinite step blocks,
+    /// positive definite control blocks and (with `slack`) a slack row, and its
+    /// dense matrix `[H b; b^T c]` and right-hand side assembled through the
+    /// explicit map from the controls to the positions and velocities.
+    fn test_system(n: usize, slack: bool) -> (NewtonSystem, nalgebra::DMatrix<f64>, DVector<f64>) {
+        let dt = 0.1;
+        let f = |i: usize, j: usize| (((i * 37 + j * 11) % 13) as f64 - 6.0) / 4.0;
+        let psd = |i: usize| {
+            let m = Mat2::new(f(i, 1), f(i, 2), f(i, 3), f(i, 4));
+            m * m.transpose()
+        };
+        let vec2 = |i: usize, j: usize| Vec2::new(f(i, j), f(i, j + 1));
+        let mut wp = vec![Mat2::zeros(); n + 1];
+        let mut wv = vec![Mat2::zeros(); n + 1];
+        let mut gp = vec![Vec2::zeros(); n + 1];
+        let mut gv = vec![Vec2::zeros(); n + 1];
+        let mut xp = vec![Vec2::zeros(); n + 1];
+        for k in 1..=n {
+            wp[k] = psd(k) * 1e3;
+            wv[k] = psd(k + 50) * 10.0;
+            gp[k] = vec2(k, 5);
+            gv[k] = vec2(k, 7);
+            xp[k] = vec2(k, 9);
         }
-        m.corner = dense[(2 * n, 2 * n)];
-        (m, dense)
+        let wu: Vec<Mat2> = (0..n).map(|j| psd(j + 100) + Mat2::identity() * 0.5).collect();
+        let gu: Vec<Vec2> = (0..n).map(|j| vec2(j, 11)).collect();
+        let dim = 2 * n + usize::from(slack);
+        // Rows 4(k-1).. of J: position k, then velocity k, per unit control j.
+        let mut jac = nalgebra::DMatrix::zeros(4 * n, 2 * n);
+        for k in 1..=n {
+            for j in 0..k {
+                for d in 0..2 {
+                    jac[(4 * (k - 1) + d, 2 * j + d)] = dt * dt * (k as f64 - j as f64 - 0.5);
+                    jac[(4 * (k - 1) + 2 + d, 2 * j + d)] = dt;
+                }
+            }
+        }
+        let mut w = nalgebra::DMatrix::zeros(4 * n, 4 * n);
+        let mut q = DVector::zeros(4 * n);
+        let mut qx = DVector::zeros(4 * n);
+        for k in 1..=n {
+            w.view_mut((4 * (k - 1), 4 * (k - 1)), (2, 2)).copy_from(&wp[k]);
+            w.view_mut((4 * (k - 1) + 2, 4 * (k - 1) + 2), (2, 2)).copy_from(&wv[k]);
+            q.rows_mut(4 * (k - 1), 2).copy_from(&gp[k]);
+            q.rows_mut(4 * (k - 1) + 2, 2).copy_from(&gv[k]);
+            qx.rows_mut(4 * (k - 1), 2).copy_from(&xp[k]);
+        }
+        let mut dense = nalgebra::DMatrix::zeros(dim, dim);
+        let h = jac.transpose() * &w * &jac;
+        dense.view_mut((0, 0), (2 * n, 2 * n)).copy_from(&h);
+        let mut rhs = DVector::zeros(dim);
+        rhs.rows_mut(0, 2 * n).copy_from(&(jac.transpose() * &q));
+        for j in 0..n {
+            let blk = dense.fixed_view::<2, 2>(2 * j, 2 * j) + wu[j];
+            dense.fixed_view_mut::<2, 2>(2 * j, 2 * j).copy_from(&blk);
+            rhs[2 * j] += gu[j].x;
+            rhs[2 * j + 1] += gu[j].y;
+        }
+        let mut border = vec![Vec2::zeros(); n];
+        let slack = slack.then(|| {
+            let b = jac.transpose() * &qx;
+            for j in 0..n {
+                border[j] = Vec2::new(b[2 * j], b[2 * j + 1]);
+            }
+            // Large enough to keep the bordered matrix positive definite.
+            let corner = 1.0 + b.norm_squared() * 100.0;
+            dense.view_mut((2 * n, 0), (1, 2 * n)).copy_from(&b.transpose());
+            dense.view_mut((0, 2 * n), (2 * n, 1)).copy_from(&b);
+            dense[(2 * n, 2 * n)] = corner;
+            rhs[2 * n] = 0.3;
+            SlackRow { position: xp, border, corner }
+        });
+        let sys = NewtonSystem { dt, wp, wv, gp, gv, wu, gu, slack, grad: rhs.clone() };
+        (sys, dense, rhs)
     }
 
     #[test]
-    fn block_cholesky_matches_a_dense_solve_with_and_without_the_slack_border() {
-        let n = 6;
-        let (m, dense) = bordered_test_matrix(n);
-        let g = DVector::from_fn(2 * n + 1, |i, _| (i as f64 * 0.7).sin());
-        let x = solve_spd(m.clone(), &g).expect("positive definite");
-        let want = dense.clone().cholesky().expect("positive definite").solve(&(-&g));
-        assert!((&x - &want).amax() < 1e-9, "bordered: {x} vs {want}");
-        // Without the border: the leading 2n x 2n system.
-        let inner = NewtonMatrix { border: Vec::new(), corner: 0.0, ..m };
-        let gi = g.rows(0, 2 * n).into_owned();
-        let x = solve_spd(inner, &gi).expect("positive definite");
-        let want = dense.view((0, 0), (2 * n, 2 * n)).into_owned().cholesky().expect("pd").solve(&(-&gi));
-        assert!((&x - &want).amax() < 1e-9, "plain: {x} vs {want}");
+    fn the_riccati_newton_step_matches_a_dense_solve_with_and_without_the_slack_row() {
+        for slack in [false, true] {
+            let (sys, dense, rhs) = test_system(7, slack);
+            let x = solve_newton(&sys).expect("positive definite");
+            let want = dense.clone().cholesky().expect("positive definite").solve(&(-&rhs));
+            let err = (&x - &want).amax() / want.amax();
+            assert!(err < 1e-9, "slack {slack}: relative error {err}: {x} vs {want}");
+        }
     }
 
     #[test]
     fn a_ridge_rescues_a_singular_newton_matrix() {
-        // Rank one: [1 1; 1 1]. The plain factorisation fails; the ridge gives a finite step.
-        let mut m = NewtonMatrix::zeros(1, false);
-        *m.block_mut(0, 0) = Mat2::new(1.0, 1.0, 1.0, 1.0);
-        assert!(BlockCholesky::new(&m, 0.0).is_none());
-        let x = solve_spd(m, &DVector::from_vec(vec![1.0, 1.0])).expect("ridge");
+        // Rank one: [1 1; 1 1], with no position or velocity terms. The plain factorisation
+        // fails; the ridge gives a finite step.
+        let (mut sys, _, _) = test_system(1, false);
+        (sys.wp[1], sys.wv[1], sys.wu[0]) = (Mat2::zeros(), Mat2::zeros(), Mat2::new(1.0, 1.0, 1.0, 1.0));
+        assert!(Riccati::new(&sys, 0.0).is_none());
+        let x = solve_newton(&sys).expect("ridge");
         assert!(x.iter().all(|v| v.is_finite()));
     }
 
