@@ -171,6 +171,16 @@ pub trait StageConstraint {
     /// Gradient of [`Self::shortfall`] with respect to `p`, 1/m (Gauss-Newton:
     /// the barrier's outer-product term carries the curvature).
     fn shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2;
+    /// [`Self::normalised`] and [`Self::normalised_gradient`] together, for
+    /// constraints where the two share work.
+    fn normalised_with_gradient(&self, k: usize, p: Vec2) -> (f64, Vec2, Mat2) {
+        let (g, h) = self.normalised_gradient(k, p);
+        (self.normalised(k, p), g, h)
+    }
+    /// [`Self::shortfall`] and [`Self::shortfall_gradient`] together.
+    fn shortfall_with_gradient(&self, k: usize, p: Vec2) -> (f64, Vec2) {
+        (self.shortfall(k, p), self.shortfall_gradient(k, p))
+    }
 }
 
 /// The robust collision constraint with one obstacle. With the sigma margin
@@ -302,6 +312,40 @@ impl StageConstraint for ObstacleCollision<'_> {
             return self.chance(z, k, p).1 / self.safe_distance;
         }
         self.distance_shortfall_gradient(k, p) / self.safe_distance
+    }
+    fn normalised_with_gradient(&self, k: usize, p: Vec2) -> (f64, Vec2, Mat2) {
+        if let Some(z) = self.chance_z {
+            let (v, g) = self.chance(z, k, p);
+            return (v / self.safe_distance, g / self.safe_distance, Mat2::zeros());
+        }
+        // The same numbers as `normalised` and `normalised_gradient`, from one `C d`.
+        let o = &self.obstacle[k - 1];
+        let d = p - o.mean;
+        let cd = o.cov * d;
+        let q = d.dot(&cd);
+        let d2 = self.safe_distance.powi(2);
+        let value = self.safe_distance.powi(2) - d.norm_squared() + 2.0 * self.alpha * q.max(0.0).sqrt();
+        let mut g = -d * 2.0;
+        let mut h = Mat2::zeros();
+        if self.alpha > 0.0 && q > 1e-18 {
+            let sq = q.sqrt();
+            g += cd * (2.0 * self.alpha / sq);
+            h = (o.cov / sq - cd * cd.transpose() / (sq * q)) * (2.0 * self.alpha);
+        }
+        (value / d2, g / d2, h / d2)
+    }
+    fn shortfall_with_gradient(&self, k: usize, p: Vec2) -> (f64, Vec2) {
+        if let Some(z) = self.chance_z {
+            let (v, g) = self.chance(z, k, p);
+            return (v / self.safe_distance, g / self.safe_distance);
+        }
+        // The same numbers as `shortfall` and `shortfall_gradient`, from one spread.
+        let (d, r, sigma, dsigma) = self.spread_along(k, p);
+        let a = self.alpha;
+        let root = (a * a * sigma * sigma + self.safe_distance.powi(2)).sqrt();
+        let value = a * sigma + root - r;
+        let dreq = a + a * a * sigma / root;
+        (value / self.safe_distance, (dsigma * dreq - d / r) / self.safe_distance)
     }
 }
 
@@ -622,10 +666,14 @@ impl Phase<'_> {
     /// Gradient of [`Self::value`] with respect to the robot position, 1/m,
     /// and the PSD part of its Hessian used in the Gauss-Newton barrier
     /// Hessian, 1/m^2.
-    fn gradient(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> (Vec2, Mat2) {
+    /// With [`Self::value`] in one pass.
+    fn value_gradient(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> (f64, Vec2, Mat2) {
         match self {
-            Phase::Feasibility | Phase::Relaxed(_) => (c.shortfall_gradient(k, p), Mat2::zeros()),
-            Phase::Exact => c.normalised_gradient(k, p),
+            Phase::Feasibility | Phase::Relaxed(_) => {
+                let (v, g) = c.shortfall_with_gradient(k, p);
+                (v, g, Mat2::zeros())
+            }
+            Phase::Exact => c.normalised_with_gradient(k, p),
         }
     }
 
@@ -783,12 +831,18 @@ impl BarrierSolver {
     /// The rollout, constraints and stage gradients of `phase` at `(u, s)`.
     fn linearise(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64) -> Linearisation {
         let (ps, vs) = inst.prob.rollout(u);
-        let c = self.constraints(inst, phase, s, u, &ps, &vs);
-        let stage_grad = inst
-            .constraints
-            .iter()
-            .flat_map(|con| ps.iter().enumerate().map(|(i, &p)| phase.gradient(con.as_ref(), i + 1, p)))
-            .collect();
+        let n = ps.len();
+        let count = inst.constraints.len() * n;
+        let (mut stage, mut stage_grad) = (Vec::with_capacity(count), Vec::with_capacity(count));
+        for con in &inst.constraints {
+            for (i, &p) in ps.iter().enumerate() {
+                let (v, g, h) = phase.value_gradient(con.as_ref(), i + 1, p);
+                stage.push(v - phase.shift(s, stage.len(), n));
+                stage_grad.push((g, h));
+            }
+        }
+        let (_, spd, acc) = Self::values(inst, phase, s, u, &ps, &vs);
+        let c = Constraints { stage, spd: spd.collect(), acc: acc.collect() };
         Linearisation { ps, vs, c, stage_grad }
     }
 
