@@ -931,14 +931,26 @@ impl BarrierSolver {
         let Scratch { ps, vs, .. } = scratch;
         rollout_into(prob.position, prob.velocity, u, prob.dt, ps, vs);
         let (stage, spd, acc) = Self::values(inst, phase, s, u, ps, vs);
-        let mut sum = 0.0;
+        // sum ln(-f) as the logs of products of four (a quarter of the logs, which dominated the
+        // merit); four factors within 1e+-60 cannot leave the range of f64, others go alone.
+        let (mut sum, mut product, mut factors) = (0.0, 1.0, 0);
         for f in stage.chain(spd).chain(acc) {
             // Written to catch NaN too.
             if f.is_nan() || f >= 0.0 {
                 return None;
             }
-            sum += (-f).ln();
+            if !(1e-60..=1e60).contains(&-f) {
+                sum += (-f).ln();
+                continue;
+            }
+            product *= -f;
+            factors += 1;
+            if factors == 4 {
+                sum += product.ln();
+                (product, factors) = (1.0, 0);
+            }
         }
+        sum += product.ln();
         let obj = match phase {
             Phase::Feasibility => s,
             Phase::Exact | Phase::Relaxed(_) => objective(inst.cost, ps),
@@ -1596,14 +1608,16 @@ impl NewtonSystem {
 /// The Riccati factorisation of a [`NewtonSystem`] (with `ridge I` added to
 /// every control block, as to the u-space matrix). With the cost-to-go at
 /// step j+1 `x^T P x / 2 + p^T x` in the state `x = (p, v)` and
-/// `P = [P11 P12; P12^T P22]`, the control block is
-/// `Hu = R_j + B^T P B = Lc Lc^T`; the factor stores `Lc^-1` and
-/// `Y = Lc^-1 B^T P A` per control.
+/// `P = [P11 P12; P12^T P22]`, the control block is `Hu = R_j + B^T P B`
+/// and the feedback `Z = Hu^-1 G` with `G = B^T P A`; per control the factor
+/// stores `Hu^-1` (a 2x2 inverse: one division on the recursion's critical
+/// path, where a Cholesky had two square roots and three divisions), `G` and
+/// `Z`, each split into its position and velocity halves.
 struct Riccati {
     dt: f64,
-    lc_inv: Vec<Mat2>,
-    /// `Y = [Y1 Y2]`: the position and velocity halves.
-    y: Vec<(Mat2, Mat2)>,
+    hu_inv: Vec<Mat2>,
+    g: Vec<(Mat2, Mat2)>,
+    z: Vec<(Mat2, Mat2)>,
 }
 
 impl Riccati {
@@ -1614,41 +1628,40 @@ impl Riccati {
         // x_{j+1} = A x_j + B u_j with A = [I dt I; 0 I], B = [b1 I; b2 I].
         let (b1, b2) = (0.5 * dt * dt, dt);
         let (mut p11, mut p12, mut p22) = (sys.wp[n], Mat2::zeros(), sys.wv[n]);
-        let mut lc_inv = vec![Mat2::zeros(); n];
-        let mut y = vec![(Mat2::zeros(), Mat2::zeros()); n];
+        let mut hu_inv = vec![Mat2::zeros(); n];
+        let mut g = vec![(Mat2::zeros(), Mat2::zeros()); n];
+        let mut z = vec![(Mat2::zeros(), Mat2::zeros()); n];
+        // The symmetric part of a 2x2 matrix: P is symmetric, rounding aside.
+        let sym = |m: Mat2| (m + m.transpose()) * 0.5;
         for j in (0..n).rev() {
             // P B = [U; V].
             let upper = p11 * b1 + p12 * b2;
             let lower = p12.transpose() * b1 + p22 * b2;
-            let hu = sys.wu[j] + Mat2::identity() * ridge + upper * b1 + lower * b2;
-            let a = hu[(0, 0)];
-            // Written to catch NaN too.
-            if a.is_nan() || a <= 0.0 {
+            let hu = sym(sys.wu[j] + Mat2::identity() * ridge + upper * b1 + lower * b2);
+            let (a, b, c) = (hu[(0, 0)], hu[(1, 0)], hu[(1, 1)]);
+            let det = a * c - b * b;
+            // Positive definite: a > 0 and det > 0. Written to catch NaN too.
+            if a.is_nan() || a <= 0.0 || det.is_nan() || det <= 0.0 {
                 return None;
             }
-            let l00 = a.sqrt();
-            let l10 = 0.5 * (hu[(1, 0)] + hu[(0, 1)]) / l00;
-            let d = hu[(1, 1)] - l10 * l10;
-            if d.is_nan() || d <= 0.0 {
-                return None;
-            }
-            let l11 = d.sqrt();
-            let inv = Mat2::new(1.0 / l00, 0.0, -l10 / (l00 * l11), 1.0 / l11);
-            // B^T P A = [U^T, dt U^T + V^T].
-            let y1 = inv * upper.transpose();
-            let y2 = inv * (upper.transpose() * dt + lower.transpose());
-            lc_inv[j] = inv;
-            y[j] = (y1, y2);
+            let inv = Mat2::new(c, -b, -b, a) / det;
+            // G = B^T P A = [U^T, dt U^T + V^T].
+            let g1 = upper.transpose();
+            let g2 = g1 * dt + lower.transpose();
+            let (z1, z2) = (inv * g1, inv * g2);
             if j > 0 {
-                // P_j = Q_j + A^T P A - Y^T Y.
+                // P_j = Q_j + A^T P A - G^T Hu^-1 G.
                 let m12 = p11 * dt + p12;
                 let m22 = p11 * (dt * dt) + (p12 + p12.transpose()) * dt + p22;
-                p22 = sys.wv[j] + m22 - y2.transpose() * y2;
-                p12 = m12 - y1.transpose() * y2;
-                p11 = sys.wp[j] + p11 - y1.transpose() * y1;
+                p22 = sym(sys.wv[j] + m22 - g2.transpose() * z2);
+                p12 = m12 - g1.transpose() * z2;
+                p11 = sym(sys.wp[j] + p11 - g1.transpose() * z1);
             }
+            hu_inv[j] = inv;
+            g[j] = (g1, g2);
+            z[j] = (z1, z2);
         }
-        Some(Riccati { dt, lc_inv, y })
+        Some(Riccati { dt, hu_inv, g, z })
     }
 
     /// The controls minimising `du^T H du / 2 + g^T du` where `g` is the
@@ -1656,29 +1669,28 @@ impl Riccati {
     /// velocity k (index k = 1..N, 0 unused; `qv` may be empty for zero) and
     /// `r` on control j (empty for zero); that is `du = -H^-1 g`.
     fn solve(&self, qp: &[Vec2], qv: &[Vec2], r: &[Vec2]) -> Vec<Vec2> {
-        let n = self.lc_inv.len();
+        let n = self.hu_inv.len();
         let dt = self.dt;
         let (b1, b2) = (0.5 * dt * dt, dt);
         let at = |v: &[Vec2], i: usize| v.get(i).copied().unwrap_or_else(Vec2::zeros);
-        // Backward: the linear part of the cost-to-go, p = (pp, pv).
+        // Backward: the linear part of the cost-to-go, p = (pp, pv); w_j = Hu^-1 (r_j + B^T p).
         let (mut pp, mut pv) = (qp[n], at(qv, n));
-        let mut yv = vec![Vec2::zeros(); n];
+        let mut w = vec![Vec2::zeros(); n];
         for j in (0..n).rev() {
-            let h = at(r, j) + pp * b1 + pv * b2;
-            let w = self.lc_inv[j] * h;
-            yv[j] = w;
+            let wj = self.hu_inv[j] * (at(r, j) + pp * b1 + pv * b2);
+            w[j] = wj;
             if j > 0 {
-                let (y1, y2) = &self.y[j];
-                let next_pv = at(qv, j) + pp * dt + pv - y2.transpose() * w;
-                pp = qp[j] + pp - y1.transpose() * w;
+                let (g1, g2) = &self.g[j];
+                let next_pv = at(qv, j) + pp * dt + pv - g2.transpose() * wj;
+                pp = qp[j] + pp - g1.transpose() * wj;
                 pv = next_pv;
             }
         }
-        // Forward from x_0 = 0: u_j = -Lc^-T (Y x_j + yv_j).
+        // Forward from x_0 = 0: u_j = -(Z x_j + w_j).
         let (mut xp, mut xv) = (Vec2::zeros(), Vec2::zeros());
         let mut du = Vec::with_capacity(n);
-        for ((inv, (y1, y2)), w) in self.lc_inv.iter().zip(&self.y).zip(&yv) {
-            let uj = -(inv.transpose() * (y1 * xp + y2 * xv + w));
+        for ((z1, z2), wj) in self.z.iter().zip(&w) {
+            let uj = -(z1 * xp + z2 * xv + wj);
             xp += xv * dt + uj * b1;
             xv += uj * b2;
             du.push(uj);

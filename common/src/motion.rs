@@ -4,6 +4,8 @@ use crate::{Mat2, Vec2};
 
 /// Exact discretisation of a 2-D double integrator over `dt` seconds with
 /// constant acceleration `u` (m/s^2). Returns the new (position, velocity).
+// Inline across crates: the MPC's rollouts call it in their inner loop.
+#[inline]
 pub fn double_integrator(p: Vec2, v: Vec2, u: Vec2, dt: f64) -> (Vec2, Vec2) {
     (p + v * dt + u * (0.5 * dt * dt), v + u * dt)
 }
