@@ -1805,6 +1805,30 @@ mod tests {
     }
 
     #[test]
+    fn the_merit_is_t_times_the_objective_minus_the_sum_of_the_logs() {
+        // A near and a far obstacle (normalised stage values down to about -2500), in every phase:
+        // the logs taken of products of four must sum like the logs of the values.
+        let goal = GoalCost { goal: Vec2::zeros() };
+        let solver = BarrierSolver::new(BarrierSettings::default());
+        for obstacle_at in [Vec2::new(75.0, -20.0), Vec2::new(400.0, 300.0)] {
+            let prob = problem(1.0, obstacle_at, Vec2::new(0.0, 8.0), 1.0);
+            let inst = Instance::new(&prob, &goal);
+            let u: Vec<Vec2> = (0..prob.horizon()).map(|k| Vec2::new(2.0 + 0.1 * k as f64, 0.3)).collect();
+            let relax = vec![0.5; prob.horizon()];
+            for (phase, s) in [(Phase::Exact, 0.0), (Phase::Feasibility, 3.0), (Phase::Relaxed(&relax), 0.0)] {
+                let (ps, vs) = prob.rollout(&u);
+                let c = solver.constraints(&inst, phase, s, &u, &ps, &vs);
+                assert!(c.all_strict(), "{phase:?}: the test point must be strictly inside");
+                let logs: f64 = c.stage.iter().chain(&c.spd).chain(&c.acc).map(|f| (-f).ln()).sum();
+                let obj = if matches!(phase, Phase::Feasibility) { s } else { objective(&goal, &ps) };
+                let want = 7.0 * obj - logs;
+                let got = solver.merit(&inst, phase, &u, s, 7.0, &mut Scratch::default()).expect("inside");
+                assert!((got - want).abs() <= 1e-12 * want.abs().max(1.0), "{phase:?}: {got} vs {want}");
+            }
+        }
+    }
+
+    #[test]
     fn when_only_the_far_steps_cannot_be_kept_the_fallback_keeps_the_near_ones() {
         // Head-on at 40 m/s, the obstacle 90 m ahead, its forecast spread growing with the
         // square of the lead time: at alpha = 3, step 10 needs the robot 86 m away and step 20
