@@ -1811,7 +1811,9 @@ mod tests {
         let goal = GoalCost { goal: Vec2::zeros() };
         let solver = BarrierSolver::new(BarrierSettings::default());
         for obstacle_at in [Vec2::new(75.0, -20.0), Vec2::new(400.0, 300.0)] {
-            let prob = problem(1.0, obstacle_at, Vec2::new(0.0, 8.0), 1.0);
+            let mut prob = problem(1.0, obstacle_at, Vec2::new(0.0, 8.0), 1.0);
+            // 3 x 19 values: the last product has one factor.
+            prob.obstacle.truncate(19);
             let inst = Instance::new(&prob, &goal);
             let u: Vec<Vec2> = (0..prob.horizon()).map(|k| Vec2::new(2.0 + 0.1 * k as f64, 0.3)).collect();
             let relax = vec![0.5; prob.horizon()];
