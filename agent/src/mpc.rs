@@ -663,10 +663,9 @@ impl Phase<'_> {
         }
     }
 
-    /// Gradient of [`Self::value`] with respect to the robot position, 1/m,
-    /// and the PSD part of its Hessian used in the Gauss-Newton barrier
-    /// Hessian, 1/m^2.
-    /// With [`Self::value`] in one pass.
+    /// [`Self::value`], its gradient with respect to the robot position,
+    /// 1/m, and the PSD part of its Hessian used in the Gauss-Newton barrier
+    /// Hessian, 1/m^2, in one pass.
     fn value_gradient(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> (f64, Vec2, Mat2) {
         match self {
             Phase::Feasibility | Phase::Relaxed(_) => {
@@ -719,7 +718,8 @@ struct Linearisation {
     vs: Vec<Vec2>,
     /// Constraint values as the phase measures them.
     c: Constraints,
-    /// [`Phase::gradient`] of each stage constraint, indexed like [`Constraints::stage`].
+    /// Gradient and Hessian part ([`Phase::value_gradient`]) of each stage
+    /// constraint, indexed like [`Constraints::stage`].
     stage_grad: Vec<(Vec2, Mat2)>,
 }
 
@@ -1549,8 +1549,9 @@ fn away(p: Vec2, o: Vec2) -> Vec2 {
 
 /// The Newton system stage by stage. The Gauss-Newton Hessian of
 /// `t * objective + barrier` in the controls is `J^T W J + R`: `J` the
-/// (affine) map from the controls to the positions and velocities, `W` block
-/// diagonal per step, `R` block diagonal per control. So the Newton step is
+/// linear part of the affine map from the controls to the positions and
+/// velocities, `W` block diagonal per step, `R` block diagonal per control.
+/// So the Newton step is
 /// an unconstrained linear-quadratic control problem on the double
 /// integrator, solved by a Riccati recursion in O(N) 2x2-block operations
 /// ([`Riccati`]) where a Cholesky of the dense u-space matrix took O(N^3).
@@ -1640,8 +1641,9 @@ impl Riccati {
             let hu = sym(sys.wu[j] + Mat2::identity() * ridge + upper * b1 + lower * b2);
             let (a, b, c) = (hu[(0, 0)], hu[(1, 0)], hu[(1, 1)]);
             let det = a * c - b * b;
-            // Positive definite: a > 0 and det > 0. Written to catch NaN too.
-            if a.is_nan() || a <= 0.0 || det.is_nan() || det <= 0.0 {
+            // Positive definite: a > 0 and det > 0; an overflowed det would make the inverse zero.
+            // Written to catch NaN too.
+            if a.is_nan() || a <= 0.0 || det.is_nan() || det <= 0.0 || !det.is_finite() {
                 return None;
             }
             let inv = Mat2::new(c, -b, -b, a) / det;
@@ -1991,6 +1993,31 @@ mod tests {
         // g_bar = sum grad f_i / (-f_i) = t * sum lambda_i grad f_i.
         let r = &g_obj + &g_bar / sol.t;
         r.norm() / g_obj.norm().max(1.0)
+    }
+
+    #[test]
+    fn the_fused_value_and_gradient_are_bit_for_bit_the_separate_ones() {
+        let bits = |v: Vec2| [v.x.to_bits(), v.y.to_bits()];
+        let mat = |m: Mat2| m.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for margin in [Margin::Sigma { alpha: 1.5 }, Margin::Sigma { alpha: 0.0 }, Margin::Chance { risk: 0.1 }] {
+            let mut prob = problem(1.0, Vec2::new(75.0, -20.0), Vec2::new(0.0, 8.0), 2.0);
+            prob.margin = margin;
+            // A zero covariance at step 2 (q below the threshold).
+            prob.obstacle[1].cov = Mat2::zeros();
+            let c = ObstacleCollision::of(&prob);
+            let mean = prob.obstacle[0].mean;
+            for (k, p) in
+                [(1, Vec2::new(80.0, -15.0)), (1, mean), (2, Vec2::new(60.0, -30.0)), (7, Vec2::new(76.0, -5.0))]
+            {
+                let (v, g, h) = c.normalised_with_gradient(k, p);
+                let (g2, h2) = c.normalised_gradient(k, p);
+                assert_eq!(v.to_bits(), c.normalised(k, p).to_bits(), "{margin:?} k {k}: normalised");
+                assert_eq!((bits(g), mat(h)), (bits(g2), mat(h2)), "{margin:?} k {k}: normalised gradient");
+                let (v, g) = c.shortfall_with_gradient(k, p);
+                assert_eq!(v.to_bits(), c.shortfall(k, p).to_bits(), "{margin:?} k {k}: shortfall");
+                assert_eq!(bits(g), bits(c.shortfall_gradient(k, p)), "{margin:?} k {k}: shortfall gradient");
+            }
+        }
     }
 
     #[test]
