@@ -239,13 +239,15 @@ impl<'a> ObstacleCollision<'a> {
         (self.safe_distance + z * sigma - r, dsigma * z - d / r)
     }
 
-    /// Gradient of `g_k` (m^2) with respect to the robot position, m, and the
-    /// PSD part of its Hessian (the uncertainty term), dimensionless.
-    fn value_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
+    /// The sigma margin's `g_k` (m^2, the same number as [`StageConstraint::value`]),
+    /// its gradient with respect to the robot position, m, and the PSD part of
+    /// its Hessian (the uncertainty term), dimensionless, from one `C d`.
+    fn value_gradient(&self, k: usize, p: Vec2) -> (f64, Vec2, Mat2) {
         let o = &self.obstacle[k - 1];
         let d = p - o.mean;
         let cd = o.cov * d;
         let q = d.dot(&cd);
+        let value = self.safe_distance.powi(2) - d.norm_squared() + 2.0 * self.alpha * q.max(0.0).sqrt();
         let mut g = -d * 2.0;
         let mut h = Mat2::zeros();
         if self.alpha > 0.0 && q > 1e-18 {
@@ -253,7 +255,7 @@ impl<'a> ObstacleCollision<'a> {
             g += cd * (2.0 * self.alpha / sq);
             h = (o.cov / sq - cd * cd.transpose() / (sq * q)) * (2.0 * self.alpha);
         }
-        (g, h)
+        (value, g, h)
     }
 
     /// The shortfall `psi_k`, m.
@@ -297,7 +299,7 @@ impl StageConstraint for ObstacleCollision<'_> {
             // Gauss-Newton: the barrier's g g^T / f^2 term carries the curvature.
             return (self.chance(z, k, p).1 / self.safe_distance, Mat2::zeros());
         }
-        let (g, h) = self.value_gradient(k, p);
+        let (_, g, h) = self.value_gradient(k, p);
         let d2 = self.safe_distance.powi(2);
         (g / d2, h / d2)
     }
@@ -318,20 +320,8 @@ impl StageConstraint for ObstacleCollision<'_> {
             let (v, g) = self.chance(z, k, p);
             return (v / self.safe_distance, g / self.safe_distance, Mat2::zeros());
         }
-        // The same numbers as `normalised` and `normalised_gradient`, from one `C d`.
-        let o = &self.obstacle[k - 1];
-        let d = p - o.mean;
-        let cd = o.cov * d;
-        let q = d.dot(&cd);
+        let (value, g, h) = self.value_gradient(k, p);
         let d2 = self.safe_distance.powi(2);
-        let value = self.safe_distance.powi(2) - d.norm_squared() + 2.0 * self.alpha * q.max(0.0).sqrt();
-        let mut g = -d * 2.0;
-        let mut h = Mat2::zeros();
-        if self.alpha > 0.0 && q > 1e-18 {
-            let sq = q.sqrt();
-            g += cd * (2.0 * self.alpha / sq);
-            h = (o.cov / sq - cd * cd.transpose() / (sq * q)) * (2.0 * self.alpha);
-        }
         (value / d2, g / d2, h / d2)
     }
     fn shortfall_with_gradient(&self, k: usize, p: Vec2) -> (f64, Vec2) {
