@@ -219,7 +219,7 @@ enum Command {
     },
     /// Remove what multi-process runs whose launcher died left behind; print what was removed.
     ///
-    /// Shared memory /dev/shm/swarm<pid>x* and iceoryx2 directories <tmp>/swarm<pid>x*/ of runs whose
+    /// Shared memory /dev/shm/swarm<pid>x* and iceoryx2 directories /dev/shm/swarm<pid>x*/ (or <tmp>/swarm<pid>x*/) of runs whose
     /// launcher is no longer alive; runs still alive are left alone. Every multi-process run does
     /// this too before it starts.
     Clean,
@@ -873,7 +873,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if id as usize >= s.robot_count() {
                 return Err(InvalidInput(format!("--id {id}: the scenario has {} robots", s.robot_count())).into());
             }
-            let mut ports = swarm_common::ipc::RobotPorts::open(&run, id, s.robot_count(), barrier)?;
+            let peer_plans = swarm_agent::Robot::wants_peer_plans_in(&s, id);
+            let mut ports = swarm_common::ipc::RobotPorts::open(&run, id, s.robot_count(), peer_plans, barrier)?;
             match swarm_agent::process::run(&s, id, &mut ports) {
                 Ok(done) => {
                     tracing::info!(robot = id, steps = done.steps, "done");

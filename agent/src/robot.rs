@@ -128,7 +128,17 @@ impl Robot {
     /// Whether this robot plans with its peers' plans (call
     /// [`Robot::set_peer_plans`] each step before [`Robot::sense`] if so).
     pub fn wants_peer_plans(&self) -> bool {
-        self.coordination == Coordination::Joint && self.id != MAIN_ROBOT
+        Self::reads_peer_plans(self.coordination, self.id)
+    }
+
+    /// Whether robot `id` of `scenario` plans with its peers' plans (so its
+    /// transport must deliver them).
+    pub fn wants_peer_plans_in(scenario: &Scenario, id: u32) -> bool {
+        Self::reads_peer_plans(scenario.planner.coordination, id)
+    }
+
+    fn reads_peer_plans(coordination: Coordination, id: u32) -> bool {
+        coordination == Coordination::Joint && id != MAIN_ROBOT
     }
 
     /// The newest plan the network delivered from each peer (usually the

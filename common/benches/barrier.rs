@@ -30,7 +30,7 @@ fn barrier() -> LockstepBarrier {
     LockstepBarrier { timeout: Duration::from_secs(10), abort: None }
 }
 
-#[divan::bench(args = [1, 3, 4, 8, 16, 32], sample_count = 100)]
+#[divan::bench(args = [1, 3, 4, 8, 16, 32, 64, 128], sample_count = 100)]
 fn barrier_round_trip(b: Bencher, participants: usize) {
     let run = RunId::unique();
     let mut world = WorldPorts::open(&run, participants, barrier()).unwrap();
@@ -38,7 +38,7 @@ fn barrier_round_trip(b: Bencher, participants: usize) {
         .map(|id| {
             let run = run.clone();
             std::thread::spawn(move || {
-                let mut ports = RobotPorts::open(&run, id, participants, barrier()).unwrap();
+                let mut ports = RobotPorts::open(&run, id, participants, false, barrier()).unwrap();
                 while let RobotInput::Step(input) = ports.next_input().unwrap() {
                     ports.broadcast(input.measurement).unwrap();
                     ports.gather_measurements(input.step).unwrap();

@@ -7,10 +7,18 @@
 //! | service | pattern | publishers -> subscribers |
 //! |---|---|---|
 //! | `swarm/input/<id>` | pub-sub [`RobotInput`] | world -> robot `id` |
-//! | `swarm/measurement` | pub-sub [`Measurement`] | every robot -> every robot (and the world, which only notes who broadcast) |
+//! | `swarm/measurement` | pub-sub [`Measurement`] | every robot -> world |
+//! | `swarm/measurements` | pub-sub `[Measurement]` with a [`MeasurementSet`] header | world -> every robot: the step's broadcasts, one zero-copy sample |
 //! | `swarm/control` | pub-sub [`Control`] | every robot -> world |
-//! | `swarm/plan` | pub-sub [`Plan`] | every robot -> (loggers, peers) |
+//! | `swarm/plan` | pub-sub [`Plan`] | every robot -> the peers that plan jointly |
 //! | `swarm/wake/robots`, `swarm/wake/world` | event | "something was published for you" |
+//!
+//! A broadcast goes through the world, as over Zenoh: the world forwards the
+//! step's measurements once every live robot's has arrived. Each robot then
+//! receives one sample from one connection instead of N from N (iceoryx2's
+//! subscriber scans its connections on every receive, so N robots reading N
+//! publishers each cost O(N^3) per step), and the run has O(N) connections
+//! to set up instead of O(N^2).
 //!
 //! [`LockstepBarrier`] is the synchronisation point: a participant waits until
 //! every expected sender's message for the current step has arrived. It never
@@ -19,7 +27,7 @@
 //! existed is lost, so the subscriber is the source of truth). A sender that
 //! does not arrive within the timeout makes the barrier fail, naming it.
 
-use crate::messages::{Control, Measurement, Plan, RobotInput, StepInput};
+use crate::messages::{Control, Measurement, MeasurementSet, Plan, RobotInput, StepInput};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -42,6 +50,18 @@ pub enum IpcError {
     /// A robot heard nothing from the world in time.
     #[error("agent-{robot}: no input from the world for step {step} within {timeout_ms} ms")]
     NoInput {
+        /// The waiting robot.
+        robot: u32,
+        /// The step it waited for.
+        step: u64,
+        /// The timeout, ms.
+        timeout_ms: u64,
+    },
+    /// A robot did not get the step's measurement set from the world in time.
+    #[error(
+        "agent-{robot}: the world forwarded no measurements of step {step} within {timeout_ms} ms (the timeout is runtime.barrier_timeout_ms: raise it if steps are this slow)"
+    )]
+    NoMeasurements {
         /// The waiting robot.
         robot: u32,
         /// The step it waited for.
@@ -75,8 +95,17 @@ fn ice<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> IpcErro
     move |e| IpcError::Iceoryx { what, detail: format!("{e:?}") }
 }
 
+/// Where runs' root directories go: `/dev/shm` (tmpfs, beside the run's
+/// shared memory) when there is one, else the temporary directory. iceoryx2
+/// creates a file per node, service and port there, which costs several times
+/// more on a disk file system.
+fn runs_dir() -> std::path::PathBuf {
+    let shm = std::path::Path::new("/dev/shm");
+    if shm.is_dir() { shm.to_path_buf() } else { std::env::temp_dir() }
+}
+
 /// Names one run's iceoryx2 resources: shared memory `/dev/shm/<prefix>*`
-/// and the root directory.
+/// and the root directory `/dev/shm/<tag>/` (see [`runs_dir`]).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RunId {
     /// iceoryx2 global prefix.
@@ -93,7 +122,7 @@ impl RunId {
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
         let tag = format!("swarm{}x{n}x{nanos:x}", std::process::id());
-        RunId { prefix: format!("{tag}_"), root: format!("{}/{tag}/", std::env::temp_dir().display()) }
+        RunId { prefix: format!("{tag}_"), root: format!("{}/{tag}/", runs_dir().display()) }
     }
 
     /// The iceoryx2 config of this run.
@@ -101,6 +130,15 @@ impl RunId {
         let mut config = Config::default();
         config.global.prefix = FileName::new(self.prefix.as_bytes()).map_err(ice("prefix"))?;
         config.global.set_root_path(&Path::new(self.root.as_bytes()).map_err(ice("root path"))?);
+        // Each of these scans every node of the run (reading its files), so
+        // with them on, N processes opening 7 services each cost O(N^2) file
+        // reads (about 3 s at 128 robots). A run's nodes never outlive it and
+        // no port is created after a peer died, so nothing in a run needs a
+        // dead node's resources back; what a killed run leaves behind is
+        // removed as a whole ([`remove_stale_runs`]).
+        config.global.node.cleanup_dead_nodes_on_creation = false;
+        config.global.node.cleanup_dead_nodes_on_destruction = false;
+        config.global.service.cleanup_dead_nodes_on_open = false;
         Ok(config)
     }
 
@@ -136,25 +174,34 @@ impl RunId {
 /// Removes what runs whose launcher is no longer alive left behind (a launcher
 /// killed with SIGKILL cannot remove its run's resources): shared memory
 /// `/dev/shm/swarm<pid>x<n>x<nonce>_*` and root directories
-/// `<tmp>/swarm<pid>x<n>x<nonce>/` of [`RunId::unique`]. Returns the paths removed.
-/// An entry is kept while its launcher pid is alive and started before the
-/// entry was last written; a pid reused by a process started since does not
-/// keep it. (No name check: test and bench binaries launch runs too.)
+/// `swarm<pid>x<n>x<nonce>/` of [`RunId::unique`], in `/dev/shm` or (where
+/// earlier versions put them, or without `/dev/shm`) the temporary directory.
+/// Returns the paths removed. An entry is kept while its launcher pid is alive
+/// and started before the entry was last written; a pid reused by a process
+/// started since does not keep it. (No name check: test and bench binaries
+/// launch runs too.)
 pub fn remove_stale_runs() -> Vec<String> {
     let mut removed = Vec::new();
-    for (dir, shm) in [(std::path::PathBuf::from("/dev/shm"), true), (std::env::temp_dir(), false)] {
+    let shm_dir = std::path::PathBuf::from("/dev/shm");
+    let mut dirs = vec![shm_dir.clone(), std::env::temp_dir()];
+    dirs.dedup();
+    for dir in dirs {
         let Ok(rd) = std::fs::read_dir(&dir) else { continue };
         for e in rd.flatten() {
-            let Some(pid) = e.file_name().to_str().and_then(|n| run_launcher(n, shm)) else { continue };
             // Not followed: a symlink is neither a run's file nor its directory.
             let Ok(meta) = e.metadata() else { continue };
+            // Shared-memory files only in /dev/shm; root directories in either.
+            let file = meta.is_file();
+            if !(meta.is_dir() || file && dir == shm_dir) {
+                continue;
+            }
+            let Some(pid) = e.file_name().to_str().and_then(|n| run_launcher(n, file)) else { continue };
             let Ok(written) = meta.modified() else { continue };
-            let kind = if shm { meta.is_file() } else { meta.is_dir() };
-            if !kind || launcher_alive(pid, written) {
+            if launcher_alive(pid, written) {
                 continue;
             }
             let path = e.path();
-            let gone = if shm { std::fs::remove_file(&path) } else { std::fs::remove_dir_all(&path) };
+            let gone = if file { std::fs::remove_file(&path) } else { std::fs::remove_dir_all(&path) };
             if gone.is_ok() {
                 removed.push(path.display().to_string());
             }
@@ -201,11 +248,13 @@ fn launcher_alive(pid: u32, written: std::time::SystemTime) -> bool {
 mod stale_tests {
     use super::*;
 
-    /// A fake run of launcher `pid`: one shared-memory file and one root directory, written at `written`.
+    /// A fake run of launcher `pid`: one shared-memory file and one root
+    /// directory (in `/dev/shm` for even `n`, else in the temporary
+    /// directory, where earlier versions put it), written at `written`.
     fn fake_run(pid: u32, n: u32, written: Option<std::time::SystemTime>) -> [std::path::PathBuf; 2] {
         let tag = format!("swarm{pid}x{n}xfa4e{n}");
         let shm = std::path::PathBuf::from(format!("/dev/shm/{tag}_node.global_mgmt"));
-        let root = std::env::temp_dir().join(&tag);
+        let root = if n.is_multiple_of(2) { runs_dir() } else { std::env::temp_dir() }.join(&tag);
         std::fs::write(&shm, b"x").unwrap();
         std::fs::create_dir_all(root.join("nodes")).unwrap();
         if let Some(t) = written {
@@ -230,11 +279,12 @@ mod stale_tests {
         t.wait().unwrap();
         let me = std::process::id();
         let dead_run = fake_run(dead, 1, None);
+        let dead_shm_run = fake_run(dead, 4, None);
         let live_run = fake_run(me, 2, None);
         // Written long before this process started: its pid was reused since.
         let reused_run = fake_run(me, 3, Some(std::time::UNIX_EPOCH + Duration::from_secs(86_400)));
         let removed = remove_stale_runs();
-        for p in dead_run.iter().chain(&reused_run) {
+        for p in dead_run.iter().chain(&dead_shm_run).chain(&reused_run) {
             assert!(!p.exists(), "{} kept", p.display());
             assert!(removed.contains(&p.display().to_string()), "{} not reported in {removed:?}", p.display());
         }
@@ -269,15 +319,38 @@ impl Capacity {
     fn control(self) -> (usize, usize, usize) {
         (self.robots, 1, 8)
     }
-    /// `swarm/measurement`: every robot to every robot and the world, at most
-    /// one step ahead of the reader (the world keeps only the newest).
+    /// `swarm/measurement`: every robot to the world, one per step.
     fn measurement(self) -> (usize, usize, usize) {
-        (self.robots, self.robots + 1, 4)
+        (self.robots, 1, 4)
+    }
+    /// `swarm/measurements`: the world to every robot, one set per step (a
+    /// robot reads step t's before the world can send step t + 1's).
+    fn measurement_sets(self) -> (usize, usize, usize) {
+        (1, self.robots, 4)
     }
     /// `swarm/plan`: read by the peers one step later.
     fn plan(self) -> (usize, usize, usize) {
         (self.robots, self.robots, 4)
     }
+}
+
+/// Opens (or creates) service `name` with `open`. Creation can race between
+/// processes, so a failure is retried a few times.
+fn open_service<F, E: std::fmt::Debug>(
+    node: &Node<Svc>,
+    name: &str,
+    open: impl Fn(iceoryx2::service::builder::Builder<Svc>) -> Result<F, E>,
+) -> Result<F, IpcError> {
+    let sname = ServiceName::new(name).map_err(ice(format!("service name {name}")))?;
+    let mut last = None;
+    for _ in 0..50 {
+        match open(node.service_builder(&sname)) {
+            Ok(f) => return Ok(f),
+            Err(e) => last = Some(format!("{e:?}")),
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Err(IpcError::Iceoryx { what: format!("open service {name}"), detail: last.unwrap_or_default() })
 }
 
 /// Opens (or creates) a pub-sub service with the run's capacities.
@@ -289,26 +362,33 @@ fn pubsub<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
     cap: Capacity,
     (publishers, subscribers, buffer): (usize, usize, usize),
 ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>, IpcError> {
-    let sname = ServiceName::new(name).map_err(ice(format!("service name {name}")))?;
-    // Creation can race between processes; retry a few times.
-    let mut last = None;
-    for _ in 0..50 {
-        match node
-            .service_builder(&sname)
-            .publish_subscribe::<T>()
+    open_service(node, name, |b| {
+        b.publish_subscribe::<T>()
             .max_publishers(publishers)
             .max_subscribers(subscribers)
             .max_nodes(cap.nodes())
             .subscriber_max_buffer_size(buffer)
             .history_size(0)
             .open_or_create()
-        {
-            Ok(f) => return Ok(f),
-            Err(e) => last = Some(format!("{e:?}")),
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    Err(IpcError::Iceoryx { what: format!("open service {name}"), detail: last.unwrap_or_default() })
+    })
+}
+
+/// The service of the steps' measurement sets (`swarm/measurements`): slices of
+/// at most one measurement per robot.
+type SetService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [Measurement], MeasurementSet>;
+
+fn measurement_sets(node: &Node<Svc>, cap: Capacity) -> Result<SetService, IpcError> {
+    let (publishers, subscribers, buffer) = cap.measurement_sets();
+    open_service(node, "swarm/measurements", |b| {
+        b.publish_subscribe::<[Measurement]>()
+            .user_header::<MeasurementSet>()
+            .max_publishers(publishers)
+            .max_subscribers(subscribers)
+            .max_nodes(cap.nodes())
+            .subscriber_max_buffer_size(buffer)
+            .history_size(0)
+            .open_or_create()
+    })
 }
 
 fn event(
@@ -316,23 +396,9 @@ fn event(
     name: &str,
     cap: Capacity,
 ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, IpcError> {
-    let sname = ServiceName::new(name).map_err(ice(format!("service name {name}")))?;
-    let mut last = None;
-    for _ in 0..50 {
-        match node
-            .service_builder(&sname)
-            .event()
-            .max_notifiers(cap.nodes())
-            .max_listeners(cap.nodes())
-            .max_nodes(cap.nodes())
-            .open_or_create()
-        {
-            Ok(f) => return Ok(f),
-            Err(e) => last = Some(format!("{e:?}")),
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    Err(IpcError::Iceoryx { what: format!("open event {name}"), detail: last.unwrap_or_default() })
+    open_service(node, name, |b| {
+        b.event().max_notifiers(cap.nodes()).max_listeners(cap.nodes()).max_nodes(cap.nodes()).open_or_create()
+    })
 }
 
 /// Longest single wait on an event; the barrier re-polls at least this often.
@@ -419,9 +485,19 @@ pub struct WorldPorts {
     _node: Node<Svc>,
     inputs: Vec<Publisher<Svc, RobotInput, ()>>,
     controls: Subscriber<Svc, Control, ()>,
-    /// The robots' broadcasts: read every step to wake the robots once all
-    /// are out, and in a stall to tell who went silent.
+    /// The robots' broadcasts, forwarded to every robot once all are out;
+    /// in a stall they tell who went silent.
     measurements: Subscriber<Svc, Measurement, ()>,
+    /// Forwards each step's broadcasts to every robot.
+    sets: Publisher<Svc, [Measurement], MeasurementSet>,
+    /// The step whose broadcasts are being collected.
+    collecting: u64,
+    /// Its broadcasts so far, by sender (live robots, and those dropped at it).
+    received: BTreeMap<u32, Measurement>,
+    /// Broadcasts of later steps, read while collecting an earlier one.
+    early: Vec<Measurement>,
+    /// The last step whose set was forwarded.
+    forwarded: Option<u64>,
     /// The last step each robot broadcast (by id).
     broadcast: Vec<Option<u64>>,
     wake_robots: Notifier<Svc>,
@@ -437,15 +513,16 @@ pub struct RobotPorts {
     id: u32,
     input: Subscriber<Svc, RobotInput, ()>,
     meas_pub: Publisher<Svc, Measurement, ()>,
-    meas_sub: Subscriber<Svc, Measurement, ()>,
+    /// The steps' measurement sets, forwarded by the world.
+    sets: Subscriber<Svc, [Measurement], MeasurementSet>,
     control: Publisher<Svc, Control, ()>,
     plan: Publisher<Svc, Plan, ()>,
-    plans: Subscriber<Svc, Plan, ()>,
+    /// The peers' plans, for a robot that plans jointly (no connections otherwise).
+    plans: Option<Subscriber<Svc, Plan, ()>>,
     wake_world: Notifier<Svc>,
     listener: Listener<Svc>,
     barrier: LockstepBarrier,
     peers: Vec<u32>,
-    pending: Vec<Measurement>,
     /// The step whose input this robot waits for next.
     next_step: u64,
     /// Whether an input has arrived (until then the robot says hello).
@@ -483,6 +560,11 @@ impl WorldPorts {
             .subscriber_builder()
             .create()
             .map_err(ice("measurement subscriber"))?;
+        let sets = measurement_sets(&node, cap)?
+            .publisher_builder()
+            .initial_max_slice_len(n)
+            .create()
+            .map_err(ice("measurement set publisher"))?;
         let wake_robots =
             event(&node, "swarm/wake/robots", cap)?.notifier_builder().create().map_err(ice("notifier"))?;
         let listener = event(&node, "swarm/wake/world", cap)?.listener_builder().create().map_err(ice("listener"))?;
@@ -491,6 +573,11 @@ impl WorldPorts {
             inputs,
             controls,
             measurements,
+            sets,
+            collecting: 0,
+            received: BTreeMap::new(),
+            early: Vec::new(),
+            forwarded: None,
             broadcast: vec![None; n],
             wake_robots,
             listener,
@@ -540,24 +627,57 @@ impl WorldPorts {
         Ok(())
     }
 
-    /// Records the newest step each robot has broadcast.
+    /// Reads the robots' broadcasts: notes the newest step each robot
+    /// broadcast, and keeps the live robots' broadcasts of the step being
+    /// collected (and of later ones).
     fn note_broadcasts(&mut self) -> Result<(), IpcError> {
         while let Some(sample) = self.measurements.receive().map_err(ice("receive measurement"))? {
             let m = *sample.payload();
-            if let Some(b) = self.broadcast.get_mut(m.sender as usize) {
-                *b = Some(b.map_or(m.step, |s| s.max(m.step)));
+            let Some(b) = self.broadcast.get_mut(m.sender as usize) else { continue };
+            *b = Some(b.map_or(m.step, |s| s.max(m.step)));
+            if !self.robots.contains(&m.sender) {
+                continue;
+            }
+            if m.step == self.collecting {
+                self.received.insert(m.sender, m);
+            } else if m.step > self.collecting {
+                self.early.push(m);
             }
         }
         Ok(())
     }
 
+    /// Starts collecting the broadcasts of `step` (a no-op if it already has).
+    fn collect(&mut self, step: u64) {
+        if step != self.collecting {
+            self.collecting = step;
+            self.received.clear();
+            for m in std::mem::take(&mut self.early) {
+                if m.step == step {
+                    self.received.insert(m.sender, m);
+                } else if m.step > step {
+                    self.early.push(m);
+                }
+            }
+        }
+    }
+
     /// Waits until every live robot has broadcast its measurement of `step`,
-    /// then wakes the robots once to gather them. Returns false at `deadline`
-    /// (a robot is silent; the robots still poll, so this is only a wake-up).
-    fn relay_measurements(&mut self, step: u64, deadline: Instant) -> Result<bool, IpcError> {
+    /// then forwards them to every robot, ordered by sender, as one sample,
+    /// and wakes the robots. Returns false at `deadline` (a robot is silent).
+    fn forward_measurements(&mut self, step: u64, deadline: Instant) -> Result<bool, IpcError> {
+        self.collect(step);
         loop {
             self.note_broadcasts()?;
-            if self.robots.iter().all(|&r| self.broadcast[r as usize].is_some_and(|s| s >= step)) {
+            if self.forwarded == Some(step) {
+                return Ok(true);
+            }
+            if self.robots.iter().all(|r| self.received.contains_key(r)) {
+                let set: Vec<Measurement> = self.received.values().copied().collect();
+                let mut sample = self.sets.loan_slice_uninit(set.len()).map_err(ice("loan measurement set"))?;
+                *sample.user_header_mut() = MeasurementSet { step };
+                sample.write_from_fn(|i| set[i]).send().map_err(ice("send measurement set"))?;
+                self.forwarded = Some(step);
                 self.wake_robots.notify().map_err(ice("notify robots"))?;
                 return Ok(true);
             }
@@ -573,13 +693,12 @@ impl WorldPorts {
     }
 
     /// Barrier: every live robot's control for `step`, ordered by robot id,
-    /// or the stall (a timeout) that stopped it. First relays the step's
-    /// measurements (wakes the robots once all are out); the barrier timeout
-    /// covers both.
+    /// or the stall (a timeout) that stopped it. First forwards the step's
+    /// measurements once all are out; the barrier timeout covers both.
     pub fn gather_controls(&mut self, step: u64) -> Result<crate::transport::Gathered, IpcError> {
         use crate::transport::{Gathered, Stall};
         let deadline = Instant::now() + self.barrier.timeout;
-        self.relay_measurements(step, deadline)?;
+        self.forward_measurements(step, deadline)?;
         let remaining = deadline.saturating_duration_since(Instant::now());
         let barrier = LockstepBarrier { timeout: remaining, ..self.barrier.clone() };
         let r = barrier.gather(
@@ -628,8 +747,15 @@ impl WorldPorts {
 }
 
 impl RobotPorts {
-    /// Opens robot `id`'s side in a run of `robots` robots.
-    pub fn open(run: &RunId, id: u32, robots: usize, barrier: LockstepBarrier) -> Result<Self, IpcError> {
+    /// Opens robot `id`'s side in a run of `robots` robots; `peer_plans`: it
+    /// reads its peers' plans ([`RobotPorts::peer_plans`]).
+    pub fn open(
+        run: &RunId,
+        id: u32,
+        robots: usize,
+        peer_plans: bool,
+        barrier: LockstepBarrier,
+    ) -> Result<Self, IpcError> {
         let config = run.config()?;
         let node = node(&config, &format!("agent-{id}"))?;
         let cap = Capacity { robots };
@@ -637,16 +763,21 @@ impl RobotPorts {
             .subscriber_builder()
             .create()
             .map_err(ice("input subscriber"))?;
-        // One subscriber more than robots: the world watches who broadcast.
-        let meas = pubsub::<Measurement>(&node, "swarm/measurement", cap, cap.measurement())?;
-        let meas_sub = meas.subscriber_builder().create().map_err(ice("measurement subscriber"))?;
-        let meas_pub = meas.publisher_builder().create().map_err(ice("measurement publisher"))?;
+        let meas_pub = pubsub::<Measurement>(&node, "swarm/measurement", cap, cap.measurement())?
+            .publisher_builder()
+            .create()
+            .map_err(ice("measurement publisher"))?;
+        let sets =
+            measurement_sets(&node, cap)?.subscriber_builder().create().map_err(ice("measurement set subscriber"))?;
         let control = pubsub::<Control>(&node, "swarm/control", cap, cap.control())?
             .publisher_builder()
             .create()
             .map_err(ice("control publisher"))?;
         let plan_service = pubsub::<Plan>(&node, "swarm/plan", cap, cap.plan())?;
-        let plans = plan_service.subscriber_builder().create().map_err(ice("plan subscriber"))?;
+        let plans = match peer_plans {
+            true => Some(plan_service.subscriber_builder().create().map_err(ice("plan subscriber"))?),
+            false => None,
+        };
         let plan = plan_service.publisher_builder().create().map_err(ice("plan publisher"))?;
         let robots_ev = event(&node, "swarm/wake/robots", cap)?;
         let listener = robots_ev.listener_builder().create().map_err(ice("listener"))?;
@@ -656,7 +787,7 @@ impl RobotPorts {
             id,
             input,
             meas_pub,
-            meas_sub,
+            sets,
             control,
             plan,
             plans,
@@ -664,7 +795,6 @@ impl RobotPorts {
             listener,
             barrier,
             peers: (0..robots as u32).filter(|&i| i != id).collect(),
-            pending: Vec::new(),
             next_step: 0,
             greeted: false,
             early: std::collections::VecDeque::new(),
@@ -718,53 +848,61 @@ impl RobotPorts {
         self.id
     }
 
-    /// Broadcasts this robot's measurement to every robot. Only the world is
-    /// woken: it wakes the robots once every measurement of the step is out
-    /// ([`WorldPorts::gather_controls`]), so a step costs O(N) wake-ups, not
-    /// one per robot per broadcast.
+    /// Broadcasts this robot's measurement to every robot, through the
+    /// world, which forwards the step's set once every live robot's is out
+    /// ([`WorldPorts::gather_controls`]): a step costs O(N) wake-ups, not one
+    /// per robot per broadcast.
     pub fn broadcast(&mut self, m: Measurement) -> Result<(), IpcError> {
         self.meas_pub.send_copy(m).map_err(ice("send measurement"))?;
         self.wake_world.notify().map_err(ice("notify world"))?;
         Ok(())
     }
 
-    /// Barrier: every live peer's measurement of `step`, ordered by sender.
-    /// A peer the world drops meanwhile is no longer waited for.
+    /// Barrier: every peer's measurement of `step`, ordered by sender, as
+    /// the world forwards them: those of every live peer, and of a peer the
+    /// world drops at this step if it came (it was broadcast before the peer
+    /// was lost, as in one process).
     pub fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, IpcError> {
-        let barrier = self.barrier.clone();
-        let own = self.id;
-        let expected = self.peers.clone();
-        let (input, early, peers) = (&self.input, &mut self.early, &mut self.peers);
-        let mut lost = || {
-            let mut dropped = Vec::new();
-            while let Some(s) = input.receive().map_err(ice("receive input"))? {
+        // Alone (from the start, or every peer lost before this step): nothing to wait for.
+        if self.peers.is_empty() {
+            return Ok(Vec::new());
+        }
+        let deadline = Instant::now() + self.barrier.timeout;
+        loop {
+            // Peers the world dropped, and any world message for next_input.
+            while let Some(s) = self.input.receive().map_err(ice("receive input"))? {
                 match *s.payload() {
-                    RobotInput::PeerLost { robot, .. } => dropped.push(robot),
-                    other => early.push_back(other),
+                    RobotInput::PeerLost { robot, .. } => self.peers.retain(|&p| p != robot),
+                    other => self.early.push_back(other),
                 }
             }
-            peers.retain(|p| !dropped.contains(p));
-            Ok(dropped)
-        };
-        let mut got = barrier.gather(
-            &self.meas_sub,
-            &self.listener,
-            &expected,
-            step,
-            "measurements",
-            |m| (m.step, m.sender),
-            &mut self.pending,
-            &mut lost,
-        )?;
-        got.retain(|m| m.sender != own);
-        Ok(got)
+            while let Some(sample) = self.sets.receive().map_err(ice("receive measurement set"))? {
+                // Older sets are stale; a newer one cannot come before this robot's control.
+                if sample.user_header().step == step {
+                    return Ok(sample.payload().iter().filter(|m| m.sender != self.id).copied().collect());
+                }
+            }
+            if self.barrier.aborted() {
+                return Err(IpcError::Interrupted(step));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(IpcError::NoMeasurements {
+                    robot: self.id,
+                    step,
+                    timeout_ms: self.barrier.timeout.as_millis() as u64,
+                });
+            }
+            self.listener.timed_wait(|_| {}, (deadline - now).min(POLL_CAP)).map_err(ice("wait"))?;
+        }
     }
 
     /// Every peer's plan of `step` received so far (plans of a step are all
     /// published before the world releases the next step), ordered by robot.
     pub fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, IpcError> {
         let mut got: BTreeMap<u32, Plan> = BTreeMap::new();
-        while let Some(sample) = self.plans.receive().map_err(ice("receive plan"))? {
+        let Some(plans) = &self.plans else { return Ok(Vec::new()) };
+        while let Some(sample) = plans.receive().map_err(ice("receive plan"))? {
             let p = *sample.payload();
             // A dropped peer's plans are ignored, however late they arrive.
             if p.step == step && p.robot != self.id && self.peers.contains(&p.robot) {
@@ -835,7 +973,7 @@ mod tests {
             .map(|id| {
                 let run = run.clone();
                 std::thread::spawn(move || {
-                    let mut p = RobotPorts::open(&run, id, n, barrier(1500)).unwrap();
+                    let mut p = RobotPorts::open(&run, id, n, false, barrier(1500)).unwrap();
                     while let Ok(RobotInput::Step(input)) = p.next_input() {
                         if silent.is_some_and(|(s, from)| s == id && input.step >= from) {
                             return;

@@ -39,6 +39,15 @@ impl Measurement {
     }
 }
 
+/// Header of the step's measurement set, which the world forwards to every
+/// robot over iceoryx2 as one slice of [`Measurement`]s, ordered by sender.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct MeasurementSet {
+    /// The step the measurements belong to.
+    pub step: u64,
+}
+
 /// What the world tells one robot at the start of a step.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
 #[repr(C)]
