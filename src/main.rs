@@ -167,7 +167,8 @@ enum Command {
     /// The world of a run: over Zenoh (`--transport zenoh`) it listens for robots on other hosts
     /// and writes the run directory; with iceoryx2 it is the world process that `swarm run` starts.
     #[command(
-        after_help = "Over Zenoh: swarm world SCENARIO --transport zenoh --listen tcp/ADDR:PORT [--key KEY] [--out DIR]\nprints the key and the command that starts each robot (swarm agent --id K --transport zenoh\n--connect tcp/ADDR:PORT --key KEY); robots get the resolved scenario when they join. Exit 1 naming the\nrobot and the step if one disappears; partial outputs are kept, marked incomplete."
+        after_help = "Over Zenoh: swarm world SCENARIO --transport zenoh --listen tcp/ADDR:PORT [--key KEY] [--out DIR]\nprints the key and the command that starts each robot (swarm agent --id K --transport zenoh\n--connect tcp/ADDR:PORT --key KEY); robots get the resolved scenario when they join. Exit 1 naming the\nrobot and the step if one disappears; partial outputs are kept, marked incomplete. TLS: --listen
+quic/HOST:PORT --tls-cert PEM --tls-key PEM (QUIC, TLS 1.3 over UDP); robots add --tls-ca PEM."
     )]
     World {
         /// Scenario TOML file (Zenoh; default: the built-in case 4).
@@ -181,6 +182,12 @@ enum Command {
         /// The run's key, which every robot must give (default: a new one, printed).
         #[arg(long)]
         key: Option<String>,
+        /// The world's TLS certificate chain (PEM), for a `quic/HOST:PORT` --listen (TLS 1.3).
+        #[arg(long, value_name = "PEM")]
+        tls_cert: Option<PathBuf>,
+        /// The world's TLS private key (PEM), for a `quic/HOST:PORT` --listen.
+        #[arg(long, value_name = "PEM")]
+        tls_key: Option<PathBuf>,
         /// Seed (overrides the scenario's).
         #[arg(long, allow_hyphen_values = true, value_parser = parse_seed)]
         seed: Option<u64>,
@@ -211,6 +218,9 @@ enum Command {
         /// The run's key (the world prints it).
         #[arg(long)]
         key: Option<String>,
+        /// The authority (PEM) that signed the world's certificate, for a `quic/HOST:PORT` --connect.
+        #[arg(long, value_name = "PEM")]
+        tls_ca: Option<PathBuf>,
         /// (tests) Claim to run this program version when joining.
         #[arg(long, hide = true)]
         claim_version: Option<String>,
@@ -415,6 +425,15 @@ fn output_dir(flag: &str, path: &std::path::Path) -> Result<(), InvalidInput> {
 
 /// The log filter: `RUST_LOG` as comma-separated `target=level` directives
 /// (e.g. `info` or `swarm_agent=debug,info`), `info` when unset or unreadable.
+/// A TLS file given on the command line: it must exist (its path as text, for Zenoh's configuration).
+fn tls_file(flag: &str, path: Option<PathBuf>) -> Result<Option<String>, InvalidInput> {
+    match path {
+        None => Ok(None),
+        Some(p) if p.is_file() => Ok(Some(p.display().to_string())),
+        Some(p) => Err(InvalidInput(format!("{flag} {}: no such file", p.display()))),
+    }
+}
+
 /// Tracing to stderr (warnings by default; `RUST_LOG` sets the level): the Zenoh world and robots
 /// are started by hand, so what they say goes to their terminal.
 fn init_stderr_log() {
@@ -790,7 +809,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        Command::World { transport: Transport::Zenoh, scenario_file, listen, key, seed, sets, out, .. } => {
+        Command::World {
+            transport: Transport::Zenoh,
+            scenario_file,
+            listen,
+            key,
+            tls_cert,
+            tls_key,
+            seed,
+            sets,
+            out,
+            ..
+        } => {
             init_stderr_log();
             let mut s =
                 swarm::load_scenario_with(scenario_file.as_deref(), &sets).map_err(|e| InvalidInput(e.to_string()))?;
@@ -803,7 +833,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)));
             output_dir("--out", &out)?;
-            let endpoint = swarm_common::zenoh_link::Endpoint { locator: listen, key };
+            let tls = swarm_common::zenoh_link::Tls {
+                certificate: tls_file("--tls-cert", tls_cert)?,
+                private_key: tls_file("--tls-key", tls_key)?,
+                root_ca: None,
+            };
+            let endpoint = swarm_common::zenoh_link::Endpoint { locator: listen, key, tls };
+            if let Some(why) = endpoint.unsupported() {
+                return Err(InvalidInput(format!("--listen {why}")).into());
+            }
+            if endpoint.is_tls() != (endpoint.tls.certificate.is_some() && endpoint.tls.private_key.is_some()) {
+                return Err(InvalidInput(format!(
+                    "--listen {}: a quic/ endpoint (TLS) needs --tls-cert and --tls-key, and they need a quic/ endpoint",
+                    endpoint.locator
+                ))
+                .into());
+            }
             let o = swarm::net::run_world(&s, &endpoint, &out, &mut |line| eprintln!("{line}"))?;
             let m = &o.summary;
             println!(
@@ -818,7 +863,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        Command::Agent { transport: Transport::Zenoh, id, connect, key, claim_version, .. } => {
+        Command::Agent { transport: Transport::Zenoh, id, connect, key, tls_ca, claim_version, .. } => {
             init_stderr_log();
             let locator = connect.ok_or_else(|| {
                 InvalidInput("--connect tcp/ADDR:PORT is required with --transport zenoh (the world's --listen)".into())
@@ -830,7 +875,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(v) = claim_version {
                 program.version = v;
             }
-            let endpoint = swarm_common::zenoh_link::Endpoint { locator, key };
+            let tls = swarm_common::zenoh_link::Tls { root_ca: tls_file("--tls-ca", tls_ca)?, ..Default::default() };
+            let endpoint = swarm_common::zenoh_link::Endpoint { locator, key, tls };
+            if let Some(why) = endpoint.unsupported() {
+                return Err(InvalidInput(format!("--connect {why}")).into());
+            }
+            if endpoint.is_tls() != endpoint.tls.root_ca.is_some() {
+                return Err(InvalidInput(format!(
+                    "--connect {}: a quic/ endpoint (TLS) needs --tls-ca, and --tls-ca needs a quic/ endpoint",
+                    endpoint.locator
+                ))
+                .into());
+            }
             match swarm::net::run_agent(&endpoint, id, &program) {
                 Ok(steps) => {
                     tracing::info!(robot = id, steps, "done");

@@ -67,8 +67,12 @@ pub fn run_world(
         ZenohWorld::open(endpoint, s.robot_count(), scenario_text, program(), s.barrier_timeout(), JOIN_TIMEOUT)
             .context("opening the world's Zenoh router")?;
     announce(&format!(
-        "world listening on {} (key {}); start robot K with: swarm agent --id K --transport zenoh --connect {} --key {}",
-        endpoint.locator, endpoint.key, endpoint.locator, endpoint.key
+        "world listening on {} (key {}); start robot K with: swarm agent --id K --transport zenoh --connect {} --key {}{}",
+        endpoint.locator,
+        endpoint.key,
+        endpoint.locator,
+        endpoint.key,
+        if endpoint.is_tls() { " --tls-ca CA.pem (the authority that signed --tls-cert)" } else { "" }
     ));
     let mut trajectory = crate::PendingFile::create(&dir.join("trajectory.csv"))?;
     let run = swarm_world::process::run(s, &mut world, trajectory.writer());
@@ -95,6 +99,7 @@ pub fn run_world(
             }
         }
         summary.comm = swarm_world::record::CommSummary::from_reports(&reports);
+        world.wait_for_robots_to_leave(REPORT_TIMEOUT);
     }
     let refused = world.refused();
     world.close();

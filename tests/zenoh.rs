@@ -245,3 +245,85 @@ fn a_failing_robot_is_named_and_the_others_stop_at_once() {
     };
     assert_eq!(lost("zenoh"), serde_json::json!(2));
 }
+
+/// A certificate authority and a certificate for `localhost` signed by it, as PEM
+/// files `NAME-ca.pem`, `NAME-cert.pem` and `NAME-key.pem` in `d`.
+fn certificates(d: &Path, name: &str) -> [PathBuf; 3] {
+    use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair, KeyUsagePurpose};
+    let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    ca.distinguished_name.push(DnType::CommonName, format!("swarm test authority {name}"));
+    ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::DigitalSignature];
+    let ca_key = KeyPair::generate().unwrap();
+    let ca_pem = ca.self_signed(&ca_key).unwrap().pem();
+    let issuer = Issuer::new(ca, ca_key);
+    let mut leaf = CertificateParams::new(vec!["localhost".to_string()]).unwrap();
+    leaf.distinguished_name.push(DnType::CommonName, "localhost");
+    let key = KeyPair::generate().unwrap();
+    let cert_pem = leaf.signed_by(&key, &issuer).unwrap().pem();
+    let files = ["ca", "cert", "key"].map(|f| d.join(format!("{name}-{f}.pem")));
+    for (f, pem) in files.iter().zip([ca_pem, cert_pem, key.serialize_pem()]) {
+        std::fs::write(f, pem).unwrap();
+    }
+    files
+}
+
+fn quic_agent(locator: &str, id: u32, ca: Option<&Path>) -> Child {
+    let mut c = swarm();
+    c.args(["agent", "--id", &id.to_string(), "--transport", "zenoh", "--connect", locator, "--key", "tls"]);
+    if let Some(ca) = ca {
+        c.arg("--tls-ca").arg(ca);
+    }
+    c.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap()
+}
+
+#[test]
+fn a_run_over_quic_with_tls_is_byte_identical_and_robots_must_trust_the_world() {
+    let d = dir("tls");
+    let [ca, cert, key] = certificates(&d, "world");
+    let [other_ca, _, _] = certificates(&d, "other");
+    let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let locator = format!("quic/localhost:{port}");
+    // Zenoh's tls/ link is refused, naming the alternative; so is a quic/ endpoint without an authority.
+    let refused = |args: &[&str], says: &str| {
+        let out = wait_output(swarm().args(args).stderr(Stdio::piped()).spawn().unwrap(), Duration::from_secs(30));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(says), "{args:?}: {err}");
+    };
+    let agent = ["agent", "--id", "0", "--transport", "zenoh", "--key", "tls", "--connect"];
+    refused(&[&agent[..], &[&format!("tls/localhost:{port}")]].concat(), "quic/localhost");
+    refused(&[&agent[..], &[&locator]].concat(), "--tls-ca");
+    let world = swarm()
+        .args(["world", "configs/case4.toml", "--transport", "zenoh", "--listen", &locator, "--key", "tls"])
+        .arg("--tls-cert")
+        .arg(&cert)
+        .arg("--tls-key")
+        .arg(&key)
+        .arg("--out")
+        .arg(d.join("run"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // A robot 0 that trusts another authority comes first, alone for 3 s (a robot that trusts
+    // the world joins in a fraction of that): had it joined, the real robot 0 would be
+    // refused as a duplicate.
+    let mut impostor = Procs(vec![quic_agent(&locator, 0, Some(&other_ca))]);
+    std::thread::sleep(Duration::from_secs(3));
+    let robots: Vec<Child> = (0..3).map(|id| quic_agent(&locator, id, Some(&ca))).collect();
+    let out = wait_output(world, Duration::from_secs(90));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for (id, r) in robots.into_iter().enumerate() {
+        let o = wait_output(r, Duration::from_secs(30));
+        assert!(o.status.success(), "robot {id}: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    let reference = swarm::sim::run_in_process(&swarm::load_scenario(Some(Path::new("configs/case4.toml"))).unwrap())
+        .unwrap()
+        .trajectory;
+    assert!(std::fs::read(d.join("run/trajectory.csv")).unwrap() == reference.as_bytes(), "the run over QUIC differs");
+    // The impostor never got in: it is still trying, or it gave up with an error.
+    if let Some(st) = impostor.0[0].try_wait().unwrap() {
+        assert!(!st.success(), "the robot with the wrong authority finished a run");
+    }
+}

@@ -20,11 +20,12 @@
 //! publishers each cost O(N^3) per step), and the run has O(N) connections
 //! to set up instead of O(N^2).
 //!
-//! [`LockstepBarrier`] is the synchronisation point: a participant waits until
-//! every expected sender's message for the current step has arrived. It never
-//! spins: it blocks on the wake-up event with a timeout and re-polls the
-//! subscriber after every wake-up (a notification sent before the listener
-//! existed is lost, so the subscriber is the source of truth). A sender that
+//! The world holds the lockstep: [`LockstepBarrier`] waits until every
+//! expected robot's message for the current step has arrived (the hellos at
+//! start-up, the controls of each step), and a robot waits for the step's set.
+//! No wait spins: each blocks on the wake-up event with a timeout and re-polls
+//! the subscriber after every wake-up (a notification sent before the listener
+//! existed is lost, so the subscriber is the source of truth). A robot that
 //! does not arrive within the timeout makes the barrier fail, naming it.
 
 use crate::messages::{Control, Measurement, MeasurementSet, Plan, RobotInput, StepInput};
@@ -105,7 +106,8 @@ fn runs_dir() -> std::path::PathBuf {
 }
 
 /// Names one run's iceoryx2 resources: shared memory `/dev/shm/<prefix>*`
-/// and the root directory `/dev/shm/<tag>/` (see [`runs_dir`]).
+/// and the root directory `/dev/shm/<tag>/` (the temporary directory
+/// without `/dev/shm`; see [`runs_dir`]).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RunId {
     /// iceoryx2 global prefix.
@@ -498,8 +500,6 @@ pub struct WorldPorts {
     early: Vec<Measurement>,
     /// The last step whose set was forwarded.
     forwarded: Option<u64>,
-    /// The last step each robot broadcast (by id).
-    broadcast: Vec<Option<u64>>,
     wake_robots: Notifier<Svc>,
     listener: Listener<Svc>,
     barrier: LockstepBarrier,
@@ -578,7 +578,6 @@ impl WorldPorts {
             received: BTreeMap::new(),
             early: Vec::new(),
             forwarded: None,
-            broadcast: vec![None; n],
             wake_robots,
             listener,
             barrier,
@@ -627,14 +626,11 @@ impl WorldPorts {
         Ok(())
     }
 
-    /// Reads the robots' broadcasts: notes the newest step each robot
-    /// broadcast, and keeps the live robots' broadcasts of the step being
-    /// collected (and of later ones).
+    /// Reads the robots' broadcasts: keeps the live robots' broadcasts of the
+    /// step being collected (and of later ones).
     fn note_broadcasts(&mut self) -> Result<(), IpcError> {
         while let Some(sample) = self.measurements.receive().map_err(ice("receive measurement"))? {
             let m = *sample.payload();
-            let Some(b) = self.broadcast.get_mut(m.sender as usize) else { continue };
-            *b = Some(b.map_or(m.step, |s| s.max(m.step)));
             if !self.robots.contains(&m.sender) {
                 continue;
             }
@@ -714,9 +710,11 @@ impl WorldPorts {
         match r {
             Ok(c) => Ok(Gathered::All(c)),
             Err(IpcError::Timeout { missing, .. }) => {
-                self.note_broadcasts()?;
+                // Judged on what had come when forwarding gave up: a broadcast that comes later
+                // is no longer used once its sender is dropped, so every mode blames the same robots.
                 let timeout_ms = self.barrier.timeout.as_millis();
-                let silent = missing.iter().copied().filter(|&r| self.broadcast[r as usize] != Some(step)).collect();
+                let forwarded = self.forwarded == Some(step);
+                let silent = missing.iter().copied().filter(|r| !forwarded && !self.received.contains_key(r)).collect();
                 Ok(Gathered::Stalled(Stall {
                     step,
                     missing,
@@ -876,6 +874,8 @@ impl RobotPorts {
                     other => self.early.push_back(other),
                 }
             }
+            // An end of the episode here means the world failed: this robot keeps waiting (the
+            // launcher stops it), so the run's error is the world's, naming the robot to blame.
             while let Some(sample) = self.sets.receive().map_err(ice("receive measurement set"))? {
                 // Older sets are stale; a newer one cannot come before this robot's control.
                 if sample.user_header().step == step {
@@ -1030,7 +1030,8 @@ mod tests {
         let started = Instant::now();
         let e = w.gather_controls(2).unwrap().all().unwrap_err().to_string();
         assert!(started.elapsed() >= Duration::from_millis(300));
-        // Robot 0 waits for robot 1's measurement and times out too; the world sees neither control.
+        // Robot 1 never broadcasts, so the world forwards no set: robot 0 waits for it and
+        // times out too, and the world sees neither control.
         assert!(e.contains("step 2") && e.contains("agent-1") && e.contains("runtime.barrier_timeout_ms"), "{e}");
         drop(w);
         robots.into_iter().for_each(|r| {
@@ -1052,7 +1053,7 @@ mod tests {
         }
         w.send_inputs(&inputs(n, 3)).unwrap();
         let crate::transport::Gathered::Stalled(stall) = w.gather_controls(3).unwrap() else { panic!("no stall") };
-        // Robots 0 and 1 wait for robot 2's measurement; robot 2 never broadcast.
+        // Robots 0 and 1 wait for the set, which waits for robot 2's measurement; robot 2 never broadcast.
         assert_eq!((stall.missing.clone(), stall.silent.clone(), stall.lost()), (vec![0, 1, 2], vec![2], vec![2]));
         w.drop_robots(3, &[2]).unwrap();
         let c = w.gather_controls(3).unwrap().all().unwrap();

@@ -75,10 +75,51 @@ fn zerr(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> ZenohError {
 /// Where the world listens and robots connect, and the run's key.
 #[derive(Debug, Clone)]
 pub struct Endpoint {
-    /// A Zenoh locator, e.g. `tcp/127.0.0.1:7447`.
+    /// A Zenoh locator, e.g. `tcp/127.0.0.1:7447`, or `quic/host:7447` with [`Endpoint::tls`].
     pub locator: String,
     /// The run's key: only robots that give it may join.
     pub key: String,
+    /// TLS files, for a `quic/` locator.
+    pub tls: Tls,
+}
+
+/// The PEM files of a link secured by TLS 1.3 (Zenoh's QUIC link): the world's
+/// certificate and private key (it listens), or the certificate authority a
+/// robot checks the world's certificate against. (Zenoh 1.10's `tls/` link is
+/// not used: it reads and writes one rustls stream from two tasks through an
+/// `UnsafeCell`, eclipse-zenoh/zenoh#2557, and here dropped links a few seconds
+/// into most runs. QUIC's send and receive streams are separate objects.)
+#[derive(Debug, Clone, Default)]
+pub struct Tls {
+    /// The world's certificate chain (PEM).
+    pub certificate: Option<String>,
+    /// The world's private key (PEM).
+    pub private_key: Option<String>,
+    /// The authority that signed the world's certificate (PEM), for robots.
+    pub root_ca: Option<String>,
+}
+
+impl Endpoint {
+    /// Whether the locator asks for TLS (a `quic/` link).
+    pub fn is_tls(&self) -> bool {
+        self.locator.starts_with("quic/")
+    }
+
+    /// Why this endpoint's locator cannot be used, if it cannot: only `tcp/`
+    /// and `quic/` links are built in.
+    pub fn unsupported(&self) -> Option<String> {
+        let l = &self.locator;
+        if l.starts_with("tcp/") || l.starts_with("quic/") {
+            return None;
+        }
+        Some(match l.starts_with("tls/") {
+            true => format!(
+                "{l}: Zenoh's tls/ link is not built in (Zenoh 1.10's TLS link drops links under load, eclipse-zenoh/zenoh#2557); use quic/{} with the same certificate files: TLS 1.3 over UDP",
+                &l[4..]
+            ),
+            false => format!("{l}: expected tcp/HOST:PORT, or quic/HOST:PORT for TLS"),
+        })
+    }
 }
 
 /// A run key must be a plain word: letters, digits, `-` and `_` (it is part of every key expression).
@@ -87,7 +128,7 @@ pub fn valid_key(key: &str) -> bool {
 }
 
 /// A Zenoh configuration with explicit endpoints only: no multicast scouting, no gossip.
-fn config(mode: &str, listen: Option<&str>, connect: Option<&str>) -> Result<zenoh::Config, ZenohError> {
+fn config(mode: &str, listen: Option<&str>, connect: Option<&str>, tls: &Tls) -> Result<zenoh::Config, ZenohError> {
     let mut c = zenoh::Config::default();
     let set = |c: &mut zenoh::Config, k: &str, v: String| c.insert_json5(k, &v).map_err(zerr(format!("config {k}")));
     set(&mut c, "mode", format!("{mode:?}"))?;
@@ -101,11 +142,30 @@ fn config(mode: &str, listen: Option<&str>, connect: Option<&str>) -> Result<zen
     }
     // The admin space and timestamps are not needed.
     set(&mut c, "adminspace/enabled", "false".into())?;
+    for (key, file) in [
+        ("listen_certificate", &tls.certificate),
+        ("listen_private_key", &tls.private_key),
+        ("root_ca_certificate", &tls.root_ca),
+    ] {
+        if let Some(f) = file {
+            set(&mut c, &format!("transport/link/tls/{key}"), format!("{f:?}"))?;
+        }
+    }
     Ok(c)
 }
 
+/// A QUIC locator with one stream per link. With a stream per priority (Zenoh's
+/// `multistream=auto`), a key's declaration and the data that uses it can
+/// arrive out of order ("Route data with unknown scope"), and no robot joins.
+fn one_stream(e: &str) -> String {
+    match e.starts_with("quic/") && !e.contains("multistream=") {
+        true => format!("{e}{}multistream=0", if e.contains('?') { '&' } else { '?' }),
+        false => e.to_string(),
+    }
+}
+
 fn serde_list(e: Option<&str>) -> String {
-    match e {
+    match e.map(one_stream) {
         Some(e) => format!("[{e:?}]"),
         None => "[]".into(),
     }
@@ -204,7 +264,7 @@ impl ZenohWorld {
         timeout: Duration,
         join_timeout: Duration,
     ) -> Result<Self, ZenohError> {
-        let session = zenoh::open(config("router", Some(&endpoint.locator), None)?)
+        let session = zenoh::open(config("router", Some(&endpoint.locator), None, &endpoint.tls)?)
             .wait()
             .map_err(zerr(format!("listening on {}", endpoint.locator)))?;
         let prefix = format!("swarm/{}", endpoint.key);
@@ -351,6 +411,20 @@ impl ZenohWorld {
             }
         }
         std::mem::take(&mut self.reports)
+    }
+
+    /// Waits (at most `timeout`) until every live robot has left, its liveliness
+    /// token gone. Robots leave once their report is acknowledged; closing the
+    /// world's session before could drop an acknowledgement still in flight
+    /// (a QUIC link discards what it has not sent when it closes).
+    pub fn wait_for_robots_to_leave(&mut self, timeout: Duration) {
+        let deadline = Instant::now() + timeout;
+        while self.robots.iter().any(|&r| self.alive[r as usize]) {
+            match self.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+                Ok(e) => self.handle(e),
+                Err(_) => break,
+            }
+        }
     }
 
     /// Closes the session.
@@ -555,7 +629,7 @@ impl ZenohRobot {
         join_timeout: Duration,
         timeout_of: impl FnOnce(&str) -> Result<(usize, Duration), String>,
     ) -> Result<(Self, String), ZenohError> {
-        let session = zenoh::open(config("client", None, Some(&endpoint.locator))?)
+        let session = zenoh::open(config("client", None, Some(&endpoint.locator), &endpoint.tls)?)
             .wait()
             .map_err(zerr(format!("connecting to the world at {}", endpoint.locator)))?;
         let prefix = format!("swarm/{}", endpoint.key);
@@ -786,8 +860,11 @@ impl RobotLink for ZenohRobot {
         }
         // Plans older than the previous step's are never asked for (and never, without joint planning).
         self.plans.retain(|p| p.step + 1 >= step);
+        // A peer dropped at this step counts if its broadcast came, as in one process and over
+        // iceoryx2 (it broadcast before it was lost).
+        let sent = |m: &Measurement| m.sender != self.id && self.lost.get(&m.sender).is_none_or(|&at| step <= at);
         let mut got: Vec<Measurement> =
-            self.measurements.iter().filter(|m| m.step == step && self.is_live_peer(m.sender, step)).copied().collect();
+            self.measurements.iter().filter(|m| m.step == step && sent(m)).copied().collect();
         got.sort_by_key(|m| m.sender);
         got.dedup_by_key(|m| m.sender);
         self.measurements.retain(|m| m.step > step);
