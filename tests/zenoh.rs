@@ -327,3 +327,94 @@ fn a_run_over_quic_with_tls_is_byte_identical_and_robots_must_trust_the_world() 
         assert!(!st.success(), "the robot with the wrong authority finished a run");
     }
 }
+
+/// Two network namespaces joined by a veth pair, as two hosts on one link: the world's at
+/// 10.77.0.1, the robots' at 10.77.0.2. Removed (with the pair) on drop.
+struct TwoHosts([String; 2]);
+
+impl TwoHosts {
+    /// None where namespaces cannot be made (no `ip`, or no CAP_NET_ADMIN).
+    fn new() -> Option<Self> {
+        let tag = std::process::id() % 1_000_000;
+        let hosts = TwoHosts([format!("swarm-world-{tag}"), format!("swarm-robots-{tag}")]);
+        let (a, b) = (format!("sw{tag}a"), format!("sw{tag}b"));
+        let [w, r] = &hosts.0;
+        let steps: [&[&str]; 10] = [
+            &["netns", "add", w],
+            &["netns", "add", r],
+            &["link", "add", &a, "type", "veth", "peer", "name", &b],
+            &["link", "set", &a, "netns", w],
+            &["link", "set", &b, "netns", r],
+            &["-n", w, "addr", "add", "10.77.0.1/24", "dev", &a],
+            &["-n", r, "addr", "add", "10.77.0.2/24", "dev", &b],
+            &["-n", w, "link", "set", &a, "up"],
+            &["-n", r, "link", "set", &b, "up"],
+            &["-n", w, "link", "set", "lo", "up"],
+        ];
+        for args in steps {
+            let ok = Command::new("ip").args(args).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
+            if !ok {
+                return None;
+            }
+        }
+        Some(hosts)
+    }
+
+    /// `swarm ARGS` run on host `i` (0: the world's, 1: the robots').
+    fn swarm(&self, i: usize) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", &self.0[i], env!("CARGO_BIN_EXE_swarm")]);
+        c
+    }
+}
+
+impl Drop for TwoHosts {
+    fn drop(&mut self) {
+        for n in &self.0 {
+            let _ = Command::new("ip").args(["netns", "del", n]).status();
+        }
+    }
+}
+
+#[test]
+fn a_swarm_across_two_network_namespaces_is_byte_identical_to_one_process() {
+    let Some(hosts) = TwoHosts::new() else {
+        assert!(std::env::var_os("SWARM_REQUIRE_NETNS").is_none(), "SWARM_REQUIRE_NETNS is set but no namespaces");
+        eprintln!("SKIPPED: network namespaces cannot be made here (needs ip and CAP_NET_ADMIN)");
+        return;
+    };
+    let d = dir("netns");
+    let sets = ["swarm.observers=6", "filter.particles=500", "comm.drop_probability=0.2", "comm.delay_steps=1"];
+    let mut world = hosts.swarm(0);
+    world.args(["world", "configs/swarm32.toml", "--transport", "zenoh", "--listen", "tcp/10.77.0.1:7447"]);
+    world.args(["--key", "netns", "--out"]).arg(d.join("run"));
+    for s in sets {
+        world.args(["--set", s]);
+    }
+    let world = world.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let robots = Procs(
+        (0..7)
+            .map(|id| {
+                hosts
+                    .swarm(1)
+                    .args(["agent", "--id", &id.to_string(), "--transport", "zenoh"])
+                    .args(["--connect", "tcp/10.77.0.1:7447", "--key", "netns"])
+                    .stdout(Stdio::null())
+                    .stderr(Stdio::null())
+                    .spawn()
+                    .unwrap()
+            })
+            .collect(),
+    );
+    let out = wait_output(world, Duration::from_secs(90));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    drop(robots);
+    let mut args = vec!["run", "configs/swarm32.toml", "--in-process"];
+    for s in sets {
+        args.extend(["--set", s]);
+    }
+    let in_process = run(&args, &d.join("in"));
+    assert!(in_process.status.success(), "{}", String::from_utf8_lossy(&in_process.stderr));
+    let traj = |p: &str| std::fs::read(d.join(p).join("trajectory.csv")).unwrap();
+    assert!(traj("run") == traj("in"), "the run across namespaces differs from one process");
+}
