@@ -355,24 +355,30 @@ fn open_service<F, E: std::fmt::Debug>(
     Err(IpcError::Iceoryx { what: format!("open service {name}"), detail: last.unwrap_or_default() })
 }
 
+/// A pub-sub builder with the run's capacities. `buffer`: samples a subscriber
+/// holds per publisher (each connection carries about one message per step, so
+/// a few suffice at any swarm size). (iceoryx2 opens sized and slice payloads
+/// through separate impls, so each caller opens its own.)
+fn with_capacities<T: std::fmt::Debug + IceoryxSend + ?Sized, H: std::fmt::Debug + ZeroCopySend>(
+    b: iceoryx2::service::builder::publish_subscribe::Builder<T, H, Svc>,
+    cap: Capacity,
+    (publishers, subscribers, buffer): (usize, usize, usize),
+) -> iceoryx2::service::builder::publish_subscribe::Builder<T, H, Svc> {
+    b.max_publishers(publishers)
+        .max_subscribers(subscribers)
+        .max_nodes(cap.nodes())
+        .subscriber_max_buffer_size(buffer)
+        .history_size(0)
+}
+
 /// Opens (or creates) a pub-sub service with the run's capacities.
-/// `buffer`: samples a subscriber holds per publisher (each connection carries
-/// about one message per step, so a few suffice at any swarm size).
 fn pubsub<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
     node: &Node<Svc>,
     name: &str,
     cap: Capacity,
-    (publishers, subscribers, buffer): (usize, usize, usize),
+    sizes: (usize, usize, usize),
 ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>, IpcError> {
-    open_service(node, name, |b| {
-        b.publish_subscribe::<T>()
-            .max_publishers(publishers)
-            .max_subscribers(subscribers)
-            .max_nodes(cap.nodes())
-            .subscriber_max_buffer_size(buffer)
-            .history_size(0)
-            .open_or_create()
-    })
+    open_service(node, name, |b| with_capacities(b.publish_subscribe::<T>(), cap, sizes).open_or_create())
 }
 
 /// The service of the steps' measurement sets (`swarm/measurements`): slices of
@@ -380,16 +386,13 @@ fn pubsub<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
 type SetService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [Measurement], MeasurementSet>;
 
 fn measurement_sets(node: &Node<Svc>, cap: Capacity) -> Result<SetService, IpcError> {
-    let (publishers, subscribers, buffer) = cap.measurement_sets();
     open_service(node, "swarm/measurements", |b| {
-        b.publish_subscribe::<[Measurement]>()
-            .user_header::<MeasurementSet>()
-            .max_publishers(publishers)
-            .max_subscribers(subscribers)
-            .max_nodes(cap.nodes())
-            .subscriber_max_buffer_size(buffer)
-            .history_size(0)
-            .open_or_create()
+        with_capacities(
+            b.publish_subscribe::<[Measurement]>().user_header::<MeasurementSet>(),
+            cap,
+            cap.measurement_sets(),
+        )
+        .open_or_create()
     })
 }
 
