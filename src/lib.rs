@@ -84,14 +84,19 @@ pub fn scenario_from_str(text: &str) -> Result<Scenario, ScenarioError> {
     Ok(s)
 }
 
+/// The VALUE of a `KEY=VALUE` override: a TOML value, or else the text as a bare string.
+pub fn set_value(raw: &str) -> toml::Value {
+    match format!("v = {raw}").parse::<toml::Table>().map(|mut t| t.remove("v")) {
+        Ok(Some(v)) => v,
+        _ => toml::Value::String(raw.to_string()),
+    }
+}
+
 /// Sets `KEY=VALUE` in a TOML table; VALUE is a TOML value, or a bare string.
 /// Numeric path segments index lists (`observers.0.start`).
 pub fn apply_set(table: &mut toml::Table, set: &str) -> Result<(), String> {
     let (key, raw) = set.split_once('=').ok_or("expected KEY=VALUE")?;
-    let value: toml::Value = match format!("v = {raw}").parse::<toml::Table>() {
-        Ok(mut t) => t.remove("v").ok_or("no value")?,
-        Err(_) => toml::Value::String(raw.to_string()),
-    };
+    let value = set_value(raw);
     let parts: Vec<&str> = key.trim().split('.').collect();
     if parts.iter().any(|p| p.is_empty()) {
         return Err(format!("bad key {key:?}: expected a dotted path like comm.drop_probability"));

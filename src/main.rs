@@ -154,7 +154,7 @@ enum Command {
         /// Run directories (each with trajectory.csv and summary.json); several are overlaid.
         #[arg(required = true)]
         runs: Vec<PathBuf>,
-        /// Where to write the SVGs (default: the first run directory).
+        /// Where to write the SVGs (default: the run directory; required for several runs).
         #[arg(long)]
         out: Option<PathBuf>,
     },
@@ -221,6 +221,9 @@ quic/HOST:PORT --tls-cert PEM --tls-key PEM (QUIC, TLS 1.3 over UDP); robots add
         /// The authority (PEM) that signed the world's certificate, for a `quic/HOST:PORT` --connect.
         #[arg(long, value_name = "PEM")]
         tls_ca: Option<PathBuf>,
+        /// Also write this robot's whole log (`info`, or `RUST_LOG`) to FILE, without colour (Zenoh).
+        #[arg(long, value_name = "FILE")]
+        log: Option<PathBuf>,
         /// (tests) Claim to run this program version when joining.
         #[arg(long, hide = true)]
         claim_version: Option<String>,
@@ -248,7 +251,7 @@ enum StudyCommand {
     /// i.i.d. loss at equal mean, distance-limited links, the main robot alone, joint planning
     /// and naive late fusion; write tables, heat maps and curves.
     #[command(
-        after_help = "Writes DIR/study.md and DIR/study.csv (per scenario and point: margin-violation rate with its 95 % Wilson\ninterval, path (m), estimation RMSE (m), NEES (2 = consistent), fraction of steps with the truth outside the\n2-sigma ellipse (0.135 = consistent), each mean with its 95 % interval), DIR/heatmap-<scenario>.svg,\nDIR/curves-<scenario>.svg, and every run under DIR (resumable, as swarm sweep).\nBursts are Gilbert-Elliott: every message lost in the bad state, none in the good, the bad state's stationary\nshare equal to the i.i.d. point's loss rate.\nExample: swarm study comm --seeds 0..100"
+        after_help = "Writes DIR/study.md and DIR/study.csv (per scenario and point: margin-violation rate with its 95 % Wilson interval, path (m), estimation RMSE (m) over the episode and from the main robot's first fused peer reading on, NEES (2 = consistent), fraction of steps with the truth outside the 2-sigma ellipse (0.135 = consistent), each mean with its 95 % interval), DIR/heatmap-<scenario>.svg, DIR/curves-<scenario>.svg, and every run under DIR (resumable, as swarm sweep).\n\nBursts are Gilbert-Elliott: every message lost in the bad state, none in the good, the bad state's stationary share equal to the i.i.d. point's loss rate.\n\nExample: swarm study comm --seeds 0..100"
     )]
     Comm {
         /// Scenario TOML files (default: configs/comm/range-main.toml, hetero.toml, range-all.toml).
@@ -286,7 +289,7 @@ fn run_study_tasks(
 ) -> anyhow::Result<Vec<Option<swarm_world::record::Summary>>> {
     let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    Ok(swarm::sweep::run_all(tasks, jobs, out, false).into_iter().map(|r| r.ok()).collect())
+    Ok(swarm::sweep::run_all(tasks, jobs, out, false).0.into_iter().map(|r| r.ok()).collect())
 }
 
 /// Writes `text` to `out/name`.
@@ -392,6 +395,15 @@ impl ProcArgs {
     }
 }
 
+/// Says on stderr which `--set` or `--grid` overrides cannot change the run (the run goes on).
+fn warn_inert(s: &swarm_common::config::Scenario, sets: &[String]) {
+    for set in sets {
+        if let Some(why) = s.inert_setting(set.split_once('=').map_or(set.as_str(), |(k, _)| k)) {
+            eprintln!("warning: {why}");
+        }
+    }
+}
+
 /// `--seed`: any u64, with a message that says so (clap's own would suggest `-- -1` for a negative one).
 fn parse_seed(v: &str) -> Result<u64, String> {
     v.trim().parse::<u64>().map_err(|_| format!("{v:?}: seeds are non-negative integers in 0..={}", u64::MAX))
@@ -434,19 +446,36 @@ fn tls_file(flag: &str, path: Option<PathBuf>) -> Result<Option<String>, Invalid
     }
 }
 
-/// Tracing to stderr (warnings by default; `RUST_LOG` sets the level): the Zenoh world and robots
-/// are started by hand, so what they say goes to their terminal.
-fn init_stderr_log() {
+/// Tracing to stderr (warnings by default; `RUST_LOG` sets the level), in colour only on a
+/// terminal: the Zenoh world and robots are started by hand, so what they say goes to their
+/// terminal. With `file`, also the whole log (`info`, or `RUST_LOG`) into it, without colour.
+fn init_stderr_log(file: Option<&std::path::Path>) -> anyhow::Result<()> {
+    use std::io::IsTerminal;
+    use tracing_subscriber::Layer;
     let filter = std::env::var("RUST_LOG")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or_else(|| tracing_subscriber::filter::Targets::new().with_default(tracing::Level::WARN));
-    tracing_subscriber::fmt()
+    let terminal = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
-        .with_max_level(tracing::Level::TRACE)
-        .finish()
-        .with(filter)
-        .init();
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_filter(filter);
+    let file = match file {
+        Some(path) => {
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            }
+            let f = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+            let layer = tracing_subscriber::fmt::layer()
+                .with_writer(std::sync::Mutex::new(f))
+                .with_ansi(false)
+                .with_filter(log_filter());
+            Some(layer)
+        }
+        None => None,
+    };
+    tracing_subscriber::registry().with(terminal).with(file).init();
+    Ok(())
 }
 
 fn log_filter() -> tracing_subscriber::filter::Targets {
@@ -506,6 +535,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 Ok::<_, InvalidInput>(s)
             };
             let mut s = load(&sets)?;
+            warn_inert(&s, &sets);
             let dir = match out {
                 Some(dir) => dir,
                 // A run that --set changed gets its own directory: it must not overwrite the baseline.
@@ -517,6 +547,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             output_dir("--out", &dir)?;
             // After naming the directory: a recording more is the same run.
             s.output.mcap |= mcap;
+            // Figures and the replay page name what this run changed.
+            if s.output.label.is_empty() && !sets.is_empty() && load(&[])?.fingerprint() != s.fingerprint() {
+                s.output.label = sets.join(" ");
+            }
             // A step counter on a terminal (hidden otherwise); cleared before the summary line.
             let bar = indicatif::ProgressBar::new(s.max_steps);
             bar.set_style(
@@ -570,11 +604,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 Err(e) => e,
             })?;
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-            let runs: Vec<(String, String)> =
-                merged.iter().map(|(l, d, _)| (l.clone(), d.display().to_string())).collect();
+            // Absolute, so summary.html links each run's replay page wherever --out is.
+            let runs: Vec<swarm::sweep::RunRow> = merged
+                .iter()
+                .map(|(entry, dir, _)| swarm::sweep::RunRow {
+                    label: entry.label.clone(),
+                    dir: std::path::absolute(dir).unwrap_or_else(|_| dir.clone()).display().to_string(),
+                    point: entry.point.clone(),
+                    seed: entry.seed,
+                })
+                .collect();
             let results: Vec<anyhow::Result<swarm_world::record::Summary>> =
                 merged.into_iter().map(|(_, _, s)| Ok(s)).collect();
             print!("{}", swarm::sweep::write_tables(&out, &runs, &results)?);
+            println!("{} runs merged into {}", runs.len(), out.display());
             Ok(())
         }
         Command::Sweep { action: None, scenarios, seeds, grid, multi_process, jobs, out, shard } => {
@@ -612,18 +655,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     mine
                 }
             };
-            let results = swarm::sweep::run_all(&tasks, jobs, &out, multi_process);
-            let failed = results.iter().filter(|r| r.is_err()).count();
-            let runs: Vec<(String, String)> = tasks.iter().map(|t| (t.label.clone(), t.dir.clone())).collect();
+            let (results, kept) = swarm::sweep::run_all(&tasks, jobs, &out, multi_process);
+            let not_run = results.iter().filter(|r| r.as_ref().is_err_and(|e| e.is::<swarm::sweep::NotRun>())).count();
+            let failed = results.iter().filter(|r| r.is_err()).count() - not_run;
+            let runs: Vec<swarm::sweep::RunRow> = tasks.iter().map(swarm::sweep::RunRow::from).collect();
             let md = swarm::sweep::write_tables(&out, &runs, &results)?;
-            let html = swarm::sweep::summary_html(&tasks, &results, &out)?;
-            std::fs::write(out.join("summary.html"), html)
-                .with_context(|| format!("writing {}/summary.html", out.display()))?;
             print!("{md}");
+            eprintln!("{}: {}", out.display(), swarm::sweep::tally(&results, kept));
             if swarm::launch::stop_requested() {
                 return Err(anyhow::anyhow!(
                     "interrupted by a signal: {} of {} runs done; the same command runs the rest",
-                    tasks.len() - failed,
+                    tasks.len() - failed - not_run,
                     tasks.len()
                 ));
             }
@@ -770,18 +812,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     );
                 }
             }
-            let out = out.unwrap_or_else(|| runs[0].clone());
+            // An overlay is a figure of its own: it must not overwrite a run's figures with others' lines.
+            let out = match (out, &runs[..]) {
+                (Some(out), _) => out,
+                (None, [one]) => one.clone(),
+                (None, _) => {
+                    return Err(InvalidInput(format!(
+                        "{} runs overlaid need --out DIR: by default the figures go into the run directory, which holds one run's own",
+                        runs.len()
+                    ))
+                    .into());
+                }
+            };
             output_dir("--out", &out)?;
             for f in swarm::plot::write_figures(&runs, &out)? {
                 println!("{}", f.display());
             }
-            // Each run's replay page (one run: into --out), for runs that have their scenario.
-            for r in &runs {
-                let page = if runs.len() == 1 { out.join("replay.html") } else { r.join("replay.html") };
-                if r.join("scenario.toml").is_file() {
-                    swarm::page::write_replay(r, &page)?;
-                    println!("{}", page.display());
-                }
+            // One run's replay page, into --out; an overlay leaves the runs' own pages as they are.
+            if let [run] = &runs[..]
+                && run.join("scenario.toml").is_file()
+            {
+                let page = out.join("replay.html");
+                swarm::page::write_replay(run, &page)?;
+                println!("{}", page.display());
             }
             Ok(())
         }
@@ -821,9 +874,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             ..
         } => {
-            init_stderr_log();
             let mut s =
                 swarm::load_scenario_with(scenario_file.as_deref(), &sets).map_err(|e| InvalidInput(e.to_string()))?;
+            warn_inert(&s, &sets);
             if let Some(seed) = seed {
                 s.seed = seed;
             }
@@ -833,6 +886,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)));
             output_dir("--out", &out)?;
+            init_stderr_log(Some(&out.join("logs").join("world.log")))?;
             let tls = swarm_common::zenoh_link::Tls {
                 certificate: tls_file("--tls-cert", tls_cert)?,
                 private_key: tls_file("--tls-key", tls_key)?,
@@ -850,6 +904,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .into());
             }
             let o = swarm::net::run_world(&s, &endpoint, &out, &mut |line| eprintln!("{line}"))?;
+            swarm::plot::write_figures(std::slice::from_ref(&out), &out).context("drawing the run's figures")?;
             let m = &o.summary;
             println!(
                 "{} seed {}: {} steps, path {:.1} m, min distance {:.2} m, estimate RMSE {:.2} m -> {}",
@@ -863,8 +918,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        Command::Agent { transport: Transport::Zenoh, id, connect, key, tls_ca, claim_version, .. } => {
-            init_stderr_log();
+        Command::Agent { transport: Transport::Zenoh, id, connect, key, tls_ca, claim_version, log, .. } => {
+            init_stderr_log(log.as_deref())?;
             let locator = connect.ok_or_else(|| {
                 InvalidInput("--connect tcp/ADDR:PORT is required with --transport zenoh (the world's --listen)".into())
             })?;
@@ -890,6 +945,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             match swarm::net::run_agent(&endpoint, id, &program) {
                 Ok(steps) => {
                     tracing::info!(robot = id, steps, "done");
+                    println!("agent-{id}: episode over after {steps} steps; the world has its report");
                     Ok(())
                 }
                 Err(swarm::net::AgentFailure::Refused(why)) => Err(InvalidInput(why).into()),

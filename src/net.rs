@@ -66,14 +66,18 @@ pub fn run_world(
     let mut world =
         ZenohWorld::open(endpoint, s.robot_count(), scenario_text, program(), s.barrier_timeout(), JOIN_TIMEOUT)
             .context("opening the world's Zenoh router")?;
-    announce(&format!(
-        "world listening on {} (key {}); start robot K with: swarm agent --id K --transport zenoh --connect {} --key {}{}",
-        endpoint.locator,
-        endpoint.key,
-        endpoint.locator,
-        endpoint.key,
-        if endpoint.is_tls() { " --tls-ca CA.pem (the authority that signed --tls-cert)" } else { "" }
-    ));
+    announce(&format!("world listening on {} (key {}); start each robot:", endpoint.locator, endpoint.key));
+    for id in 0..s.robot_count() {
+        announce(&format!(
+            "  swarm agent --id {id} --transport zenoh --connect {} --key {}{}",
+            endpoint.locator,
+            endpoint.key,
+            if endpoint.is_tls() { " --tls-ca CA.pem" } else { "" }
+        ));
+    }
+    if endpoint.is_tls() {
+        announce("  (CA.pem: the authority that signed --tls-cert)");
+    }
     let mut trajectory = crate::PendingFile::create(&dir.join("trajectory.csv"))?;
     let run = swarm_world::process::run(s, &mut world, trajectory.writer());
     let mut summary = run.summary;
@@ -247,6 +251,8 @@ pub fn run_local(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
                 locator.clone(),
                 "--key".into(),
                 key.clone(),
+                "--log".into(),
+                logs.join(format!("agent-{id}.log")).display().to_string(),
             ],
         )?);
     }
@@ -259,7 +265,15 @@ pub fn run_local(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
         }
     }
     // Otherwise the robots still waiting are stopped (and every child reaped) here.
+    let names: Vec<String> = children.0.iter().map(|(n, _)| n.clone()).collect();
     drop(children);
+    // Each process's log is `<name>.log`; its stderr is kept only when it said something there.
+    for name in names {
+        let stderr = logs.join(format!("{name}.stderr"));
+        if std::fs::metadata(&stderr).is_ok_and(|m| m.len() == 0) {
+            let _ = std::fs::remove_file(&stderr);
+        }
+    }
     let summary_path = dir.join("summary.json");
     if !status.success() {
         let why = std::fs::read_to_string(logs.join("world.stderr")).unwrap_or_default();

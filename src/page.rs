@@ -156,6 +156,7 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
     let sensors: Vec<String> = s.sensors().iter().map(|m| format!("{:?}", m.kind).to_lowercase()).collect();
     Ok(json!({
         "name": s.name,
+        "label": s.output.label,
         "seed": s.seed,
         "dt": s.dt,
         "D": s.mpc.safe_distance,

@@ -62,7 +62,7 @@ const LEGEND_COLOR: RGBColor = RGBColor(60, 60, 60);
 ///
 /// Each run directory must hold `trajectory.csv` and `summary.json`; `scenario.toml` is optional
 /// and only read for `mpc.safe_distance` (default [`DEFAULT_SAFE_DISTANCE`]). Runs are overlaid
-/// and labelled "<scenario> seed <seed>" from `summary.json`; estimates and their uncertainty are
+/// and labelled "`<scenario>` seed `<seed>`" from `summary.json`; estimates and their uncertainty are
 /// drawn for the first run only.
 pub fn write_figures(run_dirs: &[PathBuf], out_dir: &Path) -> Result<Vec<PathBuf>> {
     ensure!(!run_dirs.is_empty(), "no run directories to plot");
@@ -186,7 +186,8 @@ impl Run {
     }
 }
 
-/// "<scenario> seed <seed>" from the run's `summary.json`.
+/// "`<scenario>` seed `<seed>`" from the run's `summary.json`, with its `output.label` (what
+/// `--set` or the sweep's grid point changed) from `scenario.toml` in parentheses.
 fn run_label(dir: &Path) -> Result<String> {
     let path = dir.join("summary.json");
     let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -200,7 +201,15 @@ fn run_label(dir: &Path) -> Result<String> {
         serde_json::Value::String(s) => s.clone(),
         _ => bail!("{}: `seed` is missing or not a number", path.display()),
     };
-    Ok(format!("{scenario} seed {seed}"))
+    let label = std::fs::read_to_string(dir.join("scenario.toml"))
+        .ok()
+        .and_then(|t| toml::from_str::<toml::Value>(&t).ok())
+        .and_then(|doc| Some(doc.get("output")?.get("label")?.as_str()?.to_string()))
+        .filter(|l| !l.is_empty());
+    Ok(match label {
+        Some(l) => format!("{scenario} seed {seed} ({l})"),
+        None => format!("{scenario} seed {seed}"),
+    })
 }
 
 /// `mpc.safe_distance` from the run's `scenario.toml`, or [`DEFAULT_SAFE_DISTANCE`].
@@ -830,12 +839,14 @@ fn estimate_error_figure(runs: &[Run]) -> Figure {
 }
 
 /// One line of an interval figure: its label and, per x value (as given on the command line),
-/// the mean and 95 % interval half-width of the y values there.
-pub type IntervalSeries = (String, Vec<(String, (f64, f64))>);
+/// the estimate there with its 95 % interval `(value, low, high)` (NaN bounds: no interval).
+pub type IntervalSeries = (String, Vec<(String, (f64, f64, f64))>);
 
 /// A small SVG (as text, for inlining in a page): `title` against `x_desc`, each series' means
 /// joined by a line, with error bars of their 95 % intervals. The x values are placed by value when
-/// every one is a number, otherwise in first-seen order as categories.
+/// every one is a number, otherwise in first-seen order as categories. The y axis spans the data
+/// (151.4 against 151.5 m must not look flat), and the lines are set a little apart along x, so
+/// lines with equal values stay visible side by side.
 pub fn interval_svg(title: &str, x_desc: &str, series: &[IntervalSeries]) -> Result<String> {
     register_font()?;
     let mut xs: Vec<&str> = Vec::new();
@@ -858,14 +869,18 @@ pub fn interval_svg(title: &str, x_desc: &str, series: &[IntervalSeries]) -> Res
     let (x0, x1) = all_x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
     let (x0, x1) = if x0.is_finite() && x1 > x0 { (x0, x1) } else { (x0.min(0.0) - 0.5, x1.max(0.0) + 0.5) };
     let pad = 0.06 * (x1 - x0);
-    let ys = series.iter().flat_map(|(_, p)| p.iter().map(|(_, (m, ci))| m + if ci.is_finite() { *ci } else { 0.0 }));
-    let y1 = ys.filter(finite).fold(0.0f64, f64::max);
-    let ylo = series
-        .iter()
-        .flat_map(|(_, p)| p.iter().map(|(_, (m, ci))| m - if ci.is_finite() { *ci } else { 0.0 }))
-        .filter(finite)
-        .fold(0.0f64, f64::min);
-    let y1 = if y1 > ylo { y1 + 0.08 * (y1 - ylo) } else { ylo + 1.0 };
+    let ys: Vec<f64> =
+        series.iter().flat_map(|(_, p)| p.iter().flat_map(|(_, (m, lo, hi))| [*m, *lo, *hi])).filter(finite).collect();
+    let (ylo, y1) = ys.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    let (ylo, y1) = match (ylo.is_finite(), y1 > ylo) {
+        (false, _) => (0.0, 1.0),
+        (true, true) => (ylo - 0.08 * (y1 - ylo), y1 + 0.08 * (y1 - ylo)),
+        // One value: a span around it.
+        (true, false) => (ylo - 0.5 * ylo.abs().max(1e-3), ylo + 0.5 * ylo.abs().max(1e-3)),
+    };
+    // Line i of n sits (i - (n - 1) / 2) * 1.5 % of the x range off its value (less for many lines).
+    let step = 0.015f64.min(0.1 / series.len().max(1) as f64);
+    let dodge = |i: usize| (i as f64 - (series.len() as f64 - 1.0) / 2.0) * step * (x1 - x0 + 2.0 * pad);
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (520, 360)).into_drawing_area();
@@ -906,24 +921,23 @@ pub fn interval_svg(title: &str, x_desc: &str, series: &[IntervalSeries]) -> Res
         let mut legend = Vec::new();
         for (i, (label, pts)) in series.iter().enumerate() {
             let color = robot_color(i);
-            let mut p: Vec<(f64, f64, f64)> = pts
+            let mut p: Vec<(f64, f64, f64, f64)> = pts
                 .iter()
-                .map(|(x, (m, ci))| (place(x), *m, *ci))
-                .filter(|(x, m, _)| x.is_finite() && m.is_finite())
+                .map(|(x, (m, lo, hi))| (place(x) + dodge(i), *m, *lo, *hi))
+                .filter(|(x, m, _, _)| x.is_finite() && m.is_finite())
                 .collect();
             p.sort_by(|a, b| a.0.total_cmp(&b.0));
-            chart.draw_series(LineSeries::new(p.iter().map(|&(x, m, _)| (x, m)), color.stroke_width(2)))?;
+            chart.draw_series(LineSeries::new(p.iter().map(|&(x, m, _, _)| (x, m)), color.stroke_width(2)))?;
             // Error bars: the interval, with caps 2 % of the axis wide.
             let cap = 0.01 * (x1 - x0 + 2.0 * pad);
-            for &(x, m, ci) in p.iter().filter(|(_, _, ci)| ci.is_finite()) {
-                let (lo, hi) = (m - ci, m + ci);
+            for &(x, _, lo, hi) in p.iter().filter(|(_, _, lo, hi)| lo.is_finite() && hi.is_finite()) {
                 for seg in
                     [vec![(x, lo), (x, hi)], vec![(x - cap, lo), (x + cap, lo)], vec![(x - cap, hi), (x + cap, hi)]]
                 {
                     chart.plotting_area().draw(&PathElement::new(seg, color.stroke_width(1)))?;
                 }
             }
-            chart.draw_series(p.iter().map(|&(x, m, _)| Circle::new((x, m), 3, color.filled())))?;
+            chart.draw_series(p.iter().map(|&(x, m, _, _)| Circle::new((x, m), 3, color.filled())))?;
             legend.push((Glyph::Line { color: color.to_rgba(), width: 2, dash: Dash::Solid }, label.clone()));
         }
         draw_legend(&legend_area, &legend)?;
@@ -1438,6 +1452,29 @@ mod tests {
             legend: Vec::new(),
         };
         assert_eq!(fig.bounds((100, 100)), Bounds { x: (0.0, 2.0), y: (0.0, 15.75) });
+    }
+
+    #[test]
+    fn interval_figures_span_their_data_and_keep_equal_lines_apart() {
+        let line = |label: &str| -> IntervalSeries {
+            let pts = [("0", 151.4), ("0.5", 151.5)].map(|(x, m)| (x.to_string(), (m, m - 0.02, m + 0.02)));
+            (label.to_string(), pts.to_vec())
+        };
+        let svg = interval_svg("path length (m)", "comm.drop_probability", &[line("case3"), line("case4")]).unwrap();
+        let doc = roxmltree::Document::parse(&svg).unwrap();
+        // The y ticks lie around the data, not down to 0.
+        let ticks: Vec<f64> = doc.descendants().filter_map(|n| n.text()?.trim().parse::<f64>().ok()).collect();
+        let ys: Vec<f64> = ticks.iter().copied().filter(|v| *v > 1.0).collect();
+        assert!(!ys.is_empty() && ys.iter().all(|y| (151.0..152.0).contains(y)), "{ticks:?}");
+        // Two lines of equal values: their points side by side, four dots at four places.
+        let mut cx: Vec<String> = doc
+            .descendants()
+            .filter(|n| n.has_tag_name("circle"))
+            .filter_map(|n| n.attribute("cx").map(String::from))
+            .collect();
+        cx.sort();
+        cx.dedup();
+        assert_eq!(cx.len(), 4, "{cx:?}");
     }
 
     #[test]

@@ -101,6 +101,9 @@ pub struct RunEntry {
     /// Its seed, likewise.
     #[serde(default)]
     pub seed: u64,
+    /// Its grid point, `KEY=VALUE` per `--grid` axis (the merged tables' axis columns).
+    #[serde(default)]
+    pub point: Vec<String>,
 }
 
 /// `shard.json`: what a shard ran, of which sweep, with which program.
@@ -153,6 +156,7 @@ pub fn select(tasks: &[Task], shard: Shard) -> (Vec<Task>, ShardFile) {
                 dir: t.dir.clone(),
                 scenario: t.scenario.name.clone(),
                 seed: t.scenario.seed,
+                point: t.point.clone(),
             })
             .collect(),
     };
@@ -164,8 +168,8 @@ pub fn select(tasks: &[Task], shard: Shard) -> (Vec<Task>, ShardFile) {
 #[error("{0}")]
 pub struct MergeError(pub String);
 
-/// The merged sweep: every run's (label, directory, summary) in the sweep's order.
-pub type Merged = Vec<(String, PathBuf, swarm_world::record::Summary)>;
+/// The merged sweep: every run's (entry, directory, summary) in the sweep's order.
+pub type Merged = Vec<(RunEntry, PathBuf, swarm_world::record::Summary)>;
 
 /// Reads the shard directories and checks that they are shards of one sweep,
 /// by one program, that every shard is there once, and that every run of the
@@ -246,7 +250,7 @@ pub fn merge(dirs: &[PathBuf]) -> Result<Merged> {
             [(dir, entry)] => match read_summary(dir) {
                 // The summary must be this run's, not one copied or left from another.
                 Some(s) if s.scenario == entry.scenario && s.seed == entry.seed => {
-                    merged.push((entry.label.clone(), dir.clone(), s))
+                    merged.push((RunEntry::clone(entry), dir.clone(), s))
                 }
                 Some(s) => missing.push(format!(
                     "run {i} ({}): its summary.json is of {} seed {}, not {} seed {}",

@@ -76,6 +76,13 @@ pub struct StudyTask {
     pub range_m: f64,
 }
 
+/// `x` to 12 significant digits, in its shortest form: a switching probability worked out in
+/// floating point (0.025000000000000005) names its runs' directories as the number it means
+/// (0.025). Far finer than any loss rate a study can resolve.
+fn decimal(x: f64) -> String {
+    format!("{x:.11e}").parse::<f64>().map_or_else(|_| x.to_string(), |r| r.to_string())
+}
+
 /// Every run of the study and notes for the user (points skipped and why).
 pub fn tasks(
     files: &[std::path::PathBuf],
@@ -147,8 +154,8 @@ pub fn tasks(
                 "comm.burst=true".into(),
                 "comm.drop_probability=0".into(),
                 "comm.burst_loss=1".into(),
-                format!("comm.burst_exit={exit}"),
-                format!("comm.burst_enter={enter}"),
+                format!("comm.burst_exit={}", decimal(exit)),
+                format!("comm.burst_enter={}", decimal(enter)),
             ];
             add(f, axes, Series::Burst, Some(p), &mut out)?;
         }
@@ -195,8 +202,10 @@ pub struct Point {
     pub violated: usize,
     /// Mean and 95 % half-width of the path length, m.
     pub path: (f64, f64),
-    /// Of the main robot's estimation RMSE, m.
+    /// Of the main robot's estimation RMSE over the episode, m.
     pub rmse: (f64, f64),
+    /// Of its RMSE once it fused its first peer reading (`estimation_rmse_settled_m`), m.
+    pub rmse_settled: (f64, f64),
     /// Of the NEES (2 when consistent).
     pub nees: (f64, f64),
     /// Of the fraction of steps with the truth outside the 2-sigma ellipse (0.135 when consistent).
@@ -214,7 +223,7 @@ impl Point {
 
 /// Groups the runs by point, in task order.
 pub fn points(tasks: &[StudyTask], results: &[Option<Summary>]) -> Vec<Point> {
-    type Acc = (Point, [Vec<f64>; 5]);
+    type Acc = (Point, [Vec<f64>; 6]);
     let mut out: Vec<Acc> = Vec::new();
     for (t, r) in tasks.iter().zip(results) {
         let name = &t.task.scenario.name;
@@ -240,6 +249,7 @@ pub fn points(tasks: &[StudyTask], results: &[Option<Summary>]) -> Vec<Point> {
                     violated: 0,
                     path: nan,
                     rmse: nan,
+                    rmse_settled: nan,
                     nees: nan,
                     outside: nan,
                     min_distance: nan,
@@ -260,6 +270,7 @@ pub fn points(tasks: &[StudyTask], results: &[Option<Summary>]) -> Vec<Point> {
                     s.estimation_nees,
                     s.estimation_outside_2sigma,
                     s.min_distance_m,
+                    s.estimation_rmse_settled_m,
                 ];
                 for (x, v) in xs.iter_mut().zip(values) {
                     if v.is_finite() {
@@ -276,6 +287,7 @@ pub fn points(tasks: &[StudyTask], results: &[Option<Summary>]) -> Vec<Point> {
             nees: mean_ci(&xs[2]),
             outside: mean_ci(&xs[3]),
             min_distance: mean_ci(&xs[4]),
+            rmse_settled: mean_ci(&xs[5]),
             ..p
         })
         .collect()
@@ -312,11 +324,20 @@ fn rate_cell(p: &Point) -> String {
     if r.is_nan() { "-".into() } else { format!("{}/{} = {r:.2} ({lo:.2}-{hi:.2})", p.violated, p.n) }
 }
 
-const HEADER: &str = "| violated (95 % Wilson) | path (m) | RMSE (m) | NEES | outside 2-sigma |";
-const RULE: &str = "|---|---|---|---|---|";
+const HEADER: &str =
+    "| violated (95 % Wilson) | path (m) | RMSE (m) | RMSE after the first peer reading (m) | NEES | outside 2-sigma |";
+const RULE: &str = "|---|---|---|---|---|---|";
 
 fn metric_cells(p: &Point) -> String {
-    format!("| {} | {} | {} | {} | {} |", rate_cell(p), pm(p.path, 1), pm(p.rmse, 2), pm(p.nees, 2), pm(p.outside, 3))
+    format!(
+        "| {} | {} | {} | {} | {} | {} |",
+        rate_cell(p),
+        pm(p.path, 1),
+        pm(p.rmse, 2),
+        pm(p.rmse_settled, 2),
+        pm(p.nees, 2),
+        pm(p.outside, 3)
+    )
 }
 
 /// A table of a series against its i.i.d. baseline: for each point, `row` gives its leading
@@ -348,7 +369,13 @@ fn comparison<'a>(
 
 /// The study's tables (Markdown), per scenario.
 pub fn report(points: &[Point]) -> String {
-    let mut md = String::new();
+    let mut md = String::from(
+        "Two estimation errors of the main robot: *RMSE* over the whole episode, and *RMSE after the first \
+         peer reading*, from the step at which it first fused another robot's reading (from step 0 when it \
+         has no peers). A main robot that cannot place the obstacle alone is tens of metres off until its \
+         peers' readings arrive, so a delay of d steps raises the episode's RMSE by those first d steps \
+         even when the estimate is as good as the clean link's afterwards.\n\n",
+    );
     for name in scenarios(points) {
         let of = |s: Series| points.iter().filter(move |p| p.scenario == name && p.series == s);
         let _ = writeln!(md, "## {name}\n");
@@ -420,13 +447,13 @@ pub fn report(points: &[Point]) -> String {
 /// Every point as CSV: rates as fractions with their Wilson interval, means with 95 % half-widths.
 pub fn csv(points: &[Point]) -> String {
     let mut csv = String::from(
-        "scenario,series,loss,delay_steps,range_m,n,failed,violated,violation_rate,violation_lo,violation_hi,path_m,path_ci95,rmse_m,rmse_ci95,nees,nees_ci95,outside_2sigma,outside_2sigma_ci95,min_distance_m,min_distance_ci95\n",
+        "scenario,series,loss,delay_steps,range_m,n,failed,violated,violation_rate,violation_lo,violation_hi,path_m,path_ci95,rmse_m,rmse_ci95,rmse_settled_m,rmse_settled_ci95,nees,nees_ci95,outside_2sigma,outside_2sigma_ci95,min_distance_m,min_distance_ci95\n",
     );
     for p in points {
         let (r, lo, hi) = p.rate();
         let _ = writeln!(
             csv,
-            "{},{},{},{},{},{},{},{},{r},{lo},{hi},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{r},{lo},{hi},{},{},{},{},{},{},{},{},{},{},{},{}",
             p.scenario,
             p.series.name(),
             p.loss,
@@ -439,6 +466,8 @@ pub fn csv(points: &[Point]) -> String {
             p.path.1,
             p.rmse.0,
             p.rmse.1,
+            p.rmse_settled.0,
+            p.rmse_settled.1,
             p.nees.0,
             p.nees.1,
             p.outside.0,
@@ -474,7 +503,12 @@ pub fn write_figures(points: &[Point], out: &std::path::Path) -> anyhow::Result<
         let panels = [
             HeatPanel { title: "margin-violation rate", values: grid(&|p| p.rate().0), digits: 2 },
             HeatPanel { title: "path length (m)", values: grid(&|p| p.path.0), digits: 1 },
-            HeatPanel { title: "estimation RMSE (m)", values: grid(&|p| p.rmse.0), digits: 1 },
+            HeatPanel { title: "estimation RMSE, episode (m)", values: grid(&|p| p.rmse.0), digits: 1 },
+            HeatPanel {
+                title: "RMSE after the first peer reading (m)",
+                values: grid(&|p| p.rmse_settled.0),
+                digits: 1,
+            },
         ];
         let xl: Vec<String> = losses.iter().map(|l| l.to_string()).collect();
         let yl: Vec<String> = delays.iter().map(|d| d.to_string()).collect();
@@ -509,7 +543,8 @@ pub fn write_figures(points: &[Point], out: &std::path::Path) -> anyhow::Result<
         let panels = vec![
             ("margin-violation rate (Wilson 95 %)", metric(&|p| p.rate())),
             ("path length (m)", metric(&|p| ci(p.path))),
-            ("estimation RMSE (m)", metric(&|p| ci(p.rmse))),
+            ("estimation RMSE, episode (m)", metric(&|p| ci(p.rmse))),
+            ("RMSE after the first peer reading (m)", metric(&|p| ci(p.rmse_settled))),
         ];
         let path = out.join(format!("curves-{name}.svg"));
         write_band_curves(
@@ -548,5 +583,21 @@ mod tests {
         assert!(ts.iter().filter(|t| t.series == Series::Alone).all(|t| t.task.scenario.observers.is_empty()));
         let dirs: std::collections::HashSet<&str> = ts.iter().map(|t| t.task.dir.as_str()).collect();
         assert_eq!(dirs.len(), ts.len(), "every run has its own directory");
+    }
+
+    #[test]
+    fn burst_directories_name_their_switching_probabilities_without_float_noise() {
+        let f = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/case4.toml"));
+        let g = Grid { losses: vec![0.2, 0.5, 0.8], delays: vec![0], ranges: vec![], burst_length: 10.0 };
+        let (ts, _) = tasks(&[f], &g, &[0]).unwrap();
+        let bursts: Vec<&str> = ts.iter().filter(|t| t.series == Series::Burst).map(|t| t.task.dir.as_str()).collect();
+        assert_eq!(bursts.len(), 3);
+        // 0.2 * 0.1 / 0.8 is 0.025000000000000005 in floating point.
+        assert!(bursts[0].contains("comm.burst_enter=0.025-"), "{bursts:?}");
+        assert!(bursts.iter().all(|d| d.len() < 120 && !d.contains("0000000")), "{bursts:?}");
+        assert_eq!(
+            (decimal(0.1), decimal(0.4), decimal(1.0 / 3.0)),
+            ("0.1".into(), "0.4".into(), "0.333333333333".into())
+        );
     }
 }

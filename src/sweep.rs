@@ -98,6 +98,11 @@ pub fn tasks(
         }
         let stem: String =
             label.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.=".contains(c) { c } else { '_' }).collect();
+        let mut base = base.clone();
+        // Figures and replay pages name the grid point.
+        if base.output.label.is_empty() {
+            base.output.label = p.join(" ");
+        }
         for &seed in seeds {
             out.push(Task {
                 label: label.clone(),
@@ -136,9 +141,11 @@ fn grid_values(values: &str) -> Vec<&str> {
 /// Runs every task, `jobs` at a time, writing each run's outputs under
 /// `out/<task.dir>/`. A run whose directory already holds the outputs of the
 /// same resolved scenario is not run again (resumable sweeps). One failed run
-/// is recorded and does not stop the others. Results come back in task order.
-pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> Vec<anyhow::Result<Summary>> {
+/// is recorded and does not stop the others. Results come back in task order, with the
+/// number of runs whose outputs were kept from before.
+pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> (Vec<anyhow::Result<Summary>>, usize) {
     let next = Mutex::new(0usize);
+    let kept = std::sync::atomic::AtomicUsize::new(0);
     let results: Mutex<Vec<Option<anyhow::Result<Summary>>>> = Mutex::new((0..tasks.len()).map(|_| None).collect());
     let bar = indicatif::ProgressBar::new(tasks.len() as u64);
     bar.set_style(
@@ -161,13 +168,14 @@ pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> 
                         break;
                     }
                     let dir = out.join(&t.dir);
-                    let r = finished(&dir, &t.scenario).map(Ok).unwrap_or_else(|| {
-                        if multi_process {
-                            crate::launch::run_multi_process(&t.scenario, &dir).map(|o| o.summary)
-                        } else {
-                            run_to_dir(&t.scenario, &dir).map(|o: Outcome| o.summary)
+                    let r = match finished(&dir, &t.scenario) {
+                        Some(s) => {
+                            kept.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                            Ok(s)
                         }
-                    });
+                        None if multi_process => crate::launch::run_multi_process(&t.scenario, &dir).map(|o| o.summary),
+                        None => run_to_dir(&t.scenario, &dir).map(|o: Outcome| o.summary),
+                    };
                     let r = r.with_context(|| format!("{} seed {}", t.label, t.scenario.seed));
                     if let Err(e) = &r {
                         // A hidden bar (stderr not a terminal) drops println: say it plainly.
@@ -184,12 +192,24 @@ pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> 
         }
     });
     bar.finish();
-    results
+    let results = results
         .into_inner()
         .expect("sweep results poisoned")
         .into_iter()
-        .map(|r| r.unwrap_or_else(|| Err(anyhow::anyhow!("not run: the sweep was interrupted"))))
-        .collect()
+        .map(|r| r.unwrap_or_else(|| Err(anyhow::Error::new(NotRun))))
+        .collect();
+    (results, kept.into_inner())
+}
+
+/// What a sweep did, in one line: its runs, those kept from before, run, failed and not run.
+pub fn tally(results: &[anyhow::Result<Summary>], kept: usize) -> String {
+    let not_run = results.iter().filter(|r| matches!(fate(r), Fate::NotRun)).count();
+    let failed = results.iter().filter(|r| matches!(fate(r), Fate::Failed)).count();
+    format!(
+        "{} runs: {kept} kept from before, {} run ({failed} failed), {not_run} not run",
+        results.len(),
+        results.len() - kept - not_run
+    )
 }
 
 /// The summary of a finished run of exactly this scenario by this build, if `dir` holds one.
@@ -208,15 +228,59 @@ fn finished(dir: &Path, s: &Scenario) -> Option<Summary> {
     summary.complete.then_some(summary)
 }
 
+/// A run that an interrupted sweep never started: counted apart from the runs that failed.
+#[derive(Debug, thiserror::Error)]
+#[error("not run: the sweep was interrupted")]
+pub struct NotRun;
+
+/// One run as the sweep's tables see it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunRow {
+    /// Scenario name plus grid assignment: the run's row of the summary table.
+    pub label: String,
+    /// Its directory: under the sweep's output directory, or as given to `swarm sweep merge`.
+    pub dir: String,
+    /// Its grid point, `KEY=VALUE` per `--grid` axis.
+    pub point: Vec<String>,
+    /// Its seed.
+    pub seed: u64,
+}
+
+impl From<&Task> for RunRow {
+    fn from(t: &Task) -> Self {
+        RunRow { label: t.label.clone(), dir: t.dir.clone(), point: t.point.clone(), seed: t.scenario.seed }
+    }
+}
+
+/// What became of one run.
+#[derive(Debug, Clone, Copy)]
+enum Fate<'a> {
+    Done(&'a Summary),
+    Failed,
+    NotRun,
+}
+
+fn fate(r: &anyhow::Result<Summary>) -> Fate<'_> {
+    match r {
+        Ok(s) => Fate::Done(s),
+        Err(e) if e.downcast_ref::<NotRun>().is_some() => Fate::NotRun,
+        Err(_) => Fate::Failed,
+    }
+}
+
 /// Statistics of one grid point over its seeds.
 #[derive(Debug, Clone)]
 pub struct GroupStats {
     /// Scenario name plus grid assignment.
     pub label: String,
+    /// Its grid point, `KEY=VALUE` per axis.
+    pub point: Vec<String>,
     /// Runs that finished.
     pub n: usize,
     /// Runs that failed (no summary).
     pub failed: usize,
+    /// Runs an interrupted sweep never started.
+    pub not_run: usize,
     /// Runs whose true minimum distance fell below D.
     pub violated: usize,
     /// Runs that reached the goal.
@@ -238,23 +302,27 @@ pub const METRICS: [(&str, Metric); 6] = [
     ("mpc_solve_us_median", |s| Some(s.mpc_solve_us.median)),
 ];
 
-/// Groups `rows` (task label, summary or None for a failed run) by label, in first-seen order.
-pub fn group_stats(rows: &[(String, Option<Summary>)]) -> Vec<GroupStats> {
-    let mut labels: Vec<&str> = Vec::new();
-    for (label, _) in rows {
-        if !labels.contains(&label.as_str()) {
-            labels.push(label);
+/// Groups the runs by label, in first-seen order.
+pub fn group_stats(runs: &[RunRow], results: &[anyhow::Result<Summary>]) -> Vec<GroupStats> {
+    let mut labels: Vec<&RunRow> = Vec::new();
+    for r in runs {
+        if !labels.iter().any(|l| l.label == r.label) {
+            labels.push(r);
         }
     }
     labels
         .into_iter()
-        .map(|label| {
-            let of_label = || rows.iter().filter(move |(l, _)| l == label);
-            let rs: Vec<&Summary> = of_label().filter_map(|(_, s)| s.as_ref()).collect();
+        .map(|first| {
+            let fates: Vec<Fate> =
+                runs.iter().zip(results).filter(|(r, _)| r.label == first.label).map(|(_, r)| fate(r)).collect();
+            let rs: Vec<&Summary> =
+                fates.iter().filter_map(|f| if let Fate::Done(s) = f { Some(*s) } else { None }).collect();
             GroupStats {
-                label: label.to_string(),
+                label: first.label.clone(),
+                point: first.point.clone(),
                 n: rs.len(),
-                failed: of_label().filter(|(_, s)| s.is_none()).count(),
+                failed: fates.iter().filter(|f| matches!(f, Fate::Failed)).count(),
+                not_run: fates.iter().filter(|f| matches!(f, Fate::NotRun)).count(),
                 violated: rs.iter().filter(|s| s.margin_violated).count(),
                 reached: rs.iter().filter(|s| s.reached_goal).count(),
                 metrics: METRICS
@@ -266,6 +334,38 @@ pub fn group_stats(rows: &[(String, Option<Summary>)]) -> Vec<GroupStats> {
         .collect()
 }
 
+/// The grid's axes (`--grid` keys), in first-seen order.
+fn axes(points: &[&[String]]) -> Vec<String> {
+    let mut keys: Vec<String> = Vec::new();
+    for a in points.iter().flat_map(|p| p.iter()) {
+        let key = a.split_once('=').map_or(a.as_str(), |(k, _)| k);
+        if !keys.iter().any(|k| k == key) {
+            keys.push(key.to_string());
+        }
+    }
+    keys
+}
+
+/// The value of `axis` at `point` as a table cell: a number or boolean as written, a string
+/// without its quotes, an array or table in TOML; empty where the point has no such axis.
+fn axis_value(point: &[String], axis: &str) -> String {
+    let Some(raw) = point.iter().find_map(|a| a.strip_prefix(axis)?.strip_prefix('=')) else {
+        return String::new();
+    };
+    match crate::set_value(raw) {
+        toml::Value::String(s) => s,
+        toml::Value::Integer(i) => i.to_string(),
+        toml::Value::Float(f) => f.to_string(),
+        toml::Value::Boolean(b) => b.to_string(),
+        other => other.to_string(),
+    }
+}
+
+/// The axes' column names: each key, or `grid.KEY` where the key is also a column in `taken`.
+fn axis_columns(axes: &[String], taken: &[String]) -> Vec<String> {
+    axes.iter().map(|k| if taken.contains(k) { format!("grid.{k}") } else { k.clone() }).collect()
+}
+
 /// One table cell: mean ± 95% CI, or what is missing.
 fn cell(mean: f64, ci: f64) -> String {
     match (mean.is_nan(), ci.is_nan()) {
@@ -275,13 +375,17 @@ fn cell(mean: f64, ci: f64) -> String {
     }
 }
 
-/// The per-grid-point table in Markdown (mean ± 95% CI; failed runs counted, not averaged).
-pub fn summary_table(rows: &[(String, Option<Summary>)]) -> String {
+/// The per-grid-point table in Markdown (mean ± 95% CI; failed and not-run runs counted, not averaged).
+pub fn summary_table(groups: &[GroupStats]) -> String {
     let mut md = String::from(
-        "| scenario | n | failed | margin violated | reached goal | path length (m) | time to goal (s) | min distance (m) | estimation RMSE (m) | NEES | MPC median (us) |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| scenario | n | failed | not run | margin violated | reached goal | path length (m) | time to goal (s) | min distance (m) | estimation RMSE (m) | NEES | MPC median (us) |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
-    for g in group_stats(rows) {
-        let _ = write!(md, "| {} | {} | {} | {}/{} | {}/{} |", g.label, g.n, g.failed, g.violated, g.n, g.reached, g.n);
+    for g in groups {
+        let _ = write!(
+            md,
+            "| {} | {} | {} | {} | {}/{} | {}/{} |",
+            g.label, g.n, g.failed, g.not_run, g.violated, g.n, g.reached, g.n
+        );
         for (m, ci) in &g.metrics {
             let _ = write!(md, " {} |", cell(*m, *ci));
         }
@@ -290,21 +394,33 @@ pub fn summary_table(rows: &[(String, Option<Summary>)]) -> String {
     md
 }
 
-/// The same statistics as CSV: rates as fractions, then mean and CI columns.
-pub fn summary_csv(rows: &[(String, Option<Summary>)]) -> String {
-    let mut csv = String::from("scenario,n,failed,margin_violation_rate,goal_rate");
-    for (name, _) in METRICS {
-        let _ = write!(csv, ",{name}_mean,{name}_ci95");
-    }
-    csv.push('\n');
-    for g in group_stats(rows) {
+/// The same statistics as CSV: the label, one typed column per grid axis, counts, rates as
+/// fractions (with the violation rate's Wilson 95 % interval), then mean and CI columns.
+pub fn summary_csv(groups: &[GroupStats]) -> String {
+    let mut fixed: Vec<String> = ["scenario", "n", "failed", "not_run", "margin_violation_rate"]
+        .into_iter()
+        .chain(["margin_violation_lo", "margin_violation_hi", "goal_rate"])
+        .map(String::from)
+        .collect();
+    fixed.extend(METRICS.iter().flat_map(|(name, _)| [format!("{name}_mean"), format!("{name}_ci95")]));
+    let axes = axes(&groups.iter().map(|g| g.point.as_slice()).collect::<Vec<_>>());
+    let mut header = vec![fixed[0].clone()];
+    header.extend(axis_columns(&axes, &fixed));
+    header.extend(fixed[1..].iter().cloned());
+    let mut csv = header.join(",") + "\n";
+    for g in groups {
         let n = g.n.max(1) as f64;
+        let _ = write!(csv, "{}", csv_field(&g.label));
+        for a in &axes {
+            let _ = write!(csv, ",{}", csv_field(&axis_value(&g.point, a)));
+        }
+        let (_, lo, hi) = swarm_common::stats::wilson(g.violated, g.n).unwrap_or((f64::NAN, f64::NAN, f64::NAN));
         let _ = write!(
             csv,
-            "{},{},{},{},{}",
-            csv_field(&g.label),
+            ",{},{},{},{},{lo},{hi},{}",
             g.n,
             g.failed,
+            g.not_run,
             g.violated as f64 / n,
             g.reached as f64 / n
         );
@@ -316,41 +432,51 @@ pub fn summary_csv(rows: &[(String, Option<Summary>)]) -> String {
     csv
 }
 
-/// Writes a sweep's tables into `out`: `summary.md` (returned too), `summary.csv` and
-/// `runs.csv`, from its runs as (label, directory) and their results, in the sweep's order.
-pub fn write_tables(
-    out: &Path,
-    runs: &[(String, String)],
-    results: &[anyhow::Result<Summary>],
-) -> anyhow::Result<String> {
-    let rows: Vec<(String, Option<Summary>)> =
-        runs.iter().zip(results).map(|((label, _), r)| (label.clone(), r.as_ref().ok().cloned())).collect();
-    let md = summary_table(&rows);
+/// Writes a sweep's tables into `out`: `summary.md` (returned too), `summary.csv`,
+/// `runs.csv` and `summary.html`, from its runs and their results, in the sweep's order.
+/// A run's directory is relative to `out`, or absolute.
+pub fn write_tables(out: &Path, runs: &[RunRow], results: &[anyhow::Result<Summary>]) -> anyhow::Result<String> {
+    let groups = group_stats(runs, results);
+    let md = summary_table(&groups);
     let write = |name: &str, text: &str| {
         std::fs::write(out.join(name), text).with_context(|| format!("writing {}/{name}", out.display()))
     };
     write("summary.md", &md)?;
-    write("summary.csv", &summary_csv(&rows))?;
+    write("summary.csv", &summary_csv(&groups))?;
     write("runs.csv", &runs_csv(runs, results))?;
+    write("summary.html", &summary_html(runs, results, &groups, out)?)?;
     Ok(md)
 }
 
-/// One row per run (given as label and directory): its label, directory, outcome, and every
-/// summary field (nested fields joined with '_'; per-link lists left to each summary.json).
-pub fn runs_csv(runs: &[(String, String)], results: &[anyhow::Result<Summary>]) -> String {
+/// One row per run: its label, directory, outcome (`ok`, `failed: ...`, or `not run: ...`),
+/// one typed column per grid axis, and every summary field (nested fields joined with '_';
+/// per-link lists left to each summary.json).
+pub fn runs_csv(runs: &[RunRow], results: &[anyhow::Result<Summary>]) -> String {
     let flat: Vec<Option<Vec<(String, String)>>> = results
         .iter()
         .map(|r| r.as_ref().ok().and_then(|s| serde_json::to_value(s).ok()).map(|v| flatten("", &v)))
         .collect();
     let columns: Vec<String> =
         flat.iter().flatten().next().map(|f| f.iter().map(|(k, _)| k.clone()).collect()).unwrap_or_default();
-    let mut csv = format!("label,dir,outcome,{}\n", columns.join(","));
-    for (((label, dir), r), f) in runs.iter().zip(results).zip(&flat) {
-        let outcome = match r {
-            Ok(_) => "ok".to_string(),
-            Err(e) => csv_field(&format!("failed: {e:#}")),
+    let axes = axes(&runs.iter().map(|r| r.point.as_slice()).collect::<Vec<_>>());
+    let mut taken: Vec<String> = ["label", "dir", "outcome"].map(String::from).to_vec();
+    taken.extend(columns.iter().cloned());
+    let mut header = vec!["label".to_string(), "dir".into(), "outcome".into()];
+    header.extend(axis_columns(&axes, &taken));
+    header.extend(columns.iter().cloned());
+    let mut csv = header.join(",") + "\n";
+    for ((run, r), f) in runs.iter().zip(results).zip(&flat) {
+        let outcome = match (r, fate(r)) {
+            (_, Fate::Done(_)) => "ok".to_string(),
+            (Err(e), _) => {
+                csv_field(&if e.downcast_ref::<NotRun>().is_some() { e.to_string() } else { format!("failed: {e:#}") })
+            }
+            (Ok(_), _) => unreachable!("an Ok result is done"),
         };
-        let _ = write!(csv, "{},{},{outcome}", csv_field(label), csv_field(dir));
+        let _ = write!(csv, "{},{},{outcome}", csv_field(&run.label), csv_field(&run.dir));
+        for a in &axes {
+            let _ = write!(csv, ",{}", csv_field(&axis_value(&run.point, a)));
+        }
         let values: Vec<(String, String)> = f.clone().unwrap_or_default();
         for c in &columns {
             let v = values.iter().find(|(k, _)| k == c).map_or(String::new(), |(_, v)| csv_field(v));
@@ -361,22 +487,49 @@ pub fn runs_csv(runs: &[(String, String)], results: &[anyhow::Result<Summary>]) 
     csv
 }
 
-/// One line's values along an axis: (axis value, the metric of each run there).
-type AxisSamples = Vec<(String, Vec<f64>)>;
+/// One line's runs along an axis: (axis value, the summaries of its runs there).
+type AxisRuns<'a> = Vec<(String, Vec<&'a Summary>)>;
 
 /// Escapes text for HTML.
 fn html_escape(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
 }
 
-/// `summary.html`: the summary table, each row linking to its runs' replay
-/// pages (those that have one), and one figure per metric and grid axis:
-/// the metric's mean with its 95 % interval against the axis, one line per
-/// scenario and combination of the other axes. Self-contained: no script, no network.
-pub fn summary_html(tasks: &[Task], results: &[anyhow::Result<Summary>], out: &Path) -> anyhow::Result<String> {
-    let rows: Vec<(String, Option<Summary>)> =
-        tasks.iter().zip(results).map(|(t, r)| (t.label.clone(), r.as_ref().ok().cloned())).collect();
-    let groups = group_stats(&rows);
+/// A figure's quantity: its title and how its points are estimated from the runs there.
+type Estimator = (&'static str, fn(&[&Summary]) -> Option<(f64, f64, f64)>);
+
+/// The figures of `summary.html`: the margin-violation rate with its Wilson interval, then each
+/// [`METRICS`] entry's mean with its 95 % interval.
+fn estimators() -> Vec<Estimator> {
+    fn rate(rs: &[&Summary]) -> Option<(f64, f64, f64)> {
+        swarm_common::stats::wilson(rs.iter().filter(|s| s.margin_violated).count(), rs.len())
+    }
+    fn mean_of<const I: usize>(rs: &[&Summary]) -> Option<(f64, f64, f64)> {
+        let xs: Vec<f64> = rs.iter().filter_map(|s| (METRICS[I].1)(s)).collect();
+        let (m, ci) = mean_ci(&xs);
+        (!xs.is_empty()).then_some((m, m - ci, m + ci))
+    }
+    vec![
+        ("margin-violation rate (95 % Wilson)", rate),
+        (METRICS[0].0, mean_of::<0>),
+        (METRICS[1].0, mean_of::<1>),
+        (METRICS[2].0, mean_of::<2>),
+        (METRICS[3].0, mean_of::<3>),
+        (METRICS[4].0, mean_of::<4>),
+        (METRICS[5].0, mean_of::<5>),
+    ]
+}
+
+/// `summary.html`: the summary table, each row linking to its runs' replay pages (those that
+/// have one), and one figure per quantity and grid axis: its estimate with its 95 % interval
+/// against the axis, one line per scenario and combination of the other axes. Self-contained:
+/// no script, no network.
+pub fn summary_html(
+    runs: &[RunRow],
+    results: &[anyhow::Result<Summary>],
+    groups: &[GroupStats],
+    out: &Path,
+) -> anyhow::Result<String> {
     let mut html = String::from(
         "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>swarm sweep</title>\n<style>\n\
          body { font: 14px/1.4 system-ui, sans-serif; margin: 16px; color: #1a1a1a; }\n\
@@ -389,21 +542,22 @@ pub fn summary_html(tasks: &[Task], results: &[anyhow::Result<Summary>], out: &P
     let _ = writeln!(
         html,
         "<p>{} runs in {} groups; mean &plusmn; 95 % confidence interval over the seeds. Each run links to its replay page.</p>",
-        tasks.len(),
+        runs.len(),
         groups.len()
     );
-    html.push_str("<div style=\"overflow-x: auto\">\n<table>\n<tr><th>scenario</th><th>n</th><th>failed</th><th>margin violated</th><th>reached goal</th>");
+    html.push_str("<div style=\"overflow-x: auto\">\n<table>\n<tr><th>scenario</th><th>n</th><th>failed</th><th>not run</th><th>margin violated</th><th>reached goal</th>");
     for (name, _) in METRICS {
         let _ = write!(html, "<th>{}</th>", html_escape(name));
     }
     html.push_str("<th>runs</th></tr>\n");
-    for g in &groups {
+    for g in groups {
         let _ = write!(
             html,
-            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}/{}</td><td>{}/{}</td>",
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}/{}</td><td>{}/{}</td>",
             html_escape(&g.label),
             g.n,
             g.failed,
+            g.not_run,
             g.violated,
             g.n,
             g.reached,
@@ -413,56 +567,47 @@ pub fn summary_html(tasks: &[Task], results: &[anyhow::Result<Summary>], out: &P
             let _ = write!(html, "<td>{}</td>", html_escape(&cell(*m, *ci)));
         }
         html.push_str("<td class=\"runs\">");
-        for t in tasks.iter().filter(|t| t.label == g.label) {
-            if out.join(&t.dir).join("replay.html").is_file() {
-                let _ = write!(html, "<a href=\"{}/replay.html\">seed {}</a>", html_escape(&t.dir), t.scenario.seed);
+        for r in runs.iter().filter(|r| r.label == g.label) {
+            let dir = out.join(&r.dir);
+            if dir.join("replay.html").is_file() {
+                let _ = write!(html, "<a href=\"{}/replay.html\">seed {}</a>", html_escape(&r.dir), r.seed);
             }
         }
         html.push_str("</td></tr>\n");
     }
     html.push_str("</table>\n</div>\n");
-    // One figure per metric and axis.
-    let axes: Vec<String> = {
-        let mut keys: Vec<String> = Vec::new();
-        for t in tasks {
-            for a in &t.point {
-                let key = a.split_once('=').map_or(a.as_str(), |(k, _)| k).to_string();
-                if !keys.contains(&key) {
-                    keys.push(key);
-                }
-            }
-        }
-        keys
-    };
+    let axes = axes(&runs.iter().map(|r| r.point.as_slice()).collect::<Vec<_>>());
     for axis in &axes {
         let _ = writeln!(html, "<h2>Against {}</h2>\n<div class=\"figures\">", html_escape(axis));
-        for (name, metric) in &METRICS {
-            // Lines: the scenario and the other axes' values; points: this axis' values.
-            let mut lines: Vec<(String, AxisSamples)> = Vec::new();
-            for (t, r) in tasks.iter().zip(results) {
-                let Ok(summary) = r else { continue };
-                let Some(v) = metric(summary) else { continue };
-                let value = t.point.iter().find_map(|a| a.strip_prefix(&format!("{axis}="))).unwrap_or("");
-                let others: Vec<&str> =
-                    t.point.iter().filter(|a| !a.starts_with(&format!("{axis}="))).map(String::as_str).collect();
-                let line = std::iter::once(t.scenario.name.as_str()).chain(others).collect::<Vec<_>>().join(" ");
-                let l = match lines.iter_mut().find(|(n, _)| *n == line) {
-                    Some(l) => l,
-                    None => {
-                        lines.push((line, Vec::new()));
-                        lines.last_mut().expect("just pushed")
-                    }
-                };
-                match l.1.iter_mut().find(|(x, _)| x == value) {
-                    Some((_, vs)) => vs.push(v),
-                    None => l.1.push((value.to_string(), vec![v])),
+        // Lines: the scenario and the other axes' values; points: this axis' values.
+        let mut lines: Vec<(String, AxisRuns)> = Vec::new();
+        for (run, r) in runs.iter().zip(results) {
+            let Ok(summary) = r else { continue };
+            let value = run.point.iter().find_map(|a| a.strip_prefix(&format!("{axis}="))).unwrap_or("");
+            let others: Vec<&str> =
+                run.point.iter().filter(|a| !a.starts_with(&format!("{axis}="))).map(String::as_str).collect();
+            let line = std::iter::once(summary.scenario.as_str()).chain(others).collect::<Vec<_>>().join(" ");
+            let l = match lines.iter_mut().find(|(n, _)| *n == line) {
+                Some(l) => l,
+                None => {
+                    lines.push((line, Vec::new()));
+                    lines.last_mut().expect("just pushed")
                 }
+            };
+            match l.1.iter_mut().find(|(x, _)| x == value) {
+                Some((_, vs)) => vs.push(summary),
+                None => l.1.push((value.to_string(), vec![summary])),
             }
+        }
+        for (title, estimate) in estimators() {
             let series: Vec<crate::plot::IntervalSeries> = lines
-                .into_iter()
-                .map(|(label, pts)| (label, pts.into_iter().map(|(x, vs)| (x, mean_ci(&vs))).collect()))
+                .iter()
+                .map(|(label, pts)| {
+                    let pts = pts.iter().filter_map(|(x, rs)| Some((x.clone(), estimate(rs)?))).collect();
+                    (label.clone(), pts)
+                })
                 .collect();
-            html.push_str(&crate::plot::interval_svg(name, axis, &series)?);
+            html.push_str(&crate::plot::interval_svg(title, axis, &series)?);
         }
         html.push_str("</div>\n");
     }
@@ -505,6 +650,20 @@ mod tests {
         let (t, _) = tasks(&[cfg], &["main.goal=[0,0],[10,0]".to_string()], &[0]).unwrap();
         let goals: Vec<[f64; 2]> = t.iter().map(|t| t.scenario.main.goal).collect();
         assert_eq!(goals, vec![[0.0, 0.0], [10.0, 0.0]]);
+    }
+
+    #[test]
+    fn axis_columns_hold_typed_values_and_never_shadow_a_summary_field() {
+        let point = ["mpc.alpha=1.5", "planner.coordination=joint", "comm.burst=true", "main.goal=[0,0]", "x=\"a,b\""]
+            .map(String::from);
+        let values: Vec<String> = ["mpc.alpha", "planner.coordination", "comm.burst", "main.goal", "x", "seed"]
+            .iter()
+            .map(|a| axis_value(&point, a))
+            .collect();
+        assert_eq!(values, ["1.5", "joint", "true", "[0, 0]", "a,b", ""]);
+        let axes = axes(&[&point[..2], &["dt=0.05".to_string()]]);
+        assert_eq!(axes, ["mpc.alpha", "planner.coordination", "dt"]);
+        assert_eq!(axis_columns(&axes, &["dt".to_string()]), ["mpc.alpha", "planner.coordination", "grid.dt"]);
     }
 
     #[test]

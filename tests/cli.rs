@@ -325,6 +325,15 @@ fn sweep_writes_tables_and_resumes_without_rerunning() {
     assert_eq!(summary.lines().count(), 1 + 2);
     let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(md.contains("case2 mpc.alpha=0") && md.contains("case2 mpc.alpha=1"), "{md}");
+    // One column per grid axis, holding the axis' value (not the label's "KEY=VALUE").
+    for (table, rows) in [(&runs, 6), (&summary, 2)] {
+        let header: Vec<&str> = table.lines().next().unwrap().split(',').collect();
+        let col = header.iter().position(|h| *h == "mpc.alpha").unwrap_or_else(|| panic!("no mpc.alpha in {header:?}"));
+        let mut values: Vec<&str> = table.lines().skip(1).map(|l| l.split(',').nth(col).unwrap()).collect();
+        assert_eq!(values.len(), rows);
+        values.dedup();
+        assert_eq!(values, ["0", "1"], "{table}");
+    }
     // Simulate an interrupted sweep: one run lost, one left half-written (no summary.json).
     let dirs: Vec<_> =
         std::fs::read_dir(&out).unwrap().flatten().filter(|e| e.path().is_dir()).map(|e| e.path()).collect();
@@ -389,6 +398,20 @@ fn interrupted_sweep_resumes_with_the_same_tables() {
         .map(|e| (e.path(), std::fs::metadata(e.path().join("summary.json")).unwrap().modified().unwrap()))
         .collect();
     assert!(finished.len() < 6, "the interrupt came too late to test anything");
+    // The runs it never started are counted as not run, not as failed, in every table.
+    let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
+    let (header, row) = (csv.lines().next().unwrap(), csv.lines().nth(1).unwrap());
+    let cell = |name: &str| row.split(',').nth(header.split(',').position(|h| h == name).unwrap()).unwrap().to_string();
+    let (n, failed, not_run): (usize, usize, usize) =
+        (cell("n").parse().unwrap(), cell("failed").parse().unwrap(), cell("not_run").parse().unwrap());
+    assert_eq!((failed, n + not_run), (0, 6), "{csv}");
+    assert!(not_run > 0, "{csv}");
+    let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(md.contains(&format!("| case3 | {n} | 0 | {not_run} |")), "{md}");
+    let html = std::fs::read_to_string(out.join("summary.html")).unwrap();
+    assert!(html.contains(&format!("<td>case3</td><td>{n}</td><td>0</td><td>{not_run}</td>")), "{html}");
+    let runs = std::fs::read_to_string(out.join("runs.csv")).unwrap();
+    assert_eq!(runs.lines().filter(|l| l.contains(",not run: the sweep was interrupted")).count(), not_run, "{runs}");
     assert!(sweep(&out).status().unwrap().success());
     for (p, m) in &finished {
         assert_eq!(std::fs::metadata(p.join("summary.json")).unwrap().modified().unwrap(), *m, "{p:?} was run again");
@@ -881,4 +904,109 @@ fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit()
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr_of(&o).contains("output.mpc_steps[0] = 400"), "{}", stderr_of(&o));
+}
+
+#[test]
+fn a_goal_at_the_start_is_refused_alike_in_every_mode() {
+    let d = tmp("goal-at-start");
+    for mode in [&["--in-process"][..], &[], &["--transport", "zenoh"]] {
+        let o = swarm()
+            .args(["run", "--set", "main.goal=[150,0]", "--out"])
+            .arg(d.join("run"))
+            .args(mode)
+            .output()
+            .unwrap();
+        let err = stderr_of(&o);
+        assert_eq!(o.status.code(), Some(2), "{mode:?}: {err}");
+        assert!(err.contains("main.goal = [150.0, 0.0]") && err.contains("goal_tolerance"), "{mode:?}: {err}");
+        assert!(!d.join("run").exists(), "{mode:?}: a refused run wrote outputs");
+    }
+}
+
+#[test]
+fn a_link_setting_in_a_scenario_without_links_is_warned_about() {
+    let d = tmp("inert");
+    let run = |sets: &[&str]| {
+        let mut c = swarm();
+        c.args(["run", "configs/case2.toml", "--in-process", "--set", "max_steps=3", "--out"]).arg(d.join("r"));
+        for s in sets {
+            c.args(["--set", s]);
+        }
+        c.output().unwrap()
+    };
+    let o = run(&["comm.drop_probability=0.3"]);
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let err = stderr_of(&o);
+    assert!(
+        err.contains("warning: comm.drop_probability cannot change this run") && err.contains("no observers"),
+        "{err}"
+    );
+    let o = run(&["mpc.alpha=2"]);
+    assert!(o.status.success() && !stderr_of(&o).contains("warning"), "{}", stderr_of(&o));
+}
+
+/// Every file of a directory with its bytes.
+fn snapshot(dir: &Path) -> Vec<(std::ffi::OsString, Vec<u8>)> {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().is_file())
+        .map(|e| (e.file_name(), std::fs::read(e.path()).unwrap()))
+        .collect();
+    files.sort();
+    files
+}
+
+#[test]
+fn overlaid_runs_are_told_apart_by_their_overrides_and_leave_the_runs_as_they_were() {
+    let d = tmp("overlay");
+    let (a, b) = (d.join("a"), d.join("b"));
+    for (dir, extra) in [(&a, None), (&b, Some("comm.drop_probability=0.3"))] {
+        let mut c = swarm();
+        c.args(["run", "--in-process", "--set", "max_steps=5", "--out"]).arg(dir);
+        if let Some(set) = extra {
+            c.args(["--set", set]);
+        }
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", stderr_of(&o));
+    }
+    // The replay page's title names what the run changed.
+    let page = std::fs::read_to_string(b.join("replay.html")).unwrap();
+    assert!(page.contains(r#""label":"max_steps=5 comm.drop_probability=0.3""#), "no label in b's replay page");
+    let before = (snapshot(&a), snapshot(&b));
+    // Several runs need their own output directory ...
+    let o = swarm().arg("plot").arg(&a).arg(&b).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr_of(&o));
+    assert!(stderr_of(&o).contains("--out"), "{}", stderr_of(&o));
+    // ... and leave the runs' own files as they were.
+    let overlay = d.join("overlay");
+    let o = swarm().arg("plot").arg(&a).arg(&b).arg("--out").arg(&overlay).output().unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    assert!(before == (snapshot(&a), snapshot(&b)), "plotting an overlay changed a run's files");
+    let legend = std::fs::read_to_string(overlay.join("trajectories.svg")).unwrap();
+    assert!(legend.contains("case4 seed 0 (max_steps=5)"), "a's legend entry");
+    assert!(legend.contains("case4 seed 0 (max_steps=5 comm.drop_probability=0.3)"), "b's legend entry");
+    assert!(!overlay.join("replay.html").exists(), "an overlay has no replay page of its own");
+}
+
+#[test]
+fn a_sweep_says_where_its_outputs_are_and_what_it_kept_and_ran_without_a_terminal() {
+    let d = tmp("sweep-tally");
+    let out = d.join("sw");
+    let run = || {
+        swarm()
+            .args(["sweep", "configs/case2.toml", "--seeds", "0..2", "--grid", "max_steps=5", "--jobs", "1", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let o = run();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let err = stderr_of(&o);
+    assert!(
+        err.contains(&format!("{}: 2 runs: 0 kept from before, 2 run (0 failed), 0 not run", out.display())),
+        "{err}"
+    );
+    let o = run();
+    assert!(stderr_of(&o).contains("2 runs: 2 kept from before, 0 run (0 failed), 0 not run"), "{}", stderr_of(&o));
 }

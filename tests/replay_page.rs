@@ -117,7 +117,7 @@ fn plot_writes_the_page_again_from_the_run_directory() {
 }
 
 #[test]
-fn a_sweep_summary_page_links_every_run_and_plots_every_metric_against_every_axis() {
+fn a_sweep_summary_page_links_every_run_and_plots_the_rate_and_every_metric_against_every_axis() {
     let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sweep-summary");
     let _ = std::fs::remove_dir_all(&out);
     let st = swarm()
@@ -138,8 +138,10 @@ fn a_sweep_summary_page_links_every_run_and_plots_every_metric_against_every_axi
     for l in &links {
         assert!(out.join(l).is_file(), "{l} does not exist");
     }
-    // Six metrics against each of the two axes, each a figure with its error bars.
-    assert_eq!(html.matches("<svg").count(), 2 * 6);
+    // The margin-violation rate and six metrics against each of the two axes, each a figure
+    // with its error bars.
+    assert_eq!(html.matches("<svg").count(), 2 * 7);
+    assert_eq!(html.matches("margin-violation rate (95 % Wilson)").count(), 2);
     assert!(
         html.contains("<h2>Against comm.drop_probability</h2>") && html.contains("<h2>Against comm.delay_steps</h2>")
     );

@@ -377,6 +377,34 @@ fn a_lost_observer_is_dropped_at_its_step_in_both_modes_with_continue() {
 }
 
 #[test]
+fn a_robot_whose_process_ends_is_dropped_at_once_for_the_same_reason_in_both_modes() {
+    let d = tmp("ended");
+    // A minute's barrier: only noticing the process's end makes the multi-process run quick.
+    let f = failing_case4(&d, "ended", 2, 10, "continue");
+    let text = std::fs::read_to_string(&f).unwrap().replace("barrier_timeout_ms = 1000", "barrier_timeout_ms = 60000");
+    std::fs::write(&f, text).unwrap();
+    let mut lost = Vec::new();
+    for mode in ["multi-process", "in-process"] {
+        let out = d.join(mode);
+        let mut args = vec!["run", f.to_str().unwrap()];
+        if mode == "in-process" {
+            args.push("--in-process");
+        }
+        let started = Instant::now();
+        let (code, err) = Launcher::start(&args, &out).finish(Duration::from_secs(120));
+        assert_eq!(code, Some(0), "{mode}: {err}");
+        assert!(
+            started.elapsed() < Duration::from_secs(40),
+            "{mode}: took {:?}: the barrier timed out",
+            started.elapsed()
+        );
+        lost.push(summary(&out)["lost_robots"].clone());
+    }
+    assert_eq!(lost[0], lost[1], "the modes disagree on the loss");
+    assert_eq!(lost[0][0]["reason"], swarm_common::transport::ENDED, "{}", lost[0]);
+}
+
+#[test]
 fn a_lost_observer_aborts_the_run_by_default_and_the_main_robot_always_does() {
     let d = tmp("abort");
     for (name, robot, policy) in [("observer", 2, "abort"), ("main", 0, "continue")] {

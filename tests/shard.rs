@@ -78,6 +78,15 @@ fn three_shards_merged_give_the_unsharded_sweep() {
     assert_eq!(without_timing(&merged.join("summary.csv")), without_timing(&whole.join("summary.csv")));
     let runs = std::fs::read_to_string(merged.join("runs.csv")).unwrap();
     assert_eq!(runs.lines().count(), 1 + 12);
+    // The merge writes the sweep's page too, linking every run's replay page where it lies.
+    let html = std::fs::read_to_string(merged.join("summary.html")).unwrap();
+    assert_eq!(html.matches("/replay.html\">seed ").count(), 12, "replay links in the merged summary.html");
+    assert!(html.contains("<h2>Against comm.drop_probability</h2>") && html.contains("margin-violation rate"));
+    assert!(
+        String::from_utf8_lossy(&m.stdout).contains("12 runs merged into"),
+        "{}",
+        String::from_utf8_lossy(&m.stdout)
+    );
 
     // A missing shard is named, exit 2.
     let m = merge(&shards[..2], &d.join("partial"));

@@ -136,7 +136,8 @@ fn a_killed_robot_is_noticed_through_liveliness_long_before_the_barrier_timeout(
     let took = killed.elapsed();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
-    assert!(err.contains("agent-2") && err.contains("step") && err.contains("liveliness"), "{err}");
+    let blame = format!("agent-2: {} at step", swarm_common::transport::ENDED);
+    assert!(err.contains(&blame), "{err}");
     assert!(took < Duration::from_secs(10), "noticed after {took:?}, the barrier timeout is 60 s");
     // Partial outputs, marked incomplete.
     let summary: serde_json::Value =
@@ -224,8 +225,9 @@ fn a_failing_robot_is_named_and_the_others_stop_at_once() {
     );
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
-    assert!(err.contains("agent-1: process or host went away") && err.contains("step 10"), "{err}");
-    assert!(!err.contains("agent-0: process") && !err.contains("agent-2: process"), "blamed the wrong robots: {err}");
+    let blame = format!("agent-1: {} at step 10 (controls)", swarm_common::transport::ENDED);
+    assert!(err.contains(&blame), "{err}");
+    assert!(!err.contains("agent-0") && !err.contains("agent-2"), "blamed the wrong robots: {err}");
     // `continue` drops it, as in one process.
     let sets = ["runtime.inject_failures=[{robot = 2, step = 10}]", "runtime.on_observer_failure=\"continue\""];
     let mut args = vec!["run", "configs/case4.toml"];
@@ -417,4 +419,39 @@ fn a_swarm_across_two_network_namespaces_is_byte_identical_to_one_process() {
     assert!(in_process.status.success(), "{}", String::from_utf8_lossy(&in_process.stderr));
     let traj = |p: &str| std::fs::read(d.join(p).join("trajectory.csv")).unwrap();
     assert!(traj("run") == traj("in"), "the run across namespaces differs from one process");
+}
+
+#[test]
+fn a_hand_started_run_prints_each_robots_command_and_writes_figures_and_logs_without_colour() {
+    let d = dir("hand-outputs");
+    let p = port();
+    let world = start_world(&d, p, "outputs", &["max_steps=8"]);
+    let agents: Vec<Child> = (0..3).map(|id| start_agent(p, "outputs", id, &[])).collect();
+    let w = wait_output(world, Duration::from_secs(90));
+    let err = String::from_utf8_lossy(&w.stderr);
+    assert!(w.status.success(), "{err}");
+    for id in 0..3 {
+        let command = format!("swarm agent --id {id} --transport zenoh --connect tcp/127.0.0.1:{p} --key outputs");
+        assert!(err.contains(&command), "no command for robot {id} in {err}");
+    }
+    for (id, a) in agents.into_iter().enumerate() {
+        let o = wait_output(a, Duration::from_secs(30));
+        assert!(o.status.success(), "agent {id}: {}", String::from_utf8_lossy(&o.stderr));
+        let said = String::from_utf8_lossy(&o.stdout);
+        assert!(said.contains(&format!("agent-{id}: episode over after 8 steps")), "agent {id} printed {said:?}");
+    }
+    let out = d.join("run");
+    for f in ["trajectories.svg", "distance.svg", "estimate_error.svg", "replay.html", "logs/world.log"] {
+        assert!(out.join(f).is_file(), "no {f}");
+    }
+    let log = std::fs::read_to_string(out.join("logs/world.log")).unwrap();
+    assert!(log.contains("INFO") && !log.contains('\u{1b}'), "world.log: {log}");
+
+    // `swarm run --transport zenoh` names its logs as the other modes do.
+    let o = run(&["run", "--transport", "zenoh", "--set", "max_steps=5"], &d.join("local"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for name in ["world", "agent-0", "agent-1", "agent-2"] {
+        let log = std::fs::read_to_string(d.join("local/logs").join(format!("{name}.log"))).unwrap();
+        assert!(log.contains("INFO") && !log.contains('\u{1b}'), "{name}.log: {log}");
+    }
 }

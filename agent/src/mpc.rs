@@ -1017,7 +1017,7 @@ impl BarrierSolver {
     /// [`BarrierSettings::passing_classes`], when the best optimum (or the least
     /// violating point) meets the obstacle and no start ended in the other
     /// passing class ([`PassingSide`]), Phase I also runs in that class's
-    /// corridor, then its end-of-horizon hints ([`HalfPlanes`]), and the cheapest optimum
+    /// corridor, then its end-of-horizon hints (`HalfPlanes`), and the cheapest optimum
     /// wins. One iteration cap covers the whole solve. When no start reaches
     /// feasibility, the status is `Infeasible` (or `IterationLimit` when the
     /// cap stopped Phase I before it showed that) and the controls minimise the

@@ -9,7 +9,7 @@
 //! over whatever transport carries the messages, so it behaves identically in
 //! one process or many.
 //!
-//! A link parameter is declared once, in [`link_parameters!`]'s list below:
+//! A link parameter is declared once, in `link_parameters!`'s list below:
 //! the list generates the `[comm]` field, the per-link override field, the
 //! merge and the range check.
 

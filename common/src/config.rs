@@ -113,11 +113,22 @@ pub struct Output {
     /// (the exact `swarm mpc` input, warm start included): a list, or `"all"`.
     #[serde(skip_serializing_if = "StepSelection::is_empty")]
     pub mpc_steps: StepSelection,
+    /// What tells this run apart in figure legends and page titles, e.g.
+    /// `comm.drop_probability=0.3`. `swarm run --set` and sweep grid points fill it in with
+    /// their overrides when it is empty; it changes nothing else.
+    #[serde(skip_serializing_if = "String::is_empty")]
+    pub label: String,
 }
 
 impl Default for Output {
     fn default() -> Self {
-        Output { replay: true, mcap: false, particle_steps: Vec::new(), mpc_steps: StepSelection::default() }
+        Output {
+            replay: true,
+            mcap: false,
+            particle_steps: Vec::new(),
+            mpc_steps: StepSelection::default(),
+            label: String::new(),
+        }
     }
 }
 
@@ -707,6 +718,19 @@ impl Scenario {
         (0..self.robot_count() as u32).filter_map(|id| self.sensor_of(id)).collect()
     }
 
+    /// Why setting `key` (a dotted path, as `--set` takes it) cannot change this scenario's
+    /// run, if it cannot: link and planner settings with no observers (no links, no plans).
+    pub fn inert_setting(&self, key: &str) -> Option<String> {
+        let section = key.trim().split('.').next().unwrap_or_default();
+        let what = match section {
+            "comm" => "links",
+            "planner" => "observer plans",
+            _ => return None,
+        };
+        (self.robot_count() == 1)
+            .then(|| format!("{key} cannot change this run: the scenario has no observers, so no {what}"))
+    }
+
     /// Checks every range; returns all problems at once.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let mut c = Check(Vec::new());
@@ -739,6 +763,14 @@ impl Scenario {
         c.point("main.start", self.main.start);
         c.point("main.velocity", self.main.velocity);
         c.point("main.goal", self.main.goal);
+        let [dx, dy] = [self.main.goal[0] - self.main.start[0], self.main.goal[1] - self.main.start[1]];
+        // The episode ends once the main robot is within goal_tolerance: here it would end before it began.
+        if dx.hypot(dy) <= self.goal_tolerance {
+            c.0.push(format!(
+                "main.goal = {:?}: within goal_tolerance = {} m of main.start = {:?}; expected a goal farther than that from the start",
+                self.main.goal, self.goal_tolerance, self.main.start
+            ));
+        }
         if let Some(sw) = &self.swarm {
             let total = self.robot_count() + sw.observers;
             if sw.observers == 0 || total > MAX_ROBOTS {
@@ -973,6 +1005,17 @@ mod tests {
         s.expand_swarm();
         assert_eq!(s.robot_count(), MAX_ROBOTS);
         s.validate().unwrap();
+    }
+
+    #[test]
+    fn link_and_planner_settings_are_inert_without_observers_only() {
+        let mut s = Scenario { observers: vec![Default::default(); 2], ..Scenario::default() };
+        assert_eq!(s.inert_setting("comm.drop_probability"), None);
+        s.observers.clear();
+        let why = s.inert_setting("comm.drop_probability").unwrap();
+        assert!(why.contains("comm.drop_probability") && why.contains("no observers"), "{why}");
+        assert!(s.inert_setting("planner.coordination").is_some());
+        assert_eq!(s.inert_setting("mpc.alpha"), None);
     }
 
     #[test]

@@ -85,6 +85,9 @@ pub enum IpcError {
         /// The timeout, ms.
         timeout_ms: u64,
     },
+    /// Robots whose process ended while the world waited for them.
+    #[error("{}: {}", missing_names(.0), crate::transport::ENDED)]
+    Ended(Vec<u32>),
 }
 
 fn missing_names(ids: &[u32]) -> String {
@@ -107,7 +110,7 @@ fn runs_dir() -> std::path::PathBuf {
 
 /// Names one run's iceoryx2 resources: shared memory `/dev/shm/<prefix>*`
 /// and the root directory `/dev/shm/<tag>/` (the temporary directory
-/// without `/dev/shm`; see [`runs_dir`]).
+/// without `/dev/shm`; see `runs_dir`).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RunId {
     /// iceoryx2 global prefix.
@@ -427,8 +430,9 @@ impl LockstepBarrier {
 impl LockstepBarrier {
     /// Collects one message per expected sender for `step`, sorted by sender.
     /// Messages of older steps are discarded; `key` gives (step, sender).
-    /// `lost` is asked after every wake-up for senders dropped meanwhile (no
-    /// longer expected). On a timeout, what did arrive goes back to `pending`.
+    /// `check` is told, after every wake-up, the senders still missing once
+    /// everything sent so far was read; its error ends the wait (a sender that
+    /// can no longer send). On a timeout, what did arrive goes back to `pending`.
     #[allow(clippy::too_many_arguments)]
     pub fn gather<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
         &self,
@@ -439,9 +443,8 @@ impl LockstepBarrier {
         phase: &'static str,
         key: impl Fn(&T) -> (u64, u32),
         pending: &mut Vec<T>,
-        lost: &mut dyn FnMut() -> Result<Vec<u32>, IpcError>,
+        check: &mut dyn FnMut(&[u32]) -> Result<(), IpcError>,
     ) -> Result<Vec<T>, IpcError> {
-        let mut expected = expected.to_vec();
         let deadline = Instant::now() + self.timeout;
         let mut got: BTreeMap<u32, T> = BTreeMap::new();
         // Messages that arrived early for this step while waiting on an earlier one.
@@ -464,24 +467,70 @@ impl LockstepBarrier {
                     pending.push(m);
                 }
             }
-            let dropped = lost()?;
-            // A dropped sender's message of this step, if it came, is used (as in-process:
-            // it was broadcast before the sender was lost).
-            expected.retain(|i| !dropped.contains(i));
-            if expected.iter().all(|i| got.contains_key(i)) {
+            let missing: Vec<u32> = expected.iter().copied().filter(|i| !got.contains_key(i)).collect();
+            if missing.is_empty() {
                 return Ok(got.into_values().collect());
+            }
+            if let Err(e) = check(&missing) {
+                pending.extend(got.into_values());
+                return Err(e);
             }
             if self.aborted() {
                 return Err(IpcError::Interrupted(step));
             }
             let now = Instant::now();
             if now >= deadline {
-                let missing = expected.iter().filter(|i| !got.contains_key(i)).copied().collect();
                 pending.extend(got.into_values());
                 return Err(IpcError::Timeout { step, phase, missing, timeout_ms: self.timeout.as_millis() as u64 });
             }
             listener.timed_wait(|_| {}, (deadline - now).min(POLL_CAP)).map_err(ice("wait"))?;
         }
+    }
+}
+
+/// The robots' processes as their hellos named them, so the world can tell at once that one
+/// ended (the launcher reaps it; its control will never come) instead of waiting out the
+/// barrier timeout. A process is known by its pid and start time, so a reused pid is not it.
+#[derive(Debug, Default)]
+struct Processes {
+    /// Robot id -> (pid, start time in clock ticks since boot).
+    known: BTreeMap<u32, (u32, u64)>,
+    /// When they were last looked at: at most every [`POLL_CAP`], however often the world wakes.
+    looked: Option<Instant>,
+}
+
+impl Processes {
+    /// The start time of a live (not zombie) process `pid`, from `/proc/<pid>/stat`.
+    fn start_time(pid: u32) -> Option<u64> {
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+        // The command name may hold spaces and parentheses: the fields follow the last ')'.
+        let mut fields = stat.rsplit_once(')')?.1.split_whitespace();
+        let state = fields.next()?;
+        if state == "Z" || state == "X" {
+            return None;
+        }
+        // starttime is field 22 of the line, the 20th after the state.
+        fields.nth(18)?.parse().ok()
+    }
+
+    /// Notes robot `id`'s process from its hello (pid 0: not told).
+    fn note(&mut self, id: u32, pid: u32) {
+        if let Some(start) = (pid != 0).then(|| Self::start_time(pid)).flatten() {
+            self.known.insert(id, (pid, start));
+        }
+    }
+
+    /// Those of `robots` whose process has ended (looked at no more often than every [`POLL_CAP`]).
+    fn ended(&mut self, robots: &[u32]) -> Vec<u32> {
+        if self.looked.is_some_and(|t| t.elapsed() < POLL_CAP) {
+            return Vec::new();
+        }
+        self.looked = Some(Instant::now());
+        robots
+            .iter()
+            .copied()
+            .filter(|r| self.known.get(r).is_some_and(|&(pid, start)| Self::start_time(pid) != Some(start)))
+            .collect()
     }
 }
 
@@ -508,6 +557,7 @@ pub struct WorldPorts {
     barrier: LockstepBarrier,
     robots: Vec<u32>,
     pending: Vec<Control>,
+    processes: Processes,
 }
 
 /// One robot process's ports.
@@ -586,6 +636,7 @@ impl WorldPorts {
             barrier,
             robots: (0..n as u32).collect(),
             pending: Vec::new(),
+            processes: Processes::default(),
         })
     }
 
@@ -594,7 +645,7 @@ impl WorldPorts {
         let hello = crate::messages::HELLO_STEP;
         let mut pending = Vec::new();
         let barrier = self.barrier.clone();
-        barrier.gather(
+        let hellos = barrier.gather(
             &self.controls,
             &self.listener,
             &self.robots,
@@ -602,8 +653,11 @@ impl WorldPorts {
             "start-up",
             |c| (c.step, c.robot),
             &mut pending,
-            &mut || Ok(Vec::new()),
+            &mut |_| Ok(()),
         )?;
+        for h in hellos {
+            self.processes.note(h.robot, h.iterations);
+        }
         Ok(())
     }
 
@@ -683,6 +737,11 @@ impl WorldPorts {
             if self.barrier.aborted() {
                 return Err(IpcError::Interrupted(step));
             }
+            let silent: Vec<u32> = self.robots.iter().copied().filter(|r| !self.received.contains_key(r)).collect();
+            let ended = self.processes.ended(&silent);
+            if !ended.is_empty() {
+                return Err(IpcError::Ended(ended));
+            }
             let now = Instant::now();
             if now >= deadline {
                 return Ok(false);
@@ -697,21 +756,41 @@ impl WorldPorts {
     pub fn gather_controls(&mut self, step: u64) -> Result<crate::transport::Gathered, IpcError> {
         use crate::transport::{Gathered, Stall};
         let deadline = Instant::now() + self.barrier.timeout;
-        self.forward_measurements(step, deadline)?;
-        let remaining = deadline.saturating_duration_since(Instant::now());
-        let barrier = LockstepBarrier { timeout: remaining, ..self.barrier.clone() };
-        let r = barrier.gather(
-            &self.controls,
-            &self.listener,
-            &self.robots,
-            step,
-            "controls",
-            |c| (c.step, c.robot),
-            &mut self.pending,
-            &mut || Ok(Vec::new()),
-        );
+        let r = match self.forward_measurements(step, deadline) {
+            Ok(_) => {
+                let remaining = deadline.saturating_duration_since(Instant::now());
+                let barrier = LockstepBarrier { timeout: remaining, ..self.barrier.clone() };
+                let processes = &mut self.processes;
+                barrier.gather(
+                    &self.controls,
+                    &self.listener,
+                    &self.robots,
+                    step,
+                    "controls",
+                    |c| (c.step, c.robot),
+                    &mut self.pending,
+                    // Everything the ended processes sent has been read: their controls will not come.
+                    &mut |missing| match processes.ended(missing) {
+                        ended if ended.is_empty() => Ok(()),
+                        ended => Err(IpcError::Ended(ended)),
+                    },
+                )
+            }
+            Err(e) => Err(e),
+        };
         match r {
             Ok(c) => Ok(Gathered::All(c)),
+            Err(IpcError::Ended(gone)) => {
+                let forwarded = self.forwarded == Some(step);
+                let silent = gone.iter().copied().filter(|r| !forwarded && !self.received.contains_key(r)).collect();
+                Ok(Gathered::Stalled(Stall {
+                    step,
+                    missing: gone.clone(),
+                    silent,
+                    gone,
+                    why: crate::transport::ENDED.to_string(),
+                }))
+            }
             Err(IpcError::Timeout { missing, .. }) => {
                 // Judged on what had come when forwarding gave up: a broadcast that comes later
                 // is no longer used once its sender is dropped, so every mode blames the same robots.
@@ -806,7 +885,12 @@ impl RobotPorts {
     /// the first one arrives (so the world knows this robot can receive).
     pub fn next_input(&mut self) -> Result<RobotInput, IpcError> {
         let deadline = Instant::now() + self.barrier.timeout;
-        let hello = Control { step: crate::messages::HELLO_STEP, robot: self.id, ..Control::default() };
+        let hello = Control {
+            step: crate::messages::HELLO_STEP,
+            robot: self.id,
+            iterations: std::process::id(),
+            ..Control::default()
+        };
         let mut last_hello: Option<Instant> = None;
         loop {
             if !self.greeted && last_hello.is_none_or(|t| t.elapsed() >= Duration::from_millis(100)) {

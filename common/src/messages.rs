@@ -176,5 +176,7 @@ impl Default for Plan {
     }
 }
 
-/// Step value of the start-up handshake a robot sends on the control service.
+/// Step value of the start-up handshake a robot sends on the control service. Over iceoryx2
+/// a hello carries the robot's process id in [`Control::iterations`], so the world notices at
+/// once when that process ends.
 pub const HELLO_STEP: u64 = u64::MAX;

@@ -62,12 +62,26 @@ pub fn wilson(k: usize, n: usize) -> Option<(f64, f64, f64)> {
     let den = 1.0 + z * z / nf;
     let centre = (p + z * z / (2.0 * nf)) / den;
     let half = z * (p * (1.0 - p) / nf + z * z / (4.0 * nf * nf)).sqrt() / den;
-    Some((p, (centre - half).max(0.0), (centre + half).min(1.0)))
+    // At k = 0 (k = n) the bound is exactly 0 (1); rounding would leave it a
+    // hair inside, so a clean rate would fall outside its own interval.
+    let low = if k == 0 { 0.0 } else { (centre - half).max(0.0) };
+    let high = if k >= n { 1.0 } else { (centre + half).min(1.0) };
+    Some((p, low, high))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn no_successes_and_all_successes_lie_inside_their_own_interval() {
+        for n in [1, 3, 7, 20, 250, 2000] {
+            let (p, low, _) = wilson(0, n).unwrap();
+            assert_eq!((p, low), (0.0, 0.0), "0 of {n}");
+            let (p, _, high) = wilson(n, n).unwrap();
+            assert_eq!((p, high), (1.0, 1.0), "{n} of {n}");
+        }
+    }
 
     #[test]
     fn the_normal_quantile_matches_tabulated_values() {

@@ -28,6 +28,10 @@ pub trait WorldLink {
     fn drop_robots(&mut self, step: u64, robots: &[u32]) -> Result<(), Self::Error>;
 }
 
+/// Why a robot known to have ended is lost, in every transport: one process's thread, a
+/// robot's process (iceoryx2, Zenoh) or its host (Zenoh).
+pub const ENDED: &str = "it ended (its thread, process or host went away)";
+
 /// What a control barrier found.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Gathered {
@@ -48,8 +52,7 @@ impl Gathered {
 }
 
 /// Robots that did not send their control of a step.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{why} at step {step} (controls): no message from {}", names(.missing))]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Stall {
     /// The step.
     pub step: u64,
@@ -72,6 +75,19 @@ impl Stall {
         [&self.gone, &self.silent, &self.missing].into_iter().find(|l| !l.is_empty()).cloned().unwrap_or_default()
     }
 }
+
+/// Names the robots known to have ended when there are any (the others were waiting for them),
+/// else every robot whose control is missing.
+impl std::fmt::Display for Stall {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.gone.as_slice() {
+            [] => write!(f, "{} at step {} (controls): no message from {}", self.why, self.step, names(&self.missing)),
+            gone => write!(f, "{}: {} at step {} (controls)", names(gone), self.why, self.step),
+        }
+    }
+}
+
+impl std::error::Error for Stall {}
 
 fn names(ids: &[u32]) -> String {
     ids.iter().map(|i| format!("agent-{i}")).collect::<Vec<_>>().join(", ")
@@ -138,8 +154,10 @@ struct Queues {
     plans: Vec<Plan>,
     /// Ends dropped so far: robots by id, the world last.
     departed: Vec<bool>,
-    /// Robots dropped from the swarm (by id).
-    lost: Vec<bool>,
+    /// The step each robot was dropped from the swarm at (by id). A peer's
+    /// plans made before that step still count, however late a reader asks:
+    /// the drop races with the reads, the plans' fate must not.
+    lost: Vec<Option<u64>>,
     /// The last step each robot broadcast (by id).
     broadcast: Vec<Option<u64>>,
 }
@@ -182,7 +200,7 @@ impl MemoryBus {
             inputs: vec![Vec::new(); robots],
             measurements: vec![Vec::new(); robots],
             departed: vec![false; robots + 1],
-            lost: vec![false; robots],
+            lost: vec![None; robots],
             broadcast: vec![None; robots],
             ..Queues::default()
         };
@@ -268,13 +286,13 @@ impl WorldLink for MemoryWorld {
         loop {
             q.controls.retain(|c| c.step >= step);
             let missing: Vec<u32> = (0..n)
-                .filter(|&r| !q.lost[r] && !q.controls.iter().any(|c| c.step == step && c.robot as usize == r))
+                .filter(|&r| q.lost[r].is_none() && !q.controls.iter().any(|c| c.step == step && c.robot as usize == r))
                 .map(|r| r as u32)
                 .collect();
             if missing.is_empty() {
                 let lost = q.lost.clone();
                 let (mut got, rest): (Vec<Control>, Vec<Control>) =
-                    q.controls.drain(..).partition(|c| c.step == step && !lost[c.robot as usize]);
+                    q.controls.drain(..).partition(|c| c.step == step && lost[c.robot as usize].is_none());
                 q.controls = rest;
                 got.sort_by_key(|c| c.robot);
                 return Ok(Gathered::All(got));
@@ -283,8 +301,8 @@ impl WorldLink for MemoryWorld {
             let gone: Vec<u32> = missing.iter().copied().filter(|&r| q.departed[r as usize]).collect();
             if !gone.is_empty() {
                 let silent = missing.iter().copied().filter(|&r| q.broadcast[r as usize] != Some(step)).collect();
-                // The same words for each robot, however many left together.
-                let why = "its thread ended".to_string();
+                // The same words for each robot, however many left together, in every transport.
+                let why = ENDED.to_string();
                 return Ok(Gathered::Stalled(Stall { step, missing, silent, gone, why }));
             }
             q = self.0.0.changed.wait(q).unwrap_or_else(|e| e.into_inner());
@@ -294,7 +312,7 @@ impl WorldLink for MemoryWorld {
         {
             let mut q = self.0.lock();
             for &r in robots {
-                *q.lost.get_mut(r as usize).ok_or(BusError::NoRobot(r))? = true;
+                q.lost.get_mut(r as usize).ok_or(BusError::NoRobot(r))?.get_or_insert(step);
             }
             for (to, inputs) in q.inputs.iter_mut().enumerate() {
                 inputs.extend(
@@ -338,8 +356,9 @@ impl RobotLink for MemoryRobot {
             let mine = &mut q.measurements[me];
             mine.retain(|m| m.step >= step);
             let lost = &q.lost;
-            let missing =
-                (0..n).any(|r| r != me && !lost[r] && !mine.iter().any(|m| m.step == step && m.sender as usize == r));
+            let missing = (0..n).any(|r| {
+                r != me && lost[r].is_none() && !mine.iter().any(|m| m.step == step && m.sender as usize == r)
+            });
             if missing {
                 // A peer that left is the world's to drop (or to end the run over): wait for its word.
                 return Err(vec![n]);
@@ -365,7 +384,7 @@ impl RobotLink for MemoryRobot {
         let mut got: Vec<Plan> = q
             .plans
             .iter()
-            .filter(|p| p.step == step && p.robot != self.1 && !q.lost[p.robot as usize])
+            .filter(|p| p.step == step && p.robot != self.1 && q.lost[p.robot as usize].is_none_or(|at| p.step < at))
             .copied()
             .collect();
         got.sort_by_key(|p| p.robot);
@@ -430,6 +449,24 @@ mod tests {
         drop(world);
         let e = r0.next_input().unwrap_err().to_string();
         assert!(e.contains("world"), "{e}");
+    }
+
+    #[test]
+    fn a_dropped_robots_plans_from_before_its_drop_count_however_late_a_peer_reads_them() {
+        let bus = MemoryBus::new(3);
+        let mut world = bus.world();
+        let (mut r0, mut r2) = (bus.robot(0), bus.robot(2));
+        let plan = |step, robot| Plan { step, robot, ..Plan::default() };
+        r2.send_control(Control { step: 4, robot: 2, ..Default::default() }, plan(4, 2)).unwrap();
+        r2.send_control(Control { step: 5, robot: 2, ..Default::default() }, plan(5, 2)).unwrap();
+        // Robot 2 is dropped at step 5 before robot 0 reads the plans of step 4
+        // (in a run, robot 0 may read them before or after the drop: same answer).
+        world.drop_robots(5, &[2]).unwrap();
+        assert_eq!(r0.peer_plans(4).unwrap(), vec![plan(4, 2)], "made before the drop");
+        assert_eq!(r0.peer_plans(5).unwrap(), vec![], "made at the drop step");
+        // A second drop of the same robot does not move its step.
+        world.drop_robots(6, &[2]).unwrap();
+        assert_eq!(r0.peer_plans(4).unwrap(), vec![plan(4, 2)]);
     }
 
     #[test]

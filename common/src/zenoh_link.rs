@@ -541,12 +541,12 @@ impl WorldLink for ZenohWorld {
             // A robot whose liveliness token is gone will never answer: say so now.
             let gone: Vec<u32> = missing.iter().copied().filter(|&r| !self.alive[r as usize]).collect();
             if !gone.is_empty() {
-                let names: Vec<String> = gone.iter().map(|r| format!("agent-{r}")).collect();
+                // Its liveliness token is gone: the same words as every other transport's.
                 return Ok(Gathered::Stalled(Stall {
                     step,
                     missing,
                     silent: Vec::new(),
-                    why: format!("{}: process or host went away (Zenoh liveliness token gone)", names.join(", ")),
+                    why: crate::transport::ENDED.to_string(),
                     gone,
                 }));
             }

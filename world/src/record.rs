@@ -170,6 +170,13 @@ pub struct Summary {
     pub margin_violated: bool,
     /// RMS error of the main robot's obstacle position estimate over the episode, m.
     pub estimation_rmse_m: f64,
+    /// The same RMS error from the first step at which the main robot fused a peer's
+    /// reading on (from step 0 when it has no peers), m; null when it never did. A main
+    /// robot that cannot place the obstacle alone (a range sensor) starts tens of metres
+    /// off until its peers' readings arrive: this is the estimate once they do, which
+    /// the episode's RMSE mixes with those first steps.
+    #[serde(default = "not_recorded")]
+    pub estimation_rmse_settled_m: f64,
     /// Mean normalised estimation error squared of the main robot's position
     /// estimate, `e^T C^-1 e` over the episode: 2 for a consistent filter,
     /// larger when it is overconfident (its margin `alpha * sigma` is then too
@@ -240,6 +247,11 @@ pub struct Recorder {
     min_distance: f64,
     sq_err: f64,
     n_err: u64,
+    /// Of the steps since the main robot first fused a peer's reading (or from the start
+    /// when it has none).
+    sq_err_settled: f64,
+    n_err_settled: u64,
+    settled: bool,
     nees_sum: f64,
     n_nees: u64,
     /// Steps with NEES above 4 (truth outside the 2-sigma ellipse).
@@ -307,6 +319,9 @@ impl Recorder {
             min_distance: f64::INFINITY,
             sq_err: 0.0,
             n_err: 0,
+            sq_err_settled: 0.0,
+            n_err_settled: 0,
+            settled: s.robot_count() == 1,
             nees_sum: 0.0,
             n_nees: 0,
             n_outside_2sigma: 0,
@@ -349,6 +364,12 @@ impl Recorder {
                     let d = e - obs.position;
                     self.sq_err += d.norm_squared();
                     self.n_err += 1;
+                    // Its own reading is one of `fused`: a second is a peer's.
+                    self.settled |= c.fused >= 2;
+                    if self.settled {
+                        self.sq_err_settled += d.norm_squared();
+                        self.n_err_settled += 1;
+                    }
                     let [a, b, cc] = c.estimate_cov;
                     let det = a * cc - b * b;
                     if det > 0.0 {
@@ -391,7 +412,7 @@ impl Recorder {
 
     /// The summary so far; `wall_s` is filled in by the caller.
     pub fn summary(&self, world: &World, complete: bool) -> Summary {
-        let rmse = if self.n_err > 0 { (self.sq_err / self.n_err as f64).sqrt() } else { f64::NAN };
+        let rms = |sq: f64, n: u64| if n > 0 { (sq / n as f64).sqrt() } else { f64::NAN };
         Summary {
             scenario: self.scenario.clone(),
             seed: self.seed,
@@ -403,7 +424,8 @@ impl Recorder {
             path_length_m: self.path_length,
             min_distance_m: self.min_distance,
             margin_violated: self.min_distance < self.safe_distance,
-            estimation_rmse_m: rmse,
+            estimation_rmse_m: rms(self.sq_err, self.n_err),
+            estimation_rmse_settled_m: rms(self.sq_err_settled, self.n_err_settled),
             estimation_nees: if self.n_nees > 0 { self.nees_sum / self.n_nees as f64 } else { f64::NAN },
             estimation_outside_2sigma: if self.n_nees > 0 {
                 self.n_outside_2sigma as f64 / self.n_nees as f64
@@ -477,6 +499,34 @@ mod tests {
         let t = Timing::of(&[5.0, 1.0, 3.0, 2.0, 4.0]);
         assert_eq!((t.median, t.max), (3.0, 5.0));
         assert_eq!(Timing::of(&[]), Timing::default());
+    }
+
+    #[test]
+    fn the_settled_rmse_starts_at_the_first_peer_reading_and_is_null_without_one() {
+        let s = Scenario { observers: vec![Default::default(); 2], ..Scenario::default() };
+        let mut w = World::new(&s);
+        let mut r = Recorder::new(&s);
+        let mut csv = Vec::new();
+        let mut step = |r: &mut Recorder, w: &mut World, off: f64, fused: u32| {
+            w.step_inputs();
+            let o = w.obstacle().position;
+            let c = Control { robot: 0, estimate_mean: [o.x + off, o.y, 0.0, 0.0], fused, ..Default::default() };
+            r.observe(w, Some(&[c]), &mut csv).unwrap();
+        };
+        // Alone for two steps (10 m off), then a peer's reading (1 m off) and its own again.
+        step(&mut r, &mut w, 10.0, 1);
+        step(&mut r, &mut w, 10.0, 1);
+        assert!(r.summary(&w, true).estimation_rmse_settled_m.is_nan(), "no peer reading yet");
+        step(&mut r, &mut w, 1.0, 3);
+        step(&mut r, &mut w, 1.0, 1);
+        let sum = r.summary(&w, true);
+        assert!((sum.estimation_rmse_m - (202.0f64 / 4.0).sqrt()).abs() < 1e-9, "{}", sum.estimation_rmse_m);
+        assert!((sum.estimation_rmse_settled_m - 1.0).abs() < 1e-9, "{}", sum.estimation_rmse_settled_m);
+        // A main robot without peers is settled from its first step.
+        let alone = Scenario { observers: Vec::new(), ..s };
+        let (mut w, mut r) = (World::new(&alone), Recorder::new(&alone));
+        step(&mut r, &mut w, 2.0, 1);
+        assert!((r.summary(&w, true).estimation_rmse_settled_m - 2.0).abs() < 1e-9);
     }
 
     #[test]
