@@ -11,6 +11,8 @@
 # summaries without their timing fields (`*_us`, `wall_s`), and every other file byte for byte
 # except provenance.json and logs/ (which name the build and the processes). Prints the files
 # compared and each one that differs; exits 1 if any does. --quick: seeds 0..4 and no Zenoh.
+# summary.html is left out (its figures include the MPC timing). SWARM_IDENTITY_COMPARE_ONLY=1
+# compares the trees already in WORK_DIR without running anything.
 set -euo pipefail
 [ $# -ge 2 ] || { sed -n 2,13p "$0"; exit 2; }
 base_bin=$(realpath "$1")
@@ -67,8 +69,10 @@ corpus() {
 }
 
 echo "base: $base_bin; new: $new_bin; in $work"
-corpus "$base_bin" "$work/base"
-corpus "$new_bin" "$work/new"
+if [ "${SWARM_IDENTITY_COMPARE_ONLY:-}" != 1 ]; then
+  corpus "$base_bin" "$work/base"
+  corpus "$new_bin" "$work/new"
+fi
 
 python3 - "$work/base" "$work/new" <<'PY'
 import csv, io, json, os, sys
@@ -91,7 +95,10 @@ def timing_free(v):
         return [timing_free(x) for x in v]
     return v
 def table(path):
-    text = open(path).read()
+    try:
+        text = open(path).read()
+    except UnicodeDecodeError:
+        return None
     if path.endswith(".json"):
         return timing_free(json.loads(text))
     if path.endswith(".csv"):
