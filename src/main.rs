@@ -395,7 +395,7 @@ impl ProcArgs {
     }
 }
 
-/// Says on stderr which `--set` or `--grid` overrides cannot change the run (the run goes on).
+/// Says on stderr which `--set` overrides cannot change the run (the run goes on).
 fn warn_inert(s: &swarm_common::config::Scenario, sets: &[String]) {
     for set in sets {
         if let Some(why) = s.inert_setting(set.split_once('=').map_or(set.as_str(), |(k, _)| k)) {
@@ -536,19 +536,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let mut s = load(&sets)?;
             warn_inert(&s, &sets);
+            let changed = !sets.is_empty() && load(&[])?.fingerprint() != s.fingerprint();
             let dir = match out {
                 Some(dir) => dir,
                 // A run that --set changed gets its own directory: it must not overwrite the baseline.
-                None if !sets.is_empty() && load(&[])?.fingerprint() != s.fingerprint() => {
-                    PathBuf::from(format!("runs/{}-{}-seed{}", s.name, s.fingerprint(), s.seed))
-                }
+                None if changed => PathBuf::from(format!("runs/{}-{}-seed{}", s.name, s.fingerprint(), s.seed)),
                 None => PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)),
             };
             output_dir("--out", &dir)?;
             // After naming the directory: a recording more is the same run.
             s.output.mcap |= mcap;
             // Figures and the replay page name what this run changed.
-            if s.output.label.is_empty() && !sets.is_empty() && load(&[])?.fingerprint() != s.fingerprint() {
+            if changed && s.output.label.is_empty() {
                 s.output.label = sets.join(" ");
             }
             // A step counter on a terminal (hidden otherwise); cleared before the summary line.
@@ -567,7 +566,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             bar.finish_and_clear();
             let outcome = outcome?;
-            swarm::plot::write_figures(std::slice::from_ref(&dir), &dir).context("drawing the run's figures")?;
+            // Over Zenoh the world process drew them, as a world started by hand does.
+            if in_process || transport != Transport::Zenoh {
+                swarm::plot::write_figures(std::slice::from_ref(&dir), &dir).context("drawing the run's figures")?;
+            }
             let m = &outcome.summary;
             println!(
                 "{} seed {}: {} in {} steps, path {:.1} m, min distance {:.2} m{}, estimate RMSE {:.2} m, MPC median {:.0} us -> {}",

@@ -874,7 +874,10 @@ pub fn interval_svg(title: &str, x_desc: &str, series: &[IntervalSeries]) -> Res
     let (ylo, y1) = ys.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
     let (ylo, y1) = match (ylo.is_finite(), y1 > ylo) {
         (false, _) => (0.0, 1.0),
-        (true, true) => (ylo - 0.08 * (y1 - ylo), y1 + 0.08 * (y1 - ylo)),
+        // Padded, but never below 0 for data that cannot be (rates, lengths, times).
+        (true, true) => {
+            ((ylo - 0.08 * (y1 - ylo)).max(if ylo >= 0.0 { 0.0 } else { f64::NEG_INFINITY }), y1 + 0.08 * (y1 - ylo))
+        }
         // One value: a span around it.
         (true, false) => (ylo - 0.5 * ylo.abs().max(1e-3), ylo + 0.5 * ylo.abs().max(1e-3)),
     };

@@ -407,7 +407,7 @@ pub fn summary_csv(groups: &[GroupStats]) -> String {
     let mut header = vec![fixed[0].clone()];
     header.extend(axis_columns(&axes, &fixed));
     header.extend(fixed[1..].iter().cloned());
-    let mut csv = header.join(",") + "\n";
+    let mut csv = header.iter().map(|h| csv_field(h)).collect::<Vec<_>>().join(",") + "\n";
     for g in groups {
         let n = g.n.max(1) as f64;
         let _ = write!(csv, "{}", csv_field(&g.label));
@@ -464,14 +464,12 @@ pub fn runs_csv(runs: &[RunRow], results: &[anyhow::Result<Summary>]) -> String 
     let mut header = vec!["label".to_string(), "dir".into(), "outcome".into()];
     header.extend(axis_columns(&axes, &taken));
     header.extend(columns.iter().cloned());
-    let mut csv = header.join(",") + "\n";
+    let mut csv = header.iter().map(|h| csv_field(h)).collect::<Vec<_>>().join(",") + "\n";
     for ((run, r), f) in runs.iter().zip(results).zip(&flat) {
-        let outcome = match (r, fate(r)) {
-            (_, Fate::Done(_)) => "ok".to_string(),
-            (Err(e), _) => {
-                csv_field(&if e.downcast_ref::<NotRun>().is_some() { e.to_string() } else { format!("failed: {e:#}") })
-            }
-            (Ok(_), _) => unreachable!("an Ok result is done"),
+        let outcome = match r {
+            Ok(_) => "ok".to_string(),
+            Err(e) if e.is::<NotRun>() => e.to_string(),
+            Err(e) => csv_field(&format!("failed: {e:#}")),
         };
         let _ = write!(csv, "{},{},{outcome}", csv_field(&run.label), csv_field(&run.dir));
         for a in &axes {
@@ -495,29 +493,33 @@ fn html_escape(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
 }
 
-/// A figure's quantity: its title and how its points are estimated from the runs there.
-type Estimator = (&'static str, fn(&[&Summary]) -> Option<(f64, f64, f64)>);
+/// A quantity of `summary.html`'s figures: the margin-violation rate, or a [`METRICS`] entry.
+#[derive(Clone, Copy)]
+enum Quantity {
+    Rate,
+    Mean(Metric),
+}
 
-/// The figures of `summary.html`: the margin-violation rate with its Wilson interval, then each
-/// [`METRICS`] entry's mean with its 95 % interval.
-fn estimators() -> Vec<Estimator> {
-    fn rate(rs: &[&Summary]) -> Option<(f64, f64, f64)> {
-        swarm_common::stats::wilson(rs.iter().filter(|s| s.margin_violated).count(), rs.len())
+impl Quantity {
+    /// Every figure's quantity, with its title: the rate first, then [`METRICS`] in order.
+    fn all() -> impl Iterator<Item = (&'static str, Quantity)> {
+        std::iter::once(("margin-violation rate (95 % Wilson)", Quantity::Rate))
+            .chain(METRICS.iter().map(|&(name, f)| (name, Quantity::Mean(f))))
     }
-    fn mean_of<const I: usize>(rs: &[&Summary]) -> Option<(f64, f64, f64)> {
-        let xs: Vec<f64> = rs.iter().filter_map(|s| (METRICS[I].1)(s)).collect();
-        let (m, ci) = mean_ci(&xs);
-        (!xs.is_empty()).then_some((m, m - ci, m + ci))
+
+    /// Its estimate over `runs` with a 95 % interval `(value, low, high)`; None without data.
+    fn estimate(self, runs: &[&Summary]) -> Option<(f64, f64, f64)> {
+        match self {
+            Quantity::Rate => {
+                swarm_common::stats::wilson(runs.iter().filter(|s| s.margin_violated).count(), runs.len())
+            }
+            Quantity::Mean(f) => {
+                let xs: Vec<f64> = runs.iter().filter_map(|s| f(s)).collect();
+                let (m, ci) = mean_ci(&xs);
+                (!xs.is_empty()).then_some((m, m - ci, m + ci))
+            }
+        }
     }
-    vec![
-        ("margin-violation rate (95 % Wilson)", rate),
-        (METRICS[0].0, mean_of::<0>),
-        (METRICS[1].0, mean_of::<1>),
-        (METRICS[2].0, mean_of::<2>),
-        (METRICS[3].0, mean_of::<3>),
-        (METRICS[4].0, mean_of::<4>),
-        (METRICS[5].0, mean_of::<5>),
-    ]
 }
 
 /// `summary.html`: the summary table, each row linking to its runs' replay pages (those that
@@ -599,11 +601,11 @@ pub fn summary_html(
                 None => l.1.push((value.to_string(), vec![summary])),
             }
         }
-        for (title, estimate) in estimators() {
+        for (title, quantity) in Quantity::all() {
             let series: Vec<crate::plot::IntervalSeries> = lines
                 .iter()
                 .map(|(label, pts)| {
-                    let pts = pts.iter().filter_map(|(x, rs)| Some((x.clone(), estimate(rs)?))).collect();
+                    let pts = pts.iter().filter_map(|(x, rs)| Some((x.clone(), quantity.estimate(rs)?))).collect();
                     (label.clone(), pts)
                 })
                 .collect();
@@ -629,7 +631,7 @@ fn flatten(prefix: &str, v: &serde_json::Value) -> Vec<(String, String)> {
 }
 
 fn csv_field(s: &str) -> String {
-    if s.contains([',', '"', '\n']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() }
+    if s.contains([',', '"', '\n', '\r']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() }
 }
 
 #[cfg(test)]

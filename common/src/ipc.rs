@@ -430,9 +430,11 @@ impl LockstepBarrier {
 impl LockstepBarrier {
     /// Collects one message per expected sender for `step`, sorted by sender.
     /// Messages of older steps are discarded; `key` gives (step, sender).
-    /// `check` is told, after every wake-up, the senders still missing once
-    /// everything sent so far was read; its error ends the wait (a sender that
-    /// can no longer send). On a timeout, what did arrive goes back to `pending`.
+    /// `ended` is told, after every wake-up, the senders still missing once
+    /// everything sent so far was read, and returns those that can no longer
+    /// send (their process ended); those still missing after one more read
+    /// end the wait with [`IpcError::Ended`]. On a timeout or an end, what did
+    /// arrive goes back to `pending`.
     #[allow(clippy::too_many_arguments)]
     pub fn gather<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
         &self,
@@ -443,7 +445,7 @@ impl LockstepBarrier {
         phase: &'static str,
         key: impl Fn(&T) -> (u64, u32),
         pending: &mut Vec<T>,
-        check: &mut dyn FnMut(&[u32]) -> Result<(), IpcError>,
+        ended: &mut dyn FnMut(&[u32]) -> Vec<u32>,
     ) -> Result<Vec<T>, IpcError> {
         let deadline = Instant::now() + self.timeout;
         let mut got: BTreeMap<u32, T> = BTreeMap::new();
@@ -457,7 +459,7 @@ impl LockstepBarrier {
                 s > step
             }
         });
-        loop {
+        let drain = |got: &mut BTreeMap<u32, T>, pending: &mut Vec<T>| -> Result<(), IpcError> {
             while let Some(sample) = subscriber.receive().map_err(ice("receive"))? {
                 let m = *sample.payload();
                 let (s, id) = key(&m);
@@ -467,13 +469,25 @@ impl LockstepBarrier {
                     pending.push(m);
                 }
             }
+            Ok(())
+        };
+        loop {
+            drain(&mut got, pending)?;
             let missing: Vec<u32> = expected.iter().copied().filter(|i| !got.contains_key(i)).collect();
             if missing.is_empty() {
                 return Ok(got.into_values().collect());
             }
-            if let Err(e) = check(&missing) {
-                pending.extend(got.into_values());
-                return Err(e);
+            let gone = ended(&missing);
+            if !gone.is_empty() {
+                // It may have sent its message after the read above and ended before the look:
+                // read once more (an ended process sends nothing after), so timing never decides.
+                drain(&mut got, pending)?;
+                let gone: Vec<u32> = gone.into_iter().filter(|i| !got.contains_key(i)).collect();
+                if !gone.is_empty() {
+                    pending.extend(got.into_values());
+                    return Err(IpcError::Ended(gone));
+                }
+                continue;
             }
             if self.aborted() {
                 return Err(IpcError::Interrupted(step));
@@ -500,22 +514,30 @@ struct Processes {
 }
 
 impl Processes {
-    /// The start time of a live (not zombie) process `pid`, from `/proc/<pid>/stat`.
-    fn start_time(pid: u32) -> Option<u64> {
-        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    /// What `/proc/<pid>/stat` says of process `pid`: `Ok(None)` when it has ended (no such
+    /// process, or a zombie the launcher has not reaped yet), `Ok(Some(start time))` while it
+    /// lives, `Err` when it cannot be read for another reason (then nothing is concluded).
+    fn start_time(pid: u32) -> Result<Option<u64>, ()> {
+        let stat = match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+            Ok(s) => s,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(_) => return Err(()),
+        };
         // The command name may hold spaces and parentheses: the fields follow the last ')'.
-        let mut fields = stat.rsplit_once(')')?.1.split_whitespace();
-        let state = fields.next()?;
+        let mut fields = stat.rsplit_once(')').ok_or(())?.1.split_whitespace();
+        let state = fields.next().ok_or(())?;
         if state == "Z" || state == "X" {
-            return None;
+            return Ok(None);
         }
-        // starttime is field 22 of the line, the 20th after the state.
-        fields.nth(18)?.parse().ok()
+        // starttime is field 22 of the line, the 19th after the state.
+        fields.nth(18).and_then(|f| f.parse().ok()).map(Some).ok_or(())
     }
 
     /// Notes robot `id`'s process from its hello (pid 0: not told).
     fn note(&mut self, id: u32, pid: u32) {
-        if let Some(start) = (pid != 0).then(|| Self::start_time(pid)).flatten() {
+        if pid != 0
+            && let Ok(Some(start)) = Self::start_time(pid)
+        {
             self.known.insert(id, (pid, start));
         }
     }
@@ -529,7 +551,12 @@ impl Processes {
         robots
             .iter()
             .copied()
-            .filter(|r| self.known.get(r).is_some_and(|&(pid, start)| Self::start_time(pid) != Some(start)))
+            .filter(|r| {
+                self.known.get(r).is_some_and(|&(pid, start)| match Self::start_time(pid) {
+                    Ok(now) => now != Some(start),
+                    Err(()) => false,
+                })
+            })
             .collect()
     }
 }
@@ -653,7 +680,7 @@ impl WorldPorts {
             "start-up",
             |c| (c.step, c.robot),
             &mut pending,
-            &mut |_| Ok(()),
+            &mut |_| Vec::new(),
         )?;
         for h in hellos {
             self.processes.note(h.robot, h.iterations);
@@ -740,7 +767,13 @@ impl WorldPorts {
             let silent: Vec<u32> = self.robots.iter().copied().filter(|r| !self.received.contains_key(r)).collect();
             let ended = self.processes.ended(&silent);
             if !ended.is_empty() {
-                return Err(IpcError::Ended(ended));
+                // Read once more: one that broadcast and then ended is the control barrier's to judge.
+                self.note_broadcasts()?;
+                let ended: Vec<u32> = ended.into_iter().filter(|r| !self.received.contains_key(r)).collect();
+                if !ended.is_empty() {
+                    return Err(IpcError::Ended(ended));
+                }
+                continue;
             }
             let now = Instant::now();
             if now >= deadline {
@@ -769,11 +802,7 @@ impl WorldPorts {
                     "controls",
                     |c| (c.step, c.robot),
                     &mut self.pending,
-                    // Everything the ended processes sent has been read: their controls will not come.
-                    &mut |missing| match processes.ended(missing) {
-                        ended if ended.is_empty() => Ok(()),
-                        ended => Err(IpcError::Ended(ended)),
-                    },
+                    &mut |missing| processes.ended(missing),
                 )
             }
             Err(e) => Err(e),

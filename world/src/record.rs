@@ -145,6 +145,12 @@ fn not_recorded() -> f64 {
     f64::NAN
 }
 
+/// A number that may be undefined (no steps, no peer reading): JSON has no NaN or infinity, so
+/// serde_json writes them as `null`, which reads back as NaN here.
+fn number_or_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// The contents of `summary.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
@@ -165,27 +171,30 @@ pub struct Summary {
     /// Length of the main robot's path, m.
     pub path_length_m: f64,
     /// Smallest true main-robot-to-obstacle distance, m.
+    #[serde(deserialize_with = "number_or_null")]
     pub min_distance_m: f64,
     /// Whether `min_distance_m` < the safety distance D.
     pub margin_violated: bool,
     /// RMS error of the main robot's obstacle position estimate over the episode, m.
+    #[serde(deserialize_with = "number_or_null")]
     pub estimation_rmse_m: f64,
     /// The same RMS error from the first step at which the main robot fused a peer's
     /// reading on (from step 0 when it has no peers), m; null when it never did. A main
     /// robot that cannot place the obstacle alone (a range sensor) starts tens of metres
     /// off until its peers' readings arrive: this is the estimate once they do, which
     /// the episode's RMSE mixes with those first steps.
-    #[serde(default = "not_recorded")]
+    #[serde(default = "not_recorded", deserialize_with = "number_or_null")]
     pub estimation_rmse_settled_m: f64,
     /// Mean normalised estimation error squared of the main robot's position
     /// estimate, `e^T C^-1 e` over the episode: 2 for a consistent filter,
     /// larger when it is overconfident (its margin `alpha * sigma` is then too
     /// thin). Steps with a singular covariance are left out.
+    #[serde(deserialize_with = "number_or_null")]
     pub estimation_nees: f64,
     /// Fraction of the main robot's steps at which the true obstacle position
     /// lies outside the estimate's 2-sigma ellipse (NEES > 4): e^-2 = 0.135
     /// for a consistent Gaussian estimate, more when it is overconfident.
-    #[serde(default = "not_recorded")]
+    #[serde(default = "not_recorded", deserialize_with = "number_or_null")]
     pub estimation_outside_2sigma: f64,
     /// Main robot's MPC solve times, us (timing: may differ between runs).
     pub mpc_solve_us: Timing,
@@ -499,6 +508,21 @@ mod tests {
         let t = Timing::of(&[5.0, 1.0, 3.0, 2.0, 4.0]);
         assert_eq!((t.median, t.max), (3.0, 5.0));
         assert_eq!(Timing::of(&[]), Timing::default());
+    }
+
+    #[test]
+    fn a_summary_with_undefined_numbers_reads_back() {
+        // A main robot that never heard a peer, with no steps at all: NaN and infinity, written as null.
+        let s = Scenario { observers: vec![Default::default(); 2], ..Scenario::default() };
+        let sum = Recorder::new(&s).summary(&World::new(&s), false);
+        assert!(sum.estimation_rmse_settled_m.is_nan() && sum.min_distance_m.is_infinite());
+        let text = serde_json::to_string(&sum).unwrap();
+        assert!(text.contains("\"estimation_rmse_settled_m\":null"), "{text}");
+        let back: Summary = serde_json::from_str(&text).unwrap();
+        assert!(
+            back.estimation_rmse_settled_m.is_nan() && back.estimation_nees.is_nan() && back.min_distance_m.is_nan()
+        );
+        assert_eq!(back.steps, sum.steps);
     }
 
     #[test]
