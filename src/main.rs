@@ -658,12 +658,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
             };
             let (results, kept) = swarm::sweep::run_all(&tasks, jobs, &out, multi_process);
-            let not_run = results.iter().filter(|r| r.as_ref().is_err_and(|e| e.is::<swarm::sweep::NotRun>())).count();
-            let failed = results.iter().filter(|r| r.is_err()).count() - not_run;
+            let tally = swarm::sweep::Tally::of(&results, kept);
+            let (failed, not_run) = (tally.failed, tally.not_run);
             let runs: Vec<swarm::sweep::RunRow> = tasks.iter().map(swarm::sweep::RunRow::from).collect();
             let md = swarm::sweep::write_tables(&out, &runs, &results)?;
             print!("{md}");
-            eprintln!("{}: {}", out.display(), swarm::sweep::tally(&results, kept));
+            eprintln!("{}: {tally}", out.display());
             if swarm::launch::stop_requested() {
                 return Err(anyhow::anyhow!(
                     "interrupted by a signal: {} of {} runs done; the same command runs the rest",

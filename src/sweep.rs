@@ -201,15 +201,41 @@ pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> 
     (results, kept.into_inner())
 }
 
-/// What a sweep did, in one line: its runs, those kept from before, run, failed and not run.
-pub fn tally(results: &[anyhow::Result<Summary>], kept: usize) -> String {
-    let not_run = results.iter().filter(|r| matches!(fate(r), Fate::NotRun)).count();
-    let failed = results.iter().filter(|r| matches!(fate(r), Fate::Failed)).count();
-    format!(
-        "{} runs: {kept} kept from before, {} run ({failed} failed), {not_run} not run",
-        results.len(),
-        results.len() - kept - not_run
-    )
+/// What a sweep did: its runs, those kept from before, failed and not run; shown in one line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Tally {
+    /// Runs of the sweep.
+    pub runs: usize,
+    /// Runs whose outputs were kept from before.
+    pub kept: usize,
+    /// Runs that failed.
+    pub failed: usize,
+    /// Runs an interrupted sweep never started.
+    pub not_run: usize,
+}
+
+impl Tally {
+    /// The tally of `results`, `kept` of which were kept from before.
+    pub fn of(results: &[anyhow::Result<Summary>], kept: usize) -> Self {
+        let count = |f: fn(&Fate) -> bool| results.iter().filter(|r| f(&fate(r))).count();
+        Tally {
+            runs: results.len(),
+            kept,
+            failed: count(|f| matches!(f, Fate::Failed)),
+            not_run: count(|f| matches!(f, Fate::NotRun)),
+        }
+    }
+}
+
+impl std::fmt::Display for Tally {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let Tally { runs, kept, failed, not_run } = *self;
+        write!(
+            f,
+            "{runs} runs: {kept} kept from before, {} run ({failed} failed), {not_run} not run",
+            runs - kept - not_run
+        )
+    }
 }
 
 /// The summary of a finished run of exactly this scenario by this build, if `dir` holds one.
