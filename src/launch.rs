@@ -9,8 +9,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use swarm_common::config::{ObserverFailure, Scenario};
-use swarm_common::ipc::RunId;
 use swarm_common::messages::MAIN_ROBOT;
+use swarm_runtime::ipc::RunId;
 use swarm_world::record::Summary;
 
 /// A child process of the run; killed and reaped when dropped.
@@ -105,7 +105,7 @@ pub fn run_multi_process_reporting(
         return Err(anyhow!("interrupted by a signal before the run started"));
     }
     // Best effort: what runs whose launcher was killed (SIGKILL) left behind.
-    let stale = swarm_common::ipc::remove_stale_runs();
+    let stale = swarm_runtime::ipc::remove_stale_runs();
     if !stale.is_empty() {
         let mut runs: Vec<&str> = stale.iter().filter_map(|p| p.rsplit('/').next()?.split('_').next()).collect();
         runs.sort_unstable();

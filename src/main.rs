@@ -343,7 +343,7 @@ impl ProcArgs {
     fn setup(
         &self,
         name: &str,
-    ) -> anyhow::Result<(swarm_common::config::Scenario, swarm_common::ipc::RunId, swarm_common::ipc::LockstepBarrier)>
+    ) -> anyhow::Result<(swarm_common::config::Scenario, swarm_runtime::ipc::RunId, swarm_runtime::ipc::LockstepBarrier)>
     {
         let need = |present: bool, flag: &str| {
             if present {
@@ -386,11 +386,11 @@ impl ProcArgs {
             .with(log_filter())
             .init();
         let s = swarm::load_scenario(Some(&scenario)).map_err(|e| InvalidInput(e.to_string()))?;
-        let run = swarm_common::ipc::RunId { prefix, root };
+        let run = swarm_runtime::ipc::RunId { prefix, root };
         // The world judges who stalled; a robot waits twice as long, so the
         // world's verdict (a dropped peer, or the end of the run) reaches it first.
         let timeout = if name == "world" { s.barrier_timeout() } else { 2 * s.barrier_timeout() };
-        let barrier = swarm_common::ipc::LockstepBarrier { timeout, abort: Some(stop) };
+        let barrier = swarm_runtime::ipc::LockstepBarrier { timeout, abort: Some(stop) };
         Ok((s, run, barrier))
     }
 }
@@ -883,18 +883,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 s.seed = seed;
             }
             let key = key.unwrap_or_else(swarm::net::new_key);
-            if !swarm_common::zenoh_link::valid_key(&key) {
+            if !swarm_runtime::zenoh_link::valid_key(&key) {
                 return Err(InvalidInput(format!("--key {key:?}: expected 1 to 64 letters, digits, '-' or '_'")).into());
             }
             let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)));
             output_dir("--out", &out)?;
             init_stderr_log(Some(&out.join("logs").join("world.log")))?;
-            let tls = swarm_common::zenoh_link::Tls {
+            let tls = swarm_runtime::zenoh_link::Tls {
                 certificate: tls_file("--tls-cert", tls_cert)?,
                 private_key: tls_file("--tls-key", tls_key)?,
                 root_ca: None,
             };
-            let endpoint = swarm_common::zenoh_link::Endpoint { locator: listen, key, tls };
+            let endpoint = swarm_runtime::zenoh_link::Endpoint { locator: listen, key, tls };
             if let Some(why) = endpoint.unsupported() {
                 return Err(InvalidInput(format!("--listen {why}")).into());
             }
@@ -932,8 +932,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(v) = claim_version {
                 program.version = v;
             }
-            let tls = swarm_common::zenoh_link::Tls { root_ca: tls_file("--tls-ca", tls_ca)?, ..Default::default() };
-            let endpoint = swarm_common::zenoh_link::Endpoint { locator, key, tls };
+            let tls = swarm_runtime::zenoh_link::Tls { root_ca: tls_file("--tls-ca", tls_ca)?, ..Default::default() };
+            let endpoint = swarm_runtime::zenoh_link::Endpoint { locator, key, tls };
             if let Some(why) = endpoint.unsupported() {
                 return Err(InvalidInput(format!("--connect {why}")).into());
             }
@@ -958,7 +958,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let out = out.ok_or_else(|| InvalidInput("--out is required".into()))?;
             let (s, run, barrier) = proc.setup("world")?;
             let started = std::time::Instant::now();
-            let mut ports = swarm_common::ipc::WorldPorts::open(&run, s.robot_count(), barrier)?;
+            let mut ports = swarm_runtime::ipc::WorldPorts::open(&run, s.robot_count(), barrier)?;
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let mut trajectory = swarm::PendingFile::create(&out.join("trajectory.csv"))?;
             let logs = proc.logs.clone().unwrap_or_default();
@@ -969,7 +969,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     let _ = std::fs::write(&progress_file, step.to_string());
                 }
             };
-            let r = swarm_world::process::run_reporting(&s, &mut ports, trajectory.writer(), &mut on_step);
+            let r = swarm_runtime::world_loop::run_reporting(&s, &mut ports, trajectory.writer(), &mut on_step);
             let mut summary = r.summary;
             summary.wall_s = started.elapsed().as_secs_f64();
             let outcome = swarm::sim::Outcome { summary, particles: None, mpc_instances: Vec::new(), plans: None };
@@ -988,8 +988,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 return Err(InvalidInput(format!("--id {id}: the scenario has {} robots", s.robot_count())).into());
             }
             let peer_plans = swarm_agent::Robot::wants_peer_plans_in(&s, id);
-            let mut ports = swarm_common::ipc::RobotPorts::open(&run, id, s.robot_count(), peer_plans, barrier)?;
-            match swarm_agent::process::run(&s, id, &mut ports) {
+            let mut ports = swarm_runtime::ipc::RobotPorts::open(&run, id, s.robot_count(), peer_plans, barrier)?;
+            match swarm_runtime::robot_loop::run(&s, id, &mut ports) {
                 Ok(done) => {
                     tracing::info!(robot = id, steps = done.steps, "done");
                     // The main robot writes its particle snapshots next to the run's other outputs.
@@ -1017,7 +1017,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
         }
         Command::Clean => {
-            let removed = swarm_common::ipc::remove_stale_runs();
+            let removed = swarm_runtime::ipc::remove_stale_runs();
             if removed.is_empty() {
                 println!("nothing to clean");
             }

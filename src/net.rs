@@ -1,4 +1,4 @@
-//! Runs over Zenoh ([`swarm_common::zenoh_link`]): the world on one host,
+//! Runs over Zenoh ([`swarm_runtime::zenoh_link`]): the world on one host,
 //! robots on others, or everything on this machine over loopback
 //! (`swarm run --transport zenoh`).
 //!
@@ -15,7 +15,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use swarm_common::config::Scenario;
 use swarm_common::messages::LinkCounters;
-use swarm_common::zenoh_link::{Endpoint, JoinRequest, ZenohError, ZenohRobot, ZenohWorld};
+use swarm_runtime::zenoh_link::{Endpoint, JoinRequest, ZenohError, ZenohRobot, ZenohWorld};
 
 /// How long the world waits for every robot to join, and a robot for the world to answer.
 pub const JOIN_TIMEOUT: Duration = Duration::from_secs(60);
@@ -79,7 +79,7 @@ pub fn run_world(
         announce("  (CA.pem: the authority that signed --tls-cert)");
     }
     let mut trajectory = crate::PendingFile::create(&dir.join("trajectory.csv"))?;
-    let run = swarm_world::process::run(s, &mut world, trajectory.writer());
+    let run = swarm_runtime::world_loop::run(s, &mut world, trajectory.writer());
     let mut summary = run.summary;
     let mut plans = Vec::new();
     let mut particles = None;
@@ -163,7 +163,7 @@ pub fn run_agent(endpoint: &Endpoint, id: u32, program: &JoinRequest) -> Result<
     };
     let s = crate::scenario_from_str(&text).map_err(|e| anyhow!("the world's scenario: {e}"))?;
     tracing::info!(robot = id, scenario = %s.name, seed = s.seed, "joined");
-    let done = swarm_agent::process::run(&s, id, &mut robot).map_err(|e| anyhow!("agent-{id}: {e}"))?;
+    let done = swarm_runtime::robot_loop::run(&s, id, &mut robot).map_err(|e| anyhow!("agent-{id}: {e}"))?;
     let report = Report {
         links: done.links.clone(),
         plans: swarm_world::record::plan_rows(&done.plans),

@@ -7,9 +7,9 @@ use anyhow::{Context, anyhow};
 use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
-use swarm_agent::process::AgentError;
 use swarm_common::config::Scenario;
-use swarm_common::transport::{BusError, MemoryBus};
+use swarm_runtime::link::{BusError, MemoryBus};
+use swarm_runtime::robot_loop::AgentError;
 use swarm_world::record::Summary;
 
 /// What a run produces besides its trajectory (which is streamed).
@@ -89,11 +89,11 @@ pub fn run_streaming_reporting(
             let link = bus.robot(id);
             let thread = std::thread::Builder::new()
                 .name(format!("agent-{id}"))
-                .spawn_scoped(scope, move || swarm_agent::process::run(s, id, link))
+                .spawn_scoped(scope, move || swarm_runtime::robot_loop::run(s, id, link))
                 .with_context(|| format!("starting the thread of agent-{id}"))?;
             robots.push(thread);
         }
-        let run = swarm_world::process::run_reporting(s, &mut world, trajectory, on_step);
+        let run = swarm_runtime::world_loop::run_reporting(s, &mut world, trajectory, on_step);
         drop(world);
         let lost: Vec<u32> = run.summary.lost_robots.iter().map(|l| l.robot).collect();
         // A robot's own failure says more than the world's view of it, and

@@ -401,7 +401,7 @@ fn a_robot_whose_process_ends_is_dropped_at_once_for_the_same_reason_in_both_mod
         lost.push(summary(&out)["lost_robots"].clone());
     }
     assert_eq!(lost[0], lost[1], "the modes disagree on the loss");
-    assert_eq!(lost[0][0]["reason"], swarm_common::transport::ENDED, "{}", lost[0]);
+    assert_eq!(lost[0][0]["reason"], swarm_runtime::link::ENDED, "{}", lost[0]);
 }
 
 #[test]

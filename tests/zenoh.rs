@@ -136,7 +136,7 @@ fn a_killed_robot_is_noticed_through_liveliness_long_before_the_barrier_timeout(
     let took = killed.elapsed();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
-    let blame = format!("agent-2: {} at step", swarm_common::transport::ENDED);
+    let blame = format!("agent-2: {} at step", swarm_runtime::link::ENDED);
     assert!(err.contains(&blame), "{err}");
     assert!(took < Duration::from_secs(10), "noticed after {took:?}, the barrier timeout is 60 s");
     // Partial outputs, marked incomplete.
@@ -225,7 +225,7 @@ fn a_failing_robot_is_named_and_the_others_stop_at_once() {
     );
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
-    let blame = format!("agent-1: {} at step 10 (controls)", swarm_common::transport::ENDED);
+    let blame = format!("agent-1: {} at step 10 (controls)", swarm_runtime::link::ENDED);
     assert!(err.contains(&blame), "{err}");
     assert!(!err.contains("agent-0") && !err.contains("agent-2"), "blamed the wrong robots: {err}");
     // `continue` drops it, as in one process.

@@ -8,7 +8,6 @@ pub mod filter;
 pub mod info;
 pub mod mpc;
 pub mod problem;
-pub mod process;
 pub mod robot;
 
 pub use filter::ParticleFilter;

@@ -1,6 +1,7 @@
 //! Simulated communication imperfections on the measurement broadcast: the
 //! link parameters of a scenario, the fault model of one link, and
-//! [`FaultyLink`], the layer that applies them above any transport.
+//! [`FaultyLink`], the layer that applies them above any transport (its
+//! `RobotLink` implementation is in `swarm-runtime`, beside the transports).
 //!
 //! Every directed link (sender -> receiver) has a [`LinkModel`] drawing from
 //! its own seeded stream, so faults never shift sensor-noise or filter
@@ -13,9 +14,9 @@
 //! the list generates the `[comm]` field, the per-link override field, the
 //! merge and the range check.
 
-use crate::messages::{Control, MAX_ROBOTS, Measurement, Plan, RobotInput};
+use crate::messages::{MAX_ROBOTS, Measurement, Plan};
 use crate::rng::{Purpose, stream};
-use crate::transport::RobotLink;
+#[cfg(feature = "iceoryx2")]
 use iceoryx2::prelude::ZeroCopySend;
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
@@ -229,7 +230,8 @@ impl Comm {
 }
 
 /// Cumulative delivery counters of one incoming link, kept by the receiver.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
 #[repr(C)]
 pub struct LinkCounters {
     /// Messages the sender broadcast to this receiver.
@@ -443,10 +445,32 @@ impl<L> FaultyLink<L> {
         &self.counters
     }
 
+    /// The transport below (the layer's `RobotLink` implementation in `swarm-runtime` reads through it).
+    pub fn inner_mut(&mut self) -> &mut L {
+        &mut self.inner
+    }
+
+    /// The robot is at `position` this step, m: the receiver's end of this
+    /// step's measurement links, and of the plan links read at the next step.
+    pub fn moved_to(&mut self, position: [f64; 2]) {
+        self.previous_position = self.position;
+        self.position = position;
+    }
+
+    /// Where the robot is this step, m ([`FaultyLink::moved_to`]).
+    pub fn position(&self) -> [f64; 2] {
+        self.position
+    }
+
+    /// Where the robot was the step before, m: the receiver's end when that step's plans are read.
+    pub fn previous_position(&self) -> [f64; 2] {
+        self.previous_position
+    }
+
     /// Offers this step's broadcasts (the receiver is at `position`) and returns
     /// every message due now, ordered by (step taken, sender). Messages older
     /// than the lag window are discarded and counted as too late.
-    fn receive(&mut self, step: u64, position: [f64; 2], broadcasts: &[Measurement]) -> Vec<Measurement> {
+    pub fn receive(&mut self, step: u64, position: [f64; 2], broadcasts: &[Measurement]) -> Vec<Measurement> {
         let mut sorted: Vec<&Measurement> = broadcasts.iter().filter(|m| m.sender != self.me).collect();
         sorted.sort_by_key(|m| m.sender);
         for m in sorted {
@@ -514,7 +538,7 @@ impl<L> FaultyLink<L> {
     /// Offers the peers' plans made at `step` (read at step + 1; the receiver
     /// was at `position` when they were sent) and returns the newest plan delivered so far from each
     /// peer, ordered by robot. A plan delayed by d steps is read at step + 1 + d.
-    fn receive_plans(&mut self, step: u64, position: [f64; 2], plans: &[Plan]) -> Vec<Plan> {
+    pub fn receive_plans(&mut self, step: u64, position: [f64; 2], plans: &[Plan]) -> Vec<Plan> {
         let mut sorted: Vec<&Plan> = plans.iter().filter(|p| p.robot != self.me).collect();
         sorted.sort_by_key(|p| p.robot);
         // Every live peer publishes a plan every step (the transports drop a lost peer's): a
@@ -585,36 +609,6 @@ pub fn replay_link_events(comm: &Comm, seed: u64, positions: &[Vec<Option<[f64; 
         events.extend_from_slice(link.events());
     }
     events
-}
-
-impl<L: RobotLink> RobotLink for FaultyLink<L> {
-    type Error = L::Error;
-    fn next_input(&mut self) -> Result<RobotInput, L::Error> {
-        let input = self.inner.next_input()?;
-        if let RobotInput::Step(s) = &input {
-            self.previous_position = self.position;
-            self.position = s.position;
-        }
-        Ok(input)
-    }
-    fn broadcast(&mut self, m: Measurement) -> Result<(), L::Error> {
-        self.inner.broadcast(m)
-    }
-    /// The peers' messages due at `step` after the link faults: late ones of
-    /// earlier steps included, lost ones and this step's delayed ones not.
-    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, L::Error> {
-        let got = self.inner.gather_measurements(step)?;
-        Ok(self.receive(step, self.position, &got))
-    }
-    fn send_control(&mut self, c: Control, p: Plan) -> Result<(), L::Error> {
-        self.inner.send_control(c, p)
-    }
-    /// The newest plan of each peer the links delivered by step + 1 (the
-    /// plans of `step` when nothing was lost or delayed).
-    fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, L::Error> {
-        let got = self.inner.peer_plans(step)?;
-        Ok(self.receive_plans(step, self.previous_position, &got))
-    }
 }
 
 #[cfg(test)]
@@ -734,8 +728,7 @@ mod tests {
         let mut comm = Comm::default();
         comm.links.push(LinkOverride { from: 1, to: 0, delay_steps: Some(2), ..Default::default() });
         comm.links.push(LinkOverride { from: 2, to: 0, drop_probability: Some(1.0), ..Default::default() });
-        let bus = crate::transport::MemoryBus::new(4);
-        let mut inbox = FaultyLink::new(bus.robot(0), &comm, 0, 0, 4);
+        let mut inbox = FaultyLink::new((), &comm, 0, 0, 4);
         let plan = |step, robot| Plan { step, robot, len: 3, ..Plan::default() };
         let got: Vec<Vec<(u32, u64)>> = (0..5)
             .map(|step| {
@@ -776,8 +769,7 @@ mod tests {
     #[test]
     fn duplicated_messages_arrive_again_one_step_later_and_are_counted_apart() {
         let comm = Comm { duplicate_probability: 1.0, ..Comm::default() };
-        let bus = crate::transport::MemoryBus::new(2);
-        let mut link = FaultyLink::new(bus.robot(0), &comm, 0, 0, 2);
+        let mut link = FaultyLink::new((), &comm, 0, 0, 2);
         let m = |step| Measurement { step, sender: 1, ..Default::default() };
         let got: Vec<Vec<u64>> =
             (0..3).map(|step| link.receive(step, [0.0; 2], &[m(step)]).iter().map(|x| x.step).collect()).collect();
@@ -801,8 +793,7 @@ mod tests {
         let mut comm = Comm { max_lag_steps: 2, ..Comm::default() };
         comm.links.push(LinkOverride { from: 1, to: 0, delay_steps: Some(3), ..Default::default() });
         comm.links.push(LinkOverride { from: 2, to: 0, delay_steps: Some(1), ..Default::default() });
-        let bus = crate::transport::MemoryBus::new(3);
-        let mut inbox = FaultyLink::new(bus.robot(0), &comm, 0, 0, 3);
+        let mut inbox = FaultyLink::new((), &comm, 0, 0, 3);
         let m = |step, sender| Measurement { step, sender, ..Default::default() };
         let mut got = Vec::new();
         for step in 0..6 {

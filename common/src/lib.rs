@@ -1,18 +1,17 @@
 //! Shared vocabulary of the swarm simulator: the messages robots and the world
 //! exchange, the scenario configuration, and the math both sides must agree on
-//! (obstacle motion model, sensor model, seeded random streams).
+//! (obstacle motion model, sensor model, seeded random streams, the link
+//! fault model). The model only: no transport. `swarm-runtime` carries these
+//! messages between threads, processes and hosts; with the `iceoryx2` feature
+//! (which it enables) the messages derive iceoryx2's `ZeroCopySend`.
 
 pub mod comm;
 pub mod config;
-pub mod ipc;
 pub mod messages;
 pub mod motion;
 pub mod rng;
 pub mod sensor;
 pub mod stats;
-pub mod transport;
-pub mod wire;
-pub mod zenoh_link;
 
 /// A 2-D vector (m, m/s or m/s^2 depending on use).
 pub type Vec2 = nalgebra::Vector2<f64>;

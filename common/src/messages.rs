@@ -5,6 +5,7 @@
 //! Every message carries the step it belongs to and its sender.
 
 use crate::Vec2;
+#[cfg(feature = "iceoryx2")]
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Most robots (main plus observers) a scenario may have. No message is
@@ -17,7 +18,8 @@ pub const MAX_HORIZON: usize = 64;
 pub const MAIN_ROBOT: u32 = 0;
 
 /// One sensor reading of the obstacle, as broadcast between robots.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
 #[repr(C)]
 pub struct Measurement {
     /// Step at which the measurement was taken.
@@ -41,7 +43,8 @@ impl Measurement {
 
 /// Header of the step's measurement set, which the world forwards to every
 /// robot over iceoryx2 as one slice of [`Measurement`]s, ordered by sender.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
 #[repr(C)]
 pub struct MeasurementSet {
     /// The step the measurements belong to.
@@ -49,7 +52,8 @@ pub struct MeasurementSet {
 }
 
 /// What the world tells one robot at the start of a step.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
 #[repr(C)]
 pub struct StepInput {
     /// Current step.
@@ -67,7 +71,8 @@ pub struct StepInput {
 }
 
 /// What the world sends a robot: the input of a step, or the end of the episode.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
 #[repr(C)]
 pub enum RobotInput {
     /// Sense, fuse and plan this step.
@@ -126,7 +131,8 @@ pub mod passing {
 pub use crate::comm::LinkCounters;
 
 /// A robot's decision for one step, with the estimate it was based on.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
 #[repr(C)]
 pub struct Control {
     /// Step the control applies to.
@@ -154,7 +160,8 @@ pub struct Control {
 }
 
 /// A robot's planned positions over the horizon, for logging and for peers.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
 #[repr(C)]
 pub struct Plan {
     /// Step the plan was made at.

@@ -4,7 +4,7 @@
 //! [`World`] consumes and produces only message values, so it runs unchanged
 //! in the single-process simulator and in its own OS process.
 
-pub mod process;
+pub mod episode;
 pub mod record;
 
 use rand::RngExt;

@@ -28,7 +28,6 @@
 //! existed is lost, so the subscriber is the source of truth). A robot that
 //! does not arrive within the timeout makes the barrier fail, naming it.
 
-use crate::messages::{Control, Measurement, MeasurementSet, Plan, RobotInput, StepInput};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -36,6 +35,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
+use swarm_common::messages::{Control, Measurement, MeasurementSet, Plan, RobotInput, StepInput};
 
 /// Transport failures.
 #[derive(Debug, thiserror::Error)]
@@ -86,7 +86,7 @@ pub enum IpcError {
         timeout_ms: u64,
     },
     /// Robots whose process ended while the world waited for them.
-    #[error("{}: {}", missing_names(.0), crate::transport::ENDED)]
+    #[error("{}: {}", missing_names(.0), crate::link::ENDED)]
     Ended(Vec<u32>),
 }
 
@@ -465,7 +465,7 @@ impl LockstepBarrier {
                 let (s, id) = key(&m);
                 if s == step && expected.contains(&id) {
                     got.insert(id, m);
-                } else if s > step && s != crate::messages::HELLO_STEP {
+                } else if s > step && s != swarm_common::messages::HELLO_STEP {
                     pending.push(m);
                 }
             }
@@ -669,7 +669,7 @@ impl WorldPorts {
 
     /// Start-up barrier: waits for every robot's hello, so no step-0 message is lost.
     pub fn wait_for_robots(&mut self) -> Result<(), IpcError> {
-        let hello = crate::messages::HELLO_STEP;
+        let hello = swarm_common::messages::HELLO_STEP;
         let mut pending = Vec::new();
         let barrier = self.barrier.clone();
         let hellos = barrier.gather(
@@ -786,8 +786,8 @@ impl WorldPorts {
     /// Barrier: every live robot's control for `step`, ordered by robot id,
     /// or the stall (a timeout) that stopped it. First forwards the step's
     /// measurements once all are out; the barrier timeout covers both.
-    pub fn gather_controls(&mut self, step: u64) -> Result<crate::transport::Gathered, IpcError> {
-        use crate::transport::{Gathered, Stall};
+    pub fn gather_controls(&mut self, step: u64) -> Result<crate::link::Gathered, IpcError> {
+        use crate::link::{Gathered, Stall};
         let deadline = Instant::now() + self.barrier.timeout;
         let r = match self.forward_measurements(step, deadline) {
             Ok(_) => {
@@ -817,7 +817,7 @@ impl WorldPorts {
                     missing: gone.clone(),
                     silent,
                     gone,
-                    why: crate::transport::ENDED.to_string(),
+                    why: crate::link::ENDED.to_string(),
                 }))
             }
             Err(IpcError::Timeout { missing, .. }) => {
@@ -915,7 +915,7 @@ impl RobotPorts {
     pub fn next_input(&mut self) -> Result<RobotInput, IpcError> {
         let deadline = Instant::now() + self.barrier.timeout;
         let hello = Control {
-            step: crate::messages::HELLO_STEP,
+            step: swarm_common::messages::HELLO_STEP,
             robot: self.id,
             iterations: std::process::id(),
             ..Control::default()
@@ -1037,7 +1037,7 @@ impl RobotPorts {
     }
 }
 
-impl crate::transport::WorldLink for WorldPorts {
+impl crate::link::WorldLink for WorldPorts {
     type Error = IpcError;
     fn wait_for_robots(&mut self) -> Result<(), IpcError> {
         WorldPorts::wait_for_robots(self)
@@ -1048,7 +1048,7 @@ impl crate::transport::WorldLink for WorldPorts {
     fn end_episode(&mut self, step: u64) -> Result<(), IpcError> {
         WorldPorts::end_episode(self, step)
     }
-    fn gather_controls(&mut self, step: u64) -> Result<crate::transport::Gathered, IpcError> {
+    fn gather_controls(&mut self, step: u64) -> Result<crate::link::Gathered, IpcError> {
         WorldPorts::gather_controls(self, step)
     }
     fn drop_robots(&mut self, step: u64, robots: &[u32]) -> Result<(), IpcError> {
@@ -1056,7 +1056,7 @@ impl crate::transport::WorldLink for WorldPorts {
     }
 }
 
-impl crate::transport::RobotLink for RobotPorts {
+impl crate::link::RobotLink for RobotPorts {
     type Error = IpcError;
     fn next_input(&mut self) -> Result<RobotInput, IpcError> {
         RobotPorts::next_input(self)
@@ -1168,7 +1168,7 @@ mod tests {
             w.gather_controls(step).unwrap().all().unwrap();
         }
         w.send_inputs(&inputs(n, 3)).unwrap();
-        let crate::transport::Gathered::Stalled(stall) = w.gather_controls(3).unwrap() else { panic!("no stall") };
+        let crate::link::Gathered::Stalled(stall) = w.gather_controls(3).unwrap() else { panic!("no stall") };
         // Robots 0 and 1 wait for the set, which waits for robot 2's measurement; robot 2 never broadcast.
         assert_eq!((stall.missing.clone(), stall.silent.clone(), stall.lost()), (vec![0, 1, 2], vec![2], vec![2]));
         w.drop_robots(3, &[2]).unwrap();

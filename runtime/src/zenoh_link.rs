@@ -21,13 +21,13 @@
 //! has arrived, and a robot fuses a step when every live peer's measurement
 //! of it has arrived, so the trajectory is byte-identical to one process.
 
-use crate::messages::{Control, HELLO_STEP, Measurement, Plan, RobotInput, StepInput};
-use crate::transport::{Gathered, RobotLink, Stall, WorldLink};
+use crate::link::{Gathered, RobotLink, Stall, WorldLink};
 use crate::wire::Wire;
 use std::collections::BTreeMap;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+use swarm_common::messages::{Control, HELLO_STEP, Measurement, Plan, RobotInput, StepInput};
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
@@ -546,7 +546,7 @@ impl WorldLink for ZenohWorld {
                     step,
                     missing,
                     silent: Vec::new(),
-                    why: crate::transport::ENDED.to_string(),
+                    why: crate::link::ENDED.to_string(),
                     gone,
                 }));
             }

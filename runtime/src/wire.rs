@@ -3,7 +3,7 @@
 //! arrives exactly as it left), a plan with only its `len` positions.
 //! Decoding checks lengths and tags and returns `None` on anything else.
 
-use crate::messages::{Control, MAX_HORIZON, Measurement, Plan, RobotInput, StepInput};
+use swarm_common::messages::{Control, MAX_HORIZON, Measurement, Plan, RobotInput, StepInput};
 
 /// A message that travels as bytes.
 pub trait Wire: Sized {

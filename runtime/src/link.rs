@@ -1,12 +1,13 @@
 //! The narrow interface between the step logic and whatever carries the
-//! messages: iceoryx2 shared memory between processes ([`crate::ipc`]), or
-//! blocking queues between threads of one process ([`MemoryBus`]). A further
-//! backend (e.g. Zenoh between hosts) implements these two traits and nothing
-//! else changes. Simulated link faults are a layer above any transport
-//! ([`crate::comm::FaultyLink`]).
+//! messages: blocking queues between threads of one process ([`MemoryBus`]),
+//! iceoryx2 shared memory between processes ([`crate::ipc`]), or Zenoh
+//! between hosts ([`crate::zenoh_link`]). Each implements these two traits and
+//! nothing else changes. Simulated link faults are a layer above any transport
+//! ([`FaultyLink`], whose model is in `swarm-common`).
 
-use crate::messages::{Control, Measurement, Plan, RobotInput, StepInput};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use swarm_common::comm::FaultyLink;
+use swarm_common::messages::{Control, Measurement, Plan, RobotInput, StepInput};
 
 /// The world's side of a transport.
 pub trait WorldLink {
@@ -389,6 +390,35 @@ impl RobotLink for MemoryRobot {
             .collect();
         got.sort_by_key(|p| p.robot);
         Ok(got)
+    }
+}
+
+impl<L: RobotLink> RobotLink for FaultyLink<L> {
+    type Error = L::Error;
+    fn next_input(&mut self) -> Result<RobotInput, L::Error> {
+        let input = self.inner_mut().next_input()?;
+        if let RobotInput::Step(s) = &input {
+            self.moved_to(s.position);
+        }
+        Ok(input)
+    }
+    fn broadcast(&mut self, m: Measurement) -> Result<(), L::Error> {
+        self.inner_mut().broadcast(m)
+    }
+    /// The peers' messages due at `step` after the link faults: late ones of
+    /// earlier steps included, lost ones and this step's delayed ones not.
+    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, L::Error> {
+        let got = self.inner_mut().gather_measurements(step)?;
+        Ok(self.receive(step, self.position(), &got))
+    }
+    fn send_control(&mut self, c: Control, p: Plan) -> Result<(), L::Error> {
+        self.inner_mut().send_control(c, p)
+    }
+    /// The newest plan of each peer the links delivered by step + 1 (the
+    /// plans of `step` when nothing was lost or delayed).
+    fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, L::Error> {
+        let got = self.inner_mut().peer_plans(step)?;
+        Ok(self.receive_plans(step, self.previous_position(), &got))
     }
 }
 

@@ -7,8 +7,8 @@
 
 use divan::Bencher;
 use std::time::Duration;
-use swarm_common::ipc::{LockstepBarrier, RobotPorts, RunId, WorldPorts};
 use swarm_common::messages::{Control, Plan, RobotInput, StepInput};
+use swarm_runtime::ipc::{LockstepBarrier, RobotPorts, RunId, WorldPorts};
 
 fn main() {
     divan::main();
@@ -65,8 +65,8 @@ fn barrier_round_trip(b: Bencher, participants: usize) {
 
 #[divan::bench(args = [1, 3, 8, 32], sample_count = 100)]
 fn zenoh_round_trip(b: Bencher, participants: usize) {
-    use swarm_common::transport::{RobotLink, WorldLink};
-    use swarm_common::zenoh_link::{Endpoint, JoinRequest, ZenohRobot, ZenohWorld};
+    use swarm_runtime::link::{RobotLink, WorldLink};
+    use swarm_runtime::zenoh_link::{Endpoint, JoinRequest, ZenohRobot, ZenohWorld};
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let endpoint = Endpoint { locator: format!("tcp/127.0.0.1:{port}"), key: "bench".into(), tls: Default::default() };
     let program = JoinRequest { version: "bench".into(), revision: "bench".into() };

@@ -3,11 +3,11 @@
 //! faults are applied here, above the transport ([`FaultyLink`]), so they
 //! mean the same on every transport.
 
-use crate::Robot;
+use crate::link::RobotLink;
+use swarm_agent::Robot;
 use swarm_common::comm::FaultyLink;
 use swarm_common::config::Scenario;
 use swarm_common::messages::{LinkCounters, Plan, RobotInput, StepInput};
-use swarm_common::transport::RobotLink;
 
 /// Why a robot stopped before the end of the episode.
 #[derive(Debug, thiserror::Error)]
