@@ -9,7 +9,8 @@
 # the same sweep in three shards and their merge; `swarm study comm --seeds 0..2`; a small
 # `swarm calibrate`; and `swarm plot` of two runs. Then compares the two trees file by file:
 # summaries without their timing fields (`*_us`, `wall_s`), and every other file byte for byte
-# except provenance.json and logs/ (which name the build and the processes). Prints the files
+# except provenance.json, shard.json's program and logs/ (which name the build and the processes);
+# a merged sweep's absolute run paths are compared relative to each tree. Prints the files
 # compared and each one that differs; exits 1 if any does. --quick: seeds 0..4 and no Zenoh.
 # summary.html is left out (its figures include the MPC timing). SWARM_IDENTITY_COMPARE_ONLY=1
 # compares the trees already in WORK_DIR without running anything.
@@ -94,13 +95,18 @@ def timing_free(v):
     if isinstance(v, list):
         return [timing_free(x) for x in v]
     return v
-def table(path):
+def table(path, root):
     try:
-        text = open(path).read()
+        # A merged sweep names its runs by absolute path: the tree's own root is not a difference.
+        text = open(path).read().replace(root, "<tree>")
     except UnicodeDecodeError:
         return None
     if path.endswith(".json"):
-        return timing_free(json.loads(text))
+        v = timing_free(json.loads(text))
+        # shard.json names the build that ran the shard, as provenance.json does.
+        if os.path.basename(path) == "shard.json" and isinstance(v, dict):
+            v.pop("program", None)
+        return v
     if path.endswith(".csv"):
         rows = list(csv.reader(io.StringIO(text)))
         keep = [i for i, h in enumerate(rows[0] if rows else []) if not timing(h)]
@@ -124,8 +130,8 @@ for f in sorted(a & b):
     pa, pb = os.path.join(base, f), os.path.join(new, f)
     if open(pa, "rb").read() == open(pb, "rb").read():
         continue
-    ta = table(pa)
-    if ta is None or ta != table(pb):
+    ta = table(pa, base)
+    if ta is None or ta != table(pb, new):
         differ.append(f)
 print(f"{len(a | b)} files compared, {len(differ)} differ")
 for f in differ:
