@@ -1,19 +1,11 @@
 //! The swarm simulator's user-facing layer: scenario loading, the
 //! single-process runner, and run outputs.
 
-pub mod calibrate;
-pub mod launch;
-pub mod net;
-pub mod page;
-pub mod plot;
-pub mod recording;
-pub mod replay;
+pub mod cli;
+pub mod experiments;
 pub mod rundir;
-pub mod scale;
-pub mod shard;
-pub mod sim;
-pub mod study;
-pub mod sweep;
+pub mod runners;
+pub mod views;
 
 use anyhow::Context;
 use std::path::Path;
@@ -276,7 +268,7 @@ impl Drop for TempDir {
 pub fn write_outputs(
     dir: &Path,
     scenario: &Scenario,
-    outcome: &sim::Outcome,
+    outcome: &runners::sim::Outcome,
     trajectory: PendingFile,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating output directory {}", dir.display()))?;
@@ -298,10 +290,10 @@ pub fn write_outputs(
 /// for it: `replay.html` (`output.replay`) and `run.mcap` (`output.mcap`).
 pub fn write_replay_page(dir: &Path, scenario: &Scenario) -> anyhow::Result<()> {
     if scenario.output.replay {
-        page::write_replay(dir, &dir.join("replay.html")).context("writing replay.html")?;
+        views::page::write_replay(dir, &dir.join("replay.html")).context("writing replay.html")?;
     }
     if scenario.output.mcap {
-        recording::write_mcap(dir, &dir.join("run.mcap")).context("writing run.mcap")?;
+        views::recording::write_mcap(dir, &dir.join("run.mcap")).context("writing run.mcap")?;
     }
     Ok(())
 }

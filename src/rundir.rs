@@ -1,11 +1,81 @@
-//! The files of a finished run directory, read back: `trajectory.csv` as a
-//! table, the plans, the particle snapshots, the robots lost, and every
-//! message's fate replayed from the link models. The replay page
-//! ([`crate::page`]) and the recording ([`crate::recording`]) are both made from these.
+//! The files of a finished run directory, read back typed ([`RunDir`]): the
+//! summary, the resolved scenario, `trajectory.csv` as a table, the plans, the
+//! particle snapshots, and every robot's exact positions for replaying
+//! message fates from the link models. The figures, the replay page, the
+//! recording, sweeps, shards and `swarm replay` all read runs through here.
 
 use anyhow::{Context, Result, ensure};
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use swarm_common::config::Scenario;
+use swarm_world::record::Summary;
+
+/// A run directory (of `swarm run`, a sweep, a study or a Zenoh world), read typed.
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    dir: PathBuf,
+}
+
+impl RunDir {
+    /// The run directory `dir` (nothing is read yet).
+    pub fn new(dir: impl Into<PathBuf>) -> Self {
+        RunDir { dir: dir.into() }
+    }
+
+    /// The directory.
+    pub fn path(&self) -> &Path {
+        &self.dir
+    }
+
+    /// `name` inside the directory.
+    pub fn file(&self, name: &str) -> PathBuf {
+        self.dir.join(name)
+    }
+
+    /// `summary.json`.
+    pub fn summary(&self) -> Result<Summary> {
+        let path = self.file("summary.json");
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", path.display()))
+    }
+
+    /// `summary.json` when it is there, readable and of a complete run.
+    pub fn complete_summary(&self) -> Option<Summary> {
+        self.summary().ok().filter(|s| s.complete)
+    }
+
+    /// The resolved `scenario.toml`, exactly as the run wrote it.
+    pub fn scenario_text(&self) -> Result<String> {
+        let path = self.file("scenario.toml");
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))
+    }
+
+    /// The resolved scenario the run ran (`scenario.toml`).
+    pub fn scenario(&self) -> Result<Scenario> {
+        let path = self.file("scenario.toml");
+        toml::from_str(&self.scenario_text()?).with_context(|| format!("parsing {}", path.display()))
+    }
+
+    /// The resolved scenario, or `None` when the directory has no `scenario.toml`.
+    pub fn scenario_if_any(&self) -> Result<Option<Scenario>> {
+        if self.file("scenario.toml").exists() { self.scenario().map(Some) } else { Ok(None) }
+    }
+
+    /// `trajectory.csv` as a table.
+    pub fn trajectory(&self) -> Result<Table> {
+        Table::read(&self.file("trajectory.csv"))
+    }
+
+    /// `plans.csv` (empty when the run has none).
+    pub fn plans(&self) -> Result<Plans> {
+        read_plans(&self.dir)
+    }
+
+    /// `particles.csv` as {step: positions} (empty when the run has none).
+    pub fn particles(&self) -> Result<BTreeMap<u64, Vec<(f64, f64)>>> {
+        read_particles(&self.dir)
+    }
+}
 
 /// A CSV file as its header and rows of fields.
 pub struct Table {
@@ -19,10 +89,15 @@ impl Table {
     /// Reads `path`; a row with more or fewer fields than the header is an error naming its line.
     pub fn read(path: &Path) -> Result<Table> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        Table::parse(&text, &path.display().to_string())
+    }
+
+    /// The CSV `text` of the file named `name` (in errors).
+    pub fn parse(text: &str, name: &str) -> Result<Table> {
         let mut lines = text.lines().filter(|l| !l.trim().is_empty());
         let names: Vec<String> = lines
             .next()
-            .with_context(|| format!("{} is empty", path.display()))?
+            .with_context(|| format!("{name} is empty"))?
             .split(',')
             .map(|s| s.trim().to_string())
             .collect();
@@ -31,8 +106,7 @@ impl Table {
             let row: Vec<String> = l.split(',').map(|s| s.trim().to_string()).collect();
             ensure!(
                 row.len() == names.len(),
-                "{} line {}: {} fields where the header has {}",
-                path.display(),
+                "{name} line {}: {} fields where the header has {}",
                 i + 2,
                 row.len(),
                 names.len()
@@ -118,9 +192,6 @@ pub fn read_particles(dir: &Path) -> Result<BTreeMap<u64, Vec<(f64, f64)>>> {
 }
 
 /// The robots lost during the run and the step each was lost at (`summary.json`'s `lost_robots`).
-pub fn lost_robots(summary: &serde_json::Value) -> Vec<(u32, u64)> {
-    summary["lost_robots"]
-        .as_array()
-        .map(|a| a.iter().filter_map(|l| Some((l["robot"].as_u64()? as u32, l["step"].as_u64()?))).collect())
-        .unwrap_or_default()
+pub fn lost_robots(summary: &Summary) -> Vec<(u32, u64)> {
+    summary.lost_robots.iter().map(|l| (l.robot, l.step)).collect()
 }

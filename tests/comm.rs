@@ -1,6 +1,6 @@
 //! Communication imperfections end to end, in one process.
 
-use swarm::sim::run_in_process;
+use swarm::runners::sim::run_in_process;
 use swarm_common::config::Scenario;
 
 fn scenario(case: u32, sets: &[&str], seed: u64) -> Scenario {

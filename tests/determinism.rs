@@ -2,7 +2,7 @@
 //! race (a robot lost while its peers read its last plan) repeated in this
 //! process and compared byte for byte.
 
-use swarm::sim::run_in_process;
+use swarm::runners::sim::run_in_process;
 
 /// Case 4 with joint planning, late links and observer 2 failing at `fail_at`,
 /// kept by `on_observer_failure = "continue"`: its peers read its last plan

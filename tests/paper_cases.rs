@@ -1,6 +1,6 @@
 //! The paper's four cases (Table 1) on a few seeds, in one process.
 
-use swarm::sim::run_in_process;
+use swarm::runners::sim::run_in_process;
 use swarm_world::record::Summary;
 
 fn runs(case: u32, seeds: &[u64]) -> Vec<Summary> {

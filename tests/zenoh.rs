@@ -117,7 +117,7 @@ fn start_agent(port: u16, key: &str, id: u32, extra: &[&str]) -> Child {
 }
 
 fn port() -> u16 {
-    swarm::net::free_port().unwrap()
+    swarm::runners::net::free_port().unwrap()
 }
 
 #[test]
@@ -177,9 +177,10 @@ fn wrong_keys_duplicate_ids_and_other_versions_are_refused_without_disturbing_th
     }
     // And the run is the same as ever.
     let ours = std::fs::read(d.join("run/trajectory.csv")).unwrap();
-    let reference = swarm::sim::run_in_process(&swarm::load_scenario(Some(Path::new("configs/case4.toml"))).unwrap())
-        .unwrap()
-        .trajectory;
+    let reference =
+        swarm::runners::sim::run_in_process(&swarm::load_scenario(Some(Path::new("configs/case4.toml"))).unwrap())
+            .unwrap()
+            .trajectory;
     assert!(ours == reference.as_bytes(), "the refusals changed the run");
 }
 
@@ -201,7 +202,7 @@ fn two_runs_at_once_on_different_ports_stay_isolated() {
         assert!(out.status.success(), "run {name}: {}", String::from_utf8_lossy(&out.stderr));
         let mut s = swarm::load_scenario(Some(Path::new("configs/case4.toml"))).unwrap();
         s.seed = seed;
-        let reference = swarm::sim::run_in_process(&s).unwrap().trajectory;
+        let reference = swarm::runners::sim::run_in_process(&s).unwrap().trajectory;
         assert!(std::fs::read(d.join(name).join("trajectory.csv")).unwrap() == reference.as_bytes(), "run {name}");
     }
 }
@@ -320,9 +321,10 @@ fn a_run_over_quic_with_tls_is_byte_identical_and_robots_must_trust_the_world() 
         let o = wait_output(r, Duration::from_secs(30));
         assert!(o.status.success(), "robot {id}: {}", String::from_utf8_lossy(&o.stderr));
     }
-    let reference = swarm::sim::run_in_process(&swarm::load_scenario(Some(Path::new("configs/case4.toml"))).unwrap())
-        .unwrap()
-        .trajectory;
+    let reference =
+        swarm::runners::sim::run_in_process(&swarm::load_scenario(Some(Path::new("configs/case4.toml"))).unwrap())
+            .unwrap()
+            .trajectory;
     assert!(std::fs::read(d.join("run/trajectory.csv")).unwrap() == reference.as_bytes(), "the run over QUIC differs");
     // The impostor never got in: it is still trying, or it gave up with an error.
     if let Some(st) = impostor.0[0].try_wait().unwrap() {

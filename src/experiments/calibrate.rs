@@ -5,7 +5,7 @@
 //! with its Wilson interval and the mean path, and for each risk the alpha
 //! whose measured rate is the same, with that alpha's path.
 
-use crate::sweep::{Task, mean_ci};
+use crate::experiments::sweep::{Task, mean_ci};
 use std::fmt::Write as _;
 use swarm_common::stats::wilson;
 use swarm_world::record::Summary;
@@ -20,8 +20,8 @@ pub fn tasks(
     let list = |v: &[f64]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(",");
     let chance = ["mpc.tightening=chance".to_string(), format!("mpc.risk={}", list(risks))];
     let sigma = ["mpc.tightening=sigma".to_string(), format!("mpc.alpha={}", list(alphas))];
-    let mut out = crate::sweep::tasks(files, &chance, seeds)?.0;
-    out.extend(crate::sweep::tasks(files, &sigma, seeds)?.0);
+    let mut out = crate::experiments::sweep::tasks(files, &chance, seeds)?.0;
+    out.extend(crate::experiments::sweep::tasks(files, &sigma, seeds)?.0);
     // Thousands of runs read by their summaries: no replay page for each.
     for t in &mut out {
         t.scenario.output.replay = false;
@@ -94,6 +94,31 @@ pub fn matching_alpha(sigma: &[&Point], rate: f64) -> Option<(f64, f64)> {
         }
     }
     None
+}
+
+/// The reliability figure's series: per scenario, in order of first appearance, each requested
+/// risk with the measured margin-violation rate and its 95 % Wilson interval.
+pub fn reliability_series(points: &[Point]) -> Vec<crate::views::plot::ReliabilitySeries<'_>> {
+    let mut names: Vec<&str> = Vec::new();
+    for p in points {
+        if !names.contains(&p.scenario.as_str()) {
+            names.push(&p.scenario);
+        }
+    }
+    names
+        .iter()
+        .map(|&name| {
+            let pts = points
+                .iter()
+                .filter(|p| p.scenario == name)
+                .filter_map(|p| {
+                    let (rate, lo, hi) = p.rate();
+                    Some((p.risk?, rate, lo, hi))
+                })
+                .collect();
+            (name, pts)
+        })
+        .collect()
 }
 
 /// The calibration table (Markdown): per scenario and requested risk, the

@@ -64,9 +64,9 @@ pub fn run(base: &Scenario, sizes: &[usize], out: &Path, modes: &[&'static str])
             let multi = mode != "in-process";
             let (cpu0, wall0) = (cpu_seconds(multi), std::time::Instant::now());
             let outcome = match mode {
-                "multi-process" => crate::launch::run_multi_process(&s, &dir),
-                "zenoh" => crate::net::run_local(&s, &dir),
-                _ => crate::sim::run_to_dir(&s, &dir),
+                "multi-process" => crate::runners::launch::run_multi_process(&s, &dir),
+                "zenoh" => crate::runners::net::run_local(&s, &dir),
+                _ => crate::runners::sim::run_to_dir(&s, &dir),
             }
             .with_context(|| format!("{n} robots, {mode}"))?;
             let cores = (cpu_seconds(multi) - cpu0) / wall0.elapsed().as_secs_f64();
@@ -159,7 +159,7 @@ pub fn table(points: &[Point]) -> String {
 }
 
 /// Each mode's (robots, median step us) and its fitted growth exponent, for the table and the figure.
-pub fn series(points: &[Point]) -> Vec<crate::plot::ScaleSeries<'static>> {
+pub fn series(points: &[Point]) -> Vec<crate::views::plot::ScaleSeries<'static>> {
     MODES
         .into_iter()
         .filter(|mode| points.iter().any(|p| p.mode == *mode))

@@ -3,12 +3,12 @@
 //! describes it in `shard.json`; `swarm sweep merge` checks that a set of
 //! shard directories covers the sweep exactly once and writes its tables.
 //!
-//! The order is the one [`crate::sweep::tasks`] gives: scenario file, grid
+//! The order is the one [`crate::experiments::sweep::tasks`] gives: scenario file, grid
 //! point, seed. The cluster's scheduler starts the shards (a Slurm job array,
 //! a Kubernetes Indexed Job); nothing here talks to it beyond reading the
 //! index it sets.
 
-use crate::sweep::Task;
+use crate::experiments::sweep::Task;
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -285,9 +285,7 @@ pub fn merge(dirs: &[PathBuf]) -> Result<Merged> {
 }
 
 fn read_summary(dir: &Path) -> Option<swarm_world::record::Summary> {
-    let s: swarm_world::record::Summary =
-        serde_json::from_slice(&std::fs::read(dir.join("summary.json")).ok()?).ok()?;
-    s.complete.then_some(s)
+    crate::rundir::RunDir::new(dir).complete_summary()
 }
 
 /// Writes `shard.json` into `out`.

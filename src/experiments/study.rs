@@ -8,7 +8,7 @@
 //! the margin-violation rate with its Wilson interval, path, estimation RMSE,
 //! NEES and the fraction of steps with the truth outside the 2-sigma ellipse.
 
-use crate::sweep::{Task, mean_ci};
+use crate::experiments::sweep::{Task, mean_ci};
 use std::fmt::Write as _;
 use swarm_common::stats::wilson;
 use swarm_world::record::Summary;
@@ -98,7 +98,7 @@ pub fn tasks(
     // point, would give back 0.20000000000000004 for 0.2); the i.i.d. drop probability otherwise.
     let add =
         |file: &std::path::PathBuf, axes: Vec<String>, series: Series, loss: Option<f64>, out: &mut Vec<StudyTask>| {
-            let (ts, _) = crate::sweep::tasks(std::slice::from_ref(file), &axes, seeds)?;
+            let (ts, _) = crate::experiments::sweep::tasks(std::slice::from_ref(file), &axes, seeds)?;
             for mut t in ts {
                 // Thousands of runs read by their summaries: no replay page for each.
                 t.scenario.output.replay = false;
@@ -483,7 +483,7 @@ pub fn csv(points: &[Point]) -> String {
 /// and `curves-<name>.svg` (the same against mean loss at delay 0: i.i.d. and bursts with their
 /// 95 % bands, the main robot alone dashed). Returns the files written.
 pub fn write_figures(points: &[Point], out: &std::path::Path) -> anyhow::Result<Vec<std::path::PathBuf>> {
-    use crate::plot::{BandSeries, HeatPanel, write_band_curves, write_heatmaps};
+    use crate::views::plot::{BandSeries, HeatPanel, write_band_curves, write_heatmaps};
     let mut written = Vec::new();
     for name in scenarios(points) {
         let iid: Vec<&Point> = points.iter().filter(|p| p.scenario == name && p.series == Series::Iid).collect();

@@ -1,7 +1,7 @@
 //! `swarm sweep`: scenarios x seeds, several runs at a time, with a table of
 //! margin-violation rate, goal rate and means with 95% confidence intervals.
 
-use crate::sim::{Outcome, run_to_dir};
+use crate::runners::sim::{Outcome, run_to_dir};
 use anyhow::Context;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -163,7 +163,7 @@ pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> 
                         i
                     };
                     let Some(t) = tasks.get(i) else { break };
-                    if crate::launch::stop_requested() {
+                    if crate::runners::launch::stop_requested() {
                         // Interrupted: the runs in progress finish; the rest wait for the next invocation.
                         break;
                     }
@@ -173,7 +173,9 @@ pub fn run_all(tasks: &[Task], jobs: usize, out: &Path, multi_process: bool) -> 
                             kept.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                             Ok(s)
                         }
-                        None if multi_process => crate::launch::run_multi_process(&t.scenario, &dir).map(|o| o.summary),
+                        None if multi_process => {
+                            crate::runners::launch::run_multi_process(&t.scenario, &dir).map(|o| o.summary)
+                        }
                         None => run_to_dir(&t.scenario, &dir).map(|o: Outcome| o.summary),
                     };
                     let r = r.with_context(|| format!("{} seed {}", t.label, t.scenario.seed));
@@ -250,8 +252,7 @@ fn finished(dir: &Path, s: &Scenario) -> Option<Summary> {
     if provenance.get("build").and_then(|b| b.as_str()) != Some(build.as_str()) {
         return None;
     }
-    let summary: Summary = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).ok()?).ok()?;
-    summary.complete.then_some(summary)
+    crate::rundir::RunDir::new(dir).complete_summary()
 }
 
 /// A run that an interrupted sweep never started: counted apart from the runs that failed.
@@ -628,14 +629,14 @@ pub fn summary_html(
             }
         }
         for (title, quantity) in Quantity::all() {
-            let series: Vec<crate::plot::IntervalSeries> = lines
+            let series: Vec<crate::views::plot::IntervalSeries> = lines
                 .iter()
                 .map(|(label, pts)| {
                     let pts = pts.iter().filter_map(|(x, rs)| Some((x.clone(), quantity.estimate(rs)?))).collect();
                     (label.clone(), pts)
                 })
                 .collect();
-            html.push_str(&crate::plot::interval_svg(title, axis, &series)?);
+            html.push_str(&crate::views::plot::interval_svg(title, axis, &series)?);
         }
         html.push_str("</div>\n");
     }

@@ -1,7 +1,7 @@
 //! The multi-process launcher: one world process and one process per robot,
 //! supervised until the episode ends or something fails.
 
-use crate::sim::Outcome;
+use crate::runners::sim::Outcome;
 use anyhow::{Context, anyhow};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -328,4 +328,78 @@ fn lost_robots(dir: &Path) -> Vec<u32> {
         .and_then(|b| serde_json::from_slice::<Summary>(&b).ok())
         .map(|s| s.lost_robots.iter().map(|l| l.robot).collect())
         .unwrap_or_default()
+}
+
+/// The world process of a multi-process run (`swarm world`, started by [`run_multi_process`]):
+/// runs the episode over iceoryx2 and writes the run's outputs into `out`; with `progress`,
+/// the steps done go to `logs/progress` after every step.
+pub fn world_process(
+    s: &Scenario,
+    run: &RunId,
+    barrier: swarm_runtime::ipc::LockstepBarrier,
+    out: &Path,
+    logs: &Path,
+    progress: bool,
+) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let mut ports = swarm_runtime::ipc::WorldPorts::open(run, s.robot_count(), barrier)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut trajectory = crate::PendingFile::create(&out.join("trajectory.csv"))?;
+    let progress_file = logs.join("progress");
+    let mut on_step = |step: u64| {
+        if progress {
+            // Best effort: a display only.
+            let _ = std::fs::write(&progress_file, step.to_string());
+        }
+    };
+    let r = swarm_runtime::world_loop::run_reporting(s, &mut ports, trajectory.writer(), &mut on_step);
+    let mut summary = r.summary;
+    summary.wall_s = started.elapsed().as_secs_f64();
+    let outcome = Outcome { summary, particles: None, mpc_instances: Vec::new(), plans: None };
+    crate::write_outputs(out, s, &outcome, trajectory)?;
+    match r.error {
+        Some(e) => {
+            tracing::error!("{e}");
+            Err(anyhow!("{e}"))
+        }
+        None => Ok(()),
+    }
+}
+
+/// Robot `id`'s process of a multi-process run (`swarm agent`, started by [`run_multi_process`]):
+/// runs its episode over iceoryx2 and leaves its report in `logs` (the run directory's `logs/`).
+pub fn agent_process(
+    s: &Scenario,
+    id: u32,
+    run: &RunId,
+    barrier: swarm_runtime::ipc::LockstepBarrier,
+    logs: &Path,
+) -> anyhow::Result<()> {
+    let peer_plans = swarm_agent::Robot::wants_peer_plans_in(s, id);
+    let mut ports = swarm_runtime::ipc::RobotPorts::open(run, id, s.robot_count(), peer_plans, barrier)?;
+    match swarm_runtime::robot_loop::run(s, id, &mut ports) {
+        Ok(done) => {
+            tracing::info!(robot = id, steps = done.steps, "done");
+            // The main robot writes its particle snapshots next to the run's other outputs.
+            if let Some(dir) = logs.parent() {
+                if let Some(csv) = done.robot.particles_csv() {
+                    crate::write_atomic(&dir.join("particles.csv"), &csv)?;
+                }
+                crate::write_mpc_instances(dir, done.robot.mpc_instances())?;
+            }
+            // Its links' counters, once, for the launcher to put into summary.json.
+            // Indexed by sender: the launcher merges every robot's into summary.json.
+            let report = serde_json::to_string(&done.links)?;
+            crate::write_atomic(&logs.join(format!("links-agent-{id}.json")), &report)?;
+            if s.output.replay {
+                let plans = swarm_world::record::plan_rows(&done.plans);
+                crate::write_atomic(&logs.join(format!("plans-agent-{id}.csv")), &plans)?;
+            }
+            Ok(())
+        }
+        Err(e) => {
+            tracing::error!(robot = id, "{e}");
+            Err(e.into())
+        }
+    }
 }

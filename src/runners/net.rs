@@ -7,7 +7,7 @@
 //! links' counters, its plans, the main robot's particles and MPC instances)
 //! back to the world, which writes the run directory as `swarm run` does.
 
-use crate::sim::Outcome;
+use crate::runners::sim::Outcome;
 use anyhow::{Context, anyhow};
 use serde::{Deserialize, Serialize};
 use std::path::Path;

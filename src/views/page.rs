@@ -9,16 +9,15 @@
 //! ([`swarm_common::comm::replay_link_events`]): the link faults are
 //! deterministic, so these are exactly the fates the robots' links decided.
 
-use crate::rundir::{Table, exact_positions, lost_robots, num, read_particles, read_plans};
+use crate::rundir::{RunDir, exact_positions, lost_robots, num};
 use anyhow::{Context, Result, ensure};
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::path::Path;
 use swarm_common::comm::{Fate, replay_link_events};
-use swarm_common::config::Scenario;
 
 /// The page template; `/*DATA*/` is replaced by the run's JSON.
-const TEMPLATE: &str = include_str!("../assets/replay.html");
+const TEMPLATE: &str = include_str!("../../assets/replay.html");
 
 /// Decimals kept for positions, velocities and estimates (0.1 mm): the page
 /// shows two, and the file stays small.
@@ -70,18 +69,12 @@ const FIELDS: [(&str, &str); 14] = [
 
 /// The page's data for the run in `dir` (see the template for how it is drawn).
 pub fn replay_data(dir: &Path) -> Result<Value> {
-    let scenario_path = dir.join("scenario.toml");
-    let text =
-        std::fs::read_to_string(&scenario_path).with_context(|| format!("reading {}", scenario_path.display()))?;
-    let s: Scenario = toml::from_str(&text).with_context(|| format!("parsing {}", scenario_path.display()))?;
-    let summary_path = dir.join("summary.json");
-    let summary: Value = serde_json::from_slice(
-        &std::fs::read(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?,
-    )
-    .with_context(|| format!("parsing {}", summary_path.display()))?;
+    let run = RunDir::new(dir);
+    let s = run.scenario()?;
+    let summary = run.summary()?;
 
-    let traj_path = dir.join("trajectory.csv");
-    let t = Table::read(&traj_path)?;
+    let traj_path = run.file("trajectory.csv");
+    let t = run.trajectory()?;
     let (c_step, c_entity, c_fused) = (t.col("step")?, t.col("entity")?, t.col("fused")?);
     let cols: Vec<(usize, &str)> =
         FIELDS.iter().map(|(csv, short)| Ok((t.col(csv)?, *short))).collect::<Result<_>>()?;
@@ -144,12 +137,13 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
 
     // plans[robot][step] = [x1, y1, x2, y2, ...] (empty where none); particles {step: [x1, y1, ...]}.
     let mut plans = vec![vec![Vec::new(); steps]; robots_n];
-    for ((step, robot), ps) in read_plans(dir)? {
+    for ((step, robot), ps) in run.plans()? {
         if let Some(slot) = plans.get_mut(robot as usize).and_then(|p| p.get_mut(step as usize)) {
             *slot = ps.iter().flat_map(|&(x, y)| [round(x), round(y)]).collect();
         }
     }
-    let particles: BTreeMap<u64, Vec<f64>> = read_particles(dir)?
+    let particles: BTreeMap<u64, Vec<f64>> = run
+        .particles()?
         .into_iter()
         .map(|(step, ps)| (step, ps.iter().flat_map(|&(x, y)| [round(x), round(y)]).collect()))
         .collect();
@@ -164,15 +158,15 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
         "steps": steps,
         "robots": robots_n,
         "sensors": sensors,
-        "palette": crate::plot::ROBOT_COLORS,
+        "palette": crate::views::plot::ROBOT_COLORS,
         "lost": lost,
-        "complete": summary["complete"],
+        "complete": summary.complete,
         "obstacle": track_json(&obstacle, &["px", "py", "vx", "vy"]),
         "robot": robots.iter().map(|r| track_json(r, &robot_keys)).collect::<Vec<_>>(),
         "plans": plans,
         "particles": particles,
         "comm": comm,
-        "comm_total": summary["comm"]["total"],
+        "comm_total": summary.comm.total,
     }))
 }
 
@@ -202,11 +196,11 @@ mod tests {
 
     #[test]
     fn palette_keeps_contrast_on_white_and_colours_apart() {
-        for c in crate::plot::ROBOT_COLORS {
+        for c in crate::views::plot::ROBOT_COLORS {
             let ratio = 1.05 / (luminance(rgb(c)) + 0.05);
             assert!(ratio >= 4.5, "{c}: contrast {ratio:.2} against white is below WCAG AA (4.5)");
         }
-        let palette = crate::plot::ROBOT_COLORS;
+        let palette = crate::views::plot::ROBOT_COLORS;
         for (i, a) in palette.iter().enumerate() {
             for b in &palette[i + 1..] {
                 let (la, lb) = (lab(rgb(a)), lab(rgb(b)));

@@ -19,7 +19,7 @@
 //! Metadata records: `scenario` (the resolved `scenario.toml`, name, seed)
 //! and `summary` (`summary.json` without its timings).
 
-use crate::rundir::{Table, exact_positions, lost_robots, num, read_particles, read_plans};
+use crate::rundir::{RunDir, Table, exact_positions, lost_robots, num};
 use anyhow::{Context, Result};
 use foxglove::messages::{
     Color, LinePrimitive, Pose, PoseInFrame, PosesInFrame, Quaternion, SceneEntity, SceneUpdate, SpherePrimitive,
@@ -29,7 +29,6 @@ use serde_json::json;
 use std::collections::BTreeMap;
 use std::path::Path;
 use swarm_common::comm::{Fate, replay_link_events};
-use swarm_common::config::Scenario;
 
 /// The frame every pose is in.
 const FRAME: &str = "world";
@@ -58,7 +57,7 @@ fn rgba(r: u8, g: u8, b: u8, a: f64) -> Color {
 }
 
 fn robot_rgba(i: usize, a: f64) -> Color {
-    let hex = crate::plot::ROBOT_COLORS[i % crate::plot::ROBOT_COLORS.len()];
+    let hex = crate::views::plot::ROBOT_COLORS[i % crate::views::plot::ROBOT_COLORS.len()];
     let v = u32::from_str_radix(&hex[1..], 16).unwrap_or(0);
     rgba((v >> 16) as u8, (v >> 8) as u8, v as u8, a)
 }
@@ -145,12 +144,11 @@ fn entity(ns: u64, life_ns: u64, id: impl Into<String>) -> SceneEntity {
 
 /// Writes the recording of the run in `dir` to `out`.
 pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
-    let scenario_text = std::fs::read_to_string(dir.join("scenario.toml")).context("reading scenario.toml")?;
-    let s: Scenario = toml::from_str(&scenario_text).context("parsing scenario.toml")?;
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).context("reading summary.json")?)
-            .context("parsing summary.json")?;
-    let t = Table::read(&dir.join("trajectory.csv"))?;
+    let run = RunDir::new(dir);
+    let scenario_text = run.scenario_text()?;
+    let s = run.scenario()?;
+    let summary = run.summary()?;
+    let t = run.trajectory()?;
     let (c_step, c_entity) = (t.col("step")?, t.col("entity")?);
     let n = s.robot_count();
     // rows[step][0] = obstacle, rows[step][1 + r] = robot r.
@@ -180,8 +178,8 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
     for v in &mut events {
         v.sort_by_key(|e| (e.to, e.from, e.taken));
     }
-    let plans = read_plans(dir)?;
-    let particles = read_particles(dir)?;
+    let plans = run.plans()?;
+    let particles = run.particles()?;
 
     let ctx = foxglove::Context::new();
     let file = std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?;
@@ -213,7 +211,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
     meta.insert("toml".to_string(), scenario_text.clone());
     writer.write_metadata("scenario", meta)?;
     // Without its timings (`*_us`, `wall_s`): the recording of a run is the same every time.
-    let mut outcome = summary.clone();
+    let mut outcome = serde_json::to_value(&summary)?;
     if let Some(m) = outcome.as_object_mut() {
         m.retain(|k, _| !k.ends_with("_us") && k != "wall_s");
     }

@@ -1,7 +1,8 @@
 //! `swarm replay`: rerun a run directory's recorded scenario and check that
 //! the outputs are identical.
 
-use crate::sim::run_in_process;
+use crate::rundir::RunDir;
+use crate::runners::sim::run_in_process;
 use anyhow::Context;
 use std::path::Path;
 
@@ -72,15 +73,14 @@ pub fn not_replayable(dir: &Path) -> Option<String> {
             return Some(format!("{}: not a complete run directory ({f} is missing)", dir.display()));
         }
     }
-    let summary: serde_json::Value = match std::fs::read(dir.join("summary.json")).map(|b| serde_json::from_slice(&b)) {
-        Ok(Ok(v)) => v,
-        _ => return Some(format!("{}/summary.json: not a summary written by swarm", dir.display())),
+    let Ok(summary) = RunDir::new(dir).summary() else {
+        return Some(format!("{}/summary.json: not a summary written by swarm", dir.display()));
     };
-    if summary["complete"] == false {
+    if !summary.complete {
         return Some(format!(
             "{}: the run was cut short after {} steps (summary.json has complete: false); only complete runs can be replayed",
             dir.display(),
-            summary["steps"]
+            summary.steps
         ));
     }
     None
@@ -99,9 +99,7 @@ pub fn replay(dir: &Path) -> anyhow::Result<Option<String>> {
     if let Some(d) = first_difference(&recorded, &outcome.trajectory) {
         return Ok(Some(d.to_string()));
     }
-    let text =
-        std::fs::read(dir.join("summary.json")).with_context(|| format!("reading {}/summary.json", dir.display()))?;
-    let mut a: serde_json::Value = serde_json::from_slice(&text).context("parsing summary.json")?;
+    let mut a = serde_json::to_value(RunDir::new(dir).summary()?)?;
     let mut b = serde_json::to_value(&outcome.summary)?;
     for v in [&mut a, &mut b] {
         if let Some(m) = v.as_object_mut() {

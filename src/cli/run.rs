@@ -1,0 +1,154 @@
+//! `swarm run` (one episode, in any runner), `swarm mpc` (one MPC instance),
+//! `swarm validate` and `swarm clean`.
+
+use super::{InvalidInput, Transport, output_dir, parse_seed, scenario, warn_inert};
+use anyhow::Context;
+use std::path::PathBuf;
+
+/// The arguments of `swarm run`.
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// Scenario TOML file (default: the built-in case 4).
+    scenario: Option<PathBuf>,
+    /// Seed of every random stream (overrides the scenario's `seed`): any integer in 0..=2^64-1.
+    #[arg(long, allow_hyphen_values = true, value_parser = parse_seed)]
+    seed: Option<u64>,
+    /// Output directory (default: runs/<scenario>-seed<N>, or runs/<scenario>-<fingerprint>-seed<N>
+    /// when --set changes the scenario, so an overridden run never overwrites the baseline).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Run the world and all robots in this process.
+    #[arg(long)]
+    in_process: bool,
+    /// Override a scenario field by its dotted path, e.g. `--set comm.drop_probability=0.3`
+    /// (repeatable; validated like the file).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    /// Also write DIR/run.mcap, the run as a robotics recording for Foxglove or Rerun
+    /// (`output.mcap = true`).
+    #[arg(long)]
+    mcap: bool,
+    /// Between the processes: iceoryx2 shared memory, or Zenoh over loopback TCP (as between hosts).
+    #[arg(long, value_enum, default_value_t = Transport::Iceoryx2, conflicts_with = "in_process")]
+    transport: Transport,
+}
+
+/// `swarm run`: one episode; prints a one-line summary.
+pub fn run(a: RunArgs) -> anyhow::Result<()> {
+    let load = |sets: &[String]| {
+        let mut s = scenario(a.scenario.as_deref(), sets)?;
+        if let Some(seed) = a.seed {
+            s.seed = seed;
+        }
+        Ok::<_, InvalidInput>(s)
+    };
+    let mut s = load(&a.sets)?;
+    warn_inert(&s, &a.sets);
+    let changed = !a.sets.is_empty() && load(&[])?.fingerprint() != s.fingerprint();
+    let dir = match a.out {
+        Some(dir) => dir,
+        // A run that --set changed gets its own directory: it must not overwrite the baseline.
+        None if changed => PathBuf::from(format!("runs/{}-{}-seed{}", s.name, s.fingerprint(), s.seed)),
+        None => PathBuf::from(format!("runs/{}-seed{}", s.name, s.seed)),
+    };
+    output_dir("--out", &dir)?;
+    // After naming the directory: a recording more is the same run.
+    s.output.mcap |= a.mcap;
+    // Figures and the replay page name what this run changed.
+    if changed && s.output.label.is_empty() {
+        s.output.label = a.sets.join(" ");
+    }
+    // A step counter on a terminal (hidden otherwise); cleared before the summary line.
+    let bar = indicatif::ProgressBar::new(s.max_steps);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("step {pos}/{len} (at most), {elapsed} elapsed")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let shown = (!bar.is_hidden()).then_some(&bar);
+    let zenoh = a.transport == Transport::Zenoh;
+    let outcome = if a.in_process {
+        crate::runners::sim::run_to_dir_reporting(&s, &dir, &mut |step| bar.set_position(step))
+    } else if zenoh {
+        crate::runners::net::run_local(&s, &dir)
+    } else {
+        crate::runners::launch::run_multi_process_reporting(&s, &dir, shown)
+    };
+    bar.finish_and_clear();
+    let outcome = outcome?;
+    // Over Zenoh the world process drew them, as a world started by hand does.
+    if a.in_process || !zenoh {
+        crate::views::plot::write_figures(std::slice::from_ref(&dir), &dir).context("drawing the run's figures")?;
+    }
+    let m = &outcome.summary;
+    println!(
+        "{} seed {}: {} in {} steps, path {:.1} m, min distance {:.2} m{}, estimate RMSE {:.2} m, MPC median {:.0} us -> {}",
+        m.scenario,
+        m.seed,
+        if m.reached_goal { "reached goal" } else { "did not reach goal" },
+        m.steps,
+        m.path_length_m,
+        m.min_distance_m,
+        if m.margin_violated {
+            format!(" (MARGIN VIOLATED: {} < D = {} m)", m.min_distance_m, s.mpc.safe_distance)
+        } else {
+            String::new()
+        },
+        m.estimation_rmse_m,
+        m.mpc_solve_us.median,
+        dir.display()
+    );
+    Ok(())
+}
+
+/// The arguments of `swarm mpc`.
+#[derive(clap::Args)]
+pub struct MpcArgs {
+    /// Problem file: {"dt", "horizon", "safe_distance", "alpha", "v_max", "a_max",
+    /// "goal", "position", "velocity", "obstacle": [{"mean", "cov"}...], "warm_start"?}.
+    #[arg(long)]
+    problem: PathBuf,
+}
+
+/// `swarm mpc`: solves one main-robot MPC instance and prints the solution as JSON.
+pub fn mpc(a: MpcArgs) -> anyhow::Result<()> {
+    let problem = a.problem;
+    let text = std::fs::read_to_string(&problem)
+        .map_err(|e| InvalidInput(format!("cannot read {}: {e}", problem.display())))?;
+    let p: swarm_agent::problem::ProblemJson =
+        serde_json::from_str(&text).map_err(|e| InvalidInput(format!("{}: {e}", problem.display())))?;
+    p.validate().map_err(|errs| InvalidInput(format!("{}:\n  {}", problem.display(), errs.join("\n  "))))?;
+    println!("{}", serde_json::to_string(&p.solve()).context("encoding the solution")?);
+    Ok(())
+}
+
+/// The arguments of `swarm validate`.
+#[derive(clap::Args)]
+pub struct ValidateArgs {
+    /// Scenario TOML files.
+    #[arg(required = true)]
+    scenarios: Vec<PathBuf>,
+}
+
+/// `swarm validate`: every problem of every file, one line each.
+pub fn validate(a: ValidateArgs) -> anyhow::Result<()> {
+    let problems: Vec<String> =
+        a.scenarios.iter().filter_map(|path| crate::load_scenario(Some(path)).err().map(|e| e.to_string())).collect();
+    if problems.is_empty() {
+        println!("{} scenario(s) valid", a.scenarios.len());
+        Ok(())
+    } else {
+        Err(InvalidInput(problems.join("\n")).into())
+    }
+}
+
+/// `swarm clean`: removes what multi-process runs whose launcher died left behind.
+pub fn clean() -> anyhow::Result<()> {
+    let removed = swarm_runtime::ipc::remove_stale_runs();
+    if removed.is_empty() {
+        println!("nothing to clean");
+    }
+    for p in &removed {
+        println!("removed {p}");
+    }
+    Ok(())
+}

@@ -1,0 +1,7 @@
+//! The runners of one episode: on threads of this process ([`sim`]), as one
+//! OS process per robot over iceoryx2 ([`launch`]), and between hosts over
+//! Zenoh ([`net`]). Each writes the same run directory.
+
+pub mod launch;
+pub mod net;
+pub mod sim;
