@@ -4,7 +4,9 @@
 use divan::Bencher;
 use swarm_agent::filter::{FilterSettings, ParticleFilter, Reading};
 use swarm_agent::info::InformationPlanner;
-use swarm_agent::mpc::{BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, shift};
+use swarm_agent::mpc::{
+    BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, shift, solve_multi_start,
+};
 use swarm_common::messages::Measurement;
 use swarm_common::rng::{Purpose, stream};
 use swarm_common::sensor::{SensorKind, SensorModel};
@@ -115,7 +117,7 @@ fn case4_problem() -> MpcProblem {
 fn closed_loop_step() -> (MpcProblem, Vec<Vec2>) {
     let prev = case4_problem();
     let solver = BarrierSolver::new(BarrierSettings::default());
-    let sol = solver.solve(&prev, &GoalCost { goal: Vec2::zeros() }, None);
+    let sol = solve_multi_start(&solver, &prev, &GoalCost { goal: Vec2::zeros() }, None);
     let (p, v) = swarm_common::motion::double_integrator(prev.position, prev.velocity, sol.controls[0], prev.dt);
     (MpcProblem { position: p, velocity: v, obstacle: forecast(1), ..prev }, shift(&sol.controls))
 }
@@ -124,14 +126,16 @@ fn closed_loop_step() -> (MpcProblem, Vec<Vec2>) {
 fn mpc_solve_cold(b: Bencher) {
     let (prob, _) = closed_loop_step();
     let solver = BarrierSolver::new(BarrierSettings::default());
-    b.bench_local(|| divan::black_box(solver.solve(&prob, &GoalCost { goal: Vec2::zeros() }, None)));
+    b.bench_local(|| divan::black_box(solve_multi_start(&solver, &prob, &GoalCost { goal: Vec2::zeros() }, None)));
 }
 
 #[divan::bench]
 fn mpc_solve_warm(b: Bencher) {
     let (prob, warm) = closed_loop_step();
     let solver = BarrierSolver::new(BarrierSettings::default());
-    b.bench_local(|| divan::black_box(solver.solve(&prob, &GoalCost { goal: Vec2::zeros() }, Some(&warm))));
+    b.bench_local(|| {
+        divan::black_box(solve_multi_start(&solver, &prob, &GoalCost { goal: Vec2::zeros() }, Some(&warm)))
+    });
 }
 
 /// Ten consecutive closed-loop steps of the case-4 geometry (the plan applied,
@@ -147,7 +151,7 @@ fn mpc_ten_closed_loop_steps(b: Bencher) {
     let mut steps = Vec::new();
     for ahead in 0..10 {
         prob.obstacle = forecast(ahead);
-        let sol = solver.solve(&prob, &goal, warm.as_deref());
+        let sol = solve_multi_start(&solver, &prob, &goal, warm.as_deref());
         steps.push((prob.clone(), warm.clone()));
         let (p, v) = swarm_common::motion::double_integrator(prob.position, prob.velocity, sol.controls[0], prob.dt);
         prob.position = p;
@@ -156,7 +160,7 @@ fn mpc_ten_closed_loop_steps(b: Bencher) {
     }
     b.bench_local(|| {
         for (prob, warm) in &steps {
-            divan::black_box(solver.solve(prob, &goal, warm.as_deref()));
+            divan::black_box(solve_multi_start(&solver, prob, &goal, warm.as_deref()));
         }
     });
 }

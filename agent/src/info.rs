@@ -14,7 +14,7 @@
 //! particles (20 by default, as the original implementation did).
 
 use crate::filter::State;
-use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageCost};
+use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageCost, solve_multi_start};
 use std::cell::RefCell;
 use swarm_common::motion::ObstacleModel;
 use swarm_common::sensor::{SensorKind, SensorModel, Sight};
@@ -331,7 +331,7 @@ impl InformationPlanner {
             })
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map(|(_, u)| u.clone());
-        let sol = self.solver.solve(prob, &cost, best.as_deref().or(self.warm.as_deref()));
+        let sol = solve_multi_start(&self.solver, prob, &cost, best.as_deref().or(self.warm.as_deref()));
         self.warm = Some(crate::mpc::shift(&sol.controls));
         sol
     }

@@ -5,6 +5,7 @@
 
 use crate::mpc::{
     BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, PassingSide, SolveStatus,
+    solve_multi_start,
 };
 use serde::{Deserialize, Serialize};
 use swarm_common::config::Tightening;
@@ -218,7 +219,7 @@ impl ProblemJson {
         });
         let warm: Option<Vec<Vec2>> = self.warm_start.as_ref().map(|w| w.iter().map(|&a| v(a)).collect());
         let started = std::time::Instant::now();
-        let sol = solver.solve(&prob, &GoalCost { goal: v(self.goal) }, warm.as_deref());
+        let sol = solve_multi_start(&solver, &prob, &GoalCost { goal: v(self.goal) }, warm.as_deref());
         let solve_us = started.elapsed().as_secs_f64() * 1e6;
         SolutionJson {
             status: sol.status,

@@ -1,0 +1,721 @@
+//! The barrier method's phases: Phase I (feasibility), Phase II and the soft
+//! fallback, each a sequence of centerings (damped Newton iterations on the
+//! barrier merit with a backtracking line search).
+
+use super::barrier::BarrierSolver;
+use super::constraints::{HalfPlanes, StageConstraint};
+use super::newton::solve_newton;
+use super::problem::{MpcProblem, StageCost, objective, rollout_from, rollout_into};
+use super::robust::{Encounter, PassingSide};
+use super::settings::SolveStatus;
+use super::solution::MpcSolution;
+use nalgebra::DVector;
+use swarm_common::{Mat2, Vec2};
+
+/// Which problem the Newton iterations centre.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) enum Phase<'a> {
+    /// Phase I: minimise the slack `s` subject to the stage constraints'
+    /// shortfalls `<= w_k s`.
+    Feasibility,
+    /// Phase II of a feasible solve: minimise the stage cost subject to the
+    /// problem's own stage constraints `g_k <= 0`.
+    Exact,
+    /// The soft fallback: minimise the stage cost subject to the shortfalls
+    /// `<= relax[i]`, indexed like [`Constraints::stage`].
+    Relaxed(&'a [f64]),
+}
+
+impl Phase<'_> {
+    /// Stage constraint `c` at step k and `p` as the phase measures it,
+    /// dimensionless: as a shortfall, which grows monotonically with the
+    /// violation, in Phase I and the fallback.
+    fn value(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> f64 {
+        match self {
+            Phase::Feasibility | Phase::Relaxed(_) => c.shortfall(k, p),
+            Phase::Exact => c.normalised(k, p),
+        }
+    }
+
+    /// [`Self::value`], its gradient with respect to the robot position,
+    /// 1/m, and the PSD part of its Hessian used in the Gauss-Newton barrier
+    /// Hessian, 1/m^2, in one pass.
+    fn value_gradient(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> (f64, Vec2, Mat2) {
+        match self {
+            Phase::Feasibility | Phase::Relaxed(_) => {
+                let (v, g) = c.shortfall_with_gradient(k, p);
+                (v, g, Mat2::zeros())
+            }
+            Phase::Exact => c.normalised_with_gradient(k, p),
+        }
+    }
+
+    /// How far stage-constraint value `i` (indexed like [`Constraints::stage`],
+    /// horizon `n`) is shifted: the weighted slack `w_k s` in Phase I,
+    /// `relax[i]` in the fallback, 0 otherwise.
+    fn shift(self, s: f64, i: usize, n: usize) -> f64 {
+        match self {
+            Phase::Feasibility => s * slack_weight(i % n + 1, n),
+            Phase::Exact => 0.0,
+            Phase::Relaxed(relax) => relax[i],
+        }
+    }
+}
+
+/// Normalised constraint values at a point.
+pub(super) struct Constraints {
+    /// The stage constraints as the phase measures them, minus the phase's
+    /// shift: constraint by constraint (in the order of
+    /// [`MpcProblem::stage_constraints`]), each for k = 1..N.
+    pub(super) stage: Vec<f64>,
+    /// Speed, k = 1..N.
+    pub(super) spd: Vec<f64>,
+    /// Acceleration, j = 0..N-1.
+    pub(super) acc: Vec<f64>,
+}
+
+impl Constraints {
+    fn all_strict(&self) -> bool {
+        self.stage.iter().chain(&self.spd).chain(&self.acc).all(|&f| f < 0.0)
+    }
+    fn count(&self) -> usize {
+        self.stage.len() + self.spd.len() + self.acc.len()
+    }
+}
+
+/// What a Newton step's system and its step bound both need at one point:
+/// the rollout, the constraint values and the stage constraints' gradients.
+pub(super) struct Linearisation {
+    /// Positions p_1..p_N, m.
+    pub(super) ps: Vec<Vec2>,
+    /// Velocities v_1..v_N, m/s.
+    pub(super) vs: Vec<Vec2>,
+    /// Constraint values as the phase measures them.
+    pub(super) c: Constraints,
+    /// Gradient and Hessian part ([`Phase::value_gradient`]) of each stage
+    /// constraint, indexed like [`Constraints::stage`].
+    pub(super) stage_grad: Vec<(Vec2, Mat2)>,
+}
+
+/// Buffers the line search reuses from trial to trial.
+#[derive(Default)]
+struct Scratch {
+    /// Positions and velocities of the point the merit was last evaluated at.
+    ps: Vec<Vec2>,
+    vs: Vec<Vec2>,
+    /// The trial controls.
+    trial: Vec<Vec2>,
+}
+
+/// One solve's data: the problem, the stage cost to minimise and the
+/// problem's stage constraints.
+pub(super) struct Instance<'a> {
+    pub(super) prob: &'a MpcProblem,
+    pub(super) cost: &'a dyn StageCost,
+    pub(super) constraints: Vec<Box<dyn StageConstraint + 'a>>,
+}
+
+impl<'a> Instance<'a> {
+    pub(super) fn new(prob: &'a MpcProblem, cost: &'a dyn StageCost) -> Self {
+        Instance { prob, cost, constraints: prob.stage_constraints() }
+    }
+
+    /// The instance with `extra` added to its stage constraints.
+    pub(super) fn with(
+        prob: &'a MpcProblem,
+        cost: &'a dyn StageCost,
+        extra: impl IntoIterator<Item = HalfPlanes>,
+    ) -> Self {
+        let mut inst = Self::new(prob, cost);
+        inst.constraints.extend(extra.into_iter().map(|h| Box::new(h) as Box<dyn StageConstraint>));
+        inst
+    }
+
+    /// The instance whose only stage constraint is a corridor.
+    pub(super) fn in_corridor(prob: &'a MpcProblem, cost: &'a dyn StageCost, corridor: HalfPlanes) -> Self {
+        Instance { prob, cost, constraints: vec![Box::new(corridor)] }
+    }
+}
+
+/// Upper bound on a Newton step's length fraction, to stay strictly inside.
+const STEP_FRACTION: f64 = 0.99;
+
+/// The barrier starts at t >= t_final / T0_RANGE: rounds below that only
+/// trace the central path far from the solution, which the warm start
+/// already is not.
+const T0_RANGE: f64 = 1e12;
+
+/// One Phase I attempt (from the warm start or a swerve) may use
+/// 1/PHASE_ONE_SHARE of the iteration cap.
+const PHASE_ONE_SHARE: usize = 5;
+
+/// Newton decrement (lambda^2 / 2, dimensionless) at which the last centering stops.
+const NEWTON_EPS: f64 = 1e-6;
+
+/// Newton decrement (lambda^2 / 2) at which an intermediate centering stops:
+/// intermediate points only need to be near the central path (Boyd &
+/// Vandenberghe 11.3.3); the duality-gap certificate comes from the last,
+/// tight centering.
+const NEWTON_EPS_INTERMEDIATE: f64 = 1.0;
+
+/// Weight `w_k = (k / n)^5` (dimensionless) of Phase I's slack at step k
+/// (1-based) of `n`. Phase I minimises the largest shortfall over `w_k`, so
+/// when no plan keeps the whole horizon clear, the near steps, which the robot
+/// is about to commit to and which the forecast knows best, keep the margin
+/// first; a far step's violation is re-planned many times before it happens.
+pub(super) fn slack_weight(k: usize, n: usize) -> f64 {
+    (k as f64 / n as f64).powi(5)
+}
+
+impl BarrierSolver {
+    /// The constraint values at `(u, s)` as `phase` measures them, in the
+    /// order of [`Constraints`]: the stage constraints, speed, acceleration.
+    fn values<'x>(
+        inst: &'x Instance,
+        phase: Phase<'x>,
+        s: f64,
+        u: &'x [Vec2],
+        ps: &'x [Vec2],
+        vs: &'x [Vec2],
+    ) -> (impl Iterator<Item = f64> + 'x, impl Iterator<Item = f64> + 'x, impl Iterator<Item = f64> + 'x) {
+        let vl2 = Self::speed_limit(inst.prob).powi(2);
+        let al2 = inst.prob.a_max.powi(2);
+        let n = ps.len();
+        let stage = inst.constraints.iter().enumerate().flat_map(move |(j, c)| {
+            (1..=n).map(move |k| phase.value(c.as_ref(), k, ps[k - 1]) - phase.shift(s, j * n + k - 1, n))
+        });
+        let spd = vs.iter().map(move |v| (v.norm_squared() - vl2) / vl2);
+        let acc = u.iter().map(move |a| (a.norm_squared() - al2) / al2);
+        (stage, spd, acc)
+    }
+
+    fn constraints(&self, inst: &Instance, phase: Phase, s: f64, u: &[Vec2], ps: &[Vec2], vs: &[Vec2]) -> Constraints {
+        let (stage, spd, acc) = Self::values(inst, phase, s, u, ps, vs);
+        Constraints { stage: stage.collect(), spd: spd.collect(), acc: acc.collect() }
+    }
+
+    /// The rollout, constraints and stage gradients of `phase` at `(u, s)`.
+    fn linearise(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64) -> Linearisation {
+        let (ps, vs) = inst.prob.rollout(u);
+        let n = ps.len();
+        let count = inst.constraints.len() * n;
+        let (mut stage, mut stage_grad) = (Vec::with_capacity(count), Vec::with_capacity(count));
+        for con in &inst.constraints {
+            for (i, &p) in ps.iter().enumerate() {
+                let (v, g, h) = phase.value_gradient(con.as_ref(), i + 1, p);
+                stage.push(v - phase.shift(s, stage.len(), n));
+                stage_grad.push((g, h));
+            }
+        }
+        let (_, spd, acc) = Self::values(inst, phase, s, u, &ps, &vs);
+        let c = Constraints { stage, spd: spd.collect(), acc: acc.collect() };
+        Linearisation { ps, vs, c, stage_grad }
+    }
+
+    /// Whether `u` strictly satisfies every constraint.
+    pub(super) fn strictly_feasible(&self, inst: &Instance, u: &[Vec2]) -> bool {
+        let (ps, vs) = inst.prob.rollout(u);
+        self.constraints(inst, Phase::Exact, 0.0, u, &ps, &vs).all_strict()
+    }
+
+    /// Barrier merit `t * objective - sum log(-f)`, or `None` outside the domain.
+    /// `scratch` holds the rollout, so the line search allocates nothing.
+    fn merit(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64, t: f64, scratch: &mut Scratch) -> Option<f64> {
+        let prob = inst.prob;
+        let Scratch { ps, vs, .. } = scratch;
+        rollout_into(prob.position, prob.velocity, u, prob.dt, ps, vs);
+        let (stage, spd, acc) = Self::values(inst, phase, s, u, ps, vs);
+        // sum ln(-f) as the logs of products of four (a quarter of the logs, which dominated the
+        // merit); four factors within 1e+-60 cannot leave the range of f64, others go alone.
+        let (mut sum, mut product, mut factors) = (0.0, 1.0, 0);
+        for f in stage.chain(spd).chain(acc) {
+            // Written to catch NaN too.
+            if f.is_nan() || f >= 0.0 {
+                return None;
+            }
+            if !(1e-60..=1e60).contains(&-f) {
+                sum += (-f).ln();
+                continue;
+            }
+            product *= -f;
+            factors += 1;
+            if factors == 4 {
+                sum += product.ln();
+                (product, factors) = (1.0, 0);
+            }
+        }
+        sum += product.ln();
+        let obj = match phase {
+            Phase::Feasibility => s,
+            Phase::Exact | Phase::Relaxed(_) => objective(inst.cost, ps),
+        };
+        Some(t * obj - sum)
+    }
+
+    /// A strictly feasible point from `u` (Phase I over the whole horizon when
+    /// `u` is not one), or the least violation Phase I reached.
+    pub(super) fn feasible_point(
+        &self,
+        inst: &Instance,
+        mut u: Vec<Vec2>,
+        iterations: &mut usize,
+    ) -> Result<Vec<Vec2>, (Vec<Vec2>, f64, bool)> {
+        if self.strictly_feasible(inst, &u) {
+            return Ok(u);
+        }
+        match self.phase_one(inst, &mut u, iterations) {
+            Ok(()) => Ok(u),
+            Err((worst, shown)) => Err((u, worst, shown)),
+        }
+    }
+
+    /// The least Phase I slack at `u`: the largest stage shortfall over its
+    /// step's weight, dimensionless; negative when every stage constraint holds.
+    pub(super) fn least_slack(&self, inst: &Instance, u: &[Vec2]) -> f64 {
+        let n = inst.prob.horizon();
+        let (ps, vs) = inst.prob.rollout(u);
+        let stage = self.constraints(inst, Phase::Feasibility, 0.0, u, &ps, &vs).stage;
+        stage.iter().enumerate().map(|(i, &f)| f / slack_weight(i % n + 1, n)).fold(f64::NEG_INFINITY, f64::max)
+    }
+
+    /// Phase I: minimises the largest normalised violation of the
+    /// collision constraints until one point satisfies them all. `Err` carries
+    /// the least violation reached, and whether it is known to be the least
+    /// (false: the iteration cap or a failed Newton step stopped it first).
+    pub(super) fn phase_one(&self, inst: &Instance, u: &mut [Vec2], iterations: &mut usize) -> Result<(), (f64, bool)> {
+        let n = inst.prob.horizon();
+        // The least s with every shortfall psi_k / D <= w_k s.
+        let worst_at = |u: &[Vec2]| self.least_slack(inst, u);
+        let mut s = worst_at(u) + 0.1;
+        // Constraint count: the stage constraints, speed and acceleration at each step.
+        let m = ((inst.constraints.len() + 2) * n) as f64;
+        let mut t = 1.0;
+        // Each attempt gets a share of the budget, so the swerve starts can
+        // still be tried when this one proves infeasible; none goes past the solve's cap.
+        let budget = self.settings.max_newton_iterations;
+        let cap = (*iterations + budget.div_ceil(PHASE_ONE_SHARE)).min(budget);
+        // Whether a centred round has shown this start's least violation to be positive: on the
+        // central path the least slack is at least s - m/t >= worst - m/t, so worst > m/t means
+        // infeasible (as far as a local method can tell), not merely unfinished when the cap
+        // stopped it.
+        let mut shown = false;
+        loop {
+            let done = self.center(inst, Phase::Feasibility, u, &mut s, t, NEWTON_EPS, iterations, cap, true);
+            let worst = worst_at(u);
+            if worst < 0.0 {
+                return Ok(());
+            }
+            shown |= done && worst > m / t;
+            // The least violation is known to 0.1 % of D^2: enough to call it infeasible.
+            if !done || m / t < 1e-3 || *iterations >= cap {
+                return Err((worst, shown));
+            }
+            t *= self.settings.mu;
+        }
+    }
+
+    /// Phase II, the barrier method proper, from a strictly feasible `u`.
+    /// `iterations` counts the Newton iterations already used; Phase II stops
+    /// when the count reaches `cap`. `fallback`: the status to report instead
+    /// of the converged one (the relaxed problem of an infeasible instance).
+    pub(super) fn phase_two(
+        &self,
+        inst: &Instance,
+        mut u: Vec<Vec2>,
+        mut iterations: usize,
+        cap: usize,
+        phase: Phase,
+        fallback: Option<SolveStatus>,
+    ) -> MpcSolution {
+        let (prob, cost) = (inst.prob, inst.cost);
+        let (ps, vs) = prob.rollout(&u);
+        let c = self.constraints(inst, phase, 0.0, &u, &ps, &vs);
+        let m = c.count() as f64;
+        let mut t = self.initial_t(inst, &u, phase, m);
+        let mut s = 0.0;
+        let mut converged = false;
+        let mut scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
+        while iterations < cap {
+            let last_round = m / t < self.settings.gap_tolerance * scale;
+            let eps = if last_round { NEWTON_EPS } else { NEWTON_EPS_INTERMEDIATE };
+            let centred = self.center(inst, phase, &mut u, &mut s, t, eps, &mut iterations, cap, false);
+            scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
+            if centred && m / t < self.settings.gap_tolerance * scale {
+                converged = true;
+                break;
+            }
+            if !centred || !(t * self.settings.mu).is_finite() {
+                // No Newton step possible (or t would overflow): stop with what we have.
+                break;
+            }
+            t *= self.settings.mu;
+        }
+        let status = if let Some(status) = fallback {
+            status
+        } else if converged {
+            SolveStatus::Optimal
+        } else {
+            SolveStatus::IterationLimit
+        };
+        let (ps, vs) = prob.rollout(&u);
+        let c = self.constraints(inst, phase, 0.0, &u, &ps, &vs);
+        let multipliers = c.stage.iter().chain(&c.spd).chain(&c.acc).map(|&f| 1.0 / (t * -f)).collect();
+        MpcSolution {
+            status,
+            cost: objective(cost, &ps),
+            max_violation: prob.max_violation(&u),
+            passing: Encounter::of(prob, &ps).map_or(PassingSide::None, |e| e.side()),
+            controls: u,
+            positions: ps,
+            iterations,
+            t,
+            multipliers,
+        }
+    }
+
+    /// The soft-constraint fallback when no start reaches feasibility: Phase II,
+    /// under the solve's iteration cap, of the problem relaxed to the least
+    /// violating point `u` found, reported as `Infeasible` when `shown` (some
+    /// start's Phase I converged to a positive least violation), else as
+    /// `IterationLimit`. `iterations`: the Newton iterations already used.
+    pub(super) fn relaxed(&self, inst: &Instance, u: Vec<Vec2>, iterations: usize, shown: bool) -> MpcSolution {
+        let prob = inst.prob;
+        // Each step's shortfall may not exceed that point's own (just past it, so the point is
+        // strictly inside): steps it keeps stay kept, and a far step's violation (the forecast
+        // spread grows with k) licenses none at the near ones.
+        let (ps, _) = prob.rollout(&u);
+        let n = ps.len();
+        let mut relax = Vec::with_capacity(inst.constraints.len() * n);
+        for c in &inst.constraints {
+            for k in 1..=n {
+                let v = c.shortfall(k, ps[k - 1]);
+                relax.push(if v < 0.0 { 0.0 } else { v + 1e-6 + 1e-3 * v });
+            }
+        }
+        // Infeasible when some start's Phase I converged to a positive least violation; when the
+        // cap stopped it first, the iteration limit is what is known.
+        let status = if shown { SolveStatus::Infeasible } else { SolveStatus::IterationLimit };
+        let budget = self.settings.max_newton_iterations;
+        self.phase_two(inst, u, iterations, budget, Phase::Relaxed(&relax), Some(status))
+    }
+
+    /// Boyd's heuristic: the t that best balances the objective's and the
+    /// barrier's gradients at the start, clamped to a sane range.
+    fn initial_t(&self, inst: &Instance, u: &[Vec2], phase: Phase, m: f64) -> f64 {
+        let (g_obj, g_bar) = self.gradient_split(inst, phase, u, 0.0);
+        let gg = g_obj.dot(&g_obj);
+        let t = if gg > 0.0 { -g_obj.dot(&g_bar) / gg } else { 1.0 };
+        let scale = objective(inst.cost, &inst.prob.rollout(u).0).abs().max(1.0);
+        let upper = m / (self.settings.gap_tolerance * scale);
+        let upper = if upper.is_finite() && upper > 0.0 { upper } else { 1.0 };
+        let lower = upper / T0_RANGE;
+        if t.is_finite() && t > 0.0 { t.clamp(lower, upper) } else { lower }
+    }
+
+    /// Gradients (with respect to u) of the objective and of the barrier, separately.
+    pub(super) fn gradient_split(
+        &self,
+        inst: &Instance,
+        phase: Phase,
+        u: &[Vec2],
+        s: f64,
+    ) -> (DVector<f64>, DVector<f64>) {
+        let lin = self.linearise(inst, phase, u, s);
+        let obj = self.newton_system(inst, phase, &lin, u, 1.0).grad;
+        let bar = self.newton_system(inst, phase, &lin, u, 0.0).grad;
+        (obj - &bar, bar)
+    }
+
+    /// Newton iterations on `t * objective + barrier` until the Newton
+    /// decrement is small, counting them in `iterations` and stopping when it
+    /// reaches `cap`. Returns whether it centred (false when the cap hit or no
+    /// progress is possible). In Phase I, returns early once every collision
+    /// constraint is strictly satisfied when `stop_when_feasible`.
+    #[allow(clippy::too_many_arguments)]
+    fn center(
+        &self,
+        inst: &Instance,
+        phase: Phase,
+        u: &mut [Vec2],
+        s: &mut f64,
+        t: f64,
+        eps: f64,
+        iterations: &mut usize,
+        cap: usize,
+        stop_when_feasible: bool,
+    ) -> bool {
+        let n = u.len();
+        let mut current: Option<f64> = None;
+        let mut scratch = Scratch::default();
+        loop {
+            if *iterations >= cap {
+                return false;
+            }
+            if stop_when_feasible && *s < 0.0 {
+                return true;
+            }
+            let lin = self.linearise(inst, phase, u, *s);
+            let sys = self.newton_system(inst, phase, &lin, u, t);
+            let grad = &sys.grad;
+            let step = match solve_newton(&sys) {
+                Some(x) => x,
+                None => return false,
+            };
+            *iterations += 1;
+            let decrement = -grad.dot(&step);
+            if decrement / 2.0 <= eps {
+                return true;
+            }
+            let du: Vec<Vec2> = (0..n).map(|j| Vec2::new(step[2 * j], step[2 * j + 1])).collect();
+            let ds = if matches!(phase, Phase::Feasibility) { step[2 * n] } else { 0.0 };
+            // The merit at the current point is known from the last accepted step.
+            let f0 = match current.or_else(|| self.merit(inst, phase, u, *s, t, &mut scratch)) {
+                Some(f) => f,
+                None => return false,
+            };
+            let mut alpha = self.max_step(inst, phase, &lin, u, &du, ds);
+            let mut accepted = false;
+            let mut trial = std::mem::take(&mut scratch.trial);
+            for _ in 0..60 {
+                trial.clear();
+                trial.extend(u.iter().zip(&du).map(|(a, b)| a + b * alpha));
+                let ts = *s + ds * alpha;
+                if let Some(f) = self.merit(inst, phase, &trial, ts, t, &mut scratch)
+                    && f <= f0 - 0.25 * alpha * decrement
+                {
+                    u.copy_from_slice(&trial);
+                    *s = ts;
+                    current = Some(f);
+                    // A decrease lost in rounding: as centred as floating point allows.
+                    accepted = f0 - f > 1e-13 * f0.abs();
+                    break;
+                }
+                alpha *= 0.5;
+            }
+            scratch.trial = trial;
+            if !accepted {
+                // No decrease possible at machine precision: as centred as it gets.
+                return true;
+            }
+        }
+    }
+
+    /// Longest step (<= 1) keeping every linearised constraint strictly feasible.
+    fn max_step(&self, inst: &Instance, phase: Phase, lin: &Linearisation, u: &[Vec2], du: &[Vec2], ds: f64) -> f64 {
+        let prob = inst.prob;
+        let Linearisation { vs, c, stage_grad, .. } = lin;
+        // Direction of positions and velocities (linear part of the dynamics).
+        let (dps, dvs) = rollout_from(Vec2::zeros(), Vec2::zeros(), du, prob.dt);
+        let vl2 = Self::speed_limit(prob).powi(2);
+        let al2 = prob.a_max.powi(2);
+        let mut alpha: f64 = 1.0;
+        let mut limit = |f: f64, df: f64| {
+            if df > 0.0 {
+                alpha = alpha.min(STEP_FRACTION * -f / df);
+            }
+        };
+        let n = u.len();
+        for k in 1..=n {
+            for j in 0..inst.constraints.len() {
+                let (g, _) = stage_grad[j * n + k - 1];
+                let ds_term = if matches!(phase, Phase::Feasibility) { ds * slack_weight(k, n) } else { 0.0 };
+                limit(c.stage[j * n + k - 1], g.dot(&dps[k - 1]) - ds_term);
+            }
+            limit(c.spd[k - 1], 2.0 * vs[k - 1].dot(&dvs[k - 1]) / vl2);
+            limit(c.acc[k - 1], 2.0 * u[k - 1].dot(&du[k - 1]) / al2);
+        }
+        alpha.max(1e-12)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mpc::testing::{kkt_residual, problem};
+    use crate::mpc::{BarrierSettings, GoalCost, Margin, ObstacleCollision, solve_multi_start};
+
+    #[test]
+    fn the_merit_is_t_times_the_objective_minus_the_sum_of_the_logs() {
+        // A near and a far obstacle (normalised stage values down to about -2500), in every phase:
+        // the logs taken of products of four must sum like the logs of the values.
+        let goal = GoalCost { goal: Vec2::zeros() };
+        let solver = BarrierSolver::new(BarrierSettings::default());
+        for obstacle_at in [Vec2::new(75.0, -20.0), Vec2::new(400.0, 300.0)] {
+            let mut prob = problem(1.0, obstacle_at, Vec2::new(0.0, 8.0), 1.0);
+            // 3 x 19 values: the last product has one factor.
+            prob.obstacle.truncate(19);
+            let inst = Instance::new(&prob, &goal);
+            let u: Vec<Vec2> = (0..prob.horizon()).map(|k| Vec2::new(2.0 + 0.1 * k as f64, 0.3)).collect();
+            let relax = vec![0.5; prob.horizon()];
+            for (phase, s) in [(Phase::Exact, 0.0), (Phase::Feasibility, 3.0), (Phase::Relaxed(&relax), 0.0)] {
+                let (ps, vs) = prob.rollout(&u);
+                let c = solver.constraints(&inst, phase, s, &u, &ps, &vs);
+                assert!(c.all_strict(), "{phase:?}: the test point must be strictly inside");
+                let logs: f64 = c.stage.iter().chain(&c.spd).chain(&c.acc).map(|f| (-f).ln()).sum();
+                let obj = if matches!(phase, Phase::Feasibility) { s } else { objective(&goal, &ps) };
+                let want = 7.0 * obj - logs;
+                let got = solver.merit(&inst, phase, &u, s, 7.0, &mut Scratch::default()).expect("inside");
+                assert!((got - want).abs() <= 1e-12 * want.abs().max(1.0), "{phase:?}: {got} vs {want}");
+            }
+        }
+    }
+
+    #[test]
+    fn when_only_the_far_steps_cannot_be_kept_the_fallback_keeps_the_near_ones() {
+        // Head-on at 40 m/s, the obstacle 90 m ahead, its forecast spread growing with the
+        // square of the lead time: at alpha = 3, step 10 needs the robot 86 m away and step 20
+        // 170 m, which no control reaches, while steps 1-5 (up to 45 m) are easily kept.
+        let mut prob = problem(3.0, Vec2::new(60.0, 0.0), Vec2::zeros(), 1.0);
+        prob.velocity = Vec2::new(-40.0, 0.0);
+        for (k, o) in prob.obstacle.iter_mut().enumerate() {
+            o.cov = Mat2::identity() * (1.0 + 2.0 * ((k + 1) as f64).powi(2));
+        }
+        let sol = solve_multi_start(
+            &BarrierSolver::new(BarrierSettings::default()),
+            &prob,
+            &GoalCost { goal: Vec2::zeros() },
+            None,
+        );
+        assert_eq!(sol.status, SolveStatus::Infeasible);
+        let collision = ObstacleCollision::of(&prob);
+        let kept = (1..=prob.horizon()).take_while(|&k| collision.shortfall(k, sol.positions[k - 1]) <= 0.0).count();
+        assert!(kept >= 5, "only the first {kept} steps keep the margin");
+        // And whatever the far steps miss, the plan never comes within D of the forecast mean.
+        for (k, p) in sol.positions.iter().enumerate() {
+            let r = (p - prob.obstacle[k].mean).norm();
+            assert!(r > prob.safe_distance, "k = {}: {r} m from the mean", k + 1);
+        }
+    }
+
+    #[test]
+    fn unconstrained_solution_heads_straight_for_the_goal() {
+        // Obstacle far away: the constraint is inactive.
+        let prob = problem(1.0, Vec2::new(0.0, 500.0), Vec2::zeros(), 4.0);
+        let sol = solve_multi_start(
+            &BarrierSolver::new(BarrierSettings::default()),
+            &prob,
+            &GoalCost { goal: Vec2::zeros() },
+            None,
+        );
+        assert_eq!(sol.status, SolveStatus::Optimal);
+        assert_eq!(sol.max_violation, 0.0);
+        // Full acceleration towards the goal, then speed-limited.
+        assert!(sol.controls[0].x < -35.0 && sol.controls[0].y.abs() < 1e-3, "{:?}", sol.controls[0]);
+        assert!(kkt_residual(&prob, &sol, Vec2::zeros()) < 1e-3);
+    }
+
+    #[test]
+    fn optimal_solution_is_feasible_and_stationary_with_active_collision_constraint() {
+        let prob = problem(1.0, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
+        let sol = solve_multi_start(
+            &BarrierSolver::new(BarrierSettings::default()),
+            &prob,
+            &GoalCost { goal: Vec2::zeros() },
+            None,
+        );
+        assert_eq!(sol.status, SolveStatus::Optimal, "{sol:?}");
+        assert_eq!(sol.max_violation, 0.0);
+        // The constraint must actually bind somewhere.
+        let collision = ObstacleCollision::of(&prob);
+        let tightest = (1..=20).map(|k| collision.value(k, sol.positions[k - 1])).fold(f64::NEG_INFINITY, f64::max);
+        assert!(tightest > -1.0, "collision constraint not active: {tightest}");
+        // Complementary slackness: every lambda_i * f_i = -1/t, and the gap m/t is small.
+        assert!(sol.multipliers.iter().all(|&l| l > 0.0));
+        assert!(60.0 / sol.t <= 1e-6 * sol.cost);
+        assert!(kkt_residual(&prob, &sol, Vec2::zeros()) < 1e-3, "{}", kkt_residual(&prob, &sol, Vec2::zeros()));
+    }
+
+    #[test]
+    fn larger_alpha_keeps_more_distance() {
+        let mut prev = 0.0;
+        for alpha in [0.0, 1.0, 2.0] {
+            let prob = problem(alpha, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
+            let sol = solve_multi_start(
+                &BarrierSolver::new(BarrierSettings::default()),
+                &prob,
+                &GoalCost { goal: Vec2::zeros() },
+                None,
+            );
+            assert_eq!(sol.status, SolveStatus::Optimal);
+            let dmin = (0..20).map(|k| (sol.positions[k] - prob.obstacle[k].mean).norm()).fold(f64::INFINITY, f64::min);
+            assert!(dmin >= 10.0 - 1e-6 && dmin > prev, "alpha {alpha}: {dmin}");
+            prev = dmin;
+        }
+    }
+
+    #[test]
+    fn a_chance_constrained_plan_keeps_the_collision_risk_it_was_given() {
+        use rand::RngExt;
+        use rand_distr::StandardNormal;
+        let mut rng = swarm_common::rng::stream(3, swarm_common::rng::Purpose::Filter, 0);
+        let mut prev_dmin = 0.0;
+        for risk in [0.2, 0.05, 0.01] {
+            let mut prob = problem(0.0, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
+            prob.margin = Margin::Chance { risk };
+            let sol = solve_multi_start(
+                &BarrierSolver::new(BarrierSettings::default()),
+                &prob,
+                &GoalCost { goal: Vec2::zeros() },
+                None,
+            );
+            assert_eq!(sol.status, SolveStatus::Optimal, "risk {risk}");
+            // Sample the forecast: the fraction of obstacle positions within D of the plan, per
+            // step, summed over the horizon, must stay below the requested risk.
+            let samples = 20_000;
+            let mut total = 0.0;
+            for (k, o) in prob.obstacle.iter().enumerate() {
+                let l = o.cov.cholesky().unwrap().l();
+                let hits = (0..samples)
+                    .filter(|_| {
+                        let n = Vec2::new(rng.sample(StandardNormal), rng.sample(StandardNormal));
+                        (sol.positions[k] - (o.mean + l * n)).norm() < prob.safe_distance
+                    })
+                    .count();
+                total += hits as f64 / samples as f64;
+            }
+            assert!(total <= risk, "risk {risk}: sampled collision probability over the horizon {total}");
+            let dmin = (0..20).map(|k| (sol.positions[k] - prob.obstacle[k].mean).norm()).fold(f64::INFINITY, f64::min);
+            assert!(dmin > prev_dmin, "a smaller risk keeps more distance: {dmin} after {prev_dmin}");
+            prev_dmin = dmin;
+            // The bound is not vacuous: at the largest risk some step comes close to its share.
+            if risk == 0.2 {
+                assert!(total > 0.002, "risk 0.2 plan is far more cautious than asked: {total}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_phase_one_stopped_by_the_cap_reports_the_iteration_limit_not_infeasibility() {
+        // The obstacle on the robot: infeasible, which the default cap shows.
+        let mut prob = problem(1.0, Vec2::new(150.0, 1.0), Vec2::zeros(), 1.0);
+        prob.velocity = Vec2::zeros();
+        let goal = GoalCost { goal: Vec2::zeros() };
+        let shown = solve_multi_start(&BarrierSolver::new(BarrierSettings::default()), &prob, &goal, None);
+        assert_eq!(shown.status, SolveStatus::Infeasible);
+        // Two iterations cannot show it: the cap stopped Phase I, and that is what is reported.
+        let settings = BarrierSettings { max_newton_iterations: 2, ..BarrierSettings::default() };
+        let cut = solve_multi_start(&BarrierSolver::new(settings), &prob, &goal, None);
+        assert_eq!(cut.status, SolveStatus::IterationLimit);
+        assert!(cut.iterations <= 2 && cut.max_violation > 0.0, "{} iterations", cut.iterations);
+    }
+
+    #[test]
+    fn infeasible_instance_reports_status_and_least_violation() {
+        // Obstacle sitting on the robot: no control can get 10 m away in one step.
+        let mut prob = problem(1.0, Vec2::new(150.0, 1.0), Vec2::zeros(), 1.0);
+        prob.velocity = Vec2::zeros();
+        let sol = solve_multi_start(
+            &BarrierSolver::new(BarrierSettings::default()),
+            &prob,
+            &GoalCost { goal: Vec2::zeros() },
+            None,
+        );
+        assert_eq!(sol.status, SolveStatus::Infeasible);
+        assert!(sol.max_violation > 0.0);
+        // The least violation: fleeing at full acceleration beats standing still.
+        let still = prob.max_violation(&vec![Vec2::zeros(); 20]);
+        assert!(sol.max_violation < still, "{} vs {still}", sol.max_violation);
+        // The hard limits still hold.
+        assert!(sol.controls.iter().all(|u| u.norm() <= 40.0 + 1e-9));
+    }
+}

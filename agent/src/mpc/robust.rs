@@ -1,0 +1,532 @@
+//! The main robot's robust MPC: passing sides, encounters with the obstacle
+//! and the multi-start over them around the barrier method.
+
+use super::barrier::BarrierSolver;
+use super::constraints::{HalfPlanes, ObstacleCollision, StageConstraint};
+use super::phases::{Instance, Phase};
+use super::problem::{GoalCost, MpcProblem, StageCost, shift};
+use super::settings::BarrierSettings;
+use super::solution::MpcSolution;
+use serde::Serialize;
+use swarm_common::Vec2;
+
+/// Which side of the obstacle a plan passes on, at the step where its
+/// collision constraint is tightest. Plans in different classes cannot be
+/// reached from each other through feasible plans (the robot would have to
+/// pass through the obstacle), so the barrier method keeps a start's class and
+/// [`solve_multi_start`] starts once in each class when the obstacle conflicts with the plan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PassingSide {
+    /// The constraint is slack everywhere (tightest normalised value below
+    /// `-CONFLICT`): no side is chosen.
+    None,
+    /// A crossing obstacle: the robot is ahead of the obstacle along the
+    /// obstacle's motion.
+    Front,
+    /// A crossing obstacle: the robot is behind it.
+    Behind,
+    /// An obstacle that is (nearly) still or moves along the robot's path: the
+    /// robot is to the left of its motion relative to the obstacle.
+    Left,
+    /// As [`Self::Left`], to the right.
+    Right,
+}
+
+impl PassingSide {
+    /// The code carried in `Control::passing` and written to `trajectory.csv`.
+    pub fn code(self) -> u32 {
+        use swarm_common::messages::passing;
+        match self {
+            PassingSide::None => passing::NONE,
+            PassingSide::Front => passing::FRONT,
+            PassingSide::Behind => passing::BEHIND,
+            PassingSide::Left => passing::LEFT,
+            PassingSide::Right => passing::RIGHT,
+        }
+    }
+}
+
+/// A plan on the other side of the obstacle than the previous plan replaces
+/// it only when it is cheaper by this fraction. Switching sides whenever the
+/// other was cheaper at all made the robot waver between them as the estimate
+/// moved (case 2 seed 15 drove at the obstacle, the side changing at most
+/// steps, and passed 4 m from it); `docs/mpc-notes.md` has the margins tried.
+const SIDE_SWITCH_MARGIN: f64 = 0.1;
+
+/// A normalised collision constraint above `-CONFLICT` (dimensionless, a
+/// fraction of D^2 or D) counts as a conflict between plan and obstacle.
+const CONFLICT: f64 = 0.05;
+
+/// Where a plan meets the obstacle, in the obstacle's frame: the robot's
+/// offsets `r_k = p_k - o_k` from the forecast means (m), the step k (1-based)
+/// whose collision constraint is tightest, and the direction the robot would
+/// move relative to the obstacle without control (unit). `None` when the
+/// constraint is slack everywhere.
+pub(super) struct Encounter {
+    pub(super) offsets: Vec<Vec2>,
+    pub(super) tightest: usize,
+    pub(super) nominal: Vec2,
+    /// The obstacle's forecast velocity at the tightest step, m/s.
+    pub(super) v_obstacle: Vec2,
+}
+
+impl Encounter {
+    pub(super) fn of(prob: &MpcProblem, ps: &[Vec2]) -> Option<Self> {
+        Self::within(prob, ps, CONFLICT)
+    }
+
+    /// As [`Self::of`], for a plan whose tightest normalised constraint is
+    /// above `-slack`.
+    pub(super) fn within(prob: &MpcProblem, ps: &[Vec2], slack: f64) -> Option<Self> {
+        let c = ObstacleCollision::of(prob);
+        let (k, worst) = (1..=ps.len())
+            .map(|k| (k, c.normalised(k, ps[k - 1])))
+            .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
+        if k == 0 || worst < -slack {
+            return None;
+        }
+        let o = &prob.obstacle;
+        let n = o.len();
+        let velocity = |k: usize| match n {
+            1 => Vec2::zeros(),
+            _ if k == 1 => (o[1].mean - o[0].mean) / prob.dt,
+            _ => (o[k - 1].mean - o[k - 2].mean) / prob.dt,
+        };
+        let mean_velocity =
+            if n > 1 { (o[n - 1].mean - o[0].mean) / ((n - 1) as f64 * prob.dt) } else { Vec2::zeros() };
+        let rel = prob.velocity - mean_velocity;
+        let nominal = if rel.norm() > 1e-9 { rel.normalize() } else { Vec2::x() };
+        Some(Encounter {
+            offsets: ps.iter().zip(o).map(|(p, o)| p - o.mean).collect(),
+            tightest: k,
+            nominal,
+            v_obstacle: velocity(k),
+        })
+    }
+
+    /// Unit normal to the left of the nominal relative motion.
+    pub(super) fn left(&self) -> Vec2 {
+        Vec2::new(-self.nominal.y, self.nominal.x)
+    }
+
+    /// The class: whether the plan goes anticlockwise around the obstacle
+    /// (the angle the offsets sweep is positive; where it is zero, the side of
+    /// the nominal motion the tightest step lies on).
+    pub(super) fn anticlockwise(&self) -> bool {
+        let swept: f64 = self.offsets.windows(2).map(|w| w[0].perp(&w[1]).atan2(w[0].dot(&w[1]))).sum();
+        if swept != 0.0 { swept > 0.0 } else { self.left().dot(&self.offsets[self.tightest - 1]) < 0.0 }
+    }
+
+    /// The class named for users: front/behind when the obstacle crosses the
+    /// robot's nominal path (its velocity has a component across it), else
+    /// the side of the obstacle the robot passes on.
+    pub(super) fn side(&self) -> PassingSide {
+        let v = self.v_obstacle;
+        if v.norm() > 0.1 && v.dot(&self.left()).abs() > 0.1 * v.norm() {
+            if self.offsets[self.tightest - 1].dot(&v) > 0.0 { PassingSide::Front } else { PassingSide::Behind }
+        } else if self.anticlockwise() {
+            // Anticlockwise around it, the obstacle is on the robot's left: the robot passes on its right.
+            PassingSide::Right
+        } else {
+            PassingSide::Left
+        }
+    }
+}
+
+/// Solves one instance from several starts and keeps the best: the main
+/// robot's MPC, and the observers' planner with [`BarrierSettings::passing_classes`]
+/// off; `warm` is the previous solution shifted by one step. The barrier method
+/// itself ([`BarrierSolver::solve_from`]) solves one start.
+///
+/// The start is the warm start trimmed inside the limits. When that
+/// collides, Phase I makes it feasible: with `passing_classes`, when the
+/// previous plan met the obstacle but does not collide with the new
+/// forecast, first in the corridor of its own passing class; then from it
+/// and (when the previous plan itself collides, or Phase I failed) from
+/// full swerves to either side. With
+/// [`BarrierSettings::passing_classes`], when the best optimum (or the least
+/// violating point) meets the obstacle and no start ended in the other
+/// passing class ([`PassingSide`]), Phase I also runs in that class's
+/// corridor, then its end-of-horizon hints (`HalfPlanes`), and the cheapest optimum
+/// wins. One iteration cap covers the whole solve. When no start reaches
+/// feasibility, the status is `Infeasible` (or `IterationLimit` when the
+/// cap stopped Phase I before it showed that) and the controls minimise the
+/// cost with no collision shortfall larger than at the least violating
+/// point Phase I reached, step by step.
+pub fn solve_multi_start(
+    solver: &BarrierSolver,
+    prob: &MpcProblem,
+    cost: &dyn StageCost,
+    warm: Option<&[Vec2]>,
+) -> MpcSolution {
+    let inst = Instance::new(prob, cost);
+    let budget = solver.settings.max_newton_iterations;
+    let mut iterations = 0;
+    let mut start = BarrierSolver::initial_controls(prob, warm);
+    let start_feasible = solver.strictly_feasible(&inst, &start);
+    // A warm start that met the obstacle has chosen a side. Trimmed inside the limits it may
+    // collide; Phase I in its own class's corridor (convex) repairs it without moving it across.
+    // When there is no previous plan, or it collides with the new forecast (the estimate
+    // moved), the side to pass the obstacle on is open: Phase I from the start and from full
+    // swerves to either side, and with `passing_classes` a start in the other class. Otherwise
+    // the side stands: switching sides from step to step as the estimate wavers made paths
+    // longer. When only the trim off the limits made the start collide, the swerves are tried
+    // only if Phase I fails (they cost much solve time for little gain).
+    let reopen = warm.is_none_or(|w| {
+        let (ps, _) = prob.rollout(w);
+        w.len() != prob.horizon()
+            || inst.constraints.iter().any(|c| (1..=ps.len()).any(|k| c.value(k, ps[k - 1]) >= 0.0))
+    });
+    let classes = solver.settings.passing_classes;
+    let warm_side = warm.filter(|_| classes && !reopen).and_then(|w| Encounter::of(prob, &prob.rollout(w).0));
+    if !start_feasible && let Some(e) = &warm_side {
+        start = repaired_in_class(solver, &inst, start, e, &mut iterations);
+    }
+    let mut feasible = Vec::new();
+    let mut least = (Vec::new(), f64::INFINITY);
+    // Whether some failed Phase I converged to a positive least violation.
+    let mut shown_any = false;
+    if solver.strictly_feasible(&inst, &start) {
+        feasible.push(start);
+    } else {
+        match solver.phase_one(&inst, &mut start, &mut iterations) {
+            Ok(()) => feasible.push(start),
+            Err((worst, shown)) => {
+                least = (start, worst);
+                shown_any |= shown;
+            }
+        }
+        if reopen || feasible.is_empty() {
+            for start in swerve_starts(prob) {
+                match solver.feasible_point(&inst, start, &mut iterations) {
+                    Ok(u) => feasible.push(u),
+                    Err((u, worst, shown)) => {
+                        shown_any |= shown;
+                        // Ties keep the earlier start: the warm start first.
+                        if worst < least.1 {
+                            least = (u, worst);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // A start that met the obstacle may need the other passing class: keep a share for it.
+    let conflict = classes && reopen && !start_feasible;
+    // The side the previous plan passed on, if it met the obstacle: a plan on the other side
+    // must be cheaper by SIDE_SWITCH_MARGIN to replace it.
+    let kept_side = warm
+        .filter(|w| classes && w.len() == prob.horizon())
+        .and_then(|w| Encounter::of(prob, &prob.rollout(w).0))
+        .map(|e| e.anticlockwise());
+    let judged = |sol: &MpcSolution| {
+        let side = Encounter::within(prob, &sol.positions, f64::INFINITY).map(|e| e.anticlockwise());
+        match (kept_side, side) {
+            (Some(k), Some(s)) if k != s => sol.cost * (1.0 + SIDE_SWITCH_MARGIN),
+            _ => sol.cost,
+        }
+    };
+    let mut best: Option<MpcSolution> = None;
+    let mut sides: Vec<Option<bool>> = Vec::new();
+    let starts = feasible.len() + usize::from(conflict);
+    for (i, u) in feasible.into_iter().enumerate() {
+        // One cap for the whole solve: each start's Phase II gets an equal share of what is left.
+        let cap = iterations + budget.saturating_sub(iterations) / (starts - i);
+        let sol = solver.phase_two(&inst, u, iterations, cap, Phase::Exact, None);
+        iterations = sol.iterations;
+        sides.push(Encounter::of(prob, &sol.positions).map(|e| e.anticlockwise()));
+        if best.as_ref().is_none_or(|b| judged(&sol) < judged(b)) {
+            best = Some(sol);
+        }
+    }
+    // The other passing class, unless some start already ended there: a corridor mirrored from
+    // the best plan (or the least violating point), then the end-of-horizon hints.
+    let reference = match &best {
+        Some(b) => Encounter::of(prob, &b.positions),
+        None => Encounter::of(prob, &prob.rollout(&least.0).0),
+    };
+    if let Some(e) = reference
+        && classes
+        && reopen
+        && iterations < budget
+        && !sides.contains(&Some(!e.anticlockwise()))
+    {
+        let side = if e.anticlockwise() { e.left() } else { -e.left() };
+        let corridor = Instance::in_corridor(prob, cost, HalfPlanes::corridor_opposite(prob, &e));
+        let mut found = solver.feasible_point(&corridor, steering_controls(prob, side), &mut iterations);
+        if found.is_err() && iterations < budget {
+            let hinted = Instance::with(prob, cost, HalfPlanes::end_hints(prob, &e));
+            found = solver.feasible_point(&hinted, steering_controls(prob, side), &mut iterations);
+        }
+        match found {
+            // Phase II needs a strict start: the corridor's half-planes only approximate the margin.
+            Ok(u) if solver.strictly_feasible(&inst, &u) => {
+                let sol = solver.phase_two(&inst, u, iterations, budget, Phase::Exact, None);
+                iterations = sol.iterations;
+                if best.as_ref().is_none_or(|b| judged(&sol) < judged(b)) {
+                    best = Some(sol);
+                }
+            }
+            Ok(u) | Err((u, _, _)) => {
+                // Phase I held to one side says nothing about the problem itself, but its
+                // point may still violate it least.
+                let worst = solver.least_slack(&inst, &u);
+                if worst < least.1 {
+                    least = (u, worst);
+                }
+            }
+        }
+    }
+    if let Some(mut best) = best {
+        best.iterations = iterations;
+        return best;
+    }
+    // No start reaches feasibility: the soft-constraint fallback from the least violating point found.
+    let (u, _) = least;
+    solver.relaxed(&inst, u, iterations, shown_any)
+}
+
+impl BarrierSolver {
+    /// [`solve_multi_start`] with this solver: what `solve` did before the
+    /// barrier method was made to solve one start ([`Self::solve_from`]).
+    #[deprecated(note = "use `mpc::solve_multi_start` (the same result) or `BarrierSolver::solve_from` (one start)")]
+    pub fn solve(&self, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
+        solve_multi_start(self, prob, cost, warm)
+    }
+}
+
+/// `start` (the warm start trimmed inside the limits, no longer strictly
+/// feasible) made feasible by Phase I in the corridor along the warm
+/// start's own passing class `side` (convex, so it cannot cross to the other
+/// side); `start` itself when that fails.
+fn repaired_in_class(
+    solver: &BarrierSolver,
+    inst: &Instance,
+    start: Vec<Vec2>,
+    side: &Encounter,
+    iterations: &mut usize,
+) -> Vec<Vec2> {
+    let corridor = Instance::in_corridor(inst.prob, inst.cost, HalfPlanes::corridor_along(inst.prob, side));
+    let mut u = start.clone();
+    if solver.phase_one(&corridor, &mut u, iterations).is_ok() && solver.strictly_feasible(inst, &u) {
+        u
+    } else {
+        start
+    }
+}
+
+/// A start that accelerates along the unit vector `dir` at 0.9 a_max,
+/// blended towards braking wherever that would break the speed limit, so
+/// it strictly satisfies the speed and acceleration limits.
+fn steering_controls(prob: &MpcProblem, dir: Vec2) -> Vec<Vec2> {
+    let vl = BarrierSolver::speed_limit(prob) * 0.995;
+    let a = 0.9 * prob.a_max;
+    let mut v = prob.velocity;
+    (0..prob.horizon())
+        .map(|_| {
+            let s = v.norm();
+            let brake = if s > 0.0 { -v * (a / s) } else { Vec2::zeros() };
+            let mut uj = dir * a;
+            for theta in [0.25, 0.5, 0.75, 1.0] {
+                if (v + uj * prob.dt).norm() < vl {
+                    break;
+                }
+                uj = dir * (a * (1.0 - theta)) + brake * theta;
+            }
+            v += uj * prob.dt;
+            uj
+        })
+        .collect()
+}
+
+/// Alternative starts for when Phase I from the warm start fails: full
+/// lateral swerves to either side of the current motion. The keep-out
+/// constraint is not convex, so Phase I from the warm start can stall in
+/// a local minimum on the wrong side of the obstacle (e.g. after the
+/// estimate jumped across the planned path) while passing on the other
+/// side is feasible.
+fn swerve_starts(prob: &MpcProblem) -> [Vec<Vec2>; 2] {
+    let heading = if prob.velocity.norm() > 1e-9 {
+        prob.velocity.normalize()
+    } else {
+        let away = prob.position - prob.obstacle[0].mean;
+        if away.norm() > 1e-9 { away.normalize() } else { Vec2::x() }
+    };
+    let left = Vec2::new(-heading.y, heading.x);
+    [steering_controls(prob, left), steering_controls(prob, -left)]
+}
+
+/// The main robot's robust MPC (Eq. 2-3) with its warm start.
+#[derive(Debug, Clone)]
+pub struct RobustMpc {
+    solver: BarrierSolver,
+    warm: Option<Vec<Vec2>>,
+}
+
+impl RobustMpc {
+    /// A controller with the given solver settings.
+    pub fn new(settings: BarrierSettings) -> Self {
+        RobustMpc { solver: BarrierSolver::new(settings), warm: None }
+    }
+
+    /// The start the next [`RobustMpc::plan`] is offered (the previous plan, shifted).
+    pub fn warm_start(&self) -> Option<&[Vec2]> {
+        self.warm.as_deref()
+    }
+
+    /// The solver's caps and tolerances.
+    pub fn settings(&self) -> BarrierSettings {
+        self.solver.settings
+    }
+
+    /// Solves for the current state and forecast, warm-started from the last
+    /// solution shifted by one step; remembers the result for next time.
+    pub fn plan(&mut self, prob: &MpcProblem, goal: Vec2) -> MpcSolution {
+        let sol = solve_multi_start(&self.solver, prob, &GoalCost { goal }, self.warm.as_deref());
+        self.warm = Some(shift(&sol.controls));
+        sol
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mpc::SolveStatus;
+    use crate::mpc::testing::problem;
+
+    #[test]
+    fn the_iteration_cap_covers_the_whole_solve_from_an_infeasible_start() {
+        // A warm start that flies straight into the obstacle: Phase I from it and from both
+        // swerves, then Phase II from every feasible one, all inside one cap.
+        let prob = problem(1.0, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
+        let into = vec![Vec2::zeros(); 20];
+        assert!(prob.max_violation(&into) > 0.0, "the start collides");
+        let goal = GoalCost { goal: Vec2::zeros() };
+        for cap in [3, 12, 40, 200] {
+            let settings = BarrierSettings { max_newton_iterations: cap, ..BarrierSettings::default() };
+            let sol = solve_multi_start(&BarrierSolver::new(settings), &prob, &goal, Some(&into));
+            assert!(sol.iterations <= cap, "cap {cap}: {} Newton iterations", sol.iterations);
+            if cap == 200 {
+                assert_eq!(sol.status, SolveStatus::Optimal);
+            }
+            if cap == 3 {
+                assert_ne!(sol.status, SolveStatus::Optimal, "3 iterations cannot reach the optimum");
+            }
+        }
+    }
+
+    #[test]
+    fn passing_classes_name_the_side_of_a_crossing_or_a_still_obstacle() {
+        // The robot runs along y = y0 at 50 m/s; the crossing obstacle is at y = -8 when the
+        // robot reaches its path (x = 75, t = 1.5 s).
+        let crossing = problem(1.0, Vec2::new(75.0, -20.0), Vec2::new(0.0, 8.0), 4.0);
+        let still = problem(1.0, Vec2::new(75.0, 0.0), Vec2::zeros(), 4.0);
+        let side = |prob: &MpcProblem, y0: f64| {
+            let ps: Vec<Vec2> = (1..=20).map(|k| Vec2::new(150.0 - 5.0 * k as f64, y0)).collect();
+            Encounter::of(prob, &ps).map(|e| e.side())
+        };
+        assert_eq!(side(&crossing, 3.0), Some(PassingSide::Front));
+        assert_eq!(side(&crossing, -19.0), Some(PassingSide::Behind));
+        assert_eq!(side(&crossing, 60.0), None, "68 m clear is no conflict");
+        // Moving towards -x, +y is the robot's right.
+        assert_eq!(side(&still, 12.0), Some(PassingSide::Right));
+        assert_eq!(side(&still, -12.0), Some(PassingSide::Left));
+    }
+
+    #[test]
+    fn a_warm_start_on_the_limits_is_made_feasible_on_its_own_side() {
+        // IPOPT's plan for `front-cheaper-than-behind.json`: in front of the obstacle, at the
+        // acceleration and speed limits. Trimmed inside them it collides.
+        let file: crate::problem::ProblemJson =
+            serde_json::from_str(include_str!("../../../tests/data/front-cheaper-warm-on-limits.json")).unwrap();
+        let prob = file.problem();
+        let warm: Vec<Vec2> = file.warm_start.iter().flatten().map(|u| Vec2::new(u[0], u[1])).collect();
+        let goal = GoalCost { goal: Vec2::new(file.goal[0], file.goal[1]) };
+        let solver = BarrierSolver::new(BarrierSettings::default());
+        let inst = Instance::new(&prob, &goal);
+        let side = Encounter::of(&prob, &prob.rollout(&warm).0).expect("the plan meets the obstacle");
+        assert_eq!(side.side(), PassingSide::Front);
+        let start = BarrierSolver::initial_controls(&prob, Some(&warm));
+        assert!(!solver.strictly_feasible(&inst, &start), "the trimmed start should collide");
+        let class_of = |u: &[Vec2]| Encounter::within(&prob, &prob.rollout(u).0, f64::INFINITY).unwrap().side();
+        // Phase I on the problem itself repairs it behind the obstacle.
+        let mut alone = start.clone();
+        assert!(solver.phase_one(&inst, &mut alone, &mut 0).is_ok());
+        assert_eq!(class_of(&alone), PassingSide::Behind);
+        let repaired = repaired_in_class(&solver, &inst, start, &side, &mut 0);
+        assert!(solver.strictly_feasible(&inst, &repaired));
+        assert_eq!(class_of(&repaired), PassingSide::Front);
+        let sol = solver.phase_two(&inst, repaired, 0, 400, Phase::Exact, None);
+        assert_eq!((sol.status, sol.passing), (SolveStatus::Optimal, PassingSide::Front));
+    }
+
+    #[test]
+    fn a_warm_start_on_the_blocked_side_is_rescued_by_a_swerve_to_the_other() {
+        // Cruising at the speed limit towards an obstacle 35 m ahead and 6 m below the path,
+        // drifting up at 4 m/s, with a warm start that swerves down (the side the robot had
+        // chosen before the estimate moved). Phase I from that start stalls on the blocked side,
+        // since moving the plan up first brings it closer to the obstacle; passing above is feasible.
+        let mut prob = problem(1.0, Vec2::new(65.0, -6.0), Vec2::new(0.0, 4.0), 0.5);
+        prob.position = Vec2::new(100.0, 0.0);
+        prob.velocity = Vec2::new(-40.0, 0.0);
+        let goal = GoalCost { goal: Vec2::zeros() };
+        let warm: Vec<Vec2> = (0..20).map(|j| if j < 6 { Vec2::new(5.0, -35.0) } else { Vec2::zeros() }).collect();
+        let solver = BarrierSolver::new(BarrierSettings::default());
+        let inst = Instance::new(&prob, &goal);
+        let start = BarrierSolver::initial_controls(&prob, Some(&warm));
+        assert!(!solver.strictly_feasible(&inst, &start), "the warm start should be infeasible");
+        let sol = solve_multi_start(&solver, &prob, &goal, Some(&warm));
+        assert_eq!(sol.status, SolveStatus::Optimal, "{sol:?}");
+        assert_eq!(sol.max_violation, 0.0);
+        for (p, o) in sol.positions.iter().zip(&prob.obstacle) {
+            assert!((p.x - o.mean.x).abs() > 10.0 || p.y > o.mean.y, "should pass above: {p:?} vs {:?}", o.mean);
+        }
+        // Phase I from the start alone either stalls, reaches the blocked side by braking hard
+        // (then passing above must be cheaper), or finds the way above itself.
+        if let Ok(u) = solver.feasible_point(&inst, start, &mut 0) {
+            let alone = solver.phase_two(&inst, u, 0, 400, Phase::Exact, None);
+            let below = alone
+                .positions
+                .iter()
+                .zip(&prob.obstacle)
+                .any(|(p, o)| (p.x - o.mean.x).abs() <= 10.0 && p.y < o.mean.y);
+            assert!(
+                !below || sol.cost < alone.cost,
+                "above ({}) should be cheaper than below ({})",
+                sol.cost,
+                alone.cost
+            );
+            assert!(
+                sol.cost <= alone.cost * (1.0 + 1e-9),
+                "the solve ({}) should be no dearer than one start ({})",
+                sol.cost,
+                alone.cost
+            );
+        }
+    }
+
+    #[test]
+    fn infeasible_warm_start_is_repaired_by_phase_one() {
+        let prob = problem(1.0, Vec2::new(110.0, 0.0), Vec2::zeros(), 4.0);
+        // Warm start that drives straight through the obstacle.
+        let warm = vec![Vec2::new(-10.0, 0.0); 20];
+        let sol = solve_multi_start(
+            &BarrierSolver::new(BarrierSettings::default()),
+            &prob,
+            &GoalCost { goal: Vec2::zeros() },
+            Some(&warm),
+        );
+        assert_ne!(sol.status, SolveStatus::Infeasible);
+        assert_eq!(sol.max_violation, 0.0);
+    }
+
+    #[test]
+    fn iteration_cap_is_honoured() {
+        let prob = problem(1.0, Vec2::new(0.0, 500.0), Vec2::zeros(), 4.0);
+        let settings = BarrierSettings { max_newton_iterations: 3, ..Default::default() };
+        let sol = solve_multi_start(&BarrierSolver::new(settings), &prob, &GoalCost { goal: Vec2::zeros() }, None);
+        assert!(sol.iterations <= 3);
+        assert_eq!(sol.status, SolveStatus::IterationLimit);
+    }
+}

@@ -1,0 +1,73 @@
+//! The barrier solver's caps and tolerances, and how a solve ended.
+
+use serde::Serialize;
+
+/// Solver caps and tolerances.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BarrierSettings {
+    /// Cap on Newton iterations for the whole solve, every start's Phase I and
+    /// Phase II together: each Phase I attempt may use a fifth of it (rounded
+    /// up), each feasible start's Phase II an equal share of what is left, one
+    /// more share kept for the other passing class when the side is open and
+    /// the start collided.
+    pub max_newton_iterations: usize,
+    /// Stop when the duality-gap bound m / t is below this fraction of
+    /// `max(1, |objective|)` (relative, so it suits m^2 costs and nats alike).
+    pub gap_tolerance: f64,
+    /// Factor t grows by per outer round, dimensionless.
+    pub mu: f64,
+    /// Whether [`solve_multi_start`](super::solve_multi_start) solves a
+    /// conflict with the obstacle once in each passing class
+    /// ([`PassingSide`](super::PassingSide)), the cheaper kept (the previous
+    /// plan's side unless the other is `SIDE_SWITCH_MARGIN` cheaper), and
+    /// repairs a trimmed warm start on its own side: the main robot's MPC. The
+    /// observers' planner ranks its own starts and leaves it off. The barrier
+    /// method's one-start solve ([`BarrierSolver::solve_from`](super::BarrierSolver::solve_from))
+    /// does not read it.
+    pub passing_classes: bool,
+}
+
+impl Default for BarrierSettings {
+    fn default() -> Self {
+        BarrierSettings { max_newton_iterations: 400, gap_tolerance: 1e-6, mu: 10.0, passing_classes: true }
+    }
+}
+
+/// How a solve ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SolveStatus {
+    /// Converged: duality-gap bound below tolerance, strictly feasible.
+    Optimal,
+    /// Feasible, but the Newton iteration cap was reached.
+    IterationLimit,
+    /// No strictly feasible point was found. The returned controls minimise
+    /// the cost with the collision constraints relaxed to the least violation
+    /// Phase I reached (soft-constraint fallback).
+    Infeasible,
+}
+
+impl SolveStatus {
+    /// Message code ([`swarm_common::messages::status`]).
+    pub fn code(self) -> u32 {
+        use swarm_common::messages::status;
+        match self {
+            SolveStatus::Optimal => status::OPTIMAL,
+            SolveStatus::IterationLimit => status::ITERATION_LIMIT,
+            SolveStatus::Infeasible => status::INFEASIBLE,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use swarm_common::messages::status;
+
+    #[test]
+    fn each_status_has_its_own_message_code() {
+        let codes = [SolveStatus::Optimal, SolveStatus::IterationLimit, SolveStatus::Infeasible].map(SolveStatus::code);
+        assert_eq!(codes, [status::OPTIMAL, status::ITERATION_LIMIT, status::INFEASIBLE]);
+        assert!(codes[0] != codes[1] && codes[1] != codes[2] && codes[0] != codes[2], "{codes:?}");
+    }
+}
