@@ -8,7 +8,7 @@ use crate::mpc::{
     solve_multi_start,
 };
 use serde::{Deserialize, Serialize};
-use swarm_common::config::Tightening;
+use swarm_common::config::{Mpc, RealRange, Tightening};
 use swarm_common::{Mat2, Vec2};
 
 /// The obstacle forecast at one horizon step.
@@ -37,7 +37,7 @@ pub struct ProblemJson {
     #[serde(default)]
     pub tightening: Tightening,
     /// With `tightening = "chance"`: the accepted collision probability over
-    /// the horizon (default 0.05).
+    /// the horizon (default `mpc.risk`'s, 0.05).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub risk: Option<f64>,
     /// Speed limit, m/s.
@@ -55,10 +55,10 @@ pub struct ProblemJson {
     /// Initial guess u_0..u_{N-1}, m/s^2.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub warm_start: Option<Vec<[f64; 2]>>,
-    /// Newton iteration cap (default 200).
+    /// Newton iteration cap (default `mpc.max_newton_iterations`'s, 400).
     #[serde(default)]
     pub max_newton_iterations: Option<usize>,
-    /// Relative duality-gap tolerance (default 1e-6).
+    /// Relative duality-gap tolerance (default `mpc.gap_tolerance`'s, 1e-6).
     #[serde(default)]
     pub gap_tolerance: Option<f64>,
 }
@@ -85,37 +85,38 @@ pub struct SolutionJson {
 }
 
 impl ProblemJson {
-    /// Checks sizes and ranges; each message names the field.
+    /// Checks sizes and ranges (those of the scenario's `[mpc]` settings, but
+    /// the horizon's); each message names the field.
     pub fn validate(&self) -> Result<(), Vec<String>> {
         let mut errs = Vec::new();
-        for (name, v) in
-            [("dt", self.dt), ("safe_distance", self.safe_distance), ("v_max", self.v_max), ("a_max", self.a_max)]
-        {
-            if !(v.is_finite() && v > 0.0) {
-                errs.push(format!("{name} = {v}: expected a finite number > 0"));
-            }
-        }
-        if !(self.alpha.is_finite() && self.alpha >= 0.0) {
-            errs.push(format!("alpha = {}: expected a finite number >= 0", self.alpha));
-        }
+        // The message of a value outside its setting's range, if it is.
+        let outside = |name: &str, v: f64, range: RealRange| {
+            (!range.contains(v)).then(|| format!("{name} = {v}: expected {}", range.expected_finite()))
+        };
+        errs.extend(outside("dt", self.dt, RealRange::Positive));
+        errs.extend(outside("safe_distance", self.safe_distance, Mpc::SAFE_DISTANCE.range));
+        errs.extend(outside("v_max", self.v_max, Mpc::V_MAX.range));
+        errs.extend(outside("a_max", self.a_max, Mpc::A_MAX.range));
+        errs.extend(outside("alpha", self.alpha, Mpc::ALPHA.range));
         if let Some(r) = self.risk {
-            if !(r > 0.0 && r <= 0.5) {
-                errs.push(format!("risk = {r}: expected a probability in (0, 0.5]"));
-            }
+            errs.extend(outside("risk", r, Mpc::RISK.range));
             if self.tightening != Tightening::Chance {
                 errs.push(format!("risk = {r}: only used with \"tightening\": \"chance\""));
             }
         }
-        if let Some(g) = self.gap_tolerance
-            && !(g.is_finite() && g > 0.0)
-        {
-            errs.push(format!("gap_tolerance = {g}: expected a finite number > 0"));
+        if let Some(g) = self.gap_tolerance {
+            errs.extend(outside("gap_tolerance", g, Mpc::GAP_TOLERANCE.range));
         }
+        let iterations = Mpc::MAX_NEWTON_ITERATIONS;
         if let Some(n) = self.max_newton_iterations
-            && !(1..=100_000).contains(&n)
+            && !iterations.contains(n)
         {
-            errs.push(format!("max_newton_iterations = {n}: expected an integer in 1..=100000"));
+            errs.push(format!(
+                "max_newton_iterations = {n}: expected an integer in {}..={}",
+                iterations.min, iterations.max
+            ));
         }
+        // Offline instances are not sent in plan messages, so their horizon may pass the scenario's cap.
         if self.horizon == 0 || self.horizon > 1000 {
             errs.push(format!("horizon = {}: expected an integer in 1..=1000", self.horizon));
         }
@@ -188,9 +189,7 @@ impl ProblemJson {
             safe_distance: self.safe_distance,
             margin: match self.tightening {
                 Tightening::Sigma => Margin::Sigma { alpha: self.alpha },
-                Tightening::Chance => {
-                    Margin::Chance { risk: self.risk.unwrap_or(swarm_common::config::Mpc::default().risk) }
-                }
+                Tightening::Chance => Margin::Chance { risk: self.risk.unwrap_or(Mpc::RISK.default) },
             },
             v_max: self.v_max,
             a_max: self.a_max,
@@ -231,5 +230,46 @@ impl ProblemJson {
             passing: sol.passing,
             solve_us,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn instance() -> ProblemJson {
+        serde_json::from_str(include_str!("../../tests/data/far-horizon-spread.json")).unwrap()
+    }
+
+    #[test]
+    fn out_of_range_fields_are_named_with_their_range() {
+        assert_eq!(instance().validate(), Ok(()));
+        let mut p = instance();
+        (p.dt, p.safe_distance, p.v_max, p.a_max, p.alpha) = (0.0, -1.0, f64::NAN, f64::INFINITY, -0.5);
+        (p.risk, p.gap_tolerance, p.max_newton_iterations) = (Some(0.6), Some(0.0), Some(0));
+        let errs = p.validate().unwrap_err();
+        let want = [
+            "dt = 0: expected a finite number > 0",
+            "safe_distance = -1: expected a finite number > 0",
+            "v_max = NaN: expected a finite number > 0",
+            "a_max = inf: expected a finite number > 0",
+            "alpha = -0.5: expected a finite number >= 0",
+            "risk = 0.6: expected a probability in (0, 0.5]",
+            "risk = 0.6: only used with \"tightening\": \"chance\"",
+            "gap_tolerance = 0: expected a number in 1e-12..=1",
+            "max_newton_iterations = 0: expected an integer in 1..=100000",
+        ];
+        assert_eq!(errs, want);
+        // The scenario's range: a relative tolerance above 1 is refused as in `[mpc]`.
+        p = ProblemJson { gap_tolerance: Some(2.0), ..instance() };
+        assert_eq!(p.validate().unwrap_err(), ["gap_tolerance = 2: expected a number in 1e-12..=1"]);
+    }
+
+    #[test]
+    fn unset_caps_default_to_the_scenarios() {
+        let p = ProblemJson { max_newton_iterations: None, gap_tolerance: None, ..instance() };
+        let capped = ProblemJson { max_newton_iterations: Some(400), gap_tolerance: Some(1e-6), ..instance() };
+        let (a, b) = (p.solve(), capped.solve());
+        assert_eq!((a.status, a.iterations, a.controls, a.cost), (b.status, b.iterations, b.controls, b.cost));
     }
 }

@@ -568,18 +568,126 @@ impl Default for Filter {
     }
 }
 
+/// The range a real-valued setting must lie in.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RealRange {
+    /// A finite number > 0.
+    Positive,
+    /// A finite number >= 0.
+    NonNegative,
+    /// A probability in (0, 0.5].
+    Risk,
+    /// A number in `lo..=hi`; `expected` says so in messages ("a number in ...").
+    Within {
+        /// Least value allowed.
+        lo: f64,
+        /// Largest value allowed.
+        hi: f64,
+        /// The range as messages name it.
+        expected: &'static str,
+    },
+}
+
+impl RealRange {
+    /// Whether `v` lies in the range (never for NaN or an infinity).
+    pub fn contains(self, v: f64) -> bool {
+        match self {
+            RealRange::Positive => v.is_finite() && v > 0.0,
+            RealRange::NonNegative => v.is_finite() && v >= 0.0,
+            RealRange::Risk => v > 0.0 && v <= 0.5,
+            RealRange::Within { lo, hi, .. } => (lo..=hi).contains(&v),
+        }
+    }
+
+    /// What a finite value outside the range should be, as the scenario
+    /// check says it (after "expected"): e.g. "a number > 0".
+    pub fn expected(self) -> &'static str {
+        match self {
+            RealRange::Positive => "a number > 0",
+            RealRange::NonNegative => "a number >= 0",
+            RealRange::Risk => "a probability in (0, 0.5]",
+            RealRange::Within { expected, .. } => expected,
+        }
+    }
+
+    /// What any value outside the range should be, finite or not, as the
+    /// checks that give one message per field say it (`swarm mpc`'s problem
+    /// files): e.g. "a finite number > 0".
+    pub fn expected_finite(self) -> &'static str {
+        match self {
+            RealRange::Positive => "a finite number > 0",
+            RealRange::NonNegative => "a finite number >= 0",
+            RealRange::Risk | RealRange::Within { .. } => self.expected(),
+        }
+    }
+}
+
+/// A real-valued setting: its default and its range.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RealSetting {
+    /// The value when none is given.
+    pub default: f64,
+    /// The values allowed.
+    pub range: RealRange,
+}
+
+/// An integer setting: its default and its bounds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IntSetting {
+    /// The value when none is given.
+    pub default: usize,
+    /// Least value allowed.
+    pub min: usize,
+    /// Largest value allowed.
+    pub max: usize,
+}
+
+impl IntSetting {
+    /// Whether `v` lies in `min..=max`.
+    pub fn contains(self, v: usize) -> bool {
+        (self.min..=self.max).contains(&v)
+    }
+}
+
+/// The one definition of each `[mpc]` setting's default and range: the
+/// scenario's defaults and check ([`Scenario::validate`]), `swarm mpc`'s
+/// problem files and the barrier solver's defaults (`BarrierSettings`) all use
+/// these. Units as in the fields of [`Mpc`].
+impl Mpc {
+    /// `horizon`, steps: at most what a plan message carries.
+    pub const HORIZON: IntSetting = IntSetting { default: 20, min: 1, max: MAX_HORIZON };
+    /// `safe_distance`, m.
+    pub const SAFE_DISTANCE: RealSetting = RealSetting { default: 10.0, range: RealRange::Positive };
+    /// `alpha`, dimensionless.
+    pub const ALPHA: RealSetting = RealSetting { default: 1.0, range: RealRange::NonNegative };
+    /// `risk`, a probability over the horizon.
+    pub const RISK: RealSetting = RealSetting { default: 0.05, range: RealRange::Risk };
+    /// `v_max`, m/s.
+    pub const V_MAX: RealSetting = RealSetting { default: 40.0, range: RealRange::Positive };
+    /// `a_max`, m/s^2.
+    pub const A_MAX: RealSetting = RealSetting { default: 40.0, range: RealRange::Positive };
+    /// `max_newton_iterations`, Newton iterations per solve.
+    pub const MAX_NEWTON_ITERATIONS: IntSetting = IntSetting { default: 400, min: 1, max: 100_000 };
+    /// `gap_tolerance`, relative (a fraction of the cost): above 1 it stops at
+    /// once, below 1e-12 f64 rounding cannot reach it.
+    pub const GAP_TOLERANCE: RealSetting = RealSetting {
+        default: 1e-6,
+        range: RealRange::Within { lo: 1e-12, hi: 1.0, expected: "a number in 1e-12..=1" },
+    };
+}
+
 impl Default for Mpc {
     fn default() -> Self {
         Mpc {
-            horizon: 20,
-            safe_distance: 10.0,
+            horizon: Mpc::HORIZON.default,
+            safe_distance: Mpc::SAFE_DISTANCE.default,
             tightening: Tightening::Sigma,
-            alpha: 1.0,
-            risk: 0.05,
-            v_max: 40.0,
-            a_max: 40.0,
-            max_newton_iterations: 400,
-            gap_tolerance: 1e-6,
+            alpha: Mpc::ALPHA.default,
+            risk: Mpc::RISK.default,
+            v_max: Mpc::V_MAX.default,
+            a_max: Mpc::A_MAX.default,
+            max_newton_iterations: Mpc::MAX_NEWTON_ITERATIONS.default,
+            gap_tolerance: Mpc::GAP_TOLERANCE.default,
         }
     }
 }
@@ -624,6 +732,15 @@ impl Check {
         if v < lo || v > hi {
             self.0.push(format!("{path} = {v}: expected an integer in {lo}..={hi}"));
         }
+    }
+    /// `v` against a setting's range: first finite, then in range.
+    fn real(&mut self, path: &str, v: f64, setting: RealSetting) {
+        if self.finite(path, v) && !setting.range.contains(v) {
+            self.0.push(format!("{path} = {v}: expected {}", setting.range.expected()));
+        }
+    }
+    fn int(&mut self, path: &str, v: usize, setting: IntSetting) {
+        self.int_range(path, v, setting.min, setting.max);
     }
 }
 
@@ -853,18 +970,14 @@ impl Scenario {
                 self.filter.tempering_threshold
             ));
         }
-        c.int_range("mpc.horizon", self.mpc.horizon, 1, MAX_HORIZON);
-        c.positive("mpc.safe_distance", self.mpc.safe_distance);
-        c.non_negative("mpc.alpha", self.mpc.alpha);
-        if c.finite("mpc.risk", self.mpc.risk) && !(self.mpc.risk > 0.0 && self.mpc.risk <= 0.5) {
-            c.0.push(format!("mpc.risk = {}: expected a probability in (0, 0.5]", self.mpc.risk));
-        }
-        c.positive("mpc.v_max", self.mpc.v_max);
-        c.positive("mpc.a_max", self.mpc.a_max);
-        c.int_range("mpc.max_newton_iterations", self.mpc.max_newton_iterations, 1, 100_000);
-        if c.finite("mpc.gap_tolerance", self.mpc.gap_tolerance) && !(1e-12..=1.0).contains(&self.mpc.gap_tolerance) {
-            c.0.push(format!("mpc.gap_tolerance = {}: expected a number in 1e-12..=1", self.mpc.gap_tolerance));
-        }
+        c.int("mpc.horizon", self.mpc.horizon, Mpc::HORIZON);
+        c.real("mpc.safe_distance", self.mpc.safe_distance, Mpc::SAFE_DISTANCE);
+        c.real("mpc.alpha", self.mpc.alpha, Mpc::ALPHA);
+        c.real("mpc.risk", self.mpc.risk, Mpc::RISK);
+        c.real("mpc.v_max", self.mpc.v_max, Mpc::V_MAX);
+        c.real("mpc.a_max", self.mpc.a_max, Mpc::A_MAX);
+        c.int("mpc.max_newton_iterations", self.mpc.max_newton_iterations, Mpc::MAX_NEWTON_ITERATIONS);
+        c.real("mpc.gap_tolerance", self.mpc.gap_tolerance, Mpc::GAP_TOLERANCE);
         c.int_range("planner.mi_particles", self.planner.mi_particles, 2, 2000);
         if self.planner.mi_particles > self.filter.particles {
             c.0.push(format!(
@@ -1045,6 +1158,49 @@ mod tests {
         let e = s.validate().unwrap_err().to_string();
         for needle in ["mpc.horizon = 0", "dt = NaN", "observers[2].start[1]", "at most"] {
             assert!(e.contains(needle), "missing {needle:?} in {e}");
+        }
+    }
+
+    #[test]
+    fn mpc_settings_are_checked_against_their_one_definition() {
+        let d = Mpc::default();
+        assert!(Mpc::HORIZON.contains(d.horizon) && Mpc::MAX_NEWTON_ITERATIONS.contains(d.max_newton_iterations));
+        for (v, setting) in [
+            (d.safe_distance, Mpc::SAFE_DISTANCE),
+            (d.alpha, Mpc::ALPHA),
+            (d.risk, Mpc::RISK),
+            (d.v_max, Mpc::V_MAX),
+            (d.a_max, Mpc::A_MAX),
+            (d.gap_tolerance, Mpc::GAP_TOLERANCE),
+        ] {
+            assert!(v == setting.default && setting.range.contains(v), "{v} {setting:?}");
+        }
+        let s = Scenario {
+            mpc: Mpc {
+                horizon: 65,
+                safe_distance: 0.0,
+                tightening: Tightening::Chance,
+                alpha: -1.0,
+                risk: 0.6,
+                v_max: f64::NAN,
+                a_max: -2.0,
+                max_newton_iterations: 0,
+                gap_tolerance: 2.0,
+            },
+            ..Scenario::default()
+        };
+        let Err(ConfigError::Invalid(errs)) = s.validate() else { panic!("out of range values validated") };
+        for want in [
+            "mpc.horizon = 65: expected an integer in 1..=64",
+            "mpc.safe_distance = 0: expected a number > 0",
+            "mpc.alpha = -1: expected a number >= 0",
+            "mpc.risk = 0.6: expected a probability in (0, 0.5]",
+            "mpc.v_max = NaN: expected a finite number",
+            "mpc.a_max = -2: expected a number > 0",
+            "mpc.max_newton_iterations = 0: expected an integer in 1..=100000",
+            "mpc.gap_tolerance = 2: expected a number in 1e-12..=1",
+        ] {
+            assert!(errs.iter().any(|e| e == want), "missing {want:?} in {errs:?}");
         }
     }
 }

@@ -1,6 +1,7 @@
 //! The barrier solver's caps and tolerances, and how a solve ended.
 
 use serde::Serialize;
+use swarm_common::config::Mpc;
 
 /// Solver caps and tolerances.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -29,7 +30,13 @@ pub struct BarrierSettings {
 
 impl Default for BarrierSettings {
     fn default() -> Self {
-        BarrierSettings { max_newton_iterations: 400, gap_tolerance: 1e-6, mu: 10.0, passing_classes: true }
+        // The caps a scenario's `[mpc]` section defaults to: one definition, in swarm-common.
+        BarrierSettings {
+            max_newton_iterations: Mpc::MAX_NEWTON_ITERATIONS.default,
+            gap_tolerance: Mpc::GAP_TOLERANCE.default,
+            mu: 10.0,
+            passing_classes: true,
+        }
     }
 }
 
@@ -63,6 +70,14 @@ impl SolveStatus {
 mod tests {
     use super::*;
     use swarm_common::messages::status;
+
+    #[test]
+    fn the_default_caps_are_the_scenarios() {
+        let (ours, scenario) = (BarrierSettings::default(), Mpc::default());
+        assert_eq!(ours.max_newton_iterations, scenario.max_newton_iterations);
+        assert_eq!(ours.gap_tolerance.to_bits(), scenario.gap_tolerance.to_bits());
+        assert_eq!((ours.max_newton_iterations, ours.gap_tolerance), (400, 1e-6));
+    }
 
     #[test]
     fn each_status_has_its_own_message_code() {
