@@ -262,9 +262,9 @@ impl Drop for TempDir {
     }
 }
 
-/// Writes the resolved `scenario.toml`, `provenance.json`, `particles.csv`
-/// when there are particles, puts the streamed `trajectory.csv` in place,
-/// and writes `summary.json` last into `dir`.
+/// Writes the resolved `scenario.toml` and `provenance.json`, puts the
+/// streamed `trajectory.csv` in place, and writes the results ([`write_results`],
+/// `summary.json` last) into `dir`.
 pub fn write_outputs(
     dir: &Path,
     scenario: &Scenario,
@@ -275,6 +275,12 @@ pub fn write_outputs(
     write_atomic(&dir.join("provenance.json"), &(serde_json::to_string_pretty(&provenance())? + "\n"))?;
     write_atomic(&dir.join("scenario.toml"), &toml::to_string(scenario)?)?;
     trajectory.commit()?;
+    write_results(dir, outcome)
+}
+
+/// Writes what the robots reported, `particles.csv`, `plans.csv` and `mpc/`, when the
+/// outcome has them, and `summary.json` last into `dir`.
+pub fn write_results(dir: &Path, outcome: &runners::sim::Outcome) -> anyhow::Result<()> {
     if let Some(p) = &outcome.particles {
         write_atomic(&dir.join("particles.csv"), p)?;
     }

@@ -1,20 +1,13 @@
 //! The command-line contract: outputs, exit codes, determinism, `swarm mpc`.
 
+mod support;
+
 use std::path::Path;
 use std::process::Command;
-
-fn swarm() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_swarm"))
-}
+use support::{strip_timing, swarm};
 
 fn tmp(name: &str) -> swarm::TempDir {
     swarm::TempDir::new("swarm-test", name).unwrap()
-}
-
-/// The summary without its timing fields (`*_us`, `wall_s`: the only ones that may differ).
-fn strip_timing(mut v: serde_json::Value) -> serde_json::Value {
-    v.as_object_mut().unwrap().retain(|k, _| !k.ends_with("_us") && k != "wall_s");
-    v
 }
 
 #[test]

@@ -2,16 +2,15 @@
 //! and the page itself driven in a real browser (Chromium over the DevTools
 //! protocol).
 
+mod support;
+
 use serde_json::{Value, json};
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn swarm() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_swarm"))
-}
+use support::swarm;
 
 /// A run of case 4 with lossy, late links and particle snapshots, into `dir`.
 fn faulty_run(dir: &Path, extra: &[&str]) {

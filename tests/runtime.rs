@@ -2,9 +2,12 @@
 //! Every run has its own iceoryx2 prefix (from the launcher's pid), so these
 //! tests run in parallel; every child is killed and reaped on drop.
 
+mod support;
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
+use support::strip_timing;
 
 /// A launcher process, killed and reaped if the test ends early.
 struct Launcher(Child);
@@ -124,99 +127,9 @@ fn wait_until_stepping(out: &Path) {
     wait_for_world_log(out, "all robots connected");
 }
 
-/// Waits until the world process has logged a finished step (needs `swarm_world=debug`).
+/// Waits until the world process has logged a finished step (needs `swarm_runtime=debug`).
 fn wait_until_stepped(out: &Path) {
     wait_for_world_log(out, "controls gathered");
-}
-
-/// The summary without its timing fields (`*_us`, `wall_s`: the only ones that may differ).
-fn strip_timing(mut v: serde_json::Value) -> serde_json::Value {
-    v.as_object_mut().unwrap().retain(|k, _| !k.ends_with("_us") && k != "wall_s");
-    v
-}
-
-fn assert_identical(scenario: &str, seed: &str, name: &str) {
-    assert_identical_with(scenario, seed, name, &[]);
-}
-
-fn assert_identical_with(scenario: &str, seed: &str, name: &str, extra: &[&str]) {
-    let d = tmp(name);
-    let (mp, ip) = (d.join("mp"), d.join("ip"));
-    let mut args = vec!["run", scenario, "--seed", seed];
-    args.extend_from_slice(extra);
-    let l = Launcher::start(&args, &mp);
-    let pid = l.pid();
-    let (code, err) = l.finish(Duration::from_secs(120));
-    assert_eq!(code, Some(0), "{err}");
-    assert!(leftovers(pid).is_empty(), "{:?}", leftovers(pid));
-    args.push("--in-process");
-    let (code, err) = Launcher::start(&args, &ip).finish(Duration::from_secs(120));
-    assert_eq!(code, Some(0), "{err}");
-    let a = std::fs::read(mp.join("trajectory.csv")).unwrap();
-    let b = std::fs::read(ip.join("trajectory.csv")).unwrap();
-    assert!(a == b, "{scenario} seed {seed}: multi-process trajectory differs from in-process");
-    let sa: serde_json::Value = serde_json::from_slice(&std::fs::read(mp.join("summary.json")).unwrap()).unwrap();
-    let sb: serde_json::Value = serde_json::from_slice(&std::fs::read(ip.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(strip_timing(sa), strip_timing(sb));
-    for log in ["world.log", "agent-0.log"] {
-        assert!(mp.join("logs").join(log).exists(), "{log} missing");
-    }
-}
-
-#[test]
-fn case4_multi_process_equals_in_process() {
-    assert_identical("configs/case4.toml", "3", "case4");
-}
-
-#[test]
-fn faulty_links_multi_process_equals_in_process() {
-    let faults = [
-        "--set",
-        "comm.drop_probability=0.3",
-        "--set",
-        "comm.delay_steps=1",
-        "--set",
-        "comm.jitter=geometric",
-        "--set",
-        "comm.jitter_steps=1.5",
-        // Joint planning reads the peers' plans over the transport too.
-        "--set",
-        "planner.coordination=joint",
-    ];
-    assert_identical_with("configs/case4.toml", "2", "faults", &faults);
-}
-
-#[test]
-fn heterogeneous_sensors_with_faulty_links_and_joint_plans_multi_process_equals_in_process() {
-    // Every robot its own sensor (one range-only), plans and measurements over lossy, late links.
-    let faults = [
-        "--set",
-        "comm.drop_probability=0.4",
-        "--set",
-        "comm.delay_steps=2",
-        "--set",
-        "planner.coordination=joint",
-        "--set",
-        "filter.particles=500",
-        "--set",
-        "max_steps=30",
-    ];
-    assert_identical_with("configs/comm/hetero.toml", "4", "hetero", &faults);
-}
-
-#[test]
-fn seven_robot_swarm_multi_process_equals_in_process() {
-    let d = tmp("seven-cfg");
-    let mut text = std::fs::read_to_string("configs/case4.toml").unwrap();
-    text = text.replace("name = \"case4\"", "name = \"seven\"");
-    for (x, y) in [(60.0, 60.0), (60.0, -60.0), (30.0, 40.0), (140.0, 40.0)] {
-        text.push_str(&format!("\n[[observers]]\nstart = [{x}, {y}]\n"));
-    }
-    // Fewer particles keep seven processes quick on two cores.
-    text = text.replace("particles = 2000 ", "particles = 500 ");
-    let f = d.join("seven.toml");
-    std::fs::write(&f, text).unwrap();
-    assert_identical(f.to_str().unwrap(), "1", "seven");
 }
 
 #[test]
@@ -280,7 +193,7 @@ fn sigint_and_sigterm_stop_the_run_cleanly_keeping_partial_outputs() {
         let d = tmp(name);
         let f = slow_case4(&d, "slow", "");
         let out = d.join("out");
-        let l = Launcher::start_logging(&["run", f.to_str().unwrap()], &out, "info,swarm_world=debug");
+        let l = Launcher::start_logging(&["run", f.to_str().unwrap()], &out, "info,swarm_runtime=debug");
         let pid = l.pid();
         // A fixed wait after the start was not always a step on 2 loaded cores (steps = 0).
         wait_until_stepped(&out);
@@ -515,7 +428,7 @@ fn fault_trial(d: &Path, i: u64, t: Trial) -> Result<i32, String> {
         &format!("\n[runtime]\nbarrier_timeout_ms = 1000\non_observer_failure = \"{}\"\n", t.policy),
     );
     let out = d.join(format!("trial{i}"));
-    let l = Launcher::start_logging(&["run", f.to_str().unwrap()], &out, "info,swarm_world=debug");
+    let l = Launcher::start_logging(&["run", f.to_str().unwrap()], &out, "info,swarm_runtime=debug");
     let pid = l.pid();
     wait_for_world_log(&out, &format!("controls gathered step={}\n", t.step));
     let all = children(pid);

@@ -1,13 +1,12 @@
 //! Sweeps split into shards (`swarm sweep --shard I/N`), each its own
 //! process, and merged (`swarm sweep merge`).
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+mod support;
 
-fn swarm() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_swarm"))
-}
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+use support::swarm;
 
 const SWEEP: [&str; 7] =
     ["sweep", "configs/case4.toml", "configs/case3.toml", "--seeds", "0..3", "--grid", "comm.drop_probability=0,0.5"];

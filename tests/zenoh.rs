@@ -1,96 +1,18 @@
 //! Runs over Zenoh on loopback: the world and each robot a real process,
 //! connected over TCP as they would be between hosts.
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
+mod support;
 
-fn swarm() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_swarm"))
-}
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use support::{Procs, run, swarm, wait_output};
 
 fn dir(name: &str) -> PathBuf {
     let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("zenoh").join(name);
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
-}
-
-/// Processes killed and reaped on drop, whatever the test did.
-struct Procs(Vec<Child>);
-
-impl Drop for Procs {
-    fn drop(&mut self) {
-        for c in &mut self.0 {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-/// Waits for `c` at most `limit`; kills it and fails past that.
-fn wait_output(c: Child, limit: Duration) -> Output {
-    let id = c.id();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let _ = tx.send(c.wait_with_output());
-    });
-    match rx.recv_timeout(limit) {
-        Ok(o) => o.unwrap(),
-        Err(_) => {
-            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(id as i32), nix::sys::signal::SIGKILL);
-            panic!("process {id} did not end within {limit:?}");
-        }
-    }
-}
-
-fn run(args: &[&str], out: &Path) -> Output {
-    let c = swarm().args(args).arg("--out").arg(out).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    wait_output(c, Duration::from_secs(120))
-}
-
-fn same_trajectory(scenario: &str, sets: &[&str], name: &str) {
-    let d = dir(name);
-    let mut args = vec!["run", scenario];
-    for s in sets {
-        args.extend(["--set", s]);
-    }
-    let over_zenoh = run(&[args.as_slice(), &["--transport", "zenoh"]].concat(), &d.join("zenoh"));
-    assert!(over_zenoh.status.success(), "{name} over zenoh: {}", String::from_utf8_lossy(&over_zenoh.stderr));
-    let in_process = run(&[args.as_slice(), &["--in-process"]].concat(), &d.join("in"));
-    assert!(in_process.status.success());
-    for file in ["trajectory.csv", "plans.csv"] {
-        let a = std::fs::read(d.join("zenoh").join(file)).unwrap();
-        let b = std::fs::read(d.join("in").join(file)).unwrap();
-        assert!(a.len() > 1000 && a == b, "{name}: {file} over Zenoh differs from in-process");
-    }
-    let summary = |p: &str| -> serde_json::Value {
-        serde_json::from_slice(&std::fs::read(d.join(p).join("summary.json")).unwrap()).unwrap()
-    };
-    assert_eq!(summary("zenoh")["comm"], summary("in")["comm"], "{name}: link counters");
-}
-
-#[test]
-fn case4_over_zenoh_is_byte_identical_to_one_process() {
-    same_trajectory("configs/case4.toml", &[], "case4");
-}
-
-#[test]
-fn case4_with_link_faults_over_zenoh_is_byte_identical() {
-    same_trajectory(
-        "configs/case4.toml",
-        &["comm.drop_probability=0.3", "comm.jitter=\"uniform\"", "comm.jitter_steps=2.0"],
-        "case4-faults",
-    );
-}
-
-#[test]
-fn a_seven_robot_swarm_over_zenoh_is_byte_identical_with_and_without_faults() {
-    let swarm7 = ["swarm.observers=6", "filter.particles=500"];
-    same_trajectory("configs/swarm32.toml", &swarm7, "swarm7");
-    let faulty =
-        [&swarm7[..], &["comm.drop_probability=0.2", "comm.delay_steps=1", "planner.coordination=\"joint\""]].concat();
-    same_trajectory("configs/swarm32.toml", &faulty, "swarm7-faults-joint");
 }
 
 /// The world of a hand-started run on `port` with `key`, long enough to kill a robot in.

@@ -1,6 +1,7 @@
 //! The multi-process launcher: one world process and one process per robot,
 //! supervised until the episode ends or something fails.
 
+use crate::runners::report::RobotReport;
 use crate::runners::sim::Outcome;
 use anyhow::{Context, anyhow};
 use std::path::{Path, PathBuf};
@@ -114,10 +115,9 @@ pub fn run_multi_process_reporting(
     }
     crate::clear_outputs(dir)?;
     std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("creating {}", dir.display()))?;
-    // An earlier run's link reports must not stand in for a robot that reports nothing now.
+    // An earlier run's reports must not stand in for a robot that reports nothing now.
     for id in 0..swarm_common::messages::MAX_ROBOTS {
-        let _ = std::fs::remove_file(dir.join("logs").join(format!("links-agent-{id}.json")));
-        let _ = std::fs::remove_file(dir.join("logs").join(format!("plans-agent-{id}.csv")));
+        let _ = std::fs::remove_file(report_path(dir, id as u32));
     }
     crate::write_atomic(&dir.join("provenance.json"), &(serde_json::to_string_pretty(&crate::provenance())? + "\n"))?;
     let scenario_path = dir.join("scenario.toml");
@@ -130,28 +130,12 @@ pub fn run_multi_process_reporting(
     let summary_path = dir.join("summary.json");
     let summary: Option<Summary> = std::fs::read(&summary_path).ok().and_then(|b| serde_json::from_slice(&b).ok());
     match (summary, error) {
-        (Some(mut summary), None) => {
-            // A dropped robot may live on to the end and report: its links are not the swarm's.
-            let lost: Vec<u32> = summary.lost_robots.iter().map(|l| l.robot).collect();
-            let mut reports = link_reports(dir, s.robot_count());
-            reports.retain(|(id, _)| !lost.contains(id));
-            summary.comm = swarm_world::record::CommSummary::from_reports(&reports);
-            summary.wall_s = started.elapsed().as_secs_f64();
-            let plans = s.output.replay.then(|| {
-                let bodies: Vec<String> = (0..s.robot_count())
-                    .filter_map(|id| {
-                        std::fs::read_to_string(dir.join("logs").join(format!("plans-agent-{id}.csv"))).ok()
-                    })
-                    .collect();
-                swarm_world::record::merge_plan_rows(&bodies)
-            });
-            if let Some(p) = &plans {
-                crate::write_atomic(&dir.join("plans.csv"), p)?;
-            }
-            crate::write_atomic(&summary_path, &(serde_json::to_string_pretty(&summary)? + "\n"))?;
-            let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();
+        (Some(summary), None) => {
+            let mut outcome = crate::runners::report::outcome(s, summary, robot_reports(dir, s.robot_count()));
+            outcome.summary.wall_s = started.elapsed().as_secs_f64();
+            crate::write_results(dir, &outcome)?;
             crate::write_replay_page(dir, s)?;
-            Ok(Outcome { summary, particles, mpc_instances: Vec::new(), plans })
+            Ok(outcome)
         }
         (Some(summary), Some(e)) => {
             // Best effort: the page of what was recorded (marked incomplete) helps find why.
@@ -311,12 +295,17 @@ fn supervise(
     }
 }
 
-/// The link reports the robots of the run in `dir` left (robots that did not finish left none).
-fn link_reports(dir: &Path, robots: usize) -> Vec<(u32, Vec<swarm_common::messages::LinkCounters>)> {
+/// Where robot `id`'s process leaves its end-of-run report in the run directory `dir`.
+fn report_path(dir: &Path, id: u32) -> PathBuf {
+    dir.join("logs").join(format!("report-agent-{id}.json"))
+}
+
+/// The reports the robots of the run in `dir` left (robots that did not finish left none).
+fn robot_reports(dir: &Path, robots: usize) -> Vec<RobotReport> {
     (0..robots as u32)
         .filter_map(|id| {
-            let text = std::fs::read(dir.join("logs").join(format!("links-agent-{id}.json"))).ok()?;
-            Some((id, serde_json::from_slice(&text).ok()?))
+            let report: RobotReport = serde_json::from_slice(&std::fs::read(report_path(dir, id)).ok()?).ok()?;
+            (report.robot == id).then_some(report)
         })
         .collect()
 }
@@ -367,7 +356,8 @@ pub fn world_process(
 }
 
 /// Robot `id`'s process of a multi-process run (`swarm agent`, started by [`run_multi_process`]):
-/// runs its episode over iceoryx2 and leaves its report in `logs` (the run directory's `logs/`).
+/// runs its episode over iceoryx2 and leaves its [`RobotReport`] in `logs` (the run
+/// directory's `logs/`) for the launcher, which assembles the run's outcome.
 pub fn agent_process(
     s: &Scenario,
     id: u32,
@@ -380,21 +370,8 @@ pub fn agent_process(
     match swarm_runtime::robot_loop::run(s, id, &mut ports) {
         Ok(done) => {
             tracing::info!(robot = id, steps = done.steps, "done");
-            // The main robot writes its particle snapshots next to the run's other outputs.
-            if let Some(dir) = logs.parent() {
-                if let Some(csv) = done.robot.particles_csv() {
-                    crate::write_atomic(&dir.join("particles.csv"), &csv)?;
-                }
-                crate::write_mpc_instances(dir, done.robot.mpc_instances())?;
-            }
-            // Its links' counters, once, for the launcher to put into summary.json.
-            // Indexed by sender: the launcher merges every robot's into summary.json.
-            let report = serde_json::to_string(&done.links)?;
-            crate::write_atomic(&logs.join(format!("links-agent-{id}.json")), &report)?;
-            if s.output.replay {
-                let plans = swarm_world::record::plan_rows(&done.plans);
-                crate::write_atomic(&logs.join(format!("plans-agent-{id}.csv")), &plans)?;
-            }
+            let report = serde_json::to_string(&RobotReport::of(id, &done))?;
+            crate::write_atomic(&logs.join(format!("report-agent-{id}.json")), &report)?;
             Ok(())
         }
         Err(e) => {

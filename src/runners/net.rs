@@ -7,14 +7,13 @@
 //! links' counters, its plans, the main robot's particles and MPC instances)
 //! back to the world, which writes the run directory as `swarm run` does.
 
+use crate::runners::report::RobotReport;
 use crate::runners::sim::Outcome;
 use anyhow::{Context, anyhow};
-use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use swarm_common::config::Scenario;
-use swarm_common::messages::LinkCounters;
 use swarm_runtime::zenoh_link::{Endpoint, JoinRequest, ZenohError, ZenohRobot, ZenohWorld};
 
 /// How long the world waits for every robot to join, and a robot for the world to answer.
@@ -35,19 +34,6 @@ pub fn new_key() -> String {
         h = (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
     }
     format!("{h:016x}")
-}
-
-/// A robot's end-of-episode report to the world.
-#[derive(Debug, Serialize, Deserialize)]
-struct Report {
-    /// Its incoming links' counters, indexed by sender.
-    links: Vec<LinkCounters>,
-    /// Its plans as `plans.csv` rows (no header).
-    plans: String,
-    /// The main robot's `particles.csv`, if it logged particles.
-    particles: Option<String>,
-    /// The main robot's recorded MPC instances: (step, `swarm mpc` input).
-    mpc: Vec<(u64, serde_json::Value)>,
 }
 
 /// The world's side of a Zenoh run: listens on `endpoint`, runs the episode
@@ -80,41 +66,26 @@ pub fn run_world(
     }
     let mut trajectory = crate::PendingFile::create(&dir.join("trajectory.csv"))?;
     let run = swarm_runtime::world_loop::run(s, &mut world, trajectory.writer());
-    let mut summary = run.summary;
-    let mut plans = Vec::new();
-    let mut particles = None;
-    let mut mpc = Vec::new();
     let mut unreported = Vec::new();
-    if run.error.is_none() {
-        let lost: Vec<u32> = summary.lost_robots.iter().map(|l| l.robot).collect();
+    let mut outcome = if run.error.is_none() {
+        let lost: Vec<u32> = run.summary.lost_robots.iter().map(|l| l.robot).collect();
         let mut reports = Vec::new();
         let got = world.collect_reports(REPORT_TIMEOUT);
         for id in (0..s.robot_count() as u32).filter(|id| !lost.contains(id)) {
             // The episode is whole without a report; only its counters and plans are not.
-            let Some(r) = got.get(&id).and_then(|b| serde_json::from_slice::<Report>(b).ok()) else {
-                unreported.push(id);
-                continue;
-            };
-            reports.push((id, r.links));
-            plans.push(r.plans);
-            if id == 0 {
-                particles = r.particles;
-                mpc = r.mpc;
+            match got.get(&id).and_then(|b| serde_json::from_slice::<RobotReport>(b).ok()) {
+                Some(r) if r.robot == id => reports.push(r),
+                _ => unreported.push(id),
             }
         }
-        summary.comm = swarm_world::record::CommSummary::from_reports(&reports);
         world.wait_for_robots_to_leave(REPORT_TIMEOUT);
-    }
+        crate::runners::report::outcome(s, run.summary, reports)
+    } else {
+        Outcome { summary: run.summary, particles: None, mpc_instances: Vec::new(), plans: None }
+    };
     let refused = world.refused();
     world.close();
-    summary.wall_s = started.elapsed().as_secs_f64();
-    let plans = (s.output.replay && run.error.is_none()).then(|| swarm_world::record::merge_plan_rows(&plans));
-    let outcome = Outcome { summary, particles, mpc_instances: Vec::new(), plans };
-    for (step, p) in &mpc {
-        let mpc_dir = dir.join("mpc");
-        std::fs::create_dir_all(&mpc_dir).with_context(|| format!("creating {}", mpc_dir.display()))?;
-        crate::write_atomic(&mpc_dir.join(format!("step-{step}.json")), &(serde_json::to_string_pretty(p)? + "\n"))?;
-    }
+    outcome.summary.wall_s = started.elapsed().as_secs_f64();
     crate::write_outputs(dir, s, &outcome, trajectory)?;
     if let Err(e) = crate::write_replay_page(dir, s) {
         eprintln!("note: {e:#}");
@@ -164,18 +135,7 @@ pub fn run_agent(endpoint: &Endpoint, id: u32, program: &JoinRequest) -> Result<
     let s = crate::scenario_from_str(&text).map_err(|e| anyhow!("the world's scenario: {e}"))?;
     tracing::info!(robot = id, scenario = %s.name, seed = s.seed, "joined");
     let done = swarm_runtime::robot_loop::run(&s, id, &mut robot).map_err(|e| anyhow!("agent-{id}: {e}"))?;
-    let report = Report {
-        links: done.links.clone(),
-        plans: swarm_world::record::plan_rows(&done.plans),
-        particles: done.robot.particles_csv(),
-        mpc: done
-            .robot
-            .mpc_instances()
-            .iter()
-            .map(|(k, p)| Ok((*k, serde_json::to_value(p)?)))
-            .collect::<Result<_, serde_json::Error>>()
-            .map_err(|e| anyhow!(e))?,
-    };
+    let report = RobotReport::of(id, &done);
     robot.report(serde_json::to_vec(&report).map_err(|e| anyhow!(e))?, REPORT_TIMEOUT).map_err(|e| anyhow!(e))?;
     robot.close();
     Ok(done.steps)

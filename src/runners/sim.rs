@@ -3,6 +3,7 @@
 //! `agent::process::run` as the processes of a multi-process run, over a
 //! blocking in-memory bus instead of iceoryx2.
 
+use crate::runners::report::RobotReport;
 use anyhow::{Context, anyhow};
 use std::io::Write;
 use std::path::Path;
@@ -19,8 +20,7 @@ pub struct Outcome {
     pub summary: Summary,
     /// `particles.csv` contents, when the scenario asks for particle snapshots.
     pub particles: Option<String>,
-    /// The main robot's MPC instances of `output.mpc_steps`, for `mpc/step-N.json`
-    /// (in a multi-process run the agent writes them itself).
+    /// The main robot's MPC instances of `output.mpc_steps`, for `mpc/step-N.json`.
     pub mpc_instances: Vec<(u64, swarm_agent::problem::ProblemJson)>,
     /// `plans.csv` contents, when the scenario records plans (`output.replay`).
     pub plans: Option<String>,
@@ -98,21 +98,11 @@ pub fn run_streaming_reporting(
         let lost: Vec<u32> = run.summary.lost_robots.iter().map(|l| l.robot).collect();
         // A robot's own failure says more than the world's view of it, and
         // more than a robot that only saw another leave.
-        let mut particles = None;
-        let mut mpc_instances = Vec::new();
         let mut failures = Vec::new();
         let mut reports = Vec::new();
-        let mut plans = Vec::new();
         for (id, thread) in robots.into_iter().enumerate() {
             match thread.join() {
-                Ok(Ok(done)) => {
-                    plans.push(swarm_world::record::plan_rows(&done.plans));
-                    if id == 0 {
-                        particles = done.robot.particles_csv();
-                        mpc_instances = done.robot.mpc_instances().to_vec();
-                    }
-                    reports.push((id as u32, done.links));
-                }
+                Ok(Ok(done)) => reports.push(RobotReport::of(id as u32, &done)),
                 // Dropped by the world ("continue"): recorded in the summary, not a failure.
                 Ok(Err(_)) if lost.contains(&(id as u32)) => {}
                 Ok(Err(e)) => {
@@ -132,11 +122,9 @@ pub fn run_streaming_reporting(
         if let Some((_, e)) = failures.into_iter().next() {
             return Err(e);
         }
-        let mut summary = run.summary;
-        summary.comm = swarm_world::record::CommSummary::from_reports(&reports);
-        summary.wall_s = started.elapsed().as_secs_f64();
-        let plans = s.output.replay.then(|| swarm_world::record::merge_plan_rows(&plans));
-        Ok(Outcome { summary, particles, mpc_instances, plans })
+        let mut outcome = crate::runners::report::outcome(s, run.summary, reports);
+        outcome.summary.wall_s = started.elapsed().as_secs_f64();
+        Ok(outcome)
     })
 }
 

@@ -287,15 +287,6 @@ pub fn solve_multi_start(
     solver.relaxed(&inst, u, iterations, shown_any)
 }
 
-impl BarrierSolver {
-    /// [`solve_multi_start`] with this solver: what `solve` did before the
-    /// barrier method was made to solve one start ([`Self::solve_from`]).
-    #[deprecated(note = "use `mpc::solve_multi_start` (the same result) or `BarrierSolver::solve_from` (one start)")]
-    pub fn solve(&self, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
-        solve_multi_start(self, prob, cost, warm)
-    }
-}
-
 /// `start` (the warm start trimmed inside the limits, no longer strictly
 /// feasible) made feasible by Phase I in the corridor along the warm
 /// start's own passing class `side` (convex, so it cannot cross to the other

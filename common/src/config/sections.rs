@@ -1,0 +1,583 @@
+//! The scenario's sections ([`Scenario`](super::Scenario)'s tables): the
+//! robots, the obstacle, sensing, the filter, the MPC with the one definition
+//! of each of its settings' default and range, the planner, output and runtime.
+
+use super::*;
+
+/// Extra outputs of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Output {
+    /// Write `replay.html` (the interactive replay page) and the robots'
+    /// plans it draws (`plans.csv`). On by default; studies of many runs turn it off.
+    pub replay: bool,
+    /// Write `run.mcap`, the run as a robotics recording (Foxglove's schemas; `swarm run --mcap`).
+    pub mcap: bool,
+    /// Steps at which the main robot's particles are written to `particles.csv`
+    /// (a 300-particle low-variance subsample; drawn as `particles.svg`, like the paper's Fig. 6).
+    pub particle_steps: Vec<u64>,
+    /// Steps whose main-robot MPC instance is written to `mpc/step-N.json`
+    /// (the exact `swarm mpc` input, warm start included): a list, or `"all"`.
+    #[serde(skip_serializing_if = "StepSelection::is_empty")]
+    pub mpc_steps: StepSelection,
+    /// What tells this run apart in figure legends and page titles, e.g.
+    /// `comm.drop_probability=0.3`. `swarm run --set` and sweep grid points fill it in with
+    /// their overrides when it is empty; it changes nothing else.
+    #[serde(skip_serializing_if = "String::is_empty")]
+    pub label: String,
+}
+
+impl Default for Output {
+    fn default() -> Self {
+        Output {
+            replay: true,
+            mcap: false,
+            particle_steps: Vec::new(),
+            mpc_steps: StepSelection::default(),
+            label: String::new(),
+        }
+    }
+}
+
+/// Some steps of an episode, or all of them.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StepSelection {
+    /// Every step.
+    All,
+    /// These steps (none by default).
+    Steps(Vec<u64>),
+}
+
+impl Default for StepSelection {
+    fn default() -> Self {
+        StepSelection::Steps(Vec::new())
+    }
+}
+
+impl StepSelection {
+    /// Whether `step` is selected.
+    pub fn contains(&self, step: u64) -> bool {
+        match self {
+            StepSelection::All => true,
+            StepSelection::Steps(s) => s.contains(&step),
+        }
+    }
+    /// Whether no step is selected.
+    pub fn is_empty(&self) -> bool {
+        matches!(self, StepSelection::Steps(s) if s.is_empty())
+    }
+}
+
+impl Serialize for StepSelection {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+        match self {
+            StepSelection::All => ser.serialize_str("all"),
+            StepSelection::Steps(s) => s.serialize(ser),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for StepSelection {
+    fn deserialize<D: serde::Deserializer<'de>>(de: D) -> Result<Self, D::Error> {
+        struct Visitor;
+        impl<'de> serde::de::Visitor<'de> for Visitor {
+            type Value = StepSelection;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a list of steps or \"all\"")
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<StepSelection, E> {
+                match v {
+                    "all" => Ok(StepSelection::All),
+                    other => Err(E::invalid_value(serde::de::Unexpected::Str(other), &self)),
+                }
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<StepSelection, A::Error> {
+                let mut steps = Vec::new();
+                while let Some(s) = seq.next_element::<u64>()? {
+                    steps.push(s);
+                }
+                Ok(StepSelection::Steps(steps))
+            }
+        }
+        de.deserialize_any(Visitor)
+    }
+}
+
+/// Runtime settings: the lockstep barrier and what a robot's failure does.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Runtime {
+    /// How long a multi-process barrier waits for the slowest process, ms.
+    /// Unset: [`Scenario::barrier_timeout`] scales it with the work per step.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub barrier_timeout_ms: Option<u64>,
+    /// What the loss of an observer (its process or thread ended, or, in a
+    /// multi-process run, it did not answer within the barrier timeout; an
+    /// in-process thread that hangs without ending is not detected) does. The main robot's loss
+    /// always ends the run.
+    pub on_observer_failure: ObserverFailure,
+    /// Robots made to fail on purpose (fault-injection tests): robot `robot`
+    /// ends with an error on receiving the input of step `step`, before it
+    /// broadcasts anything of that step.
+    pub inject_failures: Vec<InjectedFailure>,
+}
+
+/// What the loss of an observer does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ObserverFailure {
+    /// The run fails (exit code 1), keeping what was recorded (marked incomplete).
+    #[default]
+    Abort,
+    /// The observer is dropped from the barrier at the step it was lost; the
+    /// rest of the swarm goes on. The summary lists the lost robots.
+    Continue,
+}
+
+/// A robot made to fail at a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InjectedFailure {
+    /// Robot id (0 = main robot).
+    pub robot: u32,
+    /// Step at whose input it fails.
+    pub step: u64,
+}
+
+/// The main robot: drives from `start` to `goal` with robust MPC.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MainRobot {
+    /// Initial position, m.
+    pub start: [f64; 2],
+    /// Initial velocity, m/s.
+    pub velocity: [f64; 2],
+    /// Goal position, m.
+    pub goal: [f64; 2],
+    /// This robot's sensor where it differs from `[sensor]` (only the fields given).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sensor: Option<SensorOverride>,
+}
+
+/// An observation robot: moves to maximise mutual information.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Observer {
+    /// Initial position, m.
+    pub start: [f64; 2],
+    /// Initial velocity, m/s.
+    pub velocity: [f64; 2],
+    /// This robot's sensor where it differs from `[sensor]` (only the fields given).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sensor: Option<SensorOverride>,
+}
+
+/// K observers placed by a named rule, so a large swarm needs no list.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SwarmLayout {
+    /// How many observers to generate.
+    pub observers: usize,
+    /// The placement rule.
+    pub layout: Layout,
+    /// Centre of the `ring` and of the `random` box, m.
+    pub center: [f64; 2],
+    /// Radius of the `ring`, m.
+    pub radius: f64,
+    /// Ends of the `line` (observers evenly spaced from `start` to `end`, both included), m.
+    pub start: [f64; 2],
+    /// See `start`, m.
+    pub end: [f64; 2],
+    /// Half-widths of the `random` box around `center`, m.
+    pub half_size: [f64; 2],
+    /// Seed of the `random` layout (its own: the run's seed does not move the robots).
+    pub layout_seed: u64,
+    /// The generated observers' sensor where it differs from `[sensor]`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sensor: Option<SensorOverride>,
+}
+
+/// Placement rules of [`SwarmLayout`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Layout {
+    /// Evenly on a circle, the first at the top (`center + (0, radius)`), counter-clockwise.
+    #[default]
+    Ring,
+    /// Evenly on a segment.
+    Line,
+    /// Uniformly in a box.
+    Random,
+}
+
+impl Default for SwarmLayout {
+    fn default() -> Self {
+        // Around case 4's crossing point: the obstacle crosses the main robot's path near x = 75.
+        SwarmLayout {
+            observers: 0,
+            layout: Layout::Ring,
+            center: [75.0, 0.0],
+            radius: 45.0,
+            start: [0.0, 40.0],
+            end: [150.0, 40.0],
+            half_size: [75.0, 50.0],
+            layout_seed: 0,
+            sensor: None,
+        }
+    }
+}
+
+impl SwarmLayout {
+    /// The generated observers' start positions, m.
+    pub fn positions(&self) -> Vec<[f64; 2]> {
+        let k = self.observers;
+        match self.layout {
+            Layout::Ring => (0..k)
+                .map(|i| {
+                    let a = std::f64::consts::FRAC_PI_2 + std::f64::consts::TAU * i as f64 / k as f64;
+                    [self.center[0] + self.radius * a.cos(), self.center[1] + self.radius * a.sin()]
+                })
+                .collect(),
+            Layout::Line => (0..k)
+                .map(|i| {
+                    let f = if k > 1 { i as f64 / (k - 1) as f64 } else { 0.5 };
+                    [
+                        self.start[0] + f * (self.end[0] - self.start[0]),
+                        self.start[1] + f * (self.end[1] - self.start[1]),
+                    ]
+                })
+                .collect(),
+            Layout::Random => {
+                use rand::RngExt;
+                let mut rng = crate::rng::stream(self.layout_seed, crate::rng::Purpose::SwarmLayout, 0);
+                (0..k)
+                    .map(|_| {
+                        let (u, v): (f64, f64) = (rng.random(), rng.random());
+                        [
+                            self.center[0] + (2.0 * u - 1.0) * self.half_size[0],
+                            self.center[1] + (2.0 * v - 1.0) * self.half_size[1],
+                        ]
+                    })
+                    .collect()
+            }
+        }
+    }
+}
+
+/// The obstacle: constant velocity plus Gaussian acceleration noise (Eq. 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Obstacle {
+    /// Initial position, m.
+    pub position: [f64; 2],
+    /// Initial velocity, m/s.
+    pub velocity: [f64; 2],
+    /// Standard deviation of the white acceleration noise, m/s^2.
+    pub accel_noise: f64,
+}
+
+/// Sensor noise (Table 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Sensor {
+    /// `position` (noisy obstacle position) or `range` (distance only).
+    pub model: SensorKind,
+    /// Noise std along the line of sight (and of the range), m.
+    pub sigma_d: f64,
+    /// Noise std across the line of sight, m (position model only).
+    pub sigma_b: f64,
+}
+
+/// One robot's sensor where it differs from `[sensor]`: each field given
+/// replaces the scenario's, the others are the scenario's (a heterogeneous
+/// swarm, the paper's motivation).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorOverride {
+    /// `position` or `range`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model: Option<SensorKind>,
+    /// Noise std along the line of sight (and of the range), m.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sigma_d: Option<f64>,
+    /// Noise std across the line of sight, m.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sigma_b: Option<f64>,
+}
+
+impl SensorOverride {
+    /// `base` with the fields given here replaced.
+    pub fn apply(&self, base: SensorModel) -> SensorModel {
+        SensorModel {
+            kind: self.model.unwrap_or(base.kind),
+            sigma_d: self.sigma_d.unwrap_or(base.sigma_d),
+            sigma_b: self.sigma_b.unwrap_or(base.sigma_b),
+        }
+    }
+}
+
+/// Particle filter settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Filter {
+    /// Number of particles M.
+    pub particles: usize,
+    /// Acceleration noise std the filter assumes for the obstacle, m/s^2.
+    pub accel_noise: f64,
+    /// Std of the prior velocity around zero, m/s.
+    pub init_velocity_std: f64,
+    /// Resample when the effective sample size drops below this fraction of M.
+    pub resample_threshold: f64,
+    /// Bandwidth of the regularisation kernel applied after resampling, as a
+    /// multiple of Silverman's rule for the particle count (0 = off).
+    pub kernel_bandwidth: f64,
+    /// Divergence gate, sigma: a measurement farther than this (Mahalanobis
+    /// distance under the sensor noise) from every particle means the filter
+    /// has lost the obstacle, and part of the set is re-drawn around the
+    /// measurement. 0 disables it.
+    pub reseed_gate: f64,
+    /// Fraction of the particles re-drawn when the divergence gate trips.
+    pub reseed_fraction: f64,
+    /// A step's readings (fused together) that would leave fewer than this
+    /// fraction of M effective particles are applied in stages, with
+    /// resampling between (progressive correction); 0 disables it.
+    pub tempering_threshold: f64,
+}
+
+/// How the collision constraint is tightened by the uncertainty of the
+/// obstacle forecast.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Tightening {
+    /// The paper's: a margin of `mpc.alpha` standard deviations of the
+    /// linearised constraint, `D^2 - |d|^2 + 2 alpha sqrt(d^T C d) <= 0`.
+    #[default]
+    Sigma,
+    /// A chance constraint: the probability of coming within D of the
+    /// obstacle at some step of the horizon is at most `mpc.risk`
+    /// (`docs/chance-constraint.md`).
+    Chance,
+}
+
+/// MPC constraints (Eq. 2-3) and barrier-method settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Mpc {
+    /// Prediction horizon N, steps.
+    pub horizon: usize,
+    /// Safety distance D to the obstacle, m.
+    pub safe_distance: f64,
+    /// How the collision constraint is tightened by the forecast's uncertainty.
+    pub tightening: Tightening,
+    /// Robustness factor alpha (Table 1), with `tightening = "sigma"`.
+    pub alpha: f64,
+    /// With `tightening = "chance"`: the accepted probability that the
+    /// obstacle, distributed as the filter's forecast, comes within D of the
+    /// plan at some step of the horizon (allocated over its N steps).
+    pub risk: f64,
+    /// Speed limit, m/s.
+    pub v_max: f64,
+    /// Acceleration limit, m/s^2.
+    pub a_max: f64,
+    /// Cap on Newton iterations per solve: Phase I and Phase II together,
+    /// across every start (each Phase I attempt gets at most a fifth of it,
+    /// each feasible start's Phase II an equal share of what is left, one more
+    /// share kept for the other passing class when the plan meets the obstacle).
+    pub max_newton_iterations: usize,
+    /// Stop when the barrier's duality-gap bound m/t is below this fraction of the cost.
+    pub gap_tolerance: f64,
+}
+
+/// Whether observers account for the other robots' measurements.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Coordination {
+    /// Each observer maximises the MI of its own measurements (the paper).
+    #[default]
+    Independent,
+    /// Each observer maximises the MI of its measurements jointly with the
+    /// measurements every other robot will take along its last published
+    /// plan, so observers do not duplicate each other's views.
+    Joint,
+}
+
+/// Information-seeking planner settings (Eq. 4-5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Planner {
+    /// `independent` (the paper) or `joint` (account for the peers' plans).
+    pub coordination: Coordination,
+    /// Particles (low-variance subsample of the filter's) used in the MI estimate.
+    pub mi_particles: usize,
+    /// Cap on gradient iterations per plan.
+    pub max_iterations: usize,
+}
+
+impl Default for MainRobot {
+    fn default() -> Self {
+        MainRobot { start: [150.0, 0.0], velocity: [0.0, 0.0], goal: [0.0, 0.0], sensor: None }
+    }
+}
+
+impl Default for Observer {
+    fn default() -> Self {
+        Observer { start: [100.0, 40.0], velocity: [0.0, 0.0], sensor: None }
+    }
+}
+
+impl Default for Obstacle {
+    fn default() -> Self {
+        Obstacle { position: [75.0, -20.0], velocity: [0.0, 8.0], accel_noise: 0.5 }
+    }
+}
+
+impl Default for Sensor {
+    fn default() -> Self {
+        Sensor { model: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 }
+    }
+}
+
+impl Default for Filter {
+    fn default() -> Self {
+        Filter {
+            particles: 2000,
+            accel_noise: 3.0,
+            init_velocity_std: 10.0,
+            resample_threshold: 0.5,
+            kernel_bandwidth: 1.0,
+            reseed_gate: 5.0,
+            reseed_fraction: 0.25,
+            tempering_threshold: 0.1,
+        }
+    }
+}
+
+/// The range a real-valued setting must lie in.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RealRange {
+    /// A finite number > 0.
+    Positive,
+    /// A finite number >= 0.
+    NonNegative,
+    /// A probability in (0, 0.5].
+    Risk,
+    /// A number in `lo..=hi`; `expected` says so in messages ("a number in ...").
+    Within {
+        /// Least value allowed.
+        lo: f64,
+        /// Largest value allowed.
+        hi: f64,
+        /// The range as messages name it.
+        expected: &'static str,
+    },
+}
+
+impl RealRange {
+    /// Whether `v` lies in the range (never for NaN or an infinity).
+    pub fn contains(self, v: f64) -> bool {
+        match self {
+            RealRange::Positive => v.is_finite() && v > 0.0,
+            RealRange::NonNegative => v.is_finite() && v >= 0.0,
+            RealRange::Risk => v > 0.0 && v <= 0.5,
+            RealRange::Within { lo, hi, .. } => (lo..=hi).contains(&v),
+        }
+    }
+
+    /// What a finite value outside the range should be, as the scenario
+    /// check says it (after "expected"): e.g. "a number > 0".
+    pub fn expected(self) -> &'static str {
+        match self {
+            RealRange::Positive => "a number > 0",
+            RealRange::NonNegative => "a number >= 0",
+            RealRange::Risk => "a probability in (0, 0.5]",
+            RealRange::Within { expected, .. } => expected,
+        }
+    }
+
+    /// What any value outside the range should be, finite or not, as the
+    /// checks that give one message per field say it (`swarm mpc`'s problem
+    /// files): e.g. "a finite number > 0".
+    pub fn expected_finite(self) -> &'static str {
+        match self {
+            RealRange::Positive => "a finite number > 0",
+            RealRange::NonNegative => "a finite number >= 0",
+            RealRange::Risk | RealRange::Within { .. } => self.expected(),
+        }
+    }
+}
+
+/// A real-valued setting: its default and its range.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RealSetting {
+    /// The value when none is given.
+    pub default: f64,
+    /// The values allowed.
+    pub range: RealRange,
+}
+
+/// An integer setting: its default and its bounds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IntSetting {
+    /// The value when none is given.
+    pub default: usize,
+    /// Least value allowed.
+    pub min: usize,
+    /// Largest value allowed.
+    pub max: usize,
+}
+
+impl IntSetting {
+    /// Whether `v` lies in `min..=max`.
+    pub fn contains(self, v: usize) -> bool {
+        (self.min..=self.max).contains(&v)
+    }
+}
+
+/// The one definition of each `[mpc]` setting's default and range: the
+/// scenario's defaults and check ([`Scenario::validate`]), `swarm mpc`'s
+/// problem files and the barrier solver's defaults (`BarrierSettings`) all use
+/// these. Units as in the fields of [`Mpc`].
+impl Mpc {
+    /// `horizon`, steps: at most what a plan message carries.
+    pub const HORIZON: IntSetting = IntSetting { default: 20, min: 1, max: MAX_HORIZON };
+    /// `safe_distance`, m.
+    pub const SAFE_DISTANCE: RealSetting = RealSetting { default: 10.0, range: RealRange::Positive };
+    /// `alpha`, dimensionless.
+    pub const ALPHA: RealSetting = RealSetting { default: 1.0, range: RealRange::NonNegative };
+    /// `risk`, a probability over the horizon.
+    pub const RISK: RealSetting = RealSetting { default: 0.05, range: RealRange::Risk };
+    /// `v_max`, m/s.
+    pub const V_MAX: RealSetting = RealSetting { default: 40.0, range: RealRange::Positive };
+    /// `a_max`, m/s^2.
+    pub const A_MAX: RealSetting = RealSetting { default: 40.0, range: RealRange::Positive };
+    /// `max_newton_iterations`, Newton iterations per solve.
+    pub const MAX_NEWTON_ITERATIONS: IntSetting = IntSetting { default: 400, min: 1, max: 100_000 };
+    /// `gap_tolerance`, relative (a fraction of the cost): above 1 it stops at
+    /// once, below 1e-12 f64 rounding cannot reach it.
+    pub const GAP_TOLERANCE: RealSetting = RealSetting {
+        default: 1e-6,
+        range: RealRange::Within { lo: 1e-12, hi: 1.0, expected: "a number in 1e-12..=1" },
+    };
+}
+
+impl Default for Mpc {
+    fn default() -> Self {
+        Mpc {
+            horizon: Mpc::HORIZON.default,
+            safe_distance: Mpc::SAFE_DISTANCE.default,
+            tightening: Tightening::Sigma,
+            alpha: Mpc::ALPHA.default,
+            risk: Mpc::RISK.default,
+            v_max: Mpc::V_MAX.default,
+            a_max: Mpc::A_MAX.default,
+            max_newton_iterations: Mpc::MAX_NEWTON_ITERATIONS.default,
+            gap_tolerance: Mpc::GAP_TOLERANCE.default,
+        }
+    }
+}
+
+impl Default for Planner {
+    fn default() -> Self {
+        Planner { coordination: Coordination::Independent, mi_particles: 20, max_iterations: 15 }
+    }
+}

@@ -1,0 +1,60 @@
+//! A robot's end-of-run report ([`RobotReport`]): what a robot hands back to
+//! the run when its episode is over (its incoming links' counters, its plans,
+//! and the main robot's particle snapshots and MPC instances). It travels
+//! one way per runner: a robot thread returns it on join, a robot process
+//! leaves it in `logs/report-agent-N.json` for the launcher, a Zenoh robot
+//! sends it to the world. [`outcome`] makes the run's outcome of the reports,
+//! the same for every runner.
+
+use crate::runners::sim::Outcome;
+use serde::{Deserialize, Serialize};
+use swarm_agent::problem::ProblemJson;
+use swarm_common::config::Scenario;
+use swarm_common::messages::{LinkCounters, MAIN_ROBOT};
+use swarm_runtime::robot_loop::Finished;
+use swarm_world::record::{CommSummary, Summary, merge_plan_rows, plan_rows};
+
+/// What one robot reports at the end of its episode.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotReport {
+    /// The robot.
+    pub robot: u32,
+    /// Its incoming links' counters, indexed by sender.
+    pub links: Vec<LinkCounters>,
+    /// Its plans as `plans.csv` rows (no header; empty unless `output.replay`).
+    pub plans: String,
+    /// `particles.csv`, when it logged particle snapshots (the main robot, `output.particle_steps`).
+    pub particles: Option<String>,
+    /// Its recorded MPC instances (the main robot, `output.mpc_steps`): (step, `swarm mpc` input).
+    pub mpc: Vec<(u64, ProblemJson)>,
+}
+
+impl RobotReport {
+    /// The report of robot `robot`, whose episode ended as `done`.
+    pub fn of(robot: u32, done: &Finished) -> Self {
+        RobotReport {
+            robot,
+            links: done.links.clone(),
+            plans: plan_rows(&done.plans),
+            particles: done.robot.particles_csv(),
+            mpc: done.robot.mpc_instances().to_vec(),
+        }
+    }
+}
+
+/// The run's outcome from the world's `summary` and the robots' reports (any order, any
+/// subset): the links' counters and the plans of the robots still in the swarm at the end
+/// (a robot dropped from the swarm may live on and report, but its links are not the
+/// swarm's), and the main robot's particle snapshots and MPC instances.
+pub fn outcome(s: &Scenario, mut summary: Summary, mut reports: Vec<RobotReport>) -> Outcome {
+    let lost: Vec<u32> = summary.lost_robots.iter().map(|l| l.robot).collect();
+    reports.retain(|r| !lost.contains(&r.robot));
+    reports.sort_by_key(|r| r.robot);
+    let links: Vec<(u32, Vec<LinkCounters>)> = reports.iter().map(|r| (r.robot, r.links.clone())).collect();
+    summary.comm = CommSummary::from_reports(&links);
+    let plans = s.output.replay.then(|| merge_plan_rows(&reports.iter().map(|r| r.plans.clone()).collect::<Vec<_>>()));
+    let main = reports.into_iter().find(|r| r.robot == MAIN_ROBOT);
+    let (particles, mpc_instances) = main.map_or((None, Vec::new()), |m| (m.particles, m.mpc));
+    Outcome { summary, particles, mpc_instances, plans }
+}

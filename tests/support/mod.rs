@@ -1,0 +1,86 @@
+//! What the integration tests share: the binary under test, scratch
+//! directories, summaries without their timing fields, and child processes
+//! that are killed and reaped on drop, waited for with a hard timeout.
+#![allow(dead_code)] // Each test file uses its own part.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::Duration;
+
+/// The `swarm` binary of this build.
+pub fn swarm() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_swarm"))
+}
+
+/// A scratch directory `group-<pid>-name` under the temporary directory, removed on drop.
+pub fn tmp(group: &str, name: &str) -> swarm::TempDir {
+    swarm::TempDir::new(group, name).unwrap()
+}
+
+/// A summary without its timing fields (`*_us`, `wall_s`: the only ones that may differ).
+pub fn strip_timing(mut v: serde_json::Value) -> serde_json::Value {
+    v.as_object_mut().unwrap().retain(|k, _| !k.ends_with("_us") && k != "wall_s");
+    v
+}
+
+/// `dir/summary.json`.
+pub fn summary(dir: &Path) -> serde_json::Value {
+    let path = dir.join("summary.json");
+    serde_json::from_slice(&std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+}
+
+/// Processes killed and reaped on drop, whatever the test did.
+pub struct Procs(pub Vec<Child>);
+
+impl Drop for Procs {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Waits for `c` at most `limit`; kills it and fails past that.
+pub fn wait_output(c: Child, limit: Duration) -> Output {
+    let id = c.id();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(c.wait_with_output());
+    });
+    match rx.recv_timeout(limit) {
+        Ok(o) => o.unwrap(),
+        Err(_) => {
+            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(id as i32), nix::sys::signal::SIGKILL);
+            panic!("process {id} did not end within {limit:?}");
+        }
+    }
+}
+
+/// `swarm ARGS --out OUT`, waited for at most 120 s.
+pub fn run(args: &[&str], out: &Path) -> Output {
+    let c = swarm().args(args).arg("--out").arg(out).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_output(c, Duration::from_secs(120))
+}
+
+/// Every file under `dir` (relative path, bytes), sorted, except `logs/` and what `skip` names.
+pub fn files(dir: &Path, skip: &[&str]) -> Vec<(PathBuf, Vec<u8>)> {
+    fn walk(root: &Path, at: &Path, skip: &[&str], out: &mut Vec<(PathBuf, Vec<u8>)>) {
+        for e in std::fs::read_dir(at).unwrap().flatten() {
+            let p = e.path();
+            let rel = p.strip_prefix(root).unwrap().to_path_buf();
+            if rel == Path::new("logs") || skip.iter().any(|s| rel == Path::new(s)) {
+                continue;
+            }
+            if p.is_dir() {
+                walk(root, &p, skip, out);
+            } else {
+                out.push((rel, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(dir, dir, skip, &mut out);
+    out.sort();
+    out
+}

@@ -1,0 +1,83 @@
+//! The central promise, as one table: the same scenario and seed give the
+//! same bytes on every transport. Each row runs on threads of one process
+//! (`--in-process`), as one process per robot over iceoryx2 shared memory,
+//! and as one process per robot over Zenoh on loopback TCP, and compares
+//! every file of the run directories: the trajectory, the plans, the
+//! particles, the figures, the replay page, and the summary without its
+//! timing fields. Only `provenance.json` (which names the build and the
+//! processes) and `logs/` may differ.
+
+mod support;
+
+use support::{files, run, strip_timing, summary, tmp};
+
+/// The transports, as `swarm run` flags.
+const TRANSPORTS: [(&str, &[&str]); 3] =
+    [("threads", &["--in-process"]), ("iceoryx2", &[]), ("zenoh", &["--transport", "zenoh"])];
+
+/// Lossy, late links with joint planning, whose plans cross the transport too.
+const FAULTS: [&str; 4] =
+    ["comm.drop_probability=0.3", "comm.delay_steps=1", "comm.jitter=\"geometric\"", "planner.coordination=\"joint\""];
+
+/// Runs `scenario` with `--seed seed` and `sets` on every transport and compares the outputs.
+fn same_bytes_everywhere(row: &str, scenario: &str, seed: &str, sets: &[&str]) {
+    let d = tmp("swarm-transports", row);
+    let mut args = vec!["run", scenario, "--seed", seed];
+    for s in sets {
+        args.extend(["--set", s]);
+    }
+    for (name, flags) in TRANSPORTS {
+        let o = run(&[args.as_slice(), flags].concat(), &d.join(name));
+        assert!(o.status.success(), "{row} on {name}: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    for log in ["world.log", "agent-0.log"] {
+        assert!(d.join("iceoryx2").join("logs").join(log).exists(), "{row}: {log} missing");
+    }
+    let skip = ["provenance.json", "summary.json"];
+    let threads = files(&d.join("threads"), &skip);
+    assert!(threads.iter().any(|(p, b)| p.ends_with("trajectory.csv") && b.len() > 1000), "{row}: no trajectory");
+    for (name, _) in &TRANSPORTS[1..] {
+        let other = files(&d.join(name), &skip);
+        let listed = |fs: &[(std::path::PathBuf, Vec<u8>)]| fs.iter().map(|(p, _)| p.clone()).collect::<Vec<_>>();
+        assert_eq!(listed(&other), listed(&threads), "{row}: {name} wrote other files than threads");
+        for ((path, a), (_, b)) in other.iter().zip(&threads) {
+            assert!(a == b, "{row}: {} on {name} differs from threads", path.display());
+        }
+        assert_eq!(strip_timing(summary(&d.join(name))), strip_timing(summary(&d.join("threads"))), "{row}: {name}");
+    }
+}
+
+#[test]
+fn case4() {
+    // With the main robot's MPC instances and particle snapshots, which reach the run in its report.
+    same_bytes_everywhere(
+        "case4",
+        "configs/case4.toml",
+        "3",
+        &["output.mpc_steps=[3, 10]", "output.particle_steps=[0, 20]"],
+    );
+}
+
+#[test]
+fn case4_with_lossy_late_links_and_joint_plans() {
+    same_bytes_everywhere("case4-faults", "configs/case4.toml", "2", &FAULTS);
+}
+
+#[test]
+fn heterogeneous_sensors_with_lossy_late_links_and_joint_plans() {
+    // Every robot its own sensor (one range-only).
+    let sets = [&FAULTS[..], &["comm.delay_steps=2", "filter.particles=500", "max_steps=30"]].concat();
+    same_bytes_everywhere("hetero", "configs/comm/hetero.toml", "4", &sets);
+}
+
+#[test]
+fn a_seven_robot_swarm() {
+    // Fewer particles keep seven processes quick on two cores.
+    same_bytes_everywhere("swarm7", "configs/swarm32.toml", "1", &["swarm.observers=6", "filter.particles=500"]);
+}
+
+#[test]
+fn a_seven_robot_swarm_with_lossy_late_links_and_joint_plans() {
+    let sets = [&["swarm.observers=6", "filter.particles=500"][..], &FAULTS].concat();
+    same_bytes_everywhere("swarm7-faults", "configs/swarm32.toml", "0", &sets);
+}
