@@ -531,7 +531,7 @@ impl BarrierSolver {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mpc::testing::{kkt_residual, problem};
+    use crate::mpc::testing::{kkt_residual, problem, solve_towards};
     use crate::mpc::{BarrierSettings, GoalCost, Margin, ObstacleCollision, solve_multi_start};
 
     #[test]
@@ -570,12 +570,7 @@ mod tests {
         for (k, o) in prob.obstacle.iter_mut().enumerate() {
             o.cov = Mat2::identity() * (1.0 + 2.0 * ((k + 1) as f64).powi(2));
         }
-        let sol = solve_multi_start(
-            &BarrierSolver::new(BarrierSettings::default()),
-            &prob,
-            &GoalCost { goal: Vec2::zeros() },
-            None,
-        );
+        let sol = solve_towards(&prob, Vec2::zeros());
         assert_eq!(sol.status, SolveStatus::Infeasible);
         let collision = ObstacleCollision::of(&prob);
         let kept = (1..=prob.horizon()).take_while(|&k| collision.shortfall(k, sol.positions[k - 1]) <= 0.0).count();
@@ -591,12 +586,7 @@ mod tests {
     fn unconstrained_solution_heads_straight_for_the_goal() {
         // Obstacle far away: the constraint is inactive.
         let prob = problem(1.0, Vec2::new(0.0, 500.0), Vec2::zeros(), 4.0);
-        let sol = solve_multi_start(
-            &BarrierSolver::new(BarrierSettings::default()),
-            &prob,
-            &GoalCost { goal: Vec2::zeros() },
-            None,
-        );
+        let sol = solve_towards(&prob, Vec2::zeros());
         assert_eq!(sol.status, SolveStatus::Optimal);
         assert_eq!(sol.max_violation, 0.0);
         // Full acceleration towards the goal, then speed-limited.
@@ -607,12 +597,7 @@ mod tests {
     #[test]
     fn optimal_solution_is_feasible_and_stationary_with_active_collision_constraint() {
         let prob = problem(1.0, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
-        let sol = solve_multi_start(
-            &BarrierSolver::new(BarrierSettings::default()),
-            &prob,
-            &GoalCost { goal: Vec2::zeros() },
-            None,
-        );
+        let sol = solve_towards(&prob, Vec2::zeros());
         assert_eq!(sol.status, SolveStatus::Optimal, "{sol:?}");
         assert_eq!(sol.max_violation, 0.0);
         // The constraint must actually bind somewhere.
@@ -630,12 +615,7 @@ mod tests {
         let mut prev = 0.0;
         for alpha in [0.0, 1.0, 2.0] {
             let prob = problem(alpha, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
-            let sol = solve_multi_start(
-                &BarrierSolver::new(BarrierSettings::default()),
-                &prob,
-                &GoalCost { goal: Vec2::zeros() },
-                None,
-            );
+            let sol = solve_towards(&prob, Vec2::zeros());
             assert_eq!(sol.status, SolveStatus::Optimal);
             let dmin = (0..20).map(|k| (sol.positions[k] - prob.obstacle[k].mean).norm()).fold(f64::INFINITY, f64::min);
             assert!(dmin >= 10.0 - 1e-6 && dmin > prev, "alpha {alpha}: {dmin}");
@@ -652,12 +632,7 @@ mod tests {
         for risk in [0.2, 0.05, 0.01] {
             let mut prob = problem(0.0, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
             prob.margin = Margin::Chance { risk };
-            let sol = solve_multi_start(
-                &BarrierSolver::new(BarrierSettings::default()),
-                &prob,
-                &GoalCost { goal: Vec2::zeros() },
-                None,
-            );
+            let sol = solve_towards(&prob, Vec2::zeros());
             assert_eq!(sol.status, SolveStatus::Optimal, "risk {risk}");
             // Sample the forecast: the fraction of obstacle positions within D of the plan, per
             // step, summed over the horizon, must stay below the requested risk.
@@ -704,12 +679,7 @@ mod tests {
         // Obstacle sitting on the robot: no control can get 10 m away in one step.
         let mut prob = problem(1.0, Vec2::new(150.0, 1.0), Vec2::zeros(), 1.0);
         prob.velocity = Vec2::zeros();
-        let sol = solve_multi_start(
-            &BarrierSolver::new(BarrierSettings::default()),
-            &prob,
-            &GoalCost { goal: Vec2::zeros() },
-            None,
-        );
+        let sol = solve_towards(&prob, Vec2::zeros());
         assert_eq!(sol.status, SolveStatus::Infeasible);
         assert!(sol.max_violation > 0.0);
         // The least violation: fleeing at full acceleration beats standing still.

@@ -1,7 +1,9 @@
 //! Test helpers shared by the MPC modules' unit tests.
 
 use super::phases::{Instance, Phase};
-use super::{BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, MpcSolution, ObstaclePrediction};
+use super::{
+    BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, MpcSolution, ObstaclePrediction, solve_multi_start,
+};
 use swarm_common::{Mat2, Vec2};
 
 /// The paper's geometry with a given obstacle forecast.
@@ -23,6 +25,11 @@ pub(super) fn problem(alpha: f64, obstacle_at: Vec2, obstacle_v: Vec2, cov: f64)
             })
             .collect(),
     }
+}
+
+/// The main robot's plan towards `goal` from a cold start, with the default settings.
+pub(super) fn solve_towards(prob: &MpcProblem, goal: Vec2) -> MpcSolution {
+    solve_multi_start(&BarrierSolver::new(BarrierSettings::default()), prob, &GoalCost { goal }, None)
 }
 
 /// The stationarity residual of `sol`'s Lagrangian (goal cost towards `goal`)
