@@ -1,6 +1,9 @@
 //! The swarm simulator's user-facing layer: scenario loading, the
 //! single-process runner, and run outputs.
 
+// The arguments' doc comments are the commands' --help text, drawn by clap, not rustdoc:
+// they name paths such as `runs/<scenario>-seed<N>` as a user types them.
+#[allow(rustdoc::invalid_html_tags)]
 pub mod cli;
 pub mod experiments;
 pub mod rundir;
