@@ -85,6 +85,8 @@ pub fn stop_requested() -> bool {
 
 /// How often the launcher looks at its children (it sleeps in between).
 const SUPERVISE_PERIOD: Duration = Duration::from_millis(10);
+/// How long the world may take to write what it has once told to stop (a loaded machine is slow).
+const WORLD_GRACE: Duration = Duration::from_secs(10);
 
 /// Runs `s` as separate processes, writing outputs and logs under `dir`.
 /// On failure the outputs written so far are kept (marked incomplete) and
@@ -268,7 +270,7 @@ fn supervise(
             // Let the world write what it has, then stop everyone.
             if procs[0].status.is_none() {
                 terminate(&procs[0]);
-                let deadline = Instant::now() + Duration::from_secs(2);
+                let deadline = Instant::now() + WORLD_GRACE;
                 while procs[0].status.is_none() && Instant::now() < deadline {
                     procs[0].status = procs[0].child.try_wait()?;
                     std::thread::sleep(SUPERVISE_PERIOD);
