@@ -68,7 +68,12 @@ fn zenoh_round_trip(b: Bencher, participants: usize) {
     use swarm_runtime::link::{RobotLink, WorldLink};
     use swarm_runtime::zenoh_link::{Endpoint, JoinRequest, ZenohRobot, ZenohWorld};
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let endpoint = Endpoint { locator: format!("tcp/127.0.0.1:{port}"), key: "bench".into(), tls: Default::default() };
+    let endpoint = Endpoint {
+        locator: format!("tcp/127.0.0.1:{port}"),
+        key: "bench".into(),
+        tls: Default::default(),
+        auth: false,
+    };
     let program = JoinRequest { version: "bench".into(), revision: "bench".into() };
     let timeout = Duration::from_secs(10);
     let mut world =

@@ -144,6 +144,10 @@ pub struct WorldArgs {
     /// The world's TLS private key (PEM), for a `quic/HOST:PORT` --listen.
     #[arg(long, value_name = "PEM")]
     tls_key: Option<PathBuf>,
+    /// Refuse any Zenoh session that does not give the key as its password (Zenoh's
+    /// user/password authentication): a stranger cannot even connect. Robots need --auth too.
+    #[arg(long)]
+    auth: bool,
     /// Seed (overrides the scenario's).
     #[arg(long, allow_hyphen_values = true, value_parser = parse_seed)]
     seed: Option<u64>,
@@ -191,7 +195,7 @@ fn zenoh_world(a: WorldArgs) -> anyhow::Result<()> {
         private_key: tls_file("--tls-key", a.tls_key)?,
         root_ca: None,
     };
-    let endpoint = Endpoint { locator: a.listen, key, tls };
+    let endpoint = Endpoint { locator: a.listen, key, tls, auth: a.auth };
     if let Some(why) = endpoint.unsupported() {
         return Err(InvalidInput(format!("--listen {why}")).into());
     }
@@ -236,6 +240,9 @@ pub struct AgentArgs {
     /// The authority (PEM) that signed the world's certificate, for a `quic/HOST:PORT` --connect.
     #[arg(long, value_name = "PEM")]
     tls_ca: Option<PathBuf>,
+    /// Authenticate to the world with the key as the password (a world started with --auth).
+    #[arg(long)]
+    auth: bool,
     /// Also write this robot's whole log (`info`, or `RUST_LOG`) to FILE, without colour (Zenoh).
     #[arg(long, value_name = "FILE")]
     log: Option<PathBuf>,
@@ -276,7 +283,7 @@ fn zenoh_agent(a: AgentArgs) -> anyhow::Result<()> {
         program.version = v;
     }
     let tls = Tls { root_ca: tls_file("--tls-ca", a.tls_ca)?, ..Default::default() };
-    let endpoint = Endpoint { locator, key, tls };
+    let endpoint = Endpoint { locator, key, tls, auth: a.auth };
     if let Some(why) = endpoint.unsupported() {
         return Err(InvalidInput(format!("--connect {why}")).into());
     }

@@ -31,6 +31,10 @@ pub struct RunArgs {
     /// Between the processes: iceoryx2 shared memory, or Zenoh over loopback TCP (as between hosts).
     #[arg(long, value_enum, default_value_t = Transport::Iceoryx2, conflicts_with = "in_process")]
     transport: Transport,
+    /// With --transport zenoh: every session authenticates with the run key as its password
+    /// (Zenoh's user/password authentication), so no other process can connect.
+    #[arg(long)]
+    auth: bool,
 }
 
 /// `swarm run`: one episode; prints a one-line summary.
@@ -66,10 +70,15 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     );
     let shown = (!bar.is_hidden()).then_some(&bar);
     let zenoh = a.transport == Transport::Zenoh;
+    if a.auth && !zenoh {
+        return Err(
+            InvalidInput("--auth: only a run with --transport zenoh has sessions to authenticate".into()).into()
+        );
+    }
     let outcome = if a.in_process {
         crate::runners::sim::run_to_dir_reporting(&s, &dir, &mut |step| bar.set_position(step))
     } else if zenoh {
-        crate::runners::net::run_local(&s, &dir)
+        crate::runners::net::run_local(&s, &dir, a.auth)
     } else {
         crate::runners::launch::run_multi_process_reporting(&s, &dir, shown)
     };

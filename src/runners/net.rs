@@ -14,6 +14,8 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use swarm_common::config::Scenario;
+use swarm_runtime::robot_loop::AgentError;
+use swarm_runtime::zenoh_link::seal::Rejections;
 use swarm_runtime::zenoh_link::{Endpoint, JoinRequest, ZenohError, ZenohRobot, ZenohWorld};
 
 /// How long the world waits for every robot to join, and a robot for the world to answer.
@@ -55,10 +57,11 @@ pub fn run_world(
     announce(&format!("world listening on {} (key {}); start each robot:", endpoint.locator, endpoint.key));
     for id in 0..s.robot_count() {
         announce(&format!(
-            "  swarm agent --id {id} --transport zenoh --connect {} --key {}{}",
+            "  swarm agent --id {id} --transport zenoh --connect {} --key {}{}{}",
             endpoint.locator,
             endpoint.key,
-            if endpoint.is_tls() { " --tls-ca CA.pem" } else { "" }
+            if endpoint.is_tls() { " --tls-ca CA.pem" } else { "" },
+            if endpoint.auth { " --auth" } else { "" }
         ));
     }
     if endpoint.is_tls() {
@@ -84,6 +87,7 @@ pub fn run_world(
         Outcome { summary: run.summary, particles: None, mpc_instances: Vec::new(), plans: None }
     };
     let refused = world.refused();
+    Rejections::merge(&mut outcome.summary.rejected_messages, &world.rejected());
     world.close();
     outcome.summary.wall_s = started.elapsed().as_secs_f64();
     crate::write_outputs(dir, s, &outcome, trajectory)?;
@@ -134,9 +138,16 @@ pub fn run_agent(endpoint: &Endpoint, id: u32, program: &JoinRequest) -> Result<
     };
     let s = crate::scenario_from_str(&text).map_err(|e| anyhow!("the world's scenario: {e}"))?;
     tracing::info!(robot = id, scenario = %s.name, seed = s.seed, "joined");
-    let done = swarm_runtime::robot_loop::run(&s, id, &mut robot).map_err(|e| anyhow!("agent-{id}: {e}"))?;
-    let report = RobotReport::of(id, &done);
-    robot.report(serde_json::to_vec(&report).map_err(|e| anyhow!(e))?, REPORT_TIMEOUT).map_err(|e| anyhow!(e))?;
+    // Each message names this robot once (an injected failure already does).
+    let done = swarm_runtime::robot_loop::run(&s, id, &mut robot).map_err(|e| match e {
+        AgentError::Link(e) => anyhow!("agent-{id}: {e}"),
+        e => anyhow!("{e}"),
+    })?;
+    let mut report = RobotReport::of(id, &done);
+    report.rejected_messages = robot.rejected();
+    robot
+        .report(serde_json::to_vec(&report).map_err(|e| anyhow!(e))?, REPORT_TIMEOUT)
+        .map_err(|e| anyhow!("agent-{id}: {e}"))?;
     robot.close();
     Ok(done.steps)
 }
@@ -161,7 +172,8 @@ impl Drop for Children {
 
 /// `swarm run --transport zenoh`: the world and one process per robot on
 /// this machine, over Zenoh on loopback, writing `dir` (logs in `dir/logs/`).
-pub fn run_local(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
+/// With `auth`, every session authenticates with the run key (`--auth`).
+pub fn run_local(s: &Scenario, dir: &Path, auth: bool) -> anyhow::Result<Outcome> {
     crate::clear_outputs(dir)?;
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
@@ -196,7 +208,10 @@ pub fn run_local(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
             key.clone(),
             "--out".into(),
             dir.display().to_string(),
-        ],
+        ]
+        .into_iter()
+        .chain(auth.then(|| "--auth".to_string()))
+        .collect(),
     )?);
     for id in 0..s.robot_count() {
         children.0.push(spawn(
@@ -213,7 +228,10 @@ pub fn run_local(s: &Scenario, dir: &Path) -> anyhow::Result<Outcome> {
                 key.clone(),
                 "--log".into(),
                 logs.join(format!("agent-{id}.log")).display().to_string(),
-            ],
+            ]
+            .into_iter()
+            .chain(auth.then(|| "--auth".to_string()))
+            .collect(),
         )?);
     }
     // The world decides the outcome; a robot that fails makes it fail too (liveliness).

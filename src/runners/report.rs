@@ -8,6 +8,7 @@
 
 use crate::runners::sim::Outcome;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use swarm_agent::problem::ProblemJson;
 use swarm_common::config::Scenario;
 use swarm_common::messages::{LinkCounters, MAIN_ROBOT};
@@ -28,6 +29,9 @@ pub struct RobotReport {
     pub particles: Option<String>,
     /// Its recorded MPC instances (the main robot, `output.mpc_steps`): (step, `swarm mpc` input).
     pub mpc: Vec<(u64, ProblemJson)>,
+    /// Messages it dropped as not from the world (Zenoh), by key and reason.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub rejected_messages: BTreeMap<String, BTreeMap<String, u64>>,
 }
 
 impl RobotReport {
@@ -39,6 +43,7 @@ impl RobotReport {
             plans: plan_rows(&done.plans),
             particles: done.robot.particles_csv(),
             mpc: done.robot.mpc_instances().to_vec(),
+            rejected_messages: BTreeMap::new(),
         }
     }
 }
@@ -49,6 +54,10 @@ impl RobotReport {
 /// swarm's), and the main robot's particle snapshots and MPC instances.
 pub fn outcome(s: &Scenario, mut summary: Summary, mut reports: Vec<RobotReport>) -> Outcome {
     let lost: Vec<u32> = summary.lost_robots.iter().map(|l| l.robot).collect();
+    // What any robot dropped counts, lost or not.
+    for r in &reports {
+        swarm_runtime::zenoh_link::seal::Rejections::merge(&mut summary.rejected_messages, &r.rejected_messages);
+    }
     reports.retain(|r| !lost.contains(&r.robot));
     reports.sort_by_key(|r| r.robot);
     let links: Vec<(u32, Vec<LinkCounters>)> = reports.iter().map(|r| (r.robot, r.links.clone())).collect();

@@ -2,6 +2,7 @@
 
 use crate::World;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::io::Write;
 use swarm_common::Vec2;
 use swarm_common::config::Scenario;
@@ -224,6 +225,13 @@ pub struct Summary {
     /// (`runtime.on_observer_failure = "continue"`), in the order they were lost.
     #[serde(default)]
     pub lost_robots: Vec<LostRobot>,
+    /// Messages dropped because they were not from the robot (or the world) that
+    /// joined, or were not messages at all, by key relative to the run
+    /// (`control/0`, `meas/1`, ...) and reason (`malformed`, `unauthenticated`,
+    /// `replayed`, `not joined`). Only Zenoh runs can receive a stranger's bytes;
+    /// absent when nothing was rejected.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub rejected_messages: BTreeMap<String, BTreeMap<String, u64>>,
     /// False when the run was cut short by a failure.
     pub complete: bool,
     /// Wall time of the whole run, s (timing: may differ between runs).
@@ -456,6 +464,7 @@ impl Recorder {
                 lost.sort_by_key(|l| (l.step, l.robot));
                 lost
             },
+            rejected_messages: BTreeMap::new(),
             complete,
             wall_s: 0.0,
         }

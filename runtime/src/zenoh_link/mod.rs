@@ -6,16 +6,18 @@
 //!
 //! | key | pattern | what |
 //! |---|---|---|
-//! | `swarm/<key>/join/<id>` | query (world's queryable) | a robot asks to join with its program version; the reply is the resolved scenario (TOML), or why it is refused |
+//! | `swarm/<key>/join/<id>` | query (world's queryable) | a robot asks to join with its program version; the reply is the resolved scenario (TOML) and the robot's secret ([`JoinReply`]), or why it is refused ([`JoinRefusal`]) |
 //! | `swarm/<key>/alive/<id>` | liveliness token | held by robot `id` while its process lives: its loss is seen at once |
-//! | `swarm/<key>/input/<id>` | pub-sub | world -> robot `id`: [`RobotInput`] |
-//! | `swarm/<key>/meas/<id>` | pub-sub | robot `id` -> every robot: its [`Measurement`] |
-//! | `swarm/<key>/plan/<id>` | pub-sub | robot `id` -> every robot: its [`Plan`] |
+//! | `swarm/<key>/input/<id>` | pub-sub | world -> robot `id`: its [`RobotInput`]s, and its peers' [`Measurement`]s and [`Plan`]s, relayed ([`Delivery`]) |
+//! | `swarm/<key>/meas/<id>` | pub-sub | robot `id` -> world: its [`Measurement`] |
+//! | `swarm/<key>/plan/<id>` | pub-sub | robot `id` -> world: its [`Plan`] |
 //! | `swarm/<key>/control/<id>` | pub-sub | robot `id` -> world: its [`Control`] (a hello first) |
 //! | `swarm/<key>/report/<id>` | query (world's queryable) | robot `id`'s end-of-episode report, acknowledged |
 //!
 //! Messages travel as [`crate::wire`] bytes, reliably and in order (the
-//! publishers block rather than drop). Every wait blocks on a channel with a
+//! publishers block rather than drop), each sealed with the secret of the
+//! robot that joined ([`seal`]): what a stranger publishes on a run's keys is
+//! dropped and counted, never applied and never fatal. Every wait blocks on a channel with a
 //! timeout; nothing spins. The lockstep is the same as over iceoryx2: the
 //! world releases a step when every live robot's control of the previous one
 //! has arrived, and a robot fuses a step when every live peer's measurement
@@ -29,15 +31,18 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use swarm_common::messages::{Control, HELLO_STEP, Measurement, Plan, RobotInput, StepInput};
 use zenoh::qos::CongestionControl;
+use zenoh::query::{ConsolidationMode, QueryTarget};
 use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
 
 mod robot;
+pub mod seal;
 mod world;
 
 pub use robot::ZenohRobot;
+use seal::{Opener, Rejected, Rejections, Sealer, Secret};
 use world::WorldEvent;
-pub use world::ZenohWorld;
+pub use world::{JOIN_GRACE, JoinRefusal, JoinReply, ZenohWorld};
 
 /// Zenoh transport failures.
 #[derive(Debug, thiserror::Error)]
@@ -64,14 +69,6 @@ pub enum ZenohError {
     /// A robot's process or host went away.
     #[error("{0}")]
     Gone(String),
-    /// A message that is not one of ours.
-    #[error("malformed {what} on {key}")]
-    Malformed {
-        /// Which message.
-        what: &'static str,
-        /// Its key.
-        key: String,
-    },
 }
 
 fn zerr(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> ZenohError {
@@ -88,7 +85,14 @@ pub struct Endpoint {
     pub key: String,
     /// TLS files, for a `quic/` locator.
     pub tls: Tls,
+    /// Zenoh's user/password authentication, the run key as the password: a
+    /// session that does not give it is refused when it opens, before it can
+    /// publish, subscribe or query anything.
+    pub auth: bool,
 }
+
+/// The user name every session of a run authenticates as (`--auth`); the run key is the password.
+pub const AUTH_USER: &str = "swarm";
 
 /// The PEM files of a link secured by TLS 1.3 (Zenoh's QUIC link): the world's
 /// certificate and private key (it listens), or the certificate authority a
@@ -132,6 +136,63 @@ impl Endpoint {
 /// A run key must be a plain word: letters, digits, `-` and `_` (it is part of every key expression).
 pub fn valid_key(key: &str) -> bool {
     !key.is_empty() && key.len() <= 64 && key.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
+
+/// The file of users and passwords a world with `--auth` checks sessions
+/// against (Zenoh reads it when the session opens); removed on drop.
+struct Dictionary(std::path::PathBuf);
+
+impl Dictionary {
+    fn write(key: &str) -> Result<Self, ZenohError> {
+        use std::io::Write;
+        use std::os::unix::fs::OpenOptionsExt;
+        let path = std::env::temp_dir().join(format!("swarm-auth-{}-{key}", std::process::id()));
+        let fail = |e: std::io::Error| ZenohError::Zenoh {
+            what: format!("writing {}", path.display()),
+            detail: e.to_string(),
+        };
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .mode(0o600)
+            .open(&path)
+            .map_err(fail)?;
+        writeln!(f, "{AUTH_USER}:{key}").map_err(fail)?;
+        Ok(Dictionary(path))
+    }
+}
+
+impl Drop for Dictionary {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+/// Opens a Zenoh session of `mode` for `endpoint` (the world listens, a robot connects).
+fn open_session(mode: &str, endpoint: &Endpoint) -> Result<Session, ZenohError> {
+    let listen = mode == "router";
+    let (l, c) = if listen { (Some(endpoint.locator.as_str()), None) } else { (None, Some(endpoint.locator.as_str())) };
+    let mut cfg = config(mode, l, c, &endpoint.tls)?;
+    let set =
+        |cfg: &mut zenoh::Config, k: &str, v: String| cfg.insert_json5(k, &v).map_err(zerr(format!("config {k}")));
+    let mut dictionary = None;
+    if endpoint.auth {
+        set(&mut cfg, "transport/auth/usrpwd/user", format!("{AUTH_USER:?}"))?;
+        set(&mut cfg, "transport/auth/usrpwd/password", format!("{:?}", endpoint.key))?;
+        if listen {
+            let d = Dictionary::write(&endpoint.key)?;
+            set(&mut cfg, "transport/auth/usrpwd/dictionary_file", format!("{:?}", d.0.display().to_string()))?;
+            dictionary = Some(d);
+        }
+    }
+    let what = match listen {
+        true => format!("listening on {}", endpoint.locator),
+        false => format!("connecting to the world at {}", endpoint.locator),
+    };
+    let session = zenoh::open(cfg).wait().map_err(zerr(what));
+    drop(dictionary);
+    session
 }
 
 /// A Zenoh configuration with explicit endpoints only: no multicast scouting, no gossip.
@@ -202,6 +263,49 @@ fn id_of(key: &str) -> Option<u32> {
     key.rsplit('/').next()?.parse().ok()
 }
 
+/// What the world sends a robot on its `input/<id>` key: the robot's own
+/// input, or a peer's reading or plan the world checked and relays. As bytes,
+/// a [`RobotInput`] keeps its own tag (0, 1, 2); a relayed reading is tag 3
+/// and a plan tag 4, each followed by the message's [`crate::wire`] bytes.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Delivery {
+    /// From the world itself.
+    Input(RobotInput),
+    /// A peer's reading.
+    Measurement(Measurement),
+    /// A peer's plan (boxed: a plan is a whole horizon of positions).
+    Plan(Box<Plan>),
+}
+
+impl Wire for Delivery {
+    fn encode(&self, out: &mut Vec<u8>) {
+        match self {
+            Delivery::Input(i) => i.encode(out),
+            Delivery::Measurement(m) => {
+                out.push(3);
+                m.encode(out);
+            }
+            Delivery::Plan(p) => {
+                out.push(4);
+                p.encode(out);
+            }
+        }
+    }
+    fn decode(buf: &mut &[u8]) -> Option<Self> {
+        match buf.first()? {
+            3 => {
+                *buf = &buf[1..];
+                Measurement::decode(buf).map(Delivery::Measurement)
+            }
+            4 => {
+                *buf = &buf[1..];
+                Plan::decode(buf).map(|p| Delivery::Plan(Box::new(p)))
+            }
+            _ => RobotInput::decode(buf).map(Delivery::Input),
+        }
+    }
+}
+
 /// What a robot says when it asks to join.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct JoinRequest {
@@ -214,6 +318,18 @@ pub struct JoinRequest {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn deliveries_round_trip_and_keep_the_inputs_bytes() {
+        let m = Measurement { step: 3, sender: 1, kind: 0, sensor_position: [1.0, 2.0], value: [0.5, -0.0] };
+        let i = RobotInput::EndOfEpisode { step: 9 };
+        for d in [Delivery::Input(i), Delivery::Measurement(m), Delivery::Plan(Box::default())] {
+            assert_eq!(Delivery::from_bytes(&d.to_bytes()).as_ref(), Some(&d));
+        }
+        assert_eq!(Delivery::Input(i).to_bytes(), i.to_bytes());
+        assert_eq!(Delivery::from_bytes(&[3, 1, 2]), None);
+        assert_eq!(Delivery::from_bytes(&[]), None);
+    }
 
     #[test]
     fn keys_are_plain_words() {

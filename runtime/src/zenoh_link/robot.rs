@@ -5,11 +5,18 @@ use super::*;
 
 /// An event a robot waits for.
 pub(super) enum RobotEvent {
+    /// Bytes on its `input/<id>` key.
     Input(Vec<u8>),
-    Measurement(Vec<u8>),
-    Plan(Vec<u8>),
     /// The world's liveliness token went away: its process or host is gone.
     WorldGone,
+}
+
+/// Its messages sealed with its secret, one counter per key.
+struct Seals {
+    meas: Sealer,
+    plan: Sealer,
+    control: Sealer,
+    report: Sealer,
 }
 
 /// One robot's ports: a Zenoh client session connected to the world.
@@ -23,6 +30,11 @@ pub struct ZenohRobot {
     meas: zenoh::pubsub::Publisher<'static>,
     plan: zenoh::pubsub::Publisher<'static>,
     control: zenoh::pubsub::Publisher<'static>,
+    secret: Secret,
+    seals: Seals,
+    /// What the world's deliveries are checked with.
+    opener: Opener,
+    rejections: Rejections,
     inputs: std::collections::VecDeque<RobotInput>,
     measurements: Vec<Measurement>,
     plans: Vec<Plan>,
@@ -47,69 +59,24 @@ impl ZenohRobot {
         join_timeout: Duration,
         timeout_of: impl FnOnce(&str) -> Result<(usize, Duration), String>,
     ) -> Result<(Self, String), ZenohError> {
-        let session = zenoh::open(config("client", None, Some(&endpoint.locator), &endpoint.tls)?)
-            .wait()
-            .map_err(zerr(format!("connecting to the world at {}", endpoint.locator)))?;
+        let session = open_session("client", endpoint)?;
         let prefix = format!("swarm/{}", endpoint.key);
         let request = serde_json::to_vec(program).map_err(|e| ZenohError::Refused { id, why: e.to_string() })?;
-        // Until the world's join queryable is known here (it is declared to this session shortly
-        // after it connects), a query finds no one and ends at once: ask again, a second apart.
-        let deadline = Instant::now() + join_timeout;
-        let scenario = loop {
-            let asked = Instant::now();
-            let replies = session
-                .get(format!("{prefix}/join/{id}"))
-                .payload(request.clone())
-                .timeout(Duration::from_secs(5))
-                .wait()
-                .map_err(zerr("join query"))?;
-            match replies.recv() {
-                Ok(reply) => match reply.into_result() {
-                    Ok(sample) => {
-                        break sample
-                            .payload()
-                            .try_to_string()
-                            .map(|s| s.to_string())
-                            .map_err(|e| ZenohError::Refused { id, why: format!("the scenario is not text: {e}") })?;
-                    }
-                    Err(e) => {
-                        let why =
-                            e.payload().try_to_string().map(|s| s.to_string()).unwrap_or_else(|_| "no reason".into());
-                        return Err(ZenohError::Refused { id, why });
-                    }
-                },
-                Err(_) if Instant::now() < deadline => {
-                    std::thread::sleep(Duration::from_secs(1).saturating_sub(asked.elapsed()));
-                }
-                Err(_) => {
-                    return Err(ZenohError::Timeout(format!(
-                        "no world answered at {} within {} s (is it running, and listening there?)",
-                        endpoint.locator,
-                        join_timeout.as_secs()
-                    )));
-                }
-            }
-        };
+        let (scenario, secret) = ask_to_join(&session, &prefix, &endpoint.locator, id, request, join_timeout)?;
         let (robots, timeout) = timeout_of(&scenario).map_err(|why| ZenohError::Refused { id, why })?;
         let (tx, events) = channel();
         let mut subscribers = Vec::new();
-        for (topic, kind) in [("input", 0u8), ("meas", 1), ("plan", 2)] {
-            let t = tx.clone();
-            let key = if kind == 0 { format!("{prefix}/input/{id}") } else { format!("{prefix}/{topic}/*") };
-            let sub = session
-                .declare_subscriber(key)
+        // Everything comes from the world on this robot's own key (peers' readings and plans relayed).
+        let t = tx.clone();
+        subscribers.push(
+            session
+                .declare_subscriber(format!("{prefix}/input/{id}"))
                 .callback(move |s| {
-                    let b = s.payload().to_bytes().to_vec();
-                    let _ = t.send(match kind {
-                        0 => RobotEvent::Input(b),
-                        1 => RobotEvent::Measurement(b),
-                        _ => RobotEvent::Plan(b),
-                    });
+                    let _ = t.send(RobotEvent::Input(s.payload().to_bytes().to_vec()));
                 })
                 .wait()
-                .map_err(zerr(format!("{topic} subscriber")))?;
-            subscribers.push(sub);
-        }
+                .map_err(zerr("input subscriber"))?,
+        );
         let t = tx.clone();
         let world = session
             .liveliness()
@@ -134,7 +101,8 @@ impl ZenohRobot {
                 .map_err(zerr(format!("{topic} publisher")))
         };
         let (meas, plan, control) = (publisher("meas")?, publisher("plan")?, publisher("control")?);
-        let robot = ZenohRobot {
+        let sealer = || Sealer::new(secret.clone());
+        let mut robot = ZenohRobot {
             prefix,
             id,
             events,
@@ -143,6 +111,10 @@ impl ZenohRobot {
             meas,
             plan,
             control,
+            seals: Seals { meas: sealer(), plan: sealer(), control: sealer(), report: sealer() },
+            opener: Opener::new(secret.clone()),
+            secret,
+            rejections: Rejections::default(),
             inputs: Default::default(),
             measurements: Vec::new(),
             plans: Vec::new(),
@@ -154,28 +126,46 @@ impl ZenohRobot {
             _world: world,
             session,
         };
-        // Hello: subscriptions and token are in place; the world may start.
-        robot
-            .control
-            .put(Control { step: HELLO_STEP, robot: id, ..Control::default() }.to_bytes())
-            .wait()
-            .map_err(zerr("hello"))?;
+        // Hello, sealed with its secret: subscriptions and token are in place; the world may start.
+        let hello = Control { step: HELLO_STEP, robot: id, ..Control::default() };
+        robot.put_control(hello).map_err(zerr("hello"))?;
         Ok((robot, scenario))
     }
 
-    /// Sends the end-of-episode report to the world and waits for its acknowledgement.
-    pub fn report(&self, bytes: Vec<u8>, timeout: Duration) -> Result<(), ZenohError> {
+    /// What this robot dropped (see [`Rejections`]), by key and reason.
+    pub fn rejected(&self) -> BTreeMap<String, BTreeMap<String, u64>> {
+        self.rejections.counts().clone()
+    }
+
+    fn put_control(&mut self, c: Control) -> zenoh::Result<()> {
+        let bytes = self.seals.control.seal(&format!("{}/control/{}", self.prefix, self.id), c.to_bytes());
+        self.control.put(bytes).wait()
+    }
+
+    /// Sends the end-of-episode report to the world and waits for its
+    /// acknowledgement, sealed with this robot's secret (a stranger's "ok" is not one).
+    pub fn report(&mut self, bytes: Vec<u8>, timeout: Duration) -> Result<(), ZenohError> {
+        let key = format!("{}/report/{}", self.prefix, self.id);
+        let sealed = self.seals.report.seal(&key, bytes);
+        let counter = self.seals.report.last();
         let replies = self
             .session
-            .get(format!("{}/report/{}", self.prefix, self.id))
-            .payload(bytes)
+            .get(&key)
+            .payload(sealed)
+            .target(QueryTarget::All)
+            .consolidation(ConsolidationMode::None)
             .timeout(timeout)
             .wait()
             .map_err(zerr("report"))?;
-        match replies.recv() {
-            Ok(r) if r.result().is_ok() => Ok(()),
-            _ => Err(ZenohError::Timeout(format!("the world did not acknowledge robot {}'s report", self.id))),
+        let ack = format!("{key}/ack");
+        while let Ok(r) = replies.recv() {
+            if let Ok(sample) = r.result()
+                && self.secret.open(&ack, &sample.payload().to_bytes()).is_ok_and(|(c, m)| c == counter && m.is_empty())
+            {
+                return Ok(());
+            }
         }
+        Err(ZenohError::Timeout(format!("the world did not acknowledge the report within {} s", timeout.as_secs())))
     }
 
     /// Closes the session (the liveliness token goes with it).
@@ -189,37 +179,28 @@ impl ZenohRobot {
         let e = match self.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
             Ok(e) => e,
             Err(RecvTimeoutError::Timeout) => {
-                return Err(ZenohError::Timeout(format!(
-                    "agent-{}: no {what} within {} ms",
-                    self.id,
-                    self.wait_for().as_millis()
-                )));
+                return Err(ZenohError::Timeout(format!("no {what} within {} ms", self.wait_for().as_millis())));
             }
             Err(RecvTimeoutError::Disconnected) => return Err(ZenohError::Gone("the Zenoh session closed".into())),
         };
-        let key = |t: &str| format!("{}/{t}", self.prefix);
         match e {
             RobotEvent::Input(b) => {
-                let i = RobotInput::from_bytes(&b)
-                    .ok_or_else(|| ZenohError::Malformed { what: "input", key: key("input") })?;
-                if let RobotInput::PeerLost { step, robot } = i {
-                    self.peers.retain(|&p| p != robot);
-                    self.lost.insert(robot, step);
-                } else {
-                    self.inputs.push_back(i);
+                let key = format!("{}/input/{}", self.prefix, self.id);
+                let delivery =
+                    self.opener.open(&key, &b).and_then(|m| Delivery::from_bytes(m).ok_or(Rejected::Malformed));
+                match delivery {
+                    Ok(Delivery::Input(RobotInput::PeerLost { step, robot })) => {
+                        self.peers.retain(|&p| p != robot);
+                        self.lost.insert(robot, step);
+                    }
+                    Ok(Delivery::Input(i)) => self.inputs.push_back(i),
+                    Ok(Delivery::Measurement(m)) => self.measurements.push(m),
+                    Ok(Delivery::Plan(p)) => self.plans.push(*p),
+                    Err(why) => self.rejections.note(&format!("input/{}", self.id), why),
                 }
             }
-            RobotEvent::Measurement(b) => {
-                let m = Measurement::from_bytes(&b)
-                    .ok_or_else(|| ZenohError::Malformed { what: "measurement", key: key("meas") })?;
-                self.measurements.push(m);
-            }
-            RobotEvent::Plan(b) => {
-                let p = Plan::from_bytes(&b).ok_or_else(|| ZenohError::Malformed { what: "plan", key: key("plan") })?;
-                self.plans.push(p);
-            }
             RobotEvent::WorldGone => {
-                return Err(ZenohError::Gone(format!("agent-{}: the world's process or host went away", self.id)));
+                return Err(ZenohError::Gone("the world's process or host went away".into()));
             }
         }
         Ok(())
@@ -235,8 +216,7 @@ impl ZenohRobot {
     fn ended_early(&self, what: &str, step: u64) -> Result<(), ZenohError> {
         match self.inputs.iter().find(|i| matches!(i, RobotInput::EndOfEpisode { .. })) {
             Some(RobotInput::EndOfEpisode { step: at }) => Err(ZenohError::Gone(format!(
-                "agent-{}: the world ended the episode at step {at} while it waited for the {what} of step {step}",
-                self.id
+                "the world ended the episode at step {at} while it waited for the {what} of step {step}"
             ))),
             _ => Ok(()),
         }
@@ -262,7 +242,8 @@ impl RobotLink for ZenohRobot {
     }
 
     fn broadcast(&mut self, m: Measurement) -> Result<(), ZenohError> {
-        self.meas.put(m.to_bytes()).wait().map_err(zerr("broadcast"))
+        let bytes = self.seals.meas.seal(&format!("{}/meas/{}", self.prefix, self.id), m.to_bytes());
+        self.meas.put(bytes).wait().map_err(zerr("broadcast"))
     }
 
     fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, ZenohError> {
@@ -290,8 +271,9 @@ impl RobotLink for ZenohRobot {
     }
 
     fn send_control(&mut self, c: Control, p: Plan) -> Result<(), ZenohError> {
-        self.plan.put(p.to_bytes()).wait().map_err(zerr("send plan"))?;
-        self.control.put(c.to_bytes()).wait().map_err(zerr("send control"))
+        let plan = self.seals.plan.seal(&format!("{}/plan/{}", self.prefix, self.id), p.to_bytes());
+        self.plan.put(plan).wait().map_err(zerr("send plan"))?;
+        self.put_control(c).map_err(zerr("send control"))
     }
 
     fn peer_plans(&mut self, step: u64) -> Result<Vec<Plan>, ZenohError> {
@@ -312,5 +294,85 @@ impl RobotLink for ZenohRobot {
         got.dedup_by_key(|p| p.robot);
         self.plans.retain(|p| p.step > step);
         Ok(got)
+    }
+}
+
+/// Asks the world at `locator` to let robot `id` join: the scenario and this
+/// robot's secret. Every answer is heard (a stranger may answer too: more than
+/// one welcome is refused, since which one is the world cannot be told); a
+/// query no one answered yet, or an id held by a joiner that has not said
+/// hello, is asked again a second later, until `join_timeout`.
+fn ask_to_join(
+    session: &Session,
+    prefix: &str,
+    locator: &str,
+    id: u32,
+    request: Vec<u8>,
+    join_timeout: Duration,
+) -> Result<(String, Secret), ZenohError> {
+    let deadline = Instant::now() + join_timeout;
+    let mut last_refusal = None;
+    loop {
+        let asked = Instant::now();
+        let replies = session
+            .get(format!("{prefix}/join/{id}"))
+            .payload(request.clone())
+            .target(QueryTarget::All)
+            .consolidation(ConsolidationMode::None)
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .map_err(zerr("join query"))?;
+        let (mut welcomes, mut refusals) = (Vec::new(), Vec::new());
+        while let Ok(reply) = replies.recv() {
+            match reply.into_result() {
+                Ok(sample) => welcomes.push(sample.payload().to_bytes().to_vec()),
+                Err(e) => {
+                    let bytes = e.payload().to_bytes();
+                    refusals.push(serde_json::from_slice::<JoinRefusal>(&bytes).unwrap_or_else(|_| JoinRefusal {
+                        why: String::from_utf8_lossy(&bytes).into_owned(),
+                        retry: false,
+                    }));
+                }
+            }
+        }
+        welcomes.dedup();
+        match welcomes.as_slice() {
+            [one] => {
+                let reply: JoinReply = serde_json::from_slice(one).map_err(|e| ZenohError::Refused {
+                    id,
+                    why: format!("the world's welcome is not understood: {e}"),
+                })?;
+                let secret = Secret::from_hex(&reply.secret)
+                    .ok_or_else(|| ZenohError::Refused { id, why: "the world's welcome has no secret".into() })?;
+                return Ok((reply.scenario, secret));
+            }
+            [_, _, ..] => {
+                return Err(ZenohError::Refused {
+                    id,
+                    why: format!(
+                        "{} processes answered the join on {prefix}/join/{id}: another process answers for this run's key (start the run with --auth)",
+                        welcomes.len()
+                    ),
+                });
+            }
+            [] => {}
+        }
+        if let Some(r) = refusals.iter().find(|r| !r.retry) {
+            return Err(ZenohError::Refused { id, why: r.why.clone() });
+        }
+        if Instant::now() >= deadline {
+            return Err(match last_refusal.or(refusals.pop()) {
+                Some(r) => ZenohError::Refused { id, why: r.why },
+                None => ZenohError::Timeout(format!(
+                    "no world answered at {locator} within {} s (is it running, and listening there?)",
+                    join_timeout.as_secs()
+                )),
+            });
+        }
+        if let Some(r) = refusals.pop() {
+            tracing::info!("robot {id}: {}", r.why);
+            last_refusal = Some(r);
+        }
+        std::thread::sleep(Duration::from_secs(1).saturating_sub(asked.elapsed()));
     }
 }

@@ -3,6 +3,11 @@
 
 use super::*;
 
+/// How long a robot id's slot is held for a joiner that has not yet said
+/// hello (sealed with the secret its join reply gave it). A join query alone
+/// proves nothing: without a hello in this time the slot is released.
+pub const JOIN_GRACE: Duration = Duration::from_secs(5);
+
 /// The world's view of who joined (shared with Zenoh's callback threads).
 #[derive(Debug)]
 pub(super) struct Joins {
@@ -10,18 +15,41 @@ pub(super) struct Joins {
     robots: usize,
     program: JoinRequest,
     scenario: String,
-    joined: Vec<bool>,
+    slots: Vec<Slot>,
+    /// Refusals and released slots, for the run's notes.
     refused: Vec<String>,
     /// Set when every robot said hello: later joins are refused.
     started: bool,
+    grace: Duration,
+}
+
+/// A robot id's place in the run.
+#[derive(Debug, Clone)]
+pub(super) enum Slot {
+    /// No one joined as this id.
+    Free,
+    /// A join was answered at `since` with `secret`; no hello yet.
+    Held { since: Instant, secret: Secret },
+    /// The joiner said hello with its secret.
+    Confirmed { secret: Secret },
+}
+
+impl Slot {
+    fn secret(&self) -> Option<&Secret> {
+        match self {
+            Slot::Free => None,
+            Slot::Held { secret, .. } | Slot::Confirmed { secret } => Some(secret),
+        }
+    }
 }
 
 /// An event the world waits for.
 pub(super) enum WorldEvent {
     Control(u32, Vec<u8>),
     Broadcast(u32, Vec<u8>),
+    Plan(u32, Vec<u8>),
     Alive(u32, bool),
-    Report(u32, Vec<u8>),
+    Report(u32, zenoh::query::Query),
 }
 
 /// The world's ports: a Zenoh router session.
@@ -32,6 +60,7 @@ pub struct ZenohWorld {
     events: Receiver<WorldEvent>,
     _control: zenoh::pubsub::Subscriber<()>,
     _measurements: zenoh::pubsub::Subscriber<()>,
+    _plans: zenoh::pubsub::Subscriber<()>,
     _alive: zenoh::pubsub::Subscriber<()>,
     _token: zenoh::liveliness::LivelinessToken,
     _join: zenoh::query::Queryable<()>,
@@ -45,6 +74,10 @@ pub struct ZenohWorld {
     /// The last step each robot broadcast a measurement of (by id): who went silent in a stall.
     broadcast: Vec<Option<u64>>,
     reports: BTreeMap<u32, Vec<u8>>,
+    /// What each robot's messages are checked with, by key; what its inputs are sealed with.
+    openers: BTreeMap<String, Opener>,
+    sealers: Vec<Option<Sealer>>,
+    rejections: Rejections,
     /// How long a step may take (the barrier timeout).
     timeout: Duration,
     /// How long robots may take to join.
@@ -63,9 +96,7 @@ impl ZenohWorld {
         timeout: Duration,
         join_timeout: Duration,
     ) -> Result<Self, ZenohError> {
-        let session = zenoh::open(config("router", Some(&endpoint.locator), None, &endpoint.tls)?)
-            .wait()
-            .map_err(zerr(format!("listening on {}", endpoint.locator)))?;
+        let session = open_session("router", endpoint)?;
         let prefix = format!("swarm/{}", endpoint.key);
         let (tx, events) = channel();
         let joins = Arc::new(Mutex::new(Joins {
@@ -73,13 +104,15 @@ impl ZenohWorld {
             robots,
             program,
             scenario,
-            joined: vec![false; robots],
+            slots: vec![Slot::Free; robots],
             refused: Vec::new(),
             started: false,
+            grace: JOIN_GRACE,
         }));
         // Subscribers first: a robot that joins and says hello at once is heard.
         let control = forward_by_id(&session, format!("{prefix}/control/*"), &tx, WorldEvent::Control)?;
         let measurements = forward_by_id(&session, format!("{prefix}/meas/*"), &tx, WorldEvent::Broadcast)?;
+        let plans = forward_by_id(&session, format!("{prefix}/plan/*"), &tx, WorldEvent::Plan)?;
         let j = joins.clone();
         // Any key: a robot with a wrong one is told so, not left waiting.
         let join = session
@@ -89,11 +122,15 @@ impl ZenohWorld {
                 let mut j = j.lock().expect("join state poisoned");
                 let verdict = judge(&mut j, &key, q.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default());
                 let r = match verdict {
-                    Ok(toml) => q.reply(q.key_expr().clone(), toml).wait(),
-                    Err(why) => {
-                        tracing::warn!("refused a robot: {why}");
-                        j.refused.push(why.clone());
-                        q.reply_err(why).wait()
+                    Ok(reply) => q.reply(q.key_expr().clone(), encode_json(&reply)).wait(),
+                    Err(no) => {
+                        if no.retry {
+                            tracing::info!("asked a robot to join again: {}", no.why);
+                        } else {
+                            tracing::warn!("refused a robot: {}", no.why);
+                            j.refused.push(no.why.clone());
+                        }
+                        q.reply_err(encode_json(&no)).wait()
                     }
                 };
                 if let Err(e) = r {
@@ -118,10 +155,9 @@ impl ZenohWorld {
         let report = session
             .declare_queryable(format!("{prefix}/report/*"))
             .callback(move |q| {
+                // Checked and answered by the world's thread, which holds the robots' secrets.
                 if let Some(id) = id_of(q.key_expr().as_str()) {
-                    let bytes = q.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
-                    let _ = t.send(WorldEvent::Report(id, bytes));
-                    let _ = q.reply(q.key_expr().clone(), "ok").wait();
+                    let _ = t.send(WorldEvent::Report(id, q));
                 }
             })
             .wait()
@@ -146,6 +182,7 @@ impl ZenohWorld {
             events,
             _control: control,
             _measurements: measurements,
+            _plans: plans,
             _alive: alive,
             _token: token,
             _join: join,
@@ -157,9 +194,60 @@ impl ZenohWorld {
             pending: Vec::new(),
             broadcast: vec![None; robots],
             reports: BTreeMap::new(),
+            openers: BTreeMap::new(),
+            sealers: vec![None; robots],
+            rejections: Rejections::default(),
             timeout,
             join_timeout,
         })
+    }
+
+    /// The messages dropped so far (see [`Rejections`]), by key and reason.
+    pub fn rejected(&self) -> BTreeMap<String, BTreeMap<String, u64>> {
+        self.rejections.counts().clone()
+    }
+
+    /// The message of `bytes` on `topic/id`, if robot `id`'s joiner sealed it and it is new;
+    /// otherwise dropped and counted.
+    fn open_message(&mut self, topic: &str, id: u32, bytes: &[u8]) -> Option<Vec<u8>> {
+        let key = format!("{}/{topic}/{id}", self.prefix);
+        let secret = self.joins.lock().ok().and_then(|j| j.slots.get(id as usize).and_then(Slot::secret).cloned());
+        let opened = match secret {
+            None => Err(Rejected::NotJoined),
+            Some(secret) => {
+                // A new joiner of this id (a released slot given again) starts a new count.
+                let o = self.openers.entry(key.clone()).or_insert_with(|| Opener::new(secret.clone()));
+                if !o.is_for(&secret) {
+                    *o = Opener::new(secret);
+                }
+                o.open(&key, bytes).map(<[u8]>::to_vec)
+            }
+        };
+        opened.map_err(|why| self.rejections.note(&format!("{topic}/{id}"), why)).ok()
+    }
+
+    /// Sends `d` to robot `to`, sealed with its secret (nothing if no one joined as `to`).
+    fn send(&mut self, to: u32, d: &Delivery) -> Result<(), ZenohError> {
+        let secret = self.joins.lock().ok().and_then(|j| j.slots.get(to as usize).and_then(Slot::secret).cloned());
+        let Some(secret) = secret else { return Ok(()) };
+        let sealer = &mut self.sealers[to as usize];
+        if !sealer.as_ref().is_some_and(|s| s.is_for(&secret)) {
+            *sealer = Some(Sealer::new(secret));
+        }
+        let key = format!("{}/input/{to}", self.prefix);
+        let bytes = sealer.as_mut().expect("set above").seal(&key, d.to_bytes());
+        self.inputs[to as usize].put(bytes).wait().map_err(zerr("send input"))
+    }
+
+    /// Relays robot `from`'s reading or plan to every other robot that joined.
+    fn relay(&mut self, from: u32, d: Delivery) {
+        for to in 0..self.inputs.len() as u32 {
+            if to != from
+                && let Err(e) = self.send(to, &d)
+            {
+                tracing::warn!("relaying robot {from}'s message to robot {to}: {e}");
+            }
+        }
     }
 
     /// The reasons robots were refused so far.
@@ -169,14 +257,39 @@ impl ZenohWorld {
 
     fn handle(&mut self, e: WorldEvent) {
         match e {
-            WorldEvent::Control(id, bytes) => match Control::from_bytes(&bytes) {
-                // Only robots of this run, as they say they are.
-                Some(c) if c.robot == id && (id as usize) < self.alive.len() => self.pending.push(c),
-                _ => tracing::warn!("ignored a malformed control on {}/control/{id}", self.prefix),
-            },
+            WorldEvent::Control(id, bytes) => {
+                let Some(m) = self.open_message("control", id, &bytes) else { return };
+                match Control::from_bytes(&m) {
+                    // Only robots of this run, as they joined.
+                    Some(c) if c.robot == id => {
+                        if c.step == HELLO_STEP
+                            && let Ok(mut j) = self.joins.lock()
+                            && let Some(slot) = j.slots.get_mut(id as usize)
+                            && let Slot::Held { secret, .. } = slot
+                        {
+                            *slot = Slot::Confirmed { secret: secret.clone() };
+                        }
+                        self.pending.push(c);
+                    }
+                    _ => self.rejections.note(&format!("control/{id}"), Rejected::Malformed),
+                }
+            }
             WorldEvent::Broadcast(id, bytes) => {
-                if let (Some(m), Some(slot)) = (Measurement::from_bytes(&bytes), self.broadcast.get_mut(id as usize)) {
-                    *slot = Some(slot.map_or(m.step, |s| s.max(m.step)));
+                let Some(m) = self.open_message("meas", id, &bytes) else { return };
+                match Measurement::from_bytes(&m) {
+                    Some(m) if m.sender == id => {
+                        let slot = &mut self.broadcast[id as usize];
+                        *slot = Some(slot.map_or(m.step, |s| s.max(m.step)));
+                        self.relay(id, Delivery::Measurement(m));
+                    }
+                    _ => self.rejections.note(&format!("meas/{id}"), Rejected::Malformed),
+                }
+            }
+            WorldEvent::Plan(id, bytes) => {
+                let Some(p) = self.open_message("plan", id, &bytes) else { return };
+                match Plan::from_bytes(&p) {
+                    Some(p) if p.robot == id => self.relay(id, Delivery::Plan(Box::new(p))),
+                    _ => self.rejections.note(&format!("plan/{id}"), Rejected::Malformed),
                 }
             }
             WorldEvent::Alive(id, up) => {
@@ -186,15 +299,44 @@ impl ZenohWorld {
                 }
                 if !up && let Ok(mut j) = self.joins.lock() {
                     // Its id may join again only once it is gone (a duplicate is refused while it lives).
-                    if let Some(slot) = j.joined.get_mut(id as usize) {
-                        *slot = false;
+                    if let Some(slot) = j.slots.get_mut(id as usize) {
+                        *slot = Slot::Free;
                     }
                 }
             }
-            WorldEvent::Report(id, bytes) => {
-                self.reports.insert(id, bytes);
+            WorldEvent::Report(id, q) => {
+                let bytes = q.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
+                let (counter, report) = match self.open_report(id, &bytes) {
+                    Some(r) => r,
+                    None => {
+                        let _ = q.reply_err("rejected").wait();
+                        return;
+                    }
+                };
+                self.reports.insert(id, report);
+                // The acknowledgement is sealed too: a stranger cannot tell a robot its report arrived.
+                let secret =
+                    self.joins.lock().ok().and_then(|j| j.slots.get(id as usize).and_then(Slot::secret).cloned());
+                if let Some(secret) = secret {
+                    let ack = secret.seal(&format!("{}/report/{id}/ack", self.prefix), counter, Vec::new());
+                    let _ = q.reply(q.key_expr().clone(), ack).wait();
+                }
             }
         }
+    }
+
+    /// A report's counter and bytes, if robot `id`'s joiner sealed it.
+    fn open_report(&mut self, id: u32, bytes: &[u8]) -> Option<(u64, Vec<u8>)> {
+        let key = format!("{}/report/{id}", self.prefix);
+        let secret = self.joins.lock().ok().and_then(|j| j.slots.get(id as usize).and_then(Slot::secret).cloned());
+        let opened = match secret {
+            None => Err(Rejected::NotJoined),
+            Some(s) => s.open(&key, bytes).and_then(|(c, m)| match self.reports.contains_key(&id) {
+                true => Err(Rejected::Replayed),
+                false => Ok((c, m.to_vec())),
+            }),
+        };
+        opened.map_err(|why| self.rejections.note(&format!("report/{id}"), why)).ok()
     }
 
     /// Waits for the end-of-episode report of every live robot (at most `timeout`)
@@ -232,39 +374,84 @@ impl ZenohWorld {
     }
 }
 
-/// The world's answer to a join query on `key`: the scenario, or why not.
-pub(super) fn judge(j: &mut Joins, key: &str, payload: Vec<u8>) -> Result<String, String> {
+/// What a robot that joins is told: the scenario and its secret.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct JoinReply {
+    /// The resolved scenario (TOML).
+    pub scenario: String,
+    /// The robot's secret for this run, 64 hex digits (see [`Secret`]).
+    pub secret: String,
+}
+
+/// Why a join was refused, and whether asking again later may succeed.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct JoinRefusal {
+    /// What is wrong.
+    pub why: String,
+    /// Whether the robot should ask again (its id is held by a joiner that has not said hello).
+    pub retry: bool,
+}
+
+fn no(why: String) -> JoinRefusal {
+    JoinRefusal { why, retry: false }
+}
+
+fn encode_json<T: serde::Serialize>(v: &T) -> Vec<u8> {
+    serde_json::to_vec(v).expect("a plain struct encodes")
+}
+
+/// The world's answer to a join query on `key`: the scenario and a fresh
+/// secret, or why not. The answer never tells a stranger what would pass
+/// (the world's program version or revision).
+pub(super) fn judge(j: &mut Joins, key: &str, payload: Vec<u8>) -> Result<JoinReply, JoinRefusal> {
     let parts: Vec<&str> = key.split('/').collect();
-    let (Some(run_key), Some(id)) = (parts.get(1), parts.get(3)) else { return Err(format!("bad join key {key}")) };
+    let (Some(run_key), Some(id)) = (parts.get(1), parts.get(3)) else { return Err(no(format!("bad join key {key}"))) };
     if *run_key != j.key {
-        return Err(format!("wrong key {run_key:?} for this run (ask the world's operator for --key)"));
+        return Err(no(format!("wrong key {run_key:?} for this run (ask the world's operator for --key)")));
     }
     let Some(id) = id.bytes().all(|b| b.is_ascii_digit()).then(|| id.parse::<usize>().ok()).flatten() else {
-        return Err(format!("robot id {id:?} is not a number"));
+        return Err(no(format!("robot id {id:?} is not a number")));
     };
     if j.started {
-        return Err(format!("robot {id}: the run has already started"));
+        return Err(no(format!("robot {id}: the run has already started")));
     }
     if id >= j.robots {
-        return Err(format!(
+        return Err(no(format!(
             "robot id {id} is out of range: the scenario has {} robots (0..={})",
             j.robots,
             j.robots - 1
-        ));
+        )));
     }
-    let req: JoinRequest =
-        serde_json::from_slice(&payload).map_err(|e| format!("robot {id}'s join request is not understood: {e}"))?;
+    let req: JoinRequest = serde_json::from_slice(&payload)
+        .map_err(|e| no(format!("robot {id}'s join request is not understood: {e}")))?;
     if req != j.program {
-        return Err(format!(
-            "robot {id} runs swarm {} ({}) but the world runs {} ({})",
-            req.version, req.revision, j.program.version, j.program.revision
-        ));
+        return Err(no(format!(
+            "robot {id} runs swarm {} ({}), another build than the world's: run the same build of swarm on every host",
+            req.version, req.revision
+        )));
     }
-    if j.joined[id] {
-        return Err(format!("robot id {id} has already joined (a duplicate id)"));
+    match &j.slots[id] {
+        Slot::Confirmed { .. } => return Err(no(format!("robot id {id} has already joined (a duplicate id)"))),
+        Slot::Held { since, .. } if since.elapsed() < j.grace => {
+            return Err(JoinRefusal {
+                why: format!("robot id {id} is being joined by another process; ask again in a moment"),
+                retry: true,
+            });
+        }
+        Slot::Held { .. } => {
+            let note = format!(
+                "released robot {id}'s slot: whoever asked for it sent no hello within {} s",
+                j.grace.as_secs()
+            );
+            tracing::warn!("{note}");
+            j.refused.push(note);
+        }
+        Slot::Free => {}
     }
-    j.joined[id] = true;
-    Ok(j.scenario.clone())
+    let secret = Secret::fresh().map_err(|e| no(format!("the world could not make a secret: {e}")))?;
+    let reply = JoinReply { scenario: j.scenario.clone(), secret: secret.to_hex() };
+    j.slots[id] = Slot::Held { since: Instant::now(), secret };
+    Ok(reply)
 }
 
 impl WorldLink for ZenohWorld {
@@ -307,17 +494,14 @@ impl WorldLink for ZenohWorld {
 
     fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), ZenohError> {
         for i in inputs {
-            self.inputs[i.robot as usize].put(RobotInput::Step(*i).to_bytes()).wait().map_err(zerr("send input"))?;
+            self.send(i.robot, &Delivery::Input(RobotInput::Step(*i)))?;
         }
         Ok(())
     }
 
     fn end_episode(&mut self, step: u64) -> Result<(), ZenohError> {
-        for &r in &self.robots {
-            self.inputs[r as usize]
-                .put(RobotInput::EndOfEpisode { step }.to_bytes())
-                .wait()
-                .map_err(zerr("send end"))?;
+        for r in self.robots.clone() {
+            self.send(r, &Delivery::Input(RobotInput::EndOfEpisode { step }))?;
         }
         Ok(())
     }
@@ -372,12 +556,9 @@ impl WorldLink for ZenohWorld {
 
     fn drop_robots(&mut self, step: u64, robots: &[u32]) -> Result<(), ZenohError> {
         self.robots.retain(|r| !robots.contains(r));
-        for &to in &self.robots {
+        for to in self.robots.clone() {
             for &robot in robots {
-                self.inputs[to as usize]
-                    .put(RobotInput::PeerLost { step, robot }.to_bytes())
-                    .wait()
-                    .map_err(zerr("send peer lost"))?;
+                self.send(to, &Delivery::Input(RobotInput::PeerLost { step, robot }))?;
             }
         }
         Ok(())
@@ -390,25 +571,47 @@ mod tests {
 
     #[test]
     fn the_world_refuses_wrong_keys_ids_versions_and_duplicates() {
-        let program = JoinRequest { version: "1".into(), revision: "r".into() };
+        let program = JoinRequest { version: "9.9.9".into(), revision: "rev-abc".into() };
         let mut j = Joins {
             key: "k".into(),
             robots: 3,
             program: program.clone(),
             scenario: "toml".into(),
-            joined: vec![false; 3],
+            slots: vec![Slot::Free; 3],
             refused: Vec::new(),
             started: false,
+            grace: Duration::from_millis(200),
         };
         let req = |p: &JoinRequest| serde_json::to_vec(p).unwrap();
-        assert!(judge(&mut j, "swarm/other/join/0", req(&program)).unwrap_err().contains("wrong key"));
-        assert!(judge(&mut j, "swarm/k/join/3", req(&program)).unwrap_err().contains("out of range"));
-        let old = JoinRequest { version: "0".into(), revision: "r".into() };
-        assert!(judge(&mut j, "swarm/k/join/1", req(&old)).unwrap_err().contains("runs swarm 0"));
-        assert_eq!(judge(&mut j, "swarm/k/join/1", req(&program)), Ok("toml".into()));
-        assert!(judge(&mut j, "swarm/k/join/1", req(&program)).unwrap_err().contains("already joined"));
-        assert!(judge(&mut j, "swarm/k/join/+2", req(&program)).unwrap_err().contains("not a number"));
+        let why = |r: Result<JoinReply, JoinRefusal>| r.unwrap_err().why;
+        assert!(why(judge(&mut j, "swarm/other/join/0", req(&program))).contains("wrong key"));
+        assert!(why(judge(&mut j, "swarm/k/join/3", req(&program))).contains("out of range"));
+        // Another build is refused without being told which one would pass.
+        let old = JoinRequest { version: "0".into(), revision: "x".into() };
+        let refusal = why(judge(&mut j, "swarm/k/join/1", req(&old)));
+        assert!(
+            refusal.contains("runs swarm 0 (x)") && !refusal.contains("9.9.9") && !refusal.contains("rev-abc"),
+            "{refusal}"
+        );
+        let first = judge(&mut j, "swarm/k/join/1", req(&program)).unwrap();
+        assert_eq!(first.scenario, "toml");
+        assert!(Secret::from_hex(&first.secret).is_some());
+        // Held for the first joiner: ask again; once it said hello, a duplicate.
+        let held = judge(&mut j, "swarm/k/join/1", req(&program)).unwrap_err();
+        assert!(held.retry && held.why.contains("being joined"), "{held:?}");
+        let secret = j.slots[1].secret().unwrap().clone();
+        j.slots[1] = Slot::Confirmed { secret };
+        let dup = judge(&mut j, "swarm/k/join/1", req(&program)).unwrap_err();
+        assert!(!dup.retry && dup.why.contains("already joined"), "{dup:?}");
+        assert!(why(judge(&mut j, "swarm/k/join/+2", req(&program))).contains("not a number"));
+        // A join with no hello behind it holds its slot only for the grace period, then a new joiner gets a new secret.
+        let squat = judge(&mut j, "swarm/k/join/2", req(&program)).unwrap();
+        assert!(judge(&mut j, "swarm/k/join/2", req(&program)).unwrap_err().retry);
+        std::thread::sleep(Duration::from_millis(250));
+        let real = judge(&mut j, "swarm/k/join/2", req(&program)).unwrap();
+        assert_ne!(real.secret, squat.secret);
+        assert!(j.refused.iter().any(|r| r.contains("released robot 2's slot")), "{:?}", j.refused);
         j.started = true;
-        assert!(judge(&mut j, "swarm/k/join/2", req(&program)).unwrap_err().contains("already started"));
+        assert!(why(judge(&mut j, "swarm/k/join/0", req(&program))).contains("already started"));
     }
 }
