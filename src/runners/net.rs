@@ -28,14 +28,17 @@ pub fn program() -> JoinRequest {
     JoinRequest { version: env!("CARGO_PKG_VERSION").to_string(), revision: env!("SWARM_REVISION").to_string() }
 }
 
-/// A fresh run key: 16 hex digits from the process id and the clock (a name, never a decision).
+/// A fresh run key: 32 hex digits from the operating system's generator (a
+/// name and, with `--auth`, the password: never a decision, and not guessable).
 pub fn new_key() -> String {
-    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in t.to_le_bytes().iter().chain(std::process::id().to_le_bytes().iter()) {
-        h = (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
-    }
-    format!("{h:016x}")
+    swarm_runtime::zenoh_link::seal::Secret::fresh().map_or_else(
+        |_| {
+            // No OS generator: still a name that differs between runs (then not a password to trust).
+            let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+            format!("{:032x}", t ^ u128::from(std::process::id()) << 96)
+        },
+        |s| s.to_hex()[..32].to_string(),
+    )
 }
 
 /// The world's side of a Zenoh run: listens on `endpoint`, runs the episode
