@@ -295,9 +295,9 @@ pub fn write_results(dir: &Path, outcome: &runners::sim::Outcome) -> anyhow::Res
     write_atomic(&dir.join("summary.json"), &(serde_json::to_string_pretty(&outcome.summary)? + "\n"))
 }
 
-/// Writes what is made from a finished run's files, when the scenario asks
+/// Writes the views made from a finished run's files, when the scenario asks
 /// for it: `replay.html` (`output.replay`) and `run.mcap` (`output.mcap`).
-pub fn write_replay_page(dir: &Path, scenario: &Scenario) -> anyhow::Result<()> {
+pub fn write_views(dir: &Path, scenario: &Scenario) -> anyhow::Result<()> {
     if scenario.output.replay {
         views::page::write_replay(dir, &dir.join("replay.html")).context("writing replay.html")?;
     }

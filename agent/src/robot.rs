@@ -149,7 +149,7 @@ impl Robot {
 
     /// Phase 1 of a step: takes the world's input and returns the
     /// measurement to broadcast to every other robot.
-    pub fn sense(&mut self, input: &StepInput) -> Measurement {
+    pub fn take_input(&mut self, input: &StepInput) -> Measurement {
         self.input = Some(*input);
         input.measurement
     }
@@ -162,7 +162,7 @@ impl Robot {
     /// this robot or of a sensor kind its sender does not carry is ignored (anything from
     /// another process is untrusted).
     pub fn act(&mut self, received: &[Measurement]) -> (Control, Plan) {
-        let input = self.input.take().expect("act() called before sense()");
+        let input = self.input.take().expect("act() called before take_input()");
         let filter_started = swarm_common::thread_cpu_time_us();
         let own = input.measurement;
         let mut fused = 0;
@@ -320,7 +320,7 @@ mod tests {
             measurement: Measurement { step: 0, sender: id, kind: 0, sensor_position: pos, value: [75.0, -20.0] },
             ..Default::default()
         };
-        r.sense(&input);
+        r.take_input(&input);
         (r, input)
     }
 
@@ -357,7 +357,13 @@ mod tests {
                 peer_sigma_b.map(|b| swarm_common::config::SensorOverride { sigma_b: Some(b), ..Default::default() });
             let mut r = Robot::new(&s, 0);
             let own = Measurement { step: 0, sender: 0, kind: 0, sensor_position: s.main.start, value: [75.0, -20.0] };
-            r.sense(&StepInput { step: 0, robot: 0, position: s.main.start, measurement: own, ..Default::default() });
+            r.take_input(&StepInput {
+                step: 0,
+                robot: 0,
+                position: s.main.start,
+                measurement: own,
+                ..Default::default()
+            });
             r.act(&[peer(0, 1)]).0
         };
         let (same, precise) = (estimate(None), estimate(Some(1.0)));

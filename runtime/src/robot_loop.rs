@@ -74,7 +74,7 @@ pub fn step<L: RobotLink>(robot: &mut Robot, link: &mut L, input: &StepInput) ->
     if robot.wants_peer_plans() && input.step > 0 {
         robot.set_peer_plans(link.peer_plans(input.step - 1)?);
     }
-    let m = robot.sense(input);
+    let m = robot.take_input(input);
     link.broadcast(m)?;
     let peers = link.gather_measurements(input.step)?;
     let (control, plan) = robot.act(&peers);

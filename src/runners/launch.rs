@@ -136,12 +136,12 @@ pub fn run_multi_process_reporting(
             let mut outcome = crate::runners::report::outcome(s, summary, robot_reports(dir, s.robot_count()));
             outcome.summary.wall_s = started.elapsed().as_secs_f64();
             crate::write_results(dir, &outcome)?;
-            crate::write_replay_page(dir, s)?;
+            crate::write_views(dir, s)?;
             Ok(outcome)
         }
         (Some(summary), Some(e)) => {
             // Best effort: the page of what was recorded (marked incomplete) helps find why.
-            if let Err(page) = crate::write_replay_page(dir, s) {
+            if let Err(page) = crate::write_views(dir, s) {
                 eprintln!("note: no replay page for the incomplete run: {page:#}");
             }
             Err(e.context(format!(

@@ -94,7 +94,7 @@ pub fn run_world(
     world.close();
     outcome.summary.wall_s = started.elapsed().as_secs_f64();
     crate::write_outputs(dir, s, &outcome, trajectory)?;
-    if let Err(e) = crate::write_replay_page(dir, s) {
+    if let Err(e) = crate::write_views(dir, s) {
         eprintln!("note: {e:#}");
     }
     for why in refused {

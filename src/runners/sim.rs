@@ -58,7 +58,7 @@ pub fn run_to_dir_reporting(s: &Scenario, dir: &Path, on_step: &mut dyn FnMut(u6
     let mut trajectory = crate::PendingFile::create(&dir.join("trajectory.csv"))?;
     let o = run_streaming_reporting(s, trajectory.writer(), on_step)?;
     crate::write_outputs(dir, s, &o, trajectory)?;
-    crate::write_replay_page(dir, s)?;
+    crate::write_views(dir, s)?;
     Ok(o)
 }
 
