@@ -381,11 +381,14 @@ fn junk_on_every_key_the_world_and_the_robots_read_is_survived_and_counted() {
     }
     eprintln!("junk: {result}");
     let summary = run.finish("junk on meas/1, plan/1, input/0, control/0 and report/0");
-    assert!(
-        rejected(&summary, "control/0") > 0,
-        "junk on control/0 was not counted as rejected (rejected_messages: {})",
-        summary["rejected_messages"]
-    );
+    // Counted where it was read: by the world, and on input/0 by robot 0 (in its report).
+    for k in ["meas/1", "plan/1", "input/0", "control/0", "report/0"] {
+        assert!(
+            rejected(&summary, k) > 0,
+            "junk on {k} was not counted as rejected (rejected_messages: {})",
+            summary["rejected_messages"]
+        );
+    }
     eprintln!("rejected_messages: {}", summary["rejected_messages"]);
 }
 

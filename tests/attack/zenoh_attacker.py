@@ -324,14 +324,22 @@ def parse(b):
         return None
 
 
+def captured_join(session, args, deadline, attack):
+    """A real robot's join payload and key, captured and the capture undeclared; None (said) if none came."""
+    payload, from_key, c = capture(session, args, deadline)
+    if payload is None:
+        result(attack, error="no join query to capture")
+        return None, None
+    c.q.undeclare()
+    return payload, from_key
+
+
 def cmd_squat(args):
     deadline = time.monotonic() + args.timeout
     s = open_session(args)
-    payload, from_key, c = capture(s, args, deadline)
+    payload, from_key = captured_join(s, args, deadline, "squat")
     if payload is None:
-        result("squat", error="no join query to capture")
         return 3
-    c.q.undeclare()
     key = k(args, f"join/{args.id}")
     ok, reply = join(s, key, payload, deadline)
     log(f"join {key}: ok={ok} reply={reply!r}")
@@ -356,11 +364,9 @@ def cmd_wrong_version(args):
     s = open_session(args)
     captured = None
     if args.capture:
-        payload, _, c = capture(s, args, deadline)
+        payload, _ = captured_join(s, args, deadline, "wrong-version")
         if payload is None:
-            result("wrong-version", error="no join query to capture")
             return 3
-        c.q.undeclare()
         captured = parse(payload)
     else:
         emit({"event": "ready"})
