@@ -27,8 +27,9 @@ use support::{swarm, wait_output};
 const ZENOH_PY: &str = "1.10.2";
 const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/attack/zenoh_attacker.py");
 /// Case 4, short: 40 steps (the goal is not reached by then), long enough for every attack
-/// to land (they aim at steps 5 to 15).
-const SETS: &[&str] = &["max_steps=40"];
+/// to land (they aim at steps 5 to 15); with joint planning, so that the observers read
+/// each other's plans and junk on plan/K has a reader.
+const SETS: &[&str] = &["max_steps=40", "planner.coordination=\"joint\""];
 /// How long an attacked run may take, and the attacker to say what it did.
 const RUN_LIMIT: Duration = Duration::from_secs(120);
 const ATTACKER_LIMIT: Duration = Duration::from_secs(60);

@@ -83,9 +83,10 @@ fn zenoh_round_trip(b: Bencher, participants: usize) {
         .map(|id| {
             let (endpoint, program) = (endpoint.clone(), program.clone());
             std::thread::spawn(move || {
-                let (mut ports, _) =
-                    ZenohRobot::join(&endpoint, id, &program, Duration::from_secs(60), |_| Ok((participants, timeout)))
-                        .unwrap();
+                let (mut ports, _) = ZenohRobot::join(&endpoint, id, &program, Duration::from_secs(60), |_| {
+                    Ok((participants, timeout, false))
+                })
+                .unwrap();
                 while let RobotInput::Step(input) = ports.next_input().unwrap() {
                     ports.broadcast(input.measurement).unwrap();
                     ports.gather_measurements(input.step).unwrap();

@@ -132,7 +132,7 @@ pub enum AgentFailure {
 pub fn run_agent(endpoint: &Endpoint, id: u32, program: &JoinRequest) -> Result<u64, AgentFailure> {
     let joined = ZenohRobot::join(endpoint, id, program, JOIN_TIMEOUT, |text| {
         let s = crate::scenario_from_str(text).map_err(|e| format!("the world's scenario does not load here: {e}"))?;
-        Ok((s.robot_count(), 2 * s.barrier_timeout()))
+        Ok((s.robot_count(), 2 * s.barrier_timeout(), swarm_agent::Robot::wants_peer_plans_in(&s, id)))
     });
     let (mut robot, text) = match joined {
         Ok(r) => r,

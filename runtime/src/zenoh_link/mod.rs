@@ -8,16 +8,19 @@
 //! |---|---|---|
 //! | `swarm/<key>/join/<id>` | query (world's queryable) | a robot asks to join with its program version; the reply is the resolved scenario (TOML) and the robot's secret ([`JoinReply`]), or why it is refused ([`JoinRefusal`]) |
 //! | `swarm/<key>/alive/<id>` | liveliness token | held by robot `id` while its process lives: its loss is seen at once |
-//! | `swarm/<key>/input/<id>` | pub-sub | world -> robot `id`: its [`RobotInput`]s, and its peers' [`Measurement`]s and [`Plan`]s, relayed ([`Delivery`]) |
-//! | `swarm/<key>/meas/<id>` | pub-sub | robot `id` -> world: its [`Measurement`] |
-//! | `swarm/<key>/plan/<id>` | pub-sub | robot `id` -> world: its [`Plan`] |
+//! | `swarm/<key>/group/<id>` | query (world's queryable) | robot `id`, after its hello, asks for the run's secret (its readings and plans are sealed with it) |
+//! | `swarm/<key>/input/<id>` | pub-sub | world -> robot `id`: [`RobotInput`] |
+//! | `swarm/<key>/meas/<id>` | pub-sub | robot `id` -> every robot: its [`Measurement`] |
+//! | `swarm/<key>/plan/<id>` | pub-sub | robot `id` -> every robot: its [`Plan`] |
 //! | `swarm/<key>/control/<id>` | pub-sub | robot `id` -> world: its [`Control`] (a hello first) |
 //! | `swarm/<key>/report/<id>` | query (world's queryable) | robot `id`'s end-of-episode report, acknowledged |
 //!
 //! Messages travel as [`crate::wire`] bytes, reliably and in order (the
-//! publishers block rather than drop), each sealed with the secret of the
-//! robot that joined ([`seal`]): what a stranger publishes on a run's keys is
-//! dropped and counted, never applied and never fatal. Every wait blocks on a channel with a
+//! publishers block rather than drop), each sealed ([`seal`]): controls,
+//! reports and inputs with the secret of the robot that joined, readings and
+//! plans with the run's secret that only robots that joined get. What a
+//! stranger publishes on a run's keys is dropped and counted, never applied
+//! and never fatal. Every wait blocks on a channel with a
 //! timeout; nothing spins. The lockstep is the same as over iceoryx2: the
 //! world releases a step when every live robot's control of the previous one
 //! has arrived, and a robot fuses a step when every live peer's measurement
@@ -263,49 +266,6 @@ fn id_of(key: &str) -> Option<u32> {
     key.rsplit('/').next()?.parse().ok()
 }
 
-/// What the world sends a robot on its `input/<id>` key: the robot's own
-/// input, or a peer's reading or plan the world checked and relays. As bytes,
-/// a [`RobotInput`] keeps its own tag (0, 1, 2); a relayed reading is tag 3
-/// and a plan tag 4, each followed by the message's [`crate::wire`] bytes.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Delivery {
-    /// From the world itself.
-    Input(RobotInput),
-    /// A peer's reading.
-    Measurement(Measurement),
-    /// A peer's plan (boxed: a plan is a whole horizon of positions).
-    Plan(Box<Plan>),
-}
-
-impl Wire for Delivery {
-    fn encode(&self, out: &mut Vec<u8>) {
-        match self {
-            Delivery::Input(i) => i.encode(out),
-            Delivery::Measurement(m) => {
-                out.push(3);
-                m.encode(out);
-            }
-            Delivery::Plan(p) => {
-                out.push(4);
-                p.encode(out);
-            }
-        }
-    }
-    fn decode(buf: &mut &[u8]) -> Option<Self> {
-        match buf.first()? {
-            3 => {
-                *buf = &buf[1..];
-                Measurement::decode(buf).map(Delivery::Measurement)
-            }
-            4 => {
-                *buf = &buf[1..];
-                Plan::decode(buf).map(|p| Delivery::Plan(Box::new(p)))
-            }
-            _ => RobotInput::decode(buf).map(Delivery::Input),
-        }
-    }
-}
-
 /// What a robot says when it asks to join.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct JoinRequest {
@@ -318,18 +278,6 @@ pub struct JoinRequest {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn deliveries_round_trip_and_keep_the_inputs_bytes() {
-        let m = Measurement { step: 3, sender: 1, kind: 0, sensor_position: [1.0, 2.0], value: [0.5, -0.0] };
-        let i = RobotInput::EndOfEpisode { step: 9 };
-        for d in [Delivery::Input(i), Delivery::Measurement(m), Delivery::Plan(Box::default())] {
-            assert_eq!(Delivery::from_bytes(&d.to_bytes()).as_ref(), Some(&d));
-        }
-        assert_eq!(Delivery::Input(i).to_bytes(), i.to_bytes());
-        assert_eq!(Delivery::from_bytes(&[3, 1, 2]), None);
-        assert_eq!(Delivery::from_bytes(&[]), None);
-    }
 
     #[test]
     fn keys_are_plain_words() {

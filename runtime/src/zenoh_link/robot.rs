@@ -7,11 +7,16 @@ use super::*;
 pub(super) enum RobotEvent {
     /// Bytes on its `input/<id>` key.
     Input(Vec<u8>),
+    /// Bytes on `meas/<id>` (a peer's reading).
+    Measurement(u32, Vec<u8>),
+    /// Bytes on `plan/<id>` (a peer's plan).
+    Plan(u32, Vec<u8>),
     /// The world's liveliness token went away: its process or host is gone.
     WorldGone,
 }
 
-/// Its messages sealed with its secret, one counter per key.
+/// Its messages sealed, one counter per key: readings and plans with the run's
+/// secret (every robot of the run checks them), the rest with its own.
 struct Seals {
     meas: Sealer,
     plan: Sealer,
@@ -32,8 +37,11 @@ pub struct ZenohRobot {
     control: zenoh::pubsub::Publisher<'static>,
     secret: Secret,
     seals: Seals,
-    /// What the world's deliveries are checked with.
+    /// What the world's inputs are checked with.
     opener: Opener,
+    /// The run's secret, and what each peer's readings and plans are checked with, by peer.
+    run_secret: Secret,
+    peer_openers: BTreeMap<(u32, bool), Opener>,
     rejections: Rejections,
     inputs: std::collections::VecDeque<RobotInput>,
     measurements: Vec<Measurement>,
@@ -51,32 +59,45 @@ pub struct ZenohRobot {
 impl ZenohRobot {
     /// Connects robot `id` to the world at `endpoint`, asks to join as a robot
     /// of `program`, and returns its ports with the scenario the world sent.
-    /// The barrier timeout comes from that scenario, through `timeout_of`.
+    /// The number of robots, the barrier timeout and whether this robot reads its
+    /// peers' plans come from that scenario, through `terms_of`.
     pub fn join(
         endpoint: &Endpoint,
         id: u32,
         program: &JoinRequest,
         join_timeout: Duration,
-        timeout_of: impl FnOnce(&str) -> Result<(usize, Duration), String>,
+        terms_of: impl FnOnce(&str) -> Result<(usize, Duration, bool), String>,
     ) -> Result<(Self, String), ZenohError> {
         let session = open_session("client", endpoint)?;
         let prefix = format!("swarm/{}", endpoint.key);
         let request = serde_json::to_vec(program).map_err(|e| ZenohError::Refused { id, why: e.to_string() })?;
         let (scenario, secret) = ask_to_join(&session, &prefix, &endpoint.locator, id, request, join_timeout)?;
-        let (robots, timeout) = timeout_of(&scenario).map_err(|why| ZenohError::Refused { id, why })?;
+        let (robots, timeout, wants_plans) = terms_of(&scenario).map_err(|why| ZenohError::Refused { id, why })?;
         let (tx, events) = channel();
         let mut subscribers = Vec::new();
-        // Everything comes from the world on this robot's own key (peers' readings and plans relayed).
-        let t = tx.clone();
-        subscribers.push(
-            session
-                .declare_subscriber(format!("{prefix}/input/{id}"))
+        // Peers' plans only where they are read (joint planning): no one else checks them.
+        let topics = [("input", 0u8), ("meas", 1), ("plan", 2)];
+        for (topic, kind) in topics.into_iter().filter(|&(_, k)| k != 2 || wants_plans) {
+            let t = tx.clone();
+            let key = if kind == 0 { format!("{prefix}/input/{id}") } else { format!("{prefix}/{topic}/*") };
+            let sub = session
+                .declare_subscriber(key)
                 .callback(move |s| {
-                    let _ = t.send(RobotEvent::Input(s.payload().to_bytes().to_vec()));
+                    let b = s.payload().to_bytes().to_vec();
+                    let from = id_of(s.key_expr().as_str());
+                    let _ = t.send(match (kind, from) {
+                        (0, _) => RobotEvent::Input(b),
+                        // Its own, heard back: not a peer's.
+                        (_, Some(f)) if f == id => return,
+                        (1, Some(f)) => RobotEvent::Measurement(f, b),
+                        (_, Some(f)) => RobotEvent::Plan(f, b),
+                        (_, None) => return,
+                    });
                 })
                 .wait()
-                .map_err(zerr("input subscriber"))?,
-        );
+                .map_err(zerr(format!("{topic} subscriber")))?;
+            subscribers.push(sub);
+        }
         let t = tx.clone();
         let world = session
             .liveliness()
@@ -101,8 +122,16 @@ impl ZenohRobot {
                 .map_err(zerr(format!("{topic} publisher")))
         };
         let (meas, plan, control) = (publisher("meas")?, publisher("plan")?, publisher("control")?);
-        let sealer = || Sealer::new(secret.clone());
-        let mut robot = ZenohRobot {
+        // Hello, sealed with its secret: subscriptions and token are in place; the world may start.
+        let mut control_seal = Sealer::new(secret.clone());
+        let hello = Control { step: HELLO_STEP, robot: id, ..Control::default() };
+        control
+            .put(control_seal.seal(&format!("{prefix}/control/{id}"), hello.to_bytes()))
+            .wait()
+            .map_err(zerr("hello"))?;
+        let run_secret = ask_for_run_secret(&session, &prefix, id, &secret, join_timeout)?;
+        let sealer = |s: &Secret| Sealer::new(s.clone());
+        let robot = ZenohRobot {
             prefix,
             id,
             events,
@@ -111,8 +140,15 @@ impl ZenohRobot {
             meas,
             plan,
             control,
-            seals: Seals { meas: sealer(), plan: sealer(), control: sealer(), report: sealer() },
+            seals: Seals {
+                meas: sealer(&run_secret),
+                plan: sealer(&run_secret),
+                control: control_seal,
+                report: sealer(&secret),
+            },
             opener: Opener::new(secret.clone()),
+            run_secret,
+            peer_openers: BTreeMap::new(),
             secret,
             rejections: Rejections::default(),
             inputs: Default::default(),
@@ -126,9 +162,6 @@ impl ZenohRobot {
             _world: world,
             session,
         };
-        // Hello, sealed with its secret: subscriptions and token are in place; the world may start.
-        let hello = Control { step: HELLO_STEP, robot: id, ..Control::default() };
-        robot.put_control(hello).map_err(zerr("hello"))?;
         Ok((robot, scenario))
     }
 
@@ -186,17 +219,32 @@ impl ZenohRobot {
         match e {
             RobotEvent::Input(b) => {
                 let key = format!("{}/input/{}", self.prefix, self.id);
-                let delivery =
-                    self.opener.open(&key, &b).and_then(|m| Delivery::from_bytes(m).ok_or(Rejected::Malformed));
-                match delivery {
-                    Ok(Delivery::Input(RobotInput::PeerLost { step, robot })) => {
+                let input =
+                    self.opener.open(&key, &b).and_then(|m| RobotInput::from_bytes(m).ok_or(Rejected::Malformed));
+                match input {
+                    Ok(RobotInput::PeerLost { step, robot }) => {
                         self.peers.retain(|&p| p != robot);
                         self.lost.insert(robot, step);
                     }
-                    Ok(Delivery::Input(i)) => self.inputs.push_back(i),
-                    Ok(Delivery::Measurement(m)) => self.measurements.push(m),
-                    Ok(Delivery::Plan(p)) => self.plans.push(*p),
+                    Ok(i) => self.inputs.push_back(i),
                     Err(why) => self.rejections.note(&format!("input/{}", self.id), why),
+                }
+            }
+            RobotEvent::Measurement(from, b) => {
+                match self
+                    .open_peer("meas", from, &b)
+                    .and_then(|m| Measurement::from_bytes(&m).ok_or(Rejected::Malformed))
+                {
+                    Ok(m) if m.sender == from => self.measurements.push(m),
+                    Ok(_) => self.rejections.note(&format!("meas/{from}"), Rejected::Malformed),
+                    Err(why) => self.rejections.note(&format!("meas/{from}"), why),
+                }
+            }
+            RobotEvent::Plan(from, b) => {
+                match self.open_peer("plan", from, &b).and_then(|p| Plan::from_bytes(&p).ok_or(Rejected::Malformed)) {
+                    Ok(p) if p.robot == from => self.plans.push(p),
+                    Ok(_) => self.rejections.note(&format!("plan/{from}"), Rejected::Malformed),
+                    Err(why) => self.rejections.note(&format!("plan/{from}"), why),
                 }
             }
             RobotEvent::WorldGone => {
@@ -204,6 +252,14 @@ impl ZenohRobot {
             }
         }
         Ok(())
+    }
+
+    /// A peer's reading or plan on `topic/from`, if a robot of the run sealed it and it is new there.
+    fn open_peer(&mut self, topic: &str, from: u32, bytes: &[u8]) -> Result<Vec<u8>, Rejected> {
+        let key = format!("{}/{topic}/{from}", self.prefix);
+        let secret = &self.run_secret;
+        let o = self.peer_openers.entry((from, topic == "plan")).or_insert_with(|| Opener::new(secret.clone()));
+        o.open(&key, bytes).map(<[u8]>::to_vec)
     }
 
     /// How long a wait may last: the barrier timeout, or until the run starts the join timeout
@@ -375,4 +431,42 @@ fn ask_to_join(
         }
         std::thread::sleep(Duration::from_secs(1).saturating_sub(asked.elapsed()));
     }
+}
+
+/// Asks the world, once this robot's hello is out, for the run's secret, which
+/// every robot of the run seals its readings and plans with. The request is
+/// sealed with this robot's own secret, and so is the answer: a stranger can
+/// neither ask for it nor hand out another. Asked again a few times should the
+/// world not yet have seen the hello.
+fn ask_for_run_secret(
+    session: &Session,
+    prefix: &str,
+    id: u32,
+    secret: &Secret,
+    join_timeout: Duration,
+) -> Result<Secret, ZenohError> {
+    let key = format!("{prefix}/group/{id}");
+    let mut seal = Sealer::new(secret.clone());
+    for _ in 0..5 {
+        let replies = session
+            .get(&key)
+            .payload(seal.seal(&key, Vec::new()))
+            .target(QueryTarget::All)
+            .consolidation(ConsolidationMode::None)
+            .timeout(join_timeout)
+            .wait()
+            .map_err(zerr("asking for the run's secret"))?;
+        let counter = seal.last();
+        while let Ok(r) = replies.recv() {
+            if let Ok(sample) = r.result()
+                && let Ok((c, hex)) = secret.open(&format!("{key}/reply"), &sample.payload().to_bytes())
+                && c == counter
+                && let Some(run) = std::str::from_utf8(hex).ok().and_then(Secret::from_hex)
+            {
+                return Ok(run);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    Err(ZenohError::Refused { id, why: "the world did not hand out the run's secret after its hello".into() })
 }

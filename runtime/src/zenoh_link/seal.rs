@@ -26,9 +26,19 @@ pub const TAG_BYTES: usize = 32;
 /// Bytes a seal adds to a message: the counter and the tag.
 pub const SEAL_BYTES: usize = 8 + TAG_BYTES;
 
-/// A robot's secret for one run, shared only by it and the world.
-#[derive(Clone, PartialEq, Eq)]
-pub struct Secret([u8; 32]);
+/// A robot's secret for one run, shared only by it and the world (and the
+/// HMAC keyed with it, ready: keying costs two of SHA-256's blocks, a reading
+/// only two more).
+#[derive(Clone)]
+pub struct Secret([u8; 32], Hmac<Sha256>);
+
+impl PartialEq for Secret {
+    fn eq(&self, other: &Self) -> bool {
+        self.0 == other.0
+    }
+}
+
+impl Eq for Secret {}
 
 impl std::fmt::Debug for Secret {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -42,7 +52,11 @@ impl Secret {
     pub fn fresh() -> Result<Self, getrandom::Error> {
         let mut b = [0u8; 32];
         getrandom::fill(&mut b)?;
-        Ok(Secret(b))
+        Ok(Secret::of(b))
+    }
+
+    fn of(b: [u8; 32]) -> Self {
+        Secret(b, <Hmac<Sha256> as Mac>::new_from_slice(&b).expect("HMAC takes a key of any length"))
     }
 
     /// As 64 lowercase hex digits, for the join reply.
@@ -59,11 +73,11 @@ impl Secret {
         for (i, x) in b.iter_mut().enumerate() {
             *x = u8::from_str_radix(&s[2 * i..2 * i + 2], 16).ok()?;
         }
-        Some(Secret(b))
+        Some(Secret::of(b))
     }
 
     fn mac(&self, key: &str, counter: u64) -> Hmac<Sha256> {
-        let mut m = <Hmac<Sha256> as Mac>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
+        let mut m = self.1.clone();
         m.update(key.as_bytes());
         m.update(&[0]);
         m.update(&counter.to_le_bytes());
@@ -136,6 +150,11 @@ impl Opener {
     /// Whether this opener checks with `secret`.
     pub fn is_for(&self, secret: &Secret) -> bool {
         self.secret == *secret
+    }
+
+    /// The counter of the last message accepted.
+    pub fn last(&self) -> Option<u64> {
+        self.last
     }
 
     /// The message of `bytes` on `key`, if sealed with this secret and newer than the last.

@@ -47,9 +47,10 @@ impl Slot {
 pub(super) enum WorldEvent {
     Control(u32, Vec<u8>),
     Broadcast(u32, Vec<u8>),
-    Plan(u32, Vec<u8>),
     Alive(u32, bool),
     Report(u32, zenoh::query::Query),
+    /// A robot that said hello asks for the run's secret.
+    Group(u32, zenoh::query::Query),
 }
 
 /// The world's ports: a Zenoh router session.
@@ -60,7 +61,7 @@ pub struct ZenohWorld {
     events: Receiver<WorldEvent>,
     _control: zenoh::pubsub::Subscriber<()>,
     _measurements: zenoh::pubsub::Subscriber<()>,
-    _plans: zenoh::pubsub::Subscriber<()>,
+    _group: zenoh::query::Queryable<()>,
     _alive: zenoh::pubsub::Subscriber<()>,
     _token: zenoh::liveliness::LivelinessToken,
     _join: zenoh::query::Queryable<()>,
@@ -76,6 +77,8 @@ pub struct ZenohWorld {
     reports: BTreeMap<u32, Vec<u8>>,
     /// What each robot's messages are checked with, by key; what its inputs are sealed with.
     openers: BTreeMap<String, Opener>,
+    /// What the robots seal their readings and plans with, handed to each robot that said hello.
+    run_secret: Secret,
     sealers: Vec<Option<Sealer>>,
     rejections: Rejections,
     /// How long a step may take (the barrier timeout).
@@ -112,7 +115,6 @@ impl ZenohWorld {
         // Subscribers first: a robot that joins and says hello at once is heard.
         let control = forward_by_id(&session, format!("{prefix}/control/*"), &tx, WorldEvent::Control)?;
         let measurements = forward_by_id(&session, format!("{prefix}/meas/*"), &tx, WorldEvent::Broadcast)?;
-        let plans = forward_by_id(&session, format!("{prefix}/plan/*"), &tx, WorldEvent::Plan)?;
         let j = joins.clone();
         // Any key: a robot with a wrong one is told so, not left waiting.
         let join = session
@@ -151,6 +153,16 @@ impl ZenohWorld {
             })
             .wait()
             .map_err(zerr("liveliness subscriber"))?;
+        let t = tx.clone();
+        let group = session
+            .declare_queryable(format!("{prefix}/group/*"))
+            .callback(move |q| {
+                if let Some(id) = id_of(q.key_expr().as_str()) {
+                    let _ = t.send(WorldEvent::Group(id, q));
+                }
+            })
+            .wait()
+            .map_err(zerr("group queryable"))?;
         let t: Sender<WorldEvent> = tx;
         let report = session
             .declare_queryable(format!("{prefix}/report/*"))
@@ -182,7 +194,7 @@ impl ZenohWorld {
             events,
             _control: control,
             _measurements: measurements,
-            _plans: plans,
+            _group: group,
             _alive: alive,
             _token: token,
             _join: join,
@@ -196,6 +208,8 @@ impl ZenohWorld {
             reports: BTreeMap::new(),
             openers: BTreeMap::new(),
             sealers: vec![None; robots],
+            run_secret: Secret::fresh()
+                .map_err(|e| ZenohError::Zenoh { what: "a secret".into(), detail: e.to_string() })?,
             rejections: Rejections::default(),
             timeout,
             join_timeout,
@@ -226,8 +240,8 @@ impl ZenohWorld {
         opened.map_err(|why| self.rejections.note(&format!("{topic}/{id}"), why)).ok()
     }
 
-    /// Sends `d` to robot `to`, sealed with its secret (nothing if no one joined as `to`).
-    fn send(&mut self, to: u32, d: &Delivery) -> Result<(), ZenohError> {
+    /// Sends `input` to robot `to`, sealed with its secret (nothing if no one joined as `to`).
+    fn send(&mut self, to: u32, input: RobotInput) -> Result<(), ZenohError> {
         let secret = self.joins.lock().ok().and_then(|j| j.slots.get(to as usize).and_then(Slot::secret).cloned());
         let Some(secret) = secret else { return Ok(()) };
         let sealer = &mut self.sealers[to as usize];
@@ -235,19 +249,20 @@ impl ZenohWorld {
             *sealer = Some(Sealer::new(secret));
         }
         let key = format!("{}/input/{to}", self.prefix);
-        let bytes = sealer.as_mut().expect("set above").seal(&key, d.to_bytes());
+        let bytes = sealer.as_mut().expect("set above").seal(&key, input.to_bytes());
         self.inputs[to as usize].put(bytes).wait().map_err(zerr("send input"))
     }
 
-    /// Relays robot `from`'s reading or plan to every other robot that joined.
-    fn relay(&mut self, from: u32, d: Delivery) {
-        for to in 0..self.inputs.len() as u32 {
-            if to != from
-                && let Err(e) = self.send(to, &d)
-            {
-                tracing::warn!("relaying robot {from}'s message to robot {to}: {e}");
-            }
-        }
+    /// A reading on `meas/id`, if a robot of this run sealed it with the run's secret and it is new.
+    fn open_reading(&mut self, id: u32, bytes: &[u8]) -> Option<Measurement> {
+        let key = format!("{}/meas/{id}", self.prefix);
+        let secret = self.run_secret.clone();
+        let o = self.openers.entry(key.clone()).or_insert_with(|| Opener::new(secret));
+        let opened = o.open(&key, bytes).and_then(|m| match Measurement::from_bytes(m) {
+            Some(m) if m.sender == id => Ok(m),
+            _ => Err(Rejected::Malformed),
+        });
+        opened.map_err(|why| self.rejections.note(&format!("meas/{id}"), why)).ok()
     }
 
     /// The reasons robots were refused so far.
@@ -275,21 +290,34 @@ impl ZenohWorld {
                 }
             }
             WorldEvent::Broadcast(id, bytes) => {
-                let Some(m) = self.open_message("meas", id, &bytes) else { return };
-                match Measurement::from_bytes(&m) {
-                    Some(m) if m.sender == id => {
-                        let slot = &mut self.broadcast[id as usize];
-                        *slot = Some(slot.map_or(m.step, |s| s.max(m.step)));
-                        self.relay(id, Delivery::Measurement(m));
-                    }
-                    _ => self.rejections.note(&format!("meas/{id}"), Rejected::Malformed),
+                if let Some(m) = self.open_reading(id, &bytes)
+                    && let Some(slot) = self.broadcast.get_mut(id as usize)
+                {
+                    *slot = Some(slot.map_or(m.step, |s| s.max(m.step)));
                 }
             }
-            WorldEvent::Plan(id, bytes) => {
-                let Some(p) = self.open_message("plan", id, &bytes) else { return };
-                match Plan::from_bytes(&p) {
-                    Some(p) if p.robot == id => self.relay(id, Delivery::Plan(Box::new(p))),
-                    _ => self.rejections.note(&format!("plan/{id}"), Rejected::Malformed),
+            WorldEvent::Group(id, q) => {
+                let bytes = q.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
+                let key = format!("{}/group/{id}", self.prefix);
+                let asked = self.open_message("group", id, &bytes).map(|_| self.openers[&key].last());
+                // Only to the robot that said hello with its own secret (its hello came first, on the same session).
+                let secret = self.joins.lock().ok().and_then(|j| match j.slots.get(id as usize) {
+                    Some(Slot::Confirmed { secret }) => Some(secret.clone()),
+                    _ => None,
+                });
+                match (asked, secret) {
+                    (Some(Some(counter)), Some(secret)) => {
+                        let reply =
+                            secret.seal(&format!("{key}/reply"), counter, self.run_secret.to_hex().into_bytes());
+                        let _ = q.reply(q.key_expr().clone(), reply).wait();
+                    }
+                    (Some(_), None) => {
+                        self.rejections.note(&format!("group/{id}"), Rejected::NotJoined);
+                        let _ = q.reply_err("rejected").wait();
+                    }
+                    _ => {
+                        let _ = q.reply_err("rejected").wait();
+                    }
                 }
             }
             WorldEvent::Alive(id, up) => {
@@ -494,14 +522,14 @@ impl WorldLink for ZenohWorld {
 
     fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), ZenohError> {
         for i in inputs {
-            self.send(i.robot, &Delivery::Input(RobotInput::Step(*i)))?;
+            self.send(i.robot, RobotInput::Step(*i))?;
         }
         Ok(())
     }
 
     fn end_episode(&mut self, step: u64) -> Result<(), ZenohError> {
         for r in self.robots.clone() {
-            self.send(r, &Delivery::Input(RobotInput::EndOfEpisode { step }))?;
+            self.send(r, RobotInput::EndOfEpisode { step })?;
         }
         Ok(())
     }
@@ -558,7 +586,7 @@ impl WorldLink for ZenohWorld {
         self.robots.retain(|r| !robots.contains(r));
         for to in self.robots.clone() {
             for &robot in robots {
-                self.send(to, &Delivery::Input(RobotInput::PeerLost { step, robot }))?;
+                self.send(to, RobotInput::PeerLost { step, robot })?;
             }
         }
         Ok(())
