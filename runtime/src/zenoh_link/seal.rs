@@ -12,10 +12,11 @@
 //!
 //! The key (`swarm/<key>/control/3`) is in the tag, so a message cannot be
 //! moved to another key; the counter rises with every message on a key, so an
-//! old message cannot be played again. Peers never share secrets: the world
-//! checks each robot's readings and plans and relays them to the others under
-//! their own secrets. What fails a check is dropped and counted
-//! ([`Rejections`]), never fatal.
+//! old message cannot be played again. Readings and plans, which every peer
+//! checks, are sealed with the run's secret instead, which the world hands
+//! (sealed with the robot's own) only to a robot whose sealed hello it has
+//! seen. What fails a check is dropped and counted ([`Rejections`]), never
+//! fatal.
 
 use hmac::{Hmac, Mac};
 use sha2::Sha256;
