@@ -107,6 +107,14 @@ fn the_recording_holds_every_step_and_the_values_of_the_run() {
         assert_eq!(counts[&format!("/plan/robot{r}")], steps, "robot {r}");
     }
     assert_eq!(counts["/comm"], steps);
+    // The point clouds Rerun draws (tests/rerun.rs checks their points): one at every state.
+    for topic in ["/points/obstacle", "/points/robots", "/points/estimate"] {
+        assert_eq!(counts[topic], states, "{topic}");
+        assert_eq!(schemas[topic], "foxglove.PointCloud", "{topic}");
+    }
+    for r in 0..robots {
+        assert_eq!(counts[&format!("/points/plan/robot{r}")], states, "robot {r}");
+    }
     assert_eq!(counts["/particles"], 2);
     assert_eq!(schemas["/scene"], "foxglove.SceneUpdate");
     assert_eq!(schemas["/truth/robot0"], "foxglove.PoseInFrame");

@@ -15,6 +15,17 @@
 //! | `/plan/robot<K>` | `foxglove.PosesInFrame` | the robot's planned positions over its horizon |
 //! | `/particles` | `foxglove.SceneUpdate` | the main robot's particles, at the steps that logged them |
 //! | `/comm` | `swarm.LinkEvents` (JSON) | every message's fate: delivered on time, delayed, dropped, too late |
+//! | `/points/obstacle` | `foxglove.PointCloud` | the obstacle's true position: 1 point |
+//! | `/points/robots` | `foxglove.PointCloud` | the robots' true positions, robot 0 first (a lost robot left out) |
+//! | `/points/estimate` | `foxglove.PointCloud` | the main robot's estimate: its mean, then 48 points on its 2-sigma ellipse (none at the final state) |
+//! | `/points/plan/robot<K>` | `foxglove.PointCloud` | the robot's planned positions over its horizon (none at the final state or once lost) |
+//!
+//! The `/points/...` channels are there for viewers that draw no `SceneUpdate`: Rerun's MCAP
+//! loader makes `Points3D` of a `PointCloud` (packed `x, y, z` float32, `red, green, blue,
+//! alpha` uint8, coloured as in `/scene`), but of `PoseInFrame` and `PosesInFrame` only
+//! `InstancePoses3D` (poses with no geometry), of `SceneUpdate` a reflected message and of
+//! the JSON channels raw bytes. Each is written at every state (an empty cloud where there
+//! is nothing), so a viewer that keeps the latest message shows exactly the current step.
 //!
 //! Metadata records: `scenario` (the resolved `scenario.toml`, name, seed)
 //! and `summary` (`summary.json` without its timings).
@@ -22,8 +33,8 @@
 use crate::rundir::{RunDir, Table, exact_positions, lost_robots, num};
 use anyhow::{Context, Result};
 use foxglove::messages::{
-    Color, LinePrimitive, Pose, PoseInFrame, PosesInFrame, Quaternion, SceneEntity, SceneUpdate, SpherePrimitive,
-    TextPrimitive, Timestamp, Vector3, line_primitive,
+    Color, LinePrimitive, PackedElementField, PointCloud, Pose, PoseInFrame, PosesInFrame, Quaternion, SceneEntity,
+    SceneUpdate, SpherePrimitive, TextPrimitive, Timestamp, Vector3, line_primitive, packed_element_field::NumericType,
 };
 use serde_json::json;
 use std::collections::BTreeMap;
@@ -120,6 +131,40 @@ fn line(kind: line_primitive::Type, points: Vec<foxglove::messages::Point3>, col
     }
 }
 
+/// A point cloud of 2D points (z = 0), each with its colour: `x, y, z` float32 at bytes
+/// 0, 4, 8 and `red, green, blue, alpha` uint8 at 12..16 of each 16-byte point.
+fn cloud(ns: u64, points: &[(f64, f64, Color)]) -> PointCloud {
+    let field = |name: &str, offset: u32, kind: NumericType| PackedElementField {
+        name: name.into(),
+        offset,
+        r#type: kind as i32,
+    };
+    let channel = |v: f64| (v * 255.0).round().clamp(0.0, 255.0) as u8;
+    let mut data = Vec::with_capacity(16 * points.len());
+    for (x, y, c) in points {
+        for v in [*x as f32, *y as f32, 0.0] {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+        data.extend([channel(c.r), channel(c.g), channel(c.b), channel(c.a)]);
+    }
+    PointCloud {
+        timestamp: Some(timestamp(ns)),
+        frame_id: FRAME.into(),
+        pose: Some(pose(0.0, 0.0, 0.0)),
+        point_stride: 16,
+        fields: vec![
+            field("x", 0, NumericType::Float32),
+            field("y", 4, NumericType::Float32),
+            field("z", 8, NumericType::Float32),
+            field("red", 12, NumericType::Uint8),
+            field("green", 13, NumericType::Uint8),
+            field("blue", 14, NumericType::Uint8),
+            field("alpha", 15, NumericType::Uint8),
+        ],
+        data: data.into(),
+    }
+}
+
 fn sphere(x: f64, y: f64, size: f64, color: Color) -> SpherePrimitive {
     SpherePrimitive {
         pose: Some(pose(x, y, 0.0)),
@@ -204,6 +249,12 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
         .map(|r| json_channel(format!("/estimate/robot{r}"), "swarm.Estimate", estimate_schema()))
         .collect::<Result<Vec<_>, _>>()?;
     let comm = json_channel("/comm".into(), "swarm.LinkEvents", comm_schema())?;
+    // What Rerun draws (see the module's doc): after the others, whose channel ids stay as they were.
+    let obstacle_points = ctx.channel_builder("/points/obstacle").build::<PointCloud>();
+    let robot_points = ctx.channel_builder("/points/robots").build::<PointCloud>();
+    let estimate_points = ctx.channel_builder("/points/estimate").build::<PointCloud>();
+    let plan_points: Vec<_> =
+        (0..n).map(|r| ctx.channel_builder(format!("/points/plan/robot{r}")).build::<PointCloud>()).collect();
 
     let mut meta = BTreeMap::new();
     meta.insert("name".to_string(), s.name.clone());
@@ -223,6 +274,8 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
         let ns = nanos(k, s.dt);
         let ts = Some(timestamp(ns));
         let mut update = SceneUpdate::default();
+        let (mut obstacle_at, mut robots_at, mut estimate_at) = (Vec::new(), Vec::new(), Vec::new());
+        let mut plans_at = vec![Vec::new(); n];
         let position = |slot: usize| {
             let r = Row { t: &t, row: at[slot]? };
             Some((r.get("px")?, r.get("py")?, r.get("vx").unwrap_or(0.0), r.get("vy").unwrap_or(0.0)))
@@ -232,6 +285,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
                 &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, vy.atan2(vx))) },
                 ns,
             );
+            obstacle_at.push((x, y, rgba(34, 34, 34, 1.0)));
             let mut e = entity(ns, life, "obstacle");
             e.spheres.push(sphere(x, y, 2.0, rgba(34, 34, 34, 1.0)));
             let circle = (0..=64)
@@ -249,6 +303,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
                 &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, vy.atan2(vx))) },
                 ns,
             );
+            robots_at.push((x, y, robot_rgba(r, 1.0)));
             let mut e = entity(ns, life, format!("robot/{r}"));
             e.spheres.push(sphere(x, y, if r == 0 { 3.0 } else { 2.0 }, robot_rgba(r, 1.0)));
             e.texts.push(TextPrimitive {
@@ -272,6 +327,12 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
                 estimates[r].log_with_meta(msg.to_string().as_bytes(), foxglove::PartialMetadata::with_log_time(ns));
                 let mut e = entity(ns, life, format!("estimate/{r}"));
                 let color = robot_rgba(r, if r == 0 { 1.0 } else { 0.6 });
+                if r == 0 {
+                    // The mean, then the ellipse without its closing point (the first again).
+                    estimate_at.push((ex, ey, color));
+                    let ring = ellipse(ex, ey, xx, xy, yy);
+                    estimate_at.extend(ring[..ring.len() - 1].iter().map(|p| (p.x, p.y, color)));
+                }
                 e.lines.push(line(
                     line_primitive::Type::LineStrip,
                     ellipse(ex, ey, xx, xy, yy),
@@ -289,6 +350,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
                     },
                     ns,
                 );
+                plans_at[r] = plan.iter().map(|&(px, py)| (px, py, robot_rgba(r, 0.8))).collect();
                 let mut e = entity(ns, life, format!("plan/{r}"));
                 let points = std::iter::once(point(x, y)).chain(plan.iter().map(|&(px, py)| point(px, py))).collect();
                 e.lines.push(line(
@@ -323,6 +385,12 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
         e.spheres.push(sphere(s.main.goal[0], s.main.goal[1], 2.0, robot_rgba(0, 0.5)));
         update.entities.push(e);
         scene.log_with_time(&update, ns);
+        obstacle_points.log_with_time(&cloud(ns, &obstacle_at), ns);
+        robot_points.log_with_time(&cloud(ns, &robots_at), ns);
+        estimate_points.log_with_time(&cloud(ns, &estimate_at), ns);
+        for (channel, points) in plan_points.iter().zip(&plans_at) {
+            channel.log_with_time(&cloud(ns, points), ns);
+        }
         if let Some(ps) = particles.get(&(k as u64)) {
             let mut e = entity(ns, life, "particles");
             e.spheres = ps.iter().map(|&(px, py)| sphere(px, py, 0.3, rgba(224, 120, 0, 0.6))).collect();
