@@ -15,9 +15,9 @@ mod support;
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Output};
 use std::time::Duration;
-use support::wait_output;
+use support::quiet;
 
 /// The version the outside check used.
 const RERUN_SDK: &str = "0.47.0";
@@ -68,17 +68,6 @@ macro_rules! python_or_skip {
     };
 }
 
-/// `c` with no input and its output captured, waited for at most `limit` (killed past it).
-fn quiet(c: &mut Command, limit: Duration) -> std::io::Result<Output> {
-    c.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().map(|c| wait_output(c, limit))
-}
-
-fn tail(o: &Output) -> String {
-    let s = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-    let lines: Vec<&str> = s.trim().lines().collect();
-    lines[lines.len().saturating_sub(3)..].join(" / ")
-}
-
 /// The `rerun` CLI beside `py`.
 fn cli(py: &Path) -> PathBuf {
     py.with_file_name("rerun")
@@ -93,43 +82,7 @@ fn has_rerun(py: &Path) -> bool {
 /// A Python with rerun-sdk: `SWARM_RERUN_PYTHON`, or a venv under the target directory
 /// (made once, reused while it has the right version).
 fn rerun_python() -> Result<PathBuf, String> {
-    if let Some(p) = std::env::var_os("SWARM_RERUN_PYTHON") {
-        let p = PathBuf::from(p);
-        return match has_rerun(&p) {
-            true => Ok(p),
-            false => Err(format!("SWARM_RERUN_PYTHON={} has no rerun-sdk {RERUN_SDK} (with its CLI)", p.display())),
-        };
-    }
-    let venv = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("rerun-venv");
-    let py = venv.join("bin").join("python");
-    if has_rerun(&py) {
-        return Ok(py);
-    }
-    match quiet(Command::new("python3").arg("--version"), Duration::from_secs(30)) {
-        Ok(o) if o.status.success() => {}
-        _ => return Err("python3 is not available (Rerun's RRD reader is its Python SDK)".into()),
-    }
-    let _ = std::fs::remove_dir_all(&venv);
-    match quiet(Command::new("python3").args(["-m", "venv"]).arg(&venv), Duration::from_secs(120)) {
-        Ok(o) if o.status.success() => {}
-        Ok(o) => return Err(format!("python3 -m venv failed (no venv or ensurepip module?): {}", tail(&o))),
-        Err(e) => return Err(format!("python3 -m venv: {e}")),
-    }
-    let pip = ["-m", "pip", "install", "--disable-pip-version-check", "--quiet"];
-    match quiet(Command::new(&py).args(pip).arg(format!("rerun-sdk=={RERUN_SDK}")), Duration::from_secs(900)) {
-        Ok(o) if o.status.success() => {}
-        Ok(o) => {
-            return Err(format!(
-                "pip could not install rerun-sdk=={RERUN_SDK} (no network, or no wheel for this platform?): {}",
-                tail(&o)
-            ));
-        }
-        Err(e) => return Err(format!("pip is not available in {}: {e}", venv.display())),
-    }
-    match has_rerun(&py) {
-        true => Ok(py),
-        false => Err(format!("rerun-sdk {RERUN_SDK} installed into {} does not import", venv.display())),
-    }
+    support::python_with("SWARM_RERUN_PYTHON", "rerun-venv", &format!("rerun-sdk=={RERUN_SDK}"), has_rerun)
 }
 
 /// `rerun ARGS`, which must succeed.

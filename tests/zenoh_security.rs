@@ -89,51 +89,12 @@ fn attacker_python() -> Result<&'static Path, &'static str> {
 }
 
 fn find_python() -> Result<PathBuf, String> {
-    if let Some(p) = std::env::var_os("SWARM_ATTACKER_PYTHON") {
-        let p = PathBuf::from(p);
-        return match has_zenoh(&p) {
-            true => Ok(p),
-            false => Err(format!("SWARM_ATTACKER_PYTHON={} has no eclipse-zenoh {ZENOH_PY}", p.display())),
-        };
-    }
-    let venv = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("zenoh-attacker-venv");
-    let py = venv.join("bin").join("python");
-    if has_zenoh(&py) {
-        return Ok(py);
-    }
-    let tail = |o: &std::process::Output| {
-        let s = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-        let lines: Vec<&str> = s.trim().lines().collect();
-        lines[lines.len().saturating_sub(3)..].join(" / ")
-    };
-    let quiet = |c: &mut Command, limit: Duration| {
-        c.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().map(|c| wait_output(c, limit))
-    };
-    match quiet(Command::new("python3").arg("--version"), Duration::from_secs(30)) {
-        Ok(o) if o.status.success() => {}
-        _ => return Err("python3 is not available (the attacker is a Python script)".into()),
-    }
-    let _ = std::fs::remove_dir_all(&venv);
-    match quiet(Command::new("python3").args(["-m", "venv"]).arg(&venv), Duration::from_secs(120)) {
-        Ok(o) if o.status.success() => {}
-        Ok(o) => return Err(format!("python3 -m venv failed (no venv or ensurepip module?): {}", tail(&o))),
-        Err(e) => return Err(format!("python3 -m venv: {e}")),
-    }
-    let pip = ["-m", "pip", "install", "--disable-pip-version-check", "--quiet"];
-    match quiet(Command::new(&py).args(pip).arg(format!("eclipse-zenoh=={ZENOH_PY}")), Duration::from_secs(600)) {
-        Ok(o) if o.status.success() => {}
-        Ok(o) => {
-            return Err(format!(
-                "pip could not install eclipse-zenoh=={ZENOH_PY} (no network, or no wheel for this platform?): {}",
-                tail(&o)
-            ));
-        }
-        Err(e) => return Err(format!("pip is not available in {}: {e}", venv.display())),
-    }
-    match has_zenoh(&py) {
-        true => Ok(py),
-        false => Err(format!("eclipse-zenoh {ZENOH_PY} installed into {} does not import", venv.display())),
-    }
+    support::python_with(
+        "SWARM_ATTACKER_PYTHON",
+        "zenoh-attacker-venv",
+        &format!("eclipse-zenoh=={ZENOH_PY}"),
+        has_zenoh,
+    )
 }
 
 /// The same scenario in one process: what every attacked run must give.

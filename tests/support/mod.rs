@@ -84,3 +84,59 @@ pub fn files(dir: &Path, skip: &[&str]) -> Vec<(PathBuf, Vec<u8>)> {
     out.sort();
     out
 }
+
+/// `c` with no input and its output captured, waited for at most `limit` (killed past it).
+pub fn quiet(c: &mut Command, limit: Duration) -> std::io::Result<Output> {
+    c.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().map(|c| wait_output(c, limit))
+}
+
+/// The last three lines a process printed, for an error message.
+pub fn tail(o: &Output) -> String {
+    let s = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    let lines: Vec<&str> = s.trim().lines().collect();
+    lines[lines.len().saturating_sub(3)..].join(" / ")
+}
+
+/// A Python that has `package` (`name==version`), by `has`: the interpreter named by the
+/// environment variable `given`, or a venv `venv` under the target directory, made once
+/// with pip and reused while `has` holds. `Err` says why there is none (no python3, no
+/// venv module, no network for pip, ...), for the test to skip with.
+pub fn python_with(given: &str, venv: &str, package: &str, has: fn(&Path) -> bool) -> Result<PathBuf, String> {
+    if let Some(p) = std::env::var_os(given) {
+        let p = PathBuf::from(p);
+        return match has(&p) {
+            true => Ok(p),
+            false => Err(format!("{given}={} has no {package}", p.display())),
+        };
+    }
+    let venv = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(venv);
+    let py = venv.join("bin").join("python");
+    if has(&py) {
+        return Ok(py);
+    }
+    match quiet(Command::new("python3").arg("--version"), Duration::from_secs(30)) {
+        Ok(o) if o.status.success() => {}
+        _ => return Err(format!("python3 is not available (needed for {package})")),
+    }
+    let _ = std::fs::remove_dir_all(&venv);
+    match quiet(Command::new("python3").args(["-m", "venv"]).arg(&venv), Duration::from_secs(120)) {
+        Ok(o) if o.status.success() => {}
+        Ok(o) => return Err(format!("python3 -m venv failed (no venv or ensurepip module?): {}", tail(&o))),
+        Err(e) => return Err(format!("python3 -m venv: {e}")),
+    }
+    let pip = ["-m", "pip", "install", "--disable-pip-version-check", "--quiet"];
+    match quiet(Command::new(&py).args(pip).arg(package), Duration::from_secs(900)) {
+        Ok(o) if o.status.success() => {}
+        Ok(o) => {
+            return Err(format!(
+                "pip could not install {package} (no network, or no wheel for this platform?): {}",
+                tail(&o)
+            ));
+        }
+        Err(e) => return Err(format!("pip is not available in {}: {e}", venv.display())),
+    }
+    match has(&py) {
+        true => Ok(py),
+        false => Err(format!("{package} installed into {} does not import", venv.display())),
+    }
+}
