@@ -126,7 +126,7 @@ impl Robot {
     }
 
     /// Whether this robot plans with its peers' plans (call
-    /// [`Robot::set_peer_plans`] each step before [`Robot::sense`] if so).
+    /// [`Robot::set_peer_plans`] each step before [`Robot::take_input`] if so).
     pub fn wants_peer_plans(&self) -> bool {
         Self::reads_peer_plans(self.coordination, self.id)
     }
