@@ -153,27 +153,9 @@ impl ZenohWorld {
             })
             .wait()
             .map_err(zerr("liveliness subscriber"))?;
-        let t = tx.clone();
-        let group = session
-            .declare_queryable(format!("{prefix}/group/*"))
-            .callback(move |q| {
-                if let Some(id) = id_of(q.key_expr().as_str()) {
-                    let _ = t.send(WorldEvent::Group(id, q));
-                }
-            })
-            .wait()
-            .map_err(zerr("group queryable"))?;
-        let t: Sender<WorldEvent> = tx;
-        let report = session
-            .declare_queryable(format!("{prefix}/report/*"))
-            .callback(move |q| {
-                // Checked and answered by the world's thread, which holds the robots' secrets.
-                if let Some(id) = id_of(q.key_expr().as_str()) {
-                    let _ = t.send(WorldEvent::Report(id, q));
-                }
-            })
-            .wait()
-            .map_err(zerr("report queryable"))?;
+        // Checked and answered by the world's thread, which holds the robots' secrets.
+        let group = forward_queries_by_id(&session, format!("{prefix}/group/*"), &tx, WorldEvent::Group)?;
+        let report = forward_queries_by_id(&session, format!("{prefix}/report/*"), &tx, WorldEvent::Report)?;
         // Robots watch this token: a world that ends or vanishes stops them at once.
         let token =
             session.liveliness().declare_token(format!("{prefix}/alive/world")).wait().map_err(zerr("world token"))?;
@@ -225,7 +207,7 @@ impl ZenohWorld {
     /// otherwise dropped and counted.
     fn open_message(&mut self, topic: &str, id: u32, bytes: &[u8]) -> Option<Vec<u8>> {
         let key = format!("{}/{topic}/{id}", self.prefix);
-        let secret = self.joins.lock().ok().and_then(|j| j.slots.get(id as usize).and_then(Slot::secret).cloned());
+        let secret = self.secret_of(id);
         let opened = match secret {
             None => Err(Rejected::NotJoined),
             Some(secret) => {
@@ -242,7 +224,7 @@ impl ZenohWorld {
 
     /// Sends `input` to robot `to`, sealed with its secret (nothing if no one joined as `to`).
     fn send(&mut self, to: u32, input: RobotInput) -> Result<(), ZenohError> {
-        let secret = self.joins.lock().ok().and_then(|j| j.slots.get(to as usize).and_then(Slot::secret).cloned());
+        let secret = self.secret_of(to);
         let Some(secret) = secret else { return Ok(()) };
         let sealer = &mut self.sealers[to as usize];
         if !sealer.as_ref().is_some_and(|s| s.is_for(&secret)) {
@@ -263,6 +245,11 @@ impl ZenohWorld {
             _ => Err(Rejected::Malformed),
         });
         opened.map_err(|why| self.rejections.note(&format!("meas/{id}"), why)).ok()
+    }
+
+    /// The secret of whoever holds robot `id`'s slot (none if no one joined as `id`).
+    fn secret_of(&self, id: u32) -> Option<Secret> {
+        self.joins.lock().ok().and_then(|j| j.slots.get(id as usize).and_then(Slot::secret).cloned())
     }
 
     /// The reasons robots were refused so far.
@@ -343,8 +330,7 @@ impl ZenohWorld {
                 };
                 self.reports.insert(id, report);
                 // The acknowledgement is sealed too: a stranger cannot tell a robot its report arrived.
-                let secret =
-                    self.joins.lock().ok().and_then(|j| j.slots.get(id as usize).and_then(Slot::secret).cloned());
+                let secret = self.secret_of(id);
                 if let Some(secret) = secret {
                     let ack = secret.seal(&format!("{}/report/{id}/ack", self.prefix), counter, Vec::new());
                     let _ = q.reply(q.key_expr().clone(), ack).wait();
@@ -356,7 +342,7 @@ impl ZenohWorld {
     /// A report's counter and bytes, if robot `id`'s joiner sealed it.
     fn open_report(&mut self, id: u32, bytes: &[u8]) -> Option<(u64, Vec<u8>)> {
         let key = format!("{}/report/{id}", self.prefix);
-        let secret = self.joins.lock().ok().and_then(|j| j.slots.get(id as usize).and_then(Slot::secret).cloned());
+        let secret = self.secret_of(id);
         let opened = match secret {
             None => Err(Rejected::NotJoined),
             Some(s) => s.open(&key, bytes).and_then(|(c, m)| match self.reports.contains_key(&id) {
@@ -400,6 +386,25 @@ impl ZenohWorld {
     pub fn close(self) {
         let _ = self.session.close().wait();
     }
+}
+
+/// A queryable on `key` (`.../<id>` keys) that hands each query, with its robot id, to `tx` as `event`.
+fn forward_queries_by_id(
+    session: &Session,
+    key: String,
+    tx: &Sender<WorldEvent>,
+    event: fn(u32, zenoh::query::Query) -> WorldEvent,
+) -> Result<zenoh::query::Queryable<()>, ZenohError> {
+    let t = tx.clone();
+    session
+        .declare_queryable(key.clone())
+        .callback(move |q| {
+            if let Some(id) = id_of(q.key_expr().as_str()) {
+                let _ = t.send(event(id, q));
+            }
+        })
+        .wait()
+        .map_err(zerr(format!("queryable {key}")))
 }
 
 /// What a robot that joins is told: the scenario and its secret.
