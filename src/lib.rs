@@ -42,9 +42,15 @@ pub fn load_scenario_overridden(path: Option<&Path>, sets: &[String], flag: &str
     let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| file_error(e.to_string()))?;
     if let Some(toml::Value::Array(obstacles)) = table.get("obstacle") {
         return Err(file_error(format!(
-            "obstacle: {} [[obstacle]] tables given, but one obstacle is supported: write a single [obstacle] table",
+            "obstacle: {} [[obstacle]] tables given: write several obstacles as [[obstacles]] tables, or one as a single [obstacle] table",
             obstacles.len()
         )));
+    }
+    if table.contains_key("obstacle") && table.contains_key("obstacles") {
+        return Err(file_error(
+            "obstacle and obstacles both given: write one obstacle as [obstacle], or all of them as [[obstacles]]"
+                .into(),
+        ));
     }
     // The file alone first, from its text: type and unknown-field errors then carry line and column.
     toml::from_str::<Scenario>(&text).map_err(|e| file_error(e.to_string()))?;
@@ -61,6 +67,7 @@ pub fn load_scenario_overridden(path: Option<&Path>, sets: &[String], flag: &str
         format!("{origin} with {}", sets.iter().map(|s| format!("{flag} {s}")).collect::<Vec<_>>().join(" "))
     };
     let mut s = s;
+    s.resolve_obstacles();
     s.validate().map_err(|e| ScenarioError::Config(origin.clone(), e))?;
     // Generated observers become listed ones; checked again with them in place.
     s.expand_swarm();
@@ -290,6 +297,9 @@ pub fn write_results(dir: &Path, outcome: &runners::sim::Outcome) -> anyhow::Res
     if let Some(p) = &outcome.plans {
         write_atomic(&dir.join("plans.csv"), p)?;
     }
+    if let Some(e) = &outcome.estimates {
+        write_atomic(&dir.join("estimates.csv"), e)?;
+    }
     write_mpc_instances(dir, &outcome.mpc_instances)?;
     // Last: a summary.json present means the run's other files are complete.
     write_atomic(&dir.join("summary.json"), &(serde_json::to_string_pretty(&outcome.summary)? + "\n"))
@@ -337,6 +347,7 @@ pub fn clear_outputs(dir: &Path) -> anyhow::Result<()> {
         "trajectory.csv",
         "particles.csv",
         "plans.csv",
+        "estimates.csv",
         "replay.html",
         "run.mcap",
         "scenario.toml",

@@ -19,7 +19,7 @@ fn main() {
 const MODEL: SensorModel = SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 };
 
 fn measurement(step: u64, sensor: [f64; 2]) -> Measurement {
-    Measurement { step, sender: 0, kind: 0, sensor_position: sensor, value: [75.0, -12.0] }
+    Measurement { step, sender: 0, kind: 0, sensor_position: sensor, value: [75.0, -12.0], ..Default::default() }
 }
 
 /// The scenario defaults' filter with `m` particles.
@@ -109,6 +109,7 @@ fn case4_problem() -> MpcProblem {
         position: Vec2::new(121.9, 0.4),
         velocity: Vec2::new(-39.0, 1.0),
         obstacle: forecast(0),
+        others: Vec::new(),
     }
 }
 
@@ -172,5 +173,5 @@ fn observer_plan(b: Bencher) {
     let hyp = f.subsample(20);
     let prob = MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), ..case4_problem() };
     let mut planner = InformationPlanner::new(MODEL, 20, 15);
-    b.bench_local(|| divan::black_box(planner.plan(&prob, &hyp, &[])));
+    b.bench_local(|| divan::black_box(planner.plan(&prob, std::slice::from_ref(&hyp), &[])));
 }

@@ -11,7 +11,14 @@ fn main() {
     let settings = FilterSettings::default();
     // The main robot's filter after a few of its own measurements: elongated across its line of sight.
     let mut f = ParticleFilter::new(settings, 0, stream(1, Purpose::Filter, 0));
-    let z = |s: u64, v: [f64; 2]| Measurement { step: s, sender: 0, kind: 0, sensor_position: [150.0, 0.0], value: v };
+    let z = |s: u64, v: [f64; 2]| Measurement {
+        step: s,
+        sender: 0,
+        kind: 0,
+        sensor_position: [150.0, 0.0],
+        value: v,
+        ..Default::default()
+    };
     f.initialize(&z(0, [75.0, -20.0]), &model);
     for (s, v) in [(1, [75.3, -17.0]), (2, [74.8, -24.0]), (3, [75.1, -15.0])] {
         f.predict(0.1);

@@ -533,7 +533,7 @@ mod tests {
     }
 
     fn meas(step: u64, sensor: [f64; 2], value: [f64; 2]) -> Measurement {
-        Measurement { step, sender: 0, kind: 0, sensor_position: sensor, value }
+        Measurement { step, sender: 0, kind: 0, sensor_position: sensor, value, ..Default::default() }
     }
 
     #[test]

@@ -207,37 +207,61 @@ impl Memo {
     }
 }
 
-/// Stage cost `-I_k(p_k)`: particles forecast k steps by the obstacle model.
-struct InformationCost<'a> {
-    model: &'a SensorModel,
+/// One obstacle's terms of the information cost.
+struct Target {
     /// `positions[k-1]`: hypotheses at horizon step k.
     positions: Vec<Vec<Vec2>>,
     /// `peers[k-1]`: the other robots' log-densities at step k (joint planning), if any.
     peers: Vec<Option<Vec<f64>>>,
-    scratch: RefCell<Scratch>,
     /// `memo[k-1]`: the last evaluation at step k.
-    memo: RefCell<Vec<Option<Memo>>>,
+    memo: Vec<Option<Memo>>,
+}
+
+/// Stage cost `-sum_j I_k^j(p_k)`: the MI of the reading of each obstacle j
+/// (independent targets), its particles forecast k steps by the obstacle model.
+struct InformationCost<'a> {
+    model: &'a SensorModel,
+    targets: RefCell<Vec<Target>>,
+    scratch: RefCell<Scratch>,
 }
 
 impl<'a> InformationCost<'a> {
-    fn new(model: &'a SensorModel, positions: Vec<Vec<Vec2>>, peers: Vec<Option<Vec<f64>>>) -> Self {
-        let n = positions.len();
-        let memo = RefCell::new(vec![None; n]);
-        InformationCost { model, positions, peers, scratch: RefCell::default(), memo }
+    /// The cost of `targets`: per obstacle, its hypotheses and its peers' terms, by step.
+    fn new(model: &'a SensorModel, targets: Vec<(Vec<Vec<Vec2>>, Vec<Option<Vec<f64>>>)>) -> Self {
+        let targets = targets
+            .into_iter()
+            .map(|(positions, peers)| {
+                let n = positions.len();
+                Target { positions, peers, memo: vec![None; n] }
+            })
+            .collect();
+        InformationCost { model, targets: RefCell::new(targets), scratch: RefCell::default() }
     }
 
-    /// MI at step k and position p, with the gradient when `GRAD`.
+    /// The summed MI at step k and position p, with the gradient when `GRAD`.
+    /// Summed from the first target on (not from zero), so one obstacle gives
+    /// its own MI's bits.
     fn mi<const GRAD: bool>(&self, k: usize, p: Vec2) -> (f64, Option<Vec2>) {
-        let mut memo = self.memo.borrow_mut();
-        if let Some(hit) = memo[k - 1].filter(|m| m.holds(p) && (!GRAD || m.gradient.is_some())) {
-            return (hit.value, hit.gradient);
-        }
+        let mut targets = self.targets.borrow_mut();
         let scratch = &mut self.scratch.borrow_mut();
-        let (ps, peers) = (&self.positions[k - 1], self.peers[k - 1].as_deref());
-        let (value, g) = mi_estimate::<GRAD>(self.model, p, ps, peers, scratch);
-        let gradient = GRAD.then_some(g);
-        memo[k - 1] = Some(Memo { at: [p.x.to_bits(), p.y.to_bits()], value, gradient });
-        (value, gradient)
+        let mut total: Option<(f64, Option<Vec2>)> = None;
+        for t in targets.iter_mut() {
+            let term = match t.memo[k - 1].filter(|m| m.holds(p) && (!GRAD || m.gradient.is_some())) {
+                Some(hit) => (hit.value, hit.gradient),
+                None => {
+                    let (ps, peers) = (&t.positions[k - 1], t.peers[k - 1].as_deref());
+                    let (value, g) = mi_estimate::<GRAD>(self.model, p, ps, peers, scratch);
+                    let gradient = GRAD.then_some(g);
+                    t.memo[k - 1] = Some(Memo { at: [p.x.to_bits(), p.y.to_bits()], value, gradient });
+                    (value, gradient)
+                }
+            };
+            total = Some(match total {
+                None => term,
+                Some((v, g)) => (v + term.0, g.zip(term.1).map(|(a, b)| a + b)),
+            });
+        }
+        total.unwrap_or((0.0, GRAD.then(Vec2::zeros)))
     }
 }
 
@@ -288,24 +312,37 @@ impl InformationPlanner {
         self.mi_particles
     }
 
-    /// Plans from `hypotheses` (equally weighted obstacle states). Starts from
-    /// the best of the shifted previous plan and a fan of constant-heading
-    /// manoeuvres, then climbs the MI with the barrier method. `peers[r]` is
-    /// robot r's sensor and, at `[k-1]`, where it will measure at horizon step
-    /// k (empty: plan alone).
-    pub fn plan(&mut self, prob: &MpcProblem, hypotheses: &[State], peers: &[(SensorModel, Vec<Vec2>)]) -> MpcSolution {
+    /// Plans from `targets`: for each obstacle seen, equally weighted
+    /// hypotheses of its state. Starts from the best of the shifted previous
+    /// plan and a fan of constant-heading manoeuvres, then climbs the summed
+    /// MI with the barrier method. `peers[r]` is robot r's sensor and, at
+    /// `[k-1]`, where it will measure at horizon step k (empty: plan alone).
+    pub fn plan(
+        &mut self,
+        prob: &MpcProblem,
+        targets: &[Vec<State>],
+        peers: &[(SensorModel, Vec<Vec2>)],
+    ) -> MpcSolution {
         let n = prob.horizon();
-        let positions: Vec<Vec<Vec2>> = (1..=n)
-            .map(|k| hypotheses.iter().map(|s| ObstacleModel::forecast_position(s, k, prob.dt)).collect())
-            .collect();
-        let peer_terms = (1..=n)
-            .map(|k| {
-                let at: Vec<(SensorModel, Vec2)> =
-                    peers.iter().filter_map(|(model, r)| r.get(k - 1).or(r.last()).map(|&q| (*model, q))).collect();
-                (!at.is_empty()).then(|| peer_log_densities(&at, &positions[k - 1]))
+        let terms = targets
+            .iter()
+            .map(|hypotheses| {
+                let positions: Vec<Vec<Vec2>> = (1..=n)
+                    .map(|k| hypotheses.iter().map(|s| ObstacleModel::forecast_position(s, k, prob.dt)).collect())
+                    .collect();
+                let peer_terms = (1..=n)
+                    .map(|k| {
+                        let at: Vec<(SensorModel, Vec2)> = peers
+                            .iter()
+                            .filter_map(|(model, r)| r.get(k - 1).or(r.last()).map(|&q| (*model, q)))
+                            .collect();
+                        (!at.is_empty()).then(|| peer_log_densities(&at, &positions[k - 1]))
+                    })
+                    .collect();
+                (positions, peer_terms)
             })
             .collect();
-        let cost = InformationCost::new(&self.model, positions, peer_terms);
+        let cost = InformationCost::new(&self.model, terms);
         let mut candidates: Vec<Vec<Vec2>> = Vec::new();
         if let Some(w) = &self.warm {
             candidates.push(w.clone());
@@ -507,9 +544,10 @@ mod tests {
             obstacle: (0..20)
                 .map(|_| ObstaclePrediction { mean: Vec2::zeros(), cov: Mat2::identity() * 4.0 })
                 .collect(),
+            others: Vec::new(),
         };
         let mut planner = InformationPlanner::new(model, 20, 30);
-        let sol = planner.plan(&prob, &hyp, &[]);
+        let sol = planner.plan(&prob, std::slice::from_ref(&hyp), &[]);
         assert_eq!(sol.max_violation, 0.0);
         let first = mutual_information(&model, prob.position, &cloud_elongated_along_y()).0;
         let last = mutual_information(&model, *sol.positions.last().unwrap(), &cloud_elongated_along_y()).0;

@@ -4,8 +4,8 @@
 //! so a closed-loop step can be taken out and solved again, bit for bit.
 
 use crate::mpc::{
-    BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, PassingSide, SolveStatus,
-    solve_multi_start,
+    BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, OtherObstacle, PassingSide,
+    SolveStatus, solve_multi_start,
 };
 use serde::{Deserialize, Serialize};
 use swarm_common::config::{Mpc, RealRange, Tightening};
@@ -19,6 +19,16 @@ pub struct ObstacleJson {
     pub mean: [f64; 2],
     /// Position covariance, m^2 (symmetric positive semidefinite).
     pub cov: [[f64; 2]; 2],
+}
+
+/// A further obstacle of the instance: its own D and forecast.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OtherObstacleJson {
+    /// Safety distance D from it, m.
+    pub safe_distance: f64,
+    /// Forecast for k = 1..N.
+    pub obstacle: Vec<ObstacleJson>,
 }
 
 /// Input of `swarm mpc --problem FILE.json`.
@@ -50,8 +60,12 @@ pub struct ProblemJson {
     pub position: [f64; 2],
     /// Current velocity, m/s.
     pub velocity: [f64; 2],
-    /// Forecast for k = 1..N.
+    /// Forecast for k = 1..N (with several obstacles, the one the
+    /// passing-class search works on).
     pub obstacle: Vec<ObstacleJson>,
+    /// Every further obstacle (none: the paper's one).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub others: Vec<OtherObstacleJson>,
     /// Initial guess u_0..u_{N-1}, m/s^2.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub warm_start: Option<Vec<[f64; 2]>>,
@@ -132,12 +146,26 @@ impl ProblemJson {
                 errs.push(format!("{name} = {v:?}: expected finite numbers"));
             }
         }
-        for (k, o) in self.obstacle.iter().enumerate() {
-            let c = o.cov;
-            let finite = o.mean.iter().chain(c.iter().flatten()).all(|x| x.is_finite());
-            let psd = c[0][0] >= 0.0 && c[1][1] >= 0.0 && c[0][0] * c[1][1] - c[0][1] * c[1][0] >= -1e-12;
-            if !finite || (c[0][1] - c[1][0]).abs() > 1e-9 * (1.0 + c[0][1].abs()) || !psd {
-                errs.push(format!("obstacle[{k}]: expected a finite mean and a symmetric positive semidefinite cov"));
+        let forecasts = std::iter::once(("obstacle".to_string(), &self.obstacle))
+            .chain(self.others.iter().enumerate().map(|(i, o)| (format!("others[{i}].obstacle"), &o.obstacle)));
+        for (at, forecast) in forecasts {
+            for (k, o) in forecast.iter().enumerate() {
+                let c = o.cov;
+                let finite = o.mean.iter().chain(c.iter().flatten()).all(|x| x.is_finite());
+                let psd = c[0][0] >= 0.0 && c[1][1] >= 0.0 && c[0][0] * c[1][1] - c[0][1] * c[1][0] >= -1e-12;
+                if !finite || (c[0][1] - c[1][0]).abs() > 1e-9 * (1.0 + c[0][1].abs()) || !psd {
+                    errs.push(format!("{at}[{k}]: expected a finite mean and a symmetric positive semidefinite cov"));
+                }
+            }
+        }
+        for (i, o) in self.others.iter().enumerate() {
+            errs.extend(outside(&format!("others[{i}].safe_distance"), o.safe_distance, Mpc::SAFE_DISTANCE.range));
+            if o.obstacle.len() != self.horizon {
+                errs.push(format!(
+                    "others[{i}].obstacle: {} entries, expected one per step k = 1..horizon ({})",
+                    o.obstacle.len(),
+                    self.horizon
+                ));
             }
         }
         if let Some(w) = &self.warm_start
@@ -167,13 +195,11 @@ impl ProblemJson {
             goal: [goal.x, goal.y],
             position: [prob.position.x, prob.position.y],
             velocity: [prob.velocity.x, prob.velocity.y],
-            obstacle: prob
-                .obstacle
+            obstacle: forecast_json(&prob.obstacle),
+            others: prob
+                .others
                 .iter()
-                .map(|o| ObstacleJson {
-                    mean: [o.mean.x, o.mean.y],
-                    cov: [[o.cov.m11, o.cov.m12], [o.cov.m21, o.cov.m22]],
-                })
+                .map(|o| OtherObstacleJson { safe_distance: o.safe_distance, obstacle: forecast_json(&o.forecast) })
                 .collect(),
             warm_start: warm.map(|w| w.iter().map(|u| [u.x, u.y]).collect()),
             max_newton_iterations: Some(settings.max_newton_iterations),
@@ -195,13 +221,11 @@ impl ProblemJson {
             a_max: self.a_max,
             position: v(self.position),
             velocity: v(self.velocity),
-            obstacle: self
-                .obstacle
+            obstacle: forecast_of(&self.obstacle),
+            others: self
+                .others
                 .iter()
-                .map(|o| ObstaclePrediction {
-                    mean: v(o.mean),
-                    cov: Mat2::new(o.cov[0][0], o.cov[0][1], o.cov[1][0], o.cov[1][1]),
-                })
+                .map(|o| OtherObstacle { safe_distance: o.safe_distance, forecast: forecast_of(&o.obstacle) })
                 .collect(),
         }
     }
@@ -231,6 +255,23 @@ impl ProblemJson {
             solve_us,
         }
     }
+}
+
+fn forecast_json(forecast: &[ObstaclePrediction]) -> Vec<ObstacleJson> {
+    forecast
+        .iter()
+        .map(|o| ObstacleJson { mean: [o.mean.x, o.mean.y], cov: [[o.cov.m11, o.cov.m12], [o.cov.m21, o.cov.m22]] })
+        .collect()
+}
+
+fn forecast_of(forecast: &[ObstacleJson]) -> Vec<ObstaclePrediction> {
+    forecast
+        .iter()
+        .map(|o| ObstaclePrediction {
+            mean: Vec2::new(o.mean[0], o.mean[1]),
+            cov: Mat2::new(o.cov[0][0], o.cov[0][1], o.cov[1][0], o.cov[1][1]),
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -2,13 +2,15 @@
 
 use crate::filter::{Estimate, ParticleFilter, Reading};
 use crate::info::InformationPlanner;
-use crate::mpc::{BarrierSettings, Margin, MpcProblem, MpcSolution, ObstaclePrediction, RobustMpc};
+use crate::mpc::{BarrierSettings, Margin, MpcProblem, MpcSolution, ObstaclePrediction, OtherObstacle, RobustMpc};
 use crate::problem::ProblemJson;
 use swarm_common::Vec2;
 use swarm_common::config::{Coordination, LateFusion, Scenario, StepSelection};
-use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Plan, StepInput};
+use swarm_common::messages::{
+    Control, MAIN_ROBOT, MAX_OBSTACLES, Measurement, ObstacleEstimate, Plan, Readings, StepInput,
+};
 use swarm_common::motion::ObstacleModel;
-use swarm_common::rng::{Purpose, stream};
+use swarm_common::rng::{Purpose, per_obstacle, stream};
 use swarm_common::sensor::{SensorKind, SensorModel};
 
 /// What the robot plans with.
@@ -28,7 +30,10 @@ pub struct Robot {
     /// Every robot's sensor by robot id: a peer's reading is weighed with the
     /// noise of the sensor that took it.
     sensors: Vec<SensorModel>,
-    filter: ParticleFilter,
+    /// One filter per obstacle, by obstacle id (uninitialised until first seen).
+    filters: Vec<ParticleFilter>,
+    /// Safety distance D from each obstacle, m.
+    safe_distances: Vec<f64>,
     /// The obstacle's motion as this robot's filter assumes it.
     obstacle_model: ObstacleModel,
     planner: Planner,
@@ -37,9 +42,9 @@ pub struct Robot {
     late_fusion: LateFusion,
     /// Oldest measurement the filter can still fuse at its time, steps.
     max_lag: u64,
-    /// (step, sender) of the peer measurements fused within the lag window:
-    /// a network may deliver one twice, the filter must see it once.
-    fused_recently: Vec<(u64, u32)>,
+    /// (step, sender, obstacle) of the peer measurements fused within the lag
+    /// window: a network may deliver one twice, the filter must see it once.
+    fused_recently: Vec<(u64, u32, u32)>,
     particle_steps: Vec<u64>,
     snapshots: Vec<(u64, Vec<[f64; 2]>)>,
     /// Steps whose MPC instance is recorded (main robot only).
@@ -57,12 +62,16 @@ impl Robot {
     /// Robot `id` of `scenario` (0 = main, 1.. = observers).
     pub fn new(scenario: &Scenario, id: u32) -> Self {
         let f = &scenario.filter;
-        // History long enough for the scenario's late-measurement window.
-        let filter = ParticleFilter::new(
-            scenario.filter,
-            scenario.comm.max_lag_steps as usize,
-            stream(scenario.seed, Purpose::Filter, id as u64),
-        );
+        // History long enough for the scenario's late-measurement window; one stream per obstacle.
+        let filters = (0..scenario.obstacle_list().len() as u64)
+            .map(|j| {
+                ParticleFilter::new(
+                    scenario.filter,
+                    scenario.comm.max_lag_steps as usize,
+                    stream(scenario.seed, Purpose::Filter, per_obstacle(id as u64, j)),
+                )
+            })
+            .collect();
         let planner = if id == MAIN_ROBOT {
             let settings = BarrierSettings {
                 max_newton_iterations: scenario.mpc.max_newton_iterations,
@@ -83,7 +92,8 @@ impl Robot {
             id,
             dt: scenario.dt,
             sensors: scenario.sensors(),
-            filter,
+            safe_distances: (0..scenario.obstacle_list().len()).map(|j| scenario.safe_distance_of(j)).collect(),
+            filters,
             obstacle_model: ObstacleModel { accel_std: f.accel_noise },
             planner,
             mpc: scenario.mpc.clone(),
@@ -148,46 +158,57 @@ impl Robot {
     }
 
     /// Phase 1 of a step: takes the world's input and returns the
-    /// measurement to broadcast to every other robot.
-    pub fn take_input(&mut self, input: &StepInput) -> Measurement {
+    /// readings to broadcast to every other robot.
+    pub fn take_input(&mut self, input: &StepInput) -> Readings {
         self.input = Some(*input);
-        input.measurement
+        input.readings
     }
 
-    /// Phase 2 of a step: fuses the own measurement and the peers' that the
+    /// Phase 2 of a step: fuses the own readings and the peers' that the
     /// network delivered now (ordered by step taken and sender, whatever order
-    /// they arrived in), then plans. Returns the control for the world and
-    /// the plan for the peers. A peer measurement is fused once even if it
-    /// arrives twice; one from the future, from beyond the lag window, from
-    /// this robot or of a sensor kind its sender does not carry is ignored (anything from
-    /// another process is untrusted).
-    pub fn act(&mut self, received: &[Measurement]) -> (Control, Plan) {
+    /// they arrived in), each into the filter of the obstacle it names, then
+    /// plans. Returns the control for the world and the plan for the peers. A
+    /// peer reading is fused once even if it arrives twice; one from the
+    /// future, from beyond the lag window, from this robot, of an obstacle the
+    /// scenario does not have or of a sensor kind its sender does not carry is
+    /// ignored (anything from another process is untrusted).
+    pub fn act(&mut self, received: &[Readings]) -> (Control, Plan) {
         let input = self.input.take().expect("act() called before take_input()");
         let filter_started = swarm_common::thread_cpu_time_us();
-        let own = input.measurement;
         let mut fused = 0;
-        // Every reading of the step is fused in one pass: the own one, then the peers'.
-        let mut readings: Vec<Reading> = Vec::with_capacity(received.len() + 1);
-        if let Some(model) = self.model_of(&own) {
-            if self.filter.is_initialized() {
-                self.filter.predict(self.dt);
-                readings.push(Reading { z: own, model, lag: 0 });
+        // Every reading of the step is fused in one pass per obstacle: the own one, then the peers'.
+        let mut readings: Vec<Vec<Reading>> = vec![Vec::new(); self.filters.len()];
+        let mut seen_now = vec![false; self.filters.len()];
+        for own in input.readings.measurements() {
+            let j = own.obstacle as usize;
+            let Some(model) = self.model_of(&own).filter(|_| j < self.filters.len() && !seen_now[j]) else { continue };
+            seen_now[j] = true;
+            let filter = &mut self.filters[j];
+            if filter.is_initialized() {
+                filter.predict(self.dt);
+                readings[j].push(Reading { z: own, model, lag: 0 });
             } else {
-                self.filter.initialize(&own, &model);
+                filter.initialize(&own, &model);
             }
             fused += 1;
         }
+        // A filter the robot's own sensor missed this step still moves on in time.
+        for (filter, _) in self.filters.iter_mut().zip(&seen_now).filter(|(f, seen)| !**seen && f.is_initialized()) {
+            filter.predict(self.dt);
+        }
         let oldest = input.step.saturating_sub(self.max_lag);
-        self.fused_recently.retain(|&(step, _)| step >= oldest);
-        for m in received {
+        self.fused_recently.retain(|&(step, _, _)| step >= oldest);
+        for m in received.iter().flat_map(|r| r.measurements()) {
             let finite = m.value.iter().chain(&m.sensor_position).all(|x| x.is_finite());
-            let fresh = finite && m.step <= input.step && m.step >= oldest && m.sender != self.id;
-            let key = (m.step, m.sender);
-            let Some(model) = self.model_of(m).filter(|_| fresh && !self.fused_recently.contains(&key)) else {
+            let j = m.obstacle as usize;
+            let fresh =
+                finite && m.step <= input.step && m.step >= oldest && m.sender != self.id && j < self.filters.len();
+            let key = (m.step, m.sender, m.obstacle);
+            let Some(model) = self.model_of(&m).filter(|_| fresh && !self.fused_recently.contains(&key)) else {
                 tracing::debug!(robot = self.id, step = m.step, sender = m.sender, "measurement ignored");
                 continue;
             };
-            if !self.filter.is_initialized() {
+            if !self.filters[j].is_initialized() {
                 continue;
             }
             self.fused_recently.push(key);
@@ -195,17 +216,22 @@ impl Robot {
                 LateFusion::AtMeasurementTime => (input.step - m.step) as usize,
                 LateFusion::AsCurrent => 0,
             };
-            readings.push(Reading { z: *m, model, lag });
+            readings[j].push(Reading { z: m, model, lag });
             fused += 1;
         }
-        self.filter.fuse(&readings);
-        let estimate = self.filter.estimate();
-        if self.particle_steps.contains(&input.step) {
-            let ps = self.filter.subsample(SNAPSHOT_PARTICLES.min(self.filter.particles().len()));
+        for (filter, readings) in self.filters.iter_mut().zip(&readings).filter(|(f, _)| f.is_initialized()) {
+            filter.fuse(readings);
+        }
+        // Each seen obstacle's estimate, by id (`None`: never seen).
+        let estimates: Vec<Option<Estimate>> =
+            self.filters.iter().map(|f| f.is_initialized().then(|| f.estimate())).collect();
+        if self.particle_steps.contains(&input.step) && self.filters[0].is_initialized() {
+            let f = &self.filters[0];
+            let ps = f.subsample(SNAPSHOT_PARTICLES.min(f.particles().len()));
             self.snapshots.push((input.step, ps.iter().map(|p| [p[0], p[1]]).collect()));
         }
         let mut filter_us = swarm_common::thread_cpu_time_us() - filter_started;
-        let prob = self.problem(&input, &estimate);
+        let (prob, order) = self.problem(&input, &estimates);
         let started = swarm_common::thread_cpu_time_us();
         let sol: MpcSolution = match &mut self.planner {
             Planner::Main { mpc, goal } => {
@@ -216,7 +242,8 @@ impl Robot {
                 mpc.plan(&prob, *goal)
             }
             Planner::Observer(p) => {
-                let hyp = self.filter.subsample(p.mi_particles());
+                // The obstacles' hypotheses in the problem's order (the passing-class one first).
+                let hyp: Vec<_> = order.iter().map(|&j| self.filters[j].subsample(p.mi_particles())).collect();
                 // A plan made at step p covers steps p+1..; horizon step k of this step s is its
                 // entry s - p - 1 + k, so the plan is used from entry s - p on (1 when it is the
                 // previous step's; more when the link delivered it late or the newer ones were lost).
@@ -238,16 +265,33 @@ impl Robot {
         };
         let solve_us = swarm_common::thread_cpu_time_us() - started;
         let resample_started = swarm_common::thread_cpu_time_us();
-        self.filter.resample_if_needed();
+        for filter in self.filters.iter_mut().filter(|f| f.is_initialized()) {
+            filter.resample_if_needed();
+        }
         filter_us += swarm_common::thread_cpu_time_us() - resample_started;
-        let c = &estimate.cov;
+        let reported = |e: &Option<Estimate>| {
+            e.as_ref().map_or(ObstacleEstimate::default(), |e| ObstacleEstimate {
+                mean: e.mean,
+                cov: [e.cov[(0, 0)], e.cov[(0, 1)], e.cov[(1, 1)]],
+                seen: 1,
+                reserved: 0,
+            })
+        };
+        let first = reported(&estimates[0]);
+        let mut more = [ObstacleEstimate::default(); MAX_OBSTACLES - 1];
+        for (dst, e) in more.iter_mut().zip(&estimates[1..]) {
+            *dst = reported(e);
+        }
         let control = Control {
             step: input.step,
             robot: self.id,
             status: sol.status.code(),
             accel: sol.controls.first().map_or([0.0; 2], |u| [u.x, u.y]),
-            estimate_mean: estimate.mean,
-            estimate_cov: [c[(0, 0)], c[(0, 1)], c[(1, 1)]],
+            estimate_mean: first.mean,
+            estimate_cov: first.cov,
+            more: (estimates.len() - 1) as u32,
+            reserved: 0,
+            estimates: more,
             iterations: sol.iterations as u32,
             fused,
             // The observers keep their distance but seek no side: only the main robot's counts.
@@ -276,26 +320,70 @@ impl Robot {
         (SensorKind::from_code(m.kind) == Some(model.kind)).then_some(model)
     }
 
-    /// The MPC instance for this step: own state and the obstacle forecast
-    /// from the estimate pushed through the motion model with process noise.
-    fn problem(&self, input: &StepInput, e: &Estimate) -> MpcProblem {
-        let (pp, pv, vv) = e.blocks();
-        let obstacle = (1..=self.mpc.horizon)
-            .map(|k| ObstaclePrediction {
-                mean: ObstacleModel::forecast_position(&e.mean, k, self.dt),
-                cov: self.obstacle_model.forecast_cov(pp, pv, vv, k, self.dt),
-            })
-            .collect();
-        MpcProblem {
+    /// The MPC instance for this step: own state and each seen obstacle's
+    /// forecast from its estimate pushed through the motion model with process
+    /// noise, with the obstacle ids in the instance's order. The passing-class
+    /// obstacle (the instance's `obstacle`) is the one the previous plan, shifted,
+    /// comes nearest to within its D (from the current position when there is
+    /// none); the lowest id wins a tie.
+    fn problem(&self, input: &StepInput, estimates: &[Option<Estimate>]) -> (MpcProblem, Vec<usize>) {
+        let forecast = |e: &Estimate| -> Vec<ObstaclePrediction> {
+            let (pp, pv, vv) = e.blocks();
+            (1..=self.mpc.horizon)
+                .map(|k| ObstaclePrediction {
+                    mean: ObstacleModel::forecast_position(&e.mean, k, self.dt),
+                    cov: self.obstacle_model.forecast_cov(pp, pv, vv, k, self.dt),
+                })
+                .collect()
+        };
+        let position = Vec2::new(input.position[0], input.position[1]);
+        let velocity = Vec2::new(input.velocity[0], input.velocity[1]);
+        let mut forecasts: Vec<(usize, Vec<ObstaclePrediction>)> =
+            estimates.iter().enumerate().filter_map(|(j, e)| Some((j, forecast(e.as_ref()?)))).collect();
+        if forecasts.len() > 1 {
+            let warm = match &self.planner {
+                Planner::Main { mpc, .. } => mpc.warm_start().map(<[Vec2]>::to_vec),
+                Planner::Observer(_) => None,
+            };
+            let path: Vec<Vec2> = match warm.filter(|w| w.len() == self.mpc.horizon) {
+                Some(w) => w
+                    .iter()
+                    .scan((position, velocity), |(p, v), &u| {
+                        (*p, *v) = swarm_common::motion::double_integrator(*p, *v, u, self.dt);
+                        Some(*p)
+                    })
+                    .collect(),
+                None => vec![position; self.mpc.horizon],
+            };
+            let nearest = |(j, f): &(usize, Vec<ObstaclePrediction>)| {
+                path.iter()
+                    .zip(f)
+                    .map(|(p, o)| (p - o.mean).norm() - self.safe_distances[*j])
+                    .fold(f64::INFINITY, f64::min)
+            };
+            let first = (0..forecasts.len())
+                .min_by(|&a, &b| nearest(&forecasts[a]).total_cmp(&nearest(&forecasts[b])).then(a.cmp(&b)))
+                .unwrap_or(0);
+            forecasts.swap(0, first);
+            forecasts[1..].sort_by_key(|(j, _)| *j);
+        }
+        let order: Vec<usize> = forecasts.iter().map(|(j, _)| *j).collect();
+        let mut forecasts = forecasts.into_iter();
+        let (first, obstacle) = forecasts.next().expect("every obstacle is seen from step 0");
+        let prob = MpcProblem {
             dt: self.dt,
-            safe_distance: self.mpc.safe_distance,
+            safe_distance: self.safe_distances[first],
             margin: Margin::of(&self.mpc),
             v_max: self.mpc.v_max,
             a_max: self.mpc.a_max,
-            position: Vec2::new(input.position[0], input.position[1]),
-            velocity: Vec2::new(input.velocity[0], input.velocity[1]),
+            position,
+            velocity,
             obstacle,
-        }
+            others: forecasts
+                .map(|(j, forecast)| OtherObstacle { safe_distance: self.safe_distances[j], forecast })
+                .collect(),
+        };
+        (prob, order)
     }
 }
 
@@ -317,15 +405,19 @@ mod tests {
             step: 0,
             robot: id,
             position: pos,
-            measurement: Measurement { step: 0, sender: id, kind: 0, sensor_position: pos, value: [75.0, -20.0] },
+            readings: Readings::of(0, id, 0, pos, &[Measurement { value: [75.0, -20.0], ..Default::default() }]),
             ..Default::default()
         };
         r.take_input(&input);
         (r, input)
     }
 
-    fn peer(step: u64, sender: u32) -> Measurement {
-        Measurement { step, sender, kind: 0, sensor_position: [110.0, -60.0], value: [75.5, -19.0] }
+    fn peer(step: u64, sender: u32) -> Readings {
+        peer_of(step, sender, 0, [75.5, -19.0])
+    }
+
+    fn peer_of(step: u64, sender: u32, kind: u32, value: [f64; 2]) -> Readings {
+        Readings::of(step, sender, kind, [110.0, -60.0], &[Measurement { value, ..Default::default() }])
     }
 
     #[test]
@@ -356,12 +448,12 @@ mod tests {
             s.observers[0].sensor =
                 peer_sigma_b.map(|b| swarm_common::config::SensorOverride { sigma_b: Some(b), ..Default::default() });
             let mut r = Robot::new(&s, 0);
-            let own = Measurement { step: 0, sender: 0, kind: 0, sensor_position: s.main.start, value: [75.0, -20.0] };
+            let own = [Measurement { value: [75.0, -20.0], ..Default::default() }];
             r.take_input(&StepInput {
                 step: 0,
                 robot: 0,
                 position: s.main.start,
-                measurement: own,
+                readings: Readings::of(0, 0, 0, s.main.start, &own),
                 ..Default::default()
             });
             r.act(&[peer(0, 1)]).0
@@ -371,7 +463,7 @@ mod tests {
         assert_ne!(same.estimate_mean, precise.estimate_mean, "the peer's own noise must be used");
         // A range reading from a peer that carries a position sensor is not believed.
         let (mut r, _) = robot(0, Coordination::Independent);
-        let (c, _) = r.act(&[Measurement { kind: SensorKind::Range.code(), value: [60.0, 0.0], ..peer(0, 1) }]);
+        let (c, _) = r.act(&[peer_of(0, 1, SensorKind::Range.code(), [60.0, 0.0])]);
         assert_eq!(c.fused, 1);
     }
 
@@ -380,10 +472,19 @@ mod tests {
         let (mut r, _) = robot(0, Coordination::Independent);
         let future = peer(5, 1);
         let own_id = peer(0, 0);
-        let unknown_kind = Measurement { kind: 99, ..peer(0, 2) };
-        let not_a_number = Measurement { value: [f64::NAN, 0.0], ..peer(0, 1) };
-        let (c, _) = r.act(&[future, own_id, unknown_kind, not_a_number]);
+        let unknown_kind = peer_of(0, 2, 99, [75.5, -19.0]);
+        let not_a_number = peer_of(0, 1, 0, [f64::NAN, 0.0]);
+        let mut unknown_obstacle = peer(0, 2);
+        unknown_obstacle.sightings[0].obstacle = 7;
+        let mut overlong = peer(0, 2);
+        overlong.count = u32::MAX;
+        let (c, _) = r.act(&[future, own_id, unknown_kind, not_a_number, unknown_obstacle]);
         assert!(c.estimate_mean.iter().all(|x| x.is_finite()));
         assert_eq!(c.fused, 1, "only the own reading is fused");
+        // A count beyond the message's capacity reads the capacity, no more.
+        let (mut r, _) = robot(0, Coordination::Independent);
+        assert_eq!(overlong.measurements().count(), MAX_OBSTACLES);
+        let (c, _) = r.act(&[overlong]);
+        assert_eq!(c.fused, 2, "the peer's one real reading of obstacle 0, once");
     }
 }

@@ -14,7 +14,7 @@
 //! the list generates the `[comm]` field, the per-link override field, the
 //! merge and the range check.
 
-use crate::messages::{MAX_ROBOTS, Measurement, Plan};
+use crate::messages::{MAX_ROBOTS, Plan, Readings};
 use crate::rng::{Purpose, stream};
 #[cfg(feature = "iceoryx2")]
 use iceoryx2::prelude::ZeroCopySend;
@@ -362,7 +362,7 @@ pub struct FaultyLink<L> {
     me: u32,
     links: Vec<LinkModel>,
     /// Messages in flight: (delivery step, whether a second copy, message).
-    queue: Vec<(u64, bool, Measurement)>,
+    queue: Vec<(u64, bool, Readings)>,
     max_lag: u64,
     counters: Vec<LinkCounters>,
     /// Where this robot is this step (the receiver's end of every link), m.
@@ -470,8 +470,8 @@ impl<L> FaultyLink<L> {
     /// Offers this step's broadcasts (the receiver is at `position`) and returns
     /// every message due now, ordered by (step taken, sender). Messages older
     /// than the lag window are discarded and counted as too late.
-    pub fn receive(&mut self, step: u64, position: [f64; 2], broadcasts: &[Measurement]) -> Vec<Measurement> {
-        let mut sorted: Vec<&Measurement> = broadcasts.iter().filter(|m| m.sender != self.me).collect();
+    pub fn receive(&mut self, step: u64, position: [f64; 2], broadcasts: &[Readings]) -> Vec<Readings> {
+        let mut sorted: Vec<&Readings> = broadcasts.iter().filter(|m| m.sender != self.me).collect();
         sorted.sort_by_key(|m| m.sender);
         for m in sorted {
             let from = m.sender as usize;
@@ -591,17 +591,12 @@ pub fn replay_link_events(comm: &Comm, seed: u64, positions: &[Vec<Option<[f64; 
         link.log_events();
         for (step, at) in positions.iter().enumerate() {
             let Some(here) = at.get(me as usize).copied().flatten() else { continue };
-            let broadcasts: Vec<Measurement> = at
+            let broadcasts: Vec<Readings> = at
                 .iter()
                 .enumerate()
                 .filter_map(|(r, p)| {
                     let p = (*p)?;
-                    Some(Measurement {
-                        step: step as u64,
-                        sender: r as u32,
-                        sensor_position: p,
-                        ..Measurement::default()
-                    })
+                    Some(Readings { step: step as u64, sender: r as u32, sensor_position: p, ..Readings::default() })
                 })
                 .collect();
             link.receive(step as u64, here, &broadcasts);
@@ -770,7 +765,7 @@ mod tests {
     fn duplicated_messages_arrive_again_one_step_later_and_are_counted_apart() {
         let comm = Comm { duplicate_probability: 1.0, ..Comm::default() };
         let mut link = FaultyLink::new((), &comm, 0, 0, 2);
-        let m = |step| Measurement { step, sender: 1, ..Default::default() };
+        let m = |step| Readings { step, sender: 1, ..Default::default() };
         let got: Vec<Vec<u64>> =
             (0..3).map(|step| link.receive(step, [0.0; 2], &[m(step)]).iter().map(|x| x.step).collect()).collect();
         assert_eq!(got, vec![vec![0], vec![0, 1], vec![1, 2]]);
@@ -794,7 +789,7 @@ mod tests {
         comm.links.push(LinkOverride { from: 1, to: 0, delay_steps: Some(3), ..Default::default() });
         comm.links.push(LinkOverride { from: 2, to: 0, delay_steps: Some(1), ..Default::default() });
         let mut inbox = FaultyLink::new((), &comm, 0, 0, 3);
-        let m = |step, sender| Measurement { step, sender, ..Default::default() };
+        let m = |step, sender| Readings { step, sender, ..Default::default() };
         let mut got = Vec::new();
         for step in 0..6 {
             let due = inbox.receive(step, [0.0, 0.0], &[m(step, 0), m(step, 1), m(step, 2)]);

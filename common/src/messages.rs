@@ -11,13 +11,15 @@ use iceoryx2::prelude::ZeroCopySend;
 /// Most robots (main plus observers) a scenario may have. No message is
 /// sized by it: the transport's capacities follow each run's robot count.
 pub const MAX_ROBOTS: usize = 128;
+/// Most moving obstacles a scenario may have (ids 0..MAX_OBSTACLES).
+pub const MAX_OBSTACLES: usize = 32;
 /// Longest MPC horizon a plan message can carry, steps.
 pub const MAX_HORIZON: usize = 64;
 
 /// Robot id of the main robot; observers are 1, 2, ...
 pub const MAIN_ROBOT: u32 = 0;
 
-/// One sensor reading of the obstacle, as broadcast between robots.
+/// One sensor reading of one obstacle.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 #[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
 #[repr(C)]
@@ -32,6 +34,10 @@ pub struct Measurement {
     pub sensor_position: [f64; 2],
     /// Measured value: obstacle position `[x, y]` (m), or `[range, 0]` (m).
     pub value: [f64; 2],
+    /// The obstacle it is a reading of (labelled readings), 0..
+    pub obstacle: u32,
+    /// Padding (keeps the layout explicit).
+    pub reserved: u32,
 }
 
 impl Measurement {
@@ -41,8 +47,94 @@ impl Measurement {
     }
 }
 
-/// Header of the step's measurement set, which the world forwards to every
-/// robot over iceoryx2 as one slice of [`Measurement`]s, ordered by sender.
+/// One obstacle's reading inside [`Readings`].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
+#[repr(C)]
+pub struct Sighting {
+    /// The obstacle seen, 0..
+    pub obstacle: u32,
+    /// Padding (keeps the layout explicit).
+    pub reserved: u32,
+    /// Measured value: obstacle position `[x, y]` (m), or `[range, 0]` (m).
+    pub value: [f64; 2],
+}
+
+/// Every reading one robot took at one step: what it broadcasts to its
+/// peers, as one message (a link drops or delays them together).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
+#[repr(C)]
+pub struct Readings {
+    /// Step at which the readings were taken.
+    pub step: u64,
+    /// Robot that took them.
+    pub sender: u32,
+    /// Sensor model code ([`crate::sensor::SensorKind::code`]).
+    pub kind: u32,
+    /// Where the sensor was when measuring, m.
+    pub sensor_position: [f64; 2],
+    /// Number of valid entries in `sightings` (an untrusted peer's may be
+    /// anything: [`Readings::measurements`] reads at most `MAX_OBSTACLES`).
+    pub count: u32,
+    /// Padding (keeps the layout explicit).
+    pub reserved: u32,
+    /// The readings, one per obstacle seen, by obstacle id.
+    pub sightings: [Sighting; MAX_OBSTACLES],
+}
+
+impl Default for Readings {
+    fn default() -> Self {
+        Readings {
+            step: 0,
+            sender: 0,
+            kind: 0,
+            sensor_position: [0.0; 2],
+            count: 0,
+            reserved: 0,
+            sightings: [Sighting::default(); MAX_OBSTACLES],
+        }
+    }
+}
+
+impl Readings {
+    /// The readings of `measurements` (one sender's, one step's; at most
+    /// [`MAX_OBSTACLES`] are kept), taken by `sender` at `step` from `sensor_position`.
+    pub fn of(step: u64, sender: u32, kind: u32, sensor_position: [f64; 2], measurements: &[Measurement]) -> Self {
+        let mut r = Readings { step, sender, kind, sensor_position, ..Readings::default() };
+        for (dst, m) in r.sightings.iter_mut().zip(measurements) {
+            *dst = Sighting { obstacle: m.obstacle, reserved: 0, value: m.value };
+        }
+        r.count = measurements.len().min(MAX_OBSTACLES) as u32;
+        r
+    }
+
+    /// The valid sightings.
+    pub fn sightings(&self) -> &[Sighting] {
+        &self.sightings[..(self.count as usize).min(MAX_OBSTACLES)]
+    }
+
+    /// Each sighting as a [`Measurement`].
+    pub fn measurements(&self) -> impl Iterator<Item = Measurement> + '_ {
+        self.sightings().iter().map(|s| Measurement {
+            step: self.step,
+            sender: self.sender,
+            kind: self.kind,
+            sensor_position: self.sensor_position,
+            value: s.value,
+            obstacle: s.obstacle,
+            reserved: 0,
+        })
+    }
+
+    /// Sensor position as a vector, m.
+    pub fn sensor(&self) -> Vec2 {
+        Vec2::new(self.sensor_position[0], self.sensor_position[1])
+    }
+}
+
+/// Header of the step's broadcast set, which the world forwards to every
+/// robot over iceoryx2 as one slice of [`Readings`], ordered by sender.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 #[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
 #[repr(C)]
@@ -66,8 +158,8 @@ pub struct StepInput {
     pub position: [f64; 2],
     /// The robot's true velocity, m/s.
     pub velocity: [f64; 2],
-    /// The robot's own measurement of this step.
-    pub measurement: Measurement,
+    /// The robot's own readings of this step (one per obstacle it sees).
+    pub readings: Readings,
 }
 
 /// What the world sends a robot: the input of a step, or the end of the episode.
@@ -143,10 +235,17 @@ pub struct Control {
     pub status: u32,
     /// Commanded acceleration, m/s^2.
     pub accel: [f64; 2],
-    /// Obstacle estimate `[px, py, vx, vy]` (m, m/s) after this step's update.
+    /// Obstacle 0's estimate `[px, py, vx, vy]` (m, m/s) after this step's update.
     pub estimate_mean: [f64; 4],
-    /// Obstacle position covariance `[cxx, cxy, cyy]`, m^2.
+    /// Obstacle 0's position covariance `[cxx, cxy, cyy]`, m^2.
     pub estimate_cov: [f64; 3],
+    /// Number of valid entries in `estimates`: the scenario's obstacles
+    /// beyond the first (0 with one obstacle).
+    pub more: u32,
+    /// Padding (keeps the layout explicit).
+    pub reserved: u32,
+    /// Obstacles 1.. estimates (obstacle 0's are the fields above).
+    pub estimates: [ObstacleEstimate; MAX_OBSTACLES - 1],
     /// Newton/gradient iterations the planner used.
     pub iterations: u32,
     /// Measurements fused this step (own and peers').
@@ -157,6 +256,21 @@ pub struct Control {
     pub solve_us: f64,
     /// Filter time of the step (predict, fuse, resample), CPU microseconds (reporting only).
     pub filter_us: f64,
+}
+
+/// A robot's estimate of one obstacle, as reported in [`Control`].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
+#[repr(C)]
+pub struct ObstacleEstimate {
+    /// `[px, py, vx, vy]`, m and m/s (zeros while unseen).
+    pub mean: [f64; 4],
+    /// Position covariance `[cxx, cxy, cyy]`, m^2.
+    pub cov: [f64; 3],
+    /// 1 once the robot has seen the obstacle (it has an estimate), else 0.
+    pub seen: u32,
+    /// Padding (keeps the layout explicit).
+    pub reserved: u32,
 }
 
 /// A robot's planned positions over the horizon, for logging and for peers.

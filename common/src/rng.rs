@@ -33,6 +33,13 @@ pub fn stream(seed: u64, purpose: Purpose, id: u64) -> ChaCha8Rng {
     rng
 }
 
+/// The entity of robot `robot`'s stream about obstacle `obstacle` (its readings
+/// of it, its filter of it): the robot's own id for obstacle 0, so one-obstacle
+/// runs keep their streams and adding an obstacle never shifts another's draws.
+pub fn per_obstacle(robot: u64, obstacle: u64) -> u64 {
+    robot | (obstacle << 16)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -19,8 +19,8 @@ fn inputs(participants: usize, step: u64) -> Vec<StepInput> {
     (0..participants as u32)
         .map(|robot| {
             let mut i = StepInput { step, robot, ..StepInput::default() };
-            i.measurement.step = step;
-            i.measurement.sender = robot;
+            i.readings.step = step;
+            i.readings.sender = robot;
             i
         })
         .collect()
@@ -40,7 +40,7 @@ fn barrier_round_trip(b: Bencher, participants: usize) {
             std::thread::spawn(move || {
                 let mut ports = RobotPorts::open(&run, id, participants, false, barrier()).unwrap();
                 while let RobotInput::Step(input) = ports.next_input().unwrap() {
-                    ports.broadcast(input.measurement).unwrap();
+                    ports.broadcast(input.readings).unwrap();
                     ports.gather_measurements(input.step).unwrap();
                     let c = Control { step: input.step, robot: id, ..Control::default() };
                     ports.send_control(c, Plan::default()).unwrap();
@@ -88,7 +88,7 @@ fn zenoh_round_trip(b: Bencher, participants: usize) {
                 })
                 .unwrap();
                 while let RobotInput::Step(input) = ports.next_input().unwrap() {
-                    ports.broadcast(input.measurement).unwrap();
+                    ports.broadcast(input.readings).unwrap();
                     ports.gather_measurements(input.step).unwrap();
                     let c = Control { step: input.step, robot: id, ..Control::default() };
                     ports.send_control(c, Plan::default()).unwrap();

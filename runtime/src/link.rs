@@ -7,7 +7,7 @@
 
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use swarm_common::comm::FaultyLink;
-use swarm_common::messages::{Control, Measurement, Plan, RobotInput, StepInput};
+use swarm_common::messages::{Control, Plan, Readings, RobotInput, StepInput};
 
 /// The world's side of a transport.
 pub trait WorldLink {
@@ -101,9 +101,9 @@ pub trait RobotLink {
     /// Waits for the world's next message: this step's input or the end of the episode.
     fn next_input(&mut self) -> Result<RobotInput, Self::Error>;
     /// Broadcasts this robot's measurement to every robot.
-    fn broadcast(&mut self, m: Measurement) -> Result<(), Self::Error>;
+    fn broadcast(&mut self, m: Readings) -> Result<(), Self::Error>;
     /// Barrier: every peer's broadcast of `step`, ordered by sender.
-    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, Self::Error>;
+    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Readings>, Self::Error>;
     /// Sends the control to the world and the plan to the peers.
     fn send_control(&mut self, c: Control, p: Plan) -> Result<(), Self::Error>;
     /// Every peer's plan made at `step`, ordered by robot. Called before this
@@ -116,10 +116,10 @@ impl<L: RobotLink + ?Sized> RobotLink for &mut L {
     fn next_input(&mut self) -> Result<RobotInput, L::Error> {
         (**self).next_input()
     }
-    fn broadcast(&mut self, m: Measurement) -> Result<(), L::Error> {
+    fn broadcast(&mut self, m: Readings) -> Result<(), L::Error> {
         (**self).broadcast(m)
     }
-    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, L::Error> {
+    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Readings>, L::Error> {
         (**self).gather_measurements(step)
     }
     fn send_control(&mut self, c: Control, p: Plan) -> Result<(), L::Error> {
@@ -149,7 +149,7 @@ pub enum BusError {
 #[derive(Debug, Default)]
 struct Queues {
     inputs: Vec<Vec<RobotInput>>,
-    measurements: Vec<Vec<Measurement>>,
+    measurements: Vec<Vec<Readings>>,
     controls: Vec<Control>,
     /// The plans of the last two steps (a peer reads step t's while step t + 1's arrive).
     plans: Vec<Plan>,
@@ -338,7 +338,7 @@ impl RobotLink for MemoryRobot {
             if q.inputs[id].is_empty() { Err(vec![world]) } else { Ok(q.inputs[id].remove(0)) }
         })
     }
-    fn broadcast(&mut self, m: Measurement) -> Result<(), BusError> {
+    fn broadcast(&mut self, m: Readings) -> Result<(), BusError> {
         {
             let mut q = self.0.lock();
             q.broadcast[self.1 as usize] = Some(m.step);
@@ -351,7 +351,7 @@ impl RobotLink for MemoryRobot {
         self.0.notify();
         Ok(())
     }
-    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, BusError> {
+    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Readings>, BusError> {
         let (me, n) = (self.1 as usize, self.0.0.robots);
         self.0.wait(&format!("its measurement of step {step}"), |q| {
             let mine = &mut q.measurements[me];
@@ -364,7 +364,7 @@ impl RobotLink for MemoryRobot {
                 // A peer that left is the world's to drop (or to end the run over): wait for its word.
                 return Err(vec![n]);
             }
-            let (mut got, rest): (Vec<Measurement>, Vec<Measurement>) = mine.drain(..).partition(|m| m.step == step);
+            let (mut got, rest): (Vec<Readings>, Vec<Readings>) = mine.drain(..).partition(|m| m.step == step);
             *mine = rest;
             got.sort_by_key(|m| m.sender);
             Ok(got)
@@ -402,12 +402,12 @@ impl<L: RobotLink> RobotLink for FaultyLink<L> {
         }
         Ok(input)
     }
-    fn broadcast(&mut self, m: Measurement) -> Result<(), L::Error> {
+    fn broadcast(&mut self, m: Readings) -> Result<(), L::Error> {
         self.inner_mut().broadcast(m)
     }
     /// The peers' messages due at `step` after the link faults: late ones of
     /// earlier steps included, lost ones and this step's delayed ones not.
-    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, L::Error> {
+    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Readings>, L::Error> {
         let got = self.inner_mut().gather_measurements(step)?;
         Ok(self.receive(step, self.position(), &got))
     }
@@ -430,7 +430,7 @@ mod tests {
     /// step and the peers' senders), sends a control.
     fn echo_robot(mut link: MemoryRobot, id: u32, check: impl Fn(u64, &[u32])) {
         while let RobotInput::Step(input) = link.next_input().unwrap() {
-            link.broadcast(Measurement { step: input.step, sender: id, ..Default::default() }).unwrap();
+            link.broadcast(Readings { step: input.step, sender: id, ..Default::default() }).unwrap();
             let senders: Vec<u32> = link.gather_measurements(input.step).unwrap().iter().map(|m| m.sender).collect();
             check(input.step, &senders);
             let c = Control { step: input.step, robot: id, ..Default::default() };
@@ -471,7 +471,7 @@ mod tests {
         drop(bus.robot(1));
         world.send_inputs(&[StepInput::default(), StepInput { robot: 1, ..Default::default() }]).unwrap();
         assert!(matches!(r0.next_input().unwrap(), RobotInput::Step(_)));
-        r0.broadcast(Measurement::default()).unwrap();
+        r0.broadcast(Readings::default()).unwrap();
         r0.send_control(Control::default(), Plan::default()).unwrap();
         let Gathered::Stalled(stall) = world.gather_controls(0).unwrap() else { panic!("no stall") };
         assert_eq!((stall.missing.clone(), stall.lost()), (vec![1], vec![1]));
@@ -519,7 +519,7 @@ mod tests {
             };
             world.send_inputs(&inputs(0, 3)).unwrap();
             assert!(matches!(r2.next_input().unwrap(), RobotInput::Step(_)));
-            r2.broadcast(Measurement { step: 0, sender: 2, ..Default::default() }).unwrap();
+            r2.broadcast(Readings { step: 0, sender: 2, ..Default::default() }).unwrap();
             r2.send_control(Control { step: 0, robot: 2, ..Default::default() }, Plan::default()).unwrap();
             assert_eq!(world.gather_controls(0).unwrap().all().unwrap().len(), 3);
             // Robot 2 fails at step 1 before broadcasting: robots 0 and 1 wait for it until it is dropped.

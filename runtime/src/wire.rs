@@ -3,7 +3,9 @@
 //! arrives exactly as it left), a plan with only its `len` positions.
 //! Decoding checks lengths and tags and returns `None` on anything else.
 
-use swarm_common::messages::{Control, MAX_HORIZON, Measurement, Plan, RobotInput, StepInput};
+use swarm_common::messages::{
+    Control, MAX_HORIZON, MAX_OBSTACLES, ObstacleEstimate, Plan, Readings, RobotInput, Sighting, StepInput,
+};
 
 /// A message that travels as bytes.
 pub trait Wire: Sized {
@@ -60,22 +62,35 @@ fn put_f64s(out: &mut Vec<u8>, v: &[f64]) {
     }
 }
 
-impl Wire for Measurement {
+impl Wire for Readings {
     fn encode(&self, out: &mut Vec<u8>) {
         put_u64(out, self.step);
         put_u32(out, self.sender);
         put_u32(out, self.kind);
         put_f64s(out, &self.sensor_position);
-        put_f64s(out, &self.value);
+        let sightings = self.sightings();
+        put_u32(out, sightings.len() as u32);
+        for s in sightings {
+            put_u32(out, s.obstacle);
+            put_f64s(out, &s.value);
+        }
     }
     fn decode(buf: &mut &[u8]) -> Option<Self> {
-        Some(Measurement {
+        let mut r = Readings {
             step: u64_(buf)?,
             sender: u32_(buf)?,
             kind: u32_(buf)?,
             sensor_position: f64s(buf)?,
-            value: f64s(buf)?,
-        })
+            count: u32_(buf)?,
+            ..Readings::default()
+        };
+        if r.count as usize > MAX_OBSTACLES {
+            return None;
+        }
+        for s in &mut r.sightings[..r.count as usize] {
+            *s = Sighting { obstacle: u32_(buf)?, reserved: 0, value: f64s(buf)? };
+        }
+        Some(r)
     }
 }
 
@@ -86,7 +101,7 @@ impl Wire for StepInput {
         put_u32(out, self.reserved);
         put_f64s(out, &self.position);
         put_f64s(out, &self.velocity);
-        self.measurement.encode(out);
+        self.readings.encode(out);
     }
     fn decode(buf: &mut &[u8]) -> Option<Self> {
         Some(StepInput {
@@ -95,7 +110,7 @@ impl Wire for StepInput {
             reserved: u32_(buf)?,
             position: f64s(buf)?,
             velocity: f64s(buf)?,
-            measurement: Measurement::decode(buf)?,
+            readings: Readings::decode(buf)?,
         })
     }
 }
@@ -140,9 +155,16 @@ impl Wire for Control {
         put_u32(out, self.fused);
         put_u32(out, self.passing);
         put_f64s(out, &[self.solve_us, self.filter_us]);
+        let more = (self.more as usize).min(MAX_OBSTACLES - 1);
+        put_u32(out, more as u32);
+        for e in &self.estimates[..more] {
+            put_f64s(out, &e.mean);
+            put_f64s(out, &e.cov);
+            put_u32(out, e.seen);
+        }
     }
     fn decode(buf: &mut &[u8]) -> Option<Self> {
-        Some(Control {
+        let mut c = Control {
             step: u64_(buf)?,
             robot: u32_(buf)?,
             status: u32_(buf)?,
@@ -154,7 +176,16 @@ impl Wire for Control {
             passing: u32_(buf)?,
             solve_us: f64_(buf)?,
             filter_us: f64_(buf)?,
-        })
+            more: u32_(buf)?,
+            ..Control::default()
+        };
+        if c.more as usize > MAX_OBSTACLES - 1 {
+            return None;
+        }
+        for e in &mut c.estimates[..c.more as usize] {
+            *e = ObstacleEstimate { mean: f64s(buf)?, cov: f64s(buf)?, seen: u32_(buf)?, reserved: 0 };
+        }
+        Some(c)
     }
 }
 
@@ -198,16 +229,11 @@ mod tests {
 
     #[test]
     fn every_message_arrives_bit_for_bit() {
-        let m = Measurement {
-            step: 7,
-            sender: 3,
-            kind: 1,
-            sensor_position: [1.5, -0.1],
-            value: [f64::MIN_POSITIVE, 1e300],
-        };
+        let seen = |obstacle, value| swarm_common::messages::Measurement { obstacle, value, ..Default::default() };
+        let m = Readings::of(7, 3, 1, [1.5, -0.1], &[seen(0, [f64::MIN_POSITIVE, 1e300]), seen(5, [-0.0, 2.5])]);
         round_trip(m);
-        let s =
-            StepInput { step: 9, robot: 2, reserved: 0, position: [0.1, 0.2], velocity: [-3.0, 4.0], measurement: m };
+        round_trip(Readings::of(7, 3, 1, [1.5, -0.1], &[]));
+        let s = StepInput { step: 9, robot: 2, reserved: 0, position: [0.1, 0.2], velocity: [-3.0, 4.0], readings: m };
         round_trip(RobotInput::Step(s));
         round_trip(RobotInput::EndOfEpisode { step: u64::MAX });
         round_trip(RobotInput::PeerLost { step: 4, robot: 127 });
@@ -223,7 +249,11 @@ mod tests {
             passing: 4,
             solve_us: 123.456,
             filter_us: f64::EPSILON,
+            ..Control::default()
         });
+        let mut c = Control { more: 2, ..Control::default() };
+        c.estimates[1] = ObstacleEstimate { mean: [1.0, -2.0, 0.5, 0.0], cov: [4.0, 0.1, 9.0], seen: 1, reserved: 0 };
+        round_trip(c);
         let mut p = Plan { step: 3, robot: 1, len: 20, origin: [5.0, 6.0], ..Plan::default() };
         for (k, q) in p.positions.iter_mut().take(20).enumerate() {
             *q = [k as f64 * 0.1, -(k as f64)];
@@ -238,5 +268,13 @@ mod tests {
         let mut bytes = Plan::default().to_bytes();
         bytes[12..16].copy_from_slice(&(MAX_HORIZON as u32 + 1).to_le_bytes());
         assert_eq!(Plan::from_bytes(&bytes), None);
+        // A reading set or a control claiming more entries than a message holds.
+        let mut bytes = Readings::default().to_bytes();
+        bytes[32..36].copy_from_slice(&(MAX_OBSTACLES as u32 + 1).to_le_bytes());
+        assert_eq!(Readings::from_bytes(&bytes), None);
+        let mut bytes = Control::default().to_bytes();
+        let at = bytes.len() - 4;
+        bytes[at..].copy_from_slice(&(MAX_OBSTACLES as u32).to_le_bytes());
+        assert_eq!(Control::from_bytes(&bytes), None);
     }
 }

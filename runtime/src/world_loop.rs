@@ -29,7 +29,7 @@ pub fn run_reporting<L: WorldLink>(
         Err(e) => {
             let _ = link.end_episode(0);
             let summary = Recorder::new(scenario).summary(&World::new(scenario), false);
-            return WorldRun { summary, error: Some(e.into()) };
+            return WorldRun { summary, error: Some(e.into()), estimates: None };
         }
     };
     tracing::info!(robots = scenario.robot_count(), "waiting for robots");

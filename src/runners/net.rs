@@ -85,9 +85,15 @@ pub fn run_world(
             }
         }
         world.wait_for_robots_to_leave(REPORT_TIMEOUT);
-        crate::runners::report::outcome(s, run.summary, reports)
+        Outcome { estimates: run.estimates, ..crate::runners::report::outcome(s, run.summary, reports) }
     } else {
-        Outcome { summary: run.summary, particles: None, mpc_instances: Vec::new(), plans: None }
+        Outcome {
+            summary: run.summary,
+            particles: None,
+            mpc_instances: Vec::new(),
+            plans: None,
+            estimates: run.estimates,
+        }
     };
     let refused = world.refused();
     Rejections::merge(&mut outcome.summary.rejected_messages, &world.rejected());
@@ -264,5 +270,6 @@ pub fn run_local(s: &Scenario, dir: &Path, auth: bool) -> anyhow::Result<Outcome
     let summary = serde_json::from_slice(&std::fs::read(&summary_path).context("reading summary.json")?)?;
     let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();
     let plans = std::fs::read_to_string(dir.join("plans.csv")).ok();
-    Ok(Outcome { summary, particles, mpc_instances: Vec::new(), plans })
+    let estimates = std::fs::read_to_string(dir.join("estimates.csv")).ok();
+    Ok(Outcome { summary, particles, mpc_instances: Vec::new(), plans, estimates })
 }

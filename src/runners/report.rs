@@ -65,5 +65,5 @@ pub fn outcome(s: &Scenario, mut summary: Summary, mut reports: Vec<RobotReport>
     let plans = s.output.replay.then(|| merge_plan_rows(&reports.iter().map(|r| r.plans.clone()).collect::<Vec<_>>()));
     let main = reports.into_iter().find(|r| r.robot == MAIN_ROBOT);
     let (particles, mpc_instances) = main.map_or((None, Vec::new()), |m| (m.particles, m.mpc));
-    Outcome { summary, particles, mpc_instances, plans }
+    Outcome { summary, particles, mpc_instances, plans, estimates: None }
 }

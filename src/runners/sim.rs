@@ -24,6 +24,8 @@ pub struct Outcome {
     pub mpc_instances: Vec<(u64, swarm_agent::problem::ProblemJson)>,
     /// `plans.csv` contents, when the scenario records plans (`output.replay`).
     pub plans: Option<String>,
+    /// `estimates.csv` contents (runs with several obstacles).
+    pub estimates: Option<String>,
 }
 
 /// A run whose trajectory was kept in memory (tests, replay).
@@ -123,6 +125,7 @@ pub fn run_streaming_reporting(
             return Err(e);
         }
         let mut outcome = crate::runners::report::outcome(s, run.summary, reports);
+        outcome.estimates = run.estimates;
         outcome.summary.wall_s = started.elapsed().as_secs_f64();
         Ok(outcome)
     })

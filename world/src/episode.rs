@@ -14,6 +14,8 @@ pub struct WorldRun {
     pub summary: Summary,
     /// What stopped the run early.
     pub error: Option<BoxError>,
+    /// `estimates.csv` (runs with several obstacles; `None` with one).
+    pub estimates: Option<String>,
 }
 
 /// Any transport or world error, boxed so `WorldRun` does not depend on the transport type.
@@ -74,6 +76,7 @@ impl<'a> Episode<'a> {
             error = last.and_then(|()| self.trajectory.flush()).err().map(Into::into);
         }
         let complete = error.is_none();
-        WorldRun { summary: self.recorder.summary(&self.world, complete), error }
+        let estimates = self.recorder.estimates_csv().map(str::to_owned);
+        WorldRun { summary: self.recorder.summary(&self.world, complete), error, estimates }
     }
 }

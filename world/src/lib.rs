@@ -12,9 +12,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use swarm_common::Vec2;
 use swarm_common::config::Scenario;
-use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, StepInput};
+use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Readings, StepInput};
 use swarm_common::motion::{ObstacleModel, double_integrator, saturate};
-use swarm_common::rng::{Purpose, stream};
+use swarm_common::rng::{Purpose, per_obstacle, stream};
 use swarm_common::sensor::SensorModel;
 
 /// Errors in driving the world.
@@ -49,13 +49,16 @@ pub struct World {
     a_max: f64,
     step: u64,
     robots: Vec<RobotTruth>,
-    obstacle: RobotTruth,
-    /// The obstacle's true motion.
-    obstacle_model: ObstacleModel,
+    /// The moving obstacles, by id.
+    obstacles: Vec<RobotTruth>,
+    /// Each obstacle's true motion.
+    obstacle_models: Vec<ObstacleModel>,
     /// Each robot's sensor, by robot id.
     sensors: Vec<SensorModel>,
-    sensor_rngs: Vec<ChaCha8Rng>,
-    obstacle_rng: ChaCha8Rng,
+    /// `sensor_rngs[robot][obstacle]`: one noise stream per robot and obstacle, so adding an
+    /// obstacle never shifts the readings of another.
+    sensor_rngs: Vec<Vec<ChaCha8Rng>>,
+    obstacle_rngs: Vec<ChaCha8Rng>,
     /// Times a commanded acceleration or a resulting speed was clipped.
     pub saturations: u64,
     /// Robots dropped from the swarm (by id): they stop where they are.
@@ -68,17 +71,27 @@ impl World {
         let v = |a: [f64; 2]| Vec2::new(a[0], a[1]);
         let mut robots = vec![RobotTruth { position: v(s.main.start), velocity: v(s.main.velocity) }];
         robots.extend(s.observers.iter().map(|o| RobotTruth { position: v(o.start), velocity: v(o.velocity) }));
+        let obstacles = s.obstacle_list();
         World {
             dt: s.dt,
             v_max: s.mpc.v_max,
             a_max: s.mpc.a_max,
             step: 0,
-            sensor_rngs: (0..robots.len()).map(|i| stream(s.seed, Purpose::SensorNoise, i as u64)).collect(),
+            sensor_rngs: (0..robots.len() as u64)
+                .map(|i| {
+                    (0..obstacles.len() as u64)
+                        .map(|j| stream(s.seed, Purpose::SensorNoise, per_obstacle(i, j)))
+                        .collect()
+                })
+                .collect(),
             robots,
-            obstacle: RobotTruth { position: v(s.obstacle.position), velocity: v(s.obstacle.velocity) },
-            obstacle_model: ObstacleModel { accel_std: s.obstacle.accel_noise },
+            obstacle_models: obstacles.iter().map(|o| ObstacleModel { accel_std: o.accel_noise }).collect(),
+            obstacle_rngs: (0..obstacles.len() as u64).map(|j| stream(s.seed, Purpose::ObstacleMotion, j)).collect(),
+            obstacles: obstacles
+                .iter()
+                .map(|o| RobotTruth { position: v(o.position), velocity: v(o.velocity) })
+                .collect(),
             sensors: s.sensors(),
-            obstacle_rng: stream(s.seed, Purpose::ObstacleMotion, 0),
             saturations: 0,
             lost: vec![false; 1 + s.observers.len()],
         }
@@ -94,9 +107,14 @@ impl World {
         &self.robots
     }
 
-    /// True obstacle state.
+    /// True state of obstacle 0.
     pub fn obstacle(&self) -> RobotTruth {
-        self.obstacle
+        self.obstacles[0]
+    }
+
+    /// True obstacle states (index = obstacle id).
+    pub fn obstacles(&self) -> &[RobotTruth] {
+        &self.obstacles
     }
 
     /// Drops `robot` from the swarm: from now on it stands still where it is,
@@ -118,28 +136,39 @@ impl World {
     /// one robot never shifts another's stream.
     pub fn step_inputs(&mut self) -> Vec<StepInput> {
         let step = self.step;
-        let target = self.obstacle.position;
+        let obstacles = &self.obstacles;
         self.robots
             .iter()
             .zip(self.sensor_rngs.iter_mut())
             .zip(&self.sensors)
             .enumerate()
-            .map(|(i, ((r, rng), sensor))| {
-                let a: f64 = rng.sample(StandardNormal);
-                let b: f64 = rng.sample(StandardNormal);
+            .map(|(i, ((r, rngs), sensor))| {
+                let at = [r.position.x, r.position.y];
+                let seen: Vec<Measurement> = obstacles
+                    .iter()
+                    .zip(rngs.iter_mut())
+                    .enumerate()
+                    .map(|(j, (o, rng))| {
+                        let a: f64 = rng.sample(StandardNormal);
+                        let b: f64 = rng.sample(StandardNormal);
+                        Measurement {
+                            step,
+                            sender: i as u32,
+                            kind: sensor.kind.code(),
+                            sensor_position: at,
+                            value: sensor.sample(r.position, o.position, a, b),
+                            obstacle: j as u32,
+                            reserved: 0,
+                        }
+                    })
+                    .collect();
                 StepInput {
                     step,
                     robot: i as u32,
                     reserved: 0,
-                    position: [r.position.x, r.position.y],
+                    position: at,
                     velocity: [r.velocity.x, r.velocity.y],
-                    measurement: Measurement {
-                        step,
-                        sender: i as u32,
-                        kind: sensor.kind.code(),
-                        sensor_position: [r.position.x, r.position.y],
-                        value: sensor.sample(r.position, target, a, b),
-                    },
+                    readings: Readings::of(step, i as u32, sensor.kind.code(), at, &seen),
                 }
             })
             .filter(|i| !self.lost[i.robot as usize])
@@ -168,10 +197,14 @@ impl World {
             self.saturations += u64::from(clipped_u) + u64::from(clipped_v);
             *r = RobotTruth { position: p, velocity: v };
         }
-        let noise = [self.obstacle_rng.sample(StandardNormal), self.obstacle_rng.sample(StandardNormal)];
-        let (p, v) = (self.obstacle.position, self.obstacle.velocity);
-        let o = self.obstacle_model.propagate(&[p.x, p.y, v.x, v.y], noise, self.dt);
-        self.obstacle = RobotTruth { position: Vec2::new(o[0], o[1]), velocity: Vec2::new(o[2], o[3]) };
+        for ((obstacle, model), rng) in
+            self.obstacles.iter_mut().zip(&self.obstacle_models).zip(&mut self.obstacle_rngs)
+        {
+            let noise = [rng.sample(StandardNormal), rng.sample(StandardNormal)];
+            let (p, v) = (obstacle.position, obstacle.velocity);
+            let o = model.propagate(&[p.x, p.y, v.x, v.y], noise, self.dt);
+            *obstacle = RobotTruth { position: Vec2::new(o[0], o[1]), velocity: Vec2::new(o[2], o[3]) };
+        }
         self.step += 1;
         Ok(())
     }
@@ -183,9 +216,15 @@ impl World {
         (self.robots[MAIN_ROBOT as usize].position - goal).norm() <= s.goal_tolerance || self.step >= s.max_steps
     }
 
-    /// Distance from the main robot to the obstacle, m.
+    /// Distance from the main robot to the nearest obstacle, m.
     pub fn main_distance(&self) -> f64 {
-        (self.robots[MAIN_ROBOT as usize].position - self.obstacle.position).norm()
+        self.main_distances().fold(f64::INFINITY, f64::min)
+    }
+
+    /// Distance from the main robot to each obstacle, m (by obstacle id).
+    pub fn main_distances(&self) -> impl Iterator<Item = f64> + '_ {
+        let me = self.robots[MAIN_ROBOT as usize].position;
+        self.obstacles.iter().map(move |o| (me - o.position).norm())
     }
 }
 
@@ -235,7 +274,7 @@ mod tests {
         assert_eq!(a, b);
         s.seed = 1;
         let c = World::new(&s).step_inputs();
-        assert_ne!(a[0].measurement.value, c[0].measurement.value);
+        assert_ne!(a[0].readings.sightings[0].value, c[0].readings.sightings[0].value);
         // Removing the observer leaves the main robot's noise unchanged.
         s.seed = 0;
         s.observers.clear();

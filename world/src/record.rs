@@ -6,10 +6,11 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use swarm_common::Vec2;
 use swarm_common::config::Scenario;
-use swarm_common::messages::{Control, MAIN_ROBOT, Plan, status};
+use swarm_common::messages::{Control, MAIN_ROBOT, ObstacleEstimate, Plan, status};
 
-/// Header of `trajectory.csv`. One row per step per entity: the obstacle's
-/// truth, then each robot's truth, control and obstacle estimate.
+/// Header of `trajectory.csv`. One row per step per entity: each obstacle's
+/// truth (entity `obstacle`, or `obstacle0`, `obstacle1`, ... when there are
+/// several), then each robot's truth, control and estimate of obstacle 0.
 pub const TRAJECTORY_HEADER: &str =
     "step,time_s,entity,px,py,vx,vy,ux,uy,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy,status,fused,passing\n";
 
@@ -232,10 +233,39 @@ pub struct Summary {
     /// absent when nothing was rejected.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub rejected_messages: BTreeMap<String, BTreeMap<String, u64>>,
+    /// With several obstacles: the main robot against each. `min_distance_m`,
+    /// `margin_violated` and the estimation figures above are then over all
+    /// of them (the nearest; any; every obstacle-step pooled).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub obstacles: Vec<ObstacleSummary>,
     /// False when the run was cut short by a failure.
     pub complete: bool,
     /// Wall time of the whole run, s (timing: may differ between runs).
     pub wall_s: f64,
+}
+
+/// Header of `estimates.csv` (runs with several obstacles): each robot's
+/// estimate of each obstacle it has seen, per step (m, m/s, m^2).
+pub const ESTIMATES_HEADER: &str = "step,robot,obstacle,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy\n";
+
+/// The main robot against one obstacle (`summary.json` `obstacles`, with several).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObstacleSummary {
+    /// Obstacle id.
+    pub obstacle: u32,
+    /// Its safety distance D, m.
+    pub safe_distance_m: f64,
+    /// Smallest true main-robot-to-obstacle distance, m.
+    #[serde(deserialize_with = "number_or_null")]
+    pub min_distance_m: f64,
+    /// Whether `min_distance_m` < D.
+    pub margin_violated: bool,
+    /// RMS error of the main robot's position estimate of it, over the steps it had one, m.
+    #[serde(deserialize_with = "number_or_null")]
+    pub estimation_rmse_m: f64,
+    /// Mean NEES of that estimate (2 when consistent).
+    #[serde(deserialize_with = "number_or_null")]
+    pub estimation_nees: f64,
 }
 
 /// A robot dropped from the swarm.
@@ -257,11 +287,16 @@ pub struct Recorder {
     dt: f64,
     goal: Vec2,
     goal_tolerance: f64,
-    safe_distance: f64,
+    /// Safety distance D from each obstacle, m.
+    safe_distances: Vec<f64>,
     robots: usize,
     steps: u64,
     path_length: f64,
     min_distance: f64,
+    /// Per obstacle: smallest distance (m), squared errors, their count, NEES sum and count.
+    per_obstacle: Vec<ObstacleRecord>,
+    /// `estimates.csv` rows so far (several obstacles only).
+    estimates: Option<String>,
     sq_err: f64,
     n_err: u64,
     /// Of the steps since the main robot first fused a peer's reading (or from the start
@@ -329,11 +364,13 @@ impl Recorder {
             dt: s.dt,
             goal: Vec2::new(s.main.goal[0], s.main.goal[1]),
             goal_tolerance: s.goal_tolerance,
-            safe_distance: s.mpc.safe_distance,
+            safe_distances: (0..s.obstacle_list().len()).map(|j| s.safe_distance_of(j)).collect(),
             robots: s.robot_count(),
             steps: 0,
             path_length: 0.0,
             min_distance: f64::INFINITY,
+            per_obstacle: vec![ObstacleRecord::default(); s.obstacle_list().len()],
+            estimates: (s.obstacle_list().len() > 1).then(|| ESTIMATES_HEADER.to_string()),
             sq_err: 0.0,
             n_err: 0,
             sq_err_settled: 0.0,
@@ -360,8 +397,11 @@ impl Recorder {
     /// (after [`TRAJECTORY_HEADER`]), so a long run never holds its trajectory in memory.
     pub fn observe(&mut self, world: &World, controls: Option<&[Control]>, csv: &mut dyn Write) -> std::io::Result<()> {
         let step = world.step();
-        let obs = world.obstacle();
-        push_row(csv, step, self.dt, "obstacle", obs.position, obs.velocity, None)?;
+        let obstacles = world.obstacles();
+        for (j, o) in obstacles.iter().enumerate() {
+            let name = if obstacles.len() == 1 { "obstacle".to_string() } else { format!("obstacle{j}") };
+            push_row(csv, step, self.dt, &name, o.position, o.velocity, None)?;
+        }
         for (i, r) in world.robots().iter().enumerate() {
             let c = controls.and_then(|cs| cs.iter().find(|c| c.robot as usize == i));
             push_row(csv, step, self.dt, &format!("robot{i}"), r.position, r.velocity, c)?;
@@ -372,28 +412,53 @@ impl Recorder {
         }
         self.last_main = Some(main);
         self.min_distance = self.min_distance.min(world.main_distance());
+        for (r, d) in self.per_obstacle.iter_mut().zip(world.main_distances()) {
+            r.min_distance = r.min_distance.min(d);
+        }
         if let Some(cs) = controls {
             self.steps += 1;
             for c in cs {
                 self.filter_us.push(c.filter_us);
+                let reported = std::iter::once(ObstacleEstimate {
+                    mean: c.estimate_mean,
+                    cov: c.estimate_cov,
+                    seen: 1,
+                    reserved: 0,
+                })
+                .chain(c.estimates.iter().take(c.more as usize).copied());
+                let estimates: Vec<ObstacleEstimate> = reported.take(obstacles.len()).collect();
+                if let Some(rows) = &mut self.estimates {
+                    for (j, e) in estimates.iter().enumerate().filter(|(_, e)| e.seen != 0) {
+                        let (m, k) = (e.mean, e.cov);
+                        rows.push_str(&format!(
+                            "{step},{},{j},{},{},{},{},{},{},{}\n",
+                            c.robot, m[0], m[1], m[2], m[3], k[0], k[1], k[2]
+                        ));
+                    }
+                }
                 if c.robot == MAIN_ROBOT {
-                    let e = Vec2::new(c.estimate_mean[0], c.estimate_mean[1]);
-                    let d = e - obs.position;
-                    self.sq_err += d.norm_squared();
-                    self.n_err += 1;
                     // Its own reading is one of `fused`: a second is a peer's.
                     self.settled |= c.fused >= 2;
-                    if self.settled {
-                        self.sq_err_settled += d.norm_squared();
-                        self.n_err_settled += 1;
-                    }
-                    let [a, b, cc] = c.estimate_cov;
-                    let det = a * cc - b * b;
-                    if det > 0.0 {
-                        let nees = (cc * d.x * d.x - 2.0 * b * d.x * d.y + a * d.y * d.y) / det;
-                        self.nees_sum += nees;
-                        self.n_nees += 1;
-                        self.n_outside_2sigma += u64::from(nees > 4.0);
+                    for (j, e) in estimates.iter().enumerate().filter(|(_, e)| e.seen != 0) {
+                        let d = Vec2::new(e.mean[0], e.mean[1]) - obstacles[j].position;
+                        self.sq_err += d.norm_squared();
+                        self.n_err += 1;
+                        self.per_obstacle[j].sq_err += d.norm_squared();
+                        self.per_obstacle[j].n_err += 1;
+                        if self.settled {
+                            self.sq_err_settled += d.norm_squared();
+                            self.n_err_settled += 1;
+                        }
+                        let [a, b, cc] = e.cov;
+                        let det = a * cc - b * b;
+                        if det > 0.0 {
+                            let nees = (cc * d.x * d.x - 2.0 * b * d.x * d.y + a * d.y * d.y) / det;
+                            self.nees_sum += nees;
+                            self.n_nees += 1;
+                            self.n_outside_2sigma += u64::from(nees > 4.0);
+                            self.per_obstacle[j].nees_sum += nees;
+                            self.per_obstacle[j].n_nees += 1;
+                        }
                     }
                     self.mpc_us.push(c.solve_us);
                     match c.status {
@@ -440,7 +505,7 @@ impl Recorder {
             time_to_goal_s: self.reached.map(|s| s as f64 * self.dt),
             path_length_m: self.path_length,
             min_distance_m: self.min_distance,
-            margin_violated: self.min_distance < self.safe_distance,
+            margin_violated: self.per_obstacle.iter().zip(&self.safe_distances).any(|(r, d)| r.min_distance < *d),
             estimation_rmse_m: rms(self.sq_err, self.n_err),
             estimation_rmse_settled_m: rms(self.sq_err_settled, self.n_err_settled),
             estimation_nees: if self.n_nees > 0 { self.nees_sum / self.n_nees as f64 } else { f64::NAN },
@@ -465,9 +530,49 @@ impl Recorder {
                 lost
             },
             rejected_messages: BTreeMap::new(),
+            obstacles: if self.per_obstacle.len() > 1 {
+                self.per_obstacle
+                    .iter()
+                    .zip(&self.safe_distances)
+                    .enumerate()
+                    .map(|(j, (r, &d))| ObstacleSummary {
+                        obstacle: j as u32,
+                        safe_distance_m: d,
+                        min_distance_m: r.min_distance,
+                        margin_violated: r.min_distance < d,
+                        estimation_rmse_m: rms(r.sq_err, r.n_err),
+                        estimation_nees: if r.n_nees > 0 { r.nees_sum / r.n_nees as f64 } else { f64::NAN },
+                    })
+                    .collect()
+            } else {
+                Vec::new()
+            },
             complete,
             wall_s: 0.0,
         }
+    }
+}
+
+/// One obstacle's running figures in a [`Recorder`].
+#[derive(Debug, Clone)]
+struct ObstacleRecord {
+    min_distance: f64,
+    sq_err: f64,
+    n_err: u64,
+    nees_sum: f64,
+    n_nees: u64,
+}
+
+impl Default for ObstacleRecord {
+    fn default() -> Self {
+        ObstacleRecord { min_distance: f64::INFINITY, sq_err: 0.0, n_err: 0, nees_sum: 0.0, n_nees: 0 }
+    }
+}
+
+impl Recorder {
+    /// `estimates.csv` so far, with its header (runs with several obstacles; `None` with one).
+    pub fn estimates_csv(&self) -> Option<&str> {
+        self.estimates.as_deref()
     }
 }
 

@@ -68,15 +68,29 @@ pub struct ObstacleCollision<'a> {
 }
 
 impl<'a> ObstacleCollision<'a> {
-    /// The collision constraint of `prob` with its obstacle.
+    /// The collision constraint of `prob` with its (passing-class) obstacle.
     pub fn of(prob: &'a MpcProblem) -> Self {
-        let (alpha, chance_z) = match prob.margin {
+        let (alpha, chance_z) = Self::margin(prob);
+        ObstacleCollision { obstacle: &prob.obstacle, safe_distance: prob.safe_distance, alpha, chance_z }
+    }
+
+    /// The collision constraint of `prob` with `prob.others[i]`.
+    pub fn of_other(prob: &'a MpcProblem, i: usize) -> Self {
+        let (alpha, chance_z) = Self::margin(prob);
+        let o = &prob.others[i];
+        ObstacleCollision { obstacle: &o.forecast, safe_distance: o.safe_distance, alpha, chance_z }
+    }
+
+    /// alpha, and the chance margin's quantile: the risk is split evenly over
+    /// the N steps and the K obstacles (Boole), `z = Phi^-1(1 - risk / (N K))`.
+    fn margin(prob: &MpcProblem) -> (f64, Option<f64>) {
+        match prob.margin {
             Margin::Sigma { alpha } => (alpha, None),
             Margin::Chance { risk } => {
-                (0.0, Some(swarm_common::stats::normal_quantile(1.0 - risk / prob.horizon().max(1) as f64)))
+                let shares = (prob.horizon() * prob.obstacle_count()).max(1);
+                (0.0, Some(swarm_common::stats::normal_quantile(1.0 - risk / shares as f64)))
             }
-        };
-        ObstacleCollision { obstacle: &prob.obstacle, safe_distance: prob.safe_distance, alpha, chance_z }
+        }
     }
 
     /// The line from step k's forecast mean to `p`: `d`, `r = |d|` (m), the

@@ -61,8 +61,21 @@ pub struct MpcProblem {
     pub position: Vec2,
     /// Current velocity, m/s.
     pub velocity: Vec2,
-    /// Obstacle forecast for k = 1..N; its length is the horizon N.
+    /// Obstacle forecast for k = 1..N; its length is the horizon N. With
+    /// several obstacles, the one the passing-class search works on.
     pub obstacle: Vec<ObstaclePrediction>,
+    /// Every further obstacle, each with its forecast (k = 1..N) and its own D:
+    /// a collision constraint each, keeping the passing side its start gives it.
+    pub others: Vec<OtherObstacle>,
+}
+
+/// An obstacle of [`MpcProblem::others`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct OtherObstacle {
+    /// Safety distance D from it, m.
+    pub safe_distance: f64,
+    /// Forecast for k = 1..N.
+    pub forecast: Vec<ObstaclePrediction>,
 }
 
 impl MpcProblem {
@@ -76,10 +89,17 @@ impl MpcProblem {
         rollout_from(self.position, self.velocity, u, self.dt)
     }
 
-    /// The per-step constraints on the planned positions: for now the
-    /// collision constraint with the one obstacle.
+    /// The per-step constraints on the planned positions: the collision
+    /// constraint with each obstacle, `obstacle`'s first.
     pub fn stage_constraints(&self) -> Vec<Box<dyn StageConstraint + '_>> {
-        vec![Box::new(ObstacleCollision::of(self))]
+        let mut cs: Vec<Box<dyn StageConstraint + '_>> = vec![Box::new(ObstacleCollision::of(self))];
+        cs.extend((0..self.others.len()).map(|i| Box::new(ObstacleCollision::of_other(self, i)) as Box<_>));
+        cs
+    }
+
+    /// Obstacles in the instance (`obstacle` and `others`).
+    pub fn obstacle_count(&self) -> usize {
+        1 + self.others.len()
     }
 
     /// Largest violation of any constraint in problem units (each stage

@@ -24,6 +24,7 @@ pub(super) fn problem(alpha: f64, obstacle_at: Vec2, obstacle_v: Vec2, cov: f64)
                 cov: Mat2::identity() * (cov + 0.5 * k as f64),
             })
             .collect(),
+        others: Vec::new(),
     }
 }
 

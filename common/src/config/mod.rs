@@ -4,7 +4,7 @@
 //! checks ranges and names the offending field by its dotted path.
 
 pub use crate::comm::{Comm, JitterKind, LateFusion, LinkOverride, LinkParams};
-use crate::messages::{MAX_HORIZON, MAX_ROBOTS};
+use crate::messages::{MAX_HORIZON, MAX_OBSTACLES, MAX_ROBOTS};
 use crate::sensor::{SensorKind, SensorModel};
 use serde::{Deserialize, Serialize};
 
@@ -83,8 +83,12 @@ pub struct Scenario {
     /// scenario lists them one by one).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub swarm: Option<SwarmLayout>,
-    /// The moving obstacle (ground truth).
+    /// The moving obstacle (ground truth) of a one-obstacle scenario.
+    /// With `[[obstacles]]` given it is their first (set on load).
     pub obstacle: Obstacle,
+    /// Several moving obstacles (ids 0, 1, ...); empty: the one `obstacle`.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub obstacles: Vec<Obstacle>,
     /// The sensor every robot carries.
     pub sensor: Sensor,
     /// Every robot's particle filter.
@@ -113,6 +117,7 @@ impl Default for Scenario {
             observers: Vec::new(),
             swarm: None,
             obstacle: Obstacle::default(),
+            obstacles: Vec::new(),
             sensor: Sensor::default(),
             filter: Filter::default(),
             mpc: Mpc::default(),
@@ -219,6 +224,7 @@ impl Scenario {
     /// removes the section, so the resolved scenario lists every robot. Call
     /// after a [`Scenario::validate`] that passed (it checks the section).
     pub fn expand_swarm(&mut self) {
+        self.resolve_obstacles();
         if let Some(sw) = self.swarm.take() {
             let sensor = sw.sensor.clone();
             self.observers.extend(sw.positions().into_iter().map(|start| Observer {
@@ -229,9 +235,26 @@ impl Scenario {
         }
     }
 
+    /// With `[[obstacles]]` given, makes `obstacle` their first, so the two never disagree.
+    pub fn resolve_obstacles(&mut self) {
+        if let Some(first) = self.obstacles.first() {
+            self.obstacle = first.clone();
+        }
+    }
+
     /// Robots once the `[swarm]` section is expanded (what ids may name).
     fn robots_with_swarm(&self) -> usize {
         self.robot_count() + self.swarm.as_ref().map_or(0, |sw| sw.observers.min(MAX_ROBOTS))
+    }
+
+    /// The moving obstacles by id: `[[obstacles]]`, or the one `[obstacle]`.
+    pub fn obstacle_list(&self) -> &[Obstacle] {
+        if self.obstacles.is_empty() { std::slice::from_ref(&self.obstacle) } else { &self.obstacles }
+    }
+
+    /// Safety distance D from obstacle `id`, m: its own, else `mpc.safe_distance`.
+    pub fn safe_distance_of(&self, id: usize) -> f64 {
+        self.obstacle_list().get(id).and_then(|o| o.safe_distance).unwrap_or(self.mpc.safe_distance)
     }
 
     /// Number of robots (main plus observers).
@@ -345,9 +368,22 @@ impl Scenario {
             c.point(&format!("observers[{i}].start"), o.start);
             c.point(&format!("observers[{i}].velocity"), o.velocity);
         }
-        c.point("obstacle.position", self.obstacle.position);
-        c.point("obstacle.velocity", self.obstacle.velocity);
-        c.non_negative("obstacle.accel_noise", self.obstacle.accel_noise);
+        if self.obstacles.len() > MAX_OBSTACLES {
+            c.0.push(format!(
+                "obstacles: {} obstacles given; a run holds at most {MAX_OBSTACLES}",
+                self.obstacles.len()
+            ));
+        }
+        let listed = !self.obstacles.is_empty();
+        for (i, o) in self.obstacle_list().iter().enumerate() {
+            let at = if listed { format!("obstacles[{i}]") } else { "obstacle".to_string() };
+            c.point(&format!("{at}.position"), o.position);
+            c.point(&format!("{at}.velocity"), o.velocity);
+            c.non_negative(&format!("{at}.accel_noise"), o.accel_noise);
+            if let Some(d) = o.safe_distance {
+                c.real(&format!("{at}.safe_distance"), d, Mpc::SAFE_DISTANCE);
+            }
+        }
         c.positive("sensor.sigma_d", self.sensor.sigma_d);
         c.positive("sensor.sigma_b", self.sensor.sigma_b);
         let overrides = std::iter::once(("main.sensor".to_string(), &self.main.sensor))

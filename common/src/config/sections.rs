@@ -274,6 +274,9 @@ pub struct Obstacle {
     pub velocity: [f64; 2],
     /// Standard deviation of the white acceleration noise, m/s^2.
     pub accel_noise: f64,
+    /// Safety distance D kept from this obstacle, m (default `mpc.safe_distance`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub safe_distance: Option<f64>,
 }
 
 /// Sensor noise (Table 2).
@@ -427,7 +430,7 @@ impl Default for Observer {
 
 impl Default for Obstacle {
     fn default() -> Self {
-        Obstacle { position: [75.0, -20.0], velocity: [0.0, 8.0], accel_noise: 0.5 }
+        Obstacle { position: [75.0, -20.0], velocity: [0.0, 8.0], accel_noise: 0.5, safe_distance: None }
     }
 }
 

@@ -7,8 +7,8 @@
 //! | service | pattern | publishers -> subscribers |
 //! |---|---|---|
 //! | `swarm/input/<id>` | pub-sub [`RobotInput`] | world -> robot `id` |
-//! | `swarm/measurement` | pub-sub [`Measurement`] | every robot -> world |
-//! | `swarm/measurements` | pub-sub `[Measurement]` with a [`MeasurementSet`] header | world -> every robot: the step's broadcasts, one zero-copy sample |
+//! | `swarm/measurement` | pub-sub [`Readings`] | every robot -> world |
+//! | `swarm/measurements` | pub-sub `[Readings]` with a [`MeasurementSet`] header | world -> every robot: the step's broadcasts, one zero-copy sample |
 //! | `swarm/control` | pub-sub [`Control`] | every robot -> world |
 //! | `swarm/plan` | pub-sub [`Plan`] | every robot -> the peers that plan jointly |
 //! | `swarm/wake/robots`, `swarm/wake/world` | event | "something was published for you" |
@@ -35,7 +35,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
-use swarm_common::messages::{Control, Measurement, MeasurementSet, Plan, RobotInput, StepInput};
+use swarm_common::messages::{Control, MeasurementSet, Plan, Readings, RobotInput, StepInput};
 
 mod lockstep;
 mod runs;
@@ -191,12 +191,12 @@ fn pubsub<T: std::fmt::Debug + ZeroCopySend + Copy + 'static>(
 
 /// The service of the steps' measurement sets (`swarm/measurements`): slices of
 /// at most one measurement per robot.
-type SetService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [Measurement], MeasurementSet>;
+type SetService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [Readings], MeasurementSet>;
 
 fn measurement_sets(node: &Node<Svc>, cap: Capacity) -> Result<SetService, IpcError> {
     open_service(node, "swarm/measurements", |b| {
         with_capacities(
-            b.publish_subscribe::<[Measurement]>().user_header::<MeasurementSet>(),
+            b.publish_subscribe::<[Readings]>().user_header::<MeasurementSet>(),
             cap,
             cap.measurement_sets(),
         )
@@ -221,15 +221,15 @@ pub struct WorldPorts {
     controls: Subscriber<Svc, Control, ()>,
     /// The robots' broadcasts, forwarded to every robot once all are out;
     /// in a stall they tell who went silent.
-    measurements: Subscriber<Svc, Measurement, ()>,
+    measurements: Subscriber<Svc, Readings, ()>,
     /// Forwards each step's broadcasts to every robot.
-    sets: Publisher<Svc, [Measurement], MeasurementSet>,
+    sets: Publisher<Svc, [Readings], MeasurementSet>,
     /// The step whose broadcasts are being collected.
     collecting: u64,
     /// Its broadcasts so far, by sender (live robots, and those dropped at it).
-    received: BTreeMap<u32, Measurement>,
+    received: BTreeMap<u32, Readings>,
     /// Broadcasts of later steps, read while collecting an earlier one.
-    early: Vec<Measurement>,
+    early: Vec<Readings>,
     /// The last step whose set was forwarded.
     forwarded: Option<u64>,
     wake_robots: Notifier<Svc>,
@@ -245,9 +245,9 @@ pub struct RobotPorts {
     _node: Node<Svc>,
     id: u32,
     input: Subscriber<Svc, RobotInput, ()>,
-    meas_pub: Publisher<Svc, Measurement, ()>,
+    meas_pub: Publisher<Svc, Readings, ()>,
     /// The steps' measurement sets, forwarded by the world.
-    sets: Subscriber<Svc, [Measurement], MeasurementSet>,
+    sets: Subscriber<Svc, [Readings], MeasurementSet>,
     control: Publisher<Svc, Control, ()>,
     plan: Publisher<Svc, Plan, ()>,
     /// The peers' plans, for a robot that plans jointly (no connections otherwise).
@@ -289,7 +289,7 @@ impl WorldPorts {
             .subscriber_builder()
             .create()
             .map_err(ice("control subscriber"))?;
-        let measurements = pubsub::<Measurement>(&node, "swarm/measurement", cap, cap.measurement())?
+        let measurements = pubsub::<Readings>(&node, "swarm/measurement", cap, cap.measurement())?
             .subscriber_builder()
             .create()
             .map_err(ice("measurement subscriber"))?;
@@ -406,7 +406,7 @@ impl WorldPorts {
                 return Ok(true);
             }
             if self.robots.iter().all(|r| self.received.contains_key(r)) {
-                let set: Vec<Measurement> = self.received.values().copied().collect();
+                let set: Vec<Readings> = self.received.values().copied().collect();
                 let mut sample = self.sets.loan_slice_uninit(set.len()).map_err(ice("loan measurement set"))?;
                 *sample.user_header_mut() = MeasurementSet { step };
                 sample.write_from_fn(|i| set[i]).send().map_err(ice("send measurement set"))?;
@@ -525,7 +525,7 @@ impl RobotPorts {
             .subscriber_builder()
             .create()
             .map_err(ice("input subscriber"))?;
-        let meas_pub = pubsub::<Measurement>(&node, "swarm/measurement", cap, cap.measurement())?
+        let meas_pub = pubsub::<Readings>(&node, "swarm/measurement", cap, cap.measurement())?
             .publisher_builder()
             .create()
             .map_err(ice("measurement publisher"))?;
@@ -619,7 +619,7 @@ impl RobotPorts {
     /// world, which forwards the step's set once every live robot's is out
     /// ([`WorldPorts::gather_controls`]): a step costs O(N) wake-ups, not one
     /// per robot per broadcast.
-    pub fn broadcast(&mut self, m: Measurement) -> Result<(), IpcError> {
+    pub fn broadcast(&mut self, m: Readings) -> Result<(), IpcError> {
         self.meas_pub.send_copy(m).map_err(ice("send measurement"))?;
         self.wake_world.notify().map_err(ice("notify world"))?;
         Ok(())
@@ -629,7 +629,7 @@ impl RobotPorts {
     /// the world forwards them: those of every live peer, and of a peer the
     /// world drops at this step if it came (it was broadcast before the peer
     /// was lost, as in one process).
-    pub fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, IpcError> {
+    pub fn gather_measurements(&mut self, step: u64) -> Result<Vec<Readings>, IpcError> {
         // Alone (from the start, or every peer lost before this step): nothing to wait for.
         if self.peers.is_empty() {
             return Ok(Vec::new());
@@ -714,10 +714,10 @@ impl crate::link::RobotLink for RobotPorts {
     fn next_input(&mut self) -> Result<RobotInput, IpcError> {
         RobotPorts::next_input(self)
     }
-    fn broadcast(&mut self, m: Measurement) -> Result<(), IpcError> {
+    fn broadcast(&mut self, m: Readings) -> Result<(), IpcError> {
         RobotPorts::broadcast(self, m)
     }
-    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, IpcError> {
+    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Readings>, IpcError> {
         RobotPorts::gather_measurements(self, step)
     }
     fn send_control(&mut self, c: Control, p: Plan) -> Result<(), IpcError> {
@@ -747,7 +747,7 @@ mod tests {
                         if silent.is_some_and(|(s, from)| s == id && input.step >= from) {
                             return;
                         }
-                        p.broadcast(Measurement { step: input.step, sender: id, ..Default::default() }).unwrap();
+                        p.broadcast(Readings { step: input.step, sender: id, ..Default::default() }).unwrap();
                         let peers = p.gather_measurements(input.step).unwrap();
                         if silent.is_none() {
                             assert_eq!(peers.len(), n - 1);

@@ -10,7 +10,7 @@
 //! | `swarm/<key>/alive/<id>` | liveliness token | held by robot `id` while its process lives: its loss is seen at once |
 //! | `swarm/<key>/group/<id>` | query (world's queryable) | robot `id`, after its hello, asks for the run's secret (its readings and plans are sealed with it) |
 //! | `swarm/<key>/input/<id>` | pub-sub | world -> robot `id`: [`RobotInput`] |
-//! | `swarm/<key>/meas/<id>` | pub-sub | robot `id` -> every robot: its [`Measurement`] |
+//! | `swarm/<key>/meas/<id>` | pub-sub | robot `id` -> every robot: its [`Readings`] |
 //! | `swarm/<key>/plan/<id>` | pub-sub | robot `id` -> every robot: its [`Plan`] |
 //! | `swarm/<key>/control/<id>` | pub-sub | robot `id` -> world: its [`Control`] (a hello first) |
 //! | `swarm/<key>/report/<id>` | query (world's queryable) | robot `id`'s end-of-episode report, acknowledged |
@@ -32,7 +32,7 @@ use std::collections::BTreeMap;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use swarm_common::messages::{Control, HELLO_STEP, Measurement, Plan, RobotInput, StepInput};
+use swarm_common::messages::{Control, HELLO_STEP, Plan, Readings, RobotInput, StepInput};
 use zenoh::qos::CongestionControl;
 use zenoh::query::{ConsolidationMode, QueryTarget};
 use zenoh::sample::SampleKind;

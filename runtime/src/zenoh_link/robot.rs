@@ -8,7 +8,7 @@ pub(super) enum RobotEvent {
     /// Bytes on its `input/<id>` key.
     Input(Vec<u8>),
     /// Bytes on `meas/<id>` (a peer's reading).
-    Measurement(u32, Vec<u8>),
+    Readings(u32, Vec<u8>),
     /// Bytes on `plan/<id>` (a peer's plan).
     Plan(u32, Vec<u8>),
     /// The world's liveliness token went away: its process or host is gone.
@@ -44,7 +44,7 @@ pub struct ZenohRobot {
     peer_openers: BTreeMap<(u32, bool), Opener>,
     rejections: Rejections,
     inputs: std::collections::VecDeque<RobotInput>,
-    measurements: Vec<Measurement>,
+    measurements: Vec<Readings>,
     plans: Vec<Plan>,
     /// Live peers (not this robot), and the step from which each lost one is ignored.
     peers: Vec<u32>,
@@ -89,7 +89,7 @@ impl ZenohRobot {
                         (0, _) => RobotEvent::Input(b),
                         // Its own, heard back: not a peer's.
                         (_, Some(f)) if f == id => return,
-                        (1, Some(f)) => RobotEvent::Measurement(f, b),
+                        (1, Some(f)) => RobotEvent::Readings(f, b),
                         (_, Some(f)) => RobotEvent::Plan(f, b),
                         (_, None) => return,
                     });
@@ -230,10 +230,8 @@ impl ZenohRobot {
                     Err(why) => self.rejections.note(&format!("input/{}", self.id), why),
                 }
             }
-            RobotEvent::Measurement(from, b) => {
-                match self
-                    .open_peer("meas", from, &b)
-                    .and_then(|m| Measurement::from_bytes(&m).ok_or(Rejected::Malformed))
+            RobotEvent::Readings(from, b) => {
+                match self.open_peer("meas", from, &b).and_then(|m| Readings::from_bytes(&m).ok_or(Rejected::Malformed))
                 {
                     Ok(m) if m.sender == from => self.measurements.push(m),
                     Ok(_) => self.rejections.note(&format!("meas/{from}"), Rejected::Malformed),
@@ -297,12 +295,12 @@ impl RobotLink for ZenohRobot {
         }
     }
 
-    fn broadcast(&mut self, m: Measurement) -> Result<(), ZenohError> {
+    fn broadcast(&mut self, m: Readings) -> Result<(), ZenohError> {
         let bytes = self.seals.meas.seal(&format!("{}/meas/{}", self.prefix, self.id), m.to_bytes());
         self.meas.put(bytes).wait().map_err(zerr("broadcast"))
     }
 
-    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Measurement>, ZenohError> {
+    fn gather_measurements(&mut self, step: u64) -> Result<Vec<Readings>, ZenohError> {
         let deadline = Instant::now() + self.wait_for();
         loop {
             let missing =
@@ -317,9 +315,8 @@ impl RobotLink for ZenohRobot {
         self.plans.retain(|p| p.step + 1 >= step);
         // A peer dropped at this step counts if its broadcast came, as in one process and over
         // iceoryx2 (it broadcast before it was lost).
-        let sent = |m: &Measurement| m.sender != self.id && self.lost.get(&m.sender).is_none_or(|&at| step <= at);
-        let mut got: Vec<Measurement> =
-            self.measurements.iter().filter(|m| m.step == step && sent(m)).copied().collect();
+        let sent = |m: &Readings| m.sender != self.id && self.lost.get(&m.sender).is_none_or(|&at| step <= at);
+        let mut got: Vec<Readings> = self.measurements.iter().filter(|m| m.step == step && sent(m)).copied().collect();
         got.sort_by_key(|m| m.sender);
         got.dedup_by_key(|m| m.sender);
         self.measurements.retain(|m| m.step > step);

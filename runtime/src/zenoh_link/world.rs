@@ -236,11 +236,11 @@ impl ZenohWorld {
     }
 
     /// A reading on `meas/id`, if a robot of this run sealed it with the run's secret and it is new.
-    fn open_reading(&mut self, id: u32, bytes: &[u8]) -> Option<Measurement> {
+    fn open_reading(&mut self, id: u32, bytes: &[u8]) -> Option<Readings> {
         let key = format!("{}/meas/{id}", self.prefix);
         let secret = self.run_secret.clone();
         let o = self.openers.entry(key.clone()).or_insert_with(|| Opener::new(secret));
-        let opened = o.open(&key, bytes).and_then(|m| match Measurement::from_bytes(m) {
+        let opened = o.open(&key, bytes).and_then(|m| match Readings::from_bytes(m) {
             Some(m) if m.sender == id => Ok(m),
             _ => Err(Rejected::Malformed),
         });
