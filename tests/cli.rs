@@ -106,7 +106,7 @@ fn every_shipped_config_validates() {
     let mut cmd = swarm();
     cmd.arg("validate");
     let mut files = Vec::new();
-    for dir in ["configs", "configs/comm"] {
+    for dir in ["configs", "configs/comm", "configs/crowd"] {
         for e in std::fs::read_dir(dir).unwrap() {
             let p = e.unwrap().path();
             if p.extension().is_some_and(|x| x == "toml") {
@@ -546,11 +546,61 @@ fn errors_name_the_override_the_line_and_what_is_supported() {
     std::fs::write(&bad, "[mpc]\nhorizn = 3\n").unwrap();
     let e = stderr_of(&swarm().arg("validate").arg(&bad).output().unwrap());
     assert!(e.contains("line 2") && e.contains("horizn"), "{e}");
-    let two = std::fs::read_to_string("configs/case4.toml").unwrap().replace("[obstacle]", "[[obstacle]]");
-    std::fs::write(&bad, format!("{two}\n[[obstacle]]\nstart = [1.0, 1.0]\n")).unwrap();
-    let o = swarm().arg("validate").arg(&bad).output().unwrap();
+}
+
+#[test]
+fn several_obstacles_are_checked_field_by_field() {
+    let d = tmp("obstacles");
+    let bad = d.join("bad.toml");
+    let refused = |text: &str, needles: &[&str]| {
+        std::fs::write(&bad, text).unwrap();
+        let o = swarm().arg("validate").arg(&bad).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{text}");
+        let e = stderr_of(&o);
+        for n in needles {
+            assert!(e.contains(n), "{n:?} not in {e}");
+        }
+    };
+    let case4 = std::fs::read_to_string("configs/case4.toml").unwrap();
+    // The singular table written twice: the error says how to write several.
+    let two = case4.replace("[obstacle]", "[[obstacle]]");
+    refused(&format!("{two}\n[[obstacle]]\nposition = [1.0, 1.0]\n"), &["[[obstacles]]"]);
+    let crossing = std::fs::read_to_string("configs/crowd/crossing3.toml").unwrap();
+    refused(&format!("{crossing}\n[obstacle]\nposition = [1.0, 1.0]\n"), &["obstacle and obstacles both given"]);
+    let many: String = (0..33).map(|i| format!("[[obstacles]]\nposition = [{i}.0, 50.0]\n")).collect();
+    refused(&many, &["obstacles: 33 obstacles given; a run holds at most 32"]);
+    let wrong = crossing
+        .replacen("safe_distance = 8.0", "safe_distance = -1.0", 1)
+        .replacen("accel_noise = 0.5", "accel_noise = -2.0", 2)
+        .replacen("position = [75.0, 19.0]", "position = [75.0, nan]", 1);
+    refused(
+        &wrong,
+        &[
+            "obstacles[2].safe_distance = -1: expected a number > 0",
+            "obstacles[1].accel_noise = -2",
+            "obstacles[1].position[1] = NaN: expected a finite number",
+        ],
+    );
+    refused(&crossing.replacen("velocity = [0.0, 6.0]", "velocity = [0.0, 6.0]\nsize = 3", 1), &["size"]);
+    // Every field is reachable from the command line, and a bad value there is named by its flag.
+    let o = swarm()
+        .args(["validate", "configs/crowd/crossing3.toml", "--set", "obstacles.1.velocity=[0,-6]"])
+        .args(["--set", "obstacles.0.safe_distance=12"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let o = swarm()
+        .args(["validate", "configs/crowd/crossing3.toml", "--set", "obstacles.5.velocity=[0,-6]"])
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr_of(&o).contains("one obstacle is supported"), "{}", stderr_of(&o));
+    assert!(stderr_of(&o).contains("--set obstacles.5.velocity=[0,-6]: obstacles.5.velocity: index 5 but the list has 3 entries"));
+    let o = swarm()
+        .args(["validate", "configs/crowd/crossing3.toml", "--set", "obstacles.2.safe_distance=0"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr_of(&o).contains("obstacles[2].safe_distance = 0"), "{}", stderr_of(&o));
 }
 
 #[test]
@@ -838,8 +888,11 @@ fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit()
         ("case4", false, &[]),
         ("case4", true, &[]),
         ("case2", false, &chance),
+        // Several obstacles: every forecast, each with its own D, is part of the instance.
+        ("crowd/crossing3", false, &[]),
+        ("crowd/crossing3", true, &chance),
     ] {
-        let out = d.join(format!("{case}-{multi}-{}", extra.len()));
+        let out = d.join(format!("{}-{multi}-{}", case.replace('/', "-"), extra.len()));
         let mut cmd = swarm();
         cmd.args(["run", &format!("configs/{case}.toml"), "--set", "output.mpc_steps=[0,7,19,30]", "--out"]).arg(&out);
         cmd.args(extra);
@@ -854,6 +907,8 @@ fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit()
             let instance: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
             assert_eq!(instance["warm_start"].is_array(), step > 0, "{case} step {step}: the warm start is part of it");
             assert_eq!(instance["tightening"] == "chance", !extra.is_empty(), "{case}: {instance}");
+            let others = instance["others"].as_array().map_or(0, Vec::len);
+            assert_eq!(others, if case.contains("crossing3") { 2 } else { 0 }, "{case} step {step}: the other obstacles");
             let o = swarm().args(["mpc", "--problem"]).arg(&file).output().unwrap();
             assert!(o.status.success(), "{}", stderr_of(&o));
             let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();

@@ -81,3 +81,26 @@ fn a_seven_robot_swarm_with_lossy_late_links_and_joint_plans() {
     let sets = [&["swarm.observers=6", "filter.particles=500"][..], &FAULTS].concat();
     same_bytes_everywhere("swarm7-faults", "configs/swarm32.toml", "0", &sets);
 }
+
+#[test]
+fn every_crowd_config() {
+    // Several obstacles: the labelled readings, the estimates of each and the MPC instances
+    // with every obstacle's forecast cross each transport.
+    let mut configs: Vec<_> = std::fs::read_dir("configs/crowd")
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    configs.sort();
+    assert!(!configs.is_empty());
+    for c in configs {
+        let row = format!("crowd-{}", c.file_stem().unwrap().to_string_lossy());
+        same_bytes_everywhere(&row, c.to_str().unwrap(), "1", &["output.mpc_steps=[3, 10]", "filter.particles=500"]);
+    }
+}
+
+#[test]
+fn crossing3_with_lossy_late_links_and_joint_plans() {
+    let sets = [&["filter.particles=500"][..], &FAULTS].concat();
+    same_bytes_everywhere("crossing3-faults", "configs/crowd/crossing3.toml", "2", &sets);
+}

@@ -136,12 +136,19 @@ pub struct ValidateArgs {
     /// Scenario TOML files.
     #[arg(required = true)]
     scenarios: Vec<PathBuf>,
+    /// Override a field by its dotted path before validating, as `swarm run --set` does
+    /// (repeatable; applied to every file).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
 }
 
 /// `swarm validate`: every problem of every file, one line each.
 pub fn validate(a: ValidateArgs) -> anyhow::Result<()> {
-    let problems: Vec<String> =
-        a.scenarios.iter().filter_map(|path| crate::load_scenario(Some(path)).err().map(|e| e.to_string())).collect();
+    let problems: Vec<String> = a
+        .scenarios
+        .iter()
+        .filter_map(|path| crate::load_scenario_with(Some(path), &a.sets).err().map(|e| e.to_string()))
+        .collect();
     if problems.is_empty() {
         println!("{} scenario(s) valid", a.scenarios.len());
         Ok(())
