@@ -594,7 +594,10 @@ fn several_obstacles_are_checked_field_by_field() {
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr_of(&o).contains("--set obstacles.5.velocity=[0,-6]: obstacles.5.velocity: index 5 but the list has 3 entries"));
+    assert!(
+        stderr_of(&o)
+            .contains("--set obstacles.5.velocity=[0,-6]: obstacles.5.velocity: index 5 but the list has 3 entries")
+    );
     let o = swarm()
         .args(["validate", "configs/crowd/crossing3.toml", "--set", "obstacles.2.safe_distance=0"])
         .output()
@@ -908,7 +911,11 @@ fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit()
             assert_eq!(instance["warm_start"].is_array(), step > 0, "{case} step {step}: the warm start is part of it");
             assert_eq!(instance["tightening"] == "chance", !extra.is_empty(), "{case}: {instance}");
             let others = instance["others"].as_array().map_or(0, Vec::len);
-            assert_eq!(others, if case.contains("crossing3") { 2 } else { 0 }, "{case} step {step}: the other obstacles");
+            assert_eq!(
+                others,
+                if case.contains("crossing3") { 2 } else { 0 },
+                "{case} step {step}: the other obstacles"
+            );
             let o = swarm().args(["mpc", "--problem"]).arg(&file).output().unwrap();
             assert!(o.status.success(), "{}", stderr_of(&o));
             let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();

@@ -95,7 +95,8 @@ fn every_crowd_config() {
     assert!(!configs.is_empty());
     for c in configs {
         let row = format!("crowd-{}", c.file_stem().unwrap().to_string_lossy());
-        same_bytes_everywhere(&row, c.to_str().unwrap(), "1", &["output.mpc_steps=[3, 10]", "filter.particles=500"]);
+        let sets = ["output.mpc_steps=[3, 10]", "filter.particles=500", "max_steps=30"];
+        same_bytes_everywhere(&row, c.to_str().unwrap(), "1", &sets);
     }
 }
 

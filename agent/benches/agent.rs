@@ -5,7 +5,8 @@ use divan::Bencher;
 use swarm_agent::filter::{FilterSettings, ParticleFilter, Reading};
 use swarm_agent::info::InformationPlanner;
 use swarm_agent::mpc::{
-    BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, shift, solve_multi_start,
+    BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, OtherObstacle, shift,
+    solve_multi_start,
 };
 use swarm_common::messages::Measurement;
 use swarm_common::rng::{Purpose, stream};
@@ -101,6 +102,7 @@ fn forecast(ahead: usize) -> Vec<ObstaclePrediction> {
 
 fn case4_problem() -> MpcProblem {
     MpcProblem {
+        horizon: 20,
         dt: 0.1,
         safe_distance: 10.0,
         margin: Margin::Sigma { alpha: 1.0 },
@@ -172,6 +174,61 @@ fn observer_plan(b: Bencher) {
     f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
     let hyp = f.subsample(20);
     let prob = MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), ..case4_problem() };
-    let mut planner = InformationPlanner::new(MODEL, 20, 15);
+    let mut planner = InformationPlanner::new(MODEL, Default::default(), 20, 15);
     b.bench_local(|| divan::black_box(planner.plan(&prob, std::slice::from_ref(&hyp), &[])));
+}
+
+/// `n` obstacles: case 4's crossing one, and the others spread along and beside the main
+/// robot's path (every 25 m, alternately 30 m above and below it, crossing towards it).
+fn crowd(n: usize, ahead: usize) -> (Vec<ObstaclePrediction>, Vec<OtherObstacle>) {
+    let others = (1..n)
+        .map(|j| {
+            let (x, side) = (150.0 - 25.0 * j as f64, if j % 2 == 0 { 1.0 } else { -1.0 });
+            let forecast = (1..=20)
+                .map(|k| ObstaclePrediction {
+                    mean: Vec2::new(x, side * (30.0 - 0.6 * (k + ahead) as f64)),
+                    cov: Mat2::new(0.3, 0.05, 0.05, 1.0) + Mat2::identity() * (0.01 * (k * k) as f64),
+                })
+                .collect();
+            OtherObstacle { safe_distance: 10.0, forecast }
+        })
+        .collect();
+    (forecast(ahead), others)
+}
+
+/// The main robot's warm-started solve one closed-loop step on, with `n` obstacles
+/// (1: `mpc_warm`'s instance).
+#[divan::bench(args = [1, 2, 4, 8, 10])]
+fn mpc_warm_obstacles(b: Bencher, n: usize) {
+    let (obstacle, others) = crowd(n, 0);
+    let prev = MpcProblem { obstacle, others, ..case4_problem() };
+    let solver = BarrierSolver::new(BarrierSettings::default());
+    let goal = GoalCost { goal: Vec2::zeros() };
+    let sol = solve_multi_start(&solver, &prev, &goal, None);
+    let (p, v) = swarm_common::motion::double_integrator(prev.position, prev.velocity, sol.controls[0], prev.dt);
+    let (obstacle, others) = crowd(n, 1);
+    let prob = MpcProblem { position: p, velocity: v, obstacle, others, ..prev };
+    let warm = shift(&sol.controls);
+    b.bench_local(|| divan::black_box(solve_multi_start(&solver, &prob, &goal, Some(&warm))));
+}
+
+/// An observer's plan with `n` obstacles to look at (each its own 20 hypotheses and collision
+/// constraint; 1: `observer_plan`'s instance).
+#[divan::bench(args = [1, 2, 4, 8, 10])]
+fn observer_plan_obstacles(b: Bencher, n: usize) {
+    let (obstacle, others) = crowd(n, 0);
+    let targets: Vec<_> = std::iter::once(obstacle[0].mean)
+        .chain(others.iter().map(|o| o.forecast[0].mean))
+        .enumerate()
+        .map(|(j, at)| {
+            let mut f = ParticleFilter::new(filter_settings(2000), 10, stream(0, Purpose::Filter, j as u64));
+            let z = Measurement { value: [at.x, at.y], ..measurement(0, [150.0, 0.0]) };
+            f.initialize(&z, &MODEL);
+            f.subsample(20)
+        })
+        .collect();
+    let prob =
+        MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), obstacle, others, ..case4_problem() };
+    let mut planner = InformationPlanner::new(MODEL, Default::default(), 20, 15);
+    b.bench_local(|| divan::black_box(planner.plan(&prob, &targets, &[])));
 }

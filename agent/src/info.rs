@@ -17,7 +17,7 @@ use crate::filter::State;
 use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageCost, solve_multi_start};
 use std::cell::RefCell;
 use swarm_common::motion::ObstacleModel;
-use swarm_common::sensor::{SensorKind, SensorModel, Sight};
+use swarm_common::sensor::{FieldOfView, SensorKind, SensorModel, Sight};
 use swarm_common::{Mat2, Vec2};
 
 /// Mutual-information estimate (nats) of one measurement taken at `sensor`,
@@ -191,6 +191,36 @@ fn mi_estimate<const GRAD: bool>(
     (mi, grad)
 }
 
+/// The MI of a reading taken only of hypotheses the sensor sees: with `q` the
+/// fraction in view, `I = h(q) + q I_v`, the entropy of whether a reading comes
+/// at all plus the MI of a reading among the hypotheses in view (no reading is
+/// information too: the obstacle is out of view). `h(q)` is flat in the sensor's
+/// position, so the gradient is `q` times that of `I_v`.
+fn mi_in_view<const GRAD: bool>(
+    model: &SensorModel,
+    fov: &FieldOfView,
+    sensor: Vec2,
+    positions: &[Vec2],
+    peers: Option<&[f64]>,
+    scratch: &mut Scratch,
+) -> (f64, Vec2) {
+    let m = positions.len();
+    let seen: Vec<usize> = (0..m).filter(|&a| fov.sees(sensor, positions[a])).collect();
+    if seen.len() == m {
+        return mi_estimate::<GRAD>(model, sensor, positions, peers, scratch);
+    }
+    if seen.is_empty() {
+        return (0.0, Vec2::zeros());
+    }
+    let q = seen.len() as f64 / m as f64;
+    let h = -q * q.ln() - (1.0 - q) * (1.0 - q).ln();
+    let ps: Vec<Vec2> = seen.iter().map(|&a| positions[a]).collect();
+    let sub: Option<Vec<f64>> =
+        peers.map(|p| seen.iter().flat_map(|&a| seen.iter().map(move |&b| p[a * m + b])).collect());
+    let (mi, g) = mi_estimate::<GRAD>(model, sensor, &ps, sub.as_deref(), scratch);
+    (h + q * mi, g * q)
+}
+
 /// The last MI evaluated at one horizon step: the barrier method asks for the
 /// value and the gradient at the same point several times (the merit after a
 /// step, the Newton system, Boyd's start), and each costs O(M^2).
@@ -217,25 +247,27 @@ struct Target {
     memo: Vec<Option<Memo>>,
 }
 
+impl Target {
+    /// The terms of hypotheses `positions[k-1]` and peers' log-densities `peers[k-1]` at each step k.
+    fn new(positions: Vec<Vec<Vec2>>, peers: Vec<Option<Vec<f64>>>) -> Self {
+        let n = positions.len();
+        Target { positions, peers, memo: vec![None; n] }
+    }
+}
+
 /// Stage cost `-sum_j I_k^j(p_k)`: the MI of the reading of each obstacle j
 /// (independent targets), its particles forecast k steps by the obstacle model.
 struct InformationCost<'a> {
     model: &'a SensorModel,
+    fov: FieldOfView,
     targets: RefCell<Vec<Target>>,
     scratch: RefCell<Scratch>,
 }
 
 impl<'a> InformationCost<'a> {
-    /// The cost of `targets`: per obstacle, its hypotheses and its peers' terms, by step.
-    fn new(model: &'a SensorModel, targets: Vec<(Vec<Vec<Vec2>>, Vec<Option<Vec<f64>>>)>) -> Self {
-        let targets = targets
-            .into_iter()
-            .map(|(positions, peers)| {
-                let n = positions.len();
-                Target { positions, peers, memo: vec![None; n] }
-            })
-            .collect();
-        InformationCost { model, targets: RefCell::new(targets), scratch: RefCell::default() }
+    /// The cost of `targets` (one per obstacle) for a sensor `model` that reads what `fov` lets it.
+    fn new(model: &'a SensorModel, fov: FieldOfView, targets: Vec<Target>) -> Self {
+        InformationCost { model, fov, targets: RefCell::new(targets), scratch: RefCell::default() }
     }
 
     /// The summed MI at step k and position p, with the gradient when `GRAD`.
@@ -250,7 +282,11 @@ impl<'a> InformationCost<'a> {
                 Some(hit) => (hit.value, hit.gradient),
                 None => {
                     let (ps, peers) = (&t.positions[k - 1], t.peers[k - 1].as_deref());
-                    let (value, g) = mi_estimate::<GRAD>(self.model, p, ps, peers, scratch);
+                    let (value, g) = if self.fov.unlimited() {
+                        mi_estimate::<GRAD>(self.model, p, ps, peers, scratch)
+                    } else {
+                        mi_in_view::<GRAD>(self.model, &self.fov, p, ps, peers, scratch)
+                    };
                     let gradient = GRAD.then_some(g);
                     t.memo[k - 1] = Some(Memo { at: [p.x.to_bits(), p.y.to_bits()], value, gradient });
                     (value, gradient)
@@ -284,6 +320,7 @@ impl StageCost for InformationCost<'_> {
 pub struct InformationPlanner {
     solver: BarrierSolver,
     model: SensorModel,
+    fov: FieldOfView,
     mi_particles: usize,
     warm: Option<Vec<Vec2>>,
 }
@@ -296,15 +333,16 @@ const RANK_STRIDE: usize = 4;
 const MI_STEP_LENGTH: f64 = 10.0;
 
 impl InformationPlanner {
-    /// A planner using `mi_particles` hypotheses and at most `max_iterations` Newton steps.
-    pub fn new(model: SensorModel, mi_particles: usize, max_iterations: usize) -> Self {
+    /// A planner using `mi_particles` hypotheses and at most `max_iterations` Newton steps,
+    /// for a sensor `model` that reads what `fov` lets it.
+    pub fn new(model: SensorModel, fov: FieldOfView, mi_particles: usize, max_iterations: usize) -> Self {
         let settings = BarrierSettings {
             max_newton_iterations: max_iterations,
             gap_tolerance: 1e-4,
             mu: 10.0,
             passing_classes: false,
         };
-        InformationPlanner { solver: BarrierSolver::new(settings), model, mi_particles, warm: None }
+        InformationPlanner { solver: BarrierSolver::new(settings), model, fov, mi_particles, warm: None }
     }
 
     /// Particles used for MI (a subsample chosen by the caller).
@@ -339,10 +377,10 @@ impl InformationPlanner {
                         (!at.is_empty()).then(|| peer_log_densities(&at, &positions[k - 1]))
                     })
                     .collect();
-                (positions, peer_terms)
+                Target::new(positions, peer_terms)
             })
             .collect();
-        let cost = InformationCost::new(&self.model, terms);
+        let cost = InformationCost::new(&self.model, self.fov, terms);
         let mut candidates: Vec<Vec<Vec2>> = Vec::new();
         if let Some(w) = &self.warm {
             candidates.push(w.clone());
@@ -404,6 +442,26 @@ mod tests {
         let (along, _) = mutual_information(&model, Vec2::new(60.0, 0.0), &cloud);
         assert!(across > along + 0.5, "across {across} along {along}");
         assert!(along >= 0.0 && across <= (20.0f64).ln() + 1e-9);
+    }
+
+    #[test]
+    fn mi_in_view_counts_only_what_the_sensor_sees() {
+        let model = SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 };
+        let cloud = cloud_elongated_along_y();
+        let sensor = Vec2::new(0.0, 60.0);
+        let mut scratch = Scratch::default();
+        let all = mi_estimate::<true>(&model, sensor, &cloud, None, &mut scratch);
+        // Everything in view: the unlimited estimate, bit for bit; nothing in view: no information.
+        let wide = FieldOfView { range_m: 1000.0 };
+        assert_eq!(mi_in_view::<true>(&model, &wide, sensor, &cloud, None, &mut scratch), all);
+        let blind = FieldOfView { range_m: 5.0 };
+        assert_eq!(mi_in_view::<true>(&model, &blind, sensor, &cloud, None, &mut scratch), (0.0, Vec2::zeros()));
+        // Half in view: whether a reading comes at all is worth up to ln 2, and the MI stays below ln M.
+        let half = FieldOfView { range_m: 60.0 };
+        let (mi, _) = mi_in_view::<false>(&model, &half, sensor, &cloud, None, &mut scratch);
+        let seen = cloud.iter().filter(|x| half.sees(sensor, **x)).count();
+        assert!(seen > 0 && seen < cloud.len(), "{seen}");
+        assert!(mi > 0.0 && mi <= (cloud.len() as f64).ln() + 1e-9, "{mi}");
     }
 
     #[test]
@@ -534,6 +592,7 @@ mod tests {
         let hyp: Vec<State> = cloud_elongated_along_y().iter().map(|p| [p.x, p.y, 0.0, 0.0]).collect();
         // Observer starts on the x axis (bad view) at 40 m.
         let prob = MpcProblem {
+            horizon: 20,
             dt: 0.1,
             safe_distance: 10.0,
             margin: crate::mpc::Margin::Sigma { alpha: 1.0 },
@@ -546,7 +605,7 @@ mod tests {
                 .collect(),
             others: Vec::new(),
         };
-        let mut planner = InformationPlanner::new(model, 20, 30);
+        let mut planner = InformationPlanner::new(model, FieldOfView::default(), 20, 30);
         let sol = planner.plan(&prob, std::slice::from_ref(&hyp), &[]);
         assert_eq!(sol.max_violation, 0.0);
         let first = mutual_information(&model, prob.position, &cloud_elongated_along_y()).0;

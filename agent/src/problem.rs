@@ -134,9 +134,9 @@ impl ProblemJson {
         if self.horizon == 0 || self.horizon > 1000 {
             errs.push(format!("horizon = {}: expected an integer in 1..=1000", self.horizon));
         }
-        if self.obstacle.len() != self.horizon {
+        if !self.obstacle.is_empty() && self.obstacle.len() != self.horizon {
             errs.push(format!(
-                "obstacle: {} entries, expected one per step k = 1..horizon ({})",
+                "obstacle: {} entries, expected one per step k = 1..horizon ({}), or none",
                 self.obstacle.len(),
                 self.horizon
             ));
@@ -211,6 +211,7 @@ impl ProblemJson {
     pub fn problem(&self) -> MpcProblem {
         let v = |a: [f64; 2]| Vec2::new(a[0], a[1]);
         MpcProblem {
+            horizon: self.horizon,
             dt: self.dt,
             safe_distance: self.safe_distance,
             margin: match self.tightening {

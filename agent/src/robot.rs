@@ -84,6 +84,7 @@ impl Robot {
         } else {
             Planner::Observer(InformationPlanner::new(
                 scenario.sensor_of(id).unwrap_or_else(|| scenario.sensor_model()),
+                scenario.field_of_view(id).unwrap_or_default(),
                 scenario.planner.mi_particles,
                 scenario.planner.max_iterations,
             ))
@@ -208,10 +209,13 @@ impl Robot {
                 tracing::debug!(robot = self.id, step = m.step, sender = m.sender, "measurement ignored");
                 continue;
             };
+            self.fused_recently.push(key);
             if !self.filters[j].is_initialized() {
+                // An obstacle the robot has not seen itself: a peer's reading starts its estimate.
+                self.filters[j].initialize(&m, &model);
+                fused += 1;
                 continue;
             }
-            self.fused_recently.push(key);
             let lag = match self.late_fusion {
                 LateFusion::AtMeasurementTime => (input.step - m.step) as usize,
                 LateFusion::AsCurrent => 0,
@@ -369,8 +373,10 @@ impl Robot {
         }
         let order: Vec<usize> = forecasts.iter().map(|(j, _)| *j).collect();
         let mut forecasts = forecasts.into_iter();
-        let (first, obstacle) = forecasts.next().expect("every obstacle is seen from step 0");
+        // No obstacle seen yet: nothing to keep away from (D unused).
+        let (first, obstacle) = forecasts.next().unwrap_or((0, Vec::new()));
         let prob = MpcProblem {
+            horizon: self.mpc.horizon,
             dt: self.dt,
             safe_distance: self.safe_distances[first],
             margin: Margin::of(&self.mpc),
@@ -465,6 +471,36 @@ mod tests {
         let (mut r, _) = robot(0, Coordination::Independent);
         let (c, _) = r.act(&[peer_of(0, 1, SensorKind::Range.code(), [60.0, 0.0])]);
         assert_eq!(c.fused, 1);
+    }
+
+    #[test]
+    fn an_obstacle_the_robot_cannot_see_is_estimated_from_a_peers_reading_once_it_comes() {
+        let mut s = Scenario::default();
+        s.filter.particles = 200;
+        s.obstacles =
+            vec![s.obstacle.clone(), swarm_common::config::Obstacle { position: [0.0, 80.0], ..Default::default() }];
+        s.observers = vec![Observer { start: [110.0, 50.0], ..Observer::default() }];
+        let mut r = Robot::new(&s, 0);
+        let own = [Measurement { value: [75.0, -20.0], ..Default::default() }];
+        let input = StepInput {
+            position: s.main.start,
+            readings: Readings::of(0, 0, 0, s.main.start, &own),
+            ..Default::default()
+        };
+        r.take_input(&input);
+        let (c, _) = r.act(&[]);
+        assert_eq!((c.fused, c.more, c.estimates[0].seen), (1, 1, 0), "obstacle 1 is not known yet");
+        let peer = Readings::of(
+            1,
+            1,
+            0,
+            [110.0, 50.0],
+            &[Measurement { value: [0.5, 79.0], obstacle: 1, ..Default::default() }],
+        );
+        r.take_input(&StepInput { step: 1, ..input });
+        let (c, _) = r.act(&[peer]);
+        assert_eq!((c.fused, c.estimates[0].seen), (2, 1));
+        assert!((c.estimates[0].mean[1] - 79.0).abs() < 15.0, "{:?}", c.estimates[0].mean);
     }
 
     #[test]

@@ -163,6 +163,8 @@ pub struct StepInput {
 }
 
 /// What the world sends a robot: the input of a step, or the end of the episode.
+// A fixed-size value in shared memory: the variants cannot point elsewhere (no boxing).
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
 #[repr(C)]

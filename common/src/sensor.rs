@@ -50,6 +50,25 @@ pub struct SensorModel {
     pub sigma_b: f64,
 }
 
+/// Which obstacles a sensor reads at all, wherever its noise model applies.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct FieldOfView {
+    /// Farthest obstacle read, m (0: unlimited).
+    pub range_m: f64,
+}
+
+impl FieldOfView {
+    /// Whether a sensor at `sensor` reads an obstacle at `target` (both m).
+    pub fn sees(&self, sensor: Vec2, target: Vec2) -> bool {
+        self.range_m == 0.0 || (target - sensor).norm() <= self.range_m
+    }
+
+    /// Whether every obstacle is read, wherever it is.
+    pub fn unlimited(&self) -> bool {
+        self.range_m == 0.0
+    }
+}
+
 /// Most noise draws [`SensorModel::draw_prior`] makes for one prior point (a
 /// cap, so a reading at the sensor itself still gives a point).
 pub const PRIOR_DRAWS: usize = 32;

@@ -15,7 +15,7 @@ use swarm_common::config::Scenario;
 use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Readings, StepInput};
 use swarm_common::motion::{ObstacleModel, double_integrator, saturate};
 use swarm_common::rng::{Purpose, per_obstacle, stream};
-use swarm_common::sensor::SensorModel;
+use swarm_common::sensor::{FieldOfView, SensorModel};
 
 /// Errors in driving the world.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -55,6 +55,8 @@ pub struct World {
     obstacle_models: Vec<ObstacleModel>,
     /// Each robot's sensor, by robot id.
     sensors: Vec<SensorModel>,
+    /// What each robot's sensor reads at all, by robot id.
+    fields_of_view: Vec<FieldOfView>,
     /// `sensor_rngs[robot][obstacle]`: one noise stream per robot and obstacle, so adding an
     /// obstacle never shifts the readings of another.
     sensor_rngs: Vec<Vec<ChaCha8Rng>>,
@@ -92,6 +94,7 @@ impl World {
                 .map(|o| RobotTruth { position: v(o.position), velocity: v(o.velocity) })
                 .collect(),
             sensors: s.sensors(),
+            fields_of_view: s.fields_of_view(),
             saturations: 0,
             lost: vec![false; 1 + s.observers.len()],
         }
@@ -140,18 +143,20 @@ impl World {
         self.robots
             .iter()
             .zip(self.sensor_rngs.iter_mut())
-            .zip(&self.sensors)
+            .zip(self.sensors.iter().zip(&self.fields_of_view))
             .enumerate()
-            .map(|(i, ((r, rngs), sensor))| {
+            .map(|(i, ((r, rngs), (sensor, fov)))| {
                 let at = [r.position.x, r.position.y];
                 let seen: Vec<Measurement> = obstacles
                     .iter()
                     .zip(rngs.iter_mut())
                     .enumerate()
-                    .map(|(j, (o, rng))| {
+                    .filter_map(|(j, (o, rng))| {
+                        // Drawn whether or not the obstacle is read, so what one robot sees never
+                        // shifts the noise of its later readings.
                         let a: f64 = rng.sample(StandardNormal);
                         let b: f64 = rng.sample(StandardNormal);
-                        Measurement {
+                        fov.sees(r.position, o.position).then_some(Measurement {
                             step,
                             sender: i as u32,
                             kind: sensor.kind.code(),
@@ -159,7 +164,7 @@ impl World {
                             value: sensor.sample(r.position, o.position, a, b),
                             obstacle: j as u32,
                             reserved: 0,
-                        }
+                        })
                     })
                     .collect();
                 StepInput {
@@ -263,6 +268,35 @@ mod tests {
         let mut w = World::new(&Scenario::default());
         let e = w.apply(&[control(3, 0, [0.0, 0.0])]).unwrap_err();
         assert!(e.to_string().contains("robot 0 for step 0"), "{e}");
+    }
+
+    #[test]
+    fn each_obstacle_has_its_own_streams_and_is_read_only_within_range() {
+        let mut s = Scenario::default();
+        let one = World::new(&s).step_inputs();
+        let far = swarm_common::config::Obstacle { position: [500.0, 0.0], ..Default::default() };
+        s.obstacles = vec![s.obstacle.clone(), far];
+        let mut w = World::new(&s);
+        let two = w.step_inputs();
+        // Adding an obstacle leaves the readings of the first, and its motion, as they were.
+        assert_eq!(two[0].readings.sightings[0], one[0].readings.sightings[0]);
+        assert_eq!(two[0].readings.count, 2);
+        assert_eq!(two[0].readings.sightings[1].obstacle, 1);
+        w.apply(&[control(0, 0, [0.0, 0.0])]).unwrap();
+        let mut w1 = World::new(&Scenario::default());
+        w1.step_inputs();
+        w1.apply(&[control(0, 0, [0.0, 0.0])]).unwrap();
+        assert_eq!(w.obstacles()[0], w1.obstacle());
+        // Out of range: no reading of the far obstacle, and the near one's noise is unchanged.
+        s.sensor.range_m = 200.0;
+        let limited = World::new(&s).step_inputs();
+        assert_eq!(limited[0].readings.count, 1);
+        assert_eq!(limited[0].readings.sightings[0], one[0].readings.sightings[0]);
+        s.obstacles.swap(0, 1);
+        let swapped = World::new(&s).step_inputs();
+        assert_eq!(swapped[0].readings.count, 1);
+        assert_eq!(swapped[0].readings.sightings[0].obstacle, 1);
+        assert!(w.main_distance() < 100.0 && w.main_distances().count() == 2);
     }
 
     #[test]

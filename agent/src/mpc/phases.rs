@@ -544,6 +544,7 @@ mod tests {
             let mut prob = problem(1.0, obstacle_at, Vec2::new(0.0, 8.0), 1.0);
             // 3 x 19 values: the last product has one factor.
             prob.obstacle.truncate(19);
+            prob.horizon = 19;
             let inst = Instance::new(&prob, &goal);
             let u: Vec<Vec2> = (0..prob.horizon()).map(|k| Vec2::new(2.0 + 0.1 * k as f64, 0.3)).collect();
             let relax = vec![0.5; prob.horizon()];

@@ -61,8 +61,10 @@ pub struct MpcProblem {
     pub position: Vec2,
     /// Current velocity, m/s.
     pub velocity: Vec2,
-    /// Obstacle forecast for k = 1..N; its length is the horizon N. With
-    /// several obstacles, the one the passing-class search works on.
+    /// Horizon N, steps.
+    pub horizon: usize,
+    /// Obstacle forecast for k = 1..N (N entries), or none when no obstacle is
+    /// known. With several obstacles, the one the passing-class search works on.
     pub obstacle: Vec<ObstaclePrediction>,
     /// Every further obstacle, each with its forecast (k = 1..N) and its own D:
     /// a collision constraint each, keeping the passing side its start gives it.
@@ -81,7 +83,7 @@ pub struct OtherObstacle {
 impl MpcProblem {
     /// Horizon N, steps.
     pub fn horizon(&self) -> usize {
-        self.obstacle.len()
+        self.horizon
     }
 
     /// Positions and velocities for k = 1..N under controls `u` (index k-1).
@@ -92,14 +94,17 @@ impl MpcProblem {
     /// The per-step constraints on the planned positions: the collision
     /// constraint with each obstacle, `obstacle`'s first.
     pub fn stage_constraints(&self) -> Vec<Box<dyn StageConstraint + '_>> {
-        let mut cs: Vec<Box<dyn StageConstraint + '_>> = vec![Box::new(ObstacleCollision::of(self))];
+        let mut cs: Vec<Box<dyn StageConstraint + '_>> = Vec::new();
+        if !self.obstacle.is_empty() {
+            cs.push(Box::new(ObstacleCollision::of(self)));
+        }
         cs.extend((0..self.others.len()).map(|i| Box::new(ObstacleCollision::of_other(self, i)) as Box<_>));
         cs
     }
 
     /// Obstacles in the instance (`obstacle` and `others`).
     pub fn obstacle_count(&self) -> usize {
-        1 + self.others.len()
+        usize::from(!self.obstacle.is_empty()) + self.others.len()
     }
 
     /// Largest violation of any constraint in problem units (each stage

@@ -79,6 +79,9 @@ impl Encounter {
     /// As [`Self::of`], for a plan whose tightest normalised constraint is
     /// above `-slack`.
     pub(super) fn within(prob: &MpcProblem, ps: &[Vec2], slack: f64) -> Option<Self> {
+        if prob.obstacle.is_empty() {
+            return None;
+        }
         let c = ObstacleCollision::of(prob);
         let (k, worst) = (1..=ps.len())
             .map(|k| (k, c.normalised(k, ps[k - 1])))
@@ -341,7 +344,7 @@ fn swerve_starts(prob: &MpcProblem) -> [Vec<Vec2>; 2] {
     let heading = if prob.velocity.norm() > 1e-9 {
         prob.velocity.normalize()
     } else {
-        let away = prob.position - prob.obstacle[0].mean;
+        let away = prob.obstacle.first().map_or(Vec2::zeros(), |o| prob.position - o.mean);
         if away.norm() > 1e-9 { away.normalize() } else { Vec2::x() }
     };
     let left = Vec2::new(-heading.y, heading.x);
@@ -384,7 +387,9 @@ impl RobustMpc {
 mod tests {
     use super::*;
     use crate::mpc::SolveStatus;
-    use crate::mpc::testing::problem;
+    use crate::mpc::testing::{problem, solve_towards};
+    use crate::mpc::{Margin, ObstaclePrediction};
+    use swarm_common::Mat2;
 
     #[test]
     fn the_iteration_cap_covers_the_whole_solve_from_an_infeasible_start() {
@@ -405,6 +410,34 @@ mod tests {
                 assert_ne!(sol.status, SolveStatus::Optimal, "3 iterations cannot reach the optimum");
             }
         }
+    }
+
+    #[test]
+    fn every_obstacle_is_kept_at_its_own_distance() {
+        use crate::mpc::OtherObstacle;
+        let mut prob = problem(1.0, Vec2::new(75.0, -20.0), Vec2::new(0.0, 8.0), 1.0);
+        // A still obstacle on the straight path beyond the crossing one, 6 m from it.
+        let still = (1..=prob.horizon())
+            .map(|_| ObstaclePrediction { mean: Vec2::new(100.0, 1.0), cov: Mat2::identity() * 0.5 })
+            .collect();
+        prob.others.push(OtherObstacle { safe_distance: 6.0, forecast: still });
+        for margin in [Margin::Sigma { alpha: 1.0 }, Margin::Chance { risk: 0.05 }] {
+            prob.margin = margin;
+            let sol = solve_towards(&prob, Vec2::zeros());
+            assert_eq!(sol.status, SolveStatus::Optimal, "{margin:?}");
+            assert_eq!(prob.max_violation(&sol.controls), 0.0);
+            let nearest = |f: &[ObstaclePrediction]| {
+                sol.positions.iter().zip(f).map(|(p, o)| (p - o.mean).norm()).fold(f64::INFINITY, f64::min)
+            };
+            assert!(nearest(&prob.others[0].forecast) >= 6.0, "{margin:?}");
+            assert!(nearest(&prob.obstacle) >= 10.0, "{margin:?}");
+        }
+        // The risk is split over steps and obstacles: two obstacles tighten each one's margin.
+        prob.margin = Margin::Chance { risk: 0.05 };
+        let two = ObstacleCollision::of(&prob).chance_z.unwrap();
+        prob.others.clear();
+        let one = ObstacleCollision::of(&prob).chance_z.unwrap();
+        assert!(two > one, "{two} {one}");
     }
 
     #[test]

@@ -11,6 +11,7 @@ pub(super) fn problem(alpha: f64, obstacle_at: Vec2, obstacle_v: Vec2, cov: f64)
     let n = 20;
     let dt = 0.1;
     MpcProblem {
+        horizon: n,
         dt,
         safe_distance: 10.0,
         margin: Margin::Sigma { alpha },

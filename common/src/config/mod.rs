@@ -5,7 +5,7 @@
 
 pub use crate::comm::{Comm, JitterKind, LateFusion, LinkOverride, LinkParams};
 use crate::messages::{MAX_HORIZON, MAX_OBSTACLES, MAX_ROBOTS};
-use crate::sensor::{SensorKind, SensorModel};
+use crate::sensor::{FieldOfView, SensorKind, SensorModel};
 use serde::{Deserialize, Serialize};
 
 mod sections;
@@ -279,6 +279,21 @@ impl Scenario {
         Some(over.map_or(base, |o| o.apply(base)))
     }
 
+    /// What robot `id`'s sensor can see ([`FieldOfView`]). `None` for an id
+    /// the scenario does not have.
+    pub fn field_of_view(&self, id: u32) -> Option<FieldOfView> {
+        let over = match id {
+            0 => self.main.sensor.as_ref(),
+            k => self.observers.get(k as usize - 1)?.sensor.as_ref(),
+        };
+        Some(FieldOfView { range_m: over.and_then(|o| o.range_m).unwrap_or(self.sensor.range_m) })
+    }
+
+    /// Every robot's field of view, indexed by robot id.
+    pub fn fields_of_view(&self) -> Vec<FieldOfView> {
+        (0..self.robot_count() as u32).filter_map(|id| self.field_of_view(id)).collect()
+    }
+
     /// Every robot's sensor, indexed by robot id.
     pub fn sensors(&self) -> Vec<SensorModel> {
         (0..self.robot_count() as u32).filter_map(|id| self.sensor_of(id)).collect()
@@ -386,6 +401,7 @@ impl Scenario {
         }
         c.positive("sensor.sigma_d", self.sensor.sigma_d);
         c.positive("sensor.sigma_b", self.sensor.sigma_b);
+        c.non_negative("sensor.range_m", self.sensor.range_m);
         let overrides = std::iter::once(("main.sensor".to_string(), &self.main.sensor))
             .chain(self.observers.iter().enumerate().map(|(i, o)| (format!("observers[{i}].sensor"), &o.sensor)))
             .chain(self.swarm.iter().map(|sw| ("swarm.sensor".to_string(), &sw.sensor)));
@@ -396,6 +412,9 @@ impl Scenario {
                 }
                 if let Some(v) = o.sigma_b {
                     c.positive(&format!("{at}.sigma_b"), v);
+                }
+                if let Some(v) = o.range_m {
+                    c.non_negative(&format!("{at}.range_m"), v);
                 }
             }
         }

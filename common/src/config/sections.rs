@@ -289,6 +289,14 @@ pub struct Sensor {
     pub sigma_d: f64,
     /// Noise std across the line of sight, m (position model only).
     pub sigma_b: f64,
+    /// Farthest obstacle the sensor reads, m (0: unlimited). An obstacle beyond
+    /// it gives no reading; robots plan with this (none beyond it, none from it).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub range_m: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// One robot's sensor where it differs from `[sensor]`: each field given
@@ -306,6 +314,9 @@ pub struct SensorOverride {
     /// Noise std across the line of sight, m.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sigma_b: Option<f64>,
+    /// Farthest obstacle read, m (0: unlimited).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub range_m: Option<f64>,
 }
 
 impl SensorOverride {
@@ -436,7 +447,7 @@ impl Default for Obstacle {
 
 impl Default for Sensor {
     fn default() -> Self {
-        Sensor { model: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 }
+        Sensor { model: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0, range_m: 0.0 }
     }
 }
 
