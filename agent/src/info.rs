@@ -191,11 +191,12 @@ fn mi_estimate<const GRAD: bool>(
     (mi, grad)
 }
 
-/// The MI of a reading taken only of hypotheses the sensor sees: with `q` the
-/// fraction in view, `I = h(q) + q I_v`, the entropy of whether a reading comes
-/// at all plus the MI of a reading among the hypotheses in view (no reading is
-/// information too: the obstacle is out of view). `h(q)` is flat in the sensor's
-/// position, so the gradient is `q` times that of `I_v`.
+/// The MI of a reading that comes only when the obstacle is in view, as the
+/// planner values it: `q I`, the MI of a reading of every hypothesis times the
+/// fraction `q` in view (the chance that a reading comes at all). Each
+/// hypothesis counts as in view by a smooth step over the last tenth of the
+/// range, so the plan's cost stays differentiable as hypotheses pass the edge
+/// (a hard edge made the barrier's line search backtrack to nothing).
 fn mi_in_view<const GRAD: bool>(
     model: &SensorModel,
     fov: &FieldOfView,
@@ -204,21 +205,28 @@ fn mi_in_view<const GRAD: bool>(
     peers: Option<&[f64]>,
     scratch: &mut Scratch,
 ) -> (f64, Vec2) {
-    let m = positions.len();
-    let seen: Vec<usize> = (0..m).filter(|&a| fov.sees(sensor, positions[a])).collect();
-    if seen.len() == m {
-        return mi_estimate::<GRAD>(model, sensor, positions, peers, scratch);
+    let band = 0.1 * fov.range_m;
+    let (mut q, mut dq) = (0.0, Vec2::zeros());
+    for x in positions {
+        let d = sensor - x;
+        let r = d.norm();
+        // 1 inside range - band, 0 beyond range, smoothstep between.
+        let t = ((fov.range_m - r) / band).clamp(0.0, 1.0);
+        q += t * t * (3.0 - 2.0 * t);
+        if GRAD && t > 0.0 && t < 1.0 && r > 0.0 {
+            dq -= d * (6.0 * t * (1.0 - t) / (band * r));
+        }
     }
-    if seen.is_empty() {
+    let w = 1.0 / positions.len() as f64;
+    let (q, dq) = (q * w, dq * w);
+    if q == 0.0 {
         return (0.0, Vec2::zeros());
     }
-    let q = seen.len() as f64 / m as f64;
-    let h = -q * q.ln() - (1.0 - q) * (1.0 - q).ln();
-    let ps: Vec<Vec2> = seen.iter().map(|&a| positions[a]).collect();
-    let sub: Option<Vec<f64>> =
-        peers.map(|p| seen.iter().flat_map(|&a| seen.iter().map(move |&b| p[a * m + b])).collect());
-    let (mi, g) = mi_estimate::<GRAD>(model, sensor, &ps, sub.as_deref(), scratch);
-    (h + q * mi, g * q)
+    let (mi, g) = mi_estimate::<GRAD>(model, sensor, positions, peers, scratch);
+    if q == 1.0 {
+        return (mi, g);
+    }
+    (q * mi, g * q + dq * mi)
 }
 
 /// The last MI evaluated at one horizon step: the barrier method asks for the
@@ -456,12 +464,16 @@ mod tests {
         assert_eq!(mi_in_view::<true>(&model, &wide, sensor, &cloud, None, &mut scratch), all);
         let blind = FieldOfView { range_m: 5.0 };
         assert_eq!(mi_in_view::<true>(&model, &blind, sensor, &cloud, None, &mut scratch), (0.0, Vec2::zeros()));
-        // Half in view: whether a reading comes at all is worth up to ln 2, and the MI stays below ln M.
+        // Half in view: less than all of it, and its gradient is the value's.
         let half = FieldOfView { range_m: 60.0 };
-        let (mi, _) = mi_in_view::<false>(&model, &half, sensor, &cloud, None, &mut scratch);
-        let seen = cloud.iter().filter(|x| half.sees(sensor, **x)).count();
-        assert!(seen > 0 && seen < cloud.len(), "{seen}");
-        assert!(mi > 0.0 && mi <= (cloud.len() as f64).ln() + 1e-9, "{mi}");
+        let (mi, g) = mi_in_view::<true>(&model, &half, sensor, &cloud, None, &mut scratch);
+        assert!(mi > 0.0 && mi < all.0, "{mi} {}", all.0);
+        let h = 1e-6;
+        for e in [Vec2::x(), Vec2::y()] {
+            let f = |p: Vec2| mi_in_view::<false>(&model, &half, p, &cloud, None, &mut Scratch::default()).0;
+            let numeric = (f(sensor + e * h) - f(sensor - e * h)) / (2.0 * h);
+            assert!((numeric - g.dot(&e)).abs() < 1e-5 * (1.0 + numeric.abs()), "{numeric} {}", g.dot(&e));
+        }
     }
 
     #[test]
