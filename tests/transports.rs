@@ -105,3 +105,10 @@ fn crossing3_with_lossy_late_links_and_joint_plans() {
     let sets = [&["filter.particles=500"][..], &FAULTS].concat();
     same_bytes_everywhere("crossing3-faults", "configs/crowd/crossing3.toml", "2", &sets);
 }
+
+#[test]
+fn crossing3_with_risk_weighted_observers() {
+    // The observers read the main robot's plans (over faulty links) to weigh each obstacle.
+    let sets = ["filter.particles=500", "planner.target_weighting=\"risk\"", "comm.drop_probability=0.2"];
+    same_bytes_everywhere("crossing3-risk", "configs/crowd/crossing3.toml", "3", &sets);
+}

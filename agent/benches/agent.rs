@@ -175,7 +175,7 @@ fn observer_plan(b: Bencher) {
     let hyp = f.subsample(20);
     let prob = MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), ..case4_problem() };
     let mut planner = InformationPlanner::new(MODEL, Default::default(), 20, 15);
-    b.bench_local(|| divan::black_box(planner.plan(&prob, std::slice::from_ref(&hyp), &[])));
+    b.bench_local(|| divan::black_box(planner.plan(&prob, std::slice::from_ref(&hyp), None, &[])));
 }
 
 /// `n` obstacles: case 4's crossing one, and the others spread along and beside the main
@@ -230,5 +230,5 @@ fn observer_plan_obstacles(b: Bencher, n: usize) {
     let prob =
         MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), obstacle, others, ..case4_problem() };
     let mut planner = InformationPlanner::new(MODEL, Default::default(), 20, 15);
-    b.bench_local(|| divan::black_box(planner.plan(&prob, &targets, &[])));
+    b.bench_local(|| divan::black_box(planner.plan(&prob, &targets, None, &[])));
 }

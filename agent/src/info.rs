@@ -253,13 +253,15 @@ struct Target {
     peers: Vec<Option<Vec<f64>>>,
     /// `memo[k-1]`: the last evaluation at step k.
     memo: Vec<Option<Memo>>,
+    /// What its information counts for (`None`: 1, its MI as it is).
+    weight: Option<f64>,
 }
 
 impl Target {
     /// The terms of hypotheses `positions[k-1]` and peers' log-densities `peers[k-1]` at each step k.
     fn new(positions: Vec<Vec<Vec2>>, peers: Vec<Option<Vec<f64>>>) -> Self {
         let n = positions.len();
-        Target { positions, peers, memo: vec![None; n] }
+        Target { positions, peers, memo: vec![None; n], weight: None }
     }
 }
 
@@ -299,6 +301,10 @@ impl<'a> InformationCost<'a> {
                     t.memo[k - 1] = Some(Memo { at: [p.x.to_bits(), p.y.to_bits()], value, gradient });
                     (value, gradient)
                 }
+            };
+            let term = match t.weight {
+                Some(w) => (w * term.0, term.1.map(|g| g * w)),
+                None => term,
             };
             total = Some(match total {
                 None => term,
@@ -361,12 +367,14 @@ impl InformationPlanner {
     /// Plans from `targets`: for each obstacle seen, equally weighted
     /// hypotheses of its state. Starts from the best of the shifted previous
     /// plan and a fan of constant-heading manoeuvres, then climbs the summed
-    /// MI with the barrier method. `peers[r]` is robot r's sensor and, at
+    /// MI with the barrier method, each obstacle's weighted by `weights[j]` when
+    /// given. `peers[r]` is robot r's sensor and, at
     /// `[k-1]`, where it will measure at horizon step k (empty: plan alone).
     pub fn plan(
         &mut self,
         prob: &MpcProblem,
         targets: &[Vec<State>],
+        weights: Option<&[f64]>,
         peers: &[(SensorModel, Vec<Vec2>)],
     ) -> MpcSolution {
         let n = prob.horizon();
@@ -387,6 +395,8 @@ impl InformationPlanner {
                     .collect();
                 Target::new(positions, peer_terms)
             })
+            .zip((0..).map(|j| weights.and_then(|w| w.get(j).copied())))
+            .map(|(t, weight)| Target { weight, ..t })
             .collect();
         let cost = InformationCost::new(&self.model, self.fov, terms);
         let mut candidates: Vec<Vec<Vec2>> = Vec::new();
@@ -618,7 +628,7 @@ mod tests {
             others: Vec::new(),
         };
         let mut planner = InformationPlanner::new(model, FieldOfView::default(), 20, 30);
-        let sol = planner.plan(&prob, std::slice::from_ref(&hyp), &[]);
+        let sol = planner.plan(&prob, std::slice::from_ref(&hyp), None, &[]);
         assert_eq!(sol.max_violation, 0.0);
         let first = mutual_information(&model, prob.position, &cloud_elongated_along_y()).0;
         let last = mutual_information(&model, *sol.positions.last().unwrap(), &cloud_elongated_along_y()).0;

@@ -5,7 +5,7 @@ use crate::info::InformationPlanner;
 use crate::mpc::{BarrierSettings, Margin, MpcProblem, MpcSolution, ObstaclePrediction, OtherObstacle, RobustMpc};
 use crate::problem::ProblemJson;
 use swarm_common::Vec2;
-use swarm_common::config::{Coordination, LateFusion, Scenario, StepSelection};
+use swarm_common::config::{Coordination, LateFusion, Scenario, StepSelection, TargetWeighting};
 use swarm_common::messages::{
     Control, MAIN_ROBOT, MAX_OBSTACLES, Measurement, ObstacleEstimate, Plan, Readings, StepInput,
 };
@@ -51,8 +51,21 @@ pub struct Robot {
     mpc_steps: StepSelection,
     mpc_instances: Vec<(u64, ProblemJson)>,
     coordination: Coordination,
+    planner_settings: swarm_common::config::Planner,
     /// The newest plan delivered from each peer (joint information planning).
     peer_plans: Vec<Plan>,
+}
+
+/// The fraction of `hypotheses` whose forecast comes within `reach` (m) of the main robot's
+/// planned position `main[k-1]` at some horizon step k (time step `dt`, s), at least 0.05.
+fn threat(hypotheses: &[crate::filter::State], main: &[Vec2], reach: f64, dt: f64) -> f64 {
+    let near = hypotheses
+        .iter()
+        .filter(|s| {
+            main.iter().enumerate().any(|(i, p)| (ObstacleModel::forecast_position(s, i + 1, dt) - p).norm() <= reach)
+        })
+        .count();
+    (near as f64 / hypotheses.len().max(1) as f64).max(0.05)
 }
 
 /// Particles kept per snapshot for `particles.csv`.
@@ -107,6 +120,7 @@ impl Robot {
             mpc_steps: if id == MAIN_ROBOT { scenario.output.mpc_steps.clone() } else { StepSelection::default() },
             mpc_instances: Vec::new(),
             coordination: scenario.planner.coordination,
+            planner_settings: scenario.planner.clone(),
             peer_plans: Vec::new(),
         }
     }
@@ -139,17 +153,18 @@ impl Robot {
     /// Whether this robot plans with its peers' plans (call
     /// [`Robot::set_peer_plans`] each step before [`Robot::take_input`] if so).
     pub fn wants_peer_plans(&self) -> bool {
-        Self::reads_peer_plans(self.coordination, self.id)
+        Self::reads_peer_plans(&self.planner_settings, self.id)
     }
 
     /// Whether robot `id` of `scenario` plans with its peers' plans (so its
     /// transport must deliver them).
     pub fn wants_peer_plans_in(scenario: &Scenario, id: u32) -> bool {
-        Self::reads_peer_plans(scenario.planner.coordination, id)
+        Self::reads_peer_plans(&scenario.planner, id)
     }
 
-    fn reads_peer_plans(coordination: Coordination, id: u32) -> bool {
-        coordination == Coordination::Joint && id != MAIN_ROBOT
+    fn reads_peer_plans(planner: &swarm_common::config::Planner, id: u32) -> bool {
+        id != MAIN_ROBOT
+            && (planner.coordination == Coordination::Joint || planner.target_weighting == TargetWeighting::Risk)
     }
 
     /// The newest plan the network delivered from each peer (usually the
@@ -253,10 +268,27 @@ impl Robot {
                 // previous step's; more when the link delivered it late or the newer ones were lost).
                 let now = input.step;
                 // Each peer measures with its own sensor.
+                // The main robot's plan from now on, when the weighting reads it.
+                let weights = (self.planner_settings.target_weighting == TargetWeighting::Risk)
+                    .then(|| {
+                        let q = self.peer_plans.iter().find(|q| q.robot == MAIN_ROBOT && q.step < now)?;
+                        let from = usize::try_from(now - q.step).ok()?;
+                        let main: Vec<Vec2> =
+                            q.positions.get(from..q.len as usize)?.iter().map(|x| Vec2::new(x[0], x[1])).collect();
+                        (!main.is_empty()).then(|| {
+                            order
+                                .iter()
+                                .zip(&hyp)
+                                .map(|(&j, h)| threat(h, &main, 3.0 * self.safe_distances[j], self.dt))
+                                .collect::<Vec<f64>>()
+                        })
+                    })
+                    .flatten();
+                let joint = self.coordination == Coordination::Joint;
                 let peers: Vec<(SensorModel, Vec<Vec2>)> = self
                     .peer_plans
                     .iter()
-                    .filter(|q| q.step < now)
+                    .filter(|q| joint && q.step < now)
                     .filter_map(|q| {
                         let model = *self.sensors.get(q.robot as usize)?;
                         let from = usize::try_from(now - q.step).ok()?;
@@ -264,7 +296,7 @@ impl Robot {
                         Some((model, ps.iter().map(|x| Vec2::new(x[0], x[1])).collect()))
                     })
                     .collect();
-                p.plan(&prob, &hyp, &peers)
+                p.plan(&prob, &hyp, weights.as_deref(), &peers)
             }
         };
         let solve_us = swarm_common::thread_cpu_time_us() - started;
@@ -501,6 +533,17 @@ mod tests {
         let (c, _) = r.act(&[peer]);
         assert_eq!((c.fused, c.estimates[0].seen), (2, 1));
         assert!((c.estimates[0].mean[1] - 79.0).abs() < 15.0, "{:?}", c.estimates[0].mean);
+    }
+
+    #[test]
+    fn the_threat_of_an_obstacle_is_the_share_of_its_hypotheses_near_the_main_plan() {
+        let main: Vec<Vec2> = (1..=20).map(|k| Vec2::new(150.0 - 4.0 * k as f64, 0.0)).collect();
+        // Ten hypotheses crossing the path as the robot passes, ten far away.
+        let mut hyp: Vec<crate::filter::State> = (0..10).map(|i| [110.0 + i as f64, -8.0, 0.0, 8.0]).collect();
+        hyp.extend((0..10).map(|i| [0.0, 200.0 + i as f64, 0.0, 0.0]));
+        assert_eq!(threat(&hyp, &main, 30.0, 0.1), 0.5);
+        assert_eq!(threat(&hyp[10..], &main, 30.0, 0.1), 0.05, "never zero");
+        assert_eq!(threat(&hyp[..10], &main, 30.0, 0.1), 1.0);
     }
 
     #[test]

@@ -415,6 +415,20 @@ pub enum Coordination {
     Joint,
 }
 
+/// How an observer weighs the information about each obstacle (several obstacles).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetWeighting {
+    /// Every known obstacle's information counts the same.
+    #[default]
+    Uniform,
+    /// Each obstacle's information is weighted by how much it threatens the
+    /// main robot's plan: the fraction of its hypotheses whose forecast comes
+    /// within 3 D of the main robot's latest plan (at least 0.05). The
+    /// observers then read the main robot's plans, over the same links.
+    Risk,
+}
+
 /// Information-seeking planner settings (Eq. 4-5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -425,6 +439,13 @@ pub struct Planner {
     pub mi_particles: usize,
     /// Cap on gradient iterations per plan.
     pub max_iterations: usize,
+    /// `uniform` or `risk`: how each obstacle's information is weighted.
+    #[serde(skip_serializing_if = "is_uniform")]
+    pub target_weighting: TargetWeighting,
+}
+
+fn is_uniform(w: &TargetWeighting) -> bool {
+    *w == TargetWeighting::Uniform
 }
 
 impl Default for MainRobot {
@@ -592,6 +613,11 @@ impl Default for Mpc {
 
 impl Default for Planner {
     fn default() -> Self {
-        Planner { coordination: Coordination::Independent, mi_particles: 20, max_iterations: 15 }
+        Planner {
+            coordination: Coordination::Independent,
+            mi_particles: 20,
+            max_iterations: 15,
+            target_weighting: TargetWeighting::Uniform,
+        }
     }
 }
