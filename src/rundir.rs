@@ -1,5 +1,6 @@
 //! The files of a finished run directory, read back typed ([`RunDir`]): the
-//! summary, the resolved scenario, `trajectory.csv` as a table, the plans, the
+//! summary, the resolved scenario, `trajectory.csv` as a table with each row's
+//! [`Entity`], every robot's [`Estimates`] of every obstacle, the plans, the
 //! particle snapshots, and every robot's exact positions for replaying
 //! message fates from the link models. The figures, the replay page, the
 //! recording, sweeps, shards and `swarm replay` all read runs through here.
@@ -66,6 +67,21 @@ impl RunDir {
         Table::read(&self.file("trajectory.csv"))
     }
 
+    /// Every robot's estimate of every obstacle it had seen: `estimates.csv`
+    /// when the run wrote one (several obstacles), else the `est_*` columns of
+    /// `trajectory` (this run's trajectory.csv; they hold obstacle 0).
+    pub fn estimates(&self, trajectory: &Table) -> Result<Estimates> {
+        let path = self.file("estimates.csv");
+        if path.exists() {
+            let t = Table::read(&path)?;
+            read_estimates(&t, true).with_context(|| format!("parsing {}", path.display()))
+        } else {
+            let path = self.file("trajectory.csv");
+            read_estimates(trajectory, false)
+                .with_context(|| format!("parsing the est_* columns of {}", path.display()))
+        }
+    }
+
     /// `plans.csv` (empty when the run has none).
     pub fn plans(&self) -> Result<Plans> {
         read_plans(&self.dir)
@@ -120,6 +136,102 @@ impl Table {
     pub fn col(&self, name: &str) -> Result<usize> {
         self.names.iter().position(|n| n == name).with_context(|| format!("no `{name}` column"))
     }
+
+    /// The step and [`Entity`] of every row of trajectory.csv, in row order; a
+    /// step that is not a number or an unknown entity is an error naming its line.
+    pub fn entities(&self) -> Result<Vec<(usize, Entity)>> {
+        let (c_step, c_entity) = (self.col("step")?, self.col("entity")?);
+        self.rows
+            .iter()
+            .enumerate()
+            .map(|(i, row)| {
+                let line = i + 2;
+                let step = &row[c_step];
+                let step = step.parse().with_context(|| format!("line {line}: step {step:?} is not a step number"))?;
+                let e = &row[c_entity];
+                Ok((step, Entity::parse(e).with_context(|| format!("line {line}: unknown entity {e:?}"))?))
+            })
+            .collect()
+    }
+}
+
+/// Who a row of trajectory.csv is about.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Entity {
+    /// Obstacle `j`: `obstacle` when the run has one, `obstacle0`, `obstacle1`, ... with several.
+    Obstacle(usize),
+    /// Robot `r` (`robot<r>`; 0 is the main robot).
+    Robot(usize),
+}
+
+impl Entity {
+    /// The entity named `name`, if it is one.
+    pub fn parse(name: &str) -> Option<Entity> {
+        let index = |digits: &str| {
+            (!digits.is_empty() && digits.bytes().all(|b| b.is_ascii_digit())).then(|| digits.parse().ok()).flatten()
+        };
+        match name.strip_prefix("obstacle") {
+            Some("") => Some(Entity::Obstacle(0)),
+            Some(j) => index(j).map(Entity::Obstacle),
+            None => name.strip_prefix("robot").and_then(index).map(Entity::Robot),
+        }
+    }
+}
+
+/// The name of obstacle `j` of a run with `count` obstacles, in trajectory.csv and
+/// in the recording's topics: `obstacle` when it is the only one, else `obstacle<j>`.
+pub fn obstacle_name(j: usize, count: usize) -> String {
+    if count == 1 { "obstacle".into() } else { format!("obstacle{j}") }
+}
+
+/// A robot's estimate of one obstacle.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Estimate {
+    /// Mean position (m) and velocity (m/s): px, py, vx, vy.
+    pub mean: [f64; 4],
+    /// Position covariance xx, xy, yy, m^2.
+    pub cov: [f64; 3],
+}
+
+/// Every robot's estimate of every obstacle it had seen, by (step, robot, obstacle).
+pub type Estimates = BTreeMap<(u64, u32, u32), Estimate>;
+
+/// The `est_*` columns of `t` by (step, robot, obstacle): of estimates.csv (`estimates_csv`),
+/// or of trajectory.csv, whose robot rows hold obstacle 0 (the final state, without one, is skipped).
+fn read_estimates(t: &Table, estimates_csv: bool) -> Result<Estimates> {
+    const COLUMNS: [&str; 7] = ["est_px", "est_py", "est_vx", "est_vy", "est_cxx", "est_cxy", "est_cyy"];
+    let c_step = t.col("step")?;
+    let who = if estimates_csv { [t.col("robot")?, t.col("obstacle")?] } else { [t.col("entity")?; 2] };
+    let cols: Vec<usize> = COLUMNS.iter().map(|c| t.col(c)).collect::<Result<_>>()?;
+    let mut out = Estimates::new();
+    for (i, row) in t.rows.iter().enumerate() {
+        let line = i + 2;
+        let id = |c: usize| row[c].parse::<u32>().with_context(|| format!("line {line}: {} {:?}", t.names[c], row[c]));
+        let (robot, obstacle) = if estimates_csv {
+            (id(who[0])?, id(who[1])?)
+        } else {
+            match Entity::parse(&row[who[0]]) {
+                Some(Entity::Robot(r)) => (r as u32, 0),
+                _ => continue,
+            }
+        };
+        let v: Vec<Option<f64>> = cols
+            .iter()
+            .map(|&c| num(&row[c], &t.names[c]).with_context(|| format!("line {line}")))
+            .collect::<Result<_>>()?;
+        if !estimates_csv && v.iter().all(Option::is_none) {
+            continue;
+        }
+        let v: Vec<f64> = v
+            .iter()
+            .zip(COLUMNS)
+            .map(|(x, name)| x.with_context(|| format!("line {line}: {name} is empty")))
+            .collect::<Result<_>>()?;
+        let step = &row[c_step];
+        let step = step.parse().with_context(|| format!("line {line}: step {step:?} is not a step number"))?;
+        out.insert((step, robot, obstacle), Estimate { mean: [v[0], v[1], v[2], v[3]], cov: [v[4], v[5], v[6]] });
+    }
+    Ok(out)
 }
 
 /// A CSV field as a number (`None` when empty); `what` names it in the error.
@@ -142,7 +254,7 @@ pub fn exact_positions(
     let c_status = t.col("status")?;
     let mut at = vec![vec![None; robots]; steps];
     for row in &t.rows {
-        let Some(id) = row[c_entity].strip_prefix("robot").and_then(|n| n.parse::<usize>().ok()) else { continue };
+        let Some(Entity::Robot(id)) = Entity::parse(&row[c_entity]) else { continue };
         // A row without a control is the final state: nobody took a step, or broadcast, there.
         if row[c_status].is_empty() {
             continue;
@@ -194,4 +306,70 @@ pub fn read_particles(dir: &Path) -> Result<BTreeMap<u64, Vec<(f64, f64)>>> {
 /// The robots lost during the run and the step each was lost at (`summary.json`'s `lost_robots`).
 pub fn lost_robots(summary: &Summary) -> Vec<(u32, u64)> {
     summary.lost_robots.iter().map(|l| (l.robot, l.step)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const HEADER: &str =
+        "step,time_s,entity,px,py,vx,vy,ux,uy,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy,status,fused,passing";
+
+    #[test]
+    fn entities_name_one_obstacle_or_several_and_the_robots() {
+        assert_eq!(Entity::parse("obstacle"), Some(Entity::Obstacle(0)));
+        assert_eq!(Entity::parse("obstacle2"), Some(Entity::Obstacle(2)));
+        assert_eq!(Entity::parse("robot11"), Some(Entity::Robot(11)));
+        for bad in ["obstacle+1", "obstacle-1", "obstacles", "robot", "robot 1", "drone", ""] {
+            assert_eq!(Entity::parse(bad), None, "{bad:?}");
+        }
+        assert_eq!(obstacle_name(0, 1), "obstacle");
+        assert_eq!((obstacle_name(0, 3), obstacle_name(2, 3)), ("obstacle0".into(), "obstacle2".into()));
+        for (j, n) in [(0, 1), (0, 3), (2, 3)] {
+            assert_eq!(Entity::parse(&obstacle_name(j, n)), Some(Entity::Obstacle(j)));
+        }
+        let t = Table::parse(&format!("{HEADER}\n0,0,obstacle0,1,2,0,0,,,,,,,,,,,,\n0,0,obstacle1,3,4,0,0,,,,,,,,,,,,\n3,0.3,robot0,5,6,0,0,,,,,,,,,,,,\n"), "t").unwrap();
+        assert_eq!(t.entities().unwrap(), [(0, Entity::Obstacle(0)), (0, Entity::Obstacle(1)), (3, Entity::Robot(0))]);
+        let bad =
+            Table::parse(&format!("{HEADER}\n0,0,obstacle0,1,2,0,0,,,,,,,,,,,,\n0,0,ufo,1,2,0,0,,,,,,,,,,,,\n"), "t")
+                .unwrap();
+        assert_eq!(format!("{:#}", bad.entities().unwrap_err()), "line 3: unknown entity \"ufo\"");
+    }
+
+    #[test]
+    fn estimates_come_from_estimates_csv_with_several_obstacles_else_from_the_trajectory() {
+        let tmp = crate::TempDir::new("swarm-rundir", "estimates").unwrap();
+        let run = RunDir::new(tmp.path());
+        // One obstacle: robot rows' est_* columns are obstacle 0; the final state has none.
+        let one = Table::parse(
+            &format!(
+                "{HEADER}\n0,0,obstacle,1,2,0,0,,,,,,,,,,,,\n0,0,robot1,5,6,0,0,1,1,1.5,2.5,0.1,0.2,4,0.5,3,0,1,none\n1,0.1,robot1,5,6,0,0,,,,,,,,,,,,\n"
+            ),
+            "t",
+        )
+        .unwrap();
+        let e = run.estimates(&one).unwrap();
+        assert_eq!(e.len(), 1);
+        assert_eq!(e[&(0, 1, 0)], Estimate { mean: [1.5, 2.5, 0.1, 0.2], cov: [4.0, 0.5, 3.0] });
+        let partial = Table::parse(&format!("{HEADER}\n0,0,robot0,5,6,0,0,1,1,1.5,,,,,,,0,1,none\n"), "t").unwrap();
+        assert!(format!("{:#}", run.estimates(&partial).unwrap_err()).contains("line 2: est_py is empty"));
+
+        // Several: estimates.csv, every robot's of every obstacle it saw (the trajectory is not read).
+        std::fs::write(
+            tmp.join("estimates.csv"),
+            "step,robot,obstacle,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy\n\
+             0,0,0,1,2,3,4,5,6,7\n0,0,2,10,20,30,40,50,60,70\n4,1,1,-1,-2,-3,-4,1,0,1\n",
+        )
+        .unwrap();
+        let e = run.estimates(&one).unwrap();
+        assert_eq!(e.keys().copied().collect::<Vec<_>>(), [(0, 0, 0), (0, 0, 2), (4, 1, 1)]);
+        assert_eq!(e[&(0, 0, 2)], Estimate { mean: [10.0, 20.0, 30.0, 40.0], cov: [50.0, 60.0, 70.0] });
+        std::fs::write(
+            tmp.join("estimates.csv"),
+            "step,robot,obstacle,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy\n0,0,x,1,2,3,4,5,6,7\n",
+        )
+        .unwrap();
+        let err = format!("{:#}", run.estimates(&one).unwrap_err());
+        assert!(err.contains("estimates.csv") && err.contains("line 2: obstacle \"x\""), "{err}");
+    }
 }

@@ -153,3 +153,118 @@ fn the_recording_is_the_same_in_one_process_or_many() {
     assert!(a.len() > 10_000);
     assert!(a == b, "run.mcap differs between one process and many");
 }
+
+/// The little-endian (x, y) of each 16-byte point of a `PointCloud` (see src/views/recording.rs).
+fn cloud_points(data: &[u8]) -> Vec<(f32, f32)> {
+    let f = |b: &[u8]| f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+    data.chunks(16).map(|p| (f(&p[0..4]), f(&p[4..8]))).collect()
+}
+
+#[test]
+fn a_recording_of_several_obstacles_has_each_its_truth_estimates_circle_and_point() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("recording-crossing3");
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = Command::new(env!("CARGO_BIN_EXE_swarm"))
+        .args(["run", "configs/crowd/crossing3.toml", "--in-process", "--mcap", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "swarm run failed: {}", String::from_utf8_lossy(&out.stderr));
+    let bytes = std::fs::read(dir.join("run.mcap")).unwrap();
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+    let (steps, dt) = (summary["steps"].as_u64().unwrap(), summary["dt"].as_f64().unwrap());
+    let robots = summary["robots"].as_u64().unwrap();
+    let ds: Vec<f64> =
+        summary["obstacles"].as_array().unwrap().iter().map(|o| o["safe_distance_m"].as_f64().unwrap()).collect();
+    assert_eq!(ds, [10.0, 10.0, 8.0]);
+    // estimates.csv: (step, robot, obstacle) -> (px, cxy).
+    let csv = std::fs::read_to_string(dir.join("estimates.csv")).unwrap();
+    let mut want: BTreeMap<(u64, u64, u64), (f64, f64)> = BTreeMap::new();
+    for l in csv.lines().skip(1) {
+        let f: Vec<&str> = l.split(',').collect();
+        want.insert(
+            (f[0].parse().unwrap(), f[1].parse().unwrap(), f[2].parse().unwrap()),
+            (f[3].parse().unwrap(), f[8].parse().unwrap()),
+        );
+    }
+    assert!((0..3).all(|j| want.keys().any(|k| k.1 == 0 && k.2 == j)), "the main robot saw every obstacle");
+
+    let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+    let mut got: BTreeMap<(u64, u64, u64), (f64, f64)> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let topic = m.channel.topic.clone();
+        *counts.entry(topic.clone()).or_default() += 1;
+        let step = (m.log_time as f64 / 1e9 / dt).round() as u64;
+        if let Some(rest) = topic.strip_prefix("/estimate/robot") {
+            let (r, j) = rest.split_once("/obstacle").unwrap_or_else(|| panic!("{topic}: no obstacle in the topic"));
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            assert_eq!(v["step"].as_u64(), Some(step), "{topic}");
+            let key = (step, r.parse().unwrap(), j.parse().unwrap());
+            got.insert(key, (v["mean"]["px"].as_f64().unwrap(), v["cov"]["xy"].as_f64().unwrap()));
+        }
+        match topic.as_str() {
+            "/scene" => {
+                let update = SceneUpdate::decode(&m.data[..]).unwrap();
+                for (j, d) in ds.iter().enumerate() {
+                    let e = update.entities.iter().find(|e| e.id == format!("obstacle/{j}"));
+                    let e = e.unwrap_or_else(|| panic!("step {step}: no obstacle/{j} in the scene"));
+                    let truth = (
+                        csv_value(&dir, step, &format!("obstacle{j}"), "px"),
+                        csv_value(&dir, step, &format!("obstacle{j}"), "py"),
+                    );
+                    let c = e.spheres[0].pose.as_ref().unwrap().position.as_ref().unwrap();
+                    assert_eq!((c.x, c.y), truth, "step {step}: obstacle {j}");
+                    // Its safety circle: its own D.
+                    for p in &e.lines[0].points {
+                        assert!(((p.x - c.x).hypot(p.y - c.y) - d).abs() < 1e-9, "step {step}: obstacle {j}'s circle");
+                    }
+                    assert_eq!(e.texts[0].text, format!("obstacle {j}"));
+                }
+                assert!(update.entities.iter().all(|e| e.id != "obstacle"), "step {step}: the one-obstacle entity");
+                if step < steps {
+                    for j in 0..3 {
+                        let id = format!("estimate/0/{j}");
+                        assert_eq!(
+                            update.entities.iter().any(|e| e.id == id),
+                            want.contains_key(&(step, 0, j)),
+                            "step {step}: {id} against estimates.csv"
+                        );
+                    }
+                }
+            }
+            "/points/obstacle" => {
+                let cloud = foxglove::messages::PointCloud::decode(&m.data[..]).unwrap();
+                let truth: Vec<(f32, f32)> = (0..3)
+                    .map(|j| {
+                        let e = format!("obstacle{j}");
+                        (csv_value(&dir, step, &e, "px") as f32, csv_value(&dir, step, &e, "py") as f32)
+                    })
+                    .collect();
+                assert_eq!(cloud_points(&cloud.data), truth, "step {step}: the obstacles' points");
+            }
+            "/points/estimate" => {
+                let cloud = foxglove::messages::PointCloud::decode(&m.data[..]).unwrap();
+                let seen = (0..3).filter(|&j| want.contains_key(&(step, 0, j))).count();
+                assert_eq!(
+                    cloud_points(&cloud.data).len(),
+                    49 * seen,
+                    "step {step}: a mean and 48 points per estimate"
+                );
+            }
+            _ => {}
+        }
+    }
+    assert_eq!(got, want, "the /estimate/robot<K>/obstacle<J> messages against estimates.csv");
+    let states = steps + 1;
+    for j in 0..3 {
+        assert_eq!(counts[&format!("/truth/obstacle{j}")], states, "obstacle {j}");
+    }
+    for topic in ["/truth/obstacle", "/estimate/robot0"] {
+        assert!(!counts.contains_key(topic), "{topic}: the one-obstacle topic");
+    }
+    for r in 0..robots {
+        assert_eq!(counts[&format!("/truth/robot{r}")], states, "robot {r}");
+    }
+    assert_eq!((counts["/scene"], counts["/points/obstacle"], counts["/points/estimate"]), (states, states, states));
+}

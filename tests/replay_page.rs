@@ -115,6 +115,84 @@ fn plot_writes_the_page_again_from_the_run_directory() {
     }
 }
 
+/// The run of configs/crowd/crossing3.toml (three obstacles, the third with D = 8 m) in `dir`.
+fn crossing3_run(dir: &Path) {
+    let _ = std::fs::remove_dir_all(dir);
+    let out = swarm().args(["run", "configs/crowd/crossing3.toml", "--in-process", "--out"]).arg(dir).output().unwrap();
+    assert!(out.status.success(), "swarm run failed: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// A CSV file as its header and rows.
+fn csv_rows(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines().map(|l| l.split(',').map(str::to_string).collect::<Vec<_>>());
+    (lines.next().unwrap(), lines.collect())
+}
+
+/// `v` as the page keeps it (4 decimals).
+fn kept(v: &str) -> f64 {
+    (v.parse::<f64>().unwrap() * 1e4).round() / 1e4
+}
+
+#[test]
+fn the_page_of_several_obstacles_holds_each_track_its_d_and_the_main_robots_estimates() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("replay-crossing3");
+    crossing3_run(&dir);
+    let data = page_data(&dir);
+    assert!(data.get("obstacle").is_none(), "the one-obstacle track in a page of several");
+    assert_eq!(data["Ds"], json!([10.0, 10.0, 8.0]));
+    assert_eq!(data["D"], json!(10.0));
+    let html = std::fs::read_to_string(dir.join("replay.html")).unwrap();
+    assert!(html.contains("function obstacleOf(") && !html.contains("/*OBSTACLES*/"));
+    // Every obstacle's track is trajectory.csv's.
+    let (header, rows) = csv_rows(&dir.join("trajectory.csv"));
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let mut checked = 0;
+    for row in &rows {
+        let Some(j) = row[col("entity")].strip_prefix("obstacle") else { continue };
+        let (j, k): (usize, usize) = (j.parse().unwrap(), row[col("step")].parse().unwrap());
+        let track = &data["obstacles"][j];
+        for field in ["px", "py", "vx", "vy"] {
+            assert_eq!(track[field][k].as_f64(), Some(kept(&row[col(field)])), "obstacle {j} {field} at step {k}");
+        }
+        checked += 1;
+    }
+    assert_eq!(checked, 3 * data["steps"].as_u64().unwrap(), "three obstacle rows per step");
+    // The main robot's estimate of each obstacle is estimates.csv's, null where it had none;
+    // every robot's of obstacle 0 is in its own track.
+    let (header, rows) = csv_rows(&dir.join("estimates.csv"));
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let mut had = [0u64; 3];
+    for row in &rows {
+        let (k, r, j): (usize, usize, usize) = (
+            row[col("step")].parse().unwrap(),
+            row[col("robot")].parse().unwrap(),
+            row[col("obstacle")].parse().unwrap(),
+        );
+        for (short, csv) in
+            [("ex", "est_px"), ("ey", "est_py"), ("cxx", "est_cxx"), ("cxy", "est_cxy"), ("cyy", "est_cyy")]
+        {
+            let want = Some(kept(&row[col(csv)]));
+            if r == 0 {
+                assert_eq!(
+                    data["estimates"][j][short][k].as_f64(),
+                    want,
+                    "main robot, obstacle {j}, {short}, step {k}"
+                );
+            }
+            if j == 0 {
+                assert_eq!(data["robot"][r][short][k].as_f64(), want, "robot {r}'s track, {short}, step {k}");
+            }
+        }
+        had[j] += u64::from(r == 0);
+    }
+    for (j, n) in had.iter().enumerate() {
+        let drawn = data["estimates"][j]["ex"].as_array().unwrap().iter().filter(|v| !v.is_null()).count();
+        assert_eq!(drawn as u64, *n, "obstacle {j}: the main robot's estimates");
+        assert!(*n > 0, "the main robot never saw obstacle {j}");
+    }
+}
+
 #[test]
 fn a_sweep_summary_page_links_every_run_and_plots_the_rate_and_every_metric_against_every_axis() {
     let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sweep-summary");
@@ -387,28 +465,39 @@ fn shown(b: &mut Browser, field: &str) -> f64 {
     text.parse().unwrap_or_else(|_| panic!("read-out {field} = {text:?} is not a number"))
 }
 
-#[test]
-fn the_page_works_in_a_real_browser() {
-    let Some(bin) = chromium() else {
+/// The Chromium to drive, or `None` (the test is skipped, and says so) when none is installed
+/// and `SWARM_REQUIRE_BROWSER` is not set.
+fn chromium_for(test: &str) -> Option<PathBuf> {
+    let bin = chromium();
+    if bin.is_none() {
         assert!(
             std::env::var_os("SWARM_REQUIRE_BROWSER").is_none(),
             "SWARM_REQUIRE_BROWSER is set but no chromium is installed"
         );
-        eprintln!(
-            "SKIPPED the_page_works_in_a_real_browser: no chromium on PATH (apt-get install chromium; .ci/run installs it)"
-        );
-        return;
-    };
-    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("replay-browser");
-    let run = out.join("run");
-    faulty_run(&run, &[]);
-    let mut b = Browser::launch(&bin, &out.join("profile"));
+        eprintln!("SKIPPED {test}: no chromium on PATH (apt-get install chromium; .ci/run installs it)");
+    }
+    bin
+}
+
+/// A headless Chromium with `page` loaded (its profile in `profile`).
+fn open_page(bin: &Path, profile: &Path, page: &Path) -> Browser {
+    let mut b = Browser::launch(bin, profile);
     for domain in ["Page.enable", "Runtime.enable", "Log.enable"] {
         b.call(domain, json!({}));
     }
-    let url = format!("file://{}", std::fs::canonicalize(run.join("replay.html")).unwrap().display());
+    let url = format!("file://{}", std::fs::canonicalize(page).unwrap().display());
     b.call("Page.navigate", json!({"url": url}));
     b.wait_event("Page.loadEventFired");
+    b
+}
+
+#[test]
+fn the_page_works_in_a_real_browser() {
+    let Some(bin) = chromium_for("the_page_works_in_a_real_browser") else { return };
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("replay-browser");
+    let run = out.join("run");
+    faulty_run(&run, &[]);
+    let mut b = open_page(&bin, &out.join("profile"), &run.join("replay.html"));
 
     // Not blank: the scene is drawn, in many colours, over a real area.
     let f0 = b.eval(FRAME);
@@ -518,4 +607,93 @@ fn the_page_works_in_a_real_browser() {
     let errors = b.errors();
     assert!(errors.is_empty(), "the page raised JavaScript errors: {errors:?}");
     eprintln!("screenshots in {}", out.display());
+}
+
+/// At the current step, for each obstacle: whether its dot is drawn (the obstacle's colour at its
+/// centre, which it gives too), how many of 360 rays from its centre cross a red pixel within 2 px of the radius of its
+/// own D and of the other D (10 m or 8 m), and how many pixels in the main robot's colour lie
+/// within 2 px of the main robot's estimate of it (the + at its mean).
+const OBSTACLES_PROBE: &str = r#"(() => {
+  const c = document.getElementById("scene"), d = ctx.getImageData(0, 0, c.width, c.height).data;
+  const px = (x, y) => { x = Math.round(x); y = Math.round(y); if (x < 0 || y < 0 || x >= c.width || y >= c.height) return null; const i = 4 * (y * c.width + x); return [d[i], d[i + 1], d[i + 2]]; };
+  return D.obstacles.map((_, j) => {
+    const o = obstacleOf(j, step), [sx, sy] = toScreen(o.px, o.py), e = estimateOf(j, step);
+    const ring = (r) => { let n = 0; for (let a = 0; a < 360; a++) { for (let dr = -2; dr <= 2; dr++) { const t = (a * Math.PI) / 180, p = px(sx + (r + dr) * Math.cos(t), sy + (r + dr) * Math.sin(t)); if (p && p[0] > 150 && p[1] < 110 && p[2] < 110) { n++; break; } } } return n; };
+    let estimate = 0;
+    if (e) { const [ex, ey] = toScreen(e.ex, e.ey); for (let dx = -2; dx <= 2; dx++) for (let dy = -2; dy <= 2; dy++) { const p = px(ex + dx, ey + dy); if (p && p[0] === 0x1f && p[1] === 0x5e && p[2] === 0xaa) estimate++; } }
+    const centre = px(sx, sy);
+    // The obstacle's dark grey (#222222, give or take the canvas's rounding).
+    const dark = !!centre && Math.max(...centre) < 60 && Math.max(...centre) - Math.min(...centre) < 8;
+    return { dot: dark, own: ring(D.Ds[j] * scale()), other: ring((D.Ds[j] === 10 ? 8 : 10) * scale()), estimatePixels: estimate, centre };
+  });
+})()"#;
+
+#[test]
+fn the_page_draws_every_obstacle_in_a_real_browser() {
+    let Some(bin) = chromium_for("the_page_draws_every_obstacle_in_a_real_browser") else { return };
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("replay-browser-crossing3");
+    let run = out.join("run");
+    crossing3_run(&run);
+    let mut b = open_page(&bin, &out.join("profile"), &run.join("replay.html"));
+    assert_eq!(b.eval("D.obstacles.length"), json!(3));
+    // A step where every robot is well clear (on screen) of every obstacle and of the main
+    // robot's estimate of each, which it has of all three; the robots' dots cover nothing probed.
+    let step = b.eval(
+        r#"(() => { let best = null, clear = 0;
+          for (let k = 1; k < S - 1; k++) {
+            let near = Infinity, all = true;
+            for (let j = 0; j < D.obstacles.length; j++) {
+              const o = obstacleOf(j, k), e = estimateOf(j, k); if (!e) { all = false; break; }
+              for (let r = 0; r < N; r++) { const s = robotState(r, k); if (!s) continue; const [rx, ry] = toScreen(s.px, s.py);
+                for (const [x, y] of [[o.px, o.py], [e.ex, e.ey]]) { const [sx, sy] = toScreen(x, y); near = Math.min(near, Math.hypot(sx - rx, sy - ry)); } }
+            }
+            if (all && near > clear) { clear = near; best = k; }
+          }
+          return clear > 20 ? best : null; })()"#,
+    );
+    let step = step.as_u64().unwrap_or_else(|| panic!("no step with every obstacle clear of the robots"));
+    b.eval(&format!("setStep({step})"));
+    assert_eq!(b.eval("document.getElementById('slider').value"), json!(step.to_string()));
+    std::fs::write(out.join("crossing3-step.png"), b.screenshot(None)).unwrap();
+    let toggle = |b: &mut Browser, layer: &str| b.eval(&format!("document.getElementById('layer-{layer}').click()"));
+    // Only the obstacles with their circles (and the robots' dots, drawn always).
+    for layer in ["paths", "ticks", "estimates", "particles", "plan", "observerPlans", "messages", "labels"] {
+        toggle(&mut b, layer);
+    }
+    let probe = b.eval(OBSTACLES_PROBE);
+    for (j, p) in probe.as_array().unwrap().iter().enumerate() {
+        assert_eq!(p["dot"], json!(true), "obstacle {j} is not drawn: {probe}");
+        // Dashed 8 px on, 5 off: about 60 % of the circle at its own D, nothing at the other.
+        assert!(p["own"].as_u64().unwrap() > 150, "obstacle {j}'s circle D is not drawn: {probe}");
+        assert!(p["other"].as_u64().unwrap() < 30, "obstacle {j} has a circle of the other D: {probe}");
+        assert_eq!(p["estimatePixels"], json!(0), "the estimates layer is off: {probe}");
+    }
+    // Only the estimates: the main robot's of each obstacle, its + at the mean.
+    toggle(&mut b, "obstacle");
+    toggle(&mut b, "estimates");
+    let probe = b.eval(OBSTACLES_PROBE);
+    for (j, p) in probe.as_array().unwrap().iter().enumerate() {
+        assert_eq!(p["dot"], json!(false), "obstacle {j}'s dot with the obstacles' layer off: {probe}");
+        assert!(
+            p["estimatePixels"].as_u64().unwrap() >= 3,
+            "the main robot's estimate of obstacle {j} is not drawn: {probe}"
+        );
+    }
+    // The read-out gives the focused (main) robot's distance to each obstacle, as trajectory.csv.
+    let csv = std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
+    let at = |entity: &str| -> (f64, f64) {
+        let l =
+            csv.lines().find(|l| l.starts_with(&format!("{step},")) && l.split(',').nth(2) == Some(entity)).unwrap();
+        let f: Vec<f64> = l.split(',').skip(3).take(2).map(|v| v.parse().unwrap()).collect();
+        (f[0], f[1])
+    };
+    let main = at("robot0");
+    for (j, field) in ["distance", "distance1", "distance2"].iter().enumerate() {
+        let o = at(&format!("obstacle{j}"));
+        let want = (main.0 - o.0).hypot(main.1 - o.1);
+        let got = shown(&mut b, field);
+        assert!((got - want).abs() <= 0.0051, "step {step}, {field}: shown {got}, trajectory.csv {want}");
+    }
+    let errors = b.errors();
+    assert!(errors.is_empty(), "the page raised JavaScript errors: {errors:?}");
 }

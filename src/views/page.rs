@@ -1,16 +1,18 @@
 //! `replay.html`: one self-contained, interactive page per run.
 //!
 //! The page is a template (`assets/replay.html`: vanilla JavaScript on
-//! canvases, no library, no network) with the run's data inlined as JSON.
+//! canvases, no library, no network) with the run's data inlined as JSON;
+//! with several obstacles it also inlines `assets/replay-obstacles.js`, which
+//! draws the others (the page of a one-obstacle run stays as it was).
 //! The data come from the run directory alone (`trajectory.csv`,
-//! `scenario.toml`, `summary.json`, and `plans.csv` and `particles.csv` when
-//! present), so `swarm plot RUN_DIR` can write the page again. The messages
+//! `scenario.toml`, `summary.json`, and `plans.csv`, `particles.csv` and
+//! `estimates.csv` when present), so `swarm plot RUN_DIR` can write the page again. The messages
 //! of each step are replayed from the scenario's link models
 //! ([`swarm_common::comm::replay_link_events`]): the link faults are
 //! deterministic, so these are exactly the fates the robots' links decided.
 
-use crate::rundir::{RunDir, exact_positions, lost_robots, num};
-use anyhow::{Context, Result, ensure};
+use crate::rundir::{Entity, RunDir, exact_positions, lost_robots, num};
+use anyhow::{Context, Result, bail, ensure};
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -18,6 +20,13 @@ use swarm_common::comm::{Fate, replay_link_events};
 
 /// The page template; `/*DATA*/` is replaced by the run's JSON.
 const TEMPLATE: &str = include_str!("../../assets/replay.html");
+
+/// Where the template takes [`OBSTACLES`] (a line of its own, removed with one obstacle).
+const OBSTACLES_MARKER: &str = "/*OBSTACLES*/\n";
+
+/// The code that draws every obstacle but obstacle 0 (which the template draws), and plots
+/// the main robot against each; inlined only for a run with several.
+const OBSTACLES: &str = include_str!("../../assets/replay-obstacles.js");
 
 /// Decimals kept for positions, velocities and estimates (0.1 mm): the page
 /// shows two, and the file stays small.
@@ -30,12 +39,16 @@ pub fn write_replay(dir: &Path, out: &Path) -> Result<()> {
     crate::write_atomic(out, &html)
 }
 
-/// The page: the template with `data` inlined.
+/// The page: the template with `data` inlined (and the code for several obstacles when
+/// `data` has `obstacles`).
 pub fn render(data: &Value) -> Result<String> {
     // `</` inside a <script> element would end it early.
     let json = serde_json::to_string(data)?.replace("</", "<\\/");
     ensure!(TEMPLATE.matches("/*DATA*/").count() == 1, "the replay template must hold one /*DATA*/ marker");
-    Ok(TEMPLATE.replace("/*DATA*/", &json))
+    ensure!(TEMPLATE.matches(OBSTACLES_MARKER).count() == 1, "the replay template must hold one /*OBSTACLES*/ line");
+    let several = if data.get("obstacles").is_some() { OBSTACLES } else { "" };
+    // The data last: they may hold any text, a marker too.
+    Ok(TEMPLATE.replace(OBSTACLES_MARKER, several).replace("/*DATA*/", &json))
 }
 
 fn round(v: f64) -> f64 {
@@ -49,23 +62,31 @@ struct Track {
     fields: BTreeMap<&'static str, Vec<Option<f64>>>,
 }
 
+impl Track {
+    /// `v` at `step` in column `key`.
+    fn set(&mut self, key: &'static str, step: usize, v: Option<f64>) {
+        let column = self.fields.entry(key).or_default();
+        if column.len() <= step {
+            column.resize(step + 1, None);
+        }
+        column[step] = v;
+    }
+
+    /// An estimate's mean and position covariance, under the keys the page reads them by.
+    fn set_estimate(&mut self, step: usize, e: &crate::rundir::Estimate) {
+        for (key, v) in ESTIMATE.into_iter().zip(e.mean.into_iter().chain(e.cov)) {
+            self.set(key, step, Some(round(v)));
+        }
+    }
+}
+
 /// The columns of trajectory.csv the page draws, and their short names in the page's data.
-const FIELDS: [(&str, &str); 14] = [
-    ("px", "px"),
-    ("py", "py"),
-    ("vx", "vx"),
-    ("vy", "vy"),
-    ("ux", "ux"),
-    ("uy", "uy"),
-    ("est_px", "ex"),
-    ("est_py", "ey"),
-    ("est_vx", "evx"),
-    ("est_vy", "evy"),
-    ("est_cxx", "cxx"),
-    ("est_cxy", "cxy"),
-    ("est_cyy", "cyy"),
-    ("status", "status"),
-];
+const FIELDS: [(&str, &str); 7] =
+    [("px", "px"), ("py", "py"), ("vx", "vx"), ("vy", "vy"), ("ux", "ux"), ("uy", "uy"), ("status", "status")];
+
+/// The short names of an estimate's mean (px, py, vx, vy) and position covariance (xx, xy, yy)
+/// in the page's data.
+const ESTIMATE: [&str; 7] = ["ex", "ey", "evx", "evy", "cxx", "cxy", "cyy"];
 
 /// The page's data for the run in `dir` (see the template for how it is drawn).
 pub fn replay_data(dir: &Path) -> Result<Value> {
@@ -75,36 +96,37 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
 
     let traj_path = run.file("trajectory.csv");
     let t = run.trajectory()?;
-    let (c_step, c_entity, c_fused) = (t.col("step")?, t.col("entity")?, t.col("fused")?);
+    let entities = t.entities().with_context(|| format!("parsing {}", traj_path.display()))?;
+    let (c_entity, c_fused) = (t.col("entity")?, t.col("fused")?);
     let cols: Vec<(usize, &str)> =
         FIELDS.iter().map(|(csv, short)| Ok((t.col(csv)?, *short))).collect::<Result<_>>()?;
-    let mut steps = 0usize;
-    let mut obstacle = Track::default();
-    let robots_n = s.robot_count();
+    let steps = entities.iter().map(|&(step, _)| step + 1).max().unwrap_or(0);
+    let (obstacles_n, robots_n) = (s.obstacle_list().len(), s.robot_count());
+    let mut obstacles: Vec<Track> = (0..obstacles_n).map(|_| Track::default()).collect();
     let mut robots: Vec<Track> = (0..robots_n).map(|_| Track::default()).collect();
-    for (i, row) in t.rows.iter().enumerate() {
+    for (i, (&(step, entity), row)) in entities.iter().zip(&t.rows).enumerate() {
         let line = i + 2;
-        let step: usize =
-            row[c_step].parse().with_context(|| format!("{} line {line}: bad step", traj_path.display()))?;
-        steps = steps.max(step + 1);
-        let track = match row[c_entity].as_str() {
-            "obstacle" => &mut obstacle,
-            e => {
-                let id: usize = e
-                    .strip_prefix("robot")
-                    .and_then(|n| n.parse().ok())
-                    .filter(|&id| id < robots_n)
-                    .with_context(|| format!("{} line {line}: unknown entity {e:?}", traj_path.display()))?;
-                &mut robots[id]
-            }
+        let track = match entity {
+            Entity::Obstacle(j) if j < obstacles_n => &mut obstacles[j],
+            Entity::Robot(r) if r < robots_n => &mut robots[r],
+            _ => bail!("{} line {line}: unknown entity {:?}", traj_path.display(), row[c_entity]),
         };
         for &(c, short) in cols.iter().chain([(c_fused, "fused")].iter()) {
             let v = num(&row[c], &format!("{} line {line}: {}", traj_path.display(), t.names[c]))?;
-            let column = track.fields.entry(short).or_default();
-            if column.len() <= step {
-                column.resize(step + 1, None);
-            }
-            column[step] = v.map(|v| if matches!(short, "status" | "fused") { v } else { round(v) });
+            track.set(short, step, v.map(|v| if matches!(short, "status" | "fused") { v } else { round(v) }));
+        }
+    }
+    // Each robot's estimate of obstacle 0 in its track (the page draws every robot's), and
+    // the main robot's of each obstacle apart (drawn with several).
+    let mut main_estimates: Vec<Track> = (0..obstacles_n).map(|_| Track::default()).collect();
+    for (&(step, robot, obstacle), e) in &run.estimates(&t)? {
+        let (step, robot, obstacle) = (step as usize, robot as usize, obstacle as usize);
+        ensure!(robot < robots_n && obstacle < obstacles_n, "an estimate of robot {robot} of obstacle {obstacle}");
+        if obstacle == 0 {
+            robots[robot].set_estimate(step, e);
+        }
+        if robot == 0 {
+            main_estimates[obstacle].set_estimate(step, e);
         }
     }
     let track_json = |tr: &Track, keys: &[&str]| -> Value {
@@ -116,7 +138,8 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
         }
         Value::Object(m)
     };
-    let robot_keys: Vec<&str> = FIELDS.iter().map(|(_, s)| *s).chain(["fused"]).collect();
+    let robot_keys: Vec<&str> = FIELDS.iter().map(|(_, s)| *s).chain(ESTIMATE).chain(["fused"]).collect();
+    let obstacle_keys = ["px", "py", "vx", "vy"];
 
     let lost = lost_robots(&summary);
 
@@ -148,12 +171,12 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
         .map(|(step, ps)| (step, ps.iter().flat_map(|&(x, y)| [round(x), round(y)]).collect()))
         .collect();
     let sensors: Vec<String> = s.sensors().iter().map(|m| format!("{:?}", m.kind).to_lowercase()).collect();
-    Ok(json!({
+    let mut data = json!({
         "name": s.name,
         "label": s.output.label,
         "seed": s.seed,
         "dt": s.dt,
-        "D": s.mpc.safe_distance,
+        "D": s.safe_distance_of(0),
         "goal": s.main.goal,
         "steps": steps,
         "robots": robots_n,
@@ -161,13 +184,21 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
         "palette": crate::views::plot::ROBOT_COLORS,
         "lost": lost,
         "complete": summary.complete,
-        "obstacle": track_json(&obstacle, &["px", "py", "vx", "vy"]),
         "robot": robots.iter().map(|r| track_json(r, &robot_keys)).collect::<Vec<_>>(),
         "plans": plans,
         "particles": particles,
         "comm": comm,
         "comm_total": summary.comm.total,
-    }))
+    });
+    if obstacles_n == 1 {
+        data["obstacle"] = track_json(&obstacles[0], &obstacle_keys);
+    } else {
+        // Obstacle j's track, its D (m) and the main robot's estimate of it, by id.
+        data["obstacles"] = obstacles.iter().map(|o| track_json(o, &obstacle_keys)).collect();
+        data["Ds"] = (0..obstacles_n).map(|j| s.safe_distance_of(j)).collect();
+        data["estimates"] = main_estimates.iter().map(|e| track_json(e, &["ex", "ey", "cxx", "cxy", "cyy"])).collect();
+    }
+    Ok(data)
 }
 
 #[cfg(test)]
@@ -208,6 +239,21 @@ mod tests {
                 assert!(d >= 27.0, "{a} and {b} are only {d:.1} apart (CIE76)");
             }
         }
+    }
+
+    #[test]
+    fn the_code_for_several_obstacles_is_inlined_only_with_several() {
+        let one = render(&json!({"obstacle": {}})).unwrap();
+        assert!(!one.contains("/*OBSTACLES*/") && !one.contains("obstacleOf"));
+        // Exactly the template without its marker line: the page of a one-obstacle run is as before.
+        assert_eq!(one, TEMPLATE.replace(OBSTACLES_MARKER, "").replace("/*DATA*/", r#"{"obstacle":{}}"#));
+        let several = render(&json!({"obstacles": [{}, {}], "name": "/*DATA*/ /*OBSTACLES*/"})).unwrap();
+        assert_eq!(several.matches("function obstacleOf(").count(), 1);
+        assert!(several.find("D.obstacle = D.obstacles[0]").unwrap() < several.rfind("\ncomputeBounds();").unwrap());
+        assert!(several.contains(r#""name":"/*DATA*/ /*OBSTACLES*/""#), "a marker in the data is data");
+        // Its own text inlined into a <script> element: nothing that would end it or take the data.
+        assert!(!OBSTACLES.to_lowercase().contains("</script") && !OBSTACLES.contains("/*DATA*/"));
+        assert!(OBSTACLES.ends_with('\n'));
     }
 
     #[test]

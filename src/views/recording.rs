@@ -9,15 +9,15 @@
 //!
 //! | topic | schema | per step |
 //! |---|---|---|
-//! | `/scene` | `foxglove.SceneUpdate` | obstacle with its safety circle D, robots, each robot's estimate (2-sigma ellipse), plans, the step's messages |
+//! | `/scene` | `foxglove.SceneUpdate` | each obstacle with its safety circle D, robots, each robot's estimate of each obstacle (2-sigma ellipse), plans, the step's messages |
 //! | `/truth/obstacle`, `/truth/robot<K>` | `foxglove.PoseInFrame` | true position, heading along the velocity |
 //! | `/estimate/robot<K>` | `swarm.Estimate` (JSON) | the robot's obstacle estimate: mean (px, py, vx, vy) and position covariance |
 //! | `/plan/robot<K>` | `foxglove.PosesInFrame` | the robot's planned positions over its horizon |
 //! | `/particles` | `foxglove.SceneUpdate` | the main robot's particles, at the steps that logged them |
 //! | `/comm` | `swarm.LinkEvents` (JSON) | every message's fate: delivered on time, delayed, dropped, too late |
-//! | `/points/obstacle` | `foxglove.PointCloud` | the obstacle's true position: 1 point |
+//! | `/points/obstacle` | `foxglove.PointCloud` | the obstacles' true positions, obstacle 0 first: 1 point each |
 //! | `/points/robots` | `foxglove.PointCloud` | the robots' true positions, robot 0 first (a lost robot left out) |
-//! | `/points/estimate` | `foxglove.PointCloud` | the main robot's estimate: its mean, then 48 points on its 2-sigma ellipse (none at the final state) |
+//! | `/points/estimate` | `foxglove.PointCloud` | the main robot's estimate of each obstacle it has seen, obstacle 0 first: its mean, then 48 points on its 2-sigma ellipse (none at the final state) |
 //! | `/points/plan/robot<K>` | `foxglove.PointCloud` | the robot's planned positions over its horizon (none at the final state or once lost) |
 //!
 //! The `/points/...` channels are there for viewers that draw no `SceneUpdate`: Rerun's MCAP
@@ -27,10 +27,14 @@
 //! the JSON channels raw bytes. Each is written at every state (an empty cloud where there
 //! is nothing), so a viewer that keeps the latest message shows exactly the current step.
 //!
+//! With several obstacles the scene's entities are `obstacle/<J>` and `estimate/<K>/<J>`
+//! (robot K's of obstacle J), and the per-obstacle topics `/truth/obstacle<J>` and
+//! `/estimate/robot<K>/obstacle<J>` take the place of `/truth/obstacle` and `/estimate/robot<K>`.
+//!
 //! Metadata records: `scenario` (the resolved `scenario.toml`, name, seed)
 //! and `summary` (`summary.json` without its timings).
 
-use crate::rundir::{RunDir, Table, exact_positions, lost_robots, num};
+use crate::rundir::{Entity, RunDir, Table, exact_positions, lost_robots, num, obstacle_name};
 use anyhow::{Context, Result};
 use foxglove::messages::{
     Color, LinePrimitive, PackedElementField, PointCloud, Pose, PoseInFrame, PosesInFrame, Quaternion, SceneEntity,
@@ -194,24 +198,22 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
     let s = run.scenario()?;
     let summary = run.summary()?;
     let t = run.trajectory()?;
-    let (c_step, c_entity) = (t.col("step")?, t.col("entity")?);
-    let n = s.robot_count();
-    // rows[step][0] = obstacle, rows[step][1 + r] = robot r.
+    let c_entity = t.col("entity")?;
+    let (n, m) = (s.robot_count(), s.obstacle_list().len());
+    // rows[step][j] = obstacle j, rows[step][m + r] = robot r.
     let mut rows: Vec<Vec<Option<&[String]>>> = Vec::new();
-    for row in &t.rows {
-        let step: usize = row[c_step].parse().context("trajectory.csv: bad step")?;
-        let slot = match row[c_entity].as_str() {
-            "obstacle" => 0,
-            e => match e.strip_prefix("robot").and_then(|k| k.parse::<usize>().ok()) {
-                Some(k) if k < n => 1 + k,
-                _ => anyhow::bail!("trajectory.csv: unknown entity {e:?}"),
-            },
+    for (&(step, e), row) in t.entities().context("parsing trajectory.csv")?.iter().zip(&t.rows) {
+        let slot = match e {
+            Entity::Obstacle(j) if j < m => j,
+            Entity::Robot(r) if r < n => m + r,
+            _ => anyhow::bail!("trajectory.csv: unknown entity {:?}", row[c_entity]),
         };
         if rows.len() <= step {
-            rows.resize(step + 1, vec![None; n + 1]);
+            rows.resize(step + 1, vec![None; m + n]);
         }
         rows[step][slot] = Some(row);
     }
+    let estimates = run.estimates(&t)?;
     let steps = rows.len();
     let lost = lost_robots(&summary);
     let mut events: Vec<Vec<swarm_common::comm::LinkEvent>> = vec![Vec::new(); steps];
@@ -234,7 +236,8 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
         .with_context(|| format!("starting {}", out.display()))?;
     let scene = ctx.channel_builder("/scene").build::<SceneUpdate>();
     let particle_channel = ctx.channel_builder("/particles").build::<SceneUpdate>();
-    let obstacle_truth = ctx.channel_builder("/truth/obstacle").build::<PoseInFrame>();
+    let obstacle_truths: Vec<_> =
+        (0..m).map(|j| ctx.channel_builder(format!("/truth/{}", obstacle_name(j, m))).build::<PoseInFrame>()).collect();
     let truths: Vec<_> =
         (0..n).map(|r| ctx.channel_builder(format!("/truth/robot{r}")).build::<PoseInFrame>()).collect();
     let plan_channels: Vec<_> =
@@ -245,8 +248,16 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
             .schema(foxglove::Schema::new(name, "jsonschema", schema.to_string().into_bytes()))
             .build_raw()
     };
-    let estimates = (0..n)
-        .map(|r| json_channel(format!("/estimate/robot{r}"), "swarm.Estimate", estimate_schema()))
+    // estimate_channels[r][j]: robot r's estimate of obstacle j.
+    let estimate_topic = |r: usize, j: usize| {
+        if m == 1 { format!("/estimate/robot{r}") } else { format!("/estimate/robot{r}/obstacle{j}") }
+    };
+    let estimate_channels = (0..n)
+        .map(|r| {
+            (0..m)
+                .map(|j| json_channel(estimate_topic(r, j), "swarm.Estimate", estimate_schema()))
+                .collect::<Result<Vec<_>, _>>()
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let comm = json_channel("/comm".into(), "swarm.LinkEvents", comm_schema())?;
     // What Rerun draws (see the module's doc): after the others, whose channel ids stay as they were.
@@ -280,25 +291,37 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
             let r = Row { t: &t, row: at[slot]? };
             Some((r.get("px")?, r.get("py")?, r.get("vx").unwrap_or(0.0), r.get("vy").unwrap_or(0.0)))
         };
-        if let Some((x, y, vx, vy)) = position(0) {
-            obstacle_truth.log_with_time(
+        for (j, truth) in obstacle_truths.iter().enumerate() {
+            let Some((x, y, vx, vy)) = position(j) else { continue };
+            truth.log_with_time(
                 &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, vy.atan2(vx))) },
                 ns,
             );
             obstacle_at.push((x, y, rgba(34, 34, 34, 1.0)));
-            let mut e = entity(ns, life, "obstacle");
+            let mut e = entity(ns, life, if m == 1 { "obstacle".into() } else { format!("obstacle/{j}") });
             e.spheres.push(sphere(x, y, 2.0, rgba(34, 34, 34, 1.0)));
+            let d = s.safe_distance_of(j);
             let circle = (0..=64)
                 .map(|i| {
                     let a = std::f64::consts::TAU * f64::from(i) / 64.0;
-                    point(x + s.mpc.safe_distance * a.cos(), y + s.mpc.safe_distance * a.sin())
+                    point(x + d * a.cos(), y + d * a.sin())
                 })
                 .collect();
             e.lines.push(line(line_primitive::Type::LineStrip, circle, rgba(200, 30, 30, 1.0), 2.0));
+            if m > 1 {
+                e.texts.push(TextPrimitive {
+                    pose: Some(pose(x + 2.0, y - 2.0, 0.0)),
+                    billboard: true,
+                    font_size: 14.0,
+                    scale_invariant: true,
+                    color: Some(rgba(34, 34, 34, 1.0)),
+                    text: format!("obstacle {j}"),
+                });
+            }
             update.entities.push(e);
         }
         for r in 0..n {
-            let Some((x, y, vx, vy)) = position(1 + r) else { continue };
+            let Some((x, y, vx, vy)) = position(m + r) else { continue };
             truths[r].log_with_time(
                 &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, vy.atan2(vx))) },
                 ns,
@@ -315,17 +338,17 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
                 text: if r == 0 { "0 main".into() } else { r.to_string() },
             });
             update.entities.push(e);
-            let row = Row { t: &t, row: at[1 + r].unwrap_or_default() };
-            if let (Some(ex), Some(ey), Some(xx), Some(xy), Some(yy)) =
-                (row.get("est_px"), row.get("est_py"), row.get("est_cxx"), row.get("est_cxy"), row.get("est_cyy"))
-            {
+            for (j, channel) in estimate_channels[r].iter().enumerate() {
+                let Some(est) = estimates.get(&(k as u64, r as u32, j as u32)) else { continue };
+                let ([ex, ey, evx, evy], [xx, xy, yy]) = (est.mean, est.cov);
                 let msg = json!({
                     "step": k, "time_s": k as f64 * s.dt, "robot": r,
-                    "mean": {"px": ex, "py": ey, "vx": row.get("est_vx"), "vy": row.get("est_vy")},
+                    "mean": {"px": ex, "py": ey, "vx": evx, "vy": evy},
                     "cov": {"xx": xx, "xy": xy, "yy": yy},
                 });
-                estimates[r].log_with_meta(msg.to_string().as_bytes(), foxglove::PartialMetadata::with_log_time(ns));
-                let mut e = entity(ns, life, format!("estimate/{r}"));
+                channel.log_with_meta(msg.to_string().as_bytes(), foxglove::PartialMetadata::with_log_time(ns));
+                let mut e =
+                    entity(ns, life, if m == 1 { format!("estimate/{r}") } else { format!("estimate/{r}/{j}") });
                 let color = robot_rgba(r, if r == 0 { 1.0 } else { 0.6 });
                 if r == 0 {
                     // The mean, then the ellipse without its closing point (the first again).
@@ -367,7 +390,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
         let mut list = line(line_primitive::Type::LineList, Vec::new(), rgba(0, 0, 0, 1.0), 1.0);
         let mut fates = Vec::new();
         for e in &events[k] {
-            if let (Some(a), Some(b)) = (position(1 + e.from as usize), position(1 + e.to as usize)) {
+            if let (Some(a), Some(b)) = (position(m + e.from as usize), position(m + e.to as usize)) {
                 list.points.extend([point(a.0, a.1), point(b.0, b.1)]);
                 list.colors.extend([fate_color(e.fate), fate_color(e.fate)]);
             }

@@ -3,21 +3,22 @@
 //! [`write_figures`] reads each run directory's `trajectory.csv`, `summary.json` and, when present,
 //! `scenario.toml`, and writes its figures:
 //!
-//! - `trajectories.svg` (cf. the paper's Fig. 5): the paths of the main robot, the observers and the
-//!   obstacle, the safety circle of radius D around the obstacle at the main robot's closest
-//!   approach, and, for the first run, the main robot's obstacle estimate with its 2-sigma ellipse
-//!   every [`ESTIMATE_EVERY`] steps;
-//! - `distance.svg`: the true main-robot-to-obstacle distance over time, with a line at D;
-//! - `estimate_error.svg`: the distance between the main robot's estimate of the obstacle position
-//!   and the true position over time, with the estimate's own 1-sigma for the first run;
+//! - `trajectories.svg` (cf. the paper's Fig. 5): the paths of the main robot, the observers and
+//!   every obstacle, the safety circle of radius D around each obstacle at the main robot's closest
+//!   approach to it, and, for the first run, the main robot's estimate of each obstacle with its
+//!   2-sigma ellipse every [`ESTIMATE_EVERY`] steps;
+//! - `distance.svg`: the true main-robot-to-obstacle distance over time (a line per obstacle), with
+//!   a line at each D;
+//! - `estimate_error.svg`: the distance between the main robot's estimate of an obstacle's position
+//!   and its true position over time (a line per obstacle), with the estimate's own 1-sigma;
 //! - `particles.svg` (cf. the paper's Fig. 6), when the first run logged particles
-//!   (`output.particle_steps`): the main robot's particle clouds at those steps.
+//!   (`output.particle_steps`): the main robot's particle clouds (of obstacle 0) at those steps.
 //!
 //! Text is measured with DejaVu Sans, embedded from `assets/`; the SVG files name the generic
 //! `sans-serif` family, so a viewer renders the text with its own sans-serif font.
 
-use crate::rundir::{RunDir, Table, num};
-use anyhow::{Context, Result, bail, ensure};
+use crate::rundir::{Entity, Estimates, RunDir, Table, num};
+use anyhow::{Context, Result, ensure};
 use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
 use plotters::prelude::*;
@@ -107,7 +108,7 @@ fn register_font() -> Result<()> {
 // Run data
 // ---------------------------------------------------------------------------------------------
 
-/// A robot's estimate of the obstacle: position mean and position covariance (xx, xy, yy).
+/// A robot's estimate of an obstacle: position mean and position covariance (xx, xy, yy), m and m^2.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Estimate {
     pos: (f64, f64),
@@ -120,59 +121,71 @@ struct Sample {
     step: u64,
     time: f64,
     pos: (f64, f64),
-    estimate: Option<Estimate>,
 }
 
 /// The logged tracks of one run.
 #[derive(Debug)]
 struct Run {
     label: String,
-    safe_distance: f64,
+    /// Safety distance D from each obstacle, by id, m.
+    safe_distances: Vec<f64>,
     /// The main robot's goal (`main.goal` of `scenario.toml`, when present), m.
     goal: Option<(f64, f64)>,
-    obstacle: Vec<Sample>,
+    /// Each obstacle's track, by id.
+    obstacles: Vec<Vec<Sample>>,
     main: Vec<Sample>,
     observers: Vec<Vec<Sample>>,
+    /// The main robot's estimate of each obstacle (by id), by step.
+    estimates: Vec<BTreeMap<u64, Estimate>>,
 }
 
 impl Run {
     fn load(dir: &Path) -> Result<Run> {
         let run = RunDir::new(dir);
         let csv_path = run.file("trajectory.csv");
-        let Tracks { obstacle, mut robots } =
-            tracks(&run.trajectory()?).with_context(|| format!("parsing {}", csv_path.display()))?;
-        ensure!(!obstacle.is_empty(), "{} has no obstacle rows", csv_path.display());
+        let table = run.trajectory()?;
+        let Tracks { obstacles, mut robots } =
+            tracks(&table).with_context(|| format!("parsing {}", csv_path.display()))?;
+        ensure!(!obstacles.is_empty(), "{} has no obstacle rows", csv_path.display());
+        if let Some(j) = obstacles.iter().position(Vec::is_empty) {
+            anyhow::bail!("{} has no rows of obstacle {j}", csv_path.display());
+        }
         let main = robots.remove(&0).with_context(|| format!("{} has no robot0 rows", csv_path.display()))?;
+        let estimates = main_estimates(&run.estimates(&table)?, obstacles.len());
         let summary = run.summary()?;
         let scenario = run.scenario_if_any()?;
         let label = match scenario.as_ref().map(|s| s.output.label.as_str()).filter(|l| !l.is_empty()) {
             Some(l) => format!("{} seed {} ({l})", summary.scenario, summary.seed),
             None => format!("{} seed {}", summary.scenario, summary.seed),
         };
+        let n = obstacles.len();
         Ok(Run {
             label,
-            safe_distance: scenario.as_ref().map_or_else(|| Mpc::default().safe_distance, |s| s.mpc.safe_distance),
+            safe_distances: (0..n)
+                .map(|j| scenario.as_ref().map_or_else(|| Mpc::default().safe_distance, |s| s.safe_distance_of(j)))
+                .collect(),
             goal: scenario.as_ref().map(|s| (s.main.goal[0], s.main.goal[1])),
-            obstacle,
+            obstacles,
             main,
             observers: robots.into_values().collect(),
+            estimates,
         })
     }
 
-    /// The true obstacle position by step.
-    fn obstacle_by_step(&self) -> HashMap<u64, (f64, f64)> {
-        self.obstacle.iter().map(|s| (s.step, s.pos)).collect()
+    /// Obstacle `j`'s true position by step.
+    fn obstacle_by_step(&self, j: usize) -> HashMap<u64, (f64, f64)> {
+        self.obstacles[j].iter().map(|s| (s.step, s.pos)).collect()
     }
 
-    /// (time, distance) from the main robot to the obstacle at each step where both are logged.
-    fn distances(&self) -> Vec<(f64, f64)> {
-        let obstacle = self.obstacle_by_step();
+    /// (time, distance) from the main robot to obstacle `j` at each step where both are logged.
+    fn distances(&self, j: usize) -> Vec<(f64, f64)> {
+        let obstacle = self.obstacle_by_step(j);
         self.main.iter().filter_map(|s| obstacle.get(&s.step).map(|&o| (s.time, dist(s.pos, o)))).collect()
     }
 
-    /// Main robot and obstacle positions at the step of closest approach.
-    fn closest_approach(&self) -> Option<((f64, f64), (f64, f64))> {
-        let obstacle = self.obstacle_by_step();
+    /// Main robot and obstacle `j` positions at the step of their closest approach.
+    fn closest_approach(&self, j: usize) -> Option<((f64, f64), (f64, f64))> {
+        let obstacle = self.obstacle_by_step(j);
         self.main
             .iter()
             .filter_map(|s| obstacle.get(&s.step).map(|&o| (s.pos, o)))
@@ -180,59 +193,68 @@ impl Run {
             .min_by(|a, b| dist(a.0, a.1).total_cmp(&dist(b.0, b.1)))
     }
 
-    /// (time, |estimate - truth|, 1-sigma) at each step where the main robot has an estimate.
-    fn estimate_errors(&self) -> Vec<(f64, f64, f64)> {
-        let obstacle = self.obstacle_by_step();
+    /// (time, |estimate - truth|, 1-sigma) of obstacle `j` at each step where the main robot has
+    /// an estimate of it.
+    fn estimate_errors(&self, j: usize) -> Vec<(f64, f64, f64)> {
+        let obstacle = self.obstacle_by_step(j);
         self.main
             .iter()
             .filter_map(|s| {
-                let e = s.estimate?;
+                let e = self.estimates[j].get(&s.step)?;
                 let truth = obstacle.get(&s.step)?;
                 Some((s.time, dist(e.pos, *truth), cov_axes(e.cov).0.sqrt()))
             })
             .collect()
     }
+
+    /// What to call obstacle `j` in a legend: the run's label, and the obstacle's id when it has several.
+    fn label_of(&self, j: usize) -> String {
+        if self.obstacles.len() == 1 { self.label.clone() } else { format!("{}, obstacle {j}", self.label) }
+    }
 }
 
-/// The tracks of `trajectory.csv`: the obstacle, and each robot by index (0 is the main robot).
+/// The main robot's estimates of each of `n` obstacles, by step.
+fn main_estimates(all: &Estimates, n: usize) -> Vec<BTreeMap<u64, Estimate>> {
+    let mut out = vec![BTreeMap::new(); n];
+    for (&(step, robot, j), e) in all {
+        if let Some(by_step) = out.get_mut(j as usize).filter(|_| robot == 0) {
+            by_step.insert(step, Estimate { pos: (e.mean[0], e.mean[1]), cov: e.cov });
+        }
+    }
+    out
+}
+
+/// The tracks of `trajectory.csv`: each obstacle by id, and each robot by index (0 is the main robot).
 #[derive(Debug, Default)]
 struct Tracks {
-    obstacle: Vec<Sample>,
+    obstacles: Vec<Vec<Sample>>,
     robots: BTreeMap<u32, Vec<Sample>>,
 }
 
 /// The tracks of the trajectory table, each ordered by step.
 fn tracks(t: &Table) -> Result<Tracks> {
-    let (c_step, c_time, c_entity) = (t.col("step")?, t.col("time_s")?, t.col("entity")?);
+    let c_time = t.col("time_s")?;
     let (c_px, c_py) = (t.col("px")?, t.col("py")?);
-    let est = [t.col("est_px")?, t.col("est_py")?, t.col("est_cxx")?, t.col("est_cxy")?, t.col("est_cyy")?];
     let mut tracks = Tracks::default();
-    for (i, row) in t.rows.iter().enumerate() {
+    for (i, (&(step, entity), row)) in t.entities()?.iter().zip(&t.rows).enumerate() {
         let line = i + 2;
-        let field = |c: usize| num(&row[c], &t.names[c]).with_context(|| format!("line {line}"));
-        let req = |c: usize| field(c)?.with_context(|| format!("line {line}: {} is empty", t.names[c]));
-        let estimate = match field(est[0])? {
-            None => None,
-            Some(px) => Some(Estimate { pos: (px, req(est[1])?), cov: [req(est[2])?, req(est[3])?, req(est[4])?] }),
+        let req = |c: usize| {
+            num(&row[c], &t.names[c])
+                .with_context(|| format!("line {line}"))?
+                .with_context(|| format!("line {line}: {} is empty", t.names[c]))
         };
-        let step = &row[c_step];
-        let sample = Sample {
-            step: step.parse().with_context(|| format!("line {line}: step {step:?} is not a step number"))?,
-            time: req(c_time)?,
-            pos: (req(c_px)?, req(c_py)?),
-            estimate,
-        };
-        let entity = row[c_entity].as_str();
-        if entity == "obstacle" {
-            tracks.obstacle.push(sample);
-        } else if let Some(index) = entity.strip_prefix("robot").and_then(|n| n.parse::<u32>().ok()) {
-            tracks.robots.entry(index).or_default().push(sample);
-        } else {
-            bail!("line {line}: unknown entity {entity:?}");
+        let sample = Sample { step: step as u64, time: req(c_time)?, pos: (req(c_px)?, req(c_py)?) };
+        match entity {
+            Entity::Obstacle(j) => {
+                if tracks.obstacles.len() <= j {
+                    tracks.obstacles.resize(j + 1, Vec::new());
+                }
+                tracks.obstacles[j].push(sample);
+            }
+            Entity::Robot(r) => tracks.robots.entry(r as u32).or_default().push(sample),
         }
     }
-    tracks.obstacle.sort_by_key(|s| s.step);
-    for samples in tracks.robots.values_mut() {
+    for samples in tracks.obstacles.iter_mut().chain(tracks.robots.values_mut()) {
         samples.sort_by_key(|s| s.step);
     }
     Ok(tracks)
@@ -279,9 +301,11 @@ fn trajectories_figure(runs: &[Run]) -> Figure {
             markers.extend(time_ticks(observer, c));
             markers.extend(start_marker(observer, c));
         }
-        series.push(Series::new(OBSTACLE_COLOR, 2, Dash::Dotted, positions(&run.obstacle)));
-        markers.extend(time_ticks(&run.obstacle, OBSTACLE_COLOR));
-        markers.extend(start_marker(&run.obstacle, OBSTACLE_COLOR));
+        for obstacle in &run.obstacles {
+            series.push(Series::new(OBSTACLE_COLOR, 2, Dash::Dotted, positions(obstacle)));
+            markers.extend(time_ticks(obstacle, OBSTACLE_COLOR));
+            markers.extend(start_marker(obstacle, OBSTACLE_COLOR));
+        }
         let label = if single { format!("main robot ({})", run.label) } else { run.label.clone() };
         // The main robots' entries first in the legend, in run order.
         series.insert(i, Series::new(color, 2, Dash::Solid, positions(&run.main)).label(label));
@@ -290,19 +314,22 @@ fn trajectories_figure(runs: &[Run]) -> Figure {
         if let Some(goal) = run.goal {
             markers.push(Marker { pos: goal, color: color.to_rgba(), radius: 9, shape: Shape::Goal });
         }
-        if let Some((robot, obstacle)) = run.closest_approach() {
-            series.push(Series::new(SAFETY_COLOR.mix(0.8), 1, Dash::Solid, circle(obstacle, run.safe_distance)));
-            markers.push(Marker::dot(robot, color, 4));
-            markers.push(Marker::dot(obstacle, OBSTACLE_COLOR, 4));
+        for (j, &d) in run.safe_distances.iter().enumerate() {
+            if let Some((robot, obstacle)) = run.closest_approach(j) {
+                series.push(Series::new(SAFETY_COLOR.mix(0.8), 1, Dash::Solid, circle(obstacle, d)));
+                markers.push(Marker::dot(robot, color, 4));
+                markers.push(Marker::dot(obstacle, OBSTACLE_COLOR, 4));
+            }
         }
     }
     let first = &runs[0];
     for s in first.main.iter().filter(|s| s.step % ESTIMATE_EVERY == 0) {
-        if let Some(e) = s.estimate {
+        for e in first.estimates.iter().filter_map(|by_step| by_step.get(&s.step)) {
             series.push(Series::new(ESTIMATE_COLOR, 1, Dash::Solid, ellipse(e.pos, e.cov, 2.0)));
             markers.push(Marker::dot(e.pos, ESTIMATE_COLOR, 2));
         }
     }
+    let several = runs.iter().any(|r| r.obstacles.len() > 1);
     // The line styles and markers, after the robots' and runs' own entries.
     let observers = runs.iter().map(|r| r.observers.len()).max().unwrap_or(0);
     if observers > 0 && !(single && observers <= LEGEND_OBSERVERS) {
@@ -311,11 +338,12 @@ fn trajectories_figure(runs: &[Run]) -> Figure {
     }
     legend.push((
         Glyph::Line { color: OBSTACLE_COLOR.to_rgba(), width: 2, dash: Dash::Dotted },
-        "obstacle (true)".into(),
+        if several { "obstacles (true)" } else { "obstacle (true)" }.into(),
     ));
     legend.push((
         Glyph::Line { color: SAFETY_COLOR.to_rgba(), width: 1, dash: Dash::Solid },
-        "safety circle D at closest approach".into(),
+        if several { "safety circle D of each at closest approach" } else { "safety circle D at closest approach" }
+            .into(),
     ));
     legend.push((
         Glyph::Line { color: ESTIMATE_COLOR.to_rgba(), width: 1, dash: Dash::Solid },
@@ -341,9 +369,10 @@ fn trajectories_figure(runs: &[Run]) -> Figure {
 /// One logged step's particle positions.
 type Snapshot = (u64, Vec<(f64, f64)>);
 
-/// The main robot's particles at the logged steps, with the true obstacle and the main robot.
+/// The main robot's particles (of its filter of obstacle 0) at the logged steps, with the true
+/// obstacle and the main robot.
 fn particles_figure(run: &Run, snapshots: &[Snapshot]) -> Figure {
-    let obstacle = run.obstacle_by_step();
+    let obstacle = run.obstacle_by_step(0);
     let mut markers = Vec::new();
     let mut legend = Vec::new();
     for (i, (step, ps)) in snapshots.iter().enumerate() {
@@ -358,7 +387,8 @@ fn particles_figure(run: &Run, snapshots: &[Snapshot]) -> Figure {
         let time = run.main.iter().find(|s| s.step == *step).map_or(f64::NAN, |s| s.time);
         legend.push((Glyph::Points(color.to_rgba()), format!("particles, step {step} (t = {time:.1} s)")));
     }
-    legend.push((Glyph::Marker(Shape::Dot, OBSTACLE_COLOR.to_rgba()), "obstacle (true) at those steps".into()));
+    let which = if run.obstacles.len() > 1 { "obstacle 0" } else { "obstacle" };
+    legend.push((Glyph::Marker(Shape::Dot, OBSTACLE_COLOR.to_rgba()), format!("{which} (true) at those steps")));
     legend.push((Glyph::Marker(Shape::Dot, robot_color(0).to_rgba()), "main robot at those steps".into()));
     Figure {
         title: "Particles of the main robot's filter",
@@ -372,14 +402,21 @@ fn particles_figure(run: &Run, snapshots: &[Snapshot]) -> Figure {
     }
 }
 
-fn distance_figure(runs: &[Run]) -> Figure {
-    let mut series: Vec<Series> = runs
-        .iter()
+/// Every (run, obstacle) pair in order, with its colour: one each (with one obstacle per run,
+/// the run's).
+fn obstacle_series(runs: &[Run]) -> impl Iterator<Item = (RGBColor, &Run, usize)> {
+    runs.iter()
+        .flat_map(|run| (0..run.obstacles.len()).map(move |j| (run, j)))
         .enumerate()
-        .map(|(i, run)| Series::new(robot_color(i), 2, Dash::Solid, run.distances()).label(run.label.as_str()))
+        .map(|(k, (run, j))| (robot_color(k), run, j))
+}
+
+fn distance_figure(runs: &[Run]) -> Figure {
+    let mut series: Vec<Series> = obstacle_series(runs)
+        .map(|(color, run, j)| Series::new(color, 2, Dash::Solid, run.distances(j)).label(run.label_of(j)))
         .collect();
     let t_max = runs.iter().flat_map(|r| r.main.iter().map(|s| s.time)).filter(|t| t.is_finite()).fold(0.0, f64::max);
-    let mut ds: Vec<f64> = runs.iter().map(|r| r.safe_distance).collect();
+    let mut ds: Vec<f64> = runs.iter().flat_map(|r| r.safe_distances.iter().copied()).collect();
     ds.sort_by(f64::total_cmp);
     ds.dedup();
     for d in ds {
@@ -387,7 +424,11 @@ fn distance_figure(runs: &[Run]) -> Figure {
         series.push(Series::new(BLACK, 1, Dash::Dashed, line).label(format!("safe distance D = {d} m")));
     }
     Figure {
-        title: "Distance to obstacle",
+        title: if runs.iter().any(|r| r.obstacles.len() > 1) {
+            "Distance to each obstacle"
+        } else {
+            "Distance to obstacle"
+        },
         x_desc: "time (s)",
         y_desc: "distance (m)",
         size: LINE_CHART_SIZE,
@@ -400,13 +441,12 @@ fn distance_figure(runs: &[Run]) -> Figure {
 
 fn estimate_error_figure(runs: &[Run]) -> Figure {
     let mut series = Vec::new();
-    for (i, run) in runs.iter().enumerate() {
-        let errors = run.estimate_errors();
+    for (color, run, j) in obstacle_series(runs) {
+        let errors = run.estimate_errors(j);
         let error_points = errors.iter().map(|&(t, e, _)| (t, e)).collect();
-        series.push(Series::new(robot_color(i), 2, Dash::Solid, error_points).label(run.label.as_str()));
+        series.push(Series::new(color, 2, Dash::Solid, error_points).label(run.label_of(j)));
         let sigma = errors.iter().map(|&(t, _, s)| (t, s)).collect();
-        series
-            .push(Series::new(robot_color(i), 1, Dash::Dashed, sigma).label(format!("1σ of estimate ({})", run.label)));
+        series.push(Series::new(color, 1, Dash::Dashed, sigma).label(format!("1σ of estimate ({})", run.label_of(j))));
     }
     Figure {
         title: "Main robot: obstacle estimate error, and its own 1σ (dashed)",
@@ -428,15 +468,26 @@ mod tests {
     const HEADER: &str =
         "step,time_s,entity,px,py,vx,vy,ux,uy,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy,status,fused";
 
+    /// Obstacle `j` of the synthetic runs at time `t`: obstacle 0 moves up along x = 75, obstacle 1
+    /// down along x = 40, m.
+    fn synthetic_obstacle(j: usize, t: f64) -> (f64, f64) {
+        if j == 0 { (75.0, -20.0 + 8.0 * t) } else { (40.0, 20.0 - 8.0 * t) }
+    }
+
     /// A synthetic run: the obstacle moves up along x = 75, the main robot flies from (150, 0) to
     /// (0, 0), two observers fly out; estimates lag the obstacle by half a metre and tighten.
-    fn synthetic_csv(steps: u64) -> String {
+    /// With `obstacles` = 2 a second one moves down along x = 40 (entities `obstacle0`, `obstacle1`).
+    fn synthetic_csv(steps: u64, obstacles: usize) -> String {
         let mut csv = format!("{HEADER}\n");
         for k in 0..=steps {
             let t = 0.1 * k as f64;
             let last = k == steps;
-            let obstacle = (75.0, -20.0 + 8.0 * t);
-            writeln!(csv, "{k},{t},obstacle,{},{},0,8,,,,,,,,,,,", obstacle.0, obstacle.1).unwrap();
+            for j in 0..obstacles {
+                let (x, y) = synthetic_obstacle(j, t);
+                let name = crate::rundir::obstacle_name(j, obstacles);
+                writeln!(csv, "{k},{t},{name},{x},{y},0,8,,,,,,,,,,,").unwrap();
+            }
+            let obstacle = synthetic_obstacle(0, t);
             let f = k as f64 / steps as f64;
             let robots = [
                 (150.0 * (1.0 - f), 15.0 * (std::f64::consts::PI * f).sin()),
@@ -457,9 +508,28 @@ mod tests {
         csv
     }
 
+    /// `estimates.csv` of the synthetic run with two obstacles: every robot sees obstacle 0 from
+    /// the start, only the main robot sees obstacle 1, from step 5, 1 m off along x.
+    fn synthetic_estimates_csv(steps: u64) -> String {
+        let mut csv = swarm_world::record::ESTIMATES_HEADER.to_string();
+        for k in 0..steps {
+            let t = 0.1 * k as f64;
+            let var = 4.0 / (1.0 + t);
+            let (x0, y0) = synthetic_obstacle(0, t);
+            for r in 0..3 {
+                writeln!(csv, "{k},{r},0,{},{},0,8,{var},0.1,{}", x0 + 0.5, y0 - 0.5, 0.5 * var).unwrap();
+                if r == 0 && k >= 5 {
+                    let (x1, y1) = synthetic_obstacle(1, t);
+                    writeln!(csv, "{k},0,1,{},{y1},0,-8,{var},0,{var}", x1 + 1.0).unwrap();
+                }
+            }
+        }
+        csv
+    }
+
     fn write_run(dir: &Path, seed: u64, safe_distance: Option<f64>) {
         std::fs::create_dir_all(dir).unwrap();
-        std::fs::write(dir.join("trajectory.csv"), synthetic_csv(45)).unwrap();
+        std::fs::write(dir.join("trajectory.csv"), synthetic_csv(45, 1)).unwrap();
         let mut s = crate::load_scenario(None).unwrap();
         let mut summary = swarm_world::record::Recorder::new(&s).summary(&swarm_world::World::new(&s), true);
         (summary.scenario, summary.seed, summary.min_distance_m, summary.steps) = ("synth".into(), seed, 11.0, 45);
@@ -600,20 +670,21 @@ mod tests {
         write_run(tmp.path(), 3, Some(9.0));
         let run = Run::load(tmp.path()).unwrap();
         assert_eq!(run.label, "synth seed 3");
-        assert_eq!(run.safe_distance, 9.0);
-        assert_eq!((run.obstacle.len(), run.main.len(), run.observers.len()), (46, 46, 2));
-        assert!(run.main[45].estimate.is_none());
-        let e = run.main[0].estimate.unwrap();
-        assert_eq!(e, Estimate { pos: (75.5, -20.5), cov: [4.0, 0.1, 2.0] });
+        assert_eq!(run.safe_distances, [9.0]);
+        assert_eq!((run.obstacles.len(), run.obstacles[0].len(), run.main.len(), run.observers.len()), (1, 46, 46, 2));
+        // From the est_* columns: every step but the final state.
+        assert_eq!(run.estimates[0].len(), 45);
+        assert!(!run.estimates[0].contains_key(&45));
+        assert_eq!(run.estimates[0][&0], Estimate { pos: (75.5, -20.5), cov: [4.0, 0.1, 2.0] });
 
-        let errors = run.estimate_errors();
+        let errors = run.estimate_errors(0);
         assert_eq!(errors.len(), 45);
         assert!(errors.iter().all(|&(_, err, _)| (err - 0.5f64.hypot(0.5)).abs() < 1e-9));
         let (_, l2, _) = cov_axes([4.0, 0.1, 2.0]);
         assert!((errors[0].2 - (6.0 - l2).sqrt()).abs() < 1e-12);
 
-        let d = run.distances();
-        let (r, o) = run.closest_approach().unwrap();
+        let d = run.distances(0);
+        let (r, o) = run.closest_approach(0).unwrap();
         let min = d.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
         assert_eq!(dist(r, o), min);
     }
@@ -641,9 +712,82 @@ mod tests {
         assert!(err(&format!("{HEADER}\n{row}\n0,0,drone,1,2,0,0,,,,,,,,,,,\n")).contains("unknown entity \"drone\""));
         assert!(err(&format!("{HEADER}\n0,0,robot0,1,x,0,0,,,,,,,,,,,\n")).contains("not a number"));
         assert!(err(&format!("{HEADER}\n0,0,robot0,1,2\n")).contains("fields"));
-        assert!(err(&format!("{HEADER}\n0,0,robot0,1,2,0,0,,,5,,,,,,,,\n")).contains("empty"));
+        assert!(err(&format!("{HEADER}\n0,0,obstacle2x,1,2,0,0,,,,,,,,,,,\n")).contains("unknown entity"));
+        assert!(err(&format!("{HEADER}\nx,0,robot0,1,2,0,0,,,,,,,,,,,\n")).contains("not a step number"));
         let t = parse(&format!("{HEADER}\n{row}\n")).unwrap();
         assert_eq!(t.robots[&0][0].pos, (1.0, 2.0));
+    }
+
+    /// A run with two obstacles, the second with its own D = 7 m, and its estimates.csv.
+    fn write_two_obstacle_run(dir: &Path) {
+        write_run(dir, 5, Some(10.0));
+        std::fs::write(dir.join("trajectory.csv"), synthetic_csv(45, 2)).unwrap();
+        std::fs::write(dir.join("estimates.csv"), synthetic_estimates_csv(45)).unwrap();
+        let mut s = RunDir::new(dir).scenario().unwrap();
+        let second = swarm_common::config::Obstacle {
+            position: [40.0, 20.0],
+            velocity: [0.0, -8.0],
+            accel_noise: 0.5,
+            safe_distance: Some(7.0),
+        };
+        s.obstacles = vec![s.obstacle.clone(), second];
+        std::fs::write(dir.join("scenario.toml"), toml::to_string(&s).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn reads_every_obstacle_its_own_d_and_the_main_robots_estimates_of_each() {
+        let tmp = crate::TempDir::new("swarm-plot", "two-obstacles").unwrap();
+        write_two_obstacle_run(tmp.path());
+        let run = Run::load(tmp.path()).unwrap();
+        assert_eq!(run.safe_distances, [10.0, 7.0]);
+        assert_eq!(run.obstacles.iter().map(Vec::len).collect::<Vec<_>>(), [46, 46]);
+        assert_eq!(run.obstacles[1][10].pos, synthetic_obstacle(1, 1.0));
+        // From estimates.csv: obstacle 1 from step 5 on, 1 m off.
+        assert_eq!((run.estimates[0].len(), run.estimates[1].len()), (45, 40));
+        let errors = run.estimate_errors(1);
+        assert_eq!(errors.len(), 40);
+        assert!(errors.iter().all(|&(_, e, _)| (e - 1.0).abs() < 1e-9), "{errors:?}");
+        // Obstacle 1 crosses the main robot's path about half way: its own closest approach.
+        let (r, o) = run.closest_approach(1).unwrap();
+        assert_eq!(dist(r, o), run.distances(1).iter().map(|p| p.1).fold(f64::INFINITY, f64::min));
+        assert!((o.0 - 40.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn figures_of_several_obstacles_draw_each_with_its_own_d() {
+        let tmp = crate::TempDir::new("swarm-plot", "two-obstacle-figures").unwrap();
+        write_two_obstacle_run(tmp.path());
+        let one = tmp.join("one");
+        write_run(&one, 5, Some(10.0));
+        let svg = |dir: &Path, name: &str| {
+            let out = dir.join("figures");
+            write_figures(&[dir.to_path_buf()], &out).unwrap();
+            let path = out.join(name);
+            let (texts, counts) = parse_svg(&path);
+            (path, texts, counts)
+        };
+        let (path, texts, counts) = svg(tmp.path(), "trajectories.svg");
+        assert_texts(&path, &texts, &["obstacles (true)", "safety circle D of each at closest approach"]);
+        // Starts: the main robot, 2 observers and 2 obstacles, plus the legend's.
+        assert_eq!(counts.get("rect").copied().unwrap_or(0) - rects_without_markers(&path), 5 + 1, "{counts:?}");
+        let (one_path, _, one_counts) = svg(&one, "trajectories.svg");
+        // The second obstacle's dots at 1, 2, 3 and 4 s, its estimates' means at steps 10, 20, 30
+        // and 40, and its own closest approach (its dot and the main robot's).
+        let circles = |c: &HashMap<String, usize>| c.get("circle").copied().unwrap_or(0);
+        assert_eq!(circles(&counts), circles(&one_counts) + 4 + 4 + 2, "{counts:?} against {one_counts:?}");
+        // Its path (dotted: drawn in pieces), its safety circle and those estimates' ellipses.
+        assert!(lines(&counts) > lines(&one_counts) + 1 + 4, "{counts:?} against {one_counts:?}");
+        assert!(std::fs::read(&path).unwrap() != std::fs::read(&one_path).unwrap());
+
+        let (path, texts, _) = svg(tmp.path(), "distance.svg");
+        assert_texts(
+            &path,
+            &texts,
+            &["Distance to each obstacle", "synth seed 5, obstacle 0", "synth seed 5, obstacle 1"],
+        );
+        assert_texts(&path, &texts, &["safe distance D = 7 m", "safe distance D = 10 m"]);
+        let (path, texts, _) = svg(tmp.path(), "estimate_error.svg");
+        assert_texts(&path, &texts, &["synth seed 5, obstacle 1", "1σ of estimate (synth seed 5, obstacle 1)"]);
     }
 
     #[test]
