@@ -46,7 +46,10 @@ pub fn load_scenario_overridden(path: Option<&Path>, sets: &[String], flag: &str
             obstacles.len()
         )));
     }
-    if table.contains_key("obstacle") && table.contains_key("obstacles") {
+    // A resolved scenario (what a run writes, and what its robots read) has both, the first
+    // obstacle repeated as `[obstacle]`: only a different `[obstacle]` is a contradiction.
+    let first = table.get("obstacles").and_then(|o| o.as_array()).and_then(|o| o.first());
+    if table.contains_key("obstacle") && table.contains_key("obstacles") && table.get("obstacle") != first {
         return Err(file_error(
             "obstacle and obstacles both given: write one obstacle as [obstacle], or all of them as [[obstacles]]"
                 .into(),

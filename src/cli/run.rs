@@ -97,8 +97,16 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
         m.steps,
         m.path_length_m,
         m.min_distance_m,
-        if m.margin_violated {
-            format!(" (MARGIN VIOLATED: {} < D = {} m)", m.min_distance_m, s.mpc.safe_distance)
+        if m.margin_violated && !m.obstacles.is_empty() {
+            let each: Vec<String> = m
+                .obstacles
+                .iter()
+                .filter(|o| o.margin_violated)
+                .map(|o| format!("obstacle {}: {} < D = {} m", o.obstacle, o.min_distance_m, o.safe_distance_m))
+                .collect();
+            format!(" (MARGIN VIOLATED: {})", each.join(", "))
+        } else if m.margin_violated {
+            format!(" (MARGIN VIOLATED: {} < D = {} m)", m.min_distance_m, s.safe_distance_of(0))
         } else {
             String::new()
         },
