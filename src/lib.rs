@@ -46,15 +46,6 @@ pub fn load_scenario_overridden(path: Option<&Path>, sets: &[String], flag: &str
             obstacles.len()
         )));
     }
-    // A resolved scenario (what a run writes, and what its robots read) has both, the first
-    // obstacle repeated as `[obstacle]`: only a different `[obstacle]` is a contradiction.
-    let first = table.get("obstacles").and_then(|o| o.as_array()).and_then(|o| o.first());
-    if table.contains_key("obstacle") && table.contains_key("obstacles") && table.get("obstacle") != first {
-        return Err(file_error(
-            "obstacle and obstacles both given: write one obstacle as [obstacle], or all of them as [[obstacles]]"
-                .into(),
-        ));
-    }
     // The file alone first, from its text: type and unknown-field errors then carry line and column.
     toml::from_str::<Scenario>(&text).map_err(|e| file_error(e.to_string()))?;
     // Then each override in turn, so a value that does not fit is blamed on the override that gave it.
@@ -62,6 +53,17 @@ pub fn load_scenario_overridden(path: Option<&Path>, sets: &[String], flag: &str
         let named = |e: String| ScenarioError::Set(format!("{flag} {set}"), e);
         apply_set(&mut table, set).map_err(named)?;
         toml::Value::Table(table.clone()).try_into::<Scenario>().map_err(|e| named(e.to_string()))?;
+    }
+    // A resolved scenario (what a run writes, and what its robots read) has both, the first
+    // obstacle repeated as `[obstacle]`: only a different `[obstacle]` (from the file or an
+    // override) is a contradiction.
+    let first = table.get("obstacles").and_then(|o| o.as_array()).and_then(|o| o.first());
+    if table.contains_key("obstacle") && table.contains_key("obstacles") && table.get("obstacle") != first {
+        let why = "obstacle and obstacles both given: write one obstacle as [obstacle] (`--set obstacle.*`), or all of them as [[obstacles]] (`--set obstacles.J.*`)";
+        return Err(match sets.iter().find(|s| s.trim_start().starts_with("obstacle.")) {
+            Some(set) => ScenarioError::Set(format!("{flag} {set}"), why.into()),
+            None => file_error(why.into()),
+        });
     }
     let s: Scenario = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| file_error(e.to_string()))?;
     let origin = if sets.is_empty() {

@@ -598,6 +598,15 @@ fn several_obstacles_are_checked_field_by_field() {
         stderr_of(&o)
             .contains("--set obstacles.5.velocity=[0,-6]: obstacles.5.velocity: index 5 but the list has 3 entries")
     );
+    // The singular table's fields do not reach a scenario of several obstacles: said, not ignored.
+    let o =
+        swarm().args(["validate", "configs/crowd/crossing3.toml", "--set", "obstacle.accel_noise=2"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr_of(&o).contains("--set obstacle.accel_noise=2: obstacle and obstacles both given"),
+        "{}",
+        stderr_of(&o)
+    );
     let o = swarm()
         .args(["validate", "configs/crowd/crossing3.toml", "--set", "obstacles.2.safe_distance=0"])
         .output()

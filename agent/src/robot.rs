@@ -225,16 +225,20 @@ impl Robot {
                 continue;
             };
             self.fused_recently.push(key);
-            if !self.filters[j].is_initialized() {
-                // An obstacle the robot has not seen itself: a peer's reading starts its estimate.
-                self.filters[j].initialize(&m, &model);
-                fused += 1;
-                continue;
-            }
             let lag = match self.late_fusion {
                 LateFusion::AtMeasurementTime => (input.step - m.step) as usize,
                 LateFusion::AsCurrent => 0,
             };
+            if !self.filters[j].is_initialized() {
+                // An obstacle the robot has not seen itself: a peer's reading starts its estimate,
+                // brought forward to now when it is late.
+                self.filters[j].initialize(&m, &model);
+                for _ in 0..lag {
+                    self.filters[j].predict(self.dt);
+                }
+                fused += 1;
+                continue;
+            }
             readings[j].push(Reading { z: m, model, lag });
             fused += 1;
         }
@@ -326,7 +330,7 @@ impl Robot {
             estimate_mean: first.mean,
             estimate_cov: first.cov,
             more: (estimates.len() - 1) as u32,
-            reserved: 0,
+            first_unknown: u32::from(estimates[0].is_none()),
             estimates: more,
             iterations: sol.iterations as u32,
             fused,
@@ -521,7 +525,7 @@ mod tests {
         };
         r.take_input(&input);
         let (c, _) = r.act(&[]);
-        assert_eq!((c.fused, c.more, c.estimates[0].seen), (1, 1, 0), "obstacle 1 is not known yet");
+        assert_eq!((c.fused, c.more, c.estimates[0].seen, c.first_unknown), (1, 1, 0, 0), "obstacle 1 not known yet");
         let peer = Readings::of(
             1,
             1,

@@ -244,8 +244,8 @@ pub struct Control {
     /// Number of valid entries in `estimates`: the scenario's obstacles
     /// beyond the first (0 with one obstacle).
     pub more: u32,
-    /// Padding (keeps the layout explicit).
-    pub reserved: u32,
+    /// 1 while the robot knows nothing of obstacle 0 (its fields above are then zeros), else 0.
+    pub first_unknown: u32,
     /// Obstacles 1.. estimates (obstacle 0's are the fields above).
     pub estimates: [ObstacleEstimate; MAX_OBSTACLES - 1],
     /// Newton/gradient iterations the planner used.

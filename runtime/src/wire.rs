@@ -157,6 +157,7 @@ impl Wire for Control {
         put_f64s(out, &[self.solve_us, self.filter_us]);
         let more = (self.more as usize).min(MAX_OBSTACLES - 1);
         put_u32(out, more as u32);
+        put_u32(out, self.first_unknown);
         for e in &self.estimates[..more] {
             put_f64s(out, &e.mean);
             put_f64s(out, &e.cov);
@@ -177,6 +178,7 @@ impl Wire for Control {
             solve_us: f64_(buf)?,
             filter_us: f64_(buf)?,
             more: u32_(buf)?,
+            first_unknown: u32_(buf)?,
             ..Control::default()
         };
         if c.more as usize > MAX_OBSTACLES - 1 {
@@ -251,7 +253,7 @@ mod tests {
             filter_us: f64::EPSILON,
             ..Control::default()
         });
-        let mut c = Control { more: 2, ..Control::default() };
+        let mut c = Control { more: 2, first_unknown: 1, ..Control::default() };
         c.estimates[1] = ObstacleEstimate { mean: [1.0, -2.0, 0.5, 0.0], cov: [4.0, 0.1, 9.0], seen: 1, reserved: 0 };
         round_trip(c);
         let mut p = Plan { step: 3, robot: 1, len: 20, origin: [5.0, 6.0], ..Plan::default() };
@@ -273,8 +275,8 @@ mod tests {
         bytes[32..36].copy_from_slice(&(MAX_OBSTACLES as u32 + 1).to_le_bytes());
         assert_eq!(Readings::from_bytes(&bytes), None);
         let mut bytes = Control::default().to_bytes();
-        let at = bytes.len() - 4;
-        bytes[at..].copy_from_slice(&(MAX_OBSTACLES as u32).to_le_bytes());
+        let at = bytes.len() - 8;
+        bytes[at..at + 4].copy_from_slice(&(MAX_OBSTACLES as u32).to_le_bytes());
         assert_eq!(Control::from_bytes(&bytes), None);
     }
 }

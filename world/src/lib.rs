@@ -65,6 +65,8 @@ pub struct World {
     pub saturations: u64,
     /// Robots dropped from the swarm (by id): they stop where they are.
     lost: Vec<bool>,
+    /// How many readings each robot (by id) took at the current step's [`World::step_inputs`].
+    own_readings: Vec<u32>,
 }
 
 impl World {
@@ -97,6 +99,7 @@ impl World {
             fields_of_view: s.fields_of_view(),
             saturations: 0,
             lost: vec![false; 1 + s.observers.len()],
+            own_readings: vec![0; 1 + s.observers.len()],
         }
     }
 
@@ -127,6 +130,11 @@ impl World {
             *l = true;
             self.robots[robot as usize].velocity = Vec2::zeros();
         }
+    }
+
+    /// How many readings `robot` took itself at the current step (one per obstacle in view).
+    pub fn own_readings(&self, robot: u32) -> u32 {
+        self.own_readings.get(robot as usize).copied().unwrap_or(0)
     }
 
     /// Whether `robot` was dropped.
@@ -176,6 +184,7 @@ impl World {
                     readings: Readings::of(step, i as u32, sensor.kind.code(), at, &seen),
                 }
             })
+            .inspect(|input| self.own_readings[input.robot as usize] = input.readings.count)
             .filter(|i| !self.lost[i.robot as usize])
             .collect()
     }

@@ -422,7 +422,7 @@ impl Recorder {
                 let reported = std::iter::once(ObstacleEstimate {
                     mean: c.estimate_mean,
                     cov: c.estimate_cov,
-                    seen: 1,
+                    seen: u32::from(c.first_unknown == 0),
                     reserved: 0,
                 })
                 .chain(c.estimates.iter().take(c.more as usize).copied());
@@ -437,8 +437,8 @@ impl Recorder {
                     }
                 }
                 if c.robot == MAIN_ROBOT {
-                    // Its own reading is one of `fused`: a second is a peer's.
-                    self.settled |= c.fused >= 2;
+                    // Its own readings are some of `fused`: one more is a peer's.
+                    self.settled |= c.fused > world.own_readings(MAIN_ROBOT);
                     for (j, e) in estimates.iter().enumerate().filter(|(_, e)| e.seen != 0) {
                         let d = Vec2::new(e.mean[0], e.mean[1]) - obstacles[j].position;
                         self.sq_err += d.norm_squared();
@@ -660,6 +660,12 @@ mod tests {
         let sum = r.summary(&w, true);
         assert!((sum.estimation_rmse_m - (202.0f64 / 4.0).sqrt()).abs() < 1e-9, "{}", sum.estimation_rmse_m);
         assert!((sum.estimation_rmse_settled_m - 1.0).abs() < 1e-9, "{}", sum.estimation_rmse_settled_m);
+        // Before the main robot knows the obstacle its zero estimate is not an error of it.
+        let (mut w, mut r) = (World::new(&s), Recorder::new(&s));
+        w.step_inputs();
+        let unknown = Control { robot: 0, first_unknown: 1, fused: 0, ..Default::default() };
+        r.observe(&w, Some(&[unknown]), &mut Vec::new()).unwrap();
+        assert!(r.summary(&w, true).estimation_rmse_m.is_nan());
         // A main robot without peers is settled from its first step.
         let alone = Scenario { observers: Vec::new(), ..s };
         let (mut w, mut r) = (World::new(&alone), Recorder::new(&alone));
