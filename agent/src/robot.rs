@@ -50,7 +50,6 @@ pub struct Robot {
     /// Steps whose MPC instance is recorded (main robot only).
     mpc_steps: StepSelection,
     mpc_instances: Vec<(u64, ProblemJson)>,
-    coordination: Coordination,
     planner_settings: swarm_common::config::Planner,
     /// The newest plan delivered from each peer (joint information planning).
     peer_plans: Vec<Plan>,
@@ -119,7 +118,6 @@ impl Robot {
             snapshots: Vec::new(),
             mpc_steps: if id == MAIN_ROBOT { scenario.output.mpc_steps.clone() } else { StepSelection::default() },
             mpc_instances: Vec::new(),
-            coordination: scenario.planner.coordination,
             planner_settings: scenario.planner.clone(),
             peer_plans: Vec::new(),
         }
@@ -288,7 +286,7 @@ impl Robot {
                         })
                     })
                     .flatten();
-                let joint = self.coordination == Coordination::Joint;
+                let joint = self.planner_settings.coordination == Coordination::Joint;
                 let peers: Vec<(SensorModel, Vec<Vec2>)> = self
                     .peer_plans
                     .iter()
@@ -386,13 +384,7 @@ impl Robot {
                 Planner::Observer(_) => None,
             };
             let path: Vec<Vec2> = match warm.filter(|w| w.len() == self.mpc.horizon) {
-                Some(w) => w
-                    .iter()
-                    .scan((position, velocity), |(p, v), &u| {
-                        (*p, *v) = swarm_common::motion::double_integrator(*p, *v, u, self.dt);
-                        Some(*p)
-                    })
-                    .collect(),
+                Some(w) => crate::mpc::rollout_from(position, velocity, &w, self.dt).0,
                 None => vec![position; self.mpc.horizon],
             };
             let nearest = |(j, f): &(usize, Vec<ObstaclePrediction>)| {

@@ -48,7 +48,7 @@ mod testing;
 
 pub use barrier::BarrierSolver;
 pub use constraints::{ObstacleCollision, StageConstraint};
-pub use problem::{GoalCost, Margin, MpcProblem, ObstaclePrediction, OtherObstacle, StageCost, shift};
+pub use problem::{GoalCost, Margin, MpcProblem, ObstaclePrediction, OtherObstacle, StageCost, rollout_from, shift};
 pub use robust::{PassingSide, RobustMpc, solve_multi_start};
 pub use settings::{BarrierSettings, SolveStatus};
 pub use solution::MpcSolution;

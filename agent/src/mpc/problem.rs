@@ -154,7 +154,7 @@ impl StageCost for GoalCost {
 /// Positions and velocities for k = 1..N from position `p` (m) and velocity
 /// `v` (m/s) under controls `u` (m/s^2, index k-1), time step `dt` (s). From
 /// zero it is the linear part of the dynamics: a step direction's effect.
-pub(super) fn rollout_from(p: Vec2, v: Vec2, u: &[Vec2], dt: f64) -> (Vec<Vec2>, Vec<Vec2>) {
+pub fn rollout_from(p: Vec2, v: Vec2, u: &[Vec2], dt: f64) -> (Vec<Vec2>, Vec<Vec2>) {
     let (mut ps, mut vs) = (Vec::with_capacity(u.len()), Vec::with_capacity(u.len()));
     rollout_into(p, v, u, dt, &mut ps, &mut vs);
     (ps, vs)
