@@ -112,6 +112,7 @@ fn case4_problem() -> MpcProblem {
         velocity: Vec2::new(-39.0, 1.0),
         obstacle: forecast(0),
         others: Vec::new(),
+        map: Default::default(),
     }
 }
 

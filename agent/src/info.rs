@@ -16,6 +16,7 @@
 use crate::filter::State;
 use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageCost, solve_multi_start};
 use std::cell::RefCell;
+use swarm_common::map::Geometry;
 use swarm_common::motion::ObstacleModel;
 use swarm_common::sensor::{FieldOfView, SensorKind, SensorModel, Sight};
 use swarm_common::{Mat2, Vec2};
@@ -196,10 +197,13 @@ fn mi_estimate<const GRAD: bool>(
 /// fraction `q` in view (the chance that a reading comes at all). Each
 /// hypothesis counts as in view by a smooth step over the last tenth of the
 /// range, so the plan's cost stays differentiable as hypotheses pass the edge
-/// (a hard edge made the barrier's line search backtrack to nothing).
+/// (a hard edge made the barrier's line search backtrack to nothing). With
+/// occlusion, a hypothesis behind a shape of `map` is out of view; that edge
+/// is hard (its gradient is not followed: the line search sees the values).
 fn mi_in_view<const GRAD: bool>(
     model: &SensorModel,
     fov: &FieldOfView,
+    map: &Geometry,
     sensor: Vec2,
     positions: &[Vec2],
     peers: Option<&[f64]>,
@@ -207,7 +211,11 @@ fn mi_in_view<const GRAD: bool>(
 ) -> (f64, Vec2) {
     let band = 0.1 * fov.range_m;
     let (mut q, mut dq) = (0.0, Vec2::zeros());
-    for x in positions {
+    for x in positions.iter().filter(|&&x| !fov.hidden(map, sensor, x)) {
+        if fov.unlimited() {
+            q += 1.0;
+            continue;
+        }
         let d = sensor - x;
         let r = d.norm();
         // 1 inside range - band, 0 beyond range, smoothstep between.
@@ -270,14 +278,17 @@ impl Target {
 struct InformationCost<'a> {
     model: &'a SensorModel,
     fov: FieldOfView,
+    /// The map that hides hypotheses from the sensor (with `fov.occlusion`).
+    map: &'a Geometry,
     targets: RefCell<Vec<Target>>,
     scratch: RefCell<Scratch>,
 }
 
 impl<'a> InformationCost<'a> {
-    /// The cost of `targets` (one per obstacle) for a sensor `model` that reads what `fov` lets it.
-    fn new(model: &'a SensorModel, fov: FieldOfView, targets: Vec<Target>) -> Self {
-        InformationCost { model, fov, targets: RefCell::new(targets), scratch: RefCell::default() }
+    /// The cost of `targets` (one per obstacle) for a sensor `model` that reads what `fov` lets it
+    /// past `map`.
+    fn new(model: &'a SensorModel, fov: FieldOfView, map: &'a Geometry, targets: Vec<Target>) -> Self {
+        InformationCost { model, fov, map, targets: RefCell::new(targets), scratch: RefCell::default() }
     }
 
     /// The summed MI at step k and position p, with the gradient when `GRAD`.
@@ -292,10 +303,10 @@ impl<'a> InformationCost<'a> {
                 Some(hit) => (hit.value, hit.gradient),
                 None => {
                     let (ps, peers) = (&t.positions[k - 1], t.peers[k - 1].as_deref());
-                    let (value, g) = if self.fov.unlimited() {
+                    let (value, g) = if self.fov.unlimited() && !(self.fov.occlusion && !self.map.is_empty()) {
                         mi_estimate::<GRAD>(self.model, p, ps, peers, scratch)
                     } else {
-                        mi_in_view::<GRAD>(self.model, &self.fov, p, ps, peers, scratch)
+                        mi_in_view::<GRAD>(self.model, &self.fov, self.map, p, ps, peers, scratch)
                     };
                     let gradient = GRAD.then_some(g);
                     t.memo[k - 1] = Some(Memo { at: [p.x.to_bits(), p.y.to_bits()], value, gradient });
@@ -398,7 +409,7 @@ impl InformationPlanner {
             .zip((0..).map(|j| weights.and_then(|w| w.get(j).copied())))
             .map(|(t, weight)| Target { weight, ..t })
             .collect();
-        let cost = InformationCost::new(&self.model, self.fov, terms);
+        let cost = InformationCost::new(&self.model, self.fov, &prob.map, terms);
         let mut candidates: Vec<Vec<Vec2>> = Vec::new();
         if let Some(w) = &self.warm {
             candidates.push(w.clone());
@@ -470,20 +481,34 @@ mod tests {
         let mut scratch = Scratch::default();
         let all = mi_estimate::<true>(&model, sensor, &cloud, None, &mut scratch);
         // Everything in view: the unlimited estimate, bit for bit; nothing in view: no information.
-        let wide = FieldOfView { range_m: 1000.0 };
-        assert_eq!(mi_in_view::<true>(&model, &wide, sensor, &cloud, None, &mut scratch), all);
-        let blind = FieldOfView { range_m: 5.0 };
-        assert_eq!(mi_in_view::<true>(&model, &blind, sensor, &cloud, None, &mut scratch), (0.0, Vec2::zeros()));
+        let open = Geometry::default();
+        let wide = FieldOfView { range_m: 1000.0, occlusion: false };
+        assert_eq!(mi_in_view::<true>(&model, &wide, &open, sensor, &cloud, None, &mut scratch), all);
+        let blind = FieldOfView { range_m: 5.0, occlusion: false };
+        assert_eq!(mi_in_view::<true>(&model, &blind, &open, sensor, &cloud, None, &mut scratch), (0.0, Vec2::zeros()));
         // Half in view: less than all of it, and its gradient is the value's.
-        let half = FieldOfView { range_m: 60.0 };
-        let (mi, g) = mi_in_view::<true>(&model, &half, sensor, &cloud, None, &mut scratch);
+        let half = FieldOfView { range_m: 60.0, occlusion: false };
+        let (mi, g) = mi_in_view::<true>(&model, &half, &open, sensor, &cloud, None, &mut scratch);
         assert!(mi > 0.0 && mi < all.0, "{mi} {}", all.0);
         let h = 1e-6;
         for e in [Vec2::x(), Vec2::y()] {
-            let f = |p: Vec2| mi_in_view::<false>(&model, &half, p, &cloud, None, &mut Scratch::default()).0;
+            let f = |p: Vec2| mi_in_view::<false>(&model, &half, &open, p, &cloud, None, &mut Scratch::default()).0;
             let numeric = (f(sensor + e * h) - f(sensor - e * h)) / (2.0 * h);
             assert!((numeric - g.dot(&e)).abs() < 1e-5 * (1.0 + numeric.abs()), "{numeric} {}", g.dot(&e));
         }
+        // Behind a wall, with occlusion: nothing; a wall hiding the far end of the cloud: a part.
+        let shape = |x0: f64, x1: f64| swarm_common::map::Shape::wall(Vec2::new(x0, 30.0), Vec2::new(x1, 30.0), 0.0);
+        let wall = Geometry { shapes: vec![shape(-5.0, 5.0).unwrap()], clearance: 1.0 };
+        let sighted = FieldOfView { range_m: 0.0, occlusion: true };
+        assert_eq!(
+            mi_in_view::<true>(&model, &sighted, &wall, sensor, &cloud, None, &mut scratch),
+            (0.0, Vec2::zeros())
+        );
+        let blind_wall = FieldOfView { occlusion: false, ..sighted };
+        assert_eq!(mi_in_view::<true>(&model, &blind_wall, &wall, sensor, &cloud, None, &mut scratch), all);
+        let part = Geometry { shapes: vec![shape(0.05, 5.0).unwrap()], ..wall };
+        let (mi, _) = mi_in_view::<true>(&model, &sighted, &part, sensor, &cloud, None, &mut scratch);
+        assert!(mi > 0.0 && mi < all.0, "{mi} {}", all.0);
     }
 
     #[test]
@@ -626,6 +651,7 @@ mod tests {
                 .map(|_| ObstaclePrediction { mean: Vec2::zeros(), cov: Mat2::identity() * 4.0 })
                 .collect(),
             others: Vec::new(),
+            map: Default::default(),
         };
         let mut planner = InformationPlanner::new(model, FieldOfView::default(), 20, 30);
         let sol = planner.plan(&prob, std::slice::from_ref(&hyp), None, &[]);

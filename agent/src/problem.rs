@@ -228,6 +228,7 @@ impl ProblemJson {
                 .iter()
                 .map(|o| OtherObstacle { safe_distance: o.safe_distance, forecast: forecast_of(&o.obstacle) })
                 .collect(),
+            map: Default::default(),
         }
     }
 

@@ -34,6 +34,8 @@ pub struct Robot {
     filters: Vec<ParticleFilter>,
     /// Safety distance D from each obstacle, m.
     safe_distances: Vec<f64>,
+    /// The static map every plan keeps clear of.
+    map: std::sync::Arc<swarm_common::map::Geometry>,
     /// The obstacle's motion as this robot's filter assumes it.
     obstacle_model: ObstacleModel,
     planner: Planner,
@@ -106,6 +108,7 @@ impl Robot {
             dt: scenario.dt,
             sensors: scenario.sensors(),
             safe_distances: (0..scenario.obstacle_list().len()).map(|j| scenario.safe_distance_of(j)).collect(),
+            map: std::sync::Arc::new(swarm_common::map::Geometry::of(&scenario.map)),
             filters,
             obstacle_model: ObstacleModel { accel_std: f.accel_noise },
             planner,
@@ -416,6 +419,7 @@ impl Robot {
             others: forecasts
                 .map(|(j, forecast)| OtherObstacle { safe_distance: self.safe_distances[j], forecast })
                 .collect(),
+            map: self.map.clone(),
         };
         (prob, order)
     }

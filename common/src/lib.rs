@@ -7,6 +7,7 @@
 
 pub mod comm;
 pub mod config;
+pub mod map;
 pub mod messages;
 pub mod motion;
 pub mod rng;

@@ -4,6 +4,7 @@
 //! likelihood in the particle filter and predict them in the information planner.
 
 use crate::Vec2;
+use crate::map::Geometry;
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -55,15 +56,23 @@ pub struct SensorModel {
 pub struct FieldOfView {
     /// Farthest obstacle read, m (0: unlimited).
     pub range_m: f64,
+    /// Whether the map blocks the line of sight.
+    pub occlusion: bool,
 }
 
 impl FieldOfView {
-    /// Whether a sensor at `sensor` reads an obstacle at `target` (both m).
-    pub fn sees(&self, sensor: Vec2, target: Vec2) -> bool {
-        self.range_m == 0.0 || (target - sensor).norm() <= self.range_m
+    /// Whether a sensor at `sensor` reads an obstacle at `target` (both m):
+    /// within range and, with occlusion, no shape of `map` in between.
+    pub fn sees(&self, map: &Geometry, sensor: Vec2, target: Vec2) -> bool {
+        (self.range_m == 0.0 || (target - sensor).norm() <= self.range_m) && !self.hidden(map, sensor, target)
     }
 
-    /// Whether every obstacle is read, wherever it is.
+    /// Whether `map` hides `target` from `sensor` (never without occlusion).
+    pub fn hidden(&self, map: &Geometry, sensor: Vec2, target: Vec2) -> bool {
+        self.occlusion && map.blocks(sensor, target)
+    }
+
+    /// Whether every obstacle in sight is read, however far.
     pub fn unlimited(&self) -> bool {
         self.range_m == 0.0
     }

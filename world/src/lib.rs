@@ -12,6 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use swarm_common::Vec2;
 use swarm_common::config::Scenario;
+use swarm_common::map::Geometry;
 use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Readings, StepInput};
 use swarm_common::motion::{ObstacleModel, double_integrator, saturate};
 use swarm_common::rng::{Purpose, per_obstacle, stream};
@@ -57,6 +58,8 @@ pub struct World {
     sensors: Vec<SensorModel>,
     /// What each robot's sensor reads at all, by robot id.
     fields_of_view: Vec<FieldOfView>,
+    /// The static map: it hides obstacles from sensors with occlusion.
+    map: Geometry,
     /// `sensor_rngs[robot][obstacle]`: one noise stream per robot and obstacle, so adding an
     /// obstacle never shifts the readings of another.
     sensor_rngs: Vec<Vec<ChaCha8Rng>>,
@@ -97,10 +100,27 @@ impl World {
                 .collect(),
             sensors: s.sensors(),
             fields_of_view: s.fields_of_view(),
+            map: Geometry::of(&s.map),
             saturations: 0,
             lost: vec![false; 1 + s.observers.len()],
             own_readings: vec![0; 1 + s.observers.len()],
         }
+    }
+
+    /// The static map.
+    pub fn map(&self) -> &Geometry {
+        &self.map
+    }
+
+    /// The least distance from any live robot to the map, m (negative when
+    /// one is inside it; infinite without a map).
+    pub fn wall_clearance(&self) -> f64 {
+        self.robots
+            .iter()
+            .zip(&self.lost)
+            .filter(|(_, lost)| !**lost)
+            .map(|(r, _)| self.map.distance(r.position))
+            .fold(f64::INFINITY, f64::min)
     }
 
     /// Current step.
@@ -147,7 +167,7 @@ impl World {
     /// one robot never shifts another's stream.
     pub fn step_inputs(&mut self) -> Vec<StepInput> {
         let step = self.step;
-        let obstacles = &self.obstacles;
+        let (obstacles, map) = (&self.obstacles, &self.map);
         self.robots
             .iter()
             .zip(self.sensor_rngs.iter_mut())
@@ -164,7 +184,7 @@ impl World {
                         // shifts the noise of its later readings.
                         let a: f64 = rng.sample(StandardNormal);
                         let b: f64 = rng.sample(StandardNormal);
-                        fov.sees(r.position, o.position).then_some(Measurement {
+                        fov.sees(map, r.position, o.position).then_some(Measurement {
                             step,
                             sender: i as u32,
                             kind: sensor.kind.code(),
@@ -306,6 +326,27 @@ mod tests {
         assert_eq!(swapped[0].readings.count, 1);
         assert_eq!(swapped[0].readings.sightings[0].obstacle, 1);
         assert!(w.main_distance() < 100.0 && w.main_distances().count() == 2);
+    }
+
+    #[test]
+    fn a_wall_hides_an_obstacle_only_from_sensors_with_occlusion() {
+        use swarm_common::config::{SensorOverride, Wall};
+        // The main robot at (150, 0), the obstacle at (75, -20): a wall across the line between them.
+        let mut s = Scenario::default();
+        s.observers.push(swarm_common::config::Observer { start: [75.0, -60.0], ..Default::default() });
+        let open = World::new(&s).step_inputs();
+        s.map.walls.push(Wall { from: [110.0, -30.0], to: [110.0, 30.0], thickness: 0.5 });
+        s.validate().unwrap();
+        assert_eq!(World::new(&s).step_inputs(), open, "without occlusion the map hides nothing");
+        s.sensor.occlusion = true;
+        let hidden = World::new(&s).step_inputs();
+        assert_eq!((hidden[0].readings.count, hidden[1].readings.count), (0, 1));
+        assert_eq!(hidden[1].readings, open[1].readings, "the observer's view is clear");
+        s.main.sensor = Some(SensorOverride { occlusion: Some(false), ..Default::default() });
+        assert_eq!(World::new(&s).step_inputs()[0].readings, open[0].readings);
+        let w = World::new(&s);
+        assert!((w.wall_clearance() - 39.75).abs() < 1e-9, "{}", w.wall_clearance());
+        assert_eq!(World::new(&Scenario::default()).wall_clearance(), f64::INFINITY);
     }
 
     #[test]

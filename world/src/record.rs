@@ -238,6 +238,13 @@ pub struct Summary {
     /// of them (the nearest; any; every obstacle-step pooled).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub obstacles: Vec<ObstacleSummary>,
+    /// With a map: the smallest distance from any robot to a wall or polygon
+    /// over the run, m (0 or less: it touched or entered one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_wall_clearance_m: Option<f64>,
+    /// With a map: whether a robot came closer to it than `map.clearance`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wall_clearance_violated: Option<bool>,
     /// False when the run was cut short by a failure.
     pub complete: bool,
     /// Wall time of the whole run, s (timing: may differ between runs).
@@ -293,6 +300,8 @@ pub struct Recorder {
     steps: u64,
     path_length: f64,
     min_distance: f64,
+    /// With a map: the clearance robots must keep and the least they kept, m.
+    wall_clearance: Option<(f64, f64)>,
     /// Per obstacle: smallest distance (m), squared errors, their count, NEES sum and count.
     per_obstacle: Vec<ObstacleRecord>,
     /// `estimates.csv` rows so far (several obstacles only).
@@ -369,6 +378,7 @@ impl Recorder {
             steps: 0,
             path_length: 0.0,
             min_distance: f64::INFINITY,
+            wall_clearance: (!s.map.is_empty()).then_some((s.map.clearance, f64::INFINITY)),
             per_obstacle: vec![ObstacleRecord::default(); s.obstacle_list().len()],
             estimates: (s.obstacle_list().len() > 1).then(|| ESTIMATES_HEADER.to_string()),
             sq_err: 0.0,
@@ -412,6 +422,9 @@ impl Recorder {
         }
         self.last_main = Some(main);
         self.min_distance = self.min_distance.min(world.main_distance());
+        if let Some((_, least)) = &mut self.wall_clearance {
+            *least = least.min(world.wall_clearance());
+        }
         for (r, d) in self.per_obstacle.iter_mut().zip(world.main_distances()) {
             r.min_distance = r.min_distance.min(d);
         }
@@ -547,6 +560,8 @@ impl Recorder {
             } else {
                 Vec::new()
             },
+            min_wall_clearance_m: self.wall_clearance.map(|(_, least)| least),
+            wall_clearance_violated: self.wall_clearance.map(|(need, least)| least < need),
             complete,
             wall_s: 0.0,
         }

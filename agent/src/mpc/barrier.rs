@@ -41,9 +41,10 @@ impl BarrierSolver {
     /// The main robot's MPC tries several starts around this:
     /// [`solve_multi_start`](super::solve_multi_start).
     pub fn solve_from(&self, prob: &MpcProblem, cost: &dyn StageCost, start: Option<&[Vec2]>) -> MpcSolution {
-        let inst = Instance::new(prob, cost);
-        let mut iterations = 0;
         let start = Self::initial_controls(prob, start);
+        let walls = super::walls::planes(prob, &prob.rollout(&start).0);
+        let inst = Instance::new(prob, cost).and(&walls);
+        let mut iterations = 0;
         match self.feasible_point(&inst, start, &mut iterations) {
             Ok(u) => self.phase_two(&inst, u, iterations, self.settings.max_newton_iterations, Phase::Exact, None),
             Err((u, _, shown)) => self.relaxed(&inst, u, iterations, shown),

@@ -1,6 +1,6 @@
 //! The stage constraints on the planned positions: the robust collision
-//! constraint with the obstacle, and the half-planes (corridors and hints)
-//! that find a start in one passing class.
+//! constraint with the obstacle, and the half-planes: the corridors and hints
+//! that find a start in one passing class, and the map's (`walls`).
 
 use super::problem::{Margin, MpcProblem, ObstaclePrediction};
 use super::robust::Encounter;
@@ -218,12 +218,18 @@ impl StageConstraint for ObstacleCollision<'_> {
 /// step k (1-based) with a plane `(mean, normal, offset)`, the robot lies at
 /// least `offset` (m) from `mean` along the unit `normal`; a step without one
 /// is unconstrained (a constant -1). Scaled by `scale` (m).
+#[derive(Debug, Clone)]
 pub(super) struct HalfPlanes {
     planes: Vec<Option<(Vec2, Vec2, f64)>>,
     scale: f64,
 }
 
 impl HalfPlanes {
+    /// At step k (1-based) the plane `planes[k-1]`, as `(point, normal, offset)`, scaled by `scale` (m).
+    pub(super) fn new(planes: Vec<Option<(Vec2, Vec2, f64)>>, scale: f64) -> Self {
+        HalfPlanes { planes, scale }
+    }
+
     /// The corridor of `e`'s own class: along `e`'s offsets.
     pub(super) fn corridor_along(prob: &MpcProblem, e: &Encounter) -> Self {
         Self::corridor(prob, e.offsets.iter().copied(), e.left())

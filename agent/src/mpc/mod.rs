@@ -45,6 +45,7 @@ mod settings;
 mod solution;
 #[cfg(test)]
 mod testing;
+mod walls;
 
 pub use barrier::BarrierSolver;
 pub use constraints::{ObstacleCollision, StageConstraint};

@@ -135,6 +135,12 @@ impl<'a> Instance<'a> {
     pub(super) fn in_corridor(prob: &'a MpcProblem, cost: &'a dyn StageCost, corridor: HalfPlanes) -> Self {
         Instance { prob, cost, constraints: vec![Box::new(corridor)] }
     }
+
+    /// The instance with the map's half-planes `walls` added (`walls::planes`).
+    pub(super) fn and(mut self, walls: &[HalfPlanes]) -> Self {
+        self.constraints.extend(walls.iter().map(|w| Box::new(w.clone()) as Box<dyn StageConstraint>));
+        self
+    }
 }
 
 /// Upper bound on a Newton step's length fraction, to stay strictly inside.

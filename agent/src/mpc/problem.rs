@@ -2,6 +2,8 @@
 //! stage cost and the double-integrator rollout.
 
 use super::constraints::{ObstacleCollision, StageConstraint};
+use std::sync::Arc;
+use swarm_common::map::Geometry;
 use swarm_common::{Mat2, Vec2};
 
 /// Predicted obstacle position distribution at one horizon step.
@@ -69,6 +71,10 @@ pub struct MpcProblem {
     /// Every further obstacle, each with its forecast (k = 1..N) and its own D:
     /// a collision constraint each, keeping the passing side its start gives it.
     pub others: Vec<OtherObstacle>,
+    /// The static map and the clearance kept from it (empty: an open plane).
+    /// Exact, so not tightened; the solver keeps the plan in half-planes of
+    /// it (`walls`).
+    pub map: Arc<Geometry>,
 }
 
 /// An obstacle of [`MpcProblem::others`].
@@ -108,8 +114,8 @@ impl MpcProblem {
     }
 
     /// Largest violation of any constraint in problem units (each stage
-    /// constraint in its own, m^2 for the collision constraint; m/s for speed,
-    /// m/s^2 for acceleration); 0 when feasible.
+    /// constraint in its own, m^2 for the collision constraint; m for the
+    /// map's clearance; m/s for speed, m/s^2 for acceleration); 0 when feasible.
     pub fn max_violation(&self, u: &[Vec2]) -> f64 {
         let (ps, vs) = self.rollout(u);
         let constraints = self.stage_constraints();
@@ -120,6 +126,9 @@ impl MpcProblem {
             }
             worst = worst.max(vs[k - 1].norm() - self.v_max);
             worst = worst.max(u[k - 1].norm() - self.a_max);
+            if !self.map.is_empty() {
+                worst = worst.max(self.map.clearance - self.map.distance(ps[k - 1]));
+            }
         }
         worst
     }

@@ -5,8 +5,9 @@ use super::barrier::BarrierSolver;
 use super::constraints::{HalfPlanes, ObstacleCollision, StageConstraint};
 use super::phases::{Instance, Phase};
 use super::problem::{GoalCost, MpcProblem, StageCost, shift};
-use super::settings::BarrierSettings;
+use super::settings::{BarrierSettings, SolveStatus};
 use super::solution::MpcSolution;
+use super::walls;
 use serde::Serialize;
 use swarm_common::Vec2;
 
@@ -157,13 +158,51 @@ impl Encounter {
 /// cap stopped Phase I before it showed that) and the controls minimise the
 /// cost with no collision shortfall larger than at the least violating
 /// point Phase I reached, step by step.
+///
+/// With a map, the walls are half-planes taken at the start's rollout
+/// (`walls`); once solved, up to `walls::ROUNDS - 1` more rounds take them
+/// at the plan and continue Phase II from it, within the same cap.
 pub fn solve_multi_start(
     solver: &BarrierSolver,
     prob: &MpcProblem,
     cost: &dyn StageCost,
     warm: Option<&[Vec2]>,
 ) -> MpcSolution {
-    let inst = Instance::new(prob, cost);
+    if prob.map.is_empty() {
+        return solve_classes(solver, prob, cost, warm, &[]);
+    }
+    let budget = solver.settings.max_newton_iterations;
+    let start = BarrierSolver::initial_controls(prob, warm);
+    let mut sol = solve_classes(solver, prob, cost, warm, &walls::planes(prob, &prob.rollout(&start).0));
+    for _ in 1..walls::ROUNDS {
+        if sol.status == SolveStatus::Infeasible || sol.max_violation > 0.0 || sol.iterations >= budget {
+            break;
+        }
+        let planes = walls::planes(prob, &sol.positions);
+        let inst = Instance::new(prob, cost).and(&planes);
+        // Strictly inside by construction; rounding could put it on a plane.
+        if !solver.strictly_feasible(&inst, &sol.controls) {
+            break;
+        }
+        let next = solver.phase_two(&inst, sol.controls.clone(), sol.iterations, budget, Phase::Exact, None);
+        let moved = next.positions.iter().zip(&sol.positions).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max);
+        sol = next;
+        if moved < walls::SETTLED_M {
+            break;
+        }
+    }
+    sol
+}
+
+/// [`solve_multi_start`] with the map's half-planes fixed at `walls`.
+fn solve_classes(
+    solver: &BarrierSolver,
+    prob: &MpcProblem,
+    cost: &dyn StageCost,
+    warm: Option<&[Vec2]>,
+    walls: &[HalfPlanes],
+) -> MpcSolution {
+    let inst = Instance::new(prob, cost).and(walls);
     let budget = solver.settings.max_newton_iterations;
     let mut iterations = 0;
     let mut start = BarrierSolver::initial_controls(prob, warm);
@@ -184,7 +223,7 @@ pub fn solve_multi_start(
     let classes = solver.settings.passing_classes;
     let warm_side = warm.filter(|_| classes && !reopen).and_then(|w| Encounter::of(prob, &prob.rollout(w).0));
     if !start_feasible && let Some(e) = &warm_side {
-        start = repaired_in_class(solver, &inst, start, e, &mut iterations);
+        start = repaired_in_class(solver, &inst, start, e, walls, &mut iterations);
     }
     let mut feasible = Vec::new();
     let mut least = (Vec::new(), f64::INFINITY);
@@ -256,10 +295,10 @@ pub fn solve_multi_start(
         && !sides.contains(&Some(!e.anticlockwise()))
     {
         let side = if e.anticlockwise() { e.left() } else { -e.left() };
-        let corridor = Instance::in_corridor(prob, cost, HalfPlanes::corridor_opposite(prob, &e));
+        let corridor = Instance::in_corridor(prob, cost, HalfPlanes::corridor_opposite(prob, &e)).and(walls);
         let mut found = solver.feasible_point(&corridor, steering_controls(prob, side), &mut iterations);
         if found.is_err() && iterations < budget {
-            let hinted = Instance::with(prob, cost, HalfPlanes::end_hints(prob, &e));
+            let hinted = Instance::with(prob, cost, HalfPlanes::end_hints(prob, &e)).and(walls);
             found = solver.feasible_point(&hinted, steering_controls(prob, side), &mut iterations);
         }
         match found {
@@ -299,9 +338,10 @@ fn repaired_in_class(
     inst: &Instance,
     start: Vec<Vec2>,
     side: &Encounter,
+    walls: &[HalfPlanes],
     iterations: &mut usize,
 ) -> Vec<Vec2> {
-    let corridor = Instance::in_corridor(inst.prob, inst.cost, HalfPlanes::corridor_along(inst.prob, side));
+    let corridor = Instance::in_corridor(inst.prob, inst.cost, HalfPlanes::corridor_along(inst.prob, side)).and(walls);
     let mut u = start.clone();
     if solver.phase_one(&corridor, &mut u, iterations).is_ok() && solver.strictly_feasible(inst, &u) {
         u
@@ -478,7 +518,7 @@ mod tests {
         let mut alone = start.clone();
         assert!(solver.phase_one(&inst, &mut alone, &mut 0).is_ok());
         assert_eq!(class_of(&alone), PassingSide::Behind);
-        let repaired = repaired_in_class(&solver, &inst, start, &side, &mut 0);
+        let repaired = repaired_in_class(&solver, &inst, start, &side, &[], &mut 0);
         assert!(solver.strictly_feasible(&inst, &repaired));
         assert_eq!(class_of(&repaired), PassingSide::Front);
         let sol = solver.phase_two(&inst, repaired, 0, 400, Phase::Exact, None);

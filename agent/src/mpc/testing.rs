@@ -26,6 +26,7 @@ pub(super) fn problem(alpha: f64, obstacle_at: Vec2, obstacle_v: Vec2, cov: f64)
             })
             .collect(),
         others: Vec::new(),
+        map: Default::default(),
     }
 }
 

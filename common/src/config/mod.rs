@@ -89,6 +89,9 @@ pub struct Scenario {
     /// Several moving obstacles (ids 0, 1, ...); empty: the one `obstacle`.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub obstacles: Vec<Obstacle>,
+    /// Static walls and polygons every robot knows; empty: an open plane.
+    #[serde(skip_serializing_if = "Map::is_empty")]
+    pub map: Map,
     /// The sensor every robot carries.
     pub sensor: Sensor,
     /// Every robot's particle filter.
@@ -118,6 +121,7 @@ impl Default for Scenario {
             swarm: None,
             obstacle: Obstacle::default(),
             obstacles: Vec::new(),
+            map: Map::default(),
             sensor: Sensor::default(),
             filter: Filter::default(),
             mpc: Mpc::default(),
@@ -128,6 +132,10 @@ impl Default for Scenario {
         }
     }
 }
+
+/// Most walls and polygons a map may hold (each is a constraint per horizon
+/// step of every robot's plan when near).
+pub const MAX_MAP_SHAPES: usize = 256;
 
 /// Most particle-history entries one robot may keep (16 bytes each: 320 MB).
 const MAX_HISTORY_ENTRIES: u64 = 20_000_000;
@@ -176,6 +184,87 @@ impl Check {
 }
 
 impl Scenario {
+    /// The map's own fields, then what must lie clear of it: robots' starts
+    /// and the goal by `map.clearance`, obstacles' starts outside every shape.
+    fn validate_map(&self, c: &mut Check) {
+        use crate::Vec2;
+        use crate::map::Shape;
+        let map = &self.map;
+        c.non_negative("map.clearance", map.clearance);
+        if map.walls.len() + map.polygons.len() > MAX_MAP_SHAPES {
+            c.0.push(format!(
+                "map: {} walls and {} polygons; a map holds at most {MAX_MAP_SHAPES} in all",
+                map.walls.len(),
+                map.polygons.len()
+            ));
+        }
+        let mut named: Vec<(String, Shape)> = Vec::new();
+        for (i, w) in map.walls.iter().enumerate() {
+            let at = format!("map.walls[{i}]");
+            c.point(&format!("{at}.from"), w.from);
+            c.point(&format!("{at}.to"), w.to);
+            c.non_negative(&format!("{at}.thickness"), w.thickness);
+            if !(w.from.iter().chain(&w.to).all(|v| v.is_finite()) && w.thickness.is_finite()) {
+                continue;
+            }
+            match Shape::wall(Vec2::from(w.from), Vec2::from(w.to), w.thickness.max(0.0)) {
+                Some(s) => named.push((at, s)),
+                None => c.0.push(format!(
+                    "{at}: from = to = {:?}: expected a wall of positive length (two different ends)",
+                    w.from
+                )),
+            }
+        }
+        for (i, p) in map.polygons.iter().enumerate() {
+            let at = format!("map.polygons[{i}]");
+            for (j, &q) in p.points.iter().enumerate() {
+                c.point(&format!("{at}.points[{j}]"), q);
+            }
+            if !p.points.iter().flatten().all(|v| v.is_finite()) {
+                continue;
+            }
+            match Shape::polygon(&p.points.iter().map(|&q| Vec2::from(q)).collect::<Vec<_>>()) {
+                Some(s) => named.push((at, s)),
+                None => c.0.push(format!(
+                    "{at}.points = {:?}: expected the corners, in order, of a strictly convex polygon (3 or more, no reflex or straight angle)",
+                    p.points
+                )),
+            }
+        }
+        if !map.clearance.is_finite() {
+            return;
+        }
+        // What must lie clear of the map, and by how much (m).
+        let mut clear_of: Vec<(String, [f64; 2], f64, &str)> = vec![
+            ("main.start".into(), self.main.start, map.clearance, "a start"),
+            ("main.goal".into(), self.main.goal, map.clearance, "a goal"),
+        ];
+        clear_of.extend(
+            self.observers
+                .iter()
+                .enumerate()
+                .map(|(i, o)| (format!("observers[{i}].start"), o.start, map.clearance, "a start")),
+        );
+        let listed = !self.obstacles.is_empty();
+        clear_of.extend(self.obstacle_list().iter().enumerate().map(|(i, o)| {
+            let at = if listed { format!("obstacles[{i}].position") } else { "obstacle.position".to_string() };
+            (at, o.position, 0.0, "an obstacle")
+        }));
+        for (at, p, need, what) in clear_of {
+            if !p.iter().all(|v| v.is_finite()) {
+                continue;
+            }
+            for (name, shape) in &named {
+                let d = shape.nearest(Vec2::from(p)).distance;
+                if d <= need {
+                    let place = if d <= 0.0 { format!("inside {name}") } else { format!("{d:.3} m from {name}") };
+                    let clear = if need > 0.0 { format!(" by map.clearance = {need} m") } else { String::new() };
+                    c.0.push(format!("{at} = {p:?}: {place}; expected {what} clear of the map{clear}"));
+                }
+            }
+        }
+    }
+
     fn validate_comm(&self, c: &mut Check) {
         self.comm.check(self.robots_with_swarm(), &mut c.0);
         // Each robot keeps (max_lag_steps + 1) positions per particle (16 bytes each).
@@ -286,7 +375,10 @@ impl Scenario {
             0 => self.main.sensor.as_ref(),
             k => self.observers.get(k as usize - 1)?.sensor.as_ref(),
         };
-        Some(FieldOfView { range_m: over.and_then(|o| o.range_m).unwrap_or(self.sensor.range_m) })
+        Some(FieldOfView {
+            range_m: over.and_then(|o| o.range_m).unwrap_or(self.sensor.range_m),
+            occlusion: over.and_then(|o| o.occlusion).unwrap_or(self.sensor.occlusion),
+        })
     }
 
     /// Every robot's field of view, indexed by robot id.
@@ -399,6 +491,7 @@ impl Scenario {
                 c.real(&format!("{at}.safe_distance"), d, Mpc::SAFE_DISTANCE);
             }
         }
+        self.validate_map(&mut c);
         c.positive("sensor.sigma_d", self.sensor.sigma_d);
         c.positive("sensor.sigma_b", self.sensor.sigma_b);
         c.non_negative("sensor.range_m", self.sensor.range_m);
@@ -610,6 +703,62 @@ mod tests {
         assert!(why.contains("comm.drop_probability") && why.contains("no observers"), "{why}");
         assert!(s.inert_setting("planner.coordination").is_some());
         assert_eq!(s.inert_setting("mpc.alpha"), None);
+    }
+
+    #[test]
+    fn every_map_field_is_checked_and_named() {
+        let ok = "[main]\nstart = [0.0, 0.0]\ngoal = [100.0, 0.0]\n[map]\nclearance = 2.0\n\
+                  [[map.walls]]\nfrom = [50.0, 5.0]\nto = [50.0, 40.0]\nthickness = 1.0\n\
+                  [[map.polygons]]\npoints = [[20.0, -30.0], [30.0, -30.0], [25.0, -20.0]]\n";
+        let s = Scenario::from_toml(ok).unwrap();
+        s.validate().unwrap();
+        assert_eq!(Scenario::from_toml(&toml::to_string(&s).unwrap()).unwrap(), s, "round trip");
+        assert!(!toml::to_string(&Scenario::default()).unwrap().contains("map"), "no map written without one");
+        let refused = |edit: &dyn Fn(&mut Scenario), want: &str| {
+            let mut bad = s.clone();
+            edit(&mut bad);
+            let e = bad.validate().err().unwrap_or_else(|| panic!("accepted; expected {want:?}")).to_string();
+            assert!(e.contains(want), "want {want:?} in {e}");
+        };
+        refused(&|b| b.map.clearance = -1.0, "map.clearance = -1: expected a number >= 0");
+        refused(
+            &|b| b.map.walls[0].to = b.map.walls[0].from,
+            "map.walls[0]: from = to = [50.0, 5.0]: expected a wall of positive length",
+        );
+        refused(&|b| b.map.walls[0].thickness = f64::NAN, "map.walls[0].thickness = NaN");
+        refused(&|b| b.map.walls[0].from[1] = f64::INFINITY, "map.walls[0].from[1] = inf");
+        refused(
+            &|b| b.map.polygons[0].points.truncate(2),
+            "map.polygons[0].points = [[20.0, -30.0], [30.0, -30.0]]: expected",
+        );
+        refused(&|b| b.map.polygons[0].points.push([25.0, -25.0]), "strictly convex polygon");
+        refused(
+            &|b| b.main.goal = [50.0, 20.0],
+            "main.goal = [50.0, 20.0]: inside map.walls[0]; expected a goal clear",
+        );
+        refused(&|b| b.main.start = [48.5, 20.0], "main.start = [48.5, 20.0]: 1.000 m from map.walls[0]");
+        refused(
+            &|b| b.observers = vec![Observer { start: [25.0, -25.0], ..Default::default() }],
+            "observers[0].start = [25.0, -25.0]: inside map.polygons[0]",
+        );
+        refused(
+            &|b| b.obstacle.position = [50.0, 30.0],
+            "obstacle.position = [50.0, 30.0]: inside map.walls[0]; expected an obstacle clear of the map",
+        );
+        refused(
+            &|b| b.map.walls = vec![Wall { from: [0.0, 50.0], to: [1.0, 50.0], thickness: 0.0 }; MAX_MAP_SHAPES],
+            "a map holds at most 256",
+        );
+        // An obstacle may start near a wall (it is not kept from it), a robot not.
+        let mut near = s.clone();
+        near.obstacle.position = [48.0, 30.0];
+        near.validate().unwrap();
+        let occluded = Scenario::from_toml(&format!(
+            "{ok}[sensor]\nocclusion = true\n[[observers]]\nsensor = {{ occlusion = false }}\n"
+        ))
+        .unwrap();
+        occluded.validate().unwrap();
+        assert_eq!(occluded.fields_of_view().iter().map(|f| f.occlusion).collect::<Vec<_>>(), [true, false]);
     }
 
     #[test]

@@ -279,6 +279,55 @@ pub struct Obstacle {
     pub safe_distance: Option<f64>,
 }
 
+/// The static map every robot knows: walls and convex polygons that robots
+/// may not enter and, with `sensor.occlusion`, that block sight. Moving
+/// obstacles are not blocked by it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Map {
+    /// Distance every robot keeps from every wall and polygon, m.
+    pub clearance: f64,
+    /// Wall segments.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub walls: Vec<Wall>,
+    /// Convex polygons.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub polygons: Vec<Polygon>,
+}
+
+impl Map {
+    /// Whether the map has no walls or polygons (an open plane).
+    pub fn is_empty(&self) -> bool {
+        self.walls.is_empty() && self.polygons.is_empty()
+    }
+}
+
+impl Default for Map {
+    fn default() -> Self {
+        Map { clearance: 1.0, walls: Vec::new(), polygons: Vec::new() }
+    }
+}
+
+/// A straight wall of `[[map.walls]]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Wall {
+    /// One end of its centre line, m.
+    pub from: [f64; 2],
+    /// The other end, m.
+    pub to: [f64; 2],
+    /// Thickness across the centre line, m (0: a line).
+    pub thickness: f64,
+}
+
+/// A convex polygon of `[[map.polygons]]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Polygon {
+    /// Its corners in order (either way round), m.
+    pub points: Vec<[f64; 2]>,
+}
+
 /// Sensor noise (Table 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -293,6 +342,14 @@ pub struct Sensor {
     /// it gives no reading; robots plan with this (none beyond it, none from it).
     #[serde(skip_serializing_if = "is_zero")]
     pub range_m: f64,
+    /// Whether the map's walls and polygons block the sensor's line of sight:
+    /// an obstacle hidden behind one gives no reading.
+    #[serde(skip_serializing_if = "is_false")]
+    pub occlusion: bool,
+}
+
+fn is_false(v: &bool) -> bool {
+    !*v
 }
 
 fn is_zero(v: &f64) -> bool {
@@ -317,6 +374,9 @@ pub struct SensorOverride {
     /// Farthest obstacle read, m (0: unlimited).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub range_m: Option<f64>,
+    /// Whether the map blocks the line of sight.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub occlusion: Option<bool>,
 }
 
 impl SensorOverride {
@@ -468,7 +528,7 @@ impl Default for Obstacle {
 
 impl Default for Sensor {
     fn default() -> Self {
-        Sensor { model: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0, range_m: 0.0 }
+        Sensor { model: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0, range_m: 0.0, occlusion: false }
     }
 }
 

@@ -1,0 +1,148 @@
+//! The static map as constraints on the planned positions.
+//!
+//! Each wall and polygon is convex. For each step k and each nearby shape the
+//! solver takes, at a reference plan, the closest pair between the shape and
+//! the step's segment `p_{k-1} p_k`: the line through the shape's point,
+//! normal to the pair, supports the shape, and the half-plane beyond it,
+//! pushed out by the clearance, holds no point within the clearance of the
+//! shape. Both ends of the segment are kept in it, so the whole segment is:
+//! the robot cannot cut a corner or pass through a thin wall between two
+//! steps. The half-planes are an inner approximation of the free space, so a
+//! plan strictly inside them keeps the clearance exactly (the map is known,
+//! so nothing is tightened). Solved once, the half-planes are taken again at
+//! the solution and the solve continues from it: it is strictly inside the
+//! new ones too (each segment is farther than the clearance from each shape),
+//! so a plan can slide along a wall, round a corner or through a doorway
+//! over a few rounds.
+
+use super::barrier::BarrierSolver;
+use super::constraints::HalfPlanes;
+use super::problem::MpcProblem;
+use swarm_common::Vec2;
+
+/// The half-planes of `prob.map` along the positions `reference` (k = 1..N):
+/// at each step, one per shape a plan could reach by then for the segment
+/// ending there, and the next segment's. Slot j holds each step's j-th, so a
+/// step near few shapes adds few inert constraints. None without a map.
+pub(super) fn planes(prob: &MpcProblem, reference: &[Vec2]) -> Vec<HalfPlanes> {
+    let map = &prob.map;
+    if map.is_empty() {
+        return Vec::new();
+    }
+    let vl = BarrierSolver::speed_limit(prob);
+    let mut per_step: Vec<Vec<(Vec2, Vec2, f64)>> = vec![Vec::new(); reference.len()];
+    for shape in &map.shapes {
+        // A reference segment that meets the shape (a start through a wall) keeps the plane of
+        // the last segment clear of it, so the plan stays on the side it was on and is never
+        // asked to tunnel through; before any, the plane at the robot itself.
+        let mut plane = shape.nearest(prob.position);
+        let mut from = prob.position;
+        for (i, &to) in reference.iter().enumerate() {
+            let pair = shape.nearest_to_segment(from, to);
+            if let Some(p) = pair {
+                plane = p;
+            }
+            from = to;
+            // Two plans from the same state differ at step k by at most a_max dt^2 k^2 and
+            // 2 v_max k dt: a shape farther than that (plus the clearance) from the reference
+            // segment cannot be reached by any plan's.
+            let k = (i + 1) as f64;
+            let reach = (prob.a_max * prob.dt * prob.dt * k * k).min(2.0 * vl * k * prob.dt);
+            if pair.is_none_or(|p| p.distance < map.clearance + reach) {
+                let entry = (plane.point, plane.normal, map.clearance);
+                per_step[i].push(entry);
+                // The segment's start is step k-1's position (the robot's own at k = 1: fixed).
+                if i > 0 {
+                    per_step[i - 1].push(entry);
+                }
+            }
+        }
+    }
+    let slots = per_step.iter().map(Vec::len).max().unwrap_or(0);
+    (0..slots)
+        .map(|j| HalfPlanes::new(per_step.iter().map(|at| at.get(j).copied()).collect(), prob.safe_distance))
+        .collect()
+}
+
+/// Most rounds of half-planes a solve takes: after the first, each continues
+/// from the last round's plan with the half-planes taken there.
+pub(super) const ROUNDS: usize = 4;
+
+/// A round that moves no planned position farther than this (m) ends the rounds.
+pub(super) const SETTLED_M: f64 = 1e-3;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mpc::testing::problem;
+    use crate::mpc::{BarrierSettings, GoalCost, SolveStatus, solve_multi_start};
+    use std::sync::Arc;
+    use swarm_common::map::{Geometry, Shape};
+
+    fn with_map(shapes: Vec<Shape>, clearance: f64) -> MpcProblem {
+        // The obstacle far away: only the map matters.
+        let mut prob = problem(1.0, Vec2::new(0.0, 900.0), Vec2::zeros(), 1.0);
+        prob.position = Vec2::new(0.0, 0.0);
+        prob.velocity = Vec2::new(20.0, 0.0);
+        prob.map = Arc::new(Geometry { shapes, clearance });
+        prob
+    }
+
+    /// Drives `prob`'s robot towards `goal` for `steps` closed-loop steps; the end position and
+    /// the least distance from any planned position to the map.
+    fn drive(prob: &MpcProblem, goal: Vec2, steps: usize) -> (Vec2, f64) {
+        let goal = GoalCost { goal };
+        let solver = crate::mpc::BarrierSolver::new(BarrierSettings::default());
+        let mut warm: Option<Vec<Vec2>> = None;
+        let (mut p, mut v) = (prob.position, prob.velocity);
+        let mut least = f64::INFINITY;
+        for _ in 0..steps {
+            let step = MpcProblem { position: p, velocity: v, ..prob.clone() };
+            let sol = solve_multi_start(&solver, &step, &goal, warm.as_deref());
+            assert_ne!(sol.status, SolveStatus::Infeasible, "at {p}: {sol:?}");
+            assert_eq!(sol.max_violation, 0.0, "at {p}: {sol:?}");
+            least = sol.positions.iter().map(|q| prob.map.distance(*q)).fold(least, f64::min);
+            let next = swarm_common::motion::double_integrator(p, v, sol.controls[0], step.dt);
+            assert!(!prob.map.blocks(p, next.0), "the step from {p} to {} crosses the map", next.0);
+            (p, v) = next;
+            warm = Some(crate::mpc::shift(&sol.controls));
+        }
+        (p, least)
+    }
+
+    #[test]
+    fn a_plan_keeps_the_clearance_from_a_wall_across_its_way_and_goes_round_its_end() {
+        // A wall across the straight line to the goal (at y = 8.3 where they cross), its upper
+        // end at y = 10: the plan slides up along it and round its end. (A local planner cannot
+        // find its way round a wall square across its way: the cost falls off to neither side.)
+        let wall = Shape::wall(Vec2::new(40.0, -60.0), Vec2::new(40.0, 10.0), 1.0).unwrap();
+        let (end, least) = drive(&with_map(vec![wall], 2.0), Vec2::new(120.0, 25.0), 60);
+        assert!(least >= 2.0 - 1e-9, "a planned position came {least} m from the wall");
+        assert!(end.x > 60.0, "the robot got past the wall: at {end}");
+    }
+
+    #[test]
+    fn a_plan_passes_a_doorway_it_is_not_aimed_at() {
+        // Two thin walls at x = 40 with a 6 m doorway at y in (-3, 3); the straight line to the
+        // goal meets the lower wall 2.6 m below the doorway, and the clearance leaves 4 m of it.
+        let below = Shape::wall(Vec2::new(40.0, -60.0), Vec2::new(40.0, -3.0), 0.0).unwrap();
+        let above = Shape::wall(Vec2::new(40.0, 3.0), Vec2::new(40.0, 60.0), 0.0).unwrap();
+        let mut prob = with_map(vec![below, above], 1.0);
+        prob.position = Vec2::new(0.0, -12.0);
+        let (end, least) = drive(&prob, Vec2::new(120.0, 12.0), 60);
+        assert!(least >= 1.0 - 1e-9, "a planned position came {least} m from a wall");
+        assert!(end.x > 60.0, "the robot got through the doorway: at {end}");
+    }
+
+    #[test]
+    fn without_a_map_no_planes_and_with_one_only_reachable_shapes() {
+        let far = Shape::wall(Vec2::new(5000.0, 0.0), Vec2::new(5000.0, 10.0), 0.0).unwrap();
+        let near = Shape::wall(Vec2::new(30.0, -5.0), Vec2::new(30.0, 5.0), 0.0).unwrap();
+        let prob = with_map(vec![far, near.clone()], 1.0);
+        let (ps, _) = prob.rollout(&vec![Vec2::zeros(); prob.horizon()]);
+        // Two slots: the near wall's plane of the segment ending at a step, and of the next.
+        assert_eq!(planes(&prob, &ps).len(), 2, "only the near wall");
+        assert_eq!(planes(&with_map(vec![near], 1.0), &ps).len(), 2);
+        assert!(super::planes(&problem(1.0, Vec2::zeros(), Vec2::zeros(), 1.0), &ps).is_empty());
+    }
+}

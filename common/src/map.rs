@@ -1,0 +1,341 @@
+//! The static map every robot knows ([`config::Map`](crate::config::Map)) as
+//! geometry: convex shapes, the distance from a point to them and whether they
+//! block a line of sight. The world uses it to occlude readings and to measure
+//! how close robots came to the walls; the robots plan around it.
+
+use crate::Vec2;
+use crate::config::Map;
+
+/// One convex piece of the map: a polygon given anticlockwise, or a segment
+/// (a wall of no thickness, two vertices).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Shape {
+    /// Vertices, m: two for a segment, three or more (anticlockwise) for a polygon.
+    vertices: Vec<Vec2>,
+}
+
+/// Where a point lies relative to a [`Shape`]: its signed distance (m;
+/// negative inside), the outward unit normal there and the nearest point of
+/// the shape's boundary (m). The half-plane `normal . (x - nearest) >= 0`
+/// contains no point of the shape (a supporting line: the shape is convex).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Nearest {
+    /// Signed distance from the point to the shape, m (negative inside).
+    pub distance: f64,
+    /// Unit normal of the supporting line, pointing away from the shape.
+    pub normal: Vec2,
+    /// A point of the shape's boundary on that line, m.
+    pub point: Vec2,
+}
+
+impl Shape {
+    /// A wall from `a` to `b` (m), `thickness` m across: a rectangle, or the
+    /// segment itself when the thickness is 0. `None` when `a == b`.
+    pub fn wall(a: Vec2, b: Vec2, thickness: f64) -> Option<Self> {
+        let along = b - a;
+        if along.norm() == 0.0 {
+            return None;
+        }
+        if thickness <= 0.0 {
+            return Some(Shape { vertices: vec![a, b] });
+        }
+        let half = Vec2::new(-along.y, along.x).normalize() * (thickness / 2.0);
+        Some(Shape { vertices: vec![a - half, b - half, b + half, a + half] })
+    }
+
+    /// A convex polygon of `points` (m, either orientation); `None` when it is
+    /// not strictly convex (fewer than three points, a repeated or collinear
+    /// vertex, a reflex angle or a self-intersection).
+    pub fn polygon(points: &[Vec2]) -> Option<Self> {
+        let n = points.len();
+        if n < 3 {
+            return None;
+        }
+        let turn = |i: usize| {
+            let (a, b, c) = (points[i], points[(i + 1) % n], points[(i + 2) % n]);
+            (b - a).perp(&(c - b))
+        };
+        let sign = turn(0).signum();
+        if sign == 0.0 || (0..n).any(|i| turn(i).signum() != sign) {
+            return None;
+        }
+        // Every turn the same way and the angles summing to one full turn: not self-intersecting.
+        let winding: f64 = (0..n)
+            .map(|i| {
+                let (a, b, c) = (points[i], points[(i + 1) % n], points[(i + 2) % n]);
+                (b - a).perp(&(c - b)).atan2((b - a).dot(&(c - b)))
+            })
+            .sum();
+        if (winding.abs() - std::f64::consts::TAU).abs() > 1e-6 {
+            return None;
+        }
+        let mut vertices = points.to_vec();
+        if sign < 0.0 {
+            vertices.reverse();
+        }
+        Some(Shape { vertices })
+    }
+
+    /// The vertices, m (anticlockwise for a polygon).
+    pub fn vertices(&self) -> &[Vec2] {
+        &self.vertices
+    }
+
+    /// Edges as (start, end) pairs: one for a segment, one per side for a polygon.
+    fn edges(&self) -> impl Iterator<Item = (Vec2, Vec2)> + '_ {
+        let n = self.vertices.len();
+        let count = if n == 2 { 1 } else { n };
+        (0..count).map(move |i| (self.vertices[i], self.vertices[(i + 1) % n]))
+    }
+
+    /// The signed distance from `p` to the shape, and the supporting line there.
+    pub fn nearest(&self, p: Vec2) -> Nearest {
+        let mut best: Option<Nearest> = None;
+        for (a, b) in self.edges() {
+            let c = closest_on_segment(p, a, b);
+            let d = (p - c).norm();
+            if best.is_none_or(|n| d < n.distance) {
+                let along = b - a;
+                // On the boundary itself the edge's outward normal (a segment: its left side).
+                let outward = Vec2::new(along.y, -along.x).normalize();
+                let normal = if d > 1e-12 {
+                    (p - c) / d
+                } else if self.vertices.len() == 2 {
+                    -outward
+                } else {
+                    outward
+                };
+                best = Some(Nearest { distance: d, normal, point: c });
+            }
+        }
+        let outside = best.expect("a shape has an edge");
+        if self.vertices.len() == 2 || !self.contains(p) {
+            return outside;
+        }
+        // Inside: the edge the point is least deep behind; its line supports the shape.
+        self.edges()
+            .map(|(a, b)| {
+                let along = b - a;
+                let normal = Vec2::new(along.y, -along.x).normalize();
+                let depth = normal.dot(&(p - a));
+                Nearest { distance: depth, normal, point: p - normal * depth }
+            })
+            .fold(
+                None,
+                |acc: Option<Nearest>, n| if acc.is_none_or(|a| n.distance > a.distance) { Some(n) } else { acc },
+            )
+            .unwrap_or(outside)
+    }
+
+    /// The closest pair between the segment from `a` to `b` (m) and the
+    /// shape, as the line through the shape's point normal to the pair: it
+    /// supports the shape, and the whole segment lies `distance` beyond it
+    /// (closest points of two disjoint convex sets). `None` when they meet.
+    pub fn nearest_to_segment(&self, a: Vec2, b: Vec2) -> Option<Nearest> {
+        if self.blocks(a, b) {
+            return None;
+        }
+        // Disjoint convex polygons are closest at a vertex of one of them.
+        let ends = [a, b].map(|p| {
+            let n = self.nearest(p);
+            (n.distance, p, n.point)
+        });
+        let corners = self.vertices.iter().map(|&v| {
+            let s = if a == b { a } else { closest_on_segment(v, a, b) };
+            ((s - v).norm(), s, v)
+        });
+        let (distance, on_segment, on_shape) =
+            ends.into_iter().chain(corners).fold((f64::INFINITY, a, a), |best, c| if c.0 < best.0 { c } else { best });
+        (distance > 0.0).then(|| Nearest { distance, normal: (on_segment - on_shape) / distance, point: on_shape })
+    }
+
+    /// Whether `p` lies inside or on a polygon (never for a segment).
+    fn contains(&self, p: Vec2) -> bool {
+        self.vertices.len() > 2 && self.edges().all(|(a, b)| (b - a).perp(&(p - a)) >= 0.0)
+    }
+
+    /// Whether the segment from `a` to `b` (m) meets the shape.
+    pub fn blocks(&self, a: Vec2, b: Vec2) -> bool {
+        if self.vertices.len() == 2 {
+            return segments_meet(a, b, self.vertices[0], self.vertices[1]);
+        }
+        // Cyrus-Beck: clip the parameter interval [0, 1] by each side's inner half-plane.
+        let (mut lo, mut hi) = (0.0_f64, 1.0_f64);
+        let d = b - a;
+        for (v, w) in self.edges() {
+            let along = w - v;
+            let normal = Vec2::new(along.y, -along.x);
+            let (num, den) = (-normal.dot(&(a - v)), normal.dot(&d));
+            if den == 0.0 {
+                if num < 0.0 {
+                    return false;
+                }
+            } else if den > 0.0 {
+                hi = hi.min(num / den);
+            } else {
+                lo = lo.max(num / den);
+            }
+            if lo > hi {
+                return false;
+            }
+        }
+        true
+    }
+}
+
+/// The point of segment `a b` nearest to `p`.
+fn closest_on_segment(p: Vec2, a: Vec2, b: Vec2) -> Vec2 {
+    let d = b - a;
+    let t = ((p - a).dot(&d) / d.norm_squared()).clamp(0.0, 1.0);
+    a + d * t
+}
+
+/// Whether segments `p q` and `r s` share a point.
+fn segments_meet(p: Vec2, q: Vec2, r: Vec2, s: Vec2) -> bool {
+    let orient = |a: Vec2, b: Vec2, c: Vec2| (b - a).perp(&(c - a));
+    let on = |a: Vec2, b: Vec2, c: Vec2| {
+        c.x >= a.x.min(b.x) && c.x <= a.x.max(b.x) && c.y >= a.y.min(b.y) && c.y <= a.y.max(b.y)
+    };
+    let (d1, d2, d3, d4) = (orient(r, s, p), orient(r, s, q), orient(p, q, r), orient(p, q, s));
+    if ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0)) && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0)) {
+        return true;
+    }
+    (d1 == 0.0 && on(r, s, p)) || (d2 == 0.0 && on(r, s, q)) || (d3 == 0.0 && on(p, q, r)) || (d4 == 0.0 && on(p, q, s))
+}
+
+/// The map as geometry: its shapes (walls first, then polygons, in the
+/// scenario's order) and the clearance robots keep from them.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Geometry {
+    /// The shapes.
+    pub shapes: Vec<Shape>,
+    /// Distance robots keep from every shape, m.
+    pub clearance: f64,
+}
+
+impl Geometry {
+    /// The geometry of a scenario's `[map]`. Shapes the map's validation
+    /// refuses (a wall of zero length, a polygon that is not convex) are left
+    /// out: a validated scenario has none.
+    pub fn of(map: &Map) -> Self {
+        let walls = map.walls.iter().filter_map(|w| Shape::wall(Vec2::from(w.from), Vec2::from(w.to), w.thickness));
+        let polygons = map
+            .polygons
+            .iter()
+            .filter_map(|p| Shape::polygon(&p.points.iter().map(|&q| Vec2::from(q)).collect::<Vec<_>>()));
+        Geometry { shapes: walls.chain(polygons).collect(), clearance: map.clearance }
+    }
+
+    /// Whether there is no map (an open plane).
+    pub fn is_empty(&self) -> bool {
+        self.shapes.is_empty()
+    }
+
+    /// Distance from `p` to the nearest shape, m (negative inside one;
+    /// infinite with no map).
+    pub fn distance(&self, p: Vec2) -> f64 {
+        self.shapes.iter().map(|s| s.nearest(p).distance).fold(f64::INFINITY, f64::min)
+    }
+
+    /// Distance from the segment `a b` (m) to the nearest shape, m: 0 when it
+    /// meets one, negative when `b` lies inside one (infinite with no map).
+    pub fn segment_distance(&self, a: Vec2, b: Vec2) -> f64 {
+        self.shapes
+            .iter()
+            .map(|s| s.nearest_to_segment(a, b).map_or_else(|| s.nearest(b).distance.min(0.0), |n| n.distance))
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// Whether some shape meets the line of sight from `a` to `b`.
+    pub fn blocks(&self, a: Vec2, b: Vec2) -> bool {
+        self.shapes.iter().any(|s| s.blocks(a, b))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn square() -> Shape {
+        Shape::polygon(&[Vec2::new(0.0, 0.0), Vec2::new(0.0, 2.0), Vec2::new(2.0, 2.0), Vec2::new(2.0, 0.0)]).unwrap()
+    }
+
+    #[test]
+    fn polygons_must_be_strictly_convex_and_come_out_anticlockwise() {
+        let s = square();
+        assert!(s.contains(Vec2::new(1.0, 1.0)), "clockwise input was reversed");
+        let dart = [Vec2::new(0.0, 0.0), Vec2::new(2.0, 1.0), Vec2::new(0.0, 2.0), Vec2::new(1.0, 1.0)];
+        assert!(Shape::polygon(&dart).is_none(), "a reflex angle");
+        let line = [Vec2::new(0.0, 0.0), Vec2::new(1.0, 0.0), Vec2::new(2.0, 0.0)];
+        assert!(Shape::polygon(&line).is_none(), "collinear");
+        let star: Vec<Vec2> = (0..5)
+            .map(|i| f64::from(i * 2) * std::f64::consts::TAU / 5.0)
+            .map(|a| Vec2::new(a.cos(), a.sin()))
+            .collect();
+        assert!(Shape::polygon(&star).is_none(), "a pentagram turns one way but twice round");
+        assert!(Shape::polygon(&[Vec2::zeros(), Vec2::x()]).is_none());
+        assert!(Shape::wall(Vec2::x(), Vec2::x(), 1.0).is_none());
+    }
+
+    #[test]
+    fn signed_distance_and_its_supporting_line() {
+        let s = square();
+        let out = s.nearest(Vec2::new(5.0, 6.0));
+        assert!((out.distance - 5.0).abs() < 1e-12 && (out.point - Vec2::new(2.0, 2.0)).norm() < 1e-12);
+        assert!((out.normal - Vec2::new(0.6, 0.8)).norm() < 1e-12);
+        let side = s.nearest(Vec2::new(1.0, -3.0));
+        assert_eq!((side.distance, side.normal), (3.0, Vec2::new(0.0, -1.0)));
+        let inside = s.nearest(Vec2::new(1.5, 1.0));
+        assert!((inside.distance + 0.5).abs() < 1e-12 && inside.normal == Vec2::new(1.0, 0.0), "{inside:?}");
+        // Every vertex lies behind the supporting line of any point's nearest point.
+        for p in [Vec2::new(5.0, 6.0), Vec2::new(-1.0, 1.0), Vec2::new(1.5, 1.0), Vec2::new(1.0, 1.0)] {
+            let n = s.nearest(p);
+            assert!(s.vertices().iter().all(|v| n.normal.dot(&(v - n.point)) <= 1e-12), "{p}");
+        }
+        let wall = Shape::wall(Vec2::new(0.0, 0.0), Vec2::new(10.0, 0.0), 0.0).unwrap();
+        assert_eq!(wall.nearest(Vec2::new(4.0, -2.0)).distance, 2.0);
+        assert_eq!(wall.nearest(Vec2::new(13.0, 4.0)).distance, 5.0);
+        let thick = Shape::wall(Vec2::new(0.0, 0.0), Vec2::new(10.0, 0.0), 1.0).unwrap();
+        assert!((thick.nearest(Vec2::new(4.0, -2.0)).distance - 1.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_closest_pair_with_a_segment_separates_the_whole_segment_from_the_shape() {
+        let s = square();
+        let cases = [
+            (Vec2::new(-3.0, 5.0), Vec2::new(5.0, 5.0), 3.0),
+            (Vec2::new(3.0, 4.0), Vec2::new(4.0, 3.0), 4.5f64.sqrt()),
+            (Vec2::new(-1.0, 3.0), Vec2::new(3.0, -1.0), 0.0),
+            (Vec2::new(4.0, 1.0), Vec2::new(4.0, 1.0), 2.0),
+        ];
+        for (a, b, want) in cases {
+            match s.nearest_to_segment(a, b) {
+                None => assert_eq!(want, 0.0, "{a} {b} should be apart"),
+                Some(n) => {
+                    assert!((n.distance - want).abs() < 1e-9, "{a} {b}: {} vs {want}", n.distance);
+                    for p in [a, b, (a + b) / 2.0] {
+                        assert!(n.normal.dot(&(p - n.point)) >= n.distance - 1e-9, "{p} beyond the line");
+                    }
+                    assert!(s.vertices().iter().all(|v| n.normal.dot(&(v - n.point)) <= 1e-9));
+                }
+            }
+        }
+        let g = Geometry { shapes: vec![s], clearance: 1.0 };
+        assert_eq!(g.segment_distance(Vec2::new(-1.0, 1.0), Vec2::new(3.0, 1.0)), 0.0, "through it");
+        assert_eq!(g.segment_distance(Vec2::new(-1.0, 1.0), Vec2::new(1.5, 1.0)), -0.5, "into it");
+    }
+
+    #[test]
+    fn a_shape_blocks_the_sight_lines_that_cross_it_and_only_those() {
+        let s = square();
+        assert!(s.blocks(Vec2::new(-1.0, 1.0), Vec2::new(3.0, 1.0)));
+        assert!(s.blocks(Vec2::new(1.0, 1.0), Vec2::new(1.0, 9.0)), "from inside");
+        assert!(!s.blocks(Vec2::new(-1.0, 3.0), Vec2::new(3.0, 3.0)));
+        assert!(!s.blocks(Vec2::new(-1.0, 1.0), Vec2::new(-0.5, 1.0)), "stops short");
+        assert!(s.blocks(Vec2::new(-1.0, -1.0), Vec2::new(3.0, 3.0)), "the diagonal");
+        let wall = Shape::wall(Vec2::new(0.0, -5.0), Vec2::new(0.0, 5.0), 0.0).unwrap();
+        assert!(wall.blocks(Vec2::new(-1.0, 0.0), Vec2::new(1.0, 0.0)));
+        assert!(!wall.blocks(Vec2::new(-1.0, 6.0), Vec2::new(1.0, 6.0)));
+        assert!(!wall.blocks(Vec2::new(1.0, 0.0), Vec2::new(2.0, 0.0)));
+    }
+}
