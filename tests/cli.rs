@@ -616,6 +616,34 @@ fn several_obstacles_are_checked_field_by_field() {
 }
 
 #[test]
+fn the_map_is_checked_field_by_field_from_the_file_and_the_command_line() {
+    let validate = |sets: &[&str]| {
+        let mut cmd = swarm();
+        cmd.args(["validate", "configs/crowd/corridor.toml"]);
+        for s in sets {
+            cmd.args(["--set", s]);
+        }
+        cmd.output().unwrap()
+    };
+    assert!(validate(&["map.walls.2.thickness=2", "sensor.occlusion=false"]).status.success());
+    for (set, want) in [
+        ("map.clearance=-1", "map.clearance = -1: expected a number >= 0"),
+        ("map.walls.1.thickness=-0.5", "map.walls[1].thickness = -0.5: expected a number >= 0"),
+        ("map.walls.3.to=[75,6]", "map.walls[3]: from = to = [75.0, 6.0]: expected a wall of positive length"),
+        ("map.polygons=[{points=[[0,5],[5,5],[5,10],[4,6]]}]", "map.polygons[0].points = "),
+        ("main.goal=[75,20]", "main.goal = [75.0, 20.0]: inside map.walls[3]; expected a goal clear of the map"),
+        ("observers.1.start=[45,29]", "observers[1].start = [45.0, 29.0]: 0.750 m from map.walls[0]"),
+        ("obstacles.1.position=[75,-20]", "obstacles[1].position = [75.0, -20.0]: inside map.walls[2]"),
+        ("observers.0.sensor={occlusion=1}", "occlusion"),
+        ("map.walls.0.height=3", "height"),
+    ] {
+        let o = validate(&[set]);
+        assert_eq!(o.status.code(), Some(2), "{set}: {}", stderr_of(&o));
+        assert!(stderr_of(&o).contains(want), "{set}: want {want:?} in {}", stderr_of(&o));
+    }
+}
+
+#[test]
 fn missing_inputs_and_file_outputs_exit_2_with_what_is_wrong() {
     let d = tmp("exit2");
     let file = d.join("a-file");
@@ -903,6 +931,9 @@ fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit()
         // Several obstacles: every forecast, each with its own D, is part of the instance.
         ("crowd/crossing3", false, &[]),
         ("crowd/crossing3", true, &chance),
+        // And the map: its shapes, as the solver saw them.
+        ("crowd/corridor", false, &[]),
+        ("crowd/corridor", true, &chance),
     ] {
         let out = d.join(format!("{}-{multi}-{}", case.replace('/', "-"), extra.len()));
         let mut cmd = swarm();
@@ -920,11 +951,14 @@ fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit()
             assert_eq!(instance["warm_start"].is_array(), step > 0, "{case} step {step}: the warm start is part of it");
             assert_eq!(instance["tightening"] == "chance", !extra.is_empty(), "{case}: {instance}");
             let others = instance["others"].as_array().map_or(0, Vec::len);
-            assert_eq!(
-                others,
-                if case.contains("crossing3") { 2 } else { 0 },
-                "{case} step {step}: the other obstacles"
-            );
+            let (want_others, want_shapes) = match case {
+                "crowd/crossing3" => (2, 0),
+                "crowd/corridor" => (1, 4),
+                _ => (0, 0),
+            };
+            assert_eq!(others, want_others, "{case} step {step}: the other obstacles");
+            let shapes = instance["map"]["shapes"].as_array().map_or(0, Vec::len);
+            assert_eq!(shapes, want_shapes, "{case} step {step}: the map");
             let o = swarm().args(["mpc", "--problem"]).arg(&file).output().unwrap();
             assert!(o.status.success(), "{}", stderr_of(&o));
             let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();

@@ -9,6 +9,7 @@ use crate::mpc::{
 };
 use serde::{Deserialize, Serialize};
 use swarm_common::config::{Mpc, RealRange, Tightening};
+use swarm_common::map::{Geometry, Shape};
 use swarm_common::{Mat2, Vec2};
 
 /// The obstacle forecast at one horizon step.
@@ -29,6 +30,41 @@ pub struct OtherObstacleJson {
     pub safe_distance: f64,
     /// Forecast for k = 1..N.
     pub obstacle: Vec<ObstacleJson>,
+}
+
+/// The static map of an instance: the shapes the plan keeps `clearance`
+/// from, each as its vertices (m): two for a segment, three or more for a
+/// strictly convex polygon. A run writes them as the solver saw them, so
+/// the bits of a wall's corners survive.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MapJson {
+    /// Distance kept from every shape, m.
+    pub clearance: f64,
+    /// The shapes' vertices.
+    pub shapes: Vec<Vec<[f64; 2]>>,
+}
+
+impl MapJson {
+    fn of(map: &Geometry) -> Option<Self> {
+        (!map.is_empty()).then(|| MapJson {
+            clearance: map.clearance,
+            shapes: map.shapes.iter().map(|s| s.vertices().iter().map(|v| [v.x, v.y]).collect()).collect(),
+        })
+    }
+
+    /// The shape `i` describes, if it is one.
+    fn shape(points: &[[f64; 2]]) -> Option<Shape> {
+        let vs: Vec<Vec2> = points.iter().map(|&p| Vec2::from(p)).collect();
+        match vs.as_slice() {
+            [a, b] => Shape::wall(*a, *b, 0.0),
+            _ => Shape::polygon(&vs),
+        }
+    }
+
+    fn geometry(&self) -> Geometry {
+        Geometry { shapes: self.shapes.iter().filter_map(|s| Self::shape(s)).collect(), clearance: self.clearance }
+    }
 }
 
 /// Input of `swarm mpc --problem FILE.json`.
@@ -66,6 +102,9 @@ pub struct ProblemJson {
     /// Every further obstacle (none: the paper's one).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub others: Vec<OtherObstacleJson>,
+    /// The static map (none: an open plane).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<MapJson>,
     /// Initial guess u_0..u_{N-1}, m/s^2.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub warm_start: Option<Vec<[f64; 2]>>,
@@ -168,6 +207,16 @@ impl ProblemJson {
                 ));
             }
         }
+        if let Some(m) = &self.map {
+            errs.extend(outside("map.clearance", m.clearance, RealRange::NonNegative));
+            for (i, s) in m.shapes.iter().enumerate() {
+                if !s.iter().flatten().all(|x| x.is_finite()) || MapJson::shape(s).is_none() {
+                    errs.push(format!(
+                        "map.shapes[{i}] = {s:?}: expected two different points (a segment) or the corners of a strictly convex polygon"
+                    ));
+                }
+            }
+        }
         if let Some(w) = &self.warm_start
             && w.len() != self.horizon
         {
@@ -201,6 +250,7 @@ impl ProblemJson {
                 .iter()
                 .map(|o| OtherObstacleJson { safe_distance: o.safe_distance, obstacle: forecast_json(&o.forecast) })
                 .collect(),
+            map: MapJson::of(&prob.map),
             warm_start: warm.map(|w| w.iter().map(|u| [u.x, u.y]).collect()),
             max_newton_iterations: Some(settings.max_newton_iterations),
             gap_tolerance: Some(settings.gap_tolerance),
@@ -228,7 +278,7 @@ impl ProblemJson {
                 .iter()
                 .map(|o| OtherObstacle { safe_distance: o.safe_distance, forecast: forecast_of(&o.obstacle) })
                 .collect(),
-            map: Default::default(),
+            map: self.map.as_ref().map_or_else(Default::default, |m| std::sync::Arc::new(m.geometry())),
         }
     }
 

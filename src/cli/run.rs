@@ -90,7 +90,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
     }
     let m = &outcome.summary;
     println!(
-        "{} seed {}: {} in {} steps, path {:.1} m, min distance {:.2} m{}, estimate RMSE {:.2} m, MPC median {:.0} us -> {}",
+        "{} seed {}: {} in {} steps, path {:.1} m, min distance {:.2} m{}{}, estimate RMSE {:.2} m, MPC median {:.0} us -> {}",
         m.scenario,
         m.seed,
         if m.reached_goal { "reached goal" } else { "did not reach goal" },
@@ -109,6 +109,13 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             format!(" (MARGIN VIOLATED: {} < D = {} m)", m.min_distance_m, s.safe_distance_of(0))
         } else {
             String::new()
+        },
+        match (m.min_wall_clearance_m, m.wall_contacts) {
+            (Some(_), Some(n)) if n > 0 => format!(", WALL CONTACT at {n} steps"),
+            (Some(c), _) if c < s.map.clearance =>
+                format!(", wall clearance {c:.2} m (BELOW map.clearance = {} m)", s.map.clearance),
+            (Some(c), _) => format!(", wall clearance {c:.2} m"),
+            _ => String::new(),
         },
         m.estimation_rmse_m,
         m.mpc_solve_us.median,

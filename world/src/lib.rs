@@ -66,6 +66,11 @@ pub struct World {
     obstacle_rngs: Vec<ChaCha8Rng>,
     /// Times a commanded acceleration or a resulting speed was clipped.
     pub saturations: u64,
+    /// Times a robot's step would have met the map (it was stopped instead).
+    pub wall_contacts: u64,
+    /// The least distance from a live robot's last step (the segment it moved
+    /// along) to the map, m; at step 0 from its start.
+    wall_clearance: f64,
     /// Robots dropped from the swarm (by id): they stop where they are.
     lost: Vec<bool>,
     /// How many readings each robot (by id) took at the current step's [`World::step_inputs`].
@@ -100,8 +105,14 @@ impl World {
                 .collect(),
             sensors: s.sensors(),
             fields_of_view: s.fields_of_view(),
+            wall_clearance: {
+                let map = Geometry::of(&s.map);
+                let starts = std::iter::once(s.main.start).chain(s.observers.iter().map(|o| o.start));
+                starts.map(|p| map.distance(v(p))).fold(f64::INFINITY, f64::min)
+            },
             map: Geometry::of(&s.map),
             saturations: 0,
+            wall_contacts: 0,
             lost: vec![false; 1 + s.observers.len()],
             own_readings: vec![0; 1 + s.observers.len()],
         }
@@ -112,15 +123,11 @@ impl World {
         &self.map
     }
 
-    /// The least distance from any live robot to the map, m (negative when
-    /// one is inside it; infinite without a map).
+    /// The least distance from a live robot's last step, the segment it
+    /// moved along, to the map, m (0: it met a wall and was stopped; at step
+    /// 0 from the robots' starts; infinite without a map).
     pub fn wall_clearance(&self) -> f64 {
-        self.robots
-            .iter()
-            .zip(&self.lost)
-            .filter(|(_, lost)| !**lost)
-            .map(|(r, _)| self.map.distance(r.position))
-            .fold(f64::INFINITY, f64::min)
+        self.wall_clearance
     }
 
     /// Current step.
@@ -213,6 +220,7 @@ impl World {
     /// them to the limits, moves the obstacle, and advances to the next step.
     pub fn apply(&mut self, controls: &[Control]) -> Result<(), WorldError> {
         let mut given = controls.iter();
+        let mut clearance = f64::INFINITY;
         for (i, r) in self.robots.iter_mut().enumerate() {
             if self.lost[i] {
                 continue;
@@ -229,8 +237,19 @@ impl World {
             let (p, v) = double_integrator(r.position, r.velocity, u, self.dt);
             let (v, clipped_v) = saturate(v, self.v_max);
             self.saturations += u64::from(clipped_u) + u64::from(clipped_v);
+            // The map stops a robot: a step that would meet a wall leaves it where it was, at rest.
+            if !self.map.is_empty() {
+                let swept = self.map.segment_distance(r.position, p);
+                clearance = clearance.min(swept);
+                if swept <= 0.0 {
+                    self.wall_contacts += 1;
+                    *r = RobotTruth { position: r.position, velocity: Vec2::zeros() };
+                    continue;
+                }
+            }
             *r = RobotTruth { position: p, velocity: v };
         }
+        self.wall_clearance = clearance;
         for ((obstacle, model), rng) in
             self.obstacles.iter_mut().zip(&self.obstacle_models).zip(&mut self.obstacle_rngs)
         {
@@ -347,6 +366,26 @@ mod tests {
         let w = World::new(&s);
         assert!((w.wall_clearance() - 39.75).abs() < 1e-9, "{}", w.wall_clearance());
         assert_eq!(World::new(&Scenario::default()).wall_clearance(), f64::INFINITY);
+    }
+
+    #[test]
+    fn a_wall_stops_a_robot_that_would_pass_through_it_between_two_steps() {
+        use swarm_common::config::Wall;
+        // A thin wall 1 m ahead of the main robot, which moves 4 m a step at full speed.
+        let mut s = Scenario::default();
+        s.main.velocity = [-40.0, 0.0];
+        s.map.walls.push(Wall { from: [147.0, -5.0], to: [147.0, 5.0], thickness: 0.0 });
+        s.map.clearance = 0.5;
+        let mut w = World::new(&s);
+        w.step_inputs();
+        w.apply(&[control(0, 0, [0.0, 0.0])]).unwrap();
+        assert_eq!((w.robots()[0].position, w.robots()[0].velocity), (Vec2::new(150.0, 0.0), Vec2::zeros()));
+        assert_eq!((w.wall_contacts, w.wall_clearance()), (1, 0.0));
+        // Turned away, it moves on, and the clearance is its step's.
+        w.step_inputs();
+        w.apply(&[control(1, 0, [40.0, 0.0])]).unwrap();
+        assert_eq!(w.robots()[0].position, Vec2::new(150.2, 0.0));
+        assert!((w.wall_clearance() - 3.0).abs() < 1e-9 && w.wall_contacts == 1, "{}", w.wall_clearance());
     }
 
     #[test]

@@ -239,12 +239,17 @@ pub struct Summary {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub obstacles: Vec<ObstacleSummary>,
     /// With a map: the smallest distance from any robot to a wall or polygon
-    /// over the run, m (0 or less: it touched or entered one).
+    /// over the run, each step's motion taken as the segment it moved along,
+    /// m (0: it met one).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub min_wall_clearance_m: Option<f64>,
     /// With a map: whether a robot came closer to it than `map.clearance`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wall_clearance_violated: Option<bool>,
+    /// With a map: the steps at which a robot would have met it (the world
+    /// stopped the robot where it was instead).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wall_contacts: Option<u64>,
     /// False when the run was cut short by a failure.
     pub complete: bool,
     /// Wall time of the whole run, s (timing: may differ between runs).
@@ -562,6 +567,7 @@ impl Recorder {
             },
             min_wall_clearance_m: self.wall_clearance.map(|(_, least)| least),
             wall_clearance_violated: self.wall_clearance.map(|(need, least)| least < need),
+            wall_contacts: self.wall_clearance.map(|_| world.wall_contacts),
             complete,
             wall_s: 0.0,
         }
