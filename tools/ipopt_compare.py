@@ -1,14 +1,16 @@
 #!/usr/bin/env python3
 """Offline check of the MPC solver against IPOPT (CasADi), not part of CI.
 
-    python3 tools/ipopt_compare.py [--instances 300] [--seed 1] [--swarm target/release/swarm]
+    python3 tools/ipopt_compare.py [--instances 300] [--seed 1] [--crowd] [--swarm target/release/swarm]
 
 Creates a virtual environment in tools/.venv (CasADi from PyPI) on first use, draws seeded
 random instances from the closed-loop distribution (a fast main robot, crossings near and far,
 alpha 0-3, forecast covariances growing over the horizon), solves each with `swarm mpc
 --problem` and with IPOPT from a cold start, and prints a Markdown table: how often our cost is
 worse than IPOPT's by more than 0.1 %, how often a feasible instance (IPOPT found a feasible
-point) is called infeasible, and the median time ratio.
+point) is called infeasible, and the median time ratio. With --crowd the instances have 2-10
+obstacles (`others`) and 0-6 walls (`map`); IPOPT keeps each step's segment clear of each
+wall exactly, by a separating line per segment and wall as extra variables.
 """
 import argparse
 import json
@@ -68,11 +70,70 @@ def instance(rng):
     }
 
 
+def crowd_instance(rng):
+    """`instance` with 2-10 obstacles and 0-6 walls: the further obstacles cross towards the
+    path from either side, the walls lie at random clear of the start and the goal."""
+    p = instance(rng)
+    n, dt = p["horizon"], p["dt"]
+    p["others"] = []
+    for _ in range(rng.randint(1, 9)):
+        x, side = rng.uniform(10.0, 140.0), rng.choice([-1.0, 1.0])
+        y0, vy, c0 = side * rng.uniform(8.0, 40.0), -side * rng.uniform(0.0, 10.0), rng.uniform(0.1, 10.0)
+        vx = rng.uniform(-3.0, 3.0)
+        forecast = []
+        for k in range(1, n + 1):
+            var = c0 * (1.0 + k / n)
+            forecast.append({"mean": [x + vx * k * dt, y0 + vy * k * dt], "cov": [[var, 0.0], [0.0, var]]})
+        p["others"].append({"safe_distance": rng.choice([8.0, 10.0, 12.0]), "obstacle": forecast})
+    clearance = rng.choice([0.5, 1.0, 2.0])
+    shapes = []
+    while len(shapes) < rng.randint(0, 6):
+        cx, cy = rng.uniform(0.0, 150.0), rng.uniform(-40.0, 40.0)
+        length, angle, thick = rng.uniform(5.0, 30.0), rng.uniform(0.0, math.pi), rng.choice([0.0, 0.3, 1.0])
+        ux, uy = math.cos(angle) * length / 2, math.sin(angle) * length / 2
+        a, b = (cx - ux, cy - uy), (cx + ux, cy + uy)
+        if thick == 0.0:
+            shape = [list(a), list(b)]
+        else:
+            hx, hy = -math.sin(angle) * thick / 2, math.cos(angle) * thick / 2
+            shape = [[a[0] - hx, a[1] - hy], [b[0] - hx, b[1] - hy], [b[0] + hx, b[1] + hy], [a[0] + hx, a[1] + hy]]
+        if all(segment_point_distance(shape, q) > clearance + 1.0 for q in (p["position"], p["goal"])):
+            shapes.append(shape)
+    if shapes:
+        p["map"] = {"clearance": clearance, "shapes": shapes}
+    return p
+
+
+def segment_point_distance(shape, q):
+    """Distance from point q to the shape's outline (enough to keep starts clear of thin shapes)."""
+    best = math.inf
+    for i in range(len(shape)):
+        a, b = shape[i], shape[(i + 1) % len(shape)]
+        dx, dy = b[0] - a[0], b[1] - a[1]
+        t = max(0.0, min(1.0, ((q[0] - a[0]) * dx + (q[1] - a[1]) * dy) / (dx * dx + dy * dy)))
+        best = min(best, math.hypot(q[0] - a[0] - t * dx, q[1] - a[1] - t * dy))
+    return best
+
+
+def collision(p, o, D, dx, dy, ca):
+    """The sigma-tightened collision constraint with forecast step o (<= 0 when kept)."""
+    c = o["cov"]
+    q = dx * (c[0][0] * dx + c[0][1] * dy) + dy * (c[1][0] * dx + c[1][1] * dy)
+    return D ** 2 - (dx * dx + dy * dy) + 2 * p["alpha"] * ca.sqrt(q + 1e-12)
+
+
 def ipopt(p):
     """Cost, whether IPOPT found a feasible point, and its wall time (s), from a cold start."""
     import casadi as ca
     n, dt = p["horizon"], p["dt"]
     u = ca.SX.sym("u", 2 * n)
+    shapes = p.get("map", {}).get("shapes", [])
+    clearance = p.get("map", {}).get("clearance", 0.0)
+    # The map exactly: for each step's segment and each shape, a separating line at angle
+    # theta and offset b with both ends of the segment clearance beyond it and every vertex
+    # of the shape behind it (a convex shape and a segment are that far apart iff one exists).
+    sep = ca.SX.sym("sep", 2 * n * len(shapes))
+    prev = p["position"]
     px, py = p["position"]
     vx, vy = p["velocity"]
     vl = max(p["v_max"], math.hypot(vx, vy) * (1 + 1e-9) + 1e-9)
@@ -82,22 +143,33 @@ def ipopt(p):
         px, py = px + vx * dt + 0.5 * dt * dt * ux, py + vy * dt + 0.5 * dt * dt * uy
         vx, vy = vx + dt * ux, vy + dt * uy
         cost += (px - p["goal"][0]) ** 2 + (py - p["goal"][1]) ** 2
-        o = p["obstacle"][k]
-        dx, dy = px - o["mean"][0], py - o["mean"][1]
-        c = o["cov"]
-        q = dx * (c[0][0] * dx + c[0][1] * dy) + dy * (c[1][0] * dx + c[1][1] * dy)
-        g += [p["safe_distance"] ** 2 - (dx * dx + dy * dy) + 2 * p["alpha"] * ca.sqrt(q + 1e-12),
-              vx * vx + vy * vy - vl * vl, ux * ux + uy * uy - p["a_max"] ** 2]
-        lbg += [-ca.inf] * 3
-        ubg += [0.0] * 3
-    solver = ca.nlpsol("s", "ipopt", {"x": u, "f": cost, "g": ca.vertcat(*g)},
+        for o, D in [(p["obstacle"][k], p["safe_distance"])] + [(x["obstacle"][k], x["safe_distance"]) for x in p.get("others", [])]:
+            g.append(collision(p, o, D, px - o["mean"][0], py - o["mean"][1], ca))
+        g += [vx * vx + vy * vy - vl * vl, ux * ux + uy * uy - p["a_max"] ** 2]
+        for j, shape in enumerate(shapes):
+            theta, b = sep[2 * (k * len(shapes) + j)], sep[2 * (k * len(shapes) + j) + 1]
+            nx, ny = ca.cos(theta), ca.sin(theta)
+            g += [b + clearance - (nx * px + ny * py), b + clearance - (nx * prev[0] + ny * prev[1])]
+            g += [nx * v[0] + ny * v[1] - b for v in shape]
+        prev = (px, py)
+    lbg, ubg = [-ca.inf] * len(g), [0.0] * len(g)
+    solver = ca.nlpsol("s", "ipopt", {"x": ca.vertcat(u, sep), "f": cost, "g": ca.vertcat(*g)},
                        {"ipopt.print_level": 0, "print_time": 0, "ipopt.max_iter": 3000, "ipopt.tol": 1e-8})
+    # Cold: no control, and each separating line facing the robot's start from the shape.
+    x0 = [0.0] * (2 * n)
+    for _ in range(n):
+        for shape in shapes:
+            cx = sum(v[0] for v in shape) / len(shape)
+            cy = sum(v[1] for v in shape) / len(shape)
+            theta = math.atan2(p["position"][1] - cy, p["position"][0] - cx)
+            b = max(math.cos(theta) * v[0] + math.sin(theta) * v[1] for v in shape)
+            x0 += [theta, b]
     t = time.perf_counter()
-    r = solver(x0=[0.0] * (2 * n), lbg=lbg, ubg=ubg)
+    r = solver(x0=x0, lbg=lbg, ubg=ubg)
     wall = time.perf_counter() - t
     gv = [float(x) for x in r["g"].full().ravel()]
     feasible = max(gv) <= 1e-6 * max(1.0, p["safe_distance"] ** 2)
-    return float(r["f"]), feasible, wall, [float(x) for x in r["x"].full().ravel()]
+    return float(r["f"]), feasible, wall, [float(x) for x in r["x"].full().ravel()[: 2 * n]]
 
 
 def ours(swarm, p):
@@ -117,6 +189,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--instances", type=int, default=300)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--crowd", action="store_true",
+                    help="instances with 2-10 obstacles and 0-6 walls (the map exactly, by separating lines)")
     ap.add_argument("--swarm", default=os.path.join(HERE, "..", "target", "release", "swarm"))
     ap.add_argument("--dump", help="write each instance that is worse than IPOPT's, or called infeasible, "
                     "with both solutions, to this directory")
@@ -124,7 +198,7 @@ def main():
     rng = random.Random(a.seed)
     rows = []
     for i in range(a.instances):
-        p = instance(rng)
+        p = crowd_instance(rng) if a.crowd else instance(rng)
         c_ours, status, t_ours, sol = ours(a.swarm, p)
         c_ip, feas_ip, t_ip, x_ip = ipopt(p)
         rows.append((c_ours, status, t_ours, c_ip, feas_ip, t_ip))

@@ -233,3 +233,62 @@ fn observer_plan_obstacles(b: Bencher, n: usize) {
     let mut planner = InformationPlanner::new(MODEL, Default::default(), 20, 15);
     b.bench_local(|| divan::black_box(planner.plan(&prob, &targets, None, &[])));
 }
+
+/// Twenty thin walls in two broken lines 42 m either side of the main robot's path (12 m
+/// pieces with 3 m gaps from x = 0 to 150), each within a horizon's reach of it.
+fn broken_walls(clearance: f64) -> std::sync::Arc<swarm_common::map::Geometry> {
+    use swarm_common::map::{Geometry, Shape};
+    let shapes = [42.0, -42.0]
+        .iter()
+        .flat_map(|&y| {
+            (0..10).map(move |i| {
+                let x = 15.0 * i as f64;
+                Shape::wall(Vec2::new(x, y), Vec2::new(x + 12.0, y), 0.3).expect("a wall of positive length")
+            })
+        })
+        .collect();
+    std::sync::Arc::new(Geometry { shapes, clearance })
+}
+
+/// `mpc_warm_obstacles` with the twenty walls of `broken_walls` as well.
+#[divan::bench(args = [1, 10])]
+fn mpc_warm_obstacles_walls(b: Bencher, n: usize) {
+    let (obstacle, others) = crowd(n, 0);
+    let prev = MpcProblem { obstacle, others, map: broken_walls(1.0), ..case4_problem() };
+    let solver = BarrierSolver::new(BarrierSettings::default());
+    let goal = GoalCost { goal: Vec2::zeros() };
+    let sol = solve_multi_start(&solver, &prev, &goal, None);
+    let (p, v) = swarm_common::motion::double_integrator(prev.position, prev.velocity, sol.controls[0], prev.dt);
+    let (obstacle, others) = crowd(n, 1);
+    let prob = MpcProblem { position: p, velocity: v, obstacle, others, ..prev };
+    let warm = shift(&sol.controls);
+    b.bench_local(|| divan::black_box(solve_multi_start(&solver, &prob, &goal, Some(&warm))));
+}
+
+/// `observer_plan_obstacles` behind the twenty walls of `broken_walls`, which hide the
+/// obstacles from the observer (at y = 50) but through their gaps: occlusion on.
+#[divan::bench(args = [1, 10])]
+fn observer_plan_obstacles_walls(b: Bencher, n: usize) {
+    let (obstacle, others) = crowd(n, 0);
+    let targets: Vec<_> = std::iter::once(obstacle[0].mean)
+        .chain(others.iter().map(|o| o.forecast[0].mean))
+        .enumerate()
+        .map(|(j, at)| {
+            let mut f = ParticleFilter::new(filter_settings(2000), 10, stream(0, Purpose::Filter, j as u64));
+            let z = Measurement { value: [at.x, at.y], ..measurement(0, [150.0, 0.0]) };
+            f.initialize(&z, &MODEL);
+            f.subsample(20)
+        })
+        .collect();
+    let prob = MpcProblem {
+        position: Vec2::new(110.0, 50.0),
+        velocity: Vec2::zeros(),
+        obstacle,
+        others,
+        map: broken_walls(1.0),
+        ..case4_problem()
+    };
+    let fov = swarm_common::sensor::FieldOfView { range_m: 0.0, occlusion: true };
+    let mut planner = InformationPlanner::new(MODEL, fov, 20, 15);
+    b.bench_local(|| divan::black_box(planner.plan(&prob, &targets, None, &[])));
+}

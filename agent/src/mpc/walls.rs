@@ -32,15 +32,17 @@ pub(super) fn planes(prob: &MpcProblem, reference: &[Vec2]) -> Vec<HalfPlanes> {
     let vl = BarrierSolver::speed_limit(prob);
     let mut per_step: Vec<Vec<(Vec2, Vec2, f64)>> = vec![Vec::new(); reference.len()];
     for shape in &map.shapes {
-        // A reference segment that meets the shape (a start through a wall) keeps the plane of
-        // the last segment clear of it, so the plan stays on the side it was on and is never
-        // asked to tunnel through; before any, the plane at the robot itself.
+        // A reference segment that meets the shape (a start through a wall), and every one after
+        // it until the reference is back on the side it left (its start in sight of the last
+        // clear segment's end, the anchor), keeps the plane of the last clear segment: the plan
+        // stays on the side it was on and is never asked to tunnel through. Before any, the
+        // plane at the robot itself.
         let mut plane = shape.nearest(prob.position);
-        let mut from = prob.position;
+        let (mut from, mut anchor) = (prob.position, prob.position);
         for (i, &to) in reference.iter().enumerate() {
-            let pair = shape.nearest_to_segment(from, to);
+            let pair = shape.nearest_to_segment(from, to).filter(|_| !shape.blocks(anchor, from));
             if let Some(p) = pair {
-                plane = p;
+                (plane, anchor) = (p, to);
             }
             from = to;
             // Two plans from the same state differ at step k by at most a_max dt^2 k^2 and
