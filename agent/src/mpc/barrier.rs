@@ -38,7 +38,8 @@ impl BarrierSolver {
     /// fails, the controls minimise the cost with no collision shortfall larger
     /// than at the least violating point it reached, with status `Infeasible`
     /// (or `IterationLimit` when the cap stopped Phase I before it showed that).
-    /// The main robot's MPC tries several starts around this:
+    /// A map's half-planes are taken once, along the start. The main robot's
+    /// MPC tries several starts, and further rounds of half-planes, around this:
     /// [`solve_multi_start`](super::solve_multi_start).
     pub fn solve_from(&self, prob: &MpcProblem, cost: &dyn StageCost, start: Option<&[Vec2]>) -> MpcSolution {
         let start = Self::initial_controls(prob, start);

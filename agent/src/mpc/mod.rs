@@ -8,7 +8,9 @@
 //! * collision: `D^2 - |p_k - o_k|^2 + alpha * 2 sqrt((p_k - o_k)^T C_k (p_k - o_k)) <= 0`
 //!   (the paper's sigma tightening), or with the chance tightening
 //!   `D + z s_k - |p_k - o_k| <= 0` ([`Margin`]);
-//! * speed: `|v_k| <= v_max`, acceleration: `|u_{k-1}| <= a_max`.
+//! * speed: `|v_k| <= v_max`, acceleration: `|u_{k-1}| <= a_max`;
+//! * with a map, each step's segment `p_{k-1} p_k` at least the clearance
+//!   from every wall and polygon, by half-planes (`walls`).
 //!
 //! Internally each constraint is normalised (`/D^2`, squared norms over the
 //! squared limit) so Phase I's single slack compares like with like. The
@@ -31,6 +33,7 @@
 //! * `barrier`: [`BarrierSolver`] and its one-start solve ([`BarrierSolver::solve_from`]);
 //! * `phases`: Phase I, Phase II and the soft fallback, centering, merit and line search;
 //! * `newton`: the Newton system and its Riccati solution;
+//! * `walls`: the map's half-planes and the rounds that re-take them at the plan;
 //! * `robust`: the main robot's MPC ([`RobustMpc`]): passing sides
 //!   ([`PassingSide`]), the encounter with the obstacle, and the multi-start
 //!   over starts and passing classes ([`solve_multi_start`]).

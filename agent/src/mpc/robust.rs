@@ -301,6 +301,16 @@ fn solve_classes(
             let hinted = Instance::with(prob, cost, HalfPlanes::end_hints(prob, &e)).and(walls);
             found = solver.feasible_point(&hinted, steering_controls(prob, side), &mut iterations);
         }
+        // The corridor knows only the passing-class obstacle: its point may run into another.
+        // Phase I on the whole instance held in the corridor repairs that within the class.
+        if let Ok(u) = &found
+            && !prob.others.is_empty()
+            && iterations < budget
+            && !solver.strictly_feasible(&inst, u)
+        {
+            let held = Instance::with(prob, cost, [HalfPlanes::corridor_opposite(prob, &e)]).and(walls);
+            found = solver.feasible_point(&held, u.clone(), &mut iterations);
+        }
         match found {
             // Phase II needs a strict start: the corridor's half-planes only approximate the margin.
             Ok(u) if solver.strictly_feasible(&inst, &u) => {
