@@ -86,8 +86,8 @@ def crowd_instance(rng):
             forecast.append({"mean": [x + vx * k * dt, y0 + vy * k * dt], "cov": [[var, 0.0], [0.0, var]]})
         p["others"].append({"safe_distance": rng.choice([8.0, 10.0, 12.0]), "obstacle": forecast})
     clearance = rng.choice([0.5, 1.0, 2.0])
-    shapes = []
-    while len(shapes) < rng.randint(0, 6):
+    shapes, count = [], rng.randint(0, 6)
+    while len(shapes) < count:
         cx, cy = rng.uniform(0.0, 150.0), rng.uniform(-40.0, 40.0)
         length, angle, thick = rng.uniform(5.0, 30.0), rng.uniform(0.0, math.pi), rng.choice([0.0, 0.3, 1.0])
         ux, uy = math.cos(angle) * length / 2, math.sin(angle) * length / 2

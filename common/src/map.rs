@@ -6,6 +6,10 @@
 use crate::Vec2;
 use crate::config::Map;
 
+/// Shortest edge a shape may have, m: below it an edge has no direction to
+/// take a normal from.
+pub const MIN_EDGE: f64 = 1e-6;
+
 /// One convex piece of the map: a polygon given anticlockwise, or a segment
 /// (a wall of no thickness, two vertices).
 #[derive(Debug, Clone, PartialEq)]
@@ -33,10 +37,11 @@ impl Shape {
     /// segment itself when the thickness is 0. `None` when `a == b`.
     pub fn wall(a: Vec2, b: Vec2, thickness: f64) -> Option<Self> {
         let along = b - a;
-        if along.norm() == 0.0 {
+        if along.norm() < MIN_EDGE {
             return None;
         }
-        if thickness <= 0.0 {
+        // Thinner than an edge may be: a line.
+        if thickness < MIN_EDGE {
             return Some(Shape { vertices: vec![a, b] });
         }
         let half = Vec2::new(-along.y, along.x).normalize() * (thickness / 2.0);
@@ -55,8 +60,12 @@ impl Shape {
             let (a, b, c) = (points[i], points[(i + 1) % n], points[(i + 2) % n]);
             (b - a).perp(&(c - b))
         };
-        let sign = turn(0).signum();
-        if sign == 0.0 || (0..n).any(|i| turn(i).signum() != sign) {
+        // Every turn strictly the same way (a straight angle is refused: its turn is 0), and no
+        // side too short to have a direction.
+        let anticlockwise = turn(0) > 0.0;
+        if (0..n).any(|i| if anticlockwise { turn(i) <= 0.0 } else { turn(i) >= 0.0 })
+            || (0..n).any(|i| (points[(i + 1) % n] - points[i]).norm() < MIN_EDGE)
+        {
             return None;
         }
         // Every turn the same way and the angles summing to one full turn: not self-intersecting.
@@ -70,7 +79,7 @@ impl Shape {
             return None;
         }
         let mut vertices = points.to_vec();
-        if sign < 0.0 {
+        if !anticlockwise {
             vertices.reverse();
         }
         Some(Shape { vertices })
@@ -268,6 +277,15 @@ mod tests {
         assert!(Shape::polygon(&dart).is_none(), "a reflex angle");
         let line = [Vec2::new(0.0, 0.0), Vec2::new(1.0, 0.0), Vec2::new(2.0, 0.0)];
         assert!(Shape::polygon(&line).is_none(), "collinear");
+        // A midpoint on a side (a straight angle), either way round; a repeated corner.
+        let flat = [Vec2::new(0.0, 0.0), Vec2::new(1.0, 0.0), Vec2::new(2.0, 0.0), Vec2::new(1.0, 1.0)];
+        assert!(Shape::polygon(&flat).is_none(), "straight angle, anticlockwise");
+        let mut reversed = flat;
+        reversed.reverse();
+        assert!(Shape::polygon(&reversed).is_none(), "straight angle, clockwise");
+        let twice = [Vec2::new(0.0, 0.0), Vec2::new(1.0, 0.0), Vec2::new(1.0, 0.0), Vec2::new(0.0, 1.0)];
+        assert!(Shape::polygon(&twice).is_none(), "a repeated corner");
+        assert_eq!(Shape::wall(Vec2::zeros(), Vec2::x(), 1e-300).unwrap().vertices().len(), 2, "a line");
         let star: Vec<Vec2> = (0..5)
             .map(|i| f64::from(i * 2) * std::f64::consts::TAU / 5.0)
             .map(|a| Vec2::new(a.cos(), a.sin()))

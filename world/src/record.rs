@@ -240,14 +240,14 @@ pub struct Summary {
     pub obstacles: Vec<ObstacleSummary>,
     /// With a map: the smallest distance from any robot to a wall or polygon
     /// over the run, each step's motion taken as the segment it moved along,
-    /// m (0: it met one).
+    /// m (0 or less: it met one).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub min_wall_clearance_m: Option<f64>,
-    /// With a map: whether a robot came closer to it than `map.clearance`.
+    /// With a map: whether a robot came closer to it than `map.clearance`, or met it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wall_clearance_violated: Option<bool>,
-    /// With a map: the steps at which a robot would have met it (the world
-    /// stopped the robot where it was instead).
+    /// With a map: how many times a robot's step would have met it (robot-steps;
+    /// the world stopped the robot where it was instead).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wall_contacts: Option<u64>,
     /// False when the run was cut short by a failure.
@@ -566,7 +566,7 @@ impl Recorder {
                 Vec::new()
             },
             min_wall_clearance_m: self.wall_clearance.map(|(_, least)| least),
-            wall_clearance_violated: self.wall_clearance.map(|(need, least)| least < need),
+            wall_clearance_violated: self.wall_clearance.map(|(need, least)| least < need || world.wall_contacts > 0),
             wall_contacts: self.wall_clearance.map(|_| world.wall_contacts),
             complete,
             wall_s: 0.0,

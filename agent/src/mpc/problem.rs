@@ -127,7 +127,14 @@ impl MpcProblem {
             worst = worst.max(vs[k - 1].norm() - self.v_max);
             worst = worst.max(u[k - 1].norm() - self.a_max);
             if !self.map.is_empty() {
-                worst = worst.max(self.map.clearance - self.map.distance(ps[k - 1]));
+                // The step's segment: a plan may not pass a wall between two steps. The first
+                // starts where the robot is, which the plan cannot move: it is held to the
+                // clearance or to where the robot already is, whichever is less.
+                let from = if k == 1 { self.position } else { ps[k - 2] };
+                let need = if k == 1 { self.map.clearance.min(self.map.distance(from)) } else { self.map.clearance };
+                let d = self.map.segment_distance(from, ps[k - 1]);
+                // Meeting the map is a violation even with no clearance to keep.
+                worst = worst.max(if d <= 0.0 { (need - d).max(f64::MIN_POSITIVE) } else { need - d });
             }
         }
         worst

@@ -161,7 +161,8 @@ impl Encounter {
 ///
 /// With a map, the walls are half-planes taken at the start's rollout
 /// (`walls`); once solved, up to `walls::ROUNDS - 1` more rounds take them
-/// at the plan and continue Phase II from it, within the same cap.
+/// at the plan and continue Phase II from it, within the same cap; a round
+/// that ends costlier is not taken.
 pub fn solve_multi_start(
     solver: &BarrierSolver,
     prob: &MpcProblem,
@@ -175,7 +176,7 @@ pub fn solve_multi_start(
     let start = BarrierSolver::initial_controls(prob, warm);
     let mut sol = solve_classes(solver, prob, cost, warm, &walls::planes(prob, &prob.rollout(&start).0));
     for _ in 1..walls::ROUNDS {
-        if sol.status == SolveStatus::Infeasible || sol.max_violation > 0.0 || sol.iterations >= budget {
+        if sol.status == SolveStatus::Infeasible || sol.iterations >= budget {
             break;
         }
         let planes = walls::planes(prob, &sol.positions);
@@ -184,9 +185,15 @@ pub fn solve_multi_start(
         if !solver.strictly_feasible(&inst, &sol.controls) {
             break;
         }
-        let next = solver.phase_two(&inst, sol.controls.clone(), sol.iterations, budget, Phase::Exact, None);
+        let mut next = solver.phase_two(&inst, sol.controls.clone(), sol.iterations, budget, Phase::Exact, None);
+        // Both plans keep the map; a round cut short by the cap (or a worse local optimum of
+        // the collision constraints) does not replace a cheaper plan.
+        if next.cost > sol.cost {
+            sol.iterations = next.iterations;
+            break;
+        }
         let moved = next.positions.iter().zip(&sol.positions).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max);
-        sol = next;
+        std::mem::swap(&mut sol, &mut next);
         if moved < walls::SETTLED_M {
             break;
         }
@@ -215,10 +222,14 @@ fn solve_classes(
     // the side stands: switching sides from step to step as the estimate wavers made paths
     // longer. When only the trim off the limits made the start collide, the swerves are tried
     // only if Phase I fails (they cost much solve time for little gain).
+    // Only the obstacles reopen the side: the map's half-planes, taken along the warm start
+    // itself, say nothing about a changed forecast.
     let reopen = warm.is_none_or(|w| {
         let (ps, _) = prob.rollout(w);
         w.len() != prob.horizon()
-            || inst.constraints.iter().any(|c| (1..=ps.len()).any(|k| c.value(k, ps[k - 1]) >= 0.0))
+            || inst.constraints[..prob.obstacle_count()]
+                .iter()
+                .any(|c| (1..=ps.len()).any(|k| c.value(k, ps[k - 1]) >= 0.0))
     });
     let classes = solver.settings.passing_classes;
     let warm_side = warm.filter(|_| classes && !reopen).and_then(|w| Encounter::of(prob, &prob.rollout(w).0));

@@ -13,7 +13,9 @@
 //! the solution and the solve continues from it: it is strictly inside the
 //! new ones too (each segment is farther than the clearance from each shape),
 //! so a plan can slide along a wall, round a corner or through a doorway
-//! over a few rounds.
+//! over a few rounds. The first segment starts at the robot, which may be
+//! nearer a pair's line than the clearance: its end is held as far beyond
+//! the line as the robot is.
 
 use super::barrier::BarrierSolver;
 use super::constraints::HalfPlanes;
@@ -52,10 +54,16 @@ pub(super) fn planes(prob: &MpcProblem, reference: &[Vec2]) -> Vec<HalfPlanes> {
             let reach = (prob.a_max * prob.dt * prob.dt * k * k).min(2.0 * vl * k * prob.dt);
             if pair.is_none_or(|p| p.distance < map.clearance + reach) {
                 let entry = (plane.point, plane.normal, map.clearance);
-                per_step[i].push(entry);
-                // The segment's start is step k-1's position (the robot's own at k = 1: fixed).
+                // The segment's start is step k-1's position. At k = 1 it is the robot's own,
+                // fixed, and may lie nearer the line than the clearance (a reference that cut a
+                // corner): the end is then held as far beyond it as the robot is, so the whole
+                // first segment keeps that distance.
                 if i > 0 {
+                    per_step[i].push(entry);
                     per_step[i - 1].push(entry);
+                } else {
+                    let robot = plane.normal.dot(&(prob.position - plane.point));
+                    per_step[0].push((plane.point, plane.normal, map.clearance.min(robot)));
                 }
             }
         }

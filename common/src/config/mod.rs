@@ -193,7 +193,7 @@ impl Scenario {
         c.non_negative("map.clearance", map.clearance);
         if map.walls.len() + map.polygons.len() > MAX_MAP_SHAPES {
             c.0.push(format!(
-                "map: {} walls and {} polygons; a map holds at most {MAX_MAP_SHAPES} in all",
+                "map.walls, map.polygons: {} walls and {} polygons; a map holds at most {MAX_MAP_SHAPES} in all",
                 map.walls.len(),
                 map.polygons.len()
             ));
