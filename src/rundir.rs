@@ -1,9 +1,10 @@
 //! The files of a finished run directory, read back typed ([`RunDir`]): the
 //! summary, the resolved scenario, `trajectory.csv` as a table with each row's
 //! [`Entity`], every robot's [`Estimates`] of every obstacle, the plans, the
-//! particle snapshots, and every robot's exact positions for replaying
-//! message fates from the link models. The figures, the replay page, the
-//! recording, sweeps, shards and `swarm replay` all read runs through here.
+//! particle snapshots, every robot's exact positions for replaying message
+//! fates from the link models, and the static map's outlines
+//! ([`map_outlines`]). The figures, the replay page, the recording, sweeps,
+//! shards and `swarm replay` all read runs through here.
 
 use anyhow::{Context, Result, ensure};
 use std::collections::BTreeMap;
@@ -303,6 +304,18 @@ pub fn read_particles(dir: &Path) -> Result<BTreeMap<u64, Vec<(f64, f64)>>> {
     Ok(out)
 }
 
+/// The static map of `scenario` (its `[map]`) as the outline of each shape, walls first and
+/// then polygons in the scenario's order ([`swarm_common::map::Geometry::of`]): a wall with a
+/// thickness as its 4-corner rectangle, a wall of none as its 2 ends, a polygon as its corners
+/// anticlockwise; vertices in m. Empty without a map. Every view draws the map from this.
+pub fn map_outlines(scenario: &Scenario) -> Vec<Vec<(f64, f64)>> {
+    swarm_common::map::Geometry::of(&scenario.map)
+        .shapes
+        .iter()
+        .map(|shape| shape.vertices().iter().map(|v| (v.x, v.y)).collect())
+        .collect()
+}
+
 /// The robots lost during the run and the step each was lost at (`summary.json`'s `lost_robots`).
 pub fn lost_robots(summary: &Summary) -> Vec<(u32, u64)> {
     summary.lost_robots.iter().map(|l| (l.robot, l.step)).collect()
@@ -334,6 +347,31 @@ mod tests {
             Table::parse(&format!("{HEADER}\n0,0,obstacle0,1,2,0,0,,,,,,,,,,,,\n0,0,ufo,1,2,0,0,,,,,,,,,,,,\n"), "t")
                 .unwrap();
         assert_eq!(format!("{:#}", bad.entities().unwrap_err()), "line 3: unknown entity \"ufo\"");
+    }
+
+    #[test]
+    fn the_map_outlines_are_each_walls_rectangle_or_ends_then_each_polygons_corners_anticlockwise() {
+        let mut s = crate::load_scenario(None).unwrap();
+        assert!(map_outlines(&s).is_empty(), "no map");
+        s.map = toml::from_str(
+            "clearance = 1.0\n\
+             [[walls]]\nfrom = [0.0, 0.0]\nto = [10.0, 0.0]\nthickness = 2.0\n\
+             [[walls]]\nfrom = [0.0, 5.0]\nto = [0.0, 9.0]\nthickness = 0.0\n\
+             [[polygons]]\npoints = [[20.0, 0.0], [20.0, 4.0], [24.0, 0.0]]\n",
+        )
+        .unwrap();
+        let got = map_outlines(&s);
+        let want = [
+            vec![(0.0, -1.0), (10.0, -1.0), (10.0, 1.0), (0.0, 1.0)],
+            vec![(0.0, 5.0), (0.0, 9.0)],
+            // Given clockwise: reversed.
+            vec![(24.0, 0.0), (20.0, 4.0), (20.0, 0.0)],
+        ];
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(&want) {
+            assert_eq!(g.len(), w.len(), "{got:?}");
+            assert!(g.iter().zip(w).all(|(a, b)| (a.0 - b.0).abs() < 1e-12 && (a.1 - b.1).abs() < 1e-12), "{got:?}");
+        }
     }
 
     #[test]
