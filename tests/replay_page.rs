@@ -193,6 +193,45 @@ fn the_page_of_several_obstacles_holds_each_track_its_d_and_the_main_robots_esti
     }
 }
 
+/// The run of configs/crowd/corridor.toml (four walls 0.5 m thick: the corridor's sides and a
+/// cross wall with a doorway; two obstacles) in `dir`.
+fn corridor_run(dir: &Path) {
+    let _ = std::fs::remove_dir_all(dir);
+    let out = swarm().args(["run", "configs/crowd/corridor.toml", "--in-process", "--out"]).arg(dir).output().unwrap();
+    assert!(out.status.success(), "swarm run failed: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// The map of the run in `dir` as each shape's vertices, m (as the world's geometry has them).
+fn map_of(dir: &Path) -> Vec<Vec<(f64, f64)>> {
+    let s: swarm_common::config::Scenario =
+        toml::from_str(&std::fs::read_to_string(dir.join("scenario.toml")).unwrap()).unwrap();
+    swarm_common::map::Geometry::of(&s.map)
+        .shapes
+        .iter()
+        .map(|shape| shape.vertices().iter().map(|v| (v.x, v.y)).collect())
+        .collect()
+}
+
+#[test]
+fn the_page_of_a_run_with_a_map_holds_every_shape_and_only_then_its_code() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("replay-corridor");
+    corridor_run(&dir);
+    let data = page_data(&dir);
+    let map = map_of(&dir);
+    assert_eq!(map.len(), 4, "the corridor's four walls");
+    let want: Vec<Vec<f64>> =
+        map.iter().map(|v| v.iter().flat_map(|&(x, y)| [x, y]).map(|c| (c * 1e4).round() / 1e4).collect()).collect();
+    assert_eq!(data["map"], json!(want), "each wall's rectangle, m");
+    let html = std::fs::read_to_string(dir.join("replay.html")).unwrap();
+    assert!(html.contains("function mapShape(") && !html.contains("/*MAP*/"));
+    // A run without a map: no map in the data, none of its code.
+    let open = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("replay-crossing3-open");
+    crossing3_run(&open);
+    assert!(page_data(&open).get("map").is_none());
+    let html = std::fs::read_to_string(open.join("replay.html")).unwrap();
+    assert!(!html.contains("function mapShape(") && !html.contains("/*MAP*/"));
+}
+
 #[test]
 fn a_sweep_summary_page_links_every_run_and_plots_the_rate_and_every_metric_against_every_axis() {
     let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sweep-summary");
@@ -694,6 +733,87 @@ fn the_page_draws_every_obstacle_in_a_real_browser() {
         let got = shown(&mut b, field);
         assert!((got - want).abs() <= 0.0051, "step {step}, {field}: shown {got}, trajectory.csv {want}");
     }
+    let errors = b.errors();
+    assert!(errors.is_empty(), "the page raised JavaScript errors: {errors:?}");
+}
+
+/// For each of the map's shapes: how many of the screen columns (or rows, for a shape taller
+/// than wide) across its box hold a grey pixel of the map (fill or outline, or their blend with
+/// the white background) within 1 px of the box, and how many pixels at the doorway's centre
+/// (75, 0) in the corridor, where no wall is, are grey; with whether every vertex is on screen.
+const MAP_PROBE: &str = r#"(() => {
+  const c = document.getElementById("scene"), d = ctx.getImageData(0, 0, c.width, c.height).data;
+  const grey = (x, y) => { if (x < 0 || y < 0 || x >= c.width || y >= c.height) return false; const i = 4 * (y * c.width + x), [r, g, b] = [d[i], d[i + 1], d[i + 2]]; return Math.abs(r - g) < 6 && Math.abs(g - b) < 6 && r >= 100 && r <= 225; };
+  const shapes = D.map.map((_, i) => {
+    const pts = mapShape(i).map(([x, y]) => toScreen(x, y));
+    const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
+    const [x0, x1, y0, y1] = [Math.floor(Math.min(...xs)) - 1, Math.ceil(Math.max(...xs)) + 1, Math.floor(Math.min(...ys)) - 1, Math.ceil(Math.max(...ys)) + 1];
+    const wide = x1 - x0 >= y1 - y0;
+    let hit = 0, lanes = 0;
+    for (let a = wide ? x0 + 2 : y0 + 2; a <= (wide ? x1 - 2 : y1 - 2); a++) {
+      lanes++;
+      let any = false;
+      for (let b = wide ? y0 : x0; b <= (wide ? y1 : x1) && !any; b++) any = wide ? grey(a, b) : grey(b, a);
+      if (any) hit++;
+    }
+    const onScreen = pts.every(([x, y]) => x >= 0 && y >= 0 && x <= c.width && y <= c.height);
+    return { hit, lanes, onScreen };
+  });
+  const [dx, dy] = toScreen(75, 0).map(Math.round);
+  let door = 0;
+  for (let x = dx - 3; x <= dx + 3; x++) for (let y = dy - 3; y <= dy + 3; y++) if (grey(x, y)) door++;
+  return { shapes, door };
+})()"#;
+
+#[test]
+fn the_page_draws_the_map_in_a_real_browser() {
+    let Some(bin) = chromium_for("the_page_draws_the_map_in_a_real_browser") else { return };
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("replay-browser-corridor");
+    let run = out.join("run");
+    corridor_run(&run);
+    let mut b = open_page(&bin, &out.join("profile"), &run.join("replay.html"));
+    assert_eq!(b.eval("D.map.length"), json!(4));
+    assert_eq!(b.eval("document.getElementById('layer-map').checked"), json!(true));
+    let symbols = b.eval("document.getElementById('symbols').textContent");
+    assert!(symbols.as_str().unwrap().contains("the map's walls and polygons (4 shapes)"), "{symbols}");
+    std::fs::write(out.join("corridor-step0.png"), b.screenshot(None)).unwrap();
+    // Only the map (and the robots' dots, drawn always): nothing else grey is on screen.
+    let toggle = |b: &mut Browser, layer: &str| b.eval(&format!("document.getElementById('layer-{layer}').click()"));
+    for layer in ["paths", "ticks", "obstacle", "estimates", "particles", "plan", "observerPlans", "messages", "labels"]
+    {
+        toggle(&mut b, layer);
+    }
+    let on = b.eval(MAP_PROBE);
+    for (i, s) in on["shapes"].as_array().unwrap().iter().enumerate() {
+        // The view holds the whole map, and each wall is drawn along all its length.
+        assert_eq!(s["onScreen"], json!(true), "wall {i} is off screen: {on}");
+        let (hit, lanes) = (s["hit"].as_u64().unwrap(), s["lanes"].as_u64().unwrap());
+        assert!(lanes > 20 && hit == lanes, "wall {i} is not drawn along its length: {on}");
+    }
+    assert_eq!(on["door"], json!(0), "something grey in the doorway: {on}");
+    // The map's layer off: the walls are gone; on again: the same frame as before.
+    let before = b.eval(FRAME);
+    toggle(&mut b, "map");
+    let off = b.eval(MAP_PROBE);
+    for (i, s) in off["shapes"].as_array().unwrap().iter().enumerate() {
+        assert!(s["hit"].as_u64().unwrap() * 10 < s["lanes"].as_u64().unwrap(), "wall {i} with the map off: {off}");
+    }
+    toggle(&mut b, "map");
+    assert_eq!(b.eval(FRAME)["hash"], before["hash"], "showing the map again did not restore the frame");
+    // Zoomed in on the cross wall, 0.5 m thick: its fill, over the grid, at its centre line.
+    b.eval("view.cx = 75; view.cy = 15; zoomBy(4); draw()");
+    let at_wall = "(() => { const [x, y] = toScreen(75, 15).map(Math.round), p = ctx.getImageData(x, y, 1, 1).data; return [p[0], p[1], p[2]]; })()";
+    assert_eq!(b.eval(at_wall), json!([180, 180, 180]), "the cross wall's fill at (75, 15)");
+    // The map lies under what moves: the main robot's dot, put on the wall, is drawn over it.
+    b.eval("D.robot[0].px[step] = 75; D.robot[0].py[step] = 15; draw()");
+    assert_eq!(b.eval(at_wall), json!([0x1f, 0x5e, 0xaa]), "the main robot's dot is not over the wall");
+    std::fs::write(out.join("corridor-zoomed.png"), b.screenshot(None)).unwrap();
+    // The view holds the map, not only what moves: a shape far beyond the run comes into the
+    // view reset, drawn whole.
+    b.eval("D.map.push([400, 300, 420, 300, 420, 320, 400, 320]); computeBounds(); draw()");
+    let far = b.eval(MAP_PROBE)["shapes"][4].clone();
+    assert_eq!(far["onScreen"], json!(true), "a shape at (400, 300) is off screen after a reset: {far}");
+    assert_eq!(far["hit"], far["lanes"], "a shape at (400, 300) is not drawn: {far}");
     let errors = b.errors();
     assert!(errors.is_empty(), "the page raised JavaScript errors: {errors:?}");
 }

@@ -3,7 +3,9 @@
 //! The page is a template (`assets/replay.html`: vanilla JavaScript on
 //! canvases, no library, no network) with the run's data inlined as JSON;
 //! with several obstacles it also inlines `assets/replay-obstacles.js`, which
-//! draws the others (the page of a one-obstacle run stays as it was).
+//! draws the others (the page of a one-obstacle run stays as it was), and with
+//! a map `assets/replay-map.js`, which draws its walls and polygons (the page
+//! of a run without one stays as it was).
 //! The data come from the run directory alone (`trajectory.csv`,
 //! `scenario.toml`, `summary.json`, and `plans.csv`, `particles.csv` and
 //! `estimates.csv` when present), so `swarm plot RUN_DIR` can write the page again. The messages
@@ -11,7 +13,7 @@
 //! ([`swarm_common::comm::replay_link_events`]): the link faults are
 //! deterministic, so these are exactly the fates the robots' links decided.
 
-use crate::rundir::{Entity, RunDir, exact_positions, lost_robots, num};
+use crate::rundir::{Entity, RunDir, exact_positions, lost_robots, map_outlines, num};
 use anyhow::{Context, Result, bail, ensure};
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
@@ -28,6 +30,12 @@ const OBSTACLES_MARKER: &str = "/*OBSTACLES*/\n";
 /// the main robot against each; inlined only for a run with several.
 const OBSTACLES: &str = include_str!("../../assets/replay-obstacles.js");
 
+/// Where the template takes [`MAP`] (a line of its own, removed without a map).
+const MAP_MARKER: &str = "/*MAP*/\n";
+
+/// The code that draws the static map under everything else; inlined only for a run with one.
+const MAP: &str = include_str!("../../assets/replay-map.js");
+
 /// Decimals kept for positions, velocities and estimates (0.1 mm): the page
 /// shows two, and the file stays small.
 const DECIMALS: i32 = 4;
@@ -40,15 +48,17 @@ pub fn write_replay(dir: &Path, out: &Path) -> Result<()> {
 }
 
 /// The page: the template with `data` inlined (and the code for several obstacles when
-/// `data` has `obstacles`).
+/// `data` has `obstacles`, for the map when it has `map`).
 pub fn render(data: &Value) -> Result<String> {
     // `</` inside a <script> element would end it early.
     let json = serde_json::to_string(data)?.replace("</", "<\\/");
     ensure!(TEMPLATE.matches("/*DATA*/").count() == 1, "the replay template must hold one /*DATA*/ marker");
     ensure!(TEMPLATE.matches(OBSTACLES_MARKER).count() == 1, "the replay template must hold one /*OBSTACLES*/ line");
+    ensure!(TEMPLATE.matches(MAP_MARKER).count() == 1, "the replay template must hold one /*MAP*/ line");
     let several = if data.get("obstacles").is_some() { OBSTACLES } else { "" };
+    let map = if data.get("map").is_some() { MAP } else { "" };
     // The data last: they may hold any text, a marker too.
-    Ok(TEMPLATE.replace(OBSTACLES_MARKER, several).replace("/*DATA*/", &json))
+    Ok(TEMPLATE.replace(MAP_MARKER, map).replace(OBSTACLES_MARKER, several).replace("/*DATA*/", &json))
 }
 
 fn round(v: f64) -> f64 {
@@ -198,6 +208,12 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
         data["Ds"] = (0..obstacles_n).map(|j| s.safe_distance_of(j)).collect();
         data["estimates"] = main_estimates.iter().map(|e| track_json(e, &["ex", "ey", "cxx", "cxy", "cyy"])).collect();
     }
+    let map = map_outlines(&s);
+    if !map.is_empty() {
+        // Each shape's vertices, m: [x1, y1, x2, y2, ...] (see rundir::map_outlines).
+        data["map"] =
+            map.iter().map(|v| v.iter().flat_map(|&(x, y)| [round(x), round(y)]).collect::<Vec<_>>()).collect();
+    }
     Ok(data)
 }
 
@@ -246,7 +262,10 @@ mod tests {
         let one = render(&json!({"obstacle": {}})).unwrap();
         assert!(!one.contains("/*OBSTACLES*/") && !one.contains("obstacleOf"));
         // Exactly the template without its marker line: the page of a one-obstacle run is as before.
-        assert_eq!(one, TEMPLATE.replace(OBSTACLES_MARKER, "").replace("/*DATA*/", r#"{"obstacle":{}}"#));
+        assert_eq!(
+            one,
+            TEMPLATE.replace(MAP_MARKER, "").replace(OBSTACLES_MARKER, "").replace("/*DATA*/", r#"{"obstacle":{}}"#)
+        );
         let several = render(&json!({"obstacles": [{}, {}], "name": "/*DATA*/ /*OBSTACLES*/"})).unwrap();
         assert_eq!(several.matches("function obstacleOf(").count(), 1);
         assert!(several.find("D.obstacle = D.obstacles[0]").unwrap() < several.rfind("\ncomputeBounds();").unwrap());
@@ -254,6 +273,61 @@ mod tests {
         // Its own text inlined into a <script> element: nothing that would end it or take the data.
         assert!(!OBSTACLES.to_lowercase().contains("</script") && !OBSTACLES.contains("/*DATA*/"));
         assert!(OBSTACLES.ends_with('\n'));
+    }
+
+    #[test]
+    fn the_code_for_the_map_is_inlined_only_with_one_and_before_the_obstacles() {
+        let open = render(&json!({"obstacles": [{}, {}]})).unwrap();
+        assert!(!open.contains("/*MAP*/") && !open.contains("function mapShape("));
+        // Without a map: exactly the page as before the map was drawn (the marker line gone).
+        assert_eq!(open, render(&json!({"obstacles": [{}, {}]})).unwrap());
+        assert_eq!(
+            open,
+            TEMPLATE
+                .replace(MAP_MARKER, "")
+                .replace(OBSTACLES_MARKER, OBSTACLES)
+                .replace("/*DATA*/", r#"{"obstacles":[{},{}]}"#)
+        );
+        let map = render(&json!({"obstacles": [{}, {}], "map": [[0, 0, 1, 0, 1, 1]]})).unwrap();
+        assert_eq!(map.matches("function mapShape(").count(), 1);
+        // It wraps the functions before the obstacles' code does (their obstacles go over the
+        // map), and both before the page starts.
+        let (at_map, at_obstacles) =
+            (map.find("const gridWithoutMap = grid").unwrap(), map.find("const gridAlone = grid").unwrap());
+        assert!(at_map < at_obstacles && at_obstacles < map.rfind("\ncomputeBounds();").unwrap());
+        let one = render(&json!({"obstacle": {}, "map": []})).unwrap();
+        assert!(one.contains("function mapShape(") && !one.contains("function obstacleOf("));
+        assert!(
+            !MAP.to_lowercase().contains("</script") && !MAP.contains("/*DATA*/") && !MAP.contains("/*OBSTACLES*/")
+        );
+        assert!(MAP.ends_with('\n'));
+    }
+
+    #[test]
+    fn the_data_hold_the_map_as_each_shapes_vertices_and_nothing_without_one() {
+        let tmp = crate::TempDir::new("swarm-page", "map").unwrap();
+        let mut s = crate::load_scenario(None).unwrap();
+        let write = |s: &swarm_common::config::Scenario| {
+            std::fs::write(tmp.join("scenario.toml"), toml::to_string(s).unwrap()).unwrap();
+            let summary = swarm_world::record::Recorder::new(s).summary(&swarm_world::World::new(s), true);
+            std::fs::write(tmp.join("summary.json"), serde_json::to_string(&summary).unwrap()).unwrap();
+            std::fs::write(
+                tmp.join("trajectory.csv"),
+                format!(
+                    "{}0,0,obstacle,75,-20,0,8,,,,,,,,,,,,\n0,0,robot0,150,0,0,0,,,,,,,,,,,,\n",
+                    swarm_world::record::TRAJECTORY_HEADER
+                ),
+            )
+            .unwrap();
+            replay_data(tmp.path()).unwrap()
+        };
+        assert!(write(&s).get("map").is_none(), "no map, no map in the data");
+        s.map.walls.push(swarm_common::config::Wall { from: [0.0, 0.0], to: [10.0, 0.0], thickness: 1.0 / 3.0 });
+        s.map.walls.push(swarm_common::config::Wall { from: [0.0, 5.0], to: [0.0, 9.0], thickness: 0.0 });
+        let data = write(&s);
+        // Rounded to the page's 4 decimals.
+        let t = 0.1667;
+        assert_eq!(data["map"], json!([[0.0, -t, 10.0, -t, 10.0, t, 0.0, t], [0.0, 5.0, 0.0, 9.0]]));
     }
 
     #[test]
