@@ -268,3 +268,123 @@ fn a_recording_of_several_obstacles_has_each_its_truth_estimates_circle_and_poin
     }
     assert_eq!((counts["/scene"], counts["/points/obstacle"], counts["/points/estimate"]), (states, states, states));
 }
+
+/// The corridor's map (configs/crowd/corridor.toml: four walls 0.5 m thick) as each wall's
+/// rectangle, m.
+fn corridor_walls(dir: &Path) -> Vec<Vec<(f64, f64)>> {
+    let s: swarm_common::config::Scenario =
+        toml::from_str(&std::fs::read_to_string(dir.join("scenario.toml")).unwrap()).unwrap();
+    swarm_common::map::Geometry::of(&s.map)
+        .shapes
+        .iter()
+        .map(|shape| shape.vertices().iter().map(|v| (v.x, v.y)).collect())
+        .collect()
+}
+
+#[test]
+fn a_recording_with_a_map_holds_it_once_at_the_start_for_the_whole_run() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("recording-corridor");
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = Command::new(env!("CARGO_BIN_EXE_swarm"))
+        .args(["run", "configs/crowd/corridor.toml", "--in-process", "--mcap", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "swarm run failed: {}", String::from_utf8_lossy(&out.stderr));
+    let walls = corridor_walls(&dir);
+    assert_eq!(walls.len(), 4);
+    assert!(walls.iter().all(|w| w.len() == 4), "each wall a rectangle: {walls:?}");
+    let bytes = std::fs::read(dir.join("run.mcap")).unwrap();
+    let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let topic = m.channel.topic.clone();
+        *counts.entry(topic.clone()).or_default() += 1;
+        match topic.as_str() {
+            "/map" => {
+                assert_eq!(m.log_time, 0, "the map is logged at the start");
+                assert_eq!(m.channel.schema.as_ref().unwrap().name, "foxglove.SceneUpdate");
+                let update = SceneUpdate::decode(&m.data[..]).unwrap();
+                assert_eq!(update.entities.len(), 1);
+                let e = &update.entities[0];
+                assert_eq!((e.id.as_str(), e.frame_id.as_str()), ("map", "world"));
+                let life = e.lifetime.as_ref().unwrap();
+                assert_eq!((life.sec(), life.nsec()), (0, 0), "a lifetime of 0: it stays until replaced");
+                // Each wall: two triangles over its rectangle, and its closed outline.
+                assert_eq!(e.triangles.len(), walls.len());
+                for (t, wall) in e.triangles.iter().zip(&walls) {
+                    assert_eq!(t.points.len(), 6);
+                    for p in &t.points {
+                        assert!(wall.iter().any(|v| v.0 == p.x && v.1 == p.y), "{p:?} is no corner of {wall:?}");
+                    }
+                    let c = t.color.as_ref().unwrap();
+                    assert!(c.r == c.g && c.g == c.b && c.r > 0.3 && c.r < 0.9 && c.a == 1.0, "grey: {c:?}");
+                }
+                let area: f64 = e
+                    .triangles
+                    .iter()
+                    .flat_map(|t| t.points.chunks(3))
+                    .map(|p| {
+                        0.5 * ((p[1].x - p[0].x) * (p[2].y - p[0].y) - (p[2].x - p[0].x) * (p[1].y - p[0].y)).abs()
+                    })
+                    .sum();
+                // Two sides 170 m long and the cross wall's two pieces of 24 m, all 0.5 m thick.
+                assert!((area - 0.5 * (2.0 * 170.0 + 2.0 * 24.0)).abs() < 1e-9, "{area}");
+                assert_eq!(e.lines.len(), walls.len());
+                for (l, wall) in e.lines.iter().zip(&walls) {
+                    let got: Vec<(f64, f64)> = l.points.iter().map(|p| (p.x, p.y)).collect();
+                    let closed: Vec<(f64, f64)> = wall.iter().chain(&wall[..1]).copied().collect();
+                    assert_eq!(got, closed);
+                }
+            }
+            "/points/map" => {
+                assert_eq!(m.log_time, 0);
+                let cloud = foxglove::messages::PointCloud::decode(&m.data[..]).unwrap();
+                let points = cloud_points(&cloud.data);
+                // Every point on a wall's outline (as float32), every wall's corners among them.
+                let on_outline = |p: &(f32, f32)| {
+                    walls.iter().any(|w| {
+                        (0..4).any(|i| {
+                            let (a, b) = (w[i], w[(i + 1) % 4]);
+                            let (px, py) = (f64::from(p.0), f64::from(p.1));
+                            let cross = (b.0 - a.0) * (py - a.1) - (b.1 - a.1) * (px - a.0);
+                            let within = (px - a.0) * (b.0 - a.0) + (py - a.1) * (b.1 - a.1);
+                            let len2 = (b.0 - a.0).powi(2) + (b.1 - a.1).powi(2);
+                            cross.abs() / len2.sqrt() < 1e-4 && within >= -1e-4 && within <= len2 + 1e-4
+                        })
+                    })
+                };
+                assert!(points.iter().all(on_outline), "a /points/map point off the walls");
+                for v in walls.iter().flatten() {
+                    assert!(points.contains(&(v.0 as f32, v.1 as f32)), "corner {v:?} missing");
+                }
+                // The walls' 2 x (2 x 170 + 2 x 24) + 8 x 0.5 m of outline, 0.25 m apart at most.
+                assert!(points.len() >= 3120, "{} points", points.len());
+            }
+            _ => {}
+        }
+    }
+    assert_eq!((counts["/map"], counts["/points/map"]), (1, 1), "the map once");
+    assert_eq!(counts["/scene"], read_steps(&dir) + 1);
+}
+
+fn read_steps(dir: &Path) -> u64 {
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+    summary["steps"].as_u64().unwrap()
+}
+
+#[test]
+fn a_recording_without_a_map_has_no_map_topics() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("recording-open");
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = Command::new(env!("CARGO_BIN_EXE_swarm"))
+        .args(["run", "configs/case4.toml", "--in-process", "--mcap", "--set", "max_steps=5", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "swarm run failed: {}", String::from_utf8_lossy(&out.stderr));
+    let bytes = std::fs::read(dir.join("run.mcap")).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let topics: Vec<&str> = summary.channels.values().map(|c| c.topic.as_str()).collect();
+    assert!(topics.contains(&"/scene") && !topics.iter().any(|t| t.contains("map")), "{topics:?}");
+}

@@ -20,6 +20,16 @@
 //! | `/points/estimate` | `foxglove.PointCloud` | the main robot's estimate of each obstacle it has seen, obstacle 0 first: its mean, then 48 points on its 2-sigma ellipse (none at the final state) |
 //! | `/points/plan/robot<K>` | `foxglove.PointCloud` | the robot's planned positions over its horizon (none at the final state or once lost) |
 //!
+//! With a map (`[map]` of the scenario), two more topics hold it, once, at t = 0:
+//!
+//! | topic | schema | at t = 0 |
+//! |---|---|---|
+//! | `/map` | `foxglove.SceneUpdate` | entity `map`, which never expires: each polygon (a wall with a thickness is a rectangle) as grey triangles with its outline, each wall of no thickness as a line |
+//! | `/points/map` | `foxglove.PointCloud` | points along every shape's outline, [`MAP_POINT_SPACING`] apart at most, grey |
+//!
+//! A viewer keeps the latest message of each topic (Foxglove also fetches it when seeking), so
+//! the map stays drawn throughout. A recording without a map has neither topic.
+//!
 //! The `/points/...` channels are there for viewers that draw no `SceneUpdate`: Rerun's MCAP
 //! loader makes `Points3D` of a `PointCloud` (packed `x, y, z` float32, `red, green, blue,
 //! alpha` uint8, coloured as in `/scene`), but of `PoseInFrame` and `PosesInFrame` only
@@ -34,11 +44,12 @@
 //! Metadata records: `scenario` (the resolved `scenario.toml`, name, seed)
 //! and `summary` (`summary.json` without its timings).
 
-use crate::rundir::{Entity, RunDir, Table, exact_positions, lost_robots, num, obstacle_name};
+use crate::rundir::{Entity, RunDir, Table, exact_positions, lost_robots, map_outlines, num, obstacle_name};
 use anyhow::{Context, Result};
 use foxglove::messages::{
     Color, LinePrimitive, PackedElementField, PointCloud, Pose, PoseInFrame, PosesInFrame, Quaternion, SceneEntity,
-    SceneUpdate, SpherePrimitive, TextPrimitive, Timestamp, Vector3, line_primitive, packed_element_field::NumericType,
+    SceneUpdate, SpherePrimitive, TextPrimitive, Timestamp, TriangleListPrimitive, Vector3, line_primitive,
+    packed_element_field::NumericType,
 };
 use serde_json::json;
 use std::collections::BTreeMap;
@@ -84,6 +95,66 @@ fn pose(x: f64, y: f64, yaw: f64) -> Pose {
 
 fn point(x: f64, y: f64) -> foxglove::messages::Point3 {
     foxglove::messages::Point3 { x, y, z: 0.0 }
+}
+
+/// The largest gap between two points of `/points/map` along a shape's outline, m.
+pub const MAP_POINT_SPACING: f64 = 0.25;
+
+/// The map's grey: fill, and outline (the replay page's and the figures' too).
+fn map_fill() -> Color {
+    rgba(180, 180, 180, 1.0)
+}
+
+fn map_edge() -> Color {
+    rgba(120, 120, 120, 1.0)
+}
+
+/// The map's shapes (each its vertices, m: see [`map_outlines`]) as one entity that never
+/// expires (lifetime 0): a polygon as a triangle fan and its closed outline, a segment as a line.
+fn map_entity(shapes: &[Vec<(f64, f64)>]) -> SceneEntity {
+    let mut e = SceneEntity {
+        timestamp: Some(timestamp(0)),
+        frame_id: FRAME.into(),
+        id: "map".into(),
+        lifetime: Some(foxglove::messages::Duration::new(0, 0)),
+        ..SceneEntity::default()
+    };
+    for v in shapes {
+        if v.len() > 2 {
+            let points = (1..v.len() - 1).flat_map(|i| [v[0], v[i], v[i + 1]]).map(|(x, y)| point(x, y)).collect();
+            e.triangles.push(TriangleListPrimitive {
+                pose: Some(pose(0.0, 0.0, 0.0)),
+                points,
+                color: Some(map_fill()),
+                ..TriangleListPrimitive::default()
+            });
+        }
+        let closed = v.len() > 2;
+        let outline = v.iter().chain(v.first().filter(|_| closed)).map(|&(x, y)| point(x, y)).collect();
+        e.lines.push(line(line_primitive::Type::LineStrip, outline, map_edge(), if closed { 1.0 } else { 2.0 }));
+    }
+    e
+}
+
+/// Points along the outline of each of `shapes` (m), `spacing` m apart at most, each edge from
+/// its start (a polygon's edges round to its first vertex, a segment's one edge with both ends).
+fn outline_points(shapes: &[Vec<(f64, f64)>], spacing: f64) -> Vec<(f64, f64)> {
+    let mut out = Vec::new();
+    for v in shapes {
+        let edges = if v.len() > 2 { v.len() } else { v.len().saturating_sub(1) };
+        for i in 0..edges {
+            let (a, b) = (v[i], v[(i + 1) % v.len()]);
+            let pieces = ((a.0 - b.0).hypot(a.1 - b.1) / spacing).ceil().max(1.0) as usize;
+            out.extend((0..pieces).map(|k| {
+                let t = k as f64 / pieces as f64;
+                (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1))
+            }));
+        }
+        if v.len() == 2 {
+            out.push(v[1]);
+        }
+    }
+    out
 }
 
 /// Simulated time of `step`, ns from 0.
@@ -266,6 +337,11 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
     let estimate_points = ctx.channel_builder("/points/estimate").build::<PointCloud>();
     let plan_points: Vec<_> =
         (0..n).map(|r| ctx.channel_builder(format!("/points/plan/robot{r}")).build::<PointCloud>()).collect();
+    // The map, with one: after every other channel, whose ids stay as without a map.
+    let map = map_outlines(&s);
+    let map_channels = (!map.is_empty()).then(|| {
+        (ctx.channel_builder("/map").build::<SceneUpdate>(), ctx.channel_builder("/points/map").build::<PointCloud>())
+    });
 
     let mut meta = BTreeMap::new();
     meta.insert("name".to_string(), s.name.clone());
@@ -279,6 +355,13 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
     }
     writer
         .write_metadata("summary", BTreeMap::from([("json".to_string(), serde_json::to_string_pretty(&outcome)?)]))?;
+
+    if let Some((map_scene, map_points)) = &map_channels {
+        map_scene.log_with_time(&SceneUpdate { entities: vec![map_entity(&map)], ..SceneUpdate::default() }, 0);
+        let points: Vec<_> =
+            outline_points(&map, MAP_POINT_SPACING).into_iter().map(|(x, y)| (x, y, map_edge())).collect();
+        map_points.log_with_time(&cloud(0, &points), 0);
+    }
 
     let life = nanos(1, s.dt);
     for (k, at) in rows.iter().enumerate() {
@@ -451,4 +534,54 @@ fn comm_schema() -> serde_json::Value {
             }}},
         },
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 4 x 2 m rectangle, a segment 1 m long and a triangle, m.
+    fn shapes() -> Vec<Vec<(f64, f64)>> {
+        vec![
+            vec![(0.0, 0.0), (4.0, 0.0), (4.0, 2.0), (0.0, 2.0)],
+            vec![(10.0, 0.0), (10.0, 1.0)],
+            vec![(20.0, 0.0), (23.0, 0.0), (20.0, 3.0)],
+        ]
+    }
+
+    #[test]
+    fn the_map_entity_fills_each_polygon_outlines_it_and_draws_a_segment_as_a_line() {
+        let e = map_entity(&shapes());
+        assert_eq!((e.id.as_str(), e.frame_id.as_str()), ("map", FRAME));
+        assert_eq!(e.lifetime, Some(foxglove::messages::Duration::new(0, 0)), "it never expires");
+        // A fan: n - 2 triangles of a polygon of n corners, covering its area.
+        assert_eq!(e.triangles.iter().map(|t| t.points.len()).collect::<Vec<_>>(), [6, 3]);
+        let area: f64 = e
+            .triangles
+            .iter()
+            .flat_map(|t| t.points.chunks(3))
+            .map(|p| 0.5 * ((p[1].x - p[0].x) * (p[2].y - p[0].y) - (p[2].x - p[0].x) * (p[1].y - p[0].y)))
+            .sum();
+        assert!((area - (8.0 + 4.5)).abs() < 1e-12, "{area}");
+        let lines: Vec<(usize, f64)> = e.lines.iter().map(|l| (l.points.len(), l.thickness)).collect();
+        assert_eq!(lines, [(5, 1.0), (2, 2.0), (4, 1.0)], "closed outlines, 1 px; the segment, 2 px");
+    }
+
+    #[test]
+    fn the_map_points_follow_every_edge_at_most_the_spacing_apart() {
+        let points = outline_points(&shapes(), 0.25);
+        // The rectangle's 12 m of outline in 48 pieces, the segment's 1 m in 4 and both its ends,
+        // the triangle's 6 + 3 sqrt(2) m in 12, 17 and 12 pieces.
+        assert_eq!(points.len(), 48 + 5 + 12 + 17 + 12);
+        let (rectangle, rest) = points.split_at(48);
+        let (segment, triangle) = rest.split_at(5);
+        assert_eq!(segment, [(10.0, 0.0), (10.0, 0.25), (10.0, 0.5), (10.0, 0.75), (10.0, 1.0)]);
+        for ring in [rectangle, triangle] {
+            for (i, p) in ring.iter().enumerate() {
+                let q = ring[(i + 1) % ring.len()];
+                assert!((p.0 - q.0).hypot(p.1 - q.1) <= 0.25 + 1e-12, "{p:?} to {q:?}");
+            }
+        }
+        assert!(rectangle.contains(&(4.0, 2.0)) && triangle.contains(&(23.0, 0.0)), "every corner");
+    }
 }
