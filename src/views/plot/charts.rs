@@ -149,6 +149,8 @@ pub fn write_scale_figure(series: &[ScaleSeries<'_>], path: &Path) -> Result<()>
         equal_aspect: false,
         series: lines,
         markers,
+        areas: Vec::new(),
+        fit_areas: false,
         legend: Vec::new(),
     }
     .draw(path)
@@ -184,6 +186,8 @@ pub fn write_reliability_figure(series: &[ReliabilitySeries<'_>], path: &Path) -
         equal_aspect: false,
         series: lines,
         markers,
+        areas: Vec::new(),
+        fit_areas: false,
         legend: Vec::new(),
     }
     .draw(path)

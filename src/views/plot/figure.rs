@@ -39,6 +39,52 @@ pub(super) fn circle(center: (f64, f64), r: f64) -> Vec<(f64, f64)> {
     ellipse(center, [r * r, 0.0, r * r], 1.0)
 }
 
+/// The part of the convex polygon `points` (either orientation) inside the box `b`
+/// (Sutherland-Hodgman: cut by each side's half-plane in turn); empty when none is.
+pub(super) fn clip_polygon(points: &[(f64, f64)], b: &Bounds) -> Vec<(f64, f64)> {
+    let coord = |p: (f64, f64), axis: usize| if axis == 0 { p.0 } else { p.1 };
+    let mut out = points.to_vec();
+    // Each side: its axis (0: x, 1: y), where it lies, and whether the box is above it.
+    for (axis, at, above) in [(0, b.x.0, true), (0, b.x.1, false), (1, b.y.0, true), (1, b.y.1, false)] {
+        let inside = |p: (f64, f64)| if above { coord(p, axis) >= at } else { coord(p, axis) <= at };
+        // Where the segment p q crosses the side (p and q on either side of it).
+        let cross = |p: (f64, f64), q: (f64, f64)| {
+            let t = (at - coord(p, axis)) / (coord(q, axis) - coord(p, axis));
+            let c = (p.0 + t * (q.0 - p.0), p.1 + t * (q.1 - p.1));
+            if axis == 0 { (at, c.1) } else { (c.0, at) }
+        };
+        let input = std::mem::take(&mut out);
+        for (i, &q) in input.iter().enumerate() {
+            let p = input[(i + input.len() - 1) % input.len()];
+            match (inside(p), inside(q)) {
+                (true, true) => out.push(q),
+                (true, false) => out.push(cross(p, q)),
+                (false, true) => out.extend([cross(p, q), q]),
+                (false, false) => {}
+            }
+        }
+    }
+    out
+}
+
+/// The part of the segment `p q` inside the box `b` (Liang-Barsky), if any.
+pub(super) fn clip_segment(p: (f64, f64), q: (f64, f64), b: &Bounds) -> Option<[(f64, f64); 2]> {
+    let (dx, dy) = (q.0 - p.0, q.1 - p.1);
+    let (mut t0, mut t1) = (0.0_f64, 1.0_f64);
+    for (num, den) in [(p.0 - b.x.0, -dx), (b.x.1 - p.0, dx), (p.1 - b.y.0, -dy), (b.y.1 - p.1, dy)] {
+        if den == 0.0 {
+            if num < 0.0 {
+                return None;
+            }
+        } else if den < 0.0 {
+            t0 = t0.max(num / den);
+        } else {
+            t1 = t1.min(num / den);
+        }
+    }
+    (t0 <= t1).then_some([(p.0 + t0 * dx, p.1 + t0 * dy), (p.0 + t1 * dx, p.1 + t1 * dy)])
+}
+
 /// An axis-aligned box in data coordinates.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(super) struct Bounds {
@@ -114,6 +160,16 @@ impl Series {
     }
 }
 
+/// A filled convex polygon in data coordinates (a piece of the static map), drawn over the grid
+/// and under the series, cut at the chart's edges; of two points, a segment drawn as a line.
+pub(super) struct Area {
+    /// Its corners (or a segment's two ends), in data coordinates (m).
+    pub(super) points: Vec<(f64, f64)>,
+    pub(super) fill: RGBAColor,
+    /// The colour of its 1 px outline, and of a segment's 2 px line.
+    pub(super) edge: RGBAColor,
+}
+
 /// A filled dot of `radius` pixels (or another [`Shape`]).
 pub(super) struct Marker {
     pub(super) pos: (f64, f64),
@@ -142,9 +198,18 @@ impl Marker {
 /// A legend entry's sample: a line, points, or a marker.
 #[derive(Debug, Clone, Copy)]
 pub(super) enum Glyph {
-    Line { color: RGBAColor, width: u32, dash: Dash },
+    Line {
+        color: RGBAColor,
+        width: u32,
+        dash: Dash,
+    },
     Points(RGBAColor),
     Marker(Shape, RGBAColor),
+    /// A filled, outlined square: an [`Area`]'s fill and edge.
+    Area {
+        fill: RGBAColor,
+        edge: RGBAColor,
+    },
 }
 
 /// Width of the legend panel to the right of every chart, pixels: the legend never covers data.
@@ -162,14 +227,24 @@ pub(super) struct Figure {
     pub(super) equal_aspect: bool,
     pub(super) series: Vec<Series>,
     pub(super) markers: Vec<Marker>,
+    /// Filled areas under the series (the static map); none in most figures.
+    pub(super) areas: Vec<Area>,
+    /// Whether the axes' ranges hold the areas too (else only the series and markers, and the
+    /// areas are cut at the chart's edges).
+    pub(super) fit_areas: bool,
     /// Legend entries after the labelled series' own.
     pub(super) legend: Vec<(Glyph, String)>,
 }
 
 impl Figure {
     pub(super) fn bounds(&self, plot_px: (u32, u32)) -> Bounds {
-        let points =
-            self.series.iter().flat_map(|s| s.points.iter().copied()).chain(self.markers.iter().map(|m| m.pos));
+        let areas = self.areas.iter().filter(|_| self.fit_areas).flat_map(|a| a.points.iter().copied());
+        let points = self
+            .series
+            .iter()
+            .flat_map(|s| s.points.iter().copied())
+            .chain(self.markers.iter().map(|m| m.pos))
+            .chain(areas);
         let bounds = Bounds::of(points).unwrap_or(Bounds { x: (0.0, 1.0), y: (0.0, 1.0) });
         if self.equal_aspect {
             return bounds.padded(0.05).with_equal_aspect(plot_px);
@@ -204,6 +279,21 @@ impl Figure {
             .light_line_style(RGBColor(238, 238, 238))
             .bold_line_style(RGBColor(215, 215, 215))
             .draw()?;
+        for a in &self.areas {
+            if let [p, q] = a.points[..] {
+                if let Some(ends) = clip_segment(p, q, &b) {
+                    chart.draw_series(std::iter::once(PathElement::new(ends.to_vec(), a.edge.stroke_width(2))))?;
+                }
+                continue;
+            }
+            let mut inside = clip_polygon(&a.points, &b);
+            if inside.len() < 3 {
+                continue;
+            }
+            chart.draw_series(std::iter::once(Polygon::new(inside.clone(), a.fill.filled())))?;
+            inside.push(inside[0]);
+            chart.draw_series(std::iter::once(PathElement::new(inside, a.edge.stroke_width(1))))?;
+        }
         let mut legend = Vec::new();
         for s in &self.series {
             let style = s.color.stroke_width(s.width);
@@ -284,6 +374,11 @@ where
                 let r = if shape == Shape::Dot { 4 } else { 6 };
                 area.draw(&(EmptyElement::at(((x0 + x1) / 2, y)) + marker_element(shape, r, color)))?;
             }
+            Glyph::Area { fill, edge } => {
+                let corners = [(x0 + 4, y - 6), (x1 - 4, y + 6)];
+                area.draw(&Rectangle::new(corners, fill.filled()))?;
+                area.draw(&Rectangle::new(corners, edge.stroke_width(1)))?;
+            }
         }
         area.draw(&Text::new(label.clone(), (x1 + 8, y - 8), (FONT, LABEL_SIZE).into_font().color(&LEGEND_COLOR)))?;
     }
@@ -350,6 +445,29 @@ mod tests {
     }
 
     #[test]
+    fn areas_are_cut_at_the_box() {
+        let b = Bounds { x: (0.0, 10.0), y: (0.0, 10.0) };
+        let inside = [(1.0, 1.0), (4.0, 1.0), (4.0, 4.0)];
+        assert_eq!(clip_polygon(&inside, &b), inside, "inside: kept as it is");
+        assert!(clip_polygon(&[(11.0, 1.0), (14.0, 1.0), (14.0, 4.0)], &b).is_empty(), "outside");
+        // A wall across the box from x = -5 to 15, y 4..6: the box's width of it.
+        let cut = clip_polygon(&[(-5.0, 4.0), (15.0, 4.0), (15.0, 6.0), (-5.0, 6.0)], &b);
+        let area = |p: &[(f64, f64)]| {
+            0.5 * (0..p.len()).map(|i| p[i].0 * p[(i + 1) % p.len()].1 - p[(i + 1) % p.len()].0 * p[i].1).sum::<f64>()
+        };
+        assert!((area(&cut) - 20.0).abs() < 1e-12, "{cut:?}");
+        assert!(cut.iter().all(|p| (0.0..=10.0).contains(&p.0) && (4.0..=6.0).contains(&p.1)), "{cut:?}");
+        // A triangle over a corner: the part inside is a pentagon, the 2 m square less a corner.
+        let corner = clip_polygon(&[(8.0, 8.0), (11.0, 8.0), (8.0, 11.0)], &b);
+        assert_eq!(corner.len(), 5, "{corner:?}");
+        assert!((area(&corner) - 3.5).abs() < 1e-12, "{corner:?}");
+        assert_eq!(clip_segment((-5.0, 5.0), (15.0, 5.0), &b), Some([(0.0, 5.0), (10.0, 5.0)]));
+        assert_eq!(clip_segment((2.0, 2.0), (3.0, 3.0), &b), Some([(2.0, 2.0), (3.0, 3.0)]));
+        assert_eq!(clip_segment((-5.0, 11.0), (15.0, 11.0), &b), None);
+        assert_eq!(clip_segment((-5.0, 0.0), (5.0, 20.0), &b).map(|[p, q]| (p, q)), Some(((0.0, 10.0), (0.0, 10.0))));
+    }
+
+    #[test]
     fn tick_labels_drop_trailing_zeros() {
         let labels: Vec<_> = [0.0, -0.0, 1e-12, 20.0, 2.5, -0.125, 0.1 + 0.2, 1234.0].iter().map(tick_label).collect();
         assert_eq!(labels, ["0", "0", "0", "20", "2.5", "-0.125", "0.3", "1234"]);
@@ -366,6 +484,8 @@ mod tests {
             equal_aspect: false,
             series,
             markers: Vec::new(),
+            areas: Vec::new(),
+            fit_areas: false,
             legend: Vec::new(),
         };
         assert_eq!(fig.bounds((100, 100)), Bounds { x: (0.0, 2.0), y: (0.0, 15.75) });

@@ -14,10 +14,14 @@
 //! - `particles.svg` (cf. the paper's Fig. 6), when the first run logged particles
 //!   (`output.particle_steps`): the main robot's particle clouds (of obstacle 0) at those steps.
 //!
+//! The two figures of the plane draw a run's static map (`[map]` of `scenario.toml`) as grey
+//! filled polygons under everything else: `trajectories.svg` shows all of it (every run's),
+//! `particles.svg` the part around the particles. Without a map they are as before.
+//!
 //! Text is measured with DejaVu Sans, embedded from `assets/`; the SVG files name the generic
 //! `sans-serif` family, so a viewer renders the text with its own sans-serif font.
 
-use crate::rundir::{Entity, Estimates, RunDir, Table, num};
+use crate::rundir::{Entity, Estimates, RunDir, Table, map_outlines, num};
 use anyhow::{Context, Result, ensure};
 use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
@@ -62,6 +66,9 @@ const OBSTACLE_COLOR: RGBColor = RGBColor(34, 34, 34);
 const SAFETY_COLOR: RGBColor = RGBColor(200, 30, 30);
 const ESTIMATE_COLOR: RGBColor = RGBColor(255, 127, 14);
 const LEGEND_COLOR: RGBColor = RGBColor(60, 60, 60);
+/// The static map's fill and outline (the replay page's too).
+const MAP_FILL: RGBColor = RGBColor(180, 180, 180);
+const MAP_EDGE: RGBColor = RGBColor(120, 120, 120);
 
 /// Reads the given run directories and writes `trajectories.svg`, `distance.svg` and
 /// `estimate_error.svg` into `out_dir` (created if needed), returning the paths written.
@@ -137,6 +144,9 @@ struct Run {
     observers: Vec<Vec<Sample>>,
     /// The main robot's estimate of each obstacle (by id), by step.
     estimates: Vec<BTreeMap<u64, Estimate>>,
+    /// The static map's shapes, each as its vertices ([`map_outlines`]), m; empty without a map
+    /// or a `scenario.toml`.
+    map: Vec<Vec<(f64, f64)>>,
 }
 
 impl Run {
@@ -169,6 +179,7 @@ impl Run {
             main,
             observers: robots.into_values().collect(),
             estimates,
+            map: scenario.as_ref().map(map_outlines).unwrap_or_default(),
         })
     }
 
@@ -279,6 +290,27 @@ fn start_marker(samples: &[Sample], color: impl Color) -> Option<Marker> {
     samples.first().map(|s| Marker { pos: s.pos, color: color.to_rgba(), radius: 5, shape: Shape::Start })
 }
 
+/// The map's shapes of `runs` as grey areas, each drawn once (runs of one scenario share theirs).
+fn map_areas<'a>(runs: impl IntoIterator<Item = &'a Run>) -> Vec<Area> {
+    let mut shapes: Vec<&Vec<(f64, f64)>> = Vec::new();
+    for shape in runs.into_iter().flat_map(|r| &r.map) {
+        if !shapes.contains(&shape) {
+            shapes.push(shape);
+        }
+    }
+    shapes
+        .into_iter()
+        .map(|points| Area { points: points.clone(), fill: MAP_FILL.to_rgba(), edge: MAP_EDGE.to_rgba() })
+        .collect()
+}
+
+/// The legend entry of the map, when the figure draws one.
+fn map_legend(areas: &[Area]) -> Option<(Glyph, String)> {
+    (!areas.is_empty()).then(|| {
+        (Glyph::Area { fill: MAP_FILL.to_rgba(), edge: MAP_EDGE.to_rgba() }, "map (walls and polygons)".into())
+    })
+}
+
 /// Observers listed one by one in the legend up to this many; more are summarised in one row.
 const LEGEND_OBSERVERS: usize = 24;
 
@@ -354,6 +386,8 @@ fn trajectories_figure(runs: &[Run]) -> Figure {
         legend.push((Glyph::Marker(Shape::Goal, LEGEND_COLOR.to_rgba()), "main robot's goal".into()));
     }
     legend.push((Glyph::Marker(Shape::Dot, LEGEND_COLOR.to_rgba()), "a dot every 1 s along each path".into()));
+    let areas = map_areas(runs);
+    legend.extend(map_legend(&areas));
     Figure {
         title: "Trajectories",
         x_desc: "x (m)",
@@ -362,6 +396,8 @@ fn trajectories_figure(runs: &[Run]) -> Figure {
         equal_aspect: true,
         series,
         markers,
+        areas,
+        fit_areas: true,
         legend,
     }
 }
@@ -390,6 +426,8 @@ fn particles_figure(run: &Run, snapshots: &[Snapshot]) -> Figure {
     let which = if run.obstacles.len() > 1 { "obstacle 0" } else { "obstacle" };
     legend.push((Glyph::Marker(Shape::Dot, OBSTACLE_COLOR.to_rgba()), format!("{which} (true) at those steps")));
     legend.push((Glyph::Marker(Shape::Dot, robot_color(0).to_rgba()), "main robot at those steps".into()));
+    let areas = map_areas([run]);
+    legend.extend(map_legend(&areas));
     Figure {
         title: "Particles of the main robot's filter",
         x_desc: "x (m)",
@@ -398,6 +436,9 @@ fn particles_figure(run: &Run, snapshots: &[Snapshot]) -> Figure {
         equal_aspect: true,
         series: Vec::new(),
         markers,
+        // The particles set the view; the map is cut at its edges.
+        areas,
+        fit_areas: false,
         legend,
     }
 }
@@ -435,6 +476,8 @@ fn distance_figure(runs: &[Run]) -> Figure {
         equal_aspect: false,
         series,
         markers: Vec::new(),
+        areas: Vec::new(),
+        fit_areas: false,
         legend: Vec::new(),
     }
 }
@@ -456,6 +499,8 @@ fn estimate_error_figure(runs: &[Run]) -> Figure {
         equal_aspect: false,
         series,
         markers: Vec::new(),
+        areas: Vec::new(),
+        fit_areas: false,
         legend: Vec::new(),
     }
 }
@@ -788,6 +833,95 @@ mod tests {
         assert_texts(&path, &texts, &["safe distance D = 7 m", "safe distance D = 10 m"]);
         let (path, texts, _) = svg(tmp.path(), "estimate_error.svg");
         assert_texts(&path, &texts, &["synth seed 5, obstacle 1", "1σ of estimate (synth seed 5, obstacle 1)"]);
+    }
+
+    /// Gives the run in `dir` a map: a wall 1 m thick along y = 40 from x = 0 to 150, a wall of no
+    /// thickness along x = 75 from y = 50 to 60 and a triangle far out, about (300, 300); and
+    /// particles at step 10 about (75, 40), across the first wall.
+    fn add_map(dir: &Path) {
+        let mut s = RunDir::new(dir).scenario().unwrap();
+        s.map.walls = vec![
+            swarm_common::config::Wall { from: [0.0, 40.0], to: [150.0, 40.0], thickness: 1.0 },
+            swarm_common::config::Wall { from: [75.0, 50.0], to: [75.0, 60.0], thickness: 0.0 },
+        ];
+        s.map.polygons =
+            vec![swarm_common::config::Polygon { points: vec![[300.0, 300.0], [310.0, 300.0], [300.0, 310.0]] }];
+        std::fs::write(dir.join("scenario.toml"), toml::to_string(&s).unwrap()).unwrap();
+        let mut csv = "step,px,py\n".to_string();
+        for i in 0..50 {
+            let a = f64::from(i) * 0.7;
+            writeln!(csv, "10,{},{}", 75.0 + 3.0 * a.cos(), 40.0 + 3.0 * a.sin()).unwrap();
+        }
+        std::fs::write(dir.join("particles.csv"), csv).unwrap();
+    }
+
+    /// The `points` of every <polygon> filled with the map's grey, in pixels.
+    fn map_polygons(path: &Path) -> Vec<Vec<(f64, f64)>> {
+        let text = std::fs::read_to_string(path).unwrap();
+        let doc = roxmltree::Document::parse(&text).unwrap();
+        let fill = format!("#{:02X}{:02X}{:02X}", MAP_FILL.0, MAP_FILL.1, MAP_FILL.2);
+        doc.descendants()
+            .filter(|n| n.has_tag_name("polygon") && n.attribute("fill") == Some(fill.as_str()))
+            .map(|n| {
+                let pairs = n.attribute("points").unwrap().split_whitespace();
+                pairs
+                    .map(|p| {
+                        let (x, y) = p.split_once(',').unwrap();
+                        (x.parse().unwrap(), y.parse().unwrap())
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_figures_of_the_plane_draw_the_map_grey_under_the_rest() {
+        let tmp = crate::TempDir::new("swarm-plot", "map").unwrap();
+        let (open, walled) = (tmp.join("open"), tmp.join("walled"));
+        write_run(&open, 4, Some(10.0));
+        write_run(&walled, 4, Some(10.0));
+        add_map(&walled);
+        std::fs::copy(walled.join("particles.csv"), open.join("particles.csv")).unwrap();
+        let run = Run::load(&walled).unwrap();
+        assert_eq!(run.map.len(), 3);
+        assert_eq!(run.map[1], [(75.0, 50.0), (75.0, 60.0)]);
+        let draw = |dir: &Path| write_figures(&[dir.to_path_buf()], &dir.join("figures")).unwrap();
+        let (open_figures, walled_figures) = (draw(&open), draw(&walled));
+        let names = |w: &[PathBuf]| w.iter().map(|p| p.file_name().unwrap().to_owned()).collect::<Vec<_>>();
+        assert_eq!(names(&open_figures), names(&walled_figures));
+        let within = |p: &(f64, f64)| {
+            (0.0..=f64::from(TRAJECTORY_SIZE.0)).contains(&p.0) && (0.0..=f64::from(TRAJECTORY_SIZE.1)).contains(&p.1)
+        };
+        let [trajectories, _, _, particles] = &walled_figures[..] else { panic!("{walled_figures:?}") };
+        // trajectories.svg: all of the map, the far triangle too (the axes hold it), inside the chart.
+        let polygons = map_polygons(trajectories);
+        assert_eq!(polygons.len(), 2, "the wall's rectangle and the triangle: {polygons:?}");
+        assert!(polygons.iter().flatten().all(within), "{polygons:?}");
+        assert_eq!(polygons[1].len(), 3, "the triangle whole: {polygons:?}");
+        let (texts, counts) = parse_svg(trajectories);
+        assert_texts(trajectories, &texts, &["map (walls and polygons)"]);
+        assert_legend_outside(trajectories, &["map (walls and polygons)"]);
+        // The segment, 2 px, and the outlines of the two polygons, 1 px, in the map's edge grey.
+        let svg = std::fs::read_to_string(trajectories).unwrap();
+        let edge = format!("#{:02X}{:02X}{:02X}", MAP_EDGE.0, MAP_EDGE.1, MAP_EDGE.2);
+        assert_eq!(svg.matches(&format!(r#"stroke="{edge}" stroke-width="2""#)).count(), 1, "the segment");
+        assert_eq!(svg.matches(&format!(r#"stroke="{edge}" stroke-width="1""#)).count(), 2, "the outlines");
+        // The map is drawn before (under) the series: the main robot's path comes after it.
+        let main = svg.find(&format!(r#"stroke="{}""#, ROBOT_COLORS[0].to_uppercase())).unwrap();
+        assert!(svg.find(r##"<polygon opacity="1" fill="#B4B4B4""##).unwrap() < main);
+        let (_, open_counts) = parse_svg(&open_figures[0]);
+        assert_eq!(counts.get("polygon"), Some(&(open_counts.get("polygon").copied().unwrap_or(0) + 2)));
+        // particles.svg: only the wall across the particles, cut at the chart's edges.
+        let polygons = map_polygons(particles);
+        assert_eq!(polygons.len(), 1, "{polygons:?}");
+        assert!(polygons[0].iter().all(within), "{polygons:?}");
+        let (texts, _) = parse_svg(particles);
+        assert_texts(particles, &texts, &["map (walls and polygons)"]);
+        // Without a map, nothing of it.
+        for path in &open_figures {
+            let svg = std::fs::read_to_string(path).unwrap();
+            assert!(map_polygons(path).is_empty() && !svg.contains("map (walls"), "{}", path.display());
+        }
     }
 
     #[test]
