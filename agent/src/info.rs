@@ -303,7 +303,7 @@ impl<'a> InformationCost<'a> {
                 Some(hit) => (hit.value, hit.gradient),
                 None => {
                     let (ps, peers) = (&t.positions[k - 1], t.peers[k - 1].as_deref());
-                    let (value, g) = if self.fov.unlimited() && !(self.fov.occlusion && !self.map.is_empty()) {
+                    let (value, g) = if self.fov.unlimited() && (!self.fov.occlusion || self.map.is_empty()) {
                         mi_estimate::<GRAD>(self.model, p, ps, peers, scratch)
                     } else {
                         mi_in_view::<GRAD>(self.model, &self.fov, self.map, p, ps, peers, scratch)
