@@ -2,7 +2,7 @@
 #![allow(missing_docs)]
 
 use divan::Bencher;
-use swarm_agent::filter::{FilterSettings, ParticleFilter, Reading};
+use swarm_agent::filter::{FilterSettings, ParticleFilter, Reading, State};
 use swarm_agent::info::InformationPlanner;
 use swarm_agent::mpc::{
     BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, OtherObstacle, shift,
@@ -213,12 +213,9 @@ fn mpc_warm_obstacles(b: Bencher, n: usize) {
     b.bench_local(|| divan::black_box(solve_multi_start(&solver, &prob, &goal, Some(&warm))));
 }
 
-/// An observer's plan with `n` obstacles to look at (each its own 20 hypotheses and collision
-/// constraint; 1: `observer_plan`'s instance).
-#[divan::bench(args = [1, 2, 4, 8, 10])]
-fn observer_plan_obstacles(b: Bencher, n: usize) {
-    let (obstacle, others) = crowd(n, 0);
-    let targets: Vec<_> = std::iter::once(obstacle[0].mean)
+/// 20 hypotheses of each obstacle of `crowd`, from a filter started by one reading of it.
+fn crowd_hypotheses(obstacle: &[ObstaclePrediction], others: &[OtherObstacle]) -> Vec<Vec<State>> {
+    std::iter::once(obstacle[0].mean)
         .chain(others.iter().map(|o| o.forecast[0].mean))
         .enumerate()
         .map(|(j, at)| {
@@ -227,7 +224,15 @@ fn observer_plan_obstacles(b: Bencher, n: usize) {
             f.initialize(&z, &MODEL);
             f.subsample(20)
         })
-        .collect();
+        .collect()
+}
+
+/// An observer's plan with `n` obstacles to look at (each its own 20 hypotheses and collision
+/// constraint; 1: `observer_plan`'s instance).
+#[divan::bench(args = [1, 2, 4, 8, 10])]
+fn observer_plan_obstacles(b: Bencher, n: usize) {
+    let (obstacle, others) = crowd(n, 0);
+    let targets = crowd_hypotheses(&obstacle, &others);
     let prob =
         MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), obstacle, others, ..case4_problem() };
     let mut planner = InformationPlanner::new(MODEL, Default::default(), 20, 15);
@@ -270,16 +275,7 @@ fn mpc_warm_obstacles_walls(b: Bencher, n: usize) {
 #[divan::bench(args = [1, 10])]
 fn observer_plan_obstacles_walls(b: Bencher, n: usize) {
     let (obstacle, others) = crowd(n, 0);
-    let targets: Vec<_> = std::iter::once(obstacle[0].mean)
-        .chain(others.iter().map(|o| o.forecast[0].mean))
-        .enumerate()
-        .map(|(j, at)| {
-            let mut f = ParticleFilter::new(filter_settings(2000), 10, stream(0, Purpose::Filter, j as u64));
-            let z = Measurement { value: [at.x, at.y], ..measurement(0, [150.0, 0.0]) };
-            f.initialize(&z, &MODEL);
-            f.subsample(20)
-        })
-        .collect();
+    let targets = crowd_hypotheses(&obstacle, &others);
     let prob = MpcProblem {
         position: Vec2::new(110.0, 50.0),
         velocity: Vec2::zeros(),
