@@ -201,8 +201,13 @@ fn crowd(n: usize, ahead: usize) -> (Vec<ObstaclePrediction>, Vec<OtherObstacle>
 /// (1: `mpc_warm`'s instance).
 #[divan::bench(args = [1, 2, 4, 8, 10])]
 fn mpc_warm_obstacles(b: Bencher, n: usize) {
+    warm_crowd_solve(b, n, Default::default());
+}
+
+/// The warm-started solve of `mpc_warm_obstacles` with `map`.
+fn warm_crowd_solve(b: Bencher, n: usize, map: std::sync::Arc<swarm_common::map::Geometry>) {
     let (obstacle, others) = crowd(n, 0);
-    let prev = MpcProblem { obstacle, others, ..case4_problem() };
+    let prev = MpcProblem { obstacle, others, map, ..case4_problem() };
     let solver = BarrierSolver::new(BarrierSettings::default());
     let goal = GoalCost { goal: Vec2::zeros() };
     let sol = solve_multi_start(&solver, &prev, &goal, None);
@@ -258,16 +263,7 @@ fn broken_walls(clearance: f64) -> std::sync::Arc<swarm_common::map::Geometry> {
 /// `mpc_warm_obstacles` with the twenty walls of `broken_walls` as well.
 #[divan::bench(args = [1, 10])]
 fn mpc_warm_obstacles_walls(b: Bencher, n: usize) {
-    let (obstacle, others) = crowd(n, 0);
-    let prev = MpcProblem { obstacle, others, map: broken_walls(1.0), ..case4_problem() };
-    let solver = BarrierSolver::new(BarrierSettings::default());
-    let goal = GoalCost { goal: Vec2::zeros() };
-    let sol = solve_multi_start(&solver, &prev, &goal, None);
-    let (p, v) = swarm_common::motion::double_integrator(prev.position, prev.velocity, sol.controls[0], prev.dt);
-    let (obstacle, others) = crowd(n, 1);
-    let prob = MpcProblem { position: p, velocity: v, obstacle, others, ..prev };
-    let warm = shift(&sol.controls);
-    b.bench_local(|| divan::black_box(solve_multi_start(&solver, &prob, &goal, Some(&warm))));
+    warm_crowd_solve(b, n, broken_walls(1.0));
 }
 
 /// `observer_plan_obstacles` behind the twenty walls of `broken_walls`, which hide the

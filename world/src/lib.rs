@@ -84,6 +84,8 @@ impl World {
         let mut robots = vec![RobotTruth { position: v(s.main.start), velocity: v(s.main.velocity) }];
         robots.extend(s.observers.iter().map(|o| RobotTruth { position: v(o.start), velocity: v(o.velocity) }));
         let obstacles = s.obstacle_list();
+        let map = Geometry::of(&s.map);
+        let wall_clearance = robots.iter().map(|r| map.distance(r.position)).fold(f64::INFINITY, f64::min);
         World {
             dt: s.dt,
             v_max: s.mpc.v_max,
@@ -105,12 +107,8 @@ impl World {
                 .collect(),
             sensors: s.sensors(),
             fields_of_view: s.fields_of_view(),
-            wall_clearance: {
-                let map = Geometry::of(&s.map);
-                let starts = std::iter::once(s.main.start).chain(s.observers.iter().map(|o| o.start));
-                starts.map(|p| map.distance(v(p))).fold(f64::INFINITY, f64::min)
-            },
-            map: Geometry::of(&s.map),
+            wall_clearance,
+            map,
             saturations: 0,
             wall_contacts: 0,
             lost: vec![false; 1 + s.observers.len()],
