@@ -1,6 +1,8 @@
 //! `run.mcap`, read back with the `mcap` crate: its channels, message counts
 //! and values against the run's own `trajectory.csv` and `summary.json`.
 
+mod support;
+
 use foxglove::Decode;
 use foxglove::messages::{PoseInFrame, PosesInFrame, SceneUpdate};
 use std::collections::BTreeMap;
@@ -269,18 +271,6 @@ fn a_recording_of_several_obstacles_has_each_its_truth_estimates_circle_and_poin
     assert_eq!((counts["/scene"], counts["/points/obstacle"], counts["/points/estimate"]), (states, states, states));
 }
 
-/// The corridor's map (configs/crowd/corridor.toml: four walls 0.5 m thick) as each wall's
-/// rectangle, m.
-fn corridor_walls(dir: &Path) -> Vec<Vec<(f64, f64)>> {
-    let s: swarm_common::config::Scenario =
-        toml::from_str(&std::fs::read_to_string(dir.join("scenario.toml")).unwrap()).unwrap();
-    swarm_common::map::Geometry::of(&s.map)
-        .shapes
-        .iter()
-        .map(|shape| shape.vertices().iter().map(|v| (v.x, v.y)).collect())
-        .collect()
-}
-
 #[test]
 fn a_recording_with_a_map_holds_it_once_at_the_start_for_the_whole_run() {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("recording-corridor");
@@ -291,7 +281,7 @@ fn a_recording_with_a_map_holds_it_once_at_the_start_for_the_whole_run() {
         .output()
         .unwrap();
     assert!(out.status.success(), "swarm run failed: {}", String::from_utf8_lossy(&out.stderr));
-    let walls = corridor_walls(&dir);
+    let walls = support::map_of(&dir);
     assert_eq!(walls.len(), 4);
     assert!(walls.iter().all(|w| w.len() == 4), "each wall a rectangle: {walls:?}");
     let bytes = std::fs::read(dir.join("run.mcap")).unwrap();

@@ -201,23 +201,12 @@ fn corridor_run(dir: &Path) {
     assert!(out.status.success(), "swarm run failed: {}", String::from_utf8_lossy(&out.stderr));
 }
 
-/// The map of the run in `dir` as each shape's vertices, m (as the world's geometry has them).
-fn map_of(dir: &Path) -> Vec<Vec<(f64, f64)>> {
-    let s: swarm_common::config::Scenario =
-        toml::from_str(&std::fs::read_to_string(dir.join("scenario.toml")).unwrap()).unwrap();
-    swarm_common::map::Geometry::of(&s.map)
-        .shapes
-        .iter()
-        .map(|shape| shape.vertices().iter().map(|v| (v.x, v.y)).collect())
-        .collect()
-}
-
 #[test]
 fn the_page_of_a_run_with_a_map_holds_every_shape_and_only_then_its_code() {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("replay-corridor");
     corridor_run(&dir);
     let data = page_data(&dir);
-    let map = map_of(&dir);
+    let map = support::map_of(&dir);
     assert_eq!(map.len(), 4, "the corridor's four walls");
     let want: Vec<Vec<f64>> =
         map.iter().map(|v| v.iter().flat_map(|&(x, y)| [x, y]).map(|c| (c * 1e4).round() / 1e4).collect()).collect();

@@ -140,3 +140,15 @@ pub fn python_with(given: &str, venv: &str, package: &str, has: fn(&Path) -> boo
         false => Err(format!("{package} installed into {} does not import", venv.display())),
     }
 }
+
+/// The map of the run in `dir` (its resolved `scenario.toml`) as each shape's vertices, m, as
+/// the world's geometry has them.
+pub fn map_of(dir: &Path) -> Vec<Vec<(f64, f64)>> {
+    let s: swarm_common::config::Scenario =
+        toml::from_str(&std::fs::read_to_string(dir.join("scenario.toml")).unwrap()).unwrap();
+    swarm_common::map::Geometry::of(&s.map)
+        .shapes
+        .iter()
+        .map(|shape| shape.vertices().iter().map(|v| (v.x, v.y)).collect())
+        .collect()
+}
