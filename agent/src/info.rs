@@ -80,6 +80,8 @@ struct Scratch {
     l: Vec<f64>,
     gx: Vec<f64>,
     gy: Vec<f64>,
+    /// Which hypotheses the map hides from the sensor.
+    hidden: Vec<bool>,
 }
 
 impl Scratch {
@@ -118,7 +120,7 @@ fn mi_estimate<const GRAD: bool>(
     let m = positions.len();
     let w = 1.0 / m as f64;
     scratch.load(sensor, positions);
-    let Scratch { xs, ys, los_x, los_y, range, inv_range, l, gx, gy } = scratch;
+    let Scratch { xs, ys, los_x, los_y, range, inv_range, l, gx, gy, .. } = scratch;
     let along_excess = 1.0 / (model.sigma_d * model.sigma_d) - 1.0 / (model.sigma_b * model.sigma_b);
     let range_var = model.sigma_d * model.sigma_d;
     let across_var = model.sigma_b * model.sigma_b;
@@ -211,7 +213,17 @@ fn mi_in_view<const GRAD: bool>(
 ) -> (f64, Vec2) {
     let band = 0.1 * fov.range_m;
     let (mut q, mut dq) = (0.0, Vec2::zeros());
-    for x in positions.iter().filter(|&&x| !fov.hidden(map, sensor, x)) {
+    // Only the shapes near the sight lines are tested, hypothesis by hypothesis (with 20 walls,
+    // the test of every shape took a third of a plan).
+    let mut hidden = std::mem::take(&mut scratch.hidden);
+    hidden.clear();
+    hidden.resize(positions.len(), false);
+    if fov.occlusion {
+        for shape in map.in_the_way(sensor, positions) {
+            shape.hides(sensor, positions, &mut hidden);
+        }
+    }
+    for x in positions.iter().zip(&hidden).filter(|(_, h)| !**h).map(|(x, _)| x) {
         if fov.unlimited() {
             q += 1.0;
             continue;
@@ -225,6 +237,7 @@ fn mi_in_view<const GRAD: bool>(
             dq -= d * (6.0 * t * (1.0 - t) / (band * r));
         }
     }
+    scratch.hidden = hidden;
     let w = 1.0 / positions.len() as f64;
     let (q, dq) = (q * w, dq * w);
     if q == 0.0 {

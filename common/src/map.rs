@@ -10,12 +10,18 @@ use crate::config::Map;
 /// take a normal from.
 pub const MIN_EDGE: f64 = 1e-6;
 
+/// Most sides of a polygon whose sight-line tests [`Shape::hides`] hoists.
+const MAX_HOISTED_EDGES: usize = 8;
+
 /// One convex piece of the map: a polygon given anticlockwise, or a segment
 /// (a wall of no thickness, two vertices).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Shape {
     /// Vertices, m: two for a segment, three or more (anticlockwise) for a polygon.
     vertices: Vec<Vec2>,
+    /// The corners of the vertices' bounding box, m (lowest x and y, highest): a line of sight
+    /// that stays off it cannot meet the shape, which most of a planner's tests are.
+    bounds: [Vec2; 2],
 }
 
 /// Where a point lies relative to a [`Shape`]: its signed distance (m;
@@ -42,10 +48,10 @@ impl Shape {
         }
         // Thinner than an edge may be: a line.
         if thickness < MIN_EDGE {
-            return Some(Shape { vertices: vec![a, b] });
+            return Some(Shape::of(vec![a, b]));
         }
         let half = Vec2::new(-along.y, along.x).normalize() * (thickness / 2.0);
-        Some(Shape { vertices: vec![a - half, b - half, b + half, a + half] })
+        Some(Shape::of(vec![a - half, b - half, b + half, a + half]))
     }
 
     /// A convex polygon of `points` (m, either orientation); `None` when it is
@@ -82,7 +88,7 @@ impl Shape {
         if !anticlockwise {
             vertices.reverse();
         }
-        Some(Shape { vertices })
+        Some(Shape::of(vertices))
     }
 
     /// The vertices, m (anticlockwise for a polygon).
@@ -163,8 +169,81 @@ impl Shape {
         self.vertices.len() > 2 && self.edges().all(|(a, b)| (b - a).perp(&(p - a)) >= 0.0)
     }
 
+    /// The shape of `vertices` (checked by the caller), with its bounding box.
+    fn of(vertices: Vec<Vec2>) -> Self {
+        let lo = vertices.iter().fold(Vec2::repeat(f64::INFINITY), |m, v| m.inf(v));
+        let hi = vertices.iter().fold(Vec2::repeat(f64::NEG_INFINITY), |m, v| m.sup(v));
+        Shape { vertices, bounds: [lo, hi] }
+    }
+
+    /// A lower bound on the distance from the segment `a b` to the shape, m:
+    /// the distance between their bounding boxes (0 when those meet).
+    pub fn box_distance(&self, a: Vec2, b: Vec2) -> f64 {
+        let [lo, hi] = self.bounds;
+        let dx = (lo.x - a.x.max(b.x)).max(a.x.min(b.x) - hi.x).max(0.0);
+        let dy = (lo.y - a.y.max(b.y)).max(a.y.min(b.y) - hi.y).max(0.0);
+        dx.hypot(dy)
+    }
+
     /// Whether the segment from `a` to `b` (m) meets the shape.
     pub fn blocks(&self, a: Vec2, b: Vec2) -> bool {
+        !self.off_box(a, b) && self.meets(a, b)
+    }
+
+    /// Whether the segment `a b` stays off the bounding box (strictly: a
+    /// touch is left to the exact tests).
+    fn off_box(&self, a: Vec2, b: Vec2) -> bool {
+        let [lo, hi] = self.bounds;
+        a.x.max(b.x) < lo.x || a.x.min(b.x) > hi.x || a.y.max(b.y) < lo.y || a.y.min(b.y) > hi.y
+    }
+
+    /// Sets `hidden[i]` for each of `targets` (m) whose sight line from
+    /// `from` meets the shape, and leaves the others: [`Self::blocks`] for
+    /// many targets at once, the same operations, with what depends only on
+    /// `from` worked out once.
+    pub fn hides(&self, from: Vec2, targets: &[Vec2], hidden: &mut [bool]) {
+        let open = targets.iter().zip(hidden.iter_mut()).filter(|(t, h)| !**h && !self.off_box(from, **t));
+        if self.vertices.len() == 2 || self.vertices.len() > MAX_HOISTED_EDGES {
+            for (&t, h) in open {
+                *h = self.meets(from, t);
+            }
+            return;
+        }
+        // Cyrus-Beck as in `meets`: per side its normal and `num`, which depend on `from` only.
+        let mut sides = [(Vec2::zeros(), 0.0); MAX_HOISTED_EDGES];
+        for (side, (v, w)) in sides.iter_mut().zip(self.edges()) {
+            let along = w - v;
+            let normal = Vec2::new(along.y, -along.x);
+            *side = (normal, -normal.dot(&(from - v)));
+        }
+        let sides = &sides[..self.vertices.len()];
+        for (&t, h) in open {
+            let d = t - from;
+            let (mut lo, mut hi) = (0.0_f64, 1.0_f64);
+            let mut meets = true;
+            for &(normal, num) in sides {
+                let den = normal.dot(&d);
+                if den == 0.0 {
+                    if num < 0.0 {
+                        meets = false;
+                        break;
+                    }
+                } else if den > 0.0 {
+                    hi = hi.min(num / den);
+                } else {
+                    lo = lo.max(num / den);
+                }
+                if lo > hi {
+                    meets = false;
+                    break;
+                }
+            }
+            *h = meets;
+        }
+    }
+
+    /// [`Self::blocks`] without the bounding box's early answer.
+    fn meets(&self, a: Vec2, b: Vec2) -> bool {
         if self.vertices.len() == 2 {
             return segments_meet(a, b, self.vertices[0], self.vertices[1]);
         }
@@ -249,15 +328,32 @@ impl Geometry {
     /// Distance from the segment `a b` (m) to the nearest shape, m: 0 when it
     /// meets one, negative when `b` lies inside one (infinite with no map).
     pub fn segment_distance(&self, a: Vec2, b: Vec2) -> f64 {
-        self.shapes
-            .iter()
-            .map(|s| s.nearest_to_segment(a, b).map_or_else(|| s.nearest(b).distance.min(0.0), |n| n.distance))
-            .fold(f64::INFINITY, f64::min)
+        let mut least = f64::INFINITY;
+        for s in &self.shapes {
+            // A shape whose box is apart from the segment's, and farther than the least so far,
+            // cannot be the nearest (nor contain `b`).
+            let bound = s.box_distance(a, b);
+            if bound > 0.0 && bound >= least {
+                continue;
+            }
+            let d = s.nearest_to_segment(a, b).map_or_else(|| s.nearest(b).distance.min(0.0), |n| n.distance);
+            least = least.min(d);
+        }
+        least
     }
 
     /// Whether some shape meets the line of sight from `a` to `b`.
     pub fn blocks(&self, a: Vec2, b: Vec2) -> bool {
         self.shapes.iter().any(|s| s.blocks(a, b))
+    }
+
+    /// The shapes that may block a line of sight from `from` to any of
+    /// `targets` (m): those whose boxes meet the box of all of them. Each
+    /// sight line lies in that box, so no other shape can meet one.
+    pub fn in_the_way(&self, from: Vec2, targets: &[Vec2]) -> Vec<&Shape> {
+        let lo = targets.iter().fold(from, |m, t| m.inf(t));
+        let hi = targets.iter().fold(from, |m, t| m.sup(t));
+        self.shapes.iter().filter(|s| s.box_distance(lo, hi) == 0.0).collect()
     }
 }
 
@@ -355,5 +451,48 @@ mod tests {
         assert!(wall.blocks(Vec2::new(-1.0, 0.0), Vec2::new(1.0, 0.0)));
         assert!(!wall.blocks(Vec2::new(-1.0, 6.0), Vec2::new(1.0, 6.0)));
         assert!(!wall.blocks(Vec2::new(1.0, 0.0), Vec2::new(2.0, 0.0)));
+    }
+
+    proptest::proptest! {
+        /// The bounding box only answers early: with or without it, the same answer, for a
+        /// segment, a thin and a thick wall, and a polygon, against segments that touch,
+        /// cross and miss them.
+        #[test]
+        fn the_bounding_box_never_changes_whether_a_segment_meets_a_shape(
+            ax in -4.0..6.0f64, ay in -4.0..6.0f64, bx in -4.0..6.0f64, by in -4.0..6.0f64,
+        ) {
+            let shapes = [
+                Shape::wall(Vec2::new(0.0, 0.0), Vec2::new(3.0, 1.0), 0.0).unwrap(),
+                Shape::wall(Vec2::new(1.0, 2.0), Vec2::new(1.0, 4.0), 0.5).unwrap(),
+                square(),
+            ];
+            let geometry = Geometry { shapes: shapes.to_vec(), clearance: 1.0 };
+            // Integer ends often land exactly on a vertex, an edge or a box side.
+            for (a, b) in [(Vec2::new(ax, ay), Vec2::new(bx, by)), (Vec2::new(ax.round(), ay.round()), Vec2::new(bx.round(), by.round()))] {
+                for s in &shapes {
+                    proptest::prop_assert_eq!(s.blocks(a, b), s.meets(a, b), "{:?} from {} to {}", s, a, b);
+                    // The box distance bounds the true one from below.
+                    let d = s.nearest_to_segment(a, b).map_or(0.0, |n| n.distance);
+                    proptest::prop_assert!(s.box_distance(a, b) <= d + 1e-12, "{:?} from {} to {}", s, a, b);
+                }
+                // Skipping shapes by their boxes leaves the least distance as it is.
+                let every = shapes
+                    .iter()
+                    .map(|s| s.nearest_to_segment(a, b).map_or_else(|| s.nearest(b).distance.min(0.0), |n| n.distance))
+                    .fold(f64::INFINITY, f64::min);
+                proptest::prop_assert_eq!(geometry.segment_distance(a, b).to_bits(), every.to_bits());
+                // The shapes in the way of sight lines from `a` are all that block any of them.
+                let targets = [b, Vec2::new(1.0, 1.0), Vec2::new(5.0, -3.0), Vec2::new(b.y, b.x)];
+                let in_the_way = geometry.in_the_way(a, &targets);
+                let mut hidden = [false; 4];
+                for s in &in_the_way {
+                    s.hides(a, &targets, &mut hidden);
+                }
+                for (t, h) in targets.into_iter().zip(hidden) {
+                    proptest::prop_assert_eq!(geometry.blocks(a, t), in_the_way.iter().any(|s| s.blocks(a, t)));
+                    proptest::prop_assert_eq!(geometry.blocks(a, t), h, "to {}", t);
+                }
+            }
+        }
     }
 }

@@ -43,12 +43,12 @@ impl BarrierSolver {
     /// [`solve_multi_start`](super::solve_multi_start).
     pub fn solve_from(&self, prob: &MpcProblem, cost: &dyn StageCost, start: Option<&[Vec2]>) -> MpcSolution {
         let start = Self::initial_controls(prob, start);
-        let walls = super::walls::planes(prob, &prob.rollout(&start).0);
+        let walls = super::walls::planes(prob, &prob.rollout(&start).0, f64::INFINITY).planes;
         let inst = Instance::new(prob, cost).and(&walls);
         let mut iterations = 0;
         match self.feasible_point(&inst, start, &mut iterations) {
             Ok(u) => self.phase_two(&inst, u, iterations, self.settings.max_newton_iterations, Phase::Exact, None),
-            Err((u, _, shown)) => self.relaxed(&inst, u, iterations, shown),
+            Err((u, _, shown)) => self.relaxed(&inst, u, iterations, shown, &walls),
         }
     }
 
@@ -80,19 +80,7 @@ impl BarrierSolver {
             if let Some(trimmed) = Self::trim_speed(prob, &u, vl) {
                 return trimmed;
             }
-            let mut v = prob.velocity;
-            let brake: Vec<Vec2> = (0..n)
-                .map(|_| {
-                    let s = v.norm();
-                    let b = if s > 0.0 {
-                        -v * ((0.9 * prob.a_max * prob.dt / s).min(0.5) / prob.dt)
-                    } else {
-                        Vec2::zeros()
-                    };
-                    v += b * prob.dt;
-                    b
-                })
-                .collect();
+            let brake = Self::braking(prob);
             for theta in BLEND_STEPS {
                 let blend: Vec<Vec2> = u.iter().zip(&brake).map(|(w, b)| w * (1.0 - theta) + b * theta).collect();
                 let (_, vs) = prob.rollout(&blend);
@@ -103,6 +91,22 @@ impl BarrierSolver {
             }
         }
         u
+    }
+
+    /// Braking inside the acceleration limit: each step takes off at most
+    /// half the velocity, so the speed falls geometrically and stays strictly
+    /// inside the limits.
+    pub(super) fn braking(prob: &MpcProblem) -> Vec<Vec2> {
+        let mut v = prob.velocity;
+        (0..prob.horizon())
+            .map(|_| {
+                let s = v.norm();
+                let b =
+                    if s > 0.0 { -v * ((0.9 * prob.a_max * prob.dt / s).min(0.5) / prob.dt) } else { Vec2::zeros() };
+                v += b * prob.dt;
+                b
+            })
+            .collect()
     }
 
     /// The plan with each step's velocity scaled back to `TRIM_FRACTION` of

@@ -136,6 +136,11 @@ impl<'a> Instance<'a> {
         Instance { prob, cost, constraints: vec![Box::new(corridor)] }
     }
 
+    /// The instance whose only stage constraints are the map's half-planes `walls`.
+    pub(super) fn in_map(prob: &'a MpcProblem, cost: &'a dyn StageCost, walls: &[HalfPlanes]) -> Self {
+        Instance { prob, cost, constraints: Vec::new() }.and(walls)
+    }
+
     /// The instance with the map's half-planes `walls` added (`walls::planes`).
     pub(super) fn and(mut self, walls: &[HalfPlanes]) -> Self {
         self.constraints.extend(walls.iter().map(|w| Box::new(w.clone()) as Box<dyn StageConstraint>));
@@ -384,8 +389,18 @@ impl BarrierSolver {
     /// violating point `u` found, reported as `Infeasible` when `shown` (some
     /// start's Phase I converged to a positive least violation), else as
     /// `IterationLimit`. `iterations`: the Newton iterations already used.
-    pub(super) fn relaxed(&self, inst: &Instance, u: Vec<Vec2>, iterations: usize, shown: bool) -> MpcSolution {
+    /// The map's half-planes `walls` (also in `inst`) are not relaxed: `u` is
+    /// first held off them ([`Self::off_the_map`]).
+    pub(super) fn relaxed(
+        &self,
+        inst: &Instance,
+        u: Vec<Vec2>,
+        iterations: usize,
+        shown: bool,
+        walls: &[HalfPlanes],
+    ) -> MpcSolution {
         let prob = inst.prob;
+        let (u, repair) = self.off_the_map(prob, inst.cost, walls, u);
         // Each step's shortfall may not exceed that point's own (just past it, so the point is
         // strictly inside): steps it keeps stay kept, and a far step's violation (the forecast
         // spread grows with k) licenses none at the near ones.
@@ -402,7 +417,56 @@ impl BarrierSolver {
         // cap stopped it first, the iteration limit is what is known.
         let status = if shown { SolveStatus::Infeasible } else { SolveStatus::IterationLimit };
         let budget = self.settings.max_newton_iterations;
-        self.phase_two(inst, u, iterations, budget, Phase::Relaxed(&relax), Some(status))
+        let mut sol = self.phase_two(inst, u, iterations, budget, Phase::Relaxed(&relax), Some(status));
+        sol.iterations += repair;
+        sol
+    }
+
+    /// `u` held off the map before the soft fallback relaxes the rest: when
+    /// some step's segment breaks one of the map's half-planes `walls`, Phase I
+    /// on those half-planes alone from `u`, then from braking, under an
+    /// iteration cap of their own (the solve's); the Newton iterations used.
+    /// The map is exact and a step into it is a contact the world stops, where
+    /// an obstacle's margin is a forecast: the fallback relaxes each constraint
+    /// only to its shortfall at its start, so a start clear of the map keeps
+    /// it. (With the solve's cap spent on the obstacles, an observer fleeing
+    /// one ran into a wall; Phase I from its least violating point, at the
+    /// acceleration limit, stalled.)
+    pub(super) fn off_the_map(
+        &self,
+        prob: &MpcProblem,
+        cost: &dyn StageCost,
+        walls: &[HalfPlanes],
+        u: Vec<Vec2>,
+    ) -> (Vec<Vec2>, usize) {
+        if walls.is_empty() {
+            return (u, 0);
+        }
+        let map = Instance::in_map(prob, cost, walls);
+        if self.least_slack(&map, &u) < 0.0 {
+            return (u, 0);
+        }
+        let budget = self.settings.max_newton_iterations;
+        let mut used = 0;
+        let mut least = (f64::INFINITY, u.clone());
+        for mut start in [u, BarrierSolver::braking(prob)] {
+            let cap = used + budget.div_ceil(2);
+            while used < cap && self.least_slack(&map, &start) >= 0.0 {
+                let before = used;
+                let _ = self.phase_one(&map, &mut start, &mut used);
+                if used == before {
+                    break;
+                }
+            }
+            let slack = self.least_slack(&map, &start);
+            if slack < 0.0 {
+                return (start, used);
+            }
+            if slack < least.0 {
+                least = (slack, start);
+            }
+        }
+        (least.1, used)
     }
 
     /// Boyd's heuristic: the t that best balances the objective's and the

@@ -126,16 +126,27 @@ impl MpcProblem {
             }
             worst = worst.max(vs[k - 1].norm() - self.v_max);
             worst = worst.max(u[k - 1].norm() - self.a_max);
-            if !self.map.is_empty() {
-                // The step's segment: a plan may not pass a wall between two steps. The first
-                // starts where the robot is, which the plan cannot move: it is held to the
-                // clearance or to where the robot already is, whichever is less.
-                let from = if k == 1 { self.position } else { ps[k - 2] };
-                let need = if k == 1 { self.map.clearance.min(self.map.distance(from)) } else { self.map.clearance };
-                let d = self.map.segment_distance(from, ps[k - 1]);
-                // Meeting the map is a violation even with no clearance to keep.
-                worst = worst.max(if d <= 0.0 { (need - d).max(f64::MIN_POSITIVE) } else { need - d });
-            }
+        }
+        worst.max(self.map_violation(&ps))
+    }
+
+    /// How far the planned positions `ps` (p_1..p_N, m) come inside the
+    /// map's clearance, m: the largest shortfall over the steps' segments, 0
+    /// when none has one (and with no map).
+    pub fn map_violation(&self, ps: &[Vec2]) -> f64 {
+        let mut worst: f64 = 0.0;
+        if self.map.is_empty() {
+            return worst;
+        }
+        for k in 1..=ps.len() {
+            // The step's segment: a plan may not pass a wall between two steps. The first
+            // starts where the robot is, which the plan cannot move: it is held to the
+            // clearance or to where the robot already is, whichever is less.
+            let from = if k == 1 { self.position } else { ps[k - 2] };
+            let need = if k == 1 { self.map.clearance.min(self.map.distance(from)) } else { self.map.clearance };
+            let d = self.map.segment_distance(from, ps[k - 1]);
+            // Meeting the map is a violation even with no clearance to keep.
+            worst = worst.max(if d <= 0.0 { (need - d).max(f64::MIN_POSITIVE) } else { need - d });
         }
         worst
     }

@@ -162,7 +162,10 @@ impl Encounter {
 /// With a map, the walls are half-planes taken at the start's rollout
 /// (`walls`); once solved, up to `walls::ROUNDS - 1` more rounds take them
 /// at the plan and continue Phase II from it, within the same cap; a round
-/// that ends costlier is not taken.
+/// that ends costlier is not taken. Each solve and round first takes only the
+/// shapes within `walls::NEAR_M` of the reference, and is done again with
+/// every reachable one when its plan comes within `walls::NEAR_M / 2` beyond
+/// the clearance of a shape left out.
 pub fn solve_multi_start(
     solver: &BarrierSolver,
     prob: &MpcProblem,
@@ -174,18 +177,40 @@ pub fn solve_multi_start(
     }
     let budget = solver.settings.max_newton_iterations;
     let start = BarrierSolver::initial_controls(prob, warm);
-    let mut sol = solve_classes(solver, prob, cost, warm, &walls::planes(prob, &prob.rollout(&start).0));
+    let reference = prob.rollout(&start).0;
+    // The shapes near the start first; all it could reach when the plan came near one left out
+    // (a second solve, under a cap of its own).
+    let near = walls::planes(prob, &reference, walls::NEAR_M);
+    let mut sol = solve_classes(solver, prob, cost, warm, &near.planes);
+    let mut again = 0;
+    if !near.keeps_off_the_rest(prob, &sol.positions, walls::NEAR_M / 2.0) {
+        again = sol.iterations;
+        sol = solve_classes(solver, prob, cost, warm, &walls::planes(prob, &reference, f64::INFINITY).planes);
+    }
     for _ in 1..walls::ROUNDS {
         if sol.status == SolveStatus::Infeasible || sol.iterations >= budget {
             break;
         }
-        let planes = walls::planes(prob, &sol.positions);
-        let inst = Instance::new(prob, cost).and(&planes);
-        // Strictly inside by construction; rounding could put it on a plane.
-        if !solver.strictly_feasible(&inst, &sol.controls) {
-            break;
+        let mut round = None;
+        let mut used = sol.iterations;
+        for within in [walls::NEAR_M, f64::INFINITY] {
+            let planes = walls::planes(prob, &sol.positions, within);
+            let inst = Instance::new(prob, cost).and(&planes.planes);
+            // Strictly inside by construction; rounding could put it on a plane.
+            if !solver.strictly_feasible(&inst, &sol.controls) {
+                break;
+            }
+            let next = solver.phase_two(&inst, sol.controls.clone(), used, budget, Phase::Exact, None);
+            used = next.iterations;
+            if planes.keeps_off_the_rest(prob, &next.positions, walls::NEAR_M / 2.0) {
+                round = Some(next);
+                break;
+            }
         }
-        let mut next = solver.phase_two(&inst, sol.controls.clone(), sol.iterations, budget, Phase::Exact, None);
+        let Some(mut next) = round else {
+            sol.iterations = used;
+            break;
+        };
         // Both plans keep the map; a round cut short by the cap (or a worse local optimum of
         // the collision constraints) does not replace a cheaper plan.
         if next.cost > sol.cost {
@@ -198,6 +223,7 @@ pub fn solve_multi_start(
             break;
         }
     }
+    sol.iterations += again;
     sol
 }
 
@@ -347,7 +373,7 @@ fn solve_classes(
     }
     // No start reaches feasibility: the soft-constraint fallback from the least violating point found.
     let (u, _) = least;
-    solver.relaxed(&inst, u, iterations, shown_any)
+    solver.relaxed(&inst, u, iterations, shown_any, walls)
 }
 
 /// `start` (the warm start trimmed inside the limits, no longer strictly

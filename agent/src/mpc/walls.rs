@@ -22,37 +22,89 @@ use super::constraints::HalfPlanes;
 use super::problem::MpcProblem;
 use swarm_common::Vec2;
 
+/// The map's half-planes along a reference plan ([`planes`]).
+pub(super) struct MapPlanes {
+    /// The half-planes, slot by slot.
+    pub(super) planes: Vec<HalfPlanes>,
+    /// `left_out[k-1]`: the shapes a plan could reach by step k that were
+    /// left out there (farther than `within` beyond the clearance).
+    pub(super) left_out: Vec<Vec<usize>>,
+}
+
+impl MapPlanes {
+    /// Whether each step's segment of `positions` (p_1..p_N, m) keeps
+    /// `margin` (m) beyond the clearance from every shape left out at that
+    /// step: a plan so far from them is not pressed against any, and their
+    /// half-planes would not have moved it.
+    pub(super) fn keeps_off_the_rest(&self, prob: &MpcProblem, positions: &[Vec2], margin: f64) -> bool {
+        let need = prob.map.clearance + margin;
+        let mut from = prob.position;
+        for (&to, left_out) in positions.iter().zip(&self.left_out) {
+            for &j in left_out {
+                let shape = &prob.map.shapes[j];
+                if shape.box_distance(from, to) < need
+                    && shape.nearest_to_segment(from, to).is_none_or(|n| n.distance < need)
+                {
+                    return false;
+                }
+            }
+            from = to;
+        }
+        true
+    }
+}
+
 /// The half-planes of `prob.map` along the positions `reference` (k = 1..N):
-/// at each step, one per shape a plan could reach by then for the segment
-/// ending there, and the next segment's. Slot j holds each step's j-th, so a
-/// step near few shapes adds few inert constraints. None without a map.
-pub(super) fn planes(prob: &MpcProblem, reference: &[Vec2]) -> Vec<HalfPlanes> {
+/// at each step, one per shape a plan could reach by then, and within
+/// `within` (m) beyond the clearance, for the segment ending there, and the
+/// next segment's. Slot j holds each step's j-th, so a step near few shapes
+/// adds few inert constraints. None without a map.
+pub(super) fn planes(prob: &MpcProblem, reference: &[Vec2], within: f64) -> MapPlanes {
     let map = &prob.map;
+    let mut left_out = vec![Vec::new(); reference.len()];
     if map.is_empty() {
-        return Vec::new();
+        return MapPlanes { planes: Vec::new(), left_out };
     }
     let vl = BarrierSolver::speed_limit(prob);
     let mut per_step: Vec<Vec<(Vec2, Vec2, f64)>> = vec![Vec::new(); reference.len()];
-    for shape in &map.shapes {
+    for (j, shape) in map.shapes.iter().enumerate() {
         // A reference segment that meets the shape (a start through a wall), and every one after
         // it until the reference is back on the side it left (its start in sight of the last
         // clear segment's end, the anchor), keeps the plane of the last clear segment: the plan
         // stays on the side it was on and is never asked to tunnel through. Before any, the
         // plane at the robot itself.
         let mut plane = shape.nearest(prob.position);
+        // A clear segment far from the shape whose pair (the plane) is only needed if a later
+        // one is kept: found then.
+        let mut pending: Option<(Vec2, Vec2)> = None;
         let (mut from, mut anchor) = (prob.position, prob.position);
         for (i, &to) in reference.iter().enumerate() {
-            let pair = shape.nearest_to_segment(from, to).filter(|_| !shape.blocks(anchor, from));
-            if let Some(p) = pair {
-                (plane, anchor) = (p, to);
-            }
-            from = to;
             // Two plans from the same state differ at step k by at most a_max dt^2 k^2 and
             // 2 v_max k dt: a shape farther than that (plus the clearance) from the reference
             // segment cannot be reached by any plan's.
             let k = (i + 1) as f64;
-            let reach = (prob.a_max * prob.dt * prob.dt * k * k).min(2.0 * vl * k * prob.dt);
+            let reachable = (prob.a_max * prob.dt * prob.dt * k * k).min(2.0 * vl * k * prob.dt);
+            let reach = reachable.min(within);
+            // Its box that far off: clear of the shape (and, from the last clear end, in sight of
+            // it), and left out.
+            let bound = shape.box_distance(from, to);
+            if anchor == from && bound > 0.0 && bound >= map.clearance + reach {
+                if bound < map.clearance + reachable {
+                    left_out[i].push(j);
+                }
+                (pending, anchor) = (Some((from, to)), to);
+                from = to;
+                continue;
+            }
+            let pair = shape.nearest_to_segment(from, to).filter(|_| !shape.blocks(anchor, from));
+            if let Some(p) = pair {
+                (plane, anchor, pending) = (p, to, None);
+            }
+            from = to;
             if pair.is_none_or(|p| p.distance < map.clearance + reach) {
+                if let Some((a, b)) = pending.take() {
+                    plane = shape.nearest_to_segment(a, b).expect("a segment whose box is apart from the shape's");
+                }
                 let entry = (plane.point, plane.normal, map.clearance);
                 // The segment's start is step k-1's position. At k = 1 it is the robot's own,
                 // fixed, and may lie nearer the line than the clearance (a reference that cut a
@@ -65,14 +117,27 @@ pub(super) fn planes(prob: &MpcProblem, reference: &[Vec2]) -> Vec<HalfPlanes> {
                     let robot = plane.normal.dot(&(prob.position - plane.point));
                     per_step[0].push((plane.point, plane.normal, map.clearance.min(robot)));
                 }
+            } else if pair.is_some_and(|p| p.distance < map.clearance + reachable) {
+                left_out[i].push(j);
             }
         }
     }
     let slots = per_step.iter().map(Vec::len).max().unwrap_or(0);
-    (0..slots)
+    let planes = (0..slots)
         .map(|j| HalfPlanes::new(per_step.iter().map(|at| at.get(j).copied()).collect(), prob.safe_distance))
-        .collect()
+        .collect();
+    MapPlanes { planes, left_out }
 }
+
+/// How far beyond the clearance from a reference segment (m) a solve first
+/// takes the shapes a plan could reach: with a horizon of 2 s at 40 m/s every
+/// shape within 160 m could be, and each adds two half-planes per step. A
+/// plan that comes within `NEAR_M / 2` beyond the clearance of a shape so
+/// left out is solved again with all of them ([`super::solve_multi_start`]):
+/// pressed against a shape the solve did not see, it may be caught on the
+/// wrong side of it (a far shape's plane, taken at its closest pair with the
+/// reference, says which way round its end the plan may go).
+pub(super) const NEAR_M: f64 = 10.0;
 
 /// Most rounds of half-planes a solve takes: after the first, each continues
 /// from the last round's plan with the half-planes taken there.
@@ -145,14 +210,40 @@ mod tests {
     }
 
     #[test]
+    fn when_no_plan_keeps_the_obstacle_off_the_fallback_still_keeps_the_map() {
+        // The obstacle 3 m behind and chasing faster than the robot can flee within the
+        // horizon: no plan keeps D, so the soft fallback runs. Fleeing it, and the goal beyond,
+        // lead into a wall 8 m ahead; the fallback relaxes the obstacle, never the map.
+        let wall = Shape::wall(Vec2::new(-50.0, 8.0), Vec2::new(50.0, 8.0), 0.0).unwrap();
+        let mut prob = with_map(vec![wall], 1.0);
+        prob.velocity = Vec2::new(0.0, 10.0);
+        for (k, o) in prob.obstacle.iter_mut().enumerate() {
+            o.mean = Vec2::new(0.0, -3.0 + 12.0 * (k + 1) as f64 * prob.dt);
+            o.cov = swarm_common::Mat2::identity() * 0.1;
+        }
+        for max_newton_iterations in [15, 60, 400] {
+            let solver =
+                crate::mpc::BarrierSolver::new(BarrierSettings { max_newton_iterations, ..BarrierSettings::default() });
+            let sol = solve_multi_start(&solver, &prob, &GoalCost { goal: Vec2::new(0.0, 60.0) }, None);
+            assert!(sol.max_violation > 0.0, "the obstacle cannot be kept off: {sol:?}");
+            let mut from = prob.position;
+            for (k, &to) in sol.positions.iter().enumerate() {
+                let d = prob.map.segment_distance(from, to);
+                assert!(d >= 1.0 - 1e-9, "cap {max_newton_iterations}: step {} passes {d} m from the wall", k + 1);
+                from = to;
+            }
+        }
+    }
+
+    #[test]
     fn without_a_map_no_planes_and_with_one_only_reachable_shapes() {
         let far = Shape::wall(Vec2::new(5000.0, 0.0), Vec2::new(5000.0, 10.0), 0.0).unwrap();
         let near = Shape::wall(Vec2::new(30.0, -5.0), Vec2::new(30.0, 5.0), 0.0).unwrap();
         let prob = with_map(vec![far, near.clone()], 1.0);
         let (ps, _) = prob.rollout(&vec![Vec2::zeros(); prob.horizon()]);
         // Two slots: the near wall's plane of the segment ending at a step, and of the next.
-        assert_eq!(planes(&prob, &ps).len(), 2, "only the near wall");
-        assert_eq!(planes(&with_map(vec![near], 1.0), &ps).len(), 2);
-        assert!(super::planes(&problem(1.0, Vec2::zeros(), Vec2::zeros(), 1.0), &ps).is_empty());
+        assert_eq!(planes(&prob, &ps, f64::INFINITY).planes.len(), 2, "only the near wall");
+        assert_eq!(planes(&with_map(vec![near], 1.0), &ps, f64::INFINITY).planes.len(), 2);
+        assert!(super::planes(&problem(1.0, Vec2::zeros(), Vec2::zeros(), 1.0), &ps, f64::INFINITY).planes.is_empty());
     }
 }
