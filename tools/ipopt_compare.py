@@ -2,6 +2,7 @@
 """Offline check of the MPC solver against IPOPT (CasADi), not part of CI.
 
     python3 tools/ipopt_compare.py [--instances 300] [--seed 1] [--crowd] [--swarm target/release/swarm]
+                                   [--dump DIR] [--ipopt-cache FILE]
 
 Creates a virtual environment in tools/.venv (CasADi from PyPI) on first use, draws seeded
 random instances from the closed-loop distribution (a fast main robot, crossings near and far,
@@ -10,9 +11,13 @@ alpha 0-3, forecast covariances growing over the horizon), solves each with `swa
 worse than IPOPT's by more than 0.1 %, how often a feasible instance (IPOPT found a feasible
 point) is called infeasible, and the median time ratio. With --crowd the instances have 2-10
 obstacles (`others`) and 0-6 walls (`map`); IPOPT keeps each step's segment clear of each
-wall exactly, by a separating line per segment and wall as extra variables.
+wall exactly, by a separating line per segment and wall as extra variables. With
+--ipopt-cache, IPOPT's answers are kept in FILE by each instance's content, so comparing another
+build of ours on the same instances does not solve them again (the time ratio then uses the
+IPOPT times recorded when they were solved).
 """
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -194,18 +199,29 @@ def main():
     ap.add_argument("--swarm", default=os.path.join(HERE, "..", "target", "release", "swarm"))
     ap.add_argument("--dump", help="write each instance that is worse than IPOPT's, or called infeasible, "
                     "with both solutions, to this directory")
+    ap.add_argument("--ipopt-cache", help="JSON file of IPOPT's answers by instance content, read and extended")
     a = ap.parse_args()
     rng = random.Random(a.seed)
+    cache = {}
+    if a.ipopt_cache and os.path.exists(a.ipopt_cache):
+        with open(a.ipopt_cache) as f:
+            cache = json.load(f)
     rows = []
     for i in range(a.instances):
         p = crowd_instance(rng) if a.crowd else instance(rng)
         c_ours, status, t_ours, sol = ours(a.swarm, p)
-        c_ip, feas_ip, t_ip, x_ip = ipopt(p)
+        key = hashlib.sha256(json.dumps(p, sort_keys=True).encode()).hexdigest()
+        if key not in cache:
+            cache[key] = list(ipopt(p))
+        c_ip, feas_ip, t_ip, x_ip = cache[key]
         rows.append((c_ours, status, t_ours, c_ip, feas_ip, t_ip))
         if a.dump and feas_ip and (status == "infeasible" or c_ours > c_ip * 1.001):
             os.makedirs(a.dump, exist_ok=True)
             with open(os.path.join(a.dump, f"instance-{i}.json"), "w") as f:
                 json.dump({"problem": p, "ours": sol, "ipopt": {"cost": c_ip, "controls": x_ip}}, f, indent=1)
+    if a.ipopt_cache:
+        with open(a.ipopt_cache, "w") as f:
+            json.dump(cache, f)
     both = [r for r in rows if r[4] and r[1] != "infeasible"]
     worse = [r for r in both if r[0] > r[3] * 1.001]
     false_infeasible = [r for r in rows if r[4] and r[1] == "infeasible"]

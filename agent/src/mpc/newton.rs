@@ -2,7 +2,7 @@
 //! by a Riccati recursion on the double integrator.
 
 use super::barrier::BarrierSolver;
-use super::phases::{Instance, Linearisation, Phase, slack_weight};
+use super::phases::{Instance, Linearisation, Phase};
 use nalgebra::DVector;
 use swarm_common::{Mat2, Vec2};
 
@@ -47,7 +47,7 @@ impl BarrierSolver {
                 gp[k] += g / fneg;
                 wp[k] += g * g.transpose() / (fneg * fneg) + hs / fneg;
                 if one {
-                    let w = slack_weight(k, n);
+                    let w = inst.slack_weight(j, k, n);
                     gs -= w / fneg;
                     hss += w * w / (fneg * fneg);
                     xp[k] -= g * (w / (fneg * fneg));

@@ -53,8 +53,9 @@ impl Phase<'_> {
     /// How far stage-constraint value `i` (indexed like [`Constraints::stage`],
     /// horizon `n`) is shifted: the weighted slack `w_k s` in Phase I,
     /// `relax[i]` in the fallback, 0 otherwise.
-    fn shift(self, s: f64, i: usize, n: usize) -> f64 {
+    fn shift(self, s: f64, i: usize, n: usize, soft: usize) -> f64 {
         match self {
+            Phase::Feasibility if i / n >= soft => 0.0,
             Phase::Feasibility => s * slack_weight(i % n + 1, n),
             Phase::Exact => 0.0,
             Phase::Relaxed(relax) => relax[i],
@@ -113,11 +114,14 @@ pub(super) struct Instance<'a> {
     pub(super) prob: &'a MpcProblem,
     pub(super) cost: &'a dyn StageCost,
     pub(super) constraints: Vec<Box<dyn StageConstraint + 'a>>,
+    /// How many of the stage constraints, from the first, Phase I's slack
+    /// relaxes; the rest it holds ([`Self::holding`]). All, unless held.
+    pub(super) soft: usize,
 }
 
 impl<'a> Instance<'a> {
     pub(super) fn new(prob: &'a MpcProblem, cost: &'a dyn StageCost) -> Self {
-        Instance { prob, cost, constraints: prob.stage_constraints() }
+        Instance { prob, cost, constraints: prob.stage_constraints(), soft: usize::MAX }
     }
 
     /// The instance with `extra` added to its stage constraints.
@@ -133,12 +137,25 @@ impl<'a> Instance<'a> {
 
     /// The instance whose only stage constraint is a corridor.
     pub(super) fn in_corridor(prob: &'a MpcProblem, cost: &'a dyn StageCost, corridor: HalfPlanes) -> Self {
-        Instance { prob, cost, constraints: vec![Box::new(corridor)] }
+        Instance { prob, cost, constraints: vec![Box::new(corridor)], soft: usize::MAX }
     }
 
     /// The instance whose only stage constraints are the map's half-planes `walls`.
     pub(super) fn in_map(prob: &'a MpcProblem, cost: &'a dyn StageCost, walls: &[HalfPlanes]) -> Self {
-        Instance { prob, cost, constraints: Vec::new() }.and(walls)
+        Instance { prob, cost, constraints: Vec::new(), soft: usize::MAX }.and(walls)
+    }
+
+    /// The instance with its last `hard` stage constraints held by Phase I:
+    /// it takes no slack on them, so a start strictly inside them stays so.
+    pub(super) fn holding(mut self, hard: usize) -> Self {
+        self.soft = self.constraints.len().saturating_sub(hard);
+        self
+    }
+
+    /// Phase I's slack weight of stage constraint `j` at step k (1-based) of
+    /// `n`: [`slack_weight`], or 0 for a held one.
+    pub(super) fn slack_weight(&self, j: usize, k: usize, n: usize) -> f64 {
+        if j < self.soft { slack_weight(k, n) } else { 0.0 }
     }
 
     /// The instance with the map's half-planes `walls` added (`walls::planes`).
@@ -192,8 +209,9 @@ impl BarrierSolver {
         let vl2 = Self::speed_limit(inst.prob).powi(2);
         let al2 = inst.prob.a_max.powi(2);
         let n = ps.len();
+        let soft = inst.soft;
         let stage = inst.constraints.iter().enumerate().flat_map(move |(j, c)| {
-            (1..=n).map(move |k| phase.value(c.as_ref(), k, ps[k - 1]) - phase.shift(s, j * n + k - 1, n))
+            (1..=n).map(move |k| phase.value(c.as_ref(), k, ps[k - 1]) - phase.shift(s, j * n + k - 1, n, soft))
         });
         let spd = vs.iter().map(move |v| (v.norm_squared() - vl2) / vl2);
         let acc = u.iter().map(move |a| (a.norm_squared() - al2) / al2);
@@ -214,7 +232,7 @@ impl BarrierSolver {
         for con in &inst.constraints {
             for (i, &p) in ps.iter().enumerate() {
                 let (v, g, h) = phase.value_gradient(con.as_ref(), i + 1, p);
-                stage.push(v - phase.shift(s, stage.len(), n));
+                stage.push(v - phase.shift(s, stage.len(), n, inst.soft));
                 stage_grad.push((g, h));
             }
         }
@@ -286,7 +304,9 @@ impl BarrierSolver {
         let n = inst.prob.horizon();
         let (ps, vs) = inst.prob.rollout(u);
         let stage = self.constraints(inst, Phase::Feasibility, 0.0, u, &ps, &vs).stage;
-        stage.iter().enumerate().map(|(i, &f)| f / slack_weight(i % n + 1, n)).fold(f64::NEG_INFINITY, f64::max)
+        // A held constraint takes no slack: not counted (Phase I keeps it strictly).
+        let soft = inst.soft.saturating_mul(n).min(stage.len());
+        stage[..soft].iter().enumerate().map(|(i, &f)| f / slack_weight(i % n + 1, n)).fold(f64::NEG_INFINITY, f64::max)
     }
 
     /// Phase I: minimises the largest normalised violation of the
@@ -429,7 +449,9 @@ impl BarrierSolver {
     /// The map is exact and a step into it is a contact the world stops, where
     /// an obstacle's margin is a forecast: the fallback relaxes each constraint
     /// only to its shortfall at its start, so a start clear of the map keeps
-    /// it. (With the solve's cap spent on the obstacles, an observer fleeing
+    /// it. Clear of the map, the point is taken back towards the obstacles'
+    /// least violation by Phase I with the map held (a second cap). (With the
+    /// solve's cap spent on the obstacles, an observer fleeing
     /// one ran into a wall; Phase I from its least violating point, at the
     /// acceleration limit, stalled.)
     pub(super) fn off_the_map(
@@ -460,6 +482,16 @@ impl BarrierSolver {
             }
             let slack = self.least_slack(&map, &start);
             if slack < 0.0 {
+                // Clear of the map, but it may have given up on the obstacles what the least
+                // violating point kept: Phase I again with the map held.
+                let held = Instance::new(prob, cost).and(walls).holding(walls.len());
+                let cap = used + budget;
+                while used < cap {
+                    let before = used;
+                    if self.phase_one(&held, &mut start, &mut used).is_ok() || used == before {
+                        break;
+                    }
+                }
                 return (start, used);
             }
             if slack < least.0 {
@@ -588,7 +620,7 @@ impl BarrierSolver {
         for k in 1..=n {
             for j in 0..inst.constraints.len() {
                 let (g, _) = stage_grad[j * n + k - 1];
-                let ds_term = if matches!(phase, Phase::Feasibility) { ds * slack_weight(k, n) } else { 0.0 };
+                let ds_term = if matches!(phase, Phase::Feasibility) { ds * inst.slack_weight(j, k, n) } else { 0.0 };
                 limit(c.stage[j * n + k - 1], g.dot(&dps[k - 1]) - ds_term);
             }
             limit(c.spd[k - 1], 2.0 * vs[k - 1].dot(&dvs[k - 1]) / vl2);

@@ -187,6 +187,18 @@ pub fn solve_multi_start(
         again = sol.iterations;
         sol = solve_classes(solver, prob, cost, warm, &walls::planes(prob, &reference, f64::INFINITY).planes);
     }
+    // A start that runs into a shape holds the plan on the near side of it, by the plane of its
+    // face: the ways round either end are tried from starts of their own, and the cheapest
+    // feasible plan goes on (each under a cap of its own).
+    for start in walls::round_the_ends(prob, &reference) {
+        let planes = walls::planes(prob, &prob.rollout(&start).0, f64::INFINITY);
+        let mut other = solve_classes(solver, prob, cost, Some(&start), &planes.planes);
+        let better = other.max_violation == 0.0 && (sol.max_violation > 0.0 || other.cost < sol.cost);
+        if better {
+            std::mem::swap(&mut sol, &mut other);
+        }
+        again += other.iterations;
+    }
     for _ in 1..walls::ROUNDS {
         if sol.status == SolveStatus::Infeasible || sol.iterations >= budget {
             break;
@@ -400,7 +412,7 @@ fn repaired_in_class(
 /// A start that accelerates along the unit vector `dir` at 0.9 a_max,
 /// blended towards braking wherever that would break the speed limit, so
 /// it strictly satisfies the speed and acceleration limits.
-fn steering_controls(prob: &MpcProblem, dir: Vec2) -> Vec<Vec2> {
+pub(super) fn steering_controls(prob: &MpcProblem, dir: Vec2) -> Vec<Vec2> {
     let vl = BarrierSolver::speed_limit(prob) * 0.995;
     let a = 0.9 * prob.a_max;
     let mut v = prob.velocity;

@@ -129,6 +129,66 @@ pub(super) fn planes(prob: &MpcProblem, reference: &[Vec2], within: f64) -> MapP
     MapPlanes { planes, left_out }
 }
 
+/// Starts that steer round either end of the first shape the positions
+/// `reference` (k = 1..N) run into, as the robot sees it: towards each of the
+/// shape's outermost corners to the left and to the right of the way to where
+/// the reference meets it, or wider, until the start's own rollout clears the
+/// shape (a full swerve at most). None when the reference meets no shape.
+pub(super) fn round_the_ends(prob: &MpcProblem, reference: &[Vec2]) -> Vec<Vec<Vec2>> {
+    let mut from = prob.position;
+    for &to in reference {
+        if let Some(shape) = prob.map.shapes.iter().find(|s| s.blocks(from, to)) {
+            let towards = to - prob.position;
+            if towards.norm() < 1e-9 {
+                return Vec::new();
+            }
+            let ahead = towards.normalize();
+            // Each corner's bearing from the way, anticlockwise positive.
+            let bearing = |v: &Vec2| {
+                let r = v - prob.position;
+                ahead.perp(&r).atan2(ahead.dot(&r))
+            };
+            let bearings: Vec<f64> = shape.vertices().iter().map(bearing).collect();
+            let widest = [
+                bearings.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                bearings.iter().copied().fold(f64::INFINITY, f64::min),
+            ];
+            let clears = |u: &[Vec2]| {
+                let (ps, _) = prob.rollout(u);
+                let mut from = prob.position;
+                ps.iter().all(|&to| {
+                    let clear = shape.nearest_to_segment(from, to).is_some_and(|n| n.distance > prob.map.clearance);
+                    from = to;
+                    clear
+                })
+            };
+            return widest
+                .into_iter()
+                .zip([1.0, -1.0])
+                .map(|(corner, side)| {
+                    let mut start = Vec::new();
+                    for wider in WIDER_DEG {
+                        let angle = corner + side * wider.to_radians();
+                        let (c, s) = (angle.cos(), angle.sin());
+                        let dir = Vec2::new(c * ahead.x - s * ahead.y, s * ahead.x + c * ahead.y);
+                        start = super::robust::steering_controls(prob, dir);
+                        if clears(&start) {
+                            break;
+                        }
+                    }
+                    start
+                })
+                .collect();
+        }
+        from = to;
+    }
+    Vec::new()
+}
+
+/// How much wider than a shape's outermost corner (degrees) a start round its
+/// end steers, tried in order until its rollout clears the shape.
+const WIDER_DEG: [f64; 6] = [5.0, 15.0, 30.0, 45.0, 60.0, 90.0];
+
 /// How far beyond the clearance from a reference segment (m) a solve first
 /// takes the shapes a plan could reach: with a horizon of 2 s at 40 m/s every
 /// shape within 160 m could be, and each adds two half-planes per step. A
@@ -194,6 +254,22 @@ mod tests {
         let (end, least) = drive(&with_map(vec![wall], 2.0), Vec2::new(120.0, 25.0), 60);
         assert!(least >= 2.0 - 1e-9, "a planned position came {least} m from the wall");
         assert!(end.x > 60.0, "the robot got past the wall: at {end}");
+    }
+
+    #[test]
+    fn a_cold_plan_goes_round_the_end_of_a_wall_across_its_way() {
+        // At 30 m/s straight at a wall whose upper end is 6 m above the way, the goal far beyond:
+        // a plan round the end passes the wall within the horizon. From the straight start
+        // the plane of the wall's face held the plan on the near side; the start round the
+        // end finds it in one solve.
+        let wall = Shape::wall(Vec2::new(40.0, -30.0), Vec2::new(40.0, 6.0), 1.0).unwrap();
+        let mut prob = with_map(vec![wall], 1.0);
+        prob.velocity = Vec2::new(30.0, 0.0);
+        let solver = crate::mpc::BarrierSolver::new(BarrierSettings::default());
+        let sol = solve_multi_start(&solver, &prob, &GoalCost { goal: Vec2::new(300.0, 0.0) }, None);
+        assert_eq!(sol.max_violation, 0.0, "{sol:?}");
+        let last = sol.positions[prob.horizon() - 1];
+        assert!(last.x > 45.0, "the plan passes the wall: it ends at {last}");
     }
 
     #[test]
