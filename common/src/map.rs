@@ -209,36 +209,14 @@ impl Shape {
             }
             return;
         }
-        // Cyrus-Beck as in `meets`: per side its normal and `num`, which depend on `from` only.
+        // What depends on `from` only, worked out once.
         let mut sides = [(Vec2::zeros(), 0.0); MAX_HOISTED_EDGES];
-        for (side, (v, w)) in sides.iter_mut().zip(self.edges()) {
-            let along = w - v;
-            let normal = Vec2::new(along.y, -along.x);
-            *side = (normal, -normal.dot(&(from - v)));
+        for (side, hoisted) in sides.iter_mut().zip(self.sides_from(from)) {
+            *side = hoisted;
         }
         let sides = &sides[..self.vertices.len()];
         for (&t, h) in open {
-            let d = t - from;
-            let (mut lo, mut hi) = (0.0_f64, 1.0_f64);
-            let mut meets = true;
-            for &(normal, num) in sides {
-                let den = normal.dot(&d);
-                if den == 0.0 {
-                    if num < 0.0 {
-                        meets = false;
-                        break;
-                    }
-                } else if den > 0.0 {
-                    hi = hi.min(num / den);
-                } else {
-                    lo = lo.max(num / den);
-                }
-                if lo > hi {
-                    meets = false;
-                    break;
-                }
-            }
-            *h = meets;
+            *h = clips(sides.iter().copied(), t - from);
         }
     }
 
@@ -247,28 +225,40 @@ impl Shape {
         if self.vertices.len() == 2 {
             return segments_meet(a, b, self.vertices[0], self.vertices[1]);
         }
-        // Cyrus-Beck: clip the parameter interval [0, 1] by each side's inner half-plane.
-        let (mut lo, mut hi) = (0.0_f64, 1.0_f64);
-        let d = b - a;
-        for (v, w) in self.edges() {
+        clips(self.sides_from(a), b - a)
+    }
+
+    /// Each side's normal (pointing in) and the clip numerator of a segment
+    /// starting at `a`, which depend on `a` only (a polygon's).
+    fn sides_from(&self, a: Vec2) -> impl Iterator<Item = (Vec2, f64)> + '_ {
+        self.edges().map(move |(v, w)| {
             let along = w - v;
             let normal = Vec2::new(along.y, -along.x);
-            let (num, den) = (-normal.dot(&(a - v)), normal.dot(&d));
-            if den == 0.0 {
-                if num < 0.0 {
-                    return false;
-                }
-            } else if den > 0.0 {
-                hi = hi.min(num / den);
-            } else {
-                lo = lo.max(num / den);
-            }
-            if lo > hi {
+            (normal, -normal.dot(&(a - v)))
+        })
+    }
+}
+
+/// Cyrus-Beck: whether some of the segment `a + s d`, s in [0, 1], lies in
+/// every side's inner half-plane (`sides`: [`Shape::sides_from`] `a`).
+fn clips(sides: impl IntoIterator<Item = (Vec2, f64)>, d: Vec2) -> bool {
+    let (mut lo, mut hi) = (0.0_f64, 1.0_f64);
+    for (normal, num) in sides {
+        let den = normal.dot(&d);
+        if den == 0.0 {
+            if num < 0.0 {
                 return false;
             }
+        } else if den > 0.0 {
+            hi = hi.min(num / den);
+        } else {
+            lo = lo.max(num / den);
         }
-        true
+        if lo > hi {
+            return false;
+        }
     }
+    true
 }
 
 /// The point of segment `a b` nearest to `p`.

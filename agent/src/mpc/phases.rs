@@ -345,6 +345,17 @@ impl BarrierSolver {
         }
     }
 
+    /// [`Self::phase_one`] again and again (each a share of the solve's cap)
+    /// until it succeeds, stalls or `iterations` reaches `cap`.
+    fn phase_one_until(&self, inst: &Instance, u: &mut [Vec2], iterations: &mut usize, cap: usize) {
+        while *iterations < cap {
+            let before = *iterations;
+            if self.phase_one(inst, u, iterations).is_ok() || *iterations == before {
+                break;
+            }
+        }
+    }
+
     /// Phase II, the barrier method proper, from a strictly feasible `u`.
     /// `iterations` counts the Newton iterations already used; Phase II stops
     /// when the count reaches `cap`. `fallback`: the status to report instead
@@ -472,13 +483,9 @@ impl BarrierSolver {
         let mut used = 0;
         let mut least = (f64::INFINITY, u.clone());
         for mut start in [u, BarrierSolver::braking(prob)] {
-            let cap = used + budget.div_ceil(2);
-            while used < cap && self.least_slack(&map, &start) >= 0.0 {
-                let before = used;
-                let _ = self.phase_one(&map, &mut start, &mut used);
-                if used == before {
-                    break;
-                }
+            if self.least_slack(&map, &start) >= 0.0 {
+                let cap = used + budget.div_ceil(2);
+                self.phase_one_until(&map, &mut start, &mut used, cap);
             }
             let slack = self.least_slack(&map, &start);
             if slack < 0.0 {
@@ -486,12 +493,7 @@ impl BarrierSolver {
                 // violating point kept: Phase I again with the map held.
                 let held = Instance::new(prob, cost).and(walls).holding(walls.len());
                 let cap = used + budget;
-                while used < cap {
-                    let before = used;
-                    if self.phase_one(&held, &mut start, &mut used).is_ok() || used == before {
-                        break;
-                    }
-                }
+                self.phase_one_until(&held, &mut start, &mut used, cap);
                 return (start, used);
             }
             if slack < least.0 {
