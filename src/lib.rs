@@ -306,6 +306,7 @@ pub fn write_results(dir: &Path, outcome: &runners::sim::Outcome) -> anyhow::Res
         write_atomic(&dir.join("estimates.csv"), e)?;
     }
     write_mpc_instances(dir, &outcome.mpc_instances)?;
+    write_planner_instances(dir, &outcome.planner_instances)?;
     // Last: a summary.json present means the run's other files are complete.
     write_atomic(&dir.join("summary.json"), &(serde_json::to_string_pretty(&outcome.summary)? + "\n"))
 }
@@ -331,6 +332,24 @@ pub fn write_mpc_instances(dir: &Path, instances: &[(u64, swarm_agent::problem::
     std::fs::create_dir_all(&mpc).with_context(|| format!("creating {}", mpc.display()))?;
     for (step, p) in instances {
         write_atomic(&mpc.join(format!("step-{step}.json")), &(serde_json::to_string_pretty(p)? + "\n"))?;
+    }
+    Ok(())
+}
+
+/// Writes each recorded observer planning instance to `dir/planner/step-N-robot-K.json`
+/// (`output.planner_steps`).
+pub fn write_planner_instances(
+    dir: &Path,
+    instances: &[(u32, u64, swarm_agent::problem::PlanJson)],
+) -> anyhow::Result<()> {
+    if instances.is_empty() {
+        return Ok(());
+    }
+    let planner = dir.join("planner");
+    std::fs::create_dir_all(&planner).with_context(|| format!("creating {}", planner.display()))?;
+    for (robot, step, p) in instances {
+        let file = planner.join(format!("step-{step}-robot-{robot}.json"));
+        write_atomic(&file, &(serde_json::to_string_pretty(p)? + "\n"))?;
     }
     Ok(())
 }
@@ -368,11 +387,14 @@ pub fn clear_outputs(dir: &Path) -> anyhow::Result<()> {
             Err(e) => return Err(e).with_context(|| format!("removing the old {}/{name}", dir.display())),
         }
     }
-    match std::fs::remove_dir_all(dir.join("mpc")) {
-        Ok(()) => Ok(()),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
-        Err(e) => Err(e).with_context(|| format!("removing the old {}/mpc", dir.display())),
+    for sub in ["mpc", "planner"] {
+        match std::fs::remove_dir_all(dir.join(sub)) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e).with_context(|| format!("removing the old {}/{sub}", dir.display())),
+        }
     }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -27,6 +27,9 @@ enum Command {
     Run(run::RunArgs),
     /// Solve one main-robot MPC instance given as JSON; print the solution as JSON.
     Mpc(run::MpcArgs),
+    /// Solve one observer's planning instance given as JSON (`output.planner_steps` writes them);
+    /// print the plan as JSON, its cost minus the summed mutual information (nats).
+    Plan(run::PlanArgs),
     /// Run scenarios over a range of seeds (single-process runs, JOBS at a
     /// time); write every run under DIR and a table to DIR/summary.md.
     #[command(
@@ -83,6 +86,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Run(a) => run::run(a),
         Command::Mpc(a) => run::mpc(a),
+        Command::Plan(a) => run::plan(a),
         Command::Sweep(a) => experiments::sweep(a),
         Command::Calibrate(a) => experiments::calibrate(a),
         Command::Study { study } => experiments::study(study),

@@ -910,12 +910,114 @@ fn scale_measures_each_size_in_both_modes() {
 
 /// The main robot's applied control (ux, uy) and MPC status at `step`, from `trajectory.csv`.
 fn applied_control(trajectory: &str, step: u64) -> ([f64; 2], u32) {
+    applied_control_of(trajectory, step, 0)
+}
+
+/// Robot `robot`'s applied control and solver status at `step`.
+fn applied_control_of(trajectory: &str, step: u64, robot: u32) -> ([f64; 2], u32) {
+    let entity = format!("robot{robot}");
     let row = trajectory
         .lines()
         .map(|l| l.split(',').collect::<Vec<_>>())
-        .find(|f| f[0] == step.to_string() && f[2] == "robot0")
-        .unwrap_or_else(|| panic!("no robot0 row at step {step}"));
+        .find(|f| f[0] == step.to_string() && f[2] == entity)
+        .unwrap_or_else(|| panic!("no {entity} row at step {step}"));
     ([row[7].parse().unwrap(), row[8].parse().unwrap()], row[16].parse().unwrap())
+}
+
+/// A solution's first control and status code, as `trajectory.csv` gives them.
+fn first_control(sol: &serde_json::Value) -> ([f64; 2], u32) {
+    let u = [sol["controls"][0][0].as_f64().unwrap(), sol["controls"][0][1].as_f64().unwrap()];
+    let code = match sol["status"].as_str().unwrap() {
+        "optimal" => 0,
+        "iteration_limit" => 1,
+        _ => 2,
+    };
+    (u, code)
+}
+
+#[test]
+fn a_recorded_observer_plan_solves_again_to_the_control_the_run_applied_bit_for_bit() {
+    let d = tmp("planner-steps");
+    let joint = ["--set", "planner.coordination=\"joint\"", "--set", "comm.drop_probability=0.3"];
+    let risk = ["--set", "planner.target_weighting=\"risk\""];
+    let steps = [0u64, 7, 19, 30];
+    for (case, multi, extra, fields) in [
+        ("case4", false, &[][..], &[][..]),
+        ("case4", true, &[], &[]),
+        // The peers' plans (some lost on the links) are part of the instance.
+        ("case4", true, &joint, &["peers"]),
+        // Range-only sensors.
+        ("comm/range-all", false, &[], &[]),
+        // Several obstacles, each weighted by its threat to the main robot's plan.
+        ("crowd/crossing3", false, &risk, &["weights"]),
+        // The map, occlusion and a limited range.
+        ("crowd/corridor", true, &[], &["field_of_view"]),
+    ] {
+        let out = d.join(format!("{}-{multi}-{}", case.replace('/', "-"), extra.len()));
+        let mut cmd = swarm();
+        cmd.args(["run", &format!("configs/{case}.toml"), "--set", "output.planner_steps=[0,7,19,30]", "--out"]);
+        cmd.arg(&out).args(["--set", "filter.particles=500"]).args(extra);
+        if !multi {
+            cmd.arg("--in-process");
+        }
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{case}: {}", stderr_of(&o));
+        let trajectory = std::fs::read_to_string(out.join("trajectory.csv")).unwrap();
+        let mut files: Vec<_> = std::fs::read_dir(out.join("planner")).unwrap().map(|e| e.unwrap().path()).collect();
+        files.sort();
+        let observers = trajectory.lines().filter(|l| l.starts_with("0,") && l.contains(",robot")).count() - 1;
+        assert_eq!(files.len(), steps.len() * observers, "{case}: {files:?}");
+        for file in files {
+            let name = file.file_stem().unwrap().to_string_lossy().to_string();
+            let (step, robot) = name.strip_prefix("step-").unwrap().split_once("-robot-").unwrap();
+            let (step, robot): (u64, u32) = (step.parse().unwrap(), robot.parse().unwrap());
+            let instance: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+            assert_eq!(instance["problem"]["warm_start"].is_array(), step > 0, "{name}: the warm start is part of it");
+            for f in fields.iter().filter(|_| step > 0) {
+                assert!(!instance[*f].is_null(), "{case} {name}: {f}");
+            }
+            let o = swarm().args(["plan", "--problem"]).arg(&file).output().unwrap();
+            assert!(o.status.success(), "{}", stderr_of(&o));
+            let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+            let (u, code) = first_control(&sol);
+            let (applied, status) = applied_control_of(&trajectory, step, robot);
+            assert_eq!(
+                (u[0].to_bits(), u[1].to_bits(), code),
+                (applied[0].to_bits(), applied[1].to_bits(), status),
+                "{case} (multi-process {multi}) {name}: solved {u:?}, applied {applied:?}"
+            );
+            assert!(sol["cost"].as_f64().unwrap() <= 0.0, "{name}: the cost is minus the information");
+        }
+    }
+    // Bad input names the field.
+    let file = d.join("case4-false-0/planner/step-7-robot-1.json");
+    let good: serde_json::Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+    let bad = d.join("bad.json");
+    for (field, value, want) in [
+        ("sensor", serde_json::json!({"kind": "position", "sigma_d": 0.0, "sigma_b": 10.0}), "sensor.sigma_d = 0"),
+        ("hypotheses", serde_json::json!([[]]), "hypotheses[0]: 0 entries"),
+        ("weights", serde_json::json!([1.0, 2.0]), "weights: 2 entries"),
+        ("field_of_view", serde_json::json!({"range_m": -1.0, "occlusion": false}), "field_of_view.range_m = -1"),
+    ] {
+        let mut v = good.clone();
+        v[field] = value;
+        std::fs::write(&bad, v.to_string()).unwrap();
+        let o = swarm().args(["plan", "--problem"]).arg(&bad).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{field}");
+        assert!(stderr_of(&o).contains(want), "{field}: {}", stderr_of(&o));
+    }
+    let mut v = good.clone();
+    v["problem"]["horizon"] = serde_json::json!(0);
+    std::fs::write(&bad, v.to_string()).unwrap();
+    let o = swarm().args(["plan", "--problem"]).arg(&bad).output().unwrap();
+    assert!(stderr_of(&o).contains("problem.horizon = 0"), "{}", stderr_of(&o));
+    let o = swarm()
+        .args(["run", "configs/case4.toml", "--set", "output.planner_steps=[400]", "--out"])
+        .arg(d.join("bad-run"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr_of(&o).contains("output.planner_steps[0] = 400"), "{}", stderr_of(&o));
 }
 
 #[test]
@@ -962,18 +1064,13 @@ fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit()
             let o = swarm().args(["mpc", "--problem"]).arg(&file).output().unwrap();
             assert!(o.status.success(), "{}", stderr_of(&o));
             let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-            let u = [sol["controls"][0][0].as_f64().unwrap(), sol["controls"][0][1].as_f64().unwrap()];
+            let (u, code) = first_control(&sol);
             let (applied, status) = applied_control(&trajectory, step);
             assert_eq!(
                 (u[0].to_bits(), u[1].to_bits()),
                 (applied[0].to_bits(), applied[1].to_bits()),
                 "{case} (multi-process {multi}) step {step}: solved {u:?}, applied {applied:?}"
             );
-            let code = match sol["status"].as_str().unwrap() {
-                "optimal" => 0,
-                "iteration_limit" => 1,
-                _ => 2,
-            };
             assert_eq!(code, status, "{case} step {step}: status");
         }
     }

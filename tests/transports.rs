@@ -49,12 +49,13 @@ fn same_bytes_everywhere(row: &str, scenario: &str, seed: &str, sets: &[&str]) {
 
 #[test]
 fn case4() {
-    // With the main robot's MPC instances and particle snapshots, which reach the run in its report.
+    // With the main robot's MPC instances and particle snapshots, and the observers' planning
+    // instances, which reach the run in the robots' reports.
     same_bytes_everywhere(
         "case4",
         "configs/case4.toml",
         "3",
-        &["output.mpc_steps=[3, 10]", "output.particle_steps=[0, 20]"],
+        &["output.mpc_steps=[3, 10]", "output.particle_steps=[0, 20]", "output.planner_steps=[3, 10]"],
     );
 }
 
@@ -95,7 +96,7 @@ fn every_crowd_config() {
     assert!(!configs.is_empty());
     for c in configs {
         let row = format!("crowd-{}", c.file_stem().unwrap().to_string_lossy());
-        let sets = ["output.mpc_steps=[3, 10]", "filter.particles=500", "max_steps=30"];
+        let sets = ["output.mpc_steps=[3, 10]", "output.planner_steps=[10]", "filter.particles=500", "max_steps=30"];
         same_bytes_everywhere(&row, c.to_str().unwrap(), "1", &sets);
     }
 }

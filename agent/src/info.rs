@@ -374,18 +374,47 @@ impl InformationPlanner {
     /// A planner using `mi_particles` hypotheses and at most `max_iterations` Newton steps,
     /// for a sensor `model` that reads what `fov` lets it.
     pub fn new(model: SensorModel, fov: FieldOfView, mi_particles: usize, max_iterations: usize) -> Self {
-        let settings = BarrierSettings {
-            max_newton_iterations: max_iterations,
-            gap_tolerance: 1e-4,
-            mu: 10.0,
-            passing_classes: false,
-        };
+        Self::with_settings(model, fov, mi_particles, Self::settings_for(max_iterations))
+    }
+
+    /// The barrier method's settings of a planner capped at `max_iterations` Newton steps.
+    pub fn settings_for(max_iterations: usize) -> BarrierSettings {
+        BarrierSettings { max_newton_iterations: max_iterations, gap_tolerance: 1e-4, mu: 10.0, passing_classes: false }
+    }
+
+    /// [`InformationPlanner::new`] with the barrier method's `settings` given whole.
+    pub fn with_settings(model: SensorModel, fov: FieldOfView, mi_particles: usize, settings: BarrierSettings) -> Self {
         InformationPlanner { solver: BarrierSolver::new(settings), model, fov, mi_particles, warm: None }
     }
 
     /// Particles used for MI (a subsample chosen by the caller).
     pub fn mi_particles(&self) -> usize {
         self.mi_particles
+    }
+
+    /// The sensor it plans for.
+    pub fn model(&self) -> SensorModel {
+        self.model
+    }
+
+    /// What that sensor reads.
+    pub fn field_of_view(&self) -> FieldOfView {
+        self.fov
+    }
+
+    /// Its barrier method's settings (the Newton cap is `planner.max_iterations`).
+    pub fn settings(&self) -> BarrierSettings {
+        self.solver.settings
+    }
+
+    /// The start the next plan is offered: the last plan shifted by one step, if any.
+    pub fn warm_start(&self) -> Option<&[Vec2]> {
+        self.warm.as_deref()
+    }
+
+    /// Offers `warm` as the next plan's start (an instance taken out of a run).
+    pub fn set_warm_start(&mut self, warm: Option<Vec<Vec2>>) {
+        self.warm = warm;
     }
 
     /// Plans from `targets`: for each obstacle seen, equally weighted

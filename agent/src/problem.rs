@@ -2,7 +2,12 @@
 //! offline debugging, tuning and comparison with other NLP solvers, and what
 //! a run writes for the steps `output.mpc_steps` names (`DIR/mpc/step-N.json`),
 //! so a closed-loop step can be taken out and solved again, bit for bit.
+//! Likewise one observer's planning instance ([`PlanJson`]): the input of
+//! `swarm plan`, written for the steps `output.planner_steps` names
+//! (`DIR/planner/step-N-robot-K.json`).
 
+use crate::filter::State;
+use crate::info::InformationPlanner;
 use crate::mpc::{
     BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, OtherObstacle, PassingSide,
     SolveStatus, solve_multi_start,
@@ -10,6 +15,7 @@ use crate::mpc::{
 use serde::{Deserialize, Serialize};
 use swarm_common::config::{Mpc, RealRange, Tightening};
 use swarm_common::map::{Geometry, Shape};
+use swarm_common::sensor::{FieldOfView, SensorModel};
 use swarm_common::{Mat2, Vec2};
 
 /// The obstacle forecast at one horizon step.
@@ -282,20 +288,33 @@ impl ProblemJson {
         }
     }
 
-    /// Solves the instance.
-    pub fn solve(&self) -> SolutionJson {
-        let v = |a: [f64; 2]| Vec2::new(a[0], a[1]);
-        let prob = self.problem();
-        let defaults = BarrierSettings::default();
-        let solver = BarrierSolver::new(BarrierSettings {
+    /// `defaults` with the file's caps where it gives them.
+    fn settings(&self, defaults: BarrierSettings) -> BarrierSettings {
+        BarrierSettings {
             max_newton_iterations: self.max_newton_iterations.unwrap_or(defaults.max_newton_iterations),
             gap_tolerance: self.gap_tolerance.unwrap_or(defaults.gap_tolerance),
             ..defaults
-        });
-        let warm: Option<Vec<Vec2>> = self.warm_start.as_ref().map(|w| w.iter().map(|&a| v(a)).collect());
+        }
+    }
+
+    /// The warm start, if the file gives one.
+    fn warm(&self) -> Option<Vec<Vec2>> {
+        self.warm_start.as_ref().map(|w| w.iter().map(|&a| Vec2::from(a)).collect())
+    }
+
+    /// Solves the instance.
+    pub fn solve(&self) -> SolutionJson {
+        let prob = self.problem();
+        let solver = BarrierSolver::new(self.settings(BarrierSettings::default()));
+        let warm = self.warm();
         let started = std::time::Instant::now();
-        let sol = solve_multi_start(&solver, &prob, &GoalCost { goal: v(self.goal) }, warm.as_deref());
-        let solve_us = started.elapsed().as_secs_f64() * 1e6;
+        let sol = solve_multi_start(&solver, &prob, &GoalCost { goal: Vec2::from(self.goal) }, warm.as_deref());
+        SolutionJson::of(&sol, started.elapsed().as_secs_f64() * 1e6)
+    }
+}
+
+impl SolutionJson {
+    fn of(sol: &crate::mpc::MpcSolution, solve_us: f64) -> Self {
         SolutionJson {
             status: sol.status,
             controls: sol.controls.iter().map(|u| [u.x, u.y]).collect(),
@@ -306,6 +325,135 @@ impl ProblemJson {
             passing: sol.passing,
             solve_us,
         }
+    }
+}
+
+/// A peer's plan an observer plans jointly with: that robot's sensor and
+/// where it will measure at horizon steps k = 1.. (the last entry holds on).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PeerPlanJson {
+    /// The peer's sensor.
+    pub sensor: SensorModel,
+    /// Its planned positions from horizon step 1 on, m.
+    pub positions: Vec<[f64; 2]>,
+}
+
+/// Input of `swarm plan --problem FILE.json`: one observer's planning
+/// instance, as `output.planner_steps` writes it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanJson {
+    /// The constraints every plan keeps, with the observer's own position and
+    /// velocity; `goal` is unused (an observer seeks information), `warm_start` is
+    /// the planner's last plan shifted by a step, and the caps are the planner's.
+    pub problem: ProblemJson,
+    /// The observer's sensor.
+    pub sensor: SensorModel,
+    /// What that sensor reads (default: everything, unoccluded).
+    #[serde(default)]
+    pub field_of_view: FieldOfView,
+    /// For each obstacle seen, in the problem's order, the equally weighted
+    /// hypotheses of its state `[x, y, vx, vy]` (m, m/s) the information is estimated from.
+    pub hypotheses: Vec<Vec<[f64; 4]>>,
+    /// What each obstacle's information counts for (`planner.target_weighting = "risk"`; none: 1 each).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<Vec<f64>>,
+    /// The peers' plans (`planner.coordination = "joint"`; none: planned alone).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub peers: Vec<PeerPlanJson>,
+}
+
+/// Most hypotheses of one obstacle in a `swarm plan` file (the cost is O(M^2) per evaluation).
+const MAX_HYPOTHESES: usize = 10_000;
+
+impl PlanJson {
+    /// The instance `planner` solves when it plans from `prob` with `targets`, `weights` and `peers`.
+    pub fn of(
+        planner: &InformationPlanner,
+        prob: &MpcProblem,
+        targets: &[Vec<State>],
+        weights: Option<&[f64]>,
+        peers: &[(SensorModel, Vec<Vec2>)],
+    ) -> Self {
+        PlanJson {
+            problem: ProblemJson::of(prob, prob.position, planner.warm_start(), planner.settings()),
+            sensor: planner.model(),
+            field_of_view: planner.field_of_view(),
+            hypotheses: targets.to_vec(),
+            weights: weights.map(<[f64]>::to_vec),
+            peers: peers
+                .iter()
+                .map(|(sensor, ps)| PeerPlanJson {
+                    sensor: *sensor,
+                    positions: ps.iter().map(|p| [p.x, p.y]).collect(),
+                })
+                .collect(),
+        }
+    }
+
+    /// Checks sizes and ranges; each message names the field.
+    pub fn validate(&self) -> Result<(), Vec<String>> {
+        let mut errs: Vec<String> =
+            self.problem.validate().err().unwrap_or_default().into_iter().map(|e| format!("problem.{e}")).collect();
+        let mut sensor = |at: &str, s: &SensorModel| {
+            for (name, v) in [("sigma_d", s.sigma_d), ("sigma_b", s.sigma_b)] {
+                if !(v.is_finite() && v > 0.0) {
+                    errs.push(format!("{at}.{name} = {v}: expected a finite number > 0"));
+                }
+            }
+        };
+        sensor("sensor", &self.sensor);
+        for (i, p) in self.peers.iter().enumerate() {
+            sensor(&format!("peers[{i}].sensor"), &p.sensor);
+        }
+        let r = self.field_of_view.range_m;
+        if !(r.is_finite() && r >= 0.0) {
+            errs.push(format!("field_of_view.range_m = {r}: expected a finite number >= 0 (0: unlimited)"));
+        }
+        for (j, h) in self.hypotheses.iter().enumerate() {
+            if h.is_empty() || h.len() > MAX_HYPOTHESES {
+                errs.push(format!("hypotheses[{j}]: {} entries, expected 1..={MAX_HYPOTHESES}", h.len()));
+            }
+            if let Some(i) = h.iter().position(|s| !s.iter().all(|x| x.is_finite())) {
+                errs.push(format!("hypotheses[{j}][{i}] = {:?}: expected finite numbers", h[i]));
+            }
+        }
+        if let Some(w) = &self.weights {
+            if w.len() != self.hypotheses.len() {
+                errs.push(format!(
+                    "weights: {} entries, expected one per obstacle of hypotheses ({})",
+                    w.len(),
+                    self.hypotheses.len()
+                ));
+            }
+            if let Some((j, v)) = w.iter().enumerate().find(|(_, v)| !(v.is_finite() && **v >= 0.0)) {
+                errs.push(format!("weights[{j}] = {v}: expected a finite number >= 0"));
+            }
+        }
+        for (i, p) in self.peers.iter().enumerate() {
+            if p.positions.is_empty() || !p.positions.iter().flatten().all(|x| x.is_finite()) {
+                errs.push(format!("peers[{i}].positions: expected at least one position of finite numbers"));
+            }
+        }
+        if errs.is_empty() { Ok(()) } else { Err(errs) }
+    }
+
+    /// Solves the instance as the run's planner did: cost is minus the plan's summed
+    /// (weighted) mutual information, nats.
+    pub fn solve(&self) -> SolutionJson {
+        let prob = self.problem.problem();
+        let mi_particles = self.hypotheses.iter().map(Vec::len).max().unwrap_or(0);
+        let settings = self
+            .problem
+            .settings(InformationPlanner::settings_for(swarm_common::config::Planner::default().max_iterations));
+        let mut planner = InformationPlanner::with_settings(self.sensor, self.field_of_view, mi_particles, settings);
+        planner.set_warm_start(self.problem.warm());
+        let peers: Vec<(SensorModel, Vec<Vec2>)> =
+            self.peers.iter().map(|p| (p.sensor, p.positions.iter().map(|&q| Vec2::from(q)).collect())).collect();
+        let started = std::time::Instant::now();
+        let sol = planner.plan(&prob, &self.hypotheses, self.weights.as_deref(), &peers);
+        SolutionJson::of(&sol, started.elapsed().as_secs_f64() * 1e6)
     }
 }
 

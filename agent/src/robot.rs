@@ -3,7 +3,7 @@
 use crate::filter::{Estimate, ParticleFilter, Reading};
 use crate::info::InformationPlanner;
 use crate::mpc::{BarrierSettings, Margin, MpcProblem, MpcSolution, ObstaclePrediction, OtherObstacle, RobustMpc};
-use crate::problem::ProblemJson;
+use crate::problem::{PlanJson, ProblemJson};
 use swarm_common::Vec2;
 use swarm_common::config::{Coordination, LateFusion, Scenario, StepSelection, TargetWeighting};
 use swarm_common::messages::{
@@ -52,6 +52,9 @@ pub struct Robot {
     /// Steps whose MPC instance is recorded (main robot only).
     mpc_steps: StepSelection,
     mpc_instances: Vec<(u64, ProblemJson)>,
+    /// Steps whose planning instance is recorded (observers only).
+    planner_steps: StepSelection,
+    planner_instances: Vec<(u64, PlanJson)>,
     planner_settings: swarm_common::config::Planner,
     /// The newest plan delivered from each peer (joint information planning).
     peer_plans: Vec<Plan>,
@@ -121,6 +124,12 @@ impl Robot {
             snapshots: Vec::new(),
             mpc_steps: if id == MAIN_ROBOT { scenario.output.mpc_steps.clone() } else { StepSelection::default() },
             mpc_instances: Vec::new(),
+            planner_steps: if id == MAIN_ROBOT {
+                StepSelection::default()
+            } else {
+                scenario.output.planner_steps.clone()
+            },
+            planner_instances: Vec::new(),
             planner_settings: scenario.planner.clone(),
             peer_plans: Vec::new(),
         }
@@ -130,6 +139,12 @@ impl Robot {
     /// `swarm mpc` input that reproduces that step's control.
     pub fn mpc_instances(&self) -> &[(u64, ProblemJson)] {
         &self.mpc_instances
+    }
+
+    /// The planning instances recorded so far (`output.planner_steps`, an
+    /// observer): step and the `swarm plan` input that reproduces that step's control.
+    pub fn planner_instances(&self) -> &[(u64, PlanJson)] {
+        &self.planner_instances
     }
 
     /// `particles.csv` (step, px, py) of the particle snapshots taken so far, if any.
@@ -301,6 +316,9 @@ impl Robot {
                         Some((model, ps.iter().map(|x| Vec2::new(x[0], x[1])).collect()))
                     })
                     .collect();
+                if self.planner_steps.contains(now) {
+                    self.planner_instances.push((now, PlanJson::of(p, &prob, &hyp, weights.as_deref(), &peers)));
+                }
                 p.plan(&prob, &hyp, weights.as_deref(), &peers)
             }
         };

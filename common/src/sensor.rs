@@ -41,7 +41,8 @@ impl SensorKind {
 }
 
 /// A sensor model with its noise parameters.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SensorModel {
     /// What is measured.
     pub kind: SensorKind,
@@ -52,7 +53,8 @@ pub struct SensorModel {
 }
 
 /// Which obstacles a sensor reads at all, wherever its noise model applies.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct FieldOfView {
     /// Farthest obstacle read, m (0: unlimited).
     pub range_m: f64,

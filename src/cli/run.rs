@@ -135,13 +135,37 @@ pub struct MpcArgs {
 
 /// `swarm mpc`: solves one main-robot MPC instance and prints the solution as JSON.
 pub fn mpc(a: MpcArgs) -> anyhow::Result<()> {
-    let problem = a.problem;
-    let text = std::fs::read_to_string(&problem)
-        .map_err(|e| InvalidInput(format!("cannot read {}: {e}", problem.display())))?;
-    let p: swarm_agent::problem::ProblemJson =
-        serde_json::from_str(&text).map_err(|e| InvalidInput(format!("{}: {e}", problem.display())))?;
-    p.validate().map_err(|errs| InvalidInput(format!("{}:\n  {}", problem.display(), errs.join("\n  "))))?;
+    let p = read_instance(&a.problem, swarm_agent::problem::ProblemJson::validate)?;
     println!("{}", serde_json::to_string(&p.solve()).context("encoding the solution")?);
+    Ok(())
+}
+
+/// The instance in `path`, parsed and checked by `validate`; any fault is bad input naming the file.
+fn read_instance<T: serde::de::DeserializeOwned>(
+    path: &std::path::Path,
+    validate: fn(&T) -> Result<(), Vec<String>>,
+) -> anyhow::Result<T> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| InvalidInput(format!("cannot read {}: {e}", path.display())))?;
+    let p: T = serde_json::from_str(&text).map_err(|e| InvalidInput(format!("{}: {e}", path.display())))?;
+    validate(&p).map_err(|errs| InvalidInput(format!("{}:\n  {}", path.display(), errs.join("\n  "))))?;
+    Ok(p)
+}
+
+/// The arguments of `swarm plan`.
+#[derive(clap::Args)]
+pub struct PlanArgs {
+    /// Problem file: {"problem": a `swarm mpc` problem (its goal unused), "sensor", "field_of_view"?,
+    /// "hypotheses": [[[x, y, vx, vy]...] per obstacle], "weights"?, "peers"?}, as
+    /// DIR/planner/step-N-robot-K.json of a run with `output.planner_steps`.
+    #[arg(long)]
+    problem: PathBuf,
+}
+
+/// `swarm plan`: solves one observer's planning instance and prints the plan as JSON.
+pub fn plan(a: PlanArgs) -> anyhow::Result<()> {
+    let p = read_instance(&a.problem, swarm_agent::problem::PlanJson::validate)?;
+    println!("{}", serde_json::to_string(&p.solve()).context("encoding the plan")?);
     Ok(())
 }
 

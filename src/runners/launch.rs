@@ -346,7 +346,14 @@ pub fn world_process(
     let r = swarm_runtime::world_loop::run_reporting(s, &mut ports, trajectory.writer(), &mut on_step);
     let mut summary = r.summary;
     summary.wall_s = started.elapsed().as_secs_f64();
-    let outcome = Outcome { summary, particles: None, mpc_instances: Vec::new(), plans: None, estimates: r.estimates };
+    let outcome = Outcome {
+        summary,
+        particles: None,
+        mpc_instances: Vec::new(),
+        planner_instances: Vec::new(),
+        plans: None,
+        estimates: r.estimates,
+    };
     crate::write_outputs(out, s, &outcome, trajectory)?;
     match r.error {
         Some(e) => {

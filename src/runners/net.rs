@@ -91,6 +91,7 @@ pub fn run_world(
             summary: run.summary,
             particles: None,
             mpc_instances: Vec::new(),
+            planner_instances: Vec::new(),
             plans: None,
             estimates: run.estimates,
         }
@@ -271,5 +272,5 @@ pub fn run_local(s: &Scenario, dir: &Path, auth: bool) -> anyhow::Result<Outcome
     let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();
     let plans = std::fs::read_to_string(dir.join("plans.csv")).ok();
     let estimates = std::fs::read_to_string(dir.join("estimates.csv")).ok();
-    Ok(Outcome { summary, particles, mpc_instances: Vec::new(), plans, estimates })
+    Ok(Outcome { summary, particles, mpc_instances: Vec::new(), planner_instances: Vec::new(), plans, estimates })
 }

@@ -9,7 +9,7 @@
 use crate::runners::sim::Outcome;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use swarm_agent::problem::ProblemJson;
+use swarm_agent::problem::{PlanJson, ProblemJson};
 use swarm_common::config::Scenario;
 use swarm_common::messages::{LinkCounters, MAIN_ROBOT};
 use swarm_runtime::robot_loop::Finished;
@@ -29,6 +29,9 @@ pub struct RobotReport {
     pub particles: Option<String>,
     /// Its recorded MPC instances (the main robot, `output.mpc_steps`): (step, `swarm mpc` input).
     pub mpc: Vec<(u64, ProblemJson)>,
+    /// Its recorded planning instances (an observer, `output.planner_steps`): (step, `swarm plan` input).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub planner: Vec<(u64, PlanJson)>,
     /// Messages it dropped as not from the world (Zenoh), by key and reason.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub rejected_messages: BTreeMap<String, BTreeMap<String, u64>>,
@@ -43,6 +46,7 @@ impl RobotReport {
             plans: plan_rows(&done.plans),
             particles: done.robot.particles_csv(),
             mpc: done.robot.mpc_instances().to_vec(),
+            planner: done.robot.planner_instances().to_vec(),
             rejected_messages: BTreeMap::new(),
         }
     }
@@ -63,7 +67,11 @@ pub fn outcome(s: &Scenario, mut summary: Summary, mut reports: Vec<RobotReport>
     let links: Vec<(u32, Vec<LinkCounters>)> = reports.iter().map(|r| (r.robot, r.links.clone())).collect();
     summary.comm = CommSummary::from_reports(&links);
     let plans = s.output.replay.then(|| merge_plan_rows(&reports.iter().map(|r| r.plans.clone()).collect::<Vec<_>>()));
+    let planner_instances = reports
+        .iter_mut()
+        .flat_map(|r| std::mem::take(&mut r.planner).into_iter().map(|(k, p)| (r.robot, k, p)))
+        .collect();
     let main = reports.into_iter().find(|r| r.robot == MAIN_ROBOT);
     let (particles, mpc_instances) = main.map_or((None, Vec::new()), |m| (m.particles, m.mpc));
-    Outcome { summary, particles, mpc_instances, plans, estimates: None }
+    Outcome { summary, particles, mpc_instances, planner_instances, plans, estimates: None }
 }

@@ -22,6 +22,9 @@ pub struct Outcome {
     pub particles: Option<String>,
     /// The main robot's MPC instances of `output.mpc_steps`, for `mpc/step-N.json`.
     pub mpc_instances: Vec<(u64, swarm_agent::problem::ProblemJson)>,
+    /// The observers' planning instances of `output.planner_steps` (robot, step, instance),
+    /// for `planner/step-N-robot-K.json`.
+    pub planner_instances: Vec<(u32, u64, swarm_agent::problem::PlanJson)>,
     /// `plans.csv` contents, when the scenario records plans (`output.replay`).
     pub plans: Option<String>,
     /// `estimates.csv` contents (runs with several obstacles).

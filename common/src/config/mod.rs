@@ -419,13 +419,16 @@ impl Scenario {
                 ));
             }
         }
-        if let StepSelection::Steps(steps) = &self.output.mpc_steps {
-            for (i, &s) in steps.iter().enumerate() {
-                if s >= self.max_steps {
-                    c.0.push(format!(
-                        "output.mpc_steps[{i}] = {s}: expected a step below max_steps = {}",
-                        self.max_steps
-                    ));
+        for (name, selection) in [("mpc_steps", &self.output.mpc_steps), ("planner_steps", &self.output.planner_steps)]
+        {
+            if let StepSelection::Steps(steps) = selection {
+                for (i, &s) in steps.iter().enumerate() {
+                    if s >= self.max_steps {
+                        c.0.push(format!(
+                            "output.{name}[{i}] = {s}: expected a step below max_steps = {}",
+                            self.max_steps
+                        ));
+                    }
                 }
             }
         }

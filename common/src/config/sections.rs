@@ -20,6 +20,11 @@ pub struct Output {
     /// (the exact `swarm mpc` input, warm start included): a list, or `"all"`.
     #[serde(skip_serializing_if = "StepSelection::is_empty")]
     pub mpc_steps: StepSelection,
+    /// Steps whose observers' planning instances are written to
+    /// `planner/step-N-robot-K.json` (the exact `swarm plan` input, warm start
+    /// included): a list, or `"all"`.
+    #[serde(skip_serializing_if = "StepSelection::is_empty")]
+    pub planner_steps: StepSelection,
     /// What tells this run apart in figure legends and page titles, e.g.
     /// `comm.drop_probability=0.3`. `swarm run --set` and sweep grid points fill it in with
     /// their overrides when it is empty; it changes nothing else.
@@ -34,6 +39,7 @@ impl Default for Output {
             mcap: false,
             particle_steps: Vec::new(),
             mpc_steps: StepSelection::default(),
+            planner_steps: StepSelection::default(),
             label: String::new(),
         }
     }
