@@ -306,8 +306,11 @@ impl<'a> InformationCost<'a> {
 
     /// The summed MI at step k and position p, with the gradient when `GRAD`.
     /// Summed from the first target on (not from zero), so one obstacle gives
-    /// its own MI's bits.
-    fn mi<const GRAD: bool>(&self, k: usize, p: Vec2) -> (f64, Option<Vec2>) {
+    /// its own MI's bits. With `AHEAD`, a term not yet known is evaluated with
+    /// its gradient even when only the value is asked for: the line search asks
+    /// for values at the point the next Newton step then wants the gradient of
+    /// (and the value is the same bits either way).
+    fn mi<const GRAD: bool, const AHEAD: bool>(&self, k: usize, p: Vec2) -> (f64, Option<Vec2>) {
         let mut targets = self.targets.borrow_mut();
         let scratch = &mut self.scratch.borrow_mut();
         let mut total: Option<(f64, Option<Vec2>)> = None;
@@ -316,16 +319,19 @@ impl<'a> InformationCost<'a> {
                 Some(hit) => (hit.value, hit.gradient),
                 None => {
                     let (ps, peers) = (&t.positions[k - 1], t.peers[k - 1].as_deref());
-                    let (value, g) = if self.fov.unlimited() && (!self.fov.occlusion || self.map.is_empty()) {
-                        mi_estimate::<GRAD>(self.model, p, ps, peers, scratch)
-                    } else {
-                        mi_in_view::<GRAD>(self.model, &self.fov, self.map, p, ps, peers, scratch)
+                    let open = self.fov.unlimited() && (!self.fov.occlusion || self.map.is_empty());
+                    let (value, g) = match (open, GRAD || AHEAD) {
+                        (true, true) => mi_estimate::<true>(self.model, p, ps, peers, scratch),
+                        (true, false) => mi_estimate::<false>(self.model, p, ps, peers, scratch),
+                        (false, true) => mi_in_view::<true>(self.model, &self.fov, self.map, p, ps, peers, scratch),
+                        (false, false) => mi_in_view::<false>(self.model, &self.fov, self.map, p, ps, peers, scratch),
                     };
-                    let gradient = GRAD.then_some(g);
+                    let gradient = (GRAD || AHEAD).then_some(g);
                     t.memo[k - 1] = Some(Memo { at: [p.x.to_bits(), p.y.to_bits()], value, gradient });
                     (value, gradient)
                 }
             };
+            let term = (term.0, term.1.filter(|_| GRAD));
             let term = match t.weight {
                 Some(w) => (w * term.0, term.1.map(|g| g * w)),
                 None => term,
@@ -339,12 +345,20 @@ impl<'a> InformationCost<'a> {
     }
 }
 
+impl InformationCost<'_> {
+    /// [`StageCost::value`] without the gradient ahead: for ranking the starts, most of
+    /// which are never stepped from.
+    fn value_alone(&self, k: usize, p: Vec2) -> f64 {
+        -self.mi::<false, false>(k, p).0
+    }
+}
+
 impl StageCost for InformationCost<'_> {
     fn value(&self, k: usize, p: Vec2) -> f64 {
-        -self.mi::<false>(k, p).0
+        -self.mi::<false, true>(k, p).0
     }
     fn gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
-        let g = self.mi::<true>(k, p).1.unwrap_or_else(Vec2::zeros);
+        let g = self.mi::<true, true>(k, p).1.unwrap_or_else(Vec2::zeros);
         // The MI Hessian is indefinite; a proximal term scaled to the gradient
         // makes one Newton step move a planned position about MI_STEP_LENGTH.
         let curvature = (g.norm() / MI_STEP_LENGTH).max(1e-9);
@@ -471,7 +485,7 @@ impl InformationPlanner {
                 let (ps, _) = prob.rollout(u);
                 let f: f64 = (1..=ps.len())
                     .filter(|&k| k % RANK_STRIDE == 0 || k == ps.len())
-                    .map(|k| cost.value(k, ps[k - 1]))
+                    .map(|k| cost.value_alone(k, ps[k - 1]))
                     .sum();
                 (f, u)
             })

@@ -160,12 +160,19 @@ pub struct PlanArgs {
     /// DIR/planner/step-N-robot-K.json of a run with `output.planner_steps`.
     #[arg(long)]
     problem: PathBuf,
+    /// Solve it this many times (the same plan each time) and report the median `solve_us`.
+    #[arg(long, default_value_t = 1, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=10_000))]
+    repeats: usize,
 }
 
 /// `swarm plan`: solves one observer's planning instance and prints the plan as JSON.
 pub fn plan(a: PlanArgs) -> anyhow::Result<()> {
     let p = read_instance(&a.problem, swarm_agent::problem::PlanJson::validate)?;
-    println!("{}", serde_json::to_string(&p.solve()).context("encoding the plan")?);
+    let mut sol = p.solve();
+    let mut times: Vec<f64> = std::iter::once(sol.solve_us).chain((1..a.repeats).map(|_| p.solve().solve_us)).collect();
+    times.sort_by(f64::total_cmp);
+    sol.solve_us = times[times.len() / 2];
+    println!("{}", serde_json::to_string(&sol).context("encoding the plan")?);
     Ok(())
 }
 
