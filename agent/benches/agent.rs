@@ -179,6 +179,20 @@ fn observer_plan(b: Bencher) {
     b.bench_local(|| divan::black_box(planner.plan(&prob, std::slice::from_ref(&hyp), None, &[])));
 }
 
+/// [`observer_plan`] on one instance every time: the planner as it stands after a first plan
+/// (its warm start that plan shifted), cloned for each solve. The one above plans again from
+/// its own last plan each time, so what it measures drifts with the plans it makes.
+#[divan::bench]
+fn observer_plan_fixed(b: Bencher) {
+    let mut f = ParticleFilter::new(filter_settings(2000), 10, stream(0, Purpose::Filter, 1));
+    f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
+    let hyp = f.subsample(20);
+    let prob = MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), ..case4_problem() };
+    let mut planner = InformationPlanner::new(MODEL, Default::default(), 20, 15);
+    planner.plan(&prob, std::slice::from_ref(&hyp), None, &[]);
+    b.bench_local(|| divan::black_box(planner.clone().plan(&prob, std::slice::from_ref(&hyp), None, &[])));
+}
+
 /// `n` obstacles: case 4's crossing one, and the others spread along and beside the main
 /// robot's path (every 25 m, alternately 30 m above and below it, crossing towards it).
 fn crowd(n: usize, ahead: usize) -> (Vec<ObstaclePrediction>, Vec<OtherObstacle>) {

@@ -17,6 +17,7 @@ use crate::filter::State;
 use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageCost, solve_multi_start};
 use std::cell::RefCell;
 use swarm_common::map::Geometry;
+use swarm_common::math::exp_nonpositive;
 use swarm_common::motion::ObstacleModel;
 use swarm_common::sensor::{FieldOfView, SensorKind, SensorModel, Sight};
 use swarm_common::{Mat2, Vec2};
@@ -76,10 +77,13 @@ struct Scratch {
     los_y: Vec<f64>,
     range: Vec<f64>,
     inv_range: Vec<f64>,
-    /// One row's pair log-densities and their gradients.
+    /// One row's pair log-densities, their exponentials and their gradients.
     l: Vec<f64>,
+    e: Vec<f64>,
     gx: Vec<f64>,
     gy: Vec<f64>,
+    /// A row of zeros: the peers' log-densities when planning alone.
+    zeros: Vec<f64>,
     /// Which hypotheses the map hides from the sensor.
     hidden: Vec<bool>,
 }
@@ -99,7 +103,7 @@ impl Scratch {
             self.range.push(s.range);
             self.inv_range.push(s.inv_range);
         }
-        for v in [&mut self.l, &mut self.gx, &mut self.gy] {
+        for v in [&mut self.zeros, &mut self.l, &mut self.e, &mut self.gx, &mut self.gy] {
             v.clear();
             v.resize(m, 0.0);
         }
@@ -108,8 +112,10 @@ impl Scratch {
 
 /// The zeroth-order MI estimate and (with `GRAD`) its gradient. The pair
 /// terms are [`SensorModel::pair_log_density_with`]'s, written out over
-/// arrays (the same operations, so the gradient has the same bits; a test
-/// checks it, and the value to 1e-14).
+/// arrays so each row's loop vectorises (a test checks both against the pair
+/// terms to 1e-13). Every pair term is at most 0 and a hypothesis' own is 0
+/// (the noise's quadratic form is positive semidefinite), so each row's sum
+/// of exponentials is at least 1 without the usual shift by its largest term.
 fn mi_estimate<const GRAD: bool>(
     model: &SensorModel,
     sensor: Vec2,
@@ -120,26 +126,26 @@ fn mi_estimate<const GRAD: bool>(
     let m = positions.len();
     let w = 1.0 / m as f64;
     scratch.load(sensor, positions);
-    let Scratch { xs, ys, los_x, los_y, range, inv_range, l, gx, gy, .. } = scratch;
+    let Scratch { xs, ys, los_x, los_y, range, inv_range, zeros, l, e, gx, gy, .. } = scratch;
     let along_excess = 1.0 / (model.sigma_d * model.sigma_d) - 1.0 / (model.sigma_b * model.sigma_b);
-    let range_var = model.sigma_d * model.sigma_d;
-    let across_var = model.sigma_b * model.sigma_b;
-    // MI = -w sum_a (ln(w sum_a) + max_a): the logarithm of the sums' product (each sum is in
-    // [1, M], so a running product is safe until it passes 1e250), one ln per evaluation, not M.
-    let (mut ln_sums, mut product, mut maxima) = (0.0, 1.0, 0.0);
+    let inv_range_var = 1.0 / (model.sigma_d * model.sigma_d);
+    let inv_across_var = 1.0 / (model.sigma_b * model.sigma_b);
+    // MI = -w sum_a ln(w sum_a): the logarithm of the sums' product (each sum is in [1, M], so a
+    // running product is safe until it passes 1e250), one ln per evaluation, not M.
+    let (mut ln_sums, mut product) = (0.0, 1.0);
     let mut grad = Vec2::zeros();
     for a in 0..m {
-        let row = a * m..(a + 1) * m;
+        let peer_row = peers.map_or(&zeros[..], |p| &p[a * m..(a + 1) * m]);
         match model.kind {
             SensorKind::Position => {
                 let (xa, ya) = (xs[a], ys[a]);
-                let pairs = l.iter_mut().zip(gx.iter_mut()).zip(gy.iter_mut());
+                let pairs = l.iter_mut().zip(gx.iter_mut()).zip(gy.iter_mut()).zip(peer_row);
                 let geometry = xs.iter().zip(ys.iter()).zip(los_x.iter()).zip(los_y.iter()).zip(inv_range.iter());
-                for (((lb, gxb), gyb), ((((&xb, &yb), &ex), &ey), &inv)) in pairs.zip(geometry) {
+                for ((((lb, gxb), gyb), &pb), ((((&xb, &yb), &ex), &ey), &inv)) in pairs.zip(geometry) {
                     let (rx, ry) = (xa - xb, ya - yb);
                     let along = ex * rx + ey * ry;
-                    let spread = (rx * rx + ry * ry) / across_var;
-                    *lb = -0.5 * (spread + along_excess * along * along);
+                    let spread = (rx * rx + ry * ry) * inv_across_var;
+                    *lb = -0.5 * (spread + along_excess * along * along) + pb;
                     if GRAD {
                         let f = along_excess * along * inv;
                         *gxb = (rx - ex * along) * f;
@@ -149,49 +155,66 @@ fn mi_estimate<const GRAD: bool>(
             }
             SensorKind::Range => {
                 let (ra, exa, eya) = (range[a], los_x[a], los_y[a]);
-                let pairs = l.iter_mut().zip(gx.iter_mut()).zip(gy.iter_mut());
-                for (((lb, gxb), gyb), ((&rb, &ex), &ey)) in pairs.zip(range.iter().zip(los_x.iter()).zip(los_y.iter()))
+                let pairs = l.iter_mut().zip(gx.iter_mut()).zip(gy.iter_mut()).zip(peer_row);
+                for ((((lb, gxb), gyb), &pb), ((&rb, &ex), &ey)) in
+                    pairs.zip(range.iter().zip(los_x.iter()).zip(los_y.iter()))
                 {
                     let r = ra - rb;
-                    *lb = -0.5 * r * r / range_var;
+                    *lb = -0.5 * r * r * inv_range_var + pb;
                     if GRAD {
-                        let f = -(ra - rb) / range_var;
+                        let f = -r * inv_range_var;
                         *gxb = (ex - exa) * f;
                         *gyb = (ey - eya) * f;
                     }
                 }
             }
         }
-        if let Some(p) = peers {
-            l.iter_mut().zip(&p[row]).for_each(|(lb, pb)| *lb += pb);
+        // The exponentials in a loop of their own (with the pair terms, the loop ran out of
+        // registers). Terms below e^-40 cannot change a sum of at least 1 in f64.
+        for (eb, &lb) in e.iter_mut().zip(l.iter()) {
+            *eb = if lb > -40.0 { exp_nonpositive(lb) } else { 0.0 };
         }
-        let max = l.iter().fold(f64::NEG_INFINITY, |m, &x| m.max(x));
-        // log-sum-exp over b, and the softmax-weighted gradient.
-        let mut sum = 0.0;
-        let mut g = Vec2::zeros();
-        for ((&lb, &gxb), &gyb) in l.iter().zip(gx.iter()).zip(gy.iter()) {
-            // Terms below e^-40 of the largest cannot change the sum in f64.
-            if lb - max > -40.0 {
-                let e = (lb - max).exp();
-                sum += e;
-                if GRAD {
-                    g.x += gxb * e;
-                    g.y += gyb * e;
-                }
-            }
-        }
+        // The sum over b, and the softmax-weighted gradient.
+        let (sum, g) = weighted_sums::<GRAD>(e, gx, gy);
         product *= sum;
         if product > 1e250 {
             ln_sums += product.ln();
             product = 1.0;
         }
-        maxima += max;
         if GRAD {
             grad -= g * (w / sum);
         }
     }
-    let mi = -w * (ln_sums + product.ln() + maxima) - w.ln();
+    let mi = -w * (ln_sums + product.ln()) - w.ln();
     (mi, grad)
+}
+
+/// `sum_b e_b` and (with `GRAD`) `sum_b e_b (gx_b, gy_b)`, in four running sums each so the
+/// additions overlap (and vectorise) instead of waiting on one another; the same order always.
+#[inline(always)]
+fn weighted_sums<const GRAD: bool>(e: &[f64], gx: &[f64], gy: &[f64]) -> (f64, Vec2) {
+    const LANES: usize = 4;
+    let (mut s, mut sx, mut sy) = ([0.0; LANES], [0.0; LANES], [0.0; LANES]);
+    let chunks = e.chunks_exact(LANES).zip(gx.chunks_exact(LANES)).zip(gy.chunks_exact(LANES));
+    for ((ec, xc), yc) in chunks {
+        for i in 0..LANES {
+            s[i] += ec[i];
+            if GRAD {
+                sx[i] += xc[i] * ec[i];
+                sy[i] += yc[i] * ec[i];
+            }
+        }
+    }
+    let tail = e.len() - e.len() % LANES;
+    for b in tail..e.len() {
+        s[0] += e[b];
+        if GRAD {
+            sx[0] += gx[b] * e[b];
+            sy[0] += gy[b] * e[b];
+        }
+    }
+    let total = |v: [f64; LANES]| (v[0] + v[1]) + (v[2] + v[3]);
+    (total(s), if GRAD { Vec2::new(total(sx), total(sy)) } else { Vec2::zeros() })
 }
 
 /// The MI of a reading that comes only when the obstacle is in view, as the
@@ -598,7 +621,7 @@ mod tests {
             let max = ls.iter().fold(f64::NEG_INFINITY, |m, l| m.max(l.0));
             let (mut sum, mut g) = (0.0, Vec2::zeros());
             for (l, gl) in ls.into_iter().filter(|(l, _)| l - max > -40.0) {
-                let e = (l - max).exp();
+                let e = exp_nonpositive(l - max);
                 sum += e;
                 g += gl * e;
             }
@@ -609,7 +632,7 @@ mod tests {
     }
 
     #[test]
-    fn the_array_kernel_gives_the_pair_terms_gradient_bit_for_bit() {
+    fn the_array_kernel_gives_the_pair_terms_estimate_and_gradient() {
         let cloud = cloud_elongated_along_y();
         for kind in [SensorKind::Position, SensorKind::Range] {
             let model = SensorModel { kind, sigma_d: 1.0, sigma_b: 10.0 };
@@ -618,13 +641,11 @@ mod tests {
                 for peers in [None, Some(peer.as_slice())] {
                     let (mi, g) = mutual_information_with(&model, sensor, &cloud, peers);
                     let (want, want_g) = mi_reference(&model, sensor, &cloud, peers);
-                    // The value sums the logarithms in another way (one ln of a product).
-                    assert!((mi - want).abs() < 1e-14 * want.abs().max(1.0), "{kind:?} at {sensor}: {mi} vs {want}");
-                    assert_eq!(
-                        (g.x.to_bits(), g.y.to_bits()),
-                        (want_g.x.to_bits(), want_g.y.to_bits()),
-                        "{kind:?} at {sensor}"
-                    );
+                    // The kernel sums in another order (one ln of a product; four running sums) and
+                    // multiplies by reciprocals: the same estimate to rounding.
+                    assert!((mi - want).abs() < 1e-13 * want.abs().max(1.0), "{kind:?} at {sensor}: {mi} vs {want}");
+                    let scale = want_g.norm().max(1e-3);
+                    assert!((g - want_g).norm() < 1e-13 * scale, "{kind:?} at {sensor}: {g} vs {want_g}");
                 }
             }
         }

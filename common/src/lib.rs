@@ -8,6 +8,7 @@
 pub mod comm;
 pub mod config;
 pub mod map;
+pub mod math;
 pub mod messages;
 pub mod motion;
 pub mod rng;
