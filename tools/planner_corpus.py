@@ -75,7 +75,7 @@ def compare(args):
             diffs.append(b - a)
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"instances: {len(files)} ({len(ratios)} with information in the base plan, {same} planned to the same bits)")
-    print(f"information new / base: median {statistics.median(ratios):.6f}, least {worst[0]:.6f} ({worst[1]}),"
+    print(f"information new / base: median {statistics.median(ratios):.9f}, least {worst[0]:.9f} ({worst[1]}),"
           f" below 0.98: {sum(r < 0.98 for r in ratios)}, below 0.999: {sum(r < 0.999 for r in ratios)}")
     if diffs:
         print(f"plans without base information: {len(diffs)}, least difference {min(diffs):.3g} nats")
