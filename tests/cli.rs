@@ -906,6 +906,26 @@ fn scale_measures_each_size_in_both_modes() {
     let o = swarm().args(["scale", "--robots", "0,129", "--out"]).arg(d.join("bad")).output().unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr_of(&o).contains("1..=128"), "{}", stderr_of(&o));
+    // Over obstacle counts: the last column counts them, the table has the ratios to one.
+    let out = d.join("obstacles");
+    let o = swarm()
+        .args(["scale", "--obstacles", "1,3", "--robots", "2", "--set", "max_steps=3", "--set", "filter.particles=200"])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let csv = std::fs::read_to_string(out.join("scale.csv")).unwrap();
+    let counts: Vec<(&str, &str)> =
+        csv.lines().skip(1).map(|r| (r.split(',').next().unwrap(), r.rsplit(',').next().unwrap())).collect();
+    assert_eq!(counts, [("2", "1"), ("2", "1"), ("2", "3"), ("2", "3")], "{csv}");
+    let md = std::fs::read_to_string(out.join("scale.md")).unwrap();
+    assert!(md.contains("against the fewest obstacles") && md.contains("| 1.00 / 1.00 / 1.00 |"), "{md}");
+    for bad in ["0", "33"] {
+        let o = swarm().args(["scale", "--obstacles", bad, "--out"]).arg(d.join("bad")).output().unwrap();
+        assert_eq!(o.status.code(), Some(2));
+        assert!(stderr_of(&o).contains(&format!("--obstacles {bad}: expected counts in 1..=32")), "{}", stderr_of(&o));
+    }
 }
 
 /// The main robot's applied control (ux, uy) and MPC status at `step`, from `trajectory.csv`.

@@ -323,9 +323,14 @@ fn comm_grid(
 /// The arguments of `swarm scale`.
 #[derive(clap::Args)]
 pub struct ScaleArgs {
-    /// Swarm sizes (robots, main robot included), comma-separated, each 1..=128.
-    #[arg(long, default_value = "1,4,8,16,32,64,128", value_delimiter = ',')]
+    /// Swarm sizes (robots, main robot included), comma-separated, each 1..=128
+    /// (default 1,4,8,16,32,64,128; with --obstacles, 7: plaza's swarm).
+    #[arg(long, value_delimiter = ',')]
     robots: Vec<usize>,
+    /// Instead of a series over swarm sizes, one over moving obstacles: each count, 1..=32,
+    /// crossing the main robot's way in turn (1: case 4's own), at each --robots size.
+    #[arg(long, value_delimiter = ',')]
+    obstacles: Vec<usize>,
     /// Override a scenario field of the base (case 4), e.g. `--set max_steps=20` (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
@@ -343,17 +348,27 @@ pub fn scale(a: ScaleArgs) -> anyhow::Result<()> {
     if let Some(n) = a.robots.iter().find(|&&n| n == 0 || n > MAX_ROBOTS) {
         return Err(InvalidInput(format!("--robots {n}: expected sizes in 1..={MAX_ROBOTS}")).into());
     }
+    use swarm_common::messages::MAX_OBSTACLES;
+    if let Some(k) = a.obstacles.iter().find(|&&k| k == 0 || k > MAX_OBSTACLES) {
+        return Err(InvalidInput(format!("--obstacles {k}: expected counts in 1..={MAX_OBSTACLES}")).into());
+    }
+    let robots = match (a.robots.is_empty(), a.obstacles.is_empty()) {
+        (false, _) => a.robots,
+        (true, true) => vec![1, 4, 8, 16, 32, 64, 128],
+        (true, false) => vec![7],
+    };
     let out = a.out;
     output_dir("--out", &out)?;
     let base = super::scenario(None, &a.sets)?;
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let modes = &scale::MODES[..if a.zenoh { 3 } else { 2 }];
-    let points = scale::run(&base, &a.robots, &out, modes)?;
+    let points = scale::run(&base, &robots, &a.obstacles, &out, modes)?;
     let md = scale::table(&points);
     std::fs::write(out.join("scale.csv"), scale::csv(&points)).context("writing scale.csv")?;
     std::fs::write(out.join("scale.md"), &md).context("writing scale.md")?;
     let series = scale::series(&points);
-    crate::views::plot::write_scale_figure(&series, &out.join("scale.svg")).context("drawing scale.svg")?;
+    crate::views::plot::write_scale_figure(&series, scale::size_axis(&points), &out.join("scale.svg"))
+        .context("drawing scale.svg")?;
     print!("{md}");
     Ok(())
 }

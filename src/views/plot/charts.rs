@@ -114,13 +114,17 @@ pub fn interval_svg(title: &str, x_desc: &str, series: &[IntervalSeries]) -> Res
     Ok(svg)
 }
 
-/// One mode's line of the scale figure: its name, (robots, median step us) and fitted exponent.
+/// One mode's line of the scale figure: its name, (size, median step us) and fitted exponent.
 pub type ScaleSeries<'a> = (&'a str, Vec<(usize, f64)>, Option<f64>);
 
-/// The scale figure: median step wall time against robots, both on log scales
-/// (log2 of the robots, log10 of the time in ms), one line per mode, the fitted
-/// growth exponent in the legend.
-pub fn write_scale_figure(series: &[ScaleSeries<'_>], path: &Path) -> Result<()> {
+/// The scale figure: median step wall time against the size (`axis`: `robots` or
+/// `obstacles`), both on log scales (log2 of the size, log10 of the time in ms), one line per
+/// mode, the fitted growth exponent in the legend.
+pub fn write_scale_figure(series: &[ScaleSeries<'_>], axis: &str, path: &Path) -> Result<()> {
+    let (title, x_desc, power) = match axis {
+        "obstacles" => ("Step wall time against moving obstacles", "log2 obstacles", "K"),
+        _ => ("Step wall time against swarm size", "log2 robots", "N"),
+    };
     register_font()?;
     let lines = series
         .iter()
@@ -128,7 +132,7 @@ pub fn write_scale_figure(series: &[ScaleSeries<'_>], path: &Path) -> Result<()>
         .map(|(i, (mode, pts, exponent))| {
             let points = pts.iter().map(|(n, us)| ((*n as f64).log2(), (us / 1000.0).log10())).collect();
             let label = match exponent {
-                Some(e) => format!("{mode}: ~ N^{e:.2}"),
+                Some(e) => format!("{mode}: ~ {power}^{e:.2}"),
                 None => (*mode).to_string(),
             };
             Series::new(robot_color(i), 2, Dash::Solid, points).label(label)
@@ -142,8 +146,8 @@ pub fn write_scale_figure(series: &[ScaleSeries<'_>], path: &Path) -> Result<()>
         })
         .collect();
     Figure {
-        title: "Step wall time against swarm size",
-        x_desc: "log2 robots",
+        title,
+        x_desc,
         y_desc: "log10 median step wall time (ms)",
         size: LINE_CHART_SIZE,
         equal_aspect: false,
