@@ -1031,13 +1031,18 @@ fn a_recorded_observer_plan_solves_again_to_the_control_the_run_applied_bit_for_
     std::fs::write(&bad, v.to_string()).unwrap();
     let o = swarm().args(["plan", "--problem"]).arg(&bad).output().unwrap();
     assert!(stderr_of(&o).contains("problem.horizon = 0"), "{}", stderr_of(&o));
+    a_step_beyond_the_episode_is_refused("output.planner_steps", &d.join("bad-run"));
+}
+
+/// `swarm run` with step 400 (beyond case 4's 300) in the step list `field` exits 2 naming it.
+fn a_step_beyond_the_episode_is_refused(field: &str, out: &std::path::Path) {
     let o = swarm()
-        .args(["run", "configs/case4.toml", "--set", "output.planner_steps=[400]", "--out"])
-        .arg(d.join("bad-run"))
+        .args(["run", "configs/case4.toml", "--set", &format!("{field}=[400]"), "--out"])
+        .arg(out)
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr_of(&o).contains("output.planner_steps[0] = 400"), "{}", stderr_of(&o));
+    assert!(stderr_of(&o).contains(&format!("{field}[0] = 400")), "{}", stderr_of(&o));
 }
 
 #[test]
@@ -1112,13 +1117,7 @@ fn a_recorded_mpc_step_solves_again_to_the_control_the_run_applied_bit_for_bit()
         .unwrap();
     assert!(o.status.success(), "{}", stderr_of(&o));
     assert_eq!(std::fs::read_dir(out.join("mpc")).unwrap().count(), 6);
-    let o = swarm()
-        .args(["run", "configs/case1.toml", "--set", "output.mpc_steps=[400]", "--out"])
-        .arg(d.join("bad"))
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(2));
-    assert!(stderr_of(&o).contains("output.mpc_steps[0] = 400"), "{}", stderr_of(&o));
+    a_step_beyond_the_episode_is_refused("output.mpc_steps", &d.join("bad"));
 }
 
 #[test]

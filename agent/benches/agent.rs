@@ -169,13 +169,18 @@ fn mpc_ten_closed_loop_steps(b: Bencher) {
     });
 }
 
-#[divan::bench]
-fn observer_plan(b: Bencher) {
+/// Case 4's first observer at its start, 20 hypotheses of the obstacle from the main robot's
+/// first reading, and a fresh planner.
+fn case4_observer() -> (Vec<State>, MpcProblem, InformationPlanner) {
     let mut f = ParticleFilter::new(filter_settings(2000), 10, stream(0, Purpose::Filter, 1));
     f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
-    let hyp = f.subsample(20);
     let prob = MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), ..case4_problem() };
-    let mut planner = InformationPlanner::new(MODEL, Default::default(), 20, 15);
+    (f.subsample(20), prob, InformationPlanner::new(MODEL, Default::default(), 20, 15))
+}
+
+#[divan::bench]
+fn observer_plan(b: Bencher) {
+    let (hyp, prob, mut planner) = case4_observer();
     b.bench_local(|| divan::black_box(planner.plan(&prob, std::slice::from_ref(&hyp), None, &[])));
 }
 
@@ -184,11 +189,7 @@ fn observer_plan(b: Bencher) {
 /// its own last plan each time, so what it measures drifts with the plans it makes.
 #[divan::bench]
 fn observer_plan_fixed(b: Bencher) {
-    let mut f = ParticleFilter::new(filter_settings(2000), 10, stream(0, Purpose::Filter, 1));
-    f.initialize(&measurement(0, [150.0, 0.0]), &MODEL);
-    let hyp = f.subsample(20);
-    let prob = MpcProblem { position: Vec2::new(110.0, 50.0), velocity: Vec2::zeros(), ..case4_problem() };
-    let mut planner = InformationPlanner::new(MODEL, Default::default(), 20, 15);
+    let (hyp, prob, mut planner) = case4_observer();
     planner.plan(&prob, std::slice::from_ref(&hyp), None, &[]);
     b.bench_local(|| divan::black_box(planner.clone().plan(&prob, std::slice::from_ref(&hyp), None, &[])));
 }
