@@ -630,6 +630,45 @@ mod tests {
     }
 
     #[test]
+    fn a_feasible_warm_start_is_never_left_for_a_costlier_plan() {
+        // Crossing and still obstacles ahead of the robot, each warm-started from the cold plan of
+        // the same instance with the obstacle 6 or 9 m higher or lower: a feasible plan, often on
+        // the other side from the cold answer. The solve may keep it or find better; never worse.
+        let goal = GoalCost { goal: Vec2::zeros() };
+        let solver = BarrierSolver::new(BarrierSettings::default());
+        let cost_of = |prob: &MpcProblem, u: &[Vec2]| -> f64 {
+            prob.rollout(u).0.iter().enumerate().map(|(k, &p)| goal.value(k + 1, p)).sum()
+        };
+        let (mut tried, mut other_side, mut worse) = (0, 0, Vec::new());
+        for x in [80.0, 90.0, 100.0, 110.0, 120.0] {
+            for y in [-8.0, -3.0, 0.0, 3.0, 8.0] {
+                for vy in [-6.0, 0.0, 6.0] {
+                    let prob = problem(1.0, Vec2::new(x, y), Vec2::new(0.0, vy), 2.0);
+                    let cold = solve_multi_start(&solver, &prob, &goal, None);
+                    for dy in [-9.0, -6.0, 6.0, 9.0] {
+                        let moved = problem(1.0, Vec2::new(x, y + dy), Vec2::new(0.0, vy), 2.0);
+                        let warm = solve_multi_start(&solver, &moved, &goal, None).controls;
+                        if prob.max_violation(&warm) > 0.0 {
+                            continue;
+                        }
+                        tried += 1;
+                        let sol = solve_multi_start(&solver, &prob, &goal, Some(&warm));
+                        let warm_side =
+                            Encounter::of(&prob, &prob.rollout(&warm).0).map_or(PassingSide::None, |e| e.side());
+                        other_side += usize::from(warm_side != cold.passing);
+                        let offered = cost_of(&prob, &warm);
+                        if sol.cost > offered * (1.0 + 1e-9) {
+                            worse.push(format!("({x}, {y}) vy {vy} dy {dy}: {} > offered {offered}", sol.cost));
+                        }
+                    }
+                }
+            }
+        }
+        assert!(tried >= 60 && other_side >= 20, "tried {tried}, other side {other_side}");
+        assert!(worse.is_empty(), "{} of {tried} costlier than the warm start:\n{}", worse.len(), worse.join("\n"));
+    }
+
+    #[test]
     fn infeasible_warm_start_is_repaired_by_phase_one() {
         let prob = problem(1.0, Vec2::new(110.0, 0.0), Vec2::zeros(), 4.0);
         // Warm start that drives straight through the obstacle.
