@@ -53,7 +53,8 @@ enum Command {
     /// (alternating, REPEATS each); print median wall times and their ratio.
     Timing(experiments::TimingArgs),
     /// Measure how a step's cost grows with the swarm: case 4 with N - 1 observers on a ring,
-    /// N = each of --robots, in both modes; write DIR/scale.csv, DIR/scale.md and DIR/scale.svg.
+    /// N = each of --robots, in both modes (with --obstacles, with K moving obstacles, K = each
+    /// of them); write DIR/scale.csv, DIR/scale.md and DIR/scale.svg.
     Scale(experiments::ScaleArgs),
     /// Draw SVG figures (trajectories, distance, estimate error) of one or more run directories,
     /// and each run's replay page (replay.html).
