@@ -5,7 +5,7 @@ use crate::info::InformationPlanner;
 use crate::mpc::{BarrierSettings, Margin, MpcProblem, MpcSolution, ObstaclePrediction, OtherObstacle, RobustMpc};
 use crate::problem::{PlanJson, ProblemJson};
 use swarm_common::Vec2;
-use swarm_common::config::{Coordination, LateFusion, Scenario, StepSelection, TargetWeighting};
+use swarm_common::config::{Coordination, LateFusion, PlannerKind, Scenario, StepSelection, TargetWeighting};
 use swarm_common::messages::{
     Control, MAIN_ROBOT, MAX_OBSTACLES, Measurement, ObstacleEstimate, Plan, Readings, StepInput,
 };
@@ -20,6 +20,8 @@ enum Planner {
     Main { mpc: RobustMpc, goal: Vec2 },
     /// An observation robot: information seeking.
     Observer(InformationPlanner),
+    /// An observation robot with a fixed policy (`planner.kind`), at the cruise velocity (m/s).
+    Policy { kind: PlannerKind, cruise: [f64; 2] },
 }
 
 /// One robot's estimator and planner, driven step by step with messages.
@@ -98,6 +100,8 @@ impl Robot {
             };
             let g = scenario.main.goal;
             Planner::Main { mpc: RobustMpc::new(settings), goal: Vec2::new(g[0], g[1]) }
+        } else if let Some(kind) = scenario.planner_kind_of(id).filter(|&k| k != PlannerKind::Mi) {
+            Planner::Policy { kind, cruise: scenario.cruise_velocity_of(id) }
         } else {
             Planner::Observer(InformationPlanner::new(
                 scenario.sensor_of(id).unwrap_or_else(|| scenario.sensor_model()),
@@ -169,13 +173,13 @@ impl Robot {
     /// Whether this robot plans with its peers' plans (call
     /// [`Robot::set_peer_plans`] each step before [`Robot::take_input`] if so).
     pub fn wants_peer_plans(&self) -> bool {
-        Self::reads_peer_plans(&self.planner_settings, self.id)
+        Self::reads_peer_plans(&self.planner_settings, self.id) && !matches!(self.planner, Planner::Policy { .. })
     }
 
     /// Whether robot `id` of `scenario` plans with its peers' plans (so its
     /// transport must deliver them).
     pub fn wants_peer_plans_in(scenario: &Scenario, id: u32) -> bool {
-        Self::reads_peer_plans(&scenario.planner, id)
+        Self::reads_peer_plans(&scenario.planner, id) && scenario.planner_kind_of(id) == Some(PlannerKind::Mi)
     }
 
     fn reads_peer_plans(planner: &swarm_common::config::Planner, id: u32) -> bool {
@@ -206,6 +210,9 @@ impl Robot {
     /// ignored (anything from another process is untrusted).
     pub fn act(&mut self, received: &[Readings]) -> (Control, Plan) {
         let input = self.input.take().expect("act() called before take_input()");
+        if let Planner::Policy { kind, cruise } = self.planner {
+            return self.act_policy(&input, kind, cruise);
+        }
         let filter_started = swarm_common::thread_cpu_time_us();
         let mut fused = 0;
         // Every reading of the step is fused in one pass per obstacle: the own one, then the peers'.
@@ -321,6 +328,7 @@ impl Robot {
                 }
                 p.plan(&prob, &hyp, weights.as_deref(), &peers)
             }
+            Planner::Policy { .. } => unreachable!("a policy observer acts in act_policy"),
         };
         let solve_us = swarm_common::thread_cpu_time_us() - started;
         let resample_started = swarm_common::thread_cpu_time_us();
@@ -371,6 +379,30 @@ impl Robot {
         (control, plan)
     }
 
+    /// A policy observer's step ([`PlannerKind`]): the acceleration of its
+    /// policy from its own state alone, no estimate (every obstacle unknown),
+    /// nothing fused, and an empty plan. Written as plain IEEE arithmetic
+    /// (one subtraction and one division per axis), so a robot outside this
+    /// program gets the same bits (docs/protocol.md).
+    fn act_policy(&self, input: &StepInput, kind: PlannerKind, cruise: [f64; 2]) -> (Control, Plan) {
+        let v = input.velocity;
+        let accel = match kind {
+            PlannerKind::ConstantHeading => [(cruise[0] - v[0]) / self.dt, (cruise[1] - v[1]) / self.dt],
+            // `Mi` never gets here.
+            PlannerKind::Hold | PlannerKind::Mi => [-v[0] / self.dt, -v[1] / self.dt],
+        };
+        let control = Control {
+            step: input.step,
+            robot: self.id,
+            accel,
+            more: (self.filters.len() - 1) as u32,
+            first_unknown: 1,
+            ..Control::default()
+        };
+        let plan = Plan { step: input.step, robot: self.id, len: 0, origin: input.position, ..Plan::default() };
+        (control, plan)
+    }
+
     /// The sensor model that took `m`: its sender's, as the scenario gives
     /// it. `None` for a sender the scenario does not have or a kind other
     /// than that sensor's.
@@ -402,7 +434,7 @@ impl Robot {
         if forecasts.len() > 1 {
             let warm = match &self.planner {
                 Planner::Main { mpc, .. } => mpc.warm_start().map(<[Vec2]>::to_vec),
-                Planner::Observer(_) => None,
+                Planner::Observer(_) | Planner::Policy { .. } => None,
             };
             let path: Vec<Vec2> = match warm.filter(|w| w.len() == self.mpc.horizon) {
                 Some(w) => crate::mpc::rollout_from(position, velocity, &w, self.dt).0,
@@ -483,6 +515,44 @@ mod tests {
         r.set_peer_plans(vec![bad, Plan { len: u32::MAX, ..bad }]);
         let (c, _) = r.act(&[peer(0, 2)]);
         assert_eq!(c.fused, 2);
+    }
+
+    #[test]
+    fn a_policy_observer_brakes_or_cruises_from_its_own_state_and_keeps_no_estimate() {
+        let mut s = Scenario::default();
+        s.filter.particles = 200;
+        s.planner.coordination = Coordination::Joint;
+        s.planner.cruise_velocity = [1.0, -2.0];
+        let hold = Observer { start: [110.0, 50.0], planner: Some(PlannerKind::Hold), ..Observer::default() };
+        let cruise = Observer {
+            planner: Some(PlannerKind::ConstantHeading),
+            cruise_velocity: Some([0.5, 3.0]),
+            ..hold.clone()
+        };
+        s.observers = vec![hold.clone(), cruise, Observer { planner: None, ..hold }];
+        s.planner.kind = PlannerKind::ConstantHeading;
+        assert_eq!(s.planner_kind_of(0), None);
+        assert_eq!(s.planner_kind_of(1), Some(PlannerKind::Hold));
+        assert_eq!(s.planner_kind_of(3), Some(PlannerKind::ConstantHeading), "the run's kind");
+        assert_eq!(s.cruise_velocity_of(1), [1.0, -2.0]);
+        for id in 1..=3 {
+            let mut r = Robot::new(&s, id);
+            assert!(!r.wants_peer_plans() && !Robot::wants_peer_plans_in(&s, id), "a policy reads no plans");
+            let position = [110.0, 50.0];
+            let reading = Readings::of(4, id, 0, position, &[Measurement { value: [75.0, -20.0], ..Default::default() }]);
+            let input = StepInput { step: 4, robot: id, position, velocity: [0.4, -0.8], readings: reading, ..Default::default() };
+            r.take_input(&input);
+            let (c, p) = r.act(&[peer(4, 0)]);
+            let v = input.velocity;
+            let expected = match id {
+                1 => [-v[0] / s.dt, -v[1] / s.dt],
+                2 => [(0.5 - v[0]) / s.dt, (3.0 - v[1]) / s.dt],
+                _ => [(1.0 - v[0]) / s.dt, (-2.0 - v[1]) / s.dt],
+            };
+            assert_eq!(c.accel, expected, "robot {id}");
+            assert_eq!((c.first_unknown, c.fused, c.status, c.iterations), (1, 0, 0, 0));
+            assert_eq!((p.len, p.origin, p.step), (0, position, 4));
+        }
     }
 
     #[test]

@@ -74,7 +74,7 @@ fn zenoh_round_trip(b: Bencher, participants: usize) {
         tls: Default::default(),
         auth: false,
     };
-    let program = JoinRequest { version: "bench".into(), revision: "bench".into() };
+    let program = JoinRequest::new("bench", "bench");
     let timeout = Duration::from_secs(10);
     let mut world =
         ZenohWorld::open(&endpoint, participants, String::new(), program.clone(), timeout, Duration::from_secs(60))

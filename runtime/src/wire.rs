@@ -215,6 +215,42 @@ impl Wire for Plan {
     }
 }
 
+/// The peers' readings a robot's incoming links delivered at one step, after
+/// the scenario's link faults: what the world hands a robot outside this
+/// program (`--external-robots`), which cannot run the fault model itself.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Delivery {
+    /// The step they are delivered at.
+    pub step: u64,
+    /// The readings, ordered by (step taken, sender).
+    pub readings: Vec<Readings>,
+}
+
+/// More readings than any delivery holds (robots times the lag window, with copies).
+const MAX_DELIVERED: usize = 1 << 16;
+
+impl Wire for Delivery {
+    fn encode(&self, out: &mut Vec<u8>) {
+        put_u64(out, self.step);
+        put_u32(out, self.readings.len() as u32);
+        for r in &self.readings {
+            r.encode(out);
+        }
+    }
+    fn decode(buf: &mut &[u8]) -> Option<Self> {
+        let step = u64_(buf)?;
+        let n = u32_(buf)? as usize;
+        if n > MAX_DELIVERED {
+            return None;
+        }
+        let mut readings = Vec::with_capacity(n.min(256));
+        for _ in 0..n {
+            readings.push(Readings::decode(buf)?);
+        }
+        Some(Delivery { step, readings })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -237,6 +273,8 @@ mod tests {
         round_trip(Readings::of(7, 3, 1, [1.5, -0.1], &[]));
         let s = StepInput { step: 9, robot: 2, reserved: 0, position: [0.1, 0.2], velocity: [-3.0, 4.0], readings: m };
         round_trip(RobotInput::Step(s));
+        round_trip(Delivery { step: 8, readings: vec![m, Readings::of(6, 1, 0, [0.0, 2.0], &[])] });
+        round_trip(Delivery::default());
         round_trip(RobotInput::EndOfEpisode { step: u64::MAX });
         round_trip(RobotInput::PeerLost { step: 4, robot: 127 });
         round_trip(Control {

@@ -31,6 +31,23 @@ pub enum Transport {
     Zenoh,
 }
 
+/// `--external-robots`: observers of `s`, each once. (The main robot's estimate
+/// and plan make the run's results, so it is always this program's.)
+pub fn check_external(s: &Scenario, ids: &[u32]) -> Result<(), InvalidInput> {
+    for (i, &id) in ids.iter().enumerate() {
+        if id == 0 || id as usize >= s.robot_count() {
+            return Err(InvalidInput(format!(
+                "--external-robots {id}: expected an observer's id, 1..={} (robot 0, the main robot, is always built in)",
+                s.robot_count() - 1
+            )));
+        }
+        if ids[..i].contains(&id) {
+            return Err(InvalidInput(format!("--external-robots {id}: given twice")));
+        }
+    }
+    Ok(())
+}
+
 /// Says on stderr which `--set` overrides cannot change the run (the run goes on).
 pub fn warn_inert(s: &Scenario, sets: &[String]) {
     for set in sets {

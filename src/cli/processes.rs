@@ -148,6 +148,9 @@ pub struct WorldArgs {
     /// user/password authentication): a stranger cannot even connect. Robots need --auth too.
     #[arg(long)]
     auth: bool,
+    /// Observers that may be any program speaking the protocol (docs/protocol.md), e.g. `2,3`.
+    #[arg(long, value_delimiter = ',', value_name = "IDS")]
+    external_robots: Vec<u32>,
     /// Seed (overrides the scenario's).
     #[arg(long, allow_hyphen_values = true, value_parser = parse_seed)]
     seed: Option<u64>,
@@ -169,6 +172,9 @@ pub fn world(a: WorldArgs) -> anyhow::Result<()> {
     match a.transport {
         Transport::Zenoh => zenoh_world(a),
         Transport::Iceoryx2 => {
+            if !a.external_robots.is_empty() {
+                return Err(InvalidInput("--external-robots: only a --transport zenoh world takes robots of another program".into()).into());
+            }
             let out = a.out.ok_or_else(|| InvalidInput("--out is required".into()))?;
             let (s, run, barrier) = a.proc.setup("world")?;
             let logs = a.proc.logs.clone().unwrap_or_default();
@@ -206,7 +212,8 @@ fn zenoh_world(a: WorldArgs) -> anyhow::Result<()> {
         ))
         .into());
     }
-    let o = crate::runners::net::run_world(&s, &endpoint, &out, &mut |line| eprintln!("{line}"))?;
+    super::check_external(&s, &a.external_robots)?;
+    let o = crate::runners::net::run_world(&s, &endpoint, &a.external_robots, &out, &mut |line| eprintln!("{line}"))?;
     crate::views::plot::write_figures(std::slice::from_ref(&out), &out).context("drawing the run's figures")?;
     let m = &o.summary;
     println!(

@@ -35,6 +35,11 @@ pub struct RunArgs {
     /// (Zenoh's user/password authentication), so no other process can connect.
     #[arg(long)]
     auth: bool,
+    /// With --transport zenoh: observers that this run does not start (e.g. `2,3`). A line
+    /// says how to start each (`--id K --connect ENDPOINT --key KEY`), any program that
+    /// speaks the protocol in docs/protocol.md, such as the Python robot in python/.
+    #[arg(long, value_delimiter = ',', value_name = "IDS")]
+    external_robots: Vec<u32>,
 }
 
 /// `swarm run`: one episode; prints a one-line summary.
@@ -75,10 +80,17 @@ pub fn run(a: RunArgs) -> anyhow::Result<()> {
             InvalidInput("--auth: only a run with --transport zenoh has sessions to authenticate".into()).into()
         );
     }
+    if !a.external_robots.is_empty() && !zenoh {
+        return Err(InvalidInput(
+            "--external-robots: only a run with --transport zenoh can take robots of another program".into(),
+        )
+        .into());
+    }
+    super::check_external(&s, &a.external_robots)?;
     let outcome = if a.in_process {
         crate::runners::sim::run_to_dir_reporting(&s, &dir, &mut |step| bar.set_position(step))
     } else if zenoh {
-        crate::runners::net::run_local(&s, &dir, a.auth)
+        crate::runners::net::run_local(&s, &dir, a.auth, &a.external_robots)
     } else {
         crate::runners::launch::run_multi_process_reporting(&s, &dir, shown)
     };

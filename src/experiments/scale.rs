@@ -120,7 +120,7 @@ pub fn run(
             let (cpu0, wall0) = (cpu_seconds(multi), std::time::Instant::now());
             let outcome = match mode {
                 "multi-process" => crate::runners::launch::run_multi_process(&s, &dir),
-                "zenoh" => crate::runners::net::run_local(&s, &dir, false),
+                "zenoh" => crate::runners::net::run_local(&s, &dir, false, &[]),
                 _ => crate::runners::sim::run_to_dir(&s, &dir),
             }
             .with_context(|| format!("{what}, {mode}"))?;

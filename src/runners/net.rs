@@ -25,7 +25,7 @@ pub const REPORT_TIMEOUT: Duration = Duration::from_secs(20);
 
 /// This program, as robots and the world compare it when a robot joins.
 pub fn program() -> JoinRequest {
-    JoinRequest { version: env!("CARGO_PKG_VERSION").to_string(), revision: env!("SWARM_REVISION").to_string() }
+    JoinRequest::new(env!("CARGO_PKG_VERSION"), env!("SWARM_REVISION"))
 }
 
 /// A fresh run key: 32 hex digits from the operating system's generator (a
@@ -41,12 +41,26 @@ pub fn new_key() -> String {
     )
 }
 
+/// The line that tells the user how to start external robot `id`: the flags
+/// every robot takes (`swarm agent`'s, and the Python client's).
+pub fn external_line(endpoint: &Endpoint, id: u32) -> String {
+    format!(
+        "external robot {id}: --id {id} --connect {} --key {}{}",
+        endpoint.locator,
+        endpoint.key,
+        if endpoint.auth { " --auth" } else { "" }
+    )
+}
+
 /// The world's side of a Zenoh run: listens on `endpoint`, runs the episode
 /// of `s` with the robots that join, and writes `dir` (partial outputs, marked
-/// incomplete, when the run fails). `announce` is told where robots should connect.
+/// incomplete, when the run fails). Robots `external` may be any program that
+/// speaks the protocol (`docs/protocol.md`): the world applies their incoming
+/// link faults for them. `announce` is told where robots should connect.
 pub fn run_world(
     s: &Scenario,
     endpoint: &Endpoint,
+    external: &[u32],
     dir: &Path,
     announce: &mut dyn FnMut(&str),
 ) -> anyhow::Result<Outcome> {
@@ -57,8 +71,13 @@ pub fn run_world(
     let mut world =
         ZenohWorld::open(endpoint, s.robot_count(), scenario_text, program(), s.barrier_timeout(), JOIN_TIMEOUT)
             .context("opening the world's Zenoh router")?;
+    world.serve_externally(external, &s.comm, s.seed).context("serving the external robots")?;
     announce(&format!("world listening on {} (key {}); start each robot:", endpoint.locator, endpoint.key));
-    for id in 0..s.robot_count() {
+    for id in 0..s.robot_count() as u32 {
+        if external.contains(&id) {
+            announce(&format!("  {}", external_line(endpoint, id)));
+            continue;
+        }
         announce(&format!(
             "  swarm agent --id {id} --transport zenoh --connect {} --key {}{}{}",
             endpoint.locator,
@@ -80,7 +99,13 @@ pub fn run_world(
         for id in (0..s.robot_count() as u32).filter(|id| !lost.contains(id)) {
             // The episode is whole without a report; only its counters and plans are not.
             match got.get(&id).and_then(|b| serde_json::from_slice::<RobotReport>(b).ok()) {
-                Some(r) if r.robot == id => reports.push(r),
+                Some(mut r) if r.robot == id => {
+                    // An external robot's links are the world's, whatever it says of them.
+                    if let Some(links) = world.external_links(id) {
+                        r.links = links;
+                    }
+                    reports.push(r)
+                }
                 _ => unreported.push(id),
             }
         }
@@ -183,7 +208,9 @@ impl Drop for Children {
 /// `swarm run --transport zenoh`: the world and one process per robot on
 /// this machine, over Zenoh on loopback, writing `dir` (logs in `dir/logs/`).
 /// With `auth`, every session authenticates with the run key (`--auth`).
-pub fn run_local(s: &Scenario, dir: &Path, auth: bool) -> anyhow::Result<Outcome> {
+/// Robots `external` are not started: a line on standard output says how to
+/// start each (`--id K --connect ENDPOINT --key KEY`), and the world waits for them.
+pub fn run_local(s: &Scenario, dir: &Path, auth: bool, external: &[u32]) -> anyhow::Result<Outcome> {
     crate::clear_outputs(dir)?;
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
@@ -221,9 +248,27 @@ pub fn run_local(s: &Scenario, dir: &Path, auth: bool) -> anyhow::Result<Outcome
         ]
         .into_iter()
         .chain(auth.then(|| "--auth".to_string()))
+        .chain(
+            (!external.is_empty())
+                .then(|| {
+                    let ids: Vec<String> = external.iter().map(u32::to_string).collect();
+                    ["--external-robots".to_string(), ids.join(",")]
+                })
+                .into_iter()
+                .flatten(),
+        )
         .collect(),
     )?);
-    for id in 0..s.robot_count() {
+    {
+        use std::io::Write;
+        let endpoint = Endpoint { locator: locator.clone(), key: key.clone(), tls: Default::default(), auth };
+        let mut out = std::io::stdout().lock();
+        for &id in external {
+            writeln!(out, "{}", external_line(&endpoint, id))?;
+        }
+        out.flush()?;
+    }
+    for id in (0..s.robot_count()).filter(|id| !external.contains(&(*id as u32))) {
         children.0.push(spawn(
             &format!("agent-{id}"),
             vec![

@@ -21,13 +21,17 @@ use swarm_world::record::{CommSummary, Summary, merge_plan_rows, plan_rows};
 pub struct RobotReport {
     /// The robot.
     pub robot: u32,
-    /// Its incoming links' counters, indexed by sender.
+    /// Its incoming links' counters, indexed by sender (an external robot's are the world's own).
+    #[serde(default)]
     pub links: Vec<LinkCounters>,
     /// Its plans as `plans.csv` rows (no header; empty unless `output.replay`).
+    #[serde(default)]
     pub plans: String,
     /// `particles.csv`, when it logged particle snapshots (the main robot, `output.particle_steps`).
+    #[serde(default)]
     pub particles: Option<String>,
     /// Its recorded MPC instances (the main robot, `output.mpc_steps`): (step, `swarm mpc` input).
+    #[serde(default)]
     pub mpc: Vec<(u64, ProblemJson)>,
     /// Its recorded planning instances (an observer, `output.planner_steps`): (step, `swarm plan` input).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]

@@ -162,10 +162,13 @@ impl Check {
             self.0.push(format!("{path} = {v}: expected a number >= 0"));
         }
     }
-    fn point(&mut self, path: &str, v: [f64; 2]) {
+    /// Whether both coordinates are finite (each one that is not is named).
+    fn point(&mut self, path: &str, v: [f64; 2]) -> bool {
+        let mut ok = true;
         for (i, x) in v.iter().enumerate() {
-            self.finite(&format!("{path}[{i}]"), *x);
+            ok &= self.finite(&format!("{path}[{i}]"), *x);
         }
+        ok
     }
     fn int_range(&mut self, path: &str, v: usize, lo: usize, hi: usize) {
         if v < lo || v > hi {
@@ -320,6 +323,8 @@ impl Scenario {
                 start,
                 velocity: [0.0, 0.0],
                 sensor: sensor.clone(),
+                planner: None,
+                cruise_velocity: None,
             }));
         }
     }
@@ -366,6 +371,21 @@ impl Scenario {
             k => self.observers.get(k as usize - 1)?.sensor.as_ref(),
         };
         Some(over.map_or(base, |o| o.apply(base)))
+    }
+
+    /// What robot `id` plans with: `planner.kind`, or its `[[observers]]`
+    /// entry's `planner`. `None` for the main robot (robust MPC) and for an id
+    /// the scenario does not have.
+    pub fn planner_kind_of(&self, id: u32) -> Option<PlannerKind> {
+        let o = self.observers.get((id as usize).checked_sub(1)?)?;
+        Some(o.planner.unwrap_or(self.planner.kind))
+    }
+
+    /// The velocity observer `id` keeps with `constant_heading`, m/s:
+    /// `planner.cruise_velocity`, or its `[[observers]]` entry's.
+    pub fn cruise_velocity_of(&self, id: u32) -> [f64; 2] {
+        let own = (id as usize).checked_sub(1).and_then(|k| self.observers.get(k)).and_then(|o| o.cruise_velocity);
+        own.unwrap_or(self.planner.cruise_velocity)
     }
 
     /// What robot `id`'s sensor can see ([`FieldOfView`]). `None` for an id
@@ -576,6 +596,20 @@ impl Scenario {
         }
         self.validate_comm(&mut c);
         c.int_range("planner.max_iterations", self.planner.max_iterations, 1, 10_000);
+        let cruise = std::iter::once(("planner.cruise_velocity".to_string(), Some(self.planner.cruise_velocity))).chain(
+            self.observers.iter().enumerate().map(|(i, o)| (format!("observers[{i}].cruise_velocity"), o.cruise_velocity)),
+        );
+        for (at, v) in cruise {
+            if let Some(v) = v
+                && c.point(&at, v)
+                && v[0].hypot(v[1]) > self.mpc.v_max
+            {
+                c.0.push(format!(
+                    "{at} = [{}, {}]: expected a speed of at most mpc.v_max = {} m/s",
+                    v[0], v[1], self.mpc.v_max
+                ));
+            }
+        }
         if c.0.is_empty() { Ok(()) } else { Err(ConfigError::Invalid(c.0)) }
     }
 }

@@ -176,6 +176,12 @@ pub struct Observer {
     /// This robot's sensor where it differs from `[sensor]` (only the fields given).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sensor: Option<SensorOverride>,
+    /// This robot's planner where it differs from `planner.kind`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub planner: Option<PlannerKind>,
+    /// This robot's cruise velocity where it differs from `planner.cruise_velocity`, m/s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cruise_velocity: Option<[f64; 2]>,
 }
 
 /// K observers placed by a named rule, so a large swarm needs no list.
@@ -495,10 +501,46 @@ pub enum TargetWeighting {
     Risk,
 }
 
+/// What an observer decides its acceleration with. The policies beside the
+/// paper's planner are simple enough to write again in any language, so a
+/// robot outside this program (`swarm run --external-robots`) running the
+/// same policy gives the same run, byte for byte: the protocol's conformance
+/// test. A policy observer senses and broadcasts as every robot does but keeps
+/// no estimate (it needs none), and publishes an empty plan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PlannerKind {
+    /// Information seeking (Eq. 4-5, the paper).
+    #[default]
+    Mi,
+    /// Brakes to a stop and stays there: a = -v / dt (the world clips it to `mpc.a_max`).
+    Hold,
+    /// Accelerates to the cruise velocity c and keeps it: a = (c - v) / dt (clipped likewise).
+    ConstantHeading,
+}
+
+impl PlannerKind {
+    /// The name in a scenario file.
+    pub fn name(self) -> &'static str {
+        match self {
+            PlannerKind::Mi => "mi",
+            PlannerKind::Hold => "hold",
+            PlannerKind::ConstantHeading => "constant_heading",
+        }
+    }
+}
+
 /// Information-seeking planner settings (Eq. 4-5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Planner {
+    /// `mi` (the paper), `hold` or `constant_heading`: every observer's, unless
+    /// its `[[observers]]` entry says otherwise.
+    #[serde(skip_serializing_if = "is_mi")]
+    pub kind: PlannerKind,
+    /// The velocity a `constant_heading` observer keeps, m/s.
+    #[serde(skip_serializing_if = "is_still")]
+    pub cruise_velocity: [f64; 2],
     /// `independent` (the paper) or `joint` (account for the peers' plans).
     pub coordination: Coordination,
     /// Particles (low-variance subsample of the filter's) used in the MI estimate.
@@ -508,6 +550,14 @@ pub struct Planner {
     /// `uniform` or `risk`: how each obstacle's information is weighted.
     #[serde(skip_serializing_if = "is_uniform")]
     pub target_weighting: TargetWeighting,
+}
+
+fn is_mi(k: &PlannerKind) -> bool {
+    *k == PlannerKind::Mi
+}
+
+fn is_still(v: &[f64; 2]) -> bool {
+    *v == [0.0; 2]
 }
 
 fn is_uniform(w: &TargetWeighting) -> bool {
@@ -522,7 +572,7 @@ impl Default for MainRobot {
 
 impl Default for Observer {
     fn default() -> Self {
-        Observer { start: [100.0, 40.0], velocity: [0.0, 0.0], sensor: None }
+        Observer { start: [100.0, 40.0], velocity: [0.0, 0.0], sensor: None, planner: None, cruise_velocity: None }
     }
 }
 
@@ -680,6 +730,8 @@ impl Default for Mpc {
 impl Default for Planner {
     fn default() -> Self {
         Planner {
+            kind: PlannerKind::Mi,
+            cruise_velocity: [0.0; 2],
             coordination: Coordination::Independent,
             mi_particles: 20,
             max_iterations: 15,

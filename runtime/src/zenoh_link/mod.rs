@@ -14,6 +14,10 @@
 //! | `swarm/<key>/plan/<id>` | pub-sub | robot `id` -> every robot: its [`Plan`] |
 //! | `swarm/<key>/control/<id>` | pub-sub | robot `id` -> world: its [`Control`] (a hello first) |
 //! | `swarm/<key>/report/<id>` | query (world's queryable) | robot `id`'s end-of-episode report, acknowledged |
+//! | `swarm/<key>/peers/<id>` | pub-sub | world -> external robot `id`: the peers' readings its links delivered this step ([`Delivery`]) |
+//!
+//! The whole protocol, for writing a robot in another language, is in
+//! `docs/protocol.md`; `python/` holds a client that uses nothing of this code.
 //!
 //! Messages travel as [`crate::wire`] bytes, reliably and in order (the
 //! publishers block rather than drop), each sealed ([`seal`]): controls,
@@ -266,6 +270,11 @@ fn id_of(key: &str) -> Option<u32> {
     key.rsplit('/').next()?.parse().ok()
 }
 
+/// The version of the protocol between the world and its robots
+/// (`docs/protocol.md`): its keys, its join, its seals and its message layouts.
+/// A robot that speaks another is refused by name when it joins.
+pub const PROTOCOL: u32 = 1;
+
 /// What a robot says when it asks to join.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct JoinRequest {
@@ -273,6 +282,16 @@ pub struct JoinRequest {
     pub version: String,
     /// Its source revision (a git hash, or `unknown`).
     pub revision: String,
+    /// The protocol it speaks ([`PROTOCOL`]; 0 when it does not say).
+    #[serde(default)]
+    pub protocol: u32,
+}
+
+impl JoinRequest {
+    /// A robot of program `version` at `revision`, speaking this build's [`PROTOCOL`].
+    pub fn new(version: impl Into<String>, revision: impl Into<String>) -> Self {
+        JoinRequest { version: version.into(), revision: revision.into(), protocol: PROTOCOL }
+    }
 }
 
 #[cfg(test)]

@@ -21,6 +21,8 @@ pub(super) struct Joins {
     /// Set when every robot said hello: later joins are refused.
     started: bool,
     grace: Duration,
+    /// The ids a robot outside this program may take (any program that speaks [`PROTOCOL`]).
+    external: Vec<bool>,
 }
 
 /// A robot id's place in the run.
@@ -85,9 +87,92 @@ pub struct ZenohWorld {
     timeout: Duration,
     /// How long robots may take to join.
     join_timeout: Duration,
+    /// The robots served as external ones, by id ([`ZenohWorld::serve_externally`]).
+    external: BTreeMap<u32, External>,
+    /// Readings heard, by (step, sender), while an external robot's delivery may need them.
+    heard: BTreeMap<(u64, u32), Readings>,
+    /// The step each robot was dropped from the swarm at.
+    lost_at: BTreeMap<u32, u64>,
+}
+
+/// What the world does for an external robot that this program's robots do
+/// themselves: its incoming links' faults, and the delivery of what they let through.
+struct External {
+    link: swarm_common::comm::FaultyLink<()>,
+    publisher: zenoh::pubsub::Publisher<'static>,
+    sealer: Option<Sealer>,
+    /// The step whose readings it is owed, and where it was then (m).
+    owed: Option<(u64, [f64; 2])>,
 }
 
 impl ZenohWorld {
+    /// Serves robots `ids` as external ones: any program that speaks [`PROTOCOL`]
+    /// may join as one, and the world applies its incoming links' faults (`comm`,
+    /// from the run's `seed`, exactly as a robot of this program would) and sends
+    /// it what they deliver on `peers/<id>` ([`crate::wire::Delivery`]). Call
+    /// before robots join.
+    pub fn serve_externally(&mut self, ids: &[u32], comm: &swarm_common::comm::Comm, seed: u64) -> Result<(), ZenohError> {
+        let robots = self.alive.len();
+        for &id in ids {
+            let publisher = self
+                .session
+                .declare_publisher(format!("{}/peers/{id}", self.prefix))
+                .congestion_control(CongestionControl::Block)
+                .wait()
+                .map_err(zerr("peers publisher"))?;
+            let link = swarm_common::comm::FaultyLink::new((), comm, seed, id, robots);
+            self.external.insert(id, External { link, publisher, sealer: None, owed: None });
+            if let Ok(mut j) = self.joins.lock()
+                && let Some(e) = j.external.get_mut(id as usize)
+            {
+                *e = true;
+            }
+        }
+        Ok(())
+    }
+
+    /// External robot `id`'s incoming links' counters, indexed by sender (what its own report cannot know).
+    pub fn external_links(&self, id: u32) -> Option<Vec<swarm_common::messages::LinkCounters>> {
+        self.external.get(&id).map(|e| e.link.counters().to_vec())
+    }
+
+    /// Sends every external robot the readings it is owed, once every robot
+    /// that broadcasts to it this step has been heard.
+    fn deliver(&mut self) -> Result<(), ZenohError> {
+        let ids: Vec<u32> = self.external.keys().copied().collect();
+        for id in ids {
+            let Some((step, position)) = self.external[&id].owed else { continue };
+            let waiting = self.robots.iter().any(|&r| r != id && !self.heard.contains_key(&(step, r)));
+            if waiting {
+                continue;
+            }
+            // A robot dropped at this step counts if its broadcast came, as for this program's robots.
+            let lost_at = &self.lost_at;
+            let broadcasts: Vec<Readings> = self
+                .heard
+                .range((step, 0)..=(step, u32::MAX))
+                .map(|(_, m)| *m)
+                .filter(|m| m.sender != id && lost_at.get(&m.sender).is_none_or(|&at| step <= at))
+                .collect();
+            let Some(secret) = self.secret_of(id) else { continue };
+            let key = format!("{}/peers/{id}", self.prefix);
+            let e = self.external.get_mut(&id).expect("listed above");
+            e.owed = None;
+            let readings = e.link.receive(step, position, &broadcasts);
+            if !e.sealer.as_ref().is_some_and(|s| s.is_for(&secret)) {
+                e.sealer = Some(Sealer::new(secret));
+            }
+            let bytes = crate::wire::Delivery { step, readings }.to_bytes();
+            let sealed = e.sealer.as_mut().expect("set above").seal(&key, bytes);
+            e.publisher.put(sealed).wait().map_err(zerr("send peers' readings"))?;
+        }
+        let oldest = self.external.values().filter_map(|e| e.owed.map(|(s, _)| s)).min();
+        match oldest {
+            Some(s) => self.heard.retain(|&(step, _), _| step >= s),
+            None => self.heard.clear(),
+        }
+        Ok(())
+    }
     /// Opens the world's router on `endpoint` for a run of `robots` robots
     /// whose resolved scenario is `scenario` (sent to each robot as it joins);
     /// robots of another `program` are refused.
@@ -111,6 +196,7 @@ impl ZenohWorld {
             refused: Vec::new(),
             started: false,
             grace: JOIN_GRACE,
+            external: vec![false; robots],
         }));
         // Subscribers first: a robot that joins and says hello at once is heard.
         let control = forward_by_id(&session, format!("{prefix}/control/*"), &tx, WorldEvent::Control)?;
@@ -195,6 +281,9 @@ impl ZenohWorld {
             rejections: Rejections::default(),
             timeout,
             join_timeout,
+            external: BTreeMap::new(),
+            heard: BTreeMap::new(),
+            lost_at: BTreeMap::new(),
         })
     }
 
@@ -281,6 +370,11 @@ impl ZenohWorld {
                     && let Some(slot) = self.broadcast.get_mut(id as usize)
                 {
                     *slot = Some(slot.map_or(m.step, |s| s.max(m.step)));
+                    // Only what an owed delivery may still need (the first copy: a second is a replay).
+                    let owed = self.external.values().filter_map(|e| e.owed.map(|(s, _)| s)).min();
+                    if owed.is_some_and(|s| m.step >= s) {
+                        self.heard.entry((m.step, id)).or_insert(m);
+                    }
                 }
             }
             WorldEvent::Group(id, q) => {
@@ -414,6 +508,13 @@ pub struct JoinReply {
     pub scenario: String,
     /// The robot's secret for this run, 64 hex digits (see [`Secret`]).
     pub secret: String,
+    /// The protocol the world speaks ([`PROTOCOL`]).
+    #[serde(default)]
+    pub protocol: u32,
+    /// Whether the world serves this robot as an external one: it receives its peers'
+    /// readings on `peers/<id>`, after the link faults, instead of reading `meas/*` itself.
+    #[serde(default)]
+    pub external: bool,
 }
 
 /// Why a join was refused, and whether asking again later may succeed.
@@ -457,11 +558,29 @@ pub(super) fn judge(j: &mut Joins, key: &str, payload: Vec<u8>) -> Result<JoinRe
     }
     let req: JoinRequest = serde_json::from_slice(&payload)
         .map_err(|e| no(format!("robot {id}'s join request is not understood: {e}")))?;
-    if req != j.program {
+    if req.protocol != PROTOCOL {
         return Err(no(format!(
-            "robot {id} runs swarm {} ({}), another build than the world's: run the same build of swarm on every host",
-            req.version, req.revision
+            "robot {id} speaks swarm protocol {}; this world speaks protocol {PROTOCOL} (docs/protocol.md)",
+            req.protocol
         )));
+    }
+    // A built-in robot must be this very build (its filter and planner make the run);
+    // an external one only has to speak the protocol.
+    if !j.external[id] && req != j.program {
+        let external: Vec<String> =
+            j.external.iter().enumerate().filter(|(_, e)| **e).map(|(i, _)| i.to_string()).collect();
+        return Err(no(match external.is_empty() {
+            true => format!(
+                "robot {id} runs swarm {} ({}), another build than the world's: run the same build of swarm on every host",
+                req.version, req.revision
+            ),
+            false => format!(
+                "robot {id} runs {} ({}), another build than the world's, and {id} is a built-in robot of this run: a robot of another program may join only as one of the external robots {}",
+                req.version,
+                req.revision,
+                external.join(",")
+            ),
+        }));
     }
     match &j.slots[id] {
         Slot::Confirmed { .. } => return Err(no(format!("robot id {id} has already joined (a duplicate id)"))),
@@ -482,7 +601,8 @@ pub(super) fn judge(j: &mut Joins, key: &str, payload: Vec<u8>) -> Result<JoinRe
         Slot::Free => {}
     }
     let secret = Secret::fresh().map_err(|e| no(format!("the world could not make a secret: {e}")))?;
-    let reply = JoinReply { scenario: j.scenario.clone(), secret: secret.to_hex() };
+    let reply =
+        JoinReply { scenario: j.scenario.clone(), secret: secret.to_hex(), protocol: PROTOCOL, external: j.external[id] };
     j.slots[id] = Slot::Held { since: Instant::now(), secret };
     Ok(reply)
 }
@@ -527,6 +647,11 @@ impl WorldLink for ZenohWorld {
 
     fn send_inputs(&mut self, inputs: &[StepInput]) -> Result<(), ZenohError> {
         for i in inputs {
+            if let Some(e) = self.external.get_mut(&i.robot) {
+                e.owed = Some((i.step, i.position));
+            }
+        }
+        for i in inputs {
             self.send(i.robot, RobotInput::Step(*i))?;
         }
         Ok(())
@@ -568,7 +693,12 @@ impl WorldLink for ZenohWorld {
             }
             let left = deadline.saturating_duration_since(Instant::now());
             match self.events.recv_timeout(left) {
-                Ok(e) => self.handle(e),
+                Ok(e) => {
+                    self.handle(e);
+                    if !self.external.is_empty() {
+                        self.deliver()?;
+                    }
+                }
                 Err(_) => {
                     let silent =
                         missing.iter().copied().filter(|&r| self.broadcast[r as usize] != Some(step)).collect();
@@ -589,6 +719,15 @@ impl WorldLink for ZenohWorld {
 
     fn drop_robots(&mut self, step: u64, robots: &[u32]) -> Result<(), ZenohError> {
         self.robots.retain(|r| !robots.contains(r));
+        for &r in robots {
+            self.lost_at.insert(r, step);
+            if let Some(e) = self.external.get_mut(&r) {
+                e.owed = None;
+            }
+        }
+        if !self.external.is_empty() {
+            self.deliver()?;
+        }
         for to in self.robots.clone() {
             for &robot in robots {
                 self.send(to, RobotInput::PeerLost { step, robot })?;
@@ -604,7 +743,7 @@ mod tests {
 
     #[test]
     fn the_world_refuses_wrong_keys_ids_versions_and_duplicates() {
-        let program = JoinRequest { version: "9.9.9".into(), revision: "rev-abc".into() };
+        let program = JoinRequest::new("9.9.9", "rev-abc");
         let mut j = Joins {
             key: "k".into(),
             robots: 3,
@@ -614,13 +753,14 @@ mod tests {
             refused: Vec::new(),
             started: false,
             grace: Duration::from_millis(200),
+            external: vec![false; 3],
         };
         let req = |p: &JoinRequest| serde_json::to_vec(p).unwrap();
         let why = |r: Result<JoinReply, JoinRefusal>| r.unwrap_err().why;
         assert!(why(judge(&mut j, "swarm/other/join/0", req(&program))).contains("wrong key"));
         assert!(why(judge(&mut j, "swarm/k/join/3", req(&program))).contains("out of range"));
         // Another build is refused without being told which one would pass.
-        let old = JoinRequest { version: "0".into(), revision: "x".into() };
+        let old = JoinRequest::new("0", "x");
         let refusal = why(judge(&mut j, "swarm/k/join/1", req(&old)));
         assert!(
             refusal.contains("runs swarm 0 (x)") && !refusal.contains("9.9.9") && !refusal.contains("rev-abc"),
@@ -644,6 +784,16 @@ mod tests {
         let real = judge(&mut j, "swarm/k/join/2", req(&program)).unwrap();
         assert_ne!(real.secret, squat.secret);
         assert!(j.refused.iter().any(|r| r.contains("released robot 2's slot")), "{:?}", j.refused);
+        // Another protocol is refused by name; an external id takes any program that speaks this one.
+        let python = JoinRequest::new("swarm-robot 0.1.0", "python");
+        let refusal = why(judge(&mut j, "swarm/k/join/0", req(&JoinRequest { protocol: 9, ..python.clone() })));
+        assert!(refusal.contains("protocol 9") && refusal.contains(&format!("protocol {PROTOCOL}")), "{refusal}");
+        assert!(why(judge(&mut j, "swarm/k/join/0", req(&python))).contains("another build"));
+        j.external[0] = true;
+        let refusal = why(judge(&mut j, "swarm/k/join/1", req(&python)));
+        assert!(refusal.contains("built-in robot") && refusal.contains("external robots 0"), "{refusal}");
+        let welcome = judge(&mut j, "swarm/k/join/0", req(&python)).unwrap();
+        assert!(welcome.external && welcome.protocol == PROTOCOL);
         j.started = true;
         assert!(why(judge(&mut j, "swarm/k/join/0", req(&program))).contains("already started"));
     }
