@@ -524,11 +524,8 @@ mod tests {
         s.planner.coordination = Coordination::Joint;
         s.planner.cruise_velocity = [1.0, -2.0];
         let hold = Observer { start: [110.0, 50.0], planner: Some(PlannerKind::Hold), ..Observer::default() };
-        let cruise = Observer {
-            planner: Some(PlannerKind::ConstantHeading),
-            cruise_velocity: Some([0.5, 3.0]),
-            ..hold.clone()
-        };
+        let cruise =
+            Observer { planner: Some(PlannerKind::ConstantHeading), cruise_velocity: Some([0.5, 3.0]), ..hold.clone() };
         s.observers = vec![hold.clone(), cruise, Observer { planner: None, ..hold }];
         s.planner.kind = PlannerKind::ConstantHeading;
         assert_eq!(s.planner_kind_of(0), None);
@@ -539,8 +536,16 @@ mod tests {
             let mut r = Robot::new(&s, id);
             assert!(!r.wants_peer_plans() && !Robot::wants_peer_plans_in(&s, id), "a policy reads no plans");
             let position = [110.0, 50.0];
-            let reading = Readings::of(4, id, 0, position, &[Measurement { value: [75.0, -20.0], ..Default::default() }]);
-            let input = StepInput { step: 4, robot: id, position, velocity: [0.4, -0.8], readings: reading, ..Default::default() };
+            let reading =
+                Readings::of(4, id, 0, position, &[Measurement { value: [75.0, -20.0], ..Default::default() }]);
+            let input = StepInput {
+                step: 4,
+                robot: id,
+                position,
+                velocity: [0.4, -0.8],
+                readings: reading,
+                ..Default::default()
+            };
             r.take_input(&input);
             let (c, p) = r.act(&[peer(4, 0)]);
             let v = input.velocity;

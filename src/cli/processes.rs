@@ -173,7 +173,10 @@ pub fn world(a: WorldArgs) -> anyhow::Result<()> {
         Transport::Zenoh => zenoh_world(a),
         Transport::Iceoryx2 => {
             if !a.external_robots.is_empty() {
-                return Err(InvalidInput("--external-robots: only a --transport zenoh world takes robots of another program".into()).into());
+                return Err(InvalidInput(
+                    "--external-robots: only a --transport zenoh world takes robots of another program".into(),
+                )
+                .into());
             }
             let out = a.out.ok_or_else(|| InvalidInput("--out is required".into()))?;
             let (s, run, barrier) = a.proc.setup("world")?;

@@ -596,9 +596,13 @@ impl Scenario {
         }
         self.validate_comm(&mut c);
         c.int_range("planner.max_iterations", self.planner.max_iterations, 1, 10_000);
-        let cruise = std::iter::once(("planner.cruise_velocity".to_string(), Some(self.planner.cruise_velocity))).chain(
-            self.observers.iter().enumerate().map(|(i, o)| (format!("observers[{i}].cruise_velocity"), o.cruise_velocity)),
-        );
+        let cruise = std::iter::once(("planner.cruise_velocity".to_string(), Some(self.planner.cruise_velocity)))
+            .chain(
+                self.observers
+                    .iter()
+                    .enumerate()
+                    .map(|(i, o)| (format!("observers[{i}].cruise_velocity"), o.cruise_velocity)),
+            );
         for (at, v) in cruise {
             if let Some(v) = v
                 && c.point(&at, v)

@@ -111,7 +111,12 @@ impl ZenohWorld {
     /// from the run's `seed`, exactly as a robot of this program would) and sends
     /// it what they deliver on `peers/<id>` ([`crate::wire::Delivery`]). Call
     /// before robots join.
-    pub fn serve_externally(&mut self, ids: &[u32], comm: &swarm_common::comm::Comm, seed: u64) -> Result<(), ZenohError> {
+    pub fn serve_externally(
+        &mut self,
+        ids: &[u32],
+        comm: &swarm_common::comm::Comm,
+        seed: u64,
+    ) -> Result<(), ZenohError> {
         let robots = self.alive.len();
         for &id in ids {
             let publisher = self
@@ -601,8 +606,12 @@ pub(super) fn judge(j: &mut Joins, key: &str, payload: Vec<u8>) -> Result<JoinRe
         Slot::Free => {}
     }
     let secret = Secret::fresh().map_err(|e| no(format!("the world could not make a secret: {e}")))?;
-    let reply =
-        JoinReply { scenario: j.scenario.clone(), secret: secret.to_hex(), protocol: PROTOCOL, external: j.external[id] };
+    let reply = JoinReply {
+        scenario: j.scenario.clone(),
+        secret: secret.to_hex(),
+        protocol: PROTOCOL,
+        external: j.external[id],
+    };
     j.slots[id] = Slot::Held { since: Instant::now(), secret };
     Ok(reply)
 }

@@ -1,0 +1,257 @@
+//! A robot of another program: the Python client in `python/` (which uses
+//! nothing of this code, only `docs/protocol.md`) joins a Zenoh run as an
+//! external observer (`swarm run --external-robots`). Running the same policy
+//! as a built-in twin (`planner.kind`), the run is byte-identical to the twin's:
+//! the protocol's conformance test.
+//!
+//! Each test makes (once) a venv under the target directory and installs
+//! `./python` into it with pip, which fetches eclipse-zenoh from PyPI. Where
+//! that cannot be done each test prints `skipped: ...` and passes, unless
+//! `SWARM_REQUIRE_PYTHON=1` (CI sets it). `SWARM_ROBOT_PYTHON=/path/to/python`
+//! uses an interpreter that already has the client.
+
+mod support;
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::{Mutex, MutexGuard, OnceLock};
+use std::time::Duration;
+use support::{Procs, files, quiet, strip_timing, summary, tail, wait_output};
+
+/// How long a run with a Python robot may take (case 4 takes a few seconds).
+const LIMIT: Duration = Duration::from_secs(180);
+
+/// One run at a time: each is four processes on a machine that may have two cores.
+fn serial() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn package() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("python")
+}
+
+fn has_client(py: &Path) -> bool {
+    Command::new(py)
+        .args(["-c", "import swarm_robot, zenoh"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// A Python with the client: `SWARM_ROBOT_PYTHON`, or a venv under the target
+/// directory with `pip install ./python`, the client installed again from this
+/// tree once per test run (the venv outlives edits of `python/`).
+fn robot_python() -> Result<&'static Path, &'static str> {
+    static PY: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    let found = PY.get_or_init(|| {
+        let pkg = package();
+        let py = support::python_with("SWARM_ROBOT_PYTHON", "robot-venv", &pkg.display().to_string(), has_client)?;
+        if std::env::var_os("SWARM_ROBOT_PYTHON").is_none() {
+            let pip =
+                ["-m", "pip", "install", "--disable-pip-version-check", "--quiet", "--no-deps", "--force-reinstall"];
+            let o =
+                quiet(Command::new(&py).args(pip).arg(&pkg), Duration::from_secs(300)).map_err(|e| e.to_string())?;
+            if !o.status.success() {
+                return Err(format!("pip install ./python failed: {}", tail(&o)));
+            }
+        }
+        Ok(py)
+    });
+    match found {
+        Ok(p) => Ok(p.as_path()),
+        Err(e) => Err(e.as_str()),
+    }
+}
+
+macro_rules! python_or_skip {
+    () => {
+        match robot_python() {
+            Ok(p) => p,
+            Err(why) => {
+                assert!(std::env::var_os("SWARM_REQUIRE_PYTHON").is_none(), "SWARM_REQUIRE_PYTHON is set, but {why}");
+                eprintln!("skipped: {why}");
+                return;
+            }
+        }
+    };
+}
+
+fn dir(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("python-robot").join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn sets(overrides: &[&str]) -> Vec<String> {
+    overrides.iter().flat_map(|s| ["--set".to_string(), s.to_string()]).collect()
+}
+
+/// Case 4 with `overrides`, robot 2 the Python `example`, written to `out`. Returns the
+/// Python robot's output.
+fn run_with_python(py: &Path, example: &str, overrides: &[&str], out: &Path) -> std::process::Output {
+    let mut procs = Procs(Vec::new());
+    let mut world = support::swarm()
+        .args(["run", "--transport", "zenoh", "--external-robots", "2"])
+        .args(sets(overrides))
+        .arg("--out")
+        .arg(out)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The line that says how to start robot 2, read on a thread: a hard timeout on the wait.
+    let stdout = world.stdout.take().unwrap();
+    procs.0.push(world);
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut lines = BufReader::new(stdout).lines();
+        for line in lines.by_ref().map_while(Result::ok) {
+            if let Some(args) = line.strip_prefix("external robot 2: ") {
+                let _ = tx.send(args.to_string());
+                break;
+            }
+        }
+        // Keep reading: the run's summary line must not block on a full pipe.
+        for _ in lines {}
+    });
+    let args = rx.recv_timeout(Duration::from_secs(60)).expect("swarm run printed no line for external robot 2");
+    assert!(args.starts_with("--id 2 --connect tcp/127.0.0.1:") && args.contains(" --key "), "{args}");
+    let robot = Command::new(py)
+        .arg(package().join("examples").join(example))
+        .args(args.split(' '))
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let robot = wait_output(robot, LIMIT);
+    let world = procs.0.pop().unwrap();
+    let world = wait_output(world, LIMIT);
+    assert!(world.status.success(), "the world failed: {} / robot: {}", tail(&world), tail(&robot));
+    assert!(robot.status.success(), "the Python robot failed: {}", tail(&robot));
+    robot
+}
+
+/// The same scenario with the built-in twin, in one process.
+fn run_twin(overrides: &[&str], out: &Path) {
+    let o = support::run(
+        &[&["run", "--in-process"][..], &sets(overrides).iter().map(String::as_str).collect::<Vec<_>>()].concat(),
+        out,
+    );
+    assert!(o.status.success(), "{}", tail(&o));
+}
+
+/// Every output of the run with the Python robot is the twin's, byte for byte (the
+/// summary but for its timings).
+fn assert_same_run(twin: &Path, python: &Path) {
+    let skip = ["provenance.json", "summary.json"];
+    let (a, b) = (files(twin, &skip), files(python, &skip));
+    assert_eq!(a.iter().map(|f| &f.0).collect::<Vec<_>>(), b.iter().map(|f| &f.0).collect::<Vec<_>>());
+    for ((name, x), (_, y)) in a.iter().zip(&b) {
+        assert!(x == y, "{} differs between the built-in twin and the Python robot", name.display());
+    }
+    assert_eq!(strip_timing(summary(twin)), strip_timing(summary(python)));
+}
+
+#[test]
+fn a_python_hold_still_observer_gives_its_built_in_twins_run_byte_for_byte() {
+    let py = python_or_skip!();
+    let _one = serial();
+    let d = dir("hold");
+    let overrides = ["observers.1.planner=hold"];
+    run_twin(&overrides, &d.join("twin"));
+    run_with_python(py, "hold.py", &overrides, &d.join("python"));
+    assert_same_run(&d.join("twin"), &d.join("python"));
+    // The twin is not the paper's observer: robot 2 is the policy's, not an MI planner's.
+    let mi = d.join("mi");
+    run_twin(&[], &mi);
+    let traj = |p: &Path| std::fs::read_to_string(p.join("trajectory.csv")).unwrap();
+    let robot2 =
+        |t: &str| t.lines().filter(|l| l.split(',').nth(2) == Some("robot2")).map(String::from).collect::<Vec<_>>();
+    assert_ne!(robot2(&traj(&mi)), robot2(&traj(&d.join("twin"))));
+}
+
+#[test]
+fn a_python_constant_heading_observer_over_faulty_links_gives_its_twins_run() {
+    let py = python_or_skip!();
+    let _one = serial();
+    let d = dir("constant-heading");
+    // Losses, delays, jitter and copies on every link: the world applies robot 2's for it.
+    let overrides = [
+        "observers.1.planner=constant_heading",
+        "observers.1.cruise_velocity=[0,-3]",
+        "comm.drop_probability=0.2",
+        "comm.delay_steps=1",
+        "comm.jitter=uniform",
+        "comm.jitter_steps=2",
+        "comm.duplicate_probability=0.1",
+    ];
+    run_twin(&overrides, &d.join("twin"));
+    run_with_python(py, "constant_heading.py", &overrides, &d.join("python"));
+    assert_same_run(&d.join("twin"), &d.join("python"));
+    let s = summary(&d.join("python"));
+    let into_2: Vec<&serde_json::Value> =
+        s["comm"]["links"].as_array().unwrap().iter().filter(|l| l["to"] == 2).collect();
+    assert!(into_2.iter().any(|l| l["dropped"].as_u64() > Some(0)), "robot 2's links lost nothing: {into_2:?}");
+}
+
+#[test]
+fn the_greedy_example_observer_completes_a_run_and_reports_its_own_estimate() {
+    let py = python_or_skip!();
+    let _one = serial();
+    let d = dir("greedy");
+    run_with_python(py, "greedy.py", &[], &d.join("python"));
+    let traj = std::fs::read_to_string(d.join("python").join("trajectory.csv")).unwrap();
+    let rows: Vec<Vec<&str>> =
+        traj.lines().map(|l| l.split(',').collect::<Vec<_>>()).filter(|r| r[2] == "robot2").collect();
+    assert!(rows.len() > 10, "{} rows of robot 2", rows.len());
+    let at = |r: &[&str]| (r[3].parse::<f64>().unwrap(), r[4].parse::<f64>().unwrap());
+    let ((x0, y0), (x1, y1)) = (at(&rows[0]), at(rows.last().unwrap()));
+    assert!((x1 - x0).hypot(y1 - y0) > 5.0, "robot 2 did not move: {x0},{y0} -> {x1},{y1}");
+    // Its estimate of the obstacle (the last reading it got) is near the truth.
+    let last = rows.iter().rev().find(|r| !r[9].is_empty()).expect("a step with robot 2's control");
+    let truth = traj.lines().map(|l| l.split(',').collect::<Vec<_>>()).find(|r| r[2] == "obstacle" && r[0] == last[0]);
+    let real = at(&truth.expect("the obstacle at that step"));
+    let est = (last[9].parse::<f64>().unwrap(), last[10].parse::<f64>().unwrap());
+    assert!((est.0 - real.0).hypot(est.1 - real.1) < 10.0, "estimate {est:?}, obstacle at {real:?}");
+}
+
+#[test]
+fn a_client_of_another_protocol_or_for_a_built_in_id_is_refused_by_name() {
+    let py = python_or_skip!();
+    let _one = serial();
+    let d = dir("refused");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let locator = format!("tcp/127.0.0.1:{port}");
+    let world = support::swarm()
+        .args(["world", "--transport", "zenoh", "--listen", &locator, "--key", "py-refusals", "--external-robots", "2"])
+        .arg("--out")
+        .arg(d.join("run"))
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let _world = Procs(vec![world]);
+    let client = |id: &str, protocol: &str| {
+        let code = format!(
+            "import sys, swarm_robot.client as c; c.PROTOCOL = {protocol}; sys.exit(c.main(lambda o: (0.0, 0.0), sys.argv[1:]))"
+        );
+        let mut cmd = Command::new(py);
+        cmd.args(["-c", &code, "--id", id, "--connect", &locator, "--key", "py-refusals"]);
+        quiet(&mut cmd, Duration::from_secs(90)).unwrap()
+    };
+    let built_in = client("1", "1");
+    assert_eq!(built_in.status.code(), Some(2), "{}", tail(&built_in));
+    let why = String::from_utf8_lossy(&built_in.stderr);
+    assert!(why.contains("built-in robot") && why.contains("external robots 2"), "{why}");
+    let other = client("2", "9");
+    assert_eq!(other.status.code(), Some(2), "{}", tail(&other));
+    let why = String::from_utf8_lossy(&other.stderr);
+    assert!(why.contains("protocol 9") && why.contains("protocol 1"), "{why}");
+}
