@@ -122,6 +122,13 @@ pub fn run_world(
         }
     };
     let refused = world.refused();
+    outcome.summary.reading_turnaround_us = world
+        .turnarounds()
+        .iter()
+        .enumerate()
+        .filter(|(_, t)| !t.is_empty())
+        .map(|(r, t)| swarm_world::record::Turnaround::of(r as u32, t))
+        .collect();
     Rejections::merge(&mut outcome.summary.rejected_messages, &world.rejected());
     world.close();
     outcome.summary.wall_s = started.elapsed().as_secs_f64();

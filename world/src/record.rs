@@ -25,6 +25,29 @@ pub struct Timing {
     pub max: f64,
 }
 
+/// One robot's [`Summary::reading_turnaround_us`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Turnaround {
+    /// The robot.
+    pub robot: u32,
+    /// Steps measured.
+    pub steps: usize,
+    /// Median, us.
+    pub median: f64,
+    /// 99th percentile, us.
+    pub p99: f64,
+}
+
+impl Turnaround {
+    /// Of robot `robot`'s `samples` (us).
+    pub fn of(robot: u32, samples: &[f64]) -> Self {
+        let mut s = samples.to_vec();
+        s.sort_by(f64::total_cmp);
+        let at = |q: f64| s.get(((s.len() as f64 - 1.0) * q).round() as usize).copied().unwrap_or(0.0);
+        Turnaround { robot, steps: s.len(), median: at(0.5), p99: at(0.99) }
+    }
+}
+
 impl Timing {
     /// Statistics of `samples` (all zero when empty).
     pub fn of(samples: &[f64]) -> Self {
@@ -215,6 +238,12 @@ pub struct Summary {
     /// barrier, transport and waiting for a core, us (timing).
     #[serde(default)]
     pub sync_us: Timing,
+    /// Over Zenoh, per robot: wall time from the world publishing the robot's input of a
+    /// step to the robot's reading of that step arriving back, us (timing). The same path
+    /// for every robot (receive, check, decode, seal, publish), none waiting on another:
+    /// what a robot of another program adds to it shows here.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub reading_turnaround_us: Vec<Turnaround>,
     /// How the main robot's solves ended.
     pub mpc_status: StatusCounts,
     /// Accelerations or speeds the world had to clip.
@@ -538,6 +567,7 @@ impl Recorder {
             world_us: Timing::of(&self.world_us),
             step_us: Timing::of(&self.step_us),
             sync_us: Timing::of(&self.sync_us),
+            reading_turnaround_us: Vec::new(),
             mpc_status: self.status,
             saturations: world.saturations,
             comm: CommSummary::default(),

@@ -93,6 +93,10 @@ pub struct ZenohWorld {
     heard: BTreeMap<(u64, u32), Readings>,
     /// The step each robot was dropped from the swarm at.
     lost_at: BTreeMap<u32, u64>,
+    /// When each robot's input of its current step was published (timing only).
+    sent_at: Vec<Option<(u64, Instant)>>,
+    /// Per robot, input to reading of each step, us (timing only, never a decision).
+    turnaround: Vec<Vec<f64>>,
 }
 
 /// What the world does for an external robot that this program's robots do
@@ -134,6 +138,12 @@ impl ZenohWorld {
             }
         }
         Ok(())
+    }
+
+    /// Per robot, the wall time from its input of a step to its reading of that step, us
+    /// (timing only; see `Summary::reading_turnaround_us`).
+    pub fn turnarounds(&self) -> &[Vec<f64>] {
+        &self.turnaround
     }
 
     /// External robot `id`'s incoming links' counters, indexed by sender (what its own report cannot know).
@@ -289,6 +299,8 @@ impl ZenohWorld {
             external: BTreeMap::new(),
             heard: BTreeMap::new(),
             lost_at: BTreeMap::new(),
+            sent_at: vec![None; robots],
+            turnaround: vec![Vec::new(); robots],
         })
     }
 
@@ -375,6 +387,12 @@ impl ZenohWorld {
                     && let Some(slot) = self.broadcast.get_mut(id as usize)
                 {
                     *slot = Some(slot.map_or(m.step, |s| s.max(m.step)));
+                    if let Some((step, at)) = self.sent_at[id as usize]
+                        && step == m.step
+                    {
+                        self.turnaround[id as usize].push(at.elapsed().as_secs_f64() * 1e6);
+                        self.sent_at[id as usize] = None;
+                    }
                     // Only what an owed delivery may still need (the first copy: a second is a replay).
                     let owed = self.external.values().filter_map(|e| e.owed.map(|(s, _)| s)).min();
                     if owed.is_some_and(|s| m.step >= s) {
@@ -661,6 +679,9 @@ impl WorldLink for ZenohWorld {
             }
         }
         for i in inputs {
+            if let Some(t) = self.sent_at.get_mut(i.robot as usize) {
+                *t = Some((i.step, Instant::now()));
+            }
             self.send(i.robot, RobotInput::Step(*i))?;
         }
         Ok(())
