@@ -255,3 +255,117 @@ fn a_client_of_another_protocol_or_for_a_built_in_id_is_refused_by_name() {
     let why = String::from_utf8_lossy(&other.stderr);
     assert!(why.contains("protocol 9") && why.contains("protocol 1"), "{why}");
 }
+
+#[test]
+fn a_python_observer_on_another_host_completes_a_run_with_the_world() {
+    let py = python_or_skip!();
+    let _one = serial();
+    let Some(hosts) = support::TwoHosts::new() else {
+        assert!(std::env::var_os("SWARM_REQUIRE_NETNS").is_none(), "SWARM_REQUIRE_NETNS is set but no namespaces");
+        eprintln!("SKIPPED: network namespaces cannot be made here (needs ip and CAP_NET_ADMIN)");
+        return;
+    };
+    let d = dir("netns");
+    let overrides = ["observers.1.planner=hold", "comm.drop_probability=0.2"];
+    let mut world = hosts.swarm(0);
+    world.args(["world", "--transport", "zenoh", "--listen", "tcp/10.77.0.1:7447", "--key", "py-netns"]);
+    world.args(["--external-robots", "2"]).args(sets(&overrides)).arg("--out").arg(d.join("run"));
+    let world = world.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let connect = ["--connect", "tcp/10.77.0.1:7447", "--key", "py-netns"];
+    let mut robots = Procs(
+        (0..2)
+            .map(|id| {
+                let mut c = hosts.swarm(1);
+                c.args(["agent", "--id", &id.to_string(), "--transport", "zenoh"]).args(connect);
+                c.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
+            })
+            .collect(),
+    );
+    let mut python = hosts.exec(1, py);
+    python.arg(package().join("examples").join("hold.py")).args(["--id", "2"]).args(connect);
+    let python = python.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let world = wait_output(world, LIMIT);
+    let python = wait_output(python, LIMIT);
+    assert!(world.status.success(), "the world failed: {} / robot: {}", tail(&world), tail(&python));
+    assert!(python.status.success(), "the Python robot failed: {}", tail(&python));
+    for r in robots.0.drain(..) {
+        assert!(wait_output(r, LIMIT).status.success());
+    }
+    run_twin(&overrides, &d.join("twin"));
+    let traj = |p: &str| std::fs::read(d.join(p).join("trajectory.csv")).unwrap();
+    assert!(traj("run") == traj("twin"), "the run across hosts differs from the built-in twin's");
+}
+
+/// The robots' deadline misses of a wall-clock run: (robot, steps), every robot.
+fn misses(dir: &Path) -> Vec<(u64, Vec<u64>)> {
+    let s = summary(dir);
+    let list = s["deadline_misses"].as_array().unwrap_or_else(|| panic!("no deadline_misses in {s}"));
+    list.iter()
+        .map(|m| {
+            let steps: Vec<u64> = m["steps"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
+            assert_eq!(m["misses"].as_u64(), Some(steps.len() as u64));
+            (m["robot"].as_u64().unwrap(), steps)
+        })
+        .collect()
+}
+
+#[test]
+fn by_the_wall_clock_case_4_meets_every_deadline_and_gives_the_lockstep_trajectory() {
+    let _one = serial();
+    let d = dir("wall");
+    let o = support::run(&["run", "--transport", "zenoh", "--set", "runtime.clock=wall"], &d.join("wall"));
+    assert!(o.status.success(), "{}", tail(&o));
+    run_twin(&[], &d.join("lockstep"));
+    assert_eq!(misses(&d.join("wall")), vec![(0, vec![]), (1, vec![]), (2, vec![])]);
+    let traj = |p: &str| std::fs::read(d.join(p).join("trajectory.csv")).unwrap();
+    assert!(traj("wall") == traj("lockstep"), "a wall-clock run that met every deadline differs from lockstep");
+    // It took the episode's time: 45 steps of 0.1 s.
+    let wall = summary(&d.join("wall"))["wall_s"].as_f64().unwrap();
+    assert!(wall >= 4.4, "a wall-clock run of 45 steps of 0.1 s took {wall} s");
+    // One process and iceoryx2 run only in lockstep, and say so.
+    let o = support::run(&["run", "--in-process", "--set", "runtime.clock=wall"], &d.join("refused"));
+    assert_eq!(o.status.code(), Some(2), "{}", tail(&o));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("runtime.clock = \"wall\""), "{}", tail(&o));
+}
+
+#[test]
+fn a_python_robot_that_sleeps_past_its_deadline_misses_exactly_those_steps() {
+    let py = python_or_skip!();
+    let _one = serial();
+    let d = dir("sleepy");
+    // The hold policy, sleeping 1.3 steps at the chosen steps (its control then arrives
+    // during the next step; it catches up at once, the next input waiting for it).
+    let script = d.join("sleepy_hold.py");
+    std::fs::write(
+        &script,
+        "import sys, time\nfrom swarm_robot import main\n\
+         SLEEP = {5, 17, 30}\n\
+         def step(obs):\n    if obs.step in SLEEP:\n        time.sleep(1.3 * obs.dt)\n    \
+         return (-obs.velocity[0] / obs.dt, -obs.velocity[1] / obs.dt)\n\
+         raise SystemExit(main(step))\n",
+    )
+    .unwrap();
+    let mut procs = Procs(Vec::new());
+    let mut world = support::swarm()
+        .args(["run", "--transport", "zenoh", "--external-robots", "2", "--set", "runtime.clock=wall"])
+        .args(sets(&["observers.1.planner=hold"]))
+        .arg("--out")
+        .arg(d.join("run"))
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(world.stdout.take().unwrap()).lines();
+    procs.0.push(world);
+    let args = lines.next().unwrap().unwrap();
+    let args = args.strip_prefix("external robot 2: ").unwrap_or_else(|| panic!("{args}")).to_string();
+    std::thread::spawn(move || for _ in lines {});
+    let mut robot = Command::new(py);
+    robot.arg(&script).args(args.split(' ')).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
+    let robot = wait_output(robot.spawn().unwrap(), LIMIT);
+    let world = wait_output(procs.0.pop().unwrap(), LIMIT);
+    assert!(world.status.success(), "the world failed: {} / robot: {}", tail(&world), tail(&robot));
+    assert!(robot.status.success(), "{}", tail(&robot));
+    assert_eq!(misses(&d.join("run")), vec![(0, vec![]), (1, vec![]), (2, vec![5, 17, 30])]);
+}

@@ -4,9 +4,9 @@
 mod support;
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
-use support::{Procs, run, swarm, wait_output};
+use support::{Procs, TwoHosts, run, swarm, wait_output};
 
 fn dir(name: &str) -> PathBuf {
     let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("zenoh").join(name);
@@ -251,54 +251,6 @@ fn a_run_over_quic_with_tls_is_byte_identical_and_robots_must_trust_the_world() 
     // The impostor never got in: it is still trying, or it gave up with an error.
     if let Some(st) = impostor.0[0].try_wait().unwrap() {
         assert!(!st.success(), "the robot with the wrong authority finished a run");
-    }
-}
-
-/// Two network namespaces joined by a veth pair, as two hosts on one link: the world's at
-/// 10.77.0.1, the robots' at 10.77.0.2. Removed (with the pair) on drop.
-struct TwoHosts([String; 2]);
-
-impl TwoHosts {
-    /// None where namespaces cannot be made (no `ip`, or no CAP_NET_ADMIN).
-    fn new() -> Option<Self> {
-        let tag = std::process::id() % 1_000_000;
-        let hosts = TwoHosts([format!("swarm-world-{tag}"), format!("swarm-robots-{tag}")]);
-        let (a, b) = (format!("sw{tag}a"), format!("sw{tag}b"));
-        let [w, r] = &hosts.0;
-        let steps: [&[&str]; 10] = [
-            &["netns", "add", w],
-            &["netns", "add", r],
-            &["link", "add", &a, "type", "veth", "peer", "name", &b],
-            &["link", "set", &a, "netns", w],
-            &["link", "set", &b, "netns", r],
-            &["-n", w, "addr", "add", "10.77.0.1/24", "dev", &a],
-            &["-n", r, "addr", "add", "10.77.0.2/24", "dev", &b],
-            &["-n", w, "link", "set", &a, "up"],
-            &["-n", r, "link", "set", &b, "up"],
-            &["-n", w, "link", "set", "lo", "up"],
-        ];
-        for args in steps {
-            let ok = Command::new("ip").args(args).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
-            if !ok {
-                return None;
-            }
-        }
-        Some(hosts)
-    }
-
-    /// `swarm ARGS` run on host `i` (0: the world's, 1: the robots').
-    fn swarm(&self, i: usize) -> Command {
-        let mut c = Command::new("ip");
-        c.args(["netns", "exec", &self.0[i], env!("CARGO_BIN_EXE_swarm")]);
-        c
-    }
-}
-
-impl Drop for TwoHosts {
-    fn drop(&mut self) {
-        for n in &self.0 {
-            let _ = Command::new("ip").args(["netns", "del", n]).status();
-        }
     }
 }
 

@@ -29,6 +29,15 @@ pub trait WorldLink {
     fn drop_robots(&mut self, step: u64, robots: &[u32]) -> Result<(), Self::Error>;
 }
 
+/// A world transport that can also wait by the wall clock (`runtime.clock = "wall"`).
+pub trait DeadlineLink: WorldLink {
+    /// Waits until every live robot's control for `step` has arrived or `deadline`
+    /// passes, whichever is first. Returns every control of a live robot that arrived
+    /// for `step` or an earlier one (late ones included), or the [`Stall`] of robots
+    /// known to have ended (their process or host is gone).
+    fn gather_controls_by(&mut self, step: u64, deadline: std::time::Instant) -> Result<Gathered, Self::Error>;
+}
+
 /// Why a robot known to have ended is lost, in every transport: one process's thread, a
 /// robot's process (iceoryx2, Zenoh) or its host (Zenoh).
 pub const ENDED: &str = "it ended (its thread, process or host went away)";

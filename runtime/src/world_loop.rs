@@ -1,7 +1,7 @@
 //! The world's side of an episode over any transport: ground truth for one
 //! run ([`Episode`]), driving every robot in lockstep.
 
-use crate::link::{Gathered, WorldLink};
+use crate::link::{DeadlineLink, Gathered, WorldLink};
 use std::io::Write;
 use swarm_common::config::{ObserverFailure, Scenario};
 use swarm_common::messages::MAIN_ROBOT;
@@ -73,6 +73,95 @@ fn drive<L: WorldLink>(episode: &mut Episode, link: &mut L, on_step: &mut dyn Fn
         episode.time_step(step_us, world_us, &controls);
         world_started = std::time::Instant::now();
         on_step(episode.step());
+    }
+    tracing::info!(step = episode.step(), "episode over");
+    Ok(())
+}
+
+/// [`run`] by the wall clock (`runtime.clock = "wall"`): step `t`'s inputs go out
+/// `t * dt` after the start, and its controls are whatever arrived `dt` later. A
+/// robot whose control of `t` has not arrived by then keeps its newest earlier one
+/// (zero acceleration before its first), and the miss is counted at `t` in
+/// `summary.json`'s `deadline_misses`. When every robot meets every deadline the
+/// trajectory is [`run`]'s.
+pub fn run_wall<L: DeadlineLink>(scenario: &Scenario, link: &mut L, trajectory: &mut dyn Write) -> WorldRun {
+    let mut episode = match Episode::new(scenario, trajectory) {
+        Ok(e) => e,
+        Err(e) => {
+            let _ = link.end_episode(0);
+            let summary = Recorder::new(scenario).summary(&World::new(scenario), false);
+            return WorldRun { summary, error: Some(e.into()), estimates: None };
+        }
+    };
+    let robots = scenario.robot_count();
+    let mut misses: Vec<Vec<u64>> = vec![Vec::new(); robots];
+    let error = drive_wall(&mut episode, link, &mut misses).err();
+    let _ = link.end_episode(episode.step());
+    let mut run = episode.finish(error);
+    run.summary.deadline_misses = Some(
+        misses
+            .into_iter()
+            .enumerate()
+            .map(|(r, steps)| swarm_world::record::DeadlineMisses { robot: r as u32, misses: steps.len(), steps })
+            .collect(),
+    );
+    run
+}
+
+fn drive_wall<L: DeadlineLink>(episode: &mut Episode, link: &mut L, misses: &mut [Vec<u64>]) -> Result<(), BoxError> {
+    link.wait_for_robots()?;
+    tracing::info!("all robots connected; the world advances every dt of wall time");
+    let dt = std::time::Duration::from_secs_f64(episode.scenario().dt);
+    let started = std::time::Instant::now();
+    // The newest control each robot sent, whatever its step.
+    let mut newest: Vec<Option<swarm_common::messages::Control>> = vec![None; misses.len()];
+    let mut live: Vec<u32> = (0..misses.len() as u32).collect();
+    while let Some(inputs) = episode.next_inputs() {
+        let step = episode.step();
+        let due = started + dt * step as u32;
+        std::thread::sleep(due.saturating_duration_since(std::time::Instant::now()));
+        let step_started = std::time::Instant::now();
+        link.send_inputs(&inputs)?;
+        let deadline = started + dt * (step as u32 + 1);
+        let arrived = loop {
+            match link.gather_controls_by(step, deadline)? {
+                Gathered::All(c) => break c,
+                Gathered::Stalled(stall) => {
+                    let lost = stall.lost();
+                    let policy = episode.scenario().runtime.on_observer_failure;
+                    if policy == ObserverFailure::Abort || lost.contains(&MAIN_ROBOT) {
+                        return Err(stall.into());
+                    }
+                    link.drop_robots(step, &lost)?;
+                    live.retain(|r| !lost.contains(r));
+                    for r in lost {
+                        episode.lose(r, &stall.why);
+                    }
+                }
+            }
+        };
+        for c in arrived {
+            let slot = &mut newest[c.robot as usize];
+            if slot.is_none_or(|n| n.step < c.step) {
+                *slot = Some(c);
+            }
+        }
+        let controls: Vec<swarm_common::messages::Control> = live
+            .iter()
+            .map(|&r| match newest[r as usize] {
+                Some(c) if c.step == step => c,
+                stale => {
+                    misses[r as usize].push(step);
+                    let none = swarm_common::messages::Control { robot: r, first_unknown: 1, ..Default::default() };
+                    swarm_common::messages::Control { step, ..stale.unwrap_or(none) }
+                }
+            })
+            .collect();
+        let step_us = step_started.elapsed().as_secs_f64() * 1e6;
+        let world_started = std::time::Instant::now();
+        episode.apply(&controls)?;
+        let world_us = world_started.elapsed().as_secs_f64() * 1e6;
+        episode.time_step(step_us, world_us, &controls);
     }
     tracing::info!(step = episode.step(), "episode over");
     Ok(())

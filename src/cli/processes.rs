@@ -180,6 +180,7 @@ pub fn world(a: WorldArgs) -> anyhow::Result<()> {
             }
             let out = a.out.ok_or_else(|| InvalidInput("--out is required".into()))?;
             let (s, run, barrier) = a.proc.setup("world")?;
+            crate::runners::lockstep_only(&s, "a world over iceoryx2")?;
             let logs = a.proc.logs.clone().unwrap_or_default();
             crate::runners::launch::world_process(&s, &run, barrier, &out, &logs, a.progress)
         }

@@ -102,6 +102,7 @@ pub fn run_multi_process_reporting(
     dir: &Path,
     progress: Option<&indicatif::ProgressBar>,
 ) -> anyhow::Result<Outcome> {
+    crate::runners::lockstep_only(s, "a run over iceoryx2")?;
     let started = Instant::now();
     let stop = stop_flag()?;
     if stop.load(Ordering::Relaxed) {

@@ -7,3 +7,13 @@ pub mod launch;
 pub mod net;
 pub mod report;
 pub mod sim;
+
+/// A runner that only runs in lockstep refuses `runtime.clock = "wall"`, naming the field.
+pub fn lockstep_only(s: &swarm_common::config::Scenario, runner: &str) -> Result<(), crate::cli::InvalidInput> {
+    match s.runtime.clock {
+        swarm_common::config::Clock::Lockstep => Ok(()),
+        swarm_common::config::Clock::Wall => Err(crate::cli::InvalidInput(format!(
+            "runtime.clock = \"wall\": {runner} runs in lockstep; only a run over Zenoh (swarm run --transport zenoh, or swarm world --transport zenoh) follows the wall clock"
+        ))),
+    }
+}

@@ -90,7 +90,10 @@ pub fn run_world(
         announce("  (CA.pem: the authority that signed --tls-cert)");
     }
     let mut trajectory = crate::PendingFile::create(&dir.join("trajectory.csv"))?;
-    let run = swarm_runtime::world_loop::run(s, &mut world, trajectory.writer());
+    let run = match s.runtime.clock {
+        swarm_common::config::Clock::Lockstep => swarm_runtime::world_loop::run(s, &mut world, trajectory.writer()),
+        swarm_common::config::Clock::Wall => swarm_runtime::world_loop::run_wall(s, &mut world, trajectory.writer()),
+    };
     let mut unreported = Vec::new();
     let mut outcome = if run.error.is_none() {
         let lost: Vec<u32> = run.summary.lost_robots.iter().map(|l| l.robot).collect();

@@ -82,6 +82,7 @@ pub fn run_streaming_reporting(
     trajectory: &mut dyn Write,
     on_step: &mut dyn FnMut(u64),
 ) -> anyhow::Result<Outcome> {
+    crate::runners::lockstep_only(s, "a run in one process")?;
     let started = Instant::now();
     let n = s.robot_count();
     let bus = MemoryBus::new(n);

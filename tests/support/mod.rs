@@ -152,3 +152,56 @@ pub fn map_of(dir: &Path) -> Vec<Vec<(f64, f64)>> {
         .map(|shape| shape.vertices().iter().map(|v| (v.x, v.y)).collect())
         .collect()
 }
+
+/// Two network namespaces joined by a veth pair, as two hosts on one link: the world's at
+/// 10.77.0.1, the robots' at 10.77.0.2. Removed (with the pair) on drop.
+pub struct TwoHosts([String; 2]);
+
+impl TwoHosts {
+    /// None where namespaces cannot be made (no `ip`, or no CAP_NET_ADMIN).
+    pub fn new() -> Option<Self> {
+        let tag = std::process::id() % 1_000_000;
+        let hosts = TwoHosts([format!("swarm-world-{tag}"), format!("swarm-robots-{tag}")]);
+        let (a, b) = (format!("sw{tag}a"), format!("sw{tag}b"));
+        let [w, r] = &hosts.0;
+        let steps: [&[&str]; 10] = [
+            &["netns", "add", w],
+            &["netns", "add", r],
+            &["link", "add", &a, "type", "veth", "peer", "name", &b],
+            &["link", "set", &a, "netns", w],
+            &["link", "set", &b, "netns", r],
+            &["-n", w, "addr", "add", "10.77.0.1/24", "dev", &a],
+            &["-n", r, "addr", "add", "10.77.0.2/24", "dev", &b],
+            &["-n", w, "link", "set", &a, "up"],
+            &["-n", r, "link", "set", &b, "up"],
+            &["-n", w, "link", "set", "lo", "up"],
+        ];
+        for args in steps {
+            let ok = Command::new("ip").args(args).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
+            if !ok {
+                return None;
+            }
+        }
+        Some(hosts)
+    }
+
+    /// `swarm ARGS` run on host `i` (0: the world's, 1: the robots').
+    pub fn swarm(&self, i: usize) -> Command {
+        self.exec(i, Path::new(env!("CARGO_BIN_EXE_swarm")))
+    }
+
+    /// `program ARGS` run on host `i`.
+    pub fn exec(&self, i: usize, program: &Path) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", &self.0[i]]).arg(program);
+        c
+    }
+}
+
+impl Drop for TwoHosts {
+    fn drop(&mut self) {
+        for n in &self.0 {
+            let _ = Command::new("ip").args(["netns", "del", n]).status();
+        }
+    }
+}

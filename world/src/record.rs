@@ -25,6 +25,17 @@ pub struct Timing {
     pub max: f64,
 }
 
+/// One robot's [`Summary::deadline_misses`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct DeadlineMisses {
+    /// The robot.
+    pub robot: u32,
+    /// How many steps it missed.
+    pub misses: usize,
+    /// Which.
+    pub steps: Vec<u64>,
+}
+
 /// One robot's [`Summary::reading_turnaround_us`].
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Turnaround {
@@ -244,6 +255,10 @@ pub struct Summary {
     /// what a robot of another program adds to it shows here.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub reading_turnaround_us: Vec<Turnaround>,
+    /// With `runtime.clock = "wall"`, per robot: the steps whose control had not
+    /// arrived by the step's deadline (the robot kept its newest earlier one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deadline_misses: Option<Vec<DeadlineMisses>>,
     /// How the main robot's solves ended.
     pub mpc_status: StatusCounts,
     /// Accelerations or speeds the world had to clip.
@@ -568,6 +583,7 @@ impl Recorder {
             step_us: Timing::of(&self.step_us),
             sync_us: Timing::of(&self.sync_us),
             reading_turnaround_us: Vec::new(),
+            deadline_misses: None,
             mpc_status: self.status,
             saturations: world.saturations,
             comm: CommSummary::default(),

@@ -126,6 +126,28 @@ pub struct Runtime {
     /// ends with an error on receiving the input of step `step`, before it
     /// broadcasts anything of that step.
     pub inject_failures: Vec<InjectedFailure>,
+    /// `lockstep` (every step waits for every robot) or `wall` (the world
+    /// advances every `dt` of wall time; Zenoh runs only).
+    #[serde(skip_serializing_if = "is_lockstep")]
+    pub clock: Clock,
+}
+
+/// What paces the world.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Clock {
+    /// A step ends when every live robot's control of it has arrived: deterministic.
+    #[default]
+    Lockstep,
+    /// A step ends `dt` of wall time after it started. Each robot's newest control
+    /// by then is applied; a robot whose control of the step has not arrived keeps
+    /// its newest earlier one (a deadline miss, counted). For real robots and slow
+    /// policies; not deterministic, unless every robot meets every deadline.
+    Wall,
+}
+
+fn is_lockstep(c: &Clock) -> bool {
+    *c == Clock::Lockstep
 }
 
 /// What the loss of an observer does.

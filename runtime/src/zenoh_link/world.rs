@@ -767,6 +767,45 @@ impl WorldLink for ZenohWorld {
     }
 }
 
+impl crate::link::DeadlineLink for ZenohWorld {
+    fn gather_controls_by(&mut self, step: u64, deadline: Instant) -> Result<Gathered, ZenohError> {
+        loop {
+            let have = |r: &u32, p: &[Control]| p.iter().any(|c| c.robot == *r && c.step == step);
+            let missing: Vec<u32> = self.robots.iter().copied().filter(|r| !have(r, &self.pending)).collect();
+            if missing.is_empty() {
+                break;
+            }
+            let gone: Vec<u32> = missing.iter().copied().filter(|&r| !self.alive[r as usize]).collect();
+            if !gone.is_empty() {
+                return Ok(Gathered::Stalled(Stall {
+                    step,
+                    missing,
+                    silent: Vec::new(),
+                    why: crate::link::ENDED.to_string(),
+                    gone,
+                }));
+            }
+            match self.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+                Ok(e) => {
+                    self.handle(e);
+                    if !self.external.is_empty() {
+                        self.deliver()?;
+                    }
+                }
+                Err(RecvTimeoutError::Timeout) => break,
+                Err(RecvTimeoutError::Disconnected) => return Err(ZenohError::Gone("the Zenoh session closed".into())),
+            }
+        }
+        // Every control of a live robot for this step or an earlier one (late), in arrival order.
+        let (got, later): (Vec<Control>, Vec<Control>) = std::mem::take(&mut self.pending)
+            .into_iter()
+            .filter(|c| c.step != HELLO_STEP)
+            .partition(|c| c.step <= step);
+        self.pending = later;
+        Ok(Gathered::All(got.into_iter().filter(|c| self.robots.contains(&c.robot)).collect()))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
