@@ -369,3 +369,60 @@ fn a_python_robot_that_sleeps_past_its_deadline_misses_exactly_those_steps() {
     assert!(robot.status.success(), "{}", tail(&robot));
     assert_eq!(misses(&d.join("run")), vec![(0, vec![]), (1, vec![]), (2, vec![5, 17, 30])]);
 }
+
+#[test]
+fn a_python_observer_joins_over_quic_trusting_the_worlds_authority() {
+    let py = python_or_skip!();
+    let _one = serial();
+    let d = dir("quic");
+    let [ca, cert, key] = support::certificates(&d, "world");
+    let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let locator = format!("quic/localhost:{port}");
+    let overrides = ["observers.1.planner=hold"];
+    let world = support::swarm()
+        .args(["world", "--transport", "zenoh", "--listen", &locator, "--key", "py-tls", "--external-robots", "2"])
+        .arg("--tls-cert")
+        .arg(&cert)
+        .arg("--tls-key")
+        .arg(&key)
+        .args(sets(&overrides))
+        .arg("--out")
+        .arg(d.join("run"))
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let connect = ["--connect", &locator, "--key", "py-tls"];
+    let mut robots = Procs(
+        (0..2)
+            .map(|id| {
+                let mut c = support::swarm();
+                c.args(["agent", "--id", &id.to_string(), "--transport", "zenoh"])
+                    .args(connect)
+                    .arg("--tls-ca")
+                    .arg(&ca);
+                c.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
+            })
+            .collect(),
+    );
+    // Without the authority a quic/ endpoint is refused before anything is sent.
+    let mut bare = Command::new(py);
+    bare.arg(package().join("examples").join("hold.py")).args(["--id", "2"]).args(connect);
+    let bare = quiet(&mut bare, Duration::from_secs(60)).unwrap();
+    assert_eq!(bare.status.code(), Some(2), "{}", tail(&bare));
+    assert!(String::from_utf8_lossy(&bare.stderr).contains("--tls-ca"), "{}", tail(&bare));
+    let mut python = Command::new(py);
+    python.arg(package().join("examples").join("hold.py")).args(["--id", "2"]).args(connect).arg("--tls-ca").arg(&ca);
+    let python = python.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let world = wait_output(world, LIMIT);
+    let python = wait_output(python, LIMIT);
+    assert!(world.status.success(), "the world failed: {} / robot: {}", tail(&world), tail(&python));
+    assert!(python.status.success(), "the Python robot failed: {}", tail(&python));
+    for r in robots.0.drain(..) {
+        assert!(wait_output(r, LIMIT).status.success());
+    }
+    run_twin(&overrides, &d.join("twin"));
+    let traj = |p: &str| std::fs::read(d.join(p).join("trajectory.csv")).unwrap();
+    assert!(traj("run") == traj("twin"), "the run over QUIC differs from the built-in twin's");
+}

@@ -6,7 +6,7 @@ mod support;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
-use support::{Procs, TwoHosts, run, swarm, wait_output};
+use support::{Procs, TwoHosts, certificates, run, swarm, wait_output};
 
 fn dir(name: &str) -> PathBuf {
     let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("zenoh").join(name);
@@ -169,28 +169,6 @@ fn a_failing_robot_is_named_and_the_others_stop_at_once() {
             .clone()
     };
     assert_eq!(lost("zenoh"), serde_json::json!(2));
-}
-
-/// A certificate authority and a certificate for `localhost` signed by it, as PEM
-/// files `NAME-ca.pem`, `NAME-cert.pem` and `NAME-key.pem` in `d`.
-fn certificates(d: &Path, name: &str) -> [PathBuf; 3] {
-    use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair, KeyUsagePurpose};
-    let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
-    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    ca.distinguished_name.push(DnType::CommonName, format!("swarm test authority {name}"));
-    ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::DigitalSignature];
-    let ca_key = KeyPair::generate().unwrap();
-    let ca_pem = ca.self_signed(&ca_key).unwrap().pem();
-    let issuer = Issuer::new(ca, ca_key);
-    let mut leaf = CertificateParams::new(vec!["localhost".to_string()]).unwrap();
-    leaf.distinguished_name.push(DnType::CommonName, "localhost");
-    let key = KeyPair::generate().unwrap();
-    let cert_pem = leaf.signed_by(&key, &issuer).unwrap().pem();
-    let files = ["ca", "cert", "key"].map(|f| d.join(format!("{name}-{f}.pem")));
-    for (f, pem) in files.iter().zip([ca_pem, cert_pem, key.serialize_pem()]) {
-        std::fs::write(f, pem).unwrap();
-    }
-    files
 }
 
 fn quic_agent(locator: &str, id: u32, ca: Option<&Path>) -> Child {

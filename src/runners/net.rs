@@ -45,9 +45,10 @@ pub fn new_key() -> String {
 /// every robot takes (`swarm agent`'s, and the Python client's).
 pub fn external_line(endpoint: &Endpoint, id: u32) -> String {
     format!(
-        "external robot {id}: --id {id} --connect {} --key {}{}",
+        "external robot {id}: --id {id} --connect {} --key {}{}{}",
         endpoint.locator,
         endpoint.key,
+        if endpoint.is_tls() { " --tls-ca CA.pem" } else { "" },
         if endpoint.auth { " --auth" } else { "" }
     )
 }

@@ -747,6 +747,25 @@ mod tests {
     }
 
     #[test]
+    fn the_observer_policies_settings_are_checked_and_named() {
+        let mut s = Scenario::default();
+        s.observers = vec![Observer::default(); 2];
+        s.planner.cruise_velocity = [50.0, 0.0];
+        s.observers[0].cruise_velocity = Some([f64::NAN, 0.0]);
+        s.observers[1].cruise_velocity = Some([3.0, 4.0]);
+        let e = s.validate().unwrap_err().to_string();
+        assert!(e.contains("planner.cruise_velocity = [50, 0]: expected a speed of at most mpc.v_max = 40 m/s"), "{e}");
+        assert!(e.contains("observers[0].cruise_velocity[0] = NaN: expected a finite number"), "{e}");
+        assert!(!e.contains("observers[1]"), "{e}");
+        let e = Scenario::from_toml("[planner]\nkind = \"spin\"\n").unwrap_err().to_string();
+        assert!(e.contains("spin") && e.contains("constant_heading"), "{e}");
+        let s = Scenario::from_toml("[[observers]]\nplanner = \"hold\"\n[[observers]]\n").unwrap();
+        assert_eq!((s.planner_kind_of(1), s.planner_kind_of(2)), (Some(PlannerKind::Hold), Some(PlannerKind::Mi)));
+        // The paper's observers write nothing new: the resolved scenario is unchanged.
+        assert!(!toml::to_string(&Scenario::default()).unwrap().contains("kind"));
+    }
+
+    #[test]
     fn every_map_field_is_checked_and_named() {
         let ok = "[main]\nstart = [0.0, 0.0]\ngoal = [100.0, 0.0]\n[map]\nclearance = 2.0\n\
                   [[map.walls]]\nfrom = [50.0, 5.0]\nto = [50.0, 40.0]\nthickness = 1.0\n\

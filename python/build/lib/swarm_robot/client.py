@@ -70,10 +70,15 @@ class Action:
     fused: int = 0
 
 
-def _config(connect: str, key: str, auth: bool) -> "zenoh.Config":
+def _config(connect: str, key: str, auth: bool, tls_ca: Optional[str] = None) -> "zenoh.Config":
     c = zenoh.Config()
     c.insert_json5("mode", '"client"')
+    if connect.startswith("quic/") and "multistream=" not in connect:
+        # One stream per link: with one per priority a key's declaration can overtake its data.
+        connect += ("&" if "?" in connect else "?") + "multistream=0"
     c.insert_json5("connect/endpoints", json.dumps([connect]))
+    if tls_ca:
+        c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(tls_ca))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("connect/timeout_ms", "30000")
@@ -174,12 +179,22 @@ class _Robot:
             raise WorldGone("no %s within %.0f s" % (what, self.timeout)) from None
 
 
-def run(policy, robot_id: int, connect: str, key: str, auth: bool = False, join_timeout: float = 60.0) -> int:
+def run(
+    policy,
+    robot_id: int,
+    connect: str,
+    key: str,
+    auth: bool = False,
+    tls_ca: Optional[str] = None,
+    join_timeout: float = 60.0,
+) -> int:
     """Runs robot `robot_id` of the run at `connect` with `policy` (a function
     `step(observation) -> (ax, ay)` or `Action`, or an object with a `step`
     method and, optionally, `setup(scenario, robot_id)`). Returns the steps taken."""
     step_fn = getattr(policy, "step", policy)
-    session = zenoh.open(_config(connect, key, auth))
+    if connect.startswith("quic/") and not tls_ca:
+        raise Refused("--connect %s: a quic/ endpoint (TLS) needs --tls-ca, the authority that signed the world's certificate" % connect)
+    session = zenoh.open(_config(connect, key, auth, tls_ca))
     prefix = "swarm/%s" % key
     r = _Robot(session, prefix, robot_id, timeout=join_timeout)
     try:
@@ -290,7 +305,7 @@ def report(r: _Robot, secret: bytes, body: Dict[str, Any], timeout: float) -> No
 
 
 def main(policy, argv: Optional[Sequence[str]] = None) -> int:
-    """The command line every robot takes: --id K --connect ENDPOINT --key KEY [--auth]."""
+    """The command line every robot takes: --id K --connect ENDPOINT --key KEY [--auth] [--tls-ca PEM]."""
     import argparse
     import sys
 
@@ -299,9 +314,10 @@ def main(policy, argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--connect", required=True, help="the world's Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--key", required=True, help="the run's key")
     p.add_argument("--auth", action="store_true", help="authenticate with the key as the password (a world with --auth)")
+    p.add_argument("--tls-ca", metavar="PEM", help="the authority that signed the world's certificate, for a quic/ --connect")
     a = p.parse_args(argv)
     try:
-        steps = run(policy, a.id, a.connect, a.key, auth=a.auth)
+        steps = run(policy, a.id, a.connect, a.key, auth=a.auth, tls_ca=a.tls_ca)
     except Refused as e:
         print("robot %d: refused: %s" % (a.id, e), file=sys.stderr)
         return 2
