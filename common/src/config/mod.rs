@@ -748,8 +748,7 @@ mod tests {
 
     #[test]
     fn the_observer_policies_settings_are_checked_and_named() {
-        let mut s = Scenario::default();
-        s.observers = vec![Observer::default(); 2];
+        let mut s = Scenario { observers: vec![Observer::default(); 2], ..Scenario::default() };
         s.planner.cruise_velocity = [50.0, 0.0];
         s.observers[0].cruise_velocity = Some([f64::NAN, 0.0]);
         s.observers[1].cruise_velocity = Some([3.0, 4.0]);
