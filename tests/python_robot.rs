@@ -426,3 +426,122 @@ fn a_python_observer_joins_over_quic_trusting_the_worlds_authority() {
     let traj = |p: &str| std::fs::read(d.join(p).join("trajectory.csv")).unwrap();
     assert!(traj("run") == traj("twin"), "the run over QUIC differs from the built-in twin's");
 }
+
+/// Decodes each `name hex` line on stdin with the reference decoder and prints what it read
+/// (floats as their bits), then encodes a control, a plan and the readings it read back.
+const WIRE_CHECK: &str = r#"
+import json, struct, sys
+from swarm_robot import wire
+bits = lambda x: struct.unpack("<Q", struct.pack("<d", x))[0]
+def readings(r):
+    return [r.step, r.sender, r.kind, [bits(x) for x in r.sensor_position],
+            [[s.obstacle, bits(s.value[0]), bits(s.value[1])] for s in r.sightings]]
+for line in sys.stdin:
+    name, data = line.split()
+    data = bytes.fromhex(data)
+    if name.startswith("delivery"):
+        d = wire.decode_delivery(data)
+        out = None if d is None else [d.step, [readings(r) for r in d.readings]]
+    else:
+        m = wire.decode_input(data)
+        if isinstance(m, wire.StepInput):
+            out = ["step", m.step, m.robot, [bits(x) for x in m.position + m.velocity], readings(m.readings),
+                   m.readings.encode().hex()]
+        elif isinstance(m, wire.EndOfEpisode):
+            out = ["end", m.step]
+        elif isinstance(m, wire.PeerLost):
+            out = ["lost", m.step, m.robot]
+        else:
+            out = None
+    print(json.dumps([name, out]))
+est = [wire.Estimate((1.5, -2.0, 0.25, 4.0), (9.0, -0.5, 1e-300), True), wire.Estimate(), wire.Estimate((0.0, 1.0, 2.0, 3.0), (1.0, 0.0, 1.0), True)]
+c = wire.Control(7, 2, (0.1, -3e-9), est, status=1, iterations=12, fused=3, passing=0, solve_us=12.5, filter_us=0.0)
+print(json.dumps(["control", c.encode().hex()]))
+print(json.dumps(["hello", wire.hello(2).hex()]))
+print(json.dumps(["plan", wire.Plan(7, 2, (110.0, 50.0), [(1.0, 2.0), (3.0, -4.5)]).encode().hex()]))
+"#;
+
+#[test]
+fn the_python_reference_decoder_reads_and_writes_every_message_bit_for_bit() {
+    use swarm_common::messages::{Control, HELLO_STEP, Measurement, Plan, Readings, RobotInput, StepInput};
+    use swarm_runtime::wire::{Delivery, Wire};
+    let py = python_or_skip!();
+    let seen = |obstacle, value| Measurement { obstacle, value, ..Default::default() };
+    let r = Readings::of(9, 1, 0, [f64::MIN_POSITIVE, -0.0], &[seen(0, [75.25, -1e300]), seen(4, [f64::EPSILON, 3.0])]);
+    let step =
+        StepInput { step: 9, robot: 2, reserved: 0, position: [110.0, -0.1], velocity: [1e-310, 8.5], readings: r };
+    let cases: Vec<(&str, Vec<u8>)> = vec![
+        ("input-step", RobotInput::Step(step).to_bytes()),
+        ("input-end", RobotInput::EndOfEpisode { step: u64::MAX - 1 }.to_bytes()),
+        ("input-lost", RobotInput::PeerLost { step: 4, robot: 127 }.to_bytes()),
+        ("input-short", RobotInput::Step(step).to_bytes()[..60].to_vec()),
+        ("input-long", [RobotInput::Step(step).to_bytes(), vec![0]].concat()),
+        ("input-tag", vec![9, 0, 0, 0, 0, 0, 0, 0, 0]),
+        ("delivery", Delivery { step: 10, readings: vec![r, Readings::of(8, 0, 1, [1.0, 2.0], &[])] }.to_bytes()),
+        ("delivery-empty", Delivery { step: 3, readings: vec![] }.to_bytes()),
+        ("delivery-short", Delivery { step: 10, readings: vec![r] }.to_bytes()[..40].to_vec()),
+    ];
+    let input: String = cases.iter().map(|(n, b)| format!("{n} {}\n", hex(b))).collect();
+    let mut child = Command::new(py)
+        .args(["-c", WIRE_CHECK])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write;
+    child.stdin.take().unwrap().write_all(input.as_bytes()).unwrap();
+    let out = wait_output(child, Duration::from_secs(60));
+    assert!(out.status.success(), "{}", tail(&out));
+    let lines: Vec<serde_json::Value> =
+        String::from_utf8(out.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let got = |name: &str| lines.iter().find(|l| l[0] == name).unwrap_or_else(|| panic!("no {name}"))[1].clone();
+    let b = |x: f64| serde_json::json!(x.to_bits());
+    let readings = |r: &Readings| {
+        let s: Vec<serde_json::Value> =
+            r.measurements().map(|m| serde_json::json!([m.obstacle, b(m.value[0]), b(m.value[1])])).collect();
+        serde_json::json!([r.step, r.sender, r.kind, [b(r.sensor_position[0]), b(r.sensor_position[1])], s])
+    };
+    let step_bytes = RobotInput::Step(step).to_bytes();
+    assert_eq!(
+        got("input-step"),
+        serde_json::json!([
+            "step",
+            9,
+            2,
+            [b(110.0), b(-0.1), b(1e-310), b(8.5)],
+            readings(&r),
+            hex(&step_bytes[1 + 48..])
+        ])
+    );
+    assert_eq!(got("input-end"), serde_json::json!(["end", u64::MAX - 1]));
+    assert_eq!(got("input-lost"), serde_json::json!(["lost", 4, 127]));
+    for bad in ["input-short", "input-long", "input-tag", "delivery-short"] {
+        assert_eq!(got(bad), serde_json::Value::Null, "{bad} was not refused");
+    }
+    let other = Readings::of(8, 0, 1, [1.0, 2.0], &[]);
+    assert_eq!(got("delivery"), serde_json::json!([10, [readings(&r), readings(&other)]]));
+    assert_eq!(got("delivery-empty"), serde_json::json!([3, []]));
+    // What Python writes, Rust reads exactly.
+    let bytes = |name: &str| unhex(got(name).as_str().unwrap());
+    let c = Control::from_bytes(&bytes("control")).expect("the Python control decodes");
+    assert_eq!((c.step, c.robot, c.status, c.iterations, c.fused, c.passing), (7, 2, 1, 12, 3, 0));
+    assert_eq!((c.accel, c.solve_us, c.filter_us, c.first_unknown, c.more), ([0.1, -3e-9], 12.5, 0.0, 0, 2));
+    assert_eq!((c.estimate_mean, c.estimate_cov), ([1.5, -2.0, 0.25, 4.0], [9.0, -0.5, 1e-300]));
+    assert_eq!((c.estimates[0].seen, c.estimates[1].seen, c.estimates[1].mean), (0, 1, [0.0, 1.0, 2.0, 3.0]));
+    assert_eq!(
+        Control::from_bytes(&bytes("hello")),
+        Some(Control { step: HELLO_STEP, robot: 2, ..Control::default() })
+    );
+    let p = Plan::from_bytes(&bytes("plan")).expect("the Python plan decodes");
+    assert_eq!((p.step, p.robot, p.len, p.origin), (7, 2, 2, [110.0, 50.0]));
+    assert_eq!(&p.positions[..2], &[[1.0, 2.0], [3.0, -4.5]]);
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn unhex(s: &str) -> Vec<u8> {
+    (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap()).collect()
+}
