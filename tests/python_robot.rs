@@ -90,12 +90,18 @@ fn sets(overrides: &[&str]) -> Vec<String> {
     overrides.iter().flat_map(|s| ["--set".to_string(), s.to_string()]).collect()
 }
 
-/// Case 4 with `overrides`, robot 2 the Python `example`, written to `out`. Returns the
-/// Python robot's output.
-fn run_with_python(py: &Path, example: &str, overrides: &[&str], out: &Path) -> std::process::Output {
+/// An example of the Python package.
+fn example(name: &str) -> PathBuf {
+    package().join("examples").join(name)
+}
+
+/// Case 4 with `overrides` (and `swarm run`'s `flags`), robot 2 the Python `script`, written
+/// to `out`. Returns the Python robot's output.
+fn run_with_python(py: &Path, script: &Path, flags: &[&str], overrides: &[&str], out: &Path) -> std::process::Output {
     let mut procs = Procs(Vec::new());
     let mut world = support::swarm()
         .args(["run", "--transport", "zenoh", "--external-robots", "2"])
+        .args(flags)
         .args(sets(overrides))
         .arg("--out")
         .arg(out)
@@ -122,7 +128,7 @@ fn run_with_python(py: &Path, example: &str, overrides: &[&str], out: &Path) -> 
     let args = rx.recv_timeout(Duration::from_secs(60)).expect("swarm run printed no line for external robot 2");
     assert!(args.starts_with("--id 2 --connect tcp/127.0.0.1:") && args.contains(" --key "), "{args}");
     let robot = Command::new(py)
-        .arg(package().join("examples").join(example))
+        .arg(script)
         .args(args.split(' '))
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
@@ -165,7 +171,7 @@ fn a_python_hold_still_observer_gives_its_built_in_twins_run_byte_for_byte() {
     let d = dir("hold");
     let overrides = ["observers.1.planner=hold"];
     run_twin(&overrides, &d.join("twin"));
-    run_with_python(py, "hold.py", &overrides, &d.join("python"));
+    run_with_python(py, &example("hold.py"), &[], &overrides, &d.join("python"));
     assert_same_run(&d.join("twin"), &d.join("python"));
     // The twin is not the paper's observer: robot 2 is the policy's, not an MI planner's.
     let mi = d.join("mi");
@@ -192,7 +198,7 @@ fn a_python_constant_heading_observer_over_faulty_links_gives_its_twins_run() {
         "comm.duplicate_probability=0.1",
     ];
     run_twin(&overrides, &d.join("twin"));
-    run_with_python(py, "constant_heading.py", &overrides, &d.join("python"));
+    run_with_python(py, &example("constant_heading.py"), &[], &overrides, &d.join("python"));
     assert_same_run(&d.join("twin"), &d.join("python"));
     let s = summary(&d.join("python"));
     let into_2: Vec<&serde_json::Value> =
@@ -205,7 +211,7 @@ fn the_greedy_example_observer_completes_a_run_and_reports_its_own_estimate() {
     let py = python_or_skip!();
     let _one = serial();
     let d = dir("greedy");
-    run_with_python(py, "greedy.py", &[], &d.join("python"));
+    run_with_python(py, &example("greedy.py"), &[], &[], &d.join("python"));
     let traj = std::fs::read_to_string(d.join("python").join("trajectory.csv")).unwrap();
     let rows: Vec<Vec<&str>> =
         traj.lines().map(|l| l.split(',').collect::<Vec<_>>()).filter(|r| r[2] == "robot2").collect();
@@ -272,7 +278,7 @@ fn a_python_observer_on_another_host_completes_a_run_with_the_world() {
     world.args(["--external-robots", "2"]).args(sets(&overrides)).arg("--out").arg(d.join("run"));
     let world = world.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let connect = ["--connect", "tcp/10.77.0.1:7447", "--key", "py-netns"];
-    let mut robots = Procs(
+    let robots = Procs(
         (0..2)
             .map(|id| {
                 let mut c = hosts.swarm(1);
@@ -282,7 +288,20 @@ fn a_python_observer_on_another_host_completes_a_run_with_the_world() {
             .collect(),
     );
     let mut python = hosts.exec(1, py);
-    python.arg(package().join("examples").join("hold.py")).args(["--id", "2"]).args(connect);
+    python.arg(example("hold.py")).args(["--id", "2"]).args(connect);
+    finish_like_the_twin(world, &mut python, robots, &overrides, &d, "across hosts");
+}
+
+/// Starts the Python robot `python`, waits for it, the `world` (writing `d/run`) and the
+/// built-in `robots`, and checks the run's trajectory is the built-in twin's (`how` it ran).
+fn finish_like_the_twin(
+    world: std::process::Child,
+    python: &mut Command,
+    mut robots: Procs,
+    overrides: &[&str],
+    d: &Path,
+    how: &str,
+) {
     let python = python.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let world = wait_output(world, LIMIT);
     let python = wait_output(python, LIMIT);
@@ -291,9 +310,9 @@ fn a_python_observer_on_another_host_completes_a_run_with_the_world() {
     for r in robots.0.drain(..) {
         assert!(wait_output(r, LIMIT).status.success());
     }
-    run_twin(&overrides, &d.join("twin"));
+    run_twin(overrides, &d.join("twin"));
     let traj = |p: &str| std::fs::read(d.join(p).join("trajectory.csv")).unwrap();
-    assert!(traj("run") == traj("twin"), "the run across hosts differs from the built-in twin's");
+    assert!(traj("run") == traj("twin"), "the run {how} differs from the built-in twin's");
 }
 
 /// The robots' deadline misses of a wall-clock run: (robot, steps), every robot.
@@ -345,28 +364,8 @@ fn a_python_robot_that_sleeps_past_its_deadline_misses_exactly_those_steps() {
          raise SystemExit(main(step))\n",
     )
     .unwrap();
-    let mut procs = Procs(Vec::new());
-    let mut world = support::swarm()
-        .args(["run", "--transport", "zenoh", "--external-robots", "2", "--set", "runtime.clock=wall"])
-        .args(sets(&["observers.1.planner=hold"]))
-        .arg("--out")
-        .arg(d.join("run"))
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(world.stdout.take().unwrap()).lines();
-    procs.0.push(world);
-    let args = lines.next().unwrap().unwrap();
-    let args = args.strip_prefix("external robot 2: ").unwrap_or_else(|| panic!("{args}")).to_string();
-    std::thread::spawn(move || for _ in lines {});
-    let mut robot = Command::new(py);
-    robot.arg(&script).args(args.split(' ')).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
-    let robot = wait_output(robot.spawn().unwrap(), LIMIT);
-    let world = wait_output(procs.0.pop().unwrap(), LIMIT);
-    assert!(world.status.success(), "the world failed: {} / robot: {}", tail(&world), tail(&robot));
-    assert!(robot.status.success(), "{}", tail(&robot));
+    let wall = ["--set", "runtime.clock=wall"];
+    run_with_python(py, &script, &wall, &["observers.1.planner=hold"], &d.join("run"));
     assert_eq!(misses(&d.join("run")), vec![(0, vec![]), (1, vec![]), (2, vec![5, 17, 30])]);
 }
 
@@ -394,7 +393,7 @@ fn a_python_observer_joins_over_quic_trusting_the_worlds_authority() {
         .spawn()
         .unwrap();
     let connect = ["--connect", &locator, "--key", "py-tls"];
-    let mut robots = Procs(
+    let robots = Procs(
         (0..2)
             .map(|id| {
                 let mut c = support::swarm();
@@ -408,23 +407,13 @@ fn a_python_observer_joins_over_quic_trusting_the_worlds_authority() {
     );
     // Without the authority a quic/ endpoint is refused before anything is sent.
     let mut bare = Command::new(py);
-    bare.arg(package().join("examples").join("hold.py")).args(["--id", "2"]).args(connect);
+    bare.arg(example("hold.py")).args(["--id", "2"]).args(connect);
     let bare = quiet(&mut bare, Duration::from_secs(60)).unwrap();
     assert_eq!(bare.status.code(), Some(2), "{}", tail(&bare));
     assert!(String::from_utf8_lossy(&bare.stderr).contains("--tls-ca"), "{}", tail(&bare));
     let mut python = Command::new(py);
-    python.arg(package().join("examples").join("hold.py")).args(["--id", "2"]).args(connect).arg("--tls-ca").arg(&ca);
-    let python = python.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    let world = wait_output(world, LIMIT);
-    let python = wait_output(python, LIMIT);
-    assert!(world.status.success(), "the world failed: {} / robot: {}", tail(&world), tail(&python));
-    assert!(python.status.success(), "the Python robot failed: {}", tail(&python));
-    for r in robots.0.drain(..) {
-        assert!(wait_output(r, LIMIT).status.success());
-    }
-    run_twin(&overrides, &d.join("twin"));
-    let traj = |p: &str| std::fs::read(d.join(p).join("trajectory.csv")).unwrap();
-    assert!(traj("run") == traj("twin"), "the run over QUIC differs from the built-in twin's");
+    python.arg(example("hold.py")).args(["--id", "2"]).args(connect).arg("--tls-ca").arg(&ca);
+    finish_like_the_twin(world, &mut python, robots, &overrides, &d, "over QUIC");
 }
 
 /// Decodes each `name hex` line on stdin with the reference decoder and prints what it read

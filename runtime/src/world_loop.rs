@@ -24,19 +24,43 @@ pub fn run_reporting<L: WorldLink>(
     trajectory: &mut dyn Write,
     on_step: &mut dyn FnMut(u64),
 ) -> WorldRun {
-    let mut episode = match Episode::new(scenario, trajectory) {
+    let mut episode = match start(scenario, link, trajectory) {
         Ok(e) => e,
-        Err(e) => {
-            let _ = link.end_episode(0);
-            let summary = Recorder::new(scenario).summary(&World::new(scenario), false);
-            return WorldRun { summary, error: Some(e.into()), estimates: None };
-        }
+        Err(run) => return *run,
     };
     tracing::info!(robots = scenario.robot_count(), "waiting for robots");
     let error = drive(&mut episode, link, on_step).err();
     // Tell every robot the episode is over (best effort on failure).
     let _ = link.end_episode(episode.step());
     episode.finish(error)
+}
+
+/// The episode of `scenario`, or the run that failed to start (the robots told it is over).
+fn start<'a, L: WorldLink>(
+    scenario: &'a Scenario,
+    link: &mut L,
+    trajectory: &'a mut dyn Write,
+) -> Result<Episode<'a>, Box<WorldRun>> {
+    Episode::new(scenario, trajectory).map_err(|e| {
+        let _ = link.end_episode(0);
+        let summary = Recorder::new(scenario).summary(&World::new(scenario), false);
+        Box::new(WorldRun { summary, error: Some(e.into()), estimates: None })
+    })
+}
+
+/// The robots a stall lost, dropped from the swarm, or the run's failure: when the
+/// scenario says so (`runtime.on_observer_failure = "abort"`) or the main robot is lost.
+fn lose<L: WorldLink>(episode: &mut Episode, link: &mut L, stall: crate::link::Stall) -> Result<Vec<u32>, BoxError> {
+    let lost = stall.lost();
+    let policy = episode.scenario().runtime.on_observer_failure;
+    if policy == ObserverFailure::Abort || lost.contains(&MAIN_ROBOT) {
+        return Err(stall.into());
+    }
+    link.drop_robots(stall.step, &lost)?;
+    for &r in &lost {
+        episode.lose(r, &stall.why);
+    }
+    Ok(lost)
 }
 
 fn drive<L: WorldLink>(episode: &mut Episode, link: &mut L, on_step: &mut dyn FnMut(u64)) -> Result<(), BoxError> {
@@ -52,15 +76,7 @@ fn drive<L: WorldLink>(episode: &mut Episode, link: &mut L, on_step: &mut dyn Fn
             match link.gather_controls(step)? {
                 Gathered::All(c) => break c,
                 Gathered::Stalled(stall) => {
-                    let lost = stall.lost();
-                    let policy = episode.scenario().runtime.on_observer_failure;
-                    if policy == ObserverFailure::Abort || lost.contains(&MAIN_ROBOT) {
-                        return Err(stall.into());
-                    }
-                    link.drop_robots(step, &lost)?;
-                    for r in lost {
-                        episode.lose(r, &stall.why);
-                    }
+                    lose(episode, link, stall)?;
                 }
             }
         };
@@ -85,13 +101,9 @@ fn drive<L: WorldLink>(episode: &mut Episode, link: &mut L, on_step: &mut dyn Fn
 /// `summary.json`'s `deadline_misses`. When every robot meets every deadline the
 /// trajectory is [`run`]'s.
 pub fn run_wall<L: DeadlineLink>(scenario: &Scenario, link: &mut L, trajectory: &mut dyn Write) -> WorldRun {
-    let mut episode = match Episode::new(scenario, trajectory) {
+    let mut episode = match start(scenario, link, trajectory) {
         Ok(e) => e,
-        Err(e) => {
-            let _ = link.end_episode(0);
-            let summary = Recorder::new(scenario).summary(&World::new(scenario), false);
-            return WorldRun { summary, error: Some(e.into()), estimates: None };
-        }
+        Err(run) => return *run,
     };
     let robots = scenario.robot_count();
     let mut misses: Vec<Vec<u64>> = vec![Vec::new(); robots];
@@ -127,16 +139,8 @@ fn drive_wall<L: DeadlineLink>(episode: &mut Episode, link: &mut L, misses: &mut
             match link.gather_controls_by(step, deadline)? {
                 Gathered::All(c) => break c,
                 Gathered::Stalled(stall) => {
-                    let lost = stall.lost();
-                    let policy = episode.scenario().runtime.on_observer_failure;
-                    if policy == ObserverFailure::Abort || lost.contains(&MAIN_ROBOT) {
-                        return Err(stall.into());
-                    }
-                    link.drop_robots(step, &lost)?;
+                    let lost = lose(episode, link, stall)?;
                     live.retain(|r| !lost.contains(r));
-                    for r in lost {
-                        episode.lose(r, &stall.why);
-                    }
                 }
             }
         };

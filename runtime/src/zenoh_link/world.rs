@@ -140,6 +140,19 @@ impl ZenohWorld {
         Ok(())
     }
 
+    /// The stall of step `step` when some of the `missing` robots' liveliness tokens are
+    /// gone (they will never answer), in the same words as every other transport's.
+    fn gone(&self, step: u64, missing: &[u32]) -> Option<Stall> {
+        let gone: Vec<u32> = missing.iter().copied().filter(|&r| !self.alive[r as usize]).collect();
+        (!gone.is_empty()).then(|| Stall {
+            step,
+            missing: missing.to_vec(),
+            silent: Vec::new(),
+            why: crate::link::ENDED.to_string(),
+            gone,
+        })
+    }
+
     /// Per robot, the wall time from its input of a step to its reading of that step, us
     /// (timing only; see `Summary::reading_turnaround_us`).
     pub fn turnarounds(&self) -> &[Vec<f64>] {
@@ -710,16 +723,8 @@ impl WorldLink for ZenohWorld {
                 return Ok(Gathered::All(got));
             }
             // A robot whose liveliness token is gone will never answer: say so now.
-            let gone: Vec<u32> = missing.iter().copied().filter(|&r| !self.alive[r as usize]).collect();
-            if !gone.is_empty() {
-                // Its liveliness token is gone: the same words as every other transport's.
-                return Ok(Gathered::Stalled(Stall {
-                    step,
-                    missing,
-                    silent: Vec::new(),
-                    why: crate::link::ENDED.to_string(),
-                    gone,
-                }));
+            if let Some(stall) = self.gone(step, &missing) {
+                return Ok(Gathered::Stalled(stall));
             }
             let left = deadline.saturating_duration_since(Instant::now());
             match self.events.recv_timeout(left) {
@@ -775,15 +780,8 @@ impl crate::link::DeadlineLink for ZenohWorld {
             if missing.is_empty() {
                 break;
             }
-            let gone: Vec<u32> = missing.iter().copied().filter(|&r| !self.alive[r as usize]).collect();
-            if !gone.is_empty() {
-                return Ok(Gathered::Stalled(Stall {
-                    step,
-                    missing,
-                    silent: Vec::new(),
-                    why: crate::link::ENDED.to_string(),
-                    gone,
-                }));
+            if let Some(stall) = self.gone(step, &missing) {
+                return Ok(Gathered::Stalled(stall));
             }
             match self.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
                 Ok(e) => {
