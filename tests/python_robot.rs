@@ -211,7 +211,11 @@ fn the_greedy_example_observer_completes_a_run_and_reports_its_own_estimate() {
     let py = python_or_skip!();
     let _one = serial();
     let d = dir("greedy");
-    run_with_python(py, &example("greedy.py"), &[], &[], &d.join("python"));
+    run_with_python(py, &example("greedy.py"), &[], &["output.replay=true"], &d.join("python"));
+    // The world kept the plans it published for the replay page (an external robot reports none).
+    let plans = std::fs::read_to_string(d.join("python").join("plans.csv")).unwrap();
+    let rows = plans.lines().filter(|l| l.split(',').nth(1) == Some("2")).count();
+    assert!(rows >= 10 * 40, "{rows} plan rows of robot 2");
     let traj = std::fs::read_to_string(d.join("python").join("trajectory.csv")).unwrap();
     let rows: Vec<Vec<&str>> =
         traj.lines().map(|l| l.split(',').collect::<Vec<_>>()).filter(|r| r[2] == "robot2").collect();

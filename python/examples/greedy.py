@@ -57,7 +57,13 @@ class Greedy:
         n = math.hypot(ax, ay)
         if n > self.a_max:
             ax, ay = ax * self.a_max / n, ay * self.a_max / n
-        return Action(accel=(ax, ay), estimates=estimates, fused=sum(len(r.sightings) for r in obs.peers) + len(obs.own.sightings))
+        # The plan it publishes (peers and the replay page see it): this acceleration held for 10 steps.
+        (vx, vy), plan = obs.velocity, []
+        for k in range(1, 11):
+            t = k * obs.dt
+            plan.append((px + vx * t + 0.5 * ax * t * t, py + vy * t + 0.5 * ay * t * t))
+        fused = sum(len(r.sightings) for r in obs.peers) + len(obs.own.sightings)
+        return Action(accel=(ax, ay), plan=plan, estimates=estimates, fused=fused)
 
 
 if __name__ == "__main__":

@@ -72,7 +72,7 @@ pub fn run_world(
     let mut world =
         ZenohWorld::open(endpoint, s.robot_count(), scenario_text, program(), s.barrier_timeout(), JOIN_TIMEOUT)
             .context("opening the world's Zenoh router")?;
-    world.serve_externally(external, &s.comm, s.seed).context("serving the external robots")?;
+    world.serve_externally(external, &s.comm, s.seed, s.output.replay).context("serving the external robots")?;
     announce(&format!("world listening on {} (key {}); start each robot:", endpoint.locator, endpoint.key));
     for id in 0..s.robot_count() as u32 {
         if external.contains(&id) {
@@ -107,6 +107,9 @@ pub fn run_world(
                     // An external robot's links are the world's, whatever it says of them.
                     if let Some(links) = world.external_links(id) {
                         r.links = links;
+                    }
+                    if let Some(plans) = world.external_plans(id) {
+                        r.plans = swarm_world::record::plan_rows(plans);
                     }
                     reports.push(r)
                 }

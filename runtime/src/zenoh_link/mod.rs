@@ -14,7 +14,7 @@
 //! | `swarm/<key>/plan/<id>` | pub-sub | robot `id` -> every robot: its [`Plan`] |
 //! | `swarm/<key>/control/<id>` | pub-sub | robot `id` -> world: its [`Control`] (a hello first) |
 //! | `swarm/<key>/report/<id>` | query (world's queryable) | robot `id`'s end-of-episode report, acknowledged |
-//! | `swarm/<key>/peers/<id>` | pub-sub | world -> external robot `id`: the peers' readings its links delivered this step ([`Delivery`]) |
+//! | `swarm/<key>/peers/<id>` | pub-sub | world -> external robot `id`: the peers' readings its links delivered this step ([`Delivery`](crate::wire::Delivery)) |
 //!
 //! The whole protocol, for writing a robot in another language, is in
 //! `docs/protocol.md`; `python/` holds a client that uses nothing of this code.

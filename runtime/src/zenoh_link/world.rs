@@ -53,6 +53,8 @@ pub(super) enum WorldEvent {
     Report(u32, zenoh::query::Query),
     /// A robot that said hello asks for the run's secret.
     Group(u32, zenoh::query::Query),
+    /// Bytes on an external robot's `plan/<id>` (kept for the replay page).
+    Plan(u32, Vec<u8>),
 }
 
 /// The world's ports: a Zenoh router session.
@@ -61,6 +63,8 @@ pub struct ZenohWorld {
     prefix: String,
     inputs: Vec<zenoh::pubsub::Publisher<'static>>,
     events: Receiver<WorldEvent>,
+    /// What the world's subscribers and queryables send their events to (for ones declared later).
+    tx: Sender<WorldEvent>,
     _control: zenoh::pubsub::Subscriber<()>,
     _measurements: zenoh::pubsub::Subscriber<()>,
     _group: zenoh::query::Queryable<()>,
@@ -103,6 +107,8 @@ pub struct ZenohWorld {
 /// themselves: its incoming links' faults, and the delivery of what they let through.
 struct External {
     link: swarm_common::comm::FaultyLink<()>,
+    /// Its plans, when the scenario records them (`output.replay`), and their subscriber.
+    plans: Option<(Vec<Plan>, zenoh::pubsub::Subscriber<()>)>,
     publisher: zenoh::pubsub::Publisher<'static>,
     sealer: Option<Sealer>,
     /// The step whose readings it is owed, and where it was then (m).
@@ -113,13 +119,15 @@ impl ZenohWorld {
     /// Serves robots `ids` as external ones: any program that speaks [`PROTOCOL`]
     /// may join as one, and the world applies its incoming links' faults (`comm`,
     /// from the run's `seed`, exactly as a robot of this program would) and sends
-    /// it what they deliver on `peers/<id>` ([`crate::wire::Delivery`]). Call
-    /// before robots join.
+    /// it what they deliver on `peers/<id>` ([`crate::wire::Delivery`]). With
+    /// `record_plans` (`output.replay`) it keeps their plans, which they do not report.
+    /// Call before robots join.
     pub fn serve_externally(
         &mut self,
         ids: &[u32],
         comm: &swarm_common::comm::Comm,
         seed: u64,
+        record_plans: bool,
     ) -> Result<(), ZenohError> {
         let robots = self.alive.len();
         for &id in ids {
@@ -130,7 +138,15 @@ impl ZenohWorld {
                 .wait()
                 .map_err(zerr("peers publisher"))?;
             let link = swarm_common::comm::FaultyLink::new((), comm, seed, id, robots);
-            self.external.insert(id, External { link, publisher, sealer: None, owed: None });
+            // An external robot keeps no record of its plans: the world does, for the replay page.
+            let plans = match record_plans {
+                true => Some((
+                    Vec::new(),
+                    forward_by_id(&self.session, format!("{}/plan/{id}", self.prefix), &self.tx, WorldEvent::Plan)?,
+                )),
+                false => None,
+            };
+            self.external.insert(id, External { link, plans, publisher, sealer: None, owed: None });
             if let Ok(mut j) = self.joins.lock()
                 && let Some(e) = j.external.get_mut(id as usize)
             {
@@ -157,6 +173,11 @@ impl ZenohWorld {
     /// (timing only; see `Summary::reading_turnaround_us`).
     pub fn turnarounds(&self) -> &[Vec<f64>] {
         &self.turnaround
+    }
+
+    /// External robot `id`'s plans, in step order (`output.replay`; `None` for another robot).
+    pub fn external_plans(&self, id: u32) -> Option<&[Plan]> {
+        self.external.get(&id).and_then(|e| e.plans.as_ref()).map(|(p, _)| p.as_slice())
     }
 
     /// External robot `id`'s incoming links' counters, indexed by sender (what its own report cannot know).
@@ -309,6 +330,7 @@ impl ZenohWorld {
             rejections: Rejections::default(),
             timeout,
             join_timeout,
+            tx,
             external: BTreeMap::new(),
             heard: BTreeMap::new(),
             lost_at: BTreeMap::new(),
@@ -411,6 +433,20 @@ impl ZenohWorld {
                     if owed.is_some_and(|s| m.step >= s) {
                         self.heard.entry((m.step, id)).or_insert(m);
                     }
+                }
+            }
+            WorldEvent::Plan(id, bytes) => {
+                let key = format!("{}/plan/{id}", self.prefix);
+                let secret = self.run_secret.clone();
+                let o = self.openers.entry(key.clone()).or_insert_with(|| Opener::new(secret));
+                let opened = o.open(&key, &bytes).and_then(|m| match Plan::from_bytes(m) {
+                    Some(p) if p.robot == id => Ok(p),
+                    _ => Err(Rejected::Malformed),
+                });
+                match (opened, self.external.get_mut(&id).and_then(|e| e.plans.as_mut())) {
+                    (Ok(p), Some((plans, _))) if plans.last().is_none_or(|q| q.step < p.step) => plans.push(p),
+                    (Ok(_), _) => {}
+                    (Err(why), _) => self.rejections.note(&format!("plan/{id}"), why),
                 }
             }
             WorldEvent::Group(id, q) => {
