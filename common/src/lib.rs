@@ -14,6 +14,7 @@ pub mod motion;
 pub mod rng;
 pub mod sensor;
 pub mod stats;
+pub mod tracking;
 
 /// A 2-D vector (m, m/s or m/s^2 depending on use).
 pub type Vec2 = nalgebra::Vector2<f64>;

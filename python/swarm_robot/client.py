@@ -123,17 +123,25 @@ class _Robot:
                 else:
                     raw = reply.err.payload.to_bytes()
                     try:
-                        refusals.append(json.loads(raw))
-                    except ValueError:
+                        r = json.loads(raw)
+                        refusals.append({"why": str(r["why"]), "retry": r.get("retry") is True})
+                    except (ValueError, KeyError, TypeError, AttributeError):
                         refusals.append({"why": raw.decode("utf-8", "replace"), "retry": False})
             welcomes = list(dict.fromkeys(welcomes))
             if len(welcomes) > 1:
                 raise Refused("%d processes answered the join: another process answers for this run's key" % len(welcomes))
             if welcomes:
-                w = json.loads(welcomes[0])
-                if w.get("protocol", 0) != PROTOCOL:
-                    raise Refused("the world speaks protocol %s; this client speaks %d" % (w.get("protocol"), PROTOCOL))
-                return w["scenario"], bytes.fromhex(w["secret"]), bool(w.get("external"))
+                # A stranger may answer too: what does not parse is refused, not a crash.
+                try:
+                    w = json.loads(welcomes[0])
+                    protocol, scenario, secret = w.get("protocol", 0), str(w["scenario"]), bytes.fromhex(w["secret"])
+                except (ValueError, KeyError, TypeError, AttributeError) as e:
+                    raise Refused("the world's welcome is not understood: %s" % e) from None
+                if protocol != PROTOCOL:
+                    raise Refused("the world speaks protocol %s; this client speaks %d" % (protocol, PROTOCOL))
+                if len(secret) != 32:
+                    raise Refused("the world's welcome has no secret")
+                return scenario, secret, bool(w.get("external"))
             final = [r for r in refusals if not r.get("retry")]
             if final:
                 raise Refused(final[0]["why"])
@@ -199,7 +207,10 @@ def run(
     r = _Robot(session, prefix, robot_id, timeout=join_timeout)
     try:
         scenario_text, secret, external = r.ask_to_join(join_timeout)
-        scenario = tomllib.loads(scenario_text)
+        try:
+            scenario = tomllib.loads(scenario_text)
+        except tomllib.TOMLDecodeError as e:
+            raise Refused("the world's scenario does not parse: %s" % e) from None
         if not external:
             raise Refused("the world does not serve robot %d as an external one (start it with --external-robots %d)" % (robot_id, robot_id))
         if hasattr(policy, "setup"):
