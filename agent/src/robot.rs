@@ -82,7 +82,9 @@ impl Robot {
     pub fn new(scenario: &Scenario, id: u32) -> Self {
         let f = &scenario.filter;
         // History long enough for the scenario's late-measurement window; one stream per obstacle.
-        let filters = (0..scenario.obstacle_list().len() as u64)
+        // A policy observer keeps no estimate, so it gets no filters.
+        let policy = id != MAIN_ROBOT && scenario.planner_kind_of(id).is_some_and(|k| k != PlannerKind::Mi);
+        let filters = (0..if policy { 0 } else { scenario.obstacle_list().len() as u64 })
             .map(|j| {
                 ParticleFilter::new(
                     scenario.filter,
@@ -395,7 +397,7 @@ impl Robot {
             step: input.step,
             robot: self.id,
             accel,
-            more: (self.filters.len() - 1) as u32,
+            more: (self.safe_distances.len() - 1) as u32,
             first_unknown: 1,
             ..Control::default()
         };
