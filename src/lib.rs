@@ -305,6 +305,13 @@ pub fn write_results(dir: &Path, outcome: &runners::sim::Outcome) -> anyhow::Res
     if let Some(e) = &outcome.estimates {
         write_atomic(&dir.join("estimates.csv"), e)?;
     }
+    if let Some(r) = &outcome.readings {
+        write_atomic(&dir.join("readings.csv"), r)?;
+    }
+    if let Some((scores, tracks)) = &outcome.tracking {
+        write_atomic(&dir.join("tracking.csv"), scores)?;
+        write_atomic(&dir.join("tracks.csv"), tracks)?;
+    }
     write_mpc_instances(dir, &outcome.mpc_instances)?;
     write_planner_instances(dir, &outcome.planner_instances)?;
     // Last: a summary.json present means the run's other files are complete.
@@ -372,6 +379,9 @@ pub fn clear_outputs(dir: &Path) -> anyhow::Result<()> {
         "particles.csv",
         "plans.csv",
         "estimates.csv",
+        "tracking.csv",
+        "tracks.csv",
+        "readings.csv",
         "replay.html",
         "run.mcap",
         "scenario.toml",

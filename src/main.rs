@@ -30,6 +30,9 @@ enum Command {
     /// Solve one observer's planning instance given as JSON (`output.planner_steps` writes them);
     /// print the plan as JSON, its cost minus the summed mutual information (nats).
     Plan(run::PlanArgs),
+    /// Rerun one robot's tracker on a run's readings.csv (`output.readings`); write its confirmed
+    /// tracks per step as the run's tracks.csv has them, bit for bit.
+    Track(run::TrackArgs),
     /// Run scenarios over a range of seeds (single-process runs, JOBS at a
     /// time); write every run under DIR and a table to DIR/summary.md.
     #[command(
@@ -88,6 +91,7 @@ fn main() -> ExitCode {
         Command::Run(a) => run::run(a),
         Command::Mpc(a) => run::mpc(a),
         Command::Plan(a) => run::plan(a),
+        Command::Track(a) => run::track(a),
         Command::Sweep(a) => experiments::sweep(a),
         Command::Calibrate(a) => experiments::calibrate(a),
         Command::Study { study } => experiments::study(study),

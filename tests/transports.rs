@@ -113,3 +113,12 @@ fn crossing3_with_risk_weighted_observers() {
     let sets = ["filter.particles=500", "planner.target_weighting=\"risk\"", "comm.drop_probability=0.2"];
     same_bytes_everywhere("crossing3-risk", "configs/crowd/crossing3.toml", "3", &sets);
 }
+
+#[test]
+fn clutter_with_lossy_late_links_and_the_readings_recorded() {
+    // Unlabelled readings, missed detections and false ones: every robot's tracker on scans that
+    // come late or not at all, and readings.csv joined from the robots' reports and the world's
+    // record of each reading's source.
+    let sets = [&["filter.particles=300", "output.readings=true", "max_steps=40"][..], &FAULTS].concat();
+    same_bytes_everywhere("clutter-faults", "configs/crowd/clutter.toml", "2", &sets);
+}

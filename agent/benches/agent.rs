@@ -299,3 +299,93 @@ fn observer_plan_obstacles_walls(b: Bencher, n: usize) {
     let mut planner = InformationPlanner::new(MODEL, fov, 20, 15);
     b.bench_local(|| divan::black_box(planner.plan(&prob, &targets, None, &[])));
 }
+
+/// One robot's tracker (unlabelled readings) fed, per step, the scans of 8 robots on a 60 m
+/// ring round 10 obstacles spread over 80 m, each obstacle detected with p_D = 0.9 and 5
+/// false readings per scan on average: the tracker after `steps` such steps, and the step's scans.
+fn tracker_in_clutter(
+    steps: u64,
+) -> (swarm_agent::tracker::MultiTargetTracker, Vec<swarm_agent::tracker::Scan>, rand_chacha::ChaCha8Rng) {
+    use rand::RngExt;
+    use swarm_agent::tracker::{MultiTargetTracker, Scan};
+    use swarm_common::sensor::{Detection, FieldOfView};
+    let detection = Detection { labelled: false, probability: 0.9, clutter_rate: 5.0 };
+    let fov = FieldOfView { range_m: 100.0, occlusion: false };
+    let obstacles: Vec<Vec2> =
+        (0..10).map(|j| Vec2::new(8.0 * j as f64 - 36.0, 10.0 * ((j % 3) as f64 - 1.0))).collect();
+    let sensors: Vec<Vec2> = (0..8)
+        .map(|i| {
+            let th = i as f64 * std::f64::consts::TAU / 8.0;
+            Vec2::new(60.0 * th.cos(), 60.0 * th.sin())
+        })
+        .collect();
+    let mut rng = stream(9, Purpose::SensorNoise, 0);
+    let scans = |step: u64, rng: &mut rand_chacha::ChaCha8Rng| -> Vec<Scan> {
+        sensors
+            .iter()
+            .enumerate()
+            .map(|(i, &s)| {
+                let mut readings: Vec<Measurement> = Vec::new();
+                let at = [s.x, s.y];
+                for o in &obstacles {
+                    if rng.random::<f64>() < detection.probability {
+                        let (a, b): (f64, f64) =
+                            (rng.sample(rand_distr::StandardNormal), rng.sample(rand_distr::StandardNormal));
+                        let value = MODEL.sample(s, *o, a, b);
+                        readings.push(Measurement {
+                            step,
+                            sender: i as u32,
+                            sensor_position: at,
+                            value,
+                            ..Default::default()
+                        });
+                    }
+                }
+                let n =
+                    rand_distr::Distribution::sample(&rand_distr::Poisson::new(detection.clutter_rate).unwrap(), rng)
+                        as usize;
+                for _ in 0..n {
+                    let value = Detection::draw_clutter(MODEL.kind, &fov, s, rng);
+                    readings.push(Measurement {
+                        step,
+                        sender: i as u32,
+                        sensor_position: at,
+                        value,
+                        ..Default::default()
+                    });
+                }
+                Scan { readings, sensor: s, model: MODEL, detection, fov, lag: 0 }
+            })
+            .collect()
+    };
+    let settings = swarm_common::config::Tracker::default();
+    let map = std::sync::Arc::new(swarm_common::map::Geometry::default());
+    let mut t = MultiTargetTracker::new(settings, filter_settings(2000), 10, 1, 0, map);
+    for step in 0..steps {
+        t.predict(0.1);
+        for scan in scans(step, &mut rng) {
+            t.update(&scan, 0.1);
+        }
+        t.manage();
+        t.resample_if_needed();
+    }
+    let last = scans(steps, &mut rng);
+    (t, last, rng)
+}
+
+/// `tracker_in_clutter`'s step after 10 steps: predict, the 8 scans, track management and
+/// resampling (each sample from a copy of the same state).
+#[divan::bench]
+fn tracker_step_10_obstacles_clutter_5_8_robots(b: Bencher) {
+    let (t, scans, _) = tracker_in_clutter(10);
+    assert!(t.confirmed().count() >= 8, "{} confirmed", t.confirmed().count());
+    b.with_inputs(|| t.clone()).bench_local_values(|mut t| {
+        t.predict(0.1);
+        for scan in &scans {
+            t.update(scan, 0.1);
+        }
+        t.manage();
+        t.resample_if_needed();
+        divan::black_box(t.tracks().len())
+    });
+}

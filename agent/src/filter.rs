@@ -72,6 +72,33 @@ pub struct Reading {
     pub lag: usize,
 }
 
+/// What a fusion multiplies the weights by.
+#[derive(Clone, Copy)]
+enum Likelihood<'a> {
+    /// The product of the readings' likelihoods (labelled readings).
+    Product(&'a [Reading]),
+    /// `miss + sum_j c_j g_j(x)` ([`ParticleFilter::fuse_mixture`]).
+    Mixture { log_miss: f64, terms: &'a [(Reading, f64)] },
+}
+
+impl Likelihood<'_> {
+    fn lags(&self) -> Vec<usize> {
+        match self {
+            Likelihood::Product(r) => r.iter().map(|r| r.lag).collect(),
+            Likelihood::Mixture { terms, .. } => terms.iter().map(|(r, _)| r.lag).collect(),
+        }
+    }
+}
+
+/// `ln sum_i exp(v_i)`, without overflow (negative infinity for none).
+pub fn log_sum_exp(v: &[f64]) -> f64 {
+    let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if !max.is_finite() {
+        return max;
+    }
+    max + v.iter().map(|x| (x - max).exp()).sum::<f64>().ln()
+}
+
 /// Silverman's rule for the Gaussian kernel of a regularised particle filter
 /// (Musso, Oudjane and Le Gland 2001): the bandwidth, relative to the sample's
 /// covariance square root, that minimises the mean integrated squared error
@@ -265,12 +292,71 @@ impl ParticleFilter {
         if readings.is_empty() {
             return;
         }
-        for r in readings {
-            assert!(r.lag <= self.history_steps, "lag {} beyond the kept history", r.lag);
+        self.fuse_with(Likelihood::Product(readings));
+    }
+
+    /// Multiplies each particle's weight by `miss + sum_j c_j g_j(x)`, where
+    /// `g_j` is the density of reading j (with its normaliser,
+    /// [`SensorModel::log_normaliser`]) at the particle's position when it was
+    /// taken, and normalises: a track's update under uncertain association,
+    /// with `log_miss = ln miss` and `terms = (reading j, ln c_j)`. No
+    /// divergence gate: a reading that is not the track's is weighed by its
+    /// association probability, not by being far.
+    pub fn fuse_mixture(&mut self, log_miss: f64, terms: &[(Reading, f64)]) {
+        if terms.is_empty() {
+            return;
         }
-        if let Some(lost) = self.log_likelihoods(readings, true) {
+        self.fuse_with(Likelihood::Mixture { log_miss, terms });
+    }
+
+    /// The log of the density of `r`'s value under the filter's prediction,
+    /// `ln sum_i w_i g(z | x_i)`, with `x_i` each particle's position when it
+    /// was taken and `g` normalised ([`SensorModel::log_normaliser`]).
+    pub fn log_predicted_likelihood(&self, r: &Reading) -> f64 {
+        let m = self.particles.len();
+        let len = self.history_len();
+        let slot = (self.head + len - r.lag) % len;
+        let (sensor, value) = (r.z.sensor(), r.z.value);
+        let history = &self.history[slot * m..(slot + 1) * m];
+        let lls: Vec<f64> = history
+            .iter()
+            .zip(&self.weights)
+            .map(|(h, w)| w.ln() + r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value))
+            .collect();
+        log_sum_exp(&lls) + r.model.log_normaliser()
+    }
+
+    /// The weighted mean and covariance of the particles' positions `lag`
+    /// steps ago (m, m^2).
+    pub fn position_moments_at(&self, lag: usize) -> (Vec2, Mat2) {
+        let m = self.particles.len();
+        let len = self.history_len();
+        let slot = (self.head + len - lag.min(self.history_steps)) % len;
+        let history = &self.history[slot * m..(slot + 1) * m];
+        let mut mean = Vec2::zeros();
+        for (h, &w) in history.iter().zip(&self.weights) {
+            mean += Vec2::new(h[0], h[1]) * w;
+        }
+        let mut cov = Mat2::zeros();
+        for (h, &w) in history.iter().zip(&self.weights) {
+            let d = Vec2::new(h[0], h[1]) - mean;
+            cov += d * d.transpose() * w;
+        }
+        (mean, cov)
+    }
+
+    fn fuse_with(&mut self, likelihood: Likelihood) {
+        for lag in likelihood.lags() {
+            assert!(lag <= self.history_steps, "lag {lag} beyond the kept history");
+        }
+        if let Likelihood::Product(readings) = likelihood
+            && let Some(lost) = self.log_likelihoods(readings, true)
+        {
             self.reseed(&readings[lost].z, &readings[lost].model);
             self.log_likelihoods(readings, false);
+        }
+        if let Likelihood::Mixture { log_miss, terms } = likelihood {
+            self.mixture_log_likelihoods(log_miss, terms);
         }
         // Progressive correction (Musso, Oudjane and Le Gland): readings that would leave fewer
         // than `tempering_threshold * M` effective particles are applied in stages, each a power
@@ -306,7 +392,12 @@ impl ParticleFilter {
             ready = false;
             remaining -= lo;
             self.resample();
-            self.log_likelihoods(readings, false);
+            match likelihood {
+                Likelihood::Product(readings) => {
+                    self.log_likelihoods(readings, false);
+                }
+                Likelihood::Mixture { log_miss, terms } => self.mixture_log_likelihoods(log_miss, terms),
+            }
         }
         if ready {
             self.adopt_next();
@@ -340,6 +431,34 @@ impl ParticleFilter {
             }
         }
         lost
+    }
+
+    /// `self.lls`: each particle's `ln(miss + sum_j c_j g_j(x))` ([`ParticleFilter::fuse_mixture`]).
+    fn mixture_log_likelihoods(&mut self, log_miss: f64, terms: &[(Reading, f64)]) {
+        let m = self.particles.len();
+        let len = self.history_len();
+        self.lls.clear();
+        self.lls.resize(m, log_miss);
+        // Running log-sum-exp per particle: (max, sum of exp(v - max)), starting at the miss term.
+        let mut sums = vec![1.0; m];
+        for (r, log_c) in terms {
+            let (sensor, value) = (r.z.sensor(), r.z.value);
+            let offset = log_c + r.model.log_normaliser();
+            let slot = (self.head + len - r.lag) % len;
+            let history = &self.history[slot * m..(slot + 1) * m];
+            for ((max, sum), h) in self.lls.iter_mut().zip(sums.iter_mut()).zip(history) {
+                let v = offset + r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value);
+                if v > *max {
+                    *sum = *sum * (*max - v).exp() + 1.0;
+                    *max = v;
+                } else {
+                    *sum += (v - *max).exp();
+                }
+            }
+        }
+        for (l, sum) in self.lls.iter_mut().zip(&sums) {
+            *l += sum.ln();
+        }
     }
 
     /// `self.lnw`: the logarithms of the weights.

@@ -8,9 +8,12 @@ pub mod filter;
 pub mod info;
 pub mod mpc;
 pub mod problem;
+pub mod readings;
 pub mod robot;
+pub mod tracker;
 
 pub use filter::ParticleFilter;
 pub use info::InformationPlanner;
 pub use mpc::RobustMpc;
 pub use robot::Robot;
+pub use tracker::MultiTargetTracker;

@@ -4,14 +4,16 @@ use crate::filter::{Estimate, ParticleFilter, Reading};
 use crate::info::InformationPlanner;
 use crate::mpc::{BarrierSettings, Margin, MpcProblem, MpcSolution, ObstaclePrediction, OtherObstacle, RobustMpc};
 use crate::problem::{PlanJson, ProblemJson};
+use crate::readings::ReadingRecord;
+use crate::tracker::{MultiTargetTracker, Scan};
 use swarm_common::Vec2;
 use swarm_common::config::{Coordination, LateFusion, PlannerKind, Scenario, StepSelection, TargetWeighting};
 use swarm_common::messages::{
-    Control, MAIN_ROBOT, MAX_OBSTACLES, Measurement, ObstacleEstimate, Plan, Readings, StepInput,
+    Control, MAIN_ROBOT, MAX_OBSTACLES, Measurement, ObstacleEstimate, Plan, Readings, StepInput, UNLABELLED,
 };
 use swarm_common::motion::ObstacleModel;
 use swarm_common::rng::{Purpose, per_obstacle, stream};
-use swarm_common::sensor::{SensorKind, SensorModel};
+use swarm_common::sensor::{Detection, FieldOfView, SensorKind, SensorModel};
 
 /// What the robot plans with.
 #[derive(Debug, Clone)]
@@ -32,8 +34,19 @@ pub struct Robot {
     /// Every robot's sensor by robot id: a peer's reading is weighed with the
     /// noise of the sensor that took it.
     sensors: Vec<SensorModel>,
-    /// One filter per obstacle, by obstacle id (uninitialised until first seen).
+    /// One filter per obstacle, by obstacle id (uninitialised until first seen;
+    /// none when the robot tracks).
     filters: Vec<ParticleFilter>,
+    /// The tracker of unlabelled readings, when some sensor's readings name no
+    /// obstacle ([`Scenario::tracks`]); then `filters` is empty.
+    tracker: Option<MultiTargetTracker>,
+    /// With `output.readings` (a tracking robot): every reading it fused, as
+    /// `readings.csv` rows without their source.
+    readings_log: Option<Vec<String>>,
+    /// What every robot's sensor detects and can see, by robot id (a scan is
+    /// weighed by its sender's).
+    detections: Vec<Detection>,
+    fields_of_view: Vec<FieldOfView>,
     /// Safety distance D from each obstacle, m.
     safe_distances: Vec<f64>,
     /// The static map every plan keeps clear of.
@@ -74,6 +87,9 @@ fn threat(hypotheses: &[crate::filter::State], main: &[Vec2], reach: f64, dt: f6
     (near as f64 / hypotheses.len().max(1) as f64).max(0.05)
 }
 
+/// A tentative track this likely to exist is one an observer seeks information about.
+const SOUGHT_EXISTENCE: f64 = 0.5;
+
 /// Particles kept per snapshot for `particles.csv`.
 const SNAPSHOT_PARTICLES: usize = 300;
 
@@ -84,7 +100,19 @@ impl Robot {
         // History long enough for the scenario's late-measurement window; one stream per obstacle.
         // A policy observer keeps no estimate, so it gets no filters.
         let policy = id != MAIN_ROBOT && scenario.planner_kind_of(id).is_some_and(|k| k != PlannerKind::Mi);
-        let filters = (0..if policy { 0 } else { scenario.obstacle_list().len() as u64 })
+        let tracks = scenario.tracks();
+        let map = std::sync::Arc::new(swarm_common::map::Geometry::of(&scenario.map));
+        let tracker = (tracks && !policy).then(|| {
+            MultiTargetTracker::new(
+                scenario.tracker,
+                scenario.filter,
+                scenario.comm.max_lag_steps as usize,
+                scenario.seed,
+                id,
+                map.clone(),
+            )
+        });
+        let filters = (0..if policy || tracks { 0 } else { scenario.obstacle_list().len() as u64 })
             .map(|j| {
                 ParticleFilter::new(
                     scenario.filter,
@@ -117,8 +145,12 @@ impl Robot {
             dt: scenario.dt,
             sensors: scenario.sensors(),
             safe_distances: (0..scenario.obstacle_list().len()).map(|j| scenario.safe_distance_of(j)).collect(),
-            map: std::sync::Arc::new(swarm_common::map::Geometry::of(&scenario.map)),
+            map,
             filters,
+            readings_log: (tracks && !policy && scenario.output.readings).then(Vec::new),
+            tracker,
+            detections: scenario.detections(),
+            fields_of_view: scenario.fields_of_view(),
             obstacle_model: ObstacleModel { accel_std: f.accel_noise },
             planner,
             mpc: scenario.mpc.clone(),
@@ -145,6 +177,12 @@ impl Robot {
     /// `swarm mpc` input that reproduces that step's control.
     pub fn mpc_instances(&self) -> &[(u64, ProblemJson)] {
         &self.mpc_instances
+    }
+
+    /// The readings this robot fused so far (`output.readings`, a tracking
+    /// robot): `readings.csv` rows without their source, in the order fused.
+    pub fn readings_log(&self) -> &[String] {
+        self.readings_log.as_deref().unwrap_or(&[])
     }
 
     /// The planning instances recorded so far (`output.planner_steps`, an
@@ -216,6 +254,158 @@ impl Robot {
             return self.act_policy(&input, kind, cruise);
         }
         let filter_started = swarm_common::thread_cpu_time_us();
+        let (fused, estimates, safe) = if self.tracker.is_some() {
+            self.fuse_scans(&input, received)
+        } else {
+            let (fused, estimates) = self.fuse_labelled(&input, received);
+            (fused, estimates, self.safe_distances.clone())
+        };
+        let mut filter_us = swarm_common::thread_cpu_time_us() - filter_started;
+        let (prob, order) = self.problem(&input, &estimates, &safe);
+        let started = swarm_common::thread_cpu_time_us();
+        let sol: MpcSolution = match &mut self.planner {
+            Planner::Main { mpc, goal } => {
+                if self.mpc_steps.contains(input.step) {
+                    let instance = ProblemJson::of(&prob, *goal, mpc.warm_start(), mpc.settings());
+                    self.mpc_instances.push((input.step, instance));
+                }
+                mpc.plan(&prob, *goal)
+            }
+            Planner::Observer(p) => {
+                // The obstacles' hypotheses in the problem's order (the passing-class one first), and
+                // the distance that makes each a threat. A tracking robot seeks information about
+                // its confirmed tracks and the tentative ones likely to exist, each weighed by its
+                // existence probability (a track that may not exist is worth less to look at).
+                let (hyp, reach, existence): (Vec<_>, Vec<f64>, Option<Vec<f64>>) = match &self.tracker {
+                    None => (
+                        order.iter().map(|&j| self.filters[j].subsample(p.mi_particles())).collect(),
+                        order.iter().map(|&j| self.safe_distances[j]).collect(),
+                        None,
+                    ),
+                    Some(t) => {
+                        let d = self.safe_distances.iter().copied().fold(0.0, f64::max);
+                        let sought: Vec<_> =
+                            t.tracks().iter().filter(|t| t.confirmed || t.existence >= SOUGHT_EXISTENCE).collect();
+                        (
+                            sought.iter().map(|t| t.filter().subsample(p.mi_particles())).collect(),
+                            vec![d; sought.len()],
+                            Some(sought.iter().map(|t| t.existence).collect()),
+                        )
+                    }
+                };
+                // A plan made at step p covers steps p+1..; horizon step k of this step s is its
+                // entry s - p - 1 + k, so the plan is used from entry s - p on (1 when it is the
+                // previous step's; more when the link delivered it late or the newer ones were lost).
+                let now = input.step;
+                // Each peer measures with its own sensor.
+                // The main robot's plan from now on, when the weighting reads it.
+                let weights = (self.planner_settings.target_weighting == TargetWeighting::Risk)
+                    .then(|| {
+                        let q = self.peer_plans.iter().find(|q| q.robot == MAIN_ROBOT && q.step < now)?;
+                        let from = usize::try_from(now - q.step).ok()?;
+                        let main: Vec<Vec2> =
+                            q.positions.get(from..q.len as usize)?.iter().map(|x| Vec2::new(x[0], x[1])).collect();
+                        (!main.is_empty()).then(|| {
+                            reach
+                                .iter()
+                                .zip(&hyp)
+                                .map(|(d, h)| threat(h, &main, 3.0 * d, self.dt))
+                                .collect::<Vec<f64>>()
+                        })
+                    })
+                    .flatten();
+                let weights = match (weights, existence) {
+                    (Some(w), Some(r)) => Some(w.iter().zip(&r).map(|(w, r)| w * r).collect()),
+                    (w, r) => w.or(r),
+                };
+                let joint = self.planner_settings.coordination == Coordination::Joint;
+                let peers: Vec<(SensorModel, Vec<Vec2>)> = self
+                    .peer_plans
+                    .iter()
+                    .filter(|q| joint && q.step < now)
+                    .filter_map(|q| {
+                        let model = *self.sensors.get(q.robot as usize)?;
+                        let from = usize::try_from(now - q.step).ok()?;
+                        let ps = q.positions.get(from..q.len as usize).filter(|ps| !ps.is_empty())?;
+                        Some((model, ps.iter().map(|x| Vec2::new(x[0], x[1])).collect()))
+                    })
+                    .collect();
+                if self.planner_steps.contains(now) {
+                    self.planner_instances.push((now, PlanJson::of(p, &prob, &hyp, weights.as_deref(), &peers)));
+                }
+                p.plan(&prob, &hyp, weights.as_deref(), &peers)
+            }
+            Planner::Policy { .. } => unreachable!("a policy observer acts in act_policy"),
+        };
+        let solve_us = swarm_common::thread_cpu_time_us() - started;
+        let resample_started = swarm_common::thread_cpu_time_us();
+        for filter in self.filters.iter_mut().filter(|f| f.is_initialized()) {
+            filter.resample_if_needed();
+        }
+        if let Some(t) = &mut self.tracker {
+            t.resample_if_needed();
+        }
+        filter_us += swarm_common::thread_cpu_time_us() - resample_started;
+        let reported = |e: &Option<Estimate>| {
+            e.as_ref().map_or(ObstacleEstimate::default(), |e| ObstacleEstimate {
+                mean: e.mean,
+                cov: [e.cov[(0, 0)], e.cov[(0, 1)], e.cov[(1, 1)]],
+                seen: 1,
+                reserved: 0,
+            })
+        };
+        let mut more = [ObstacleEstimate::default(); MAX_OBSTACLES - 1];
+        // Labelled: obstacle 0 in the first fields, the others by id in `estimates`. Tracking: no
+        // obstacle 0, the confirmed tracks in `estimates` with 1 + their id in `seen`.
+        let (first, count) = match &self.tracker {
+            None => {
+                for (dst, e) in more.iter_mut().zip(&estimates[1..]) {
+                    *dst = reported(e);
+                }
+                (estimates[0], estimates.len() - 1)
+            }
+            Some(t) => {
+                for ((dst, e), track) in more.iter_mut().zip(&estimates).zip(t.confirmed()) {
+                    *dst = ObstacleEstimate { seen: 1 + track.id, ..reported(e) };
+                }
+                (None, estimates.len().min(MAX_OBSTACLES - 1))
+            }
+        };
+        let (first_unknown, first) = (u32::from(first.is_none()), reported(&first));
+        let control = Control {
+            step: input.step,
+            robot: self.id,
+            status: sol.status.code(),
+            accel: sol.controls.first().map_or([0.0; 2], |u| [u.x, u.y]),
+            estimate_mean: first.mean,
+            estimate_cov: first.cov,
+            more: count as u32,
+            first_unknown,
+            estimates: more,
+            iterations: sol.iterations as u32,
+            fused,
+            // The observers keep their distance but seek no side: only the main robot's counts.
+            passing: if self.id == MAIN_ROBOT { sol.passing.code() } else { swarm_common::messages::passing::NONE },
+            solve_us,
+            filter_us,
+        };
+        let mut plan = Plan {
+            step: input.step,
+            robot: self.id,
+            len: sol.positions.len() as u32,
+            origin: input.position,
+            ..Plan::default()
+        };
+        for (dst, p) in plan.positions.iter_mut().zip(&sol.positions) {
+            *dst = [p.x, p.y];
+        }
+        (control, plan)
+    }
+
+    /// Fuses the own readings and the peers' into the filter of the obstacle
+    /// each names ([`Robot::act`]); returns how many it fused and each
+    /// obstacle's estimate by id (`None`: never seen).
+    fn fuse_labelled(&mut self, input: &StepInput, received: &[Readings]) -> (u32, Vec<Option<Estimate>>) {
         let mut fused = 0;
         // Every reading of the step is fused in one pass per obstacle: the own one, then the peers'.
         let mut readings: Vec<Vec<Reading>> = vec![Vec::new(); self.filters.len()];
@@ -278,107 +468,76 @@ impl Robot {
             let ps = f.subsample(SNAPSHOT_PARTICLES.min(f.particles().len()));
             self.snapshots.push((input.step, ps.iter().map(|p| [p[0], p[1]]).collect()));
         }
-        let mut filter_us = swarm_common::thread_cpu_time_us() - filter_started;
-        let (prob, order) = self.problem(&input, &estimates);
-        let started = swarm_common::thread_cpu_time_us();
-        let sol: MpcSolution = match &mut self.planner {
-            Planner::Main { mpc, goal } => {
-                if self.mpc_steps.contains(input.step) {
-                    let instance = ProblemJson::of(&prob, *goal, mpc.warm_start(), mpc.settings());
-                    self.mpc_instances.push((input.step, instance));
-                }
-                mpc.plan(&prob, *goal)
+        (fused, estimates)
+    }
+
+    /// Fuses the own scan and the peers' into the tracker, one scan at a time
+    /// ordered by step taken and sender; returns how many readings it fused,
+    /// the confirmed tracks' estimates (in order of birth) and the distance to
+    /// keep from each: the largest D of any obstacle, since an unlabelled
+    /// track may be any of them. The same checks as [`Robot::act`]'s keep
+    /// out what is untrusted; a scan is fused once even if it arrives twice.
+    fn fuse_scans(&mut self, input: &StepInput, received: &[Readings]) -> (u32, Vec<Option<Estimate>>, Vec<f64>) {
+        let oldest = input.step.saturating_sub(self.max_lag);
+        self.fused_recently.retain(|&(step, _, _)| step >= oldest);
+        let mut scans: Vec<(u64, u32, Readings)> = vec![(input.step, self.id, input.readings)];
+        for r in received {
+            let key = (r.step, r.sender, UNLABELLED);
+            let known =
+                self.sensors.get(r.sender as usize).is_some_and(|m| SensorKind::from_code(r.kind) == Some(m.kind));
+            let fresh = r.step <= input.step && r.step >= oldest && r.sender != self.id;
+            if !known
+                || !fresh
+                || !r.sensor_position.iter().all(|x| x.is_finite())
+                || self.fused_recently.contains(&key)
+            {
+                tracing::debug!(robot = self.id, step = r.step, sender = r.sender, "scan ignored");
+                continue;
             }
-            Planner::Observer(p) => {
-                // The obstacles' hypotheses in the problem's order (the passing-class one first).
-                let hyp: Vec<_> = order.iter().map(|&j| self.filters[j].subsample(p.mi_particles())).collect();
-                // A plan made at step p covers steps p+1..; horizon step k of this step s is its
-                // entry s - p - 1 + k, so the plan is used from entry s - p on (1 when it is the
-                // previous step's; more when the link delivered it late or the newer ones were lost).
-                let now = input.step;
-                // Each peer measures with its own sensor.
-                // The main robot's plan from now on, when the weighting reads it.
-                let weights = (self.planner_settings.target_weighting == TargetWeighting::Risk)
-                    .then(|| {
-                        let q = self.peer_plans.iter().find(|q| q.robot == MAIN_ROBOT && q.step < now)?;
-                        let from = usize::try_from(now - q.step).ok()?;
-                        let main: Vec<Vec2> =
-                            q.positions.get(from..q.len as usize)?.iter().map(|x| Vec2::new(x[0], x[1])).collect();
-                        (!main.is_empty()).then(|| {
-                            order
-                                .iter()
-                                .zip(&hyp)
-                                .map(|(&j, h)| threat(h, &main, 3.0 * self.safe_distances[j], self.dt))
-                                .collect::<Vec<f64>>()
-                        })
-                    })
-                    .flatten();
-                let joint = self.planner_settings.coordination == Coordination::Joint;
-                let peers: Vec<(SensorModel, Vec<Vec2>)> = self
-                    .peer_plans
-                    .iter()
-                    .filter(|q| joint && q.step < now)
-                    .filter_map(|q| {
-                        let model = *self.sensors.get(q.robot as usize)?;
-                        let from = usize::try_from(now - q.step).ok()?;
-                        let ps = q.positions.get(from..q.len as usize).filter(|ps| !ps.is_empty())?;
-                        Some((model, ps.iter().map(|x| Vec2::new(x[0], x[1])).collect()))
-                    })
-                    .collect();
-                if self.planner_steps.contains(now) {
-                    self.planner_instances.push((now, PlanJson::of(p, &prob, &hyp, weights.as_deref(), &peers)));
+            self.fused_recently.push(key);
+            scans.push((r.step, r.sender, *r));
+        }
+        scans.sort_by_key(|(step, sender, _)| (*step, *sender));
+        let tracker = self.tracker.as_mut().expect("fuse_scans needs a tracker");
+        tracker.predict(self.dt);
+        let mut fused = 0;
+        for (step, sender, r) in &scans {
+            let k = *sender as usize;
+            let kept: Vec<(usize, Measurement)> =
+                r.measurements().enumerate().filter(|(_, m)| m.value.iter().all(|x| x.is_finite())).collect();
+            if let Some(log) = &mut self.readings_log {
+                let record = |reading| ReadingRecord {
+                    robot: self.id,
+                    step: input.step,
+                    taken: *step,
+                    sender: *sender,
+                    kind: r.kind,
+                    sensor: r.sensor_position,
+                    reading,
+                };
+                if kept.is_empty() {
+                    log.push(record(None).row());
                 }
-                p.plan(&prob, &hyp, weights.as_deref(), &peers)
+                log.extend(kept.iter().map(|(i, m)| record(Some((*i as u32, m.value))).row()));
             }
-            Planner::Policy { .. } => unreachable!("a policy observer acts in act_policy"),
-        };
-        let solve_us = swarm_common::thread_cpu_time_us() - started;
-        let resample_started = swarm_common::thread_cpu_time_us();
-        for filter in self.filters.iter_mut().filter(|f| f.is_initialized()) {
-            filter.resample_if_needed();
+            let scan = Scan {
+                readings: kept.into_iter().map(|(_, m)| m).collect(),
+                sensor: r.sensor(),
+                model: self.sensors[k],
+                detection: self.detections[k],
+                fov: self.fields_of_view[k],
+                lag: match self.late_fusion {
+                    LateFusion::AtMeasurementTime => (input.step - step) as usize,
+                    LateFusion::AsCurrent => 0,
+                },
+            };
+            fused += tracker.update(&scan, self.dt) as u32;
         }
-        filter_us += swarm_common::thread_cpu_time_us() - resample_started;
-        let reported = |e: &Option<Estimate>| {
-            e.as_ref().map_or(ObstacleEstimate::default(), |e| ObstacleEstimate {
-                mean: e.mean,
-                cov: [e.cov[(0, 0)], e.cov[(0, 1)], e.cov[(1, 1)]],
-                seen: 1,
-                reserved: 0,
-            })
-        };
-        let first = reported(&estimates[0]);
-        let mut more = [ObstacleEstimate::default(); MAX_OBSTACLES - 1];
-        for (dst, e) in more.iter_mut().zip(&estimates[1..]) {
-            *dst = reported(e);
-        }
-        let control = Control {
-            step: input.step,
-            robot: self.id,
-            status: sol.status.code(),
-            accel: sol.controls.first().map_or([0.0; 2], |u| [u.x, u.y]),
-            estimate_mean: first.mean,
-            estimate_cov: first.cov,
-            more: (estimates.len() - 1) as u32,
-            first_unknown: u32::from(estimates[0].is_none()),
-            estimates: more,
-            iterations: sol.iterations as u32,
-            fused,
-            // The observers keep their distance but seek no side: only the main robot's counts.
-            passing: if self.id == MAIN_ROBOT { sol.passing.code() } else { swarm_common::messages::passing::NONE },
-            solve_us,
-            filter_us,
-        };
-        let mut plan = Plan {
-            step: input.step,
-            robot: self.id,
-            len: sol.positions.len() as u32,
-            origin: input.position,
-            ..Plan::default()
-        };
-        for (dst, p) in plan.positions.iter_mut().zip(&sol.positions) {
-            *dst = [p.x, p.y];
-        }
-        (control, plan)
+        tracker.manage();
+        let estimates: Vec<Option<Estimate>> = tracker.confirmed().map(|t| Some(t.estimate())).collect();
+        let d = self.safe_distances.iter().copied().fold(0.0, f64::max);
+        let safe = vec![d; estimates.len()];
+        (fused, estimates, safe)
     }
 
     /// A policy observer's step ([`PlannerKind`]): the acceleration of its
@@ -419,7 +578,7 @@ impl Robot {
     /// obstacle (the instance's `obstacle`) is the one the previous plan, shifted,
     /// comes nearest to within its D (from the current position when there is
     /// none); the lowest id wins a tie.
-    fn problem(&self, input: &StepInput, estimates: &[Option<Estimate>]) -> (MpcProblem, Vec<usize>) {
+    fn problem(&self, input: &StepInput, estimates: &[Option<Estimate>], safe: &[f64]) -> (MpcProblem, Vec<usize>) {
         let forecast = |e: &Estimate| -> Vec<ObstaclePrediction> {
             let (pp, pv, vv) = e.blocks();
             (1..=self.mpc.horizon)
@@ -443,10 +602,7 @@ impl Robot {
                 None => vec![position; self.mpc.horizon],
             };
             let nearest = |(j, f): &(usize, Vec<ObstaclePrediction>)| {
-                path.iter()
-                    .zip(f)
-                    .map(|(p, o)| (p - o.mean).norm() - self.safe_distances[*j])
-                    .fold(f64::INFINITY, f64::min)
+                path.iter().zip(f).map(|(p, o)| (p - o.mean).norm() - safe[*j]).fold(f64::INFINITY, f64::min)
             };
             let first = (0..forecasts.len())
                 .min_by(|&a, &b| nearest(&forecasts[a]).total_cmp(&nearest(&forecasts[b])).then(a.cmp(&b)))
@@ -461,16 +617,14 @@ impl Robot {
         let prob = MpcProblem {
             horizon: self.mpc.horizon,
             dt: self.dt,
-            safe_distance: self.safe_distances[first],
+            safe_distance: safe.get(first).copied().unwrap_or(self.mpc.safe_distance),
             margin: Margin::of(&self.mpc),
             v_max: self.mpc.v_max,
             a_max: self.mpc.a_max,
             position,
             velocity,
             obstacle,
-            others: forecasts
-                .map(|(j, forecast)| OtherObstacle { safe_distance: self.safe_distances[j], forecast })
-                .collect(),
+            others: forecasts.map(|(j, forecast)| OtherObstacle { safe_distance: safe[j], forecast }).collect(),
             map: self.map.clone(),
         };
         (prob, order)

@@ -19,6 +19,9 @@ pub const MAX_HORIZON: usize = 64;
 /// Robot id of the main robot; observers are 1, 2, ...
 pub const MAIN_ROBOT: u32 = 0;
 
+/// The obstacle id an unlabelled reading carries (`sensor.labelled = false`): it names none.
+pub const UNLABELLED: u32 = u32::MAX;
+
 /// One sensor reading of one obstacle.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 #[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
@@ -34,7 +37,7 @@ pub struct Measurement {
     pub sensor_position: [f64; 2],
     /// Measured value: obstacle position `[x, y]` (m), or `[range, 0]` (m).
     pub value: [f64; 2],
-    /// The obstacle it is a reading of (labelled readings), 0..
+    /// The obstacle it is a reading of (labelled readings), 0..; [`UNLABELLED`] when it names none.
     pub obstacle: u32,
     /// Padding (keeps the layout explicit).
     pub reserved: u32,
@@ -52,7 +55,7 @@ impl Measurement {
 #[cfg_attr(feature = "iceoryx2", derive(ZeroCopySend))]
 #[repr(C)]
 pub struct Sighting {
-    /// The obstacle seen, 0..
+    /// The obstacle seen, 0.. ([`UNLABELLED`] when the reading names none)
     pub obstacle: u32,
     /// Padding (keeps the layout explicit).
     pub reserved: u32,
@@ -270,6 +273,8 @@ pub struct ObstacleEstimate {
     /// Position covariance `[cxx, cxy, cyy]`, m^2.
     pub cov: [f64; 3],
     /// 1 once the robot has seen the obstacle (it has an estimate), else 0.
+    /// A tracking robot (unlabelled readings) sends its confirmed tracks in
+    /// these slots, with 1 + the track's id here.
     pub seen: u32,
     /// Padding (keeps the layout explicit).
     pub reserved: u32,

@@ -23,6 +23,12 @@ pub enum Purpose {
     Planner = 5,
     /// The `random` layout of generated observers (`[swarm]`).
     SwarmLayout = 6,
+    /// Whether one robot's sensor detects one obstacle in view (world side, `sensor.detection_probability`).
+    Detection = 7,
+    /// The false readings of one robot's sensor (world side, `sensor.clutter_rate`).
+    Clutter = 8,
+    /// One track of one robot's tracker (agent side, unlabelled readings).
+    Tracks = 9,
 }
 
 /// Returns the generator for `purpose` of entity `id` (robot id, or link index).

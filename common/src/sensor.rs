@@ -80,6 +80,63 @@ impl FieldOfView {
     }
 }
 
+/// Farthest a sensor with unlimited range spreads its false readings, m: the
+/// field [`Detection::clutter_rate`] covers when `range_m = 0`.
+pub const UNLIMITED_CLUTTER_RADIUS: f64 = 200.0;
+
+/// Most false readings a scan may carry on average ([`Detection::clutter_rate`]).
+pub const MAX_CLUTTER_RATE: f64 = 8.0;
+
+/// What a sensor detects: whether its readings name their obstacle, how
+/// often it detects an obstacle in view, and how many false readings it makes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Detection {
+    /// Whether each reading carries the id of the obstacle it saw.
+    pub labelled: bool,
+    /// p_D: the probability that an obstacle in range and in sight is read at a step.
+    pub probability: f64,
+    /// Mean of the Poisson number of false readings per scan, spread
+    /// uniformly over the sensor's field ([`Detection::clutter_radius`]).
+    pub clutter_rate: f64,
+}
+
+impl Default for Detection {
+    fn default() -> Self {
+        Detection { labelled: true, probability: 1.0, clutter_rate: 0.0 }
+    }
+}
+
+impl Detection {
+    /// The radius of the disc around the sensor that false readings fall in,
+    /// m: the sensor's range, or [`UNLIMITED_CLUTTER_RADIUS`] without one.
+    pub fn clutter_radius(fov: &FieldOfView) -> f64 {
+        if fov.unlimited() { UNLIMITED_CLUTTER_RADIUS } else { fov.range_m }
+    }
+
+    /// The size of the sensor's field in its measurement space: the disc's
+    /// area for a position sensor (m^2), its radius for a range sensor (m).
+    pub fn field_size(kind: SensorKind, fov: &FieldOfView) -> f64 {
+        let r = Self::clutter_radius(fov);
+        match kind {
+            SensorKind::Position => std::f64::consts::PI * r * r,
+            SensorKind::Range => r,
+        }
+    }
+
+    /// One false reading drawn uniformly over the field (two uniform draws).
+    pub fn draw_clutter(kind: SensorKind, fov: &FieldOfView, sensor: Vec2, rng: &mut ChaCha8Rng) -> [f64; 2] {
+        let r = Self::clutter_radius(fov);
+        let (u, v): (f64, f64) = (rng.random(), rng.random());
+        match kind {
+            SensorKind::Position => {
+                let (rho, theta) = (r * u.sqrt(), std::f64::consts::TAU * v);
+                [sensor.x + rho * theta.cos(), sensor.y + rho * theta.sin()]
+            }
+            SensorKind::Range => [r * u, 0.0],
+        }
+    }
+}
+
 /// Most noise draws [`SensorModel::draw_prior`] makes for one prior point (a
 /// cap, so a reading at the sensor itself still gives a point).
 pub const PRIOR_DRAWS: usize = 32;
@@ -140,6 +197,16 @@ impl SensorModel {
                 let r = z[0] - (target - sensor).norm();
                 -0.5 * r * r / (self.sigma_d * self.sigma_d)
             }
+        }
+    }
+
+    /// The constant [`SensorModel::log_likelihood`] leaves out: the log of the
+    /// noise density's normaliser, so that their sum is the log of a density
+    /// over the reading (1/m^2 for position, 1/m for range).
+    pub fn log_normaliser(&self) -> f64 {
+        match self.kind {
+            SensorKind::Position => -(std::f64::consts::TAU * self.sigma_d * self.sigma_b).ln(),
+            SensorKind::Range => -0.5 * std::f64::consts::TAU.ln() - self.sigma_d.ln(),
         }
     }
 

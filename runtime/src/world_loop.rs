@@ -44,7 +44,7 @@ fn start<'a, L: WorldLink>(
     Episode::new(scenario, trajectory).map_err(|e| {
         let _ = link.end_episode(0);
         let summary = Recorder::new(scenario).summary(&World::new(scenario), false);
-        Box::new(WorldRun { summary, error: Some(e.into()), estimates: None })
+        Box::new(WorldRun { summary, error: Some(e.into()), estimates: None, tracking: None, sources: None })
     })
 }
 

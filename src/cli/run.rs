@@ -188,6 +188,78 @@ pub fn plan(a: PlanArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The arguments of `swarm track`.
+#[derive(clap::Args)]
+pub struct TrackArgs {
+    /// The run's scenario (its `scenario.toml`: the tracker's settings, the sensors and the seed).
+    scenario: PathBuf,
+    /// `readings.csv` of a run with `output.readings`.
+    #[arg(long)]
+    readings: PathBuf,
+    /// The robot whose tracker to rerun.
+    #[arg(long)]
+    robot: u32,
+    /// Override a field by its dotted path, as `swarm run --set` does (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    /// Write the tracks here instead of to stdout.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// `swarm track`: reruns one robot's tracker on a recorded `readings.csv` and
+/// writes its confirmed tracks per step, as the run's `tracks.csv` has them.
+pub fn track(a: TrackArgs) -> anyhow::Result<()> {
+    use swarm_agent::readings::{ReadingRecord, rerun_tracker};
+    let s = scenario(Some(&a.scenario), &a.sets)?;
+    if !s.tracks() {
+        return Err(InvalidInput(format!(
+            "{}: its readings are labelled (no sensor has labelled = false): there is no tracker to rerun",
+            a.scenario.display()
+        ))
+        .into());
+    }
+    if a.robot as usize >= s.robot_count() {
+        return Err(InvalidInput(format!(
+            "--robot {}: expected a robot of the scenario, 0..={}",
+            a.robot,
+            s.robot_count() - 1
+        ))
+        .into());
+    }
+    let text = std::fs::read_to_string(&a.readings)
+        .map_err(|e| InvalidInput(format!("--readings {}: {e}", a.readings.display())))?;
+    let mut lines = text.lines();
+    let header = swarm_agent::readings::READINGS_HEADER.trim_end();
+    if lines.next() != Some(header) {
+        return Err(InvalidInput(format!("--readings {}: expected the header {header:?}", a.readings.display())).into());
+    }
+    let records = lines
+        .enumerate()
+        .map(|(i, l)| {
+            ReadingRecord::parse(l)
+                .map_err(|e| InvalidInput(format!("--readings {} line {}: {e}", a.readings.display(), i + 2)))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if !records.iter().any(|r| r.robot == a.robot) {
+        return Err(InvalidInput(format!(
+            "--robot {}: {} has no reading of that robot (it has robots {:?})",
+            a.robot,
+            a.readings.display(),
+            records.iter().map(|r| r.robot).collect::<std::collections::BTreeSet<_>>()
+        ))
+        .into());
+    }
+    let rows = rerun_tracker(&s, a.robot, &records)
+        .map_err(|e| InvalidInput(format!("--readings {}: {e}", a.readings.display())))?;
+    let csv = String::from(swarm_world::record::TRACKS_HEADER) + &rows;
+    match &a.out {
+        Some(p) => crate::write_atomic(p, &csv)?,
+        None => print!("{csv}"),
+    }
+    Ok(())
+}
+
 /// The arguments of `swarm validate`.
 #[derive(clap::Args)]
 pub struct ValidateArgs {

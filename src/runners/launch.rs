@@ -134,7 +134,9 @@ pub fn run_multi_process_reporting(
     let summary: Option<Summary> = std::fs::read(&summary_path).ok().and_then(|b| serde_json::from_slice(&b).ok());
     match (summary, error) {
         (Some(summary), None) => {
-            let mut outcome = crate::runners::report::outcome(s, summary, robot_reports(dir, s.robot_count()));
+            let sources = std::fs::read_to_string(dir.join("logs").join(SOURCES_FILE)).ok();
+            let reports = robot_reports(dir, s.robot_count());
+            let mut outcome = crate::runners::report::outcome(s, summary, reports, sources.as_deref());
             outcome.summary.wall_s = started.elapsed().as_secs_f64();
             crate::write_results(dir, &outcome)?;
             crate::write_views(dir, s)?;
@@ -299,6 +301,10 @@ fn supervise(
 }
 
 /// Where robot `id`'s process leaves its end-of-run report in the run directory `dir`.
+/// The world process's record of every reading's true source, in the run's `logs/`
+/// (`output.readings`), for the launcher.
+const SOURCES_FILE: &str = "sources.csv";
+
 fn report_path(dir: &Path, id: u32) -> PathBuf {
     dir.join("logs").join(format!("report-agent-{id}.json"))
 }
@@ -354,7 +360,13 @@ pub fn world_process(
         planner_instances: Vec::new(),
         plans: None,
         estimates: r.estimates,
+        tracking: r.tracking,
+        readings: None,
     };
+    // The launcher adds them to the robots' readings (readings.csv).
+    if let Some(sources) = &r.sources {
+        crate::write_atomic(&logs.join(SOURCES_FILE), sources)?;
+    }
     crate::write_outputs(out, s, &outcome, trajectory)?;
     match r.error {
         Some(e) => {

@@ -117,7 +117,12 @@ pub fn run_world(
             }
         }
         world.wait_for_robots_to_leave(REPORT_TIMEOUT);
-        Outcome { estimates: run.estimates, ..crate::runners::report::outcome(s, run.summary, reports) }
+        let sources = run.sources.as_deref();
+        Outcome {
+            estimates: run.estimates,
+            tracking: run.tracking,
+            ..crate::runners::report::outcome(s, run.summary, reports, sources)
+        }
     } else {
         Outcome {
             summary: run.summary,
@@ -126,6 +131,8 @@ pub fn run_world(
             planner_instances: Vec::new(),
             plans: None,
             estimates: run.estimates,
+            tracking: run.tracking,
+            readings: None,
         }
     };
     let refused = world.refused();
@@ -331,5 +338,17 @@ pub fn run_local(s: &Scenario, dir: &Path, auth: bool, external: &[u32]) -> anyh
     let particles = std::fs::read_to_string(dir.join("particles.csv")).ok();
     let plans = std::fs::read_to_string(dir.join("plans.csv")).ok();
     let estimates = std::fs::read_to_string(dir.join("estimates.csv")).ok();
-    Ok(Outcome { summary, particles, mpc_instances: Vec::new(), planner_instances: Vec::new(), plans, estimates })
+    let tracking = std::fs::read_to_string(dir.join("tracking.csv"))
+        .ok()
+        .zip(std::fs::read_to_string(dir.join("tracks.csv")).ok());
+    Ok(Outcome {
+        summary,
+        particles,
+        mpc_instances: Vec::new(),
+        planner_instances: Vec::new(),
+        plans,
+        estimates,
+        tracking,
+        readings: std::fs::read_to_string(dir.join("readings.csv")).ok(),
+    })
 }

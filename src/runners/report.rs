@@ -36,6 +36,9 @@ pub struct RobotReport {
     /// Its recorded planning instances (an observer, `output.planner_steps`): (step, `swarm plan` input).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub planner: Vec<(u64, PlanJson)>,
+    /// The readings it fused (`output.readings`, a tracking robot): `readings.csv` rows without their source.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub readings: Vec<String>,
     /// Messages it dropped as not from the world (Zenoh), by key and reason.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub rejected_messages: BTreeMap<String, BTreeMap<String, u64>>,
@@ -51,6 +54,7 @@ impl RobotReport {
             particles: done.robot.particles_csv(),
             mpc: done.robot.mpc_instances().to_vec(),
             planner: done.robot.planner_instances().to_vec(),
+            readings: done.robot.readings_log().to_vec(),
             rejected_messages: BTreeMap::new(),
         }
     }
@@ -60,7 +64,7 @@ impl RobotReport {
 /// subset): the links' counters and the plans of the robots still in the swarm at the end
 /// (a robot dropped from the swarm may live on and report, but its links are not the
 /// swarm's), and the main robot's particle snapshots and MPC instances.
-pub fn outcome(s: &Scenario, mut summary: Summary, mut reports: Vec<RobotReport>) -> Outcome {
+pub fn outcome(s: &Scenario, mut summary: Summary, mut reports: Vec<RobotReport>, sources: Option<&str>) -> Outcome {
     let lost: Vec<u32> = summary.lost_robots.iter().map(|l| l.robot).collect();
     // What any robot dropped counts, lost or not.
     for r in &reports {
@@ -68,6 +72,7 @@ pub fn outcome(s: &Scenario, mut summary: Summary, mut reports: Vec<RobotReport>
     }
     reports.retain(|r| !lost.contains(&r.robot));
     reports.sort_by_key(|r| r.robot);
+    let readings = sources.map(|sources| readings_csv(sources, &reports));
     let links: Vec<(u32, Vec<LinkCounters>)> = reports.iter().map(|r| (r.robot, r.links.clone())).collect();
     summary.comm = CommSummary::from_reports(&links);
     let plans = s.output.replay.then(|| merge_plan_rows(&reports.iter().map(|r| r.plans.clone()).collect::<Vec<_>>()));
@@ -77,5 +82,29 @@ pub fn outcome(s: &Scenario, mut summary: Summary, mut reports: Vec<RobotReport>
         .collect();
     let main = reports.into_iter().find(|r| r.robot == MAIN_ROBOT);
     let (particles, mpc_instances) = main.map_or((None, Vec::new()), |m| (m.particles, m.mpc));
-    Outcome { summary, particles, mpc_instances, planner_instances, plans, estimates: None }
+    Outcome { summary, particles, mpc_instances, planner_instances, plans, estimates: None, tracking: None, readings }
+}
+
+/// `readings.csv` ([`swarm_agent::readings::READINGS_HEADER`]): the robots'
+/// fused readings (`reports`, by robot) with the true source of each from the
+/// world's `sources` (rows `step,sender,reading,source`).
+pub fn readings_csv(sources: &str, reports: &[RobotReport]) -> String {
+    let source: std::collections::HashMap<(&str, &str, &str), &str> = sources
+        .lines()
+        .filter_map(|l| {
+            let mut f = l.splitn(4, ',');
+            Some(((f.next()?, f.next()?, f.next()?), f.next()?))
+        })
+        .collect();
+    let mut csv = swarm_agent::readings::READINGS_HEADER.to_string();
+    for row in reports.iter().flat_map(|r| &r.readings) {
+        // Fields: robot, step, taken, sender, kind, sensor_x, sensor_y, reading, ...
+        let f: Vec<&str> = row.split(',').collect();
+        let of = (f.len() >= 8 && !f[7].is_empty()).then(|| source.get(&(f[2], f[3], f[7]))).flatten();
+        csv.push_str(row);
+        csv.push(',');
+        csv.push_str(of.copied().unwrap_or(""));
+        csv.push('\n');
+    }
+    csv
 }

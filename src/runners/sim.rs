@@ -29,6 +29,10 @@ pub struct Outcome {
     pub plans: Option<String>,
     /// `estimates.csv` contents (runs with several obstacles).
     pub estimates: Option<String>,
+    /// `tracking.csv` and `tracks.csv` contents (runs whose robots track).
+    pub tracking: Option<(String, String)>,
+    /// `readings.csv` contents (`output.readings`).
+    pub readings: Option<String>,
 }
 
 /// A run whose trajectory was kept in memory (tests, replay).
@@ -128,8 +132,9 @@ pub fn run_streaming_reporting(
         if let Some((_, e)) = failures.into_iter().next() {
             return Err(e);
         }
-        let mut outcome = crate::runners::report::outcome(s, run.summary, reports);
+        let mut outcome = crate::runners::report::outcome(s, run.summary, reports, run.sources.as_deref());
         outcome.estimates = run.estimates;
+        outcome.tracking = run.tracking;
         outcome.summary.wall_s = started.elapsed().as_secs_f64();
         Ok(outcome)
     })

@@ -16,6 +16,10 @@ pub struct WorldRun {
     pub error: Option<BoxError>,
     /// `estimates.csv` (runs with several obstacles; `None` with one).
     pub estimates: Option<String>,
+    /// `tracking.csv` and `tracks.csv` (runs whose robots track unlabelled readings).
+    pub tracking: Option<(String, String)>,
+    /// With `output.readings`: every reading's true source, rows `step,sender,reading,source`.
+    pub sources: Option<String>,
 }
 
 /// Any transport or world error, boxed so `WorldRun` does not depend on the transport type.
@@ -77,6 +81,8 @@ impl<'a> Episode<'a> {
         }
         let complete = error.is_none();
         let estimates = self.recorder.estimates_csv().map(str::to_owned);
-        WorldRun { summary: self.recorder.summary(&self.world, complete), error, estimates }
+        let tracking = self.recorder.tracking_csvs().map(|(a, b)| (a.to_owned(), b.to_owned()));
+        let sources = self.world.sources_log().map(str::to_owned);
+        WorldRun { summary: self.recorder.summary(&self.world, complete), error, estimates, tracking, sources }
     }
 }

@@ -6,17 +6,18 @@
 
 pub mod episode;
 pub mod record;
+pub mod tracking;
 
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
+use rand_distr::{Poisson, StandardNormal};
 use swarm_common::Vec2;
 use swarm_common::config::Scenario;
 use swarm_common::map::Geometry;
-use swarm_common::messages::{Control, MAIN_ROBOT, Measurement, Readings, StepInput};
+use swarm_common::messages::{Control, MAIN_ROBOT, MAX_OBSTACLES, Measurement, Readings, StepInput, UNLABELLED};
 use swarm_common::motion::{ObstacleModel, double_integrator, saturate};
 use swarm_common::rng::{Purpose, per_obstacle, stream};
-use swarm_common::sensor::{FieldOfView, SensorModel};
+use swarm_common::sensor::{Detection, FieldOfView, SensorModel};
 
 /// Errors in driving the world.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -75,6 +76,20 @@ pub struct World {
     lost: Vec<bool>,
     /// How many readings each robot (by id) took at the current step's [`World::step_inputs`].
     own_readings: Vec<u32>,
+    /// What each robot's sensor detects, by robot id.
+    detections: Vec<Detection>,
+    /// `detection_rngs[robot][obstacle]`: whether the obstacle in view is detected.
+    detection_rngs: Vec<Vec<ChaCha8Rng>>,
+    /// One stream of false readings per robot.
+    clutter_rngs: Vec<ChaCha8Rng>,
+    /// The true source of each of a robot's readings at the current step, in
+    /// the order of its sightings: the obstacle id, or `None` for a false
+    /// reading (for evaluation only: no robot is told).
+    sources: Vec<Vec<Option<u32>>>,
+    /// False readings left out because a scan was full ([`MAX_OBSTACLES`] readings).
+    pub clutter_dropped: u64,
+    /// With `output.readings`: every reading's true source, as rows `step,sender,reading,source`.
+    sources_log: Option<String>,
 }
 
 impl World {
@@ -113,7 +128,31 @@ impl World {
             wall_contacts: 0,
             lost: vec![false; 1 + s.observers.len()],
             own_readings: vec![0; 1 + s.observers.len()],
+            detections: s.detections(),
+            detection_rngs: (0..s.robot_count() as u64)
+                .map(|i| {
+                    (0..obstacles.len() as u64)
+                        .map(|j| stream(s.seed, Purpose::Detection, per_obstacle(i, j)))
+                        .collect()
+                })
+                .collect(),
+            clutter_rngs: (0..s.robot_count() as u64).map(|i| stream(s.seed, Purpose::Clutter, i)).collect(),
+            sources: vec![Vec::new(); s.robot_count()],
+            clutter_dropped: 0,
+            sources_log: (s.output.readings && s.tracks()).then(String::new),
         }
+    }
+
+    /// With `output.readings`: every reading's true source so far, rows
+    /// `step,sender,reading,source` (`source` an obstacle id or `clutter`).
+    pub fn sources_log(&self) -> Option<&str> {
+        self.sources_log.as_deref()
+    }
+
+    /// The true source of each of `robot`'s readings at the current step, in
+    /// the order of its sightings: the obstacle id, or `None` for a false reading.
+    pub fn sources(&self, robot: u32) -> &[Option<u32>] {
+        self.sources.get(robot as usize).map_or(&[], Vec::as_slice)
     }
 
     /// The static map.
@@ -173,45 +212,74 @@ impl World {
     pub fn step_inputs(&mut self) -> Vec<StepInput> {
         let step = self.step;
         let (obstacles, map) = (&self.obstacles, &self.map);
-        self.robots
-            .iter()
-            .zip(self.sensor_rngs.iter_mut())
-            .zip(self.sensors.iter().zip(&self.fields_of_view))
-            .enumerate()
-            .map(|(i, ((r, rngs), (sensor, fov)))| {
-                let at = [r.position.x, r.position.y];
-                let seen: Vec<Measurement> = obstacles
-                    .iter()
-                    .zip(rngs.iter_mut())
-                    .enumerate()
-                    .filter_map(|(j, (o, rng))| {
-                        // Drawn whether or not the obstacle is read, so what one robot sees never
-                        // shifts the noise of its later readings.
-                        let a: f64 = rng.sample(StandardNormal);
-                        let b: f64 = rng.sample(StandardNormal);
-                        fov.sees(map, r.position, o.position).then_some(Measurement {
-                            step,
-                            sender: i as u32,
-                            kind: sensor.kind.code(),
-                            sensor_position: at,
-                            value: sensor.sample(r.position, o.position, a, b),
-                            obstacle: j as u32,
-                            reserved: 0,
-                        })
-                    })
-                    .collect();
-                StepInput {
+        let mut inputs = Vec::with_capacity(self.robots.len());
+        for (i, r) in self.robots.iter().enumerate() {
+            let (sensor, fov, detection) = (&self.sensors[i], &self.fields_of_view[i], &self.detections[i]);
+            let at = [r.position.x, r.position.y];
+            let reading = |value: [f64; 2], obstacle: u32| Measurement {
+                step,
+                sender: i as u32,
+                kind: sensor.kind.code(),
+                sensor_position: at,
+                value,
+                obstacle,
+                reserved: 0,
+            };
+            let mut seen: Vec<(Measurement, Option<u32>)> = Vec::new();
+            for (j, (o, rng)) in obstacles.iter().zip(self.sensor_rngs[i].iter_mut()).enumerate() {
+                // Drawn whether or not the obstacle is read, so what one robot sees never
+                // shifts the noise of its later readings.
+                let a: f64 = rng.sample(StandardNormal);
+                let b: f64 = rng.sample(StandardNormal);
+                if !fov.sees(map, r.position, o.position) {
+                    continue;
+                }
+                // A stream of its own, drawn only for an obstacle in view and only when p_D < 1:
+                // missed detections never shift the noise, nor the noise them.
+                if detection.probability < 1.0 && self.detection_rngs[i][j].random::<f64>() >= detection.probability {
+                    continue;
+                }
+                let label = if detection.labelled { j as u32 } else { UNLABELLED };
+                seen.push((reading(sensor.sample(r.position, o.position, a, b), label), Some(j as u32)));
+            }
+            if detection.clutter_rate > 0.0 {
+                let rng = &mut self.clutter_rngs[i];
+                let n = Poisson::new(detection.clutter_rate).map_or(0.0, |p| rng.sample(p)) as usize;
+                for _ in 0..n {
+                    let z = Detection::draw_clutter(sensor.kind, fov, r.position, rng);
+                    if seen.len() < MAX_OBSTACLES {
+                        seen.push((reading(z, UNLABELLED), None));
+                    } else {
+                        self.clutter_dropped += 1;
+                    }
+                }
+            }
+            // Unlabelled readings in obstacle order would name them by their place: sorted by value.
+            if !detection.labelled {
+                seen.sort_by(|a, b| a.0.value[0].total_cmp(&b.0.value[0]).then(a.0.value[1].total_cmp(&b.0.value[1])));
+            }
+            let (measurements, sources): (Vec<Measurement>, Vec<Option<u32>>) = seen.into_iter().unzip();
+            if let Some(log) = &mut self.sources_log {
+                for (k, src) in sources.iter().enumerate() {
+                    let src = src.map_or("clutter".to_string(), |j| j.to_string());
+                    log.push_str(&format!("{step},{i},{k},{src}\n"));
+                }
+            }
+            self.sources[i] = sources;
+            let readings = Readings::of(step, i as u32, sensor.kind.code(), at, &measurements);
+            self.own_readings[i] = readings.count;
+            if !self.lost[i] {
+                inputs.push(StepInput {
                     step,
                     robot: i as u32,
                     reserved: 0,
                     position: at,
                     velocity: [r.velocity.x, r.velocity.y],
-                    readings: Readings::of(step, i as u32, sensor.kind.code(), at, &seen),
-                }
-            })
-            .inspect(|input| self.own_readings[input.robot as usize] = input.readings.count)
-            .filter(|i| !self.lost[i.robot as usize])
-            .collect()
+                    readings,
+                });
+            }
+        }
+        inputs
     }
 
     /// Applies one control per live robot (ordered by robot id), saturating
@@ -384,6 +452,60 @@ mod tests {
         w.apply(&[control(1, 0, [40.0, 0.0])]).unwrap();
         assert_eq!(w.robots()[0].position, Vec2::new(150.2, 0.0));
         assert!((w.wall_clearance() - 3.0).abs() < 1e-9 && w.wall_contacts == 1, "{}", w.wall_clearance());
+    }
+
+    #[test]
+    fn unlabelled_readings_name_no_obstacle_and_clutter_and_misses_shift_no_other_draw() {
+        let mut s = Scenario {
+            obstacles: (0..4)
+                .map(|j| swarm_common::config::Obstacle { position: [20.0 * j as f64, 10.0], ..Default::default() })
+                .collect(),
+            ..Scenario::default()
+        };
+        s.sensor.labelled = false;
+        s.sensor.range_m = 300.0;
+        let run = |s: &Scenario| {
+            let mut w = World::new(s);
+            (0..50)
+                .map(|_| {
+                    let i = w.step_inputs().remove(0);
+                    let sources = w.sources(0).to_vec();
+                    let stay = Control { step: w.step(), robot: 0, ..Control::default() };
+                    w.apply(&[stay]).unwrap();
+                    (i.readings, sources)
+                })
+                .collect::<Vec<_>>()
+        };
+        let clean = run(&s);
+        for (r, sources) in &clean {
+            assert!(r.sightings().iter().all(|x| x.obstacle == UNLABELLED));
+            assert_eq!(sources.len(), 4);
+            let xs: Vec<f64> = r.sightings().iter().map(|x| x.value[0]).collect();
+            assert!(xs.windows(2).all(|w| w[0] <= w[1]), "sorted by value, not by obstacle: {xs:?}");
+        }
+        s.sensor.clutter_rate = 3.0;
+        s.sensor.detection_probability = 0.7;
+        let noisy = run(&s);
+        let (mut detected, mut clutter) = (0, 0);
+        for ((a, sa), (b, sb)) in clean.iter().zip(&noisy) {
+            // Every true reading of the noisy run is the clean run's reading of that obstacle.
+            for (x, src) in b.sightings().iter().zip(sb) {
+                match src {
+                    Some(j) => {
+                        detected += 1;
+                        let k = sa.iter().position(|s| s == &Some(*j)).unwrap();
+                        assert_eq!(x.value, a.sightings()[k].value);
+                    }
+                    None => {
+                        clutter += 1;
+                        assert!((Vec2::new(x.value[0], x.value[1]) - b.sensor()).norm() <= 300.0);
+                    }
+                }
+            }
+        }
+        // 200 obstacle-scans at p_D = 0.7, 50 scans of 3 false readings on average.
+        assert!((110..=170).contains(&detected), "{detected} detected");
+        assert!((110..=190).contains(&clutter), "{clutter} false readings");
     }
 
     #[test]

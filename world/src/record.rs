@@ -183,7 +183,7 @@ fn not_recorded() -> f64 {
 
 /// A number that may be undefined (no steps, no peer reading): JSON has no NaN or infinity, so
 /// serde_json writes them as `null`, which reads back as NaN here.
-fn number_or_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+pub(crate) fn number_or_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
@@ -294,6 +294,11 @@ pub struct Summary {
     /// the world stopped the robot where it was instead).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wall_contacts: Option<u64>,
+    /// When the robots track unlabelled readings: their confirmed tracks
+    /// against the truth (`estimation_rmse_m` and `estimation_nees` above are
+    /// then the main robot's matched tracks').
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracking: Option<crate::tracking::TrackingSummary>,
     /// False when the run was cut short by a failure.
     pub complete: bool,
     /// Wall time of the whole run, s (timing: may differ between runs).
@@ -303,6 +308,10 @@ pub struct Summary {
 /// Header of `estimates.csv` (runs with several obstacles): each robot's
 /// estimate of each obstacle it has seen, per step (m, m/s, m^2).
 pub const ESTIMATES_HEADER: &str = "step,robot,obstacle,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy\n";
+
+/// Header of `tracks.csv` (runs whose robots track): each robot's confirmed
+/// tracks per step, by its own track id (m, m/s, m^2).
+pub const TRACKS_HEADER: &str = "step,robot,track,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy\n";
 
 /// The main robot against one obstacle (`summary.json` `obstacles`, with several).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -355,6 +364,10 @@ pub struct Recorder {
     per_obstacle: Vec<ObstacleRecord>,
     /// `estimates.csv` rows so far (several obstacles only).
     estimates: Option<String>,
+    /// When the robots track: their tracks against the truth, and `tracks.csv` so far.
+    tracking: Option<(crate::tracking::TrackingRecord, String)>,
+    /// Whether the robots track (their estimates are tracks, not obstacles by id).
+    tracks: bool,
     sq_err: f64,
     n_err: u64,
     /// Of the steps since the main robot first fused a peer's reading (or from the start
@@ -429,7 +442,9 @@ impl Recorder {
             min_distance: f64::INFINITY,
             wall_clearance: (!s.map.is_empty()).then_some((s.map.clearance, f64::INFINITY)),
             per_obstacle: vec![ObstacleRecord::default(); s.obstacle_list().len()],
-            estimates: (s.obstacle_list().len() > 1).then(|| ESTIMATES_HEADER.to_string()),
+            estimates: (s.obstacle_list().len() > 1 && !s.tracks()).then(|| ESTIMATES_HEADER.to_string()),
+            tracking: crate::tracking::TrackingRecord::of(s).map(|r| (r, TRACKS_HEADER.to_string())),
+            tracks: s.tracks(),
             sq_err: 0.0,
             n_err: 0,
             sq_err_settled: 0.0,
@@ -479,6 +494,19 @@ impl Recorder {
         }
         if let Some(cs) = controls {
             self.steps += 1;
+            if let Some((record, rows)) = &mut self.tracking {
+                let truth: Vec<Vec2> = obstacles.iter().map(|o| o.position).collect();
+                record.observe(step, &truth, cs);
+                for c in cs {
+                    for t in crate::tracking::reported_tracks(c, record.labelled()) {
+                        let (m, k) = (t.mean, t.cov);
+                        rows.push_str(&format!(
+                            "{step},{},{},{},{},{},{},{},{},{}\n",
+                            c.robot, t.id, m[0], m[1], m[2], m[3], k[0], k[1], k[2]
+                        ));
+                    }
+                }
+            }
             for c in cs {
                 self.filter_us.push(c.filter_us);
                 let reported = std::iter::once(ObstacleEstimate {
@@ -501,7 +529,9 @@ impl Recorder {
                 if c.robot == MAIN_ROBOT {
                     // Its own readings are some of `fused`: one more is a peer's.
                     self.settled |= c.fused > world.own_readings(MAIN_ROBOT);
-                    for (j, e) in estimates.iter().enumerate().filter(|(_, e)| e.seen != 0) {
+                    // A tracking robot's slots are its tracks, not the obstacles by id.
+                    let labelled = if self.tracks { &[] } else { estimates.as_slice() };
+                    for (j, e) in labelled.iter().enumerate().filter(|(_, e)| e.seen != 0) {
                         let d = Vec2::new(e.mean[0], e.mean[1]) - obstacles[j].position;
                         self.sq_err += d.norm_squared();
                         self.n_err += 1;
@@ -568,9 +598,16 @@ impl Recorder {
             path_length_m: self.path_length,
             min_distance_m: self.min_distance,
             margin_violated: self.per_obstacle.iter().zip(&self.safe_distances).any(|(r, d)| r.min_distance < *d),
-            estimation_rmse_m: rms(self.sq_err, self.n_err),
+            estimation_rmse_m: match &self.tracking {
+                Some((r, _)) if self.tracks => r.summary().main.matched_rmse_m,
+                _ => rms(self.sq_err, self.n_err),
+            },
             estimation_rmse_settled_m: rms(self.sq_err_settled, self.n_err_settled),
-            estimation_nees: if self.n_nees > 0 { self.nees_sum / self.n_nees as f64 } else { f64::NAN },
+            estimation_nees: match &self.tracking {
+                Some((r, _)) if self.tracks => r.summary().main.matched_nees,
+                _ if self.n_nees > 0 => self.nees_sum / self.n_nees as f64,
+                _ => f64::NAN,
+            },
             estimation_outside_2sigma: if self.n_nees > 0 {
                 self.n_outside_2sigma as f64 / self.n_nees as f64
             } else {
@@ -614,6 +651,7 @@ impl Recorder {
             min_wall_clearance_m: self.wall_clearance.map(|(_, least)| least),
             wall_clearance_violated: self.wall_clearance.map(|(need, least)| least < need || world.wall_contacts > 0),
             wall_contacts: self.wall_clearance.map(|_| world.wall_contacts),
+            tracking: self.tracking.as_ref().map(|(r, _)| r.summary()),
             complete,
             wall_s: 0.0,
         }
@@ -637,6 +675,11 @@ impl Default for ObstacleRecord {
 }
 
 impl Recorder {
+    /// `tracking.csv` and `tracks.csv` so far, with their headers (runs whose robots track).
+    pub fn tracking_csvs(&self) -> Option<(&str, &str)> {
+        self.tracking.as_ref().map(|(r, rows)| (r.csv(), rows.as_str()))
+    }
+
     /// `estimates.csv` so far, with its header (runs with several obstacles; `None` with one).
     pub fn estimates_csv(&self) -> Option<&str> {
         self.estimates.as_deref()

@@ -5,7 +5,7 @@
 
 pub use crate::comm::{Comm, JitterKind, LateFusion, LinkOverride, LinkParams};
 use crate::messages::{MAX_HORIZON, MAX_OBSTACLES, MAX_ROBOTS};
-use crate::sensor::{FieldOfView, SensorKind, SensorModel};
+use crate::sensor::{Detection, FieldOfView, MAX_CLUTTER_RATE, SensorKind, SensorModel};
 use serde::{Deserialize, Serialize};
 
 mod sections;
@@ -104,6 +104,9 @@ pub struct Scenario {
     pub runtime: Runtime,
     /// Communication imperfections on the measurement broadcast.
     pub comm: Comm,
+    /// The tracker of unlabelled readings (used when some `sensor.labelled = false`).
+    #[serde(skip_serializing_if = "Tracker::is_default")]
+    pub tracker: Tracker,
     /// Extra outputs.
     pub output: Output,
 }
@@ -128,6 +131,7 @@ impl Default for Scenario {
             planner: Planner::default(),
             runtime: Runtime::default(),
             comm: Comm::default(),
+            tracker: Tracker::default(),
             output: Output::default(),
         }
     }
@@ -181,12 +185,56 @@ impl Check {
             self.0.push(format!("{path} = {v}: expected {}", setting.range.expected()));
         }
     }
+    fn detection_probability(&mut self, path: &str, v: f64) {
+        if self.finite(path, v) && !(v > 0.0 && v <= 1.0) {
+            self.0.push(format!("{path} = {v}: expected a probability in (0, 1]"));
+        }
+    }
+    fn clutter_rate(&mut self, path: &str, v: f64) {
+        if self.finite(path, v) && !(0.0..=MAX_CLUTTER_RATE).contains(&v) {
+            self.0.push(format!(
+                "{path} = {v}: expected a mean number of false readings per scan in 0..={MAX_CLUTTER_RATE}"
+            ));
+        }
+    }
+    /// `v` strictly between 0 and 1.
+    fn open_probability(&mut self, path: &str, v: f64) -> bool {
+        let ok = self.finite(path, v) && v > 0.0 && v < 1.0;
+        if v.is_finite() && !ok {
+            self.0.push(format!("{path} = {v}: expected a probability in (0, 1)"));
+        }
+        ok
+    }
     fn int(&mut self, path: &str, v: usize, setting: IntSetting) {
         self.int_range(path, v, setting.min, setting.max);
     }
 }
 
 impl Scenario {
+    /// `[tracker]`: probabilities in (0, 1), deletion below birth below confirmation.
+    fn validate_tracker(&self, c: &mut Check) {
+        let t = &self.tracker;
+        let birth = c.open_probability("tracker.birth_existence", t.birth_existence);
+        let confirm = c.open_probability("tracker.confirm_existence", t.confirm_existence);
+        let delete = c.open_probability("tracker.delete_existence", t.delete_existence);
+        if birth && confirm && t.birth_existence >= t.confirm_existence {
+            c.0.push(format!(
+                "tracker.birth_existence = {}: expected less than tracker.confirm_existence = {} (a reading alone confirms no track)",
+                t.birth_existence, t.confirm_existence
+            ));
+        }
+        if birth && delete && t.delete_existence >= t.birth_existence {
+            c.0.push(format!(
+                "tracker.delete_existence = {}: expected less than tracker.birth_existence = {} (a new track would be deleted at once)",
+                t.delete_existence, t.birth_existence
+            ));
+        }
+        c.positive("tracker.gate", t.gate);
+        c.positive("tracker.max_position_std", t.max_position_std);
+        c.int_range("tracker.max_tracks", t.max_tracks, 1, 256);
+        c.int_range("tracker.association_iterations", t.association_iterations, 1, 10_000);
+    }
+
     /// The map's own fields, then what must lie clear of it: robots' starts
     /// and the goal by `map.clearance`, obstacles' starts outside every shape.
     fn validate_map(&self, c: &mut Check) {
@@ -401,6 +449,31 @@ impl Scenario {
         })
     }
 
+    /// What robot `id`'s sensor detects ([`Detection`]). `None` for an id the
+    /// scenario does not have.
+    pub fn detection_of(&self, id: u32) -> Option<Detection> {
+        let over = match id {
+            0 => self.main.sensor.as_ref(),
+            k => self.observers.get(k as usize - 1)?.sensor.as_ref(),
+        };
+        Some(Detection {
+            labelled: over.and_then(|o| o.labelled).unwrap_or(self.sensor.labelled),
+            probability: over.and_then(|o| o.detection_probability).unwrap_or(self.sensor.detection_probability),
+            clutter_rate: over.and_then(|o| o.clutter_rate).unwrap_or(self.sensor.clutter_rate),
+        })
+    }
+
+    /// Every robot's detection model, indexed by robot id.
+    pub fn detections(&self) -> Vec<Detection> {
+        (0..self.robot_count() as u32).filter_map(|id| self.detection_of(id)).collect()
+    }
+
+    /// Whether the robots track (some sensor's readings name no obstacle):
+    /// then every robot runs the tracker on every reading, labelled or not.
+    pub fn tracks(&self) -> bool {
+        self.detections().iter().any(|d| !d.labelled)
+    }
+
     /// Every robot's field of view, indexed by robot id.
     pub fn fields_of_view(&self) -> Vec<FieldOfView> {
         (0..self.robot_count() as u32).filter_map(|id| self.field_of_view(id)).collect()
@@ -532,8 +605,30 @@ impl Scenario {
                 if let Some(v) = o.range_m {
                     c.non_negative(&format!("{at}.range_m"), v);
                 }
+                if let Some(v) = o.detection_probability {
+                    c.detection_probability(&format!("{at}.detection_probability"), v);
+                }
+                if let Some(v) = o.clutter_rate {
+                    c.clutter_rate(&format!("{at}.clutter_rate"), v);
+                }
             }
         }
+        c.detection_probability("sensor.detection_probability", self.sensor.detection_probability);
+        c.clutter_rate("sensor.clutter_rate", self.sensor.clutter_rate);
+        // A false reading has no obstacle to name: clutter needs unlabelled readings.
+        for (id, d) in self.detections().iter().enumerate() {
+            if d.labelled && d.clutter_rate > 0.0 {
+                let at = match id {
+                    0 => "main.sensor".to_string(),
+                    k => format!("observers[{}].sensor", k - 1),
+                };
+                c.0.push(format!(
+                    "sensor.clutter_rate = {} for robot {id} ({at}): a false reading names no obstacle; expected sensor.labelled = false",
+                    d.clutter_rate
+                ));
+            }
+        }
+        self.validate_tracker(&mut c);
         c.int_range("filter.particles", self.filter.particles, 10, 1_000_000);
         c.non_negative("filter.accel_noise", self.filter.accel_noise);
         c.positive("filter.init_velocity_std", self.filter.init_velocity_std);
@@ -744,6 +839,43 @@ mod tests {
         assert!(why.contains("comm.drop_probability") && why.contains("no observers"), "{why}");
         assert!(s.inert_setting("planner.coordination").is_some());
         assert_eq!(s.inert_setting("mpc.alpha"), None);
+    }
+
+    #[test]
+    fn the_detection_and_tracker_settings_are_checked_and_named() {
+        let mut s = Scenario { observers: vec![Observer::default(); 2], ..Scenario::default() };
+        s.sensor.labelled = false;
+        s.sensor.detection_probability = 0.0;
+        s.sensor.clutter_rate = -1.0;
+        s.observers[0].sensor =
+            Some(SensorOverride { detection_probability: Some(1.5), clutter_rate: Some(9.0), ..Default::default() });
+        // A labelled sensor with clutter: its false readings would have to name an obstacle.
+        s.observers[1].sensor =
+            Some(SensorOverride { labelled: Some(true), clutter_rate: Some(2.0), ..Default::default() });
+        s.tracker.birth_existence = 0.95;
+        s.tracker.delete_existence = 1.0;
+        s.tracker.gate = 0.0;
+        s.tracker.max_tracks = 0;
+        let e = s.validate().unwrap_err().to_string();
+        for needle in [
+            "sensor.detection_probability = 0: expected a probability in (0, 1]",
+            "sensor.clutter_rate = -1: expected a mean number of false readings per scan in 0..=8",
+            "observers[0].sensor.detection_probability = 1.5: expected a probability in (0, 1]",
+            "observers[0].sensor.clutter_rate = 9: expected",
+            "sensor.clutter_rate = 2 for robot 2 (observers[1].sensor): a false reading names no obstacle; expected sensor.labelled = false",
+            "tracker.birth_existence = 0.95: expected less than tracker.confirm_existence = 0.9",
+            "tracker.delete_existence = 1: expected a probability in (0, 1)",
+            "tracker.gate = 0: expected a number > 0",
+            "tracker.max_tracks = 0: expected an integer in 1..=256",
+        ] {
+            assert!(e.contains(needle), "{needle}\n{e}");
+        }
+        let s = Scenario::from_toml("[sensor]\nlabelled = false\nclutter_rate = 2.0\n").unwrap();
+        s.validate().unwrap();
+        assert!(s.tracks() && s.detection_of(0).unwrap().clutter_rate == 2.0);
+        // The paper's sensors write nothing new: the resolved scenario is unchanged.
+        let text = toml::to_string(&Scenario::default()).unwrap();
+        assert!(!text.contains("labelled") && !text.contains("clutter") && !text.contains("tracker"), "{text}");
     }
 
     #[test]

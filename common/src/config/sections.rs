@@ -30,6 +30,17 @@ pub struct Output {
     /// their overrides when it is empty; it changes nothing else.
     #[serde(skip_serializing_if = "String::is_empty")]
     pub label: String,
+    /// Score every robot's estimates as a tracker's (`tracking.csv`, `tracks.csv` and
+    /// `summary.json` `tracking`: OSPA, GOSPA, false and missed tracks) also when the
+    /// readings are labelled, each seen obstacle's estimate as a track of that id. Always
+    /// on when the robots track.
+    #[serde(skip_serializing_if = "is_false")]
+    pub tracking: bool,
+    /// Write `readings.csv`: every reading every tracking robot fused, in the order it fused
+    /// them, with its true source (an obstacle id, or `clutter`). `swarm track` reruns a
+    /// robot's tracker on it.
+    #[serde(skip_serializing_if = "is_false")]
+    pub readings: bool,
 }
 
 impl Default for Output {
@@ -41,6 +52,8 @@ impl Default for Output {
             mpc_steps: StepSelection::default(),
             planner_steps: StepSelection::default(),
             label: String::new(),
+            tracking: false,
+            readings: false,
         }
     }
 }
@@ -380,6 +393,27 @@ pub struct Sensor {
     /// an obstacle hidden behind one gives no reading.
     #[serde(skip_serializing_if = "is_false")]
     pub occlusion: bool,
+    /// Whether each reading names the obstacle it saw. With `false` a
+    /// reading carries no id, and every robot tracks an unknown number of
+    /// obstacles (`[tracker]`).
+    #[serde(skip_serializing_if = "is_true")]
+    pub labelled: bool,
+    /// p_D: the probability that an obstacle in range and in sight is read, in (0, 1].
+    #[serde(skip_serializing_if = "is_one")]
+    pub detection_probability: f64,
+    /// Mean number of false readings per scan (Poisson), spread uniformly
+    /// over the disc of `range_m` around the sensor (200 m when unlimited).
+    /// Needs `labelled = false`: a false reading names no obstacle.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub clutter_rate: f64,
+}
+
+fn is_true(v: &bool) -> bool {
+    *v
+}
+
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
 }
 
 fn is_false(v: &bool) -> bool {
@@ -411,6 +445,15 @@ pub struct SensorOverride {
     /// Whether the map blocks the line of sight.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub occlusion: Option<bool>,
+    /// Whether readings name their obstacle.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub labelled: Option<bool>,
+    /// p_D, in (0, 1].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub detection_probability: Option<f64>,
+    /// Mean false readings per scan.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub clutter_rate: Option<f64>,
 }
 
 impl SensorOverride {
@@ -606,7 +649,16 @@ impl Default for Obstacle {
 
 impl Default for Sensor {
     fn default() -> Self {
-        Sensor { model: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0, range_m: 0.0, occlusion: false }
+        Sensor {
+            model: SensorKind::Position,
+            sigma_d: 1.0,
+            sigma_b: 10.0,
+            range_m: 0.0,
+            occlusion: false,
+            labelled: true,
+            detection_probability: 1.0,
+            clutter_rate: 0.0,
+        }
     }
 }
 
@@ -759,5 +811,50 @@ impl Default for Planner {
             max_iterations: 15,
             target_weighting: TargetWeighting::Uniform,
         }
+    }
+}
+
+/// The tracker every robot runs when some sensor's readings are unlabelled
+/// (`sensor.labelled = false`): tracks with an existence probability, born
+/// from readings no track explains, confirmed, and deleted
+/// (`docs/tracking.md`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Tracker {
+    /// Existence probability of a track born from a reading that no track explains, in (0, 1).
+    pub birth_existence: f64,
+    /// A track is confirmed (planned around, reported) once its existence reaches this, in (0, 1).
+    pub confirm_existence: f64,
+    /// A track is deleted once its existence falls below this, in (0, birth_existence).
+    pub delete_existence: f64,
+    /// A reading farther than this many sigma from a track's predicted reading
+    /// (Mahalanobis distance under the track's spread plus the sensor noise) is not its.
+    pub gate: f64,
+    /// A track whose position standard deviation grows beyond this is deleted, m.
+    pub max_position_std: f64,
+    /// Most tracks one robot keeps; a reading that would start one more starts none.
+    pub max_tracks: usize,
+    /// Belief-propagation sweeps per scan for the association probabilities (a cap).
+    pub association_iterations: usize,
+}
+
+impl Default for Tracker {
+    fn default() -> Self {
+        Tracker {
+            birth_existence: 0.1,
+            confirm_existence: 0.9,
+            delete_existence: 0.02,
+            gate: 5.0,
+            max_position_std: 40.0,
+            max_tracks: 64,
+            association_iterations: 50,
+        }
+    }
+}
+
+impl Tracker {
+    /// Whether every field has its default (the section is then not written).
+    pub fn is_default(&self) -> bool {
+        *self == Tracker::default()
     }
 }
