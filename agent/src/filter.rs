@@ -4,6 +4,7 @@ use nalgebra::Matrix4;
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+use swarm_common::math::exp_nonpositive;
 use swarm_common::messages::Measurement;
 use swarm_common::motion::ObstacleModel;
 use swarm_common::sensor::SensorModel;
@@ -72,31 +73,32 @@ pub struct Reading {
     pub lag: usize,
 }
 
+/// One scan's likelihood of a track under uncertain association:
+/// `miss + sum_j c_j g_j(x)` ([`ParticleFilter::fuse_mixture`]).
+#[derive(Debug, Clone)]
+pub struct Mixture {
+    /// `ln miss`: the weight of the track having no reading in the scan.
+    pub log_miss: f64,
+    /// Each reading that may be the track's, with `ln c_j`.
+    pub terms: Vec<(Reading, f64)>,
+}
+
 /// What a fusion multiplies the weights by.
 #[derive(Clone, Copy)]
 enum Likelihood<'a> {
     /// The product of the readings' likelihoods (labelled readings).
     Product(&'a [Reading]),
-    /// `miss + sum_j c_j g_j(x)` ([`ParticleFilter::fuse_mixture`]).
-    Mixture { log_miss: f64, terms: &'a [(Reading, f64)] },
+    /// The product of scans' mixtures ([`ParticleFilter::fuse_mixtures`]).
+    Mixtures(&'a [Mixture]),
 }
 
 impl Likelihood<'_> {
     fn lags(&self) -> Vec<usize> {
         match self {
             Likelihood::Product(r) => r.iter().map(|r| r.lag).collect(),
-            Likelihood::Mixture { terms, .. } => terms.iter().map(|(r, _)| r.lag).collect(),
+            Likelihood::Mixtures(m) => m.iter().flat_map(|x| x.terms.iter().map(|(r, _)| r.lag)).collect(),
         }
     }
-}
-
-/// `ln sum_i exp(v_i)`, without overflow (negative infinity for none).
-pub fn log_sum_exp(v: &[f64]) -> f64 {
-    let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    if !max.is_finite() {
-        return max;
-    }
-    max + v.iter().map(|x| (x - max).exp()).sum::<f64>().ln()
 }
 
 /// Silverman's rule for the Gaussian kernel of a regularised particle filter
@@ -303,10 +305,36 @@ impl ParticleFilter {
     /// divergence gate: a reading that is not the track's is weighed by its
     /// association probability, not by being far.
     pub fn fuse_mixture(&mut self, log_miss: f64, terms: &[(Reading, f64)]) {
-        if terms.is_empty() {
+        self.fuse_mixtures(&[Mixture { log_miss, terms: terms.to_vec() }]);
+    }
+
+    /// [`ParticleFilter::fuse_mixture`] for several scans at once: each
+    /// particle's weight is multiplied by the product of the mixtures, in one
+    /// pass (and one progressive correction), as [`ParticleFilter::fuse`]
+    /// fuses a step's labelled readings together.
+    pub fn fuse_mixtures(&mut self, mixtures: &[Mixture]) {
+        if mixtures.iter().all(|x| x.terms.is_empty()) {
             return;
         }
-        self.fuse_with(Likelihood::Mixture { log_miss, terms });
+        self.fuse_with(Likelihood::Mixtures(mixtures));
+    }
+
+    /// Fuses scans whose terms carry association probabilities: each mixture's
+    /// `terms` are `(reading j, ln beta_j)`, and `log_miss` is `ln beta_0'`, the
+    /// weight of the track existing unread. The particles are weighed by
+    /// `beta_0' + sum_j beta_j g_j(x) / l_j`, with `l_j` this filter's own
+    /// predicted likelihood of reading j ([`ParticleFilter::log_predicted_likelihood`],
+    /// taken before any of the scans is applied), so the posterior gives each
+    /// reading exactly its association probability of the track's mass.
+    pub fn fuse_associated(&mut self, mixtures: &[Mixture]) {
+        let fixed: Vec<Mixture> = mixtures
+            .iter()
+            .map(|x| Mixture {
+                log_miss: x.log_miss,
+                terms: x.terms.iter().map(|(r, log_beta)| (*r, log_beta - self.log_predicted_likelihood(r))).collect(),
+            })
+            .collect();
+        self.fuse_mixtures(&fixed);
     }
 
     /// The log of the density of `r`'s value under the filter's prediction,
@@ -318,12 +346,14 @@ impl ParticleFilter {
         let slot = (self.head + len - r.lag) % len;
         let (sensor, value) = (r.z.sensor(), r.z.value);
         let history = &self.history[slot * m..(slot + 1) * m];
-        let lls: Vec<f64> = history
-            .iter()
-            .zip(&self.weights)
-            .map(|(h, w)| w.ln() + r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value))
-            .collect();
-        log_sum_exp(&lls) + r.model.log_normaliser()
+        let ll = |h: &[f64; 2]| r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value);
+        // Two passes (the largest, then the sum below it) instead of a logarithm per particle.
+        let max = history.iter().map(ll).fold(f64::NEG_INFINITY, f64::max);
+        if !max.is_finite() {
+            return max;
+        }
+        let sum: f64 = history.iter().zip(&self.weights).map(|(h, w)| w * exp_nonpositive(ll(h) - max)).sum();
+        max + sum.ln() + r.model.log_normaliser()
     }
 
     /// The weighted mean and covariance of the particles' positions `lag`
@@ -355,8 +385,8 @@ impl ParticleFilter {
             self.reseed(&readings[lost].z, &readings[lost].model);
             self.log_likelihoods(readings, false);
         }
-        if let Likelihood::Mixture { log_miss, terms } = likelihood {
-            self.mixture_log_likelihoods(log_miss, terms);
+        if let Likelihood::Mixtures(mixtures) = likelihood {
+            self.mixture_log_likelihoods(mixtures);
         }
         // Progressive correction (Musso, Oudjane and Le Gland): readings that would leave fewer
         // than `tempering_threshold * M` effective particles are applied in stages, each a power
@@ -396,7 +426,7 @@ impl ParticleFilter {
                 Likelihood::Product(readings) => {
                     self.log_likelihoods(readings, false);
                 }
-                Likelihood::Mixture { log_miss, terms } => self.mixture_log_likelihoods(log_miss, terms),
+                Likelihood::Mixtures(mixtures) => self.mixture_log_likelihoods(mixtures),
             }
         }
         if ready {
@@ -433,31 +463,35 @@ impl ParticleFilter {
         lost
     }
 
-    /// `self.lls`: each particle's `ln(miss + sum_j c_j g_j(x))` ([`ParticleFilter::fuse_mixture`]).
-    fn mixture_log_likelihoods(&mut self, log_miss: f64, terms: &[(Reading, f64)]) {
+    /// `self.lls`: each particle's `sum_s ln(miss_s + sum_j c_sj g_sj(x))` over
+    /// the mixtures s ([`ParticleFilter::fuse_mixtures`]).
+    fn mixture_log_likelihoods(&mut self, mixtures: &[Mixture]) {
         let m = self.particles.len();
         let len = self.history_len();
         self.lls.clear();
-        self.lls.resize(m, log_miss);
-        // Running log-sum-exp per particle: (max, sum of exp(v - max)), starting at the miss term.
-        let mut sums = vec![1.0; m];
-        for (r, log_c) in terms {
-            let (sensor, value) = (r.z.sensor(), r.z.value);
-            let offset = log_c + r.model.log_normaliser();
-            let slot = (self.head + len - r.lag) % len;
-            let history = &self.history[slot * m..(slot + 1) * m];
-            for ((max, sum), h) in self.lls.iter_mut().zip(sums.iter_mut()).zip(history) {
-                let v = offset + r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value);
-                if v > *max {
-                    *sum = *sum * (*max - v).exp() + 1.0;
-                    *max = v;
-                } else {
-                    *sum += (v - *max).exp();
-                }
+        self.lls.resize(m, 0.0);
+        // Column t: each particle's log of term t (a loop over contiguous positions per term).
+        let mut columns: Vec<f64> = Vec::new();
+        for mixture in mixtures.iter().filter(|x| !x.terms.is_empty()) {
+            let k = mixture.terms.len();
+            columns.clear();
+            columns.reserve(k * m);
+            for (r, log_c) in &mixture.terms {
+                let (sensor, value) = (r.z.sensor(), r.z.value);
+                let offset = log_c + r.model.log_normaliser();
+                let slot = (self.head + len - r.lag) % len;
+                columns.extend(
+                    self.history[slot * m..(slot + 1) * m]
+                        .iter()
+                        .map(|h| offset + r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value)),
+                );
             }
-        }
-        for (l, sum) in self.lls.iter_mut().zip(&sums) {
-            *l += sum.ln();
+            for (i, acc) in self.lls.iter_mut().enumerate() {
+                let max = (0..k).map(|t| columns[t * m + i]).fold(mixture.log_miss, f64::max);
+                let sum: f64 = exp_nonpositive(mixture.log_miss - max)
+                    + (0..k).map(|t| exp_nonpositive(columns[t * m + i] - max)).sum::<f64>();
+                *acc += max + sum.ln();
+            }
         }
     }
 
@@ -539,7 +573,14 @@ impl ParticleFilter {
 
     /// Systematic resampling followed by the regularisation kernel.
     fn resample(&mut self) {
-        let m = self.particles.len();
+        self.resample_to(self.particles.len());
+    }
+
+    /// Systematic resampling to `m` particles (the filter keeps `m` from
+    /// then on), followed by the regularisation kernel: a tentative track
+    /// grows to its full set this way once it is confirmed.
+    pub fn resample_to(&mut self, m: usize) {
+        let before_m = self.particles.len();
         let spread = if self.settings.kernel_bandwidth > 0.0 {
             let e = self.estimate();
             e.cov.cholesky().map(|c| (c.l(), e.mean))
@@ -548,12 +589,14 @@ impl ParticleFilter {
         };
         let idx = systematic_indices(&self.weights, m, self.rng.random::<f64>());
         self.particles = idx.iter().map(|&i| self.particles[i]).collect();
-        let mut history = Vec::with_capacity(self.history.len());
-        for slot in self.history.chunks_exact(m) {
+        let mut history = Vec::with_capacity(m * self.history_len());
+        for slot in self.history.chunks_exact(before_m) {
             history.extend(idx.iter().map(|&i| slot[i]));
         }
         self.history = history;
-        self.weights.fill(1.0 / m as f64);
+        self.weights.clear();
+        self.weights.resize(m, 1.0 / m as f64);
+        self.settings.particles = m;
         self.uniform = true;
         if let Some((l, mean)) = spread {
             // Liu and West's shrinkage: each particle is pulled towards the mean by

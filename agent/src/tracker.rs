@@ -11,7 +11,7 @@
 //! tracks, which are confirmed once their existence is high and deleted once
 //! it is low.
 
-use crate::filter::{Estimate, FilterSettings, ParticleFilter, Reading};
+use crate::filter::{Estimate, FilterSettings, Mixture, ParticleFilter, Reading};
 use std::sync::Arc;
 use swarm_common::config::Tracker as TrackerSettings;
 use swarm_common::map::Geometry;
@@ -34,9 +34,6 @@ pub const MIN_BELIEVED_CLUTTER: f64 = 0.01;
 /// deleted (a miss leaves certainty certain). From it, five scans in a row
 /// that miss a track in view (p_D = 0.9) delete it.
 pub const MAX_EXISTENCE: f64 = 0.999;
-
-/// A reading no track explains with at least this probability starts a track.
-const BIRTH_THRESHOLD: f64 = 0.5;
 
 /// Belief propagation stops once no message moves by more than this (relative).
 const ASSOCIATION_TOLERANCE: f64 = 1e-9;
@@ -69,6 +66,13 @@ pub struct Track {
     /// confirmed until deleted).
     pub confirmed: bool,
     filter: ParticleFilter,
+    /// The step's scans' mixtures, fused together when the step's scans are done.
+    pending: Vec<Mixture>,
+    /// A Gaussian summary of its position now (mean m, covariance m^2), taken
+    /// from the particles at the step's first current scan and updated by each
+    /// current scan after it: later scans of the step are associated against
+    /// what the earlier ones taught (the particles are weighed once, at the end).
+    now: Option<(Vec2, Mat2)>,
 }
 
 impl Track {
@@ -263,9 +267,23 @@ pub fn belief_propagation(miss: &[f64], psi: &[Vec<f64>], m: usize, iterations: 
     Marginals { beta, unassigned }
 }
 
-/// Whether reading `z` lies within `gate` sigma of a track whose position has
-/// mean `mean` and covariance `cov`, under sensor `model` at `sensor`.
-fn in_gate(model: &SensorModel, sensor: Vec2, z: [f64; 2], mean: Vec2, cov: &Mat2, gate: f64) -> bool {
+/// An association probability below this leaves its reading out of the track's update.
+const MIN_ASSOCIATION: f64 = 1e-4;
+
+/// The log of the density of reading `z` from `sensor` under a Gaussian
+/// summary of a track (position mean `mean`, covariance `cov`, m, m^2) and
+/// sensor `model`'s noise, when it lies within `gate` sigma of the track's
+/// predicted reading (Mahalanobis distance under the track's spread plus the
+/// noise); `None` outside the gate. Used to associate; the track's update
+/// weighs its particles by the readings themselves.
+fn gated_log_likelihood(
+    model: &SensorModel,
+    sensor: Vec2,
+    z: [f64; 2],
+    mean: Vec2,
+    cov: &Mat2,
+    gate: f64,
+) -> Option<f64> {
     let e = line_of_sight(sensor, mean);
     match model.kind {
         SensorKind::Position => {
@@ -274,14 +292,67 @@ fn in_gate(model: &SensorModel, sensor: Vec2, z: [f64; 2], mean: Vec2, cov: &Mat
                 + perp * perp.transpose() * (model.sigma_b * model.sigma_b);
             let s = cov + r;
             let d = Vec2::new(z[0], z[1]) - mean;
-            s.try_inverse().is_none_or(|inv| (d.transpose() * inv * d)[0] <= gate * gate)
+            let inv = s.try_inverse()?;
+            let q = (d.transpose() * inv * d)[0];
+            (q <= gate * gate)
+                .then(|| -0.5 * q - (std::f64::consts::TAU * s.determinant().max(f64::MIN_POSITIVE).sqrt()).ln())
         }
         SensorKind::Range => {
             let s = (e.transpose() * cov * e)[0] + model.sigma_d * model.sigma_d;
             let d = z[0] - (mean - sensor).norm();
-            d * d <= gate * gate * s
+            (d * d <= gate * gate * s).then(|| -0.5 * d * d / s - 0.5 * (std::f64::consts::TAU * s).ln())
         }
     }
+}
+
+/// The Gaussian summary (`mean`, `cov`: m, m^2) of a track's position after
+/// one scan from `sensor` under sensor `model`: the mixture of the track
+/// unread (weight `missed`) and updated by each reading `z` (weight beta, by
+/// a Kalman update; linearised for a range sensor), collapsed to its mean and
+/// covariance (probabilistic data association).
+fn pda_update(
+    model: &SensorModel,
+    sensor: Vec2,
+    mean: Vec2,
+    cov: Mat2,
+    missed: f64,
+    readings: &[([f64; 2], f64)],
+) -> (Vec2, Mat2) {
+    let e = line_of_sight(sensor, mean);
+    let updated: Vec<(Vec2, Mat2, f64)> = readings
+        .iter()
+        .filter_map(|&(z, w)| {
+            let (m, p) = match model.kind {
+                SensorKind::Position => {
+                    let perp = Vec2::new(-e.y, e.x);
+                    let r = e * e.transpose() * (model.sigma_d * model.sigma_d)
+                        + perp * perp.transpose() * (model.sigma_b * model.sigma_b);
+                    let k = cov * (cov + r).try_inverse()?;
+                    (mean + k * (Vec2::new(z[0], z[1]) - mean), (Mat2::identity() - k) * cov)
+                }
+                SensorKind::Range => {
+                    let s = (e.transpose() * cov * e)[0] + model.sigma_d * model.sigma_d;
+                    let k = cov * e / s;
+                    (mean + k * (z[0] - (mean - sensor).norm()), cov - k * k.transpose() * s)
+                }
+            };
+            Some((m, p, w))
+        })
+        .collect();
+    let total = missed + updated.iter().map(|u| u.2).sum::<f64>();
+    if total <= 0.0 {
+        return (mean, cov);
+    }
+    let mut m = mean * (missed / total);
+    for (mu, _, w) in &updated {
+        m += mu * (w / total);
+    }
+    let spread = |mu: Vec2| (mu - m) * (mu - m).transpose();
+    let mut p = (cov + spread(mean)) * (missed / total);
+    for (mu, pj, w) in &updated {
+        p += (pj + spread(*mu)) * (w / total);
+    }
+    (m, (p + p.transpose()) * 0.5)
 }
 
 /// Every track of one robot.
@@ -344,12 +415,16 @@ impl MultiTargetTracker {
     pub fn predict(&mut self, dt: f64) {
         for t in &mut self.tracks {
             t.filter.predict(dt);
+            t.now = None;
         }
     }
 
-    /// Associates one scan to the tracks, updates them, and starts tracks
-    /// from the readings no track explains (brought forward `scan.lag`
-    /// steps of `dt` s). Returns how many readings it used (all of them).
+    /// Associates one scan to the tracks, updates their existence, keeps the
+    /// scan's mixture of each for [`MultiTargetTracker::manage`] to weigh its
+    /// particles by, and starts tracks from the readings no track explains
+    /// (brought forward `scan.lag` steps of `dt` s). The scans of a step are
+    /// associated one after another against the tracks' predicted particles.
+    /// Returns how many readings it used (all of them).
     pub fn update(&mut self, scan: &Scan, dt: f64) -> usize {
         let m = scan.readings.len();
         if m == 0 && self.tracks.is_empty() {
@@ -365,16 +440,21 @@ impl MultiTargetTracker {
         let mut detect = Vec::with_capacity(self.tracks.len());
         // ln of each gated pair's predicted likelihood (None: outside the gate).
         let mut log_l: Vec<Vec<Option<f64>>> = Vec::with_capacity(self.tracks.len());
-        for t in &self.tracks {
-            let (mean, cov) = t.filter.position_moments_at(scan.lag);
+        for t in &mut self.tracks {
+            let (mean, cov) = match (scan.lag, t.now) {
+                (0, Some(now)) => now,
+                (0, None) => *t.now.insert(t.filter.position_moments_at(0)),
+                _ => t.filter.position_moments_at(scan.lag),
+            };
             // A track the sender could not have seen (beyond its range, behind a wall) is not missed.
             let pd = if scan.fov.sees(&self.map, scan.sensor, mean) { p_d } else { 0.0 };
             let ls: Vec<Option<f64>> = scan
                 .readings
                 .iter()
                 .map(|z| {
-                    (pd > 0.0 && in_gate(&scan.model, z.sensor(), z.value, mean, &cov, self.settings.gate))
-                        .then(|| t.filter.log_predicted_likelihood(&reading(z)))
+                    (pd > 0.0)
+                        .then(|| gated_log_likelihood(&scan.model, z.sensor(), z.value, mean, &cov, self.settings.gate))
+                        .flatten()
                 })
                 .collect();
             miss.push(1.0 - t.existence * pd);
@@ -389,41 +469,55 @@ impl MultiTargetTracker {
             // Missed while it exists, against not existing at all.
             let missed = if miss[i] > 0.0 { beta[0] * r * (1.0 - pd) / miss[i] } else { 0.0 };
             let terms: Vec<(Reading, f64)> = (0..m)
-                .filter_map(|j| {
-                    let l = log_l[i][j]?;
-                    (beta[1 + j] > 0.0).then(|| (reading(&scan.readings[j]), beta[1 + j].ln() - l))
-                })
+                .filter(|&j| log_l[i][j].is_some() && beta[1 + j] >= MIN_ASSOCIATION)
+                .map(|j| (reading(&scan.readings[j]), beta[1 + j].ln()))
                 .collect();
             let assigned: f64 = beta[1..].iter().sum();
             t.existence = (missed + assigned).clamp(0.0, MAX_EXISTENCE);
+            if let (0, Some((mean, cov))) = (scan.lag, t.now)
+                && !terms.is_empty()
+            {
+                let weighted: Vec<([f64; 2], f64)> = terms.iter().map(|(r, b)| (r.z.value, b.exp())).collect();
+                t.now = Some(pda_update(&scan.model, scan.sensor, mean, cov, missed, &weighted));
+            }
             if !terms.is_empty() {
-                t.filter.fuse_mixture(missed.ln(), &terms);
+                t.pending.push(Mixture { log_miss: missed.ln(), terms });
             }
         }
         for (j, z) in scan.readings.iter().enumerate() {
             let q = marginals.unassigned[j];
-            if q < BIRTH_THRESHOLD || self.tracks.len() >= self.settings.max_tracks {
+            if q < self.settings.birth_unexplained || self.tracks.len() >= self.settings.max_tracks {
                 continue;
             }
             let id = self.next_id;
             self.next_id += 1;
             self.born += 1;
             let rng = stream(self.seed, Purpose::Tracks, u64::from(self.robot) | (u64::from(id) << 16));
-            let mut filter = ParticleFilter::new(self.filter, self.history_steps, rng);
+            // A tentative track starts with a small set; it grows to the full one once confirmed.
+            let small =
+                FilterSettings { particles: self.settings.birth_particles.min(self.filter.particles), ..self.filter };
+            let mut filter = ParticleFilter::new(small, self.history_steps, rng);
             filter.initialize(z, &scan.model);
             for _ in 0..scan.lag {
                 filter.predict(dt);
             }
             let existence = self.settings.birth_existence * q;
             let confirmed = existence >= self.settings.confirm_existence;
-            self.tracks.push(Track { id, existence, confirmed, filter });
+            self.tracks.push(Track { id, existence, confirmed, filter, pending: Vec::new(), now: None });
         }
         m
     }
 
-    /// Confirms the tracks whose existence reached `confirm_existence`, and
-    /// deletes those below `delete_existence` or spread wider than `max_position_std`.
+    /// Ends the step's scans: weighs each track's particles by all its scans'
+    /// mixtures at once ([`ParticleFilter::fuse_mixtures`]), confirms the tracks
+    /// whose existence reached `confirm_existence` (a tentative track's small
+    /// set grows to `filter.particles`), and deletes those below
+    /// `delete_existence` or spread wider than `max_position_std`.
     pub fn manage(&mut self) {
+        for t in &mut self.tracks {
+            let pending = std::mem::take(&mut t.pending);
+            t.filter.fuse_associated(&pending);
+        }
         let before = self.tracks.len();
         let s = self.settings;
         self.tracks.retain(|t| {
@@ -432,8 +526,12 @@ impl MultiTargetTracker {
             t.existence >= s.delete_existence && widest.sqrt() <= s.max_position_std
         });
         self.deleted += (before - self.tracks.len()) as u64;
+        let full = self.filter.particles;
         for t in &mut self.tracks {
             t.confirmed |= t.existence >= s.confirm_existence;
+            if t.confirmed && t.filter.particles().len() < full {
+                t.filter.resample_to(full);
+            }
         }
     }
 

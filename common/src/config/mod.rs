@@ -229,9 +229,15 @@ impl Scenario {
                 t.delete_existence, t.birth_existence
             ));
         }
+        if c.finite("tracker.birth_unexplained", t.birth_unexplained)
+            && !(t.birth_unexplained > 0.0 && t.birth_unexplained <= 1.0)
+        {
+            c.0.push(format!("tracker.birth_unexplained = {}: expected a probability in (0, 1]", t.birth_unexplained));
+        }
         c.positive("tracker.gate", t.gate);
         c.positive("tracker.max_position_std", t.max_position_std);
         c.int_range("tracker.max_tracks", t.max_tracks, 1, 256);
+        c.int_range("tracker.birth_particles", t.birth_particles, 10, 1_000_000);
         c.int_range("tracker.association_iterations", t.association_iterations, 1, 10_000);
     }
 

@@ -823,6 +823,9 @@ impl Default for Planner {
 pub struct Tracker {
     /// Existence probability of a track born from a reading that no track explains, in (0, 1).
     pub birth_existence: f64,
+    /// A reading starts a track only when it is no existing track's with at least this
+    /// probability, in (0, 1]: a reading that may be a new track's second sighting starts none.
+    pub birth_unexplained: f64,
     /// A track is confirmed (planned around, reported) once its existence reaches this, in (0, 1).
     pub confirm_existence: f64,
     /// A track is deleted once its existence falls below this, in (0, birth_existence).
@@ -834,6 +837,9 @@ pub struct Tracker {
     pub max_position_std: f64,
     /// Most tracks one robot keeps; a reading that would start one more starts none.
     pub max_tracks: usize,
+    /// Particles of a tentative track (at most `filter.particles`); a confirmed track
+    /// has `filter.particles`. Most tentative tracks are false readings' and live a scan.
+    pub birth_particles: usize,
     /// Belief-propagation sweeps per scan for the association probabilities (a cap).
     pub association_iterations: usize,
 }
@@ -842,11 +848,13 @@ impl Default for Tracker {
     fn default() -> Self {
         Tracker {
             birth_existence: 0.1,
+            birth_unexplained: 0.5,
             confirm_existence: 0.9,
             delete_existence: 0.02,
             gate: 5.0,
             max_position_std: 40.0,
             max_tracks: 64,
+            birth_particles: 200,
             association_iterations: 50,
         }
     }
