@@ -327,14 +327,59 @@ impl ParticleFilter {
     /// taken before any of the scans is applied), so the posterior gives each
     /// reading exactly its association probability of the track's mass.
     pub fn fuse_associated(&mut self, mixtures: &[Mixture]) {
-        let fixed: Vec<Mixture> = mixtures
-            .iter()
-            .map(|x| Mixture {
-                log_miss: x.log_miss,
-                terms: x.terms.iter().map(|(r, log_beta)| (*r, log_beta - self.log_predicted_likelihood(r))).collect(),
-            })
-            .collect();
-        self.fuse_mixtures(&fixed);
+        let mixtures: Vec<&Mixture> = mixtures.iter().filter(|x| !x.terms.is_empty()).collect();
+        if mixtures.is_empty() {
+            return;
+        }
+        for (r, _) in mixtures.iter().flat_map(|x| &x.terms) {
+            assert!(r.lag <= self.history_steps, "lag {} beyond the kept history", r.lag);
+        }
+        let m = self.particles.len();
+        let len = self.history_len();
+        // One pass per reading: its log-density at each particle, whose weighted sum is l_j and
+        // whose scaled values make the mixture's, with l_j fixed for any later tempering stage.
+        let mut fixed = Vec::with_capacity(mixtures.len());
+        let mut product = vec![1.0; m];
+        let mut value_of = vec![0.0; m];
+        let mut column: Vec<f64> = Vec::with_capacity(m);
+        let mut scaled: Vec<Vec<f64>> = Vec::new();
+        for x in &mixtures {
+            scaled.clear();
+            let mut terms = Vec::with_capacity(x.terms.len());
+            let mut weights = Vec::with_capacity(x.terms.len());
+            for (r, log_beta) in &x.terms {
+                let (sensor, value) = (r.z.sensor(), r.z.value);
+                let slot = (self.head + len - r.lag) % len;
+                column.clear();
+                column.extend(
+                    self.history[slot * m..(slot + 1) * m]
+                        .iter()
+                        .map(|h| r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value)),
+                );
+                let top = column.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                column.iter_mut().for_each(|v| *v = exp_nonpositive(*v - top));
+                let sum: f64 = column.iter().zip(&self.weights).map(|(e, w)| e * w).sum();
+                // g_j(x) / l_j = e_j(x) / sum_j, with l_j = exp(top + normaliser) sum_j.
+                terms.push((*r, log_beta - top - sum.ln() - r.model.log_normaliser()));
+                weights.push(log_beta.exp() / sum);
+                scaled.push(column.clone());
+            }
+            let miss = x.log_miss.exp();
+            value_of.fill(miss);
+            for (col, k) in scaled.iter().zip(&weights) {
+                for (v, e) in value_of.iter_mut().zip(col) {
+                    *v += k * e;
+                }
+            }
+            let largest = value_of.iter().copied().fold(0.0, f64::max);
+            for (p, v) in product.iter_mut().zip(&value_of) {
+                *p *= v / largest;
+            }
+            fixed.push(Mixture { log_miss: x.log_miss, terms });
+        }
+        self.lls.clear();
+        self.lls.extend(product.iter().map(|p| p.max(f64::MIN_POSITIVE).ln()));
+        self.temper(Likelihood::Mixtures(&fixed));
     }
 
     /// The log of the density of `r`'s value under the filter's prediction,
@@ -346,13 +391,14 @@ impl ParticleFilter {
         let slot = (self.head + len - r.lag) % len;
         let (sensor, value) = (r.z.sensor(), r.z.value);
         let history = &self.history[slot * m..(slot + 1) * m];
-        let ll = |h: &[f64; 2]| r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value);
-        // Two passes (the largest, then the sum below it) instead of a logarithm per particle.
-        let max = history.iter().map(ll).fold(f64::NEG_INFINITY, f64::max);
+        let lls: Vec<f64> =
+            history.iter().map(|h| r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value)).collect();
+        // The largest, then the sum below it: no logarithm per particle.
+        let max = lls.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         if !max.is_finite() {
             return max;
         }
-        let sum: f64 = history.iter().zip(&self.weights).map(|(h, w)| w * exp_nonpositive(ll(h) - max)).sum();
+        let sum: f64 = lls.iter().zip(&self.weights).map(|(l, w)| w * exp_nonpositive(l - max)).sum();
         max + sum.ln() + r.model.log_normaliser()
     }
 
@@ -388,6 +434,12 @@ impl ParticleFilter {
         if let Likelihood::Mixtures(mixtures) = likelihood {
             self.mixture_log_likelihoods(mixtures);
         }
+        self.temper(likelihood);
+    }
+
+    /// The weights times `exp(self.lls)` (the likelihood of `likelihood`, already in
+    /// `self.lls`), by progressive correction when it is too sharp.
+    fn temper(&mut self, likelihood: Likelihood) {
         // Progressive correction (Musso, Oudjane and Le Gland): readings that would leave fewer
         // than `tempering_threshold * M` effective particles are applied in stages, each a power
         // lambda of their likelihood that keeps that many, with resampling and the kernel move in
@@ -464,35 +516,50 @@ impl ParticleFilter {
     }
 
     /// `self.lls`: each particle's `sum_s ln(miss_s + sum_j c_sj g_sj(x))` over
-    /// the mixtures s ([`ParticleFilter::fuse_mixtures`]).
+    /// the mixtures s ([`ParticleFilter::fuse_mixtures`]), up to a constant
+    /// (which normalising the weights removes). Each mixture is evaluated in
+    /// plain numbers, scaled by its largest term, and the scans' products take
+    /// one logarithm per particle: the scaled factors lie in (0, 1] and each is
+    /// at least its miss weight over its largest value, so their product stays
+    /// far from underflow.
     fn mixture_log_likelihoods(&mut self, mixtures: &[Mixture]) {
         let m = self.particles.len();
         let len = self.history_len();
-        self.lls.clear();
-        self.lls.resize(m, 0.0);
-        // Column t: each particle's log of term t (a loop over contiguous positions per term).
-        let mut columns: Vec<f64> = Vec::new();
+        let mut product = vec![1.0; m];
+        let mut column: Vec<f64> = Vec::with_capacity(m);
+        let mut value_of = vec![0.0; m];
         for mixture in mixtures.iter().filter(|x| !x.terms.is_empty()) {
-            let k = mixture.terms.len();
-            columns.clear();
-            columns.reserve(k * m);
+            // ln of each term per particle, then the terms' sum with the miss weight, in plain
+            // numbers relative to the mixture's largest log term.
+            let mut logs: Vec<Vec<f64>> = Vec::with_capacity(mixture.terms.len());
+            let mut top = mixture.log_miss;
             for (r, log_c) in &mixture.terms {
                 let (sensor, value) = (r.z.sensor(), r.z.value);
                 let offset = log_c + r.model.log_normaliser();
                 let slot = (self.head + len - r.lag) % len;
-                columns.extend(
+                column.clear();
+                column.extend(
                     self.history[slot * m..(slot + 1) * m]
                         .iter()
                         .map(|h| offset + r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value)),
                 );
+                top = column.iter().copied().fold(top, f64::max);
+                logs.push(column.clone());
             }
-            for (i, acc) in self.lls.iter_mut().enumerate() {
-                let max = (0..k).map(|t| columns[t * m + i]).fold(mixture.log_miss, f64::max);
-                let sum: f64 = exp_nonpositive(mixture.log_miss - max)
-                    + (0..k).map(|t| exp_nonpositive(columns[t * m + i] - max)).sum::<f64>();
-                *acc += max + sum.ln();
+            let miss = exp_nonpositive(mixture.log_miss - top);
+            value_of.fill(miss);
+            for col in &logs {
+                for (v, l) in value_of.iter_mut().zip(col) {
+                    *v += exp_nonpositive(l - top);
+                }
+            }
+            let largest = value_of.iter().copied().fold(0.0, f64::max);
+            for (p, v) in product.iter_mut().zip(&value_of) {
+                *p *= v / largest;
             }
         }
+        self.lls.clear();
+        self.lls.extend(product.iter().map(|p| p.max(f64::MIN_POSITIVE).ln()));
     }
 
     /// `self.lnw`: the logarithms of the weights.
@@ -943,6 +1010,40 @@ mod tests {
         let worst = once.weights().iter().zip(sequential.weights()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
         assert!(worst < 1e-12, "one pass and sequential differ by {worst}");
         assert!((once.weights().iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_reading_certainly_the_tracks_weighs_it_as_a_labelled_reading_does() {
+        let prior = || {
+            let mut f = ParticleFilter::new(settings(2000), HISTORY, stream(4, Purpose::Filter, 0));
+            f.initialize(&meas(0, [150.0, 0.0], [75.0, -12.0]), &model());
+            f.predict(0.1);
+            f
+        };
+        let r = Reading { z: meas(1, [110.0, 50.0], [76.0, -11.0]), model: model(), lag: 0 };
+        let (mut labelled, mut associated) = (prior(), prior());
+        labelled.fuse(&[r]);
+        // Association probability 1, and a miss weight of e^-700: the mixture is the reading's likelihood.
+        associated.fuse_associated(&[Mixture { log_miss: -700.0, terms: vec![(r, 0.0)] }]);
+        let (a, b) = (labelled.estimate(), associated.estimate());
+        for i in 0..4 {
+            assert!((a.mean[i] - b.mean[i]).abs() < 1e-9, "{:?} vs {:?}", a.mean, b.mean);
+        }
+        // Split evenly between two readings 25 m apart across robot 0's line of sight (where the
+        // prior is 15 m wide), the track's mass is split evenly too.
+        let far = Reading { z: meas(1, [110.0, 50.0], [76.0, 14.0]), ..r };
+        let mut split = prior();
+        let half = 0.5f64.ln();
+        split.fuse_associated(&[Mixture { log_miss: -700.0, terms: vec![(r, half), (far, half)] }]);
+        // The far reading sits 1.7 prior sigma out, yet gets half the mass as asked.
+        let near_mass: f64 = split
+            .particles()
+            .iter()
+            .zip(split.weights())
+            .filter(|(p, _)| (p[1] + 11.0).abs() < (p[1] - 14.0).abs())
+            .map(|(_, w)| w)
+            .sum();
+        assert!((near_mass - 0.5).abs() < 0.05, "{near_mass}");
     }
 
     #[test]
