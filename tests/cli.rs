@@ -972,6 +972,8 @@ fn a_recorded_observer_plan_solves_again_to_the_control_the_run_applied_bit_for_
         ("crowd/crossing3", false, &risk, &["weights"]),
         // The map, occlusion and a limited range.
         ("crowd/corridor", true, &[], &["field_of_view"]),
+        // Tracks of unlabelled readings, each worth what a reading tells of whether it exists.
+        ("crowd/clutter", false, &[], &["existence_information", "weights"]),
     ] {
         let out = d.join(format!("{}-{multi}-{}", case.replace('/', "-"), extra.len()));
         let mut cmd = swarm();
@@ -1017,6 +1019,11 @@ fn a_recorded_observer_plan_solves_again_to_the_control_the_run_applied_bit_for_
         ("sensor", serde_json::json!({"kind": "position", "sigma_d": 0.0, "sigma_b": 10.0}), "sensor.sigma_d = 0"),
         ("hypotheses", serde_json::json!([[]]), "hypotheses[0]: 0 entries"),
         ("weights", serde_json::json!([1.0, 2.0]), "weights: 2 entries"),
+        (
+            "existence_information",
+            serde_json::json!([-1.0]),
+            "existence_information[0] = -1: expected a finite number >= 0",
+        ),
         ("field_of_view", serde_json::json!({"range_m": -1.0, "occlusion": false}), "field_of_view.range_m = -1"),
     ] {
         let mut v = good.clone();

@@ -225,6 +225,7 @@ fn weighted_sums<const GRAD: bool>(e: &[f64], gx: &[f64], gy: &[f64]) -> (f64, V
 /// (a hard edge made the barrier's line search backtrack to nothing). With
 /// occlusion, a hypothesis behind a shape of `map` is out of view; that edge
 /// is hard (its gradient is not followed: the line search sees the values).
+#[cfg(test)]
 fn mi_in_view<const GRAD: bool>(
     model: &SensorModel,
     fov: &FieldOfView,
@@ -234,6 +235,20 @@ fn mi_in_view<const GRAD: bool>(
     peers: Option<&[f64]>,
     scratch: &mut Scratch,
 ) -> (f64, Vec2) {
+    let (mi, g, _) = mi_and_view::<GRAD>(model, fov, map, sensor, positions, peers, scratch);
+    (mi, g)
+}
+
+/// The MI in view as above, and the fraction of the hypotheses in view with its gradient.
+fn mi_and_view<const GRAD: bool>(
+    model: &SensorModel,
+    fov: &FieldOfView,
+    map: &Geometry,
+    sensor: Vec2,
+    positions: &[Vec2],
+    peers: Option<&[f64]>,
+    scratch: &mut Scratch,
+) -> (f64, Vec2, (f64, Vec2)) {
     let band = 0.1 * fov.range_m;
     let (mut q, mut dq) = (0.0, Vec2::zeros());
     // Only the shapes near the sight lines are tested, hypothesis by hypothesis (with 20 walls,
@@ -264,13 +279,23 @@ fn mi_in_view<const GRAD: bool>(
     let w = 1.0 / positions.len() as f64;
     let (q, dq) = (q * w, dq * w);
     if q == 0.0 {
-        return (0.0, Vec2::zeros());
+        return (0.0, Vec2::zeros(), (q, dq));
     }
     let (mi, g) = mi_estimate::<GRAD>(model, sensor, positions, peers, scratch);
     if q == 1.0 {
-        return (mi, g);
+        return (mi, g, (q, dq));
     }
-    (q * mi, g * q + dq * mi)
+    (q * mi, g * q + dq * mi, (q, dq))
+}
+
+/// The information a reading gives about whether a track exists, nats: the
+/// mutual information between the track's existence (probability `r`) and
+/// whether a sensor that detects it with probability `p_d` reads it,
+/// `h(r p_d) - r h(p_d)` with `h` the binary entropy. Near 0 for a track
+/// whose existence is settled either way.
+pub fn existence_information(r: f64, p_d: f64) -> f64 {
+    let h = |x: f64| if x <= 0.0 || x >= 1.0 { 0.0 } else { -x * x.ln() - (1.0 - x) * (1.0 - x).ln() };
+    (h(r * p_d) - r * h(p_d)).max(0.0)
 }
 
 /// The last MI evaluated at one horizon step: the barrier method asks for the
@@ -299,13 +324,17 @@ struct Target {
     memo: Vec<Option<Memo>>,
     /// What its information counts for (`None`: 1, its MI as it is).
     weight: Option<f64>,
+    /// A track's existence information per reading in view (nats,
+    /// [`existence_information`]), counted at each horizon step times the
+    /// fraction of its hypotheses in view; `None` for a labelled obstacle.
+    existence: Option<f64>,
 }
 
 impl Target {
     /// The terms of hypotheses `positions[k-1]` and peers' log-densities `peers[k-1]` at each step k.
     fn new(positions: Vec<Vec<Vec2>>, peers: Vec<Option<Vec<f64>>>) -> Self {
         let n = positions.len();
-        Target { positions, peers, memo: vec![None; n], weight: None }
+        Target { positions, peers, memo: vec![None; n], weight: None, existence: None }
     }
 }
 
@@ -343,11 +372,26 @@ impl<'a> InformationCost<'a> {
                 None => {
                     let (ps, peers) = (&t.positions[k - 1], t.peers[k - 1].as_deref());
                     let open = self.fov.unlimited() && (!self.fov.occlusion || self.map.is_empty());
-                    let (value, g) = match (open, GRAD || AHEAD) {
-                        (true, true) => mi_estimate::<true>(self.model, p, ps, peers, scratch),
-                        (true, false) => mi_estimate::<false>(self.model, p, ps, peers, scratch),
-                        (false, true) => mi_in_view::<true>(self.model, &self.fov, self.map, p, ps, peers, scratch),
-                        (false, false) => mi_in_view::<false>(self.model, &self.fov, self.map, p, ps, peers, scratch),
+                    let (value, g, view) = match (open, GRAD || AHEAD) {
+                        (true, true) => {
+                            let (v, g) = mi_estimate::<true>(self.model, p, ps, peers, scratch);
+                            (v, g, (1.0, Vec2::zeros()))
+                        }
+                        (true, false) => {
+                            let (v, g) = mi_estimate::<false>(self.model, p, ps, peers, scratch);
+                            (v, g, (1.0, Vec2::zeros()))
+                        }
+                        (false, true) => mi_and_view::<true>(self.model, &self.fov, self.map, p, ps, peers, scratch),
+                        (false, false) => mi_and_view::<false>(self.model, &self.fov, self.map, p, ps, peers, scratch),
+                    };
+                    // The weight is the MI's; the existence information (a track's) is added after it.
+                    let (value, g) = match t.weight {
+                        Some(w) => (w * value, g * w),
+                        None => (value, g),
+                    };
+                    let (value, g) = match t.existence {
+                        Some(e) => (value + e * view.0, g + view.1 * e),
+                        None => (value, g),
                     };
                     let gradient = (GRAD || AHEAD).then_some(g);
                     t.memo[k - 1] = Some(Memo { at: [p.x.to_bits(), p.y.to_bits()], value, gradient });
@@ -355,10 +399,6 @@ impl<'a> InformationCost<'a> {
                 }
             };
             let term = (term.0, term.1.filter(|_| GRAD));
-            let term = match t.weight {
-                Some(w) => (w * term.0, term.1.map(|g| g * w)),
-                None => term,
-            };
             total = Some(match total {
                 None => term,
                 Some((v, g)) => (v + term.0, g.zip(term.1).map(|(a, b)| a + b)),
@@ -467,6 +507,21 @@ impl InformationPlanner {
         weights: Option<&[f64]>,
         peers: &[(SensorModel, Vec<Vec2>)],
     ) -> MpcSolution {
+        self.plan_tracks(prob, targets, weights, None, peers)
+    }
+
+    /// [`InformationPlanner::plan`] for tracks: each target's `existence[j]`
+    /// information per reading in view (nats, [`existence_information`]) is
+    /// counted at every horizon step as well, times the fraction of its
+    /// hypotheses in view there.
+    pub fn plan_tracks(
+        &mut self,
+        prob: &MpcProblem,
+        targets: &[Vec<State>],
+        weights: Option<&[f64]>,
+        existence: Option<&[f64]>,
+        peers: &[(SensorModel, Vec<Vec2>)],
+    ) -> MpcSolution {
         let n = prob.horizon();
         let terms = targets
             .iter()
@@ -485,8 +540,12 @@ impl InformationPlanner {
                     .collect();
                 Target::new(positions, peer_terms)
             })
-            .zip((0..).map(|j| weights.and_then(|w| w.get(j).copied())))
-            .map(|(t, weight)| Target { weight, ..t })
+            .enumerate()
+            .map(|(j, t)| Target {
+                weight: weights.and_then(|w| w.get(j).copied()),
+                existence: existence.and_then(|e| e.get(j).copied()),
+                ..t
+            })
             .collect();
         let cost = InformationCost::new(&self.model, self.fov, &prob.map, terms);
         let mut candidates: Vec<Vec<Vec2>> = Vec::new();
@@ -550,6 +609,18 @@ mod tests {
         let (along, _) = mutual_information(&model, Vec2::new(60.0, 0.0), &cloud);
         assert!(across > along + 0.5, "across {across} along {along}");
         assert!(along >= 0.0 && across <= (20.0f64).ln() + 1e-9);
+    }
+
+    #[test]
+    fn a_reading_tells_most_of_a_track_whose_existence_is_in_doubt() {
+        // h(0.45) - 0.5 h(0.9), nats.
+        let h = |x: f64| -x * x.ln() - (1.0 - x) * (1.0 - x).ln();
+        assert!((existence_information(0.5, 0.9) - (h(0.45) - 0.5 * h(0.9))).abs() < 1e-15);
+        assert_eq!(existence_information(0.0, 0.9), 0.0);
+        assert!(existence_information(0.999, 0.9) < 0.003, "a settled track tells little");
+        assert!(existence_information(0.3, 0.9) > existence_information(0.9, 0.9));
+        // A sensor that always detects resolves it fully: the existence's entropy h(r).
+        assert!((existence_information(0.3, 1.0) - h(0.3)).abs() < 1e-15);
     }
 
     #[test]

@@ -362,21 +362,28 @@ pub struct PlanJson {
     /// The peers' plans (`planner.coordination = "joint"`; none: planned alone).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub peers: Vec<PeerPlanJson>,
+    /// For tracks (unlabelled readings): each target's existence information per
+    /// reading in view, nats (none: obstacles known to exist).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub existence_information: Option<Vec<f64>>,
 }
 
 /// Most hypotheses of one obstacle in a `swarm plan` file (the cost is O(M^2) per evaluation).
 const MAX_HYPOTHESES: usize = 10_000;
 
 impl PlanJson {
-    /// The instance `planner` solves when it plans from `prob` with `targets`, `weights` and `peers`.
+    /// The instance `planner` solves when it plans from `prob` with `targets`, `weights`,
+    /// `existence` (tracks' existence information) and `peers`.
     pub fn of(
         planner: &InformationPlanner,
         prob: &MpcProblem,
         targets: &[Vec<State>],
         weights: Option<&[f64]>,
+        existence: Option<&[f64]>,
         peers: &[(SensorModel, Vec<Vec2>)],
     ) -> Self {
         PlanJson {
+            existence_information: existence.map(<[f64]>::to_vec),
             problem: ProblemJson::of(prob, prob.position, planner.warm_start(), planner.settings()),
             sensor: planner.model(),
             field_of_view: planner.field_of_view(),
@@ -419,6 +426,18 @@ impl PlanJson {
                 errs.push(format!("hypotheses[{j}][{i}] = {:?}: expected finite numbers", h[i]));
             }
         }
+        if let Some(e) = &self.existence_information {
+            if e.len() != self.hypotheses.len() {
+                errs.push(format!(
+                    "existence_information: {} entries, expected one per target of hypotheses ({})",
+                    e.len(),
+                    self.hypotheses.len()
+                ));
+            }
+            if let Some((j, v)) = e.iter().enumerate().find(|(_, v)| !(v.is_finite() && **v >= 0.0)) {
+                errs.push(format!("existence_information[{j}] = {v}: expected a finite number >= 0 (nats)"));
+            }
+        }
         if let Some(w) = &self.weights {
             if w.len() != self.hypotheses.len() {
                 errs.push(format!(
@@ -452,7 +471,13 @@ impl PlanJson {
         let peers: Vec<(SensorModel, Vec<Vec2>)> =
             self.peers.iter().map(|p| (p.sensor, p.positions.iter().map(|&q| Vec2::from(q)).collect())).collect();
         let started = std::time::Instant::now();
-        let sol = planner.plan(&prob, &self.hypotheses, self.weights.as_deref(), &peers);
+        let sol = planner.plan_tracks(
+            &prob,
+            &self.hypotheses,
+            self.weights.as_deref(),
+            self.existence_information.as_deref(),
+            &peers,
+        );
         SolutionJson::of(&sol, started.elapsed().as_secs_f64() * 1e6)
     }
 }

@@ -276,6 +276,7 @@ impl Robot {
                 // the distance that makes each a threat. A tracking robot seeks information about
                 // its confirmed tracks and the tentative ones likely to exist, each weighed by its
                 // existence probability (a track that may not exist is worth less to look at).
+                let p_d = self.detections[self.id as usize].probability.min(crate::tracker::MAX_BELIEVED_DETECTION);
                 let (hyp, reach, existence): (Vec<_>, Vec<f64>, Option<Vec<f64>>) = match &self.tracker {
                     None => (
                         order.iter().map(|&j| self.filters[j].subsample(p.mi_particles())).collect(),
@@ -314,6 +315,9 @@ impl Robot {
                         })
                     })
                     .flatten();
+                // What a reading tells of whether each track exists, for this robot's sensor.
+                let existence_info: Option<Vec<f64>> =
+                    existence.as_ref().map(|r| r.iter().map(|&r| crate::info::existence_information(r, p_d)).collect());
                 let weights = match (weights, existence) {
                     (Some(w), Some(r)) => Some(w.iter().zip(&r).map(|(w, r)| w * r).collect()),
                     (w, r) => w.or(r),
@@ -331,9 +335,10 @@ impl Robot {
                     })
                     .collect();
                 if self.planner_steps.contains(now) {
-                    self.planner_instances.push((now, PlanJson::of(p, &prob, &hyp, weights.as_deref(), &peers)));
+                    let instance = PlanJson::of(p, &prob, &hyp, weights.as_deref(), existence_info.as_deref(), &peers);
+                    self.planner_instances.push((now, instance));
                 }
-                p.plan(&prob, &hyp, weights.as_deref(), &peers)
+                p.plan_tracks(&prob, &hyp, weights.as_deref(), existence_info.as_deref(), &peers)
             }
             Planner::Policy { .. } => unreachable!("a policy observer acts in act_policy"),
         };
