@@ -89,6 +89,11 @@ fn bad_input_to_swarm_track_is_refused_naming_the_value() {
     std::fs::write(d.join("only0.csv"), &only_0).unwrap();
     let (code, e) = track(&d.join("only0.csv"), "2");
     assert!(code == Some(2) && e.contains("--robot 2:") && e.contains("has no reading of that robot"), "{e}");
+    // A step the run cannot have had (it would otherwise be walked to, step by step).
+    let late = only_0.replacen("\n0,0,0,0,0,150", "\n0,18446744073709551615,0,0,0,150", 1);
+    std::fs::write(d.join("late.csv"), late).unwrap();
+    let (code, e) = track(&d.join("late.csv"), "0");
+    assert!(code == Some(2) && e.contains("step = 18446744073709551615: expected a step below"), "{e}");
     let broken = only_0.replacen("0,0,0,0,0,150", "0,0,0,0,0,NaN", 1);
     std::fs::write(d.join("broken.csv"), broken).unwrap();
     let (code, e) = track(&d.join("broken.csv"), "0");

@@ -359,6 +359,10 @@ impl ParticleFilter {
                 let top = column.iter().copied().fold(f64::NEG_INFINITY, f64::max);
                 column.iter_mut().for_each(|v| *v = exp_nonpositive(*v - top));
                 let sum: f64 = column.iter().zip(&self.weights).map(|(e, w)| e * w).sum();
+                // Only particles of no weight near the reading: it says nothing of this track's.
+                if !(sum > 0.0 && sum.is_finite()) {
+                    continue;
+                }
                 // g_j(x) / l_j = e_j(x) / sum_j, with l_j = exp(top + normaliser) sum_j.
                 terms.push((*r, log_beta - top - sum.ln() - r.model.log_normaliser()));
                 weights.push(log_beta.exp() / sum);
@@ -520,8 +524,9 @@ impl ParticleFilter {
     /// (which normalising the weights removes). Each mixture is evaluated in
     /// plain numbers, scaled by its largest term, and the scans' products take
     /// one logarithm per particle: the scaled factors lie in (0, 1] and each is
-    /// at least its miss weight over its largest value, so their product stays
-    /// far from underflow.
+    /// at least its miss weight over its largest value; a product that still
+    /// underflows is floored at the least positive number (the particle then
+    /// keeps a weight of about nothing, as it would have).
     fn mixture_log_likelihoods(&mut self, mixtures: &[Mixture]) {
         let m = self.particles.len();
         let len = self.history_len();

@@ -112,6 +112,12 @@ pub fn rerun_tracker(s: &Scenario, robot: u32, records: &[ReadingRecord]) -> Res
     let Some(last) = mine.last().map(|r| r.step) else {
         return Err(format!("robot {robot} has no rows"));
     };
+    if let Some(r) = mine.iter().find(|r| r.step >= s.max_steps) {
+        return Err(format!("step = {}: expected a step below the scenario's max_steps = {}", r.step, s.max_steps));
+    }
+    if let Some(r) = mine.iter().find(|r| sensors.get(r.sender as usize).is_some_and(|m| m.kind.code() != r.kind)) {
+        return Err(format!("step {}: kind = {} for sender {}, whose sensor is another", r.step, r.kind, r.sender));
+    }
     let mut out = String::new();
     let mut at = 0;
     for step in 0..=last {
@@ -143,6 +149,13 @@ pub fn rerun_tracker(s: &Scenario, robot: u32, records: &[ReadingRecord]) -> Res
                     });
                 }
                 at += 1;
+            }
+            if readings.len() > MAX_OBSTACLES {
+                return Err(format!(
+                    "step {step}: {} readings in one scan of sender {}; a scan holds at most {MAX_OBSTACLES}",
+                    readings.len(),
+                    first.sender
+                ));
             }
             let scan = Scan {
                 readings,

@@ -234,7 +234,9 @@ pub fn belief_propagation(miss: &[f64], psi: &[Vec<f64>], m: usize, iterations: 
         for i in 0..n {
             let total: f64 = miss[i] + (0..m).map(|j| psi[i][j] * nu[i][j]).sum::<f64>();
             for j in 0..m {
-                let rest = total - psi[i][j] * nu[i][j];
+                // The others' sum is at least the miss weight: a dominant term cancelling in the
+                // subtraction must not leave less (or nothing).
+                let rest = (total - psi[i][j] * nu[i][j]).max(miss[i]);
                 mu[i][j] = if rest > 0.0 { psi[i][j] / rest } else { 0.0 };
             }
         }
@@ -242,7 +244,7 @@ pub fn belief_propagation(miss: &[f64], psi: &[Vec<f64>], m: usize, iterations: 
         for j in 0..m {
             let total: f64 = 1.0 + (0..n).map(|i| mu[i][j]).sum::<f64>();
             for i in 0..n {
-                let next = 1.0 / (total - mu[i][j]);
+                let next = 1.0 / (total - mu[i][j]).max(1.0);
                 moved = moved.max((next - nu[i][j]).abs() / next.max(1e-300));
                 nu[i][j] = next;
             }
@@ -509,7 +511,7 @@ impl MultiTargetTracker {
     }
 
     /// Ends the step's scans: weighs each track's particles by all its scans'
-    /// mixtures at once ([`ParticleFilter::fuse_mixtures`]), confirms the tracks
+    /// mixtures at once ([`ParticleFilter::fuse_associated`]), confirms the tracks
     /// whose existence reached `confirm_existence` (a tentative track's small
     /// set grows to `filter.particles`), and deletes those below
     /// `delete_existence` or spread wider than `max_position_std`.

@@ -122,6 +122,7 @@ pub fn run_multi_process_reporting(
     for id in 0..swarm_common::messages::MAX_ROBOTS {
         let _ = std::fs::remove_file(report_path(dir, id as u32));
     }
+    let _ = std::fs::remove_file(dir.join("logs").join(SOURCES_FILE));
     crate::write_atomic(&dir.join("provenance.json"), &(serde_json::to_string_pretty(&crate::provenance())? + "\n"))?;
     let scenario_path = dir.join("scenario.toml");
     crate::write_atomic(&scenario_path, &toml::to_string(s).context("encoding the scenario")?)?;
@@ -134,7 +135,9 @@ pub fn run_multi_process_reporting(
     let summary: Option<Summary> = std::fs::read(&summary_path).ok().and_then(|b| serde_json::from_slice(&b).ok());
     match (summary, error) {
         (Some(summary), None) => {
-            let sources = std::fs::read_to_string(dir.join("logs").join(SOURCES_FILE)).ok();
+            let sources = (s.output.readings && s.tracks())
+                .then(|| std::fs::read_to_string(dir.join("logs").join(SOURCES_FILE)).ok())
+                .flatten();
             let reports = robot_reports(dir, s.robot_count());
             let mut outcome = crate::runners::report::outcome(s, summary, reports, sources.as_deref());
             outcome.summary.wall_s = started.elapsed().as_secs_f64();

@@ -299,6 +299,9 @@ pub struct Summary {
     /// then the main robot's matched tracks').
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tracking: Option<crate::tracking::TrackingSummary>,
+    /// When the robots track: false readings left out because a scan was full (32 readings).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clutter_dropped: Option<u64>,
     /// False when the run was cut short by a failure.
     pub complete: bool,
     /// Wall time of the whole run, s (timing: may differ between runs).
@@ -652,6 +655,7 @@ impl Recorder {
             wall_clearance_violated: self.wall_clearance.map(|(need, least)| least < need || world.wall_contacts > 0),
             wall_contacts: self.wall_clearance.map(|_| world.wall_contacts),
             tracking: self.tracking.as_ref().map(|(r, _)| r.summary()),
+            clutter_dropped: self.tracks.then_some(world.clutter_dropped),
             complete,
             wall_s: 0.0,
         }

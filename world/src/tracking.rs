@@ -70,6 +70,8 @@ struct Sums {
     nees: f64,
     n_nees: u64,
     sq_err: f64,
+    /// Matched pairs (the RMSE's count; NEES counts only those with an invertible covariance).
+    matched: u64,
     steps: u64,
     /// The track each obstacle was last matched to.
     last: Vec<Option<u32>>,
@@ -87,7 +89,7 @@ impl Sums {
             missed_obstacle_steps: self.missed as f64,
             track_switches: self.switches as f64,
             matched_nees: if self.n_nees > 0 { self.nees / self.n_nees as f64 } else { f64::NAN },
-            matched_rmse_m: if self.n_nees > 0 { (self.sq_err / self.n_nees as f64).sqrt() } else { f64::NAN },
+            matched_rmse_m: if self.matched > 0 { (self.sq_err / self.matched as f64).sqrt() } else { f64::NAN },
             steps: self.steps,
         }
     }
@@ -204,6 +206,7 @@ impl TrackingRecord {
                     }
                     s.last[o] = Some(tracks[t].id);
                     s.sq_err += e.norm_squared();
+                    s.matched += 1;
                     if let Some(inv) = tracks[t].covariance().try_inverse() {
                         let nees = (e.transpose() * inv * e)[0];
                         nees_sum += nees;
