@@ -327,32 +327,25 @@ fn tracker_in_clutter(
             .map(|(i, &s)| {
                 let mut readings: Vec<Measurement> = Vec::new();
                 let at = [s.x, s.y];
+                let reading = |value: [f64; 2]| Measurement {
+                    step,
+                    sender: i as u32,
+                    sensor_position: at,
+                    value,
+                    ..Default::default()
+                };
                 for o in &obstacles {
                     if rng.random::<f64>() < detection.probability {
                         let (a, b): (f64, f64) =
                             (rng.sample(rand_distr::StandardNormal), rng.sample(rand_distr::StandardNormal));
-                        let value = MODEL.sample(s, *o, a, b);
-                        readings.push(Measurement {
-                            step,
-                            sender: i as u32,
-                            sensor_position: at,
-                            value,
-                            ..Default::default()
-                        });
+                        readings.push(reading(MODEL.sample(s, *o, a, b)));
                     }
                 }
                 let n =
                     rand_distr::Distribution::sample(&rand_distr::Poisson::new(detection.clutter_rate).unwrap(), rng)
                         as usize;
                 for _ in 0..n {
-                    let value = Detection::draw_clutter(MODEL.kind, &fov, s, rng);
-                    readings.push(Measurement {
-                        step,
-                        sender: i as u32,
-                        sensor_position: at,
-                        value,
-                        ..Default::default()
-                    });
+                    readings.push(reading(Detection::draw_clutter(MODEL.kind, &fov, s, rng)));
                 }
                 Scan { readings, sensor: s, model: MODEL, detection, fov, lag: 0 }
             })
