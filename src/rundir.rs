@@ -71,15 +71,25 @@ impl RunDir {
     /// Every robot's estimate of every obstacle it had seen: `estimates.csv`
     /// when the run wrote one (several obstacles), else the `est_*` columns of
     /// `trajectory` (this run's trajectory.csv; they hold obstacle 0).
+    ///
+    /// When the robots tracked (`tracks.csv`), each robot's confirmed track
+    /// that the scoring matches to obstacle j at a step (the optimal one-to-one
+    /// assignment within c = 10 m) is its estimate of obstacle j there; a false
+    /// track is not drawn.
     pub fn estimates(&self, trajectory: &Table) -> Result<Estimates> {
+        let tracks = self.file("tracks.csv");
+        if tracks.exists() {
+            let t = Table::read(&tracks)?;
+            let all = read_estimates(&t, "track").with_context(|| format!("parsing {}", tracks.display()))?;
+            return matched_tracks(&all, trajectory);
+        }
         let path = self.file("estimates.csv");
         if path.exists() {
             let t = Table::read(&path)?;
-            read_estimates(&t, true).with_context(|| format!("parsing {}", path.display()))
+            read_estimates(&t, "obstacle").with_context(|| format!("parsing {}", path.display()))
         } else {
             let path = self.file("trajectory.csv");
-            read_estimates(trajectory, false)
-                .with_context(|| format!("parsing the est_* columns of {}", path.display()))
+            read_estimates(trajectory, "").with_context(|| format!("parsing the est_* columns of {}", path.display()))
         }
     }
 
@@ -197,12 +207,56 @@ pub struct Estimate {
 /// Every robot's estimate of every obstacle it had seen, by (step, robot, obstacle).
 pub type Estimates = BTreeMap<(u64, u32, u32), Estimate>;
 
-/// The `est_*` columns of `t` by (step, robot, obstacle): of estimates.csv (`estimates_csv`),
-/// or of trajectory.csv, whose robot rows hold obstacle 0 (the final state, without one, is skipped).
-fn read_estimates(t: &Table, estimates_csv: bool) -> Result<Estimates> {
+/// Robot by robot and step, the tracks of `tracks` (keyed by track id) matched to the true
+/// obstacles of `trajectory`, keyed by obstacle id.
+fn matched_tracks(tracks: &Estimates, trajectory: &Table) -> Result<Estimates> {
+    let (c_step, c_entity, c_px, c_py) =
+        (trajectory.col("step")?, trajectory.col("entity")?, trajectory.col("px")?, trajectory.col("py")?);
+    let mut truth: BTreeMap<u64, BTreeMap<usize, swarm_common::Vec2>> = BTreeMap::new();
+    for row in &trajectory.rows {
+        if let Some(Entity::Obstacle(j)) = Entity::parse(&row[c_entity]) {
+            let (Ok(step), Some(x), Some(y)) =
+                (row[c_step].parse::<u64>(), num(&row[c_px], "px")?, num(&row[c_py], "py")?)
+            else {
+                continue;
+            };
+            truth.entry(step).or_default().insert(j, swarm_common::Vec2::new(x, y));
+        }
+    }
+    let mut by_robot_step: BTreeMap<(u64, u32), Vec<&Estimate>> = BTreeMap::new();
+    for (&(step, robot, _), e) in tracks {
+        by_robot_step.entry((step, robot)).or_default().push(e);
+    }
+    let mut out = Estimates::new();
+    for ((step, robot), es) in by_robot_step {
+        let Some(obstacles) = truth.get(&step) else { continue };
+        let ids: Vec<usize> = obstacles.keys().copied().collect();
+        let d =
+            |t: usize, o: usize| (swarm_common::Vec2::new(es[t].mean[0], es[t].mean[1]) - obstacles[&ids[o]]).norm();
+        let (rows, cols, by_track) =
+            if es.len() <= ids.len() { (es.len(), ids.len(), true) } else { (ids.len(), es.len(), false) };
+        let cost: Vec<f64> = (0..rows)
+            .flat_map(|i| (0..cols).map(move |j| (i, j)))
+            .map(|(i, j)| if by_track { d(i, j) } else { d(j, i) }.min(swarm_world::tracking::CUTOFF_M))
+            .collect();
+        for (i, j) in swarm_common::tracking::assign(&cost, rows, cols).into_iter().enumerate() {
+            let (t, o) = if by_track { (i, j) } else { (j, i) };
+            if d(t, o) < swarm_world::tracking::CUTOFF_M {
+                out.insert((step, robot, ids[o] as u32), *es[t]);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The `est_*` columns of `t` by (step, robot, obstacle): of estimates.csv (`id` =
+/// "obstacle") or tracks.csv (`id` = "track", keyed by track id), or of trajectory.csv
+/// (`id` empty), whose robot rows hold obstacle 0 (a row without one is skipped).
+fn read_estimates(t: &Table, id: &str) -> Result<Estimates> {
+    let estimates_csv = !id.is_empty();
     const COLUMNS: [&str; 7] = ["est_px", "est_py", "est_vx", "est_vy", "est_cxx", "est_cxy", "est_cyy"];
     let c_step = t.col("step")?;
-    let who = if estimates_csv { [t.col("robot")?, t.col("obstacle")?] } else { [t.col("entity")?; 2] };
+    let who = if estimates_csv { [t.col("robot")?, t.col(id)?] } else { [t.col("entity")?; 2] };
     let cols: Vec<usize> = COLUMNS.iter().map(|c| t.col(c)).collect::<Result<_>>()?;
     let mut out = Estimates::new();
     for (i, row) in t.rows.iter().enumerate() {
@@ -347,6 +401,21 @@ mod tests {
             Table::parse(&format!("{HEADER}\n0,0,obstacle0,1,2,0,0,,,,,,,,,,,,\n0,0,ufo,1,2,0,0,,,,,,,,,,,,\n"), "t")
                 .unwrap();
         assert_eq!(format!("{:#}", bad.entities().unwrap_err()), "line 3: unknown entity \"ufo\"");
+    }
+
+    #[test]
+    fn a_tracking_runs_estimates_are_the_tracks_matched_to_each_obstacle() {
+        // Two obstacles; robot 0's track 7 near obstacle 1, track 3 near obstacle 0, track 9 far from both.
+        let t = Table::parse(
+            &format!("{HEADER}\n4,0.4,obstacle0,0,0,0,0,,,,,,,,,,,,\n4,0.4,obstacle1,50,0,0,0,,,,,,,,,,,,\n"),
+            "t",
+        )
+        .unwrap();
+        let e = |x: f64| Estimate { mean: [x, 1.0, 0.0, 0.0], cov: [1.0, 0.0, 1.0] };
+        let tracks: Estimates = [((4, 0, 7), e(49.0)), ((4, 0, 3), e(2.0)), ((4, 0, 9), e(25.0))].into_iter().collect();
+        let got = matched_tracks(&tracks, &t).unwrap();
+        let want: Estimates = [((4, 0, 0), e(2.0)), ((4, 0, 1), e(49.0))].into_iter().collect();
+        assert_eq!(got, want);
     }
 
     #[test]

@@ -401,11 +401,22 @@ fn push_row(
     entity: &str,
     p: Vec2,
     v: Vec2,
-    c: Option<&Control>,
+    // The robot's control, and whether it tracks (then it has no estimate of obstacle 0).
+    c: Option<(&Control, bool)>,
 ) -> std::io::Result<()> {
     write!(csv, "{step},{},{entity},{},{},{},{}", step as f64 * dt, p.x, p.y, v.x, v.y)?;
     match c {
-        Some(c) => {
+        // A tracking robot has no estimate of obstacle 0 (its tracks are in tracks.csv).
+        Some((c, true)) => writeln!(
+            csv,
+            ",{},{},,,,,,,,{},{},{}",
+            c.accel[0],
+            c.accel[1],
+            c.status,
+            c.fused,
+            swarm_common::messages::passing::name(c.passing)
+        ),
+        Some((c, false)) => {
             let m = c.estimate_mean;
             let k = c.estimate_cov;
             writeln!(
@@ -481,7 +492,7 @@ impl Recorder {
         }
         for (i, r) in world.robots().iter().enumerate() {
             let c = controls.and_then(|cs| cs.iter().find(|c| c.robot as usize == i));
-            push_row(csv, step, self.dt, &format!("robot{i}"), r.position, r.velocity, c)?;
+            push_row(csv, step, self.dt, &format!("robot{i}"), r.position, r.velocity, c.map(|c| (c, self.tracks)))?;
         }
         let main = world.robots()[MAIN_ROBOT as usize].position;
         if let Some(prev) = self.last_main {
