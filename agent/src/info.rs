@@ -225,22 +225,8 @@ fn weighted_sums<const GRAD: bool>(e: &[f64], gx: &[f64], gy: &[f64]) -> (f64, V
 /// (a hard edge made the barrier's line search backtrack to nothing). With
 /// occlusion, a hypothesis behind a shape of `map` is out of view; that edge
 /// is hard (its gradient is not followed: the line search sees the values).
-#[cfg(test)]
+/// Returns `q I`, its gradient, and `q` with its gradient.
 fn mi_in_view<const GRAD: bool>(
-    model: &SensorModel,
-    fov: &FieldOfView,
-    map: &Geometry,
-    sensor: Vec2,
-    positions: &[Vec2],
-    peers: Option<&[f64]>,
-    scratch: &mut Scratch,
-) -> (f64, Vec2) {
-    let (mi, g, _) = mi_and_view::<GRAD>(model, fov, map, sensor, positions, peers, scratch);
-    (mi, g)
-}
-
-/// The MI in view as above, and the fraction of the hypotheses in view with its gradient.
-fn mi_and_view<const GRAD: bool>(
     model: &SensorModel,
     fov: &FieldOfView,
     map: &Geometry,
@@ -381,8 +367,8 @@ impl<'a> InformationCost<'a> {
                             let (v, g) = mi_estimate::<false>(self.model, p, ps, peers, scratch);
                             (v, g, (1.0, Vec2::zeros()))
                         }
-                        (false, true) => mi_and_view::<true>(self.model, &self.fov, self.map, p, ps, peers, scratch),
-                        (false, false) => mi_and_view::<false>(self.model, &self.fov, self.map, p, ps, peers, scratch),
+                        (false, true) => mi_in_view::<true>(self.model, &self.fov, self.map, p, ps, peers, scratch),
+                        (false, false) => mi_in_view::<false>(self.model, &self.fov, self.map, p, ps, peers, scratch),
                     };
                     // The weight is the MI's; the existence information (a track's) is added after it.
                     let (value, g) = match t.weight {
@@ -623,6 +609,11 @@ mod tests {
         assert!((existence_information(0.3, 1.0) - h(0.3)).abs() < 1e-15);
     }
 
+    /// The MI and its gradient of `mi_in_view`, without the fraction in view.
+    fn two((mi, g, _): (f64, Vec2, (f64, Vec2))) -> (f64, Vec2) {
+        (mi, g)
+    }
+
     #[test]
     fn mi_in_view_counts_only_what_the_sensor_sees() {
         let model = SensorModel { kind: SensorKind::Position, sigma_d: 1.0, sigma_b: 10.0 };
@@ -633,16 +624,20 @@ mod tests {
         // Everything in view: the unlimited estimate, bit for bit; nothing in view: no information.
         let open = Geometry::default();
         let wide = FieldOfView { range_m: 1000.0, occlusion: false };
-        assert_eq!(mi_in_view::<true>(&model, &wide, &open, sensor, &cloud, None, &mut scratch), all);
+        assert_eq!(two(mi_in_view::<true>(&model, &wide, &open, sensor, &cloud, None, &mut scratch)), all);
         let blind = FieldOfView { range_m: 5.0, occlusion: false };
-        assert_eq!(mi_in_view::<true>(&model, &blind, &open, sensor, &cloud, None, &mut scratch), (0.0, Vec2::zeros()));
+        assert_eq!(
+            two(mi_in_view::<true>(&model, &blind, &open, sensor, &cloud, None, &mut scratch)),
+            (0.0, Vec2::zeros())
+        );
         // Half in view: less than all of it, and its gradient is the value's.
         let half = FieldOfView { range_m: 60.0, occlusion: false };
-        let (mi, g) = mi_in_view::<true>(&model, &half, &open, sensor, &cloud, None, &mut scratch);
+        let (mi, g) = two(mi_in_view::<true>(&model, &half, &open, sensor, &cloud, None, &mut scratch));
         assert!(mi > 0.0 && mi < all.0, "{mi} {}", all.0);
         let h = 1e-6;
         for e in [Vec2::x(), Vec2::y()] {
-            let f = |p: Vec2| mi_in_view::<false>(&model, &half, &open, p, &cloud, None, &mut Scratch::default()).0;
+            let f =
+                |p: Vec2| two(mi_in_view::<false>(&model, &half, &open, p, &cloud, None, &mut Scratch::default())).0;
             let numeric = (f(sensor + e * h) - f(sensor - e * h)) / (2.0 * h);
             assert!((numeric - g.dot(&e)).abs() < 1e-5 * (1.0 + numeric.abs()), "{numeric} {}", g.dot(&e));
         }
@@ -651,13 +646,13 @@ mod tests {
         let wall = Geometry { shapes: vec![shape(-5.0, 5.0).unwrap()], clearance: 1.0 };
         let sighted = FieldOfView { range_m: 0.0, occlusion: true };
         assert_eq!(
-            mi_in_view::<true>(&model, &sighted, &wall, sensor, &cloud, None, &mut scratch),
+            two(mi_in_view::<true>(&model, &sighted, &wall, sensor, &cloud, None, &mut scratch)),
             (0.0, Vec2::zeros())
         );
         let blind_wall = FieldOfView { occlusion: false, ..sighted };
-        assert_eq!(mi_in_view::<true>(&model, &blind_wall, &wall, sensor, &cloud, None, &mut scratch), all);
+        assert_eq!(two(mi_in_view::<true>(&model, &blind_wall, &wall, sensor, &cloud, None, &mut scratch)), all);
         let part = Geometry { shapes: vec![shape(0.05, 5.0).unwrap()], ..wall };
-        let (mi, _) = mi_in_view::<true>(&model, &sighted, &part, sensor, &cloud, None, &mut scratch);
+        let (mi, _) = two(mi_in_view::<true>(&model, &sighted, &part, sensor, &cloud, None, &mut scratch));
         assert!(mi > 0.0 && mi < all.0, "{mi} {}", all.0);
     }
 
