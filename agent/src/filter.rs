@@ -74,7 +74,7 @@ pub struct Reading {
 }
 
 /// One scan's likelihood of a track under uncertain association:
-/// `miss + sum_j c_j g_j(x)` ([`ParticleFilter::fuse_mixture`]).
+/// `miss + sum_j c_j g_j(x)` ([`ParticleFilter::fuse_mixtures`]).
 #[derive(Debug, Clone)]
 pub struct Mixture {
     /// `ln miss`: the weight of the track having no reading in the scan.
@@ -297,19 +297,9 @@ impl ParticleFilter {
         self.fuse_with(Likelihood::Product(readings));
     }
 
-    /// Multiplies each particle's weight by `miss + sum_j c_j g_j(x)`, where
-    /// `g_j` is the density of reading j (with its normaliser,
-    /// [`SensorModel::log_normaliser`]) at the particle's position when it was
-    /// taken, and normalises: a track's update under uncertain association,
-    /// with `log_miss = ln miss` and `terms = (reading j, ln c_j)`. No
-    /// divergence gate: a reading that is not the track's is weighed by its
-    /// association probability, not by being far.
-    pub fn fuse_mixture(&mut self, log_miss: f64, terms: &[(Reading, f64)]) {
-        self.fuse_mixtures(&[Mixture { log_miss, terms: terms.to_vec() }]);
-    }
-
-    /// [`ParticleFilter::fuse_mixture`] for several scans at once: each
-    /// particle's weight is multiplied by the product of the mixtures, in one
+    /// Multiplies each particle's weight by the product of scans' mixtures
+    /// `miss + sum_j c_j g_j(x)` ([`Mixture`], `g_j` the density of reading j at
+    /// the particle's position when it was taken), in one
     /// pass (and one progressive correction), as [`ParticleFilter::fuse`]
     /// fuses a step's labelled readings together.
     pub fn fuse_mixtures(&mut self, mixtures: &[Mixture]) {
@@ -323,7 +313,7 @@ impl ParticleFilter {
     /// `terms` are `(reading j, ln beta_j)`, and `log_miss` is `ln beta_0'`, the
     /// weight of the track existing unread. The particles are weighed by
     /// `beta_0' + sum_j beta_j g_j(x) / l_j`, with `l_j` this filter's own
-    /// predicted likelihood of reading j ([`ParticleFilter::log_predicted_likelihood`],
+    /// predicted likelihood of reading j (`sum_i w_i g_j(x_i)`,
     /// taken before any of the scans is applied), so the posterior gives each
     /// reading exactly its association probability of the track's mass.
     pub fn fuse_associated(&mut self, mixtures: &[Mixture]) {
@@ -384,26 +374,6 @@ impl ParticleFilter {
         self.lls.clear();
         self.lls.extend(product.iter().map(|p| p.max(f64::MIN_POSITIVE).ln()));
         self.temper(Likelihood::Mixtures(&fixed));
-    }
-
-    /// The log of the density of `r`'s value under the filter's prediction,
-    /// `ln sum_i w_i g(z | x_i)`, with `x_i` each particle's position when it
-    /// was taken and `g` normalised ([`SensorModel::log_normaliser`]).
-    pub fn log_predicted_likelihood(&self, r: &Reading) -> f64 {
-        let m = self.particles.len();
-        let len = self.history_len();
-        let slot = (self.head + len - r.lag) % len;
-        let (sensor, value) = (r.z.sensor(), r.z.value);
-        let history = &self.history[slot * m..(slot + 1) * m];
-        let lls: Vec<f64> =
-            history.iter().map(|h| r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value)).collect();
-        // The largest, then the sum below it: no logarithm per particle.
-        let max = lls.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        if !max.is_finite() {
-            return max;
-        }
-        let sum: f64 = lls.iter().zip(&self.weights).map(|(l, w)| w * exp_nonpositive(l - max)).sum();
-        max + sum.ln() + r.model.log_normaliser()
     }
 
     /// The weighted mean and covariance of the particles' positions `lag`
