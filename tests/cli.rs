@@ -240,6 +240,48 @@ fn mpc_passes_in_front_of_the_obstacle_when_that_is_cheaper_and_says_so() {
     }
 }
 
+/// Every obstacle's sigma-tightened constraint, the problem's own and the `others`', at every
+/// planned position.
+fn assert_keeps_every_margin(problem: &serde_json::Value, sol: &serde_json::Value) {
+    assert_keeps_the_margin(problem, sol);
+    for other in problem["others"].as_array().into_iter().flatten() {
+        let mut one = problem.clone();
+        one["obstacle"] = other["obstacle"].clone();
+        one["safe_distance"] = other["safe_distance"].clone();
+        assert_keeps_the_margin(&one, sol);
+    }
+}
+
+/// Instances 221 and 177 of `python3 tools/ipopt_compare.py --crowd` (seed 1) and IPOPT's
+/// costs on them (3.14 through CasADi 3.8.2, cold start, tol 1e-8): a robot meeting six
+/// obstacles and three walls, and seven obstacles on an open plane. Phase I from the start and
+/// from the swerves reached feasibility on the far side of the crowd, 63 % and 14 % costlier
+/// than IPOPT; Phase I with the cost in it finds IPOPT's way between them.
+#[test]
+fn mpc_finds_the_cheap_way_through_a_crowd() {
+    for (name, ipopt) in
+        [("crowd-between-two.json", 181261.02465803252), ("crowd-seven-obstacles.json", 221176.99834545315)]
+    {
+        let (problem, sol) = solve_data_file(name);
+        assert_eq!(sol["status"], "optimal", "{name}");
+        let cost = sol["cost"].as_f64().unwrap();
+        assert!(cost <= ipopt * 1.001, "{name}: cost {cost} against IPOPT's {ipopt}");
+        assert_keeps_every_margin(&problem, &sol);
+    }
+}
+
+/// Instance 135 of `python3 tools/ipopt_compare.py --crowd` (seed 1), six obstacles and five
+/// walls, which IPOPT solves: under the half-planes taken along the start (a straight run
+/// along a wall's face) no start kept the obstacles, and the solver called it infeasible. Taken
+/// again along the least violating plan, they leave a way open.
+#[test]
+fn mpc_does_not_call_a_crowd_with_walls_infeasible_when_a_way_exists() {
+    let (problem, sol) = solve_data_file("crowd-wall-face.json");
+    assert_ne!(sol["status"], "infeasible");
+    assert_eq!(sol["max_violation"].as_f64().unwrap(), 0.0);
+    assert_keeps_every_margin(&problem, &sol);
+}
+
 #[test]
 fn replay_passes_on_a_fresh_run_and_names_the_field_of_an_edited_one() {
     let d = tmp("replay");

@@ -24,7 +24,8 @@ impl BarrierSolver {
         let Linearisation { ps, vs, c, stage_grad } = lin;
         let vl2 = Self::speed_limit(prob).powi(2);
         let al2 = prob.a_max.powi(2);
-        let one = matches!(phase, Phase::Feasibility);
+        let one = phase.has_slack();
+        let cost_weight = phase.cost_weight();
 
         // Per-step gradients/Hessians in position (gp, wp) and velocity (gv, wv)
         // space, and the position/slack cross term, at index k = 1..N.
@@ -36,10 +37,11 @@ impl BarrierSolver {
         let (mut gs, mut hss) = (if one { t } else { 0.0 }, 0.0);
         for k in 1..=n {
             let p = ps[k - 1];
-            if !one {
+            if let Some(w) = cost_weight {
+                // w = 1 outside Phase I: the same bits as `g * t`.
                 let (g, h) = cost.gradient(k, p);
-                gp[k] += g * t;
-                wp[k] += h * t;
+                gp[k] += g * (t * w);
+                wp[k] += h * (t * w);
             }
             for j in 0..inst.constraints.len() {
                 let (g, hs) = stage_grad[j * n + k - 1];

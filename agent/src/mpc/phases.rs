@@ -18,6 +18,10 @@ pub(super) enum Phase<'a> {
     /// Phase I: minimise the slack `s` subject to the stage constraints'
     /// shortfalls `<= w_k s`.
     Feasibility,
+    /// Phase I with the cost in it: minimise `s + w * cost` (`w` in 1/cost
+    /// units) subject to the shortfalls `<= w_k s`, so that the way to
+    /// feasibility leads towards cheap plans ([`BarrierSolver::cost_aware_phase_one`]).
+    CostAware(f64),
     /// Phase II of a feasible solve: minimise the stage cost subject to the
     /// problem's own stage constraints `g_k <= 0`.
     Exact,
@@ -27,12 +31,26 @@ pub(super) enum Phase<'a> {
 }
 
 impl Phase<'_> {
+    /// Whether the phase has Phase I's slack `s` among its variables.
+    pub(super) fn has_slack(self) -> bool {
+        matches!(self, Phase::Feasibility | Phase::CostAware(_))
+    }
+
+    /// The weight of the stage cost in the phase's objective (none in plain Phase I).
+    pub(super) fn cost_weight(self) -> Option<f64> {
+        match self {
+            Phase::Feasibility => None,
+            Phase::CostAware(w) => Some(w),
+            Phase::Exact | Phase::Relaxed(_) => Some(1.0),
+        }
+    }
+
     /// Stage constraint `c` at step k and `p` as the phase measures it,
     /// dimensionless: as a shortfall, which grows monotonically with the
     /// violation, in Phase I and the fallback.
     fn value(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> f64 {
         match self {
-            Phase::Feasibility | Phase::Relaxed(_) => c.shortfall(k, p),
+            Phase::Feasibility | Phase::CostAware(_) | Phase::Relaxed(_) => c.shortfall(k, p),
             Phase::Exact => c.normalised(k, p),
         }
     }
@@ -42,7 +60,7 @@ impl Phase<'_> {
     /// Hessian, 1/m^2, in one pass.
     fn value_gradient(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> (f64, Vec2, Mat2) {
         match self {
-            Phase::Feasibility | Phase::Relaxed(_) => {
+            Phase::Feasibility | Phase::CostAware(_) | Phase::Relaxed(_) => {
                 let (v, g) = c.shortfall_with_gradient(k, p);
                 (v, g, Mat2::zeros())
             }
@@ -55,8 +73,8 @@ impl Phase<'_> {
     /// `relax[i]` in the fallback, 0 otherwise.
     fn shift(self, s: f64, i: usize, n: usize, soft: usize) -> f64 {
         match self {
-            Phase::Feasibility if i / n >= soft => 0.0,
-            Phase::Feasibility => s * slack_weight(i % n + 1, n),
+            Phase::Feasibility | Phase::CostAware(_) if i / n >= soft => 0.0,
+            Phase::Feasibility | Phase::CostAware(_) => s * slack_weight(i % n + 1, n),
             Phase::Exact => 0.0,
             Phase::Relaxed(relax) => relax[i],
         }
@@ -177,6 +195,12 @@ const T0_RANGE: f64 = 1e12;
 /// 1/PHASE_ONE_SHARE of the iteration cap.
 const PHASE_ONE_SHARE: usize = 5;
 
+/// Weight of the cost against the largest shortfall in
+/// [`BarrierSolver::cost_aware_phase_one`], in units of the start's cost.
+/// Chosen on the 300 instances of `tools/ipopt_compare.py --crowd` (seed 1)
+/// from 1 and 10 (10: 47 worse than IPOPT, 1: 53); docs/obstacles.md.
+const COST_AWARE_WEIGHT: f64 = 10.0;
+
 /// Newton decrement (lambda^2 / 2, dimensionless) at which the last centering stops.
 const NEWTON_EPS: f64 = 1e-6;
 
@@ -276,6 +300,7 @@ impl BarrierSolver {
         sum += product.ln();
         let obj = match phase {
             Phase::Feasibility => s,
+            Phase::CostAware(w) => s + w * objective(inst.cost, ps),
             Phase::Exact | Phase::Relaxed(_) => objective(inst.cost, ps),
         };
         Some(t * obj - sum)
@@ -342,6 +367,44 @@ impl BarrierSolver {
                 return Err((worst, shown));
             }
             t *= self.settings.mu;
+        }
+    }
+
+    /// Phase I with the cost in it, from `u`: the centres of `s + w J(u)`
+    /// (`w = COST_AWARE_WEIGHT / J(u0)`) for growing t from the constraint
+    /// count m, where the barrier weighs about one unit of the objective,
+    /// until a point satisfies every stage constraint. Plain Phase I minimises
+    /// the largest shortfall alone and may reach feasibility anywhere (a full
+    /// swerve, the far side of a crowd); with the cost in it, the way out of
+    /// the obstacles leads where plans are cheap, as an infeasible-start
+    /// interior-point method's (IPOPT's) does. Centred at the end of the path
+    /// with a shortfall left, the cost's weight is cut tenfold. Under a share
+    /// of the cap as [`Self::phase_one`]; whether a feasible point was reached.
+    pub(super) fn cost_aware_phase_one(&self, inst: &Instance, u: &mut [Vec2], iterations: &mut usize) -> bool {
+        let n = inst.prob.horizon();
+        let m = ((inst.constraints.len() + 2) * n) as f64;
+        let scale = objective(inst.cost, &inst.prob.rollout(u).0).abs().max(1.0);
+        let mut w = COST_AWARE_WEIGHT / scale;
+        let mut s = self.least_slack(inst, u) + 0.1;
+        let budget = self.settings.max_newton_iterations;
+        let cap = (*iterations + budget.div_ceil(PHASE_ONE_SHARE)).min(budget);
+        let mut t = m;
+        loop {
+            let done = self.center(inst, Phase::CostAware(w), u, &mut s, t, NEWTON_EPS, iterations, cap, true);
+            if self.least_slack(inst, u) < 0.0 {
+                return true;
+            }
+            if !done || *iterations >= cap {
+                return false;
+            }
+            if m / t < 1e-3 {
+                w *= 0.1;
+                if w * scale < 1e-6 {
+                    return false;
+                }
+            } else {
+                t *= self.settings.mu;
+            }
         }
     }
 
@@ -571,7 +634,7 @@ impl BarrierSolver {
                 return true;
             }
             let du: Vec<Vec2> = (0..n).map(|j| Vec2::new(step[2 * j], step[2 * j + 1])).collect();
-            let ds = if matches!(phase, Phase::Feasibility) { step[2 * n] } else { 0.0 };
+            let ds = if phase.has_slack() { step[2 * n] } else { 0.0 };
             // The merit at the current point is known from the last accepted step.
             let f0 = match current.or_else(|| self.merit(inst, phase, u, *s, t, &mut scratch)) {
                 Some(f) => f,
@@ -622,7 +685,7 @@ impl BarrierSolver {
         for k in 1..=n {
             for j in 0..inst.constraints.len() {
                 let (g, _) = stage_grad[j * n + k - 1];
-                let ds_term = if matches!(phase, Phase::Feasibility) { ds * inst.slack_weight(j, k, n) } else { 0.0 };
+                let ds_term = if phase.has_slack() { ds * inst.slack_weight(j, k, n) } else { 0.0 };
                 limit(c.stage[j * n + k - 1], g.dot(&dps[k - 1]) - ds_term);
             }
             limit(c.spd[k - 1], 2.0 * vs[k - 1].dot(&dvs[k - 1]) / vl2);

@@ -148,7 +148,10 @@ impl Encounter {
 /// previous plan met the obstacle but does not collide with the new
 /// forecast, first in the corridor of its own passing class; then from it
 /// and (when the previous plan itself collides, or Phase I failed) from
-/// full swerves to either side. With
+/// full swerves to either side; with [`BarrierSettings::passing_classes`]
+/// and more than one obstacle or a map, also by Phase I with the cost in it
+/// (`BarrierSolver::cost_aware_phase_one`) from the same start, whose way
+/// out of a crowd leads where plans are cheap. With
 /// [`BarrierSettings::passing_classes`], when the best optimum (or the least
 /// violating point) meets the obstacle and no start ended in the other
 /// passing class ([`PassingSide`]), Phase I also runs in that class's
@@ -165,7 +168,9 @@ impl Encounter {
 /// that ends costlier is not taken. Each solve and round first takes only the
 /// shapes within `walls::NEAR_M` of the reference, and is done again with
 /// every reachable one when its plan comes within `walls::NEAR_M / 2` beyond
-/// the clearance of a shape left out.
+/// the clearance of a shape left out. When no start kept the obstacles, the
+/// main robot's search ([`BarrierSettings::passing_classes`]) solves once
+/// more with the half-planes taken along the least violating plan.
 pub fn solve_multi_start(
     solver: &BarrierSolver,
     prob: &MpcProblem,
@@ -195,6 +200,17 @@ pub fn solve_multi_start(
         let mut other = solve_classes(solver, prob, cost, Some(&start), &planes.planes);
         let better = other.max_violation == 0.0 && (sol.max_violation > 0.0 || other.cost < sol.cost);
         if better {
+            std::mem::swap(&mut sol, &mut other);
+        }
+        again += other.iterations;
+    }
+    // No start kept the obstacles under the half-planes taken along the start: those along the
+    // least violating plan may leave open a way the start's closed (a start that ran along a
+    // wall's face). One more solve from it, under a cap of its own (the main robot's search).
+    if sol.max_violation > 0.0 && solver.settings.passing_classes {
+        let planes = walls::planes(prob, &sol.positions, f64::INFINITY);
+        let mut other = solve_classes(solver, prob, cost, Some(&sol.controls), &planes.planes);
+        if other.max_violation < sol.max_violation {
             std::mem::swap(&mut sol, &mut other);
         }
         again += other.iterations;
@@ -286,6 +302,14 @@ fn solve_classes(
             Err((worst, shown)) => {
                 least = (start, worst);
                 shown_any |= shown;
+            }
+        }
+        // With more than one obstacle or a map the cheap way out of a conflict is rarely a
+        // full swerve: Phase I with the cost in it, from the same start.
+        if classes && (reopen || feasible.is_empty()) && (!prob.others.is_empty() || !walls.is_empty()) {
+            let mut u = BarrierSolver::initial_controls(prob, warm);
+            if solver.cost_aware_phase_one(&inst, &mut u, &mut iterations) {
+                feasible.push(u);
             }
         }
         if reopen || feasible.is_empty() {
