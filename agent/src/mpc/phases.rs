@@ -183,6 +183,11 @@ impl<'a> Instance<'a> {
     }
 }
 
+/// [`MpcSolution::central`]'s duality gap m/t, relative to the cost: a tenth
+/// (chosen on `tools/ipopt_compare.py --crowd --seed 1` from 0.3, 0.1, 0.03
+/// and 0.01; docs/obstacles.md).
+pub(super) const CENTRAL_GAP: f64 = 0.1;
+
 /// Upper bound on a Newton step's length fraction, to stay strictly inside.
 const STEP_FRACTION: f64 = 0.99;
 
@@ -426,7 +431,24 @@ impl BarrierSolver {
     pub(super) fn phase_two(
         &self,
         inst: &Instance,
+        u: Vec<Vec2>,
+        iterations: usize,
+        cap: usize,
+        phase: Phase,
+        fallback: Option<SolveStatus>,
+    ) -> MpcSolution {
+        self.phase_two_from(inst, u, None, iterations, cap, phase, fallback)
+    }
+
+    /// [`Self::phase_two`] from the barrier parameter `t0` (`None`: Boyd's
+    /// heuristic, [`Self::initial_t`]): for a point of a nearby instance's
+    /// central path at that t ([`MpcSolution::central`]).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn phase_two_from(
+        &self,
+        inst: &Instance,
         mut u: Vec<Vec2>,
+        t0: Option<f64>,
         mut iterations: usize,
         cap: usize,
         phase: Phase,
@@ -436,15 +458,22 @@ impl BarrierSolver {
         let (ps, vs) = prob.rollout(&u);
         let c = self.constraints(inst, phase, 0.0, &u, &ps, &vs);
         let m = c.count() as f64;
-        let mut t = self.initial_t(inst, &u, phase, m);
+        let mut t = match t0 {
+            Some(t) if t.is_finite() && t > 0.0 => t,
+            _ => self.initial_t(inst, &u, phase, m),
+        };
         let mut s = 0.0;
         let mut converged = false;
+        let mut central = None;
         let mut scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
         while iterations < cap {
             let last_round = m / t < self.settings.gap_tolerance * scale;
             let eps = if last_round { NEWTON_EPS } else { NEWTON_EPS_INTERMEDIATE };
             let centred = self.center(inst, phase, &mut u, &mut s, t, eps, &mut iterations, cap, false);
             scale = objective(cost, &prob.rollout(&u).0).abs().max(1.0);
+            if centred && central.is_none() && m / t < CENTRAL_GAP * scale {
+                central = Some((u.clone(), t));
+            }
             if centred && m / t < self.settings.gap_tolerance * scale {
                 converged = true;
                 break;
@@ -475,6 +504,7 @@ impl BarrierSolver {
             iterations,
             t,
             multipliers,
+            central,
         }
     }
 

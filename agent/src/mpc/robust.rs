@@ -228,7 +228,13 @@ pub fn solve_multi_start(
             if !solver.strictly_feasible(&inst, &sol.controls) {
                 break;
             }
-            let next = solver.phase_two(&inst, sol.controls.clone(), used, budget, Phase::Exact, None);
+            // On from the last solve's central point (strictly inside the new planes too, when it
+            // is at all), not from its end on the limits.
+            let (from, t0) = match &sol.central {
+                Some((u, t)) if solver.strictly_feasible(&inst, u) => (u.clone(), Some(*t)),
+                _ => (sol.controls.clone(), None),
+            };
+            let next = solver.phase_two_from(&inst, from, t0, used, budget, Phase::Exact, None);
             used = next.iterations;
             if planes.keeps_off_the_rest(prob, &next.positions, walls::NEAR_M / 2.0) {
                 round = Some(next);

@@ -29,6 +29,14 @@ pub struct MpcSolution {
     /// k = 1..N, in the order of [`MpcProblem::stage_constraints`](super::MpcProblem::stage_constraints)), speed
     /// k = 1..N, acceleration j = 0..N-1.
     pub multipliers: Vec<f64>,
+    /// A point of the central path on the way (controls, m/s^2, and its t,
+    /// 1 / cost units): the first centred one whose duality gap m/t was below
+    /// a tenth of the cost. A nearby instance (the map's half-planes taken
+    /// again at the plan) is solved on from it: from the end point, 1e-8
+    /// inside the acceleration or speed limit, the barrier's Newton steps
+    /// crept off the limit a few per cent a step, and a round of the map took
+    /// 200 of them.
+    pub central: Option<(Vec<Vec2>, f64)>,
 }
 
 #[cfg(test)]
