@@ -141,16 +141,21 @@ fn one_process_per_robot_while_running_and_none_after() {
     let pid = l.pid();
     let t = Instant::now();
     let mut seen = Vec::new();
+    let count = |seen: &[(u32, String)]| {
+        let worlds = seen.iter().filter(|(_, c)| c.contains(" world ")).count();
+        let agents = seen.iter().filter(|(_, c)| c.contains(" agent ")).count();
+        (worlds, agents)
+    };
+    // A child forked but not yet exec'd still shows the launcher's own command line (`swarm
+    // run ...`): wait for the four to be what they become.
     while t.elapsed() < Duration::from_secs(30) {
         seen = children(pid);
-        if seen.len() == 4 {
+        if seen.len() == 4 && count(&seen) == (1, 3) {
             break;
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    let worlds = seen.iter().filter(|(_, c)| c.contains(" world ")).count();
-    let agents = seen.iter().filter(|(_, c)| c.contains(" agent ")).count();
-    assert_eq!((worlds, agents), (1, 3), "{seen:?}");
+    assert_eq!(count(&seen), (1, 3), "{seen:?}");
     let (code, err) = l.finish(Duration::from_secs(300));
     assert_eq!(code, Some(0), "{err}");
     for (p, _) in &seen {
