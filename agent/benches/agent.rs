@@ -53,12 +53,11 @@ fn ring_sensors(n: usize) -> Vec<[f64; 2]> {
         .collect()
 }
 
-/// Predict plus fusing 32 readings (a 32-robot swarm's step) and resampling,
+/// Predict plus fusing `n` readings (an n-robot swarm's step) and resampling,
 /// M = 2000, from the state five such steps leave (each sample starts from a
 /// copy of it, so every sample measures the same step).
-#[divan::bench]
-fn filter_predict_fuse_32(b: Bencher) {
-    let sensors = ring_sensors(32);
+fn predict_fuse(b: Bencher, n: usize) {
+    let sensors = ring_sensors(n);
     let step = |f: &mut ParticleFilter| {
         f.predict(0.1);
         let readings: Vec<Reading> =
@@ -75,6 +74,18 @@ fn filter_predict_fuse_32(b: Bencher) {
         step(&mut f);
         divan::black_box(f.estimate())
     });
+}
+
+/// [`predict_fuse`] with 32 readings (`configs/swarm32.toml`).
+#[divan::bench]
+fn filter_predict_fuse_32(b: Bencher) {
+    predict_fuse(b, 32);
+}
+
+/// [`predict_fuse`] with 128 readings (`configs/swarm128.toml`).
+#[divan::bench]
+fn filter_predict_fuse_128(b: Bencher) {
+    predict_fuse(b, 128);
 }
 
 /// One reading fused at M = 10000 into a freshly predicted prior (no resampling).

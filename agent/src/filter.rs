@@ -4,7 +4,7 @@ use nalgebra::Matrix4;
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use swarm_common::math::exp_nonpositive;
+use swarm_common::math::{exp_nonpositive, largest};
 use swarm_common::messages::Measurement;
 use swarm_common::motion::ObstacleModel;
 use swarm_common::sensor::SensorModel;
@@ -34,7 +34,7 @@ const TEMPERING_BISECTIONS: usize = 16;
 fn weigh(lnw: &[f64], lls: &[f64], lambda: f64, out: &mut Vec<f64>) -> Option<f64> {
     out.clear();
     out.extend(lnw.iter().zip(lls).map(|(w, l)| w + lambda * l));
-    let max = out.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let max = largest(f64::NEG_INFINITY, out);
     if !max.is_finite() {
         return None;
     }
@@ -151,9 +151,11 @@ pub struct ParticleFilter {
     rng: ChaCha8Rng,
     initialized: bool,
     /// Positions of each particle's ancestry at the last `len` steps:
-    /// `history[((head - lag) mod len) * M + i]`, carried through resampling:
-    /// one lag's positions are contiguous, as a late reading reads them.
-    history: Vec<[f64; 2]>,
+    /// `history_x[((head - lag) mod len) * M + i]` and the same of `history_y`,
+    /// carried through resampling: one lag's coordinates are contiguous, as a
+    /// reading reads them ([`ReadingTerms::log_likelihoods`]).
+    history_x: Vec<f64>,
+    history_y: Vec<f64>,
     head: usize,
     reseeds: usize,
     /// The step length of the last prediction, s (0 before the first: no past).
@@ -179,7 +181,8 @@ impl ParticleFilter {
             weights: vec![1.0 / m as f64; m],
             rng,
             initialized: false,
-            history: vec![[0.0; 2]; m * len],
+            history_x: vec![0.0; m * len],
+            history_y: vec![0.0; m * len],
             head: 0,
             reseeds: 0,
             last_dt: 0.0,
@@ -197,17 +200,29 @@ impl ParticleFilter {
     /// Records every particle's current position as the newest history entry.
     fn record_history(&mut self) {
         let m = self.particles.len();
-        for (h, p) in self.history[self.head * m..(self.head + 1) * m].iter_mut().zip(&self.particles) {
-            *h = [p[0], p[1]];
+        let at = self.head * m..(self.head + 1) * m;
+        for ((x, y), p) in self.history_x[at.clone()].iter_mut().zip(&mut self.history_y[at]).zip(&self.particles) {
+            (*x, *y) = (p[0], p[1]);
         }
+    }
+
+    /// The particles' positions `slot` of the history holds (x and y, m).
+    fn history_slot(&self, slot: usize) -> (&[f64], &[f64]) {
+        let m = self.particles.len();
+        (&self.history_x[slot * m..(slot + 1) * m], &self.history_y[slot * m..(slot + 1) * m])
+    }
+
+    /// The history slot of `lag` steps ago.
+    fn slot_of(&self, lag: usize) -> usize {
+        let len = self.history_len();
+        (self.head + len - lag) % len
     }
 
     /// Position of particle `i` `lag` steps ago (lag <= history_steps).
     #[cfg(test)]
     fn position_at(&self, i: usize, lag: usize) -> Vec2 {
-        let len = self.history_len();
-        let h = self.history[(self.head + len - lag) % len * self.particles.len() + i];
-        Vec2::new(h[0], h[1])
+        let k = self.slot_of(lag) * self.particles.len() + i;
+        Vec2::new(self.history_x[k], self.history_y[k])
     }
 
     /// Whether a prior has been drawn yet.
@@ -325,7 +340,6 @@ impl ParticleFilter {
             assert!(r.lag <= self.history_steps, "lag {} beyond the kept history", r.lag);
         }
         let m = self.particles.len();
-        let len = self.history_len();
         // One pass per reading: its log-density at each particle, whose weighted sum is l_j and
         // whose scaled values make the mixture's, with l_j fixed for any later tempering stage.
         let mut fixed = Vec::with_capacity(mixtures.len());
@@ -338,15 +352,11 @@ impl ParticleFilter {
             let mut terms = Vec::with_capacity(x.terms.len());
             let mut weights = Vec::with_capacity(x.terms.len());
             for (r, log_beta) in &x.terms {
-                let (sensor, value) = (r.z.sensor(), r.z.value);
-                let slot = (self.head + len - r.lag) % len;
+                let (xs, ys) = self.history_slot(self.slot_of(r.lag));
                 column.clear();
-                column.extend(
-                    self.history[slot * m..(slot + 1) * m]
-                        .iter()
-                        .map(|h| r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value)),
-                );
-                let top = column.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                column.resize(m, 0.0);
+                r.model.reading_terms(r.z.sensor(), r.z.value).log_likelihoods(xs, ys, &mut column);
+                let top = largest(f64::NEG_INFINITY, &column);
                 column.iter_mut().for_each(|v| *v = exp_nonpositive(*v - top));
                 let sum: f64 = column.iter().zip(&self.weights).map(|(e, w)| e * w).sum();
                 // Only particles of no weight near the reading: it says nothing of this track's.
@@ -365,9 +375,9 @@ impl ParticleFilter {
                     *v += k * e;
                 }
             }
-            let largest = value_of.iter().copied().fold(0.0, f64::max);
+            let peak = largest(0.0, &value_of);
             for (p, v) in product.iter_mut().zip(&value_of) {
-                *p *= v / largest;
+                *p *= v / peak;
             }
             fixed.push(Mixture { log_miss: x.log_miss, terms });
         }
@@ -379,17 +389,14 @@ impl ParticleFilter {
     /// The weighted mean and covariance of the particles' positions `lag`
     /// steps ago (m, m^2).
     pub fn position_moments_at(&self, lag: usize) -> (Vec2, Mat2) {
-        let m = self.particles.len();
-        let len = self.history_len();
-        let slot = (self.head + len - lag.min(self.history_steps)) % len;
-        let history = &self.history[slot * m..(slot + 1) * m];
+        let (xs, ys) = self.history_slot(self.slot_of(lag.min(self.history_steps)));
         let mut mean = Vec2::zeros();
-        for (h, &w) in history.iter().zip(&self.weights) {
-            mean += Vec2::new(h[0], h[1]) * w;
+        for ((&x, &y), &w) in xs.iter().zip(ys).zip(&self.weights) {
+            mean += Vec2::new(x, y) * w;
         }
         let mut cov = Mat2::zeros();
-        for (h, &w) in history.iter().zip(&self.weights) {
-            let d = Vec2::new(h[0], h[1]) - mean;
+        for ((&x, &y), &w) in xs.iter().zip(ys).zip(&self.weights) {
+            let d = Vec2::new(x, y) - mean;
             cov += d * d.transpose() * w;
         }
         (mean, cov)
@@ -467,25 +474,24 @@ impl ParticleFilter {
     /// within `reseed_gate` sigma of.
     fn log_likelihoods(&mut self, readings: &[Reading], gate: bool) -> Option<usize> {
         let m = self.particles.len();
-        let len = self.history_len();
         let bound = -0.5 * self.settings.reseed_gate * self.settings.reseed_gate;
         let gate = gate && self.settings.reseed_gate > 0.0;
-        self.lls.clear();
-        self.lls.resize(m, 0.0);
+        let mut lls = std::mem::take(&mut self.lls);
+        lls.clear();
+        lls.resize(m, 0.0);
+        let mut column = vec![0.0; m];
         let mut lost = None;
         for (j, r) in readings.iter().enumerate() {
-            let (sensor, value) = (r.z.sensor(), r.z.value);
-            let slot = (self.head + len - r.lag) % len;
-            let mut best = f64::NEG_INFINITY;
-            for (acc, h) in self.lls.iter_mut().zip(&self.history[slot * m..(slot + 1) * m]) {
-                let l = r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value);
-                *acc += l;
-                best = best.max(l);
-            }
-            if gate && lost.is_none() && r.lag == 0 && best.is_finite() && best < bound {
-                lost = Some(j);
+            let (xs, ys) = self.history_slot(self.slot_of(r.lag));
+            r.model.reading_terms(r.z.sensor(), r.z.value).add_log_likelihoods(xs, ys, &mut lls, &mut column);
+            if gate && lost.is_none() && r.lag == 0 {
+                let best = largest(f64::NEG_INFINITY, &column);
+                if best.is_finite() && best < bound {
+                    lost = Some(j);
+                }
             }
         }
+        self.lls = lls;
         lost
     }
 
@@ -499,9 +505,9 @@ impl ParticleFilter {
     /// keeps a weight of about nothing, as it would have).
     fn mixture_log_likelihoods(&mut self, mixtures: &[Mixture]) {
         let m = self.particles.len();
-        let len = self.history_len();
         let mut product = vec![1.0; m];
         let mut column: Vec<f64> = Vec::with_capacity(m);
+        let mut scratch = vec![0.0; m];
         let mut value_of = vec![0.0; m];
         for mixture in mixtures.iter().filter(|x| !x.terms.is_empty()) {
             // ln of each term per particle, then the terms' sum with the miss weight, in plain
@@ -511,14 +517,11 @@ impl ParticleFilter {
             for (r, log_c) in &mixture.terms {
                 let (sensor, value) = (r.z.sensor(), r.z.value);
                 let offset = log_c + r.model.log_normaliser();
-                let slot = (self.head + len - r.lag) % len;
+                let (xs, ys) = self.history_slot(self.slot_of(r.lag));
                 column.clear();
-                column.extend(
-                    self.history[slot * m..(slot + 1) * m]
-                        .iter()
-                        .map(|h| offset + r.model.log_likelihood(sensor, Vec2::new(h[0], h[1]), value)),
-                );
-                top = column.iter().copied().fold(top, f64::max);
+                column.resize(m, offset);
+                r.model.reading_terms(sensor, value).add_log_likelihoods(xs, ys, &mut column, &mut scratch);
+                top = largest(top, &column);
                 logs.push(column.clone());
             }
             let miss = exp_nonpositive(mixture.log_miss - top);
@@ -528,9 +531,9 @@ impl ParticleFilter {
                     *v += exp_nonpositive(l - top);
                 }
             }
-            let largest = value_of.iter().copied().fold(0.0, f64::max);
+            let peak = largest(0.0, &value_of);
             for (p, v) in product.iter_mut().zip(&value_of) {
-                *p *= v / largest;
+                *p *= v / peak;
             }
         }
         self.lls.clear();
@@ -584,7 +587,8 @@ impl ParticleFilter {
             self.weights[i] = 1.0 / m as f64;
             for lag in 0..len {
                 let back = lag as f64 * dt;
-                self.history[(self.head + len - lag) % len * m + i] = [p[0] - p[2] * back, p[1] - p[3] * back];
+                let k = (self.head + len - lag) % len * m + i;
+                (self.history_x[k], self.history_y[k]) = (p[0] - p[2] * back, p[1] - p[3] * back);
             }
         }
         let sum: f64 = self.weights.iter().sum();
@@ -631,11 +635,13 @@ impl ParticleFilter {
         };
         let idx = systematic_indices(&self.weights, m, self.rng.random::<f64>());
         self.particles = idx.iter().map(|&i| self.particles[i]).collect();
-        let mut history = Vec::with_capacity(m * self.history_len());
-        for slot in self.history.chunks_exact(before_m) {
-            history.extend(idx.iter().map(|&i| slot[i]));
+        for history in [&mut self.history_x, &mut self.history_y] {
+            let mut kept = Vec::with_capacity(m * (self.history_steps + 1));
+            for slot in history.chunks_exact(before_m) {
+                kept.extend(idx.iter().map(|&i| slot[i]));
+            }
+            *history = kept;
         }
-        self.history = history;
         self.weights.clear();
         self.weights.resize(m, 1.0 / m as f64);
         self.settings.particles = m;
@@ -666,9 +672,9 @@ impl ParticleFilter {
                 let (dp, dv) = ([p[0] - before[0], p[1] - before[1]], [p[2] - before[2], p[3] - before[3]]);
                 for lag in 1..len {
                     let back = lag as f64 * dt;
-                    let h = &mut self.history[(self.head + len - lag) % len * m + k];
-                    h[0] += dp[0] - back * dv[0];
-                    h[1] += dp[1] - back * dv[1];
+                    let at = (self.head + len - lag) % len * m + k;
+                    self.history_x[at] += dp[0] - back * dv[0];
+                    self.history_y[at] += dp[1] - back * dv[1];
                 }
             }
             self.record_history();

@@ -52,6 +52,23 @@ pub fn exp_nonpositive(x: f64) -> f64 {
     p * f64::from_bits(t.to_bits().wrapping_add(1023) << 52)
 }
 
+/// The largest of `start` and the finite or infinite values of `v` (NaNs are
+/// skipped, as `f64::max` skips them), with four running maxima so the loop
+/// vectorises. It equals `v.iter().fold(start, f64::max)` except that between
+/// a 0 and a -0 it may return either.
+pub fn largest(start: f64, v: &[f64]) -> f64 {
+    let max = |a: f64, b: f64| if b > a { b } else { a };
+    let mut lanes = [start; 4];
+    let mut chunks = v.chunks_exact(4);
+    for c in &mut chunks {
+        for k in 0..4 {
+            lanes[k] = max(lanes[k], c[k]);
+        }
+    }
+    let tail = chunks.remainder().iter().fold(start, |m, &x| max(m, x));
+    lanes.into_iter().fold(tail, max)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -72,5 +89,17 @@ mod tests {
 
         assert!(exp_nonpositive(-1e9) > 0.0 && exp_nonpositive(-1e9) < 1e-307);
         assert!(exp_nonpositive(f64::NEG_INFINITY) < 1e-307);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn largest_is_the_fold_of_f64_max(
+            v in proptest::collection::vec(proptest::prop_oneof![-1e6..1e6f64, proptest::strategy::Just(f64::NAN),
+                proptest::strategy::Just(f64::NEG_INFINITY)], 0..19),
+            start in proptest::prop_oneof![-1e6..1e6f64, proptest::strategy::Just(f64::NEG_INFINITY)],
+        ) {
+            let want = v.iter().copied().fold(start, f64::max);
+            proptest::prop_assert_eq!(largest(start, &v), want);
+        }
     }
 }

@@ -200,6 +200,19 @@ impl SensorModel {
         }
     }
 
+    /// The terms of [`SensorModel::log_likelihood`] for reading `z` from
+    /// `sensor` that do not depend on the target, to evaluate it at many targets.
+    pub fn reading_terms(&self, sensor: Vec2, z: [f64; 2]) -> ReadingTerms {
+        ReadingTerms {
+            kind: self.kind,
+            sensor: [sensor.x, sensor.y],
+            z,
+            across_var: self.sigma_b * self.sigma_b,
+            range_var: self.sigma_d * self.sigma_d,
+            excess: self.along_excess(),
+        }
+    }
+
     /// The constant [`SensorModel::log_likelihood`] leaves out: the log of the
     /// noise density's normaliser, so that their sum is the log of a density
     /// over the reading (1/m^2 for position, 1/m for range).
@@ -323,6 +336,89 @@ impl SensorModel {
     }
 }
 
+/// One reading's terms of [`SensorModel::log_likelihood`] that do not depend
+/// on the target ([`SensorModel::reading_terms`]).
+#[derive(Debug, Clone, Copy)]
+pub struct ReadingTerms {
+    kind: SensorKind,
+    sensor: [f64; 2],
+    z: [f64; 2],
+    /// sigma_b^2, m^2 (divided by, as `log_likelihood` does, for the same bits).
+    across_var: f64,
+    /// sigma_d^2, m^2.
+    range_var: f64,
+    /// [`SensorModel::along_excess`], 1/m^2.
+    excess: f64,
+}
+
+impl ReadingTerms {
+    /// [`SensorModel::log_likelihood`] of a position reading at `(x, y)`, the same bits,
+    /// with the near-sensor case as a select rather than a branch.
+    #[inline(always)]
+    fn position_at(&self, x: f64, y: f64) -> f64 {
+        let (dx, dy) = (x - self.sensor[0], y - self.sensor[1]);
+        let d2 = dx * dx + dy * dy;
+        let (rx, ry) = (self.z[0] - x, self.z[1] - y);
+        let dr = dx * rx + dy * ry;
+        let near = d2 < MIN_RANGE * MIN_RANGE;
+        // x / 1 is x exactly, so both cases divide.
+        let along2 = if near { rx * rx } else { dr * dr } / if near { 1.0 } else { d2 };
+        -0.5 * ((rx * rx + ry * ry) / self.across_var + along2 * self.excess)
+    }
+
+    /// [`SensorModel::log_likelihood`] of a range reading at `(x, y)`, the same bits.
+    #[inline(always)]
+    fn range_at(&self, x: f64, y: f64) -> f64 {
+        let (dx, dy) = (x - self.sensor[0], y - self.sensor[1]);
+        let r = self.z[0] - (dx * dx + dy * dy).sqrt();
+        -0.5 * r * r / self.range_var
+    }
+
+    /// `out[i]` = [`SensorModel::log_likelihood`] of the reading at `(xs[i], ys[i])`, the
+    /// same bits, for every `i` of `out` (`xs` and `ys` at least as long). The targets'
+    /// coordinates in two arrays and a loop without branches let the compiler run it in
+    /// vector lanes: the filter evaluates M targets per reading.
+    pub fn log_likelihoods(&self, xs: &[f64], ys: &[f64], out: &mut [f64]) {
+        let n = out.len();
+        let (xs, ys) = (&xs[..n], &ys[..n]);
+        match self.kind {
+            SensorKind::Position => {
+                for ((o, &x), &y) in out.iter_mut().zip(xs).zip(ys) {
+                    *o = self.position_at(x, y);
+                }
+            }
+            SensorKind::Range => {
+                for ((o, &x), &y) in out.iter_mut().zip(xs).zip(ys) {
+                    *o = self.range_at(x, y);
+                }
+            }
+        }
+    }
+
+    /// [`ReadingTerms::log_likelihoods`] into `out`, each also added to `acc[i]` (the
+    /// same bits as `acc[i] += log_likelihood(..)`), in one pass.
+    pub fn add_log_likelihoods(&self, xs: &[f64], ys: &[f64], acc: &mut [f64], out: &mut [f64]) {
+        let n = out.len().min(acc.len());
+        let (xs, ys, acc, out) = (&xs[..n], &ys[..n], &mut acc[..n], &mut out[..n]);
+        match self.kind {
+            SensorKind::Position => {
+                for (((o, a), &x), &y) in out.iter_mut().zip(acc.iter_mut()).zip(xs).zip(ys) {
+                    let l = self.position_at(x, y);
+                    *a += l;
+                    *o = l;
+                }
+            }
+            SensorKind::Range => {
+                for (((o, a), &x), &y) in out.iter_mut().zip(acc.iter_mut()).zip(xs).zip(ys) {
+                    let l = self.range_at(x, y);
+                    *a += l;
+                    *o = l;
+                }
+            }
+        }
+    }
+}
+
 /// Line of sight from a sensor to one hypothesis.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Sight {
@@ -353,6 +449,59 @@ mod tests {
     }
 
     proptest::proptest! {
+        #[test]
+        fn reading_terms_give_the_bits_of_log_likelihood_one_reading_after_another(
+            targets in proptest::collection::vec((-60.0..60.0f64, -60.0..60.0f64, 0u8..4), 0..23),
+            start in proptest::collection::vec(-50.0..0.0f64, 23),
+            readings in proptest::collection::vec(
+                (0.1..5.0f64, 0.1..30.0f64, proptest::bool::ANY, -60.0..60.0f64, -60.0..60.0f64, -9.0..9.0f64),
+                0..5,
+            ),
+        ) {
+            let sensor_at = |j: usize| Vec2::new(3.0 - j as f64, -4.0);
+            // Some targets on a sensor itself or within 1e-9 m of it (the line of sight's x-axis case).
+            let targets_of = |j: usize| -> Vec<[f64; 2]> {
+                let sensor = sensor_at(j);
+                targets
+                    .iter()
+                    .map(|&(x, y, k)| match k {
+                        0 => [sensor.x, sensor.y],
+                        1 => [sensor.x + 3e-10, sensor.y - 2e-10],
+                        _ => [x + j as f64, y],
+                    })
+                    .collect()
+            };
+            let models: Vec<SensorModel> = readings
+                .iter()
+                .map(|&(sigma_d, sigma_b, range, ..)| {
+                    let kind = if range { SensorKind::Range } else { SensorKind::Position };
+                    SensorModel { kind, sigma_d, sigma_b }
+                })
+                .collect();
+            let zs: Vec<[f64; 2]> = readings.iter().map(|r| [r.3, r.4 + r.5]).collect();
+            let sets: Vec<Vec<[f64; 2]>> = (0..readings.len()).map(targets_of).collect();
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let terms: Vec<ReadingTerms> =
+                models.iter().zip(&zs).enumerate().map(|(j, (m, z))| m.reading_terms(sensor_at(j), *z)).collect();
+            let mut acc = start[..targets.len()].to_vec();
+            for (r, set) in terms.iter().zip(&sets) {
+                let xs: Vec<f64> = set.iter().map(|t| t[0]).collect();
+                let ys: Vec<f64> = set.iter().map(|t| t[1]).collect();
+                let mut out = vec![0.0; set.len()];
+                r.add_log_likelihoods(&xs, &ys, &mut acc, &mut out);
+                let mut alone = vec![0.0; set.len()];
+                r.log_likelihoods(&xs, &ys, &mut alone);
+                proptest::prop_assert_eq!(bits(&alone), bits(&out));
+            }
+            let mut want = start[..targets.len()].to_vec();
+            for (j, (m, z)) in models.iter().zip(&zs).enumerate() {
+                for (w, t) in want.iter_mut().zip(&sets[j]) {
+                    *w += m.log_likelihood(sensor_at(j), Vec2::new(t[0], t[1]), *z);
+                }
+            }
+            proptest::prop_assert_eq!(bits(&acc), bits(&want));
+        }
+
         #[test]
         fn source_of_inverts_sample(
             x in -200.0..200.0f64, y in -200.0..200.0f64, a in -4.0..4.0f64, b in -4.0..4.0f64,
