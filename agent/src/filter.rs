@@ -7,7 +7,7 @@ use rand_distr::StandardNormal;
 use swarm_common::math::{exp_nonpositive, largest};
 use swarm_common::messages::Measurement;
 use swarm_common::motion::ObstacleModel;
-use swarm_common::sensor::SensorModel;
+use swarm_common::sensor::{Cloud, SensorModel};
 use swarm_common::{Mat2, Vec2};
 
 /// Obstacle state hypothesis `[px, py, vx, vy]`.
@@ -212,6 +212,12 @@ impl ParticleFilter {
         (&self.history_x[slot * m..(slot + 1) * m], &self.history_y[slot * m..(slot + 1) * m])
     }
 
+    /// [`Self::history_slot`] as the targets of a reading's likelihood.
+    fn cloud(&self, slot: usize) -> Cloud<'_> {
+        let (xs, ys) = self.history_slot(slot);
+        Cloud::new(xs, ys)
+    }
+
     /// The history slot of `lag` steps ago.
     fn slot_of(&self, lag: usize) -> usize {
         let len = self.history_len();
@@ -347,15 +353,16 @@ impl ParticleFilter {
         let mut value_of = vec![0.0; m];
         let mut column: Vec<f64> = Vec::with_capacity(m);
         let mut scaled: Vec<Vec<f64>> = Vec::new();
+        let mut clouds = std::collections::BTreeMap::new();
         for x in &mixtures {
             scaled.clear();
             let mut terms = Vec::with_capacity(x.terms.len());
             let mut weights = Vec::with_capacity(x.terms.len());
             for (r, log_beta) in &x.terms {
-                let (xs, ys) = self.history_slot(self.slot_of(r.lag));
                 column.clear();
                 column.resize(m, 0.0);
-                r.model.reading_terms(r.z.sensor(), r.z.value).log_likelihoods(xs, ys, &mut column);
+                let cloud = clouds.entry(r.lag).or_insert_with(|| self.cloud(self.slot_of(r.lag)));
+                r.model.reading_terms(r.z.sensor(), r.z.value).log_likelihoods(cloud, &mut column);
                 let top = largest(f64::NEG_INFINITY, &column);
                 column.iter_mut().for_each(|v| *v = exp_nonpositive(*v - top));
                 let sum: f64 = column.iter().zip(&self.weights).map(|(e, w)| e * w).sum();
@@ -481,9 +488,10 @@ impl ParticleFilter {
         lls.resize(m, 0.0);
         let mut column = vec![0.0; m];
         let mut lost = None;
+        let mut clouds = std::collections::BTreeMap::new();
         for (j, r) in readings.iter().enumerate() {
-            let (xs, ys) = self.history_slot(self.slot_of(r.lag));
-            r.model.reading_terms(r.z.sensor(), r.z.value).add_log_likelihoods(xs, ys, &mut lls, &mut column);
+            let cloud = clouds.entry(r.lag).or_insert_with(|| self.cloud(self.slot_of(r.lag)));
+            r.model.reading_terms(r.z.sensor(), r.z.value).add_log_likelihoods(cloud, &mut lls, &mut column);
             if gate && lost.is_none() && r.lag == 0 {
                 let best = largest(f64::NEG_INFINITY, &column);
                 if best.is_finite() && best < bound {
@@ -509,6 +517,7 @@ impl ParticleFilter {
         let mut column: Vec<f64> = Vec::with_capacity(m);
         let mut scratch = vec![0.0; m];
         let mut value_of = vec![0.0; m];
+        let mut clouds = std::collections::BTreeMap::new();
         for mixture in mixtures.iter().filter(|x| !x.terms.is_empty()) {
             // ln of each term per particle, then the terms' sum with the miss weight, in plain
             // numbers relative to the mixture's largest log term.
@@ -517,10 +526,10 @@ impl ParticleFilter {
             for (r, log_c) in &mixture.terms {
                 let (sensor, value) = (r.z.sensor(), r.z.value);
                 let offset = log_c + r.model.log_normaliser();
-                let (xs, ys) = self.history_slot(self.slot_of(r.lag));
                 column.clear();
                 column.resize(m, offset);
-                r.model.reading_terms(sensor, value).add_log_likelihoods(xs, ys, &mut column, &mut scratch);
+                let cloud = clouds.entry(r.lag).or_insert_with(|| self.cloud(self.slot_of(r.lag)));
+                r.model.reading_terms(sensor, value).add_log_likelihoods(cloud, &mut column, &mut scratch);
                 top = largest(top, &column);
                 logs.push(column.clone());
             }

@@ -351,18 +351,79 @@ pub struct ReadingTerms {
     excess: f64,
 }
 
+/// Targets' positions as two coordinate arrays (x and y, m), with their
+/// bounding box: [`ReadingTerms::log_likelihoods`]' input.
+#[derive(Debug, Clone, Copy)]
+pub struct Cloud<'a> {
+    xs: &'a [f64],
+    ys: &'a [f64],
+    /// The least and the largest x and y, m.
+    lo: [f64; 2],
+    hi: [f64; 2],
+}
+
+impl<'a> Cloud<'a> {
+    /// The targets `(xs[i], ys[i])` (the shorter array sets how many).
+    pub fn new(xs: &'a [f64], ys: &'a [f64]) -> Self {
+        let n = xs.len().min(ys.len());
+        let (xs, ys) = (&xs[..n], &ys[..n]);
+        // Four running extremes each, so the loop vectorises.
+        let extremes = |v: &[f64]| {
+            let (mut lo, mut hi) = ([f64::INFINITY; 4], [f64::NEG_INFINITY; 4]);
+            let mut chunks = v.chunks_exact(4);
+            for c in &mut chunks {
+                for k in 0..4 {
+                    lo[k] = if c[k] < lo[k] { c[k] } else { lo[k] };
+                    hi[k] = if c[k] > hi[k] { c[k] } else { hi[k] };
+                }
+            }
+            for &x in chunks.remainder() {
+                lo[0] = lo[0].min(x);
+                hi[0] = hi[0].max(x);
+            }
+            (lo.into_iter().fold(f64::INFINITY, f64::min), hi.into_iter().fold(f64::NEG_INFINITY, f64::max))
+        };
+        let ((x0, x1), (y0, y1)) = (extremes(xs), extremes(ys));
+        Cloud { xs, ys, lo: [x0, y0], hi: [x1, y1] }
+    }
+
+    /// How many targets.
+    pub fn len(&self) -> usize {
+        self.xs.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.xs.is_empty()
+    }
+
+    /// Whether every target is certainly farther than [`MIN_RANGE`] from
+    /// `sensor` (the box is, with a factor 2 to spare for rounding). False
+    /// when a coordinate is not finite.
+    fn clear_of(&self, sensor: [f64; 2]) -> bool {
+        let gap = |k: usize| (self.lo[k] - sensor[k]).max(sensor[k] - self.hi[k]).max(0.0);
+        let d2 = gap(0) * gap(0) + gap(1) * gap(1);
+        d2 >= 4.0 * MIN_RANGE * MIN_RANGE
+    }
+}
+
 impl ReadingTerms {
-    /// [`SensorModel::log_likelihood`] of a position reading at `(x, y)`, the same bits,
-    /// with the near-sensor case as a select rather than a branch.
+    /// [`SensorModel::log_likelihood`] of a position reading at `(x, y)`, the same bits.
+    /// With `NEAR`, the near-sensor case is a select rather than a branch; without, the
+    /// target must be farther than [`MIN_RANGE`] from the sensor.
     #[inline(always)]
-    fn position_at(&self, x: f64, y: f64) -> f64 {
+    fn position_at<const NEAR: bool>(&self, x: f64, y: f64) -> f64 {
         let (dx, dy) = (x - self.sensor[0], y - self.sensor[1]);
         let d2 = dx * dx + dy * dy;
         let (rx, ry) = (self.z[0] - x, self.z[1] - y);
         let dr = dx * rx + dy * ry;
-        let near = d2 < MIN_RANGE * MIN_RANGE;
-        // x / 1 is x exactly, so both cases divide.
-        let along2 = if near { rx * rx } else { dr * dr } / if near { 1.0 } else { d2 };
+        let along2 = if NEAR {
+            let near = d2 < MIN_RANGE * MIN_RANGE;
+            // x / 1 is x exactly, so both cases divide.
+            (if near { rx * rx } else { dr * dr }) / if near { 1.0 } else { d2 }
+        } else {
+            dr * dr / d2
+        };
         -0.5 * ((rx * rx + ry * ry) / self.across_var + along2 * self.excess)
     }
 
@@ -374,48 +435,49 @@ impl ReadingTerms {
         -0.5 * r * r / self.range_var
     }
 
-    /// `out[i]` = [`SensorModel::log_likelihood`] of the reading at `(xs[i], ys[i])`, the
-    /// same bits, for every `i` of `out` (`xs` and `ys` at least as long). The targets'
-    /// coordinates in two arrays and a loop without branches let the compiler run it in
-    /// vector lanes: the filter evaluates M targets per reading.
-    pub fn log_likelihoods(&self, xs: &[f64], ys: &[f64], out: &mut [f64]) {
+    /// The loop of [`ReadingTerms::add_log_likelihoods`], with `acc` when `ADD`.
+    #[inline(always)]
+    fn each<const ADD: bool>(&self, cloud: &Cloud, acc: &mut [f64], out: &mut [f64]) {
         let n = out.len();
-        let (xs, ys) = (&xs[..n], &ys[..n]);
-        match self.kind {
-            SensorKind::Position => {
-                for ((o, &x), &y) in out.iter_mut().zip(xs).zip(ys) {
-                    *o = self.position_at(x, y);
+        let (xs, ys) = (&cloud.xs[..n], &cloud.ys[..n]);
+        let acc = if ADD { &mut acc[..n] } else { acc };
+        // Branch-free loops over the two arrays, which the compiler runs in vector lanes; the
+        // near-sensor select only when the cloud's box comes within MIN_RANGE of the sensor.
+        macro_rules! over {
+            ($f:expr) => {
+                if ADD {
+                    for (((o, a), &x), &y) in out.iter_mut().zip(acc.iter_mut()).zip(xs).zip(ys) {
+                        let l = $f(x, y);
+                        *a += l;
+                        *o = l;
+                    }
+                } else {
+                    for ((o, &x), &y) in out.iter_mut().zip(xs).zip(ys) {
+                        *o = $f(x, y);
+                    }
                 }
-            }
-            SensorKind::Range => {
-                for ((o, &x), &y) in out.iter_mut().zip(xs).zip(ys) {
-                    *o = self.range_at(x, y);
-                }
-            }
+            };
         }
+        match self.kind {
+            SensorKind::Position if cloud.clear_of(self.sensor) => over!(|x, y| self.position_at::<false>(x, y)),
+            SensorKind::Position => over!(|x, y| self.position_at::<true>(x, y)),
+            SensorKind::Range => over!(|x, y| self.range_at(x, y)),
+        }
+    }
+
+    /// `out[i]` = [`SensorModel::log_likelihood`] of the reading at target i of `cloud`,
+    /// the same bits, for every `i` of `out` (the cloud at least as long). The filter
+    /// evaluates M targets per reading.
+    pub fn log_likelihoods(&self, cloud: &Cloud, out: &mut [f64]) {
+        assert!(cloud.len() >= out.len(), "a target per output");
+        self.each::<false>(cloud, &mut [], out);
     }
 
     /// [`ReadingTerms::log_likelihoods`] into `out`, each also added to `acc[i]` (the
     /// same bits as `acc[i] += log_likelihood(..)`), in one pass.
-    pub fn add_log_likelihoods(&self, xs: &[f64], ys: &[f64], acc: &mut [f64], out: &mut [f64]) {
-        let n = out.len().min(acc.len());
-        let (xs, ys, acc, out) = (&xs[..n], &ys[..n], &mut acc[..n], &mut out[..n]);
-        match self.kind {
-            SensorKind::Position => {
-                for (((o, a), &x), &y) in out.iter_mut().zip(acc.iter_mut()).zip(xs).zip(ys) {
-                    let l = self.position_at(x, y);
-                    *a += l;
-                    *o = l;
-                }
-            }
-            SensorKind::Range => {
-                for (((o, a), &x), &y) in out.iter_mut().zip(acc.iter_mut()).zip(xs).zip(ys) {
-                    let l = self.range_at(x, y);
-                    *a += l;
-                    *o = l;
-                }
-            }
-        }
+    pub fn add_log_likelihoods(&self, cloud: &Cloud, acc: &mut [f64], out: &mut [f64]) {
+        assert!(cloud.len() >= out.len() && acc.len() >= out.len(), "a target and a sum per output");
+        self.each::<true>(cloud, acc, out);
     }
 }
 
@@ -451,7 +513,7 @@ mod tests {
     proptest::proptest! {
         #[test]
         fn reading_terms_give_the_bits_of_log_likelihood_one_reading_after_another(
-            targets in proptest::collection::vec((-60.0..60.0f64, -60.0..60.0f64, 0u8..4), 0..23),
+            targets in proptest::collection::vec((-60.0..60.0f64, -60.0..60.0f64, 0u8..16), 0..23),
             start in proptest::collection::vec(-50.0..0.0f64, 23),
             readings in proptest::collection::vec(
                 (0.1..5.0f64, 0.1..30.0f64, proptest::bool::ANY, -60.0..60.0f64, -60.0..60.0f64, -9.0..9.0f64),
@@ -459,7 +521,8 @@ mod tests {
             ),
         ) {
             let sensor_at = |j: usize| Vec2::new(3.0 - j as f64, -4.0);
-            // Some targets on a sensor itself or within 1e-9 m of it (the line of sight's x-axis case).
+            // Some targets on a sensor itself or within 1e-9 m of it (the line of sight's x-axis case),
+            // or just beyond; clouds without any near one take the loop without the select.
             let targets_of = |j: usize| -> Vec<[f64; 2]> {
                 let sensor = sensor_at(j);
                 targets
@@ -467,6 +530,7 @@ mod tests {
                     .map(|&(x, y, k)| match k {
                         0 => [sensor.x, sensor.y],
                         1 => [sensor.x + 3e-10, sensor.y - 2e-10],
+                        2 => [sensor.x + 2.5e-9, sensor.y],
                         _ => [x + j as f64, y],
                     })
                     .collect()
@@ -488,9 +552,10 @@ mod tests {
                 let xs: Vec<f64> = set.iter().map(|t| t[0]).collect();
                 let ys: Vec<f64> = set.iter().map(|t| t[1]).collect();
                 let mut out = vec![0.0; set.len()];
-                r.add_log_likelihoods(&xs, &ys, &mut acc, &mut out);
+                let cloud = Cloud::new(&xs, &ys);
+                r.add_log_likelihoods(&cloud, &mut acc, &mut out);
                 let mut alone = vec![0.0; set.len()];
-                r.log_likelihoods(&xs, &ys, &mut alone);
+                r.log_likelihoods(&cloud, &mut alone);
                 proptest::prop_assert_eq!(bits(&alone), bits(&out));
             }
             let mut want = start[..targets.len()].to_vec();
