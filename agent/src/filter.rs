@@ -150,20 +150,21 @@ pub struct ParticleFilter {
     weights: Vec<f64>,
     rng: ChaCha8Rng,
     initialized: bool,
-    /// Positions of each particle's ancestry at the last `len` steps:
-    /// `history_x[((head - lag) mod len) * M + i]` and the same of `history_y`,
-    /// carried through resampling: one lag's coordinates are contiguous, as a
-    /// reading reads them ([`ReadingTerms::log_likelihoods`]).
-    history_x: Vec<f64>,
-    history_y: Vec<f64>,
+    /// Positions of each particle's ancestry at the last `len` steps, carried
+    /// through resampling, slot by slot (slot `(head - lag) mod len`): its M
+    /// x coordinates, then its M y coordinates ([`Self::history_slot`]). A
+    /// lag's coordinates are contiguous arrays, as a reading reads them
+    /// ([`ReadingTerms::log_likelihoods`]), in one allocation.
+    history: Vec<f64>,
     head: usize,
     reseeds: usize,
     /// The step length of the last prediction, s (0 before the first: no past).
     last_dt: f64,
     /// Whether every weight is 1/M (then their logarithm is one number).
     uniform: bool,
-    /// Scratch kept between steps: summed log-likelihoods, log-weights, new weights.
+    /// Scratch kept between steps: summed log-likelihoods, one reading's, log-weights, new weights.
     lls: Vec<f64>,
+    column: Vec<f64>,
     lnw: Vec<f64>,
     next: Vec<f64>,
 }
@@ -181,13 +182,13 @@ impl ParticleFilter {
             weights: vec![1.0 / m as f64; m],
             rng,
             initialized: false,
-            history_x: vec![0.0; m * len],
-            history_y: vec![0.0; m * len],
+            history: vec![0.0; 2 * m * len],
             head: 0,
             reseeds: 0,
             last_dt: 0.0,
             uniform: true,
             lls: Vec::new(),
+            column: Vec::new(),
             lnw: Vec::new(),
             next: Vec::new(),
         }
@@ -200,8 +201,8 @@ impl ParticleFilter {
     /// Records every particle's current position as the newest history entry.
     fn record_history(&mut self) {
         let m = self.particles.len();
-        let at = self.head * m..(self.head + 1) * m;
-        for ((x, y), p) in self.history_x[at.clone()].iter_mut().zip(&mut self.history_y[at]).zip(&self.particles) {
+        let (xs, ys) = self.history[2 * self.head * m..2 * (self.head + 1) * m].split_at_mut(m);
+        for ((x, y), p) in xs.iter_mut().zip(ys).zip(&self.particles) {
             (*x, *y) = (p[0], p[1]);
         }
     }
@@ -209,7 +210,13 @@ impl ParticleFilter {
     /// The particles' positions `slot` of the history holds (x and y, m).
     fn history_slot(&self, slot: usize) -> (&[f64], &[f64]) {
         let m = self.particles.len();
-        (&self.history_x[slot * m..(slot + 1) * m], &self.history_y[slot * m..(slot + 1) * m])
+        self.history[2 * slot * m..2 * (slot + 1) * m].split_at(m)
+    }
+
+    /// Where particle `i`'s x and y are in `slot` of the history.
+    fn history_at(&self, slot: usize, i: usize) -> (usize, usize) {
+        let m = self.particles.len();
+        (2 * slot * m + i, (2 * slot + 1) * m + i)
     }
 
     /// [`Self::history_slot`] as the targets of a reading's likelihood.
@@ -227,8 +234,8 @@ impl ParticleFilter {
     /// Position of particle `i` `lag` steps ago (lag <= history_steps).
     #[cfg(test)]
     fn position_at(&self, i: usize, lag: usize) -> Vec2 {
-        let k = self.slot_of(lag) * self.particles.len() + i;
-        Vec2::new(self.history_x[k], self.history_y[k])
+        let (x, y) = self.history_at(self.slot_of(lag), i);
+        Vec2::new(self.history[x], self.history[y])
     }
 
     /// Whether a prior has been drawn yet.
@@ -486,7 +493,8 @@ impl ParticleFilter {
         let mut lls = std::mem::take(&mut self.lls);
         lls.clear();
         lls.resize(m, 0.0);
-        let mut column = vec![0.0; m];
+        let mut column = std::mem::take(&mut self.column);
+        column.resize(m, 0.0);
         let mut lost = None;
         let mut clouds = std::collections::BTreeMap::new();
         for (j, r) in readings.iter().enumerate() {
@@ -500,6 +508,7 @@ impl ParticleFilter {
             }
         }
         self.lls = lls;
+        self.column = column;
         lost
     }
 
@@ -596,8 +605,8 @@ impl ParticleFilter {
             self.weights[i] = 1.0 / m as f64;
             for lag in 0..len {
                 let back = lag as f64 * dt;
-                let k = (self.head + len - lag) % len * m + i;
-                (self.history_x[k], self.history_y[k]) = (p[0] - p[2] * back, p[1] - p[3] * back);
+                let (x, y) = self.history_at((self.head + len - lag) % len, i);
+                (self.history[x], self.history[y]) = (p[0] - p[2] * back, p[1] - p[3] * back);
             }
         }
         let sum: f64 = self.weights.iter().sum();
@@ -644,13 +653,12 @@ impl ParticleFilter {
         };
         let idx = systematic_indices(&self.weights, m, self.rng.random::<f64>());
         self.particles = idx.iter().map(|&i| self.particles[i]).collect();
-        for history in [&mut self.history_x, &mut self.history_y] {
-            let mut kept = Vec::with_capacity(m * (self.history_steps + 1));
-            for slot in history.chunks_exact(before_m) {
-                kept.extend(idx.iter().map(|&i| slot[i]));
-            }
-            *history = kept;
+        // Each slot's x and then y coordinates, resampled in place of one another.
+        let mut kept = Vec::with_capacity(2 * m * (self.history_steps + 1));
+        for coordinates in self.history.chunks_exact(before_m) {
+            kept.extend(idx.iter().map(|&i| coordinates[i]));
         }
+        self.history = kept;
         self.weights.clear();
         self.weights.resize(m, 1.0 / m as f64);
         self.settings.particles = m;
@@ -681,9 +689,9 @@ impl ParticleFilter {
                 let (dp, dv) = ([p[0] - before[0], p[1] - before[1]], [p[2] - before[2], p[3] - before[3]]);
                 for lag in 1..len {
                     let back = lag as f64 * dt;
-                    let at = (self.head + len - lag) % len * m + k;
-                    self.history_x[at] += dp[0] - back * dv[0];
-                    self.history_y[at] += dp[1] - back * dv[1];
+                    let x = 2 * ((self.head + len - lag) % len) * m + k;
+                    self.history[x] += dp[0] - back * dv[0];
+                    self.history[x + m] += dp[1] - back * dv[1];
                 }
             }
             self.record_history();
