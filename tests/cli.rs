@@ -282,6 +282,25 @@ fn mpc_does_not_call_a_crowd_with_walls_infeasible_when_a_way_exists() {
     assert_keeps_every_margin(&problem, &sol);
 }
 
+/// Instances 296 and 714 of `python3 tools/ipopt_compare.py --crowd --seed 2` and IPOPT's costs on
+/// them: a robot at 30 m/s meeting two and three obstacles among five and six walls. From
+/// constant velocity (and the swerves, the other class and Phase I with the cost in it) no start
+/// kept the obstacles, and the solver called them infeasible; IPOPT turned through a gap between
+/// walls. Heading for the goal at 0.9 v_max, the solver finds IPOPT's plan.
+#[test]
+fn mpc_heads_for_the_goal_when_no_start_at_constant_velocity_keeps_a_crowd() {
+    for (name, ipopt) in
+        [("crowd-from-a-heading-a.json", 162813.48456473596), ("crowd-from-a-heading-b.json", 136328.13522107888)]
+    {
+        let (problem, sol) = solve_data_file(name);
+        assert_ne!(sol["status"], "infeasible", "{name}");
+        assert_eq!(sol["max_violation"].as_f64().unwrap(), 0.0, "{name}");
+        let cost = sol["cost"].as_f64().unwrap();
+        assert!(cost <= ipopt * 1.001, "{name}: cost {cost} against IPOPT's {ipopt}");
+        assert_keeps_every_margin(&problem, &sol);
+    }
+}
+
 #[test]
 fn replay_passes_on_a_fresh_run_and_names_the_field_of_an_edited_one() {
     let d = tmp("replay");

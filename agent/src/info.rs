@@ -540,9 +540,9 @@ impl InformationPlanner {
         }
         for h in 0..8 {
             let th = h as f64 * std::f64::consts::FRAC_PI_4;
-            candidates.push(steer(prob, Vec2::new(th.cos(), th.sin()) * (0.9 * prob.v_max)));
+            candidates.push(prob.steer(Vec2::new(th.cos(), th.sin()) * (0.9 * prob.v_max)));
         }
-        candidates.push(steer(prob, Vec2::zeros()));
+        candidates.push(prob.steer(Vec2::zeros()));
         // The starts are ranked by the MI at every RANK_STRIDE-th horizon step and the last: a
         // start only has to be good enough for the Newton iterations to take over, and ranking
         // at every step was 45 % of a plan's MI evaluations.
@@ -563,18 +563,6 @@ impl InformationPlanner {
         self.warm = Some(crate::mpc::shift(&sol.controls));
         sol
     }
-}
-
-/// Controls that steer the velocity towards `target` within the limits.
-fn steer(prob: &MpcProblem, target: Vec2) -> Vec<Vec2> {
-    let mut v = prob.velocity;
-    (0..prob.horizon())
-        .map(|_| {
-            let u = swarm_common::motion::saturate((target - v) / prob.dt, 0.9 * prob.a_max).0;
-            v += u * prob.dt;
-            u
-        })
-        .collect()
 }
 
 #[cfg(test)]

@@ -92,6 +92,19 @@ impl MpcProblem {
         self.horizon
     }
 
+    /// Controls that steer the velocity towards `target` (m/s) at up to
+    /// 0.9 `a_max`, one per horizon step: a start for a plan that heads somewhere.
+    pub fn steer(&self, target: Vec2) -> Vec<Vec2> {
+        let mut v = self.velocity;
+        (0..self.horizon())
+            .map(|_| {
+                let u = swarm_common::motion::saturate((target - v) / self.dt, 0.9 * self.a_max).0;
+                v += u * self.dt;
+                u
+            })
+            .collect()
+    }
+
     /// Positions and velocities for k = 1..N under controls `u` (index k-1).
     pub fn rollout(&self, u: &[Vec2]) -> (Vec<Vec2>, Vec<Vec2>) {
         rollout_from(self.position, self.velocity, u, self.dt)

@@ -138,9 +138,66 @@ impl Encounter {
     }
 }
 
-/// Solves one instance from several starts and keeps the best: the main
-/// robot's MPC, and the observers' planner with [`BarrierSettings::passing_classes`]
-/// off; `warm` is the previous solution shifted by one step. The barrier method
+/// Solves the robust MPC from several starts and keeps the best local optimum.
+///
+/// First a search from the previous plan `warm` (or from constant velocity),
+/// which tries passing classes, swerves and rounds of half-planes of its own.
+/// The main robot's ([`BarrierSettings::passing_classes`])
+/// among several obstacles or in a map, when it has no previous plan, also
+/// searches from `HEADING_STARTS`: heading
+/// towards where the cost falls (for [`GoalCost`], the goal) at 0.9 `v_max`,
+/// and 45 degrees to either side. The cheapest feasible plan wins (the least
+/// violating when none is); ties keep the earlier. On 1000 held-out random
+/// crowds (`tools/ipopt_compare.py --crowd --seed 2`) a constant-velocity
+/// start left 4 instances that IPOPT solves called infeasible, and each of
+/// them was feasible from most of these headings (`docs/obstacles.md`).
+pub fn solve_multi_start(
+    solver: &BarrierSolver,
+    prob: &MpcProblem,
+    cost: &dyn StageCost,
+    warm: Option<&[Vec2]>,
+) -> MpcSolution {
+    let sol = search(solver, prob, cost, warm);
+    let crowd = !prob.others.is_empty() || !prob.map.is_empty();
+    // With a previous plan its classes stand, as in `search`: run from the headings also when
+    // that search kept no obstacle, they lengthened the corridor's path by 0.6 m (140 seeds).
+    if !solver.settings.passing_classes || !crowd || warm.is_some() {
+        return sol;
+    }
+    let (downhill, _) = cost.gradient(1, prob.position);
+    let norm = downhill.norm();
+    if !(norm > 0.0 && norm.is_finite()) {
+        return sol;
+    }
+    let ahead = -downhill / norm * (0.9 * prob.v_max);
+    let mut best = sol;
+    let mut iterations = best.iterations;
+    for turn in HEADING_STARTS {
+        let (s, c) = turn.to_radians().sin_cos();
+        let heading = Vec2::new(c * ahead.x - s * ahead.y, s * ahead.x + c * ahead.y);
+        let other = search(solver, prob, cost, Some(&prob.steer(heading)));
+        iterations += other.iterations;
+        let better = if other.max_violation == 0.0 {
+            best.max_violation > 0.0 || other.cost < best.cost
+        } else {
+            best.max_violation > 0.0 && other.max_violation < best.max_violation
+        };
+        if better {
+            best = other;
+        }
+    }
+    best.iterations = iterations;
+    best
+}
+
+/// The turns (degrees) from the downhill heading of [`solve_multi_start`]'s
+/// extra starts.
+const HEADING_STARTS: [f64; 3] = [0.0, 45.0, -45.0];
+
+/// [`solve_multi_start`]'s search from one start, which tries several more of
+/// its own and keeps the best: the main robot's MPC, and the observers'
+/// planner with [`BarrierSettings::passing_classes`] off; `warm` is the
+/// previous solution shifted by one step. The barrier method
 /// itself ([`BarrierSolver::solve_from`]) solves one start.
 ///
 /// The start is the warm start trimmed inside the limits. When that
@@ -171,12 +228,7 @@ impl Encounter {
 /// the clearance of a shape left out. When no start kept the obstacles, the
 /// main robot's search ([`BarrierSettings::passing_classes`]) solves once
 /// more with the half-planes taken along the least violating plan.
-pub fn solve_multi_start(
-    solver: &BarrierSolver,
-    prob: &MpcProblem,
-    cost: &dyn StageCost,
-    warm: Option<&[Vec2]>,
-) -> MpcSolution {
+fn search(solver: &BarrierSolver, prob: &MpcProblem, cost: &dyn StageCost, warm: Option<&[Vec2]>) -> MpcSolution {
     if prob.map.is_empty() {
         return solve_classes(solver, prob, cost, warm, &[]);
     }
