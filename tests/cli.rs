@@ -262,12 +262,19 @@ fn mpc_finds_the_cheap_way_through_a_crowd() {
     for (name, ipopt) in
         [("crowd-between-two.json", 181261.02465803252), ("crowd-seven-obstacles.json", 221176.99834545315)]
     {
-        let (problem, sol) = solve_data_file(name);
+        let sol = solve_as_cheaply_as_ipopt(name, ipopt);
         assert_eq!(sol["status"], "optimal", "{name}");
-        let cost = sol["cost"].as_f64().unwrap();
-        assert!(cost <= ipopt * 1.001, "{name}: cost {cost} against IPOPT's {ipopt}");
-        assert_keeps_every_margin(&problem, &sol);
     }
+}
+
+/// `swarm mpc` on `tests/data/NAME`: a plan within 0.1 % of IPOPT's cost `ipopt` that keeps every
+/// obstacle's margin.
+fn solve_as_cheaply_as_ipopt(name: &str, ipopt: f64) -> serde_json::Value {
+    let (problem, sol) = solve_data_file(name);
+    let cost = sol["cost"].as_f64().unwrap();
+    assert!(cost <= ipopt * 1.001, "{name}: cost {cost} against IPOPT's {ipopt}");
+    assert_keeps_every_margin(&problem, &sol);
+    sol
 }
 
 /// Instance 135 of `python3 tools/ipopt_compare.py --crowd` (seed 1), six obstacles and five
@@ -292,12 +299,9 @@ fn mpc_heads_for_the_goal_when_no_start_at_constant_velocity_keeps_a_crowd() {
     for (name, ipopt) in
         [("crowd-from-a-heading-a.json", 162813.48456473596), ("crowd-from-a-heading-b.json", 136328.13522107888)]
     {
-        let (problem, sol) = solve_data_file(name);
+        let sol = solve_as_cheaply_as_ipopt(name, ipopt);
         assert_ne!(sol["status"], "infeasible", "{name}");
         assert_eq!(sol["max_violation"].as_f64().unwrap(), 0.0, "{name}");
-        let cost = sol["cost"].as_f64().unwrap();
-        assert!(cost <= ipopt * 1.001, "{name}: cost {cost} against IPOPT's {ipopt}");
-        assert_keeps_every_margin(&problem, &sol);
     }
 }
 
