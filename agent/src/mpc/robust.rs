@@ -142,15 +142,15 @@ impl Encounter {
 ///
 /// First a search from the previous plan `warm` (or from constant velocity),
 /// which tries passing classes, swerves and rounds of half-planes of its own.
-/// The main robot's ([`BarrierSettings::passing_classes`])
-/// among several obstacles or in a map, when it has no previous plan, also
-/// searches from `HEADING_STARTS`: heading
-/// towards where the cost falls (for [`GoalCost`], the goal) at 0.9 `v_max`,
-/// and 45 degrees to either side. The cheapest feasible plan wins (the least
-/// violating when none is); ties keep the earlier. On 1000 held-out random
-/// crowds (`tools/ipopt_compare.py --crowd --seed 2`) a constant-velocity
-/// start left 4 instances that IPOPT solves called infeasible, and each of
-/// them was feasible from most of these headings (`docs/obstacles.md`).
+/// The main robot ([`BarrierSettings::passing_classes`]) among several
+/// obstacles or in a map, when it has no previous plan, also searches from
+/// `HEADING_STARTS`: heading towards where the cost falls (for [`GoalCost`],
+/// the goal) at 0.9 `v_max`, and 45 degrees to either side. The cheapest
+/// feasible plan wins (the least violating when none is); ties keep the
+/// earlier. On 1000 held-out random crowds (`tools/ipopt_compare.py --crowd
+/// --seed 2`) a constant-velocity start left 4 instances that IPOPT solves
+/// called infeasible, and each of them was feasible from most of these
+/// headings (`docs/obstacles.md`).
 pub fn solve_multi_start(
     solver: &BarrierSolver,
     prob: &MpcProblem,
