@@ -218,7 +218,7 @@ impl StageConstraint for ObstacleCollision<'_> {
 /// step k (1-based) with a plane `(mean, normal, offset)`, the robot lies at
 /// least `offset` (m) from `mean` along the unit `normal`; a step without one
 /// is unconstrained (a constant -1). Scaled by `scale` (m).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub(super) struct HalfPlanes {
     planes: Vec<Option<(Vec2, Vec2, f64)>>,
     scale: f64,

@@ -222,7 +222,8 @@ const HEADING_STARTS: [f64; 3] = [0.0, 45.0, -45.0];
 /// With a map, the walls are half-planes taken at the start's rollout
 /// (`walls`); once solved, up to `walls::ROUNDS - 1` more rounds take them
 /// at the plan and continue Phase II from it, within the same cap; a round
-/// that ends costlier is not taken. Each solve and round first takes only the
+/// that ends costlier is not taken, and one whose half-planes are those the
+/// plan was solved with ends them (it would retrace Phase II's way to it). Each solve and round first takes only the
 /// shapes within `walls::NEAR_M` of the reference, and is done again with
 /// every reachable one when its plan comes within `walls::NEAR_M / 2` beyond
 /// the clearance of a shape left out. When no start kept the obstacles, the
@@ -239,20 +240,25 @@ fn search(solver: &BarrierSolver, prob: &MpcProblem, cost: &dyn StageCost, warm:
     // (a second solve, under a cap of its own).
     let near = walls::planes(prob, &reference, walls::NEAR_M);
     let mut sol = solve_classes(solver, prob, cost, warm, &near.planes);
+    let kept_off = near.keeps_off_the_rest(prob, &sol.positions, walls::NEAR_M / 2.0);
+    // The half-planes `sol` was solved with.
+    let mut solved_with = near.planes;
     let mut again = 0;
-    if !near.keeps_off_the_rest(prob, &sol.positions, walls::NEAR_M / 2.0) {
+    if !kept_off {
         again = sol.iterations;
-        sol = solve_classes(solver, prob, cost, warm, &walls::planes(prob, &reference, f64::INFINITY).planes);
+        solved_with = walls::planes(prob, &reference, f64::INFINITY).planes;
+        sol = solve_classes(solver, prob, cost, warm, &solved_with);
     }
     // A start that runs into a shape holds the plan on the near side of it, by the plane of its
     // face: the ways round either end are tried from starts of their own, and the cheapest
     // feasible plan goes on (each under a cap of its own).
     for start in walls::round_the_ends(prob, &reference) {
-        let planes = walls::planes(prob, &prob.rollout(&start).0, f64::INFINITY);
-        let mut other = solve_classes(solver, prob, cost, Some(&start), &planes.planes);
+        let planes = walls::planes(prob, &prob.rollout(&start).0, f64::INFINITY).planes;
+        let mut other = solve_classes(solver, prob, cost, Some(&start), &planes);
         let better = other.max_violation == 0.0 && (sol.max_violation > 0.0 || other.cost < sol.cost);
         if better {
             std::mem::swap(&mut sol, &mut other);
+            solved_with = planes;
         }
         again += other.iterations;
     }
@@ -260,14 +266,15 @@ fn search(solver: &BarrierSolver, prob: &MpcProblem, cost: &dyn StageCost, warm:
     // least violating plan may leave open a way the start's closed (a start that ran along a
     // wall's face). One more solve from it, under a cap of its own (the main robot's search).
     if sol.max_violation > 0.0 && solver.settings.passing_classes {
-        let planes = walls::planes(prob, &sol.positions, f64::INFINITY);
-        let mut other = solve_classes(solver, prob, cost, Some(&sol.controls), &planes.planes);
+        let planes = walls::planes(prob, &sol.positions, f64::INFINITY).planes;
+        let mut other = solve_classes(solver, prob, cost, Some(&sol.controls), &planes);
         if other.max_violation < sol.max_violation {
             std::mem::swap(&mut sol, &mut other);
+            solved_with = planes;
         }
         again += other.iterations;
     }
-    for _ in 1..walls::ROUNDS {
+    'rounds: for _ in 1..walls::ROUNDS {
         if sol.status == SolveStatus::Infeasible || sol.iterations >= budget {
             break;
         }
@@ -275,6 +282,14 @@ fn search(solver: &BarrierSolver, prob: &MpcProblem, cost: &dyn StageCost, warm:
         let mut used = sol.iterations;
         for within in [walls::NEAR_M, f64::INFINITY] {
             let planes = walls::planes(prob, &sol.positions, within);
+            // The half-planes the plan was solved with, and it keeps off the rest: Phase II
+            // would only retrace its own way from its central point to it. Settled.
+            if sol.status == SolveStatus::Optimal
+                && planes.planes == solved_with
+                && planes.keeps_off_the_rest(prob, &sol.positions, walls::NEAR_M / 2.0)
+            {
+                break 'rounds;
+            }
             let inst = Instance::new(prob, cost).and(&planes.planes);
             // Strictly inside by construction; rounding could put it on a plane.
             if !solver.strictly_feasible(&inst, &sol.controls) {
@@ -289,11 +304,11 @@ fn search(solver: &BarrierSolver, prob: &MpcProblem, cost: &dyn StageCost, warm:
             let next = solver.phase_two_from(&inst, from, t0, used, budget, Phase::Exact, None);
             used = next.iterations;
             if planes.keeps_off_the_rest(prob, &next.positions, walls::NEAR_M / 2.0) {
-                round = Some(next);
+                round = Some((next, planes.planes));
                 break;
             }
         }
-        let Some(mut next) = round else {
+        let Some((mut next, planes)) = round else {
             sol.iterations = used;
             break;
         };
@@ -305,6 +320,7 @@ fn search(solver: &BarrierSolver, prob: &MpcProblem, cost: &dyn StageCost, warm:
         }
         let moved = next.positions.iter().zip(&sol.positions).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max);
         std::mem::swap(&mut sol, &mut next);
+        solved_with = planes;
         if moved < walls::SETTLED_M {
             break;
         }

@@ -312,6 +312,29 @@ mod tests {
     }
 
     #[test]
+    fn walls_no_plan_comes_near_leave_the_solve_as_without_them_iterations_and_all() {
+        // The paper's encounter, and the same with walls 40 m either side of the way that no
+        // plan comes within `NEAR_M` of: no half-plane is taken, and a round of them would only
+        // retrace Phase II's way to the same plan (it did, at twice the Newton iterations).
+        let open = problem(1.0, Vec2::new(110.0, -3.0), Vec2::new(0.0, 2.0), 4.0);
+        let walls = [40.0, -40.0].map(|y| Shape::wall(Vec2::new(0.0, y), Vec2::new(150.0, y), 0.3).unwrap());
+        let walled = MpcProblem { map: Arc::new(Geometry { shapes: walls.to_vec(), clearance: 1.0 }), ..open.clone() };
+        let solver = crate::mpc::BarrierSolver::new(BarrierSettings::default());
+        let goal = GoalCost { goal: Vec2::zeros() };
+        let bits = |sol: &crate::mpc::MpcSolution| {
+            sol.controls.iter().flat_map(|u| [u.x.to_bits(), u.y.to_bits()]).collect::<Vec<_>>()
+        };
+        // Warm: with no previous plan a map also brings the heading starts (`solve_multi_start`).
+        let warm = crate::mpc::shift(&solve_multi_start(&solver, &open, &goal, None).controls);
+        let a = solve_multi_start(&solver, &open, &goal, Some(&warm));
+        let b = solve_multi_start(&solver, &walled, &goal, Some(&warm));
+        assert_eq!(b.status, SolveStatus::Optimal);
+        assert!(planes(&walled, &b.positions, NEAR_M).planes.is_empty(), "the plan comes near a wall");
+        assert_eq!(bits(&a), bits(&b), "the walls moved the plan");
+        assert_eq!(a.iterations, b.iterations, "Newton iterations");
+    }
+
+    #[test]
     fn without_a_map_no_planes_and_with_one_only_reachable_shapes() {
         let far = Shape::wall(Vec2::new(5000.0, 0.0), Vec2::new(5000.0, 10.0), 0.0).unwrap();
         let near = Shape::wall(Vec2::new(30.0, -5.0), Vec2::new(30.0, 5.0), 0.0).unwrap();
