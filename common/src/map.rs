@@ -182,7 +182,15 @@ impl Shape {
         let [lo, hi] = self.bounds;
         let dx = (lo.x - a.x.max(b.x)).max(a.x.min(b.x) - hi.x).max(0.0);
         let dy = (lo.y - a.y.max(b.y)).max(a.y.min(b.y) - hi.y).max(0.0);
-        dx.hypot(dy)
+        // The boxes overlap along one axis more often than not: `hypot` (a libm call) only when
+        // they do not, the same numbers either way (hypot(0, y) = |y|).
+        if dx == 0.0 {
+            dy.abs()
+        } else if dy == 0.0 {
+            dx.abs()
+        } else {
+            dx.hypot(dy)
+        }
     }
 
     /// Whether the segment from `a` to `b` (m) meets the shape.

@@ -41,6 +41,35 @@ pub trait StageConstraint {
     fn shortfall_with_gradient(&self, k: usize, p: Vec2) -> (f64, Vec2) {
         (self.shortfall(k, p), self.shortfall_gradient(k, p))
     }
+    /// [`Self::normalised`] at every step k = 1..=ps.len() (`ps[k-1]`),
+    /// appended to `out`. One call per constraint where the barrier made one
+    /// per step: each implementation's loop is its own, with the per-step
+    /// arithmetic inlined (the same bits).
+    fn normalised_along(&self, ps: &[Vec2], out: &mut Vec<f64>) {
+        out.extend(ps.iter().enumerate().map(|(i, &p)| self.normalised(i + 1, p)));
+    }
+    /// [`Self::shortfall`] along `ps`, as [`Self::normalised_along`].
+    fn shortfall_along(&self, ps: &[Vec2], out: &mut Vec<f64>) {
+        out.extend(ps.iter().enumerate().map(|(i, &p)| self.shortfall(i + 1, p)));
+    }
+    /// [`Self::normalised_with_gradient`] along `ps`: the values appended to
+    /// `values`, the gradients and Hessian parts to `gradients`.
+    fn normalised_with_gradient_along(&self, ps: &[Vec2], values: &mut Vec<f64>, gradients: &mut Vec<(Vec2, Mat2)>) {
+        for (i, &p) in ps.iter().enumerate() {
+            let (v, g, h) = self.normalised_with_gradient(i + 1, p);
+            values.push(v);
+            gradients.push((g, h));
+        }
+    }
+    /// [`Self::shortfall_with_gradient`] along `ps`, with a zero Hessian part
+    /// (Gauss-Newton), as [`Self::normalised_with_gradient_along`].
+    fn shortfall_with_gradient_along(&self, ps: &[Vec2], values: &mut Vec<f64>, gradients: &mut Vec<(Vec2, Mat2)>) {
+        for (i, &p) in ps.iter().enumerate() {
+            let (v, g) = self.shortfall_with_gradient(i + 1, p);
+            values.push(v);
+            gradients.push((g, Mat2::zeros()));
+        }
+    }
 }
 
 /// The robust collision constraint with one obstacle. With the sigma margin
@@ -69,12 +98,14 @@ pub struct ObstacleCollision<'a> {
 
 impl<'a> ObstacleCollision<'a> {
     /// The collision constraint of `prob` with its (passing-class) obstacle.
+    #[inline]
     pub fn of(prob: &'a MpcProblem) -> Self {
         let (alpha, chance_z) = Self::margin(prob);
         ObstacleCollision { obstacle: &prob.obstacle, safe_distance: prob.safe_distance, alpha, chance_z }
     }
 
     /// The collision constraint of `prob` with `prob.others[i]`.
+    #[inline]
     pub fn of_other(prob: &'a MpcProblem, i: usize) -> Self {
         let (alpha, chance_z) = Self::margin(prob);
         let o = &prob.others[i];
@@ -83,6 +114,7 @@ impl<'a> ObstacleCollision<'a> {
 
     /// alpha, and the chance margin's quantile: the risk is split evenly over
     /// the N steps and the K obstacles (Boole), `z = Phi^-1(1 - risk / (N K))`.
+    #[inline]
     fn margin(prob: &MpcProblem) -> (f64, Option<f64>) {
         match prob.margin {
             Margin::Sigma { alpha } => (alpha, None),
@@ -96,6 +128,7 @@ impl<'a> ObstacleCollision<'a> {
     /// The line from step k's forecast mean to `p`: `d`, `r = |d|` (m), the
     /// forecast's standard deviation along it `s = sqrt(d^T C d) / r` (m) and
     /// its gradient with respect to `p` (dimensionless).
+    #[inline]
     fn spread_along(&self, k: usize, p: Vec2) -> (Vec2, f64, f64, Vec2) {
         let o = &self.obstacle[k - 1];
         let d = away(p, o.mean);
@@ -108,6 +141,7 @@ impl<'a> ObstacleCollision<'a> {
     }
 
     /// The chance constraint `D + z s - r`, m, and its gradient, dimensionless.
+    #[inline]
     fn chance(&self, z: f64, k: usize, p: Vec2) -> (f64, Vec2) {
         let (d, r, sigma, dsigma) = self.spread_along(k, p);
         (self.safe_distance + z * sigma - r, dsigma * z - d / r)
@@ -116,6 +150,7 @@ impl<'a> ObstacleCollision<'a> {
     /// The sigma margin's `g_k` (m^2, the same number as [`StageConstraint::value`]),
     /// its gradient with respect to the robot position, m, and the PSD part of
     /// its Hessian (the uncertainty term), dimensionless, from one `C d`.
+    #[inline]
     fn value_gradient(&self, k: usize, p: Vec2) -> (f64, Vec2, Mat2) {
         let o = &self.obstacle[k - 1];
         let d = p - o.mean;
@@ -133,6 +168,7 @@ impl<'a> ObstacleCollision<'a> {
     }
 
     /// The shortfall `psi_k`, m.
+    #[inline]
     fn distance_shortfall(&self, k: usize, p: Vec2) -> f64 {
         let o = &self.obstacle[k - 1];
         let d = away(p, o.mean);
@@ -143,6 +179,7 @@ impl<'a> ObstacleCollision<'a> {
     }
 
     /// Gradient of `psi_k` with respect to the robot position, dimensionless.
+    #[inline]
     fn distance_shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2 {
         let (d, r, sigma, dsigma) = self.spread_along(k, p);
         let a = self.alpha;
@@ -153,6 +190,7 @@ impl<'a> ObstacleCollision<'a> {
 }
 
 impl StageConstraint for ObstacleCollision<'_> {
+    #[inline]
     fn value(&self, k: usize, p: Vec2) -> f64 {
         if let Some(z) = self.chance_z {
             return self.chance(z, k, p).0;
@@ -162,12 +200,14 @@ impl StageConstraint for ObstacleCollision<'_> {
         let s = d.dot(&(o.cov * d)).max(0.0).sqrt();
         self.safe_distance.powi(2) - d.norm_squared() + 2.0 * self.alpha * s
     }
+    #[inline]
     fn normalised(&self, k: usize, p: Vec2) -> f64 {
         if self.chance_z.is_some() {
             return self.value(k, p) / self.safe_distance;
         }
         self.value(k, p) / self.safe_distance.powi(2)
     }
+    #[inline]
     fn normalised_gradient(&self, k: usize, p: Vec2) -> (Vec2, Mat2) {
         if let Some(z) = self.chance_z {
             // Gauss-Newton: the barrier's g g^T / f^2 term carries the curvature.
@@ -177,18 +217,21 @@ impl StageConstraint for ObstacleCollision<'_> {
         let d2 = self.safe_distance.powi(2);
         (g / d2, h / d2)
     }
+    #[inline]
     fn shortfall(&self, k: usize, p: Vec2) -> f64 {
         if let Some(z) = self.chance_z {
             return self.chance(z, k, p).0 / self.safe_distance;
         }
         self.distance_shortfall(k, p) / self.safe_distance
     }
+    #[inline]
     fn shortfall_gradient(&self, k: usize, p: Vec2) -> Vec2 {
         if let Some(z) = self.chance_z {
             return self.chance(z, k, p).1 / self.safe_distance;
         }
         self.distance_shortfall_gradient(k, p) / self.safe_distance
     }
+    #[inline]
     fn normalised_with_gradient(&self, k: usize, p: Vec2) -> (f64, Vec2, Mat2) {
         if let Some(z) = self.chance_z {
             let (v, g) = self.chance(z, k, p);
@@ -198,6 +241,7 @@ impl StageConstraint for ObstacleCollision<'_> {
         let d2 = self.safe_distance.powi(2);
         (value / d2, g / d2, h / d2)
     }
+    #[inline]
     fn shortfall_with_gradient(&self, k: usize, p: Vec2) -> (f64, Vec2) {
         if let Some(z) = self.chance_z {
             let (v, g) = self.chance(z, k, p);
@@ -335,6 +379,32 @@ mod tests {
                 let (v, g) = c.shortfall_with_gradient(k, p);
                 assert_eq!(v.to_bits(), c.shortfall(k, p).to_bits(), "{margin:?} k {k}: shortfall");
                 assert_eq!(bits(g), bits(c.shortfall_gradient(k, p)), "{margin:?} k {k}: shortfall gradient");
+            }
+            // Along a whole plan, each step's bits as the step's own.
+            let ps: Vec<Vec2> =
+                (0..prob.horizon()).map(|i| Vec2::new(80.0 - 3.0 * i as f64, -15.0 + i as f64)).collect();
+            let (mut values, mut shortfalls) = (Vec::new(), Vec::new());
+            c.normalised_along(&ps, &mut values);
+            c.shortfall_along(&ps, &mut shortfalls);
+            let (mut fused, mut gradients) = (Vec::new(), Vec::new());
+            c.normalised_with_gradient_along(&ps, &mut fused, &mut gradients);
+            let (mut fused_shortfalls, mut shortfall_gradients) = (Vec::new(), Vec::new());
+            c.shortfall_with_gradient_along(&ps, &mut fused_shortfalls, &mut shortfall_gradients);
+            for (i, &p) in ps.iter().enumerate() {
+                let k = i + 1;
+                let (v, g, h) = c.normalised_with_gradient(k, p);
+                assert_eq!([values[i], fused[i]].map(f64::to_bits), [v.to_bits(); 2], "{margin:?} k {k}: along");
+                assert_eq!((bits(gradients[i].0), mat(gradients[i].1)), (bits(g), mat(h)), "{margin:?} k {k}");
+                let (v, g) = c.shortfall_with_gradient(k, p);
+                assert_eq!(
+                    [shortfalls[i], fused_shortfalls[i]].map(f64::to_bits),
+                    [v.to_bits(); 2],
+                    "{margin:?} k {k}"
+                );
+                assert_eq!(
+                    (bits(shortfall_gradients[i].0), mat(shortfall_gradients[i].1)),
+                    (bits(g), mat(Mat2::zeros()))
+                );
             }
         }
     }

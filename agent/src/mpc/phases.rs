@@ -45,26 +45,31 @@ impl Phase<'_> {
         }
     }
 
-    /// Stage constraint `c` at step k and `p` as the phase measures it,
-    /// dimensionless: as a shortfall, which grows monotonically with the
-    /// violation, in Phase I and the fallback.
-    fn value(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> f64 {
+    /// Stage constraint `c` as the phase measures it at every step along `ps`
+    /// (k = 1..=ps.len()), dimensionless, appended to `out`: as a shortfall,
+    /// which grows monotonically with the violation, in Phase I and the fallback.
+    fn values_along(self, c: &dyn StageConstraint, ps: &[Vec2], out: &mut Vec<f64>) {
         match self {
-            Phase::Feasibility | Phase::CostAware(_) | Phase::Relaxed(_) => c.shortfall(k, p),
-            Phase::Exact => c.normalised(k, p),
+            Phase::Feasibility | Phase::CostAware(_) | Phase::Relaxed(_) => c.shortfall_along(ps, out),
+            Phase::Exact => c.normalised_along(ps, out),
         }
     }
 
-    /// [`Self::value`], its gradient with respect to the robot position,
-    /// 1/m, and the PSD part of its Hessian used in the Gauss-Newton barrier
-    /// Hessian, 1/m^2, in one pass.
-    fn value_gradient(self, c: &dyn StageConstraint, k: usize, p: Vec2) -> (f64, Vec2, Mat2) {
+    /// [`Self::values_along`], appended to `values`, and its gradients with
+    /// respect to the robot position, 1/m, with the PSD part of its Hessian used
+    /// in the Gauss-Newton barrier Hessian, 1/m^2, appended to `gradients`.
+    fn value_gradients_along(
+        self,
+        c: &dyn StageConstraint,
+        ps: &[Vec2],
+        values: &mut Vec<f64>,
+        gradients: &mut Vec<(Vec2, Mat2)>,
+    ) {
         match self {
             Phase::Feasibility | Phase::CostAware(_) | Phase::Relaxed(_) => {
-                let (v, g) = c.shortfall_with_gradient(k, p);
-                (v, g, Mat2::zeros())
+                c.shortfall_with_gradient_along(ps, values, gradients)
             }
-            Phase::Exact => c.normalised_with_gradient(k, p),
+            Phase::Exact => c.normalised_with_gradient_along(ps, values, gradients),
         }
     }
 
@@ -111,7 +116,7 @@ pub(super) struct Linearisation {
     pub(super) vs: Vec<Vec2>,
     /// Constraint values as the phase measures them.
     pub(super) c: Constraints,
-    /// Gradient and Hessian part ([`Phase::value_gradient`]) of each stage
+    /// Gradient and Hessian part ([`Phase::value_gradients_along`]) of each stage
     /// constraint, indexed like [`Constraints::stage`].
     pub(super) stage_grad: Vec<(Vec2, Mat2)>,
 }
@@ -124,6 +129,8 @@ struct Scratch {
     vs: Vec<Vec2>,
     /// The trial controls.
     trial: Vec<Vec2>,
+    /// The stage constraints' values at the point.
+    stage: Vec<f64>,
 }
 
 /// One solve's data: the problem, the stage cost to minimise and the
@@ -225,31 +232,40 @@ pub(super) fn slack_weight(k: usize, n: usize) -> f64 {
 }
 
 impl BarrierSolver {
-    /// The constraint values at `(u, s)` as `phase` measures them, in the
-    /// order of [`Constraints`]: the stage constraints, speed, acceleration.
-    fn values<'x>(
-        inst: &'x Instance,
-        phase: Phase<'x>,
-        s: f64,
-        u: &'x [Vec2],
-        ps: &'x [Vec2],
-        vs: &'x [Vec2],
-    ) -> (impl Iterator<Item = f64> + 'x, impl Iterator<Item = f64> + 'x, impl Iterator<Item = f64> + 'x) {
-        let vl2 = Self::speed_limit(inst.prob).powi(2);
-        let al2 = inst.prob.a_max.powi(2);
+    /// The stage constraints' values at the positions `ps` as `phase` measures
+    /// them, minus its shift (slack `s`), in the order of [`Constraints::stage`],
+    /// into `out` (cleared first).
+    fn stage_values(inst: &Instance, phase: Phase, s: f64, ps: &[Vec2], out: &mut Vec<f64>) {
+        out.clear();
         let n = ps.len();
-        let soft = inst.soft;
-        let stage = inst.constraints.iter().enumerate().flat_map(move |(j, c)| {
-            (1..=n).map(move |k| phase.value(c.as_ref(), k, ps[k - 1]) - phase.shift(s, j * n + k - 1, n, soft))
-        });
+        for c in &inst.constraints {
+            let from = out.len();
+            phase.values_along(c.as_ref(), ps, out);
+            for (i, v) in out.iter_mut().enumerate().skip(from) {
+                *v -= phase.shift(s, i, n, inst.soft);
+            }
+        }
+    }
+
+    /// The speed and acceleration constraints' values at `(u, vs)`, in the
+    /// order of [`Constraints`].
+    fn limit_values<'x>(
+        prob: &MpcProblem,
+        u: &'x [Vec2],
+        vs: &'x [Vec2],
+    ) -> (impl Iterator<Item = f64> + 'x, impl Iterator<Item = f64> + 'x) {
+        let vl2 = Self::speed_limit(prob).powi(2);
+        let al2 = prob.a_max.powi(2);
         let spd = vs.iter().map(move |v| (v.norm_squared() - vl2) / vl2);
         let acc = u.iter().map(move |a| (a.norm_squared() - al2) / al2);
-        (stage, spd, acc)
+        (spd, acc)
     }
 
     fn constraints(&self, inst: &Instance, phase: Phase, s: f64, u: &[Vec2], ps: &[Vec2], vs: &[Vec2]) -> Constraints {
-        let (stage, spd, acc) = Self::values(inst, phase, s, u, ps, vs);
-        Constraints { stage: stage.collect(), spd: spd.collect(), acc: acc.collect() }
+        let mut stage = Vec::with_capacity(inst.constraints.len() * ps.len());
+        Self::stage_values(inst, phase, s, ps, &mut stage);
+        let (spd, acc) = Self::limit_values(inst.prob, u, vs);
+        Constraints { stage, spd: spd.collect(), acc: acc.collect() }
     }
 
     /// The rollout, constraints and stage gradients of `phase` at `(u, s)`.
@@ -259,13 +275,13 @@ impl BarrierSolver {
         let count = inst.constraints.len() * n;
         let (mut stage, mut stage_grad) = (Vec::with_capacity(count), Vec::with_capacity(count));
         for con in &inst.constraints {
-            for (i, &p) in ps.iter().enumerate() {
-                let (v, g, h) = phase.value_gradient(con.as_ref(), i + 1, p);
-                stage.push(v - phase.shift(s, stage.len(), n, inst.soft));
-                stage_grad.push((g, h));
+            let from = stage.len();
+            phase.value_gradients_along(con.as_ref(), &ps, &mut stage, &mut stage_grad);
+            for (i, v) in stage.iter_mut().enumerate().skip(from) {
+                *v -= phase.shift(s, i, n, inst.soft);
             }
         }
-        let (_, spd, acc) = Self::values(inst, phase, s, u, &ps, &vs);
+        let (spd, acc) = Self::limit_values(inst.prob, u, &vs);
         let c = Constraints { stage, spd: spd.collect(), acc: acc.collect() };
         Linearisation { ps, vs, c, stage_grad }
     }
@@ -280,13 +296,14 @@ impl BarrierSolver {
     /// `scratch` holds the rollout, so the line search allocates nothing.
     fn merit(&self, inst: &Instance, phase: Phase, u: &[Vec2], s: f64, t: f64, scratch: &mut Scratch) -> Option<f64> {
         let prob = inst.prob;
-        let Scratch { ps, vs, .. } = scratch;
+        let Scratch { ps, vs, stage, .. } = scratch;
         rollout_into(prob.position, prob.velocity, u, prob.dt, ps, vs);
-        let (stage, spd, acc) = Self::values(inst, phase, s, u, ps, vs);
+        Self::stage_values(inst, phase, s, ps, stage);
+        let (spd, acc) = Self::limit_values(prob, u, vs);
         // sum ln(-f) as the logs of products of four (a quarter of the logs, which dominated the
         // merit); four factors within 1e+-60 cannot leave the range of f64, others go alone.
         let (mut sum, mut product, mut factors) = (0.0, 1.0, 0);
-        for f in stage.chain(spd).chain(acc) {
+        for f in stage.iter().copied().chain(spd).chain(acc) {
             // Written to catch NaN too.
             if f.is_nan() || f >= 0.0 {
                 return None;

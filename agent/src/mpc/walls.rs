@@ -72,8 +72,8 @@ pub(super) fn planes(prob: &MpcProblem, reference: &[Vec2], within: f64) -> MapP
         // it until the reference is back on the side it left (its start in sight of the last
         // clear segment's end, the anchor), keeps the plane of the last clear segment: the plan
         // stays on the side it was on and is never asked to tunnel through. Before any, the
-        // plane at the robot itself.
-        let mut plane = shape.nearest(prob.position);
+        // plane at the robot itself (found when first needed: most shapes are out of reach).
+        let mut plane = None;
         // A clear segment far from the shape whose pair (the plane) is only needed if a later
         // one is kept: found then.
         let mut pending: Option<(Vec2, Vec2)> = None;
@@ -98,13 +98,15 @@ pub(super) fn planes(prob: &MpcProblem, reference: &[Vec2], within: f64) -> MapP
             }
             let pair = shape.nearest_to_segment(from, to).filter(|_| !shape.blocks(anchor, from));
             if let Some(p) = pair {
-                (plane, anchor, pending) = (p, to, None);
+                (plane, anchor, pending) = (Some(p), to, None);
             }
             from = to;
             if pair.is_none_or(|p| p.distance < map.clearance + reach) {
                 if let Some((a, b)) = pending.take() {
-                    plane = shape.nearest_to_segment(a, b).expect("a segment whose box is apart from the shape's");
+                    plane =
+                        Some(shape.nearest_to_segment(a, b).expect("a segment whose box is apart from the shape's"));
                 }
+                let plane = *plane.get_or_insert_with(|| shape.nearest(prob.position));
                 let entry = (plane.point, plane.normal, map.clearance);
                 // The segment's start is step k-1's position. At k = 1 it is the robot's own,
                 // fixed, and may lie nearer the line than the clearance (a reference that cut a
