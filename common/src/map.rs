@@ -179,9 +179,7 @@ impl Shape {
     /// A lower bound on the distance from the segment `a b` to the shape, m:
     /// the distance between their bounding boxes (0 when those meet).
     pub fn box_distance(&self, a: Vec2, b: Vec2) -> f64 {
-        let [lo, hi] = self.bounds;
-        let dx = (lo.x - a.x.max(b.x)).max(a.x.min(b.x) - hi.x).max(0.0);
-        let dy = (lo.y - a.y.max(b.y)).max(a.y.min(b.y) - hi.y).max(0.0);
+        let (dx, dy) = self.box_gaps(a, b);
         // The boxes overlap along one axis more often than not: `hypot` (a libm call) only when
         // they do not, the same numbers either way (hypot(0, y) = |y|).
         if dx == 0.0 {
@@ -191,6 +189,32 @@ impl Shape {
         } else {
             dx.hypot(dy)
         }
+    }
+
+    /// Whether the bounding boxes of the segment `a b` and the shape lie apart
+    /// and at least `d` (m) from each other: `box_distance(a, b) > 0` and
+    /// `box_distance(a, b) >= d`, the same answer, with the square root only
+    /// when the larger axis gap alone does not settle it.
+    pub fn box_apart_by(&self, a: Vec2, b: Vec2, d: f64) -> bool {
+        let (dx, dy) = self.box_gaps(a, b);
+        let larger = dx.max(dy);
+        if larger <= 0.0 {
+            return false;
+        }
+        // hypot(dx, dy) >= max(dx, dy), and equals it when either is 0.
+        if larger >= d {
+            return true;
+        }
+        dx != 0.0 && dy != 0.0 && dx.hypot(dy) >= d
+    }
+
+    /// The gaps between the bounding boxes of the segment `a b` and the shape
+    /// along x and y, m (0 where they overlap).
+    fn box_gaps(&self, a: Vec2, b: Vec2) -> (f64, f64) {
+        let [lo, hi] = self.bounds;
+        let dx = (lo.x - a.x.max(b.x)).max(a.x.min(b.x) - hi.x).max(0.0);
+        let dy = (lo.y - a.y.max(b.y)).max(a.y.min(b.y) - hi.y).max(0.0);
+        (dx, dy)
     }
 
     /// Whether the segment from `a` to `b` (m) meets the shape.
@@ -323,15 +347,36 @@ impl Geometry {
         self.shapes.iter().map(|s| s.nearest(p).distance).fold(f64::INFINITY, f64::min)
     }
 
+    /// [`Self::distance`] where it is below `limit` (m); otherwise some
+    /// distance of at least `limit`. Shapes whose boxes lie `limit` or more
+    /// from `p` are not looked at: where the robot is clear of the map, that is
+    /// most of them.
+    pub fn distance_below(&self, p: Vec2, limit: f64) -> f64 {
+        let mut least = limit;
+        for s in &self.shapes {
+            if s.box_apart_by(p, p, least) {
+                continue;
+            }
+            least = least.min(s.nearest(p).distance);
+        }
+        least
+    }
+
     /// Distance from the segment `a b` (m) to the nearest shape, m: 0 when it
     /// meets one, negative when `b` lies inside one (infinite with no map).
     pub fn segment_distance(&self, a: Vec2, b: Vec2) -> f64 {
-        let mut least = f64::INFINITY;
+        self.segment_distance_below(a, b, f64::INFINITY)
+    }
+
+    /// [`Self::segment_distance`] where it is below `limit` (m); otherwise
+    /// some distance of at least `limit`, found without looking at the shapes
+    /// whose boxes lie that far from the segment.
+    pub fn segment_distance_below(&self, a: Vec2, b: Vec2, limit: f64) -> f64 {
+        let mut least = limit;
         for s in &self.shapes {
             // A shape whose box is apart from the segment's, and farther than the least so far,
             // cannot be the nearest (nor contain `b`).
-            let bound = s.box_distance(a, b);
-            if bound > 0.0 && bound >= least {
+            if s.box_apart_by(a, b, least) {
                 continue;
             }
             let d = s.nearest_to_segment(a, b).map_or_else(|| s.nearest(b).distance.min(0.0), |n| n.distance);
@@ -472,6 +517,10 @@ mod tests {
                     // The box distance bounds the true one from below.
                     let d = s.nearest_to_segment(a, b).map_or(0.0, |n| n.distance);
                     proptest::prop_assert!(s.box_distance(a, b) <= d + 1e-12, "{:?} from {} to {}", s, a, b);
+                    let bound = s.box_distance(a, b);
+                    for limit in [f64::NEG_INFINITY, -1.0, 0.0, 0.3, 1.0, bound, 2.5, f64::INFINITY, f64::NAN] {
+                        proptest::prop_assert_eq!(s.box_apart_by(a, b, limit), bound > 0.0 && bound >= limit, "{}", limit);
+                    }
                 }
                 // Skipping shapes by their boxes leaves the least distance as it is.
                 let every = shapes
@@ -479,6 +528,23 @@ mod tests {
                     .map(|s| s.nearest_to_segment(a, b).map_or_else(|| s.nearest(b).distance.min(0.0), |n| n.distance))
                     .fold(f64::INFINITY, f64::min);
                 proptest::prop_assert_eq!(geometry.segment_distance(a, b).to_bits(), every.to_bits());
+                // Below a limit, the same bits; at or above it, at least the limit.
+                let nearest = shapes.iter().map(|s| s.nearest(b).distance).fold(f64::INFINITY, f64::min);
+                proptest::prop_assert_eq!(geometry.distance(b).to_bits(), nearest.to_bits());
+                for limit in [0.25, 0.5, 1.0, 2.0, 4.0] {
+                    let below = geometry.segment_distance_below(a, b, limit);
+                    if every < limit {
+                        proptest::prop_assert_eq!(below.to_bits(), every.to_bits(), "limit {}", limit);
+                    } else {
+                        proptest::prop_assert!(below >= limit, "limit {}: {} for {}", limit, below, every);
+                    }
+                    let below = geometry.distance_below(b, limit);
+                    if nearest < limit {
+                        proptest::prop_assert_eq!(below.to_bits(), nearest.to_bits(), "limit {}", limit);
+                    } else {
+                        proptest::prop_assert!(below >= limit, "limit {}: {} for {}", limit, below, nearest);
+                    }
+                }
                 // The shapes in the way of sight lines from `a` are all that block any of them.
                 let targets = [b, Vec2::new(1.0, 1.0), Vec2::new(5.0, -3.0), Vec2::new(b.y, b.x)];
                 let in_the_way = geometry.in_the_way(a, &targets);

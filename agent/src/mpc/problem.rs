@@ -156,8 +156,15 @@ impl MpcProblem {
             // starts where the robot is, which the plan cannot move: it is held to the
             // clearance or to where the robot already is, whichever is less.
             let from = if k == 1 { self.position } else { ps[k - 2] };
-            let need = if k == 1 { self.map.clearance.min(self.map.distance(from)) } else { self.map.clearance };
-            let d = self.map.segment_distance(from, ps[k - 1]);
+            let clearance = self.map.clearance;
+            let need = if k == 1 { clearance.min(self.map.distance_below(from, clearance)) } else { clearance };
+            // A distance of at least `need` adds no violation: the shapes that far off are not
+            // looked at (with no clearance to keep, every distance is needed).
+            let d = if need > 0.0 {
+                self.map.segment_distance_below(from, ps[k - 1], need)
+            } else {
+                self.map.segment_distance(from, ps[k - 1])
+            };
             // Meeting the map is a violation even with no clearance to keep.
             worst = worst.max(if d <= 0.0 { (need - d).max(f64::MIN_POSITIVE) } else { need - d });
         }

@@ -42,7 +42,7 @@ impl MapPlanes {
         for (&to, left_out) in positions.iter().zip(&self.left_out) {
             for &j in left_out {
                 let shape = &prob.map.shapes[j];
-                if shape.box_distance(from, to) < need
+                if !shape.box_apart_by(from, to, need)
                     && shape.nearest_to_segment(from, to).is_none_or(|n| n.distance < need)
                 {
                     return false;
@@ -87,9 +87,8 @@ pub(super) fn planes(prob: &MpcProblem, reference: &[Vec2], within: f64) -> MapP
             let reach = reachable.min(within);
             // Its box that far off: clear of the shape (and, from the last clear end, in sight of
             // it), and left out.
-            let bound = shape.box_distance(from, to);
-            if anchor == from && bound > 0.0 && bound >= map.clearance + reach {
-                if bound < map.clearance + reachable {
+            if anchor == from && shape.box_apart_by(from, to, map.clearance + reach) {
+                if !shape.box_apart_by(from, to, map.clearance + reachable) {
                     left_out[i].push(j);
                 }
                 (pending, anchor) = (Some((from, to)), to);
