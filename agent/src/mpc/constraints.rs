@@ -41,6 +41,11 @@ pub trait StageConstraint {
     fn shortfall_with_gradient(&self, k: usize, p: Vec2) -> (f64, Vec2) {
         (self.shortfall(k, p), self.shortfall_gradient(k, p))
     }
+    /// [`Self::value`] at every step k = 1..=ps.len() (`ps[k-1]`), appended
+    /// to `out`, as [`Self::normalised_along`].
+    fn value_along(&self, ps: &[Vec2], out: &mut Vec<f64>) {
+        out.extend(ps.iter().enumerate().map(|(i, &p)| self.value(i + 1, p)));
+    }
     /// [`Self::normalised`] at every step k = 1..=ps.len() (`ps[k-1]`),
     /// appended to `out`. One call per constraint where the barrier made one
     /// per step: each implementation's loop is its own, with the per-step
@@ -383,8 +388,9 @@ mod tests {
             // Along a whole plan, each step's bits as the step's own.
             let ps: Vec<Vec2> =
                 (0..prob.horizon()).map(|i| Vec2::new(80.0 - 3.0 * i as f64, -15.0 + i as f64)).collect();
-            let (mut values, mut shortfalls) = (Vec::new(), Vec::new());
+            let (mut values, mut shortfalls, mut raw) = (Vec::new(), Vec::new(), Vec::new());
             c.normalised_along(&ps, &mut values);
+            c.value_along(&ps, &mut raw);
             c.shortfall_along(&ps, &mut shortfalls);
             let (mut fused, mut gradients) = (Vec::new(), Vec::new());
             c.normalised_with_gradient_along(&ps, &mut fused, &mut gradients);
@@ -392,6 +398,7 @@ mod tests {
             c.shortfall_with_gradient_along(&ps, &mut fused_shortfalls, &mut shortfall_gradients);
             for (i, &p) in ps.iter().enumerate() {
                 let k = i + 1;
+                assert_eq!(raw[i].to_bits(), c.value(k, p).to_bits(), "{margin:?} k {k}: value along");
                 let (v, g, h) = c.normalised_with_gradient(k, p);
                 assert_eq!([values[i], fused[i]].map(f64::to_bits), [v.to_bits(); 2], "{margin:?} k {k}: along");
                 assert_eq!((bits(gradients[i].0), mat(gradients[i].1)), (bits(g), mat(h)), "{margin:?} k {k}");

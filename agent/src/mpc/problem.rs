@@ -131,12 +131,15 @@ impl MpcProblem {
     /// map's clearance; m/s for speed, m/s^2 for acceleration); 0 when feasible.
     pub fn max_violation(&self, u: &[Vec2]) -> f64 {
         let (ps, vs) = self.rollout(u);
-        let constraints = self.stage_constraints();
         let mut worst: f64 = 0.0;
+        // The largest value is the same whichever order the values come in.
+        let mut values = Vec::with_capacity(ps.len());
+        for c in &self.stage_constraints() {
+            values.clear();
+            c.value_along(&ps, &mut values);
+            worst = values.iter().fold(worst, |w, &v| w.max(v));
+        }
         for k in 1..=u.len() {
-            for c in &constraints {
-                worst = worst.max(c.value(k, ps[k - 1]));
-            }
             worst = worst.max(vs[k - 1].norm() - self.v_max);
             worst = worst.max(u[k - 1].norm() - self.a_max);
         }

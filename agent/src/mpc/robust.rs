@@ -355,9 +355,11 @@ fn solve_classes(
     let reopen = warm.is_none_or(|w| {
         let (ps, _) = prob.rollout(w);
         w.len() != prob.horizon()
-            || inst.constraints[..prob.obstacle_count()]
-                .iter()
-                .any(|c| (1..=ps.len()).any(|k| c.value(k, ps[k - 1]) >= 0.0))
+            || inst.constraints[..prob.obstacle_count()].iter().any(|c| {
+                let mut values = Vec::with_capacity(ps.len());
+                c.value_along(&ps, &mut values);
+                values.iter().any(|&v| v >= 0.0)
+            })
     });
     let classes = solver.settings.passing_classes;
     let warm_side = warm.filter(|_| classes && !reopen).and_then(|w| Encounter::of(prob, &prob.rollout(w).0));
