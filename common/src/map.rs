@@ -409,6 +409,24 @@ mod tests {
     }
 
     #[test]
+    fn a_shape_hides_from_many_targets_at_once_what_it_blocks_one_by_one() {
+        // Targets round a square and a thick wall, some on their edges and corners, some already
+        // hidden (left as they are), from outside, from a corner's side and from inside.
+        let shapes = [square(), Shape::wall(Vec2::new(4.0, -1.0), Vec2::new(4.0, 3.0), 0.5).unwrap()];
+        for from in [Vec2::new(-3.0, 1.0), Vec2::new(1.0, -2.5), Vec2::new(6.0, 6.0), Vec2::new(1.0, 1.0)] {
+            let targets: Vec<Vec2> =
+                (0..77).map(|i| Vec2::new((i % 11) as f64 * 0.75 - 1.5, (i / 11) as f64 * 0.75 - 1.0)).collect();
+            for s in &shapes {
+                let mut hidden: Vec<bool> = (0..targets.len()).map(|i| i % 13 == 0).collect();
+                s.hides(from, &targets, &mut hidden);
+                for (i, (t, h)) in targets.iter().zip(&hidden).enumerate() {
+                    assert_eq!(*h, i % 13 == 0 || s.blocks(from, *t), "{s:?} from {from} to {t}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn polygons_must_be_strictly_convex_and_come_out_anticlockwise() {
         let s = square();
         assert!(s.contains(Vec2::new(1.0, 1.0)), "clockwise input was reversed");
