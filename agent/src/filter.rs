@@ -500,11 +500,16 @@ impl ParticleFilter {
         for (j, r) in readings.iter().enumerate() {
             let cloud = clouds.entry(r.lag).or_insert_with(|| self.cloud(self.slot_of(r.lag)));
             r.model.reading_terms(r.z.sensor(), r.z.value).add_log_likelihoods(cloud, &mut lls, &mut column);
-            if gate && lost.is_none() && r.lag == 0 {
-                let best = largest(f64::NEG_INFINITY, &column);
-                if best.is_finite() && best < bound {
-                    lost = Some(j);
-                }
+            // Lost: the largest log-likelihood is finite and below the bound. Asked as whether any
+            // particle reaches the bound (most readings have one among the first few particles),
+            // and only then whether any is finite: the same answer without a pass over them all.
+            if gate
+                && lost.is_none()
+                && r.lag == 0
+                && !column.iter().any(|&l| l >= bound)
+                && column.iter().any(|&l| l > f64::NEG_INFINITY)
+            {
+                lost = Some(j);
             }
         }
         self.lls = lls;
