@@ -393,10 +393,10 @@ impl Geometry {
     /// The shapes that may block a line of sight from `from` to any of
     /// `targets` (m): those whose boxes meet the box of all of them. Each
     /// sight line lies in that box, so no other shape can meet one.
-    pub fn in_the_way(&self, from: Vec2, targets: &[Vec2]) -> Vec<&Shape> {
+    pub fn in_the_way(&self, from: Vec2, targets: &[Vec2]) -> impl Iterator<Item = &Shape> + '_ {
         let lo = targets.iter().fold(from, |m, t| m.inf(t));
         let hi = targets.iter().fold(from, |m, t| m.sup(t));
-        self.shapes.iter().filter(|s| s.box_distance(lo, hi) == 0.0).collect()
+        self.shapes.iter().filter(move |s| s.box_distance(lo, hi) == 0.0)
     }
 }
 
@@ -565,7 +565,7 @@ mod tests {
                 }
                 // The shapes in the way of sight lines from `a` are all that block any of them.
                 let targets = [b, Vec2::new(1.0, 1.0), Vec2::new(5.0, -3.0), Vec2::new(b.y, b.x)];
-                let in_the_way = geometry.in_the_way(a, &targets);
+                let in_the_way: Vec<&Shape> = geometry.in_the_way(a, &targets).collect();
                 let mut hidden = [false; 4];
                 for s in &in_the_way {
                     s.hides(a, &targets, &mut hidden);
