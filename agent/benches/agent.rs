@@ -378,7 +378,8 @@ fn tracker_in_clutter(
 }
 
 /// `tracker_in_clutter`'s step after 10 steps: predict, the 8 scans, track management and
-/// resampling (each sample from a copy of the same state).
+/// resampling (each sample from a copy of the same state, handed back so that dropping the copy,
+/// which a run never does, is not timed: it was 1.2 of 8.9 ms).
 #[divan::bench]
 fn tracker_step_10_obstacles_clutter_5_8_robots(b: Bencher) {
     let (t, scans, _) = tracker_in_clutter(10);
@@ -390,6 +391,7 @@ fn tracker_step_10_obstacles_clutter_5_8_robots(b: Bencher) {
         }
         t.manage();
         t.resample_if_needed();
-        divan::black_box(t.tracks().len())
+        divan::black_box(t.tracks().len());
+        t
     });
 }
