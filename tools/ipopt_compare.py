@@ -236,6 +236,14 @@ def main():
     if worse:
         gaps = sorted(100 * (r[0] / r[3] - 1) for r in worse)
         print(f"\nworse by {gaps[0]:.2f} % to {gaps[-1]:.2f} % (median {statistics.median(gaps):.2f} %)")
+        over = sum(1 for g in gaps if g > 1.0)
+        print(f"worse by more than 1 %: {over} of {len(both)} ({100 * over / max(1, len(both)):.1f} %)")
+    # Both are local methods: where their optima differ, IPOPT's is not always the better one.
+    better = [r for r in both if r[0] < r[3] * 0.999]
+    if better:
+        gaps = sorted(100 * (1 - r[0] / r[3]) for r in better)
+        print(f"cheaper than IPOPT by > 0.1 %: {len(better)} of {len(both)} ({100 * len(better) / max(1, len(both)):.1f} %), "
+              f"by {gaps[0]:.2f} % to {gaps[-1]:.2f} % (median {statistics.median(gaps):.2f} %)")
 
 
 if __name__ == "__main__":
