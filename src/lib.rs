@@ -177,17 +177,8 @@ pub fn build_id() -> Option<String> {
         let exe = std::env::current_exe().ok()?;
         let bytes =
             std::fs::read(&exe).map_err(|e| eprintln!("note: {}: {e}; sweeps will not resume", exe.display())).ok()?;
-        // A multiply-rotate hash over 8-byte words: tens of MB in a few ms, once per process.
-        let mut h: u64 = bytes.len() as u64;
-        let mut words = bytes.chunks_exact(8);
-        for w in &mut words {
-            let x = u64::from_le_bytes(w.try_into().unwrap_or([0; 8]));
-            h = (h.rotate_left(23) ^ x).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        }
-        for &b in words.remainder() {
-            h = (h.rotate_left(23) ^ u64::from(b)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        }
-        Some(format!("{:016x}-{}", h, bytes.len()))
+        // Tens of MB in a few ms, once per process.
+        Some(format!("{:016x}-{}", swarm_common::content_hash(&bytes), bytes.len()))
     })
     .clone()
 }
