@@ -5,6 +5,7 @@ mod support;
 use std::path::Path;
 use std::process::Command;
 use support::{strip_timing, swarm};
+use swarm_common::math::hypot;
 
 fn tmp(name: &str) -> swarm::TempDir {
     swarm::TempDir::new("swarm-test", name).unwrap()
@@ -177,13 +178,13 @@ fn mpc_fallback_keeps_clear_of_the_obstacle_when_the_margin_cannot_be_kept() {
             .zip(problem["obstacle"].as_array().unwrap())
             .map(|(p, o)| {
                 let ((px, py), (ox, oy)) = (xy(p), xy(&o["mean"]));
-                (px - ox).hypot(py - oy)
+                hypot(px - ox, py - oy)
             })
             .fold(f64::INFINITY, f64::min);
         assert!(closest > 9.0, "{name}: fallback plan passes {closest:.1} m from the obstacle's mean");
         for u in sol["controls"].as_array().unwrap() {
             let (ux, uy) = xy(u);
-            assert!(ux.hypot(uy) <= 40.0 + 1e-9, "{name}: acceleration limit broken: {u}");
+            assert!(hypot(ux, uy) <= 40.0 + 1e-9, "{name}: acceleration limit broken: {u}");
         }
     }
 }
@@ -216,7 +217,7 @@ fn assert_keeps_the_margin(problem: &serde_json::Value, sol: &serde_json::Value)
         assert!(g <= 1e-9, "k = {}: constraint value {g}", k + 1);
     }
     for u in sol["controls"].as_array().unwrap() {
-        assert!(num(&u[0]).hypot(num(&u[1])) <= num(&problem["a_max"]) + 1e-9, "acceleration limit broken: {u}");
+        assert!(hypot(num(&u[0]), num(&u[1])) <= num(&problem["a_max"]) + 1e-9, "acceleration limit broken: {u}");
     }
 }
 

@@ -31,3 +31,48 @@ fn a_lost_observers_last_plan_reaches_its_peers_the_same_way_in_every_one_of_50_
         assert_eq!(again.summary.comm, first.summary.comm, "run {i}: link counters differ from run 0's");
     }
 }
+
+mod support;
+
+/// Runs `swarm run CONFIG --seed SEED --in-process` with `tunables` as `GLIBC_TUNABLES`, and
+/// returns every file it wrote but its provenance (which names the process), with the summary
+/// without its timing fields.
+fn run_with_tunables(
+    config: &str,
+    seed: &str,
+    tunables: Option<&str>,
+    out: &std::path::Path,
+) -> Vec<(std::path::PathBuf, Vec<u8>)> {
+    let mut c = support::swarm();
+    c.args(["run", config, "--seed", seed, "--in-process", "--set", "output.replay=false", "--out"]).arg(out);
+    if let Some(t) = tunables {
+        c.env("GLIBC_TUNABLES", t);
+    }
+    let o = support::quiet(&mut c, std::time::Duration::from_secs(120)).unwrap();
+    assert!(o.status.success(), "{config} seed {seed}: {}", support::tail(&o));
+    let summary = support::strip_timing(support::summary(out)).to_string().into_bytes();
+    let mut files = support::files(out, &["provenance.json", "summary.json"]);
+    files.push(("summary.json".into(), summary));
+    files
+}
+
+#[test]
+fn a_cpu_without_fma_or_avx2_gives_the_same_bytes() {
+    // glibc picks its exp, log, pow, sin, cos, atan2 ... by the CPU's features when the process
+    // starts; these tunables hide FMA and AVX2 from it, as a CPU without them would. With the C
+    // library's functions in the model, every one of these runs came out different (case1 and
+    // case3 seed 1 at their first MPC plans); the model's own (`swarm_common::math`) are the
+    // same arithmetic on every CPU.
+    let hide = "glibc.cpu.hwcaps=-AVX2,-FMA,-FMA4,-AVX";
+    for (config, seed) in
+        [("configs/case1.toml", "1"), ("configs/case3.toml", "1"), ("configs/crowd/corridor.toml", "2")]
+    {
+        let dir = support::tmp("determinism-cpu", &format!("{}-{seed}", config.replace('/', "_")));
+        let here = run_with_tunables(config, seed, None, &dir.path().join("here"));
+        let other = run_with_tunables(config, seed, Some(hide), &dir.path().join("other"));
+        assert_eq!(here.len(), other.len(), "{config} seed {seed}: the same files");
+        for ((f, a), (_, b)) in here.iter().zip(&other) {
+            assert!(a == b, "{config} seed {seed}: {} differs on a CPU without FMA and AVX2", f.display());
+        }
+    }
+}

@@ -18,6 +18,7 @@ use std::process::{Command, Stdio};
 use std::sync::{Mutex, MutexGuard, OnceLock};
 use std::time::Duration;
 use support::{Procs, files, quiet, strip_timing, summary, tail, wait_output};
+use swarm_common::math::hypot;
 
 /// How long a run with a Python robot may take (case 4 takes a few seconds).
 const LIMIT: Duration = Duration::from_secs(180);
@@ -222,13 +223,13 @@ fn the_greedy_example_observer_completes_a_run_and_reports_its_own_estimate() {
     assert!(rows.len() > 10, "{} rows of robot 2", rows.len());
     let at = |r: &[&str]| (r[3].parse::<f64>().unwrap(), r[4].parse::<f64>().unwrap());
     let ((x0, y0), (x1, y1)) = (at(&rows[0]), at(rows.last().unwrap()));
-    assert!((x1 - x0).hypot(y1 - y0) > 5.0, "robot 2 did not move: {x0},{y0} -> {x1},{y1}");
+    assert!(hypot(x1 - x0, y1 - y0) > 5.0, "robot 2 did not move: {x0},{y0} -> {x1},{y1}");
     // Its estimate of the obstacle (the last reading it got) is near the truth.
     let last = rows.iter().rev().find(|r| !r[9].is_empty()).expect("a step with robot 2's control");
     let truth = traj.lines().map(|l| l.split(',').collect::<Vec<_>>()).find(|r| r[2] == "obstacle" && r[0] == last[0]);
     let real = at(&truth.expect("the obstacle at that step"));
     let est = (last[9].parse::<f64>().unwrap(), last[10].parse::<f64>().unwrap());
-    assert!((est.0 - real.0).hypot(est.1 - real.1) < 10.0, "estimate {est:?}, obstacle at {real:?}");
+    assert!(hypot(est.0 - real.0, est.1 - real.1) < 10.0, "estimate {est:?}, obstacle at {real:?}");
 }
 
 #[test]

@@ -8,6 +8,7 @@ use foxglove::messages::{PoseInFrame, PosesInFrame, SceneUpdate};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use swarm_common::math::hypot;
 
 fn record(dir: &Path, multi_process: bool) {
     let _ = std::fs::remove_dir_all(dir);
@@ -219,7 +220,7 @@ fn a_recording_of_several_obstacles_has_each_its_truth_estimates_circle_and_poin
                     assert_eq!((c.x, c.y), truth, "step {step}: obstacle {j}");
                     // Its safety circle: its own D.
                     for p in &e.lines[0].points {
-                        assert!(((p.x - c.x).hypot(p.y - c.y) - d).abs() < 1e-9, "step {step}: obstacle {j}'s circle");
+                        assert!((hypot(p.x - c.x, p.y - c.y) - d).abs() < 1e-9, "step {step}: obstacle {j}'s circle");
                     }
                     assert_eq!(e.texts[0].text, format!("obstacle {j}"));
                 }

@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use support::swarm;
+use swarm_common::math::hypot;
 
 /// A run of case 4 with lossy, late links and particle snapshots, into `dir`.
 fn faulty_run(dir: &Path, extra: &[&str]) {
@@ -568,11 +569,11 @@ fn the_page_works_in_a_real_browser() {
         ("py", main[col("py")]),
         ("vx", main[col("vx")]),
         ("vy", main[col("vy")]),
-        ("speed", main[col("vx")].hypot(main[col("vy")])),
+        ("speed", hypot(main[col("vx")], main[col("vy")])),
         ("ex", main[col("est_px")]),
         ("ey", main[col("est_py")]),
-        ("error", (main[col("est_px")] - obstacle[col("px")]).hypot(main[col("est_py")] - obstacle[col("py")])),
-        ("distance", (main[col("px")] - obstacle[col("px")]).hypot(main[col("py")] - obstacle[col("py")])),
+        ("error", hypot(main[col("est_px")] - obstacle[col("px")], main[col("est_py")] - obstacle[col("py")])),
+        ("distance", hypot(main[col("px")] - obstacle[col("px")], main[col("py")] - obstacle[col("py")])),
     ];
     assert_eq!(b.eval("document.querySelector('[data-field=step]').textContent"), json!("10"));
     for (field, want) in expected {
@@ -718,7 +719,7 @@ fn the_page_draws_every_obstacle_in_a_real_browser() {
     let main = at("robot0");
     for (j, field) in ["distance", "distance1", "distance2"].iter().enumerate() {
         let o = at(&format!("obstacle{j}"));
-        let want = (main.0 - o.0).hypot(main.1 - o.1);
+        let want = hypot(main.0 - o.0, main.1 - o.1);
         let got = shown(&mut b, field);
         assert!((got - want).abs() <= 0.0051, "step {step}, {field}: shown {got}, trajectory.csv {want}");
     }

@@ -8,6 +8,7 @@ use swarm_agent::mpc::{
     BarrierSettings, BarrierSolver, GoalCost, Margin, MpcProblem, ObstaclePrediction, OtherObstacle, shift,
     solve_multi_start,
 };
+use swarm_common::math::{cos, sin};
 use swarm_common::messages::Measurement;
 use swarm_common::rng::{Purpose, stream};
 use swarm_common::sensor::{SensorKind, SensorModel};
@@ -48,7 +49,7 @@ fn ring_sensors(n: usize) -> Vec<[f64; 2]> {
     (0..n)
         .map(|i| {
             let th = i as f64 * std::f64::consts::TAU / n as f64;
-            [75.0 + 45.0 * th.cos(), -12.0 + 45.0 * th.sin()]
+            [75.0 + 45.0 * cos(th), -12.0 + 45.0 * sin(th)]
         })
         .collect()
 }
@@ -327,7 +328,7 @@ fn tracker_in_clutter(
     let sensors: Vec<Vec2> = (0..8)
         .map(|i| {
             let th = i as f64 * std::f64::consts::TAU / 8.0;
-            Vec2::new(60.0 * th.cos(), 60.0 * th.sin())
+            Vec2::new(60.0 * cos(th), 60.0 * sin(th))
         })
         .collect();
     let mut rng = stream(9, Purpose::SensorNoise, 0);
@@ -347,14 +348,17 @@ fn tracker_in_clutter(
                 };
                 for o in &obstacles {
                     if rng.random::<f64>() < detection.probability {
-                        let (a, b): (f64, f64) =
-                            (rng.sample(rand_distr::StandardNormal), rng.sample(rand_distr::StandardNormal));
+                        let (a, b): (f64, f64) = (
+                            rng.sample(swarm_common::rng::StandardNormal),
+                            rng.sample(swarm_common::rng::StandardNormal),
+                        );
                         readings.push(reading(MODEL.sample(s, *o, a, b)));
                     }
                 }
-                let n =
-                    rand_distr::Distribution::sample(&rand_distr::Poisson::new(detection.clutter_rate).unwrap(), rng)
-                        as usize;
+                let n = rand::distr::Distribution::sample(
+                    &swarm_common::rng::Poisson::new(detection.clutter_rate).unwrap(),
+                    rng,
+                ) as usize;
                 for _ in 0..n {
                     readings.push(reading(Detection::draw_clutter(MODEL.kind, &fov, s, rng)));
                 }

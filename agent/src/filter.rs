@@ -3,10 +3,11 @@
 use nalgebra::Matrix4;
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
+use swarm_common::math::{exp, ln, powf};
 use swarm_common::math::{exp_nonpositive, largest};
 use swarm_common::messages::Measurement;
 use swarm_common::motion::ObstacleModel;
+use swarm_common::rng::StandardNormal;
 use swarm_common::sensor::{Cloud, SensorModel};
 use swarm_common::{Mat2, Vec2};
 
@@ -40,7 +41,7 @@ fn weigh(lnw: &[f64], lls: &[f64], lambda: f64, out: &mut Vec<f64>) -> Option<f6
     }
     let (mut s1, mut s2) = (0.0, 0.0);
     for v in out.iter_mut() {
-        *v = (*v - max).exp();
+        *v = exp(*v - max);
         s1 += *v;
         s2 += *v * *v;
     }
@@ -54,7 +55,7 @@ fn ess_at(lnw: &[f64], lls: &[f64], lambda: f64) -> f64 {
     let max = lnw.iter().zip(lls).map(|(w, l)| w + lambda * l).fold(f64::NEG_INFINITY, f64::max);
     let (mut s1, mut s2) = (0.0, 0.0);
     for (w, l) in lnw.iter().zip(lls) {
-        let v = (w + lambda * l - max).exp();
+        let v = exp(w + lambda * l - max);
         s1 += v;
         s2 += v * v;
     }
@@ -107,7 +108,7 @@ impl Likelihood<'_> {
 /// of a Gaussian density estimated from `m` samples in `d` dimensions,
 /// `(4 / (m (d + 2)))^(1 / (d + 4))`. 0.37 for M = 2000 in 4-D, 0.30 for 10000.
 pub fn silverman_bandwidth(m: usize, d: usize) -> f64 {
-    (4.0 / (m as f64 * (d as f64 + 2.0))).powf(1.0 / (d as f64 + 4.0))
+    powf(4.0 / (m as f64 * (d as f64 + 2.0)), 1.0 / (d as f64 + 4.0))
 }
 
 /// Weighted mean and covariance of the particle set.
@@ -378,11 +379,11 @@ impl ParticleFilter {
                     continue;
                 }
                 // g_j(x) / l_j = e_j(x) / sum_j, with l_j = exp(top + normaliser) sum_j.
-                terms.push((*r, log_beta - top - sum.ln() - r.model.log_normaliser()));
-                weights.push(log_beta.exp() / sum);
+                terms.push((*r, log_beta - top - ln(sum) - r.model.log_normaliser()));
+                weights.push(exp(*log_beta) / sum);
                 scaled.push(column.clone());
             }
-            let miss = x.log_miss.exp();
+            let miss = exp(x.log_miss);
             value_of.fill(miss);
             for (col, k) in scaled.iter().zip(&weights) {
                 for (v, e) in value_of.iter_mut().zip(col) {
@@ -396,7 +397,7 @@ impl ParticleFilter {
             fixed.push(Mixture { log_miss: x.log_miss, terms });
         }
         self.lls.clear();
-        self.lls.extend(product.iter().map(|p| p.max(f64::MIN_POSITIVE).ln()));
+        self.lls.extend(product.iter().map(|p| ln(p.max(f64::MIN_POSITIVE))));
         self.temper(Likelihood::Mixtures(&fixed));
     }
 
@@ -560,17 +561,17 @@ impl ParticleFilter {
             }
         }
         self.lls.clear();
-        self.lls.extend(product.iter().map(|p| p.max(f64::MIN_POSITIVE).ln()));
+        self.lls.extend(product.iter().map(|p| ln(p.max(f64::MIN_POSITIVE))));
     }
 
     /// `self.lnw`: the logarithms of the weights.
     fn refresh_log_weights(&mut self) {
         self.lnw.clear();
         if self.uniform {
-            let l = (1.0 / self.weights.len() as f64).ln();
+            let l = ln(1.0 / self.weights.len() as f64);
             self.lnw.resize(self.weights.len(), l);
         } else {
-            self.lnw.extend(self.weights.iter().map(|w| w.ln()));
+            self.lnw.extend(self.weights.iter().map(|&w| ln(w)));
         }
     }
 
@@ -1036,7 +1037,7 @@ mod tests {
         // prior is 15 m wide), the track's mass is split evenly too.
         let far = Reading { z: meas(1, [110.0, 50.0], [76.0, 14.0]), ..r };
         let mut split = prior();
-        let half = 0.5f64.ln();
+        let half = ln(0.5f64);
         split.fuse_associated(&[Mixture { log_miss: -700.0, terms: vec![(r, half), (far, half)] }]);
         // The far reading sits 1.7 prior sigma out, yet gets half the mass as asked.
         let near_mass: f64 = split
@@ -1069,12 +1070,12 @@ mod tests {
         let mut direct = f.clone();
         let z = meas(0, [-50.0, 0.0], [before.mean[0], before.mean[1]]);
         let lw: Vec<f64> = (0..direct.particles.len())
-            .map(|i| direct.weights[i].ln() + model().log_likelihood(z.sensor(), direct.position_at(i, 2), z.value))
+            .map(|i| ln(direct.weights[i]) + model().log_likelihood(z.sensor(), direct.position_at(i, 2), z.value))
             .collect();
         let max = lw.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-        let sum: f64 = lw.iter().map(|l| (l - max).exp()).sum();
+        let sum: f64 = lw.iter().map(|l| exp(l - max)).sum();
         for (i, w) in w_lagged.iter().enumerate() {
-            assert!((w - (lw[i] - max).exp() / sum).abs() < 1e-12);
+            assert!((w - exp(lw[i] - max) / sum).abs() < 1e-12);
         }
         // History survives resampling: ancestry is copied with the particle.
         direct.weights.iter_mut().enumerate().for_each(|(i, w)| *w = if i == 7 { 1.0 } else { 0.0 });

@@ -18,6 +18,7 @@ use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageC
 use std::cell::RefCell;
 use swarm_common::map::Geometry;
 use swarm_common::math::exp_nonpositive;
+use swarm_common::math::{cos, ln, sin};
 use swarm_common::motion::ObstacleModel;
 use swarm_common::sensor::{FieldOfView, SensorKind, SensorModel, Sight};
 use swarm_common::{Mat2, Vec2};
@@ -178,14 +179,14 @@ fn mi_estimate<const GRAD: bool>(
         let (sum, g) = weighted_sums::<GRAD>(e, gx, gy);
         product *= sum;
         if product > 1e250 {
-            ln_sums += product.ln();
+            ln_sums += ln(product);
             product = 1.0;
         }
         if GRAD {
             grad -= g * (w / sum);
         }
     }
-    let mi = -w * (ln_sums + product.ln()) - w.ln();
+    let mi = -w * (ln_sums + ln(product)) - ln(w);
     (mi, grad)
 }
 
@@ -280,7 +281,7 @@ fn mi_in_view<const GRAD: bool>(
 /// `h(r p_d) - r h(p_d)` with `h` the binary entropy. Near 0 for a track
 /// whose existence is settled either way.
 pub fn existence_information(r: f64, p_d: f64) -> f64 {
-    let h = |x: f64| if x <= 0.0 || x >= 1.0 { 0.0 } else { -x * x.ln() - (1.0 - x) * (1.0 - x).ln() };
+    let h = |x: f64| if x <= 0.0 || x >= 1.0 { 0.0 } else { -x * ln(x) - (1.0 - x) * ln(1.0 - x) };
     (h(r * p_d) - r * h(p_d)).max(0.0)
 }
 
@@ -540,7 +541,7 @@ impl InformationPlanner {
         }
         for h in 0..8 {
             let th = h as f64 * std::f64::consts::FRAC_PI_4;
-            candidates.push(prob.steer(Vec2::new(th.cos(), th.sin()) * (0.9 * prob.v_max)));
+            candidates.push(prob.steer(Vec2::new(cos(th), sin(th)) * (0.9 * prob.v_max)));
         }
         candidates.push(prob.steer(Vec2::zeros()));
         // The starts are ranked by the MI at every RANK_STRIDE-th horizon step and the last: a
@@ -582,13 +583,13 @@ mod tests {
         let (across, _) = mutual_information(&model, Vec2::new(0.0, 60.0), &cloud);
         let (along, _) = mutual_information(&model, Vec2::new(60.0, 0.0), &cloud);
         assert!(across > along + 0.5, "across {across} along {along}");
-        assert!(along >= 0.0 && across <= (20.0f64).ln() + 1e-9);
+        assert!(along >= 0.0 && across <= ln(20.0f64) + 1e-9);
     }
 
     #[test]
     fn a_reading_tells_most_of_a_track_whose_existence_is_in_doubt() {
         // h(0.45) - 0.5 h(0.9), nats.
-        let h = |x: f64| -x * x.ln() - (1.0 - x) * (1.0 - x).ln();
+        let h = |x: f64| -x * ln(x) - (1.0 - x) * ln(1.0 - x);
         assert!((existence_information(0.5, 0.9) - (h(0.45) - 0.5 * h(0.9))).abs() < 1e-15);
         assert_eq!(existence_information(0.0, 0.9), 0.0);
         assert!(existence_information(0.999, 0.9) < 0.003, "a settled track tells little");
@@ -679,7 +680,7 @@ mod tests {
                 sum += e;
                 g += gl * e;
             }
-            mi -= w * ((w * sum).ln() + max);
+            mi -= w * (ln(w * sum) + max);
             grad -= g * (w / sum);
         }
         (mi, grad)

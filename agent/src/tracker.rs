@@ -15,6 +15,7 @@ use crate::filter::{Estimate, FilterSettings, Mixture, ParticleFilter, Reading};
 use std::sync::Arc;
 use swarm_common::config::Tracker as TrackerSettings;
 use swarm_common::map::Geometry;
+use swarm_common::math::{exp, ln};
 use swarm_common::messages::Measurement;
 use swarm_common::rng::{Purpose, stream};
 use swarm_common::sensor::{Detection, FieldOfView, SensorKind, SensorModel, line_of_sight};
@@ -297,12 +298,12 @@ fn gated_log_likelihood(
             let inv = s.try_inverse()?;
             let q = (d.transpose() * inv * d)[0];
             (q <= gate * gate)
-                .then(|| -0.5 * q - (std::f64::consts::TAU * s.determinant().max(f64::MIN_POSITIVE).sqrt()).ln())
+                .then(|| -0.5 * q - ln(std::f64::consts::TAU * s.determinant().max(f64::MIN_POSITIVE).sqrt()))
         }
         SensorKind::Range => {
             let s = (e.transpose() * cov * e)[0] + model.sigma_d * model.sigma_d;
             let d = z[0] - (mean - sensor).norm();
-            (d * d <= gate * gate * s).then(|| -0.5 * d * d / s - 0.5 * (std::f64::consts::TAU * s).ln())
+            (d * d <= gate * gate * s).then(|| -0.5 * d * d / s - 0.5 * ln(std::f64::consts::TAU * s))
         }
     }
 }
@@ -435,7 +436,7 @@ impl MultiTargetTracker {
         let p_d = scan.detection.probability.min(MAX_BELIEVED_DETECTION);
         let clutter = scan.detection.clutter_rate.max(MIN_BELIEVED_CLUTTER);
         let kappa = clutter / Detection::field_size(scan.model.kind, &scan.fov);
-        let log_kappa = kappa.ln();
+        let log_kappa = ln(kappa);
         let reading = |z: &Measurement| Reading { z: *z, model: scan.model, lag: scan.lag };
         let mut miss = Vec::with_capacity(self.tracks.len());
         let mut psi = Vec::with_capacity(self.tracks.len());
@@ -460,7 +461,7 @@ impl MultiTargetTracker {
                 })
                 .collect();
             miss.push(1.0 - t.existence * pd);
-            psi.push(ls.iter().map(|l| l.map_or(0.0, |l| t.existence * pd * (l - log_kappa).exp())).collect());
+            psi.push(ls.iter().map(|l| l.map_or(0.0, |l| t.existence * pd * exp(l - log_kappa))).collect());
             detect.push(pd);
             log_l.push(ls);
         }
@@ -472,18 +473,18 @@ impl MultiTargetTracker {
             let missed = if miss[i] > 0.0 { beta[0] * r * (1.0 - pd) / miss[i] } else { 0.0 };
             let terms: Vec<(Reading, f64)> = (0..m)
                 .filter(|&j| log_l[i][j].is_some() && beta[1 + j] >= MIN_ASSOCIATION)
-                .map(|j| (reading(&scan.readings[j]), beta[1 + j].ln()))
+                .map(|j| (reading(&scan.readings[j]), ln(beta[1 + j])))
                 .collect();
             let assigned: f64 = beta[1..].iter().sum();
             t.existence = (missed + assigned).clamp(0.0, MAX_EXISTENCE);
             if let (0, Some((mean, cov))) = (scan.lag, t.now)
                 && !terms.is_empty()
             {
-                let weighted: Vec<([f64; 2], f64)> = terms.iter().map(|(r, b)| (r.z.value, b.exp())).collect();
+                let weighted: Vec<([f64; 2], f64)> = terms.iter().map(|(r, b)| (r.z.value, exp(*b))).collect();
                 t.now = Some(pda_update(&scan.model, scan.sensor, mean, cov, missed, &weighted));
             }
             if !terms.is_empty() {
-                t.pending.push(Mixture { log_miss: missed.ln(), terms });
+                t.pending.push(Mixture { log_miss: ln(missed), terms });
             }
         }
         for (j, z) in scan.readings.iter().enumerate() {

@@ -14,6 +14,7 @@
 //! the list generates the `[comm]` field, the per-link override field, the
 //! merge and the range check.
 
+use crate::math::ln;
 use crate::messages::{MAX_ROBOTS, Plan, Readings};
 use crate::rng::{Purpose, stream};
 #[cfg(feature = "iceoryx2")]
@@ -341,7 +342,7 @@ impl LinkModel {
             // Geometric with mean jitter_steps: P(k) = q (1-q)^k, q = 1 / (1 + mean).
             JitterKind::Geometric => {
                 let q = 1.0 / (1.0 + p.jitter_steps);
-                if q >= 1.0 { 0 } else { ((1.0 - u_delay).ln() / (1.0 - q).ln()).floor() as u64 }
+                if q >= 1.0 { 0 } else { (ln(1.0 - u_delay) / ln(1.0 - q)).floor() as u64 }
             }
         };
         Some(p.delay_steps.saturating_add(extra))

@@ -5,6 +5,7 @@
 
 use crate::Vec2;
 use crate::config::Map;
+use crate::math::{atan2, hypot};
 
 /// Shortest edge a shape may have, m: below it an edge has no direction to
 /// take a normal from.
@@ -78,7 +79,7 @@ impl Shape {
         let winding: f64 = (0..n)
             .map(|i| {
                 let (a, b, c) = (points[i], points[(i + 1) % n], points[(i + 2) % n]);
-                (b - a).perp(&(c - b)).atan2((b - a).dot(&(c - b)))
+                atan2((b - a).perp(&(c - b)), (b - a).dot(&(c - b)))
             })
             .sum();
         if (winding.abs() - std::f64::consts::TAU).abs() > 1e-6 {
@@ -187,7 +188,7 @@ impl Shape {
         } else if dy == 0.0 {
             dx.abs()
         } else {
-            dx.hypot(dy)
+            hypot(dx, dy)
         }
     }
 
@@ -205,7 +206,7 @@ impl Shape {
         if larger >= d {
             return true;
         }
-        dx != 0.0 && dy != 0.0 && dx.hypot(dy) >= d
+        dx != 0.0 && dy != 0.0 && hypot(dx, dy) >= d
     }
 
     /// The gaps between the bounding boxes of the segment `a b` and the shape
@@ -403,6 +404,7 @@ impl Geometry {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::math::{cos, sin};
 
     fn square() -> Shape {
         Shape::polygon(&[Vec2::new(0.0, 0.0), Vec2::new(0.0, 2.0), Vec2::new(2.0, 2.0), Vec2::new(2.0, 0.0)]).unwrap()
@@ -443,10 +445,8 @@ mod tests {
         let twice = [Vec2::new(0.0, 0.0), Vec2::new(1.0, 0.0), Vec2::new(1.0, 0.0), Vec2::new(0.0, 1.0)];
         assert!(Shape::polygon(&twice).is_none(), "a repeated corner");
         assert_eq!(Shape::wall(Vec2::zeros(), Vec2::x(), 1e-300).unwrap().vertices().len(), 2, "a line");
-        let star: Vec<Vec2> = (0..5)
-            .map(|i| f64::from(i * 2) * std::f64::consts::TAU / 5.0)
-            .map(|a| Vec2::new(a.cos(), a.sin()))
-            .collect();
+        let star: Vec<Vec2> =
+            (0..5).map(|i| f64::from(i * 2) * std::f64::consts::TAU / 5.0).map(|a| Vec2::new(cos(a), sin(a))).collect();
         assert!(Shape::polygon(&star).is_none(), "a pentagram turns one way but twice round");
         assert!(Shape::polygon(&[Vec2::zeros(), Vec2::x()]).is_none());
         assert!(Shape::wall(Vec2::x(), Vec2::x(), 1.0).is_none());

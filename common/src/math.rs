@@ -1,13 +1,96 @@
-//! Elementary functions written out in plain IEEE arithmetic, for the inner
-//! loops that evaluate them millions of times per run.
+//! Elementary functions that give the same bits on every machine.
 //!
-//! Two reasons not to call the C library's `exp` there. It is a call per
-//! element, so a loop over an array of them cannot vectorise. And glibc picks
-//! one of several builds of it (with and without FMA) when the process
-//! starts, by the CPU's features, so its last bit may differ between
-//! machines. The function here is the same additions and multiplications on
-//! every x86-64 (Rust never fuses them into FMAs on its own), branch-free, and
-//! inlined into its caller's loop.
+//! The C library's `exp`, `log`, `pow`, `sin`, `cos`, `atan2`, `asin` and a
+//! few more are not one function in glibc: it picks one of several builds of
+//! each (with and without FMA and AVX2) when the process starts, by the CPU's
+//! features. The builds round differently in the last bit, and a run's
+//! feedback loops (filter, MPC, plans) carry one bit to different
+//! trajectories. Measured: with the FMA and AVX2 builds masked
+//! (`GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX2,-FMA`, what a CPU without them
+//! gets), 454 of the identity corpus's 912 files came out different from the
+//! same binary's on this machine (`docs/determinism.md`). So the model never
+//! calls `f64::exp` and its kin (`clippy.toml` forbids them): the functions
+//! here are the `libm` crate's (FreeBSD's msun in Rust, plain IEEE arithmetic,
+//! no run-time dispatch), and the same on every x86-64 and any other target.
+//! `sqrt`, `mul_add`, `floor` and the like are correctly rounded everywhere
+//! and stay as they are.
+//!
+//! For the inner loops that evaluate them millions of times per run there is
+//! also [`exp_nonpositive`]: a call per element cannot vectorise, and this one
+//! is the same additions and multiplications on every x86-64 (Rust never fuses
+//! them into FMAs on its own), branch-free, and inlined into its caller's loop.
+
+/// e^x.
+#[inline]
+pub fn exp(x: f64) -> f64 {
+    libm::exp(x)
+}
+
+/// The natural logarithm of `x`.
+#[inline]
+pub fn ln(x: f64) -> f64 {
+    libm::log(x)
+}
+
+/// `x` to the power `y`.
+#[inline]
+pub fn powf(x: f64, y: f64) -> f64 {
+    libm::pow(x, y)
+}
+
+/// The sine of `x` (radians).
+#[inline]
+pub fn sin(x: f64) -> f64 {
+    libm::sin(x)
+}
+
+/// The cosine of `x` (radians).
+#[inline]
+pub fn cos(x: f64) -> f64 {
+    libm::cos(x)
+}
+
+/// The sine and the cosine of `x` (radians), the same bits as [`sin`] and [`cos`].
+#[inline]
+pub fn sin_cos(x: f64) -> (f64, f64) {
+    (sin(x), cos(x))
+}
+
+/// The angle of the point `(x, y)` from the x axis, in (-pi, pi] (radians).
+#[inline]
+pub fn atan2(y: f64, x: f64) -> f64 {
+    libm::atan2(y, x)
+}
+
+/// The arcsine of `x` (radians).
+#[inline]
+pub fn asin(x: f64) -> f64 {
+    libm::asin(x)
+}
+
+/// The base-10 logarithm of `x`.
+#[inline]
+pub fn log10(x: f64) -> f64 {
+    libm::log10(x)
+}
+
+/// The base-2 logarithm of `x`.
+#[inline]
+pub fn log2(x: f64) -> f64 {
+    libm::log2(x)
+}
+
+/// The cube root of `x`.
+#[inline]
+pub fn cbrt(x: f64) -> f64 {
+    libm::cbrt(x)
+}
+
+/// `sqrt(x^2 + y^2)` without undue overflow or underflow.
+#[inline]
+pub fn hypot(x: f64, y: f64) -> f64 {
+    libm::hypot(x, y)
+}
 
 /// `e^x` for `x <= 0`, within about an ulp (relative error below 2.5e-16 over
 /// [-708, 0]; a test checks it against `f64::exp`). 1 at 0 exactly; values
@@ -74,6 +157,7 @@ mod tests {
     use super::*;
 
     #[test]
+    #[allow(clippy::disallowed_methods)] // the C library's exp is the yardstick here
     fn exp_nonpositive_is_within_about_an_ulp_of_the_c_library() {
         assert_eq!(exp_nonpositive(0.0), 1.0);
         assert_eq!(exp_nonpositive(-0.0), 1.0);

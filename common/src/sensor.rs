@@ -5,9 +5,10 @@
 
 use crate::Vec2;
 use crate::map::Geometry;
+use crate::math::{cos, ln, sin};
+use crate::rng::StandardNormal;
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 /// Which quantity a sensor measures.
@@ -130,7 +131,7 @@ impl Detection {
         match kind {
             SensorKind::Position => {
                 let (rho, theta) = (r * u.sqrt(), std::f64::consts::TAU * v);
-                [sensor.x + rho * theta.cos(), sensor.y + rho * theta.sin()]
+                [sensor.x + rho * cos(theta), sensor.y + rho * sin(theta)]
             }
             SensorKind::Range => [r * u, 0.0],
         }
@@ -218,8 +219,8 @@ impl SensorModel {
     /// over the reading (1/m^2 for position, 1/m for range).
     pub fn log_normaliser(&self) -> f64 {
         match self.kind {
-            SensorKind::Position => -(std::f64::consts::TAU * self.sigma_d * self.sigma_b).ln(),
-            SensorKind::Range => -0.5 * std::f64::consts::TAU.ln() - self.sigma_d.ln(),
+            SensorKind::Position => -ln(std::f64::consts::TAU * self.sigma_d * self.sigma_b),
+            SensorKind::Range => -0.5 * ln(std::f64::consts::TAU) - ln(self.sigma_d),
         }
     }
 
@@ -297,7 +298,7 @@ impl SensorModel {
             SensorKind::Range => {
                 let r = (z[0] + inflate * self.sigma_d * a).max(0.0);
                 let theta = std::f64::consts::PI * (2.0 * rng.random::<f64>() - 1.0);
-                sensor + Vec2::new(theta.cos(), theta.sin()) * r
+                sensor + Vec2::new(cos(theta), sin(theta)) * r
             }
         }
     }

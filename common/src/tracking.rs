@@ -10,6 +10,7 @@
 //!   localisation (pairs nearer than c), missed and false targets.
 
 use crate::Vec2;
+use crate::math::powf;
 
 /// The assignment of each row of the `rows x cols` cost matrix `cost` (row-major,
 /// `rows <= cols`) to a distinct column that minimises the summed cost: the
@@ -87,9 +88,9 @@ fn matched(x: &[Vec2], y: &[Vec2], c: f64, p: f64) -> (f64, usize, usize, Vec<f6
     let (small, large) = if x.len() <= y.len() { (x, y) } else { (y, x) };
     let (m, n) = (small.len(), large.len());
     let d: Vec<f64> = small.iter().flat_map(|a| large.iter().map(move |b| (a - b).norm())).collect();
-    let cost: Vec<f64> = d.iter().map(|&d| d.min(c).powf(p)).collect();
+    let cost: Vec<f64> = d.iter().map(|&d| powf(d.min(c), p)).collect();
     let pairs: Vec<f64> = assign(&cost, m, n).iter().enumerate().map(|(i, &j)| d[i * n + j]).collect();
-    let sum = pairs.iter().map(|&d| d.min(c).powf(p)).sum();
+    let sum = pairs.iter().map(|&d| powf(d.min(c), p)).sum();
     (sum, m, n, pairs)
 }
 
@@ -100,7 +101,7 @@ pub fn ospa(x: &[Vec2], y: &[Vec2], c: f64, p: f64) -> f64 {
         return 0.0;
     }
     let (sum, m, n, _) = matched(x, y, c, p);
-    ((sum + c.powf(p) * (n - m) as f64) / n as f64).powf(1.0 / p)
+    powf((sum + powf(c, p) * (n - m) as f64) / n as f64, 1.0 / p)
 }
 
 /// A GOSPA distance and its parts.
@@ -124,10 +125,10 @@ pub fn gospa(estimates: &[Vec2], truth: &[Vec2], c: f64, p: f64) -> Gospa {
     }
     let (_, _, _, pairs) = matched(estimates, truth, c, p);
     let near: Vec<f64> = pairs.iter().copied().filter(|&d| d < c).collect();
-    let localisation: f64 = near.iter().map(|d| d.powf(p)).sum();
+    let localisation: f64 = near.iter().map(|&d| powf(d, p)).sum();
     let missed = truth.len() - near.len();
     let false_targets = estimates.len() - near.len();
-    let distance = (localisation + c.powf(p) / 2.0 * (missed + false_targets) as f64).powf(1.0 / p);
+    let distance = powf(localisation + powf(c, p) / 2.0 * (missed + false_targets) as f64, 1.0 / p);
     Gospa { distance, localisation, missed, false_targets }
 }
 

@@ -9,6 +9,7 @@ use anyhow::Context;
 use std::fmt::Write as _;
 use std::path::Path;
 use swarm_common::config::{Layout, Scenario, SwarmLayout};
+use swarm_common::math::ln;
 use swarm_world::record::Summary;
 
 /// One run of the scale series.
@@ -137,7 +138,7 @@ pub fn run(
 /// (robots from 2: a single robot has no peers to wait for): cost ~ N^slope.
 pub fn growth_exponent(points: &[(usize, f64)], from: usize) -> Option<f64> {
     let xy: Vec<(f64, f64)> =
-        points.iter().filter(|(n, c)| *n >= from && *c > 0.0).map(|(n, c)| ((*n as f64).ln(), c.ln())).collect();
+        points.iter().filter(|(n, c)| *n >= from && *c > 0.0).map(|(n, c)| (ln(*n as f64), ln(*c))).collect();
     if xy.len() < 2 {
         return None;
     }
@@ -272,10 +273,11 @@ pub fn size_axis(points: &[Point]) -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use swarm_common::math::{hypot, powf};
 
     #[test]
     fn the_growth_exponent_of_a_power_law_is_its_power() {
-        let pts: Vec<(usize, f64)> = [1, 4, 8, 16, 32].iter().map(|&n| (n, 3.0 * (n as f64).powf(1.5))).collect();
+        let pts: Vec<(usize, f64)> = [1, 4, 8, 16, 32].iter().map(|&n| (n, 3.0 * powf(n as f64, 1.5))).collect();
         assert!((growth_exponent(&pts, 2).unwrap() - 1.5).abs() < 1e-9);
         assert_eq!(growth_exponent(&pts[..2], 2), None, "one size above 1 fits nothing");
         assert!((growth_exponent(&pts[..2], 1).unwrap() - 1.5).abs() < 1e-9, "from 1: both");
@@ -288,7 +290,7 @@ mod tests {
             let s = scenario(&base, n);
             assert_eq!(s.robot_count(), n);
             s.validate().unwrap();
-            assert!(s.observers.iter().all(|o| ((o.start[0] - 75.0).hypot(o.start[1]) - 45.0).abs() < 1e-9));
+            assert!(s.observers.iter().all(|o| (hypot(o.start[0] - 75.0, o.start[1]) - 45.0).abs() < 1e-9));
         }
     }
 

@@ -220,6 +220,7 @@ pub fn replay_data(dir: &Path) -> Result<Value> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use swarm_common::math::{cbrt, powf};
 
     fn rgb(hex: &str) -> [f64; 3] {
         let v = u32::from_str_radix(&hex[1..], 16).unwrap();
@@ -227,7 +228,7 @@ mod tests {
     }
     fn linear(c: f64) -> f64 {
         let c = c / 255.0;
-        if c <= 0.04045 { c / 12.92 } else { ((c + 0.055) / 1.055).powf(2.4) }
+        if c <= 0.04045 { c / 12.92 } else { powf((c + 0.055) / 1.055, 2.4) }
     }
     fn luminance(c: [f64; 3]) -> f64 {
         0.2126 * linear(c[0]) + 0.7152 * linear(c[1]) + 0.0722 * linear(c[2])
@@ -237,7 +238,7 @@ mod tests {
         let x = (0.4124 * r + 0.3576 * g + 0.1805 * b) / 0.95047;
         let y = 0.2126 * r + 0.7152 * g + 0.0722 * b;
         let z = (0.0193 * r + 0.1192 * g + 0.9505 * b) / 1.08883;
-        let f = |t: f64| if t > 0.008856 { t.cbrt() } else { 7.787 * t + 16.0 / 116.0 };
+        let f = |t: f64| if t > 0.008856 { cbrt(t) } else { 7.787 * t + 16.0 / 116.0 };
         [116.0 * f(y) - 16.0, 500.0 * (f(x) - f(y)), 200.0 * (f(y) - f(z))]
     }
 

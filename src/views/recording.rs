@@ -55,6 +55,7 @@ use serde_json::json;
 use std::collections::BTreeMap;
 use std::path::Path;
 use swarm_common::comm::{Fate, replay_link_events};
+use swarm_common::math::{atan2, cos, hypot, sin, sin_cos};
 
 /// The frame every pose is in.
 const FRAME: &str = "world";
@@ -89,7 +90,7 @@ fn robot_rgba(i: usize, a: f64) -> Color {
 }
 
 fn pose(x: f64, y: f64, yaw: f64) -> Pose {
-    let (s, c) = (0.5 * yaw).sin_cos();
+    let (s, c) = sin_cos(0.5 * yaw);
     Pose { position: Some(Vector3 { x, y, z: 0.0 }), orientation: Some(Quaternion { x: 0.0, y: 0.0, z: s, w: c }) }
 }
 
@@ -144,7 +145,7 @@ fn outline_points(shapes: &[Vec<(f64, f64)>], spacing: f64) -> Vec<(f64, f64)> {
         let edges = if v.len() > 2 { v.len() } else { v.len().saturating_sub(1) };
         for i in 0..edges {
             let (a, b) = (v[i], v[(i + 1) % v.len()]);
-            let pieces = ((a.0 - b.0).hypot(a.1 - b.1) / spacing).ceil().max(1.0) as usize;
+            let pieces = (hypot(a.0 - b.0, a.1 - b.1) / spacing).ceil().max(1.0) as usize;
             out.extend((0..pieces).map(|k| {
                 let t = k as f64 / pieces as f64;
                 (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1))
@@ -184,12 +185,12 @@ fn ellipse(mx: f64, my: f64, xx: f64, xy: f64, yy: f64) -> Vec<foxglove::message
     let m = 0.5 * (xx + yy);
     let d = (0.25 * (xx - yy).powi(2) + xy * xy).sqrt();
     let (l1, l2) = ((m + d).max(0.0), (m - d).max(0.0));
-    let ang = 0.5 * (2.0 * xy).atan2(xx - yy);
+    let ang = 0.5 * atan2(2.0 * xy, xx - yy);
     (0..=48)
         .map(|i| {
             let t = std::f64::consts::TAU * f64::from(i) / 48.0;
-            let (a, b) = (2.0 * l1.sqrt() * t.cos(), 2.0 * l2.sqrt() * t.sin());
-            point(mx + a * ang.cos() - b * ang.sin(), my + a * ang.sin() + b * ang.cos())
+            let (a, b) = (2.0 * l1.sqrt() * cos(t), 2.0 * l2.sqrt() * sin(t));
+            point(mx + a * cos(ang) - b * sin(ang), my + a * sin(ang) + b * cos(ang))
         })
         .collect()
 }
@@ -377,7 +378,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
         for (j, truth) in obstacle_truths.iter().enumerate() {
             let Some((x, y, vx, vy)) = position(j) else { continue };
             truth.log_with_time(
-                &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, vy.atan2(vx))) },
+                &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, atan2(vy, vx))) },
                 ns,
             );
             obstacle_at.push((x, y, rgba(34, 34, 34, 1.0)));
@@ -387,7 +388,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
             let circle = (0..=64)
                 .map(|i| {
                     let a = std::f64::consts::TAU * f64::from(i) / 64.0;
-                    point(x + d * a.cos(), y + d * a.sin())
+                    point(x + d * cos(a), y + d * sin(a))
                 })
                 .collect();
             e.lines.push(line(line_primitive::Type::LineStrip, circle, rgba(200, 30, 30, 1.0), 2.0));
@@ -406,7 +407,7 @@ pub fn write_mcap(dir: &Path, out: &Path) -> Result<()> {
         for r in 0..n {
             let Some((x, y, vx, vy)) = position(m + r) else { continue };
             truths[r].log_with_time(
-                &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, vy.atan2(vx))) },
+                &PoseInFrame { timestamp: ts, frame_id: FRAME.into(), pose: Some(pose(x, y, atan2(vy, vx))) },
                 ns,
             );
             robots_at.push((x, y, robot_rgba(r, 1.0)));
@@ -579,7 +580,7 @@ mod tests {
         for ring in [rectangle, triangle] {
             for (i, p) in ring.iter().enumerate() {
                 let q = ring[(i + 1) % ring.len()];
-                assert!((p.0 - q.0).hypot(p.1 - q.1) <= 0.25 + 1e-12, "{p:?} to {q:?}");
+                assert!(hypot(p.0 - q.0, p.1 - q.1) <= 0.25 + 1e-12, "{p:?} to {q:?}");
             }
         }
         assert!(rectangle.contains(&(4.0, 2.0)) && triangle.contains(&(23.0, 0.0)), "every corner");

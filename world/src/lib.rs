@@ -10,12 +10,12 @@ pub mod tracking;
 
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Poisson, StandardNormal};
 use swarm_common::Vec2;
 use swarm_common::config::Scenario;
 use swarm_common::map::Geometry;
 use swarm_common::messages::{Control, MAIN_ROBOT, MAX_OBSTACLES, Measurement, Readings, StepInput, UNLABELLED};
 use swarm_common::motion::{ObstacleModel, double_integrator, saturate};
+use swarm_common::rng::{Poisson, StandardNormal};
 use swarm_common::rng::{Purpose, per_obstacle, stream};
 use swarm_common::sensor::{Detection, FieldOfView, SensorModel};
 
@@ -244,7 +244,7 @@ impl World {
             }
             if detection.clutter_rate > 0.0 {
                 let rng = &mut self.clutter_rngs[i];
-                let n = Poisson::new(detection.clutter_rate).map_or(0.0, |p| rng.sample(p)) as usize;
+                let n = Poisson::new(detection.clutter_rate).map_or(0, |p| rng.sample(p)) as usize;
                 for _ in 0..n {
                     let z = Detection::draw_clutter(sensor.kind, fov, r.position, rng);
                     if seen.len() < MAX_OBSTACLES {

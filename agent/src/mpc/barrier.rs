@@ -139,6 +139,7 @@ mod tests {
     use super::*;
     use crate::mpc::testing::problem;
     use crate::mpc::{GoalCost, SolveStatus, solve_multi_start};
+    use swarm_common::math::asin;
 
     #[test]
     fn one_start_that_never_meets_the_obstacle_is_solved_as_the_multi_start_solves_it() {
@@ -175,8 +176,9 @@ mod tests {
         prob.velocity = Vec2::new(-40.0, 0.0);
         let n = prob.horizon();
         // Each step turns the velocity at the acceleration limit, keeping the speed at the limit.
-        let turn = 2.0 * (prob.a_max * prob.dt / (2.0 * prob.v_max)).asin();
-        let rotation = nalgebra::Rotation2::new(turn);
+        let turn = 2.0 * asin(prob.a_max * prob.dt / (2.0 * prob.v_max));
+        let (s, c) = swarm_common::math::sin_cos(turn);
+        let rotation = nalgebra::Matrix2::new(c, -s, s, c);
         let mut v = prob.velocity;
         let warm: Vec<Vec2> = (0..n)
             .map(|_| {

@@ -10,6 +10,7 @@ use super::robust::{Encounter, PassingSide};
 use super::settings::SolveStatus;
 use super::solution::MpcSolution;
 use nalgebra::DVector;
+use swarm_common::math::ln;
 use swarm_common::{Mat2, Vec2};
 
 /// Which problem the Newton iterations centre.
@@ -309,17 +310,17 @@ impl BarrierSolver {
                 return None;
             }
             if !(1e-60..=1e60).contains(&-f) {
-                sum += (-f).ln();
+                sum += ln(-f);
                 continue;
             }
             product *= -f;
             factors += 1;
             if factors == 4 {
-                sum += product.ln();
+                sum += ln(product);
                 (product, factors) = (1.0, 0);
             }
         }
-        sum += product.ln();
+        sum += ln(product);
         let obj = match phase {
             Phase::Feasibility => s,
             Phase::CostAware(w) => s + w * objective(inst.cost, ps),
@@ -766,7 +767,7 @@ mod tests {
                 let (ps, vs) = prob.rollout(&u);
                 let c = solver.constraints(&inst, phase, s, &u, &ps, &vs);
                 assert!(c.all_strict(), "{phase:?}: the test point must be strictly inside");
-                let logs: f64 = c.stage.iter().chain(&c.spd).chain(&c.acc).map(|f| (-f).ln()).sum();
+                let logs: f64 = c.stage.iter().chain(&c.spd).chain(&c.acc).map(|f| ln(-f)).sum();
                 let obj = if matches!(phase, Phase::Feasibility) { s } else { objective(&goal, &ps) };
                 let want = 7.0 * obj - logs;
                 let got = solver.merit(&inst, phase, &u, s, 7.0, &mut Scratch::default()).expect("inside");
@@ -841,7 +842,7 @@ mod tests {
     #[test]
     fn a_chance_constrained_plan_keeps_the_collision_risk_it_was_given() {
         use rand::RngExt;
-        use rand_distr::StandardNormal;
+        use swarm_common::rng::StandardNormal;
         let mut rng = swarm_common::rng::stream(3, swarm_common::rng::Purpose::Filter, 0);
         let mut prev_dmin = 0.0;
         for risk in [0.2, 0.05, 0.01] {

@@ -10,6 +10,7 @@ use super::solution::MpcSolution;
 use super::walls;
 use serde::Serialize;
 use swarm_common::Vec2;
+use swarm_common::math::{atan2, sin_cos};
 
 /// Which side of the obstacle a plan passes on, at the step where its
 /// collision constraint is tightest. Plans in different classes cannot be
@@ -118,7 +119,7 @@ impl Encounter {
     /// (the angle the offsets sweep is positive; where it is zero, the side of
     /// the nominal motion the tightest step lies on).
     pub(super) fn anticlockwise(&self) -> bool {
-        let swept: f64 = self.offsets.windows(2).map(|w| w[0].perp(&w[1]).atan2(w[0].dot(&w[1]))).sum();
+        let swept: f64 = self.offsets.windows(2).map(|w| atan2(w[0].perp(&w[1]), w[0].dot(&w[1]))).sum();
         if swept != 0.0 { swept > 0.0 } else { self.left().dot(&self.offsets[self.tightest - 1]) < 0.0 }
     }
 
@@ -173,7 +174,7 @@ pub fn solve_multi_start(
     let mut best = sol;
     let mut iterations = best.iterations;
     for turn in HEADING_STARTS {
-        let (s, c) = turn.to_radians().sin_cos();
+        let (s, c) = sin_cos(turn.to_radians());
         let heading = Vec2::new(c * ahead.x - s * ahead.y, s * ahead.x + c * ahead.y);
         let other = search(solver, prob, cost, Some(&prob.steer(heading)));
         iterations += other.iterations;

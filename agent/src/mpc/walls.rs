@@ -21,6 +21,7 @@ use super::barrier::BarrierSolver;
 use super::constraints::HalfPlanes;
 use super::problem::MpcProblem;
 use swarm_common::Vec2;
+use swarm_common::math::{atan2, cos, sin};
 
 /// The map's half-planes along a reference plan ([`planes`]).
 pub(super) struct MapPlanes {
@@ -147,7 +148,7 @@ pub(super) fn round_the_ends(prob: &MpcProblem, reference: &[Vec2]) -> Vec<Vec<V
             // Each corner's bearing from the way, anticlockwise positive.
             let bearing = |v: &Vec2| {
                 let r = v - prob.position;
-                ahead.perp(&r).atan2(ahead.dot(&r))
+                atan2(ahead.perp(&r), ahead.dot(&r))
             };
             let bearings: Vec<f64> = shape.vertices().iter().map(bearing).collect();
             let widest = [
@@ -170,7 +171,7 @@ pub(super) fn round_the_ends(prob: &MpcProblem, reference: &[Vec2]) -> Vec<Vec<V
                     let mut start = Vec::new();
                     for wider in WIDER_DEG {
                         let angle = corner + side * wider.to_radians();
-                        let (c, s) = (angle.cos(), angle.sin());
+                        let (c, s) = (cos(angle), sin(angle));
                         let dir = Vec2::new(c * ahead.x - s * ahead.y, s * ahead.x + c * ahead.y);
                         start = super::robust::steering_controls(prob, dir);
                         if clears(&start) {

@@ -4,6 +4,7 @@
 //! checks ranges and names the offending field by its dotted path.
 
 pub use crate::comm::{Comm, JitterKind, LateFusion, LinkOverride, LinkParams};
+use crate::math::hypot;
 use crate::messages::{MAX_HORIZON, MAX_OBSTACLES, MAX_ROBOTS};
 use crate::sensor::{Detection, FieldOfView, MAX_CLUTTER_RATE, SensorKind, SensorModel};
 use serde::{Deserialize, Serialize};
@@ -540,7 +541,7 @@ impl Scenario {
         c.point("main.goal", self.main.goal);
         let [dx, dy] = [self.main.goal[0] - self.main.start[0], self.main.goal[1] - self.main.start[1]];
         // The episode ends once the main robot is within goal_tolerance: here it would end before it began.
-        if dx.hypot(dy) <= self.goal_tolerance {
+        if hypot(dx, dy) <= self.goal_tolerance {
             c.0.push(format!(
                 "main.goal = {:?}: within goal_tolerance = {} m of main.start = {:?}; expected a goal farther than that from the start",
                 self.main.goal, self.goal_tolerance, self.main.start
@@ -707,7 +708,7 @@ impl Scenario {
         for (at, v) in cruise {
             if let Some(v) = v
                 && c.point(&at, v)
-                && v[0].hypot(v[1]) > self.mpc.v_max
+                && hypot(v[0], v[1]) > self.mpc.v_max
             {
                 c.0.push(format!(
                     "{at} = [{}, {}]: expected a speed of at most mpc.v_max = {} m/s",

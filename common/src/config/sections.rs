@@ -3,6 +3,7 @@
 //! of each of its settings' default and range, the planner, output and runtime.
 
 use super::*;
+use crate::math::{cos, sin};
 
 /// Extra outputs of a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -282,7 +283,7 @@ impl SwarmLayout {
             Layout::Ring => (0..k)
                 .map(|i| {
                     let a = std::f64::consts::FRAC_PI_2 + std::f64::consts::TAU * i as f64 / k as f64;
-                    [self.center[0] + self.radius * a.cos(), self.center[1] + self.radius * a.sin()]
+                    [self.center[0] + self.radius * cos(a), self.center[1] + self.radius * sin(a)]
                 })
                 .collect(),
             Layout::Line => (0..k)

@@ -2,6 +2,7 @@
 //! reliability diagram (calibration), heat maps and band curves (the study).
 
 use super::*;
+use swarm_common::math::{log2, log10};
 
 /// One line of an interval figure: its label and, per x value (as given on the command line),
 /// the estimate there with its 95 % interval `(value, low, high)` (NaN bounds: no interval).
@@ -130,7 +131,7 @@ pub fn write_scale_figure(series: &[ScaleSeries<'_>], axis: &str, path: &Path) -
         .iter()
         .enumerate()
         .map(|(i, (mode, pts, exponent))| {
-            let points = pts.iter().map(|(n, us)| ((*n as f64).log2(), (us / 1000.0).log10())).collect();
+            let points = pts.iter().map(|(n, us)| (log2(*n as f64), log10(us / 1000.0))).collect();
             let label = match exponent {
                 Some(e) => format!("{mode}: ~ {power}^{e:.2}"),
                 None => (*mode).to_string(),
@@ -142,7 +143,7 @@ pub fn write_scale_figure(series: &[ScaleSeries<'_>], axis: &str, path: &Path) -
         .iter()
         .enumerate()
         .flat_map(|(i, (_, pts, _))| {
-            pts.iter().map(move |(n, us)| Marker::dot(((*n as f64).log2(), (us / 1000.0).log10()), robot_color(i), 3))
+            pts.iter().map(move |(n, us)| Marker::dot((log2(*n as f64), log10(us / 1000.0)), robot_color(i), 3))
         })
         .collect();
     Figure {

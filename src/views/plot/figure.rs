@@ -2,12 +2,13 @@
 //! chart frame, shared by the run figures and the experiments' charts.
 
 use super::*;
+use swarm_common::math::{atan2, cos, hypot, sin, sin_cos};
 
 // Geometry
 // ---------------------------------------------------------------------------------------------
 
 pub(super) fn dist(a: (f64, f64), b: (f64, f64)) -> f64 {
-    (a.0 - b.0).hypot(a.1 - b.1)
+    hypot(a.0 - b.0, a.1 - b.1)
 }
 
 /// Eigen-decomposition of the symmetric 2x2 matrix [[xx, xy], [xy, yy]]: (largest eigenvalue,
@@ -15,8 +16,8 @@ pub(super) fn dist(a: (f64, f64), b: (f64, f64)) -> f64 {
 /// eigenvalues (from rounding) are clamped to zero.
 pub(super) fn cov_axes([xx, xy, yy]: [f64; 3]) -> (f64, f64, f64) {
     let mean = 0.5 * (xx + yy);
-    let radius = (0.5 * (xx - yy)).hypot(xy);
-    let angle = 0.5 * (2.0 * xy).atan2(xx - yy);
+    let radius = hypot(0.5 * (xx - yy), xy);
+    let angle = 0.5 * atan2(2.0 * xy, xx - yy);
     ((mean + radius).max(0.0), (mean - radius).max(0.0), angle)
 }
 
@@ -25,12 +26,12 @@ pub(super) fn ellipse(center: (f64, f64), cov: [f64; 3], k: f64) -> Vec<(f64, f6
     pub(super) const N: usize = 64;
     let (l1, l2, angle) = cov_axes(cov);
     let (a, b) = (k * l1.sqrt(), k * l2.sqrt());
-    let (sin, cos) = angle.sin_cos();
+    let (s, c) = sin_cos(angle);
     (0..=N)
         .map(|i| {
             let t = std::f64::consts::TAU * i as f64 / N as f64;
-            let (u, v) = (a * t.cos(), b * t.sin());
-            (center.0 + cos * u - sin * v, center.1 + sin * u + cos * v)
+            let (u, v) = (a * cos(t), b * sin(t));
+            (center.0 + c * u - s * v, center.1 + s * u + c * v)
         })
         .collect()
 }
@@ -331,7 +332,7 @@ pub(super) fn marker_element<DB: DrawingBackend>(
                 .map(|i| {
                     let a = -std::f64::consts::FRAC_PI_2 + f64::from(i) * std::f64::consts::PI / 5.0;
                     let len = if i % 2 == 1 { 0.45 } else { 1.0 } * f64::from(r);
-                    ((len * a.cos()).round() as i32, (len * a.sin()).round() as i32)
+                    ((len * cos(a)).round() as i32, (len * sin(a)).round() as i32)
                 })
                 .collect();
             PathElement::new(pts, color.stroke_width(2)).into_dyn()

@@ -509,6 +509,7 @@ fn estimate_error_figure(runs: &[Run]) -> Figure {
 mod tests {
     use super::*;
     use std::fmt::Write as _;
+    use swarm_common::math::{cos, hypot, sin};
 
     const HEADER: &str =
         "step,time_s,entity,px,py,vx,vy,ux,uy,est_px,est_py,est_vx,est_vy,est_cxx,est_cxy,est_cyy,status,fused";
@@ -535,7 +536,7 @@ mod tests {
             let obstacle = synthetic_obstacle(0, t);
             let f = k as f64 / steps as f64;
             let robots = [
-                (150.0 * (1.0 - f), 15.0 * (std::f64::consts::PI * f).sin()),
+                (150.0 * (1.0 - f), 15.0 * sin(std::f64::consts::PI * f)),
                 (110.0, 50.0 - 30.0 * f),
                 (110.0, -60.0 + 30.0 * f),
             ];
@@ -724,7 +725,7 @@ mod tests {
 
         let errors = run.estimate_errors(0);
         assert_eq!(errors.len(), 45);
-        assert!(errors.iter().all(|&(_, err, _)| (err - 0.5f64.hypot(0.5)).abs() < 1e-9));
+        assert!(errors.iter().all(|&(_, err, _)| (err - hypot(0.5f64, 0.5)).abs() < 1e-9));
         let (_, l2, _) = cov_axes([4.0, 0.1, 2.0]);
         assert!((errors[0].2 - (6.0 - l2).sqrt()).abs() < 1e-12);
 
@@ -850,7 +851,7 @@ mod tests {
         let mut csv = "step,px,py\n".to_string();
         for i in 0..50 {
             let a = f64::from(i) * 0.7;
-            writeln!(csv, "10,{},{}", 75.0 + 3.0 * a.cos(), 40.0 + 3.0 * a.sin()).unwrap();
+            writeln!(csv, "10,{},{}", 75.0 + 3.0 * cos(a), 40.0 + 3.0 * sin(a)).unwrap();
         }
         std::fs::write(dir.join("particles.csv"), csv).unwrap();
     }
