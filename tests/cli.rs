@@ -306,6 +306,23 @@ fn mpc_heads_for_the_goal_when_no_start_at_constant_velocity_keeps_a_crowd() {
     }
 }
 
+/// An observer's planning instance in the corridor (`configs/crowd/corridor.toml`, seed 120 with
+/// `sensor.occlusion = false`, step 23 of observer 1), recorded by `output.planner_steps`: its
+/// previous plan stopped 1 m short of the cross wall's corner and still keeps the map once shifted
+/// (ending braking), but under the planner's cap of 15 Newton iterations Phase I stopped in the
+/// corner and the plan returned ran through the cross wall (`max_violation` 1.0, reported as
+/// `iteration_limit`); three steps later the observer met the wall. A solve started from a
+/// feasible plan ends no worse than it.
+#[test]
+fn plan_does_not_leave_a_feasible_start_for_a_way_through_a_wall() {
+    let file = std::path::Path::new("tests/data/plan/corridor-observer-corner.json");
+    let o = swarm().args(["plan", "--problem"]).arg(file).output().unwrap();
+    assert!(o.status.success(), "{}", stderr_of(&o));
+    let sol: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(sol["max_violation"].as_f64().unwrap(), 0.0, "{sol}");
+    assert_ne!(sol["status"], "infeasible");
+}
+
 #[test]
 fn replay_passes_on_a_fresh_run_and_names_the_field_of_an_edited_one() {
     let d = tmp("replay");

@@ -4,7 +4,7 @@ use nalgebra::Matrix4;
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use swarm_common::math::{exp, ln, powf};
-use swarm_common::math::{exp_nonpositive, largest};
+use swarm_common::math::{exp_nonpositive, exp_nonpositive_or_zero, largest, ln_positive};
 use swarm_common::messages::Measurement;
 use swarm_common::motion::ObstacleModel;
 use swarm_common::rng::StandardNormal;
@@ -41,7 +41,7 @@ fn weigh(lnw: &[f64], lls: &[f64], lambda: f64, out: &mut Vec<f64>) -> Option<f6
     }
     let (mut s1, mut s2) = (0.0, 0.0);
     for v in out.iter_mut() {
-        *v = exp(*v - max);
+        *v = exp_nonpositive_or_zero(*v - max);
         s1 += *v;
         s2 += *v * *v;
     }
@@ -55,7 +55,7 @@ fn ess_at(lnw: &[f64], lls: &[f64], lambda: f64) -> f64 {
     let max = lnw.iter().zip(lls).map(|(w, l)| w + lambda * l).fold(f64::NEG_INFINITY, f64::max);
     let (mut s1, mut s2) = (0.0, 0.0);
     for (w, l) in lnw.iter().zip(lls) {
-        let v = exp(w + lambda * l - max);
+        let v = exp_nonpositive_or_zero(w + lambda * l - max);
         s1 += v;
         s2 += v * v;
     }
@@ -397,7 +397,7 @@ impl ParticleFilter {
             fixed.push(Mixture { log_miss: x.log_miss, terms });
         }
         self.lls.clear();
-        self.lls.extend(product.iter().map(|p| ln(p.max(f64::MIN_POSITIVE))));
+        self.lls.extend(product.iter().map(|p| ln_positive(p.max(f64::MIN_POSITIVE))));
         self.temper(Likelihood::Mixtures(&fixed));
     }
 
@@ -561,7 +561,7 @@ impl ParticleFilter {
             }
         }
         self.lls.clear();
-        self.lls.extend(product.iter().map(|p| ln(p.max(f64::MIN_POSITIVE))));
+        self.lls.extend(product.iter().map(|p| ln_positive(p.max(f64::MIN_POSITIVE))));
     }
 
     /// `self.lnw`: the logarithms of the weights.
@@ -571,7 +571,7 @@ impl ParticleFilter {
             let l = ln(1.0 / self.weights.len() as f64);
             self.lnw.resize(self.weights.len(), l);
         } else {
-            self.lnw.extend(self.weights.iter().map(|&w| ln(w)));
+            self.lnw.extend(self.weights.iter().map(|&w| ln_positive(w)));
         }
     }
 

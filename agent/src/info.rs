@@ -17,8 +17,8 @@ use crate::filter::State;
 use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageCost, solve_multi_start};
 use std::cell::RefCell;
 use swarm_common::map::Geometry;
-use swarm_common::math::exp_nonpositive;
 use swarm_common::math::{cos, ln, sin};
+use swarm_common::math::{exp_nonpositive, ln_positive};
 use swarm_common::motion::ObstacleModel;
 use swarm_common::sensor::{FieldOfView, SensorKind, SensorModel, Sight};
 use swarm_common::{Mat2, Vec2};
@@ -179,14 +179,14 @@ fn mi_estimate<const GRAD: bool>(
         let (sum, g) = weighted_sums::<GRAD>(e, gx, gy);
         product *= sum;
         if product > 1e250 {
-            ln_sums += ln(product);
+            ln_sums += ln_positive(product);
             product = 1.0;
         }
         if GRAD {
             grad -= g * (w / sum);
         }
     }
-    let mi = -w * (ln_sums + ln(product)) - ln(w);
+    let mi = -w * (ln_sums + ln_positive(product)) - ln_positive(w);
     (mi, grad)
 }
 

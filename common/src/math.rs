@@ -135,6 +135,70 @@ pub fn exp_nonpositive(x: f64) -> f64 {
     p * f64::from_bits(t.to_bits().wrapping_add(1023) << 52)
 }
 
+/// The natural logarithm of `x` for `x > 0` (subnormal too) and +inf; -inf at 0. Within about
+/// an ulp (a test checks it against [`ln`] over 1e-310..1e300), branch-free and table-free, so a
+/// loop of it vectorises and a call inlines: `x = 2^k m` with `m` in [sqrt(1/2), sqrt(2)),
+/// `ln m = f - f^2 / 2 + s (f^2 / 2 + R(s^2))` with `f = m - 1`, `s = f / (2 + f)` and `R` the
+/// series of `2 atanh(s) - 2 s` to `s^24` (the first term left out is below 1e-18 of `ln m`),
+/// and `k ln 2` split in two as in [`exp_nonpositive`]. Negative and NaN arguments give NaN.
+#[inline(always)]
+pub fn ln_positive(x: f64) -> f64 {
+    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    // 2^54, to bring a subnormal into the normal range first.
+    const TWO54: f64 = 18_014_398_509_481_984.0;
+    // The bits of sqrt(1/2) rounded down in the mantissa's top: subtracting them splits x so
+    // that m falls in [sqrt(1/2), sqrt(2)).
+    const OFF: u64 = 0x3fe6_a09e_0000_0000;
+    // 2 / (2 i + 1) for i = 1..=12.
+    const C: [f64; 12] = [
+        2.0 / 3.0,
+        2.0 / 5.0,
+        2.0 / 7.0,
+        2.0 / 9.0,
+        2.0 / 11.0,
+        2.0 / 13.0,
+        2.0 / 15.0,
+        2.0 / 17.0,
+        2.0 / 19.0,
+        2.0 / 21.0,
+        2.0 / 23.0,
+        2.0 / 25.0,
+    ];
+    let tiny = x < f64::MIN_POSITIVE;
+    let y = if tiny { x * TWO54 } else { x };
+    let bits = y.to_bits();
+    let ix = bits.wrapping_sub(OFF);
+    let k = ((ix as i64) >> 52) as f64 - if tiny { 54.0 } else { 0.0 };
+    let m = f64::from_bits(bits.wrapping_sub(ix & 0xfff0_0000_0000_0000));
+    let f = m - 1.0;
+    let s = f / (2.0 + f);
+    let z = s * s;
+    let (z2, pair) = (z * z, |i: usize| C[i] + C[i + 1] * z);
+    let z4 = z2 * z2;
+    let r = z * ((pair(0) + pair(2) * z2) + (pair(4) + pair(6) * z2) * z4 + (pair(8) + pair(10) * z2) * (z4 * z4));
+    let hfsq = 0.5 * f * f;
+    let v = k * LN2_HI - ((hfsq - (s * (hfsq + r) + k * LN2_LO)) - f);
+    if x > 0.0 && x < f64::INFINITY {
+        v
+    } else if x == 0.0 {
+        f64::NEG_INFINITY
+    } else if x == f64::INFINITY {
+        x
+    } else {
+        f64::NAN
+    }
+}
+
+/// [`exp_nonpositive`] where `x >= -708`, and 0 below (for -inf and NaN too): for
+/// normalising log-weights, where a particle of weight 0 (log -inf) must keep 0. Below -708
+/// the C library's and `libm`'s `e^x` are subnormal or 0, beneath any weight that matters
+/// beside the largest (1). Branch-free, so a loop of it vectorises.
+#[inline(always)]
+pub fn exp_nonpositive_or_zero(x: f64) -> f64 {
+    if x >= -708.0 { exp_nonpositive(x) } else { 0.0 }
+}
+
 /// The largest of `start` and the finite or infinite values of `v` (NaNs are
 /// skipped, as `f64::max` skips them), with four running maxima so the loop
 /// vectorises. It equals `v.iter().fold(start, f64::max)` except that between
@@ -172,7 +236,34 @@ mod tests {
         assert!(worst < 2.5e-16, "relative error {worst:e}");
 
         assert!(exp_nonpositive(-1e9) > 0.0 && exp_nonpositive(-1e9) < 1e-307);
+        assert_eq!(exp_nonpositive_or_zero(-3.5), exp_nonpositive(-3.5));
+        assert_eq!(exp_nonpositive_or_zero(-708.0), exp_nonpositive(-708.0));
+        assert_eq!(exp_nonpositive_or_zero(-708.5), 0.0);
+        assert_eq!(exp_nonpositive_or_zero(f64::NEG_INFINITY), 0.0);
+        assert_eq!(exp_nonpositive_or_zero(f64::NAN), 0.0);
         assert!(exp_nonpositive(f64::NEG_INFINITY) < 1e-307);
+    }
+
+    #[test]
+    fn ln_positive_is_within_about_an_ulp_of_libms() {
+        assert_eq!(ln_positive(1.0), 0.0);
+        assert_eq!(ln_positive(0.0), f64::NEG_INFINITY);
+        assert_eq!(ln_positive(f64::INFINITY), f64::INFINITY);
+        assert!(ln_positive(-1.0).is_nan() && ln_positive(f64::NAN).is_nan());
+        let mut worst: f64 = 0.0;
+        // Geometric steps over 1e-310..1e300 (subnormals included), and fine ones round 1.
+        let mut x = 1e-310;
+        while x < 1e300 {
+            let (a, b) = (ln_positive(x), ln(x));
+            worst = worst.max((a - b).abs() / b.abs().max(1e-300));
+            x *= 1.000_37;
+        }
+        for i in 1..200_000 {
+            let x = 0.6 + i as f64 * 4e-6;
+            let (a, b) = (ln_positive(x), ln(x));
+            assert!((a - b).abs() <= 2.5e-16 * b.abs() + 1e-300, "ln {x}: {a} against {b}");
+        }
+        assert!(worst < 2.5e-16, "relative error {worst:e}");
     }
 
     proptest::proptest! {

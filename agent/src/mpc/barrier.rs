@@ -23,7 +23,7 @@ const WARM_SPEED_FRACTION: f64 = 0.995;
 
 /// Speed and acceleration a warm start on the limits is trimmed to, as a
 /// fraction of the limit: on the limits the barrier method crawls.
-const TRIM_FRACTION: f64 = 0.99;
+pub(super) const TRIM_FRACTION: f64 = 0.99;
 
 impl BarrierSolver {
     /// A solver with the given settings.

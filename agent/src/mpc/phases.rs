@@ -10,7 +10,7 @@ use super::robust::{Encounter, PassingSide};
 use super::settings::SolveStatus;
 use super::solution::MpcSolution;
 use nalgebra::DVector;
-use swarm_common::math::ln;
+use swarm_common::math::ln_positive;
 use swarm_common::{Mat2, Vec2};
 
 /// Which problem the Newton iterations centre.
@@ -310,17 +310,17 @@ impl BarrierSolver {
                 return None;
             }
             if !(1e-60..=1e60).contains(&-f) {
-                sum += ln(-f);
+                sum += ln_positive(-f);
                 continue;
             }
             product *= -f;
             factors += 1;
             if factors == 4 {
-                sum += ln(product);
+                sum += ln_positive(product);
                 (product, factors) = (1.0, 0);
             }
         }
-        sum += ln(product);
+        sum += ln_positive(product);
         let obj = match phase {
             Phase::Feasibility => s,
             Phase::CostAware(w) => s + w * objective(inst.cost, ps),
@@ -748,6 +748,7 @@ mod tests {
     use super::*;
     use crate::mpc::testing::{kkt_residual, problem, solve_towards};
     use crate::mpc::{BarrierSettings, GoalCost, Margin, ObstacleCollision, solve_multi_start};
+    use swarm_common::math::ln;
 
     #[test]
     fn the_merit_is_t_times_the_objective_minus_the_sum_of_the_logs() {

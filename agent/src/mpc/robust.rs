@@ -163,7 +163,7 @@ pub fn solve_multi_start(
     // With a previous plan its classes stand, as in `search`: run from the headings also when
     // that search kept no obstacle, they lengthened the corridor's path by 0.6 m (140 seeds).
     if !solver.settings.passing_classes || !crowd || warm.is_some() {
-        return sol;
+        return feasible_when_the_start_was(solver, prob, cost, warm, sol);
     }
     let (downhill, _) = cost.gradient(1, prob.position);
     let norm = downhill.norm();
@@ -189,6 +189,55 @@ pub fn solve_multi_start(
     }
     best.iterations = iterations;
     best
+}
+
+/// `sol`, or the start the search began from (the previous plan `warm`, shifted: trimmed inside
+/// the limits, or as it is, or with its last step braking) when that start keeps every
+/// constraint and `sol` does not. A local method started from a feasible plan should never end
+/// infeasible; a solve cut short by its iteration cap can. An observer's planner (15 Newton
+/// iterations) in the corridor went from a plan that stopped short of the cross wall to ones that
+/// ran through it (Phase I stopped by the cap in the corner, its point kept by the soft
+/// fallback), and a few steps later the observer met the wall (seed 120 with
+/// `sensor.occlusion = false`; `tests/data/plan/corridor-observer-corner.json`). Returned as
+/// `IterationLimit` with the start's own rollout, cost and multipliers, its iterations those the
+/// search spent. (A feasible plan costlier than the
+/// start is kept: comparing costs took 5 to 13 % of an observer's plan, and
+/// `a_feasible_warm_start_is_never_left_for_a_costlier_plan` holds without it.)
+fn feasible_when_the_start_was(
+    solver: &BarrierSolver,
+    prob: &MpcProblem,
+    cost: &dyn StageCost,
+    warm: Option<&[Vec2]>,
+    sol: MpcSolution,
+) -> MpcSolution {
+    let Some(warm) = warm else { return sol };
+    if sol.max_violation == 0.0 {
+        return sol;
+    }
+    let trimmed = BarrierSolver::initial_controls(prob, Some(warm));
+    // The start as the search took it (trimmed inside the limits), else the plan itself: a plan
+    // that brakes at the acceleration limit towards a wall runs into its clearance once trimmed.
+    // The shift repeats the last control, which can carry a plan that stopped at a wall's
+    // clearance into it at the new last step: then it ends braking instead.
+    let braking_last = |mut u: Vec<Vec2>| {
+        let n = u.len();
+        let before = if n >= 2 { prob.rollout(&u).1[n - 2] } else { prob.velocity };
+        if let Some(last) = u.last_mut() {
+            *last = swarm_common::motion::saturate(-before / prob.dt, prob.a_max).0;
+        }
+        u
+    };
+    let untrimmed = (warm.len() == prob.horizon()).then(|| warm.to_vec());
+    let candidates = [Some(trimmed), untrimmed.clone(), untrimmed.map(braking_last)];
+    let Some(start) = candidates.into_iter().flatten().find(|u| prob.max_violation(u) == 0.0) else {
+        return sol;
+    };
+    let planes = walls::planes(prob, &prob.rollout(&start).0, f64::INFINITY).planes;
+    let inst = Instance::new(prob, cost).and(&planes);
+    // No Newton step: the cap is the iterations already spent.
+    let mut kept = solver.phase_two(&inst, start, sol.iterations, sol.iterations, Phase::Exact, None);
+    kept.status = SolveStatus::IterationLimit;
+    kept
 }
 
 /// The turns (degrees) from the downhill heading of [`solve_multi_start`]'s
@@ -767,6 +816,65 @@ mod tests {
         }
         assert!(tried >= 60 && other_side >= 20, "tried {tried}, other side {other_side}");
         assert!(worse.is_empty(), "{} of {tried} costlier than the warm start:\n{}", worse.len(), worse.join("\n"));
+    }
+
+    #[test]
+    fn a_capped_solve_from_a_plan_that_keeps_the_map_keeps_it_too() {
+        // The corridor's corner (`tests/data/plan/corridor-observer-corner.json` in closed loop):
+        // a robot running along the side wall towards the cross wall, its goal beyond it. Each instance is
+        // solved cold with the full cap, the robot moved one step along that plan, and the next
+        // instance solved from the shifted plan with the observers' cap of 15 Newton iterations:
+        // when that plan keeps the map, so must the solve (without the check against the start,
+        // 5 of these 7 ran through a wall).
+        use swarm_common::map::{Geometry, Shape};
+        let shapes = vec![
+            Shape::wall(Vec2::new(-10.0, 30.0), Vec2::new(160.0, 30.0), 0.5).unwrap(),
+            Shape::wall(Vec2::new(75.0, 6.0), Vec2::new(75.0, 30.0), 0.5).unwrap(),
+        ];
+        let map = std::sync::Arc::new(Geometry { shapes, clearance: 1.0 });
+        let goal = GoalCost { goal: Vec2::new(0.0, 28.0) };
+        let full = BarrierSolver::new(BarrierSettings { passing_classes: false, ..BarrierSettings::default() });
+        let capped = BarrierSolver::new(BarrierSettings {
+            max_newton_iterations: 15,
+            gap_tolerance: 1e-4,
+            mu: 10.0,
+            passing_classes: false,
+        });
+        let (mut tried, mut failures) = (0, Vec::new());
+        for x in [82.0, 86.0, 90.0, 95.0] {
+            for (y, speed) in [(27.0, 20.0), (28.2, 27.0), (28.5, 34.0), (28.7, 38.0)] {
+                let prob = MpcProblem {
+                    position: Vec2::new(x, y),
+                    velocity: Vec2::new(-speed, 0.0),
+                    obstacle: problem(1.0, Vec2::new(0.0, -500.0), Vec2::zeros(), 1.0).obstacle,
+                    map: map.clone(),
+                    ..problem(1.0, Vec2::zeros(), Vec2::zeros(), 1.0)
+                };
+                let first = solve_multi_start(&full, &prob, &goal, None);
+                if first.max_violation > 0.0 {
+                    continue;
+                }
+                let (p, v) =
+                    swarm_common::motion::double_integrator(prob.position, prob.velocity, first.controls[0], prob.dt);
+                let next = MpcProblem { position: p, velocity: v, ..prob.clone() };
+                let warm = shift(&first.controls);
+                // The shifted plan, ending at rest where one step's braking allows: where even that
+                // leaves the clearance, no plan of the next instance may keep the map.
+                let mut kept = warm.clone();
+                let before = next.rollout(&kept).1[kept.len() - 2];
+                kept[warm.len() - 1] = swarm_common::motion::saturate(-before / next.dt, next.a_max).0;
+                if next.max_violation(&kept) > 0.0 {
+                    continue;
+                }
+                tried += 1;
+                let sol = solve_multi_start(&capped, &next, &goal, Some(&warm));
+                if sol.max_violation > 0.0 {
+                    failures.push(format!("({x}, {y}) at {speed} m/s: violation {}", sol.max_violation));
+                }
+            }
+        }
+        assert!(tried >= 6, "tried {tried}");
+        assert!(failures.is_empty(), "{} of {tried}:\n{}", failures.len(), failures.join("\n"));
     }
 
     #[test]

@@ -46,7 +46,10 @@ impl Default for BarrierSettings {
 pub enum SolveStatus {
     /// Converged: duality-gap bound below tolerance, strictly feasible.
     Optimal,
-    /// Feasible, but the Newton iteration cap was reached.
+    /// The Newton iteration cap was reached. Feasible when the solution's
+    /// `max_violation` is 0; otherwise the cap stopped Phase I before it
+    /// showed whether any plan keeps the constraints, and the controls are the
+    /// soft-constraint fallback's (as for `Infeasible`).
     IterationLimit,
     /// No strictly feasible point was found. The returned controls minimise
     /// the cost with the collision constraints relaxed to the least violation
