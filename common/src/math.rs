@@ -92,6 +92,18 @@ pub fn hypot(x: f64, y: f64) -> f64 {
     libm::hypot(x, y)
 }
 
+// ln 2 split in two (fdlibm's): k * LN2_HI is exact for |k| < 2^11.
+const LN2_HI: f64 = 6.931_471_803_691_238e-1;
+const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+
+/// `c[0] + c[1] x + ... + c[11] x^11` by Estrin's scheme (pairs, then pairs of pairs), `x2` =
+/// `x * x`: a chain of dependent operations five deep, not eleven.
+#[inline(always)]
+fn estrin_11(c: &[f64; 12], x: f64, x2: f64) -> f64 {
+    let (x4, pair) = (x2 * x2, |i: usize| c[i] + c[i + 1] * x);
+    (pair(0) + pair(2) * x2) + (pair(4) + pair(6) * x2) * x4 + (pair(8) + pair(10) * x2) * (x4 * x4)
+}
+
 /// `e^x` for `x <= 0`, within about an ulp (relative error below 2.5e-16 over
 /// [-708, 0]; a test checks it against `f64::exp`). 1 at 0 exactly; values
 /// below -708 are taken as -708 (e^-708 ~ 3e-308, the least normal range).
@@ -102,35 +114,25 @@ pub fn hypot(x: f64, y: f64) -> f64 {
 /// chain of dependent operations is five deep, not thirteen.
 #[inline(always)]
 pub fn exp_nonpositive(x: f64) -> f64 {
-    // ln 2 split in two (fdlibm's): k * LN2_HI is exact for |k| < 2^11.
-    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
     // 1.5 * 2^52: adding it rounds to the nearest integer k, held in the low mantissa bits.
     const SHIFT: f64 = 6_755_399_441_055_744.0;
-    // 1 / i! for i = 2..=13.
-    const C: [f64; 12] = [
-        1.0 / 2.0,
-        1.0 / 6.0,
-        1.0 / 24.0,
-        1.0 / 120.0,
-        1.0 / 720.0,
-        1.0 / 5_040.0,
-        1.0 / 40_320.0,
-        1.0 / 362_880.0,
-        1.0 / 3_628_800.0,
-        1.0 / 39_916_800.0,
-        1.0 / 479_001_600.0,
-        1.0 / 6_227_020_800.0,
-    ];
+    // 1 / i! for i = 2..=13 (each i! exact in f64).
+    const C: [f64; 12] = {
+        let (mut c, mut i, mut factorial) = ([0.0; 12], 0, 1.0);
+        while i < 12 {
+            factorial *= (i + 2) as f64;
+            c[i] = 1.0 / factorial;
+            i += 1;
+        }
+        c
+    };
     let x = x.max(-708.0);
     let t = x * std::f64::consts::LOG2_E + SHIFT;
     let k = t - SHIFT;
     let r = (x - k * LN2_HI) - k * LN2_LO;
     let r2 = r * r;
-    let (r4, pair) = (r2 * r2, |i: usize| C[i] + C[i + 1] * r);
     // e^r = 1 + (r + r^2 P(r)), the 1 added last so its rounding is the one that counts.
-    let tail = (pair(0) + pair(2) * r2) + (pair(4) + pair(6) * r2) * r4 + (pair(8) + pair(10) * r2) * (r4 * r4);
-    let p = 1.0 + (r + r2 * tail);
+    let p = 1.0 + (r + r2 * estrin_11(&C, r, r2));
     // 2^k from the integer in t's low bits (k + 1023 in 2..=1023 here).
     p * f64::from_bits(t.to_bits().wrapping_add(1023) << 52)
 }
@@ -143,28 +145,20 @@ pub fn exp_nonpositive(x: f64) -> f64 {
 /// and `k ln 2` split in two as in [`exp_nonpositive`]. Negative and NaN arguments give NaN.
 #[inline(always)]
 pub fn ln_positive(x: f64) -> f64 {
-    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
     // 2^54, to bring a subnormal into the normal range first.
     const TWO54: f64 = 18_014_398_509_481_984.0;
     // The bits of sqrt(1/2) rounded down in the mantissa's top: subtracting them splits x so
     // that m falls in [sqrt(1/2), sqrt(2)).
     const OFF: u64 = 0x3fe6_a09e_0000_0000;
     // 2 / (2 i + 1) for i = 1..=12.
-    const C: [f64; 12] = [
-        2.0 / 3.0,
-        2.0 / 5.0,
-        2.0 / 7.0,
-        2.0 / 9.0,
-        2.0 / 11.0,
-        2.0 / 13.0,
-        2.0 / 15.0,
-        2.0 / 17.0,
-        2.0 / 19.0,
-        2.0 / 21.0,
-        2.0 / 23.0,
-        2.0 / 25.0,
-    ];
+    const C: [f64; 12] = {
+        let (mut c, mut i) = ([0.0; 12], 0);
+        while i < 12 {
+            c[i] = 2.0 / (2 * i + 3) as f64;
+            i += 1;
+        }
+        c
+    };
     let tiny = x < f64::MIN_POSITIVE;
     let y = if tiny { x * TWO54 } else { x };
     let bits = y.to_bits();
@@ -174,9 +168,7 @@ pub fn ln_positive(x: f64) -> f64 {
     let f = m - 1.0;
     let s = f / (2.0 + f);
     let z = s * s;
-    let (z2, pair) = (z * z, |i: usize| C[i] + C[i + 1] * z);
-    let z4 = z2 * z2;
-    let r = z * ((pair(0) + pair(2) * z2) + (pair(4) + pair(6) * z2) * z4 + (pair(8) + pair(10) * z2) * (z4 * z4));
+    let r = z * estrin_11(&C, z, z * z);
     let hfsq = 0.5 * f * f;
     let v = k * LN2_HI - ((hfsq - (s * (hfsq + r) + k * LN2_LO)) - f);
     if x > 0.0 && x < f64::INFINITY {
