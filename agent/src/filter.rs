@@ -3,8 +3,7 @@
 use nalgebra::Matrix4;
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
-use swarm_common::math::{exp, ln, powf};
-use swarm_common::math::{exp_nonpositive, exp_nonpositive_or_zero, largest, ln_positive};
+use swarm_common::math::{exp, exp_nonpositive, exp_nonpositive_or_zero, largest, ln, ln_positive, powf};
 use swarm_common::messages::Measurement;
 use swarm_common::motion::ObstacleModel;
 use swarm_common::rng::StandardNormal;
