@@ -34,20 +34,19 @@ fn a_lost_observers_last_plan_reaches_its_peers_the_same_way_in_every_one_of_50_
 
 mod support;
 
-/// Runs `swarm run CONFIG --seed SEED --in-process` with `tunables` as `GLIBC_TUNABLES`, and
-/// returns every file it wrote but its provenance (which names the process), with the summary
-/// without its timing fields.
-fn run_with_tunables(
+/// Runs `swarm run CONFIG --seed SEED` (with `mode`, `--in-process` or none) with `env` added
+/// to its environment, and returns every file it wrote but its provenance (which names the
+/// process), with the summary without its timing fields.
+fn run_with_env(
     config: &str,
     seed: &str,
-    tunables: Option<&str>,
+    mode: &[&str],
+    env: &[(&str, &str)],
     out: &std::path::Path,
 ) -> Vec<(std::path::PathBuf, Vec<u8>)> {
     let mut c = support::swarm();
-    c.args(["run", config, "--seed", seed, "--in-process", "--set", "output.replay=false", "--out"]).arg(out);
-    if let Some(t) = tunables {
-        c.env("GLIBC_TUNABLES", t);
-    }
+    c.args(["run", config, "--seed", seed]).args(mode).args(["--set", "output.replay=false", "--out"]).arg(out);
+    c.envs(env.iter().copied());
     let o = support::quiet(&mut c, std::time::Duration::from_secs(120)).unwrap();
     assert!(o.status.success(), "{config} seed {seed}: {}", support::tail(&o));
     let summary = support::strip_timing(support::summary(out)).to_string().into_bytes();
@@ -68,11 +67,35 @@ fn a_cpu_without_fma_or_avx2_gives_the_same_bytes() {
         [("configs/case1.toml", "1"), ("configs/case3.toml", "1"), ("configs/crowd/corridor.toml", "2")]
     {
         let dir = support::tmp("determinism-cpu", &format!("{}-{seed}", config.replace('/', "_")));
-        let here = run_with_tunables(config, seed, None, &dir.path().join("here"));
-        let other = run_with_tunables(config, seed, Some(hide), &dir.path().join("other"));
+        let here = run_with_env(config, seed, &["--in-process"], &[], &dir.path().join("here"));
+        let other =
+            run_with_env(config, seed, &["--in-process"], &[("GLIBC_TUNABLES", hide)], &dir.path().join("other"));
         assert_eq!(here.len(), other.len(), "{config} seed {seed}: the same files");
         for ((f, a), (_, b)) in here.iter().zip(&other) {
             assert!(a == b, "{config} seed {seed}: {} differs on a CPU without FMA and AVX2", f.display());
         }
     }
+}
+
+#[test]
+fn the_wide_vector_loops_give_the_baseline_bytes() {
+    // `swarm_common::simd::wide` runs the filter's, the tracker's and the MI kernel's loops in
+    // AVX2 code where the CPU has it; `SWARM_VECTOR=baseline` keeps them in the baseline build's
+    // code. Case 4 (observers' plans), clutter (the tracker) over processes, the corridor (map
+    // and occlusion).
+    let off = [(swarm_common::simd::ENV, "baseline")];
+    for (config, seed, mode) in [
+        ("configs/case4.toml", "1", &["--in-process"][..]),
+        ("configs/crowd/clutter.toml", "0", &[][..]),
+        ("configs/crowd/corridor.toml", "1", &["--in-process"][..]),
+    ] {
+        let dir = support::tmp("determinism-wide", &format!("{}-{seed}", config.replace('/', "_")));
+        let wide = run_with_env(config, seed, mode, &[], &dir.path().join("wide"));
+        let base = run_with_env(config, seed, mode, &off, &dir.path().join("baseline"));
+        assert_eq!(wide.len(), base.len(), "{config} seed {seed}: the same files");
+        for ((f, a), (_, b)) in wide.iter().zip(&base) {
+            assert!(a == b, "{config} seed {seed}: {} differs between the wide and the baseline loops", f.display());
+        }
+    }
+    println!("wide loops on this CPU: {}", swarm_common::simd::is_wide());
 }

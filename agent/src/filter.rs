@@ -8,6 +8,7 @@ use swarm_common::messages::Measurement;
 use swarm_common::motion::ObstacleModel;
 use swarm_common::rng::StandardNormal;
 use swarm_common::sensor::{Cloud, SensorModel};
+use swarm_common::simd;
 use swarm_common::{Mat2, Vec2};
 
 /// Obstacle state hypothesis `[px, py, vx, vy]`.
@@ -32,6 +33,11 @@ const TEMPERING_BISECTIONS: usize = 16;
 /// The normalised weights `exp(lnw + lambda * lls)` written into `out`, and
 /// their effective sample size; `None` when every weight is zero.
 fn weigh(lnw: &[f64], lls: &[f64], lambda: f64, out: &mut Vec<f64>) -> Option<f64> {
+    simd::wide(Weigh { lnw, lls, lambda, out })
+}
+
+#[inline(always)]
+fn weigh_in_lanes(lnw: &[f64], lls: &[f64], lambda: f64, out: &mut Vec<f64>) -> Option<f64> {
     out.clear();
     out.extend(lnw.iter().zip(lls).map(|(w, l)| w + lambda * l));
     let max = largest(f64::NEG_INFINITY, out);
@@ -51,6 +57,11 @@ fn weigh(lnw: &[f64], lls: &[f64], lambda: f64, out: &mut Vec<f64>) -> Option<f6
 
 /// Effective sample size of `exp(lnw + lambda * lls)`.
 fn ess_at(lnw: &[f64], lls: &[f64], lambda: f64) -> f64 {
+    simd::wide(EssAt { lnw, lls, lambda })
+}
+
+#[inline(always)]
+fn ess_in_lanes(lnw: &[f64], lls: &[f64], lambda: f64) -> f64 {
     let max = lnw.iter().zip(lls).map(|(w, l)| w + lambda * l).fold(f64::NEG_INFINITY, f64::max);
     let (mut s1, mut s2) = (0.0, 0.0);
     for (w, l) in lnw.iter().zip(lls) {
@@ -59,6 +70,67 @@ fn ess_at(lnw: &[f64], lls: &[f64], lambda: f64) -> f64 {
         s2 += v * v;
     }
     s1 * s1 / s2
+}
+
+// The filter's loops over its particles, run through `simd::wide` (AVX2 where the CPU has
+// it, the same bits).
+struct Weigh<'a> {
+    lnw: &'a [f64],
+    lls: &'a [f64],
+    lambda: f64,
+    out: &'a mut Vec<f64>,
+}
+
+impl simd::Kernel for Weigh<'_> {
+    type Output = Option<f64>;
+    #[inline(always)]
+    fn run(self) -> Option<f64> {
+        weigh_in_lanes(self.lnw, self.lls, self.lambda, self.out)
+    }
+}
+
+struct EssAt<'a> {
+    lnw: &'a [f64],
+    lls: &'a [f64],
+    lambda: f64,
+}
+
+impl simd::Kernel for EssAt<'_> {
+    type Output = f64;
+    #[inline(always)]
+    fn run(self) -> f64 {
+        ess_in_lanes(self.lnw, self.lls, self.lambda)
+    }
+}
+
+struct FuseAssociated<'a, 'b>(&'a mut ParticleFilter, &'b [Mixture]);
+
+impl simd::Kernel for FuseAssociated<'_, '_> {
+    type Output = ();
+    #[inline(always)]
+    fn run(self) {
+        self.0.fuse_associated_in_lanes(self.1);
+    }
+}
+
+struct MixtureLogLikelihoods<'a, 'b>(&'a mut ParticleFilter, &'b [Mixture]);
+
+impl simd::Kernel for MixtureLogLikelihoods<'_, '_> {
+    type Output = ();
+    #[inline(always)]
+    fn run(self) {
+        self.0.mixture_log_likelihoods_in_lanes(self.1);
+    }
+}
+
+struct RefreshLogWeights<'a>(&'a mut ParticleFilter);
+
+impl simd::Kernel for RefreshLogWeights<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn run(self) {
+        self.0.refresh_log_weights_in_lanes();
+    }
 }
 
 /// One reading to fuse: the measurement, its sensor model, and how many steps
@@ -345,6 +417,11 @@ impl ParticleFilter {
     /// taken before any of the scans is applied), so the posterior gives each
     /// reading exactly its association probability of the track's mass.
     pub fn fuse_associated(&mut self, mixtures: &[Mixture]) {
+        simd::wide(FuseAssociated(self, mixtures));
+    }
+
+    #[inline(always)]
+    fn fuse_associated_in_lanes(&mut self, mixtures: &[Mixture]) {
         let mixtures: Vec<&Mixture> = mixtures.iter().filter(|x| !x.terms.is_empty()).collect();
         if mixtures.is_empty() {
             return;
@@ -526,6 +603,11 @@ impl ParticleFilter {
     /// underflows is floored at the least positive number (the particle then
     /// keeps a weight of about nothing, as it would have).
     fn mixture_log_likelihoods(&mut self, mixtures: &[Mixture]) {
+        simd::wide(MixtureLogLikelihoods(self, mixtures));
+    }
+
+    #[inline(always)]
+    fn mixture_log_likelihoods_in_lanes(&mut self, mixtures: &[Mixture]) {
         let m = self.particles.len();
         let mut product = vec![1.0; m];
         let mut column: Vec<f64> = Vec::with_capacity(m);
@@ -565,6 +647,11 @@ impl ParticleFilter {
 
     /// `self.lnw`: the logarithms of the weights.
     fn refresh_log_weights(&mut self) {
+        simd::wide(RefreshLogWeights(self));
+    }
+
+    #[inline(always)]
+    fn refresh_log_weights_in_lanes(&mut self) {
         self.lnw.clear();
         if self.uniform {
             let l = ln(1.0 / self.weights.len() as f64);

@@ -89,6 +89,7 @@ struct Scratch {
 }
 
 impl Scratch {
+    #[inline(always)]
     fn load(&mut self, sensor: Vec2, positions: &[Vec2]) {
         let m = positions.len();
         for v in [&mut self.xs, &mut self.ys, &mut self.los_x, &mut self.los_y, &mut self.range, &mut self.inv_range] {
@@ -117,6 +118,34 @@ impl Scratch {
 /// (the noise's quadratic form is positive semidefinite), so each row's sum
 /// of exponentials is at least 1 without the usual shift by its largest term.
 fn mi_estimate<const GRAD: bool>(
+    model: &SensorModel,
+    sensor: Vec2,
+    positions: &[Vec2],
+    peers: Option<&[f64]>,
+    scratch: &mut Scratch,
+) -> (f64, Vec2) {
+    swarm_common::simd::wide(MiEstimate::<GRAD> { model, sensor, positions, peers, scratch })
+}
+
+/// [`mi_estimate`]'s loops, run through `simd::wide` (AVX2 where the CPU has it, the same bits).
+struct MiEstimate<'a, const GRAD: bool> {
+    model: &'a SensorModel,
+    sensor: Vec2,
+    positions: &'a [Vec2],
+    peers: Option<&'a [f64]>,
+    scratch: &'a mut Scratch,
+}
+
+impl<const GRAD: bool> swarm_common::simd::Kernel for MiEstimate<'_, GRAD> {
+    type Output = (f64, Vec2);
+    #[inline(always)]
+    fn run(self) -> (f64, Vec2) {
+        mi_estimate_in_lanes::<GRAD>(self.model, self.sensor, self.positions, self.peers, self.scratch)
+    }
+}
+
+#[inline(always)]
+fn mi_estimate_in_lanes<const GRAD: bool>(
     model: &SensorModel,
     sensor: Vec2,
     positions: &[Vec2],

@@ -13,6 +13,7 @@ pub mod messages;
 pub mod motion;
 pub mod rng;
 pub mod sensor;
+pub mod simd;
 pub mod stats;
 pub mod tracking;
 

@@ -196,6 +196,21 @@ pub fn exp_nonpositive_or_zero(x: f64) -> f64 {
 /// vectorises. It equals `v.iter().fold(start, f64::max)` except that between
 /// a 0 and a -0 it may return either.
 pub fn largest(start: f64, v: &[f64]) -> f64 {
+    crate::simd::wide(Largest(start, v))
+}
+
+struct Largest<'a>(f64, &'a [f64]);
+
+impl crate::simd::Kernel for Largest<'_> {
+    type Output = f64;
+    #[inline(always)]
+    fn run(self) -> f64 {
+        largest_in_lanes(self.0, self.1)
+    }
+}
+
+#[inline(always)]
+fn largest_in_lanes(start: f64, v: &[f64]) -> f64 {
     let max = |a: f64, b: f64| if b > a { b } else { a };
     let mut lanes = [start; 4];
     let mut chunks = v.chunks_exact(4);

@@ -471,14 +471,30 @@ impl ReadingTerms {
     /// evaluates M targets per reading.
     pub fn log_likelihoods(&self, cloud: &Cloud, out: &mut [f64]) {
         assert!(cloud.len() >= out.len(), "a target per output");
-        self.each::<false>(cloud, &mut [], out);
+        crate::simd::wide(Each::<false> { terms: self, cloud, acc: &mut [], out });
     }
 
     /// [`ReadingTerms::log_likelihoods`] into `out`, each also added to `acc[i]` (the
     /// same bits as `acc[i] += log_likelihood(..)`), in one pass.
     pub fn add_log_likelihoods(&self, cloud: &Cloud, acc: &mut [f64], out: &mut [f64]) {
         assert!(cloud.len() >= out.len() && acc.len() >= out.len(), "a target and a sum per output");
-        self.each::<true>(cloud, acc, out);
+        crate::simd::wide(Each::<true> { terms: self, cloud, acc, out });
+    }
+}
+
+/// [`ReadingTerms`]' loop, run through [`crate::simd::wide`].
+struct Each<'a, 'b, const ADD: bool> {
+    terms: &'a ReadingTerms,
+    cloud: &'a Cloud<'b>,
+    acc: &'a mut [f64],
+    out: &'a mut [f64],
+}
+
+impl<const ADD: bool> crate::simd::Kernel for Each<'_, '_, ADD> {
+    type Output = ();
+    #[inline(always)]
+    fn run(self) {
+        self.terms.each::<ADD>(self.cloud, self.acc, self.out);
     }
 }
 
