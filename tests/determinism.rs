@@ -46,7 +46,9 @@ fn run_with_env(
 ) -> Vec<(std::path::PathBuf, Vec<u8>)> {
     let mut c = support::swarm();
     c.args(["run", config, "--seed", seed]).args(mode).args(["--set", "output.replay=false", "--out"]).arg(out);
-    c.envs(env.iter().copied());
+    // Only what the caller asks for: a SWARM_VECTOR in the test's own environment would make the
+    // wide run a baseline one.
+    c.env_remove(swarm_common::simd::ENV).envs(env.iter().copied());
     let o = support::quiet(&mut c, std::time::Duration::from_secs(120)).unwrap();
     assert!(o.status.success(), "{config} seed {seed}: {}", support::tail(&o));
     let summary = support::strip_timing(support::summary(out)).to_string().into_bytes();
@@ -61,15 +63,16 @@ fn a_cpu_without_fma_or_avx2_gives_the_same_bytes() {
     // starts; these tunables hide FMA and AVX2 from it, as a CPU without them would. With the C
     // library's functions in the model, every one of these runs came out different (case1 and
     // case3 seed 1 at their first MPC plans); the model's own (`swarm_common::math`) are the
-    // same arithmetic on every CPU.
+    // same arithmetic on every CPU. Such a CPU also runs the inner loops' baseline code
+    // (`swarm_common::simd`), which the tunables do not hide from: SWARM_VECTOR does.
     let hide = "glibc.cpu.hwcaps=-AVX2,-FMA,-FMA4,-AVX";
+    let old_cpu = [("GLIBC_TUNABLES", hide), (swarm_common::simd::ENV, "baseline")];
     for (config, seed) in
         [("configs/case1.toml", "1"), ("configs/case3.toml", "1"), ("configs/crowd/corridor.toml", "2")]
     {
         let dir = support::tmp("determinism-cpu", &format!("{}-{seed}", config.replace('/', "_")));
         let here = run_with_env(config, seed, &["--in-process"], &[], &dir.path().join("here"));
-        let other =
-            run_with_env(config, seed, &["--in-process"], &[("GLIBC_TUNABLES", hide)], &dir.path().join("other"));
+        let other = run_with_env(config, seed, &["--in-process"], &old_cpu, &dir.path().join("other"));
         assert_eq!(here.len(), other.len(), "{config} seed {seed}: the same files");
         for ((f, a), (_, b)) in here.iter().zip(&other) {
             assert!(a == b, "{config} seed {seed}: {} differs on a CPU without FMA and AVX2", f.display());

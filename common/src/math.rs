@@ -194,7 +194,8 @@ pub fn exp_nonpositive_or_zero(x: f64) -> f64 {
 /// The largest of `start` and the finite or infinite values of `v` (NaNs are
 /// skipped, as `f64::max` skips them), with four running maxima so the loop
 /// vectorises. It equals `v.iter().fold(start, f64::max)` except that between
-/// a 0 and a -0 it may return either.
+/// a 0 and a -0 it returns whichever its lanes' fixed order meets first (the
+/// same on every CPU; `f64::max` leaves that choice open).
 pub fn largest(start: f64, v: &[f64]) -> f64 {
     crate::simd::wide(Largest(start, v))
 }

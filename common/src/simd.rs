@@ -5,41 +5,52 @@
 //! lanes of f64. Most x86-64 CPUs in use have AVX2 (four lanes), and the
 //! loops that take most of a step (the filter's likelihoods over its
 //! particles, the observers' mutual-information kernel) run up to 1.7x faster
-//! compiled for it. [`wide`] runs a loop in code compiled for x86-64-v3
-//! (AVX2, through the `pulp` crate, which checks the CPU once and keeps the
-//! `unsafe` of calling such code out of this workspace) when the CPU has it,
-//! and as it is otherwise.
+//! compiled for it. [`wide`] runs a loop in code compiled for `pulp`'s V3
+//! target (AVX, AVX2, FMA, BMI1/2, LZCNT, SSE4.2; the `pulp` crate checks the
+//! CPU once and keeps the `unsafe` of calling such code out of this
+//! workspace) when the CPU has it, and as it is otherwise.
 //!
 //! This is run-time CPU detection, which the determinism rule allows only
 //! because both paths give the same bits: each lane performs the same IEEE
 //! operations in the same order as the two-lane or scalar code (additions,
 //! multiplications, divisions, square roots and comparisons are correctly
 //! rounded at any width), and Rust never fuses a multiplication and an
-//! addition into an FMA on its own, whatever the target has. Reductions keep
+//! addition into an FMA on its own, though the V3 target has FMA (the model
+//! never calls `mul_add`, which would be correctly rounded either way). Reductions keep
 //! their written order: the compiler does not reassociate floating-point sums,
 //! so loops that sum keep their explicit running lanes. The elementary
 //! functions are `libm`'s or [`crate::math`]'s, plain arithmetic too.
 //!
 //! `SWARM_VECTOR=baseline` in the environment turns the wide path off (read
-//! once per process): `tests/determinism.rs` runs scenarios both ways and
-//! compares every output byte for byte.
-
-use std::sync::OnceLock;
+//! at the first use in each process): `tests/determinism.rs` runs scenarios
+//! both ways and compares every output but the provenance and the timings
+//! byte for byte.
 
 /// The environment variable that turns the wide path off (`baseline`).
 pub const ENV: &str = "SWARM_VECTOR";
 
+/// The path, chosen at the first use in the process and kept.
 #[cfg(target_arch = "x86_64")]
 fn arch() -> pulp::Arch {
-    static ARCH: OnceLock<pulp::Arch> = OnceLock::new();
+    static ARCH: std::sync::OnceLock<pulp::Arch> = std::sync::OnceLock::new();
     *ARCH.get_or_init(|| if baseline_requested() { pulp::Arch::Scalar } else { pulp::Arch::new() })
 }
 
+/// Whether `SWARM_VECTOR=baseline` is set. Any other value is ignored, with a warning (the
+/// results are the same bits either way: this only chooses the code that computes them).
+#[cfg(target_arch = "x86_64")]
 fn baseline_requested() -> bool {
-    std::env::var(ENV).is_ok_and(|v| v == "baseline")
+    match std::env::var_os(ENV) {
+        None => false,
+        Some(v) if v == "baseline" => true,
+        Some(v) => {
+            tracing::warn!("{ENV}={}: expected `baseline` (or unset); the wide path stays on", v.to_string_lossy());
+            false
+        }
+    }
 }
 
-/// Whether [`wide`] runs its closures in AVX2 code in this process.
+/// Whether [`wide`] runs its kernels in AVX2 code in this process.
 pub fn is_wide() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -54,9 +65,9 @@ pub fn is_wide() -> bool {
 /// A loop to run through [`wide`]: its arguments as the fields of a value, and
 /// the loop in [`Kernel::run`], which must be `#[inline(always)]` (as must what it
 /// calls), since only what is inlined into the wide entry point is compiled for
-/// AVX2. (A closure cannot be marked so, and a function called from both the
-/// wide and the baseline path is not inlined into either by the compiler's own
-/// choice: both would run the baseline code.)
+/// AVX2. (A closure cannot be marked so, and in our build a closure called from
+/// both the wide and the baseline path was inlined into neither: both ran the
+/// baseline code.)
 pub trait Kernel {
     /// What the loop returns.
     type Output;
