@@ -92,21 +92,29 @@ impl Scratch {
     #[inline(always)]
     fn load(&mut self, sensor: Vec2, positions: &[Vec2]) {
         let m = positions.len();
-        for v in [&mut self.xs, &mut self.ys, &mut self.los_x, &mut self.los_y, &mut self.range, &mut self.inv_range] {
-            v.clear();
-        }
-        for &x in positions {
-            let s = Sight::new(sensor, x);
-            self.xs.push(x.x);
-            self.ys.push(x.y);
-            self.los_x.push(s.los.x);
-            self.los_y.push(s.los.y);
-            self.range.push(s.range);
-            self.inv_range.push(s.inv_range);
-        }
-        for v in [&mut self.zeros, &mut self.l, &mut self.e, &mut self.gx, &mut self.gy] {
+        // Sized first and written by index, so the loop (a square root and a division per
+        // hypothesis) runs in vector lanes; pushing element by element kept it scalar.
+        for v in [
+            &mut self.xs,
+            &mut self.ys,
+            &mut self.los_x,
+            &mut self.los_y,
+            &mut self.range,
+            &mut self.inv_range,
+            &mut self.zeros,
+            &mut self.l,
+            &mut self.e,
+            &mut self.gx,
+            &mut self.gy,
+        ] {
             v.clear();
             v.resize(m, 0.0);
+        }
+        let columns = self.xs.iter_mut().zip(self.ys.iter_mut()).zip(self.los_x.iter_mut()).zip(self.los_y.iter_mut());
+        let sights = columns.zip(self.range.iter_mut()).zip(self.inv_range.iter_mut());
+        for ((((((x, y), lx), ly), r), inv), &p) in sights.zip(positions) {
+            let s = Sight::new(sensor, p);
+            (*x, *y, *lx, *ly, *r, *inv) = (p.x, p.y, s.los.x, s.los.y, s.range, s.inv_range);
         }
     }
 }
