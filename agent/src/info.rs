@@ -17,7 +17,7 @@ use crate::filter::State;
 use crate::mpc::{BarrierSettings, BarrierSolver, MpcProblem, MpcSolution, StageCost, solve_multi_start};
 use std::cell::RefCell;
 use swarm_common::map::Geometry;
-use swarm_common::math::{cos, exp_nonpositive, ln, ln_positive, sin};
+use swarm_common::math::{cos, exp_nonpositive_lean, ln, ln_positive, sin};
 use swarm_common::motion::ObstacleModel;
 use swarm_common::sensor::{FieldOfView, SensorKind, SensorModel, Sight};
 use swarm_common::{Mat2, Vec2};
@@ -121,8 +121,9 @@ impl Scratch {
 
 /// The zeroth-order MI estimate and (with `GRAD`) its gradient. The pair
 /// terms are [`SensorModel::pair_log_density_with`]'s, written out over
-/// arrays so each row's loop vectorises (a test checks both against the pair
-/// terms to 1e-13). Every pair term is at most 0 and a hypothesis' own is 0
+/// arrays so each row's loop vectorises, and their exponentials are the lean
+/// ones (`math::exp_nonpositive_lean`, to 1e-11; a test checks the estimate and
+/// its gradient against the pair terms with the exact exponential). Every pair term is at most 0 and a hypothesis' own is 0
 /// (the noise's quadratic form is positive semidefinite), so each row's sum
 /// of exponentials is at least 1 without the usual shift by its largest term.
 fn mi_estimate<const GRAD: bool>(
@@ -176,40 +177,58 @@ fn mi_estimate_in_lanes<const GRAD: bool>(
         match model.kind {
             SensorKind::Position => {
                 let (xa, ya) = (xs[a], ys[a]);
-                let pairs = l.iter_mut().zip(gx.iter_mut()).zip(gy.iter_mut()).zip(peer_row);
-                let geometry = xs.iter().zip(ys.iter()).zip(los_x.iter()).zip(los_y.iter()).zip(inv_range.iter());
-                for ((((lb, gxb), gyb), &pb), ((((&xb, &yb), &ex), &ey), &inv)) in pairs.zip(geometry) {
+                let pair = |xb: f64, yb: f64, ex: f64, ey: f64, pb: f64| {
                     let (rx, ry) = (xa - xb, ya - yb);
                     let along = ex * rx + ey * ry;
                     let spread = (rx * rx + ry * ry) * inv_across_var;
-                    *lb = -0.5 * (spread + along_excess * along * along) + pb;
-                    if GRAD {
+                    (rx, ry, along, -0.5 * (spread + along_excess * along * along) + pb)
+                };
+                let geometry = xs.iter().zip(ys.iter()).zip(los_x.iter()).zip(los_y.iter());
+                if GRAD {
+                    let pairs = l.iter_mut().zip(gx.iter_mut()).zip(gy.iter_mut()).zip(peer_row);
+                    for ((((lb, gxb), gyb), &pb), ((((&xb, &yb), &ex), &ey), &inv)) in
+                        pairs.zip(geometry.zip(inv_range.iter()))
+                    {
+                        let (rx, ry, along, lp) = pair(xb, yb, ex, ey, pb);
+                        *lb = lp;
                         let f = along_excess * along * inv;
                         *gxb = (rx - ex * along) * f;
                         *gyb = (ry - ey * along) * f;
+                    }
+                } else {
+                    // Its own loop: with the gradients' arrays in the zip, unwritten, it ran scalar.
+                    for ((lb, &pb), (((&xb, &yb), &ex), &ey)) in l.iter_mut().zip(peer_row).zip(geometry) {
+                        *lb = pair(xb, yb, ex, ey, pb).3;
                     }
                 }
             }
             SensorKind::Range => {
                 let (ra, exa, eya) = (range[a], los_x[a], los_y[a]);
-                let pairs = l.iter_mut().zip(gx.iter_mut()).zip(gy.iter_mut()).zip(peer_row);
-                for ((((lb, gxb), gyb), &pb), ((&rb, &ex), &ey)) in
-                    pairs.zip(range.iter().zip(los_x.iter()).zip(los_y.iter()))
-                {
-                    let r = ra - rb;
-                    *lb = -0.5 * r * r * inv_range_var + pb;
-                    if GRAD {
+                if GRAD {
+                    let pairs = l.iter_mut().zip(gx.iter_mut()).zip(gy.iter_mut()).zip(peer_row);
+                    for ((((lb, gxb), gyb), &pb), ((&rb, &ex), &ey)) in
+                        pairs.zip(range.iter().zip(los_x.iter()).zip(los_y.iter()))
+                    {
+                        let r = ra - rb;
+                        *lb = -0.5 * r * r * inv_range_var + pb;
                         let f = -r * inv_range_var;
                         *gxb = (ex - exa) * f;
                         *gyb = (ey - eya) * f;
+                    }
+                } else {
+                    for ((lb, &pb), &rb) in l.iter_mut().zip(peer_row).zip(range.iter()) {
+                        let r = ra - rb;
+                        *lb = -0.5 * r * r * inv_range_var + pb;
                     }
                 }
             }
         }
         // The exponentials in a loop of their own (with the pair terms, the loop ran out of
-        // registers). Terms below e^-40 cannot change a sum of at least 1 in f64.
+        // registers). Terms below e^-40 cannot change a sum of at least 1 in f64. The lean
+        // exponential: 1e-11 is far below what a plan can tell apart, and it has 27 operations
+        // where the exact one has 38 (the loop was 60 % of a plan).
         for (eb, &lb) in e.iter_mut().zip(l.iter()) {
-            *eb = if lb > -40.0 { exp_nonpositive(lb) } else { 0.0 };
+            *eb = if lb > -40.0 { exp_nonpositive_lean(lb) } else { 0.0 };
         }
         // The sum over b, and the softmax-weighted gradient.
         let (sum, g) = weighted_sums::<GRAD>(e, gx, gy);
@@ -605,6 +624,7 @@ impl InformationPlanner {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use swarm_common::math::exp_nonpositive;
 
     fn cloud_elongated_along_y() -> Vec<Vec2> {
         // Uncertain across the x axis (as seen by a sensor far out on +x).
@@ -732,11 +752,13 @@ mod tests {
                 for peers in [None, Some(peer.as_slice())] {
                     let (mi, g) = mutual_information_with(&model, sensor, &cloud, peers);
                     let (want, want_g) = mi_reference(&model, sensor, &cloud, peers);
-                    // The kernel sums in another order (one ln of a product; four running sums) and
-                    // multiplies by reciprocals: the same estimate to rounding.
-                    assert!((mi - want).abs() < 1e-13 * want.abs().max(1.0), "{kind:?} at {sensor}: {mi} vs {want}");
+                    // The kernel sums in another order (one ln of a product; four running sums),
+                    // multiplies by reciprocals and takes the lean exponential (each term within
+                    // 1e-11 of its own, so each row's sum, its log and its softmax weights are
+                    // within 1e-11 and 2e-11): the same estimate to that.
+                    assert!((mi - want).abs() < 1e-11 * want.abs().max(1.0), "{kind:?} at {sensor}: {mi} vs {want}");
                     let scale = want_g.norm().max(1e-3);
-                    assert!((g - want_g).norm() < 1e-13 * scale, "{kind:?} at {sensor}: {g} vs {want_g}");
+                    assert!((g - want_g).norm() < 2e-11 * scale, "{kind:?} at {sensor}: {g} vs {want_g}");
                 }
             }
         }

@@ -137,6 +137,38 @@ pub fn exp_nonpositive(x: f64) -> f64 {
     p * f64::from_bits(t.to_bits().wrapping_add(1023) << 52)
 }
 
+/// `e^x` for `x <= 0` to a relative 1e-11 (a test checks it over [-708, 0] against
+/// `f64::exp`): [`exp_nonpositive`] with the Taylor series cut at `r^9` (the first term left
+/// out, `r^10 / 10!`, is 7e-12 at `|r| = ln 2 / 2`, 1e-11 of `e^r` there) and `k ln 2` taken in one product
+/// (its rounding, below 1e-13 of `r`, is far inside that). 1 at 0 exactly; values below -708
+/// are taken as -708. Eleven fewer operations than [`exp_nonpositive`]'s 38: for the
+/// observers' mutual-information kernel, whose 400 exponentials per evaluation were 60 % of a
+/// plan and whose sums need nowhere near an ulp (a plan's information agrees to 10 digits;
+/// docs/per-step-cost.md).
+#[inline(always)]
+pub fn exp_nonpositive_lean(x: f64) -> f64 {
+    // 1.5 * 2^52: adding it rounds to the nearest integer k, held in the low mantissa bits.
+    const SHIFT: f64 = 6_755_399_441_055_744.0;
+    // 1 / i! for i = 2..=9 (each i! exact in f64).
+    const C: [f64; 8] = {
+        let (mut c, mut i, mut factorial) = ([0.0; 8], 0, 1.0);
+        while i < 8 {
+            factorial *= (i + 2) as f64;
+            c[i] = 1.0 / factorial;
+            i += 1;
+        }
+        c
+    };
+    let x = x.max(-708.0);
+    let t = x * std::f64::consts::LOG2_E + SHIFT;
+    let k = t - SHIFT;
+    let r = x - k * std::f64::consts::LN_2;
+    let (r2, pair) = (r * r, |i: usize| C[i] + C[i + 1] * r);
+    let tail = (pair(0) + pair(2) * r2) + (pair(4) + pair(6) * r2) * (r2 * r2);
+    let p = 1.0 + (r + r2 * tail);
+    p * f64::from_bits(t.to_bits().wrapping_add(1023) << 52)
+}
+
 /// The natural logarithm of `x` for `x > 0` (subnormal too) and +inf; -inf at 0. Within about
 /// an ulp (a test checks it against [`ln`] over 1e-310..1e300), branch-free and table-free, so a
 /// loop of it vectorises and a call inlines: `x = 2^k m` with `m` in [sqrt(1/2), sqrt(2)),
@@ -250,6 +282,24 @@ mod tests {
         assert_eq!(exp_nonpositive_or_zero(f64::NEG_INFINITY), 0.0);
         assert_eq!(exp_nonpositive_or_zero(f64::NAN), 0.0);
         assert!(exp_nonpositive(f64::NEG_INFINITY) < 1e-307);
+    }
+
+    #[test]
+    #[allow(clippy::disallowed_methods)] // the C library's exp is the yardstick here
+    fn the_lean_exp_is_within_1e_11_of_the_c_library() {
+        assert_eq!(exp_nonpositive_lean(0.0), 1.0);
+        assert_eq!(exp_nonpositive_lean(-0.0), 1.0);
+        let mut worst: f64 = 0.0;
+        let mut x = 0.0;
+        while x > -708.0 {
+            let (a, b) = (exp_nonpositive_lean(x), x.exp());
+            worst = worst.max((a - b).abs() / b);
+            x -= if x > -40.0 { 1e-4 } else { 0.0137 };
+        }
+        assert!(worst < 1e-11, "relative error {worst:e}");
+        // Not exact to the last bit: the lean exponential is a different function.
+        assert!(worst > 1e-14, "relative error {worst:e}: as exact as exp_nonpositive?");
+        assert!(exp_nonpositive_lean(-1e9) > 0.0 && exp_nonpositive_lean(-1e9) < 1e-307);
     }
 
     #[test]
