@@ -114,27 +114,14 @@ fn estrin_11(c: &[f64; 12], x: f64, x2: f64) -> f64 {
 /// chain of dependent operations is five deep, not thirteen.
 #[inline(always)]
 pub fn exp_nonpositive(x: f64) -> f64 {
-    // 1.5 * 2^52: adding it rounds to the nearest integer k, held in the low mantissa bits.
-    const SHIFT: f64 = 6_755_399_441_055_744.0;
-    // 1 / i! for i = 2..=13 (each i! exact in f64).
-    const C: [f64; 12] = {
-        let (mut c, mut i, mut factorial) = ([0.0; 12], 0, 1.0);
-        while i < 12 {
-            factorial *= (i + 2) as f64;
-            c[i] = 1.0 / factorial;
-            i += 1;
-        }
-        c
-    };
-    let x = x.max(-708.0);
-    let t = x * std::f64::consts::LOG2_E + SHIFT;
-    let k = t - SHIFT;
-    let r = (x - k * LN2_HI) - k * LN2_LO;
+    // 1 / i! for i = 2..=13.
+    const C: [f64; 12] = inverse_factorials();
+    let (t, k) = exp_reduction(x);
+    let r = (x.max(-708.0) - k * LN2_HI) - k * LN2_LO;
     let r2 = r * r;
     // e^r = 1 + (r + r^2 P(r)), the 1 added last so its rounding is the one that counts.
     let p = 1.0 + (r + r2 * estrin_11(&C, r, r2));
-    // 2^k from the integer in t's low bits (k + 1023 in 2..=1023 here).
-    p * f64::from_bits(t.to_bits().wrapping_add(1023) << 52)
+    p * two_to_the(t)
 }
 
 /// `e^x` for `x <= 0` to a relative 1e-11 (a test checks it over [-708, 0] against
@@ -143,30 +130,46 @@ pub fn exp_nonpositive(x: f64) -> f64 {
 /// (its rounding, below 1e-13 of `r`, is far inside that). 1 at 0 exactly; values below -708
 /// are taken as -708. Eleven fewer operations than [`exp_nonpositive`]'s 38: for the
 /// observers' mutual-information kernel, whose 400 exponentials per evaluation were 60 % of a
-/// plan and whose sums need nowhere near an ulp (a plan's information agrees to 10 digits;
+/// plan and whose sums need nowhere near an ulp (a plan's information agrees to 9 digits;
 /// docs/per-step-cost.md).
 #[inline(always)]
 pub fn exp_nonpositive_lean(x: f64) -> f64 {
-    // 1.5 * 2^52: adding it rounds to the nearest integer k, held in the low mantissa bits.
-    const SHIFT: f64 = 6_755_399_441_055_744.0;
-    // 1 / i! for i = 2..=9 (each i! exact in f64).
-    const C: [f64; 8] = {
-        let (mut c, mut i, mut factorial) = ([0.0; 8], 0, 1.0);
-        while i < 8 {
-            factorial *= (i + 2) as f64;
-            c[i] = 1.0 / factorial;
-            i += 1;
-        }
-        c
-    };
-    let x = x.max(-708.0);
-    let t = x * std::f64::consts::LOG2_E + SHIFT;
-    let k = t - SHIFT;
-    let r = x - k * std::f64::consts::LN_2;
+    // 1 / i! for i = 2..=9.
+    const C: [f64; 8] = inverse_factorials();
+    let (t, k) = exp_reduction(x);
+    let r = x.max(-708.0) - k * std::f64::consts::LN_2;
     let (r2, pair) = (r * r, |i: usize| C[i] + C[i + 1] * r);
     let tail = (pair(0) + pair(2) * r2) + (pair(4) + pair(6) * r2) * (r2 * r2);
     let p = 1.0 + (r + r2 * tail);
-    p * f64::from_bits(t.to_bits().wrapping_add(1023) << 52)
+    p * two_to_the(t)
+}
+
+/// `1 / i!` for i = 2..N+2 (each i! exact in f64 for the N used here).
+const fn inverse_factorials<const N: usize>() -> [f64; N] {
+    let (mut c, mut i, mut factorial) = ([0.0; N], 0, 1.0);
+    while i < N {
+        factorial *= (i + 2) as f64;
+        c[i] = 1.0 / factorial;
+        i += 1;
+    }
+    c
+}
+
+/// 1.5 * 2^52: adding it rounds to the nearest integer, held in the low mantissa bits.
+const ROUND_SHIFT: f64 = 6_755_399_441_055_744.0;
+
+/// The exponentials' range reduction: `x` taken as at least -708, `k` the integer nearest
+/// `x / ln 2` and `t` the float holding it in its low mantissa bits ([`two_to_the`]).
+#[inline(always)]
+fn exp_reduction(x: f64) -> (f64, f64) {
+    let t = x.max(-708.0) * std::f64::consts::LOG2_E + ROUND_SHIFT;
+    (t, t - ROUND_SHIFT)
+}
+
+/// `2^k` from the integer k in `t`'s low bits ([`exp_reduction`]; k + 1023 in 2..=1023 here).
+#[inline(always)]
+fn two_to_the(t: f64) -> f64 {
+    f64::from_bits(t.to_bits().wrapping_add(1023) << 52)
 }
 
 /// The natural logarithm of `x` for `x > 0` (subnormal too) and +inf; -inf at 0. Within about
