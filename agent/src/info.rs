@@ -123,9 +123,10 @@ impl Scratch {
 /// terms are [`SensorModel::pair_log_density_with`]'s, written out over
 /// arrays so each row's loop vectorises, and their exponentials are the lean
 /// ones (`math::exp_nonpositive_lean`, to 1e-11; a test checks the estimate and
-/// its gradient against the pair terms with the exact exponential). Every pair term is at most 0 and a hypothesis' own is 0
-/// (the noise's quadratic form is positive semidefinite), so each row's sum
-/// of exponentials is at least 1 without the usual shift by its largest term.
+/// its gradient against the pair terms with the exact exponential). Every pair
+/// term is at most 0 and a hypothesis' own is 0 (the noise's quadratic form is
+/// positive semidefinite), so each row's sum of exponentials is at least 1
+/// without the usual shift by its largest term.
 fn mi_estimate<const GRAD: bool>(
     model: &SensorModel,
     sensor: Vec2,

@@ -126,8 +126,8 @@ pub fn exp_nonpositive(x: f64) -> f64 {
 
 /// `e^x` for `x <= 0` to a relative 1e-11 (a test checks it over [-708, 0] against
 /// `f64::exp`): [`exp_nonpositive`] with the Taylor series cut at `r^9` (the first term left
-/// out, `r^10 / 10!`, is 7e-12 at `|r| = ln 2 / 2`, 1e-11 of `e^r` there) and `k ln 2` taken in one product
-/// (its rounding, below 1e-13 of `r`, is far inside that). 1 at 0 exactly; values below -708
+/// out, `r^10 / 10!`, is 7e-12 at `|r| = ln 2 / 2`, 1e-11 of `e^r` there) and `k ln 2`
+/// taken in one product (its rounding, below 1e-13 of `r`, is far inside that). 1 at 0 exactly; values below -708
 /// are taken as -708. Eleven fewer operations than [`exp_nonpositive`]'s 38: for the
 /// observers' mutual-information kernel, whose 400 exponentials per evaluation were 60 % of a
 /// plan and whose sums need nowhere near an ulp (a plan's information agrees to 9 digits;
